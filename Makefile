@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test test-fast lint format bench clean
 
 setup: $(STAMP)
 
@@ -23,6 +23,19 @@ demo: setup
 
 test: setup
 	$(PY) -m pytest -q
+
+# The edit-test loop: unit tests only (no CLI subprocess, no Ray), a few minutes on 2 cores.
+test-fast: setup
+	$(PY) -m pytest -q -m "not slow"
+
+# ruff (settings in pyproject.toml): lint and format check, as CI would see them.
+lint: setup
+	$(PY) -m ruff check .
+	$(PY) -m ruff format --check .
+
+format: setup
+	$(PY) -m ruff format .
+	$(PY) -m ruff check --fix .
 
 bench: setup
 	@for b in benchmarks/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done

@@ -14,6 +14,7 @@ Warm: files in the page cache (best of --repeats). Cold: page cache dropped befo
 with `echo 3 > /proc/sys/vm/drop_caches` when permitted, else posix_fadvise(DONTNEED) per file
 (evicts exactly these files, no root needed). The ratio column is against `raw`.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -42,17 +43,36 @@ def build_cache(root: Path, segments: int, channels: int, grid: str) -> list[Pat
     seg_grid = seg.grid_name(t, h_pad, w_pad)
     store, cache = seg.SegmentStore(root / "segments"), feat.FeatureCache(root / "features")
     ids = [seg.segment_id("bench", f"seq{i:03d}", 0) for i in range(segments)]
-    cams = [dict(segment_id=s, dataset="bench", sequence=s.split("/")[1], start_frame=0, num_frames=t, fps=30.0,
-                 width=w_pad - 8, height=h_pad, fx=500.0, fy=500.0, cx=w_pad / 2, cy=h_pad / 2, split="train")
-            for s in ids]
-    index = pa.Table.from_pylist([dict(segment_id=s, grid=seg_grid, row=i) for i, s in enumerate(ids)],
-                                 schema=seg.INDEX_SCHEMA)
+    cams = [
+        dict(
+            segment_id=s,
+            dataset="bench",
+            sequence=s.split("/")[1],
+            start_frame=0,
+            num_frames=t,
+            fps=30.0,
+            width=w_pad - 8,
+            height=h_pad,
+            fx=500.0,
+            fy=500.0,
+            cx=w_pad / 2,
+            cy=h_pad / 2,
+            split="train",
+        )
+        for s in ids
+    ]
+    index = pa.Table.from_pylist(
+        [dict(segment_id=s, grid=seg_grid, row=i) for i, s in enumerate(ids)], schema=seg.INDEX_SCHEMA
+    )
     store.write_item_tables("bench", tables.cameras_table(cams), tables.empty_hands_table(), index)
     store.finalize(["bench"])
     cache.create_arrays({grid: segments}, [TAP], channels, "float16")
-    cache.write_index(pa.Table.from_pylist(
-        [dict(segment_id=s, grid=grid, row=i, split="train", num_frames=t) for i, s in enumerate(ids)],
-        schema=feat.INDEX_SCHEMA))
+    cache.write_index(
+        pa.Table.from_pylist(
+            [dict(segment_id=s, grid=grid, row=i, split="train", num_frames=t) for i, s in enumerate(ids)],
+            schema=feat.INDEX_SCHEMA,
+        )
+    )
     rng = np.random.default_rng(0)
     base = rng.standard_normal((channels, f, h, w), dtype=np.float32).astype(np.float16)
     for i, sid in enumerate(ids):
@@ -95,7 +115,7 @@ def read_raw_batched(files: list[Path], batch_size: int) -> int:
     total = 0
     for i, path in enumerate(files):
         fd = os.open(path, os.O_RDONLY)
-        slot = view[(i % batch_size) * size:][:os.fstat(fd).st_size]
+        slot = view[(i % batch_size) * size :][: os.fstat(fd).st_size]
         total += os.preadv(fd, [slot], 0)
         os.close(fd)
     return total
@@ -107,8 +127,9 @@ def read_zarr(root: Path, grid: str, segments: int) -> int:
 
 
 def make_loader(root: Path, batch_size: int, **kw):
-    return build_loader(root / "features", root / "segments", TAP, split="train", batch_size=batch_size,
-                        seed=0, drop_last=False, **kw)
+    return build_loader(
+        root / "features", root / "segments", TAP, split="train", batch_size=batch_size, seed=0, drop_last=False, **kw
+    )
 
 
 def read_loader(loader) -> int:
@@ -156,14 +177,18 @@ def main() -> None:
         methods["zarr FeatureCache.read"] = lambda: read_zarr(root, args.grid, args.segments)
         loaders = {"loader, in process": make_loader(root, args.batch_size)}
         for n in workers:
-            loaders[f"loader, {n} thread workers"] = make_loader(root, args.batch_size, num_workers=n,
-                                                                 worker_type="thread")
-            loaders[f"loader, {n} process workers"] = make_loader(root, args.batch_size, num_workers=n,
-                                                                  worker_type="process")
+            loaders[f"loader, {n} thread workers"] = make_loader(
+                root, args.batch_size, num_workers=n, worker_type="thread"
+            )
+            loaders[f"loader, {n} process workers"] = make_loader(
+                root, args.batch_size, num_workers=n, worker_type="process"
+            )
         methods.update({name: (lambda ld=ld: read_loader(ld)) for name, ld in loaders.items()})
-        print(f"{args.segments} segments x [{args.channels}, {args.grid.replace('x', ', ')}] float16 = "
-              f"{total:.2f} GB, batch {args.batch_size}, {os.cpu_count()} CPUs")
-        for cold in ([False] if args.no_cold else [False, True]):
+        print(
+            f"{args.segments} segments x [{args.channels}, {args.grid.replace('x', ', ')}] float16 = "
+            f"{total:.2f} GB, batch {args.batch_size}, {os.cpu_count()} CPUs"
+        )
+        for cold in [False] if args.no_cold else [False, True]:
             methods["raw"]()  # warm the page cache (and every import) before the warm table
             rows = {name: measure(fn, files, args.repeats, cold) for name, fn in methods.items()}
             baseline, how = rows["raw"]

@@ -1,7 +1,8 @@
 """Decode throughput (frames/s) with 1 vs 2 Ray workers on the same videos, same process.
 
-    python benchmarks/decode.py [--videos 8] [--frames 162] [--size 640x480]
+python benchmarks/decode.py [--videos 8] [--frames 162] [--size 640x480]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -19,8 +20,15 @@ from vidihand.sources.clips import write_clip
 
 
 def decode_once(inputs: Path, root: Path, workers: int) -> float:
-    cfg = load_config(["dataset=video", f"dataset.kwargs.inputs=[{inputs}]", f"paths.root={root}",
-                       f"ray.num_cpus={workers}", "dataset.segment.num_frames=81"])
+    cfg = load_config(
+        [
+            "dataset=video",
+            f"dataset.kwargs.inputs=[{inputs}]",
+            f"paths.root={root}",
+            f"ray.num_cpus={workers}",
+            "dataset.segment.num_frames=81",
+        ]
+    )
     runtime = Runtime(cfg["ray"])
     runtime.start()
     stage = DecodeStage()

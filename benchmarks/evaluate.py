@@ -7,6 +7,7 @@ core (threads pinned before numpy/torch load). Target: < 30 s.
 
     .venv/bin/python benchmarks/evaluate.py [--segments 291] [--frames 81] [--seed 0] [--dense]
 """
+
 from __future__ import annotations
 
 import os
@@ -54,8 +55,21 @@ def make_case(segments: int, frames: int, seed: int, dense: bool = False):
     rng = np.random.default_rng(seed)
     seg_ids = [f"arctic/s{k // 12:02d}_seq{k % 12:02d}/{0:06d}" for k in range(segments)]
     cams = cameras_table(
-        dict(segment_id=s, dataset="arctic", sequence=s.split("/")[1], start_frame=0, num_frames=frames, fps=30.0,
-             width=W, height=H, fx=FX, fy=FX, cx=CX, cy=CY, split="test")
+        dict(
+            segment_id=s,
+            dataset="arctic",
+            sequence=s.split("/")[1],
+            start_frame=0,
+            num_frames=frames,
+            fps=30.0,
+            width=W,
+            height=H,
+            fx=FX,
+            fy=FX,
+            cx=CX,
+            cy=CY,
+            split="test",
+        )
         for s in seg_ids
     )
     vert_template = rng.normal(scale=0.03, size=(778, 3))
@@ -69,11 +83,14 @@ def make_case(segments: int, frames: int, seed: int, dense: bool = False):
     side = np.tile(np.array([0, 1]), segments * frames)
     t = frame / frames
     phase = rng.uniform(0, 2 * np.pi, size=(segments, 2))[seg, side]
-    wrist = np.stack([
-        (side - 0.5) * 0.3 + 0.25 * np.sin(2 * np.pi * t + phase),
-        0.1 + 0.05 * np.cos(2 * np.pi * t + phase),
-        0.5 + 0.1 * np.sin(np.pi * t + phase),
-    ], axis=-1)
+    wrist = np.stack(
+        [
+            (side - 0.5) * 0.3 + 0.25 * np.sin(2 * np.pi * t + phase),
+            0.1 + 0.05 * np.cos(2 * np.pi * t + phase),
+            0.5 + 0.1 * np.sin(np.pi * t + phase),
+        ],
+        axis=-1,
+    )
     annotated = rng.random(n) > 0.02
     gt_joints = wrist[:, None] + joint_template
     gt_verts = wrist[:, None] + vert_template
@@ -83,8 +100,12 @@ def make_case(segments: int, frames: int, seed: int, dense: bool = False):
     eye[:, 0, 0], eye[:, 0, 1], eye[:, 1, 0], eye[:, 1, 1], eye[:, 2, 2] = c, -s_, s_, c, 1.0
     sides = np.array(["left", "right"])
     gt = hands_table(
-        [seg_ids[s] for s in seg[annotated]], frame[annotated], sides[side[annotated]],
-        joints3d=list(gt_joints[annotated]), vertices=list(gt_verts[annotated]), global_orient=list(eye[annotated]),
+        [seg_ids[s] for s in seg[annotated]],
+        frame[annotated],
+        sides[side[annotated]],
+        joints3d=list(gt_joints[annotated]),
+        vertices=list(gt_verts[annotated]),
+        global_orient=list(eye[annotated]),
     )
 
     # Predictions: per GT hand 0 (miss), 1 or 2 rows; 3% side swaps, 10% low scores.
@@ -96,9 +117,12 @@ def make_case(segments: int, frames: int, seed: int, dense: bool = False):
     pred_side = np.where(rng.random(m) < 0.03, 1 - side[src], side[src])
     score = np.where(rng.random(m) < 0.10, rng.uniform(0, 0.5, m), rng.uniform(0.5, 1.0, m)).astype(np.float32)
     pred = hands_table(
-        [seg_ids[s] for s in seg[src]], frame[src], sides[pred_side],
+        [seg_ids[s] for s in seg[src]],
+        frame[src],
+        sides[pred_side],
         joints3d=list(gt_joints[src] + noise + rng.normal(scale=0.005, size=(m, 21, 3))),
-        vertices=list(gt_verts[src] + noise), global_orient=list(eye[src] @ _rot_x(rng.normal(scale=0.1, size=m))),
+        vertices=list(gt_verts[src] + noise),
+        global_orient=list(eye[src] @ _rot_x(rng.normal(scale=0.1, size=m))),
         score=score,
     )
     return gt, pred, cams
@@ -119,10 +143,15 @@ def main() -> None:
     metrics = evaluate(gt, pred, cams, models)
     t2 = time.perf_counter()
     per_frame = np.unique(
-        np.char.add(np.asarray(pred.column("segment_id").to_pylist(), dtype=str),
-                    pred.column("frame").to_numpy().astype(str)), return_counts=True)[1].max()
-    print(f"case: {gt.num_rows} ground-truth rows, {pred.num_rows} prediction rows "
-          f"(at most {per_frame} per frame), built in {t1 - t0:.1f} s")
+        np.char.add(
+            np.asarray(pred.column("segment_id").to_pylist(), dtype=str), pred.column("frame").to_numpy().astype(str)
+        ),
+        return_counts=True,
+    )[1].max()
+    print(
+        f"case: {gt.num_rows} ground-truth rows, {pred.num_rows} prediction rows "
+        f"(at most {per_frame} per frame), built in {t1 - t0:.1f} s"
+    )
     print("metrics:", {k: (round(v, 4) if isinstance(v, float) else v) for k, v in metrics.items() if k != "per_side"})
     print(f"evaluate wall time: {t2 - t1:.2f} s (one core; target < 30 s)")
 

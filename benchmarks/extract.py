@@ -70,8 +70,9 @@ def naive_capture(backbone, frames, prompt, noise, layer: int, step: int) -> tor
     hint: hook its output). Returns [C, F, H, W].
     """
     transformer = backbone.transformer
-    pipe = WanVACEPipeline(tokenizer=None, text_encoder=None, vae=backbone.vae,
-                           scheduler=make_scheduler(50, 5.0), transformer=transformer)
+    pipe = WanVACEPipeline(
+        tokenizer=None, text_encoder=None, vae=backbone.vae, scheduler=make_scheduler(50, 5.0), transformer=transformer
+    )
     pipe.set_progress_bar_config(disable=True)
     state = {"call": -1}
     store = {}
@@ -92,9 +93,17 @@ def naive_capture(backbone, frames, prompt, noise, layer: int, step: int) -> tor
         handles.append(transformer.blocks[layer].register_forward_hook(lambda m, a, out: keep(out)))
     try:
         num_frames, height, width = frames.shape[:3]
-        pipe(video=[PIL.Image.fromarray(f) for f in frames], prompt_embeds=prompt, height=height, width=width,
-             num_frames=num_frames, num_inference_steps=50, guidance_scale=1.0, latents=noise.clone(),
-             output_type="latent")
+        pipe(
+            video=[PIL.Image.fromarray(f) for f in frames],
+            prompt_embeds=prompt,
+            height=height,
+            width=width,
+            num_frames=num_frames,
+            num_inference_steps=50,
+            guidance_scale=1.0,
+            latents=noise.clone(),
+            output_type="latent",
+        )
     finally:
         for handle in handles:
             handle.remove()
@@ -122,8 +131,12 @@ def main() -> None:
     parser.add_argument("--height", type=int, default=128)
     parser.add_argument("--width", type=int, default=160)
     parser.add_argument("--repeats", type=int, default=3, help="interleaved repeats of (a) and (b); best kept")
-    parser.add_argument("--threads", type=int, default=1,
-                        help="1 by default: on a shared, oversubscribed CPU, multi-threaded kernels stall at their barriers")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="1 by default: on a shared, oversubscribed CPU, multi-threaded kernels stall at their barriers",
+    )
     parser.add_argument("--json", default=None, help="also write the results to this JSON file")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -142,8 +155,10 @@ def main() -> None:
     load_before = os.getloadavg()[0]
     ours([SINGLE_TAP])  # warm-up (also fills the inactive-latent cache, as in a real extraction run)
     (w_single, t_single, feats), (w_naive, t_naive, naive_feat) = best_interleaved(
-        clock, [lambda: ours([SINGLE_TAP]), lambda: naive_capture(backbone, frames, prompt, noise, 15, 34)],
-        args.repeats)
+        clock,
+        [lambda: ours([SINGLE_TAP]), lambda: naive_capture(backbone, frames, prompt, noise, 15, 34)],
+        args.repeats,
+    )
     max_diff = float((feats[SINGLE_TAP] - naive_feat).abs().max())
 
     [(w_sweep, t_sweep, sweep)] = best_interleaved(clock, [lambda: ours(SWEEP)], 2)
@@ -151,7 +166,8 @@ def main() -> None:
     for name in SWEEP:
         layer, step = (int(part[1:]) for part in name.split("_"))
         [(wall, inside, feat)] = best_interleaved(
-            clock, [lambda: naive_capture(backbone, frames, prompt, noise, layer, step)], 1)
+            clock, [lambda: naive_capture(backbone, frames, prompt, noise, layer, step)], 1
+        )
         w_naive16, t_naive16 = w_naive16 + wall, t_naive16 + inside
         sweep_diff = max(sweep_diff, float((sweep[name] - feat).abs().max()))
     load_after = os.getloadavg()[0]
@@ -168,42 +184,64 @@ def main() -> None:
         ("(c) ours, 16-tap sweep, one pass", w_sweep, t_sweep, None),
         ("(d) naive, 16 hooked pipeline runs", w_naive16, t_naive16, ratios["sweep16"]),
     ]
-    print(f"tiny Wan2.1-VACE (30 blocks, VACE at 0,2..28, hidden {backbone.hidden_size}), "
-          f"{args.frames} frames {args.height}x{args.width}, 50 steps, shift 5, {args.threads} threads; "
-          f"best of {args.repeats} interleaved for (a)/(b); load average {load_before:.1f} -> {load_after:.1f}")
-    print(f"{'case':37s} {'s/segment':>9s} {'in-transf':>9s} | {'ratio':>6s} {'in-transf':>9s} {'theory':>6s} "
-          f"{'off by':>7s} {'in-transf':>9s}")
+    print(
+        f"tiny Wan2.1-VACE (30 blocks, VACE at 0,2..28, hidden {backbone.hidden_size}), "
+        f"{args.frames} frames {args.height}x{args.width}, 50 steps, shift 5, {args.threads} threads; "
+        f"best of {args.repeats} interleaved for (a)/(b); load average {load_before:.1f} -> {load_after:.1f}"
+    )
+    print(
+        f"{'case':37s} {'s/segment':>9s} {'in-transf':>9s} | {'ratio':>6s} {'in-transf':>9s} {'theory':>6s} "
+        f"{'off by':>7s} {'in-transf':>9s}"
+    )
     for label, wall, inside, ratio in rows:
         tail = ""
         if ratio is not None:
             r_wall, r_inside, theory = ratio
-            tail = (f" {r_wall:6.2f} {r_inside:9.2f} {theory:6.2f} {100 * (r_wall / theory - 1):+6.1f}% "
-                    f"{100 * (r_inside / theory - 1):+8.1f}%")
+            tail = (
+                f" {r_wall:6.2f} {r_inside:9.2f} {theory:6.2f} {100 * (r_wall / theory - 1):+6.1f}% "
+                f"{100 * (r_inside / theory - 1):+8.1f}%"
+            )
         print(f"{label:37s} {wall:9.3f} {inside:9.3f} |{tail}")
 
     def within(ratio, theory):
         return abs(ratio / theory - 1) <= 0.10
 
     r_wall, r_inside, theory = ratios["single"]
-    print(f"goal (a) vs (b) within 10% of theory: per segment {'met' if within(r_wall, theory) else 'NOT met'}, "
-          f"in-transformer {'met' if within(r_inside, theory) else 'NOT met'}")
+    print(
+        f"goal (a) vs (b) within 10% of theory: per segment {'met' if within(r_wall, theory) else 'NOT met'}, "
+        f"in-transformer {'met' if within(r_inside, theory) else 'NOT met'}"
+    )
     r_wall16 = ratios["sweep16"][0]
-    print(f"goal 16-tap sweep >= 10x faster than 16 naive passes: {'met' if r_wall16 >= 10 else 'NOT met'} "
-          f"({r_wall16:.1f}x per segment)")
+    print(
+        f"goal 16-tap sweep >= 10x faster than 16 naive passes: {'met' if r_wall16 >= 10 else 'NOT met'} "
+        f"({r_wall16:.1f}x per segment)"
+    )
     print(f"max |ours - naive| activation difference: single {max_diff:.2e}, sweep {sweep_diff:.2e}")
     if args.json:
         with open(args.json, "w") as handle:
-            json.dump({
-                "seconds": {"single": w_single, "naive_single": w_naive, "sweep16": w_sweep, "naive16": w_naive16},
-                "in_transformer_seconds": {"single": t_single, "naive_single": t_naive, "sweep16": t_sweep,
-                                           "naive16": t_naive16},
-                "ratios": {k: {"per_segment": v[0], "in_transformer": v[1], "theory": v[2]} for k, v in ratios.items()},
-                "goals_met": {"single_within_10pct_per_segment": within(r_wall, theory),
-                              "single_within_10pct_in_transformer": within(r_inside, theory),
-                              "sweep16_at_least_10x": r_wall16 >= 10},
-                "max_abs_diff": {"single": max_diff, "sweep16": sweep_diff},
-                "load_average": [load_before, load_after],
-            }, handle, indent=2)
+            json.dump(
+                {
+                    "seconds": {"single": w_single, "naive_single": w_naive, "sweep16": w_sweep, "naive16": w_naive16},
+                    "in_transformer_seconds": {
+                        "single": t_single,
+                        "naive_single": t_naive,
+                        "sweep16": t_sweep,
+                        "naive16": t_naive16,
+                    },
+                    "ratios": {
+                        k: {"per_segment": v[0], "in_transformer": v[1], "theory": v[2]} for k, v in ratios.items()
+                    },
+                    "goals_met": {
+                        "single_within_10pct_per_segment": within(r_wall, theory),
+                        "single_within_10pct_in_transformer": within(r_inside, theory),
+                        "sweep16_at_least_10x": r_wall16 >= 10,
+                    },
+                    "max_abs_diff": {"single": max_diff, "sweep16": sweep_diff},
+                    "load_average": [load_before, load_after],
+                },
+                handle,
+                indent=2,
+            )
 
 
 if __name__ == "__main__":

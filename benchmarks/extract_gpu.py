@@ -70,8 +70,13 @@ def build(device: torch.device, tiny: bool, precision: str, seed: int) -> Backbo
     with device:
         transformer = WanVACETransformer3DModel(**transformer_config).eval()
         vae = AutoencoderKLWan(**vae_config).eval()
-    return Backbone(transformer, vae, device=device, precision=precision,
-                    source={"source": "random-init", "seed": seed, "tiny": tiny})
+    return Backbone(
+        transformer,
+        vae,
+        device=device,
+        precision=precision,
+        source={"source": "random-init", "seed": seed, "tiny": tiny},
+    )
 
 
 def main() -> None:
@@ -117,8 +122,10 @@ def main() -> None:
     t_context, _ = timed(device, lambda: backbone.vace_context(frames))
     seconds, features = [], None
     for repeat in range(args.repeats):
-        t, features = timed(device, lambda: backbone.extract_segment(
-            frames, f"bench/seq/{repeat:06d}", prompt, [tap.name], sampler=sampler))
+        t, features = timed(
+            device,
+            lambda: backbone.extract_segment(frames, f"bench/seq/{repeat:06d}", prompt, [tap.name], sampler=sampler),
+        )
         seconds.append(t)
     feature = features[tap.name]
 
@@ -149,8 +156,11 @@ def main() -> None:
         "vae_context_seconds": t_context,
         "full_transformer_call_seconds": t_call,
         "naive_pipeline_estimate_seconds": args.steps * t_call + 2 * t_context,
-        "blocks": {"ours": blocks_ours, "naive_pipeline": blocks_naive,
-                   "theoretical_ratio": blocks_naive / blocks_ours},
+        "blocks": {
+            "ours": blocks_ours,
+            "naive_pipeline": blocks_naive,
+            "theoretical_ratio": blocks_naive / blocks_ours,
+        },
         "build_seconds": t_build,
         "warmup_seconds": t_warm,
         "peak_memory_gib": (torch.cuda.max_memory_allocated(device) / 2**30) if device.type == "cuda" else None,

@@ -6,6 +6,7 @@ Prints the median and 90th percentile ms per frame (wall and CPU time) for the r
 the skeleton overlay, and each as a ratio of the 20 ms budget (issue #3). Hands are the
 synthetic MANO pair in egocentric poses at 0.3–0.5 m (large on screen: the expensive case).
 """
+
 from __future__ import annotations
 
 import os
@@ -31,8 +32,10 @@ K = (560.0, 560.0, 336.0, 240.0)
 def scenes(models, n: int, seed: int = 0):
     """n frames of two posed hands in the camera frame: [(side, vertices, joints), …] per frame."""
     rng = np.random.default_rng(seed)
-    base = {"right": axis_angle_to_matrix(np.array([1.2, 0.0, 0.0])) @ axis_angle_to_matrix(np.array([0, 0, -1.57])),
-            "left": axis_angle_to_matrix(np.array([1.2, 0.0, 0.0])) @ axis_angle_to_matrix(np.array([0, 0, 1.57]))}
+    base = {
+        "right": axis_angle_to_matrix(np.array([1.2, 0.0, 0.0])) @ axis_angle_to_matrix(np.array([0, 0, -1.57])),
+        "left": axis_angle_to_matrix(np.array([1.2, 0.0, 0.0])) @ axis_angle_to_matrix(np.array([0, 0, 1.57])),
+    }
     out = []
     for _ in range(n):
         frame = []
@@ -40,8 +43,9 @@ def scenes(models, n: int, seed: int = 0):
             go = axis_angle_to_matrix(rng.normal(scale=0.3, size=3)) @ base[side]
             hp = axis_angle_to_matrix(rng.normal(scale=0.3, size=(15, 3)))
             with torch.no_grad():
-                o = models[side](torch.from_numpy(go[None]), torch.from_numpy(hp[None]),
-                                 torch.from_numpy(rng.normal(size=(1, 10))))
+                o = models[side](
+                    torch.from_numpy(go[None]), torch.from_numpy(hp[None]), torch.from_numpy(rng.normal(size=(1, 10)))
+                )
             t = np.array([x, 0.06, rng.uniform(0.3, 0.5)])
             frame.append((side, o.vertices[0].numpy() + t, o.joints[0].numpy() + t))
         out.append(frame)
@@ -83,12 +87,16 @@ def main() -> None:
     mesh(frames[0])  # warm-up (allocator, first-call imports)
     covered = np.mean([len(rasterize(np.concatenate([f[0][1], f[1][1]]), all_faces, K, H, W).pixels) for f in frames])
     print(f"{args.frames} frames of {H}x{W}, two hands, mean {covered:.0f} hand pixels per frame, one thread")
-    print(f"{'':18s}{'wall med':>10s}{'wall p90':>10s}{'cpu med':>10s}{'cpu p90':>10s}{'cpu min':>10s}"
-          f"{'cpu med / 20 ms':>18s}")
+    print(
+        f"{'':18s}{'wall med':>10s}{'wall p90':>10s}{'cpu med':>10s}{'cpu p90':>10s}{'cpu min':>10s}"
+        f"{'cpu med / 20 ms':>18s}"
+    )
     for name, fn in (("rasterize", raster_only), ("mesh overlay", mesh), ("skeleton overlay", skeleton)):
         wall, cpu = timed(fn, frames)
-        print(f"{name:18s}{np.median(wall):10.2f}{np.percentile(wall, 90):10.2f}{np.median(cpu):10.2f}"
-              f"{np.percentile(cpu, 90):10.2f}{cpu.min():10.2f}{np.median(cpu) / BUDGET_MS:18.2f}")
+        print(
+            f"{name:18s}{np.median(wall):10.2f}{np.percentile(wall, 90):10.2f}{np.median(cpu):10.2f}"
+            f"{np.percentile(cpu, 90):10.2f}{cpu.min():10.2f}{np.median(cpu) / BUDGET_MS:18.2f}"
+        )
 
 
 if __name__ == "__main__":

@@ -12,6 +12,7 @@
 A completion record carries the checksum of what its item wrote plus a checksum of the record
 itself, so a torn or hand-edited record is never trusted.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -22,9 +23,10 @@ import shutil
 import socket
 import threading
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 log = logging.getLogger(__name__)
 
@@ -130,20 +132,34 @@ def read_meta(root: Path) -> ArtifactMeta | None:
         return None
     try:
         body = json.loads(path.read_text())
-        return ArtifactMeta(body["schema"], int(body["version"]), body["provenance"],
-                            body.get("provenance_inputs", {}), body.get("extra", {}))
+        return ArtifactMeta(
+            body["schema"],
+            int(body["version"]),
+            body["provenance"],
+            body.get("provenance_inputs", {}),
+            body.get("extra", {}),
+        )
     except (json.JSONDecodeError, KeyError, ValueError) as exc:
         raise ArtifactError(f"{path}: unreadable artifact metadata ({exc}); rerun with force=true to rebuild") from exc
 
 
 def write_meta(root: Path, meta: ArtifactMeta) -> None:
-    body = {"schema": meta.schema, "version": meta.version, "provenance": meta.provenance,
-            "provenance_inputs": meta.provenance_inputs, "extra": meta.extra}
+    body = {
+        "schema": meta.schema,
+        "version": meta.version,
+        "provenance": meta.provenance,
+        "provenance_inputs": meta.provenance_inputs,
+        "extra": meta.extra,
+    }
     atomic_write_text(Path(root) / ARTIFACT_META, json.dumps(body, indent=1, sort_keys=True, default=str))
 
 
 def open_or_create(
-    root: Path, schema: str, version: int, provenance_inputs: dict, extra: dict | None = None,
+    root: Path,
+    schema: str,
+    version: int,
+    provenance_inputs: dict,
+    extra: dict | None = None,
     force: bool = False,
 ) -> tuple[ArtifactMeta, bool]:
     """Open the artifact at `root` for writing, creating it when absent.
@@ -277,10 +293,14 @@ class ArtifactLock:
             return True
         return age > self.stale_after_s
 
-    def acquire(self) -> "ArtifactLock":
+    def acquire(self) -> ArtifactLock:
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        me = {"host": socket.gethostname(), "pid": os.getpid(),
-              "started": time.strftime("%Y-%m-%d %H:%M:%S"), "started_unix": time.time()}
+        me = {
+            "host": socket.gethostname(),
+            "pid": os.getpid(),
+            "started": time.strftime("%Y-%m-%d %H:%M:%S"),
+            "started_unix": time.time(),
+        }
         for _ in range(2):
             try:
                 fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
@@ -291,7 +311,7 @@ class ArtifactLock:
                         f"{self.path.parent}: another run is writing this artifact (host "
                         f"{holder.get('host')}, pid {holder.get('pid')}, started {holder.get('started')}). "
                         f"Wait for it, or if that run is gone, delete {self.path}."
-                    )
+                    ) from None
                 log.warning("taking over stale lock %s (holder %s)", self.path, holder)
                 self.path.unlink(missing_ok=True)
                 continue
@@ -315,7 +335,7 @@ class ArtifactLock:
         if holder and holder.get("pid") == os.getpid() and holder.get("host") == socket.gethostname():
             self.path.unlink(missing_ok=True)
 
-    def __enter__(self) -> "ArtifactLock":
+    def __enter__(self) -> ArtifactLock:
         return self.acquire()
 
     def __exit__(self, *exc) -> None:

@@ -16,6 +16,7 @@ Taps are not part of the provenance: adding a tap to an existing cache computes 
 (segment, tap) pairs. A grid is named `{F_lat}x{H_pat}x{W_pat}`; rows are those of the
 segment store's frame arrays, so one index serves both.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -34,10 +35,15 @@ FEATURES = "features.zarr"
 INDEX = "index.parquet"
 PROMPT = "prompt_embedding.safetensors"
 
-INDEX_SCHEMA = pa.schema([
-    ("segment_id", pa.string()), ("grid", pa.string()), ("row", pa.int64()),
-    ("split", pa.string()), ("num_frames", pa.int32()),
-])
+INDEX_SCHEMA = pa.schema(
+    [
+        ("segment_id", pa.string()),
+        ("grid", pa.string()),
+        ("row", pa.int64()),
+        ("split", pa.string()),
+        ("num_frames", pa.int32()),
+    ]
+)
 
 CODECS = ("none", "zstd")
 
@@ -82,14 +88,17 @@ class FeatureCache:
 
     # ----------------------------------------------------------------- driver side
 
-    def create_arrays(self, grids: dict[str, int], taps: list[str], channels: int, dtype: str,
-                      codec: str = "none") -> list[str]:
+    def create_arrays(
+        self, grids: dict[str, int], taps: list[str], channels: int, dtype: str, codec: str = "none"
+    ) -> list[str]:
         """Create missing `{grid}/{tap}` arrays; returns the taps that were new to the cache."""
         group = zarr.open_group(self.root / FEATURES, mode="a")
         attrs = dict(group.attrs)
         if attrs and (attrs.get("channels") != channels or attrs.get("dtype") != dtype):
-            raise ArtifactError(f"{self.root / FEATURES}: holds C={attrs.get('channels')} {attrs.get('dtype')} features, "
-                                f"this run makes C={channels} {dtype}; rerun with force=true to rebuild")
+            raise ArtifactError(
+                f"{self.root / FEATURES}: holds C={attrs.get('channels')} {attrs.get('dtype')} features, "
+                f"this run makes C={channels} {dtype}; rerun with force=true to rebuild"
+            )
         present = set(attrs.get("taps", []))
         for grid, rows in grids.items():
             f, h, w = parse_grid(grid)
@@ -97,12 +106,26 @@ class FeatureCache:
             for tap in taps:
                 if tap in sub:
                     continue
-                sub.create_array(tap, shape=(rows, channels, f, h, w), dtype=dtype,
-                                 chunks=(1, channels, 1, h, w), shards=(1, channels, f, h, w),
-                                 compressors=_compressors(codec), fill_value=0)
+                sub.create_array(
+                    tap,
+                    shape=(rows, channels, f, h, w),
+                    dtype=dtype,
+                    chunks=(1, channels, 1, h, w),
+                    shards=(1, channels, f, h, w),
+                    compressors=_compressors(codec),
+                    fill_value=0,
+                )
         new = [t for t in taps if t not in present]
-        group.attrs.update({"schema": SCHEMA, "version": VERSION, "channels": channels, "dtype": dtype,
-                            "codec": codec, "taps": sorted(present | set(taps))})
+        group.attrs.update(
+            {
+                "schema": SCHEMA,
+                "version": VERSION,
+                "channels": channels,
+                "dtype": dtype,
+                "codec": codec,
+                "taps": sorted(present | set(taps)),
+            }
+        )
         return new
 
     def write_index(self, table: pa.Table) -> None:

@@ -21,6 +21,7 @@ storing its two non-trivial parts instead of all 96 channels makes the cache 3x 
 `{F_lat}x{H_lat}x{W_lat}` (H_lat = H_pad / 8); rows are the segment store's rows, so one
 index serves both, and no two workers write the same shard.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -45,10 +46,16 @@ LATENT_CHANNELS = 16  # Wan VAE z_dim
 MASK_CHANNELS = 64  # VACE mask: the 8x8 pixel cell of each latent, all "generate"
 DTYPES = ("float32", "float16")
 
-INDEX_SCHEMA = pa.schema([
-    ("segment_id", pa.string()), ("grid", pa.string()), ("row", pa.int64()),
-    ("dataset", pa.string()), ("split", pa.string()), ("kinds", pa.list_(pa.string())),
-])
+INDEX_SCHEMA = pa.schema(
+    [
+        ("segment_id", pa.string()),
+        ("grid", pa.string()),
+        ("row", pa.int64()),
+        ("dataset", pa.string()),
+        ("split", pa.string()),
+        ("kinds", pa.list_(pa.string())),
+    ]
+)
 
 
 def grid_name(latent_frames: int, height: int, width: int) -> str:
@@ -100,11 +107,14 @@ class LatentCache:
                 shape = (n, LATENT_CHANNELS, f, h, w)
                 if name in sub:
                     if tuple(sub[name].shape) != shape or str(sub[name].dtype) != dtype:
-                        raise ArtifactError(f"{self.root / LATENTS}/{grid}/{name}: has {sub[name].shape} "
-                                            f"{sub[name].dtype}, the plan needs {shape} {dtype}; rerun with force=true")
+                        raise ArtifactError(
+                            f"{self.root / LATENTS}/{grid}/{name}: has {sub[name].shape} "
+                            f"{sub[name].dtype}, the plan needs {shape} {dtype}; rerun with force=true"
+                        )
                     continue
-                sub.create_array(name, shape=shape, dtype=dtype, chunks=(1, LATENT_CHANNELS, f, h, w),
-                                 fill_value=0)  # one chunk = one segment's latents: one object, one read
+                sub.create_array(
+                    name, shape=shape, dtype=dtype, chunks=(1, LATENT_CHANNELS, f, h, w), fill_value=0
+                )  # one chunk = one segment's latents: one object, one read
         group.attrs.update({"schema": SCHEMA, "version": VERSION, "dtype": dtype, "kinds": sorted(kinds)})
 
     def write_index(self, table: pa.Table) -> None:

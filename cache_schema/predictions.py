@@ -7,6 +7,7 @@ predictions/<run name>/
   items/<seg>.parquet, done/   per-segment parts while predict runs (merged at the end)
 ```
 """
+
 SCHEMA = "predictions"
 VERSION = 1
 DIR = "predictions"

@@ -15,6 +15,7 @@ A grid is named `{T}x{H_pad}x{W_pad}`. Rows are assigned at planning time, so ev
 owns one shard and no two workers ever write the same object. The overlay targets
 (`targets/{skeleton|mesh}`) use this same layout.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -83,7 +84,11 @@ class SegmentStore:
                     )
                 continue
             group.create_array(
-                name, shape=shape, dtype="uint8", chunks=(1, 1, h, w, 3), shards=(1, t, h, w, 3),
+                name,
+                shape=shape,
+                dtype="uint8",
+                chunks=(1, 1, h, w, 3),
+                shards=(1, t, h, w, 3),
                 fill_value=0,
             )
 
@@ -94,7 +99,9 @@ class SegmentStore:
         array = zarr.open_array(self.root / FRAMES / grid, mode="r+")
         expected = tuple(array.shape[1:])
         if frames.shape != expected or frames.dtype != np.uint8:
-            raise ValueError(f"segment for grid {grid} has shape {frames.shape} {frames.dtype}, expected {expected} uint8")
+            raise ValueError(
+                f"segment for grid {grid} has shape {frames.shape} {frames.dtype}, expected {expected} uint8"
+            )
         array[row] = frames
         return frames_checksum(frames)
 
@@ -132,8 +139,9 @@ class SegmentStore:
         tables.write_table(merged_cams, self.root / CAMERAS)
         # Small row groups, sorted by segment: a reader of one segment's hands (`hands_for`)
         # touches only the row groups whose statistics can hold it.
-        merged_hands = pa.concat_tables(hands).sort_by([("segment_id", "ascending"), ("frame", "ascending"),
-                                                        ("side", "ascending")])
+        merged_hands = pa.concat_tables(hands).sort_by(
+            [("segment_id", "ascending"), ("frame", "ascending"), ("side", "ascending")]
+        )
         tables.write_table(merged_hands, self.root / HANDS, row_group_size=HANDS_ROW_GROUP)
         tables.write_table(pa.concat_tables(index).sort_by("segment_id"), self.root / INDEX)
 
@@ -153,7 +161,9 @@ class SegmentStore:
 
     def index(self) -> dict[str, tuple[str, int]]:
         table = pq.read_table(self.root / INDEX)
-        return {s: (g, int(r)) for s, g, r in zip(*(table.column(c).to_pylist() for c in ("segment_id", "grid", "row")))}
+        return {
+            s: (g, int(r)) for s, g, r in zip(*(table.column(c).to_pylist() for c in ("segment_id", "grid", "row")))
+        }
 
 
 def table_checksum(*parts: pa.Table) -> str:

@@ -11,6 +11,7 @@ caller the permuted `[C, F, H, W]` view. Any other layout (a codec, another chun
 big-endian host) falls back to `FeatureCache.read`, so the result is always the array zarr
 would return; tests/test_loader.py checks the two agree bit for bit.
 """
+
 from __future__ import annotations
 
 import os
@@ -36,7 +37,8 @@ def fast_layout(metadata: dict, channels: int, grid: str) -> bool:
     return (
         list(config.get("chunk_shape", [])) == [1, channels, 1, h, w]
         and list(metadata["chunk_grid"]["configuration"]["chunk_shape"]) == [1, channels, f, h, w]
-        and len(inner) == 1 and inner[0].get("name") == "bytes"
+        and len(inner) == 1
+        and inner[0].get("name") == "bytes"
         and inner[0].get("configuration", {}).get("endian", "little") == "little"
         and [c.get("name") for c in index] == ["bytes", "crc32c"]
         and config.get("index_location", "end") == "end"
@@ -57,8 +59,10 @@ def pread_into(fd: int, buffer: memoryview, offset: int, where: str) -> None:
     while done < len(buffer):
         n = os.preadv(fd, [buffer[done:]], offset + done)
         if n == 0:
-            raise OSError(f"{where}: file ends {len(buffer) - done} bytes early; the shard is truncated, "
-                          "re-extract this segment (remove its completion record and rerun extract)")
+            raise OSError(
+                f"{where}: file ends {len(buffer) - done} bytes early; the shard is truncated, "
+                "re-extract this segment (remove its completion record and rerun extract)"
+            )
         done += n
 
 
@@ -107,14 +111,16 @@ class ShardReader:
         offsets, sizes = index[:, 0].astype(object), index[:, 1].astype(object)
         written = [i for i in range(f) if not (offsets[i] == EMPTY and sizes[i] == EMPTY)]
         if any(sizes[i] != chunk_bytes for i in written):
-            raise OSError(f"{where}: inner chunks of {sorted(set(sizes[i] for i in written))} bytes, expected "
-                          f"{chunk_bytes}; the shard does not match the array's metadata")
+            raise OSError(
+                f"{where}: inner chunks of {sorted(set(sizes[i] for i in written))} bytes, expected "
+                f"{chunk_bytes}; the shard does not match the array's metadata"
+            )
         contiguous = written == list(range(f)) and all(offsets[i] == offsets[0] + i * chunk_bytes for i in range(f))
         if contiguous:  # the usual case: one syscall for the whole segment
             pread_into(fd, flat, int(offsets[0]), where)
             return
         for i in range(f):
             if i in written:
-                pread_into(fd, flat[i * chunk_bytes:(i + 1) * chunk_bytes], int(offsets[i]), where)
+                pread_into(fd, flat[i * chunk_bytes : (i + 1) * chunk_bytes], int(offsets[i]), where)
             else:
                 out[i] = self.fill_value

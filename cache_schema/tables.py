@@ -4,11 +4,12 @@ Every other module imports column names from here; nobody spells them out by han
 Validation errors name the file, the row (segment, frame, side) and the problem, because a
 wrong number in a metrics table is worse than no number.
 """
+
 from __future__ import annotations
 
 import os
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Iterable, Sequence
 
 import numpy as np
 import pyarrow as pa
@@ -101,12 +102,13 @@ def hands_table(
         "segment_id": pa.array(list(segment_id), pa.string()),
         "frame": pa.array(np.asarray(frame, dtype=np.int32), pa.int32()),
         "side": pa.array(list(side), pa.string()),
-        "score": pa.array(
-            np.ones(n, np.float32) if score is None else np.asarray(score, np.float32), pa.float32()
-        ),
+        "score": pa.array(np.ones(n, np.float32) if score is None else np.asarray(score, np.float32), pa.float32()),
     }
     given = dict(
-        joints3d=joints3d, vertices=vertices, global_orient=global_orient, hand_pose=hand_pose,
+        joints3d=joints3d,
+        vertices=vertices,
+        global_orient=global_orient,
+        hand_pose=hand_pose,
         betas=betas,
     )
     for name, (length, _) in HAND_ARRAY_COLUMNS.items():
@@ -133,8 +135,13 @@ def hand_array(table: pa.Table, name: str) -> np.ndarray:
         valid = np.asarray(col.is_valid())
         flat = np.asarray(col.flatten(), dtype=np.float64)
         out[valid] = flat.reshape(-1, length)
-    shape = {"joints3d": (NUM_JOINTS, 3), "vertices": (NUM_VERTICES, 3), "global_orient": (3, 3),
-             "hand_pose": (15, 3, 3), "betas": (10,)}[name]
+    shape = {
+        "joints3d": (NUM_JOINTS, 3),
+        "vertices": (NUM_VERTICES, 3),
+        "global_orient": (3, 3),
+        "hand_pose": (15, 3, 3),
+        "betas": (10,),
+    }[name]
     return out.reshape((len(col),) + shape)
 
 
@@ -181,9 +188,7 @@ def conform(table: pa.Table, schema: pa.Schema, where: str, what: str) -> pa.Tab
                 col = _as_fixed_list(col, f, where, what, table)
                 ok = True
             if not ok:
-                raise TableError(
-                    f"{where}: {what} column {f.name!r} has type {col.type}, expected {f.type}"
-                )
+                raise TableError(f"{where}: {what} column {f.name!r} has type {col.type}, expected {f.type}")
             col = col.cast(f.type)
         columns.append(col)
     return pa.Table.from_arrays(columns, schema=schema)
@@ -195,8 +200,7 @@ def _as_fixed_list(col, f: pa.Field, where: str, what: str, table: pa.Table) -> 
     if pa.types.is_fixed_size_list(col.type):
         if col.type.list_size != length:
             raise TableError(
-                f"{where}: {what} column {f.name!r} holds lists of {col.type.list_size} values, "
-                f"expected {length}"
+                f"{where}: {what} column {f.name!r} holds lists of {col.type.list_size} values, expected {length}"
             )
         return pa.chunked_array([col.cast(f.type)])
     lengths = np.asarray(pc.list_value_length(col).fill_null(length))
@@ -218,7 +222,8 @@ def _as_fixed_list(col, f: pa.Field, where: str, what: str, table: pa.Table) -> 
 
 def _row_label(table: pa.Table, i: int) -> str:
     try:
-        return f" (segment {table.column('segment_id')[i].as_py()}, frame {table.column('frame')[i].as_py()}, side {table.column('side')[i].as_py()})"
+        cell = {name: table.column(name)[i].as_py() for name in ("segment_id", "frame", "side")}
+        return f" (segment {cell['segment_id']}, frame {cell['frame']}, side {cell['side']})"
     except Exception:
         return ""
 
@@ -298,7 +303,9 @@ def validate_hands(
         known = np.array([s in num_frames for s in segments])
         if not known.all():
             i = int(np.flatnonzero(~known)[0])
-            raise TableError(f"{where}: row {i}{_row_label(table, i)}: segment {segments[i]!r} is not in the cameras table")
+            raise TableError(
+                f"{where}: row {i}{_row_label(table, i)}: segment {segments[i]!r} is not in the cameras table"
+            )
         limit = np.array([num_frames[s] for s in segments])
         bad = np.flatnonzero((frames < 0) | (frames >= limit))
         if len(bad):

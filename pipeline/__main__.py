@@ -1,4 +1,5 @@
 """`python -m pipeline run|status [hydra overrides]` — see README.md."""
+
 import sys
 
 from pipeline.cli import main

@@ -4,6 +4,7 @@ overrides, `--cfg job`, and (for `run`) `-m` multirun sweeps.
 Hydra is only the front end: each job turns its config into a plain dict before any stage
 sees it, and stages hand workers plain dicts, never Hydra objects (DESIGN.md §6).
 """
+
 from __future__ import annotations
 
 import logging
@@ -56,8 +57,11 @@ def run_job(cfg: dict) -> int:
                     continue
                 code = stage.run(cfg, runtime)
                 if code != 0:
-                    print(f"stage=all stopped after {stage.name!r} failed; fix the inputs above and rerun "
-                          "(complete work is kept)", file=sys.stderr)
+                    print(
+                        f"stage=all stopped after {stage.name!r} failed; fix the inputs above and rerun "
+                        "(complete work is kept)",
+                        file=sys.stderr,
+                    )
                     return code
             return 0
         stage = get_stage(name)
@@ -106,8 +110,19 @@ def _hydra_entry(job):
 
 
 # Hydra flags that take a value; `--info` takes one optionally (one of INFO_CHOICES).
-VALUE_FLAGS = {"--cfg", "-c", "--package", "-p", "--config-name", "-cn", "--config-dir", "-cd",
-               "--config-path", "-cp", "--experimental-rerun"}
+VALUE_FLAGS = {
+    "--cfg",
+    "-c",
+    "--package",
+    "-p",
+    "--config-name",
+    "-cn",
+    "--config-dir",
+    "-cd",
+    "--config-path",
+    "-cp",
+    "--experimental-rerun",
+}
 INFO_CHOICES = {"all", "config", "defaults", "defaults-tree", "plugins", "searchpath"}
 
 

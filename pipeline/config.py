@@ -1,4 +1,5 @@
 """Compose the pipeline's config from Python (benchmarks, notebooks, tests) exactly as the CLI does."""
+
 from __future__ import annotations
 
 from hydra import compose, initialize_config_dir

@@ -6,6 +6,7 @@ manifest dict; the wrapper adds where and how long it ran. A deterministic failu
 in the worker and comes back as a manifest with `ok: False`; a worker that dies (kill -9, lost
 node) is retried by Ray up to `ray.max_retries` times.
 """
+
 from __future__ import annotations
 
 import importlib
@@ -14,7 +15,8 @@ import os
 import socket
 import time
 import traceback
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 from tqdm import tqdm
 
@@ -90,8 +92,10 @@ class Runtime:
             return
         address = self.cfg.get("address") or None
         kwargs: dict[str, Any] = dict(
-            include_dashboard=False, log_to_driver=bool(self.cfg.get("log_to_driver", True)),
-            configure_logging=True, logging_level=logging.WARNING,
+            include_dashboard=False,
+            log_to_driver=bool(self.cfg.get("log_to_driver", True)),
+            configure_logging=True,
+            logging_level=logging.WARNING,
         )
         runtime_env = dict(self.cfg.get("runtime_env") or {})
         # Fault-injection switches travel to workers even on a cluster that was started
@@ -122,8 +126,15 @@ class Runtime:
 
     # ----------------------------------------------------------------- tasks
 
-    def map_tasks(self, desc: str, fn_path: str, payloads: Sequence[dict], num_cpus: float = 1,
-                  num_gpus: float = 0, max_retries: int | None = None) -> list[dict]:
+    def map_tasks(
+        self,
+        desc: str,
+        fn_path: str,
+        payloads: Sequence[dict],
+        num_cpus: float = 1,
+        num_gpus: float = 0,
+        max_retries: int | None = None,
+    ) -> list[dict]:
         """One Ray task per payload; returns manifests in completion order."""
         import ray
 
@@ -137,8 +148,17 @@ class Runtime:
 
     # ----------------------------------------------------------------- actors
 
-    def map_actors(self, desc: str, setup_path: str, setup_payload: dict, fn_path: str,
-                   payloads: Sequence[dict], num_actors: int, num_cpus: float = 1, num_gpus: float = 0) -> list[dict]:
+    def map_actors(
+        self,
+        desc: str,
+        setup_path: str,
+        setup_payload: dict,
+        fn_path: str,
+        payloads: Sequence[dict],
+        num_actors: int,
+        num_cpus: float = 1,
+        num_gpus: float = 0,
+    ) -> list[dict]:
         """A pool of `num_actors` actors, each built once, fed items as they free up."""
         import ray
 
@@ -194,9 +214,12 @@ class Runtime:
                         manifest = ray.get(ref)
                     except Exception as exc:  # the worker died more often than Ray retries
                         died = True
-                        manifest = {"item": item_id, "ok": False,
-                                    "error": f"worker died while running this item ({type(exc).__name__}: "
-                                             f"{str(exc).splitlines()[0] if str(exc) else ''}); rerun to retry"}
+                        manifest = {
+                            "item": item_id,
+                            "ok": False,
+                            "error": f"worker died while running this item ({type(exc).__name__}: "
+                            f"{str(exc).splitlines()[0] if str(exc) else ''}); rerun to retry",
+                        }
                     manifests.append(manifest)
                     bar.update(1)
                     if on_done is not None:

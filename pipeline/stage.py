@@ -5,6 +5,7 @@ they plan work items, skip those with a trusted completion record, run the rest 
 runtime, collect deterministic failures into the artifact, and merge what completed. A stage
 that is not itemized (training) overrides `run` and `status`.
 """
+
 from __future__ import annotations
 
 import logging
@@ -58,17 +59,17 @@ class StageStatus:
 
 # --------------------------------------------------------------------------- registry
 
-REGISTRY: dict[str, "Stage"] = {}
+REGISTRY: dict[str, Stage] = {}
 
 
-def register(stage: "Stage") -> "Stage":
+def register(stage: Stage) -> Stage:
     if stage.name in REGISTRY:
         raise ValueError(f"stage {stage.name!r} registered twice")
     REGISTRY[stage.name] = stage
     return stage
 
 
-def dag_order(names: list[str] | None = None) -> list["Stage"]:
+def dag_order(names: list[str] | None = None) -> list[Stage]:
     """Registered stages (or `names` and everything upstream of them) in dependency order."""
     wanted = [n for n, s in REGISTRY.items() if s.in_all] if names is None else names
     order: list[Stage] = []
@@ -91,7 +92,7 @@ def dag_order(names: list[str] | None = None) -> list["Stage"]:
     return order
 
 
-def get_stage(name: str) -> "Stage":
+def get_stage(name: str) -> Stage:
     if name not in REGISTRY:
         raise PipelineError(f"unknown stage {name!r}; known stages: all, {', '.join(REGISTRY)}")
     return REGISTRY[name]
@@ -147,9 +148,13 @@ class Stage:
         if meta is None:
             return StageStatus("missing", 0, len(plan.items), str(plan.root))
         if meta.provenance != art.stable_hash(plan.provenance_inputs):
-            return StageStatus("stale", 0, len(plan.items),
-                               f"{plan.root} has {meta.provenance[:12]}, config expects "
-                               f"{art.stable_hash(plan.provenance_inputs)[:12]}")
+            return StageStatus(
+                "stale",
+                0,
+                len(plan.items),
+                f"{plan.root} has {meta.provenance[:12]}, config expects "
+                f"{art.stable_hash(plan.provenance_inputs)[:12]}",
+            )
         done = sum(art.read_done(plan.root, it.item_id) is not None for it in plan.items)
         finalized = art.read_finalized(plan.root) == art.stable_hash(sorted(it.item_id for it in plan.items))
         if done == len(plan.items) and finalized:
@@ -162,8 +167,14 @@ class Stage:
         plan = self.plan(cfg)
         lock = art.ArtifactLock(plan.root, stale_after_s=float(cfg.get("lock_stale_after_s", 120))).acquire()
         try:
-            art.open_or_create(plan.root, plan.schema, plan.version, plan.provenance_inputs,
-                               plan.extra, force=bool(cfg.get("force", False)))
+            art.open_or_create(
+                plan.root,
+                plan.schema,
+                plan.version,
+                plan.provenance_inputs,
+                plan.extra,
+                force=bool(cfg.get("force", False)),
+            )
             self.prepare(cfg, plan)
             todo = []
             for item in plan.items:
@@ -175,8 +186,14 @@ class Stage:
                     art.remove_done(plan.root, item.item_id)
                 todo.append(item)
             skipped = len(plan.items) - len(todo)
-            log.info("%s: %d item(s) planned, %d complete, %d to run -> %s",
-                     self.name, len(plan.items), skipped, len(todo), plan.root)
+            log.info(
+                "%s: %d item(s) planned, %d complete, %d to run -> %s",
+                self.name,
+                len(plan.items),
+                skipped,
+                len(todo),
+                plan.root,
+            )
             started = time.time()
             manifests = self._execute(cfg, plan, settings, todo, runtime) if todo else []
             failures = [{"item": m["item"], "error": m["error"]} for m in manifests if not m.get("ok")]
@@ -184,23 +201,36 @@ class Stage:
                 if m.get("ok") and m.get("warning"):
                     log.warning("%s: %s: %s", self.name, m["item"], m["warning"])
             art.write_failures(plan.root, failures)
-            art.write_run_record(plan.root, {
-                "stage": self.name, "started": started, "seconds": time.time() - started,
-                "planned": len(plan.items), "skipped": skipped, "ran": len(todo),
-                "failed": len(failures), "manifests": manifests,
-            })
+            art.write_run_record(
+                plan.root,
+                {
+                    "stage": self.name,
+                    "started": started,
+                    "seconds": time.time() - started,
+                    "planned": len(plan.items),
+                    "skipped": skipped,
+                    "ran": len(todo),
+                    "failed": len(failures),
+                    "manifests": manifests,
+                },
+            )
             complete = [it for it in plan.items if art.read_done(plan.root, it.item_id) is not None]
             self.finalize(cfg, plan, complete)
             if len(complete) == len(plan.items):
                 art.write_finalized(plan.root, sorted(it.item_id for it in plan.items))
             if failures:
-                print(f"\n{self.name}: {len(failures)} of {len(plan.items)} item(s) failed "
-                      f"(report: {plan.root / art.FAILURES_FILE}):", file=sys.stderr)
+                print(
+                    f"\n{self.name}: {len(failures)} of {len(plan.items)} item(s) failed "
+                    f"(report: {plan.root / art.FAILURES_FILE}):",
+                    file=sys.stderr,
+                )
                 for f in failures:
                     print(f"  - {f['item']}: {f['error']}", file=sys.stderr)
                 return 1
-            print(f"{self.name}: {len(plan.items)} item(s) complete ({skipped} already done, {len(todo)} run) "
-                  f"-> {plan.root}")
+            print(
+                f"{self.name}: {len(plan.items)} item(s) complete ({skipped} already done, {len(todo)} run) "
+                f"-> {plan.root}"
+            )
             return 0
         finally:
             lock.release()
@@ -210,8 +240,16 @@ class Stage:
         num_cpus = float(settings.get("num_cpus", 1))
         num_gpus = float(settings.get("num_gpus", 0))
         if self.actor_setup:
-            return runtime.map_actors(self.name, self.actor_setup, self.actor_payload(cfg, plan), self.work_fn,
-                                      payloads, int(settings.get("num_actors", 1)), num_cpus, num_gpus)
+            return runtime.map_actors(
+                self.name,
+                self.actor_setup,
+                self.actor_payload(cfg, plan),
+                self.work_fn,
+                payloads,
+                int(settings.get("num_actors", 1)),
+                num_cpus,
+                num_gpus,
+            )
         return runtime.map_tasks(self.name, self.work_fn, payloads, num_cpus, num_gpus)
 
 

@@ -1,4 +1,5 @@
 """Small pieces several stages share: the hand-model folder and its identity."""
+
 from __future__ import annotations
 
 import hashlib

@@ -5,6 +5,7 @@ ones. A worker reads its frames from the source, resizes and pads them, writes e
 into its own shard, writes its rows of the `cameras`, `hands` and index tables, and writes its
 completion record last. Rows in the frame arrays are assigned here, at planning time.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -19,7 +20,7 @@ from cache_schema import artifact as art
 from cache_schema import segments as seg
 from cache_schema import tables
 from pipeline.runtime import maybe_crash_after_data, resolve
-from pipeline.stage import Plan, PipelineError, Stage, WorkItem, register
+from pipeline.stage import PipelineError, Plan, Stage, WorkItem, register
 from vidihand import preprocess as pre
 from vidihand.sources.base import SequenceInfo, Source, SourceError
 
@@ -84,7 +85,9 @@ class DecodeStage(Stage):
             part_items, infos = self._plan_part(cfg, ds, root, grids, per_item)
             items += part_items
             provenance["parts"][name] = {
-                "source": ds["source"], "kwargs": _plain_kwargs(ds), "segment": ds["segment"],
+                "source": ds["source"],
+                "kwargs": _plain_kwargs(ds),
+                "segment": ds["segment"],
                 "preprocess": ds["preprocess"],
                 "sequences": [(i.sequence, i.split, i.num_frames, i.width, i.height, i.problem) for i in infos],
             }
@@ -105,9 +108,15 @@ class DecodeStage(Stage):
             raise PipelineError(str(exc)) from None
         items: list[WorkItem] = []
         for info in infos:
-            base = {"dataset": ds, "info": dataclasses.asdict(info), "root": str(root),
-                    "num_cpus": self.settings(cfg).get("num_cpus", 1),
-                    "num_frames": num_frames, "height": height, "pad_multiple": pad}
+            base = {
+                "dataset": ds,
+                "info": dataclasses.asdict(info),
+                "root": str(root),
+                "num_cpus": self.settings(cfg).get("num_cpus", 1),
+                "num_frames": num_frames,
+                "height": height,
+                "pad_multiple": pad,
+            }
             count = info.num_frames // num_frames if not info.problem else 0
             if not info.problem and count == 0:
                 base["info"]["problem"] = (
@@ -115,7 +124,9 @@ class DecodeStage(Stage):
                     f"segment of {num_frames}; lower dataset.segment.num_frames or drop this input"
                 )
             if base["info"]["problem"]:
-                items.append(WorkItem(f"{info.dataset}/{info.sequence}:000000", dict(base, grid="", rows=[], first_segment=0)))
+                items.append(
+                    WorkItem(f"{info.dataset}/{info.sequence}:000000", dict(base, grid="", rows=[], first_segment=0))
+                )
                 continue
             geo = pre.frame_geometry(info.width, info.height, height, pad)
             grid = seg.grid_name(num_frames, geo.padded_height, geo.padded_width)
@@ -123,8 +134,12 @@ class DecodeStage(Stage):
                 last = min(count, first + per_item)
                 rows = list(range(grids.get(grid, 0), grids.get(grid, 0) + last - first))
                 grids[grid] = grids.get(grid, 0) + len(rows)
-                items.append(WorkItem(f"{info.dataset}/{info.sequence}:{first * num_frames:06d}",
-                                      dict(base, grid=grid, rows=rows, first_segment=first)))
+                items.append(
+                    WorkItem(
+                        f"{info.dataset}/{info.sequence}:{first * num_frames:06d}",
+                        dict(base, grid=grid, rows=rows, first_segment=first),
+                    )
+                )
         return items, infos
 
     def prepare(self, cfg: dict, plan: Plan) -> None:
@@ -186,20 +201,35 @@ def decode_item(payload: dict) -> dict:
         )
     warning = None
     if len(written) < len(rows):
-        warning = (f"{where}: file ended after {first_frame + frames_read} frames, header said {info.num_frames}; "
-                   f"kept {len(written)} of {len(rows)} planned segment(s)")
+        warning = (
+            f"{where}: file ended after {first_frame + frames_read} frames, header said {info.num_frames}; "
+            f"kept {len(written)} of {len(rows)} planned segment(s)"
+        )
 
     # 2. Table rows of the segments actually written.
     ids = [seg.segment_id(info.dataset, info.sequence, start) for start in written]
     cameras = tables.cameras_table(
-        dict(segment_id=sid, dataset=info.dataset, sequence=info.sequence, start_frame=start,
-             num_frames=num_frames, fps=info.fps, width=geo.width, height=geo.height,
-             fx=k.fx, fy=k.fy, cx=k.cx, cy=k.cy, split=info.split)
+        dict(
+            segment_id=sid,
+            dataset=info.dataset,
+            sequence=info.sequence,
+            start_frame=start,
+            num_frames=num_frames,
+            fps=info.fps,
+            width=geo.width,
+            height=geo.height,
+            fx=k.fx,
+            fy=k.fy,
+            cx=k.cx,
+            cy=k.cy,
+            split=info.split,
+        )
         for sid, start in zip(ids, written)
     )
     hands = _hands_rows(source.read_hands(info), ids, written, num_frames)
-    index = pa.Table.from_pydict({"segment_id": ids, "grid": [payload["grid"]] * len(ids),
-                                  "row": rows[: len(ids)]}, schema=seg.INDEX_SCHEMA)
+    index = pa.Table.from_pydict(
+        {"segment_id": ids, "grid": [payload["grid"]] * len(ids), "row": rows[: len(ids)]}, schema=seg.INDEX_SCHEMA
+    )
     table_sum = store.write_item_tables(_stem(payload["item_id"]), cameras, hands, index)
 
     # 3. The completion record, last. Its checksum covers exactly what `item_checksum`
@@ -214,7 +244,9 @@ def decode_item(payload: dict) -> dict:
 def _hands_rows(annotations, ids: list[str], starts: list[int], num_frames: int) -> pa.Table:
     """Annotations of the written segments as `hands` rows (frame index within the segment)."""
     by_start = dict(zip(starts, ids))
-    rows = {k: [] for k in ("segment_id", "frame", "side", "joints3d", "vertices", "global_orient", "hand_pose", "betas")}
+    rows = {
+        k: [] for k in ("segment_id", "frame", "side", "joints3d", "vertices", "global_orient", "hand_pose", "betas")
+    }
     for a in annotations:
         start = (a.frame // num_frames) * num_frames
         if start not in by_start:

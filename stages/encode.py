@@ -5,6 +5,7 @@ context) and of each overlay target kind it has (the flow-matching x0). Per grid
 inactive half of the context (the VAE of an all-zero clip). Fine-tuning then never runs the VAE.
 Actors load only the VAE; each writes its segment's chunks and then its completion record.
 """
+
 from __future__ import annotations
 
 import logging
@@ -16,7 +17,7 @@ from cache_schema import artifact as art
 from cache_schema import latents as lat
 from cache_schema import segments as seg
 from pipeline.runtime import maybe_crash_after_data
-from pipeline.stage import Plan, PipelineError, Stage, StageStatus, WorkItem, register
+from pipeline.stage import PipelineError, Plan, Stage, StageStatus, WorkItem, register
 from stages.common import ensure_prompt_embedding
 
 log = logging.getLogger("pipeline.encode")
@@ -50,9 +51,14 @@ def vae_identity(bb: dict) -> dict:
         from vidihand.finetune import load_vae
 
         vae = load_vae(bb)
-        return {"source": "tiny", "seed": int(bb.get("seed", 0)), "vae_config": {k: v for k, v in dict(vae.config).items() if not k.startswith("_")},  # `_` keys: set order
-                "vae_weights": tensors_hash(vae.state_dict()), "text": bb.get("text"),
-                "text_dim": int((bb.get("transformer") or TINY_TRANSFORMER)["text_dim"])}
+        return {
+            "source": "tiny",
+            "seed": int(bb.get("seed", 0)),
+            "vae_config": {k: v for k, v in dict(vae.config).items() if not k.startswith("_")},  # `_` keys: set order
+            "vae_weights": tensors_hash(vae.state_dict()),
+            "text": bb.get("text"),
+            "text_dim": int((bb.get("transformer") or TINY_TRANSFORMER)["text_dim"]),
+        }
     from stages.common import cached_file_hash
     from vidihand.backbone import check_local_folder
 
@@ -63,9 +69,12 @@ def vae_identity(bb: dict) -> dict:
     except FileNotFoundError as exc:
         raise PipelineError(str(exc)) from None
     weights = sorted((folder / "vae").glob("*.safetensors"))
-    return {"source": "folder", "prompt": bb.get("prompt", ""),
-            "vae_weights": {p.name: cached_file_hash(p) for p in weights},
-            "vae_config": (folder / "vae" / "config.json").read_text()}
+    return {
+        "source": "folder",
+        "prompt": bb.get("prompt", ""),
+        "vae_weights": {p.name: cached_file_hash(p) for p in weights},
+        "vae_config": (folder / "vae" / "config.json").read_text(),
+    }
 
 
 _IDENTITY: dict[str, dict] = {}
@@ -121,22 +130,49 @@ class EncodeStage(Stage):
                 if not have:
                     continue
                 used.add(latent_grid(grid))
-                rows.append({"segment_id": sid, "grid": latent_grid(grid), "row": row, "dataset": cam["dataset"],
-                             "split": cam["split"], "kinds": have})
-                items.append(WorkItem(sid, {"segment_id": sid, "segment_grid": grid, "grid": latent_grid(grid),
-                                            "row": row, "kinds": have}))
+                rows.append(
+                    {
+                        "segment_id": sid,
+                        "grid": latent_grid(grid),
+                        "row": row,
+                        "dataset": cam["dataset"],
+                        "split": cam["split"],
+                        "kinds": have,
+                    }
+                )
+                items.append(
+                    WorkItem(
+                        sid,
+                        {"segment_id": sid, "segment_grid": grid, "grid": latent_grid(grid), "row": row, "kinds": have},
+                    )
+                )
             for grid in sorted(used):
                 t, h, w = next(seg.parse_grid(g) for g in seg_meta.extra["grids"] if latent_grid(g) == grid)
-                items.append(WorkItem(lat.inactive_item_id(grid), {"inactive": True, "grid": grid, "row": 0,
-                                                                   "shape": [t, h, w], "kinds": []}))
-        provenance = {"schema": lat.SCHEMA, "version": lat.VERSION, "vae": self._vae_identity(cfg),
-                      "segments": seg_meta.provenance if seg_meta else None,
-                      "targets": tgt_meta.provenance if tgt_meta else None,
-                      "kinds": sorted(kinds), "splits": sorted(splits) if splits else None,
-                      "dtype": s.get("dtype", "float32")}
+                items.append(
+                    WorkItem(
+                        lat.inactive_item_id(grid),
+                        {"inactive": True, "grid": grid, "row": 0, "shape": [t, h, w], "kinds": []},
+                    )
+                )
+        provenance = {
+            "schema": lat.SCHEMA,
+            "version": lat.VERSION,
+            "vae": self._vae_identity(cfg),
+            "segments": seg_meta.provenance if seg_meta else None,
+            "targets": tgt_meta.provenance if tgt_meta else None,
+            "kinds": sorted(kinds),
+            "splits": sorted(splits) if splits else None,
+            "dtype": s.get("dtype", "float32"),
+        }
         index = pa.Table.from_pylist(rows, schema=lat.INDEX_SCHEMA)
-        return Plan(latents_root(cfg), lat.SCHEMA, lat.VERSION, provenance, items,
-                    {"grids": grids, "index": index, "kinds": kinds})
+        return Plan(
+            latents_root(cfg),
+            lat.SCHEMA,
+            lat.VERSION,
+            provenance,
+            items,
+            {"grids": grids, "index": index, "kinds": kinds},
+        )
 
     def prepare(self, cfg: dict, plan: Plan) -> None:
         cache = lat.LatentCache(plan.root)
@@ -145,16 +181,23 @@ class EncodeStage(Stage):
         ensure_prompt_embedding(cfg["backbone"], plan.root / lat.PROMPT)
 
     def payloads(self, cfg: dict, plan: Plan, todo: list[WorkItem]) -> list[dict]:
-        common = {"root": str(plan.root), "segments_root": str(Path(cfg["paths"]["root"]) / "segments"),
-                  "targets_root": str(targets_root(cfg))}
+        common = {
+            "root": str(plan.root),
+            "segments_root": str(Path(cfg["paths"]["root"]) / "segments"),
+            "targets_root": str(targets_root(cfg)),
+        }
         return [dict(it.payload, item_id=it.item_id, **common) for it in todo]
 
     def actor_payload(self, cfg: dict, plan: Plan) -> dict:
         s = self.settings(cfg)
         bb = dict(cfg["backbone"])
         patch = (bb.get("transformer") or {}).get("patch_size") or [1, 2, 2]
-        return {"backbone": bb, "patch_size": list(patch), "num_gpus": float(s.get("num_gpus", 0)),
-                "torch_threads": int(s.get("num_cpus", 1))}
+        return {
+            "backbone": bb,
+            "patch_size": list(patch),
+            "num_gpus": float(s.get("num_gpus", 0)),
+            "torch_threads": int(s.get("num_cpus", 1)),
+        }
 
     def verify(self, plan: Plan, item: WorkItem, record: dict) -> bool:
         try:
@@ -168,7 +211,9 @@ def _names(payload: dict) -> list[str]:
 
 
 def _checksum(cache: lat.LatentCache, payload: dict) -> str:
-    return art.stable_hash({n: lat.array_checksum(cache.read(payload["grid"], n, payload["row"])) for n in _names(payload)})
+    return art.stable_hash(
+        {n: lat.array_checksum(cache.read(payload["grid"], n, payload["row"])) for n in _names(payload)}
+    )
 
 
 # --------------------------------------------------------------------------- actor side
@@ -198,8 +243,12 @@ def encode_item(encoder, payload: dict) -> dict:
             target = seg.SegmentStore(Path(payload["targets_root"]) / kind).read_segment(payload["segment_grid"], row)
             sums[kind] = cache.write(grid, kind, row, encoder.latents(target))
         maybe_crash_after_data(payload["segment_id"])
-    art.write_done(payload["root"], payload["item_id"], art.stable_hash(sums), {"grid": grid, "row": row,
-                                                                               "kinds": payload["kinds"]})
+    art.write_done(
+        payload["root"],
+        payload["item_id"],
+        art.stable_hash(sums),
+        {"grid": grid, "row": row, "kinds": payload["kinds"]},
+    )
     return {"latents": sorted(sums)}
 
 

@@ -5,6 +5,7 @@ method's table against any ground truth — nothing else in the pipeline is need
 them it scores the `predict` stage's output on `evaluate.split` against the segment store.
 One computation, no Ray: scoring a full test split takes seconds (benchmarks/evaluate.py).
 """
+
 from __future__ import annotations
 
 import json
@@ -52,22 +53,37 @@ class EvaluateStage(Stage):
         if _explicit(s):
             missing = [k for k in ("ground_truth", "cameras") if not s.get(k)]
             if missing:
-                raise PipelineError(f"evaluate.predictions is set, so evaluate.{' and evaluate.'.join(missing)} must be too")
-            return {"ground_truth": Path(s["ground_truth"]), "predictions": Path(s["predictions"]),
-                    "cameras": Path(s["cameras"]), "split": None}
+                raise PipelineError(
+                    f"evaluate.predictions is set, so evaluate.{' and evaluate.'.join(missing)} must be too"
+                )
+            return {
+                "ground_truth": Path(s["ground_truth"]),
+                "predictions": Path(s["predictions"]),
+                "cameras": Path(s["cameras"]),
+                "split": None,
+            }
         if "predict" not in REGISTRY:
-            raise PipelineError("no predict stage in this checkout: pass evaluate.predictions=… "
-                                "evaluate.ground_truth=… evaluate.cameras=… to score a table")
+            raise PipelineError(
+                "no predict stage in this checkout: pass evaluate.predictions=… "
+                "evaluate.ground_truth=… evaluate.cameras=… to score a table"
+            )
         seg_root = Path(cfg["paths"]["root"]) / "segments"
-        return {"ground_truth": seg_root / HANDS, "cameras": seg_root / CAMERAS,
-                "predictions": REGISTRY["predict"].predictions_path(cfg), "split": s.get("split", "test")}
+        return {
+            "ground_truth": seg_root / HANDS,
+            "cameras": seg_root / CAMERAS,
+            "predictions": REGISTRY["predict"].predictions_path(cfg),
+            "split": s.get("split", "test"),
+        }
 
     def _provenance(self, cfg: dict, inputs: dict) -> dict:
         def digest(path: Path) -> str | None:
             return art.file_sha256(path) if path.exists() else None
 
-        return {"inputs": {k: digest(v) for k, v in inputs.items() if isinstance(v, Path)},
-                "split": inputs["split"], "protocol": "EVALUATION.md v1"}
+        return {
+            "inputs": {k: digest(v) for k, v in inputs.items() if isinstance(v, Path)},
+            "split": inputs["split"],
+            "protocol": "EVALUATION.md v1",
+        }
 
     def status(self, cfg: dict) -> StageStatus:
         out = self.output_dir(cfg)
@@ -106,8 +122,9 @@ class EvaluateStage(Stage):
         all_miss = evaluate_details(ground_truth, tables.empty_hands_table(), cameras, models)[0]
         out = self.output_dir(cfg)
         dataset_name = s.get("dataset_name") or cfg["dataset"].get("name", "")
-        write_report(out, metrics, details, dataset_name, s.get("method_name", "ours"),
-                     int(s.get("timeline_segments", 4)))
+        write_report(
+            out, metrics, details, dataset_name, s.get("method_name", "ours"), int(s.get("timeline_segments", 4))
+        )
         body = metrics_to_jsonable(metrics)
         body["reference_all_miss"] = metrics_to_jsonable(all_miss)
         body["provenance"] = art.stable_hash(self._provenance(cfg, inputs))

@@ -6,6 +6,7 @@ pass stops at the last tap's step, and its last transformer call at the deepest 
 needed). Each actor loads the backbone once; activations are written by the actor straight
 into the segment's shard, and only a small manifest returns to the driver.
 """
+
 from __future__ import annotations
 
 import json
@@ -20,7 +21,7 @@ from cache_schema import artifact as art
 from cache_schema import features as feat
 from cache_schema import segments as seg
 from pipeline.runtime import maybe_crash_after_data
-from pipeline.stage import Plan, PipelineError, Stage, WorkItem, register
+from pipeline.stage import PipelineError, Plan, Stage, WorkItem, register
 from stages.common import cached_file_hash, ensure_prompt_embedding
 
 log = logging.getLogger("pipeline.extract")
@@ -91,9 +92,13 @@ def backbone_identity(bb: dict) -> dict:
         except FileNotFoundError as exc:
             raise PipelineError(str(exc)) from None
         weights = sorted(p for sub in ("transformer", "vae") for p in (folder / sub).glob("*.safetensors"))
-        ident = {"source": "folder", "precision": bb.get("precision"), "prompt": bb.get("prompt", ""),
-                 "weights": {f"{p.parent.name}/{p.name}": cached_file_hash(p) for p in weights},
-                 "configs": {sub: json.loads((folder / sub / "config.json").read_text()) for sub in ("transformer", "vae")}}
+        ident = {
+            "source": "folder",
+            "precision": bb.get("precision"),
+            "prompt": bb.get("prompt", ""),
+            "weights": {f"{p.parent.name}/{p.name}": cached_file_hash(p) for p in weights},
+            "configs": {sub: json.loads((folder / sub / "config.json").read_text()) for sub in ("transformer", "vae")},
+        }
     ckpt = bb.get("vace_checkpoint")
     if ckpt and not Path(ckpt).exists():
         raise PipelineError(f"VACE checkpoint {ckpt} does not exist; run stage=finetune or fix extract.vace_checkpoint")
@@ -143,22 +148,48 @@ class ExtractStage(Stage):
                 cam = cameras[sid]
                 if splits and cam["split"] not in splits:
                     continue
-                rows.append({"segment_id": sid, "grid": feature_grid(grid), "row": row, "split": cam["split"],
-                             "num_frames": cam["num_frames"]})
+                rows.append(
+                    {
+                        "segment_id": sid,
+                        "grid": feature_grid(grid),
+                        "row": row,
+                        "split": cam["split"],
+                        "num_frames": cam["num_frames"],
+                    }
+                )
                 for tap in taps:
-                    items.append(WorkItem(feat.item_id(sid, tap), {"segment_id": sid, "tap": tap,
-                                                                   "segment_grid": grid, "grid": feature_grid(grid),
-                                                                   "row": row}))
+                    items.append(
+                        WorkItem(
+                            feat.item_id(sid, tap),
+                            {
+                                "segment_id": sid,
+                                "tap": tap,
+                                "segment_grid": grid,
+                                "grid": feature_grid(grid),
+                                "row": row,
+                            },
+                        )
+                    )
             index = pa.Table.from_pylist(rows, schema=feat.INDEX_SCHEMA)
         provenance = {
-            "schema": feat.SCHEMA, "version": feat.VERSION, "backbone": self._identity(cfg),
-            "sampler": {**SamplerSettings.from_dict(sampler_settings(cfg)).to_dict(),
-                        "schedule": schedule_provenance(SamplerSettings.from_dict(sampler_settings(cfg)))},
+            "schema": feat.SCHEMA,
+            "version": feat.VERSION,
+            "backbone": self._identity(cfg),
+            "sampler": {
+                **SamplerSettings.from_dict(sampler_settings(cfg)).to_dict(),
+                "schedule": schedule_provenance(SamplerSettings.from_dict(sampler_settings(cfg))),
+            },
             "dtype": s.get("dtype", "float16"),
             "segments": seg_meta.provenance if seg_meta else None,
         }
-        return Plan(features_root(cfg), feat.SCHEMA, feat.VERSION, provenance, items,
-                    {"grids": grids, "index": index, "taps": sorted({i.payload["tap"] for i in items})})
+        return Plan(
+            features_root(cfg),
+            feat.SCHEMA,
+            feat.VERSION,
+            provenance,
+            items,
+            {"grids": grids, "index": index, "taps": sorted({i.payload["tap"] for i in items})},
+        )
 
     def prepare(self, cfg: dict, plan: Plan) -> None:
         s = self.settings(cfg)
@@ -167,11 +198,16 @@ class ExtractStage(Stage):
         ident = self._identity(cfg)
         config = ident.get("transformer_config") or ident["configs"]["transformer"]
         channels = int(config["num_attention_heads"]) * int(config["attention_head_dim"])
-        new = cache.create_arrays(plan.extra["grids"], plan.extra["taps"], channels, s.get("dtype", "float16"),
-                                  s.get("codec", "none"))
+        new = cache.create_arrays(
+            plan.extra["grids"], plan.extra["taps"], channels, s.get("dtype", "float16"), s.get("codec", "none")
+        )
         if had_taps and new:
-            log.info("extract: adding tap(s) %s to an existing cache with %s; only the missing (segment, tap) "
-                     "pairs are computed", new, had_taps)
+            log.info(
+                "extract: adding tap(s) %s to an existing cache with %s; only the missing (segment, tap) "
+                "pairs are computed",
+                new,
+                had_taps,
+            )
         cache.write_index(plan.extra["index"])
         ensure_prompt_embedding(cfg["backbone"], plan.root / feat.PROMPT)
 
@@ -182,17 +218,31 @@ class ExtractStage(Stage):
         out = []
         for sid, items in by_segment.items():
             first = items[0].payload
-            out.append({"item_id": sid, "item_ids": [i.item_id for i in items], "taps": [i.payload["tap"] for i in items],
-                        "segment_id": sid, "segment_grid": first["segment_grid"], "grid": first["grid"],
-                        "row": first["row"], "root": str(plan.root),
-                        "segments_root": str(Path(cfg["paths"]["root"]) / "segments")})
+            out.append(
+                {
+                    "item_id": sid,
+                    "item_ids": [i.item_id for i in items],
+                    "taps": [i.payload["tap"] for i in items],
+                    "segment_id": sid,
+                    "segment_grid": first["segment_grid"],
+                    "grid": first["grid"],
+                    "row": first["row"],
+                    "root": str(plan.root),
+                    "segments_root": str(Path(cfg["paths"]["root"]) / "segments"),
+                }
+            )
         return out
 
     def actor_payload(self, cfg: dict, plan: Plan) -> dict:
         s = self.settings(cfg)
-        return {"backbone": backbone_config(cfg), "root": str(plan.root), "sampler": sampler_settings(cfg),
-                "dtype": s.get("dtype", "float16"), "num_gpus": float(s.get("num_gpus", 0)),
-                "torch_threads": int(s.get("num_cpus", 1))}
+        return {
+            "backbone": backbone_config(cfg),
+            "root": str(plan.root),
+            "sampler": sampler_settings(cfg),
+            "dtype": s.get("dtype", "float16"),
+            "num_gpus": float(s.get("num_gpus", 0)),
+            "torch_threads": int(s.get("num_cpus", 1)),
+        }
 
     def verify(self, plan: Plan, item: WorkItem, record: dict) -> bool:
         try:
@@ -227,8 +277,9 @@ def extract_item(context: dict, payload: dict) -> dict:
     cache = feat.FeatureCache(payload["root"])
     frames = store.read_segment(payload["segment_grid"], payload["row"])
     started = time.perf_counter()
-    activations = context["backbone"].extract_segment(frames, payload["segment_id"], context["prompt"],
-                                                      payload["taps"], sampler=context["sampler"])
+    activations = context["backbone"].extract_segment(
+        frames, payload["segment_id"], context["prompt"], payload["taps"], sampler=context["sampler"]
+    )
     seconds = time.perf_counter() - started
     sums = {}
     for tap, tensor in activations.items():
@@ -236,8 +287,12 @@ def extract_item(context: dict, payload: dict) -> dict:
         sums[tap] = cache.write(payload["grid"], tap, payload["row"], array)
     maybe_crash_after_data(payload["segment_id"])
     for tap, checksum in sums.items():
-        art.write_done(payload["root"], feat.item_id(payload["segment_id"], tap), checksum,
-                       {"grid": payload["grid"], "row": payload["row"]})
+        art.write_done(
+            payload["root"],
+            feat.item_id(payload["segment_id"], tap),
+            checksum,
+            {"grid": payload["grid"], "row": payload["row"]},
+        )
     return {"taps": sorted(sums), "extract_seconds": seconds}
 
 

@@ -8,6 +8,7 @@ A finished phase leaves `vace.safetensors` (the VACE branch only) and `result.js
 phase's file is what `extract` applies (stages/extract.py: backbone_config). A killed run
 resumes from the phase's last checkpoint with the same step count (vidihand/finetune.py).
 """
+
 from __future__ import annotations
 
 import json
@@ -38,8 +39,10 @@ def phase_names(cfg: dict) -> list[str]:
     order = list(s.get("order") or [])
     missing = [p for p in order if p not in (s.get("phases") or {})]
     if missing:
-        raise PipelineError(f"finetune.order names phase(s) {missing} without a config under finetune.phases "
-                            f"(have: {sorted(s.get('phases') or {})})")
+        raise PipelineError(
+            f"finetune.order names phase(s) {missing} without a config under finetune.phases "
+            f"(have: {sorted(s.get('phases') or {})})"
+        )
     return order
 
 
@@ -90,21 +93,28 @@ class FinetuneStage(Stage):
         if parent is None:
             return None
         if parent not in phase_names(cfg) or phase_names(cfg).index(parent) >= phase_names(cfg).index(name):
-            raise PipelineError(f"finetune.phases.{name}.init_from={parent!r} must name an earlier phase of "
-                                f"finetune.order {phase_names(cfg)}")
+            raise PipelineError(
+                f"finetune.phases.{name}.init_from={parent!r} must name an earlier phase of "
+                f"finetune.order {phase_names(cfg)}"
+            )
         return finetune_root(cfg) / parent / "vace.safetensors"
 
     def provenance(self, cfg: dict, name: str) -> dict:
         init = self.init_checkpoint(cfg, name)
         lmeta = art.read_meta(latents_root(cfg))
         runtime = resolved_runtime(cfg)
-        return {"schema": SCHEMA, "version": VERSION, "phase": name,
-                "backbone": _base_identity(cfg),
-                "latents": lmeta.provenance if lmeta else None,
-                "settings": self.phase_settings(cfg, name).to_dict(),
-                "init_sha256": art.file_sha256(init) if init is not None and init.exists() else None,
-                "precision": runtime["precision"], "strategy": runtime["strategy"],
-                "world_size": int(cfg["finetune"].get("num_workers", 1))}
+        return {
+            "schema": SCHEMA,
+            "version": VERSION,
+            "phase": name,
+            "backbone": _base_identity(cfg),
+            "latents": lmeta.provenance if lmeta else None,
+            "settings": self.phase_settings(cfg, name).to_dict(),
+            "init_sha256": art.file_sha256(init) if init is not None and init.exists() else None,
+            "precision": runtime["precision"],
+            "strategy": runtime["strategy"],
+            "world_size": int(cfg["finetune"].get("num_workers", 1)),
+        }
 
     def phase_status(self, cfg: dict, name: str) -> StageStatus:
         from vidihand.training import STATE_FILE, latest_checkpoint
@@ -157,7 +167,9 @@ class FinetuneStage(Stage):
         out = finetune_root(cfg) / name
         init = self.init_checkpoint(cfg, name)
         if init is not None and not init.exists():
-            raise PipelineError(f"finetune phase {name} starts from {init}, which does not exist: run the earlier phase")
+            raise PipelineError(
+                f"finetune phase {name} starts from {init}, which does not exist: run the earlier phase"
+            )
         self._check_data(cfg, name)
         provenance = self.provenance(cfg, name)
         lock = art.ArtifactLock(out, stale_after_s=float(cfg.get("lock_stale_after_s", 120))).acquire()
@@ -166,18 +178,26 @@ class FinetuneStage(Stage):
             runtime.start()
             rt = resolved_runtime(cfg)
             loop_config = {
-                "out_dir": str(out.resolve()), "latents_root": str(latents_root(cfg).resolve()),
-                "backbone": _plain_backbone(cfg), "settings": provenance["settings"],
-                "init": str(init.resolve()) if init is not None else None, "config_hash": art.stable_hash(provenance),
-                "torch_threads": int(s.get("torch_threads", 1)), "phase": name, **rt,
+                "out_dir": str(out.resolve()),
+                "latents_root": str(latents_root(cfg).resolve()),
+                "backbone": _plain_backbone(cfg),
+                "settings": provenance["settings"],
+                "init": str(init.resolve()) if init is not None else None,
+                "config_hash": art.stable_hash(provenance),
+                "torch_threads": int(s.get("torch_threads", 1)),
+                "phase": name,
+                **rt,
             }
             workers = int(s.get("num_workers", 1))
             resources = {"CPU": float(s.get("cpus_per_worker", 1))}
             if rt["use_gpu"]:
                 resources["GPU"] = 1.0
             trainer = TorchTrainer(
-                train_loop, train_loop_config=loop_config,
-                scaling_config=ScalingConfig(num_workers=workers, use_gpu=rt["use_gpu"], resources_per_worker=resources),
+                train_loop,
+                train_loop_config=loop_config,
+                scaling_config=ScalingConfig(
+                    num_workers=workers, use_gpu=rt["use_gpu"], resources_per_worker=resources
+                ),
                 run_config=RunConfig(storage_path=str((out / "ray_train").resolve()), name="train"),
             )
             started = time.time()
@@ -193,8 +213,11 @@ class FinetuneStage(Stage):
 
         ph = self.phase_settings(cfg, name)
         index = lat.LatentCache(latents_root(cfg)).index().to_pylist()
-        rows = [r for r in index if r["split"] == ph.split and ph.kind in r["kinds"]
-                and (not ph.datasets or r["dataset"] in ph.datasets)]
+        rows = [
+            r
+            for r in index
+            if r["split"] == ph.split and ph.kind in r["kinds"] and (not ph.datasets or r["dataset"] in ph.datasets)
+        ]
         if len(rows) < ph.batch_size * int(cfg["finetune"].get("num_workers", 1)):
             present = sorted({(r["dataset"], r["split"]) for r in index})
             raise PipelineError(
@@ -202,7 +225,8 @@ class FinetuneStage(Stage):
                 + (f" in datasets {ph.datasets}" if ph.datasets else "")
                 + f" in {latents_root(cfg)} (it holds (dataset, split) {present}); a phase needs at least "
                 "batch_size x num_workers. Fine-tuning needs labelled training segments: for unlabelled footage "
-                "pass finetune.enabled=false (and extract.vace_checkpoint=FILE to apply a fine-tuned branch)")
+                "pass finetune.enabled=false (and extract.vace_checkpoint=FILE to apply a fine-tuned branch)"
+            )
 
     def _publish(self, out: Path, loop: dict, provenance: dict, workers: int, seconds: float) -> None:
         """The phase's final VACE branch beside its checkpoints, and its result (loss numbers)."""
@@ -214,16 +238,27 @@ class FinetuneStage(Stage):
         shutil.copyfile(latest_checkpoint(out) / VACE_FILE, tmp)
         os.replace(tmp, final)
         logged = _read_losses(out)
-        body = {"phase": provenance["phase"], "steps": loop["step"], "world_size": workers, "seconds": seconds,
-                "kind": provenance["settings"]["kind"], "probe_loss_start": loop.get("probe_start"),
-                "probe_loss_end": loop.get("probe_end"), "final_losses": loop["losses"],
-                "first_logged": logged[0] if logged else None, "last_logged": logged[-1] if logged else None,
-                "parameters": loop["parameters"], "vace_sha256": art.file_sha256(final),
-                "provenance": art.stable_hash(provenance)}
+        body = {
+            "phase": provenance["phase"],
+            "steps": loop["step"],
+            "world_size": workers,
+            "seconds": seconds,
+            "kind": provenance["settings"]["kind"],
+            "probe_loss_start": loop.get("probe_start"),
+            "probe_loss_end": loop.get("probe_end"),
+            "final_losses": loop["losses"],
+            "first_logged": logged[0] if logged else None,
+            "last_logged": logged[-1] if logged else None,
+            "parameters": loop["parameters"],
+            "vace_sha256": art.file_sha256(final),
+            "provenance": art.stable_hash(provenance),
+        }
         art.atomic_write_text(out / RESULT_FILE, json.dumps(body, indent=1))
-        print(f"finetune: phase {body['phase']} ({body['kind']} overlays) {body['steps']} steps in {seconds:.0f} s; "
-              f"probe loss {body['probe_loss_start']:.4f} -> {body['probe_loss_end']:.4f}; "
-              f"trainable {loop['parameters']['trainable']:,} / frozen {loop['parameters']['frozen']:,} -> {final}")
+        print(
+            f"finetune: phase {body['phase']} ({body['kind']} overlays) {body['steps']} steps in {seconds:.0f} s; "
+            f"probe loss {body['probe_loss_start']:.4f} -> {body['probe_loss_end']:.4f}; "
+            f"trainable {loop['parameters']['trainable']:,} / frozen {loop['parameters']['frozen']:,} -> {final}"
+        )
 
 
 _IDENTITY: dict[str, dict] = {}
@@ -231,7 +266,9 @@ _IDENTITY: dict[str, dict] = {}
 
 def _plain_backbone(cfg: dict) -> dict:
     """The backbone group without extraction's sampler settings, and without a VACE checkpoint."""
-    return {k: v for k, v in cfg["backbone"].items() if k not in ("sampler", "default_taps")} | {"vace_checkpoint": None}
+    return {k: v for k, v in cfg["backbone"].items() if k not in ("sampler", "default_taps")} | {
+        "vace_checkpoint": None
+    }
 
 
 def _base_identity(cfg: dict) -> dict:
@@ -273,8 +310,11 @@ def train_loop(config: dict) -> None:
     rank, world = ctx.get_world_rank(), ctx.get_world_size()
     settings = PhaseSettings.from_dict(config["settings"])
     out = Path(config["out_dir"])
-    bar = tqdm(total=settings.steps, desc=f"finetune/{config['phase']}", unit="step", file=sys.stderr,
-               mininterval=1.0) if rank == 0 else None
+    bar = (
+        tqdm(total=settings.steps, desc=f"finetune/{config['phase']}", unit="step", file=sys.stderr, mininterval=1.0)
+        if rank == 0
+        else None
+    )
 
     def log(step: int, scalars: dict) -> None:
         with open(out / LOSS_LOG, "a") as fh:
@@ -292,17 +332,30 @@ def train_loop(config: dict) -> None:
             from torch.distributed.fsdp.wrap import ModuleWrapPolicy
 
             # One FSDP unit per block; use_orig_params because frozen and trainable tensors share units.
-            kwargs = {"use_orig_params": True,
-                      "auto_wrap_policy": ModuleWrapPolicy({WanTransformerBlock, WanVACETransformerBlock})}
-            return ray.train.torch.prepare_model(model, move_to_device=False, parallel_strategy="fsdp",
-                                                 parallel_strategy_kwargs=kwargs)
+            kwargs = {
+                "use_orig_params": True,
+                "auto_wrap_policy": ModuleWrapPolicy({WanTransformerBlock, WanVACETransformerBlock}),
+            }
+            return ray.train.torch.prepare_model(
+                model, move_to_device=False, parallel_strategy="fsdp", parallel_strategy_kwargs=kwargs
+            )
         return ray.train.torch.prepare_model(model, move_to_device=False, parallel_strategy="ddp")
 
     result = train_vace_phase(
-        out, config["backbone"], config["latents_root"], settings, config["config_hash"],
-        init_checkpoint=config["init"], rank=rank, world_size=world, device=ray.train.torch.get_device(),
-        precision=config["precision"], gradient_checkpointing=config["gradient_checkpointing"],
-        wrap_model=wrap, barrier=(dist.barrier if world > 1 else (lambda: None)), log=log,
+        out,
+        config["backbone"],
+        config["latents_root"],
+        settings,
+        config["config_hash"],
+        init_checkpoint=config["init"],
+        rank=rank,
+        world_size=world,
+        device=ray.train.torch.get_device(),
+        precision=config["precision"],
+        gradient_checkpointing=config["gradient_checkpointing"],
+        wrap_model=wrap,
+        barrier=(dist.barrier if world > 1 else (lambda: None)),
+        log=log,
     )
     if rank == 0:
         bar.close()

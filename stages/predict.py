@@ -5,6 +5,7 @@ rows (score = sigmoid of the visibility logit; the evaluator drops rows with sco
 with camera-frame joints and vertices from the hand model and the regressed MANO parameters.
 The result, `predictions/{tap}/hands.parquet`, is what `evaluate` scores.
 """
+
 from __future__ import annotations
 
 import json
@@ -19,7 +20,7 @@ from cache_schema import features as feat
 from cache_schema import predictions as preds
 from cache_schema import tables
 from pipeline.runtime import maybe_crash_after_data
-from pipeline.stage import Plan, PipelineError, Stage, WorkItem, register
+from pipeline.stage import PipelineError, Plan, Stage, WorkItem, register
 from stages.common import hand_model_folder
 from stages.train_decoder import RESULT_FILE, decoder_dir
 
@@ -53,26 +54,50 @@ class PredictStage(Stage):
             index = feat.FeatureCache(froot).index()
             index = index.filter(pc.equal(index.column("split"), s.get("split", "test")))
             for row in index.to_pylist():
-                items.append(WorkItem(row["segment_id"], {"segment_id": row["segment_id"], "grid": row["grid"],
-                                                          "row": row["row"]}))
+                items.append(
+                    WorkItem(
+                        row["segment_id"], {"segment_id": row["segment_id"], "grid": row["grid"], "row": row["row"]}
+                    )
+                )
         result = json.loads((ddir / RESULT_FILE).read_text()) if (ddir / RESULT_FILE).exists() else {}
-        provenance = {"schema": preds.SCHEMA, "version": preds.VERSION, "tap": tap, "split": s.get("split", "test"),
-                      "decoder": result.get("provenance"),
-                      "checkpoint_sha256": art.file_sha256(checkpoint / "model.safetensors") if checkpoint else None}
-        return Plan(predictions_dir(cfg), preds.SCHEMA, preds.VERSION, provenance, items,
-                    {"checkpoint": str(checkpoint) if checkpoint else None})
+        provenance = {
+            "schema": preds.SCHEMA,
+            "version": preds.VERSION,
+            "tap": tap,
+            "split": s.get("split", "test"),
+            "decoder": result.get("provenance"),
+            "checkpoint_sha256": art.file_sha256(checkpoint / "model.safetensors") if checkpoint else None,
+        }
+        return Plan(
+            predictions_dir(cfg),
+            preds.SCHEMA,
+            preds.VERSION,
+            provenance,
+            items,
+            {"checkpoint": str(checkpoint) if checkpoint else None},
+        )
 
     def actor_payload(self, cfg: dict, plan: Plan) -> dict:
         if not plan.extra["checkpoint"]:
-            raise PipelineError(f"no trained decoder in {decoder_dir(cfg)}; run python -m pipeline run stage=train_decoder")
+            raise PipelineError(
+                f"no trained decoder in {decoder_dir(cfg)}; run python -m pipeline run stage=train_decoder"
+            )
         artifact = art.read_meta(decoder_dir(cfg))
-        return {"checkpoint": plan.extra["checkpoint"], "decoder": artifact.provenance_inputs["decoder"],
-                "hand_model": str(hand_model_folder(cfg)), "num_gpus": float(self.settings(cfg).get("num_gpus", 0)),
-                "torch_threads": int(self.settings(cfg).get("num_cpus", 1))}
+        return {
+            "checkpoint": plan.extra["checkpoint"],
+            "decoder": artifact.provenance_inputs["decoder"],
+            "hand_model": str(hand_model_folder(cfg)),
+            "num_gpus": float(self.settings(cfg).get("num_gpus", 0)),
+            "torch_threads": int(self.settings(cfg).get("num_cpus", 1)),
+        }
 
     def payloads(self, cfg: dict, plan: Plan, todo: list[WorkItem]) -> list[dict]:
-        common = {"root": str(plan.root), "features_root": str(Path(cfg["paths"]["root"]) / "features"),
-                  "segments_root": str(Path(cfg["paths"]["root"]) / "segments"), "tap": cfg["decoder"]["tap"]}
+        common = {
+            "root": str(plan.root),
+            "features_root": str(Path(cfg["paths"]["root"]) / "features"),
+            "segments_root": str(Path(cfg["paths"]["root"]) / "segments"),
+            "tap": cfg["decoder"]["tap"],
+        }
         return [dict(it.payload, item_id=it.item_id, **common) for it in todo]
 
     def verify(self, plan: Plan, item: WorkItem, record: dict) -> bool:
@@ -82,10 +107,15 @@ class PredictStage(Stage):
     def finalize(self, cfg: dict, plan: Plan, complete: list[WorkItem]) -> None:
         import pyarrow as pa
 
-        parts = [pq.read_table(plan.root / preds.ITEMS_DIR / art.item_filename(it.item_id).replace(".json", ".parquet"))
-                 for it in complete]
-        table = pa.concat_tables([tables.conform(p, tables.HANDS_SCHEMA, "predictions", "hands") for p in parts]) \
-            if parts else tables.empty_hands_table()
+        parts = [
+            pq.read_table(plan.root / preds.ITEMS_DIR / art.item_filename(it.item_id).replace(".json", ".parquet"))
+            for it in complete
+        ]
+        table = (
+            pa.concat_tables([tables.conform(p, tables.HANDS_SCHEMA, "predictions", "hands") for p in parts])
+            if parts
+            else tables.empty_hands_table()
+        )
         tables.write_table(table, plan.root / preds.HANDS)
 
 
@@ -122,10 +152,14 @@ def predict_item(context: dict, payload: dict) -> dict:
         out = context["model"](x, K, int(camera["num_frames"]), image_size=size)
     t = out.vis_logit.shape[1]
     score = torch.sigmoid(out.vis_logit[0]).cpu().numpy()  # [T, 2]
-    rows = {k: [] for k in ("segment_id", "frame", "side", "score", "joints3d", "vertices", "global_orient",
-                            "hand_pose", "betas")}
-    arrays = {k: getattr(out, k)[0].float().cpu().numpy() for k in ("joints3d", "vertices", "global_orient",
-                                                                    "hand_pose", "betas")}
+    rows = {
+        k: []
+        for k in ("segment_id", "frame", "side", "score", "joints3d", "vertices", "global_orient", "hand_pose", "betas")
+    }
+    arrays = {
+        k: getattr(out, k)[0].float().cpu().numpy()
+        for k in ("joints3d", "vertices", "global_orient", "hand_pose", "betas")
+    }
     for frame in range(t):
         for slot, side in enumerate(SIDES):
             rows["segment_id"].append(sid)

@@ -5,6 +5,7 @@ where the scene occludes it — once as a skeleton and once as a shaded MANO mes
 whose labels are joints only (EgoDex-style) get a skeleton target only; their completion
 record says so. Rows and grids are those of the segment store, so one index serves all.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -48,12 +49,26 @@ class RenderStage(Stage):
             for sid, (grid, row) in sorted(seg.SegmentStore(seg_root).index().items()):
                 items.append(WorkItem(sid, {"segment_id": sid, "grid": grid, "row": row}))
         folder = hand_model_folder(cfg)
-        provenance = {"schema": SCHEMA, "version": VERSION, "segments": meta.provenance if meta else None,
-                      "alpha": float(s.get("alpha", 0.6)), "kinds": list(s.get("kinds", KINDS)),
-                      "hand_model_sha256": hand_model_hash(folder)}
-        return Plan(targets_root(cfg), SCHEMA, VERSION, provenance, items,
-                    {"grids": meta.extra.get("grids", {}) if meta else {}, "hand_model": str(folder),
-                     "segments_root": str(seg_root)})
+        provenance = {
+            "schema": SCHEMA,
+            "version": VERSION,
+            "segments": meta.provenance if meta else None,
+            "alpha": float(s.get("alpha", 0.6)),
+            "kinds": list(s.get("kinds", KINDS)),
+            "hand_model_sha256": hand_model_hash(folder),
+        }
+        return Plan(
+            targets_root(cfg),
+            SCHEMA,
+            VERSION,
+            provenance,
+            items,
+            {
+                "grids": meta.extra.get("grids", {}) if meta else {},
+                "hand_model": str(folder),
+                "segments_root": str(seg_root),
+            },
+        )
 
     def prepare(self, cfg: dict, plan: Plan) -> None:
         for kind in self.settings(cfg).get("kinds", KINDS):
@@ -61,9 +76,13 @@ class RenderStage(Stage):
 
     def payloads(self, cfg: dict, plan: Plan, todo: list[WorkItem]) -> list[dict]:
         s = self.settings(cfg)
-        common = {"root": str(plan.root), "segments_root": plan.extra["segments_root"],
-                  "hand_model": plan.extra["hand_model"], "alpha": float(s.get("alpha", 0.6)),
-                  "kinds": list(s.get("kinds", KINDS))}
+        common = {
+            "root": str(plan.root),
+            "segments_root": plan.extra["segments_root"],
+            "hand_model": plan.extra["hand_model"],
+            "alpha": float(s.get("alpha", 0.6)),
+            "kinds": list(s.get("kinds", KINDS)),
+        }
         return [dict(it.payload, item_id=it.item_id, **common) for it in todo]
 
     def verify(self, plan: Plan, item: WorkItem, record: dict) -> bool:
@@ -82,8 +101,11 @@ class RenderStage(Stage):
             folder = Path(plan.root) / kind
             folder.mkdir(parents=True, exist_ok=True)
             # The kind's index lists the segments that have a target of that kind.
-            have = {it.item_id for it in complete
-                    if kind in (art.read_done(plan.root, it.item_id) or {}).get("info", {}).get("kinds", [])}
+            have = {
+                it.item_id
+                for it in complete
+                if kind in (art.read_done(plan.root, it.item_id) or {}).get("info", {}).get("kinds", [])
+            }
             index = seg.SegmentStore(seg_root).index_table()
             index = index.filter(pc.is_in(index.column("segment_id"), value_set=_string_array(sorted(have))))
             tables.write_table(index, folder / seg.INDEX)
@@ -135,11 +157,15 @@ def render_item(payload: dict) -> dict:
         view = frames[t, :h, :w]  # draw on the unpadded image; padding stays black
         if "skeleton" in out:
             out["skeleton"][t, :h, :w] = draw_skeleton_overlay(
-                view, [(sides[i], joints[i]) for i in rows], K, alpha=payload["alpha"])
+                view, [(sides[i], joints[i]) for i in rows], K, alpha=payload["alpha"]
+            )
         if "mesh" in out:
             out["mesh"][t, :h, :w] = draw_mesh_overlay(
-                view, [(sides[i], vertices[i]) for i in rows], faces, K, alpha=payload["alpha"])
-    sums = [kind_store(payload["root"], kind).write_segment(payload["grid"], payload["row"], out[kind]) for kind in kinds]
+                view, [(sides[i], vertices[i]) for i in rows], faces, K, alpha=payload["alpha"]
+            )
+    sums = [
+        kind_store(payload["root"], kind).write_segment(payload["grid"], payload["row"], out[kind]) for kind in kinds
+    ]
     maybe_crash_after_data(sid)
     art.write_done(payload["root"], payload["item_id"], art.stable_hash(sums), {"kinds": kinds})
     return {"kinds": kinds}

@@ -6,6 +6,7 @@ trained so far. A killed run resumes from its last checkpoint, same step count, 
 position (vidihand/training.py). Every rank writes nothing but rank 0's checkpoints and
 TensorBoard scalars.
 """
+
 from __future__ import annotations
 
 import json
@@ -34,8 +35,11 @@ def decoder_dir(cfg: dict) -> Path:
 
 def decoder_config(cfg: dict, channels: int) -> dict:
     """The DecoderConfig dict: preset + overrides, input width from the cache."""
-    return {"preset": cfg["decoder"].get("preset", "tiny"), **(cfg["decoder"].get("model") or {}),
-            "in_channels": int(channels)}
+    return {
+        "preset": cfg["decoder"].get("preset", "tiny"),
+        **(cfg["decoder"].get("model") or {}),
+        "in_channels": int(channels),
+    }
 
 
 def train_settings(cfg: dict) -> dict:
@@ -63,12 +67,20 @@ class TrainDecoderStage(Stage):
         fmeta = art.read_meta(froot)
         tap = cfg["decoder"]["tap"]
         if fmeta is not None and tap not in feat.FeatureCache(froot).taps():
-            raise PipelineError(f"decoder.tap={tap} is not in the feature cache (taps: {feat.FeatureCache(froot).taps()}); "
-                                f"add it: python -m pipeline run stage=extract extract.taps=[...,{tap}]")
-        return {"schema": SCHEMA, "version": VERSION, "features": fmeta.provenance if fmeta else None, "tap": tap,
-                "decoder": decoder_config(cfg, feature_channels(froot)) if fmeta else None,
-                "train": train_settings(cfg), "hand_model_sha256": hand_model_hash(hand_model_folder(cfg)),
-                "world_size": int(self.settings(cfg).get("num_workers", 1))}
+            raise PipelineError(
+                f"decoder.tap={tap} is not in the feature cache (taps: {feat.FeatureCache(froot).taps()}); "
+                f"add it: python -m pipeline run stage=extract extract.taps=[...,{tap}]"
+            )
+        return {
+            "schema": SCHEMA,
+            "version": VERSION,
+            "features": fmeta.provenance if fmeta else None,
+            "tap": tap,
+            "decoder": decoder_config(cfg, feature_channels(froot)) if fmeta else None,
+            "train": train_settings(cfg),
+            "hand_model_sha256": hand_model_hash(hand_model_folder(cfg)),
+            "world_size": int(self.settings(cfg).get("num_workers", 1)),
+        }
 
     def status(self, cfg: dict) -> StageStatus:
         from vidihand.training import STATE_FILE, latest_checkpoint
@@ -101,18 +113,25 @@ class TrainDecoderStage(Stage):
             art.open_or_create(out, SCHEMA, VERSION, provenance, force=bool(cfg.get("force", False)))
             runtime.start()
             loop_config = {
-                "out_dir": str(out.resolve()), "features_root": str((Path(cfg["paths"]["root"]) / "features").resolve()),
+                "out_dir": str(out.resolve()),
+                "features_root": str((Path(cfg["paths"]["root"]) / "features").resolve()),
                 "segments_root": str((Path(cfg["paths"]["root"]) / "segments").resolve()),
-                "hand_model_path": str(hand_model_folder(cfg).resolve()), "tap": cfg["decoder"]["tap"],
-                "decoder": provenance["decoder"], "train": train_settings(cfg),
-                "config_hash": art.stable_hash(provenance), "torch_threads": int(s.get("torch_threads", 1)),
+                "hand_model_path": str(hand_model_folder(cfg).resolve()),
+                "tap": cfg["decoder"]["tap"],
+                "decoder": provenance["decoder"],
+                "train": train_settings(cfg),
+                "config_hash": art.stable_hash(provenance),
+                "torch_threads": int(s.get("torch_threads", 1)),
             }
             workers = int(s.get("num_workers", 1))
             trainer = TorchTrainer(
                 train_loop,
                 train_loop_config=loop_config,
-                scaling_config=ScalingConfig(num_workers=workers, use_gpu=bool(s.get("use_gpu", False)),
-                                             resources_per_worker={"CPU": float(s.get("cpus_per_worker", 1))}),
+                scaling_config=ScalingConfig(
+                    num_workers=workers,
+                    use_gpu=bool(s.get("use_gpu", False)),
+                    resources_per_worker={"CPU": float(s.get("cpus_per_worker", 1))},
+                ),
                 run_config=RunConfig(storage_path=str((out / "ray_train").resolve()), name="train"),
             )
             started = time.time()
@@ -120,20 +139,30 @@ class TrainDecoderStage(Stage):
                 trainer.fit()
             except Exception as exc:  # a worker died or raised: checkpoints up to then are kept
                 message = str(exc).strip().splitlines()
-                print(f"train_decoder: training failed ({type(exc).__name__}: {message[-1] if message else ''}); "
-                      f"rerun the same command to resume from the last checkpoint in {out / 'checkpoints'}",
-                      file=sys.stderr)
+                print(
+                    f"train_decoder: training failed ({type(exc).__name__}: {message[-1] if message else ''}); "
+                    f"rerun the same command to resume from the last checkpoint in {out / 'checkpoints'}",
+                    file=sys.stderr,
+                )
                 return 1
             # Rank 0 left its final numbers beside the checkpoints (Ray Train keeps metrics only
             # with checkpoints, and ours live in the artifact, not in Ray's storage).
             metrics = json.loads((out / LOOP_RESULT).read_text())
-            body = {"tap": cfg["decoder"]["tap"], "steps": metrics["step"], "seconds": time.time() - started,
-                    "world_size": workers, "final_losses": metrics["losses"], "parameters": metrics["parameters"],
-                    "provenance": art.stable_hash(provenance)}
+            body = {
+                "tap": cfg["decoder"]["tap"],
+                "steps": metrics["step"],
+                "seconds": time.time() - started,
+                "world_size": workers,
+                "final_losses": metrics["losses"],
+                "parameters": metrics["parameters"],
+                "provenance": art.stable_hash(provenance),
+            }
             art.atomic_write_text(out / RESULT_FILE, json.dumps(body, indent=1))
             write_sweep_summary(decoders_root(cfg), Path(cfg["paths"]["root"]))
-            print(f"train_decoder: {body['steps']} steps on tap {body['tap']} in {body['seconds']:.0f} s, "
-                  f"final loss {body['final_losses'].get('loss/total', float('nan')):.4f} -> {out}")
+            print(
+                f"train_decoder: {body['steps']} steps on tap {body['tap']} in {body['seconds']:.0f} s, "
+                f"final loss {body['final_losses'].get('loss/total', float('nan')):.4f} -> {out}"
+            )
             return 0
         finally:
             lock.release()
@@ -170,14 +199,25 @@ def train_loop(config: dict) -> None:
     def wrap(model):
         if world == 1:
             return model
-        return ray.train.torch.prepare_model(model, move_to_device=False,
-                                             parallel_strategy_kwargs={"find_unused_parameters": True})
+        return ray.train.torch.prepare_model(
+            model, move_to_device=False, parallel_strategy_kwargs={"find_unused_parameters": True}
+        )
 
     result = train_decoder(
-        config["out_dir"], config["features_root"], config["segments_root"], config["hand_model_path"],
-        config["tap"], config["decoder"], settings, config["config_hash"], rank=rank, world_size=world,
-        device=ray.train.torch.get_device(), wrap_model=wrap,
-        barrier=(dist.barrier if world > 1 else (lambda: None)), log=log,
+        config["out_dir"],
+        config["features_root"],
+        config["segments_root"],
+        config["hand_model_path"],
+        config["tap"],
+        config["decoder"],
+        settings,
+        config["config_hash"],
+        rank=rank,
+        world_size=world,
+        device=ray.train.torch.get_device(),
+        wrap_model=wrap,
+        barrier=(dist.barrier if world > 1 else (lambda: None)),
+        log=log,
     )
     if rank == 0:
         writer.close()
@@ -193,15 +233,21 @@ def write_sweep_summary(root: Path, run_root: Path) -> Path:
         metrics_path = run_root / "evaluation" / body["tap"] / "metrics.json"
         metrics = json.loads(metrics_path.read_text()) if metrics_path.exists() else {}
         rows.append((body, metrics))
-    lines = ["# Decoder sweep", "", "| tap | steps | final loss | F1 | MPJPE-p (mm) | PA-MPJPE-p (mm) | EPE-p (px) |",
-             "|---|---|---|---|---|---|---|"]
+    lines = [
+        "# Decoder sweep",
+        "",
+        "| tap | steps | final loss | F1 | MPJPE-p (mm) | PA-MPJPE-p (mm) | EPE-p (px) |",
+        "|---|---|---|---|---|---|---|",
+    ]
 
     def fmt(v, spec=".4g"):
         return "—" if v is None else format(v, spec)
 
     for body, m in rows:
-        lines.append(f"| {body['tap']} | {body['steps']} | {fmt(body['final_losses'].get('loss/total'))} | "
-                     f"{fmt(m.get('f1'))} | {fmt(m.get('mpjpe_p'))} | {fmt(m.get('pa_mpjpe_p'))} | {fmt(m.get('epe_p'))} |")
+        lines.append(
+            f"| {body['tap']} | {body['steps']} | {fmt(body['final_losses'].get('loss/total'))} | "
+            f"{fmt(m.get('f1'))} | {fmt(m.get('mpjpe_p'))} | {fmt(m.get('pa_mpjpe_p'))} | {fmt(m.get('epe_p'))} |"
+        )
     path = root / "summary.md"
     art.atomic_write_text(path, "\n".join(lines) + "\n")
     return path

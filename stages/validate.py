@@ -6,6 +6,7 @@ the data — shapes and dtypes are part of what they cover). Nothing is modified
 names the command that repairs each problem (rerunning a stage redoes exactly the items that
 fail verification).
 """
+
 from __future__ import annotations
 
 import sys
@@ -36,10 +37,12 @@ class ValidateStage(Stage):
                 continue
             if meta.provenance != art.stable_hash(plan.provenance_inputs):
                 problems += 1
-                print(f"{stage.name}: STALE provenance {meta.provenance[:12]} (config expects "
-                      f"{art.stable_hash(plan.provenance_inputs)[:12]}: "
-                      f"{art.describe_difference(meta.provenance_inputs, plan.provenance_inputs)}) — rebuild: "
-                      f"{repair} force=true")
+                print(
+                    f"{stage.name}: STALE provenance {meta.provenance[:12]} (config expects "
+                    f"{art.stable_hash(plan.provenance_inputs)[:12]}: "
+                    f"{art.describe_difference(meta.provenance_inputs, plan.provenance_inputs)}) — rebuild: "
+                    f"{repair} force=true"
+                )
                 continue
             corrupt, missing = [], []
             for item in plan.items:
@@ -49,8 +52,10 @@ class ValidateStage(Stage):
                 elif not stage.verify(plan, item, record):
                     corrupt.append(item.item_id)
             ok = len(plan.items) - len(corrupt) - len(missing)
-            print(f"{stage.name}: {ok} of {len(plan.items)} item(s) verified, {len(corrupt)} corrupt, "
-                  f"{len(missing)} missing ({plan.root})")
+            print(
+                f"{stage.name}: {ok} of {len(plan.items)} item(s) verified, {len(corrupt)} corrupt, "
+                f"{len(missing)} missing ({plan.root})"
+            )
             for item_id in corrupt:
                 print(f"  CORRUPT {item_id} — repair: {repair}")
             for item_id in missing[:20]:

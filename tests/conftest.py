@@ -1,4 +1,5 @@
 """Shared fixtures: run the real CLI as a subprocess, write small videos with OpenCV."""
+
 from __future__ import annotations
 
 import json
@@ -15,7 +16,9 @@ REPO = Path(__file__).resolve().parent.parent
 SHARED_RAY = {"address": None}  # set by the session fixture below
 
 
-def run_cli(*args: str, cwd: Path | None = None, env: dict | None = None, timeout: int = 300) -> subprocess.CompletedProcess:
+def run_cli(
+    *args: str, cwd: Path | None = None, env: dict | None = None, timeout: int = 300
+) -> subprocess.CompletedProcess:
     """`python -m pipeline ARGS` in a fresh process, as a user would type it.
 
     Unless the test names its own `ray.address`, the run joins the session's shared local Ray
@@ -27,8 +30,12 @@ def run_cli(*args: str, cwd: Path | None = None, env: dict | None = None, timeou
     full_env = dict(os.environ, PYTHONPATH=str(REPO), RAY_DISABLE_DOCKER_CPU_WARNING="1")
     full_env.update(env or {})
     return subprocess.run(
-        [sys.executable, "-m", "pipeline", *args], cwd=cwd or REPO, env=full_env,
-        capture_output=True, text=True, timeout=timeout,
+        [sys.executable, "-m", "pipeline", *args],
+        cwd=cwd or REPO,
+        env=full_env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
     )
 
 

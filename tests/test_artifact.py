@@ -1,4 +1,5 @@
 """Artifact mechanics: completion records, provenance, the writer lock, the stage DAG."""
+
 from __future__ import annotations
 
 import json
@@ -50,10 +51,15 @@ def test_provenance_mismatch_names_both_hashes_and_force_rebuilds(tmp_path):
 
 def test_lock_refuses_a_second_writer_and_names_the_holder(tmp_path):
     holder = subprocess.Popen(
-        [sys.executable, "-c",
-         "import sys,time; from cache_schema.artifact import ArtifactLock; "
-         f"l=ArtifactLock({str(tmp_path)!r}).acquire(); print('held', flush=True); time.sleep(60)"],
-        stdout=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONPATH=os.getcwd()),
+        [
+            sys.executable,
+            "-c",
+            "import sys,time; from cache_schema.artifact import ArtifactLock; "
+            f"l=ArtifactLock({str(tmp_path)!r}).acquire(); print('held', flush=True); time.sleep(60)",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+        env=dict(os.environ, PYTHONPATH=os.getcwd()),
     )
     try:
         assert holder.stdout.readline().strip() == "held"

@@ -36,7 +36,6 @@ from vidihand.backbone import (
     vace_forward,
 )
 
-
 NUM_FRAMES, HEIGHT, WIDTH = 9, 32, 48  # -> latents [1, 16, 3, 4, 6], patch grid 3 x 2 x 3
 
 
@@ -57,8 +56,13 @@ def prompt(backbone):
 
 def make_pipeline(backbone):
     """An unmodified diffusers pipeline around the same modules, scheduler as DESIGN §3."""
-    pipe = WanVACEPipeline(tokenizer=None, text_encoder=None, vae=backbone.vae,
-                           scheduler=make_scheduler(50, 5.0), transformer=backbone.transformer)
+    pipe = WanVACEPipeline(
+        tokenizer=None,
+        text_encoder=None,
+        vae=backbone.vae,
+        scheduler=make_scheduler(50, 5.0),
+        transformer=backbone.transformer,
+    )
     pipe.set_progress_bar_config(disable=True)
     return pipe
 
@@ -73,15 +77,24 @@ class PipelineResidualProbe:
         vace_layers = list(transformer.config.vace_layers)
         self.handles = [transformer.register_forward_pre_hook(self._on_call, with_kwargs=True)]
         for layer in layers:
-            self.handles.append(transformer.blocks[layer].register_forward_hook(
-                lambda m, a, out, layer=layer: self._save(("block_out", layer), out)))
+            self.handles.append(
+                transformer.blocks[layer].register_forward_hook(
+                    lambda m, a, out, layer=layer: self._save(("block_out", layer), out)
+                )
+            )
             if layer + 1 < len(transformer.blocks):
-                self.handles.append(transformer.blocks[layer + 1].register_forward_pre_hook(
-                    lambda m, a, layer=layer: self._save(("next_in", layer), a[0])))
+                self.handles.append(
+                    transformer.blocks[layer + 1].register_forward_pre_hook(
+                        lambda m, a, layer=layer: self._save(("next_in", layer), a[0])
+                    )
+                )
             if layer in vace_layers:
                 k = vace_layers.index(layer)
-                self.handles.append(transformer.vace_blocks[k].register_forward_hook(
-                    lambda m, a, out, layer=layer: self._save(("hint", layer), out[0])))
+                self.handles.append(
+                    transformer.vace_blocks[k].register_forward_hook(
+                        lambda m, a, out, layer=layer: self._save(("hint", layer), out[0])
+                    )
+                )
 
     def _on_call(self, module, args, kwargs):
         step, branch = divmod(self.calls, 2) if self.guidance else (self.calls, 0)
@@ -115,10 +128,19 @@ def run_pipeline_with_probe(backbone, frames, prompt, noise, layers, step, guida
         return {}
 
     try:
-        pipe(video=[PIL.Image.fromarray(f) for f in frames], prompt_embeds=prompt, negative_prompt_embeds=negative,
-             height=HEIGHT, width=WIDTH, num_frames=NUM_FRAMES, num_inference_steps=50,
-             guidance_scale=guidance_scale, latents=noise.clone(), output_type="latent",
-             callback_on_step_end=stop_after_step)
+        pipe(
+            video=[PIL.Image.fromarray(f) for f in frames],
+            prompt_embeds=prompt,
+            negative_prompt_embeds=negative,
+            height=HEIGHT,
+            width=WIDTH,
+            num_frames=NUM_FRAMES,
+            num_inference_steps=50,
+            guidance_scale=guidance_scale,
+            latents=noise.clone(),
+            output_type="latent",
+            callback_on_step_end=stop_after_step,
+        )
     finally:
         probe.remove()
     return probe.record
@@ -138,8 +160,14 @@ def test_captured_residual_equals_unmodified_pipeline(backbone, frames, prompt, 
     assert int(record["timestep"][0]) == schedule_provenance(SamplerSettings(), [f"L1_s{step}"])["timesteps"][step]
 
     sampler = SamplerSettings(guidance_scale=guidance_scale)
-    ours = backbone.extract(context, prompt, [Tap(layer, step) for layer in layers], noise=noise, sampler=sampler,
-                            negative_prompt_embeds=negative)
+    ours = backbone.extract(
+        context,
+        prompt,
+        [Tap(layer, step) for layer in layers],
+        noise=noise,
+        sampler=sampler,
+        negative_prompt_embeds=negative,
+    )
     grid = (3, 2, 3)
     for layer in layers:
         expected = tokens_to_grid(record[("block_out", layer)], grid)
@@ -162,8 +190,9 @@ def test_full_call_velocity_equals_diffusers_forward(backbone):
     text = tiny_prompt_embeds(backbone.text_dim, seed=2)
     timestep = torch.tensor([702])
     with torch.no_grad():
-        reference = backbone.transformer(hidden_states=latents, timestep=timestep, encoder_hidden_states=text,
-                                         control_hidden_states=context).sample
+        reference = backbone.transformer(
+            hidden_states=latents, timestep=timestep, encoder_hidden_states=text, control_hidden_states=context
+        ).sample
         ours = vace_forward(backbone.transformer, latents, timestep, text, context)
     torch.testing.assert_close(ours.velocity, reference, rtol=1e-6, atol=1e-6)
 
@@ -207,8 +236,14 @@ def test_noise_is_deterministic_per_segment_and_differs_between_segments():
     assert segment_seed(0, "arctic/s01/000000") == int.from_bytes(digest[:8], "big") & ((1 << 63) - 1)
     # stable across processes whatever Python's hash salt is
     code = "from vidihand.backbone import segment_seed; print(segment_seed(0, 'arctic/s01/000000'))"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                         env={**os.environ, "PYTHONHASHSEED": "12345"}, cwd=os.path.dirname(os.path.dirname(__file__)))
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        check=True,
+        env={**os.environ, "PYTHONHASHSEED": "12345"},
+        cwd=os.path.dirname(os.path.dirname(__file__)),
+    )
     assert int(out.stdout) == segment_seed(0, "arctic/s01/000000")
 
 
@@ -251,15 +286,23 @@ def test_bf16_autocast_path_runs_and_tracks_fp32(frames):
     noise = fp32.initial_noise("a/b/000000", NUM_FRAMES, HEIGHT, WIDTH)
     sampler = SamplerSettings(num_steps=4)
     a = fp32.extract(fp32.vace_context(frames), prompt, ["L15_s1"], noise=noise, sampler=sampler)["L15_s1"]
-    b = bf16.extract(bf16.vace_context(frames), prompt, ["L15_s1"], noise=noise, sampler=sampler,
-                     out_dtype=torch.float16)["L15_s1"]
+    b = bf16.extract(
+        bf16.vace_context(frames), prompt, ["L15_s1"], noise=noise, sampler=sampler, out_dtype=torch.float16
+    )["L15_s1"]
     assert b.dtype == torch.float16 and b.shape == a.shape
     assert not torch.equal(a.half(), b)  # really computed in bf16
     assert ((b.float() - a).norm() / a.norm()).item() < 0.05
     # the residual stream stays bf16 through a VACE layer (the hint scale must not promote it to float32)
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
-        partial = vace_forward(bf16.transformer, noise, torch.tensor([999]), prompt, bf16.vace_context(frames),
-                               capture_layers=[0, 1], stop_after_layer=1)
+        partial = vace_forward(
+            bf16.transformer,
+            noise,
+            torch.tensor([999]),
+            prompt,
+            bf16.vace_context(frames),
+            capture_layers=[0, 1],
+            stop_after_layer=1,
+        )
     assert partial.velocity is None
     assert partial.residuals[0].dtype == partial.residuals[1].dtype == torch.bfloat16
 
@@ -286,8 +329,12 @@ def test_sharded_index_lists_missing_shards(tmp_path):
     component.mkdir(parents=True)
     (tmp_path / "model_index.json").write_text("{}")
     (component / "config.json").write_text("{}")
-    index = {"weight_map": {"a": "diffusion_pytorch_model-00001-of-00002.safetensors",
-                            "b": "diffusion_pytorch_model-00002-of-00002.safetensors"}}
+    index = {
+        "weight_map": {
+            "a": "diffusion_pytorch_model-00001-of-00002.safetensors",
+            "b": "diffusion_pytorch_model-00002-of-00002.safetensors",
+        }
+    }
     (component / "diffusion_pytorch_model.safetensors.index.json").write_text(json.dumps(index))
     (component / "diffusion_pytorch_model-00001-of-00002.safetensors").write_bytes(b"")
     with pytest.raises(FileNotFoundError) as error:

@@ -1,9 +1,14 @@
 """Command-line parsing details that Hydra alone gets wrong."""
+
 from pipeline.cli import flags_first
 
 
 def test_flags_move_before_overrides_keeping_their_values():
-    assert flags_first(["stage=a", "-m", "decoder.tap=L8_s34,L15_s34"]) == ["-m", "stage=a", "decoder.tap=L8_s34,L15_s34"]
+    assert flags_first(["stage=a", "-m", "decoder.tap=L8_s34,L15_s34"]) == [
+        "-m",
+        "stage=a",
+        "decoder.tap=L8_s34,L15_s34",
+    ]
     assert flags_first(["stage=a", "--cfg", "job", "x=1"]) == ["--cfg", "job", "stage=a", "x=1"]
     assert flags_first(["--info", "defaults", "a=1"]) == ["--info", "defaults", "a=1"]
     assert flags_first(["--info", "a=1"]) == ["--info", "a=1"]

@@ -1,11 +1,12 @@
 """Beyond one machine: decode on a two-node Ray cluster started on this machine."""
+
 from __future__ import annotations
 
 import pytest
+from conftest import last_run_record, run_cli
 from ray.cluster_utils import Cluster
 
 from cache_schema.segments import SegmentStore
-from conftest import last_run_record, run_cli
 from vidihand.sources.clips import write_clip
 
 
@@ -23,9 +24,16 @@ def test_decode_on_a_two_node_cluster_uses_both_nodes(two_node_cluster, tmp_path
     for i in range(6):
         write_clip(inputs / f"v{i}.mp4", 9 * 6, 160, 120, seed=i)
     root = tmp_path / "run"
-    result = run_cli("run", "stage=decode", "dataset=video", f"dataset.kwargs.inputs=[{inputs}]",
-                     "dataset.segment.num_frames=9", "dataset.preprocess.height=96", f"paths.root={root}",
-                     f"ray.address={two_node_cluster.address}")
+    result = run_cli(
+        "run",
+        "stage=decode",
+        "dataset=video",
+        f"dataset.kwargs.inputs=[{inputs}]",
+        "dataset.segment.num_frames=9",
+        "dataset.preprocess.height=96",
+        f"paths.root={root}",
+        f"ray.address={two_node_cluster.address}",
+    )
     assert result.returncode == 0, result.stderr
     record = last_run_record(root / "segments")
     nodes = {m["node_id"] for m in record["manifests"]}

@@ -1,4 +1,5 @@
 """The decode stage through the real CLI: resume, bad inputs, crash between data and record."""
+
 from __future__ import annotations
 
 import json
@@ -9,10 +10,10 @@ import cv2
 import numpy as np
 import pytest
 import zarr
+from conftest import last_run_record, run_cli
 
 from cache_schema import artifact as art
 from cache_schema.segments import SegmentStore
-from conftest import last_run_record, run_cli
 from vidihand.sources.clips import write_clip
 
 T = 9  # frames per segment in these tests (4k+1)
@@ -20,15 +21,23 @@ T = 9  # frames per segment in these tests (4k+1)
 
 def decode_args(root: Path, inputs: list[Path], *extra: str) -> list[str]:
     listed = ",".join(str(p) for p in inputs)
-    return ["run", "stage=decode", "dataset=video", f"dataset.kwargs.inputs=[{listed}]",
-            f"dataset.segment.num_frames={T}", "dataset.preprocess.height=64", f"paths.root={root}",
-            "ray.num_cpus=2", *extra]
+    return [
+        "run",
+        "stage=decode",
+        "dataset=video",
+        f"dataset.kwargs.inputs=[{listed}]",
+        f"dataset.segment.num_frames={T}",
+        "dataset.preprocess.height=64",
+        f"paths.root={root}",
+        "ray.num_cpus=2",
+        *extra,
+    ]
 
 
 @pytest.fixture(scope="module")
 def clips(tmp_path_factory) -> Path:
     folder = tmp_path_factory.mktemp("clips")
-    write_clip(folder / "a.mp4", 2 * T + 3, 96, 72, seed=1)   # 2 segments, tail of 3 dropped
+    write_clip(folder / "a.mp4", 2 * T + 3, 96, 72, seed=1)  # 2 segments, tail of 3 dropped
     write_clip(folder / "b.avi", T, 80, 60, seed=2, fourcc="MJPG")  # exactly one segment
     frames = folder / "c_frames"
     frames.mkdir()
@@ -52,7 +61,11 @@ def test_decode_end_to_end_resume_and_redo_one_item(clips, tmp_path):
     store = SegmentStore(seg_root)
     cams = store.cameras().to_pylist()
     assert [c["segment_id"] for c in cams] == [
-        "video/a/000000", "video/a/000009", "video/b/000000", "video/c_frames/000000"]
+        "video/a/000000",
+        "video/a/000009",
+        "video/b/000000",
+        "video/c_frames/000000",
+    ]
     # a.mp4: 96x72 -> height 64, width 85.3 -> 86 (nearest even), padded to 96x64; intrinsics scaled.
     a = cams[0]
     assert (a["width"], a["height"]) == (86, 64)
@@ -91,8 +104,7 @@ def test_crash_between_data_and_record_is_redone_with_equal_bytes(clips, tmp_pat
     clean, crashed = tmp_path / "clean", tmp_path / "crashed"
     assert run_cli(*decode_args(clean, [clips])).returncode == 0
     # The item dies (os._exit, like kill -9) after writing its shards, before its record.
-    died = run_cli(*decode_args(crashed, [clips], "ray.max_retries=0"),
-                   env={"VIDIHAND_CRASH_AFTER_DATA": "video/a:"})
+    died = run_cli(*decode_args(crashed, [clips], "ray.max_retries=0"), env={"VIDIHAND_CRASH_AFTER_DATA": "video/a:"})
     assert died.returncode == 1
     assert "video/a:000000" in died.stderr and "worker died" in died.stderr
     assert art.read_done(crashed / "segments", "video/a:000000") is None
@@ -108,17 +120,17 @@ def test_crash_between_data_and_record_is_redone_with_equal_bytes(clips, tmp_pat
 def test_bad_inputs_are_reported_by_file_and_the_rest_completes(tmp_path):
     inputs = tmp_path / "in"
     write_clip(inputs / "good.mp4", T, 64, 48, seed=5)
-    (inputs / "garbage.mp4").write_bytes(os.urandom(4096))                       # corrupt
+    (inputs / "garbage.mp4").write_bytes(os.urandom(4096))  # corrupt
     write_clip(tmp_path / "full.avi", 3 * T, 64, 48, seed=6, fourcc="MJPG")
     blob = (tmp_path / "full.avi").read_bytes()
-    (inputs / "truncated.avi").write_bytes(blob[: len(blob) // 6])               # truncated
-    (inputs / "notes.txt").write_text("not a video")                               # unsupported
+    (inputs / "truncated.avi").write_bytes(blob[: len(blob) // 6])  # truncated
+    (inputs / "notes.txt").write_text("not a video")  # unsupported
     zero = cv2.VideoWriter(str(inputs / "zero.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 30, (64, 48))
-    zero.release()                                                                # zero frames
-    write_clip(inputs / "short.mp4", T - 2, 64, 48, seed=7)                      # shorter than a segment
+    zero.release()  # zero frames
+    write_clip(inputs / "short.mp4", T - 2, 64, 48, seed=7)  # shorter than a segment
     write_clip(inputs / "badk.mp4", T, 64, 48, seed=8, intrinsics={"fx": -3, "fy": 1, "cx": 2, "cy": 2})
-    write_clip(inputs / "nok.mp4", T, 64, 48, seed=9, intrinsics={"fx": 40})      # missing keys
-    (inputs / "gone.mp4").symlink_to(tmp_path / "deleted.mp4")                     # unreadable (dangling link)
+    write_clip(inputs / "nok.mp4", T, 64, 48, seed=9, intrinsics={"fx": 40})  # missing keys
+    (inputs / "gone.mp4").symlink_to(tmp_path / "deleted.mp4")  # unreadable (dangling link)
     root = tmp_path / "run"
     result = run_cli(*decode_args(root, [inputs]))
     assert result.returncode == 1, result.stdout + result.stderr
@@ -137,7 +149,9 @@ def test_bad_inputs_are_reported_by_file_and_the_rest_completes(tmp_path):
     for item, text in expect.items():
         assert text in failures[item], (item, failures[item])
         assert item.split("/")[1] in result.stderr
-    ids = [c["segment_id"] for c in SegmentStore(root / "segments").read_item_tables("video%2Fgood:000000")[0].to_pylist()]
+    ids = [
+        c["segment_id"] for c in SegmentStore(root / "segments").read_item_tables("video%2Fgood:000000")[0].to_pylist()
+    ]
     assert ids == ["video/good/000000"]
     assert run_cli("status", *decode_args(root, [inputs])[2:]).stdout.count("partial 1 of 9") == 1
 
@@ -155,7 +169,10 @@ def test_provenance_change_is_refused_unless_forced(clips, tmp_path):
     meta = art.read_meta(tmp_path / "segments")
     assert f"provenance {meta.provenance[:16]}" in other.stderr and "force=true" in other.stderr
     assert "preprocess.height: 64 -> 32" in other.stderr
-    assert "stale provenance" in run_cli("status", *decode_args(tmp_path, [clips], "dataset.preprocess.height=32")[2:]).stdout
+    assert (
+        "stale provenance"
+        in run_cli("status", *decode_args(tmp_path, [clips], "dataset.preprocess.height=32")[2:]).stdout
+    )
     forced = run_cli(*decode_args(tmp_path, [clips], "dataset.preprocess.height=32", "force=true"))
     assert forced.returncode == 0, forced.stderr
     assert SegmentStore(tmp_path / "segments").cameras().column("height").to_pylist() == [32] * 4
@@ -180,12 +197,21 @@ def test_a_composed_dataset_keeps_each_parts_segments_and_grid(clips, tmp_path):
     (conf / "twoparts.yaml").write_text(
         "defaults:\n  - synthetic@parts.synthetic\n  - video@parts.video\n  - _self_\n"
         "name: twoparts\nsource: null\nneeds_hand_model: true\n"
-        "sampling_weights: {synthetic: 0.5, video: 0.5}\n")
+        "sampling_weights: {synthetic: 0.5, video: 0.5}\n"
+    )
     root = tmp_path / "run"
-    result = run_cli("run", "stage=decode", "dataset=twoparts", f"hydra.searchpath=[file://{tmp_path / 'conf'}]",
-                     f"dataset.parts.video.kwargs.inputs=[{clips / 'a.mp4'}]", "dataset.parts.video.segment.num_frames=9",
-                     "dataset.parts.video.preprocess.height=64", "dataset.parts.synthetic.kwargs.num_sequences=2",
-                     "dataset.parts.synthetic.kwargs.frames_per_sequence=17", f"paths.root={root}")
+    result = run_cli(
+        "run",
+        "stage=decode",
+        "dataset=twoparts",
+        f"hydra.searchpath=[file://{tmp_path / 'conf'}]",
+        f"dataset.parts.video.kwargs.inputs=[{clips / 'a.mp4'}]",
+        "dataset.parts.video.segment.num_frames=9",
+        "dataset.parts.video.preprocess.height=64",
+        "dataset.parts.synthetic.kwargs.num_sequences=2",
+        "dataset.parts.synthetic.kwargs.frames_per_sequence=17",
+        f"paths.root={root}",
+    )
     assert result.returncode == 0, result.stdout + result.stderr
     store = SegmentStore(root / "segments")
     cams = store.cameras().to_pylist()

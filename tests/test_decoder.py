@@ -1,5 +1,6 @@
 """The dual-branch hand decoder: shapes, parameter budget, zero-initialised pieces, the in-plane
 solve, the temporal mapping and the four component-ablation switches."""
+
 import math
 
 import pytest
@@ -28,8 +29,9 @@ def hand_models(tmp_path_factory):
 
 
 def tiny(**overrides):
-    return DecoderConfig.tiny(in_channels=C, width=32, ffn_dim=64, ray_hidden=32, offset_hidden=32,
-                              reg_hidden=32, vis_hidden=16, **overrides)
+    return DecoderConfig.tiny(
+        in_channels=C, width=32, ffn_dim=64, ray_hidden=32, offset_hidden=32, reg_hidden=32, vis_hidden=16, **overrides
+    )
 
 
 def make_decoder(hand_models, seed=0, **overrides):
@@ -53,11 +55,20 @@ def perturb_zero_inits(model):
 def test_output_shapes_and_consistency(hand_models):
     out = make_decoder(hand_models)(features(), K, T)
     expected = {
-        "vis_logit": (B, T, 2), "global_orient": (B, T, 2, 3, 3), "hand_pose": (B, T, 2, 15, 3, 3),
-        "betas": (B, T, 2, 10), "log_depth": (B, T, 2), "transl": (B, T, 2, 3),
-        "joints_rel": (B, T, 2, 21, 3), "joints3d": (B, T, 2, 21, 3), "vertices": (B, T, 2, 778, 3),
-        "joints2d": (B, T, 2, 21, 2), "joints2d_init": (B, T, 2, 21, 2), "solve_mask": (B, T, 2, 21),
-        "vis_logit_latent": (B, F, 2), "joints2d_latent": (B, F, 2, 21, 2),
+        "vis_logit": (B, T, 2),
+        "global_orient": (B, T, 2, 3, 3),
+        "hand_pose": (B, T, 2, 15, 3, 3),
+        "betas": (B, T, 2, 10),
+        "log_depth": (B, T, 2),
+        "transl": (B, T, 2, 3),
+        "joints_rel": (B, T, 2, 21, 3),
+        "joints3d": (B, T, 2, 21, 3),
+        "vertices": (B, T, 2, 778, 3),
+        "joints2d": (B, T, 2, 21, 2),
+        "joints2d_init": (B, T, 2, 21, 2),
+        "solve_mask": (B, T, 2, 21),
+        "vis_logit_latent": (B, F, 2),
+        "joints2d_latent": (B, F, 2, 21, 2),
         "heatmap_logits": (B, F, 2, 21, H, W),
     }
     for name, shape in expected.items():
@@ -70,8 +81,11 @@ def test_output_shapes_and_consistency(hand_models):
     assert torch.allclose(out.joints_rel[..., 0, :], torch.zeros(B, T, 2, 3), atol=1e-6)
     assert torch.allclose(out.transl[..., 2], out.log_depth.exp())
     # Slots use their own side's model: identical inputs would otherwise give identical joints.
-    left = hand_models["left"](out.global_orient[:, :, 0].reshape(-1, 3, 3),
-                               out.hand_pose[:, :, 0].reshape(-1, 15, 3, 3), out.betas[:, :, 0].reshape(-1, 10))
+    left = hand_models["left"](
+        out.global_orient[:, :, 0].reshape(-1, 3, 3),
+        out.hand_pose[:, :, 0].reshape(-1, 15, 3, 3),
+        out.betas[:, :, 0].reshape(-1, 10),
+    )
     assert torch.allclose(out.joints_rel[:, :, 0].reshape(-1, 21, 3), left.joints, atol=1e-6)
 
 
@@ -197,7 +211,8 @@ def test_ray_angles_and_encoding():
     code = sinusoidal_ray_encoding(torch.tensor([0.3]), torch.tensor([-0.2]), 8)
     assert code.shape == (1, 32)
     assert code[0, 4:8].tolist() == pytest.approx(
-        [math.sin(0.6), math.cos(0.6), math.sin(-0.4), math.cos(-0.4)], abs=1e-6)  # band 2^1
+        [math.sin(0.6), math.cos(0.6), math.sin(-0.4), math.cos(-0.4)], abs=1e-6
+    )  # band 2^1
 
 
 def test_soft_argmax_of_a_peak_is_the_token_centre():
@@ -238,7 +253,8 @@ def test_ablation_ray_pe_off(hand_models):
     full, ablated = make_decoder(hand_models), make_decoder(hand_models, ray_pe=False)
     assert ablated.tokenizer.ray_pe is None
     assert full.num_parameters() - ablated.num_parameters() == sum(
-        p.numel() for p in full.tokenizer.ray_pe.parameters())
+        p.numel() for p in full.tokenizer.ray_pe.parameters()
+    )
     perturb_zero_inits(full)
     perturb_zero_inits(ablated)
     x = features()
@@ -339,5 +355,7 @@ def test_solve_with_no_gated_joint_falls_back_to_joints_in_front():
     assert torch.allclose(got[..., :2], expected) and torch.equal(got[..., 2], tz)
     partial = empty.clone()
     partial[:, 3:9] = True  # a non-empty gate is used as given
-    assert torch.allclose(solve_translation(joints, anchors, tz, k, partial)[..., :2],
-                          solve_inplane_translation(joints, anchors, tz, k, partial))
+    assert torch.allclose(
+        solve_translation(joints, anchors, tz, k, partial)[..., :2],
+        solve_inplane_translation(joints, anchors, tz, k, partial),
+    )

@@ -1,21 +1,29 @@
 """The encode stage through the CLI on tiny synthetic clips: latents equal the backbone's own VACE
 context and VAE encoding, only training segments are encoded, a crash between data and record is
 redone on rerun, and verify catches a corrupted chunk."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import last_run_record, run_cli
 
 from cache_schema import artifact as art
 from cache_schema import latents as lat
 from cache_schema.segments import SegmentStore
-from conftest import last_run_record, run_cli
 from pipeline.config import load_config
 from vidihand.backbone import TINY_BACKBONE, build_backbone
 
-SMALL = ["dataset.kwargs.num_sequences=3", "dataset.kwargs.frames_per_sequence=5", "dataset.kwargs.width=48",
-         "dataset.kwargs.height=32", "dataset.kwargs.test_fraction=0.34", "dataset.segment.num_frames=5",
-         "dataset.preprocess.height=32", "ray.num_cpus=2"]
+SMALL = [
+    "dataset.kwargs.num_sequences=3",
+    "dataset.kwargs.frames_per_sequence=5",
+    "dataset.kwargs.width=48",
+    "dataset.kwargs.height=32",
+    "dataset.kwargs.test_fraction=0.34",
+    "dataset.segment.num_frames=5",
+    "dataset.preprocess.height=32",
+    "ray.num_cpus=2",
+]
 
 
 @pytest.fixture(scope="module")

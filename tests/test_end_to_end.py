@@ -1,15 +1,25 @@
 """The embedded default end to end through the real CLI (`python -m pipeline run`, stage=all),
 at a reduced size: every stage completes, a rerun recomputes nothing, and status agrees."""
+
 from __future__ import annotations
 
 import json
 
 from conftest import run_cli
 
-SMALL = ["dataset.kwargs.num_sequences=4", "dataset.kwargs.frames_per_sequence=17",
-         "dataset.kwargs.width=96", "dataset.kwargs.height=64", "dataset.preprocess.height=64",
-         "dataset.kwargs.test_fraction=0.25", "extract.sampler.num_steps=3", "extract.taps=[L15_s2]",
-         "decoder.tap=L15_s2", "decoder.train.steps=10", "decoder.train.batch_size=2"]
+SMALL = [
+    "dataset.kwargs.num_sequences=4",
+    "dataset.kwargs.frames_per_sequence=17",
+    "dataset.kwargs.width=96",
+    "dataset.kwargs.height=64",
+    "dataset.preprocess.height=64",
+    "dataset.kwargs.test_fraction=0.25",
+    "extract.sampler.num_steps=3",
+    "extract.taps=[L15_s2]",
+    "decoder.tap=L15_s2",
+    "decoder.train.steps=10",
+    "decoder.train.batch_size=2",
+]
 
 
 def test_stage_all_runs_every_stage_then_skips_them(tmp_path):

@@ -1,4 +1,5 @@
 """The evaluate stage through the CLI on explicit tables (any method's predictions)."""
+
 from __future__ import annotations
 
 import json
@@ -6,9 +7,9 @@ import json
 import numpy as np
 import pytest
 import torch
+from conftest import run_cli
 
 from cache_schema import tables
-from conftest import run_cli
 from vidihand.hand_model import load_hand_models, write_synthetic_mano
 
 
@@ -17,14 +18,33 @@ def scored_case(tmp_path_factory):
     folder = tmp_path_factory.mktemp("eval")
     mano = write_synthetic_mano(folder / "mano", seed=0)
     models = load_hand_models(mano)
-    cams = tables.cameras_table([dict(segment_id="synthetic/s/000000", dataset="synthetic", sequence="s",
-                                      start_frame=0, num_frames=5, fps=30, width=160, height=128,
-                                      fx=150, fy=150, cx=80, cy=64, split="test")])
-    rows = {k: [] for k in ("segment_id", "frame", "side", "joints3d", "vertices", "global_orient", "hand_pose", "betas")}
+    cams = tables.cameras_table(
+        [
+            dict(
+                segment_id="synthetic/s/000000",
+                dataset="synthetic",
+                sequence="s",
+                start_frame=0,
+                num_frames=5,
+                fps=30,
+                width=160,
+                height=128,
+                fx=150,
+                fy=150,
+                cx=80,
+                cy=64,
+                split="test",
+            )
+        ]
+    )
+    rows = {
+        k: [] for k in ("segment_id", "frame", "side", "joints3d", "vertices", "global_orient", "hand_pose", "betas")
+    }
     for frame in range(5):
         for side, x in (("left", -0.08), ("right", 0.08)):
-            out = models[side](torch.eye(3)[None].double(), torch.eye(3).expand(1, 15, 3, 3).double(),
-                               torch.zeros(1, 10).double())
+            out = models[side](
+                torch.eye(3)[None].double(), torch.eye(3).expand(1, 15, 3, 3).double(), torch.zeros(1, 10).double()
+            )
             transl = np.array([x, 0.0, 0.5 + 0.01 * frame])
             rows["segment_id"].append("synthetic/s/000000")
             rows["frame"].append(frame)
@@ -44,10 +64,18 @@ def scored_case(tmp_path_factory):
 
 
 def _args(folder, mano, pred="pred.parquet", *extra):
-    return ["run", "stage=evaluate", f"evaluate.ground_truth={folder / 'gt.parquet'}",
-            f"evaluate.predictions={folder / pred}", f"evaluate.cameras={folder / 'cameras.parquet'}",
-            "hand_model=mano", f"hand_model.path={mano}", f"evaluate.output={folder / 'out'}",
-            f"paths.root={folder / 'runs'}", *extra]
+    return [
+        "run",
+        "stage=evaluate",
+        f"evaluate.ground_truth={folder / 'gt.parquet'}",
+        f"evaluate.predictions={folder / pred}",
+        f"evaluate.cameras={folder / 'cameras.parquet'}",
+        "hand_model=mano",
+        f"hand_model.path={mano}",
+        f"evaluate.output={folder / 'out'}",
+        f"paths.root={folder / 'runs'}",
+        *extra,
+    ]
 
 
 def test_scores_any_methods_table_and_writes_the_report(scored_case):

@@ -1,5 +1,6 @@
 """The extract stage through the CLI on the tiny backbone: cache contents, resume after a crash,
 adding taps, provenance of the fine-tune checkpoint, and validate catching a corrupted shard."""
+
 from __future__ import annotations
 
 import shutil
@@ -7,11 +8,11 @@ import shutil
 import numpy as np
 import pytest
 import torch
+from conftest import last_run_record, run_cli
 
 from cache_schema import artifact as art
 from cache_schema import features as feat
 from cache_schema.segments import SegmentStore
-from conftest import last_run_record, run_cli
 from vidihand.backbone import TINY_BACKBONE, build_backbone, prompt_embeddings, save_vace_checkpoint
 from vidihand.sources.clips import write_clip
 
@@ -19,8 +20,16 @@ STEPS = "extract.sampler.num_steps=4"
 
 
 def common(root, clips):
-    return ["dataset=video", f"dataset.kwargs.inputs=[{clips}]", "dataset.segment.num_frames=5",
-            "dataset.preprocess.height=32", f"paths.root={root}", "ray.num_cpus=2", STEPS, "finetune.enabled=false"]
+    return [
+        "dataset=video",
+        f"dataset.kwargs.inputs=[{clips}]",
+        "dataset.segment.num_frames=5",
+        "dataset.preprocess.height=32",
+        f"paths.root={root}",
+        "ray.num_cpus=2",
+        STEPS,
+        "finetune.enabled=false",
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -44,8 +53,11 @@ def fresh_copy(decoded, name):
 
 def cache_bytes(root):
     cache = feat.FeatureCache(root / "features")
-    return {(r["segment_id"], tap): cache.read(r["grid"], tap, r["row"]).tobytes()
-            for r in cache.index().to_pylist() for tap in cache.taps()}
+    return {
+        (r["segment_id"], tap): cache.read(r["grid"], tap, r["row"]).tobytes()
+        for r in cache.index().to_pylist()
+        for tap in cache.taps()
+    }
 
 
 def test_features_match_the_library_and_resume_after_a_crash(decoded):
@@ -55,23 +67,32 @@ def test_features_match_the_library_and_resume_after_a_crash(decoded):
     cache = feat.FeatureCache(clean / "features")
     index = {r["segment_id"]: r for r in cache.index().to_pylist()}
     assert sorted(index) == ["video/a/000000", "video/a/000005", "video/b/000000"]
-    assert index["video/a/000000"]["grid"] == "2x2x3"  # 64x48 -> 43x32, padded 48x32 and index["video/b/000000"]["grid"] == "2x2x2"
+    assert (
+        index["video/a/000000"]["grid"] == "2x2x3"
+    )  # 64x48 -> 43x32, padded 48x32 and index["video/b/000000"]["grid"] == "2x2x2"
     assert cache.attrs()["dtype"] == "float16" and cache.taps() == ["L15_s3", "L3_s1"]
 
     # The cache holds exactly what the library computes for that segment (fp16-rounded).
     backbone = build_backbone(TINY_BACKBONE)
     store = SegmentStore(clean / "segments")
     frames = store.read_segment(*store.index()["video/a/000005"])
-    expected = backbone.extract_segment(frames, "video/a/000005", prompt_embeddings(TINY_BACKBONE, backbone),
-                                        ["L15_s3"], sampler={"num_steps": 4})["L15_s3"]
+    expected = backbone.extract_segment(
+        frames, "video/a/000005", prompt_embeddings(TINY_BACKBONE, backbone), ["L15_s3"], sampler={"num_steps": 4}
+    )["L15_s3"]
     got = cache.read("2x2x3", "L15_s3", index["video/a/000005"]["row"])
     assert got.shape == (32, 2, 2, 3)
     np.testing.assert_array_equal(got, expected.numpy().astype(np.float16))
 
     # A worker killed after writing a segment's shards, before its records: redone on rerun.
     crashed, _ = fresh_copy(decoded, "crashed")
-    died = run_cli("run", "stage=extract", taps, "ray.max_retries=0", *common(crashed, clips),
-                   env={"VIDIHAND_CRASH_AFTER_DATA": "video/a/000005"})
+    died = run_cli(
+        "run",
+        "stage=extract",
+        taps,
+        "ray.max_retries=0",
+        *common(crashed, clips),
+        env={"VIDIHAND_CRASH_AFTER_DATA": "video/a/000005"},
+    )
     assert died.returncode == 1 and "video/a/000005" in died.stderr
     resumed = run_cli("run", "stage=extract", taps, *common(crashed, clips))
     assert resumed.returncode == 0, resumed.stderr
@@ -99,8 +120,9 @@ def test_other_checkpoint_refused_and_validate_catches_corruption(decoded, tmp_p
                 p.add_(0.01)
     ckpt = tmp_path / "vace.safetensors"
     save_vace_checkpoint(tuned, ckpt)
-    refused = run_cli("run", "stage=extract", "extract.taps=[L15_s3]", f"extract.vace_checkpoint={ckpt}",
-                      *common(root, clips))
+    refused = run_cli(
+        "run", "stage=extract", "extract.taps=[L15_s3]", f"extract.vace_checkpoint={ckpt}", *common(root, clips)
+    )
     assert refused.returncode == 2
     assert "vace_checkpoint_sha256: null ->" in refused.stderr and "force=true" in refused.stderr
 

@@ -1,6 +1,7 @@
 """VACE-branch fine-tuning: trainable set, frozen base, objective, checkpoints, resume — in-process on
 the tiny backbone — and, through the CLI, crash/resume of the finetune stage and extraction that
 applies the finished checkpoint and refuses a cache made with another one."""
+
 from __future__ import annotations
 
 import json
@@ -9,12 +10,12 @@ import numpy as np
 import pyarrow as pa
 import pytest
 import torch
+from conftest import run_cli
 from diffusers import WanVACETransformer3DModel
 from safetensors.torch import load_file
 
 from cache_schema import artifact as art
 from cache_schema import latents as lat
-from conftest import run_cli
 from vidihand.backbone import (
     TINY_BACKBONE,
     VACE_BRANCH_PREFIXES,
@@ -24,9 +25,9 @@ from vidihand.backbone import (
     vace_branch_parameter_names,
 )
 from vidihand.finetune import (
+    VACE_FILE,
     LatentEncoder,
     PhaseSettings,
-    VACE_FILE,
     load_vae,
     loss_weights,
     parameter_counts,
@@ -52,9 +53,13 @@ def test_trainable_set_is_exactly_the_vace_branch():
     trainable = sorted(n for n, p in transformer.named_parameters() if p.requires_grad)
     assert trainable == vace_branch_parameter_names(transformer)
     assert all(n.startswith(VACE_BRANCH_PREFIXES) for n in trainable)
-    assert {"vace_patch_embedding.weight", "vace_blocks.0.proj_in.weight", "vace_blocks.14.proj_out.weight"} <= set(trainable)
+    assert {"vace_patch_embedding.weight", "vace_blocks.0.proj_in.weight", "vace_blocks.14.proj_out.weight"} <= set(
+        trainable
+    )
     frozen = [n for n, p in transformer.named_parameters() if not p.requires_grad]
-    assert {"patch_embedding.weight", "blocks.0.attn1.to_q.weight", "proj_out.weight", "scale_shift_table"} <= set(frozen)
+    assert {"patch_embedding.weight", "blocks.0.attn1.to_q.weight", "proj_out.weight", "scale_shift_table"} <= set(
+        frozen
+    )
     assert sum(p.numel() for p in params) == parameter_counts(transformer)["trainable"] == 224_576
     assert parameter_counts(transformer)["frozen"] == 412_704
 
@@ -93,13 +98,23 @@ def write_latent_cache(root, num_segments=1, seed=0):
         cache.write(grid, lat.CONTROL, row, encoder.latents(clip))
         for kind in ("skeleton", "mesh"):
             cache.write(grid, kind, row, encoder.latents(overlay))
-        rows.append({"segment_id": f"toy/s/{row:06d}", "grid": grid, "row": row, "dataset": "toy", "split": "train",
-                     "kinds": ["skeleton", "mesh"]})
+        rows.append(
+            {
+                "segment_id": f"toy/s/{row:06d}",
+                "grid": grid,
+                "row": row,
+                "dataset": "toy",
+                "split": "train",
+                "kinds": ["skeleton", "mesh"],
+            }
+        )
     cache.write(grid, lat.INACTIVE, 0, encoder.inactive(5, 32, 48))
     cache.write_index(pa.Table.from_pylist(rows, schema=lat.INDEX_SCHEMA))
     from safetensors.torch import save_file
 
-    save_file({"prompt_embeds": prompt_embeddings(TINY_BACKBONE, build_backbone(TINY_BACKBONE))}, str(root / lat.PROMPT))
+    save_file(
+        {"prompt_embeds": prompt_embeddings(TINY_BACKBONE, build_backbone(TINY_BACKBONE))}, str(root / lat.PROMPT)
+    )
     return root
 
 
@@ -115,8 +130,14 @@ def settings(**kw):
 
 def test_overfit_lowers_the_loss_base_stays_bit_identical_and_checkpoint_round_trips(latents, tmp_path):
     seen = []
-    result = train_vace_phase(tmp_path / "run", TINY_BACKBONE, latents, settings(steps=25, checkpoint_every=25),
-                              "cfg", wrap_model=lambda m: seen.append(m) or m)
+    result = train_vace_phase(
+        tmp_path / "run",
+        TINY_BACKBONE,
+        latents,
+        settings(steps=25, checkpoint_every=25),
+        "cfg",
+        wrap_model=lambda m: seen.append(m) or m,
+    )
     assert result["step"] == 25
     assert result["probe_end"] < 0.85 * result["probe_start"], result  # one segment, fixed sigmas and noise
 
@@ -141,13 +162,15 @@ def test_resume_continues_the_step_count_and_matches_an_uninterrupted_run(latent
     assert whole["step"] == 4
 
     logged = []
-    first = train_vace_phase(tmp_path / "cut", TINY_BACKBONE, latents, settings(), "cfg", stop_at=2,
-                             log=lambda step, s: logged.append(step))
+    first = train_vace_phase(
+        tmp_path / "cut", TINY_BACKBONE, latents, settings(), "cfg", stop_at=2, log=lambda step, s: logged.append(step)
+    )
     assert first["step"] == 2 and first.get("stopped")
     assert json.loads((latest_checkpoint(tmp_path / "cut") / STATE_FILE).read_text())["step"] == 2
     logged.clear()
-    second = train_vace_phase(tmp_path / "cut", TINY_BACKBONE, latents, settings(), "cfg",
-                              log=lambda step, s: logged.append(step))
+    second = train_vace_phase(
+        tmp_path / "cut", TINY_BACKBONE, latents, settings(), "cfg", log=lambda step, s: logged.append(step)
+    )
     assert logged == [3, 4] and second["step"] == 4  # continued at step 3, not from scratch
     a = load_file(str(latest_checkpoint(tmp_path / "whole") / VACE_FILE))
     b = load_file(str(latest_checkpoint(tmp_path / "cut") / VACE_FILE))
@@ -167,11 +190,22 @@ def test_phase_settings_are_checked():
 
 # --------------------------------------------------------------------------- through the CLI
 
-SMALL = ["dataset.kwargs.num_sequences=3", "dataset.kwargs.frames_per_sequence=5", "dataset.kwargs.width=48",
-         "dataset.kwargs.height=32", "dataset.kwargs.test_fraction=0.34", "dataset.segment.num_frames=5",
-         "dataset.preprocess.height=32", "ray.num_cpus=2", "extract.sampler.num_steps=3", "extract.taps=[L15_s2]",
-         "finetune.phases.joint.steps=2", "finetune.phases.mesh.steps=2",
-         "finetune.phases.joint.checkpoint_every=1", "finetune.phases.mesh.checkpoint_every=1"]
+SMALL = [
+    "dataset.kwargs.num_sequences=3",
+    "dataset.kwargs.frames_per_sequence=5",
+    "dataset.kwargs.width=48",
+    "dataset.kwargs.height=32",
+    "dataset.kwargs.test_fraction=0.34",
+    "dataset.segment.num_frames=5",
+    "dataset.preprocess.height=32",
+    "ray.num_cpus=2",
+    "extract.sampler.num_steps=3",
+    "extract.taps=[L15_s2]",
+    "finetune.phases.joint.steps=2",
+    "finetune.phases.mesh.steps=2",
+    "finetune.phases.joint.checkpoint_every=1",
+    "finetune.phases.mesh.checkpoint_every=1",
+]
 
 
 def test_finetune_stage_resumes_after_a_kill_and_extract_applies_its_checkpoint(tmp_path):
@@ -196,7 +230,9 @@ def test_finetune_stage_resumes_after_a_kill_and_extract_applies_its_checkpoint(
         result = json.loads((root / "finetune" / phase / "result.json").read_text())
         assert result["steps"] == 2 and result["parameters"] == {"trainable": 224_576, "frozen": 412_704}
     mesh_ckpt = root / "finetune" / "mesh" / VACE_FILE
-    assert art.read_meta(root / "finetune" / "mesh").provenance_inputs["init_sha256"] == art.file_sha256(joint / VACE_FILE)
+    assert art.read_meta(root / "finetune" / "mesh").provenance_inputs["init_sha256"] == art.file_sha256(
+        joint / VACE_FILE
+    )
 
     extracted = run_cli("run", "stage=extract", *args)
     assert extracted.returncode == 0, extracted.stderr[-3000:]
@@ -210,8 +246,16 @@ def test_finetune_stage_resumes_after_a_kill_and_extract_applies_its_checkpoint(
 
 def test_bf16_autocast_and_gradient_checkpointing_keep_fp32_master_weights(latents, tmp_path):
     seen = []
-    result = train_vace_phase(tmp_path / "bf16", TINY_BACKBONE, latents, settings(steps=2), "cfg", precision="bf16",
-                              gradient_checkpointing=True, wrap_model=lambda m: seen.append(m) or m)
+    result = train_vace_phase(
+        tmp_path / "bf16",
+        TINY_BACKBONE,
+        latents,
+        settings(steps=2),
+        "cfg",
+        precision="bf16",
+        gradient_checkpointing=True,
+        wrap_model=lambda m: seen.append(m) or m,
+    )
     assert result["step"] == 2 and np.isfinite(result["losses"]["loss"])
     model = seen[0]
     assert model.gradient_checkpointing

@@ -90,7 +90,9 @@ def test_project_points_matches_formula_and_floors_depth():
     assert np.allclose(uv[0, 0], [500 * 0.1 / 0.5 + 320, 400 * -0.2 / 0.5 + 240])
     assert np.allclose(uv[0, 1], [320, 240])  # x = 0 stays on the axis even behind the camera
     pts_t = torch.tensor([[1.0, 1.0, 0.001]])
-    assert torch.allclose(project_points(pts_t, torch.tensor([100.0, 100.0, 0.0, 0.0])), torch.tensor([[10000.0, 10000.0]]))
+    assert torch.allclose(
+        project_points(pts_t, torch.tensor([100.0, 100.0, 0.0, 0.0])), torch.tensor([[10000.0, 10000.0]])
+    )
 
 
 def test_tensor_first_argument_keeps_tensor_output_and_gradient():
@@ -98,7 +100,9 @@ def test_tensor_first_argument_keeps_tensor_output_and_gradient():
     uv = project_points(pts, np.array([100.0, 100.0, 10.0, 20.0]))
     assert isinstance(uv, torch.Tensor) and uv.requires_grad
     uv.sum().backward()
-    assert torch.allclose(pts.grad, torch.tensor([[200.0, 200.0, -(100 * 0.1 + 100 * 0.2) / 0.25]], dtype=torch.float64))
+    assert torch.allclose(
+        pts.grad, torch.tensor([[200.0, 200.0, -(100 * 0.1 + 100 * 0.2) / 0.25]], dtype=torch.float64)
+    )
 
 
 def test_procrustes_recovers_known_similarity():
@@ -152,7 +156,9 @@ def test_inplane_solve_matches_lstsq_under_random_masks():
     B, J = 32, 21
     X = rng.normal(scale=0.04, size=(B, J, 3))
     tz = rng.uniform(0.3, 0.8, size=B)
-    K = np.stack([rng.uniform(300, 600, B), rng.uniform(300, 600, B), rng.uniform(100, 300, B), rng.uniform(100, 300, B)], -1)
+    K = np.stack(
+        [rng.uniform(300, 600, B), rng.uniform(300, 600, B), rng.uniform(100, 300, B), rng.uniform(100, 300, B)], -1
+    )
     uv = rng.uniform(0, 500, size=(B, J, 2))
     mask = rng.random((B, J)) < rng.uniform(0.05, 1.0, size=(B, 1))
     mask[0] = False  # fully masked sample

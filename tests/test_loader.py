@@ -1,6 +1,7 @@
 """The feature-cache loader: grid/dataset grouping, rank x worker sharding, seeded epochs, dataset
 weights, mid-epoch resume, the fast shard reader against zarr, and Targets against hand-computed
 values on a tiny segment store + feature cache written with the real schema classes."""
+
 from collections import Counter
 from pathlib import Path
 
@@ -56,8 +57,18 @@ def make_store(root: Path, incomplete: int = 0, codec: str = "none") -> dict:
         for _ in range(count):
             sid = seg.segment_id(dataset, f"seq{n % 3}", n * T)
             split = "val" if n in (3, 15) else "train"
-            cams.append(dict(segment_id=sid, dataset=dataset, sequence=f"seq{n % 3}", start_frame=n * T,
-                             num_frames=T, fps=30.0, split=split, **k))
+            cams.append(
+                dict(
+                    segment_id=sid,
+                    dataset=dataset,
+                    sequence=f"seq{n % 3}",
+                    start_frame=n * T,
+                    num_frames=T,
+                    fps=30.0,
+                    split=split,
+                    **k,
+                )
+            )
             seg_index.append(dict(segment_id=sid, grid=seg_grid, row=rows[seg_grid]))
             feat_index.append(dict(segment_id=sid, grid=feat_grid, row=rows[seg_grid], split=split, num_frames=T))
             features[sid] = (feat_grid, rows[seg_grid], n)
@@ -69,12 +80,18 @@ def make_store(root: Path, incomplete: int = 0, codec: str = "none") -> dict:
     j1[5] = [0.3, 0.0, 0.5]  # u = 100 * 0.6 + 20 = 80 > width 40: off screen (but inside padded 48? no)
     j1[6] = [-0.1, 0.0, 0.005]  # behind the depth floor: off screen
     hands = tables.hands_table(
-        segment_id=[first, first], frame=[0, 2], side=["left", "right"], joints3d=[j0, j1],
-        vertices=[np.zeros((778, 3), np.float32), None], global_orient=[o0, None], hand_pose=[p0, None],
+        segment_id=[first, first],
+        frame=[0, 2],
+        side=["left", "right"],
+        joints3d=[j0, j1],
+        vertices=[np.zeros((778, 3), np.float32), None],
+        global_orient=[o0, None],
+        hand_pose=[p0, None],
         betas=[b0, None],
     )
-    store.write_item_tables("all", tables.cameras_table(cams), hands,
-                            pa.Table.from_pylist(seg_index, schema=seg.INDEX_SCHEMA))
+    store.write_item_tables(
+        "all", tables.cameras_table(cams), hands, pa.Table.from_pylist(seg_index, schema=seg.INDEX_SCHEMA)
+    )
     store.finalize(["all"])
     grids = Counter()
     for _, (_, fg), count in LAYOUT:
@@ -86,8 +103,14 @@ def make_store(root: Path, incomplete: int = 0, codec: str = "none") -> dict:
         checksum = cache.write(grid, TAP, row, feature_value(index, (C, f, h, w)))
         if i >= incomplete:
             art.write_done(feat_root, feat.item_id(sid, TAP), checksum, {"grid": grid, "row": row})
-    return dict(seg_root=seg_root, feat_root=feat_root, cams={c["segment_id"]: c for c in cams}, features=features,
-                first=first, hands=(j0, o0, p0, b0, j1))
+    return dict(
+        seg_root=seg_root,
+        feat_root=feat_root,
+        cams={c["segment_id"]: c for c in cams},
+        features=features,
+        first=first,
+        hands=(j0, o0, p0, b0, j1),
+    )
 
 
 @pytest.fixture(scope="module")
@@ -160,13 +183,13 @@ def test_batches_never_mix_grids_or_datasets(store):
     assert seen == len(cams)
 
 
-@pytest.mark.parametrize("world_size,num_workers,worker_type",
-                         [(1, 0, "process"), (2, 2, "process"), (3, 2, "thread")])
+@pytest.mark.parametrize("world_size,num_workers,worker_type", [(1, 0, "process"), (2, 2, "process"), (3, 2, "thread")])
 def test_ranks_and_workers_cover_every_row_once(store, world_size, num_workers, worker_type):
     ids = []
     for rank in range(world_size):
-        ld = loader(store, drop_last=False, rank=rank, world_size=world_size, num_workers=num_workers,
-                    worker_type=worker_type)
+        ld = loader(
+            store, drop_last=False, rank=rank, world_size=world_size, num_workers=num_workers, worker_type=worker_type
+        )
         got = [s for b in epoch_ids(ld) for s in b]
         assert len(got) == len(set(got))
         ids += got
@@ -219,8 +242,9 @@ def synthetic_groups(n_a=40, n_b1=90, n_b2=30):
 
 def test_dataset_weights_are_batch_probabilities():
     datasets, grids = synthetic_groups()
-    sampler = GridBatchSampler(datasets, grids, batch_size=4, seed=3, dataset_weights={"a": 0.283, "b": 0.717},
-                               batches_per_epoch=4000)
+    sampler = GridBatchSampler(
+        datasets, grids, batch_size=4, seed=3, dataset_weights={"a": 0.283, "b": 0.717}, batches_per_epoch=4000
+    )
     batches = sampler.epoch_batches(0)
     assert len(batches) == 4000
     from_a = sum(datasets[b[0]] == "a" for b in batches) / len(batches)
@@ -349,13 +373,19 @@ def test_batch_trains_the_decoder(store, tmp_path):
 
     write_synthetic_mano(tmp_path, seed=0)
     torch.manual_seed(0)
-    cfg = DecoderConfig.tiny(in_channels=C, width=32, ffn_dim=64, ray_hidden=32, offset_hidden=32,
-                             reg_hidden=32, vis_hidden=16)
+    cfg = DecoderConfig.tiny(
+        in_channels=C, width=32, ffn_dim=64, ray_hidden=32, offset_hidden=32, reg_hidden=32, vis_hidden=16
+    )
     model = HandDecoder(cfg, load_hand_models(tmp_path))
     batch = next(iter(loader(store, split="train", datasets=["arctic"], batch_size=2, shuffle=False)))
     features = batch.features.float()
-    out = model(features, batch.intrinsics, batch.num_frames,
-                solve_mask=training_solve_mask(batch.targets, features.shape[-2:]), image_size=batch.image_size)
+    out = model(
+        features,
+        batch.intrinsics,
+        batch.num_frames,
+        solve_mask=training_solve_mask(batch.targets, features.shape[-2:]),
+        image_size=batch.image_size,
+    )
     assert out.image_wh == batch.padded_wh  # targets and predictions normalised by the same frame
     loss = decoder_loss(out, batch.targets, batch.intrinsics)
     loss.total.backward()

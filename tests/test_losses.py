@@ -1,4 +1,5 @@
 """The ten decoder loss terms on hand-checked cases (paper supplementary, "Loss Functions")."""
+
 import math
 
 import pytest
@@ -20,8 +21,8 @@ from vidihand.losses import (
     reproj_loss,
     shape_con_loss,
     shape_loss,
-    trans_loss,
     training_solve_mask,
+    trans_loss,
     vis_loss,
 )
 
@@ -88,8 +89,16 @@ def rot_z(angle):
 
 def test_paper_weights_are_the_table():
     assert PAPER_WEIGHTS == {
-        "orient": 0.2, "pose": 0.2, "shape": 0.1, "trans": 3.0, "joints3d": 2.0,
-        "reproj": 1.0, "joints2d": 2.0, "vis": 0.5, "acc": 0.3, "shape_con": 0.05,
+        "orient": 0.2,
+        "pose": 0.2,
+        "shape": 0.1,
+        "trans": 3.0,
+        "joints3d": 2.0,
+        "reproj": 1.0,
+        "joints2d": 2.0,
+        "vis": 0.5,
+        "acc": 0.3,
+        "shape_con": 0.05,
     }
     assert set(LOSS_TERMS) == set(PAPER_WEIGHTS)
 

@@ -5,6 +5,7 @@ Scene: one camera W=100, H=80, fx=fy=100, cx=50, cy=40, so d_img = sqrt(100² + 
 its box is [u−10, v−10, u+10, v+10] (ground truth: 22 px wide after the 1.1 scale), and its 21
 joints within ±4 px of (u, v).
 """
+
 from __future__ import annotations
 
 import math
@@ -24,11 +25,26 @@ JOINT_DZ = 0.01 * (np.arange(21) % 3)  # a little depth so the hand is not plana
 
 
 def cameras(num_frames=20, segments=(SEG,)):
-    return cameras_table([
-        dict(segment_id=s, dataset="synthetic", sequence="seq", start_frame=0, num_frames=num_frames, fps=30.0,
-             width=W, height=H, fx=FX, fy=FX, cx=CX, cy=CY, split="test")
-        for s in segments
-    ])
+    return cameras_table(
+        [
+            dict(
+                segment_id=s,
+                dataset="synthetic",
+                sequence="seq",
+                start_frame=0,
+                num_frames=num_frames,
+                fps=30.0,
+                width=W,
+                height=H,
+                fx=FX,
+                fy=FX,
+                cx=CX,
+                cy=CY,
+                split="test",
+            )
+            for s in segments
+        ]
+    )
 
 
 def back_project(u, v, z):
@@ -50,15 +66,26 @@ def rot_z(deg):
 
 def row(frame, side, u=50.0, v=40.0, score=1.0, seg=SEG, joints=None, verts=None, orient=None):
     j, vt = hand_at(u, v)
-    return dict(seg=seg, frame=frame, side=side, score=score, joints=j if joints is None else joints,
-                verts=vt if verts is None else verts, orient=np.eye(3) if orient is None else orient)
+    return dict(
+        seg=seg,
+        frame=frame,
+        side=side,
+        score=score,
+        joints=j if joints is None else joints,
+        verts=vt if verts is None else verts,
+        orient=np.eye(3) if orient is None else orient,
+    )
 
 
 def table(rows):
     return hands_table(
-        segment_id=[r["seg"] for r in rows], frame=[r["frame"] for r in rows], side=[r["side"] for r in rows],
-        joints3d=[r["joints"] for r in rows], score=[r["score"] for r in rows],
-        vertices=[r["verts"] for r in rows], global_orient=[r["orient"] for r in rows],
+        segment_id=[r["seg"] for r in rows],
+        frame=[r["frame"] for r in rows],
+        side=[r["side"] for r in rows],
+        joints3d=[r["joints"] for r in rows],
+        score=[r["score"] for r in rows],
+        vertices=[r["verts"] for r in rows],
+        global_orient=[r["orient"] for r in rows],
     )
 
 
@@ -72,8 +99,10 @@ class Canonical:
         return self.joints
 
 
-CANON = {side: Canonical(np.c_[np.linspace(0, 0.1 + 0.01 * k, 21), np.zeros(21), np.zeros(21)])
-         for k, side in enumerate(("left", "right"))}
+CANON = {
+    side: Canonical(np.c_[np.linspace(0, 0.1 + 0.01 * k, 21), np.zeros(21), np.zeros(21)])
+    for k, side in enumerate(("left", "right"))
+}
 
 
 def run(gt_rows, pred_rows, num_frames=20, models=CANON):
@@ -142,8 +171,12 @@ def test_unmatched_off_screen_prediction_is_ignored():
 
 def test_rows_with_score_at_or_below_half_are_dropped():
     gt = [row(f, "left") for f in range(4)]
-    pred = [row(0, "left", score=0.5), row(1, "left", score=float("nan")), row(2, "left", score=0.2),
-            row(3, "left", score=0.5001)]
+    pred = [
+        row(0, "left", score=0.5),
+        row(1, "left", score=float("nan")),
+        row(2, "left", score=0.2),
+        row(3, "left", score=0.5001),
+    ]
     m, details = run(gt, pred)
     assert (m["tp"], m["fn"], m["fp"]) == (1, 3, 0)
     assert m["recall"] == 0.25 and m["facc"] == 0.25
@@ -203,7 +236,7 @@ def _reference_greedy(gt_key, gt_box, pred_key, pred_box, gt_side_order):
     for p in range(len(pred_key)):
         for g in range(len(gt_key)):
             if pred_key[p] == gt_key[g]:
-                iou = M.box_iou(pred_box[p:p + 1], gt_box[g:g + 1])[0]
+                iou = M.box_iou(pred_box[p : p + 1], gt_box[g : g + 1])[0]
                 if iou > 0.1:
                     pairs.append((-iou, p, gt_side_order[g], g))
     taken_p, match = set(), np.full(len(gt_key), -1)
@@ -221,7 +254,7 @@ def test_vectorised_matching_equals_the_literal_greedy_loop():
         pred_key = rng.integers(0, 12, size=rng.integers(1, 30))
         lo = rng.integers(0, 20, size=(40, 2)).astype(float)  # integer corners: exact ties happen
         boxes = np.concatenate([lo, lo + rng.integers(1, 15, size=(40, 2))], 1)
-        gt_box, pred_box = boxes[: len(gt_key)], boxes[-len(pred_key):]
+        gt_box, pred_box = boxes[: len(gt_key)], boxes[-len(pred_key) :]
         got, _ = M.match_hands(gt_key, gt_box, pred_key, pred_box)
         np.testing.assert_array_equal(got, _reference_greedy(gt_key, gt_box, pred_key, pred_box, gt_key % 2))
 
@@ -256,8 +289,10 @@ def test_pa_mpjpe_removes_scale_and_rotation_go_and_ct_use_the_wrist():
     joints, verts = hand_at(50.0, 40.0)
     rel = joints - joints[0]
     pred = joints[0] + 0.5 * rel @ rot_z(20).T + np.array([0.03, 0.04, 0.0])  # similar hand, moved 5 cm
-    m, _ = run([row(0, "left", joints=joints, verts=verts, orient=rot_z(10))],
-               [row(0, "left", joints=pred, verts=verts, orient=rot_z(40))])
+    m, _ = run(
+        [row(0, "left", joints=joints, verts=verts, orient=rot_z(10))],
+        [row(0, "left", joints=pred, verts=verts, orient=rot_z(40))],
+    )
     p_hat, p_star = f32(pred) - f32(pred)[0], f32(joints) - f32(joints)[0]
     assert m["mpjpe_p"] == pytest.approx(np.linalg.norm(p_hat - p_star, axis=1).mean() * 1000, rel=1e-9)
     assert m["mpjpe_p"] > 5.0
@@ -295,7 +330,8 @@ def _rest_joints_by_hand(pickle_path):
     v = np.asarray(raw["v_template"], dtype=np.float64)
     j16 = np.asarray(raw["J_regressor"], dtype=np.float64) @ v
     j21 = np.concatenate([j16, v[[745, 317, 444, 556, 673]]])[
-        [0, 13, 14, 15, 16, 1, 2, 3, 17, 4, 5, 6, 18, 10, 11, 12, 19, 7, 8, 9, 20]]
+        [0, 13, 14, 15, 16, 1, 2, 3, 17, 4, 5, 6, 18, 10, 11, 12, 19, 7, 8, 9, 20]
+    ]
     return j21 - j21[0]
 
 
@@ -308,8 +344,10 @@ def test_false_negative_placeholders_from_the_synthetic_mano_rest_joints(tmp_pat
     # Missed right hand = exactly the flat right hand, identity rotation, wrist at (0.1, 0, 0.5):
     # charged 0 mm, 0°, and ‖t*‖ = sqrt(0.26) m. Missed left hand = the *right* flat hand at
     # (−0.1, 0, 0.5) rotated 90° about z: charged the left/right rest-shape gap, 90°, sqrt(0.26) m.
-    gt = [row(0, "right", joints=np.array([0.1, 0.0, 0.5]) + canon_right, verts=verts),
-          row(0, "left", joints=np.array([-0.1, 0.0, 0.5]) + canon_right, verts=verts, orient=rot_z(90))]
+    gt = [
+        row(0, "right", joints=np.array([0.1, 0.0, 0.5]) + canon_right, verts=verts),
+        row(0, "left", joints=np.array([-0.1, 0.0, 0.5]) + canon_right, verts=verts, orient=rot_z(90)),
+    ]
     m, details = run(gt, [], models=models)
     assert (m["tp"], m["fn"]) == (0, 2)
     gap = np.linalg.norm(canon_left - canon_right, axis=1).mean() * 1000
@@ -347,10 +385,17 @@ def test_jitter_runs_are_broken_by_a_miss_and_weighted_by_length():
 
 def test_jitter_runs_do_not_cross_segments_or_sides():
     seg_b = "synthetic/seq/000020"
-    js = lambda dx: hand_at(50.0 + dx, 40.0)[0]
+
+    def js(dx):
+        return hand_at(50.0 + dx, 40.0)[0]
+
     gt = [row(f, s, seg=g) for g in (SEG, seg_b) for s in ("left", "right") for f in range(2)]
-    pred = [row(f, s, seg=g, joints=js(f * 3 + (g == seg_b) * 7)) for g in (SEG, seg_b)
-            for s in ("left", "right") for f in range(2)]
+    pred = [
+        row(f, s, seg=g, joints=js(f * 3 + (g == seg_b) * 7))
+        for g in (SEG, seg_b)
+        for s in ("left", "right")
+        for f in range(2)
+    ]
     m, _ = M.evaluate_details(table(gt), table(pred), cameras(segments=(SEG, seg_b)), CANON)
     assert m["tp"] == 8 and m["jitter"] is None  # every run has length 2
 
@@ -394,12 +439,16 @@ def test_bad_tables_raise_table_error():
     with pytest.raises(TableError, match="outside"):
         run(ok, [row(20, "left")])
     no_verts = table(ok)
-    no_verts = no_verts.set_column(no_verts.schema.get_field_index("vertices"), "vertices",
-                                   hands_table([SEG], [0], ["left"], [hand_at(50, 40)[0]]).column("vertices"))
+    no_verts = no_verts.set_column(
+        no_verts.schema.get_field_index("vertices"),
+        "vertices",
+        hands_table([SEG], [0], ["left"], [hand_at(50, 40)[0]]).column("vertices"),
+    )
     with pytest.raises(TableError, match="'vertices' is null"):
         M.evaluate(table(ok), no_verts, cameras(), CANON)
-    low = no_verts.set_column(no_verts.schema.get_field_index("score"), "score",
-                              table([row(0, "left", score=0.3)]).column("score"))
+    low = no_verts.set_column(
+        no_verts.schema.get_field_index("score"), "score", table([row(0, "left", score=0.3)]).column("score")
+    )
     assert M.evaluate(table(ok), low, cameras(), CANON)["fn"] == 1  # a dropped row needs no vertices
     with pytest.raises(ValueError, match="'right'"):
         run(ok, [], models={"left": CANON["left"]})
@@ -415,8 +464,12 @@ def test_co_predicted_comparison_pairs_by_identity_without_iou_gate():
     far_j = flat + np.array([0.4, 0.0, 0.0])
     gt = [row(f, "left", joints=flat) for f in range(3)] + [row(0, "right", u=160)]  # right hand off screen
     a = [row(0, "left", joints=far_j, verts=far_v), row(1, "left", joints=flat), row(0, "right", u=160)]
-    b = [row(0, "left", joints=flat), row(1, "left", joints=flat), row(2, "left", joints=flat),
-         row(1, "left", score=0.4, joints=far_j, verts=far_v)]  # a dropped row
+    b = [
+        row(0, "left", joints=flat),
+        row(1, "left", joints=flat),
+        row(2, "left", joints=flat),
+        row(1, "left", score=0.4, joints=far_j, verts=far_v),
+    ]  # a dropped row
     out = M.co_predicted_comparison(table(gt), {"A": table(a), "B": table(b)}, cameras(), reference="B")
     assert len(out) == 1 and (out[0]["a"], out[0]["b"], out[0]["samples"]) == ("A", "B", 2)
     # A's frame-0 hand is 40 px (0.4 m) to the right: CT 0.4 m; frame 1 exact → mean 0.2.
@@ -448,5 +501,9 @@ def test_compare_methods_bundles_metrics_per_side_f1_and_pairs():
     assert [out["metrics"][n]["tp"] for n in "ABC"] == [2, 3, 1]
     assert out["per_side_f1"] == M.per_side_f1_table(table(gt), preds, cameras())
     assert out["per_side_f1"]["A"] == {"left": 0.8, "right": 0.0, "total": 0.8}  # P 1, R 2/3
-    assert [(p["a"], p["b"], p["samples"]) for p in out["co_predicted"]] == [("A", "B", 2), ("A", "C", 0), ("B", "C", 1)]
+    assert [(p["a"], p["b"], p["samples"]) for p in out["co_predicted"]] == [
+        ("A", "B", 2),
+        ("A", "C", 0),
+        ("B", "C", 1),
+    ]
     assert out["co_predicted"][1]["a_metrics"]["mpjpe"] is None  # no shared sample: null, not 0

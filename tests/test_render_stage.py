@@ -1,19 +1,27 @@
 """The render stage through the CLI on a small synthetic set: overlays where the hands are,
 resume, and skeleton-only targets for joints-only labels."""
+
 from __future__ import annotations
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
+from conftest import last_run_record, run_cli
 
 from cache_schema import artifact as art
 from cache_schema import tables
 from cache_schema.segments import SegmentStore
-from conftest import last_run_record, run_cli
 from vidihand.geometry import project_points
 
-SMALL = ["dataset.kwargs.num_sequences=3", "dataset.kwargs.frames_per_sequence=9", "dataset.kwargs.width=88",
-         "dataset.kwargs.height=64", "dataset.segment.num_frames=9", "dataset.preprocess.height=56", "ray.num_cpus=2"]
+SMALL = [
+    "dataset.kwargs.num_sequences=3",
+    "dataset.kwargs.frames_per_sequence=9",
+    "dataset.kwargs.width=88",
+    "dataset.kwargs.height=64",
+    "dataset.segment.num_frames=9",
+    "dataset.preprocess.height=56",
+    "ray.num_cpus=2",
+]
 
 
 def test_overlays_resume_and_joints_only_segments(tmp_path):
@@ -31,8 +39,9 @@ def test_overlays_resume_and_joints_only_segments(tmp_path):
     mask = pc.equal(gt.column("segment_id"), joints_only)
     for name in ("vertices", "global_orient", "hand_pose", "betas"):
         col = gt.column(name).combine_chunks()
-        nulled = pa.FixedSizeListArray.from_arrays(col.values, col.type.list_size,
-                                                   mask=pc.or_(mask.combine_chunks(), col.is_null()))
+        nulled = pa.FixedSizeListArray.from_arrays(
+            col.values, col.type.list_size, mask=pc.or_(mask.combine_chunks(), col.is_null())
+        )
         gt = gt.set_column(gt.schema.get_field_index(name), name, nulled)
     tables.write_table(gt, root / "segments" / "hands.parquet")
 
@@ -46,9 +55,13 @@ def test_overlays_resume_and_joints_only_segments(tmp_path):
     # Where a labelled, on-screen wrist projects, the overlays changed the pixel; the padding stays black.
     cams = {c["segment_id"]: c for c in store.cameras().to_pylist()}
     changed = 0
-    for row in gt.filter(pc.is_in(gt.column("segment_id"), value_set=pa.array([i for i in ids if i != joints_only]))).to_pylist():
+    for row in gt.filter(
+        pc.is_in(gt.column("segment_id"), value_set=pa.array([i for i in ids if i != joints_only]))
+    ).to_pylist():
         cam = cams[row["segment_id"]]
-        uv = project_points(np.asarray(row["joints3d"]).reshape(21, 3)[:1], np.array([cam["fx"], cam["fy"], cam["cx"], cam["cy"]]))[0]
+        uv = project_points(
+            np.asarray(row["joints3d"]).reshape(21, 3)[:1], np.array([cam["fx"], cam["fy"], cam["cx"], cam["cy"]])
+        )[0]
         u, v = int(uv[0]), int(uv[1])
         if not (0 <= u < cam["width"] and 0 <= v < cam["height"]) or row["joints3d"][2] < 0.1:
             continue
@@ -59,7 +72,7 @@ def test_overlays_resume_and_joints_only_segments(tmp_path):
         changed += int(np.abs(mesh[v, u].astype(int) - frame[v, u]).sum() > 30)
         changed += int(np.abs(skeleton[v, u].astype(int) - frame[v, u]).sum() > 30)
         assert cam["width"] < mesh.shape[1] and cam["height"] < mesh.shape[0]
-        assert mesh[:, cam["width"]:].max() == 0 and skeleton[cam["height"]:].max() == 0
+        assert mesh[:, cam["width"] :].max() == 0 and skeleton[cam["height"] :].max() == 0
     assert changed >= 4
 
     # Resume: nothing to redo; a removed record redoes only its segment, with the same bytes.

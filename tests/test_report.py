@@ -1,4 +1,5 @@
 """report.md and its plots; the paper's published rows."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -28,14 +29,37 @@ def _hand(u, z=1.0):
 
 def _scene():
     """Frames 0–5: left always annotated; predicted in 0–3 (TP) and 5 (TP); a false right in frame 2."""
-    cams = cameras_table([dict(segment_id=SEG, dataset="arctic", sequence="s01_box", start_frame=0, num_frames=6,
-                               fps=30.0, width=100, height=80, fx=100.0, fy=100.0, cx=50.0, cy=40.0, split="test")])
+    cams = cameras_table(
+        [
+            dict(
+                segment_id=SEG,
+                dataset="arctic",
+                sequence="s01_box",
+                start_frame=0,
+                num_frames=6,
+                fps=30.0,
+                width=100,
+                height=80,
+                fx=100.0,
+                fy=100.0,
+                cx=50.0,
+                cy=40.0,
+                split="test",
+            )
+        ]
+    )
     j, v = _hand(30.0)
     gt = hands_table([SEG] * 6, range(6), ["left"] * 6, [j] * 6, vertices=[v] * 6, global_orient=[np.eye(3)] * 6)
     jr, vr = _hand(75.0)
     frames = [0, 1, 2, 3, 5, 2]
-    pred = hands_table([SEG] * 6, frames, ["left"] * 5 + ["right"], [j] * 5 + [jr], vertices=[v] * 5 + [vr],
-                       global_orient=[np.eye(3)] * 6)
+    pred = hands_table(
+        [SEG] * 6,
+        frames,
+        ["left"] * 5 + ["right"],
+        [j] * 5 + [jr],
+        vertices=[v] * 5 + [vr],
+        global_orient=[np.eye(3)] * 6,
+    )
     return M.evaluate_details(gt, pred, cams, {"left": _Canon(), "right": _Canon()})
 
 
@@ -43,8 +67,17 @@ def test_published_rows_are_the_papers_main_table():
     assert P.COLUMNS == M.METRIC_KEYS
     for dataset in ("arctic", "hot3d", "hoi4d"):
         rows = P.published_rows(dataset)
-        assert list(rows) == ["InterWild", "HaMeR", "Hamba", "WildHands", "OmniHands", "WiLoR", "Dyn-HaMR",
-                              "HaWoR", "ViDiHand"]
+        assert list(rows) == [
+            "InterWild",
+            "HaMeR",
+            "Hamba",
+            "WildHands",
+            "OmniHands",
+            "WiLoR",
+            "Dyn-HaMR",
+            "HaWoR",
+            "ViDiHand",
+        ]
         assert all(len(r) == 9 for r in rows.values())
     assert P.published_rows("ARCTIC")["ViDiHand"]["facc"] == 0.997
     assert P.published_rows("arctic")["WiLoR"]["epe_p"] == 71.527
@@ -111,12 +144,24 @@ def test_samples_detail_lists_every_on_screen_ground_truth():
 def test_comparison_report_marks_the_better_value_of_each_pair(tmp_path):
     comparison = {
         "metrics": {"A": {c: 0.5 for c in M.METRIC_KEYS}, "B": dict({c: 1.0 for c in M.METRIC_KEYS}, jitter=None)},
-        "per_side_f1": {"A": {"left": 0.9, "right": 0.8, "total": 0.85}, "B": {"left": 1.0, "right": 1.0, "total": 1.0}},
-        "co_predicted": [{"a": "A", "b": "B", "samples": 7,
-                          "a_metrics": dict(mpjpe=20.0, pa_mpjpe=9.0, epe=15.0, go=12.0, ct=0.05),
-                          "b_metrics": dict(mpjpe=21.0, pa_mpjpe=8.0, epe=15.0, go=None, ct=0.04)}],
+        "per_side_f1": {
+            "A": {"left": 0.9, "right": 0.8, "total": 0.85},
+            "B": {"left": 1.0, "right": 1.0, "total": 1.0},
+        },
+        "co_predicted": [
+            {
+                "a": "A",
+                "b": "B",
+                "samples": 7,
+                "a_metrics": dict(mpjpe=20.0, pa_mpjpe=9.0, epe=15.0, go=12.0, ct=0.05),
+                "b_metrics": dict(mpjpe=21.0, pa_mpjpe=8.0, epe=15.0, go=None, ct=0.04),
+            }
+        ],
     }
     text = write_comparison_report(tmp_path, comparison, "hot3d").read_text()
-    assert "| A | B | 7 | **20.000** / 21.000 | 9.000 / **8.000** | 15.000 / 15.000 | 12.000 / — | 0.050 / **0.040** |" in text
+    assert (
+        "| A | B | 7 | **20.000** / 21.000 | 9.000 / **8.000** | 15.000 / 15.000 | 12.000 / — | 0.050 / **0.040** |"
+        in text
+    )
     assert "| **B** | this run | 1.000 |" in text and text.count("| published (paper) |") == 9
     assert "| A | 0.900 | 0.800 | 0.850 |" in text

@@ -7,6 +7,7 @@ blob at the *distorted* projection of every wrist into the raw JPEGs. After deco
 trim, ioi_offset alignment, resize) the blobs must sit where the ground-truth joints project with
 the cameras table's intrinsics.
 """
+
 from __future__ import annotations
 
 import json
@@ -16,10 +17,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from conftest import run_cli
 
 from cache_schema import artifact as art
 from cache_schema.segments import SegmentStore
-from conftest import run_cli
 from vidihand.geometry import axis_angle_to_matrix
 from vidihand.hand_model import load_hand_models, load_mano_pickle, write_synthetic_mano
 from vidihand.sources.camera_utils import Undistorter, rational_distort, undistortion_maps
@@ -40,10 +41,10 @@ def distorted_pixels(points_cam: np.ndarray) -> np.ndarray:
     """[N, 3] camera points → raw (distorted) pixels [N, 2], ARCTIC's distort_pts3d_all written out."""
     x1, y1 = points_cam[:, 0] / points_cam[:, 2], points_cam[:, 1] / points_cam[:, 2]
     d = DIST8
-    r2 = x1 ** 2 + y1 ** 2
-    rd = (1 + d[0] * r2 + d[1] * r2 ** 2 + d[4] * r2 ** 3) / (1 + d[5] * r2 + d[6] * r2 ** 2 + d[7] * r2 ** 3)
-    x2 = x1 * rd + 2 * d[2] * x1 * y1 + d[3] * (r2 + 2 * x1 ** 2)
-    y2 = y1 * rd + 2 * d[3] * x1 * y1 + d[2] * (r2 + 2 * y1 ** 2)
+    r2 = x1**2 + y1**2
+    rd = (1 + d[0] * r2 + d[1] * r2**2 + d[4] * r2**3) / (1 + d[5] * r2 + d[6] * r2**2 + d[7] * r2**3)
+    x2 = x1 * rd + 2 * d[2] * x1 * y1 + d[3] * (r2 + 2 * x1**2)
+    y2 = y1 * rd + 2 * d[3] * x1 * y1 + d[2] * (r2 + 2 * y1**2)
     return np.stack([K[0, 0] * x2 + K[0, 2], K[1, 1] * y2 + K[1, 2]], 1)
 
 
@@ -51,7 +52,7 @@ def blob_image(centers: np.ndarray, sigma: float = 2.0) -> np.ndarray:
     y, x = np.mgrid[0:H, 0:W].astype(np.float64)
     img = np.zeros((H, W))
     for u, v in centers:
-        img += 250.0 * np.exp(-((x - u) ** 2 + (y - v) ** 2) / (2 * sigma ** 2))
+        img += 250.0 * np.exp(-((x - u) ** 2 + (y - v) ** 2) / (2 * sigma**2))
     return np.repeat(np.clip(img, 0, 255).astype(np.uint8)[..., None], 3, axis=2)
 
 
@@ -72,8 +73,10 @@ def world_to_cam(F: int, phase: float):
 def wrist_tracks(F: int) -> dict[str, np.ndarray]:
     """Designed camera-frame wrists: ~6 raw px of motion per frame, left hand left, right hand right."""
     t = np.arange(F) - F / 2
-    return {"right": np.stack([0.10 + 0.0115 * t, 0.05 + 0.001 * t, 0.5 + 0.002 * t], 1),
-            "left": np.stack([-0.14 + 0.0115 * t, -0.03 - 0.001 * t, 0.55 - 0.002 * t], 1)}
+    return {
+        "right": np.stack([0.10 + 0.0115 * t, 0.05 + 0.001 * t, 0.5 + 0.002 * t], 1),
+        "left": np.stack([-0.14 + 0.0115 * t, -0.03 - 0.001 * t, 0.55 - 0.002 * t], 1),
+    }
 
 
 def write_sequence(data: Path, raw: dict, sid: str, seq: str, F: int, seed: int, images: int | None = None):
@@ -85,16 +88,25 @@ def write_sequence(data: Path, raw: dict, sid: str, seq: str, F: int, seed: int,
         shape = rng.normal(scale=1.0, size=10).astype(np.float32)
         world = np.einsum("fji,fj->fi", R, wrists[side] - Tc)  # Rᵀ(c − T)
         trans = world - j0_raw(raw[side], np.broadcast_to(shape.astype(np.float64), (F, 10)))
-        mano[side] = {"rot": rng.normal(scale=0.6, size=(F, 3)).astype(np.float32),
-                      "pose": rng.normal(scale=0.2, size=(F, 45)).astype(np.float32),
-                      "trans": trans.astype(np.float32), "shape": shape,
-                      "fitting_err": np.abs(rng.normal(size=F)).astype(np.float32)}
+        mano[side] = {
+            "rot": rng.normal(scale=0.6, size=(F, 3)).astype(np.float32),
+            "pose": rng.normal(scale=0.2, size=(F, 45)).astype(np.float32),
+            "trans": trans.astype(np.float32),
+            "shape": shape,
+            "fitting_err": np.abs(rng.normal(size=F)).astype(np.float32),
+        }
     (data / "raw_seqs" / sid).mkdir(parents=True, exist_ok=True)
     np.save(data / "raw_seqs" / sid / f"{seq}.mano.npy", mano)
-    ego = {"R_k_cam_np": R.astype(np.float32), "T_k_cam_np": Tc[:, :, None].astype(np.float32),
-           "intrinsics": K.astype(np.float32), "dist8": DIST8.astype(np.float32),
-           "ego_markers.ref": rng.normal(size=(4, 3)).astype(np.float32),
-           "ego_markers.label": np.array(["m0", "m1", "m2", "m3"]), "R0": np.eye(3), "T0": np.zeros((3, 1))}
+    ego = {
+        "R_k_cam_np": R.astype(np.float32),
+        "T_k_cam_np": Tc[:, :, None].astype(np.float32),
+        "intrinsics": K.astype(np.float32),
+        "dist8": DIST8.astype(np.float32),
+        "ego_markers.ref": rng.normal(size=(4, 3)).astype(np.float32),
+        "ego_markers.label": np.array(["m0", "m1", "m2", "m3"]),
+        "R0": np.eye(3),
+        "T0": np.zeros((3, 1)),
+    }
     np.save(data / "raw_seqs" / sid / f"{seq}.egocam.dist.npy", ego)
     np.save(data / "raw_seqs" / sid / f"{seq}.object.npy", rng.normal(size=(F, 7)).astype(np.float32))
     folder = data / "images" / sid / seq / "0"
@@ -102,8 +114,9 @@ def write_sequence(data: Path, raw: dict, sid: str, seq: str, F: int, seed: int,
     for i in range(F + IOI if images is None else images):  # images outnumber labels, as in ARCTIC
         vidx = i - IOI
         centers = [distorted_pixels(wrists[s][vidx][None])[0] for s in ("left", "right")] if 0 <= vidx < F else []
-        cv2.imwrite(str(folder / f"{i:05d}.jpg"), blob_image(np.array(centers).reshape(-1, 2)),
-                    [cv2.IMWRITE_JPEG_QUALITY, 97])
+        cv2.imwrite(
+            str(folder / f"{i:05d}.jpg"), blob_image(np.array(centers).reshape(-1, 2)), [cv2.IMWRITE_JPEG_QUALITY, 97]
+        )
     return mano, ego
 
 
@@ -125,16 +138,26 @@ def decoded(tmp_path_factory):
     raw = {s: load_mano_pickle(mano_dir / f"MANO_{s.upper()}.pkl") for s in ("left", "right")}
     data = base / "arctic_data" / "data"  # the layout ARCTIC's unzip script leaves
     (data / "meta").mkdir(parents=True)
-    misc = {sid: {"ioi_offset": IOI, "image_size": [[W, H]] + [[2000, 2800]] * 8, "gender": "female",
-                  "world2cam": np.tile(np.eye(4), (8, 1, 1)).tolist(), "intris_mat": np.tile(K, (8, 1, 1)).tolist()}
-            for sid in ("s01", "s02", "s05")}
+    misc = {
+        sid: {
+            "ioi_offset": IOI,
+            "image_size": [[W, H]] + [[2000, 2800]] * 8,
+            "gender": "female",
+            "world2cam": np.tile(np.eye(4), (8, 1, 1)).tolist(),
+            "intris_mat": np.tile(K, (8, 1, 1)).tolist(),
+        }
+        for sid in ("s01", "s02", "s05")
+    }
     (data / "meta" / "misc.json").write_text(json.dumps(misc))
     (data / "splits_json").mkdir()
-    (data / "splits_json" / "protocol_p2.json").write_text(json.dumps(
-        {"train": ["s01/box_grab_01"], "val": ["s05/box_use_01"], "test": ["s03/box_grab_01"]}))
+    (data / "splits_json" / "protocol_p2.json").write_text(
+        json.dumps({"train": ["s01/box_grab_01"], "val": ["s05/box_use_01"], "test": ["s03/box_grab_01"]})
+    )
     F = 32  # images 10..21 are kept (trim 10): 12 frames → 2 segments of 5, tail of 2 dropped
-    seqs = {"s01/box_grab_01": write_sequence(data, raw, "s01", "box_grab_01", F, seed=1),
-            "s05/box_use_01": write_sequence(data, raw, "s05", "box_use_01", F, seed=2)}
+    seqs = {
+        "s01/box_grab_01": write_sequence(data, raw, "s01", "box_grab_01", F, seed=1),
+        "s05/box_use_01": write_sequence(data, raw, "s05", "box_use_01", F, seed=2),
+    }
     # One broken sequence per robustness case; every other sequence must still decode.
     write_sequence(data, raw, "s02", "nocam_grab_01", F, seed=3)
     (data / "raw_seqs" / "s02" / "nocam_grab_01.egocam.dist.npy").unlink()
@@ -148,17 +171,35 @@ def decoded(tmp_path_factory):
     write_sequence(data, raw, "s02", "fewimages_grab_01", F, seed=6, images=18)  # labels need images up to 21
     write_sequence(data, raw, "s02", "camcount_grab_01", F, seed=7)
     cam = np.load(data / "raw_seqs" / "s02" / "camcount_grab_01.egocam.dist.npy", allow_pickle=True).item()
-    cam["R_k_cam_np"], cam["T_k_cam_np"] = cam["R_k_cam_np"][:F - 3], cam["T_k_cam_np"][:F - 3]
+    cam["R_k_cam_np"], cam["T_k_cam_np"] = cam["R_k_cam_np"][: F - 3], cam["T_k_cam_np"][: F - 3]
     np.save(data / "raw_seqs" / "s02" / "camcount_grab_01.egocam.dist.npy", cam)
     write_sequence(data, raw, "s02", "short_grab_01", 2 * TRIM + 4, seed=8)  # 4 usable frames < one segment
 
     root = base / "run"
-    result = run_cli("run", "stage=decode", "dataset=arctic", f"dataset.root={base}", f"paths.root={root}",
-                     "hand_model=mano", f"hand_model.path={mano_dir}", "ray.num_cpus=2",
-                     f"dataset.segment.num_frames={T}", f"dataset.preprocess.height={OUT_H}")
+    result = run_cli(
+        "run",
+        "stage=decode",
+        "dataset=arctic",
+        f"dataset.root={base}",
+        f"paths.root={root}",
+        "hand_model=mano",
+        f"hand_model.path={mano_dir}",
+        "ray.num_cpus=2",
+        f"dataset.segment.num_frames={T}",
+        f"dataset.preprocess.height={OUT_H}",
+    )
     failures = {f["item"].split(":")[0]: f["error"] for f in art.read_failures(root / "segments")}
-    return {"result": result, "store": SegmentStore(root / "segments"), "failures": failures, "seqs": seqs,
-            "raw": raw, "models": load_hand_models(mano_dir), "F": F, "base": base, "mano_dir": mano_dir}
+    return {
+        "result": result,
+        "store": SegmentStore(root / "segments"),
+        "failures": failures,
+        "seqs": seqs,
+        "raw": raw,
+        "models": load_hand_models(mano_dir),
+        "F": F,
+        "base": base,
+        "mano_dir": mano_dir,
+    }
 
 
 # --------------------------------------------------------------------------- tests
@@ -171,8 +212,12 @@ def _rows(store, sid):
 def test_splits_segments_and_intrinsics(decoded):
     assert decoded["result"].returncode == 1, decoded["result"].stderr  # the broken sequences fail
     cams = {c["segment_id"]: c for c in decoded["store"].cameras().to_pylist()}
-    assert sorted(cams) == ["arctic/s01/box_grab_01/000000", "arctic/s01/box_grab_01/000005",
-                            "arctic/s05/box_use_01/000000", "arctic/s05/box_use_01/000005"]
+    assert sorted(cams) == [
+        "arctic/s01/box_grab_01/000000",
+        "arctic/s01/box_grab_01/000005",
+        "arctic/s05/box_use_01/000000",
+        "arctic/s05/box_use_01/000005",
+    ]
     # Official train → train, official val → our test.
     assert {c["sequence"]: c["split"] for c in cams.values()} == {"s01/box_grab_01": "train", "s05/box_use_01": "test"}
     c = cams["arctic/s01/box_grab_01/000005"]
@@ -186,9 +231,9 @@ def test_splits_segments_and_intrinsics(decoded):
 def _blob_centroid(frame: np.ndarray, u: float, v: float, radius: int = 6) -> tuple[float, float]:
     gray = frame[..., 1].astype(np.float64)
     r0, c0 = int(round(v)) - radius, int(round(u)) - radius
-    win = np.clip(gray[max(r0, 0):r0 + 2 * radius + 1, max(c0, 0):c0 + 2 * radius + 1] - 12.0, 0, None)
+    win = np.clip(gray[max(r0, 0) : r0 + 2 * radius + 1, max(c0, 0) : c0 + 2 * radius + 1] - 12.0, 0, None)
     assert win.sum() > 200, f"no blob near ({u:.1f}, {v:.1f})"
-    ys, xs = np.mgrid[0:win.shape[0], 0:win.shape[1]]
+    ys, xs = np.mgrid[0 : win.shape[0], 0 : win.shape[1]]
     return float((xs * win).sum() / win.sum() + max(c0, 0)), float((ys * win).sum() / win.sum() + max(r0, 0))
 
 
@@ -235,7 +280,10 @@ def test_world_to_camera_matches_an_independent_computation(decoded):
             R, Tc = ego["R_k_cam_np"][vidx].astype(np.float64), ego["T_k_cam_np"][vidx, :, 0].astype(np.float64)
             joints_c = np.einsum("nij,nkj->nki", R, joints_w) + Tc[:, None]
             verts_c = np.einsum("nij,nkj->nki", R, verts_w) + Tc[:, None]
-            table = lambda k, *s: np.array([r[k] for r in got]).reshape(len(got), *s)
+
+            def table(k, *s):
+                return np.array([r[k] for r in got]).reshape(len(got), *s)
+
             np.testing.assert_allclose(table("joints3d", 21, 3), joints_c, atol=2e-6)
             np.testing.assert_allclose(table("vertices", 778, 3), verts_c, atol=2e-6)
             np.testing.assert_allclose(table("global_orient", 3, 3), R @ orient_w, atol=1e-6)
@@ -279,8 +327,9 @@ def test_mismatched_frame_counts_are_reported_by_name(decoded):
 def test_sequence_shorter_than_a_segment_is_reported(decoded):
     error = decoded["failures"]["arctic/s02/short_grab_01"]
     assert "short_grab_01.mano.npy: has 4 frame(s), fewer than one segment of 5" in error
-    assert set(decoded["failures"]) == {f"arctic/s02/{n}_grab_01" for n in
-                                        ("nocam", "cutjpeg", "badpickle", "fewimages", "camcount", "short")}
+    assert set(decoded["failures"]) == {
+        f"arctic/s02/{n}_grab_01" for n in ("nocam", "cutjpeg", "badpickle", "fewimages", "camcount", "short")
+    }
     assert "short_grab_01" in decoded["result"].stderr
 
 

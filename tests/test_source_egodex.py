@@ -5,6 +5,7 @@ real files) and a camera→world transform per frame; its video has a white disc
 each wrist. After decode, the camera-frame wrist projected with the cameras-table intrinsics must
 land on its disc, and every OpenPose joint must be the ARKit joint the mapping names.
 """
+
 from __future__ import annotations
 
 import os
@@ -14,12 +15,12 @@ import cv2
 import h5py
 import numpy as np
 import pytest
+from conftest import run_cli
 from scipy.spatial.transform import Rotation
 
 from cache_schema import artifact as art
 from cache_schema import tables
 from cache_schema.segments import SegmentStore
-from conftest import run_cli
 from vidihand.sources.base import SourceError
 from vidihand.sources.egodex import OPENPOSE_JOINTS, EgoDexSource, confident_frames
 
@@ -28,15 +29,37 @@ W, H = 192, 108  # 1/10 of EgoDex's 1920x1080
 FINGERS = ("Index", "Middle", "Ring", "Little")
 NAMES = ["camera", "hip", *[f"spine{i}" for i in range(1, 8)], *[f"neck{i}" for i in range(1, 5)]]
 for _s in ("left", "right"):
-    NAMES += [f"{_s}{j}" for j in ("Shoulder", "Arm", "Forearm", "Hand", "ThumbKnuckle", "ThumbIntermediateBase",
-                                   "ThumbIntermediateTip", "ThumbTip")]
-    NAMES += [f"{_s}{f}Finger{p}" for f in FINGERS for p in ("Metacarpal", "Knuckle", "IntermediateBase",
-                                                             "IntermediateTip", "Tip")]
+    NAMES += [
+        f"{_s}{j}"
+        for j in (
+            "Shoulder",
+            "Arm",
+            "Forearm",
+            "Hand",
+            "ThumbKnuckle",
+            "ThumbIntermediateBase",
+            "ThumbIntermediateTip",
+            "ThumbTip",
+        )
+    ]
+    NAMES += [
+        f"{_s}{f}Finger{p}"
+        for f in FINGERS
+        for p in ("Metacarpal", "Knuckle", "IntermediateBase", "IntermediateTip", "Tip")
+    ]
 assert len(NAMES) == 69
 
 
-def write_episode(task: Path, index: int, frames: int, seed: int, K: np.ndarray | None, low_conf=None,
-                  video_frames: int | None = None, drop: str | None = None) -> dict:
+def write_episode(
+    task: Path,
+    index: int,
+    frames: int,
+    seed: int,
+    K: np.ndarray | None,
+    low_conf=None,
+    video_frames: int | None = None,
+    drop: str | None = None,
+) -> dict:
     """Write `index.hdf5` + `index.mp4`; return the camera-frame (OpenCV) position of every joint per frame."""
     rng = np.random.default_rng(seed)
     task.mkdir(parents=True, exist_ok=True)
@@ -84,16 +107,25 @@ def write_episode(task: Path, index: int, frames: int, seed: int, K: np.ndarray 
 
 
 def decode(root: Path, data: Path, *extra: str):
-    return run_cli("run", "stage=decode", "dataset=egodex", f"dataset.kwargs.root={data}", f"paths.root={root}",
-                   "ray.num_cpus=2", f"dataset.segment.num_frames={T}", "dataset.preprocess.height=54", *extra)
+    return run_cli(
+        "run",
+        "stage=decode",
+        "dataset=egodex",
+        f"dataset.kwargs.root={data}",
+        f"paths.root={root}",
+        "ray.num_cpus=2",
+        f"dataset.segment.num_frames={T}",
+        "dataset.preprocess.height=54",
+        *extra,
+    )
 
 
 def blob_centroid(frame: np.ndarray, uv: np.ndarray, radius: int = 4) -> np.ndarray:
     gray = frame.astype(np.float64).mean(-1) - 45.0
     u0, v0 = int(round(uv[0])), int(round(uv[1]))
-    window = np.clip(gray[v0 - radius:v0 + radius + 1, u0 - radius:u0 + radius + 1], 0, None)
+    window = np.clip(gray[v0 - radius : v0 + radius + 1, u0 - radius : u0 + radius + 1], 0, None)
     assert window.sum() > 300, f"no marker near {uv}"
-    vv, uu = np.mgrid[v0 - radius:v0 + radius + 1, u0 - radius:u0 + radius + 1]
+    vv, uu = np.mgrid[v0 - radius : v0 + radius + 1, u0 - radius : u0 + radius + 1]
     return np.array([(uu * window).sum(), (vv * window).sum()]) / window.sum()
 
 
@@ -119,9 +151,12 @@ def test_decode_projects_joints_onto_the_markers(tmp_path):
     data = tmp_path / "egodex"
     K = np.array([[150.0, 0, 90], [0, 150.0, 50], [0, 0, 1]])
     # Right hand: frame 2 untracked, frame 3 only 5 joints tracked (both dropped), frame 4 with 12 (kept).
-    truth = {"test/basic_pick_place/0": write_episode(data / "test" / "basic_pick_place", 0, 2 * T + 1, 1, K,
-                                                      low_conf={2: 0, 3: 5, 4: 12}),
-             "part1/stack_cups/0": write_episode(data / "part1" / "stack_cups", 0, 2 * T + 1, 2, None)}
+    truth = {
+        "test/basic_pick_place/0": write_episode(
+            data / "test" / "basic_pick_place", 0, 2 * T + 1, 1, K, low_conf={2: 0, 3: 5, 4: 12}
+        ),
+        "part1/stack_cups/0": write_episode(data / "part1" / "stack_cups", 0, 2 * T + 1, 2, None),
+    }
     root = tmp_path / "run"
     result = decode(root, data)
     assert result.returncode == 0, result.stderr
@@ -140,14 +175,16 @@ def test_decode_projects_joints_onto_the_markers(tmp_path):
     seen = set()
     for row in range(hands.num_rows):
         sid, f, side = (hands.column(k)[row].as_py() for k in ("segment_id", "frame", "side"))
-        sequence, start = sid[len("egodex/"):].rsplit("/", 1)
+        sequence, start = sid[len("egodex/") :].rsplit("/", 1)
         t = int(start) + f
         seen.add((sequence, t, side))
         joints = tables.hand_array(hands.slice(row, 1), "joints3d")[0]
         want = np.stack([truth[sequence][f"{side}{n}"][t] for n in OPENPOSE_JOINTS])
         assert np.allclose(joints, want, atol=1e-4), (sid, f, side)  # independent world→camera (float32 file)
         k = cams[sid]
-        uv = np.array([k["fx"] * joints[0, 0] / joints[0, 2] + k["cx"], k["fy"] * joints[0, 1] / joints[0, 2] + k["cy"]])
+        uv = np.array(
+            [k["fx"] * joints[0, 0] / joints[0, 2] + k["cx"], k["fy"] * joints[0, 1] / joints[0, 2] + k["cy"]]
+        )
         grid, r = index[sid]
         assert np.linalg.norm(blob_centroid(store.read_segment(grid, r)[f], uv) - uv) < 1.0, (sid, f, side)
     expected = {(s, t, side) for s in truth for t in range(2 * T) for side in ("left", "right")}

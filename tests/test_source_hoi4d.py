@@ -7,6 +7,7 @@ store (trans = wrist − J0(β)), and paints a blob at the wrist's projection in
 after decode (resize 320x180 → 214x120, padded to 224x128) the blobs must sit where the
 ground-truth joints project with the cameras table's intrinsics.
 """
+
 from __future__ import annotations
 
 import pickle
@@ -17,20 +18,24 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from conftest import run_cli
 
 from cache_schema import artifact as art
 from cache_schema.segments import SegmentStore
-from conftest import run_cli
 from vidihand.geometry import axis_angle_to_matrix
 from vidihand.hand_model import load_hand_models, load_mano_pickle, write_synthetic_mano
 
 W, H = 320, 180  # raw frames (HOI4D's 1920x1080 aspect)
 OUT_W, OUT_H = 214, 120  # 320·120/180 = 213.3 → nearest even width 214 (as 1920x1080 → 854x480)
 T = 5
-K = {"ZY20210800001": np.array([[300.0, 0, 161.5], [0, 299.0, 89.0], [0, 0, 1]]),
-     "ZY20210800002": np.array([[280.0, 0, 158.0], [0, 281.0, 92.5], [0, 0, 1]])}
-GOOD = {"ZY20210800001/H1/C1/N01/S1/s01/T1": {"right": range(12), "left": range(3, 9)},
-        "ZY20210800002/H2/C5/N10/S20/s02/T2": {"right": [*range(0, 5), *range(7, 12)], "left": []}}
+K = {
+    "ZY20210800001": np.array([[300.0, 0, 161.5], [0, 299.0, 89.0], [0, 0, 1]]),
+    "ZY20210800002": np.array([[280.0, 0, 158.0], [0, 281.0, 92.5], [0, 0, 1]]),
+}
+GOOD = {
+    "ZY20210800001/H1/C1/N01/S1/s01/T1": {"right": range(12), "left": range(3, 9)},
+    "ZY20210800002/H2/C5/N10/S20/s02/T2": {"right": [*range(0, 5), *range(7, 12)], "left": []},
+}
 
 
 def j0_raw(raw: dict, betas: np.ndarray) -> np.ndarray:
@@ -45,8 +50,17 @@ def wrist_track(side: str, n: int) -> np.ndarray:
     return np.stack([x0 + 0.012 * t, y0 + 0.002 * t, 0.5 + 0.003 * t], 1)
 
 
-def write_sequence(root: Path, raw: dict, name: str, frames: int, labels: dict, seed: int,
-                   video: bool = True, extra_label: int | None = None, models: dict | None = None) -> dict:
+def write_sequence(
+    root: Path,
+    raw: dict,
+    name: str,
+    frames: int,
+    labels: dict,
+    seed: int,
+    video: bool = True,
+    extra_label: int | None = None,
+    models: dict | None = None,
+) -> dict:
     """Write one sequence; return {side: {t: (poseCoeff, beta, wrist)}} as stored."""
     rng = np.random.default_rng(seed)
     camera = name.split("/")[0]
@@ -67,9 +81,16 @@ def write_sequence(root: Path, raw: dict, name: str, frames: int, labels: dict, 
             if models is not None:  # the 2D keypoints HOI4D stores: the fitted hand's joints, projected
                 p64 = pose.astype(np.float64)
                 with torch.no_grad():
-                    j = models[side](torch.from_numpy(axis_angle_to_matrix(p64[None, :3])),
-                                     torch.from_numpy(axis_angle_to_matrix(p64[3:].reshape(1, 15, 3))),
-                                     torch.from_numpy(beta[None].astype(np.float64))).joints[0].numpy() + track[t]
+                    j = (
+                        models[side](
+                            torch.from_numpy(axis_angle_to_matrix(p64[None, :3])),
+                            torch.from_numpy(axis_angle_to_matrix(p64[3:].reshape(1, 15, 3))),
+                            torch.from_numpy(beta[None].astype(np.float64)),
+                        )
+                        .joints[0]
+                        .numpy()
+                        + track[t]
+                    )
                 kps2d = (j[:, :2] / j[:, 2:] * K[camera][[0, 1], [0, 1]] + K[camera][:2, 2]).astype(np.float32)
             with open(folder / f"{t}.pickle", "wb") as f:
                 pickle.dump({"poseCoeff": pose, "beta": beta, "trans": trans, "kps2D": kps2d}, f, protocol=2)
@@ -84,8 +105,11 @@ def write_sequence(root: Path, raw: dict, name: str, frames: int, labels: dict, 
             for side, by_t in stored.items():
                 if t in by_t:
                     c = by_t[t][2]
-                    u, v = K[camera][0, 0] * c[0] / c[2] + K[camera][0, 2], K[camera][1, 1] * c[1] / c[2] + K[camera][1, 2]
-                    img += 250.0 * np.exp(-((x - u) ** 2 + (y - v) ** 2) / (2 * 2.5 ** 2))
+                    u, v = (
+                        K[camera][0, 0] * c[0] / c[2] + K[camera][0, 2],
+                        K[camera][1, 1] * c[1] / c[2] + K[camera][1, 2],
+                    )
+                    img += 250.0 * np.exp(-((x - u) ** 2 + (y - v) ** 2) / (2 * 2.5**2))
             writer.write(np.repeat(np.clip(img, 0, 255).astype(np.uint8)[..., None], 3, axis=2))
         writer.release()
     return stored
@@ -102,8 +126,10 @@ def decoded(tmp_path_factory):
     raw = {s: load_mano_pickle(mano_dir / f"MANO_{s.upper()}.pkl") for s in ("left", "right")}
     data = base / "hoi4d"
     models = load_hand_models(mano_dir)
-    stored = {name: write_sequence(data, raw, name, 12, labels, seed=i, models=models)
-              for i, (name, labels) in enumerate(GOOD.items())}
+    stored = {
+        name: write_sequence(data, raw, name, 12, labels, seed=i, models=models)
+        for i, (name, labels) in enumerate(GOOD.items())
+    }
     seq = "ZY20210800001/H1/C1/N{:02d}/S1/s01/T1".format
     write_sequence(data, raw, seq(2), 12, {"right": range(12)}, seed=10, video=False)  # missing video
     write_sequence(data, raw, seq(3), 12, {"right": range(12)}, seed=11)  # truncated video
@@ -114,8 +140,17 @@ def decoded(tmp_path_factory):
     bad.write_bytes(bad.read_bytes()[:60] + b"\x00garbage" * 8)
     write_sequence(data, raw, seq(5), 12, {"right": range(12)}, seed=13)  # the known (1,) poseCoeff defect
     p = data / "handpose" / "refinehandpose_right" / seq(5) / "2.pickle"
-    p.write_bytes(pickle.dumps({"poseCoeff": np.zeros(1, np.float32), "beta": np.zeros(10, np.float32),
-                                "trans": np.zeros(3, np.float32), "kps2D": np.zeros((21, 2), np.float32)}, protocol=2))
+    p.write_bytes(
+        pickle.dumps(
+            {
+                "poseCoeff": np.zeros(1, np.float32),
+                "beta": np.zeros(10, np.float32),
+                "trans": np.zeros(3, np.float32),
+                "kps2D": np.zeros((21, 2), np.float32),
+            },
+            protocol=2,
+        )
+    )
     write_sequence(data, raw, seq(6), 12, {"right": range(12)}, seed=14, extra_label=15)  # labels beyond the video
     write_sequence(data, raw, seq(7), 3, {"right": range(3)}, seed=15)  # shorter than a segment
     write_sequence(data, raw, seq(8), 12, {"right": range(12)}, seed=16)  # missing intrinsics
@@ -127,12 +162,31 @@ def decoded(tmp_path_factory):
     (data / "HOI4D_release" / seq(8)).rename(data / "HOI4D_release" / "ZY20210800003/H1/C1/N08/S1/s01/T1")
 
     root = base / "run"
-    result = run_cli("run", "stage=decode", "dataset=hoi4d", f"dataset.root={data}", f"paths.root={root}",
-                     "hand_model=mano", f"hand_model.path={mano_dir}", "ray.num_cpus=2",
-                     f"dataset.segment.num_frames={T}", f"dataset.preprocess.height={OUT_H}")
+    result = run_cli(
+        "run",
+        "stage=decode",
+        "dataset=hoi4d",
+        f"dataset.root={data}",
+        f"paths.root={root}",
+        "hand_model=mano",
+        f"hand_model.path={mano_dir}",
+        "ray.num_cpus=2",
+        f"dataset.segment.num_frames={T}",
+        f"dataset.preprocess.height={OUT_H}",
+    )
     failures = {f["item"].split(":")[0]: f["error"] for f in art.read_failures(root / "segments")}
-    return {"result": result, "store": SegmentStore(root / "segments"), "failures": failures, "data": data,
-            "mano_dir": mano_dir, "stored": stored, "raw": raw, "models": models, "seq": seq, "base": base}
+    return {
+        "result": result,
+        "store": SegmentStore(root / "segments"),
+        "failures": failures,
+        "data": data,
+        "mano_dir": mano_dir,
+        "stored": stored,
+        "raw": raw,
+        "models": models,
+        "seq": seq,
+        "base": base,
+    }
 
 
 def _rows(store, sid):
@@ -148,7 +202,9 @@ def test_segments_split_and_intrinsics(decoded):
     c = cams[f"hoi4d/{names[1]}/000005"]
     assert (c["width"], c["height"], c["fps"]) == (OUT_W, OUT_H, 15.0)
     k, sx, sy = K["ZY20210800002"], OUT_W / W, OUT_H / H
-    assert (c["fx"], c["fy"], c["cx"], c["cy"]) == pytest.approx((k[0, 0] * sx, k[1, 1] * sy, k[0, 2] * sx, k[1, 2] * sy))
+    assert (c["fx"], c["fy"], c["cx"], c["cy"]) == pytest.approx(
+        (k[0, 0] * sx, k[1, 1] * sy, k[0, 2] * sx, k[1, 2] * sy)
+    )
     grid, row = decoded["store"].index()[c["segment_id"]]
     assert grid == f"{T}x128x224"  # padded to multiples of 16; metrics use 214x120
 
@@ -157,8 +213,7 @@ def test_annotated_frames_only_and_frame_alignment(decoded):
     """Rows exist exactly where pickles do: right hand with a gap, left hand on frames 3..8."""
     store = decoded["store"]
     for name, labels in GOOD.items():
-        got = {(r["frame"] + start, r["side"]) for start in (0, 5)
-               for r in _rows(store, f"hoi4d/{name}/{start:06d}")}
+        got = {(r["frame"] + start, r["side"]) for start in (0, 5) for r in _rows(store, f"hoi4d/{name}/{start:06d}")}
         want = {(t, side) for side, ts in labels.items() for t in ts if t < 10}
         assert got == want, name
 
@@ -166,9 +221,9 @@ def test_annotated_frames_only_and_frame_alignment(decoded):
 def _blob_centroid(frame, u, v, radius=7):
     gray = frame[..., 1].astype(np.float64)
     r0, c0 = int(round(v)) - radius, int(round(u)) - radius
-    win = np.clip(gray[max(r0, 0):r0 + 2 * radius + 1, max(c0, 0):c0 + 2 * radius + 1] - 15.0, 0, None)
+    win = np.clip(gray[max(r0, 0) : r0 + 2 * radius + 1, max(c0, 0) : c0 + 2 * radius + 1] - 15.0, 0, None)
     assert win.sum() > 200, f"no blob near ({u:.1f}, {v:.1f})"
-    ys, xs = np.mgrid[0:win.shape[0], 0:win.shape[1]]
+    ys, xs = np.mgrid[0 : win.shape[0], 0 : win.shape[1]]
     return float((xs * win).sum() / win.sum() + max(c0, 0)), float((ys * win).sum() / win.sum() + max(r0, 0))
 
 
@@ -202,7 +257,10 @@ def test_camera_frame_mano_matches_an_independent_computation(decoded):
         hand_pose = axis_angle_to_matrix(pose[:, 3:].reshape(-1, 15, 3))
         with torch.no_grad():
             out = models[side](torch.from_numpy(orient), torch.from_numpy(hand_pose), torch.from_numpy(beta))
-        table = lambda k, *s: np.array([r[k] for r in got]).reshape(len(got), *s)
+
+        def table(k, *s):
+            return np.array([r[k] for r in got]).reshape(len(got), *s)
+
         np.testing.assert_allclose(table("joints3d", 21, 3)[:, 0], wrist, atol=1e-5)
         np.testing.assert_allclose(table("joints3d", 21, 3), out.joints.numpy() + wrist[:, None], atol=1e-5)
         np.testing.assert_allclose(table("vertices", 778, 3), out.vertices.numpy() + wrist[:, None], atol=1e-5)
@@ -238,8 +296,10 @@ def test_mismatched_frame_counts_are_reported_by_name(decoded):
 
 def test_short_sequence_and_missing_intrinsics(decoded):
     failures = decoded["failures"]
-    assert f"N07/S1/s01/T1/align_rgb/image.mp4: has 3 frame(s), fewer than one segment of {T}" in \
-        failures[f"hoi4d/{decoded['seq'](7)}"]
+    assert (
+        f"N07/S1/s01/T1/align_rgb/image.mp4: has 3 frame(s), fewer than one segment of {T}"
+        in failures[f"hoi4d/{decoded['seq'](7)}"]
+    )
     assert "camera_params/ZY20210800003/intrin.npy: missing" in failures["hoi4d/ZY20210800003/H1/C1/N08/S1/s01/T1"]
     assert len(failures) == 7, failures
 

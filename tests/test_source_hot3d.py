@@ -5,6 +5,7 @@ hand's wrist, plus the real member layout (cameras.json, hands.json with PCA the
 world wrist transform, __hand_shapes.json__). After decode (undistort, turn upright, resize), the
 ground-truth wrist projected with the cameras-table intrinsics must land on its disc.
 """
+
 from __future__ import annotations
 
 import functools
@@ -17,12 +18,12 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from conftest import run_cli
 from scipy.spatial.transform import Rotation
 
 from cache_schema import artifact as art
 from cache_schema import tables
 from cache_schema.segments import SegmentStore
-from conftest import run_cli
 from vidihand.hand_model import load_hand_models, load_mano_pickle, write_synthetic_mano
 from vidihand.sources.base import SourceError
 from vidihand.sources.hot3d import Fisheye624, Hot3dClipsSource, pca_to_hand_pose, seeded_test_split
@@ -30,11 +31,17 @@ from vidihand.sources.hot3d import Fisheye624, Hot3dClipsSource, pca_to_hand_pos
 T = 5  # frames per segment in these tests
 SIZE = 128  # fisheye image side (Aria RGB is 1408)
 UPRIGHT = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])  # x' = -y, y' = x for a 90° clockwise turn
-CALIB = {"label": "camera-rgb", "stream_id": "214-1", "serial_number": "test", "image_width": SIZE,
-         "image_height": SIZE, "projection_model_type": "CameraModelType.FISHEYE624",
-         "projection_params": [42.0, 64.4, 63.2, 0.03, -0.01, 0.002, 0.0, 0.0, 0.0, 2e-4, -1e-4, 1e-4, 0.0, -1e-4, 0.0],
-         "T_device_from_camera": {"translation_xyz": [0, 0, 0], "quaternion_wxyz": [1, 0, 0, 0]},
-         "max_solid_angle": 1.4}
+CALIB = {
+    "label": "camera-rgb",
+    "stream_id": "214-1",
+    "serial_number": "test",
+    "image_width": SIZE,
+    "image_height": SIZE,
+    "projection_model_type": "CameraModelType.FISHEYE624",
+    "projection_params": [42.0, 64.4, 63.2, 0.03, -0.01, 0.002, 0.0, 0.0, 0.0, 2e-4, -1e-4, 1e-4, 0.0, -1e-4, 0.0],
+    "T_device_from_camera": {"translation_xyz": [0, 0, 0], "quaternion_wxyz": [1, 0, 0, 0]},
+    "max_solid_angle": 1.4,
+}
 
 
 def pose_json(R: np.ndarray, t: np.ndarray) -> dict:
@@ -58,8 +65,12 @@ def make_scene(seed: int, frames: int, mano: Path) -> dict:
             v = model.v_template.numpy() + np.einsum("vcs,s->vc", model.shapedirs.numpy(), betas)
             j0 = model.j_regressor.numpy()[0] @ v
             transl = R_wc @ wrist_cam + t_wc - j0  # smplx: world wrist = J0 + transl
-            hands[side] = {"thetas": rng.normal(scale=0.6, size=15), "orient": rng.normal(scale=0.8, size=3),
-                           "transl": transl, "wrist_cam": wrist_cam}
+            hands[side] = {
+                "thetas": rng.normal(scale=0.6, size=15),
+                "orient": rng.normal(scale=0.8, size=3),
+                "transl": transl,
+                "wrist_cam": wrist_cam,
+            }
         scene["frames"].append({"R_wc": R_wc, "t_wc": t_wc, "hands": hands})
     return scene
 
@@ -77,9 +88,13 @@ def write_clip(path: Path, scene: dict, omit: set = frozenset(), replace: dict |
         members[f"{key}.image_214-1.jpg"] = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 98])[1].tobytes()
         cams = {"214-1": {"calibration": CALIB, "T_world_from_camera": pose_json(frame["R_wc"], frame["t_wc"])}}
         members[f"{key}.cameras.json"] = json.dumps(cams).encode()
-        hands = {side: {"mano_pose": {"thetas": h["thetas"].tolist(), "wrist_xform": [*h["orient"], *h["transl"]]},
-                        "umetrack_pose": {"joint_angles": [0.0] * 20, "T_world_from_wrist": pose_json(np.eye(3), h["transl"])}}
-                 for side, h in frame["hands"].items()}
+        hands = {
+            side: {
+                "mano_pose": {"thetas": h["thetas"].tolist(), "wrist_xform": [*h["orient"], *h["transl"]]},
+                "umetrack_pose": {"joint_angles": [0.0] * 20, "T_world_from_wrist": pose_json(np.eye(3), h["transl"])},
+            }
+            for side, h in frame["hands"].items()
+        }
         members[f"{key}.hands.json"] = json.dumps(hands).encode()
         members[f"{key}.info.json"] = json.dumps({"device": "Aria", "sequence_id": "P0001_test"}).encode()
     members["__hand_shapes.json__"] = json.dumps({"mano": scene["betas"].tolist(), "umetrack": {}}).encode()
@@ -96,9 +111,19 @@ def write_clip(path: Path, scene: dict, omit: set = frozenset(), replace: dict |
 
 
 def decode(root: Path, data: Path, mano: Path, *extra: str):
-    return run_cli("run", "stage=decode", "dataset=hot3d", f"dataset.kwargs.root={data}", f"paths.root={root}",
-                   "hand_model=mano", f"hand_model.path={mano}", "ray.num_cpus=2", f"dataset.segment.num_frames={T}",
-                   "dataset.preprocess.height=64", *extra)
+    return run_cli(
+        "run",
+        "stage=decode",
+        "dataset=hot3d",
+        f"dataset.kwargs.root={data}",
+        f"paths.root={root}",
+        "hand_model=mano",
+        f"hand_model.path={mano}",
+        "ray.num_cpus=2",
+        f"dataset.segment.num_frames={T}",
+        "dataset.preprocess.height=64",
+        *extra,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -123,7 +148,9 @@ def expected_camera_hand(scene: dict, t: int, side: str, mano: Path):
     v = model.v_template.numpy() + np.einsum("vcs,s->vc", model.shapedirs.numpy(), scene["betas"])
     wrist_w = model.j_regressor.numpy()[0] @ v + hand["transl"]
     joints_w = out.joints[0].numpy() + wrist_w
-    cam_from_world = np.linalg.inv(np.block([[frame["R_wc"], frame["t_wc"][:, None]], [np.zeros((1, 3)), np.ones((1, 1))]]))
+    cam_from_world = np.linalg.inv(
+        np.block([[frame["R_wc"], frame["t_wc"][:, None]], [np.zeros((1, 3)), np.ones((1, 1))]])
+    )
     joints_cam = joints_w @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
     return joints_cam @ UPRIGHT.T, UPRIGHT @ cam_from_world[:3, :3] @ R_w, pose
 
@@ -131,9 +158,9 @@ def expected_camera_hand(scene: dict, t: int, side: str, mano: Path):
 def blob_centroid(frame: np.ndarray, uv: np.ndarray, radius: int = 4) -> np.ndarray:
     gray = frame.astype(np.float64).mean(-1) - 40.0
     u0, v0 = int(round(uv[0])), int(round(uv[1]))
-    window = np.clip(gray[v0 - radius:v0 + radius + 1, u0 - radius:u0 + radius + 1], 0, None)
+    window = np.clip(gray[v0 - radius : v0 + radius + 1, u0 - radius : u0 + radius + 1], 0, None)
     assert window.sum() > 300, f"no marker near {uv}"
-    vv, uu = np.mgrid[v0 - radius:v0 + radius + 1, u0 - radius:u0 + radius + 1]
+    vv, uu = np.mgrid[v0 - radius : v0 + radius + 1, u0 - radius : u0 + radius + 1]
     return np.array([(uu * window).sum(), (vv * window).sum()]) / window.sum()
 
 
@@ -145,19 +172,22 @@ def test_fisheye624_matches_hand_computed_values():
     assert uv == pytest.approx([50.0 + 40.0 * theta, 49.0], abs=1e-9)
     # One radial, one tangential and one thin-prism term, worked out by hand for the ray above.
     model = Fisheye624(100, 100, 40.0, 40.0, 50.0, 49.0, (0.1, 0, 0, 0, 0, 0, 0.01, 0.02, 0.003, 0, 0.004, 0))
-    u = theta * (1 + 0.1 * theta ** 2)  # radial, v stays 0
+    u = theta * (1 + 0.1 * theta**2)  # radial, v stays 0
     r2 = u * u
     du = 0.01 * (r2 + 2 * u * u) + 0.003 * r2  # p1 (r²+2u²) + s1 r²
     dv = 2 * 0.01 * 0.0 + 0.02 * r2 + 0.004 * r2  # p2 (r²+2v²) + s3 r²
     assert model.project(np.array([np.sin(theta), 0.0, np.cos(theta)])) == pytest.approx(
-        [50.0 + 40.0 * (u + du), 49.0 + 40.0 * dv], abs=1e-9)
+        [50.0 + 40.0 * (u + du), 49.0 + 40.0 * dv], abs=1e-9
+    )
 
 
 def test_pca_to_hand_pose_adds_the_mean(mano):
     data = load_mano_pickle(mano / "MANO_RIGHT.pkl")
     thetas = np.random.default_rng(0).normal(size=(2, 15))
     got = pca_to_hand_pose(thetas, data["hands_components"], data["hands_mean"])
-    want = Rotation.from_rotvec((thetas @ data["hands_components"][:15] + data["hands_mean"]).reshape(-1, 3)).as_matrix()
+    want = Rotation.from_rotvec(
+        (thetas @ data["hands_components"][:15] + data["hands_mean"]).reshape(-1, 3)
+    ).as_matrix()
     assert np.allclose(got, want.reshape(2, 15, 3, 3), atol=1e-10)
     assert not np.allclose(got, pca_to_hand_pose(thetas, data["hands_components"], 0 * data["hands_mean"]))
 
@@ -198,7 +228,9 @@ def test_decode_projects_ground_truth_onto_the_markers_and_splits(mano, tmp_path
         assert np.allclose(tables.hand_array(hands.slice(row, 1), "hand_pose")[0], want_pose, atol=1e-5)
         assert np.allclose(tables.hand_array(hands.slice(row, 1), "betas")[0], scenes[clip]["betas"], atol=1e-6)
         k = cams[sid]
-        uv = np.array([k["fx"] * joints[0, 0] / joints[0, 2] + k["cx"], k["fy"] * joints[0, 1] / joints[0, 2] + k["cy"]])
+        uv = np.array(
+            [k["fx"] * joints[0, 0] / joints[0, 2] + k["cx"], k["fy"] * joints[0, 1] / joints[0, 2] + k["cy"]]
+        )
         grid, r = index[sid]
         image = store.read_segment(grid, r)[f]
         assert np.linalg.norm(blob_centroid(image, uv) - uv) < 1.0, (sid, f, side)
@@ -252,10 +284,13 @@ def test_check_script_draws_the_skeletons(mano, tmp_path, capsys):
     write_clip(tmp_path / "hot3d" / "train_aria" / "clip-000003.tar", scene)
     write_clip(tmp_path / "hot3d" / "train_aria" / "clip-000004.tar", make_scene(4, 4, mano))
     out = tmp_path / "check.png"
-    assert main([str(tmp_path / "hot3d"), str(out), "--mano", str(mano), "--clip", "clip-000003", "--frames", "1,3"]) == 0
+    assert (
+        main([str(tmp_path / "hot3d"), str(out), "--mano", str(mano), "--clip", "clip-000003", "--frames", "1,3"]) == 0
+    )
     image = cv2.imread(str(out))
     assert image.shape == (SIZE, 2 * SIZE, 3)  # two upright pinhole frames side by side
     printed = capsys.readouterr().out
     assert "train_aria/clip-000003: 4 frames 128x128" in printed and "clip-000004" not in printed
-    # Frame 3's right wrist: camera (0.12, -0.01, 0.3) → upright (0.01, 0.12, 0.3) → pixel (63.5 + 42·0.01/0.3, 63.5 + 42·0.4).
+    # Frame 3's right wrist: camera (0.12, -0.01, 0.3) → upright (0.01, 0.12, 0.3)
+    # → pixel (63.5 + 42·0.01/0.3, 63.5 + 42·0.4).
     assert "frame 3 right wrist camera [0.01, 0.12, 0.3] m -> pixel (64.9, 80.3)" in printed

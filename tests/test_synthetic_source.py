@@ -24,8 +24,16 @@ def mano_dir(tmp_path_factory):
 @pytest.fixture(scope="module")
 def source(mano_dir):
     # The embedded default size: 24 sequences x 34 frames at 128 x 160.
-    return SyntheticSource(hand_model_path=str(mano_dir), num_sequences=24, frames_per_sequence=34,
-                           width=160, height=128, fps=30.0, seed=0, test_fraction=0.25)
+    return SyntheticSource(
+        hand_model_path=str(mano_dir),
+        num_sequences=24,
+        frames_per_sequence=34,
+        width=160,
+        height=128,
+        fps=30.0,
+        seed=0,
+        test_fraction=0.25,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -82,8 +90,12 @@ def test_annotations_are_the_mano_layer_output(source, rendered, mano_dir):
                 assert h.global_orient.shape == (3, 3) and h.hand_pose.shape == (15, 3, 3) and h.betas.shape == (10,)
                 assert np.allclose(h.global_orient.T @ h.global_orient, np.eye(3), atol=1e-10)
             with torch.no_grad():
-                out = models[side](*(torch.from_numpy(np.stack([getattr(h, k) for h in hs]))
-                                     for k in ("global_orient", "hand_pose", "betas")))
+                out = models[side](
+                    *(
+                        torch.from_numpy(np.stack([getattr(h, k) for h in hs]))
+                        for k in ("global_orient", "hand_pose", "betas")
+                    )
+                )
             wrist = np.stack([h.joints3d[0] for h in hs])[:, None]
             assert np.allclose(out.joints.numpy() + wrist, np.stack([h.joints3d for h in hs]), atol=1e-10)
             assert np.allclose(out.vertices.numpy() + wrist, np.stack([h.vertices for h in hs]), atol=1e-10)
@@ -92,7 +104,7 @@ def test_annotations_are_the_mano_layer_output(source, rendered, mano_dir):
 
 
 def test_scene_variety(rendered):
-    hand_counts, wrists, offscreen, occluded_joints, frames_with_occluder = set(), [], 0, 0, 0
+    hand_counts, wrists, offscreen, frames_with_occluder = set(), [], 0, 0
     for info, layers, hands in rendered.values():
         per_frame = {}
         for h in hands:
@@ -132,7 +144,7 @@ def test_projected_joints_land_on_their_hand_or_behind_something_nearer(source, 
                 # open wrist ring, which can be seen edge-on as a sub-pixel sliver: allow ±1 px.
                 if j in (0, 4, 8, 12, 16, 20):
                     tips += 1
-                    window = np.s_[max(r - 1, 0):r + 2, max(c - 1, 0):c + 2]
+                    window = np.s_[max(r - 1, 0) : r + 2, max(c - 1, 0) : c + 2]
                     tips_ok += (labels[window] == own).any() or (depth[window] < h.joints3d[j, 2]).any()
                     continue
                 if labels[r, c] == own:

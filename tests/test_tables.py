@@ -1,4 +1,5 @@
 """`cameras` / `hands` table I/O and validation: each problem is a clear error naming the row."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -11,13 +12,34 @@ from cache_schema.tables import TableError
 
 
 def cams():
-    return tables.cameras_table([dict(segment_id="d/s/000000", dataset="d", sequence="s", start_frame=0, num_frames=3,
-                                      fps=30, width=64, height=48, fx=50, fy=50, cx=32, cy=24, split="test")])
+    return tables.cameras_table(
+        [
+            dict(
+                segment_id="d/s/000000",
+                dataset="d",
+                sequence="s",
+                start_frame=0,
+                num_frames=3,
+                fps=30,
+                width=64,
+                height=48,
+                fx=50,
+                fy=50,
+                cx=32,
+                cy=24,
+                split="test",
+            )
+        ]
+    )
 
 
 def hands(n=2, **overrides):
-    values = dict(segment_id=["d/s/000000"] * n, frame=list(range(n)), side=["left"] * n,
-                  joints3d=[np.full((21, 3), 0.1 * (i + 1)) for i in range(n)])
+    values = dict(
+        segment_id=["d/s/000000"] * n,
+        frame=list(range(n)),
+        side=["left"] * n,
+        joints3d=[np.full((21, 3), 0.1 * (i + 1)) for i in range(n)],
+    )
     values.update(overrides)
     return tables.hands_table(**values)
 
@@ -27,20 +49,34 @@ def test_round_trip_keeps_values_and_nulls(tmp_path):
     tables.write_table(table, tmp_path / "h.parquet")
     back = tables.read_hands(tmp_path / "h.parquet", cameras=cams(), ground_truth=True)
     assert np.allclose(tables.hand_array(back, "joints3d")[1], 0.2)
-    assert np.isnan(tables.hand_array(back, "vertices")[0]).all() and tables.hand_array(back, "vertices")[1].sum() == 2334
+    assert (
+        np.isnan(tables.hand_array(back, "vertices")[0]).all() and tables.hand_array(back, "vertices")[1].sum() == 2334
+    )
 
 
 def test_variable_length_lists_are_accepted_when_their_length_is_right_and_named_when_not(tmp_path):
-    ok = pa.table({"segment_id": ["d/s/000000"], "frame": pa.array([0], pa.int64()), "side": ["right"],
-                   "score": [0.9], "joints3d": [[0.1] * 63], "vertices": pa.array([None], pa.list_(pa.float64())),
-                   "global_orient": [[1.0, 0, 0, 0, 1, 0, 0, 0, 1]], "hand_pose": pa.array([None], pa.list_(pa.float64())),
-                   "betas": pa.array([None], pa.list_(pa.float64()))})
+    ok = pa.table(
+        {
+            "segment_id": ["d/s/000000"],
+            "frame": pa.array([0], pa.int64()),
+            "side": ["right"],
+            "score": [0.9],
+            "joints3d": [[0.1] * 63],
+            "vertices": pa.array([None], pa.list_(pa.float64())),
+            "global_orient": [[1.0, 0, 0, 0, 1, 0, 0, 0, 1]],
+            "hand_pose": pa.array([None], pa.list_(pa.float64())),
+            "betas": pa.array([None], pa.list_(pa.float64())),
+        }
+    )
     pq.write_table(ok, tmp_path / "ok.parquet")
     assert tables.read_hands(tmp_path / "ok.parquet").num_rows == 1
     bad = ok.set_column(ok.schema.get_field_index("joints3d"), "joints3d", pa.array([[0.1] * 60]))
     pq.write_table(bad, tmp_path / "bad.parquet")
-    with pytest.raises(TableError, match=r"bad.parquet: hands row 0 \(segment d/s/000000, frame 0, side right\): "
-                                         r"column 'joints3d' has 60 values, expected 63"):
+    with pytest.raises(
+        TableError,
+        match=r"bad.parquet: hands row 0 \(segment d/s/000000, frame 0, side right\): "
+        r"column 'joints3d' has 60 values, expected 63",
+    ):
         tables.read_hands(tmp_path / "bad.parquet")
 
 
@@ -58,14 +94,17 @@ def test_wrong_column_type_and_missing_column(tmp_path):
         tables.read_hands(tmp_path / "junk.parquet")
 
 
-@pytest.mark.parametrize("case, message", [
-    ("nan", "row 1 (segment d/s/000000, frame 1, side left): column 'joints3d' holds NaN or inf"),
-    ("inf_score", "row 0 (segment d/s/000000, frame 0, side left): infinite score"),
-    ("side", "row 1 (segment d/s/000000, frame 1, side middle): unknown side 'middle'"),
-    ("duplicate", "rows [0, 1] (segment d/s/000000, frame 0, side left): duplicate ground-truth rows"),
-    ("frame", "row 1 (segment d/s/000000, frame 3, side left): frame 3 is outside 0…2 of its segment"),
-    ("segment", "row 0 (segment d/x/000000, frame 0, side left): segment 'd/x/000000' is not in the cameras table"),
-])
+@pytest.mark.parametrize(
+    "case, message",
+    [
+        ("nan", "row 1 (segment d/s/000000, frame 1, side left): column 'joints3d' holds NaN or inf"),
+        ("inf_score", "row 0 (segment d/s/000000, frame 0, side left): infinite score"),
+        ("side", "row 1 (segment d/s/000000, frame 1, side middle): unknown side 'middle'"),
+        ("duplicate", "rows [0, 1] (segment d/s/000000, frame 0, side left): duplicate ground-truth rows"),
+        ("frame", "row 1 (segment d/s/000000, frame 3, side left): frame 3 is outside 0…2 of its segment"),
+        ("segment", "row 0 (segment d/x/000000, frame 0, side left): segment 'd/x/000000' is not in the cameras table"),
+    ],
+)
 def test_each_bad_value_names_its_row(case, message):
     joints = [np.zeros((21, 3)), np.zeros((21, 3))]
     kwargs = {}

@@ -1,5 +1,6 @@
 """train_decoder on Ray Train (two CPU workers; kill and resume), then predict and evaluate,
 through the CLI on a small synthetic cache."""
+
 from __future__ import annotations
 
 import json
@@ -7,17 +8,30 @@ import shutil
 
 import pytest
 import torch
+from conftest import run_cli
 from safetensors.torch import load_file
 
 from cache_schema import tables
-from conftest import run_cli
 from vidihand.training import latest_checkpoint
 
-SMALL = ["dataset.kwargs.num_sequences=4", "dataset.kwargs.frames_per_sequence=9", "dataset.kwargs.width=80",
-         "dataset.kwargs.height=64", "dataset.kwargs.test_fraction=0.25", "dataset.segment.num_frames=9",
-         "dataset.preprocess.height=64", "extract.sampler.num_steps=3", "extract.taps=[L15_s2,L8_s2]",
-         "decoder.tap=L15_s2", "decoder.train.batch_size=2", "decoder.train.steps=6",
-         "decoder.train.checkpoint_every=2", "decoder.train.log_every=1", "ray.num_cpus=2", "finetune.enabled=false"]
+SMALL = [
+    "dataset.kwargs.num_sequences=4",
+    "dataset.kwargs.frames_per_sequence=9",
+    "dataset.kwargs.width=80",
+    "dataset.kwargs.height=64",
+    "dataset.kwargs.test_fraction=0.25",
+    "dataset.segment.num_frames=9",
+    "dataset.preprocess.height=64",
+    "extract.sampler.num_steps=3",
+    "extract.taps=[L15_s2,L8_s2]",
+    "decoder.tap=L15_s2",
+    "decoder.train.batch_size=2",
+    "decoder.train.steps=6",
+    "decoder.train.checkpoint_every=2",
+    "decoder.train.log_every=1",
+    "ray.num_cpus=2",
+    "finetune.enabled=false",
+]
 
 
 @pytest.fixture(scope="module")
@@ -67,8 +81,15 @@ def test_two_worker_ddp_run_then_predict_and_evaluate(cache, tmp_path):
 def test_multirun_sweep_over_taps_trains_one_decoder_each_and_tabulates(cache, tmp_path):
     root = copy_of(cache, tmp_path, "sweep")
     args = [a for a in SMALL if not a.startswith("decoder.tap=")]
-    swept = run_cli("run", "-m", "stage=train_decoder", "decoder.tap=L15_s2,L8_s2", "decoder.train.steps=2",
-                    f"paths.root={root}", *[a for a in args if not a.startswith("decoder.train.steps")])
+    swept = run_cli(
+        "run",
+        "-m",
+        "stage=train_decoder",
+        "decoder.tap=L15_s2,L8_s2",
+        "decoder.train.steps=2",
+        f"paths.root={root}",
+        *[a for a in args if not a.startswith("decoder.train.steps")],
+    )
     assert swept.returncode == 0, swept.stdout[-2000:] + swept.stderr[-3000:]
     for tap in ("L15_s2", "L8_s2"):
         assert json.loads((root / "decoders" / tap / "result.json").read_text())["steps"] == 2
@@ -81,8 +102,7 @@ def test_killed_training_resumes_at_its_step_with_identical_parameters(cache, tm
     assert run_cli("run", "stage=train_decoder", f"paths.root={straight}", *SMALL).returncode == 0
 
     killed = copy_of(cache, tmp_path, "killed")
-    died = run_cli("run", "stage=train_decoder", f"paths.root={killed}", *SMALL,
-                   env={"VIDIHAND_CRASH_AT_STEP": "4"})
+    died = run_cli("run", "stage=train_decoder", f"paths.root={killed}", *SMALL, env={"VIDIHAND_CRASH_AT_STEP": "4"})
     assert died.returncode != 0
     state = json.loads((latest_checkpoint(killed / "decoders" / "L15_s2") / "state.json").read_text())
     assert state["step"] == 4

@@ -26,18 +26,18 @@ Checkpoints (DESIGN.md §4.6) live in `out_dir/checkpoints/step_NNNNNNN/`: `vace
 name, renamed, then `checkpoints/latest` is pointed at it. Per-step randomness is a pure function
 of (seed, rank, step), so a resumed run continues exactly as an uninterrupted one.
 """
+
 from __future__ import annotations
 
 import contextlib
 import hashlib
 import json
-import math
 import os
 import shutil
 import time
-from dataclasses import asdict, dataclass, field
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable, Mapping
 
 import numpy as np
 import torch
@@ -73,15 +73,20 @@ def load_vae(backbone: Mapping, device: str | torch.device = "cpu"):
         from vidihand.backbone.models import build_tiny_models
 
         # The same seeded construction as Backbone.tiny, so the VAE weights are identical.
-        _, vae = build_tiny_models(backbone.get("transformer") or TINY_TRANSFORMER, backbone.get("vae") or TINY_VAE,
-                                   seed=int(backbone.get("seed", 0)))
+        _, vae = build_tiny_models(
+            backbone.get("transformer") or TINY_TRANSFORMER,
+            backbone.get("vae") or TINY_VAE,
+            seed=int(backbone.get("seed", 0)),
+        )
     else:
         from diffusers import AutoencoderKLWan
 
         from vidihand.backbone import check_local_folder
 
         folder = check_local_folder(backbone["path"], components=("vae",))
-        vae = AutoencoderKLWan.from_pretrained(str(folder), subfolder="vae", local_files_only=True, use_safetensors=True)
+        vae = AutoencoderKLWan.from_pretrained(
+            str(folder), subfolder="vae", local_files_only=True, use_safetensors=True
+        )
     return vae.float().eval().requires_grad_(False).to(device)
 
 
@@ -138,11 +143,13 @@ class PhaseSettings:
     init_from: str | None = None  # the phase whose final VACE branch this one starts from
 
     @classmethod
-    def from_dict(cls, values: Mapping | None) -> "PhaseSettings":
+    def from_dict(cls, values: Mapping | None) -> PhaseSettings:
         values = dict(values or {})
         unknown = set(values) - set(cls.__dataclass_fields__)
         if unknown:
-            raise ValueError(f"unknown fine-tune phase settings {sorted(unknown)}; known: {sorted(cls.__dataclass_fields__)}")
+            raise ValueError(
+                f"unknown fine-tune phase settings {sorted(unknown)}; known: {sorted(cls.__dataclass_fields__)}"
+            )
         settings = cls(**values)
         if settings.kind not in lat.KINDS:
             raise ValueError(f"phase kind must be one of {lat.KINDS}, got {settings.kind!r}")
@@ -165,7 +172,9 @@ def training_sigmas(shift: float = 5.0, num_train_timesteps: int = 1000) -> torc
     return (shift * s / (1 + (shift - 1) * s)).float()
 
 
-def sample_sigmas(batch: int, generator: torch.Generator, scheme: str = "shifted_grid", shift: float = 5.0) -> torch.Tensor:
+def sample_sigmas(
+    batch: int, generator: torch.Generator, scheme: str = "shifted_grid", shift: float = 5.0
+) -> torch.Tensor:
     """[batch] noise levels sigma in (0, 1] for one training step."""
     if scheme == "shifted_grid":
         grid = training_sigmas(shift)
@@ -193,9 +202,16 @@ def loss_weights(sigmas: torch.Tensor, weighting: str = "wan", shift: float = 5.
     return ((bell(sigmas.double() * 1000) - floor) * scale).clamp_min(0).to(sigmas.dtype)
 
 
-def flow_matching_loss(model, x0: torch.Tensor, context: torch.Tensor, text: torch.Tensor, sigmas: torch.Tensor,
-                       noise: torch.Tensor, weights: torch.Tensor | None = None,
-                       autocast_dtype: torch.dtype | None = None) -> torch.Tensor:
+def flow_matching_loss(
+    model,
+    x0: torch.Tensor,
+    context: torch.Tensor,
+    text: torch.Tensor,
+    sigmas: torch.Tensor,
+    noise: torch.Tensor,
+    weights: torch.Tensor | None = None,
+    autocast_dtype: torch.dtype | None = None,
+) -> torch.Tensor:
     """Weighted flow-matching loss of one batch (scalar float32).
 
     model:   WanVACETransformer3DModel (or its DDP/FSDP wrapper); called through its own forward, so
@@ -209,11 +225,19 @@ def flow_matching_loss(model, x0: torch.Tensor, context: torch.Tensor, text: tor
     x_t = (1 - s) * x0 + s * noise
     target = noise - x0  # the velocity dx_t / dsigma
     timestep = sigmas * 1000.0  # float t on the training grid (not rounded: x_t uses the same sigma)
-    amp = (torch.autocast(device_type=x0.device.type, dtype=autocast_dtype) if autocast_dtype is not None
-           else contextlib.nullcontext())
+    amp = (
+        torch.autocast(device_type=x0.device.type, dtype=autocast_dtype)
+        if autocast_dtype is not None
+        else contextlib.nullcontext()
+    )
     with amp:
-        velocity = model(hidden_states=x_t, timestep=timestep, encoder_hidden_states=text,
-                         control_hidden_states=context, return_dict=False)[0]
+        velocity = model(
+            hidden_states=x_t,
+            timestep=timestep,
+            encoder_hidden_states=text,
+            control_hidden_states=context,
+            return_dict=False,
+        )[0]
     per_sample = (velocity.float() - target.float()).pow(2).mean(dim=(1, 2, 3, 4))
     if weights is not None:
         per_sample = per_sample * weights.to(per_sample)
@@ -260,17 +284,30 @@ class LatentBatches:
     def __init__(self, root: str | Path, settings: PhaseSettings, rank: int = 0, world_size: int = 1):
         self.cache = lat.LatentCache(root)
         self.kind = settings.kind
-        rows = [r for r in self.cache.index().to_pylist()
-                if r["split"] == settings.split and settings.kind in r["kinds"]
-                and (not settings.datasets or r["dataset"] in settings.datasets)]
+        rows = [
+            r
+            for r in self.cache.index().to_pylist()
+            if r["split"] == settings.split
+            and settings.kind in r["kinds"]
+            and (not settings.datasets or r["dataset"] in settings.datasets)
+        ]
         if not rows:
-            raise ValueError(f"{root}: no {settings.kind} latents for split {settings.split!r}"
-                             + (f" in datasets {settings.datasets}" if settings.datasets else "")
-                             + "; run stage=encode, or check the phase's split/datasets/kind")
+            raise ValueError(
+                f"{root}: no {settings.kind} latents for split {settings.split!r}"
+                + (f" in datasets {settings.datasets}" if settings.datasets else "")
+                + "; run stage=encode, or check the phase's split/datasets/kind"
+            )
         self.rows = rows
-        self.sampler = GridBatchSampler([r["dataset"] for r in rows], [r["grid"] for r in rows], settings.batch_size,
-                                        seed=settings.seed, rank=rank, world_size=world_size,
-                                        dataset_weights=settings.dataset_weights, drop_last=True)
+        self.sampler = GridBatchSampler(
+            [r["dataset"] for r in rows],
+            [r["grid"] for r in rows],
+            settings.batch_size,
+            seed=settings.seed,
+            rank=rank,
+            world_size=world_size,
+            dataset_weights=settings.dataset_weights,
+            drop_last=True,
+        )
         self._inactive: dict[str, np.ndarray] = {}
 
     def read(self, positions: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -297,8 +334,17 @@ class LatentBatches:
 # --------------------------------------------------------------------------- checkpoints
 
 
-def save_checkpoint(out_dir: Path, transformer, vace_state: dict | None, optim_state: dict, step: int,
-                    position: tuple[int, int], config_hash: str, losses: dict, extra: dict | None = None) -> Path:
+def save_checkpoint(
+    out_dir: Path,
+    transformer,
+    vace_state: dict | None,
+    optim_state: dict,
+    step: int,
+    position: tuple[int, int],
+    config_hash: str,
+    losses: dict,
+    extra: dict | None = None,
+) -> Path:
     """Rank 0: the VACE branch + training state, atomically; returns the folder."""
     from safetensors.torch import save_file
 
@@ -312,9 +358,20 @@ def save_checkpoint(out_dir: Path, transformer, vace_state: dict | None, optim_s
     else:  # gathered from FSDP shards
         save_file({k: v.detach().cpu().contiguous() for k, v in vace_state.items()}, str(tmp / VACE_FILE))
     torch.save(optim_state, tmp / OPTIM_FILE)
-    (tmp / STATE_FILE).write_text(json.dumps({"step": step, "epoch": position[0], "batches_done": position[1],
-                                              "config_hash": config_hash, "losses": losses,
-                                              "saved_at": time.time(), **(extra or {})}, indent=1))
+    (tmp / STATE_FILE).write_text(
+        json.dumps(
+            {
+                "step": step,
+                "epoch": position[0],
+                "batches_done": position[1],
+                "config_hash": config_hash,
+                "losses": losses,
+                "saved_at": time.time(),
+                **(extra or {}),
+            },
+            indent=1,
+        )
+    )
     final = root / name
     shutil.rmtree(final, ignore_errors=True)
     os.replace(tmp, final)
@@ -340,9 +397,12 @@ def _gather_state(wrapped, optimizer, scheduler) -> tuple[dict | None, dict]:
     from torch.distributed.fsdp import FullOptimStateDictConfig, FullStateDictConfig, StateDictType
     from torch.distributed.fsdp import FullyShardedDataParallel as FSDP
 
-    with FSDP.state_dict_type(wrapped, StateDictType.FULL_STATE_DICT,
-                              FullStateDictConfig(offload_to_cpu=True, rank0_only=True),
-                              FullOptimStateDictConfig(offload_to_cpu=True, rank0_only=True)):
+    with FSDP.state_dict_type(
+        wrapped,
+        StateDictType.FULL_STATE_DICT,
+        FullStateDictConfig(offload_to_cpu=True, rank0_only=True),
+        FullOptimStateDictConfig(offload_to_cpu=True, rank0_only=True),
+    ):
         full = wrapped.state_dict()
         optim = FSDP.optim_state_dict(wrapped, optimizer)
     vace = {k: v for k, v in full.items() if k.startswith(("vace_blocks.", "vace_patch_embedding."))}
@@ -368,8 +428,18 @@ def probe_loss(model, batches: LatentBatches, text: torch.Tensor, device, autoca
     x0, context = batches.read([0])
     generator = step_generator(seed, -1, -1)
     noise = torch.randn(x0.shape, generator=generator)
-    losses = [flow_matching_loss(model, x0.to(device), context.to(device), text[:1], torch.tensor([s], device=device),
-                                 noise.to(device), autocast_dtype=autocast_dtype) for s in PROBE_SIGMAS]
+    losses = [
+        flow_matching_loss(
+            model,
+            x0.to(device),
+            context.to(device),
+            text[:1],
+            torch.tensor([s], device=device),
+            noise.to(device),
+            autocast_dtype=autocast_dtype,
+        )
+        for s in PROBE_SIGMAS
+    ]
     return float(torch.stack(losses).mean())
 
 
@@ -402,7 +472,9 @@ def train_vace_phase(
     autocast_dtype = {"fp32": None, "bf16": torch.bfloat16}[precision]
 
     # 1. The transformer in float32, VACE branch from the previous phase, only that branch trainable.
-    transformer = build_backbone(dict(backbone) | {"precision": "fp32", "vace_checkpoint": None}, device=device).transformer
+    transformer = build_backbone(
+        dict(backbone) | {"precision": "fp32", "vace_checkpoint": None}, device=device
+    ).transformer
     if init_checkpoint:
         apply_vace_checkpoint(transformer, init_checkpoint)
     params = trainable_vace_parameters(transformer)
@@ -416,8 +488,10 @@ def train_vace_phase(
     if resumed is not None:
         state = json.loads((resumed / STATE_FILE).read_text())
         if state["config_hash"] != config_hash:
-            raise ValueError(f"{resumed}: checkpoint of another fine-tune config ({state['config_hash'][:12]} vs "
-                             f"{config_hash[:12]}); use another paths.root or force=true")
+            raise ValueError(
+                f"{resumed}: checkpoint of another fine-tune config ({state['config_hash'][:12]} vs "
+                f"{config_hash[:12]}); use another paths.root or force=true"
+            )
         apply_vace_checkpoint(transformer, resumed / VACE_FILE)
         step, position = int(state["step"]), (int(state["epoch"]), int(state["batches_done"]))
     batches = LatentBatches(latents_root, settings, rank, world_size)
@@ -432,7 +506,8 @@ def train_vace_phase(
         params = [p for p in wrapped.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=settings.lr, weight_decay=settings.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda s: cosine_with_warmup(s, settings.warmup_steps, settings.steps, settings.min_lr_ratio))
+        optimizer, lambda s: cosine_with_warmup(s, settings.warmup_steps, settings.steps, settings.min_lr_ratio)
+    )
     if resumed is not None:
         extra = torch.load(resumed / OPTIM_FILE, weights_only=True)
         _load_optimizer(wrapped, optimizer, extra)
@@ -449,8 +524,16 @@ def train_vace_phase(
         noise = torch.randn(x0.shape, generator=generator)
         weights = loss_weights(sigmas, settings.loss_weighting, settings.shift)
         text = text_one.expand(len(positions), -1, -1)
-        loss = flow_matching_loss(wrapped, x0.to(device), context.to(device), text, sigmas.to(device),
-                                  noise.to(device), weights.to(device), autocast_dtype)
+        loss = flow_matching_loss(
+            wrapped,
+            x0.to(device),
+            context.to(device),
+            text,
+            sigmas.to(device),
+            noise.to(device),
+            weights.to(device),
+            autocast_dtype,
+        )
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if settings.grad_clip > 0 and _is_fsdp(wrapped):
@@ -466,8 +549,17 @@ def train_vace_phase(
         if step % settings.checkpoint_every == 0 or step == settings.steps or step == stop_at:
             vace_state, optim_state = _gather_state(wrapped, optimizer, scheduler)
             if rank == 0:
-                save_checkpoint(out_dir, transformer, vace_state, optim_state, step, (epoch, done), config_hash, last,
-                                {"probe_start": probe_start})
+                save_checkpoint(
+                    out_dir,
+                    transformer,
+                    vace_state,
+                    optim_state,
+                    step,
+                    (epoch, done),
+                    config_hash,
+                    last,
+                    {"probe_start": probe_start},
+                )
             barrier()
             if os.environ.get(CRASH_AT_STEP_ENV) == str(step):
                 os._exit(137)  # what kill -9 leaves: this step's checkpoint, nothing after

@@ -6,6 +6,7 @@ with no half-pixel shift, rotations as 3×3 matrices, 6D = the first two *column
 Every public function takes torch tensors; the ones marked "np or torch" also take numpy arrays
 and then return numpy arrays (computed in torch, in the input's float precision).
 """
+
 from __future__ import annotations
 
 import functools

@@ -6,6 +6,7 @@ fingertip vertices thumb 745, index 317, middle 444, ring 556, pinky 673, reorde
 `MANO_TO_OPENPOSE`; outputs are root-relative (wrist joint at the origin); `hand_pose` holds the
 15 joint rotations relative to the *flat* hand (`hands_mean` is never added).
 """
+
 from __future__ import annotations
 
 import codecs
@@ -180,8 +181,9 @@ def load_mano_pickle(path: str | Path) -> dict:
     """Read a MANO pickle (Python 2 or 3) with the restricted unpickler; values become numpy arrays."""
     path = Path(path)
     if not path.is_file():
-        raise HandModelError(f"{path}: MANO file not found; point hand_model.path at the folder holding "
-                             "MANO_RIGHT.pkl and MANO_LEFT.pkl")
+        raise HandModelError(
+            f"{path}: MANO file not found; point hand_model.path at the folder holding MANO_RIGHT.pkl and MANO_LEFT.pkl"
+        )
     raw = path.read_bytes()
     try:
         data = _RestrictedUnpickler(io.BytesIO(raw), encoding="latin1").load()
@@ -217,8 +219,9 @@ def fix_left_shapedirs(left: dict, right: dict, where: str = "MANO_LEFT.pkl") ->
     if np.abs(lx - rx).sum() < np.abs(lx + rx).sum():
         left["shapedirs"] = left["shapedirs"].copy()
         left["shapedirs"][:, 0, :] *= -1
-        logger.info("%s: left shapedirs x-row matched the right model's; negated it (MANO left-hand "
-                    "shapedirs bug)", where)
+        logger.info(
+            "%s: left shapedirs x-row matched the right model's; negated it (MANO left-hand shapedirs bug)", where
+        )
         return True
     return False
 
@@ -283,8 +286,18 @@ class HandOutput:
 class HandModel(nn.Module):
     """Differentiable MANO layer: (global_orient, hand_pose, betas) → root-relative vertices, joints."""
 
-    def __init__(self, side: str, v_template, shapedirs, posedirs, j_regressor, weights, faces,
-                 parents=MANO_PARENTS, tip_vertex_ids=TIP_VERTEX_IDS):
+    def __init__(
+        self,
+        side: str,
+        v_template,
+        shapedirs,
+        posedirs,
+        j_regressor,
+        weights,
+        faces,
+        parents=MANO_PARENTS,
+        tip_vertex_ids=TIP_VERTEX_IDS,
+    ):
         super().__init__()
         if side not in MANO_FILES:
             raise ValueError(f"side must be 'left' or 'right', got {side!r}")
@@ -302,7 +315,7 @@ class HandModel(nn.Module):
         self.register_buffer("weights", torch.as_tensor(np.asarray(weights), **f64))
 
     @classmethod
-    def from_mano(cls, path: str | Path, side: str) -> "HandModel":
+    def from_mano(cls, path: str | Path, side: str) -> HandModel:
         """Load from a folder with MANO_RIGHT.pkl / MANO_LEFT.pkl, or from one such file."""
         if side not in MANO_FILES:
             raise ValueError(f"side must be 'left' or 'right', got {side!r}")
@@ -310,22 +323,32 @@ class HandModel(nn.Module):
         file = path / MANO_FILES[side] if path.is_dir() else path
         other_name = MANO_FILES["left" if side == "right" else "right"]
         if file.name == other_name:
-            raise HandModelError(f"{file}: asked for the {side} hand but the file is {other_name}; "
-                                 f"pass the folder or {MANO_FILES[side]}")
+            raise HandModelError(
+                f"{file}: asked for the {side} hand but the file is {other_name}; pass the folder or {MANO_FILES[side]}"
+            )
         data = load_mano_pickle(file)
         if side == "left":
             right_file = file.parent / MANO_FILES["right"]
             if right_file.is_file():
                 fix_left_shapedirs(data, load_mano_pickle(right_file), where=str(file))
             else:
-                logger.warning("%s: no %s beside it, so the left shapedirs sign bug cannot be checked",
-                               file, MANO_FILES["right"])
+                logger.warning(
+                    "%s: no %s beside it, so the left shapedirs sign bug cannot be checked", file, MANO_FILES["right"]
+                )
         parents = np.asarray(data["kintree_table"])[0].astype(np.int64)
         parents[0] = -1  # the root's stored parent is an arbitrary sentinel (often 2**32 − 1)
         if tuple(parents) != MANO_PARENTS:
             raise HandModelError(f"{file}: kinematic tree {parents.tolist()} is not MANO's {list(MANO_PARENTS)}")
-        return cls(side, data["v_template"], data["shapedirs"], data["posedirs"], data["J_regressor"],
-                   data["weights"], data["f"], parents=parents)
+        return cls(
+            side,
+            data["v_template"],
+            data["shapedirs"],
+            data["posedirs"],
+            data["J_regressor"],
+            data["weights"],
+            data["f"],
+            parents=parents,
+        )
 
     def forward(self, global_orient: torch.Tensor, hand_pose: torch.Tensor, betas: torch.Tensor) -> HandOutput:
         """global_orient [B, 3, 3], hand_pose [B, 15, 3, 3] (flat-hand relative), betas [B, 10]."""

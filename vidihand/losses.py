@@ -13,10 +13,12 @@ joint-only labels have none). Every masked mean divides by max(count, 1) over th
 masked entries are replaced (not multiplied) by zero, and non-finite placeholders of missing
 labels are zeroed before use (Targets.finite), so they leak into neither loss nor gradient.
 """
+
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
-from typing import Any, Mapping
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -75,18 +77,22 @@ class Targets:
         """M / e*: [B, T, 2] bool — a present hand with at least one joint on screen."""
         return self.presence.bool() & (self.joints_onscreen.bool() & self.presence.bool()[..., None]).any(-1)
 
-    def finite(self) -> "Targets":
+    def finite(self) -> Targets:
         """Non-finite placeholders (NaN for a missing label) replaced by 0. Masking by `where`
         alone is not enough: the backward of |pred - NaN| is 0 * NaN = NaN."""
         return replace(
-            self, **{k: torch.nan_to_num(v, nan=0.0, posinf=0.0, neginf=0.0) if v.is_floating_point() else v
-                     for k, v in vars(self).items()}
+            self,
+            **{
+                k: torch.nan_to_num(v, nan=0.0, posinf=0.0, neginf=0.0) if v.is_floating_point() else v
+                for k, v in vars(self).items()
+            },
         )
 
-    def to(self, device=None, dtype=None) -> "Targets":
+    def to(self, device=None, dtype=None) -> Targets:
         """Move to a device; `dtype` converts the floating fields only (masks stay bool)."""
         return replace(
-            self, **{k: v.to(device=device, dtype=dtype if v.is_floating_point() else None) for k, v in vars(self).items()}
+            self,
+            **{k: v.to(device=device, dtype=dtype if v.is_floating_point() else None) for k, v in vars(self).items()},
         )
 
     @classmethod
@@ -101,7 +107,7 @@ class Targets:
         hand_pose: torch.Tensor | None = None,
         betas: torch.Tensor | None = None,
         has_mano: torch.Tensor | None = None,
-    ) -> "Targets":
+    ) -> Targets:
         """Derive the 2D targets and masks from camera-frame joints.
 
         joints3d [B,T,2,21,3]; presence [B,T,2]; intrinsics [B,4]; image_size [B,2] unpadded
@@ -134,8 +140,10 @@ class Targets:
 def training_solve_mask(targets: Targets, grid_hw: tuple[int, int]) -> torch.Tensor:
     """M_dir [B, T, 2, 21] from ground truth: the training-time gate of the in-plane solve and
     of L_2D (pass it as HandDecoder(..., solve_mask=...))."""
-    return targets.joints_onscreen.bool() & targets.presence.bool()[..., None] & heatmap_representable(
-        targets.joints2d, grid_hw
+    return (
+        targets.joints_onscreen.bool()
+        & targets.presence.bool()[..., None]
+        & heatmap_representable(targets.joints2d, grid_hw)
     )
 
 
@@ -166,7 +174,7 @@ class LossConfig:
             raise ValueError(f"LossConfig.rotation_loss must be 'geodesic' or 'mse', got {self.rotation_loss!r}.")
 
     @classmethod
-    def from_dict(cls, values: Mapping[str, Any] | None) -> "LossConfig":
+    def from_dict(cls, values: Mapping[str, Any] | None) -> LossConfig:
         """Accepts {weights: {...}, enabled: {...}, disable: [names], rotation_loss, ...}."""
         values = dict(values or {})
         disable = values.pop("disable", []) or []

@@ -13,17 +13,24 @@ Co-Predicted Hands"). Every step is vectorised over the whole corpus:
 
 Units inside: meters, pixels, radians. Reported: mm, px, degrees, m, mm/frame².
 """
+
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Mapping
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
 from cache_schema.tables import (
-    NUM_JOINTS, NUM_VERTICES, SIDES, TableError, hand_array, validate_cameras, validate_hands,
+    NUM_JOINTS,
+    NUM_VERTICES,
+    SIDES,
+    TableError,
+    hand_array,
+    validate_cameras,
+    validate_hands,
 )
 from vidihand.geometry import geodesic_distance, procrustes_align, project_points
 
@@ -114,7 +121,10 @@ class _Cameras:
 
 def _resolve_cameras(cameras: pa.Table) -> _Cameras:
     validate_cameras(cameras)
-    col = lambda name: np.asarray(cameras.column(name).to_numpy(zero_copy_only=False), dtype=np.float64)
+
+    def col(name):
+        return np.asarray(cameras.column(name).to_numpy(zero_copy_only=False), dtype=np.float64)
+
     num_frames = np.asarray(cameras.column("num_frames").to_numpy(zero_copy_only=False), dtype=np.int64)
     first = np.concatenate([[0], np.cumsum(num_frames)])[:-1].astype(np.int64)  # [S]
     return _Cameras(
@@ -163,7 +173,9 @@ class _Hands:
 def _resolve_hands(table: pa.Table, cams: _Cameras, rows: np.ndarray, where: str, box_scale: float | None) -> _Hands:
     whole = len(rows) == table.num_rows and (len(rows) == 0 or rows[-1] == len(rows) - 1)  # rows ascending
     sub = table if whole else table.take(pa.array(rows, pa.int64()))  # skip copying a whole mesh column
-    segment = np.asarray(pc.index_in(sub.column("segment_id"), value_set=cams.segment_ids).to_numpy(zero_copy_only=False))
+    segment = np.asarray(
+        pc.index_in(sub.column("segment_id"), value_set=cams.segment_ids).to_numpy(zero_copy_only=False)
+    )
     frame = np.asarray(sub.column("frame").to_numpy(zero_copy_only=False), dtype=np.int64)
     side = np.asarray(pc.equal(sub.column("side"), "right").to_numpy(zero_copy_only=False), dtype=np.int64)
     segment = segment.astype(np.int64)
@@ -171,10 +183,19 @@ def _resolve_hands(table: pa.Table, cams: _Cameras, rows: np.ndarray, where: str
     K, size = cams.K[segment], cams.size[segment]
     on = joints_on_screen(joints, K, size)
     hands = _Hands(
-        table=table, where=where, row=rows, segment=segment, frame=frame, side=side,
+        table=table,
+        where=where,
+        row=rows,
+        segment=segment,
+        frame=frame,
+        side=side,
         key=2 * (cams.first_frame[segment] + frame) + side,
         score=np.asarray(sub.column("score").to_numpy(zero_copy_only=False), dtype=np.float64),
-        joints=joints, K=K, size=size, on_screen=on.any(axis=1), joint_on_screen=on,
+        joints=joints,
+        K=K,
+        size=size,
+        on_screen=on.any(axis=1),
+        joint_on_screen=on,
         rotations=hand_array(sub, "global_orient"),
     )
     if box_scale is not None:
@@ -262,8 +283,14 @@ def _detect(cams: _Cameras, gt: _Hands, predictions: pa.Table, cameras: pa.Table
     matched = np.zeros(len(pred.key), bool)
     matched[gt_match[gt_match >= 0]] = True  # includes predictions consumed by off-screen GT
     return _Detection(
-        cams, gt, pred, gt_match, gt_iou,
-        tp=gt.on_screen & (gt_match >= 0), fn=gt.on_screen & (gt_match < 0), fp=~matched & pred.on_screen,
+        cams,
+        gt,
+        pred,
+        gt_match,
+        gt_iou,
+        tp=gt.on_screen & (gt_match >= 0),
+        fn=gt.on_screen & (gt_match < 0),
+        fp=~matched & pred.on_screen,
     )
 
 
@@ -278,7 +305,8 @@ def _per_side(det: _Detection) -> dict:
     out = {}
     for code, side in enumerate(SIDES):
         out[side] = _detection_scores(
-            int((det.tp & (det.gt.side == code)).sum()), int((det.fn & (det.gt.side == code)).sum()),
+            int((det.tp & (det.gt.side == code)).sum()),
+            int((det.fn & (det.gt.side == code)).sum()),
             int((det.fp & (det.pred.side == code)).sum()),
         )
     return out
@@ -322,7 +350,8 @@ def _placeholder_errors(gt: _Hands, idx: np.ndarray, gt_orient: np.ndarray, hand
     raw = mean_joint_distance(canon, root_relative(gt.joints[idx])) * 1000.0
     count = gt.joint_on_screen[idx].sum(axis=1)
     return {
-        "mpjpe": raw, "pa_mpjpe": raw.copy(),
+        "mpjpe": raw,
+        "pa_mpjpe": raw.copy(),
         "go": np.degrees(geodesic_distance(np.tile(np.eye(3), (len(idx), 1, 1)), gt_orient)),
         "ct": np.linalg.norm(gt.joints[idx, 0], axis=-1),
         "epe_sum": np.hypot(gt.size[idx, 0], gt.size[idx, 1]) * count,
@@ -387,9 +416,12 @@ def evaluate_details(ground_truth: pa.Table, predictions: pa.Table, cameras: pa.
 
     # 4. per-sample errors: TPs against their match, FNs against the canonical placeholder
     errs_tp = _pair_errors(
-        pred.joints[tp_pred], pred.orient(tp_pred, "GO-p needs the predicted wrist rotation of every TP"),
-        gt.joints[tp_idx], gt.orient(tp_idx, "GO-p needs the wrist rotation of every on-screen ground-truth hand"),
-        gt.K[tp_idx], gt.size[tp_idx],
+        pred.joints[tp_pred],
+        pred.orient(tp_pred, "GO-p needs the predicted wrist rotation of every TP"),
+        gt.joints[tp_idx],
+        gt.orient(tp_idx, "GO-p needs the wrist rotation of every on-screen ground-truth hand"),
+        gt.K[tp_idx],
+        gt.size[tp_idx],
     )
     errs_fn = _placeholder_errors(
         gt, fn_idx, gt.orient(fn_idx, "GO-p needs the wrist rotation of every on-screen ground-truth hand"), hand_models
@@ -410,7 +442,8 @@ def evaluate_details(ground_truth: pa.Table, predictions: pa.Table, cameras: pa.
     for name in ("mpjpe", "pa_mpjpe", "go", "ct"):
         metrics[f"{name}_p"] = _mean_or_none(errs_tp[name].sum() + errs_fn[name].sum(), n)
     metrics["epe_p"] = _mean_or_none(
-        errs_tp["epe_sum"].sum() + errs_fn["epe_sum"].sum(), int(errs_tp["epe_count"].sum() + errs_fn["epe_count"].sum())
+        errs_tp["epe_sum"].sum() + errs_fn["epe_sum"].sum(),
+        int(errs_tp["epe_count"].sum() + errs_fn["epe_count"].sum()),
     )
     jit = jitter_samples(gt.segment[tp_idx], gt.side[tp_idx], gt.frame[tp_idx], pred.joints[tp_pred])
     metrics["jitter"] = _mean_or_none(jit.sum() * 1000.0, len(jit))
@@ -428,35 +461,45 @@ def _details(det: _Detection, tp_idx, fn_idx, errs_tp, errs_fn) -> EvaluationDet
     idx = np.concatenate([tp_idx, fn_idx])
     order = np.argsort(gt.key[idx], kind="stable")
     idx = idx[order]
-    cat = lambda name: np.concatenate([errs_tp[name], errs_fn[name]])[order]
+
+    def cat(name):
+        return np.concatenate([errs_tp[name], errs_fn[name]])[order]
+
     epe_count = cat("epe_count")
     pred_row = np.full(len(idx), -1, np.int64)
     pred_row[: len(tp_idx)] = det.pred.row[det.gt_match[tp_idx]]
-    samples = pa.table({
-        "segment_id": cams.segment_ids.take(pa.array(gt.segment[idx])),
-        "frame": pa.array(gt.frame[idx], pa.int32()),
-        "side": pa.array(np.asarray(SIDES, dtype=object)[gt.side[idx]].tolist(), pa.string()),
-        "status": pa.array(["tp"] * len(tp_idx) + ["fn"] * len(fn_idx), pa.string()).take(pa.array(order)),
-        "gt_row": pa.array(gt.row[idx]),
-        "pred_row": pa.array(pred_row[order]),
-        "iou": pa.array(det.gt_iou[idx]),
-        **{name: pa.array(cat(name)) for name in ("mpjpe", "pa_mpjpe", "go", "ct")},
-        "epe": pa.array(cat("epe_sum") / np.maximum(epe_count, 1)),
-        "visible_fraction": pa.array(gt.joint_on_screen[idx].sum(axis=1) / NUM_JOINTS),
-    })
+    samples = pa.table(
+        {
+            "segment_id": cams.segment_ids.take(pa.array(gt.segment[idx])),
+            "frame": pa.array(gt.frame[idx], pa.int32()),
+            "side": pa.array(np.asarray(SIDES, dtype=object)[gt.side[idx]].tolist(), pa.string()),
+            "status": pa.array(["tp"] * len(tp_idx) + ["fn"] * len(fn_idx), pa.string()).take(pa.array(order)),
+            "gt_row": pa.array(gt.row[idx]),
+            "pred_row": pa.array(pred_row[order]),
+            "iou": pa.array(det.gt_iou[idx]),
+            **{name: pa.array(cat(name)) for name in ("mpjpe", "pa_mpjpe", "go", "ct")},
+            "epe": pa.array(cat("epe_sum") / np.maximum(epe_count, 1)),
+            "visible_fraction": pa.array(gt.joint_on_screen[idx].sum(axis=1) / NUM_JOINTS),
+        }
+    )
     n_keys = 2 * cams.total_frames
-    count = lambda keys: np.bincount(keys, minlength=n_keys)
+
+    def count(keys):
+        return np.bincount(keys, minlength=n_keys)
+
     key = np.arange(n_keys)
     segment = np.searchsorted(cams.first_frame, key // 2, side="right") - 1
-    frames = pa.table({
-        "segment_id": cams.segment_ids.take(pa.array(segment)),
-        "frame": pa.array(key // 2 - cams.first_frame[segment], pa.int32()),
-        "side": pa.array(np.asarray(SIDES, dtype=object)[key % 2].tolist(), pa.string()),
-        "gt_on_screen": pa.array(count(gt.key[gt.on_screen]) > 0),
-        "tp": pa.array(count(gt.key[det.tp]).astype(np.int32)),
-        "fn": pa.array(count(gt.key[det.fn]).astype(np.int32)),
-        "fp": pa.array(count(det.pred.key[det.fp]).astype(np.int32)),
-    })
+    frames = pa.table(
+        {
+            "segment_id": cams.segment_ids.take(pa.array(segment)),
+            "frame": pa.array(key // 2 - cams.first_frame[segment], pa.int32()),
+            "side": pa.array(np.asarray(SIDES, dtype=object)[key % 2].tolist(), pa.string()),
+            "gt_on_screen": pa.array(count(gt.key[gt.on_screen]) > 0),
+            "tp": pa.array(count(gt.key[det.tp]).astype(np.int32)),
+            "fn": pa.array(count(gt.key[det.fn]).astype(np.int32)),
+            "fp": pa.array(count(det.pred.key[det.fp]).astype(np.int32)),
+        }
+    )
     return EvaluationDetails(samples=samples, frames=frames)
 
 
@@ -499,8 +542,12 @@ def _identity_errors(cams: _Cameras, gt: _Hands, table: pa.Table, cameras: pa.Ta
     gi = np.flatnonzero(has)
     pi = best[pos[gi]]
     errs = _pair_errors(
-        pred.joints[pi], pred.orient(pi, "GO needs the predicted wrist rotation"),
-        gt.joints[gi], gt.orient(gi, "GO needs the ground-truth wrist rotation"), gt.K[gi], gt.size[gi],
+        pred.joints[pi],
+        pred.orient(pi, "GO needs the predicted wrist rotation"),
+        gt.joints[gi],
+        gt.orient(gi, "GO needs the ground-truth wrist rotation"),
+        gt.K[gi],
+        gt.size[gi],
     )
     out = {"has": has}
     for name, values in errs.items():
@@ -534,29 +581,44 @@ def co_predicted_comparison(
         raise ValueError(f"reference method {reference!r} is not among the predictions {names}")
     errs = {n: _identity_errors(cams, gt, predictions[n], cameras, f"predictions of {n}") for n in names}
     if reference is None:
-        pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
+        pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1 :]]
     else:
         pairs = [(n, reference) for n in names if n != reference]
     out = []
     for a, b in pairs:
         mask = errs[a]["has"] & errs[b]["has"]
-        out.append({"a": a, "b": b, "samples": int(mask.sum()),
-                    "a_metrics": _pair_summary(errs[a], mask), "b_metrics": _pair_summary(errs[b], mask)})
+        out.append(
+            {
+                "a": a,
+                "b": b,
+                "samples": int(mask.sum()),
+                "a_metrics": _pair_summary(errs[a], mask),
+                "b_metrics": _pair_summary(errs[b], mask),
+            }
+        )
     return out
 
 
 def compare_methods(
-    ground_truth: pa.Table, predictions: Mapping[str, pa.Table], cameras: pa.Table,
-    hand_models: Mapping, reference: str | None = None,
+    ground_truth: pa.Table,
+    predictions: Mapping[str, pa.Table],
+    cameras: pa.Table,
+    hand_models: Mapping,
+    reference: str | None = None,
 ) -> dict:
     """Everything the paper reports across methods: {"metrics": {name: evaluate(...)},
     "per_side_f1": per_side_f1_table(...), "co_predicted": co_predicted_comparison(...)}."""
     metrics = {n: evaluate(ground_truth, t, cameras, hand_models) for n, t in predictions.items()}
     # Same numbers as per_side_f1_table, read off the evaluations instead of matching again.
-    per_side = {n: {"left": m["per_side"]["left"]["f1"], "right": m["per_side"]["right"]["f1"], "total": m["f1"]}
-                for n, m in metrics.items()}
-    return {"metrics": metrics, "per_side_f1": per_side,
-            "co_predicted": co_predicted_comparison(ground_truth, predictions, cameras, reference)}
+    per_side = {
+        n: {"left": m["per_side"]["left"]["f1"], "right": m["per_side"]["right"]["f1"], "total": m["f1"]}
+        for n, m in metrics.items()
+    }
+    return {
+        "metrics": metrics,
+        "per_side_f1": per_side,
+        "co_predicted": co_predicted_comparison(ground_truth, predictions, cameras, reference),
+    }
 
 
 def metrics_to_jsonable(value):

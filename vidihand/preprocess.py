@@ -4,6 +4,7 @@ Resize to a fixed height keeping the aspect ratio (intrinsics scaled), then pad 
 with black to multiples of 16 (intrinsics unchanged: padding adds pixels after the image, it
 moves no pixel). The unpadded size is what metrics use as the image bounds.
 """
+
 from __future__ import annotations
 
 import math
@@ -40,10 +41,13 @@ def frame_geometry(width: int, height: int, target_height: int, pad_multiple: in
     # 854×480, the size the paper reports (853.3 rounds to 854, not 853).
     new_w = max(2, 2 * int(math.floor(width * new_h / height / 2 + 0.5)))
     return FrameGeometry(
-        width=new_w, height=new_h,
-        padded_width=_round_up(new_w, pad_multiple), padded_height=_round_up(new_h, pad_multiple),
+        width=new_w,
+        height=new_h,
+        padded_width=_round_up(new_w, pad_multiple),
+        padded_height=_round_up(new_h, pad_multiple),
         # Per-axis scales from the integer sizes, so a pixel edge maps exactly to a pixel edge.
-        scale_x=new_w / width, scale_y=new_h / height,
+        scale_x=new_w / width,
+        scale_y=new_h / height,
     )
 
 
@@ -52,8 +56,9 @@ def preprocess_frame(frame: np.ndarray, geometry: FrameGeometry) -> np.ndarray:
     h, w = frame.shape[:2]
     if (w, h) != (geometry.width, geometry.height):
         shrinking = geometry.width < w
-        frame = cv2.resize(frame, (geometry.width, geometry.height),
-                           interpolation=cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR)
+        frame = cv2.resize(
+            frame, (geometry.width, geometry.height), interpolation=cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR
+        )
     out = np.zeros((geometry.padded_height, geometry.padded_width, 3), dtype=np.uint8)
     out[: geometry.height, : geometry.width] = frame
     return out

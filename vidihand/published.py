@@ -4,13 +4,21 @@ Transcribed from `shared/paper/vidihand.tex`: the main comparison table ("Compar
 egocentric benchmarks", tab:main-comparison) and the supplementary per-side detection F1 table
 (tab:detection-summary). These are the paper's numbers, not ones this code computed.
 """
+
 from __future__ import annotations
 
 # Column order of the paper's main table (keys as in vidihand.metrics output).
 COLUMNS = ("facc", "recall", "f1", "mpjpe_p", "pa_mpjpe_p", "epe_p", "go_p", "ct_p", "jitter")
 COLUMN_TITLES = {
-    "facc": "FAcc", "recall": "Recall", "f1": "F1", "mpjpe_p": "MPJPE-p (mm)", "pa_mpjpe_p": "PA-MPJPE-p (mm)",
-    "epe_p": "EPE-p (px)", "go_p": "GO-p (°)", "ct_p": "CT-p (m)", "jitter": "Jitter (mm/frame²)",
+    "facc": "FAcc",
+    "recall": "Recall",
+    "f1": "F1",
+    "mpjpe_p": "MPJPE-p (mm)",
+    "pa_mpjpe_p": "PA-MPJPE-p (mm)",
+    "epe_p": "EPE-p (px)",
+    "go_p": "GO-p (°)",
+    "ct_p": "CT-p (m)",
+    "jitter": "Jitter (mm/frame²)",
 }
 HIGHER_IS_BETTER = frozenset({"facc", "recall", "f1"})
 OURS = "ViDiHand"

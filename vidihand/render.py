@@ -7,10 +7,11 @@ Pixel convention: pixel (row i, column j) covers [j, j+1) × [i, i+1) in the con
 coordinates of `project_points` (u = fx·x/z + cx, no half-pixel shift), so it is sampled at its
 centre (j + 0.5, i + 0.5) — the same bounds, [0, W) × [0, H), that the evaluator uses.
 """
+
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Mapping, Sequence
 
 import cv2
 import numpy as np
@@ -74,8 +75,9 @@ def _empty(H: int, W: int) -> Raster:
     return Raster(H, W, np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 3)))
 
 
-def rasterize(vertices: np.ndarray, faces: np.ndarray, K, height: int, width: int, near: float = 0.01,
-              cull_back: bool = False) -> Raster:
+def rasterize(
+    vertices: np.ndarray, faces: np.ndarray, K, height: int, width: int, near: float = 0.01, cull_back: bool = False
+) -> Raster:
     """Z-buffer rasterization of a triangle mesh given in the camera frame.
 
     vertices [V, 3] (meters, OpenCV camera frame), faces [F, 3] int, K = (fx, fy, cx, cy).
@@ -121,8 +123,9 @@ def rasterize(vertices: np.ndarray, faces: np.ndarray, K, height: int, width: in
     iz = 1.0 / tz[idx]
     # One row of coefficients per face, so that later stages gather once: [F', 12] =
     # (a0..a2, a_z, b0..b2, b_z, c0..c2, c_z) with 1/z = a_z x + b_z y + c_z.
-    coef = np.concatenate([a, (a * iz).sum(1, keepdims=True), b, (b * iz).sum(1, keepdims=True),
-                           c, (c * iz).sum(1, keepdims=True)], 1)
+    coef = np.concatenate(
+        [a, (a * iz).sum(1, keepdims=True), b, (b * iz).sum(1, keepdims=True), c, (c * iz).sum(1, keepdims=True)], 1
+    )
 
     # 3. Rows: one entry per (face, pixel row) the face spans.
     rows_per_face = (hi_y[idx] - lo_y[idx] + 1).astype(np.int64)
@@ -194,8 +197,14 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
-def lambert(raster: Raster, normals: np.ndarray, faces: np.ndarray, light_dir=(0.0, 0.0, -1.0),
-            ambient: float = 0.35, diffuse: float = 0.65) -> np.ndarray:
+def lambert(
+    raster: Raster,
+    normals: np.ndarray,
+    faces: np.ndarray,
+    light_dir=(0.0, 0.0, -1.0),
+    ambient: float = 0.35,
+    diffuse: float = 0.65,
+) -> np.ndarray:
     """Lambert intensity [N] of each covered pixel of `raster`: ambient + diffuse·|n·l|.
 
     Gouraud: n·l is evaluated at the vertices and interpolated with the perspective-correct
@@ -227,8 +236,13 @@ def _check_frame(frame: np.ndarray) -> np.ndarray:
     return frame
 
 
-def draw_mesh_overlay(frame: np.ndarray, meshes: Sequence[tuple[str, np.ndarray]],
-                      faces: np.ndarray | Mapping[str, np.ndarray], K, alpha: float = 0.6) -> np.ndarray:
+def draw_mesh_overlay(
+    frame: np.ndarray,
+    meshes: Sequence[tuple[str, np.ndarray]],
+    faces: np.ndarray | Mapping[str, np.ndarray],
+    K,
+    alpha: float = 0.6,
+) -> np.ndarray:
     """Alpha-blend shaded hand meshes over `frame` (uint8 [H, W, 3]); returns a new frame.
 
     meshes: [(side, vertices_cam [778, 3]), …]; faces: one [F, 3] array for all, or {side: faces}.
@@ -267,8 +281,9 @@ def _clip_to_near(p: np.ndarray, q: np.ndarray, near: float):
     return p, q
 
 
-def draw_skeleton_overlay(frame: np.ndarray, skeletons: Sequence[tuple[str, np.ndarray]], K,
-                          alpha: float = 0.6, near: float = 0.01) -> np.ndarray:
+def draw_skeleton_overlay(
+    frame: np.ndarray, skeletons: Sequence[tuple[str, np.ndarray]], K, alpha: float = 0.6, near: float = 0.01
+) -> np.ndarray:
     """Alpha-blend hand skeletons (bones + joints, one colour per finger) over `frame`.
 
     skeletons: [(side, joints_cam [21, 3] OpenPose order), …]. Bones are drawn far to near so a

@@ -5,10 +5,11 @@ HOI4D) the paper's published rows are listed beside ours and labelled as publish
 nobody mistakes them for numbers this run computed. Plots use matplotlib's Agg canvas directly
 (no pyplot, no global backend switch), so importing this module changes nothing for a notebook.
 """
+
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Mapping, Sequence
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -18,7 +19,12 @@ from matplotlib.patches import Patch
 
 from vidihand.metrics import EvaluationDetails
 from vidihand.published import (
-    COLUMN_TITLES, COLUMNS, HIGHER_IS_BETTER, SOURCE, published_per_side_f1, published_rows,
+    COLUMN_TITLES,
+    COLUMNS,
+    HIGHER_IS_BETTER,
+    SOURCE,
+    published_per_side_f1,
+    published_rows,
 )
 
 PLOT_FILES = {
@@ -52,21 +58,58 @@ def per_side_table(metrics: Mapping, method_name: str, dataset_name: str) -> lis
     lines = [_row(["Method", "Source", "Side", "Recall", "Precision", "F1", "TP", "FN", "FP"]), _row(["---"] * 9)]
     for side in ("left", "right"):
         s = metrics["per_side"][side]
-        lines.append(_row([f"**{method_name}**", "this run", side, _fmt(s["recall"]), _fmt(s["precision"]),
-                           _fmt(s["f1"]), str(s["tp"]), str(s["fn"]), str(s["fp"])]))
-    lines.append(_row([f"**{method_name}**", "this run", "total", _fmt(metrics["recall"]), _fmt(metrics["precision"]),
-                       _fmt(metrics["f1"]), str(metrics["tp"]), str(metrics["fn"]), str(metrics["fp"])]))
+        lines.append(
+            _row(
+                [
+                    f"**{method_name}**",
+                    "this run",
+                    side,
+                    _fmt(s["recall"]),
+                    _fmt(s["precision"]),
+                    _fmt(s["f1"]),
+                    str(s["tp"]),
+                    str(s["fn"]),
+                    str(s["fp"]),
+                ]
+            )
+        )
+    lines.append(
+        _row(
+            [
+                f"**{method_name}**",
+                "this run",
+                "total",
+                _fmt(metrics["recall"]),
+                _fmt(metrics["precision"]),
+                _fmt(metrics["f1"]),
+                str(metrics["tp"]),
+                str(metrics["fn"]),
+                str(metrics["fp"]),
+            ]
+        )
+    )
     published = published_per_side_f1(dataset_name)
     if published:
-        lines += ["", "Published per-side F1 (paper, supplementary Tab. detection-summary):", "",
-                  _row(["Method", "F1 left", "F1 right", "F1 total"]), _row(["---"] * 4)]
+        lines += [
+            "",
+            "Published per-side F1 (paper, supplementary Tab. detection-summary):",
+            "",
+            _row(["Method", "F1 left", "F1 right", "F1 total"]),
+            _row(["---"] * 4),
+        ]
         for method, f1 in published.items():
             lines.append(_row([method, _fmt(f1["left"]), _fmt(f1["right"]), _fmt(f1["total"])]))
     return lines
 
 
-def write_report(out_dir, metrics: Mapping, details: EvaluationDetails, dataset_name: str, method_name: str,
-                 timeline_segments: int = 4) -> Path:
+def write_report(
+    out_dir,
+    metrics: Mapping,
+    details: EvaluationDetails,
+    dataset_name: str,
+    method_name: str,
+    timeline_segments: int = 4,
+) -> Path:
     """Write OUT/report.md and the PNG plots it links; return the report's path."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -75,23 +118,38 @@ def write_report(out_dir, metrics: Mapping, details: EvaluationDetails, dataset_
     plot_detection_timeline(out / PLOT_FILES["timeline"], details, timeline_segments)
     has_published = bool(published_rows(dataset_name))
     lines = [
-        f"# Evaluation of {method_name} on {dataset_name}", "",
+        f"# Evaluation of {method_name} on {dataset_name}",
+        "",
         "Coverage-aware protocol (EVALUATION.md): every on-screen ground-truth hand is scored; a missed one "
-        "is charged the canonical-hand placeholder. Detection is higher-better, the rest lower-better.", "",
+        "is charged the canonical-hand placeholder. Detection is higher-better, the rest lower-better.",
+        "",
         f"Counts: {metrics['tp']} TP, {metrics['fn']} FN, {metrics['fp']} FP over {metrics['frames']} frames "
-        "with an on-screen ground-truth hand.", "",
-        "## Main metrics", "",
-        *metrics_table(metrics, method_name, dataset_name), "",
+        "with an on-screen ground-truth hand.",
+        "",
+        "## Main metrics",
+        "",
+        *metrics_table(metrics, method_name, dataset_name),
+        "",
     ]
     if has_published:
-        lines += [f"Rows marked *published (paper)* are figures copied from the {SOURCE} for {dataset_name}, "
-                  "computed by the paper's authors on their data — not by this run.", ""]
+        lines += [
+            f"Rows marked *published (paper)* are figures copied from the {SOURCE} for {dataset_name}, "
+            "computed by the paper's authors on their data — not by this run.",
+            "",
+        ]
     lines += [
-        "## Per-side detection", "", *per_side_table(metrics, method_name, dataset_name), "",
-        "## Plots", "",
-        f"![metrics{' against the published rows' if has_published else ''}]({PLOT_FILES['bars']})", "",
-        f"![error versus fraction of visible ground-truth joints]({PLOT_FILES['visibility']})", "",
-        f"![per-frame detection timeline]({PLOT_FILES['timeline']})", "",
+        "## Per-side detection",
+        "",
+        *per_side_table(metrics, method_name, dataset_name),
+        "",
+        "## Plots",
+        "",
+        f"![metrics{' against the published rows' if has_published else ''}]({PLOT_FILES['bars']})",
+        "",
+        f"![error versus fraction of visible ground-truth joints]({PLOT_FILES['visibility']})",
+        "",
+        f"![per-frame detection timeline]({PLOT_FILES['timeline']})",
+        "",
     ]
     path = out / "report.md"
     path.write_text("\n".join(lines), encoding="utf-8")
@@ -99,7 +157,7 @@ def write_report(out_dir, metrics: Mapping, details: EvaluationDetails, dataset_
 
 
 def _pair_cell(a, b) -> str:
-    """"a / b" with the lower (better) value in bold, as in the paper's co-predicted tables."""
+    """ "a / b" with the lower (better) value in bold, as in the paper's co-predicted tables."""
     if a is None or b is None:
         return f"{_fmt(a)} / {_fmt(b)}"
     fa, fb = _fmt(a), _fmt(b)
@@ -111,8 +169,14 @@ def write_comparison_report(out_dir, comparison: Mapping, dataset_name: str) -> 
     per-side detection F1, and the pairwise co-predicted table (cells "A / B", lower in bold)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    lines = [f"# Comparison of {len(comparison['metrics'])} methods on {dataset_name}", "", "## Main metrics", "",
-             _row(["Method", "Source"] + [COLUMN_TITLES[c] for c in COLUMNS]), _row(["---"] * (len(COLUMNS) + 2))]
+    lines = [
+        f"# Comparison of {len(comparison['metrics'])} methods on {dataset_name}",
+        "",
+        "## Main metrics",
+        "",
+        _row(["Method", "Source"] + [COLUMN_TITLES[c] for c in COLUMNS]),
+        _row(["---"] * (len(COLUMNS) + 2)),
+    ]
     for method, m in comparison["metrics"].items():
         lines.append(_row([f"**{method}**", "this run"] + [_fmt(m.get(c)) for c in COLUMNS]))
     for method, values in published_rows(dataset_name).items():
@@ -122,15 +186,24 @@ def write_comparison_report(out_dir, comparison: Mapping, dataset_name: str) -> 
     lines += ["", "## Per-side detection F1", "", _row(["Method", "L", "R", "Tot"]), _row(["---"] * 4)]
     for method, f1 in comparison["per_side_f1"].items():
         lines.append(_row([method, _fmt(f1["left"]), _fmt(f1["right"]), _fmt(f1["total"])]))
-    lines += ["", "## Pairwise comparison on co-predicted hands", "",
-              "Each cell is A / B on the (segment, frame, side) samples where both methods emit a kept "
-              "same-side prediction and the ground-truth hand is on screen (identity pairing, no IoU gate).", "",
-              _row(["A", "B", "Samples", "MPJPE (mm)", "PA-MPJPE (mm)", "EPE2D (px)", "GO (°)", "CT (m)"]),
-              _row(["---"] * 8)]
+    lines += [
+        "",
+        "## Pairwise comparison on co-predicted hands",
+        "",
+        "Each cell is A / B on the (segment, frame, side) samples where both methods emit a kept "
+        "same-side prediction and the ground-truth hand is on screen (identity pairing, no IoU gate).",
+        "",
+        _row(["A", "B", "Samples", "MPJPE (mm)", "PA-MPJPE (mm)", "EPE2D (px)", "GO (°)", "CT (m)"]),
+        _row(["---"] * 8),
+    ]
     for pair in comparison["co_predicted"]:
         a, b = pair["a_metrics"], pair["b_metrics"]
-        lines.append(_row([pair["a"], pair["b"], str(pair["samples"])]
-                          + [_pair_cell(a[k], b[k]) for k in ("mpjpe", "pa_mpjpe", "epe", "go", "ct")]))
+        lines.append(
+            _row(
+                [pair["a"], pair["b"], str(pair["samples"])]
+                + [_pair_cell(a[k], b[k]) for k in ("mpjpe", "pa_mpjpe", "epe", "go", "ct")]
+            )
+        )
     path = out / "comparison.md"
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
     return path
@@ -184,8 +257,9 @@ def plot_error_vs_visibility(path, details: EvaluationDetails, method_name: str)
         ax.set_xlabel("fraction of ground-truth joints on screen")
         ax.set_ylabel(f"{column.upper()} ({unit})")
         ax.set_xlim(0, 1.02)
-        ax.set_title(f"{method_name}: {column.upper()} vs visibility ({int(tp.sum())} TP, {int((~tp).sum())} FN)",
-                     fontsize=9)
+        ax.set_title(
+            f"{method_name}: {column.upper()} vs visibility ({int(tp.sum())} TP, {int((~tp).sum())} FN)", fontsize=9
+        )
         ax.legend(fontsize=7)
     _save(fig, Path(path))
 
@@ -218,8 +292,9 @@ def plot_detection_timeline(path, details: EvaluationDetails, segments: int = 4)
     cmap = ListedColormap(_TIMELINE_COLOURS)
     for k, s in enumerate(chosen):
         ax = fig.add_subplot(len(chosen), 1, k + 1)
-        ax.imshow(grids[s], aspect="auto", cmap=cmap, vmin=-0.5, vmax=len(TIMELINE_STATES) - 0.5,
-                  interpolation="nearest")
+        ax.imshow(
+            grids[s], aspect="auto", cmap=cmap, vmin=-0.5, vmax=len(TIMELINE_STATES) - 0.5, interpolation="nearest"
+        )
         ax.set_yticks([0, 1], ["left", "right"], fontsize=7)
         ax.set_title(f"{s} ({errors[s]} frame-sides with an error)", fontsize=8)
         if k == len(chosen) - 1:

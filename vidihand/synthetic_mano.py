@@ -5,6 +5,7 @@ fingertips at the standard vertex ids, a sparse J_regressor, pickled with the cl
 official Python-2-era files so that it exercises the same restricted loader
 (`vidihand.hand_model.load_mano_pickle`). Left = mirror of right.
 """
+
 from __future__ import annotations
 
 import pickle
@@ -27,8 +28,12 @@ _FINGER_RING_S = (0.12, 0.24, 0.36, 0.45, 0.55, 0.64, 0.72, 0.81, 0.89, 0.95)
 _THUMB_RING_S = (0.0, 0.1, 0.2, 0.3, 0.43, 0.52, 0.62, 0.73, 0.81, 0.88, 0.93, 0.97)
 _PALM_Q = (0.15, 0.3, 0.45, 0.6, 0.75, 0.88, 1.0)
 # index, middle, ring, pinky: MANO joints (MCP, PIP, DIP), length MCP→tip (m), knuckle x (m)
-_FINGERS = (((1, 2, 3), 0.076, 0.090), ((4, 5, 6), 0.083, 0.094), ((10, 11, 12), 0.078, 0.090),
-            ((7, 8, 9), 0.063, 0.082))
+_FINGERS = (
+    ((1, 2, 3), 0.076, 0.090),
+    ((4, 5, 6), 0.083, 0.094),
+    ((10, 11, 12), 0.078, 0.090),
+    ((7, 8, 9), 0.063, 0.082),
+)
 _FINGER_JOINT_S = (0.0, 0.45, 0.72)
 _THUMB_JOINT_S = (0.0, 0.43, 0.73)
 
@@ -103,10 +108,13 @@ def build_synthetic_right_hand(rng: np.random.Generator) -> dict:
     # Knuckle ring: per finger the 10-ring, sides shared by neighbours.
     base = [_ring(np.array([knuckle_x[f], 0, centers_z[f]]), x_dir, y_dir, r, r) for f in range(4)]
     # Palm ring columns, in ring order: S0, dorsal of fingers 0-3, S4, palmar of fingers 3-0.
-    cols = [(0, 0)] + [(f, i) for f in range(4) for i in (1, 2, 3, 4)] + [(3, 5)] + \
-           [(f, i) for f in (3, 2, 1, 0) for i in (6, 7, 8, 9)]
-    wrist_ids = add(_ring(np.zeros(3), x_dir, y_dir, 0.013, 0.028, n=12),
-                    [np.eye(16)[0]] * 12, x_dir)
+    cols = (
+        [(0, 0)]
+        + [(f, i) for f in range(4) for i in (1, 2, 3, 4)]
+        + [(3, 5)]
+        + [(f, i) for f in (3, 2, 1, 0) for i in (6, 7, 8, 9)]
+    )
+    wrist_ids = add(_ring(np.zeros(3), x_dir, y_dir, 0.013, 0.028, n=12), [np.eye(16)[0]] * 12, x_dir)
     regress[0] = wrist_ids
     prev = wrist_ids
     for qi, q in enumerate(_PALM_Q):
@@ -136,8 +144,11 @@ def build_synthetic_right_hand(rng: np.random.Generator) -> dict:
         c0 = np.array([knuckle_x[f], 0, centers_z[f]])
         for s in _FINGER_RING_S:
             rad = r * (1 - 0.18 * s) * np.sqrt(max(0.0, 1 - (max(0.0, s - 0.85) / 0.15) ** 2))
-            ids = add(_ring(c0 + s * lengths[f] * x_dir, x_dir, y_dir, rad, rad),
-                      [_chain_weights(s, chain, _FINGER_JOINT_S)] * _RING, x_dir)
+            ids = add(
+                _ring(c0 + s * lengths[f] * x_dir, x_dir, y_dir, rad, rad),
+                [_chain_weights(s, chain, _FINGER_JOINT_S)] * _RING,
+                x_dir,
+            )
             faces += _tube_faces(ring_ids, ids)
             ring_ids = ids
             for joint, sj in zip(chain[1:], _FINGER_JOINT_S[1:]):
@@ -156,8 +167,11 @@ def build_synthetic_right_hand(rng: np.random.Generator) -> dict:
     ring_ids = None
     for s in _THUMB_RING_S:
         rad = t_r * (1.15 - 0.3 * s) * np.sqrt(max(0.0, 1 - (max(0.0, s - 0.85) / 0.15) ** 2))
-        ids = add(_ring(t_base + s * t_len * t_dir, t_dir, t_y, rad, rad),
-                  [_chain_weights(s, thumb_chain, _THUMB_JOINT_S)] * _RING, t_dir)
+        ids = add(
+            _ring(t_base + s * t_len * t_dir, t_dir, t_y, rad, rad),
+            [_chain_weights(s, thumb_chain, _THUMB_JOINT_S)] * _RING,
+            t_dir,
+        )
         if ring_ids is None:  # flat cap facing back into the palm
             faces += [(ids[0], ids[j + 1], ids[j]) for j in range(1, _RING - 1)]
         else:
@@ -256,7 +270,10 @@ class _LegacyCscMatrix:
     def __init__(self, dense: np.ndarray):
         rows, cols = np.nonzero(dense.T)  # column-major order: CSC
         self.__dict__.update(
-            _shape=dense.shape, maxprint=50, format="csc", data=dense.T[rows, cols].astype(np.float64),
+            _shape=dense.shape,
+            maxprint=50,
+            format="csc",
+            data=dense.T[rows, cols].astype(np.float64),
             indices=cols.astype(np.int32),
             indptr=np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=dense.shape[1]))]).astype(np.int32),
         )

@@ -7,6 +7,7 @@ hash) and `optimizer.pt` (optimizer, LR schedule and RNG states; loaded with
 `weights_only=True`). A folder is written under a temporary name and renamed, then
 `checkpoints/latest` is updated, so a kill at any moment leaves the previous checkpoint whole.
 """
+
 from __future__ import annotations
 
 import json
@@ -14,9 +15,9 @@ import math
 import os
 import shutil
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import torch
 from safetensors.torch import load_file, save_file
@@ -52,7 +53,7 @@ class TrainSettings:
     losses: dict = field(default_factory=dict)
 
     @classmethod
-    def from_dict(cls, values: dict | None) -> "TrainSettings":
+    def from_dict(cls, values: dict | None) -> TrainSettings:
         values = dict(values or {})
         known = set(cls.__dataclass_fields__)
         unknown = set(values) - known
@@ -80,18 +81,31 @@ def latest_checkpoint(out_dir: Path) -> Path | None:
     return folder if (folder / STATE_FILE).exists() else None
 
 
-def save_checkpoint(out_dir: Path, model: torch.nn.Module, optimizer, scheduler, loader, step: int,
-                    epoch: int, config_hash: str) -> Path:
+def save_checkpoint(
+    out_dir: Path, model: torch.nn.Module, optimizer, scheduler, loader, step: int, epoch: int, config_hash: str
+) -> Path:
     root = Path(out_dir) / CHECKPOINTS
     name = f"step_{step:07d}"
     tmp = root / f".{name}.tmp{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     save_file({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}, str(tmp / MODEL_FILE))
-    torch.save({"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-                "torch_rng": torch.get_rng_state()}, tmp / OPTIM_FILE)
-    (tmp / STATE_FILE).write_text(json.dumps({"step": step, "epoch": epoch, "loader": loader.state_dict(),
-                                              "config_hash": config_hash, "saved_at": time.time()}, indent=1))
+    torch.save(
+        {"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "torch_rng": torch.get_rng_state()},
+        tmp / OPTIM_FILE,
+    )
+    (tmp / STATE_FILE).write_text(
+        json.dumps(
+            {
+                "step": step,
+                "epoch": epoch,
+                "loader": loader.state_dict(),
+                "config_hash": config_hash,
+                "saved_at": time.time(),
+            },
+            indent=1,
+        )
+    )
     final = root / name
     shutil.rmtree(final, ignore_errors=True)
     os.replace(tmp, final)
@@ -133,10 +147,21 @@ def train_decoder(
     model = HandDecoder(DecoderConfig.from_dict(decoder_config), load_hand_models(hand_model_path)).to(device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda s: cosine_with_warmup(s, settings.warmup_steps, settings.steps, settings.min_lr_ratio))
-    loader = build_loader(features_root, segments_root, tap, split=settings.split, batch_size=settings.batch_size,
-                          seed=settings.seed, rank=rank, world_size=world_size, num_workers=settings.loader_workers,
-                          dataset_weights=settings.dataset_weights, drop_last=False)
+        optimizer, lambda s: cosine_with_warmup(s, settings.warmup_steps, settings.steps, settings.min_lr_ratio)
+    )
+    loader = build_loader(
+        features_root,
+        segments_root,
+        tap,
+        split=settings.split,
+        batch_size=settings.batch_size,
+        seed=settings.seed,
+        rank=rank,
+        world_size=world_size,
+        num_workers=settings.loader_workers,
+        dataset_weights=settings.dataset_weights,
+        drop_last=False,
+    )
     if len(loader) == 0:
         raise ValueError(f"no training batches: split {settings.split!r} of {features_root} is empty for tap {tap}")
     loss_cfg = LossConfig.from_dict(settings.losses)
@@ -147,8 +172,10 @@ def train_decoder(
     if resumed is not None:
         state = json.loads((resumed / STATE_FILE).read_text())
         if state["config_hash"] != config_hash:
-            raise ValueError(f"{resumed}: checkpoint of another training config ({state['config_hash'][:12]} vs "
-                             f"{config_hash[:12]}); use another output folder or force=true")
+            raise ValueError(
+                f"{resumed}: checkpoint of another training config ({state['config_hash'][:12]} vs "
+                f"{config_hash[:12]}); use another output folder or force=true"
+            )
         load_decoder_weights(model, resumed)
         extra = torch.load(resumed / OPTIM_FILE, weights_only=True)
         optimizer.load_state_dict(extra["optimizer"])
@@ -165,8 +192,13 @@ def train_decoder(
             batch = batch.to(device)
             targets = batch.targets
             grid_hw = tuple(batch.features.shape[-2:])
-            out = trained(batch.features.float(), batch.intrinsics, batch.num_frames,
-                          solve_mask=training_solve_mask(targets, grid_hw), image_size=batch.image_size)
+            out = trained(
+                batch.features.float(),
+                batch.intrinsics,
+                batch.num_frames,
+                solve_mask=training_solve_mask(targets, grid_hw),
+                image_size=batch.image_size,
+            )
             result = decoder_loss(out, targets, batch.intrinsics, loss_cfg)
             optimizer.zero_grad(set_to_none=True)
             result.total.backward()

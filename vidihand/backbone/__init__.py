@@ -47,8 +47,11 @@ def build_backbone(config: Mapping, device: str = "cpu") -> Backbone:
     precision = config.get("precision", "fp32")
     if source == "tiny":
         backbone = Backbone.tiny(
-            int(config.get("seed", 0)), device=device, precision=precision,
-            transformer_config=config.get("transformer"), vae_config=config.get("vae"),
+            int(config.get("seed", 0)),
+            device=device,
+            precision=precision,
+            transformer_config=config.get("transformer"),
+            vae_config=config.get("vae"),
         )
     elif source == "folder":
         if not config.get("path"):
@@ -65,19 +68,51 @@ def prompt_embeddings(config: Mapping, backbone: Backbone, device: str = "cpu"):
     """The fixed prompt embedding [1, 512, text_dim] for a backbone config (compute once, store, reuse)."""
     if config.get("source") == "tiny":
         text = dict(config.get("text") or {})
-        return tiny_prompt_embeds(backbone.text_dim, seed=int(text.get("seed", 0)),
-                                  num_tokens=int(text.get("num_tokens", 8)))
+        return tiny_prompt_embeds(
+            backbone.text_dim, seed=int(text.get("seed", 0)), num_tokens=int(text.get("num_tokens", 8))
+        )
     return encode_prompt(config["path"], config.get("prompt", ""), device=device)
 
 
 __all__ = [
-    "Backbone", "ForwardResult", "PRECISIONS", "SAMPLER_DEFAULTS", "SamplerSettings", "TEXT_SEQ_LEN",
-    "TINY_BACKBONE", "TINY_TRANSFORMER", "TINY_VAE", "Tap", "VACE_BRANCH_PREFIXES", "VaceContextBuilder",
-    "WAN2_1_VACE_1_3B_BACKBONE", "WAN2_1_VACE_1_3B_TRANSFORMER", "WAN2_1_VAE", "apply_vace_checkpoint",
-    "blocks_per_call", "build_backbone", "cast_transformer", "check_local_folder", "encode_prompt",
-    "frames_to_video", "latent_shape", "make_scheduler", "normalized_latents", "missing_folder_parts", "parse_taps",
-    "prompt_embeddings", "read_vace_checkpoint", "save_vace_checkpoint", "schedule_provenance",
-    "segment_noise", "segment_seed", "taps_by_step", "tensors_hash", "tiny_prompt_embeds",
+    "Backbone",
+    "ForwardResult",
+    "PRECISIONS",
+    "SAMPLER_DEFAULTS",
+    "SamplerSettings",
+    "TEXT_SEQ_LEN",
+    "TINY_BACKBONE",
+    "TINY_TRANSFORMER",
+    "TINY_VAE",
+    "Tap",
+    "VACE_BRANCH_PREFIXES",
+    "VaceContextBuilder",
+    "WAN2_1_VACE_1_3B_BACKBONE",
+    "WAN2_1_VACE_1_3B_TRANSFORMER",
+    "WAN2_1_VAE",
+    "apply_vace_checkpoint",
+    "blocks_per_call",
+    "build_backbone",
+    "cast_transformer",
+    "check_local_folder",
+    "encode_prompt",
+    "frames_to_video",
+    "latent_shape",
+    "make_scheduler",
+    "normalized_latents",
+    "missing_folder_parts",
+    "parse_taps",
+    "prompt_embeddings",
+    "read_vace_checkpoint",
+    "save_vace_checkpoint",
+    "schedule_provenance",
+    "segment_noise",
+    "segment_seed",
+    "taps_by_step",
+    "tensors_hash",
+    "tiny_prompt_embeds",
     "vace_branch_parameter_names",
-    "vace_branch_state_dict", "vace_forward", "weights_hash",
+    "vace_branch_state_dict",
+    "vace_forward",
+    "weights_hash",
 ]

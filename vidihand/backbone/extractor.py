@@ -55,8 +55,15 @@ class Backbone:
     under ``torch.autocast(bfloat16)``). The VAE and the sampler always run in float32.
     """
 
-    def __init__(self, transformer, vae, *, device: str | torch.device = "cpu", precision: str = "fp32",
-                 source: Mapping | None = None):
+    def __init__(
+        self,
+        transformer,
+        vae,
+        *,
+        device: str | torch.device = "cpu",
+        precision: str = "fp32",
+        source: Mapping | None = None,
+    ):
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
         self.device = torch.device(device)
@@ -74,8 +81,15 @@ class Backbone:
 
     # ----- construction -------------------------------------------------------------------------------------
     @classmethod
-    def tiny(cls, seed: int = 0, *, device="cpu", precision="fp32", transformer_config: Mapping | None = None,
-             vae_config: Mapping | None = None) -> "Backbone":
+    def tiny(
+        cls,
+        seed: int = 0,
+        *,
+        device="cpu",
+        precision="fp32",
+        transformer_config: Mapping | None = None,
+        vae_config: Mapping | None = None,
+    ) -> Backbone:
         """Seeded random-init tiny model: real depth (30 blocks, VACE at 0, 2, ..., 28), small widths."""
         transformer_config = config_copy(dict(transformer_config or TINY_TRANSFORMER))
         vae_config = config_copy(dict(vae_config or TINY_VAE))
@@ -83,7 +97,7 @@ class Backbone:
         return cls(transformer, vae, device=device, precision=precision, source={"source": "tiny", "seed": int(seed)})
 
     @classmethod
-    def from_folder(cls, folder: str | Path, *, device="cpu", precision="fp32") -> "Backbone":
+    def from_folder(cls, folder: str | Path, *, device="cpu", precision="fp32") -> Backbone:
         """A local diffusers-format Wan2.1-VACE folder (FileNotFoundError listing what is missing)."""
         transformer, vae = load_folder_models(folder)
         # The folder's location is not part of the identity (artifacts must survive being moved): the weights hash is.
@@ -164,8 +178,14 @@ class Backbone:
         """One transformer call (``vace_forward``) under this backbone's precision; see forward.py for shapes."""
         with self._autocast():
             return vace_forward(
-                self.transformer, latents, timestep, text, context,
-                conditioning_scale=scale, capture_layers=capture, stop_after_layer=stop_after_layer,
+                self.transformer,
+                latents,
+                timestep,
+                text,
+                context,
+                conditioning_scale=scale,
+                capture_layers=capture,
+                stop_after_layer=stop_after_layer,
             )
 
     @torch.no_grad()
@@ -205,8 +225,12 @@ class Backbone:
         device = self.device
         compute_dtype = PRECISIONS[self.precision]
         scheduler = make_scheduler(sampler.num_steps, sampler.shift, device=device)
-        scale = torch.full((len(self.transformer.config.vace_layers),), float(sampler.conditioning_scale),
-                           dtype=compute_dtype, device=device)
+        scale = torch.full(
+            (len(self.transformer.config.vace_layers),),
+            float(sampler.conditioning_scale),
+            dtype=compute_dtype,
+            device=device,
+        )
         context = context.to(device)
         text = prompt_embeds.to(device)
         negative = negative_prompt_embeds.to(device) if sampler.uses_guidance else None
@@ -233,8 +257,16 @@ class Backbone:
 
         return {tap.name: captured[tap.name].to(device=out_device, dtype=out_dtype) for tap in taps}
 
-    def extract_segment(self, frames, segment_id: str, prompt_embeds: torch.Tensor, taps: Iterable, *,
-                        sampler: SamplerSettings | Mapping | None = None, **kwargs) -> dict[str, torch.Tensor]:
+    def extract_segment(
+        self,
+        frames,
+        segment_id: str,
+        prompt_embeds: torch.Tensor,
+        taps: Iterable,
+        *,
+        sampler: SamplerSettings | Mapping | None = None,
+        **kwargs,
+    ) -> dict[str, torch.Tensor]:
         """Frames [T, H, W, 3] uint8 of one segment -> {tap name: [C, F_lat, H_pat, W_pat]}."""
         if not isinstance(sampler, SamplerSettings):
             sampler = SamplerSettings.from_dict(sampler)

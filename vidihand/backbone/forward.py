@@ -100,7 +100,6 @@ def vace_forward(
     capture_layers:     base-block indices whose residual (after the block and its hint) is returned
     stop_after_layer:   end the call after this block (no output head); None runs the full model
     """
-    config = transformer.config
     capture = sorted({int(layer) for layer in capture_layers})
     num_layers = len(transformer.blocks)
     if any(not 0 <= layer < num_layers for layer in capture):

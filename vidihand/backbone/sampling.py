@@ -30,7 +30,7 @@ class Tap:
         return f"L{self.layer}_s{self.step}"
 
     @classmethod
-    def parse(cls, tap: "Tap | str | tuple[int, int]") -> "Tap":
+    def parse(cls, tap: Tap | str | tuple[int, int]) -> Tap:
         """Accepts a Tap, a name ``"L15_s34"`` or a pair ``(15, 34)``."""
         if isinstance(tap, Tap):
             return tap
@@ -73,7 +73,7 @@ class SamplerSettings:
         return self.guidance_scale > 1.0
 
     @classmethod
-    def from_dict(cls, values: dict | None) -> "SamplerSettings":
+    def from_dict(cls, values: dict | None) -> SamplerSettings:
         values = dict(values or {})
         unknown = set(values) - {f.name for f in dataclasses.fields(cls)}
         if unknown:
@@ -130,7 +130,7 @@ def segment_seed(base_seed: int, segment_id: str) -> int:
 
     Python's ``hash()`` is salted per process, so it must never be used here (DESIGN §3).
     """
-    message = f"vidihand-noise:{int(base_seed)}:{segment_id}".encode("utf-8")
+    message = f"vidihand-noise:{int(base_seed)}:{segment_id}".encode()
     return int.from_bytes(hashlib.sha256(message).digest()[:8], "big") & ((1 << 63) - 1)
 
 

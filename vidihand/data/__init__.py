@@ -1,9 +1,19 @@
 """Data for decoder training: the streaming feature-cache loader (DESIGN.md §4.5)."""
+
+from cache_schema.shards import ShardReader
 from vidihand.data.catalog import Catalog, build_catalog
 from vidihand.data.loader import Batch, FeatureBatchReader, FeatureLoader, build_loader
 from vidihand.data.sampler import GridBatchSampler
-from cache_schema.shards import ShardReader
 from vidihand.data.targets import GroundTruth
 
-__all__ = ["Batch", "Catalog", "FeatureBatchReader", "FeatureLoader", "GridBatchSampler", "GroundTruth",
-           "ShardReader", "build_catalog", "build_loader"]
+__all__ = [
+    "Batch",
+    "Catalog",
+    "FeatureBatchReader",
+    "FeatureLoader",
+    "GridBatchSampler",
+    "GroundTruth",
+    "ShardReader",
+    "build_catalog",
+    "build_loader",
+]

@@ -8,6 +8,7 @@ buffers: a buffer is handed out again only once nothing but the pool references 
 (the trainer dropped the batch and every view of it). In a DataLoader worker the buffer must be
 shared memory instead, so the batch crosses to the trainer as a file descriptor, not a copy.
 """
+
 from __future__ import annotations
 
 import threading
@@ -54,8 +55,11 @@ class BufferPool:
             return shared_empty(shape, dtype)
         numel = int(np.prod(shape))
         with self._lock:  # the view is made under the lock, so no other thread can take it meanwhile
-            idle = [(b.numel(), i) for i, (b, base) in enumerate(self._buffers)
-                    if b.dtype == dtype and b.numel() >= numel and _use_count(b) == base]
+            idle = [
+                (b.numel(), i)
+                for i, (b, base) in enumerate(self._buffers)
+                if b.dtype == dtype and b.numel() >= numel and _use_count(b) == base
+            ]
             if idle:
                 buffer = self._buffers[min(idle)[1]][0]
                 return buffer[:numel].view(shape)

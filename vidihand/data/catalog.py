@@ -6,13 +6,14 @@ its exact padded frame size and frame count — the segment store's grid `T x H_
 not a guess from the patch grid. Only segments whose (segment, tap) completion record exists
 are trusted (DESIGN.md §5); a partial cache is an error unless the caller opts to skip.
 """
+
 from __future__ import annotations
 
 import hashlib
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -41,8 +42,9 @@ class Catalog:
         return len(self.segment_ids)
 
     def fingerprint(self) -> str:
-        return hashlib.sha256("\n".join(f"{s}|{g}|{r}" for s, g, r in zip(self.segment_ids, self.grids, self.rows))
-                              .encode()).hexdigest()[:16]
+        return hashlib.sha256(
+            "\n".join(f"{s}|{g}|{r}" for s, g, r in zip(self.segment_ids, self.grids, self.rows)).encode()
+        ).hexdigest()[:16]
 
 
 def _as_list(value: str | Sequence[str] | None) -> list[str] | None:
@@ -58,20 +60,28 @@ def check_same_store(features_root: Path, segments_root: Path) -> None:
     if expected is not None and expected != smeta.provenance:
         raise art.ProvenanceMismatch(
             f"{features_root} was extracted from segment store {str(expected)[:16]}, but {segments_root} has "
-            f"provenance {smeta.provenance[:16]}; point segments_root at the store the features came from")
+            f"provenance {smeta.provenance[:16]}; point segments_root at the store the features came from"
+        )
 
 
-def build_catalog(features_root: str | Path, segments_root: str | Path, tap: str,
-                  split: str | Sequence[str] | None = None, datasets: str | Sequence[str] | None = None,
-                  skip_incomplete: bool = False) -> Catalog:
+def build_catalog(
+    features_root: str | Path,
+    segments_root: str | Path,
+    tap: str,
+    split: str | Sequence[str] | None = None,
+    datasets: str | Sequence[str] | None = None,
+    skip_incomplete: bool = False,
+) -> Catalog:
     features_root, segments_root = Path(features_root), Path(segments_root)
     cache = feat.FeatureCache(features_root)
     if not (features_root / feat.INDEX).exists():
         raise FileNotFoundError(f"{features_root / feat.INDEX}: no feature index; run the extract stage first")
     taps = cache.taps()
     if tap not in taps:
-        raise ValueError(f"{features_root}: tap {tap!r} was not extracted; the cache holds {taps}. "
-                         f"Extract it (extract.taps=[...,{tap}]) or train on one of those")
+        raise ValueError(
+            f"{features_root}: tap {tap!r} was not extracted; the cache holds {taps}. "
+            f"Extract it (extract.taps=[...,{tap}]) or train on one of those"
+        )
     check_same_store(features_root, segments_root)
     store = seg.SegmentStore(segments_root)
     cameras = {r["segment_id"]: r for r in store.cameras().to_pylist()}
@@ -85,8 +95,10 @@ def build_catalog(features_root: str | Path, segments_root: str | Path, tap: str
             continue
         cam = cameras.get(sid)
         if cam is None or sid not in seg_index:
-            raise ValueError(f"{features_root}: segment {sid!r} is in the feature index but not in the segment "
-                             f"store {segments_root}; the two artifacts do not belong together")
+            raise ValueError(
+                f"{features_root}: segment {sid!r} is in the feature index but not in the segment "
+                f"store {segments_root}; the two artifacts do not belong together"
+            )
         if wanted is not None and cam["dataset"] not in wanted:
             continue
         record = art.read_done(features_root, feat.item_id(sid, tap))
@@ -95,18 +107,23 @@ def build_catalog(features_root: str | Path, segments_root: str | Path, tap: str
             continue
         info = record.get("info", {})
         if info.get("grid", r["grid"]) != r["grid"] or int(info.get("row", r["row"])) != int(r["row"]):
-            raise ValueError(f"{features_root}: completion record of {sid}|{tap} names grid {info.get('grid')} row "
-                             f"{info.get('row')}, the index says {r['grid']} row {r['row']}; rebuild the cache")
+            raise ValueError(
+                f"{features_root}: completion record of {sid}|{tap} names grid {info.get('grid')} row "
+                f"{info.get('row')}, the index says {r['grid']} row {r['row']}; rebuild the cache"
+            )
         entries.append((r, cam, seg_index[sid][0]))
     if incomplete:
-        message = (f"{features_root}: {len(incomplete)} segment(s) have no complete features for tap {tap!r} "
-                   f"(first: {incomplete[:3]}); rerun the extract stage to finish them")
+        message = (
+            f"{features_root}: {len(incomplete)} segment(s) have no complete features for tap {tap!r} "
+            f"(first: {incomplete[:3]}); rerun the extract stage to finish them"
+        )
         if not skip_incomplete:
             raise ValueError(message + ", or pass skip_incomplete=True to train on the complete ones")
         log.warning("%s; skipping them", message)
     if not entries:
-        raise ValueError(f"{features_root}: no segment with features for tap {tap!r} in split {splits} "
-                         f"and datasets {wanted}")
+        raise ValueError(
+            f"{features_root}: no segment with features for tap {tap!r} in split {splits} and datasets {wanted}"
+        )
     return _assemble(entries)
 
 
@@ -117,11 +134,15 @@ def _assemble(entries: list[tuple[dict, dict, str]]) -> Catalog:
         f_lat, h_pat, w_pat = feat.parse_grid(r["grid"])
         # The decoder assumes both of these; a mismatch means features and frames disagree.
         if t != FRAMES_PER_LATENT * (f_lat - 1) + 1 or t != int(cam["num_frames"]):
-            raise ValueError(f"segment {r['segment_id']!r}: {t} frames (store grid {seg_grid}, cameras "
-                             f"{cam['num_frames']}) do not map to {f_lat} latent frames (feature grid {r['grid']})")
+            raise ValueError(
+                f"segment {r['segment_id']!r}: {t} frames (store grid {seg_grid}, cameras "
+                f"{cam['num_frames']}) do not map to {f_lat} latent frames (feature grid {r['grid']})"
+            )
         if h_pad % h_pat or w_pad % w_pat or h_pad // h_pat != w_pad // w_pat:
-            raise ValueError(f"segment {r['segment_id']!r}: padded frame {w_pad}x{h_pad} is not a whole number of "
-                             f"square patches of the feature grid {w_pat}x{h_pat}")
+            raise ValueError(
+                f"segment {r['segment_id']!r}: padded frame {w_pad}x{h_pad} is not a whole number of "
+                f"square patches of the feature grid {w_pat}x{h_pat}"
+            )
         padded.append((w_pad, h_pad))
         frames.append(t)
     return Catalog(

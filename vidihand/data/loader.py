@@ -21,26 +21,26 @@ Position: `state_dict()` = {epoch, batches_done, + settings}; `batches_done` cou
 already handed out, so a checkpoint taken after training on a batch resumes with the next one.
 Iterating after `load_state_dict` yields exactly the remaining batches of that epoch.
 """
+
 from __future__ import annotations
 
 import logging
 import os
 import threading
 from collections import deque
+from collections.abc import Iterator, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
-from typing import Iterator, Mapping, Sequence
 
-import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
 from cache_schema.features import FeatureCache
+from cache_schema.shards import ShardReader
 from vidihand.data.buffers import BufferPool
 from vidihand.data.catalog import Catalog, build_catalog
 from vidihand.data.sampler import GridBatchSampler
-from cache_schema.shards import ShardReader
 from vidihand.data.targets import GroundTruth
 from vidihand.losses import Targets
 
@@ -71,16 +71,21 @@ class Batch:
     def __len__(self) -> int:
         return len(self.segment_ids)
 
-    def _map(self, fn) -> "Batch":
+    def _map(self, fn) -> Batch:
         targets = replace(self.targets, **{f.name: fn(getattr(self.targets, f.name)) for f in fields(self.targets)})
-        return replace(self, features=fn(self.features), intrinsics=fn(self.intrinsics),
-                       image_size=fn(self.image_size), targets=targets)
+        return replace(
+            self,
+            features=fn(self.features),
+            intrinsics=fn(self.intrinsics),
+            image_size=fn(self.image_size),
+            targets=targets,
+        )
 
-    def to(self, device, non_blocking: bool = False) -> "Batch":
+    def to(self, device, non_blocking: bool = False) -> Batch:
         """Every tensor to `device` (dtypes kept: features stay in the cache dtype)."""
         return self._map(lambda t: t.to(device, non_blocking=non_blocking))
 
-    def pin_memory(self) -> "Batch":
+    def pin_memory(self) -> Batch:
         """Page-locked copies, for asynchronous host-to-GPU copies (DataLoader's pin_memory calls this)."""
         return self._map(lambda t: t.pin_memory())
 
@@ -88,8 +93,15 @@ class Batch:
 class FeatureBatchReader(Dataset):
     """Map-style dataset whose items are whole batches: `reader[[i, j, ...]] -> Batch` (catalog positions)."""
 
-    def __init__(self, catalog: Catalog, features_root: str | Path, tap: str, ground_truth: GroundTruth,
-                 io_threads: int = 1, contiguous: bool = False):
+    def __init__(
+        self,
+        catalog: Catalog,
+        features_root: str | Path,
+        tap: str,
+        ground_truth: GroundTruth,
+        io_threads: int = 1,
+        contiguous: bool = False,
+    ):
         self.catalog, self.tap, self.ground_truth = catalog, tap, ground_truth
         self.cache = FeatureCache(features_root)
         self.io_threads, self.contiguous = max(1, int(io_threads)), bool(contiguous)
@@ -145,8 +157,10 @@ class FeatureBatchReader(Dataset):
         t = {int(cat.num_frames[p]) for p in positions}
         wh = {tuple(int(v) for v in cat.padded_wh[p]) for p in positions}
         if len(t) != 1 or len(wh) != 1:  # same feature grid but different frames: a broken store
-            raise ValueError(f"segments {[cat.segment_ids[p] for p in positions]} share a feature grid but not "
-                             f"the frame count / padded size ({sorted(t)}, {sorted(wh)})")
+            raise ValueError(
+                f"segments {[cat.segment_ids[p] for p in positions]} share a feature grid but not "
+                f"the frame count / padded size ({sorted(t)}, {sorted(wh)})"
+            )
         ids = [cat.segment_ids[p] for p in positions]
         intrinsics = torch.from_numpy(cat.intrinsics[positions])
         image_size = torch.from_numpy(cat.image_size[positions])
@@ -174,9 +188,17 @@ def _single_thread_worker(_: int) -> None:
 class FeatureLoader:
     """Iterable of `Batch` over one rank's share of each epoch; resumable mid-epoch."""
 
-    def __init__(self, reader: FeatureBatchReader, sampler: GridBatchSampler, num_workers: int = 0,
-                 prefetch_factor: int = 2, pin_memory: bool = False, device=None, worker_type: str = "thread",
-                 multiprocessing_context=None):
+    def __init__(
+        self,
+        reader: FeatureBatchReader,
+        sampler: GridBatchSampler,
+        num_workers: int = 0,
+        prefetch_factor: int = 2,
+        pin_memory: bool = False,
+        device=None,
+        worker_type: str = "thread",
+        multiprocessing_context=None,
+    ):
         if worker_type not in WORKER_TYPES:
             raise ValueError(f"worker_type must be one of {WORKER_TYPES}, got {worker_type!r}")
         if pin_memory and not torch.cuda.is_available():
@@ -198,15 +220,23 @@ class FeatureLoader:
     # ------------------------------------------------------------------ position
 
     def state_dict(self) -> dict:
-        return {"epoch": self.epoch, "batches_done": self.batches_done, **self.sampler.settings(),
-                "segments": self.reader.catalog.fingerprint()}
+        return {
+            "epoch": self.epoch,
+            "batches_done": self.batches_done,
+            **self.sampler.settings(),
+            "segments": self.reader.catalog.fingerprint(),
+        }
 
     def load_state_dict(self, state: Mapping) -> None:
         mine = self.state_dict()
-        differ = {k: (state.get(k), v) for k, v in mine.items() if k not in ("epoch", "batches_done") and state.get(k) != v}
+        differ = {
+            k: (state.get(k), v) for k, v in mine.items() if k not in ("epoch", "batches_done") and state.get(k) != v
+        }
         if differ:
-            raise ValueError("loader state was saved with other settings, so its position would name other "
-                             f"batches: {', '.join(f'{k}: saved {a!r}, now {b!r}' for k, (a, b) in differ.items())}")
+            raise ValueError(
+                "loader state was saved with other settings, so its position would name other "
+                f"batches: {', '.join(f'{k}: saved {a!r}, now {b!r}' for k, (a, b) in differ.items())}"
+            )
         self.epoch, self.batches_done = int(state["epoch"]), int(state["batches_done"])
 
     def set_epoch(self, epoch: int) -> None:
@@ -217,7 +247,7 @@ class FeatureLoader:
     def __iter__(self) -> Iterator[Batch]:
         if self.batches_done >= len(self):  # saved right after an epoch's last batch
             self.epoch, self.batches_done = self.epoch + 1, 0
-        remaining = self.sampler.rank_batches(self.epoch)[self.batches_done:]
+        remaining = self.sampler.rank_batches(self.epoch)[self.batches_done :]
         for batch in self._produce(remaining):
             if self.pin_memory and not (self.num_workers > 0 and self.worker_type == "process"):
                 batch = batch.pin_memory()
@@ -235,9 +265,15 @@ class FeatureLoader:
             yield from self._threaded(batches)
         else:
             yield from DataLoader(
-                self.reader, sampler=batches, batch_size=None, collate_fn=_unchanged,
-                num_workers=self.num_workers, prefetch_factor=self.prefetch_factor, pin_memory=self.pin_memory,
-                worker_init_fn=_single_thread_worker, multiprocessing_context=self.mp_context,
+                self.reader,
+                sampler=batches,
+                batch_size=None,
+                collate_fn=_unchanged,
+                num_workers=self.num_workers,
+                prefetch_factor=self.prefetch_factor,
+                pin_memory=self.pin_memory,
+                worker_init_fn=_single_thread_worker,
+                multiprocessing_context=self.mp_context,
             )
 
     def _threaded(self, batches: list[list[int]]) -> Iterator[Batch]:
@@ -257,14 +293,31 @@ class FeatureLoader:
                 yield batch
 
 
-def build_loader(features_root: str | Path, segments_root: str | Path, tap: str,
-                 split: str | Sequence[str] | None = "train", batch_size: int = 16, seed: int = 0,
-                 rank: int = 0, world_size: int = 1, num_workers: int = 0,
-                 dataset_weights: Mapping[str, float] | str | None = None, drop_last: bool = True, device=None,
-                 *, shuffle: bool = True, datasets: Sequence[str] | None = None, batches_per_epoch: int | None = None,
-                 prefetch_factor: int = 2, pin_memory: bool = False, worker_type: str = "thread",
-                 io_threads: int = 1, contiguous: bool = False, skip_incomplete: bool = False,
-                 multiprocessing_context=None) -> FeatureLoader:
+def build_loader(
+    features_root: str | Path,
+    segments_root: str | Path,
+    tap: str,
+    split: str | Sequence[str] | None = "train",
+    batch_size: int = 16,
+    seed: int = 0,
+    rank: int = 0,
+    world_size: int = 1,
+    num_workers: int = 0,
+    dataset_weights: Mapping[str, float] | str | None = None,
+    drop_last: bool = True,
+    device=None,
+    *,
+    shuffle: bool = True,
+    datasets: Sequence[str] | None = None,
+    batches_per_epoch: int | None = None,
+    prefetch_factor: int = 2,
+    pin_memory: bool = False,
+    worker_type: str = "thread",
+    io_threads: int = 1,
+    contiguous: bool = False,
+    skip_incomplete: bool = False,
+    multiprocessing_context=None,
+) -> FeatureLoader:
     """The decoder-training loader of one tap over one split (see vidihand.data.sampler for epochs).
 
     dataset_weights: None or "natural" = every segment once per epoch; a mapping = probability
@@ -282,13 +335,30 @@ def build_loader(features_root: str | Path, segments_root: str | Path, tap: str,
         if dataset_weights != "natural":
             raise ValueError(f"dataset_weights must be a mapping, None or 'natural', got {dataset_weights!r}")
         dataset_weights = None
-    catalog = build_catalog(features_root, segments_root, tap, split=split, datasets=datasets,
-                            skip_incomplete=skip_incomplete)
-    sampler = GridBatchSampler(catalog.datasets, catalog.grids, batch_size, seed=seed, rank=rank,
-                               world_size=world_size, dataset_weights=dataset_weights, drop_last=drop_last,
-                               shuffle=shuffle, batches_per_epoch=batches_per_epoch)
+    catalog = build_catalog(
+        features_root, segments_root, tap, split=split, datasets=datasets, skip_incomplete=skip_incomplete
+    )
+    sampler = GridBatchSampler(
+        catalog.datasets,
+        catalog.grids,
+        batch_size,
+        seed=seed,
+        rank=rank,
+        world_size=world_size,
+        dataset_weights=dataset_weights,
+        drop_last=drop_last,
+        shuffle=shuffle,
+        batches_per_epoch=batches_per_epoch,
+    )
     truth = GroundTruth.load(segments_root, catalog.segment_ids)
     reader = FeatureBatchReader(catalog, features_root, tap, truth, io_threads=io_threads, contiguous=contiguous)
-    return FeatureLoader(reader, sampler, num_workers=num_workers, prefetch_factor=prefetch_factor,
-                         pin_memory=pin_memory, device=device, worker_type=worker_type,
-                         multiprocessing_context=multiprocessing_context)
+    return FeatureLoader(
+        reader,
+        sampler,
+        num_workers=num_workers,
+        prefetch_factor=prefetch_factor,
+        pin_memory=pin_memory,
+        device=device,
+        worker_type=worker_type,
+        multiprocessing_context=multiprocessing_context,
+    )

@@ -29,10 +29,11 @@ and the epoch is cut to a multiple of `world_size`, so every rank takes the same
 steps. `drop_last=False`: every row exactly once; ranks may then differ by one batch and the
 last batch of a group may be short.
 """
+
 from __future__ import annotations
 
 import hashlib
-from typing import Mapping, Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
@@ -57,11 +58,12 @@ def group_rows(datasets: Sequence[str], grids: Sequence[str]) -> dict[tuple[str,
 def cut_batches(rows: np.ndarray, batch_size: int, drop_last: bool) -> list[list[int]]:
     """[n] positions -> consecutive batches of `batch_size` (the short tail kept unless drop_last)."""
     stop = len(rows) - len(rows) % batch_size if drop_last else len(rows)
-    return [rows[i:i + batch_size].tolist() for i in range(0, stop, batch_size)]
+    return [rows[i : i + batch_size].tolist() for i in range(0, stop, batch_size)]
 
 
-def natural_batches(groups: Mapping[tuple[str, str], np.ndarray], batch_size: int, drop_last: bool,
-                    rng: np.random.Generator | None) -> list[list[int]]:
+def natural_batches(
+    groups: Mapping[tuple[str, str], np.ndarray], batch_size: int, drop_last: bool, rng: np.random.Generator | None
+) -> list[list[int]]:
     """One pass over `groups`: rows shuffled within each group, batches shuffled across groups.
     rng None keeps the catalog order (evaluation)."""
     batches: list[list[int]] = []
@@ -80,9 +82,19 @@ class GridBatchSampler:
     `rank_batches(epoch)[batches_done:]`.
     """
 
-    def __init__(self, datasets: Sequence[str], grids: Sequence[str], batch_size: int, seed: int = 0,
-                 rank: int = 0, world_size: int = 1, dataset_weights: Mapping[str, float] | None = None,
-                 drop_last: bool = True, shuffle: bool = True, batches_per_epoch: int | None = None):
+    def __init__(
+        self,
+        datasets: Sequence[str],
+        grids: Sequence[str],
+        batch_size: int,
+        seed: int = 0,
+        rank: int = 0,
+        world_size: int = 1,
+        dataset_weights: Mapping[str, float] | None = None,
+        drop_last: bool = True,
+        shuffle: bool = True,
+        batches_per_epoch: int | None = None,
+    ):
         if len(datasets) != len(grids):
             raise ValueError(f"datasets ({len(datasets)}) and grids ({len(grids)}) must have one entry per row")
         if batch_size < 1:
@@ -98,8 +110,9 @@ class GridBatchSampler:
         if self.weights is not None and not shuffle:
             raise ValueError("dataset_weights draw batches at random; shuffle=False only applies to natural epochs")
         self.num_batches = self._global_batch_count(batches_per_epoch)
-        self.fingerprint = hashlib.sha256(repr((sorted((k, v.tolist()) for k, v in self.groups.items()),
-                                                len(datasets))).encode()).hexdigest()[:16]
+        self.fingerprint = hashlib.sha256(
+            repr((sorted((k, v.tolist()) for k, v in self.groups.items()), len(datasets))).encode()
+        ).hexdigest()[:16]
 
     # ------------------------------------------------------------------ set-up
 
@@ -109,7 +122,9 @@ class GridBatchSampler:
         present = sorted({d for d, _ in self.groups})
         unknown = sorted(set(weights) - set(present))
         if unknown:
-            raise ValueError(f"dataset_weights name {unknown}, which have no segments here; datasets present: {present}")
+            raise ValueError(
+                f"dataset_weights name {unknown}, which have no segments here; datasets present: {present}"
+            )
         values = {d: float(w) for d, w in weights.items()}
         if any(not np.isfinite(w) or w < 0 for w in values.values()) or sum(values.values()) <= 0:
             raise ValueError(f"dataset_weights must be finite, >= 0 and not all zero; got {dict(weights)}")
@@ -117,8 +132,10 @@ class GridBatchSampler:
         out = {d: w / total for d, w in sorted(values.items()) if w > 0}
         for d in out:
             if not natural_batches(self._groups_of(d), self.batch_size, self.drop_last, None):
-                raise ValueError(f"dataset {d!r} has fewer segments per grid than batch_size={self.batch_size} "
-                                 "and drop_last=True, so it yields no batch; lower batch_size or set drop_last=False")
+                raise ValueError(
+                    f"dataset {d!r} has fewer segments per grid than batch_size={self.batch_size} "
+                    "and drop_last=True, so it yields no batch; lower batch_size or set drop_last=False"
+                )
         return out
 
     def _groups_of(self, dataset: str) -> dict[tuple[str, str], np.ndarray]:
@@ -137,8 +154,10 @@ class GridBatchSampler:
         if self.drop_last or self.weights is not None:
             n -= n % self.world_size  # equal steps on every rank
         if n < 1:
-            raise ValueError(f"an epoch has no batch: {sum(len(v) for v in self.groups.values())} segments, "
-                             f"batch_size={self.batch_size}, world_size={self.world_size}, drop_last={self.drop_last}")
+            raise ValueError(
+                f"an epoch has no batch: {sum(len(v) for v in self.groups.values())} segments, "
+                f"batch_size={self.batch_size}, world_size={self.world_size}, drop_last={self.drop_last}"
+            )
         return n
 
     # ------------------------------------------------------------------ epochs
@@ -154,7 +173,8 @@ class GridBatchSampler:
     def _weighted_batches(self, epoch: int) -> list[list[int]]:
         names = list(self.weights)
         draws = epoch_rng(self.seed, epoch, WEIGHTED_DRAW).choice(
-            len(names), size=self.num_batches, p=[self.weights[d] for d in names])
+            len(names), size=self.num_batches, p=[self.weights[d] for d in names]
+        )
         batches: list[list[int] | None] = [None] * self.num_batches
         for d_index, dataset in enumerate(names):
             slots = np.flatnonzero(draws == d_index)
@@ -170,7 +190,7 @@ class GridBatchSampler:
 
     def rank_batches(self, epoch: int) -> list[list[int]]:
         """This rank's share of an epoch: every world_size-th batch, starting at `rank`."""
-        return self.epoch_batches(epoch)[self.rank::self.world_size]
+        return self.epoch_batches(epoch)[self.rank :: self.world_size]
 
     def __len__(self) -> int:
         """Batches per epoch on this rank."""
@@ -178,6 +198,13 @@ class GridBatchSampler:
 
     def settings(self) -> dict:
         """What must match for a saved position to mean the same batches on resume."""
-        return {"seed": self.seed, "batch_size": self.batch_size, "world_size": self.world_size,
-                "drop_last": self.drop_last, "shuffle": self.shuffle, "dataset_weights": self.weights,
-                "batches_per_epoch": self.num_batches, "catalog": self.fingerprint}
+        return {
+            "seed": self.seed,
+            "batch_size": self.batch_size,
+            "world_size": self.world_size,
+            "drop_last": self.drop_last,
+            "shuffle": self.shuffle,
+            "dataset_weights": self.weights,
+            "batches_per_epoch": self.num_batches,
+            "catalog": self.fingerprint,
+        }

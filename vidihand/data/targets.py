@@ -10,10 +10,11 @@ Slots follow DESIGN.md §3: slot 0 left, slot 1 right. A hand is `present` where
 EgoDex's have them null). Entries without a label are NaN, which `Targets.finite()` zeroes
 before any loss sees them.
 """
+
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import pyarrow as pa
@@ -67,16 +68,20 @@ class GroundTruth:
                 start = i
 
     @classmethod
-    def load(cls, segments_root: str | Path, segment_ids: Sequence[str] | None = None) -> "GroundTruth":
+    def load(cls, segments_root: str | Path, segment_ids: Sequence[str] | None = None) -> GroundTruth:
         """Read the store's hands table (restricted to `segment_ids` when given)."""
         path = Path(segments_root) / seg.HANDS
         if not path.exists():
-            raise FileNotFoundError(f"{path}: the segment store has no hands table; run the decode stage "
-                                    "(an unlabelled store still writes an empty one)")
+            raise FileNotFoundError(
+                f"{path}: the segment store has no hands table; run the decode stage "
+                "(an unlabelled store still writes an empty one)"
+            )
         columns = ["segment_id", "frame", "side", *SHAPES]
         table = pq.read_table(path, columns=columns)
         if segment_ids is not None:
-            table = table.filter(pc.is_in(table.column("segment_id"), value_set=pa.array(list(segment_ids), pa.string())))
+            table = table.filter(
+                pc.is_in(table.column("segment_id"), value_set=pa.array(list(segment_ids), pa.string()))
+            )
         return cls(table, where=str(path))
 
     def num_rows(self, segment_id: str) -> int:
@@ -95,8 +100,10 @@ class GroundTruth:
                 continue  # unlabelled clip: no hand anywhere
             frames, slots = self.frame[start:stop], self.slot[start:stop]
             if frames.min() < 0 or frames.max() >= num_frames:
-                raise ValueError(f"{self.where}: segment {sid!r} has a hand at frame {int(frames.max())}, "
-                                 f"outside its {num_frames} frames; the hands table does not match the store")
+                raise ValueError(
+                    f"{self.where}: segment {sid!r} has a hand at frame {int(frames.max())}, "
+                    f"outside its {num_frames} frames; the hands table does not match the store"
+                )
             if len(set(zip(frames.tolist(), slots.tolist()))) != len(frames):
                 raise ValueError(f"{self.where}: segment {sid!r} has duplicate ground-truth rows for one (frame, side)")
             out["presence"][i, frames, slots] = True
@@ -105,12 +112,25 @@ class GroundTruth:
                 out[name][i, frames, slots] = self.arrays[name][start:stop]
         return out
 
-    def targets(self, segment_ids: Sequence[str], num_frames: int, intrinsics: torch.Tensor,
-                image_size: torch.Tensor, padded_wh: tuple[int, int]) -> Targets:
+    def targets(
+        self,
+        segment_ids: Sequence[str],
+        num_frames: int,
+        intrinsics: torch.Tensor,
+        image_size: torch.Tensor,
+        padded_wh: tuple[int, int],
+    ) -> Targets:
         """`Targets` of B clips of one grid: intrinsics [B,4], image_size [B,2] unpadded (W, H),
         padded_wh (W_pad, H_pad) of the segment store's frames."""
         a = {k: torch.from_numpy(v) for k, v in self.clip_arrays(segment_ids, num_frames).items()}
         return Targets.from_joints(
-            a["joints3d"], a["presence"], intrinsics, image_size, padded_wh,
-            global_orient=a["global_orient"], hand_pose=a["hand_pose"], betas=a["betas"], has_mano=a["has_mano"],
+            a["joints3d"],
+            a["presence"],
+            intrinsics,
+            image_size,
+            padded_wh,
+            global_orient=a["global_orient"],
+            hand_pose=a["hand_pose"],
+            betas=a["betas"],
+            has_mano=a["has_mano"],
         )

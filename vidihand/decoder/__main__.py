@@ -1,4 +1,5 @@
 """python -m vidihand.decoder: print the parameter budget of the paper preset and its ablations."""
+
 from vidihand.decoder.model import paper_parameter_count
 
 for switch in (None, "ray_pe", "heatmap_branch", "fusion", "mixed_projection"):

@@ -4,10 +4,12 @@ One dataclass holds every width, depth and switch; `paper()` is the published de
 `tiny()` a CPU-sized one for the embedded demo. The four component ablations of the paper's
 decoder-ablation table are plain booleans here, so an ablation run is a config override.
 """
+
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
-from typing import Any, Mapping
+from typing import Any
 
 
 @dataclass(frozen=True)
@@ -69,12 +71,12 @@ class DecoderConfig:
 
     # -- presets ----------------------------------------------------------------------------
     @classmethod
-    def paper(cls, **overrides: Any) -> "DecoderConfig":
+    def paper(cls, **overrides: Any) -> DecoderConfig:
         """The published decoder: about 37 M parameters at C=1536 (see `count_parameters`)."""
         return cls(**overrides)
 
     @classmethod
-    def tiny(cls, in_channels: int = 64, **overrides: Any) -> "DecoderConfig":
+    def tiny(cls, in_channels: int = 64, **overrides: Any) -> DecoderConfig:
         """Same structure, CPU-sized widths, for the embedded demo and tests."""
         base = dict(
             in_channels=in_channels,
@@ -94,7 +96,7 @@ class DecoderConfig:
         return cls(**base)
 
     @classmethod
-    def preset(cls, name: str, **overrides: Any) -> "DecoderConfig":
+    def preset(cls, name: str, **overrides: Any) -> DecoderConfig:
         if name == "paper":
             return cls.paper(**overrides)
         if name == "tiny":
@@ -102,7 +104,7 @@ class DecoderConfig:
         raise ValueError(f"Unknown decoder preset {name!r}; choose 'paper' or 'tiny'.")
 
     @classmethod
-    def from_dict(cls, values: Mapping[str, Any]) -> "DecoderConfig":
+    def from_dict(cls, values: Mapping[str, Any]) -> DecoderConfig:
         """Build from a plain dict (e.g. a resolved Hydra group); `preset` picks the base."""
         values = dict(values)
         preset = values.pop("preset", None)

@@ -9,6 +9,7 @@ with slot-stacked symbols; attending across slots is our reading of that (within
 joint would attend to a single key, which is no attention at all).
 Output projections are zero-initialised: at initialisation both residuals are exactly zero.
 """
+
 from __future__ import annotations
 
 import torch
@@ -26,8 +27,12 @@ def zero_output_projection(attention: nn.MultiheadAttention) -> nn.MultiheadAtte
 class MutualFusion(nn.Module):
     def __init__(self, cfg: DecoderConfig):
         super().__init__()
-        self.hand_from_joints = zero_output_projection(nn.MultiheadAttention(cfg.width, cfg.num_heads, batch_first=True))
-        self.joints_from_hand = zero_output_projection(nn.MultiheadAttention(cfg.width, cfg.num_heads, batch_first=True))
+        self.hand_from_joints = zero_output_projection(
+            nn.MultiheadAttention(cfg.width, cfg.num_heads, batch_first=True)
+        )
+        self.joints_from_hand = zero_output_projection(
+            nn.MultiheadAttention(cfg.width, cfg.num_heads, batch_first=True)
+        )
         self.norm_hand = nn.LayerNorm(cfg.width)
         self.norm_joint = nn.LayerNorm(cfg.width)
 

@@ -3,6 +3,7 @@
 Slot 0 is the left hand, slot 1 the right (DESIGN.md §3); identity is fixed by the query row,
 so no handedness classifier exists anywhere in the decoder.
 """
+
 from __future__ import annotations
 
 import torch

@@ -10,6 +10,7 @@ copy), exactly like the hand-token branch.
 The in-plane shift (t^x, t^y) is not regressed: `solve_translation` fits it in closed form
 (vidihand.geometry.solve_inplane_translation) to the refined heatmap anchors.
 """
+
 from __future__ import annotations
 
 import math

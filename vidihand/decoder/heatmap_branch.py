@@ -5,6 +5,7 @@
 2D joints live in normalised [0, 1] coordinates of the *padded* frame: x = u / (patch_px W_pat),
 y = v / (patch_px H_pat), so token (i, j) has its centre at ((j + 0.5) / W_pat, (i + 0.5) / H_pat).
 """
+
 from __future__ import annotations
 
 import torch
@@ -47,9 +48,9 @@ class JointHeatmapBranch(nn.Module):
 
     def forward(self, tokens: torch.Tensor, grid_hw: tuple[int, int]):
         """Returns
-            logits  [B, F, 2, J, H, W]
-            p_init  [B, F, 2, J, 2]      normalised (x, y) anchors
-            q_joint [B, F, 2, J, width]  softmax-pooled descriptors
+        logits  [B, F, 2, J, H, W]
+        p_init  [B, F, 2, J, 2]      normalised (x, y) anchors
+        q_joint [B, F, 2, J, width]  softmax-pooled descriptors
         """
         b, f, n, c = tokens.shape
         h, w = grid_hw

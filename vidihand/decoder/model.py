@@ -12,10 +12,11 @@ The hand models (left for slot 0, right for slot 1) are fixed geometry, not lear
 are held outside the module tree so the decoder's state_dict (and hence its checkpoint) holds
 only the network, and they are moved to the features' device on use.
 """
+
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, fields
-from typing import Mapping
 
 import torch
 from torch import nn
@@ -183,4 +184,3 @@ def paper_parameter_count(**overrides) -> int:
     with torch.device("meta"):
         model = HandDecoder(DecoderConfig.paper(**overrides))
     return count_parameters(model)
-

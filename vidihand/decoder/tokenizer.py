@@ -6,8 +6,8 @@ The feature grid maps to pixels through the Wan VAE (x8) and the DiT patch (x2):
 `patch_px` = 16 pixels of the *padded* frame, and the intrinsics K are those of the padded frame
 (padding is right/bottom, so it does not move the principal point).
 """
-from __future__ import annotations
 
+from __future__ import annotations
 
 import torch
 import torch.nn.functional as F

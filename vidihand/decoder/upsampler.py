@@ -11,6 +11,7 @@ Three stages, as the paper lists them:
   3. a depthwise-separable Conv1d(k7) (depthwise k7 then pointwise 1x1) as a temporal mixer.
 Convolutions pad by replicating the edge frames so the clip boundary is not read as zeros.
 """
+
 from __future__ import annotations
 
 import torch

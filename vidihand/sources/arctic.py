@@ -23,19 +23,20 @@ What this source does with it (DESIGN.md §3 conventions):
 - Splits: the hidden test subject (s03) is absent from the release, so our `test` split is the
   official `val` list; the official `train` list (all − val − test) is our `train`.
 """
+
 from __future__ import annotations
 
 import json
 import logging
 import re
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import cv2
 import numpy as np
 
 from vidihand.geometry import axis_angle_to_matrix
-from vidihand.sources.base import HandAnnotation, Intrinsics, SequenceInfo, Source, SourceError, SIDES
+from vidihand.sources.base import SIDES, HandAnnotation, Intrinsics, SequenceInfo, Source, SourceError
 from vidihand.sources.camera_utils import DatasetHandModels, Undistorter, load_npy
 
 log = logging.getLogger(__name__)
@@ -50,8 +51,10 @@ def find_data_dir(root: str | Path) -> Path:
     for candidate in (root, root / "data", root / "arctic_data" / "data", root / "data" / "arctic_data" / "data"):
         if (candidate / "raw_seqs").is_dir():
             return candidate
-    raise SourceError(f"{root}: no raw_seqs/ folder here nor under data/ or arctic_data/data/; point "
-                      "dataset.root at the unpacked ARCTIC data folder (the one holding raw_seqs/, images/, meta/)")
+    raise SourceError(
+        f"{root}: no raw_seqs/ folder here nor under data/ or arctic_data/data/; point "
+        "dataset.root at the unpacked ARCTIC data folder (the one holding raw_seqs/, images/, meta/)"
+    )
 
 
 # =========================================================================== file readers
@@ -65,8 +68,10 @@ def _check_array(path: Path, name: str, value, shapes: tuple) -> np.ndarray:
         raise SourceError(f"{path}: {name} is not numeric ({type(value).__name__}); re-download the file") from None
     ok = any(arr.ndim == len(s) and all(w is None or w == n for w, n in zip(s, arr.shape)) for s in shapes)
     if not ok:
-        raise SourceError(f"{path}: {name} has shape {arr.shape}, expected "
-                          f"{' or '.join(str(tuple('F' if w is None else w for w in s)) for s in shapes)}")
+        raise SourceError(
+            f"{path}: {name} has shape {arr.shape}, expected "
+            f"{' or '.join(str(tuple('F' if w is None else w for w in s)) for s in shapes)}"
+        )
     if not np.isfinite(arr).all():
         raise SourceError(f"{path}: {name} holds NaN/inf values; this sequence cannot be used as ground truth")
     return arr
@@ -76,24 +81,29 @@ def read_mano_params(path: Path) -> dict[str, dict[str, np.ndarray]]:
     """`<seq>.mano.npy` → {side: {rot [F,3], pose [F,45], trans [F,3], shape [F,10]}} (float64)."""
     data = load_npy(path, "an ARCTIC MANO parameter file (np.save of a dict)")
     if not isinstance(data, dict) or not all(isinstance(data.get(s), dict) for s in SIDES):
-        raise SourceError(f"{path}: expected a dict with 'left' and 'right' parameter dicts, found "
-                          f"{sorted(data) if isinstance(data, dict) else type(data).__name__}")
+        raise SourceError(
+            f"{path}: expected a dict with 'left' and 'right' parameter dicts, found "
+            f"{sorted(data) if isinstance(data, dict) else type(data).__name__}"
+        )
     out = {}
     for side in SIDES:
         d = data[side]
         missing = [k for k in ("rot", "pose", "trans", "shape") if k not in d]
         if missing:
             raise SourceError(f"{path}: {side} hand lacks {missing} (keys present: {sorted(d)})")
-        p = {"rot": _check_array(path, f"{side}.rot", d["rot"], ((None, 3),)),
-             "pose": _check_array(path, f"{side}.pose", d["pose"], ((None, 45),)),
-             "trans": _check_array(path, f"{side}.trans", d["trans"], ((None, 3),))}
+        p = {
+            "rot": _check_array(path, f"{side}.rot", d["rot"], ((None, 3),)),
+            "pose": _check_array(path, f"{side}.pose", d["pose"], ((None, 45),)),
+            "trans": _check_array(path, f"{side}.trans", d["trans"], ((None, 3),)),
+        }
         F = len(p["rot"])
         # The code stores one shape per sequence (10,), the docs say per frame (F, 10): take both.
         shape = _check_array(path, f"{side}.shape", d["shape"], ((10,), (F, 10)))
         p["shape"] = np.broadcast_to(shape, (F, 10)) if shape.ndim == 1 else shape
         if len(p["pose"]) != F or len(p["trans"]) != F:
-            raise SourceError(f"{path}: {side} rot/pose/trans have {F}/{len(p['pose'])}/{len(p['trans'])} frames; "
-                              "they must agree")
+            raise SourceError(
+                f"{path}: {side} rot/pose/trans have {F}/{len(p['pose'])}/{len(p['trans'])} frames; they must agree"
+            )
         out[side] = p
     if len(out["left"]["rot"]) != len(out["right"]["rot"]):
         raise SourceError(f"{path}: left hand has {len(out['left']['rot'])} frames, right {len(out['right']['rot'])}")
@@ -123,8 +133,9 @@ def _constant(path: Path, name: str, arr: np.ndarray, ndim: int) -> np.ndarray:
     if arr.ndim == ndim:
         return arr
     if not np.allclose(arr, arr[:1], rtol=1e-6, atol=1e-9):
-        log.warning("%s: %s varies over frames; using frame 0's (our cameras table holds one K per segment)",
-                    path, name)
+        log.warning(
+            "%s: %s varies over frames; using frame 0's (our cameras table holds one K per segment)", path, name
+        )
     return arr[0]
 
 
@@ -146,8 +157,10 @@ def read_jpeg(path: Path, width: int, height: int) -> np.ndarray:
     if image is None:
         raise SourceError(f"{path}: not a decodable JPEG; re-extract the sequence's image zip")
     if image.shape[:2] != (height, width):
-        raise SourceError(f"{path}: is {image.shape[1]}x{image.shape[0]}, the sequence's first frame is "
-                          f"{width}x{height}; all frames of a view must share one size")
+        raise SourceError(
+            f"{path}: is {image.shape[1]}x{image.shape[0]}, the sequence's first frame is "
+            f"{width}x{height}; all frames of a view must share one size"
+        )
     return image
 
 
@@ -159,15 +172,28 @@ class ArcticSource(Source):
 
     dataset = "arctic"
 
-    def __init__(self, root: str | None, hand_model_path: str, protocol: str = "p2", view: int = 0,
-                 fps: float = 30.0, trim_frames: int = 10, splits: list[str] | None = None,
-                 subjects: list[str] | None = None, wrist_without_left_fix: bool = True):
+    def __init__(
+        self,
+        root: str | None,
+        hand_model_path: str,
+        protocol: str = "p2",
+        view: int = 0,
+        fps: float = 30.0,
+        trim_frames: int = 10,
+        splits: list[str] | None = None,
+        subjects: list[str] | None = None,
+        wrist_without_left_fix: bool = True,
+    ):
         if not root:
-            raise SourceError("ARCTIC: no data folder given; set dataset.root=/path/to/arctic (the unpacked data "
-                              "folder holding raw_seqs/, images/, meta/, splits_json/)")
+            raise SourceError(
+                "ARCTIC: no data folder given; set dataset.root=/path/to/arctic (the unpacked data "
+                "folder holding raw_seqs/, images/, meta/, splits_json/)"
+            )
         if int(view) != 0:
-            raise SourceError(f"ARCTIC: view={view} — only the egocentric view 0 is supported (its camera moves and is "
-                              "read from <seq>.egocam.dist.npy; the allocentric views 1-8 are not wired up)")
+            raise SourceError(
+                f"ARCTIC: view={view} — only the egocentric view 0 is supported (its camera moves and is "
+                "read from <seq>.egocam.dist.npy; the allocentric views 1-8 are not wired up)"
+            )
         self.root = str(root)
         self.hand_model_path = str(hand_model_path)
         self.protocol, self.view, self.fps = str(protocol), int(view), float(fps)
@@ -200,8 +226,11 @@ class ArcticSource(Source):
     def _ioi_offset(self, sid: str) -> int:
         entry = self._misc().get(sid) or {}
         if "ioi_offset" not in entry:
-            log.warning("ARCTIC %s: meta/misc.json has no ioi_offset for this subject; ASSUMED 0 (images and "
-                        "MANO frames aligned one to one)", sid)
+            log.warning(
+                "ARCTIC %s: meta/misc.json has no ioi_offset for this subject; ASSUMED 0 (images and "
+                "MANO frames aligned one to one)",
+                sid,
+            )
             return 0
         return int(entry["ioi_offset"])
 
@@ -212,8 +241,11 @@ class ArcticSource(Source):
             return {k: set(body.get(k, [])) for k in ("train", "val", "test")}
         except FileNotFoundError:
             # UNCONFIRMED fallback: the docs use s05 as the validation subject.
-            log.warning("%s: missing; ASSUMED the official val split is subject s05 and the test split "
-                        "subject s03 (unzip data/splits_json.zip to use the official lists)", path)
+            log.warning(
+                "%s: missing; ASSUMED the official val split is subject s05 and the test split "
+                "subject s03 (unzip data/splits_json.zip to use the official lists)",
+                path,
+            )
             return {"train": set(), "val": {"s05/*"}, "test": {"s03/*"}}
         except (OSError, json.JSONDecodeError) as exc:
             raise SourceError(f"{path}: not readable JSON ({exc}); re-extract data/splits_json.zip") from None
@@ -225,9 +257,15 @@ class ArcticSource(Source):
         def listed(name: str, split: str) -> bool:
             return name in official[split] or f"{name.split('/')[0]}/*" in official[split]
 
-        log.info("ARCTIC: fps %.1f (ASSUMED, not stated by the dataset); our test split = official %s val "
-                 "(test subject hidden); frames trimmed by %d at both ends; view %d undistorted with dist8 as "
-                 "OpenCV rational [k1,k2,p1,p2,k3,k4,k5,k6]", self.fps, self.protocol, self.trim_frames, self.view)
+        log.info(
+            "ARCTIC: fps %.1f (ASSUMED, not stated by the dataset); our test split = official %s val "
+            "(test subject hidden); frames trimmed by %d at both ends; view %d undistorted with dist8 as "
+            "OpenCV rational [k1,k2,p1,p2,k3,k4,k5,k6]",
+            self.fps,
+            self.protocol,
+            self.trim_frames,
+            self.view,
+        )
         infos = []
         for sid_dir in sorted(p for p in (data / "raw_seqs").iterdir() if p.is_dir()):
             sid = sid_dir.name
@@ -244,15 +282,19 @@ class ArcticSource(Source):
                 if self.splits is None or split in self.splits:
                     infos.append(self._probe(sid, m.group("seq"), split))
         if not infos:
-            raise SourceError(f"{data / 'raw_seqs'}: no <seq>.mano.npy files (for subjects {self.subjects}, "
-                              f"splits {self.splits}); unzip data/raw_seqs.zip there")
+            raise SourceError(
+                f"{data / 'raw_seqs'}: no <seq>.mano.npy files (for subjects {self.subjects}, "
+                f"splits {self.splits}); unzip data/raw_seqs.zip there"
+            )
         return infos
 
     def _paths(self, sid: str, seq: str) -> dict[str, Path]:
         data = self.data_dir
-        return {"mano": data / "raw_seqs" / sid / f"{seq}.mano.npy",
-                "egocam": data / "raw_seqs" / sid / f"{seq}.egocam.dist.npy",
-                "images": data / "images" / sid / seq / str(self.view)}
+        return {
+            "mano": data / "raw_seqs" / sid / f"{seq}.mano.npy",
+            "egocam": data / "raw_seqs" / sid / f"{seq}.egocam.dist.npy",
+            "images": data / "images" / sid / seq / str(self.view),
+        }
 
     def _probe(self, sid: str, seq: str, split: str) -> SequenceInfo:
         paths = self._paths(sid, seq)
@@ -270,23 +312,29 @@ class ArcticSource(Source):
             return bad(str(exc))
         F = len(mano["right"]["rot"])
         if len(cam["R"]) != F:
-            return bad(f"{paths['egocam']}: has {len(cam['R'])} camera frames but {paths['mano'].name} has {F} MANO "
-                       "frames; the two files of a sequence must cover the same frames (re-extract raw_seqs.zip)")
+            return bad(
+                f"{paths['egocam']}: has {len(cam['R'])} camera frames but {paths['mano'].name} has {F} MANO "
+                "frames; the two files of a sequence must cover the same frames (re-extract raw_seqs.zip)"
+            )
         first, stop = max(self.trim_frames, ioi), min(F - self.trim_frames, F + ioi)
         count = max(0, stop - first)
         extra.update(first_image=first, ioi_offset=ioi, mano_frames=F)
         if not paths["images"].is_dir():
-            return bad(f"{paths['images']}: missing; unzip ARCTIC's images_zips/{sid}/{seq}.zip into "
-                       f"{self.data_dir / 'images' / sid}")
+            return bad(
+                f"{paths['images']}: missing; unzip ARCTIC's images_zips/{sid}/{seq}.zip into "
+                f"{self.data_dir / 'images' / sid}"
+            )
         if count == 0:
             return SequenceInfo(self.dataset, f"{sid}/{seq}", split, 0, 1, 1, self.fps, extra=extra)
         present = image_indices(paths["images"])
         missing = [i for i in range(first, stop) if i not in present]
         if missing:
-            return bad(f"{paths['images']}: {paths['mano'].name} has {F} frames (ioi_offset {ioi}), which need images "
-                       f"{first:05d}.jpg…{stop - 1:05d}.jpg, but {len(missing)} of them are missing (first "
-                       f"{missing[0]:05d}.jpg, folder holds {len(present)}); frame counts of images and labels "
-                       "disagree — re-extract the image zip")
+            return bad(
+                f"{paths['images']}: {paths['mano'].name} has {F} frames (ioi_offset {ioi}), which need images "
+                f"{first:05d}.jpg…{stop - 1:05d}.jpg, but {len(missing)} of them are missing (first "
+                f"{missing[0]:05d}.jpg, folder holds {len(present)}); frame counts of images and labels "
+                "disagree — re-extract the image zip"
+            )
         try:
             from PIL import Image  # reads only the header
 
@@ -335,13 +383,23 @@ class ArcticSource(Source):
             wrist = np.einsum("nij,nj->ni", R, wrist_world) + T
             joints, vertices = hands.pose(side, orient, hand_pose, p["shape"], wrist)
             for t in range(n):
-                out.append(HandAnnotation(frame=t, side=side, joints3d=joints[t], vertices=vertices[t],
-                                          global_orient=orient[t], hand_pose=hand_pose[t], betas=p["shape"][t].copy()))
+                out.append(
+                    HandAnnotation(
+                        frame=t,
+                        side=side,
+                        joints3d=joints[t],
+                        vertices=vertices[t],
+                        global_orient=orient[t],
+                        hand_pose=hand_pose[t],
+                        betas=p["shape"][t].copy(),
+                    )
+                )
         out.sort(key=lambda a: (a.frame, a.side))
         return out
 
     def _hand_models(self) -> DatasetHandModels:
         if "models" not in self._cache:
-            self._cache["models"] = DatasetHandModels(self.hand_model_path, self.wrist_without_left_fix,
-                                                      need_hands_mean=True, dataset="ARCTIC")
+            self._cache["models"] = DatasetHandModels(
+                self.hand_model_path, self.wrist_without_left_fix, need_hands_mean=True, dataset="ARCTIC"
+            )
         return self._cache["models"]

@@ -8,6 +8,7 @@ pixels. If the skeletons sit on the hands, the UNCONFIRMED facts the loader assu
 copy: dist8 = OpenCV rational order, `ioi_offset` alignment (a mismatch shows as skeletons lagging or
 leading a moving hand), world→egocam direction, and the wrist-offset correction.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,9 +32,11 @@ def preview(root: str, hand_model_path: str, out: str, sequence: str | None = No
     k = source.intrinsics(info)
     hands = source.read_hands(info)
     picks = np.linspace(0, info.num_frames - 1, max(1, frames)).round().astype(int)
-    lines = [f"{info.sequence} ({info.split}): {info.num_frames} frames from image "
-             f"{info.extra['first_image']:05d}.jpg, ioi_offset {info.extra['ioi_offset']}, "
-             f"K fx={k.fx:.1f} fy={k.fy:.1f} cx={k.cx:.1f} cy={k.cy:.1f}"]
+    lines = [
+        f"{info.sequence} ({info.split}): {info.num_frames} frames from image "
+        f"{info.extra['first_image']:05d}.jpg, ioi_offset {info.extra['ioi_offset']}, "
+        f"K fx={k.fx:.1f} fy={k.fy:.1f} cx={k.cx:.1f} cy={k.cy:.1f}"
+    ]
     drawn = []
     for t in picks:
         frame = next(source.read_frames(info, int(t), int(t) + 1))
@@ -41,8 +44,10 @@ def preview(root: str, hand_model_path: str, out: str, sequence: str | None = No
         drawn.append(draw_hands(frame, mine, (k.fx, k.fy, k.cx, k.cy)))
         for h in mine:
             u, v = project(h.joints3d[:1], k.fx, k.fy, k.cx, k.cy)[0]
-            lines.append(f"  frame {t:4d} (image {info.extra['first_image'] + t:05d}.jpg) {h.side:5s} wrist "
-                         f"({u:7.1f}, {v:7.1f}) px at depth {h.joints3d[0, 2]:.3f} m")
+            lines.append(
+                f"  frame {t:4d} (image {info.extra['first_image'] + t:05d}.jpg) {h.side:5s} wrist "
+                f"({u:7.1f}, {v:7.1f}) px at depth {h.joints3d[0, 2]:.3f} m"
+            )
     save_montage(drawn, out)
     lines.append(f"wrote {out}")
     return lines

@@ -7,12 +7,13 @@ frames, and — where the dataset has labels — the per-frame hand annotations 
 pose). Resizing, padding and cutting into segments are the `decode` stage's job, not the source's:
 3D annotations do not change under a resize, only the intrinsics do.
 """
+
 from __future__ import annotations
 
 import re
 from abc import ABC, abstractmethod
+from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Iterator
 
 import numpy as np
 
@@ -36,7 +37,7 @@ class Intrinsics:
     cx: float
     cy: float
 
-    def scaled(self, sx: float, sy: float) -> "Intrinsics":
+    def scaled(self, sx: float, sy: float) -> Intrinsics:
         # u = fx·x/z + cx with no half-pixel shift (DESIGN.md §3): scaling the image by s
         # scales every term of u, so cx scales exactly like fx.
         return Intrinsics(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy)

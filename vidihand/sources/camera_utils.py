@@ -19,6 +19,7 @@ poses are plain pickles; both hold only dicts of numpy arrays. `np.load(allow_pi
 `pickle.load` would run any callable a tampered file names (DESIGN.md §5), so we unpickle with an
 allow-list of the numpy reconstruction functions and plain containers, and refuse the rest.
 """
+
 from __future__ import annotations
 
 import codecs
@@ -29,7 +30,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-
 import torch
 
 from .base import SIDES, SourceError
@@ -81,8 +81,9 @@ class Undistorter:
         if self.identity:
             return image
         # Rays the raw image did not see come out black rather than smeared edge pixels.
-        return cv2.remap(image, self.maps[0], self.maps[1], cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        return cv2.remap(
+            image, self.maps[0], self.maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+        )
 
 
 # =========================================================================== safe unpickling
@@ -118,15 +119,18 @@ class _NumpyOnlyUnpickler(pickle.Unpickler):
             return _ALLOWED[(module, name)]
         raise pickle.UnpicklingError(
             f"refusing to load {module}.{name}: these annotation files hold only numpy arrays, so this "
-            "one is not such a file (or has been tampered with)")
+            "one is not such a file (or has been tampered with)"
+        )
 
 
 def _unpickle(raw: bytes, path: Path, what: str):
     try:
         return _NumpyOnlyUnpickler(io.BytesIO(raw), encoding="latin1").load()
     except Exception as exc:  # truncated, garbage, refused class
-        raise SourceError(f"{path}: cannot read it as {what} ({type(exc).__name__}: {exc}); the file is "
-                          "corrupt or truncated — re-download or re-extract it") from None
+        raise SourceError(
+            f"{path}: cannot read it as {what} ({type(exc).__name__}: {exc}); the file is "
+            "corrupt or truncated — re-download or re-extract it"
+        ) from None
 
 
 def load_pickle(path: str | Path, what: str = "a pickle of numpy arrays"):
@@ -146,14 +150,17 @@ def load_npy(path: str | Path, what: str = "a NumPy .npy file"):
     try:
         with open(path, "rb") as f:
             version = np.lib.format.read_magic(f)
-            shape, fortran, dtype = (np.lib.format.read_array_header_1_0(f) if version == (1, 0)
-                                     else np.lib.format.read_array_header_2_0(f))
+            shape, fortran, dtype = (
+                np.lib.format.read_array_header_1_0(f) if version == (1, 0) else np.lib.format.read_array_header_2_0(f)
+            )
             if not dtype.hasobject:
                 count = int(np.prod(shape))
                 data = np.fromfile(f, dtype=dtype, count=count)
                 if data.size != count:
-                    raise SourceError(f"{path}: holds {data.size} of the {count} values its header announces "
-                                      "(truncated); re-download or re-extract it")
+                    raise SourceError(
+                        f"{path}: holds {data.size} of the {count} values its header announces "
+                        "(truncated); re-download or re-extract it"
+                    )
                 return data.reshape(shape, order="F" if fortran else "C")
             raw = f.read()
     except SourceError:
@@ -175,8 +182,13 @@ class DatasetHandModels:
     """Our hand models plus what adapters need from the raw MANO files: `hands_mean` per side
     and the rest-wrist regressor J0(β) = j0 + D·β of the layer the dataset fitted with."""
 
-    def __init__(self, folder: str | Path, wrist_without_left_fix: bool = True, need_hands_mean: bool = False,
-                 dataset: str = "this dataset"):
+    def __init__(
+        self,
+        folder: str | Path,
+        wrist_without_left_fix: bool = True,
+        need_hands_mean: bool = False,
+        dataset: str = "this dataset",
+    ):
         from vidihand.hand_model import MANO_FILES, HandModelError, load_hand_models, load_mano_pickle
 
         folder = Path(folder)
@@ -188,8 +200,10 @@ class DatasetHandModels:
         self.hands_mean, self._j0, self._j0_dirs = {}, {}, {}
         for side in SIDES:
             if need_hands_mean and "hands_mean" not in raw[side]:
-                raise SourceError(f"{folder / MANO_FILES[side]}: no 'hands_mean'; {dataset} stores poses relative "
-                                  "to it (flat_hand_mean=False), so the official MANO file is needed")
+                raise SourceError(
+                    f"{folder / MANO_FILES[side]}: no 'hands_mean'; {dataset} stores poses relative "
+                    "to it (flat_hand_mean=False), so the official MANO file is needed"
+                )
             self.hands_mean[side] = np.asarray(raw[side].get("hands_mean", np.zeros(45)), np.float64).reshape(45)
             shapedirs = raw[side]["shapedirs"]
             if side == "left" and not wrist_without_left_fix:
@@ -202,17 +216,20 @@ class DatasetHandModels:
         """Rest-pose wrist joint J0(β) [N, 3] for betas [N, 10]."""
         return self._j0[side] + betas @ self._j0_dirs[side].T
 
-    def pose(self, side: str, global_orient: np.ndarray, hand_pose: np.ndarray, betas: np.ndarray,
-             wrist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def pose(
+        self, side: str, global_orient: np.ndarray, hand_pose: np.ndarray, betas: np.ndarray, wrist: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Camera-frame joints [N, 21, 3] and vertices [N, 778, 3]: our model's root-relative output
         for (global_orient [N,3,3], hand_pose [N,15,3,3], betas [N,10]) placed at `wrist` [N, 3]."""
         previous = torch.get_num_threads()
         torch.set_num_threads(1)  # a Ray worker owns one CPU; intra-op threads only oversubscribe it
         try:
             with torch.no_grad():
-                out = self.models[side](torch.from_numpy(np.ascontiguousarray(global_orient, np.float64)),
-                                        torch.from_numpy(np.ascontiguousarray(hand_pose, np.float64)),
-                                        torch.from_numpy(np.ascontiguousarray(betas, np.float64)))
+                out = self.models[side](
+                    torch.from_numpy(np.ascontiguousarray(global_orient, np.float64)),
+                    torch.from_numpy(np.ascontiguousarray(hand_pose, np.float64)),
+                    torch.from_numpy(np.ascontiguousarray(betas, np.float64)),
+                )
         finally:
             torch.set_num_threads(previous)
         return out.joints.numpy() + wrist[:, None], out.vertices.numpy() + wrist[:, None]
@@ -242,11 +259,19 @@ def draw_hands(frame: np.ndarray, hands, K) -> np.ndarray:
         for a, b in HAND_BONES:
             pa, pb = uv[a], uv[b]
             if np.all(np.abs(np.concatenate([pa, pb])) < 1e5):
-                cv2.line(out, tuple(int(round(c)) for c in pa), tuple(int(round(c)) for c in pb), color, thickness,
-                         cv2.LINE_AA)
+                cv2.line(
+                    out,
+                    tuple(int(round(c)) for c in pa),
+                    tuple(int(round(c)) for c in pb),
+                    color,
+                    thickness,
+                    cv2.LINE_AA,
+                )
         for j, (u, v) in enumerate(uv):
             if abs(u) < 1e5 and abs(v) < 1e5:
-                cv2.circle(out, (int(round(u)), int(round(v))), thickness * (3 if j == 0 else 2), color, -1, cv2.LINE_AA)
+                cv2.circle(
+                    out, (int(round(u)), int(round(v))), thickness * (3 if j == 0 else 2), color, -1, cv2.LINE_AA
+                )
     return out
 
 

@@ -3,6 +3,7 @@
 Used by `make demo` (dataset=demo_video), the decode tests and the decode benchmark: a moving
 textured pattern, so that decode and resize have real content to work on.
 """
+
 from __future__ import annotations
 
 import json
@@ -12,8 +13,16 @@ import cv2
 import numpy as np
 
 
-def write_clip(path: Path, num_frames: int, width: int, height: int, seed: int, fps: float = 30.0,
-               fourcc: str = "mp4v", intrinsics: dict | None = None) -> Path:
+def write_clip(
+    path: Path,
+    num_frames: int,
+    width: int,
+    height: int,
+    seed: int,
+    fps: float = 30.0,
+    fourcc: str = "mp4v",
+    intrinsics: dict | None = None,
+) -> Path:
     """Write one clip (and `<stem>.json` intrinsics unless `intrinsics` is False-y {})."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -25,9 +34,14 @@ def write_clip(path: Path, num_frames: int, width: int, height: int, seed: int, 
         raise RuntimeError(f"OpenCV cannot write {path} with codec {fourcc}")
     for t in range(num_frames):
         dx, dy = (t * 2) % 16, (t * 3) % 16
-        frame = texture[dy:dy + height, dx:dx + width].copy()
-        cv2.circle(frame, (int(width * (0.2 + 0.6 * t / max(num_frames - 1, 1))), height // 2),
-                   max(4, height // 8), (255, 255, 255), -1)
+        frame = texture[dy : dy + height, dx : dx + width].copy()
+        cv2.circle(
+            frame,
+            (int(width * (0.2 + 0.6 * t / max(num_frames - 1, 1))), height // 2),
+            max(4, height // 8),
+            (255, 255, 255),
+            -1,
+        )
         writer.write(frame)
     writer.release()
     if intrinsics is None:
@@ -38,8 +52,9 @@ def write_clip(path: Path, num_frames: int, width: int, height: int, seed: int, 
     return path
 
 
-def write_demo_clips(folder: str | Path, count: int = 3, num_frames: int = 40, width: int = 320,
-                     height: int = 240, seed: int = 0) -> list[Path]:
+def write_demo_clips(
+    folder: str | Path, count: int = 3, num_frames: int = 40, width: int = 320, height: int = 240, seed: int = 0
+) -> list[Path]:
     folder = Path(folder)
     return [write_clip(folder / f"clip_{i:02d}.mp4", num_frames, width, height, seed + i) for i in range(count)]
 

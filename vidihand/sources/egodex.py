@@ -17,16 +17,17 @@ the camera frame's axes (Apple-derived projection code divides by +z, i.e. OpenC
 `camera_axes: arkit` for x right, y up, z backward), the constant intrinsics used when a file's
 own are empty, and the joint-name spelling. Each assumption is logged where it is used.
 """
+
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Iterator, Sequence
 
 import numpy as np
 
-from .video import probe_video, read_video_frames
 from .base import SIDES, HandAnnotation, Intrinsics, SequenceInfo, Source, SourceError, sanitize_sequence_name
+from .video import probe_video, read_video_frames
 
 log = logging.getLogger(__name__)
 
@@ -35,12 +36,27 @@ log = logging.getLogger(__name__)
 # finger metacarpals (inside the palm) have no OpenPose counterpart and are not used. The thumb's
 # Knuckle / IntermediateBase / IntermediateTip are its CMC / MCP / IP joints.
 OPENPOSE_JOINTS = (
-    "Hand",                                                                                       # 0 wrist
-    "ThumbKnuckle", "ThumbIntermediateBase", "ThumbIntermediateTip", "ThumbTip",                  # 1-4
-    "IndexFingerKnuckle", "IndexFingerIntermediateBase", "IndexFingerIntermediateTip", "IndexFingerTip",      # 5-8
-    "MiddleFingerKnuckle", "MiddleFingerIntermediateBase", "MiddleFingerIntermediateTip", "MiddleFingerTip",  # 9-12
-    "RingFingerKnuckle", "RingFingerIntermediateBase", "RingFingerIntermediateTip", "RingFingerTip",          # 13-16
-    "LittleFingerKnuckle", "LittleFingerIntermediateBase", "LittleFingerIntermediateTip", "LittleFingerTip",  # 17-20
+    "Hand",  # 0 wrist
+    "ThumbKnuckle",
+    "ThumbIntermediateBase",
+    "ThumbIntermediateTip",
+    "ThumbTip",  # 1-4
+    "IndexFingerKnuckle",
+    "IndexFingerIntermediateBase",
+    "IndexFingerIntermediateTip",
+    "IndexFingerTip",  # 5-8
+    "MiddleFingerKnuckle",
+    "MiddleFingerIntermediateBase",
+    "MiddleFingerIntermediateTip",
+    "MiddleFingerTip",  # 9-12
+    "RingFingerKnuckle",
+    "RingFingerIntermediateBase",
+    "RingFingerIntermediateTip",
+    "RingFingerTip",  # 13-16
+    "LittleFingerKnuckle",
+    "LittleFingerIntermediateBase",
+    "LittleFingerIntermediateTip",
+    "LittleFingerTip",  # 17-20
 )
 CAMERA = "camera"
 # Apple's get_camera_intrinsics(): "always the same" for the 1920×1080 main camera.
@@ -84,9 +100,17 @@ def _h5py():
 class EgoDexSource(Source):
     """EgoDex episodes under `root/<part>/<task>/` (see the module docstring)."""
 
-    def __init__(self, root: str, parts: Sequence[str] | None = None, split: str = "train",
-                 confidence_threshold: float = 0.1, min_confident_joints: int = 11,
-                 camera_axes: str = "opencv", dataset: str = "egodex", tasks: Sequence[str] | None = None):
+    def __init__(
+        self,
+        root: str,
+        parts: Sequence[str] | None = None,
+        split: str = "train",
+        confidence_threshold: float = 0.1,
+        min_confident_joints: int = 11,
+        camera_axes: str = "opencv",
+        dataset: str = "egodex",
+        tasks: Sequence[str] | None = None,
+    ):
         if camera_axes not in CAMERA_AXES:
             raise ValueError(f"camera_axes must be one of {sorted(CAMERA_AXES)}, got {camera_axes!r}")
         if not 1 <= int(min_confident_joints) <= 21:
@@ -101,8 +125,10 @@ class EgoDexSource(Source):
 
     def _part_folders(self) -> list[Path]:
         if not self.root.is_dir():
-            raise SourceError(f"{self.root}: EgoDex root not found; set dataset.kwargs.root to the folder holding "
-                              "part1/ … test/ (the unpacked archives)")
+            raise SourceError(
+                f"{self.root}: EgoDex root not found; set dataset.kwargs.root to the folder holding "
+                "part1/ … test/ (the unpacked archives)"
+            )
         if self.parts is None:
             return sorted(p for p in self.root.iterdir() if p.is_dir() and not p.name.startswith("."))
         folders = [self.root / p for p in self.parts]
@@ -114,11 +140,18 @@ class EgoDexSource(Source):
     def sequences(self) -> list[SequenceInfo]:
         infos = []
         for part in self._part_folders():
-            for task in sorted(p for p in part.iterdir() if p.is_dir() and (self.tasks is None or p.name in self.tasks)):
+            for task in sorted(
+                p for p in part.iterdir() if p.is_dir() and (self.tasks is None or p.name in self.tasks)
+            ):
                 stems = {p.stem for p in task.iterdir() if p.suffix in (".hdf5", ".mp4")}
                 for stem in sorted(stems, key=lambda s: (not s.isdigit(), int(s) if s.isdigit() else 0, s)):
-                    infos.append(self._probe(task / f"{stem}.hdf5", task / f"{stem}.mp4",
-                                             sanitize_sequence_name(f"{part.name}/{task.name}/{stem}")))
+                    infos.append(
+                        self._probe(
+                            task / f"{stem}.hdf5",
+                            task / f"{stem}.mp4",
+                            sanitize_sequence_name(f"{part.name}/{task.name}/{stem}"),
+                        )
+                    )
         if not infos:
             log.warning("%s: no EgoDex episodes (N.hdf5 + N.mp4) found", self.root)
         return infos
@@ -128,45 +161,77 @@ class EgoDexSource(Source):
             num_labels, k = self._probe_labels(labels, video)
             count, width, height, fps = self._probe_video(video, labels)
             if count != num_labels:
-                raise SourceError(f"{video}: {count} video frame(s) but {labels} has {num_labels} label frame(s); "
-                                  "video and labels must pair frame by frame — re-download this episode")
+                raise SourceError(
+                    f"{video}: {count} video frame(s) but {labels} has {num_labels} label frame(s); "
+                    "video and labels must pair frame by frame — re-download this episode"
+                )
             if k is None:
                 # UNCONFIRMED: the constant 1920×1080 intrinsics, scaled if the video is another size.
                 sx, sy = width / DEFAULT_SIZE[0], height / DEFAULT_SIZE[1]
                 fx, fy, cx, cy = DEFAULT_INTRINSICS
                 k = (fx * sx, fy * sy, cx * sx, cy * sy)
-                log.info("%s: empty camera/intrinsic; using EgoDex's documented constant K scaled to %dx%d: %s",
-                         labels, width, height, [round(v, 4) for v in k])
+                log.info(
+                    "%s: empty camera/intrinsic; using EgoDex's documented constant K scaled to %dx%d: %s",
+                    labels,
+                    width,
+                    height,
+                    [round(v, 4) for v in k],
+                )
         except SourceError as exc:
-            return SequenceInfo(self.dataset, name, self.split, 0, 0, 0, 30.0, problem=str(exc),
-                                extra={"path": str(video), "labels": str(labels)})
-        return SequenceInfo(self.dataset, name, self.split, num_labels, width, height, fps,
-                            extra={"path": str(video), "labels": str(labels), "k": list(k)})
+            return SequenceInfo(
+                self.dataset,
+                name,
+                self.split,
+                0,
+                0,
+                0,
+                30.0,
+                problem=str(exc),
+                extra={"path": str(video), "labels": str(labels)},
+            )
+        return SequenceInfo(
+            self.dataset,
+            name,
+            self.split,
+            num_labels,
+            width,
+            height,
+            fps,
+            extra={"path": str(video), "labels": str(labels), "k": list(k)},
+        )
 
     def _probe_labels(self, labels: Path, video: Path) -> tuple[int, tuple | None]:
         """(frame count, intrinsics or None where the file's own are empty) after checking every needed dataset."""
         if not labels.is_file():
-            raise SourceError(f"{labels}: missing (its video {video.name} is there); this episode has no labels — "
-                              "re-download it or remove the video")
+            raise SourceError(
+                f"{labels}: missing (its video {video.name} is there); this episode has no labels — "
+                "re-download it or remove the video"
+            )
         h5py = _h5py()
         try:
             with h5py.File(labels, "r") as f:
                 needed = [CAMERA] + [n for side in SIDES for n in joint_names(side)]
                 absent = [n for n in needed if f"transforms/{n}" not in f]
                 if absent:
-                    raise SourceError(f"{labels}: no transforms/{absent[0]} ({len(absent)} joint dataset(s) missing); "
-                                      "not an EgoDex label file, or a damaged one")
+                    raise SourceError(
+                        f"{labels}: no transforms/{absent[0]} ({len(absent)} joint dataset(s) missing); "
+                        "not an EgoDex label file, or a damaged one"
+                    )
                 num = f[f"transforms/{CAMERA}"].shape[0]
                 for n in needed:
                     if f[f"transforms/{n}"].shape != (num, 4, 4):
-                        raise SourceError(f"{labels}: transforms/{n} has shape {f[f'transforms/{n}'].shape}, "
-                                          f"expected ({num}, 4, 4) like transforms/camera")
+                        raise SourceError(
+                            f"{labels}: transforms/{n} has shape {f[f'transforms/{n}'].shape}, "
+                            f"expected ({num}, 4, 4) like transforms/camera"
+                        )
                 k = _intrinsics(f.get("camera/intrinsic"), labels)
         except SourceError:
             raise
         except Exception as exc:  # h5py raises OSError for truncated/corrupt files, KeyError for broken links
-            raise SourceError(f"{labels}: not a readable HDF5 file ({type(exc).__name__}: {exc}); it is truncated "
-                              "or corrupt — re-download this episode") from None
+            raise SourceError(
+                f"{labels}: not a readable HDF5 file ({type(exc).__name__}: {exc}); it is truncated "
+                "or corrupt — re-download this episode"
+            ) from None
         return int(num), k
 
     def _probe_video(self, video: Path, labels: Path) -> tuple[int, int, int, float]:
@@ -181,8 +246,9 @@ class EgoDexSource(Source):
         return Intrinsics(*(float(v) for v in info.extra["k"]))
 
     def read_frames(self, info: SequenceInfo, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
-        yield from read_video_frames(Path(info.extra["path"]), info.width, info.height, start, stop,
-                                     fix="re-download it")
+        yield from read_video_frames(
+            Path(info.extra["path"]), info.width, info.height, start, stop, fix="re-download it"
+        )
 
     def read_hands(self, info: SequenceInfo) -> list[HandAnnotation]:
         labels = Path(info.extra["labels"])
@@ -196,8 +262,10 @@ class EgoDexSource(Source):
                     positions = np.stack([np.asarray(f[f"transforms/{n}"], np.float64)[:, :3, 3] for n in names], 1)
                     sides[side] = (positions, self._confidence(f, names, len(positions), labels))
         except Exception as exc:
-            raise SourceError(f"{labels}: cannot read the joint transforms ({type(exc).__name__}: {exc}); the file "
-                              "is corrupt — re-download this episode") from None
+            raise SourceError(
+                f"{labels}: cannot read the joint transforms ({type(exc).__name__}: {exc}); the file "
+                "is corrupt — re-download this episode"
+            ) from None
         if not np.all(np.isfinite(camera_to_world)):
             raise SourceError(f"{labels}: transforms/camera holds non-finite values")
         axes = CAMERA_AXES[self.camera_axes]
@@ -207,8 +275,13 @@ class EgoDexSource(Source):
             keep = confident_frames(confidence, self.confidence_threshold, self.min_confident_joints)
             keep &= np.isfinite(joints).all(axis=(1, 2))
             if keep.any() and np.mean(joints[keep, 0, 2] <= 0) > 0.5:
-                log.warning("%s: most %s wrists lie behind the camera (z <= 0) with camera_axes=%s; the camera "
-                            "frame convention may be the other one (UNCONFIRMED for EgoDex)", labels, side, self.camera_axes)
+                log.warning(
+                    "%s: most %s wrists lie behind the camera (z <= 0) with camera_axes=%s; the camera "
+                    "frame convention may be the other one (UNCONFIRMED for EgoDex)",
+                    labels,
+                    side,
+                    self.camera_axes,
+                )
             out += [HandAnnotation(frame=int(t), side=side, joints3d=joints[t]) for t in np.flatnonzero(keep)]
         return sorted(out, key=lambda a: (a.frame, a.side))
 
@@ -231,6 +304,8 @@ def _intrinsics(dataset, labels: Path) -> tuple | None:
     if K.size == 0:
         return None
     if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise SourceError(f"{labels}: camera/intrinsic is {K.tolist()}, expected a 3x3 pinhole K with positive "
-                          "focal lengths (or an empty dataset, for which the constant K is used)")
+        raise SourceError(
+            f"{labels}: camera/intrinsic is {K.tolist()}, expected a 3x3 pinhole K with positive "
+            "focal lengths (or an empty dataset, for which the constant K is used)"
+        )
     return float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])

@@ -9,6 +9,7 @@ assumption is wrong for your files: try `--camera-axes arkit` (and then set
 `dataset.kwargs.camera_axes=arkit`). EgoDex's own 2D alignment is known to be loose (issue #9 of
 its repository), so expect offsets of a few dozen pixels, not a mirror image.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -30,8 +31,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--camera-axes", default="opencv", choices=sorted(CAMERA_AXES))
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    source = EgoDexSource(args.root, parts=None if args.part is None else [args.part],
-                          tasks=None if args.task is None else [args.task], camera_axes=args.camera_axes)
+    source = EgoDexSource(
+        args.root,
+        parts=None if args.part is None else [args.part],
+        tasks=None if args.task is None else [args.task],
+        camera_axes=args.camera_axes,
+    )
     try:
         return check_sequence(source, args.episode, args.frames, args.out)
     except SourceError as exc:

@@ -15,18 +15,26 @@ J0(β) + trans (manopth rotates about the rest wrist and adds `trans` after). Fr
 pickle have no ground truth for that hand (the hand is absent or not annotated). Every sequence
 goes to the `test` split: HOI4D is never trained on.
 """
+
 from __future__ import annotations
 
 import logging
 import re
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
 from vidihand.geometry import axis_angle_to_matrix
-from vidihand.sources.base import (HandAnnotation, Intrinsics, SequenceInfo, Source, SourceError, SIDES,
-                                   sanitize_sequence_name)
+from vidihand.sources.base import (
+    SIDES,
+    HandAnnotation,
+    Intrinsics,
+    SequenceInfo,
+    Source,
+    SourceError,
+    sanitize_sequence_name,
+)
 from vidihand.sources.camera_utils import DatasetHandModels, load_npy, load_pickle
 from vidihand.sources.video import probe_video, read_video_frames
 
@@ -36,10 +44,18 @@ _PICKLE = re.compile(r"^(\d+)\.pickle$")
 # Where the hand pose trees have been seen (the first that exists wins). The README's names come
 # first; `handpose_right_hand` is one user's raw download (EgoVLA #14) — partly UNCONFIRMED.
 POSE_DIRS = {
-    "right": ("handpose/refinehandpose_right", "refinehandpose_right", "handpose/handpose_right_hand",
-              "handpose_right_hand"),
-    "left": ("handpose/refinehandpose_left", "refinehandpose_left", "handpose/handpose_left_hand",
-             "handpose_left_hand"),
+    "right": (
+        "handpose/refinehandpose_right",
+        "refinehandpose_right",
+        "handpose/handpose_right_hand",
+        "handpose_right_hand",
+    ),
+    "left": (
+        "handpose/refinehandpose_left",
+        "refinehandpose_left",
+        "handpose/handpose_left_hand",
+        "handpose_left_hand",
+    ),
 }
 VIDEO_DIRS = ("HOI4D_release", ".")
 VIDEO_FILE = "align_rgb/image.mp4"
@@ -56,8 +72,10 @@ def read_hand_pickle(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One HOI4D hand pose → (poseCoeff [48], beta [10], trans [3]) float64, validated."""
     data = load_pickle(path, "an HOI4D hand pose pickle")
     if not isinstance(data, dict) or not all(k in data for k in ("poseCoeff", "beta", "trans")):
-        raise SourceError(f"{path}: expected a dict with poseCoeff, beta, trans; found "
-                          f"{sorted(data) if isinstance(data, dict) else type(data).__name__}")
+        raise SourceError(
+            f"{path}: expected a dict with poseCoeff, beta, trans; found "
+            f"{sorted(data) if isinstance(data, dict) else type(data).__name__}"
+        )
     out = []
     for key, size in (("poseCoeff", 48), ("beta", 10), ("trans", 3)):
         try:
@@ -66,9 +84,11 @@ def read_hand_pickle(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             raise SourceError(f"{path}: {key} is not numeric") from None
         if value.size != size:
             # Some released files carry poseCoeff of shape (1,) (HOI4D-Instructions #19).
-            raise SourceError(f"{path}: {key} has {value.size} value(s), expected {size} (a damaged HOI4D "
-                              "annotation); the sequence has no usable ground truth for this frame — leave "
-                              "the sequence out with dataset.kwargs.exclude")
+            raise SourceError(
+                f"{path}: {key} has {value.size} value(s), expected {size} (a damaged HOI4D "
+                "annotation); the sequence has no usable ground truth for this frame — leave "
+                "the sequence out with dataset.kwargs.exclude"
+            )
         if not np.isfinite(value).all():
             raise SourceError(f"{path}: {key} holds NaN/inf values")
         out.append(value)
@@ -91,12 +111,21 @@ class HOI4DSource(Source):
 
     dataset = "hoi4d"
 
-    def __init__(self, root: str | None, hand_model_path: str, fps: float = 15.0, split: str = "test",
-                 sequences_file: str | None = None, exclude: list[str] | None = None,
-                 wrist_without_left_fix: bool = True):
+    def __init__(
+        self,
+        root: str | None,
+        hand_model_path: str,
+        fps: float = 15.0,
+        split: str = "test",
+        sequences_file: str | None = None,
+        exclude: list[str] | None = None,
+        wrist_without_left_fix: bool = True,
+    ):
         if not root:
-            raise SourceError("HOI4D: no data folder given; set dataset.root=/path/to/hoi4d (the folder holding "
-                              "HOI4D_release/, handpose/ and camera_params/)")
+            raise SourceError(
+                "HOI4D: no data folder given; set dataset.root=/path/to/hoi4d (the folder holding "
+                "HOI4D_release/, handpose/ and camera_params/)"
+            )
         self.root = str(root)
         self.hand_model_path = str(hand_model_path)
         self.fps, self.split = float(fps), str(split)
@@ -131,22 +160,29 @@ class HOI4DSource(Source):
             if folder is not None:
                 names |= {str(p.relative_to(folder)) for p in folder.glob("*/*/*/*/*/*/*") if p.is_dir()}
         if not names:
-            raise SourceError(f"{self.root}: no hand pose folders ({', '.join(POSE_DIRS['right'])}) with sequences "
-                              "<camera>/H*/C*/N*/S*/s*/T*; point dataset.root at the HOI4D folder holding handpose/")
+            raise SourceError(
+                f"{self.root}: no hand pose folders ({', '.join(POSE_DIRS['right'])}) with sequences "
+                "<camera>/H*/C*/N*/S*/s*/T*; point dataset.root at the HOI4D folder holding handpose/"
+            )
         return sorted(names)
 
     def sequences(self) -> list[SequenceInfo]:
         dirs = {side: self._pose_dir(side) for side in SIDES}
-        log.info("HOI4D: hand poses from %s; K from camera_params/<camera>/intrin.npy (no distortion, values "
-                 "UNCONFIRMED); pickle <t> = video frame t at %.0f fps (ASSUMED); left hands posed with the left "
-                 "MANO file, flat_hand_mean=True like the right (UNCONFIRMED)",
-                 {s: str(d) if d else None for s, d in dirs.items()}, self.fps)
+        log.info(
+            "HOI4D: hand poses from %s; K from camera_params/<camera>/intrin.npy (no distortion, values "
+            "UNCONFIRMED); pickle <t> = video frame t at %.0f fps (ASSUMED); left hands posed with the left "
+            "MANO file, flat_hand_mean=True like the right (UNCONFIRMED)",
+            {s: str(d) if d else None for s, d in dirs.items()},
+            self.fps,
+        )
         return [self._probe(name) for name in self._listed() if name not in self.exclude]
 
     def _probe(self, name: str) -> SequenceInfo:
         root = Path(self.root)
-        video = next((root / d / name / VIDEO_FILE for d in VIDEO_DIRS if (root / d / name / VIDEO_FILE).is_file()),
-                     root / VIDEO_DIRS[0] / name / VIDEO_FILE)
+        video = next(
+            (root / d / name / VIDEO_FILE for d in VIDEO_DIRS if (root / d / name / VIDEO_FILE).is_file()),
+            root / VIDEO_DIRS[0] / name / VIDEO_FILE,
+        )
         seq = sanitize_sequence_name(name)
         extra = {"path": str(video), "name": name}
 
@@ -162,8 +198,10 @@ class HOI4DSource(Source):
             return bad(str(exc))
         labels = {side: pickle_frames(d / name) if (d := self._pose_dir(side)) else {} for side in SIDES}
         if not any(labels.values()):
-            return bad(f"{name}: no hand pose pickles under {', '.join(POSE_DIRS['right'][:1] + POSE_DIRS['left'][:1])}; "
-                       "HOI4D is a test set, so a sequence without ground truth is of no use — drop it from the list")
+            return bad(
+                f"{name}: no hand pose pickles under {', '.join(POSE_DIRS['right'][:1] + POSE_DIRS['left'][:1])}; "
+                "HOI4D is a test set, so a sequence without ground truth is of no use — drop it from the list"
+            )
         try:
             count, width, height, container_fps = probe_video(video, fix="re-extract it")
         except SourceError as exc:
@@ -173,16 +211,20 @@ class HOI4DSource(Source):
         ratio = container_fps / self.fps
         stride = max(1, int(round(ratio)))
         if abs(ratio - stride) > 0.05 * stride:
-            return bad(f"{video}: runs at {container_fps:g} fps, not a whole multiple of the {self.fps:g} fps the hand "
-                       "poses are indexed at; re-encode it at 15 fps")
+            return bad(
+                f"{video}: runs at {container_fps:g} fps, not a whole multiple of the {self.fps:g} fps the hand "
+                "poses are indexed at; re-encode it at 15 fps"
+            )
         if stride > 1:
             log.warning("%s: %g fps container; ASSUMED pose frame t = video frame %d·t", video, container_fps, stride)
         frames = -(-count // stride)
         last = max((max(v) for v in labels.values() if v), default=-1)
         if last >= frames:
             side = next(s for s in SIDES if labels[s] and max(labels[s]) == last)
-            return bad(f"{video}: has {frames} frames but {labels[side][last]} labels frame {last}; the video "
-                       "and its hand poses disagree (frame counts differ) — re-extract both")
+            return bad(
+                f"{video}: has {frames} frames but {labels[side][last]} labels frame {last}; the video "
+                "and its hand poses disagree (frame counts differ) — re-extract both"
+            )
         extra.update(stride=stride, camera=name.split("/")[0])
         return SequenceInfo(self.dataset, seq, self.split, frames, width, height, self.fps, extra=extra)
 
@@ -193,8 +235,15 @@ class HOI4DSource(Source):
         return Intrinsics(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
 
     def read_frames(self, info: SequenceInfo, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
-        yield from read_video_frames(Path(info.extra["path"]), info.width, info.height, start, stop,
-                                     fix="re-extract it", stride=int(info.extra["stride"]))
+        yield from read_video_frames(
+            Path(info.extra["path"]),
+            info.width,
+            info.height,
+            start,
+            stop,
+            fix="re-extract it",
+            stride=int(info.extra["stride"]),
+        )
 
     def read_hands(self, info: SequenceInfo) -> list[HandAnnotation]:
         name = info.extra["name"]
@@ -213,13 +262,23 @@ class HOI4DSource(Source):
             wrist = hands.rest_wrist(side, beta) + trans  # manopth rotates about J0(β), then adds trans
             joints, vertices = hands.pose(side, orient, hand_pose, beta, wrist)
             for i, (t, _) in enumerate(files):
-                out.append(HandAnnotation(frame=t, side=side, joints3d=joints[i], vertices=vertices[i],
-                                          global_orient=orient[i], hand_pose=hand_pose[i], betas=beta[i]))
+                out.append(
+                    HandAnnotation(
+                        frame=t,
+                        side=side,
+                        joints3d=joints[i],
+                        vertices=vertices[i],
+                        global_orient=orient[i],
+                        hand_pose=hand_pose[i],
+                        betas=beta[i],
+                    )
+                )
         out.sort(key=lambda a: (a.frame, a.side))
         return out
 
     def _hand_models(self) -> DatasetHandModels:
         if "models" not in self._cache:
-            self._cache["models"] = DatasetHandModels(self.hand_model_path, self.wrist_without_left_fix,
-                                                      dataset="HOI4D")
+            self._cache["models"] = DatasetHandModels(
+                self.hand_model_path, self.wrist_without_left_fix, dataset="HOI4D"
+            )
         return self._cache["models"]

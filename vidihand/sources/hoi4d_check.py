@@ -10,6 +10,7 @@ of a few pixels confirms at once the UNCONFIRMED facts the loader assumes: the i
 printed for two readings of the `kps2D` joint order (OpenPose/manopth, and MANO's kinematic order
 with the tips last); the smaller one tells which order the file uses.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -38,8 +39,10 @@ def preview(root: str, hand_model_path: str, out: str, sequence: str | None = No
     hands = source.read_hands(info)
     annotated = sorted({h.frame for h in hands})
     picks = [annotated[int(i)] for i in np.linspace(0, len(annotated) - 1, max(1, frames)).round()]
-    lines = [f"{info.extra['name']}: {info.num_frames} frames {info.width}x{info.height} @ {info.fps:g} fps, "
-             f"K fx={k.fx:.1f} fy={k.fy:.1f} cx={k.cx:.1f} cy={k.cy:.1f}"]
+    lines = [
+        f"{info.extra['name']}: {info.num_frames} frames {info.width}x{info.height} @ {info.fps:g} fps, "
+        f"K fx={k.fx:.1f} fy={k.fy:.1f} cx={k.cx:.1f} cy={k.cy:.1f}"
+    ]
     drawn, dist = [], {"openpose": [], "mano": []}
     for t in picks:
         frame = next(source.read_frames(info, t, t + 1))
@@ -48,17 +51,24 @@ def preview(root: str, hand_model_path: str, out: str, sequence: str | None = No
         for h in mine:
             uv = project(h.joints3d, k.fx, k.fy, k.cx, k.cy)
             stored = load_pickle(pickle_frames(source._pose_dir(h.side) / info.extra["name"])[t]).get("kps2D")
-            line = f"  frame {t:4d} {h.side:5s} wrist ({uv[0, 0]:7.1f}, {uv[0, 1]:7.1f}) px, depth {h.joints3d[0, 2]:.3f} m"
+            line = (
+                f"  frame {t:4d} {h.side:5s} wrist ({uv[0, 0]:7.1f}, {uv[0, 1]:7.1f}) px, "
+                f"depth {h.joints3d[0, 2]:.3f} m"
+            )
             if stored is not None and np.asarray(stored).shape == (21, 2):
                 stored = np.asarray(stored, np.float64)
                 for order, kp in (("openpose", stored), ("mano", stored[MANO21_TO_OPENPOSE])):
                     dist[order].append(np.linalg.norm(kp - uv, axis=1).mean())
-                line += f"; kps2D mean distance {dist['openpose'][-1]:.1f} px (as OpenPose order), " \
-                        f"{dist['mano'][-1]:.1f} px (as MANO order)"
+                line += (
+                    f"; kps2D mean distance {dist['openpose'][-1]:.1f} px (as OpenPose order), "
+                    f"{dist['mano'][-1]:.1f} px (as MANO order)"
+                )
             lines.append(line)
     if dist["openpose"]:
-        lines.append(f"kps2D vs our projection, mean over frames: {np.mean(dist['openpose']):.1f} px read as "
-                     f"OpenPose order, {np.mean(dist['mano']):.1f} px read as MANO order")
+        lines.append(
+            f"kps2D vs our projection, mean over frames: {np.mean(dist['openpose']):.1f} px read as "
+            f"OpenPose order, {np.mean(dist['mano']):.1f} px read as MANO order"
+        )
     save_montage(drawn, out)
     lines.append(f"wrote {out}")
     return lines

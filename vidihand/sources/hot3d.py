@@ -19,14 +19,15 @@ Split: HOT3D releases no ground truth for its official test clips, so (paper, su
 seeded `test_fraction` of the labelled clips is our `test` split and the rest `train`; the split of
 every clip lands in the segment store's provenance (its `sequences` list).
 """
+
 from __future__ import annotations
 
 import json
 import logging
 import tarfile
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Iterator, Sequence
 
 import cv2
 import numpy as np
@@ -62,14 +63,16 @@ class Fisheye624:
     coeffs: tuple  # k1…k6, p1, p2, s1…s4
 
     @classmethod
-    def from_calibration(cls, calib: dict, where: str) -> "Fisheye624":
+    def from_calibration(cls, calib: dict, where: str) -> Fisheye624:
         try:
             model = calib["projection_model_type"]
             params = [float(p) for p in calib["projection_params"]]
             width, height = int(calib["image_width"]), int(calib["image_height"])
         except (KeyError, TypeError, ValueError) as exc:
-            raise SourceError(f"{where}: calibration lacks projection_model_type / projection_params / "
-                              f"image_width / image_height ({exc!r}); the clip is damaged — download it again") from None
+            raise SourceError(
+                f"{where}: calibration lacks projection_model_type / projection_params / "
+                f"image_width / image_height ({exc!r}); the clip is damaged — download it again"
+            ) from None
         if model != "CameraModelType.FISHEYE624":
             raise SourceError(f"{where}: projection model {model!r}, expected CameraModelType.FISHEYE624")
         # Aria files store one focal length (15 values: f, cx, cy, 12 coefficients); Quest files two.
@@ -92,7 +95,7 @@ class Fisheye624:
         """Arctan-projected points [..., 2] (radians) → pixels [..., 2]."""
         u, v = uv[..., 0], uv[..., 1]
         k, (p1, p2), (s1, s2, s3, s4) = self.coeffs[:6], self.coeffs[6:8], self.coeffs[8:12]
-        r2 = np.minimum(u * u + v * v, np.pi ** 2)  # the polynomial is only fitted up to θ = π
+        r2 = np.minimum(u * u + v * v, np.pi**2)  # the polynomial is only fitted up to θ = π
         radial = 1.0 + r2 * (k[0] + r2 * (k[1] + r2 * (k[2] + r2 * (k[3] + r2 * (k[4] + r2 * k[5])))))
         u, v = u * radial, v * radial
         # Tangential and thin-prism terms, both evaluated at the radially distorted point.
@@ -163,9 +166,11 @@ def pose_matrix(pose: dict, where: str) -> np.ndarray:
         raise SourceError(f"{where}: invalid pose quaternion {[w, x, y, z]} / translation {t.tolist()}")
     w, x, y, z = w / n, x / n, y / n, z / n
     T = np.eye(4)
-    T[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                 [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                 [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]]
+    T[:3, :3] = [
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ]
     T[:3, 3] = t
     return T
 
@@ -213,8 +218,9 @@ class ClipTar:
             self.tar = tarfile.open(path, mode="r")
             self.members = {m.name.removeprefix("./"): m for m in self.tar.getmembers() if m.isfile()}
         except (tarfile.TarError, OSError, EOFError) as exc:
-            raise SourceError(f"{path}: not a readable tar ({exc}); the download is truncated or corrupt — "
-                              "download the clip again") from None
+            raise SourceError(
+                f"{path}: not a readable tar ({exc}); the download is truncated or corrupt — download the clip again"
+            ) from None
 
     def close(self) -> None:
         self.tar.close()
@@ -232,15 +238,18 @@ class ClipTar:
         try:
             return self.tar.extractfile(member).read()
         except (tarfile.TarError, OSError, EOFError) as exc:
-            raise SourceError(f"{self.path}: member {name} cannot be read ({exc}); the tar is truncated or "
-                              "corrupt — download the clip again") from None
+            raise SourceError(
+                f"{self.path}: member {name} cannot be read ({exc}); the tar is truncated or "
+                "corrupt — download the clip again"
+            ) from None
 
     def json(self, name: str):
         try:
             return json.loads(self.read(name))
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise SourceError(f"{self.path}: member {name} is not valid JSON ({exc}); the clip is corrupt — "
-                              "download it again") from None
+            raise SourceError(
+                f"{self.path}: member {name} is not valid JSON ({exc}); the clip is corrupt — download it again"
+            ) from None
 
     def frame_keys(self, field: str) -> list[int]:
         """Frame indices having a member `<frame:06d>.<field>`, sorted."""
@@ -266,11 +275,22 @@ def seeded_test_split(groups: Sequence[str], test_fraction: float, seed: int) ->
 class Hot3dClipsSource(Source):
     """HOT3D-Clips tars under `root/<subset>/clip-*.tar` (see the module docstring)."""
 
-    def __init__(self, root: str, hand_model_path: str, subsets: Sequence[str] = ("train_aria",),
-                 stream: str = "214-1", test_fraction: float = 0.05, split_seed: int = 0,
-                 split_by: str = "clip", focal_scale: float = 1.0, principal_point: str = "image_center",
-                 upright: bool = True, fps: float = 30.0, dataset: str = "hot3d",
-                 clips: Sequence[str] | None = None):
+    def __init__(
+        self,
+        root: str,
+        hand_model_path: str,
+        subsets: Sequence[str] = ("train_aria",),
+        stream: str = "214-1",
+        test_fraction: float = 0.05,
+        split_seed: int = 0,
+        split_by: str = "clip",
+        focal_scale: float = 1.0,
+        principal_point: str = "image_center",
+        upright: bool = True,
+        fps: float = 30.0,
+        dataset: str = "hot3d",
+        clips: Sequence[str] | None = None,
+    ):
         if not 0.0 <= float(test_fraction) <= 1.0:
             raise ValueError(f"test_fraction must lie in [0, 1], got {test_fraction}")
         if split_by not in ("clip", "recording"):
@@ -283,7 +303,9 @@ class Hot3dClipsSource(Source):
         self.split_by, self.focal_scale, self.principal_point = split_by, float(focal_scale), principal_point
         self.upright, self.fps, self.dataset = bool(upright), float(fps), dataset
         # Optional clip-name filter ("clip-001849"); the seeded split is then drawn among these only.
-        self.clips = None if clips is None else {Path(str(c)).stem for c in ([clips] if isinstance(clips, str) else clips)}
+        self.clips = (
+            None if clips is None else {Path(str(c)).stem for c in ([clips] if isinstance(clips, str) else clips)}
+        )
         self._models = self._pca = None
         self._maps: dict = {}
 
@@ -294,8 +316,10 @@ class Hot3dClipsSource(Source):
 
     def sequences(self) -> list[SequenceInfo]:
         if not self.root.is_dir():
-            raise SourceError(f"{self.root}: HOT3D-Clips root not found; set dataset.kwargs.root to the folder "
-                              "holding train_aria/ (the Hugging Face download)")
+            raise SourceError(
+                f"{self.root}: HOT3D-Clips root not found; set dataset.kwargs.root to the folder "
+                "holding train_aria/ (the Hugging Face download)"
+            )
         infos, groups = [], {}
         for subset in self.subsets:
             folder = self.root / subset
@@ -318,8 +342,15 @@ class Hot3dClipsSource(Source):
                 split = "test" if groups[info.sequence] in test_groups else "train"
             out.append(replace(info, split=split))
         n_test = sum(i.split == "test" for i in out)
-        log.info("hot3d: %d clip(s); test split = %d of %d labelled (seed %d, fraction %.3f, by %s)",
-                 len(out), n_test, len(labelled), self.split_seed, self.test_fraction, self.split_by)
+        log.info(
+            "hot3d: %d clip(s); test split = %d of %d labelled (seed %d, fraction %.3f, by %s)",
+            len(out),
+            n_test,
+            len(labelled),
+            self.split_seed,
+            self.test_fraction,
+            self.split_by,
+        )
         return out
 
     def _probe(self, path: Path, subset: str) -> tuple[SequenceInfo, str]:
@@ -328,33 +359,44 @@ class Hot3dClipsSource(Source):
             with ClipTar(path) as clip:
                 return self._probe_clip(clip, name)
         except SourceError as exc:
-            return SequenceInfo(self.dataset, name, "train", 0, 0, 0, self.fps, problem=str(exc),
-                                extra={"path": str(path)}), name
+            return SequenceInfo(
+                self.dataset, name, "train", 0, 0, 0, self.fps, problem=str(exc), extra={"path": str(path)}
+            ), name
 
     def _probe_clip(self, clip: ClipTar, name: str) -> tuple[SequenceInfo, str]:
         image_field = f"image_{self.stream}.jpg"
         frames = clip.frame_keys(image_field)
         if not frames:
-            raise SourceError(f"{clip.path}: no *.{image_field} member; is this a clip of stream {self.stream}? "
-                              "(Aria RGB is 214-1; set dataset.kwargs.stream)")
+            raise SourceError(
+                f"{clip.path}: no *.{image_field} member; is this a clip of stream {self.stream}? "
+                "(Aria RGB is 214-1; set dataset.kwargs.stream)"
+            )
         if frames != list(range(len(frames))):
             gaps = sorted(set(range(frames[-1] + 1)) - set(frames))[:5]
-            raise SourceError(f"{clip.path}: frame images are not contiguous (no {image_field} for frame(s) "
-                              f"{gaps}); the clip is incomplete — download it again")
+            raise SourceError(
+                f"{clip.path}: frame images are not contiguous (no {image_field} for frame(s) "
+                f"{gaps}); the clip is incomplete — download it again"
+            )
         for field in ("cameras.json", "hands.json"):
             keys = clip.frame_keys(field)
             if field == "hands.json" and not keys:
                 continue  # an official test clip: images and cameras only
             if keys != frames:
-                raise SourceError(f"{clip.path}: {len(frames)} frame image(s) but {len(keys)} *.{field} member(s) "
-                                  f"(frames without one: {sorted(set(frames) - set(keys))[:5]}); video and labels "
-                                  "must cover the same frames — download the clip again")
+                raise SourceError(
+                    f"{clip.path}: {len(frames)} frame image(s) but {len(keys)} *.{field} member(s) "
+                    f"(frames without one: {sorted(set(frames) - set(keys))[:5]}); video and labels "
+                    "must cover the same frames — download the clip again"
+                )
         labelled = bool(clip.frame_keys("hands.json"))
         if labelled and HAND_SHAPES not in clip.members:
             raise SourceError(f"{clip.path}: has hands.json but no {HAND_SHAPES} (the clip's MANO betas)")
         calib = self._calibration(clip.json("000000.cameras.json"), f"{clip.path}:000000.cameras.json")
-        out = output_camera(Fisheye624.from_calibration(calib, f"{clip.path}:000000.cameras.json"),
-                            self.focal_scale, self.principal_point, self.upright)
+        out = output_camera(
+            Fisheye624.from_calibration(calib, f"{clip.path}:000000.cameras.json"),
+            self.focal_scale,
+            self.principal_point,
+            self.upright,
+        )
         group = name
         if self.split_by == "recording":
             # UNCONFIRMED key: info.json is said to carry the recording's `sequence_id`.
@@ -363,8 +405,9 @@ class Hot3dClipsSource(Source):
             if group == name:
                 log.warning("%s: no sequence_id in 000000.info.json; splitting this clip on its own", clip.path)
         extra = {"path": str(clip.path), "labelled": labelled, "calibration": calib}
-        return SequenceInfo(self.dataset, name, "train", len(frames), out.width, out.height, self.fps,
-                            extra=extra), group
+        return SequenceInfo(
+            self.dataset, name, "train", len(frames), out.width, out.height, self.fps, extra=extra
+        ), group
 
     def _calibration(self, cameras, where: str) -> dict:
         try:
@@ -398,13 +441,18 @@ class Hot3dClipsSource(Source):
                 member = f"{t:06d}.image_{self.stream}.jpg"
                 image = cv2.imdecode(np.frombuffer(clip.read(member), np.uint8), cv2.IMREAD_COLOR)
                 where = f"{clip.path}:{t:06d}.cameras.json"
-                fisheye = Fisheye624.from_calibration(self._calibration(clip.json(f"{t:06d}.cameras.json"), where), where)
+                fisheye = Fisheye624.from_calibration(
+                    self._calibration(clip.json(f"{t:06d}.cameras.json"), where), where
+                )
                 if image is None:
-                    raise SourceError(f"{clip.path}: member {member} is not a decodable JPEG; the clip is "
-                                      "corrupt — download it again")
+                    raise SourceError(
+                        f"{clip.path}: member {member} is not a decodable JPEG; the clip is corrupt — download it again"
+                    )
                 if image.shape[:2] != (fisheye.height, fisheye.width):
-                    raise SourceError(f"{clip.path}: {member} is {image.shape[1]}x{image.shape[0]} but its "
-                                      f"calibration says {fisheye.width}x{fisheye.height}")
+                    raise SourceError(
+                        f"{clip.path}: {member} is {image.shape[1]}x{image.shape[0]} but its "
+                        f"calibration says {fisheye.width}x{fisheye.height}"
+                    )
                 map_x, map_y = self._maps_for(fisheye, out)
                 warped = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
                 yield cv2.cvtColor(warped, cv2.COLOR_BGR2RGB)
@@ -442,8 +490,10 @@ class Hot3dClipsSource(Source):
                     raise SourceError(str(exc)) from None
                 comps, mean = np.asarray(data.get("hands_components")), np.asarray(data.get("hands_mean"))
                 if comps.shape != (45, 45) or mean.shape != (45,):
-                    raise SourceError(f"{file}: needs hands_components (45, 45) and hands_mean (45,) for HOT3D's "
-                                      f"PCA poses, found {comps.shape} and {mean.shape}")
+                    raise SourceError(
+                        f"{file}: needs hands_components (45, 45) and hands_mean (45,) for HOT3D's "
+                        f"PCA poses, found {comps.shape} and {mean.shape}"
+                    )
                 pca[side] = (comps.astype(np.float64), mean.astype(np.float64))
             self._pca = pca
         return self._pca
@@ -474,14 +524,16 @@ class Hot3dClipsSource(Source):
         for side in SIDES:
             frames, thetas, xforms, transforms = found[side]
             if frames:
-                annotations += self._convert(side, frames, np.array(thetas), np.array(xforms), np.array(transforms), betas)
+                annotations += self._convert(
+                    side, frames, np.array(thetas), np.array(xforms), np.array(transforms), betas
+                )
         return sorted(annotations, key=lambda a: (a.frame, a.side))
 
     def _betas(self, clip: ClipTar) -> np.ndarray:
         shapes = clip.json(HAND_SHAPES)
         betas = np.asarray(shapes.get("mano") if isinstance(shapes, dict) else None, dtype=np.float64)
         if betas.shape != (10,) or not np.all(np.isfinite(betas)):
-            raise SourceError(f"{clip.path}: {HAND_SHAPES} needs \"mano\": 10 finite betas, found shape {betas.shape}")
+            raise SourceError(f'{clip.path}: {HAND_SHAPES} needs "mano": 10 finite betas, found shape {betas.shape}')
         return betas
 
     def _convert(self, side, frames, thetas, xforms, out_from_world, betas) -> list[HandAnnotation]:
@@ -491,13 +543,25 @@ class Hot3dClipsSource(Source):
         orient, wrist = wrist_to_camera(xforms, rest_wrist(model, betas), out_from_world)
         n = len(frames)
         with torch.no_grad():
-            res = model(torch.from_numpy(orient), torch.from_numpy(hand_pose),
-                        torch.from_numpy(np.broadcast_to(betas, (n, 10)).copy()))
+            res = model(
+                torch.from_numpy(orient),
+                torch.from_numpy(hand_pose),
+                torch.from_numpy(np.broadcast_to(betas, (n, 10)).copy()),
+            )
         joints = res.joints.numpy() + wrist[:, None]
         vertices = res.vertices.numpy() + wrist[:, None]
-        return [HandAnnotation(frame=int(frames[i]), side=side, joints3d=joints[i], vertices=vertices[i],
-                               global_orient=orient[i], hand_pose=hand_pose[i], betas=betas.copy())
-                for i in range(n)]
+        return [
+            HandAnnotation(
+                frame=int(frames[i]),
+                side=side,
+                joints3d=joints[i],
+                vertices=vertices[i],
+                global_orient=orient[i],
+                hand_pose=hand_pose[i],
+                betas=betas.copy(),
+            )
+            for i in range(n)
+        ]
 
 
 def _mano_pose(hands, side: str, where: str) -> tuple[np.ndarray, np.ndarray] | None:
@@ -513,7 +577,13 @@ def _mano_pose(hands, side: str, where: str) -> tuple[np.ndarray, np.ndarray] | 
         xform = np.asarray(pose["wrist_xform"], dtype=np.float64)
     except (KeyError, TypeError, ValueError) as exc:
         raise SourceError(f"{where}: {side} mano_pose needs thetas [15] and wrist_xform [6] ({exc!r})") from None
-    if thetas.shape != (NUM_PCA,) or xform.shape != (6,) or not (np.all(np.isfinite(thetas)) and np.all(np.isfinite(xform))):
-        raise SourceError(f"{where}: {side} mano_pose has thetas {thetas.shape} / wrist_xform {xform.shape}, "
-                          f"expected ({NUM_PCA},) and (6,) finite values")
+    if (
+        thetas.shape != (NUM_PCA,)
+        or xform.shape != (6,)
+        or not (np.all(np.isfinite(thetas)) and np.all(np.isfinite(xform)))
+    ):
+        raise SourceError(
+            f"{where}: {side} mano_pose has thetas {thetas.shape} / wrist_xform {xform.shape}, "
+            f"expected ({NUM_PCA},) and (6,) finite values"
+        )
     return thetas, xform

@@ -6,6 +6,7 @@ Prints the projected wrist of every hand and writes the frames (undistorted, upr
 source's full resolution) side by side with the OpenPose skeletons. If the skeletons sit on the
 hands, the camera conversion, the undistortion and the upright turn agree with the data.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -18,8 +19,28 @@ import numpy as np
 from .base import Intrinsics, Source, SourceError
 
 # OpenPose hand bones (parent, child); left hands blue, right hands red (RGB).
-BONES = [(0, 1), (1, 2), (2, 3), (3, 4), (0, 5), (5, 6), (6, 7), (7, 8), (0, 9), (9, 10), (10, 11), (11, 12),
-         (0, 13), (13, 14), (14, 15), (15, 16), (0, 17), (17, 18), (18, 19), (19, 20)]
+BONES = [
+    (0, 1),
+    (1, 2),
+    (2, 3),
+    (3, 4),
+    (0, 5),
+    (5, 6),
+    (6, 7),
+    (7, 8),
+    (0, 9),
+    (9, 10),
+    (10, 11),
+    (11, 12),
+    (0, 13),
+    (13, 14),
+    (14, 15),
+    (15, 16),
+    (0, 17),
+    (17, 18),
+    (18, 19),
+    (19, 20),
+]
 COLORS = {"left": (60, 120, 255), "right": (255, 60, 60)}
 
 
@@ -37,8 +58,14 @@ def draw_hands(frame: np.ndarray, hands, k: Intrinsics) -> np.ndarray:
         uv = project(hand.joints3d, k)
         for a, b in BONES:
             if np.all(np.isfinite(uv[[a, b]])):
-                cv2.line(out, tuple(int(round(c)) for c in uv[a]), tuple(int(round(c)) for c in uv[b]),
-                         COLORS[hand.side], thickness, cv2.LINE_AA)
+                cv2.line(
+                    out,
+                    tuple(int(round(c)) for c in uv[a]),
+                    tuple(int(round(c)) for c in uv[b]),
+                    COLORS[hand.side],
+                    thickness,
+                    cv2.LINE_AA,
+                )
         if np.all(np.isfinite(uv[0])):
             cv2.circle(out, tuple(int(round(c)) for c in uv[0]), 3 * thickness, (255, 255, 255), -1, cv2.LINE_AA)
     return out
@@ -57,15 +84,20 @@ def check_sequence(source: Source, sequence: str | None, frames: list[int], out_
         print(f"no readable labelled sequence{'' if sequence is None else ' named ' + sequence}", file=sys.stderr)
         return 1
     k = source.intrinsics(info)
-    print(f"{info.sequence}: {info.num_frames} frames {info.width}x{info.height}, split {info.split}, "
-          f"pinhole fx={k.fx:.2f} fy={k.fy:.2f} cx={k.cx:.2f} cy={k.cy:.2f}")
+    print(
+        f"{info.sequence}: {info.num_frames} frames {info.width}x{info.height}, split {info.split}, "
+        f"pinhole fx={k.fx:.2f} fy={k.fy:.2f} cx={k.cx:.2f} cy={k.cy:.2f}"
+    )
     tiles = []
     for t in [f for f in frames if 0 <= f < info.num_frames]:
         frame = next(iter(source.read_frames(info, t, t + 1)))
         here = [h for h in hands if h.frame == t]
         for hand in here:
             u, v = project(hand.joints3d, k)[0]
-            print(f"  frame {t} {hand.side:5s} wrist camera {(np.round(hand.joints3d[0], 3) + 0.0).tolist()} m -> pixel ({u:.1f}, {v:.1f})")
+            print(
+                f"  frame {t} {hand.side:5s} wrist camera {(np.round(hand.joints3d[0], 3) + 0.0).tolist()} m "
+                f"-> pixel ({u:.1f}, {v:.1f})"
+            )
         tiles.append(draw_hands(frame, here, k))
     if not tiles:
         print(f"none of the frames {frames} exists in {info.sequence}", file=sys.stderr)
@@ -92,8 +124,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-upright", action="store_true")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    source = Hot3dClipsSource(args.root, args.mano, subsets=[args.subset], principal_point=args.principal_point,
-                              upright=not args.no_upright, clips=None if args.clip is None else [args.clip])
+    source = Hot3dClipsSource(
+        args.root,
+        args.mano,
+        subsets=[args.subset],
+        principal_point=args.principal_point,
+        upright=not args.no_upright,
+        clips=None if args.clip is None else [args.clip],
+    )
     try:
         return check_sequence(source, None, args.frames, args.out)
     except SourceError as exc:

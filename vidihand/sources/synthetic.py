@@ -7,12 +7,13 @@ Everything is rendered by `vidihand.render.rasterize`, on the fly, so nothing is
 same seed gives the same bytes. Ground truth covers every hand in every frame, also when it is
 occluded or off screen.
 """
+
 from __future__ import annotations
 
 import re
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Iterator
 
 import numpy as np
 import torch
@@ -94,7 +95,7 @@ def _hand_pose_track(rng, side, T, fps):
     for finger in range(4):  # MANO joint blocks: index 0-2, middle 3-5, pinky 6-8, ring 9-11
         own = _smooth(rng, T, fps, 0.0, 0.5, (3,))
         curl = 1.1 * grip * rng.uniform(0.5, 1.0) + own
-        aa[:, 3 * finger:3 * finger + 3] = curl[..., None] * flex_axis
+        aa[:, 3 * finger : 3 * finger + 3] = curl[..., None] * flex_axis
         aa[:, 3 * finger] += _smooth(rng, T, fps, -0.15, 0.15)[:, None] * spread_axis
     aa[:, 12:15] = _smooth(rng, T, fps, -0.35, 0.35, (3, 3))
     aa[:, 12:15] += (0.5 * grip[..., None]) * flex_axis
@@ -106,11 +107,21 @@ class SyntheticSource(Source):
 
     dataset = "synthetic"
 
-    def __init__(self, hand_model_path, num_sequences: int = 24, frames_per_sequence: int = 34,
-                 width: int = 160, height: int = 128, fps: float = 30.0, seed: int = 0,
-                 test_fraction: float = 0.25, focal_scale: float = 0.75,
-                 hand_count_probs: tuple = (0.1, 0.3, 0.6), occluder_prob: float = 0.5,
-                 enter_leave_prob: float = 0.4):
+    def __init__(
+        self,
+        hand_model_path,
+        num_sequences: int = 24,
+        frames_per_sequence: int = 34,
+        width: int = 160,
+        height: int = 128,
+        fps: float = 30.0,
+        seed: int = 0,
+        test_fraction: float = 0.25,
+        focal_scale: float = 0.75,
+        hand_count_probs: tuple = (0.1, 0.3, 0.6),
+        occluder_prob: float = 0.5,
+        enter_leave_prob: float = 0.4,
+    ):
         if num_sequences < 1 or frames_per_sequence < 1 or width < 8 or height < 8:
             raise ValueError("SyntheticSource needs ≥ 1 sequence, ≥ 1 frame and at least 8×8 pixels")
         if not 0.0 <= test_fraction <= 1.0:
@@ -135,8 +146,16 @@ class SyntheticSource(Source):
         n_test = int(round(self.test_fraction * self.num_sequences))
         test = set(np.random.default_rng([self.seed, 0x5E]).permutation(self.num_sequences)[:n_test].tolist())
         return [
-            SequenceInfo(self.dataset, f"seq_{i:04d}", "test" if i in test else "train",
-                         self.frames_per_sequence, self.width, self.height, self.fps, extra={"index": i})
+            SequenceInfo(
+                self.dataset,
+                f"seq_{i:04d}",
+                "test" if i in test else "train",
+                self.frames_per_sequence,
+                self.width,
+                self.height,
+                self.fps,
+                extra={"index": i},
+            )
             for i in range(self.num_sequences)
         ]
 
@@ -155,10 +174,17 @@ class SyntheticSource(Source):
         out = []
         for t in range(self.frames_per_sequence):
             for hand in plan.hands:
-                out.append(HandAnnotation(
-                    frame=t, side=hand.side, joints3d=hand.joints[t].copy(), vertices=hand.vertices[t].copy(),
-                    global_orient=hand.global_orient[t].copy(), hand_pose=hand.hand_pose[t].copy(),
-                    betas=hand.betas.copy()))
+                out.append(
+                    HandAnnotation(
+                        frame=t,
+                        side=hand.side,
+                        joints3d=hand.joints[t].copy(),
+                        vertices=hand.vertices[t].copy(),
+                        global_orient=hand.global_orient[t].copy(),
+                        hand_pose=hand.hand_pose[t].copy(),
+                        betas=hand.betas.copy(),
+                    )
+                )
         return out
 
     def render_frame(self, info: SequenceInfo, t: int):
@@ -172,8 +198,10 @@ class SyntheticSource(Source):
         if index is None:
             m = _NAME.match(info.sequence)
             if not m:
-                raise SourceError(f"synthetic sequence {info.sequence!r}: not a name this source made "
-                                  "(expected seq_NNNN); list sequences with SyntheticSource.sequences()")
+                raise SourceError(
+                    f"synthetic sequence {info.sequence!r}: not a name this source made "
+                    "(expected seq_NNNN); list sequences with SyntheticSource.sequences()"
+                )
             index = int(m.group(1))
         if not 0 <= index < self.num_sequences:
             raise SourceError(f"synthetic sequence {info.sequence!r}: index {index} outside 0…{self.num_sequences - 1}")
@@ -231,8 +259,11 @@ class SyntheticSource(Source):
         for hand in hands:
             T = len(hand.transl)
             with torch.no_grad(), _single_torch_thread():
-                out = models[hand.side](torch.from_numpy(hand.global_orient), torch.from_numpy(hand.hand_pose),
-                                        torch.from_numpy(np.broadcast_to(hand.betas, (T, 10)).copy()))
+                out = models[hand.side](
+                    torch.from_numpy(hand.global_orient),
+                    torch.from_numpy(hand.hand_pose),
+                    torch.from_numpy(np.broadcast_to(hand.betas, (T, 10)).copy()),
+                )
             hand.vertices = out.vertices.numpy() + hand.transl[:, None]
             hand.joints = out.joints.numpy() + hand.transl[:, None]
 
@@ -255,7 +286,7 @@ class SyntheticSource(Source):
         H, W = self.height, self.width
         K = self.intrinsics(None)
         r0, c0 = plan.pan[t]
-        image = plan.background[r0:r0 + H, c0:c0 + W].reshape(-1, 3).copy()
+        image = plan.background[r0 : r0 + H, c0 : c0 + W].reshape(-1, 3).copy()
         verts, faces, colors, labels, offset = [], [], [], [], 0
         for hand in plan.hands:
             f = self.models()[hand.side].faces

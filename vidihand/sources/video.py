@@ -5,13 +5,14 @@ holding either. Intrinsics per sequence come from a sidecar JSON (`<video stem>.
 video, `intrinsics.json` inside a frame folder) holding `fx, fy, cx, cy` at the original
 resolution, or else from a configured horizontal field of view (centred principal point).
 """
+
 from __future__ import annotations
 
 import json
 import math
 import re
+from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Iterator, Sequence
 
 import cv2
 import numpy as np
@@ -28,7 +29,9 @@ def _natural_key(path: Path):
 
 
 def _images_in(folder: Path) -> list[Path]:
-    return sorted((p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS), key=_natural_key)
+    return sorted(
+        (p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS), key=_natural_key
+    )
 
 
 class VideoSource(Source):
@@ -82,7 +85,9 @@ class VideoSource(Source):
 
     def _probe(self, path: Path, name: str) -> SequenceInfo:
         def bad(problem: str) -> SequenceInfo:
-            return SequenceInfo(self.dataset, name, self.split, 0, 0, 0, 0.0, problem=problem, extra={"path": str(path)})
+            return SequenceInfo(
+                self.dataset, name, self.split, 0, 0, 0, 0.0, problem=problem, extra={"path": str(path)}
+            )
 
         if not path.exists():
             return bad(f"{path}: no such file or folder")
@@ -92,8 +97,16 @@ class VideoSource(Source):
             if first is None:
                 return bad(f"{images[0]}: unreadable image; replace or remove it")
             h, w = first.shape[:2]
-            return SequenceInfo(self.dataset, name, self.split, len(images), w, h, float(self.frames_fps),
-                                extra={"path": str(path), "kind": "frames"})
+            return SequenceInfo(
+                self.dataset,
+                name,
+                self.split,
+                len(images),
+                w,
+                h,
+                float(self.frames_fps),
+                extra={"path": str(path), "kind": "frames"},
+            )
         if path.suffix.lower() not in VIDEO_EXTENSIONS:
             return bad(
                 f"{path}: unsupported extension {path.suffix!r}; use a video ({', '.join(sorted(VIDEO_EXTENSIONS))}) "
@@ -103,8 +116,9 @@ class VideoSource(Source):
             count, w, h, fps = probe_video(path, fix="re-encode it")
         except SourceError as exc:
             return bad(str(exc))
-        return SequenceInfo(self.dataset, name, self.split, max(count, 1), w, h, fps or 30.0,
-                            extra={"path": str(path), "kind": "video"})
+        return SequenceInfo(
+            self.dataset, name, self.split, max(count, 1), w, h, fps or 30.0, extra={"path": str(path), "kind": "video"}
+        )
 
     # ----------------------------------------------------------------- reading
 
@@ -140,8 +154,10 @@ class VideoSource(Source):
             if frame is None:
                 raise SourceError(f"{image_path}: unreadable image; replace or remove it")
             if frame.shape[:2] != (info.height, info.width):
-                raise SourceError(f"{image_path}: is {frame.shape[1]}x{frame.shape[0]}, the folder's first frame is "
-                                  f"{info.width}x{info.height}; all frames must share one size")
+                raise SourceError(
+                    f"{image_path}: is {frame.shape[1]}x{frame.shape[0]}, the folder's first frame is "
+                    f"{info.width}x{info.height}; all frames must share one size"
+                )
             yield cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
 
 
@@ -165,8 +181,15 @@ def probe_video(path: Path, fix: str) -> tuple[int, int, int, float]:
         capture.release()
 
 
-def read_video_frames(path: Path, width: int, height: int, start: int = 0, stop: int | None = None,
-                      fix: str = "re-encode it", stride: int = 1) -> Iterator[np.ndarray]:
+def read_video_frames(
+    path: Path,
+    width: int,
+    height: int,
+    start: int = 0,
+    stop: int | None = None,
+    fix: str = "re-encode it",
+    stride: int = 1,
+) -> Iterator[np.ndarray]:
     """Frames `start … stop-1` of a video file as RGB uint8 `[height, width, 3]`, counting only
     every `stride`-th container frame (a 30 fps file read at 15 fps: stride 2).
 
@@ -185,8 +208,10 @@ def read_video_frames(path: Path, width: int, height: int, start: int = 0, stop:
                 break
             if index % stride == 0 and index >= start * stride:
                 if frame.shape[:2] != (height, width):
-                    raise SourceError(f"{path}: frame {index} is {frame.shape[1]}x{frame.shape[0]}, "
-                                      f"earlier frames are {width}x{height}")
+                    raise SourceError(
+                        f"{path}: frame {index} is {frame.shape[1]}x{frame.shape[0]}, "
+                        f"earlier frames are {width}x{height}"
+                    )
                 yield cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
             index += 1
     finally:
@@ -197,7 +222,7 @@ def _read_sidecar(path: Path, width: int, height: int) -> Intrinsics:
     try:
         body = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as exc:
-        raise SourceError(f"{path}: not valid JSON ({exc}); expected {{\"fx\":…, \"fy\":…, \"cx\":…, \"cy\":…}}") from exc
+        raise SourceError(f'{path}: not valid JSON ({exc}); expected {{"fx":…, "fy":…, "cx":…, "cy":…}}') from exc
     if not isinstance(body, dict):
         raise SourceError(f"{path}: expected a JSON object with fx, fy, cx, cy")
     missing = [k for k in ("fx", "fy", "cx", "cy") if k not in body]
@@ -206,12 +231,16 @@ def _read_sidecar(path: Path, width: int, height: int) -> Intrinsics:
     try:
         values = {k: float(body[k]) for k in ("fx", "fy", "cx", "cy")}
     except (TypeError, ValueError):
-        raise SourceError(f"{path}: fx, fy, cx, cy must be numbers, got {[body[k] for k in ('fx', 'fy', 'cx', 'cy')]}")
+        raise SourceError(
+            f"{path}: fx, fy, cx, cy must be numbers, got {[body[k] for k in ('fx', 'fy', 'cx', 'cy')]}"
+        ) from None
     if not all(math.isfinite(v) for v in values.values()):
         raise SourceError(f"{path}: intrinsics must be finite, got {values}")
     if values["fx"] <= 0 or values["fy"] <= 0:
         raise SourceError(f"{path}: focal lengths must be positive, got fx={values['fx']}, fy={values['fy']}")
     if not (0 <= values["cx"] <= width and 0 <= values["cy"] <= height):
-        raise SourceError(f"{path}: principal point ({values['cx']}, {values['cy']}) lies outside the "
-                          f"{width}x{height} image; intrinsics must be for the original resolution")
+        raise SourceError(
+            f"{path}: principal point ({values['cx']}, {values['cy']}) lies outside the "
+            f"{width}x{height} image; intrinsics must be for the original resolution"
+        )
     return Intrinsics(**values)
