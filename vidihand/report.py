@@ -157,7 +157,7 @@ def write_report(
 
 
 def _pair_cell(a, b) -> str:
-    """ "a / b" with the lower (better) value in bold, as in the paper's co-predicted tables."""
+    """`a / b` with the lower (better) value in bold, as in the paper's co-predicted tables."""
     if a is None or b is None:
         return f"{_fmt(a)} / {_fmt(b)}"
     fa, fb = _fmt(a), _fmt(b)

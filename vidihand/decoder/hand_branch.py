@@ -46,6 +46,7 @@ def run_decoder_layers(layers: nn.ModuleList, queries: torch.Tensor, tokens: tor
     Args:
         queries: [B, F, Q, width]
         tokens:  [B, F, N, width] (the memory of frame l is that frame's H*W tokens)
+
     Returns:
         [B, F, Q, width]
     """

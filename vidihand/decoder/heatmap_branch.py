@@ -29,6 +29,7 @@ def soft_argmax(logits: torch.Tensor, grid_hw: tuple[int, int]):
 
     Args:
         logits: [..., H*W]
+
     Returns:
         attention [..., H*W] (sums to 1), anchors [..., 2] in normalised (x, y).
     """

@@ -37,6 +37,7 @@ def ray_angles(intrinsics: torch.Tensor, grid_hw: tuple[int, int], patch_px: int
 
     Args:
         intrinsics: [B, 4] (fx, fy, cx, cy) of the padded frames, pixels.
+
     Returns:
         alpha, eta: [B, H_pat, W_pat] radians.
     """
@@ -53,6 +54,7 @@ def sinusoidal_ray_encoding(alpha: torch.Tensor, eta: torch.Tensor, num_bands: i
 
     Args:
         alpha, eta: [...] radians.
+
     Returns:
         [..., 4 * num_bands], grouped per frequency in the order above.
     """

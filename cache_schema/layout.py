@@ -1,0 +1,112 @@
+"""The run tree: every folder under `paths.root`, every artifact's schema and version, every file name.
+
+Stages never join `paths.root` by hand; they ask a `RunLayout`:
+
+```
+{paths.root}/
+  segments/                  segment store            (cache_schema/segments.py)
+  targets/{skeleton,mesh}/   overlay targets          (same layout as the frames)
+  latents/                   latent cache             (cache_schema/latents.py)
+  finetune/{phase}/          fine-tuned VACE branch   (checkpoints/, vace.safetensors, result.json)
+  features/                  feature cache            (cache_schema/features.py)
+  decoders/{tap}/            decoder checkpoint       (checkpoints/, result.json); summary.md
+  predictions/{tap}/         predictions hands table  (cache_schema/predictions.py)
+  evaluation/{tap}/          metrics.json, report.md, plots
+```
+
+Each artifact folder also holds the files of `cache_schema/artifact.py` (artifact.json, done/,
+runs/, failures.json, .lock). The folder names and schema versions below are part of the
+on-disk contract: changing one is a schema change.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from cache_schema import features as feat
+from cache_schema import latents as lat
+from cache_schema import predictions as preds
+from cache_schema import segments as seg
+
+
+@dataclass(frozen=True)
+class ArtifactSchema:
+    name: str
+    version: int
+
+
+SEGMENTS = ArtifactSchema(seg.SCHEMA, seg.VERSION)
+TARGETS = ArtifactSchema("overlay_targets", 1)
+LATENTS = ArtifactSchema(lat.SCHEMA, lat.VERSION)
+FINETUNE = ArtifactSchema("vace_finetune", 1)
+FEATURES = ArtifactSchema(feat.SCHEMA, feat.VERSION)
+DECODER = ArtifactSchema("decoder_checkpoint", 1)
+PREDICTIONS = ArtifactSchema(preds.SCHEMA, preds.VERSION)
+
+# Files a training artifact (finetune phase, decoder) holds beside its checkpoints.
+RESULT_FILE = "result.json"  # the finished run: steps, losses, parameter counts, provenance
+LOOP_RESULT = "loop_result.json"  # what rank 0's loop returned, read back by the driver
+LOSS_LOG = "losses.jsonl"  # fine-tune: one line per logged step
+TENSORBOARD_DIR = "tensorboard"  # decoder: TensorBoard scalars
+RAY_TRAIN_DIR = "ray_train"  # Ray Train's own storage (its run name: "train")
+SWEEP_SUMMARY = "summary.md"  # decoders/: one row per trained tap
+
+# Evaluation outputs.
+METRICS_FILE = "metrics.json"
+REPORT_FILE = "report.md"
+
+
+@dataclass(frozen=True)
+class RunLayout:
+    """Paths of one run tree (`paths.root`); pure path arithmetic, nothing is created."""
+
+    root: Path
+
+    @classmethod
+    def of(cls, cfg: dict[str, Any]) -> RunLayout:
+        return cls(Path(cfg["paths"]["root"]))
+
+    # -- data artifacts --------------------------------------------------------------
+    @property
+    def segments(self) -> Path:
+        return self.root / "segments"
+
+    @property
+    def targets(self) -> Path:
+        return self.root / "targets"
+
+    def target_kind(self, kind: str) -> Path:
+        """The overlay frames of one kind (`skeleton` or `mesh`), laid out like the segment store."""
+        return self.targets / kind
+
+    @property
+    def latents(self) -> Path:
+        return self.root / "latents"
+
+    @property
+    def features(self) -> Path:
+        return self.root / "features"
+
+    # -- training artifacts ----------------------------------------------------------
+    @property
+    def finetune(self) -> Path:
+        return self.root / "finetune"
+
+    def finetune_phase(self, phase: str) -> Path:
+        return self.finetune / phase
+
+    @property
+    def decoders(self) -> Path:
+        return self.root / "decoders"
+
+    def decoder(self, tap: str) -> Path:
+        return self.decoders / tap
+
+    # -- results ---------------------------------------------------------------------
+    def predictions(self, tap: str) -> Path:
+        return self.root / preds.DIR / tap
+
+    def evaluation(self, tap: str) -> Path:
+        return self.root / "evaluation" / tap
