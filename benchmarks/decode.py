@@ -14,6 +14,7 @@ from pathlib import Path
 import ray
 
 from pipeline.config import load_config
+from pipeline.context import RunContext
 from pipeline.runtime import Runtime
 from stages.decode import DecodeStage
 from vidihand.sources.clips import write_clip
@@ -33,7 +34,7 @@ def decode_once(inputs: Path, root: Path, workers: int) -> float:
     runtime.start()
     stage = DecodeStage()
     started = time.perf_counter()
-    code = stage.run(cfg, runtime)
+    code = stage.run(RunContext(cfg), runtime)
     seconds = time.perf_counter() - started
     runtime.shutdown()
     assert code == 0

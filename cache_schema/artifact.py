@@ -151,7 +151,14 @@ def write_meta(root: Path, meta: ArtifactMeta) -> None:
         "provenance_inputs": meta.provenance_inputs,
         "extra": meta.extra,
     }
-    atomic_write_text(Path(root) / ARTIFACT_META, json.dumps(body, indent=1, sort_keys=True, default=str))
+    try:
+        text = json.dumps(body, indent=1, sort_keys=True, allow_nan=False)
+    except (TypeError, ValueError) as exc:  # a table, an array, a NaN: nothing a reader could trust
+        raise ArtifactError(
+            f"{Path(root) / ARTIFACT_META}: refusing to record a value that is not plain JSON ({exc}); "
+            "keep in-memory data in Plan.data, not Plan.meta"
+        ) from None
+    atomic_write_text(Path(root) / ARTIFACT_META, text)
 
 
 def open_or_create(

@@ -45,6 +45,9 @@ FEATURES = ArtifactSchema(feat.SCHEMA, feat.VERSION)
 DECODER = ArtifactSchema("decoder_checkpoint", 1)
 PREDICTIONS = ArtifactSchema(preds.SCHEMA, preds.VERSION)
 
+# The overlay target kinds (`targets/{kind}/`), also the latent names of their VAE encodings.
+TARGET_KINDS = lat.KINDS
+
 # Files a training artifact (finetune phase, decoder) holds beside its checkpoints.
 RESULT_FILE = "result.json"  # the finished run: steps, losses, parameter counts, provenance
 LOOP_RESULT = "loop_result.json"  # what rank 0's loop returned, read back by the driver
@@ -56,6 +59,11 @@ SWEEP_SUMMARY = "summary.md"  # decoders/: one row per trained tap
 # Evaluation outputs.
 METRICS_FILE = "metrics.json"
 REPORT_FILE = "report.md"
+
+
+def target_kind(targets_root: str | Path, kind: str) -> Path:
+    """The overlay frames of one kind (`skeleton` or `mesh`), laid out like the segment store."""
+    return Path(targets_root) / kind
 
 
 @dataclass(frozen=True)
@@ -78,8 +86,7 @@ class RunLayout:
         return self.root / "targets"
 
     def target_kind(self, kind: str) -> Path:
-        """The overlay frames of one kind (`skeleton` or `mesh`), laid out like the segment store."""
-        return self.targets / kind
+        return target_kind(self.targets, kind)
 
     @property
     def latents(self) -> Path:

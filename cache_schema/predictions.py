@@ -8,8 +8,19 @@ predictions/<run name>/
 ```
 """
 
+from __future__ import annotations
+
+from pathlib import Path
+
+from cache_schema.artifact import item_filename
+
 SCHEMA = "predictions"
 VERSION = 1
 DIR = "predictions"
 HANDS = "hands.parquet"
 ITEMS_DIR = "items"
+
+
+def item_path(root: str | Path, item_id: str) -> Path:
+    """Where one segment's rows wait, under `items/`, until `hands.parquet` merges them."""
+    return Path(root) / ITEMS_DIR / (item_filename(item_id)[: -len(".json")] + ".parquet")

@@ -39,23 +39,27 @@ def _setup_logging(cfg: dict) -> None:
 def run_job(cfg: dict) -> int:
     """Run the configured stage(s). Returns the process exit code."""
     import stages  # noqa: F401 — registers the stages
+    from cache_schema.artifact import ArtifactError
+    from cache_schema.tables import TableError
+    from pipeline.context import RunContext
     from pipeline.runtime import Runtime
     from pipeline.stage import REGISTRY, PipelineError, check_upstream, dag_order, get_stage
 
     _setup_logging(cfg)
     name = str(cfg.get("stage", "all"))
+    ctx = RunContext(cfg)
     runtime = Runtime(cfg.get("ray") or {})
     try:
         if name == "all":
             for stage in dag_order():
-                absent = [u for u in stage.upstream_for(cfg) if u not in REGISTRY]
+                absent = [u for u in stage.upstream_for(ctx) if u not in REGISTRY]
                 if absent:
                     print(f"{stage.name}: skipped (needs stage(s) {absent}, not in this checkout)")
                     continue
-                if stage.status(cfg).state == "complete" and not cfg.get("force", False):
+                if stage.status(ctx).state == "complete" and not ctx.force:
                     print(f"{stage.name}: complete, skipped")
                     continue
-                code = stage.run(cfg, runtime)
+                code = stage.run(ctx, runtime)
                 if code != 0:
                     print(
                         f"stage=all stopped after {stage.name!r} failed; fix the inputs above and rerun "
@@ -65,32 +69,26 @@ def run_job(cfg: dict) -> int:
                     return code
             return 0
         stage = get_stage(name)
-        check_upstream(stage, cfg)
-        return stage.run(cfg, runtime)
-    except PipelineError as exc:
+        check_upstream(stage, ctx)
+        return stage.run(ctx, runtime)
+    except (PipelineError, ArtifactError, TableError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    except Exception as exc:
-        from cache_schema.artifact import ArtifactError
-        from cache_schema.tables import TableError
-
-        if isinstance(exc, (ArtifactError, TableError)):
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
-        raise
     finally:
         runtime.shutdown()
 
 
 def status_job(cfg: dict) -> int:
-    import stages  # noqa: F401
+    import stages  # noqa: F401 — registers the stages
+    from pipeline.context import RunContext
     from pipeline.stage import PipelineError, dag_order
 
     _setup_logging(cfg)
+    ctx = RunContext(cfg)
     width = max(len(s.name) for s in dag_order())
     try:
         for stage in dag_order():
-            print(f"{stage.name:<{width}}  {stage.status(cfg)}")
+            print(f"{stage.name:<{width}}  {stage.status(ctx)}")
     except PipelineError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

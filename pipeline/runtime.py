@@ -22,16 +22,6 @@ from tqdm import tqdm
 
 log = logging.getLogger(__name__)
 
-# Set in a worker's environment to make the named item die right after writing its data and
-# before its completion record (exercises resume in tests; see `maybe_crash_after_data`).
-CRASH_ENV = "VIDIHAND_CRASH_AFTER_DATA"
-
-
-def maybe_crash_after_data(item_id: str) -> None:
-    target = os.environ.get(CRASH_ENV)
-    if target and target in item_id:
-        os._exit(137)  # what kill -9 would leave behind: data on disk, no completion record
-
 
 def resolve(path: str) -> Callable:
     module, _, name = path.partition(":")

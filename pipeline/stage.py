@@ -1,9 +1,15 @@
-"""Stages, their registry and DAG, and the resumable work-item flow every stage shares.
+"""Stages, their registry and DAG, and the two stage contracts.
 
-A stage declares its upstream stages and the artifact it writes. Most stages are *itemized*:
-they plan work items, skip those with a trusted completion record, run the rest on the Ray
-runtime, collect deterministic failures into the artifact, and merge what completed. A stage
-that is not itemized (training) overrides `run` and `status`.
+Every stage declares its upstream stages and reports a `StageStatus`. Two kinds do work:
+
+- an *itemised* stage (`ItemizedStage`, here) plans work items, skips those with a trusted
+  completion record, runs the rest on the Ray runtime, collects deterministic failures into
+  the artifact and merges what completed: plan -> items -> verify -> finalize;
+- a *trained* stage (`TrainedStage`, pipeline/trained.py) runs a library training loop on Ray
+  Train and resumes from its last checkpoint.
+
+Every method takes the run's `RunContext` (pipeline/context.py), which plans each stage once
+per run.
 """
 
 from __future__ import annotations
@@ -13,9 +19,10 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from cache_schema import artifact as art
+from cache_schema.layout import ArtifactSchema
+from pipeline.context import RunContext
 
 log = logging.getLogger("pipeline")
 
@@ -32,12 +39,19 @@ class WorkItem:
 
 @dataclass
 class Plan:
+    """What an itemised stage will do: its artifact, its provenance and its work items.
+
+    `meta` is recorded in the artifact's `artifact.json` (plain JSON values only: grids, taps);
+    `data` is what the driver computed while planning and needs again in `prepare`, `payloads`
+    or `finalize` (tables, upstream paths): never written anywhere.
+    """
+
     root: Path
-    schema: str
-    version: int
+    schema: ArtifactSchema
     provenance_inputs: dict
     items: list[WorkItem]
-    extra: dict = field(default_factory=dict)  # recorded in artifact.json (e.g. grids)
+    meta: dict = field(default_factory=dict)
+    data: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -102,48 +116,64 @@ def get_stage(name: str) -> Stage:
 
 
 class Stage:
+    """What every stage has: a name, its upstream stages, its settings and a status."""
+
     name: str = ""
     upstream: tuple[str, ...] = ()
     description: str = ""
     in_all: bool = True  # part of `stage=all`
+
+    def settings(self, ctx: RunContext) -> dict:
+        """The stage's own config group (`conf/stages/NAME.yaml`, merged under `NAME`)."""
+        return dict(ctx.cfg.get(self.name) or {})
+
+    def upstream_for(self, ctx: RunContext) -> tuple[str, ...]:
+        """The upstream stages this config needs (some stages need none in some modes)."""
+        return self.upstream
+
+    def status(self, ctx: RunContext) -> StageStatus:
+        raise NotImplementedError
+
+    def run(self, ctx: RunContext, runtime) -> int:
+        """Do the stage's work; returns the exit code (0, or 1 when some work failed)."""
+        raise NotImplementedError
+
+
+class ItemizedStage(Stage):
+    """plan -> items -> verify -> finalize, on Ray tasks or on a pool of model-holding actors."""
+
     work_fn: str = ""  # "module:function" run per item (tasks) or per item on an actor (actors)
     actor_setup: str = ""  # "module:function" building the per-actor context; empty = plain tasks
 
     # -- to implement ------------------------------------------------------------------
-    def plan(self, cfg: dict) -> Plan:
+    def plan(self, ctx: RunContext) -> Plan:
         raise NotImplementedError
 
-    def prepare(self, cfg: dict, plan: Plan) -> None:
+    def prepare(self, ctx: RunContext, plan: Plan) -> None:
         """Driver-side setup after the artifact is opened (e.g. create arrays)."""
 
     def verify(self, plan: Plan, item: WorkItem, record: dict) -> bool:
         """Whether an item with a completion record really holds what the record promises."""
         return True
 
-    def finalize(self, cfg: dict, plan: Plan, complete: list[WorkItem]) -> None:
+    def finalize(self, ctx: RunContext, plan: Plan, complete: list[WorkItem]) -> None:
         """Merge per-item outputs once the run is over."""
 
-    def actor_payload(self, cfg: dict, plan: Plan) -> dict:
+    def actor_payload(self, ctx: RunContext, plan: Plan) -> dict:
         return {}
 
-    def payloads(self, cfg: dict, plan: Plan, todo: list[WorkItem]) -> list[dict]:
+    def payloads(self, ctx: RunContext, plan: Plan, todo: list[WorkItem]) -> list[dict]:
         """Work payloads for the items to run; one per item unless a stage groups them (a
         payload covering several items lists them under `item_ids`)."""
         return [dict(it.payload, item_id=it.item_id) for it in todo]
 
-    def upstream_for(self, cfg: dict) -> tuple[str, ...]:
-        """The upstream stages this config needs (some stages need none in some modes)."""
-        return self.upstream
-
     # -- shared ------------------------------------------------------------------------
-    def settings(self, cfg: dict) -> dict:
-        return dict(cfg.get(self.name) or {})
+    def planned(self, ctx: RunContext) -> Plan:
+        """This run's plan of the stage, computed once (until an artifact changes)."""
+        return ctx.once(("plan", self.name), lambda: self.plan(ctx))
 
-    def output_root(self, cfg: dict) -> Path:
-        return self.plan(cfg).root
-
-    def status(self, cfg: dict) -> StageStatus:
-        plan = self.plan(cfg)
+    def status(self, ctx: RunContext) -> StageStatus:
+        plan = self.planned(ctx)
         meta = art.read_meta(plan.root)
         if meta is None:
             return StageStatus("missing", 0, len(plan.items), str(plan.root))
@@ -161,30 +191,16 @@ class Stage:
             return StageStatus("complete", done, len(plan.items), str(plan.root))
         return StageStatus("partial", done, len(plan.items), str(plan.root))
 
-    def run(self, cfg: dict, runtime) -> int:
+    def run(self, ctx: RunContext, runtime) -> int:
         """Run the missing items; returns 0, or 1 when some items failed."""
-        settings = self.settings(cfg)
-        plan = self.plan(cfg)
-        lock = art.ArtifactLock(plan.root, stale_after_s=float(cfg.get("lock_stale_after_s", 120))).acquire()
+        plan = self.planned(ctx)
+        lock = art.ArtifactLock(plan.root, stale_after_s=ctx.lock_stale_after_s).acquire()
         try:
             art.open_or_create(
-                plan.root,
-                plan.schema,
-                plan.version,
-                plan.provenance_inputs,
-                plan.extra,
-                force=bool(cfg.get("force", False)),
+                plan.root, plan.schema.name, plan.schema.version, plan.provenance_inputs, plan.meta, force=ctx.force
             )
-            self.prepare(cfg, plan)
-            todo = []
-            for item in plan.items:
-                record = art.read_done(plan.root, item.item_id)
-                if record is not None and self.verify(plan, item, record):
-                    continue
-                if record is not None:
-                    log.warning("%s: item %s failed verification; redoing it", self.name, item.item_id)
-                    art.remove_done(plan.root, item.item_id)
-                todo.append(item)
+            self.prepare(ctx, plan)
+            todo = self._todo(plan)
             skipped = len(plan.items) - len(todo)
             log.info(
                 "%s: %d item(s) planned, %d complete, %d to run -> %s",
@@ -195,7 +211,7 @@ class Stage:
                 plan.root,
             )
             started = time.time()
-            manifests = self._execute(cfg, plan, settings, todo, runtime) if todo else []
+            manifests = self._execute(ctx, plan, todo, runtime) if todo else []
             failures = [{"item": m["item"], "error": m["error"]} for m in manifests if not m.get("ok")]
             for m in manifests:
                 if m.get("ok") and m.get("warning"):
@@ -215,35 +231,50 @@ class Stage:
                 },
             )
             complete = [it for it in plan.items if art.read_done(plan.root, it.item_id) is not None]
-            self.finalize(cfg, plan, complete)
+            self.finalize(ctx, plan, complete)
             if len(complete) == len(plan.items):
                 art.write_finalized(plan.root, sorted(it.item_id for it in plan.items))
-            if failures:
-                print(
-                    f"\n{self.name}: {len(failures)} of {len(plan.items)} item(s) failed "
-                    f"(report: {plan.root / art.FAILURES_FILE}):",
-                    file=sys.stderr,
-                )
-                for f in failures:
-                    print(f"  - {f['item']}: {f['error']}", file=sys.stderr)
-                return 1
-            print(
-                f"{self.name}: {len(plan.items)} item(s) complete ({skipped} already done, {len(todo)} run) "
-                f"-> {plan.root}"
-            )
-            return 0
         finally:
             lock.release()
+            ctx.forget()  # this artifact changed: downstream plans must read it again
+        if failures:
+            print(
+                f"\n{self.name}: {len(failures)} of {len(plan.items)} item(s) failed "
+                f"(report: {plan.root / art.FAILURES_FILE}):",
+                file=sys.stderr,
+            )
+            for f in failures:
+                print(f"  - {f['item']}: {f['error']}", file=sys.stderr)
+            return 1
+        print(
+            f"{self.name}: {len(plan.items)} item(s) complete ({skipped} already done, {len(todo)} run) -> {plan.root}"
+        )
+        return 0
 
-    def _execute(self, cfg: dict, plan: Plan, settings: dict, todo: list[WorkItem], runtime) -> list[dict]:
-        payloads = self.payloads(cfg, plan, todo)
+    def _todo(self, plan: Plan) -> list[WorkItem]:
+        """The items without a trusted completion record (a record whose data fails `verify` is dropped)."""
+        todo = []
+        for item in plan.items:
+            record = art.read_done(plan.root, item.item_id)
+            if record is not None and self.verify(plan, item, record):
+                continue
+            if record is not None:
+                log.warning("%s: item %s failed verification; redoing it", self.name, item.item_id)
+                art.remove_done(plan.root, item.item_id)
+            todo.append(item)
+        return todo
+
+    def _execute(self, ctx: RunContext, plan: Plan, todo: list[WorkItem], runtime) -> list[dict]:
+        settings = self.settings(ctx)
+        faults = dict(ctx.cfg.get("faults") or {})  # test-only fault injection (pipeline/faults.py)
+        payloads = [dict(p, faults=faults) if faults else p for p in self.payloads(ctx, plan, todo)]
         num_cpus = float(settings.get("num_cpus", 1))
         num_gpus = float(settings.get("num_gpus", 0))
         if self.actor_setup:
             return runtime.map_actors(
                 self.name,
                 self.actor_setup,
-                self.actor_payload(cfg, plan),
+                self.actor_payload(ctx, plan),
                 self.work_fn,
                 payloads,
                 int(settings.get("num_actors", 1)),
@@ -253,16 +284,15 @@ class Stage:
         return runtime.map_tasks(self.name, self.work_fn, payloads, num_cpus, num_gpus)
 
 
-def check_upstream(stage: Stage, cfg: dict) -> None:
+def check_upstream(stage: Stage, ctx: RunContext) -> None:
     """Refuse to run a stage whose inputs are not complete, naming the command that builds them."""
-    for name in stage.upstream_for(cfg):
+    for name in stage.upstream_for(ctx):
         if name not in REGISTRY:
             raise PipelineError(f"stage {stage.name!r} needs stage {name!r}, which this checkout does not have")
-        up = REGISTRY[name]
-        status = up.status(cfg)
+        status = REGISTRY[name].status(ctx)
         if status.state == "complete":
             continue
-        if status.state == "partial" and cfg.get("allow_partial_upstream", False):
+        if status.state == "partial" and ctx.cfg.get("allow_partial_upstream", False):
             log.warning("%s: upstream %s is %s; continuing (allow_partial_upstream=true)", stage.name, name, status)
             continue
         raise PipelineError(
@@ -272,6 +302,19 @@ def check_upstream(stage: Stage, cfg: dict) -> None:
         )
 
 
-def item_payload_cfg(cfg: dict, *keys: str) -> dict[str, Any]:
-    """The plain sub-configs a worker needs (never Hydra objects)."""
-    return {k: cfg.get(k) for k in keys}
+def record_done(payload: dict, root: str | Path, item_id: str, checksum: str, info: dict | None = None) -> None:
+    """Worker side: an item's completion record, written after all of its data.
+
+    A test may ask (config `faults.crash_after_data`, carried in the payload) for the worker to
+    die right here, between data and record, as `kill -9` would.
+    """
+    crash_before_record(payload.get("faults"), item_id)
+    art.write_done(root, item_id, checksum, info)
+
+
+def crash_before_record(faults: dict | None, item_id: str) -> None:
+    target = (faults or {}).get("crash_after_data")
+    if target and str(target) in item_id:
+        import os
+
+        os._exit(137)  # what kill -9 would leave behind: data on disk, no completion record

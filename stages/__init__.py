@@ -1,13 +1,14 @@
-"""One module per DAG node; importing this package registers them all, in DAG order."""
+"""One module per DAG node; importing this package registers them all (`status` lists them in DAG
+order, which `pipeline.stage.dag_order` derives from each stage's declared upstream stages)."""
 
-from . import (
-    decode,  # noqa: F401
-    encode,  # noqa: F401
-    evaluate,  # noqa: F401
-    extract,  # noqa: F401
-    finetune,  # noqa: F401
-    predict,  # noqa: F401
-    render,  # noqa: F401
-    train_decoder,  # noqa: F401
-    validate,  # noqa: F401
+from . import (  # noqa: F401, I001 — imported for their registration, listed in DAG order
+    decode,
+    render,
+    encode,
+    finetune,
+    extract,
+    train_decoder,
+    predict,
+    evaluate,
+    validate,
 )

@@ -1,4 +1,6 @@
-"""Small pieces several stages share: the hand-model folder and its identity."""
+"""Small pieces several stages share: the hand-model folder and its identity, the prompt
+embedding, and how the fine-tune curriculum is configured (which `encode`, `finetune` and
+`extract` all read)."""
 
 from __future__ import annotations
 
@@ -10,6 +12,8 @@ import tempfile
 from pathlib import Path
 
 from cache_schema import artifact as art
+from cache_schema.checkpoints import VACE_FILE
+from cache_schema.layout import RunLayout
 from pipeline.stage import PipelineError
 
 MANO_FILES = ("MANO_RIGHT.pkl", "MANO_LEFT.pkl")
@@ -88,3 +92,26 @@ def cached_file_hash(path: Path) -> str:
         known[key] = art.file_sha256(path)
         art.atomic_write_text(cache, json.dumps(known))
     return known[key]
+
+
+def finetune_enabled(cfg: dict) -> bool:
+    return bool((cfg.get("finetune") or {}).get("enabled", False))
+
+
+def finetune_phases(cfg: dict) -> list[str]:
+    """The curriculum's phases in order (`finetune.order`), each with its config under `finetune.phases`."""
+    s = cfg.get("finetune") or {}
+    order = list(s.get("order") or [])
+    missing = [p for p in order if p not in (s.get("phases") or {})]
+    if missing:
+        raise PipelineError(
+            f"finetune.order names phase(s) {missing} without a config under finetune.phases "
+            f"(have: {sorted(s.get('phases') or {})})"
+        )
+    return order
+
+
+def final_vace_checkpoint(cfg: dict) -> Path | None:
+    """The VACE branch the finished curriculum leaves (the last phase's), or None without phases."""
+    names = finetune_phases(cfg)
+    return RunLayout.of(cfg).finetune_phase(names[-1]) / VACE_FILE if names else None

@@ -17,10 +17,12 @@ import numpy as np
 import pyarrow as pa
 
 from cache_schema import artifact as art
+from cache_schema import layout, tables
 from cache_schema import segments as seg
-from cache_schema import tables
-from pipeline.runtime import maybe_crash_after_data, resolve
-from pipeline.stage import PipelineError, Plan, Stage, WorkItem, register
+from pipeline.context import RunContext
+from pipeline.runtime import resolve
+from pipeline.stage import ItemizedStage, PipelineError, Plan, WorkItem, record_done, register
+from stages.common import hand_model_folder, hand_model_hash
 from vidihand import preprocess as pre
 from vidihand.sources.base import SequenceInfo, Source, SourceError
 
@@ -46,43 +48,28 @@ def build_source(dataset_cfg: dict) -> Source:
     return cls(**dict(dataset_cfg.get("kwargs") or {}))
 
 
-def segments_root(cfg: dict) -> Path:
-    return Path(cfg["paths"]["root"]) / "segments"
-
-
 def _plain_kwargs(dataset_cfg: dict) -> dict:
     return {k: v for k, v in (dataset_cfg.get("kwargs") or {}).items() if k not in PATH_KEYS}
 
 
-_PLAN_CACHE: dict[str, Plan] = {}
-
-
-class DecodeStage(Stage):
+class DecodeStage(ItemizedStage):
     name = "decode"
     upstream = ()
     description = "decode videos/datasets into the segment store"
     work_fn = "stages.decode:decode_item"
 
-    def plan(self, cfg: dict) -> Plan:
-        key = art.stable_hash({k: cfg.get(k) for k in ("dataset", "paths", "decode")})
-        if key not in _PLAN_CACHE:
-            _PLAN_CACHE[key] = self._plan(cfg)
-        return _PLAN_CACHE[key]
-
-    def _plan(self, cfg: dict) -> Plan:
-        per_item = int(self.settings(cfg).get("max_segments_per_item", 64))
-        parts = dataset_parts(cfg["dataset"])
+    def plan(self, ctx: RunContext) -> Plan:
+        per_item = int(self.settings(ctx).get("max_segments_per_item", 64))
+        parts = dataset_parts(ctx.cfg["dataset"])
         hand_model = None
         if any(part.get("needs_hand_model") for part in parts.values()):
-            from stages.common import hand_model_folder, hand_model_hash
-
-            hand_model = hand_model_hash(hand_model_folder(cfg))
+            hand_model = hand_model_hash(hand_model_folder(ctx.cfg))
         items: list[WorkItem] = []
         grids: dict[str, int] = {}  # shared row counters: parts of one shape share a grid array
-        root = segments_root(cfg)
+        root = ctx.layout.segments
         provenance = {"schema": seg.SCHEMA, "version": seg.VERSION, "hand_model_sha256": hand_model, "parts": {}}
         for name, ds in parts.items():
-            part_items, infos = self._plan_part(cfg, ds, root, grids, per_item)
+            part_items, infos = self._plan_part(ctx, ds, root, grids, per_item)
             items += part_items
             provenance["parts"][name] = {
                 "source": ds["source"],
@@ -91,9 +78,9 @@ class DecodeStage(Stage):
                 "preprocess": ds["preprocess"],
                 "sequences": [(i.sequence, i.split, i.num_frames, i.width, i.height, i.problem) for i in infos],
             }
-        return Plan(root, seg.SCHEMA, seg.VERSION, provenance, items, {"grids": grids})
+        return Plan(root, layout.SEGMENTS, provenance, items, meta={"grids": grids})
 
-    def _plan_part(self, cfg: dict, ds: dict, root: Path, grids: dict[str, int], per_item: int):
+    def _plan_part(self, ctx: RunContext, ds: dict, root: Path, grids: dict[str, int], per_item: int):
         """Work items of one dataset (rows continue the shared per-grid counters)."""
         num_frames = int(ds["segment"]["num_frames"])
         try:
@@ -112,7 +99,7 @@ class DecodeStage(Stage):
                 "dataset": ds,
                 "info": dataclasses.asdict(info),
                 "root": str(root),
-                "num_cpus": self.settings(cfg).get("num_cpus", 1),
+                "num_cpus": self.settings(ctx).get("num_cpus", 1),
                 "num_frames": num_frames,
                 "height": height,
                 "pad_multiple": pad,
@@ -142,13 +129,13 @@ class DecodeStage(Stage):
                 )
         return items, infos
 
-    def prepare(self, cfg: dict, plan: Plan) -> None:
-        seg.SegmentStore(plan.root).create_arrays(plan.extra["grids"])
+    def prepare(self, ctx: RunContext, plan: Plan) -> None:
+        seg.SegmentStore(plan.root).create_arrays(plan.meta["grids"])
 
     def verify(self, plan: Plan, item: WorkItem, record: dict) -> bool:
         return item_checksum(seg.SegmentStore(plan.root), item.item_id, record["info"]) == record["checksum"]
 
-    def finalize(self, cfg: dict, plan: Plan, complete: list[WorkItem]) -> None:
+    def finalize(self, ctx: RunContext, plan: Plan, complete: list[WorkItem]) -> None:
         seg.SegmentStore(plan.root).finalize([_stem(it.item_id) for it in complete])
 
 
@@ -236,8 +223,7 @@ def decode_item(payload: dict) -> dict:
     # recomputes from disk on resume.
     record = {"grid": payload["grid"], "rows": rows[: len(ids)], "segments": ids}
     checksum = art.stable_hash(checksums + [table_sum])
-    maybe_crash_after_data(payload["item_id"])
-    art.write_done(payload["root"], payload["item_id"], checksum, record)
+    record_done(payload, payload["root"], payload["item_id"], checksum, record)
     return {"segments": len(ids), "frames": len(ids) * num_frames, "warning": warning}
 
 

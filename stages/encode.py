@@ -9,32 +9,20 @@ Actors load only the VAE; each writes its segment's chunks and then its completi
 from __future__ import annotations
 
 import logging
-from pathlib import Path
 
 import pyarrow as pa
 
 from cache_schema import artifact as art
 from cache_schema import latents as lat
+from cache_schema import layout
 from cache_schema import segments as seg
-from pipeline.runtime import maybe_crash_after_data
-from pipeline.stage import PipelineError, Plan, Stage, StageStatus, WorkItem, register
-from stages.common import ensure_prompt_embedding
+from pipeline.context import RunContext
+from pipeline.stage import ItemizedStage, PipelineError, Plan, StageStatus, WorkItem, record_done, register
+from stages.common import cached_file_hash, ensure_prompt_embedding, finetune_enabled
 
 log = logging.getLogger("pipeline.encode")
 
 VAE_TEMPORAL, VAE_SPATIAL = 4, 8  # Wan VAE compression (DESIGN.md §3)
-
-
-def latents_root(cfg: dict) -> Path:
-    return Path(cfg["paths"]["root"]) / "latents"
-
-
-def targets_root(cfg: dict) -> Path:
-    return Path(cfg["paths"]["root"]) / "targets"
-
-
-def finetune_enabled(cfg: dict) -> bool:
-    return bool((cfg.get("finetune") or {}).get("enabled", False))
 
 
 def latent_grid(segment_grid: str) -> str:
@@ -59,7 +47,6 @@ def vae_identity(bb: dict) -> dict:
             "text": bb.get("text"),
             "text_dim": int((bb.get("transformer") or TINY_TRANSFORMER)["text_dim"]),
         }
-    from stages.common import cached_file_hash
     from vidihand.backbone import check_local_folder
 
     if not bb.get("path"):
@@ -77,42 +64,32 @@ def vae_identity(bb: dict) -> dict:
     }
 
 
-_IDENTITY: dict[str, dict] = {}
-
-
-class EncodeStage(Stage):
+class EncodeStage(ItemizedStage):
     name = "encode"
     upstream = ("decode", "render")
     description = "VAE latents of the input clips and overlay targets, for fine-tuning"
     work_fn = "stages.encode:encode_item"
     actor_setup = "stages.encode:setup_actor"
 
-    def _vae_identity(self, cfg: dict) -> dict:
-        bb = dict(cfg["backbone"])
-        key = art.stable_hash(bb)
-        if key not in _IDENTITY:
-            _IDENTITY[key] = vae_identity(bb)
-        return _IDENTITY[key]
+    def upstream_for(self, ctx: RunContext) -> tuple[str, ...]:
+        return self.upstream if finetune_enabled(ctx.cfg) else ()
 
-    def upstream_for(self, cfg: dict) -> tuple[str, ...]:
-        return self.upstream if finetune_enabled(cfg) else ()
-
-    def status(self, cfg: dict) -> StageStatus:
-        if not finetune_enabled(cfg):
+    def status(self, ctx: RunContext) -> StageStatus:
+        if not finetune_enabled(ctx.cfg):
             return StageStatus("complete", detail="not needed (finetune.enabled=false)")
-        return super().status(cfg)
+        return super().status(ctx)
 
-    def run(self, cfg: dict, runtime) -> int:
-        if not finetune_enabled(cfg):
+    def run(self, ctx: RunContext, runtime) -> int:
+        if not finetune_enabled(ctx.cfg):
             print("encode: skipped (finetune.enabled=false: nothing reads the latent cache)")
             return 0
-        return super().run(cfg, runtime)
+        return super().run(ctx, runtime)
 
-    def plan(self, cfg: dict) -> Plan:
-        s = self.settings(cfg)
-        kinds = [k for k in s.get("kinds", list(lat.KINDS))]
+    def plan(self, ctx: RunContext) -> Plan:
+        s = self.settings(ctx)
+        kinds = [k for k in s.get("kinds", list(layout.TARGET_KINDS))]
         splits = s.get("splits")
-        seg_root, tgt_root = Path(cfg["paths"]["root"]) / "segments", targets_root(cfg)
+        seg_root, tgt_root = ctx.layout.segments, ctx.layout.targets
         seg_meta, tgt_meta = art.read_meta(seg_root), art.read_meta(tgt_root)
         items, rows, grids = [], [], {}
         if seg_meta is not None and tgt_meta is not None and (seg_root / seg.INDEX).exists():
@@ -154,10 +131,11 @@ class EncodeStage(Stage):
                         {"inactive": True, "grid": grid, "row": 0, "shape": [t, h, w], "kinds": []},
                     )
                 )
+        bb = dict(ctx.cfg["backbone"])
         provenance = {
-            "schema": lat.SCHEMA,
-            "version": lat.VERSION,
-            "vae": self._vae_identity(cfg),
+            "schema": layout.LATENTS.name,
+            "version": layout.LATENTS.version,
+            "vae": ctx.once(("vae_identity", art.stable_hash(bb)), lambda: vae_identity(bb)),
             "segments": seg_meta.provenance if seg_meta else None,
             "targets": tgt_meta.provenance if tgt_meta else None,
             "kinds": sorted(kinds),
@@ -166,31 +144,31 @@ class EncodeStage(Stage):
         }
         index = pa.Table.from_pylist(rows, schema=lat.INDEX_SCHEMA)
         return Plan(
-            latents_root(cfg),
-            lat.SCHEMA,
-            lat.VERSION,
+            ctx.layout.latents,
+            layout.LATENTS,
             provenance,
             items,
-            {"grids": grids, "index": index, "kinds": kinds},
+            meta={"grids": grids, "kinds": kinds},
+            data={"index": index},
         )
 
-    def prepare(self, cfg: dict, plan: Plan) -> None:
+    def prepare(self, ctx: RunContext, plan: Plan) -> None:
         cache = lat.LatentCache(plan.root)
-        cache.create_arrays(plan.extra["grids"], plan.extra["kinds"], self.settings(cfg).get("dtype", "float32"))
-        cache.write_index(plan.extra["index"])
-        ensure_prompt_embedding(cfg["backbone"], plan.root / lat.PROMPT)
+        cache.create_arrays(plan.meta["grids"], plan.meta["kinds"], self.settings(ctx).get("dtype", "float32"))
+        cache.write_index(plan.data["index"])
+        ensure_prompt_embedding(ctx.cfg["backbone"], plan.root / lat.PROMPT)
 
-    def payloads(self, cfg: dict, plan: Plan, todo: list[WorkItem]) -> list[dict]:
+    def payloads(self, ctx: RunContext, plan: Plan, todo: list[WorkItem]) -> list[dict]:
         common = {
             "root": str(plan.root),
-            "segments_root": str(Path(cfg["paths"]["root"]) / "segments"),
-            "targets_root": str(targets_root(cfg)),
+            "segments_root": str(ctx.layout.segments),
+            "targets_root": str(ctx.layout.targets),
         }
         return [dict(it.payload, item_id=it.item_id, **common) for it in todo]
 
-    def actor_payload(self, cfg: dict, plan: Plan) -> dict:
-        s = self.settings(cfg)
-        bb = dict(cfg["backbone"])
+    def actor_payload(self, ctx: RunContext, plan: Plan) -> dict:
+        s = self.settings(ctx)
+        bb = dict(ctx.cfg["backbone"])
         patch = (bb.get("transformer") or {}).get("patch_size") or [1, 2, 2]
         return {
             "backbone": bb,
@@ -240,10 +218,11 @@ def encode_item(encoder, payload: dict) -> dict:
         frames = seg.SegmentStore(payload["segments_root"]).read_segment(payload["segment_grid"], row)
         sums = {lat.CONTROL: cache.write(grid, lat.CONTROL, row, encoder.latents(frames))}
         for kind in payload["kinds"]:
-            target = seg.SegmentStore(Path(payload["targets_root"]) / kind).read_segment(payload["segment_grid"], row)
+            target_store = seg.SegmentStore(layout.target_kind(payload["targets_root"], kind))
+            target = target_store.read_segment(payload["segment_grid"], row)
             sums[kind] = cache.write(grid, kind, row, encoder.latents(target))
-        maybe_crash_after_data(payload["segment_id"])
-    art.write_done(
+    record_done(
+        payload,
         payload["root"],
         payload["item_id"],
         art.stable_hash(sums),

@@ -16,13 +16,13 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from cache_schema import artifact as art
+from cache_schema import predictions as preds
 from cache_schema import tables
+from cache_schema.layout import METRICS_FILE
 from cache_schema.segments import CAMERAS, HANDS
-from pipeline.stage import REGISTRY, PipelineError, Stage, StageStatus, register
+from pipeline.context import RunContext
+from pipeline.stage import PipelineError, Stage, StageStatus, register
 from stages.common import hand_model_folder, hand_model_hash
-
-METRICS_FILE = "metrics.json"
-REPORT_FILE = "report.md"
 
 
 def _explicit(settings: dict) -> bool:
@@ -40,16 +40,16 @@ class EvaluateStage(Stage):
     upstream = ("predict",)
     description = "score predictions with the coverage-aware protocol; write metrics.json and report.md"
 
-    def upstream_for(self, cfg: dict) -> tuple[str, ...]:
-        return () if _explicit(self.settings(cfg)) else self.upstream
+    def upstream_for(self, ctx: RunContext) -> tuple[str, ...]:
+        return () if _explicit(self.settings(ctx)) else self.upstream
 
-    def output_dir(self, cfg: dict) -> Path:
-        out = self.settings(cfg).get("output")
-        return Path(out) if out else Path(cfg["paths"]["root"]) / "evaluation" / cfg["decoder"]["tap"]
+    def output_dir(self, ctx: RunContext) -> Path:
+        out = self.settings(ctx).get("output")
+        return Path(out) if out else ctx.layout.evaluation(ctx.cfg["decoder"]["tap"])
 
-    def _inputs(self, cfg: dict) -> dict:
+    def _inputs(self, ctx: RunContext) -> dict:
         """Paths of (ground truth, predictions, cameras), and the split to keep (None: all)."""
-        s = self.settings(cfg)
+        s = self.settings(ctx)
         if _explicit(s):
             missing = [k for k in ("ground_truth", "cameras") if not s.get(k)]
             if missing:
@@ -62,20 +62,15 @@ class EvaluateStage(Stage):
                 "cameras": Path(s["cameras"]),
                 "split": None,
             }
-        if "predict" not in REGISTRY:
-            raise PipelineError(
-                "no predict stage in this checkout: pass evaluate.predictions=… "
-                "evaluate.ground_truth=… evaluate.cameras=… to score a table"
-            )
-        seg_root = Path(cfg["paths"]["root"]) / "segments"
+        seg_root = ctx.layout.segments
         return {
             "ground_truth": seg_root / HANDS,
             "cameras": seg_root / CAMERAS,
-            "predictions": REGISTRY["predict"].predictions_path(cfg),
+            "predictions": ctx.layout.predictions(ctx.cfg["decoder"]["tap"]) / preds.HANDS,
             "split": s.get("split", "test"),
         }
 
-    def _provenance(self, cfg: dict, inputs: dict) -> dict:
+    def _provenance(self, inputs: dict) -> dict:
         def digest(path: Path) -> str | None:
             return art.file_sha256(path) if path.exists() else None
 
@@ -85,27 +80,27 @@ class EvaluateStage(Stage):
             "protocol": "EVALUATION.md v1",
         }
 
-    def status(self, cfg: dict) -> StageStatus:
-        out = self.output_dir(cfg)
+    def status(self, ctx: RunContext) -> StageStatus:
+        out = self.output_dir(ctx)
         try:
-            inputs = self._inputs(cfg)
+            inputs = self._inputs(ctx)
         except PipelineError as exc:
             return StageStatus("missing", 0, 1, str(exc))
         meta_path = out / METRICS_FILE
         if not meta_path.exists():
             return StageStatus("missing", 0, 1, str(out))
         recorded = json.loads(meta_path.read_text()).get("provenance")
-        if recorded != art.stable_hash(self._provenance(cfg, inputs)):
+        if recorded != art.stable_hash(self._provenance(inputs)):
             return StageStatus("stale", 0, 1, f"{out}: inputs changed since it was written")
         return StageStatus("complete", 1, 1, str(out))
 
-    def run(self, cfg: dict, runtime) -> int:
+    def run(self, ctx: RunContext, runtime) -> int:
         from vidihand.hand_model import load_hand_models
         from vidihand.metrics import evaluate_details, metrics_to_jsonable
         from vidihand.report import write_report
 
-        s = self.settings(cfg)
-        inputs = self._inputs(cfg)
+        s = self.settings(ctx)
+        inputs = self._inputs(ctx)
         cameras = tables.read_cameras(inputs["cameras"])
         ground_truth = tables.read_hands(inputs["ground_truth"], cameras=cameras, ground_truth=True)
         predictions = tables.read_hands(inputs["predictions"], cameras=cameras)
@@ -114,20 +109,20 @@ class EvaluateStage(Stage):
             _, predictions = _split_filter(cameras, predictions, inputs["split"])
             if cameras.num_rows == 0:
                 raise PipelineError(f"no segment of split {inputs['split']!r} in {inputs['cameras']}")
-        folder = hand_model_folder(cfg)
+        folder = hand_model_folder(ctx.cfg)
         models = load_hand_models(folder)
         metrics, details = evaluate_details(ground_truth, predictions, cameras, models)
         # The floor any method must clear: predicting nothing, so that every on-screen hand is a
         # miss charged the canonical placeholder (EVALUATION.md §4).
         all_miss = evaluate_details(ground_truth, tables.empty_hands_table(), cameras, models)[0]
-        out = self.output_dir(cfg)
-        dataset_name = s.get("dataset_name") or cfg["dataset"].get("name", "")
+        out = self.output_dir(ctx)
+        dataset_name = s.get("dataset_name") or ctx.cfg["dataset"].get("name", "")
         write_report(
             out, metrics, details, dataset_name, s.get("method_name", "ours"), int(s.get("timeline_segments", 4))
         )
         body = metrics_to_jsonable(metrics)
         body["reference_all_miss"] = metrics_to_jsonable(all_miss)
-        body["provenance"] = art.stable_hash(self._provenance(cfg, inputs))
+        body["provenance"] = art.stable_hash(self._provenance(inputs))
         body["hand_model_sha256"] = hand_model_hash(folder)
         art.atomic_write_text(out / METRICS_FILE, json.dumps(body, indent=1))
         print(f"evaluate: {_summary(metrics)} (tp={metrics['tp']} fn={metrics['fn']} fp={metrics['fp']}) -> {out}")

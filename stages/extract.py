@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from collections import defaultdict
 from pathlib import Path
 
@@ -19,19 +20,16 @@ import pyarrow as pa
 
 from cache_schema import artifact as art
 from cache_schema import features as feat
+from cache_schema import layout
 from cache_schema import segments as seg
-from pipeline.runtime import maybe_crash_after_data
-from pipeline.stage import PipelineError, Plan, Stage, WorkItem, register
-from stages.common import cached_file_hash, ensure_prompt_embedding
+from pipeline.context import RunContext
+from pipeline.stage import ItemizedStage, PipelineError, Plan, WorkItem, record_done, register
+from stages.common import cached_file_hash, ensure_prompt_embedding, final_vace_checkpoint, finetune_enabled
 
 log = logging.getLogger("pipeline.extract")
 
 VAE_STRIDE = 8  # Wan VAE spatial compression
 PATCH = 2  # transformer spatial patch size: one token per 16×16 pixels
-
-
-def features_root(cfg: dict) -> Path:
-    return Path(cfg["paths"]["root"]) / "features"
 
 
 def feature_grid(segment_grid: str) -> str:
@@ -57,19 +55,17 @@ def explicit_vace_checkpoint(cfg: dict) -> str | None:
 
 def finetune_applies(cfg: dict) -> bool:
     """Whether this run extracts with the finetune stage's result (enabled, no explicit checkpoint)."""
-    return bool((cfg.get("finetune") or {}).get("enabled", False)) and explicit_vace_checkpoint(cfg) is None
+    return finetune_enabled(cfg) and explicit_vace_checkpoint(cfg) is None
 
 
 def backbone_config(cfg: dict) -> dict:
     """The backbone group as `vidihand.backbone.build_backbone` takes it, with the fine-tuned
     VACE checkpoint (if any) that this run must apply: an explicit one, else — when fine-tuning
-    is enabled — the finished fine-tune curriculum's (stages/finetune.py: final_checkpoint)."""
+    is enabled — the finished fine-tune curriculum's (its last phase's published VACE file)."""
     bb = {k: v for k, v in cfg["backbone"].items() if k not in ("sampler", "default_taps")}
     ckpt = explicit_vace_checkpoint(cfg)
     if ckpt is None and finetune_applies(cfg):
-        from stages.finetune import final_checkpoint
-
-        final = final_checkpoint(cfg)
+        final = final_vace_checkpoint(cfg)
         ckpt = str(final) if final is not None else None
     bb["vace_checkpoint"] = ckpt
     return bb
@@ -106,31 +102,27 @@ def backbone_identity(bb: dict) -> dict:
     return ident
 
 
-_IDENTITY_CACHE: dict[str, dict] = {}
-
-
-class ExtractStage(Stage):
+class ExtractStage(ItemizedStage):
     name = "extract"
-    upstream = ("decode",)
+    upstream = ("decode", "finetune")  # every possible input (for the DAG order); upstream_for: this config's
     description = "backbone activations at the configured taps → feature cache"
     work_fn = "stages.extract:extract_item"
     actor_setup = "stages.extract:setup_actor"
 
-    def upstream_for(self, cfg: dict) -> tuple[str, ...]:
-        return ("decode", "finetune") if finetune_applies(cfg) else ("decode",)
+    def upstream_for(self, ctx: RunContext) -> tuple[str, ...]:
+        return ("decode", "finetune") if finetune_applies(ctx.cfg) else ("decode",)
 
-    def _identity(self, cfg: dict) -> dict:
-        bb = backbone_config(cfg)
-        key = art.stable_hash(bb)
-        if key not in _IDENTITY_CACHE:
-            _IDENTITY_CACHE[key] = backbone_identity(bb)
-        return _IDENTITY_CACHE[key]
+    def _identity(self, ctx: RunContext) -> dict:
+        """The backbone's identity (hashes its weights: once per run)."""
+        bb = backbone_config(ctx.cfg)
+        return ctx.once(("backbone_identity", art.stable_hash(bb)), lambda: backbone_identity(bb))
 
-    def plan(self, cfg: dict) -> Plan:
+    def plan(self, ctx: RunContext) -> Plan:
         from vidihand.backbone import SamplerSettings, parse_taps, schedule_provenance
 
-        s = self.settings(cfg)
-        seg_root = Path(cfg["paths"]["root"]) / "segments"
+        cfg = ctx.cfg
+        s = self.settings(ctx)
+        seg_root = ctx.layout.segments
         seg_meta = art.read_meta(seg_root)
         if seg_meta is None or not (seg_root / seg.INDEX).exists():
             items, grids, index = [], {}, pa.Table.from_pylist([], schema=feat.INDEX_SCHEMA)
@@ -141,7 +133,7 @@ class ExtractStage(Stage):
             num_steps = SamplerSettings.from_dict(sampler_settings(cfg)).num_steps
             taps = [t.name for t in parse_taps(tap_names(cfg), 30, num_steps)]  # Wan2.1-VACE: 30 blocks
             rows, items, grids = [], [], {}
-            seg_grids = art.read_meta(seg_root).extra.get("grids", {})
+            seg_grids = seg_meta.extra.get("grids", {})
             for grid in seg_grids:
                 grids[feature_grid(grid)] = seg_grids[grid]
             for sid, (grid, row) in sorted(store.index().items()):
@@ -172,9 +164,9 @@ class ExtractStage(Stage):
                     )
             index = pa.Table.from_pylist(rows, schema=feat.INDEX_SCHEMA)
         provenance = {
-            "schema": feat.SCHEMA,
-            "version": feat.VERSION,
-            "backbone": self._identity(cfg),
+            "schema": layout.FEATURES.name,
+            "version": layout.FEATURES.version,
+            "backbone": self._identity(ctx),
             "sampler": {
                 **SamplerSettings.from_dict(sampler_settings(cfg)).to_dict(),
                 "schedule": schedule_provenance(SamplerSettings.from_dict(sampler_settings(cfg))),
@@ -183,23 +175,23 @@ class ExtractStage(Stage):
             "segments": seg_meta.provenance if seg_meta else None,
         }
         return Plan(
-            features_root(cfg),
-            feat.SCHEMA,
-            feat.VERSION,
+            ctx.layout.features,
+            layout.FEATURES,
             provenance,
             items,
-            {"grids": grids, "index": index, "taps": sorted({i.payload["tap"] for i in items})},
+            meta={"grids": grids, "taps": sorted({i.payload["tap"] for i in items})},
+            data={"index": index},
         )
 
-    def prepare(self, cfg: dict, plan: Plan) -> None:
-        s = self.settings(cfg)
+    def prepare(self, ctx: RunContext, plan: Plan) -> None:
+        s = self.settings(ctx)
         cache = feat.FeatureCache(plan.root)
         had_taps = (plan.root / feat.FEATURES).exists() and cache.taps()
-        ident = self._identity(cfg)
+        ident = self._identity(ctx)
         config = ident.get("transformer_config") or ident["configs"]["transformer"]
         channels = int(config["num_attention_heads"]) * int(config["attention_head_dim"])
         new = cache.create_arrays(
-            plan.extra["grids"], plan.extra["taps"], channels, s.get("dtype", "float16"), s.get("codec", "none")
+            plan.meta["grids"], plan.meta["taps"], channels, s.get("dtype", "float16"), s.get("codec", "none")
         )
         if had_taps and new:
             log.info(
@@ -208,10 +200,10 @@ class ExtractStage(Stage):
                 new,
                 had_taps,
             )
-        cache.write_index(plan.extra["index"])
-        ensure_prompt_embedding(cfg["backbone"], plan.root / feat.PROMPT)
+        cache.write_index(plan.data["index"])
+        ensure_prompt_embedding(ctx.cfg["backbone"], plan.root / feat.PROMPT)
 
-    def payloads(self, cfg: dict, plan: Plan, todo: list[WorkItem]) -> list[dict]:
+    def payloads(self, ctx: RunContext, plan: Plan, todo: list[WorkItem]) -> list[dict]:
         by_segment: dict[str, list[WorkItem]] = defaultdict(list)
         for item in todo:
             by_segment[item.payload["segment_id"]].append(item)
@@ -228,17 +220,17 @@ class ExtractStage(Stage):
                     "grid": first["grid"],
                     "row": first["row"],
                     "root": str(plan.root),
-                    "segments_root": str(Path(cfg["paths"]["root"]) / "segments"),
+                    "segments_root": str(ctx.layout.segments),
                 }
             )
         return out
 
-    def actor_payload(self, cfg: dict, plan: Plan) -> dict:
-        s = self.settings(cfg)
+    def actor_payload(self, ctx: RunContext, plan: Plan) -> dict:
+        s = self.settings(ctx)
         return {
-            "backbone": backbone_config(cfg),
+            "backbone": backbone_config(ctx.cfg),
             "root": str(plan.root),
-            "sampler": sampler_settings(cfg),
+            "sampler": sampler_settings(ctx.cfg),
             "dtype": s.get("dtype", "float16"),
             "num_gpus": float(s.get("num_gpus", 0)),
             "torch_threads": int(s.get("num_cpus", 1)),
@@ -271,8 +263,6 @@ def setup_actor(payload: dict) -> dict:
 
 def extract_item(context: dict, payload: dict) -> dict:
     """All missing taps of one segment in one pass; one record per (segment, tap), last."""
-    import time
-
     store = seg.SegmentStore(payload["segments_root"])
     cache = feat.FeatureCache(payload["root"])
     frames = store.read_segment(payload["segment_grid"], payload["row"])
@@ -285,9 +275,9 @@ def extract_item(context: dict, payload: dict) -> dict:
     for tap, tensor in activations.items():
         array = tensor.float().numpy().astype(np.dtype(context["dtype"]))
         sums[tap] = cache.write(payload["grid"], tap, payload["row"], array)
-    maybe_crash_after_data(payload["segment_id"])
     for tap, checksum in sums.items():
-        art.write_done(
+        record_done(
+            payload,
             payload["root"],
             feat.item_id(payload["segment_id"], tap),
             checksum,

@@ -20,7 +20,12 @@ from pathlib import Path
 
 from cache_schema import artifact as art
 from pipeline.stage import PipelineError, Stage, StageStatus, register
-from stages.encode import finetune_enabled, latents_root
+from stages.common import finetune_enabled
+
+
+def latents_root(cfg: dict) -> Path:
+    return Path(cfg["paths"]["root"]) / "latents"
+
 
 SCHEMA = "vace_finetune"
 VERSION = 1
@@ -75,7 +80,8 @@ class FinetuneStage(Stage):
     upstream = ("encode",)
     description = "fine-tune the VACE branch on hand overlays (joint, then mesh)"
 
-    def upstream_for(self, cfg: dict) -> tuple[str, ...]:
+    def upstream_for(self, ctx) -> tuple[str, ...]:
+        cfg = ctx.cfg
         return self.upstream if finetune_enabled(cfg) else ()
 
     # ----------------------------------------------------------------- per phase
@@ -133,7 +139,8 @@ class FinetuneStage(Stage):
 
     # ----------------------------------------------------------------- stage
 
-    def status(self, cfg: dict) -> StageStatus:
+    def status(self, ctx) -> StageStatus:
+        cfg = ctx.cfg
         if not finetune_enabled(cfg):
             return StageStatus("complete", detail="disabled (finetune.enabled=false)")
         states = [(n, self.phase_status(cfg, n)) for n in phase_names(cfg)]
@@ -147,7 +154,8 @@ class FinetuneStage(Stage):
             return StageStatus("stale", done, total, detail)
         return StageStatus("partial", done, total, detail)
 
-    def run(self, cfg: dict, runtime) -> int:
+    def run(self, ctx, runtime) -> int:
+        cfg = ctx.cfg
         if not finetune_enabled(cfg):
             print("finetune: skipped (finetune.enabled=false)")
             return 0

@@ -12,42 +12,36 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from cache_schema import artifact as art
 from cache_schema import features as feat
+from cache_schema import layout, tables
 from cache_schema import predictions as preds
-from cache_schema import tables
-from pipeline.runtime import maybe_crash_after_data
-from pipeline.stage import PipelineError, Plan, Stage, WorkItem, register
+from cache_schema.checkpoints import MODEL_FILE
+from pipeline.context import RunContext
+from pipeline.stage import ItemizedStage, PipelineError, Plan, WorkItem, record_done, register
 from stages.common import hand_model_folder
-from stages.train_decoder import RESULT_FILE, decoder_dir
 
 SIDES = ("left", "right")  # decoder slot order (DESIGN.md §3)
 
 
-def predictions_dir(cfg: dict) -> Path:
-    return Path(cfg["paths"]["root"]) / preds.DIR / cfg["decoder"]["tap"]
-
-
-class PredictStage(Stage):
+class PredictStage(ItemizedStage):
     name = "predict"
     upstream = ("train_decoder",)
     description = "run the trained decoder on a split and write a predictions hands table"
     work_fn = "stages.predict:predict_item"
     actor_setup = "stages.predict:setup_actor"
 
-    def predictions_path(self, cfg: dict) -> Path:
-        return predictions_dir(cfg) / preds.HANDS
-
-    def plan(self, cfg: dict) -> Plan:
+    def plan(self, ctx: RunContext) -> Plan:
         from vidihand.training import latest_checkpoint
 
-        s = self.settings(cfg)
-        tap = cfg["decoder"]["tap"]
-        froot = Path(cfg["paths"]["root"]) / "features"
-        ddir = decoder_dir(cfg)
+        s = self.settings(ctx)
+        tap = ctx.cfg["decoder"]["tap"]
+        froot = ctx.layout.features
+        ddir = ctx.layout.decoder(tap)
         checkpoint = latest_checkpoint(ddir)
         items = []
         if (froot / feat.INDEX).exists():
@@ -59,58 +53,53 @@ class PredictStage(Stage):
                         row["segment_id"], {"segment_id": row["segment_id"], "grid": row["grid"], "row": row["row"]}
                     )
                 )
-        result = json.loads((ddir / RESULT_FILE).read_text()) if (ddir / RESULT_FILE).exists() else {}
+        result_file = ddir / layout.RESULT_FILE
+        result = json.loads(result_file.read_text()) if result_file.exists() else {}
         provenance = {
-            "schema": preds.SCHEMA,
-            "version": preds.VERSION,
+            "schema": layout.PREDICTIONS.name,
+            "version": layout.PREDICTIONS.version,
             "tap": tap,
             "split": s.get("split", "test"),
             "decoder": result.get("provenance"),
-            "checkpoint_sha256": art.file_sha256(checkpoint / "model.safetensors") if checkpoint else None,
+            "checkpoint_sha256": art.file_sha256(checkpoint / MODEL_FILE) if checkpoint else None,
         }
         return Plan(
-            predictions_dir(cfg),
-            preds.SCHEMA,
-            preds.VERSION,
+            ctx.layout.predictions(tap),
+            layout.PREDICTIONS,
             provenance,
             items,
-            {"checkpoint": str(checkpoint) if checkpoint else None},
+            data={"checkpoint": str(checkpoint) if checkpoint else None, "decoder_dir": ddir},
         )
 
-    def actor_payload(self, cfg: dict, plan: Plan) -> dict:
-        if not plan.extra["checkpoint"]:
+    def actor_payload(self, ctx: RunContext, plan: Plan) -> dict:
+        if not plan.data["checkpoint"]:
             raise PipelineError(
-                f"no trained decoder in {decoder_dir(cfg)}; run python -m pipeline run stage=train_decoder"
+                f"no trained decoder in {plan.data['decoder_dir']}; run python -m pipeline run stage=train_decoder"
             )
-        artifact = art.read_meta(decoder_dir(cfg))
+        artifact = art.read_meta(plan.data["decoder_dir"])
         return {
-            "checkpoint": plan.extra["checkpoint"],
+            "checkpoint": plan.data["checkpoint"],
             "decoder": artifact.provenance_inputs["decoder"],
-            "hand_model": str(hand_model_folder(cfg)),
-            "num_gpus": float(self.settings(cfg).get("num_gpus", 0)),
-            "torch_threads": int(self.settings(cfg).get("num_cpus", 1)),
+            "hand_model": str(hand_model_folder(ctx.cfg)),
+            "num_gpus": float(self.settings(ctx).get("num_gpus", 0)),
+            "torch_threads": int(self.settings(ctx).get("num_cpus", 1)),
         }
 
-    def payloads(self, cfg: dict, plan: Plan, todo: list[WorkItem]) -> list[dict]:
+    def payloads(self, ctx: RunContext, plan: Plan, todo: list[WorkItem]) -> list[dict]:
         common = {
             "root": str(plan.root),
-            "features_root": str(Path(cfg["paths"]["root"]) / "features"),
-            "segments_root": str(Path(cfg["paths"]["root"]) / "segments"),
-            "tap": cfg["decoder"]["tap"],
+            "features_root": str(ctx.layout.features),
+            "segments_root": str(ctx.layout.segments),
+            "tap": ctx.cfg["decoder"]["tap"],
         }
         return [dict(it.payload, item_id=it.item_id, **common) for it in todo]
 
     def verify(self, plan: Plan, item: WorkItem, record: dict) -> bool:
-        path = plan.root / preds.ITEMS_DIR / art.item_filename(item.item_id).replace(".json", ".parquet")
+        path = preds.item_path(plan.root, item.item_id)
         return path.exists() and art.file_sha256(path) == record["checksum"]
 
-    def finalize(self, cfg: dict, plan: Plan, complete: list[WorkItem]) -> None:
-        import pyarrow as pa
-
-        parts = [
-            pq.read_table(plan.root / preds.ITEMS_DIR / art.item_filename(it.item_id).replace(".json", ".parquet"))
-            for it in complete
-        ]
+    def finalize(self, ctx: RunContext, plan: Plan, complete: list[WorkItem]) -> None:
+        parts = [pq.read_table(preds.item_path(plan.root, it.item_id)) for it in complete]
         table = (
             pa.concat_tables([tables.conform(p, tables.HANDS_SCHEMA, "predictions", "hands") for p in parts])
             if parts
@@ -169,10 +158,9 @@ def predict_item(context: dict, payload: dict) -> dict:
             for k, v in arrays.items():
                 rows[k].append(v[frame, slot])
     table = tables.hands_table(**rows)
-    path = Path(payload["root"]) / preds.ITEMS_DIR / art.item_filename(sid).replace(".json", ".parquet")
+    path = preds.item_path(payload["root"], sid)
     tables.write_table(table, path)
-    maybe_crash_after_data(sid)
-    art.write_done(payload["root"], payload["item_id"], art.file_sha256(path))
+    record_done(payload, payload["root"], payload["item_id"], art.file_sha256(path))
     return {"rows": table.num_rows}
 
 

@@ -11,77 +11,67 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.compute as pc
 
 from cache_schema import artifact as art
+from cache_schema import layout, tables
 from cache_schema import segments as seg
-from cache_schema import tables
-from pipeline.runtime import maybe_crash_after_data
-from pipeline.stage import Plan, Stage, WorkItem, register
+from cache_schema.layout import TARGET_KINDS
+from pipeline.context import RunContext
+from pipeline.stage import ItemizedStage, Plan, WorkItem, record_done, register
 from stages.common import hand_model_folder, hand_model_hash
 
-KINDS = ("skeleton", "mesh")
-SCHEMA = "overlay_targets"
-VERSION = 1
 
-
-def targets_root(cfg: dict) -> Path:
-    return Path(cfg["paths"]["root"]) / "targets"
-
-
-def kind_store(root: str | Path, kind: str) -> seg.SegmentStore:
+def kind_store(targets_root: str | Path, kind: str) -> seg.SegmentStore:
     """The overlay frames of one kind, laid out like the segment store's frames."""
-    return seg.SegmentStore(Path(root) / kind)
+    return seg.SegmentStore(layout.target_kind(targets_root, kind))
 
 
-class RenderStage(Stage):
+class RenderStage(ItemizedStage):
     name = "render"
     upstream = ("decode",)
     description = "draw skeleton and mesh hand overlays onto every labelled segment"
     work_fn = "stages.render:render_item"
 
-    def plan(self, cfg: dict) -> Plan:
-        s = self.settings(cfg)
-        seg_root = Path(cfg["paths"]["root"]) / "segments"
+    def plan(self, ctx: RunContext) -> Plan:
+        s = self.settings(ctx)
+        seg_root = ctx.layout.segments
         meta = art.read_meta(seg_root)
         items = []
         if meta is not None and (seg_root / seg.INDEX).exists():
             for sid, (grid, row) in sorted(seg.SegmentStore(seg_root).index().items()):
                 items.append(WorkItem(sid, {"segment_id": sid, "grid": grid, "row": row}))
-        folder = hand_model_folder(cfg)
+        folder = hand_model_folder(ctx.cfg)
         provenance = {
-            "schema": SCHEMA,
-            "version": VERSION,
+            "schema": layout.TARGETS.name,
+            "version": layout.TARGETS.version,
             "segments": meta.provenance if meta else None,
             "alpha": float(s.get("alpha", 0.6)),
-            "kinds": list(s.get("kinds", KINDS)),
+            "kinds": list(s.get("kinds", TARGET_KINDS)),
             "hand_model_sha256": hand_model_hash(folder),
         }
         return Plan(
-            targets_root(cfg),
-            SCHEMA,
-            VERSION,
+            ctx.layout.targets,
+            layout.TARGETS,
             provenance,
             items,
-            {
-                "grids": meta.extra.get("grids", {}) if meta else {},
-                "hand_model": str(folder),
-                "segments_root": str(seg_root),
-            },
+            meta={"grids": meta.extra.get("grids", {}) if meta else {}},
+            data={"hand_model": str(folder), "segments_root": str(seg_root)},
         )
 
-    def prepare(self, cfg: dict, plan: Plan) -> None:
-        for kind in self.settings(cfg).get("kinds", KINDS):
-            kind_store(plan.root, kind).create_arrays(plan.extra["grids"])
+    def prepare(self, ctx: RunContext, plan: Plan) -> None:
+        for kind in self.settings(ctx).get("kinds", TARGET_KINDS):
+            kind_store(plan.root, kind).create_arrays(plan.meta["grids"])
 
-    def payloads(self, cfg: dict, plan: Plan, todo: list[WorkItem]) -> list[dict]:
-        s = self.settings(cfg)
+    def payloads(self, ctx: RunContext, plan: Plan, todo: list[WorkItem]) -> list[dict]:
+        s = self.settings(ctx)
         common = {
             "root": str(plan.root),
-            "segments_root": plan.extra["segments_root"],
-            "hand_model": plan.extra["hand_model"],
+            "segments_root": plan.data["segments_root"],
+            "hand_model": plan.data["hand_model"],
             "alpha": float(s.get("alpha", 0.6)),
-            "kinds": list(s.get("kinds", KINDS)),
+            "kinds": list(s.get("kinds", TARGET_KINDS)),
         }
         return [dict(it.payload, item_id=it.item_id, **common) for it in todo]
 
@@ -95,10 +85,10 @@ class RenderStage(Stage):
             sums.append(seg.frames_checksum(frames))
         return art.stable_hash(sums) == record["checksum"]
 
-    def finalize(self, cfg: dict, plan: Plan, complete: list[WorkItem]) -> None:
-        seg_root = Path(plan.extra["segments_root"])
-        for kind in self.settings(cfg).get("kinds", KINDS):
-            folder = Path(plan.root) / kind
+    def finalize(self, ctx: RunContext, plan: Plan, complete: list[WorkItem]) -> None:
+        seg_root = Path(plan.data["segments_root"])
+        for kind in self.settings(ctx).get("kinds", TARGET_KINDS):
+            folder = layout.target_kind(plan.root, kind)
             folder.mkdir(parents=True, exist_ok=True)
             # The kind's index lists the segments that have a target of that kind.
             have = {
@@ -107,14 +97,8 @@ class RenderStage(Stage):
                 if kind in (art.read_done(plan.root, it.item_id) or {}).get("info", {}).get("kinds", [])
             }
             index = seg.SegmentStore(seg_root).index_table()
-            index = index.filter(pc.is_in(index.column("segment_id"), value_set=_string_array(sorted(have))))
+            index = index.filter(pc.is_in(index.column("segment_id"), value_set=pa.array(sorted(have), pa.string())))
             tables.write_table(index, folder / seg.INDEX)
-
-
-def _string_array(values):
-    import pyarrow as pa
-
-    return pa.array(values, pa.string())
 
 
 # --------------------------------------------------------------------------- worker side
@@ -166,8 +150,7 @@ def render_item(payload: dict) -> dict:
     sums = [
         kind_store(payload["root"], kind).write_segment(payload["grid"], payload["row"], out[kind]) for kind in kinds
     ]
-    maybe_crash_after_data(sid)
-    art.write_done(payload["root"], payload["item_id"], art.stable_hash(sums), {"kinds": kinds})
+    record_done(payload, payload["root"], payload["item_id"], art.stable_hash(sums), {"kinds": kinds})
     return {"kinds": kinds}
 
 

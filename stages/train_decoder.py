@@ -82,7 +82,8 @@ class TrainDecoderStage(Stage):
             "world_size": int(self.settings(cfg).get("num_workers", 1)),
         }
 
-    def status(self, cfg: dict) -> StageStatus:
+    def status(self, ctx) -> StageStatus:
+        cfg = ctx.cfg
         from vidihand.training import STATE_FILE, latest_checkpoint
 
         out = decoder_dir(cfg)
@@ -101,7 +102,8 @@ class TrainDecoderStage(Stage):
         state = "complete" if step >= total and (out / RESULT_FILE).exists() else "partial"
         return StageStatus(state, step, total, f"{step} of {total} steps, {out}")
 
-    def run(self, cfg: dict, runtime) -> int:
+    def run(self, ctx, runtime) -> int:
+        cfg = ctx.cfg
         from ray.train import RunConfig, ScalingConfig
         from ray.train.torch import TorchTrainer
 

@@ -12,7 +12,8 @@ from __future__ import annotations
 import sys
 
 from cache_schema import artifact as art
-from pipeline.stage import REGISTRY, Stage, StageStatus, register
+from pipeline.context import RunContext
+from pipeline.stage import REGISTRY, ItemizedStage, Stage, StageStatus, register
 
 
 class ValidateStage(Stage):
@@ -21,15 +22,15 @@ class ValidateStage(Stage):
     in_all = False  # a check, not a producer: `stage=all` does not run it
     description = "verify checksums, shapes, dtypes and provenance of every artifact"
 
-    def status(self, cfg: dict) -> StageStatus:
+    def status(self, ctx: RunContext) -> StageStatus:
         return StageStatus("complete", 0, 0, "validate writes nothing; run it to check the others")
 
-    def run(self, cfg: dict, runtime) -> int:
+    def run(self, ctx: RunContext, runtime) -> int:
         problems = 0
         for stage in REGISTRY.values():
-            if stage is self or not stage.work_fn:
+            if not isinstance(stage, ItemizedStage):
                 continue
-            plan = stage.plan(cfg)
+            plan = stage.planned(ctx)
             meta = art.read_meta(plan.root)
             repair = f"python -m pipeline run stage={stage.name}"
             if meta is None:

@@ -13,6 +13,7 @@ import pytest
 
 from cache_schema import artifact as art
 from pipeline import stage as st
+from pipeline.context import RunContext
 
 
 def test_completion_record_round_trip_and_tamper_detection(tmp_path):
@@ -95,7 +96,7 @@ class _Fake(st.Stage):
     def __init__(self, name, upstream=(), state="missing"):
         self.name, self.upstream, self._state = name, upstream, state
 
-    def status(self, cfg):
+    def status(self, ctx):
         return st.StageStatus(self._state, 1, 2)
 
 
@@ -106,8 +107,19 @@ def test_dag_order_and_missing_upstream_names_the_command(monkeypatch):
     assert [s.name for s in st.dag_order()] == ["a", "b", "c"]
     assert [s.name for s in st.dag_order(["b"])] == ["a", "b"]
     with pytest.raises(st.PipelineError) as err:
-        st.check_upstream(st.REGISTRY["c"], {})
+        st.check_upstream(st.REGISTRY["c"], RunContext({}))
     assert "python -m pipeline run stage=b" in str(err.value) and "partial 1 of 2" in str(err.value)
-    st.check_upstream(st.REGISTRY["c"], {"allow_partial_upstream": True})
+    st.check_upstream(st.REGISTRY["c"], RunContext({"allow_partial_upstream": True}))
     with pytest.raises(st.PipelineError, match="known stages: all, c, a, b"):
         st.get_stage("zzz")
+
+
+def test_artifact_metadata_refuses_values_that_are_not_plain_json(tmp_path):
+    import pyarrow as pa
+
+    table = pa.table({"segment_id": ["a"]})
+    with pytest.raises(art.ArtifactError, match="not plain JSON"):
+        art.open_or_create(tmp_path / "x", "demo", 1, {"k": 1}, {"index": table})
+    assert not (tmp_path / "x" / art.ARTIFACT_META).exists()
+    meta, created = art.open_or_create(tmp_path / "y", "demo", 1, {"k": 1}, {"grids": {"9x16x16": 2}})
+    assert created and art.read_meta(tmp_path / "y").extra == {"grids": {"9x16x16": 2}}

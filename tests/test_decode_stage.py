@@ -104,7 +104,7 @@ def test_crash_between_data_and_record_is_redone_with_equal_bytes(clips, tmp_pat
     clean, crashed = tmp_path / "clean", tmp_path / "crashed"
     assert run_cli(*decode_args(clean, [clips])).returncode == 0
     # The item dies (os._exit, like kill -9) after writing its shards, before its record.
-    died = run_cli(*decode_args(crashed, [clips], "ray.max_retries=0"), env={"VIDIHAND_CRASH_AFTER_DATA": "video/a:"})
+    died = run_cli(*decode_args(crashed, [clips], "ray.max_retries=0", "+faults.crash_after_data='video/a:'"))
     assert died.returncode == 1
     assert "video/a:000000" in died.stderr and "worker died" in died.stderr
     assert art.read_done(crashed / "segments", "video/a:000000") is None

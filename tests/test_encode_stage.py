@@ -12,6 +12,7 @@ from cache_schema import artifact as art
 from cache_schema import latents as lat
 from cache_schema.segments import SegmentStore
 from pipeline.config import load_config
+from pipeline.context import RunContext
 from vidihand.backbone import TINY_BACKBONE, build_backbone
 
 SMALL = [
@@ -37,7 +38,7 @@ def encoded(tmp_path_factory):
     cams = SegmentStore(root / "segments").cameras().to_pylist()
     train = sorted(c["segment_id"] for c in cams if c["split"] == "train")
     victim = train[0]
-    died = run_cli("run", "stage=encode", "ray.max_retries=0", *args, env={"VIDIHAND_CRASH_AFTER_DATA": victim})
+    died = run_cli("run", "stage=encode", "ray.max_retries=0", *args, f"+faults.crash_after_data='{victim}'")
     assert died.returncode == 1 and victim in died.stderr
     resumed = run_cli("run", "stage=encode", *args)
     assert resumed.returncode == 0, resumed.stdout + resumed.stderr[-3000:]
@@ -80,9 +81,10 @@ def test_verify_catches_a_corrupted_chunk_and_disabled_finetune_needs_no_latents
 
     root, args, train, _, _ = encoded
     cfg = load_config([a for a in args if not a.startswith("ray.")])
+    ctx = RunContext(cfg)
     stage = EncodeStage()
-    plan = stage.plan(cfg)
-    assert stage.status(cfg).state == "complete"
+    plan = stage.plan(ctx)
+    assert stage.status(ctx).state == "complete"
     item = next(i for i in plan.items if i.item_id == train[-1])
     record = art.read_done(plan.root, item.item_id)
     assert stage.verify(plan, item, record)
@@ -99,14 +101,16 @@ def test_verify_catches_a_corrupted_chunk_and_disabled_finetune_needs_no_latents
     assert stage.verify(plan, inactive, art.read_done(plan.root, inactive.item_id))
 
     off = load_config([a for a in args if not a.startswith("ray.")] + ["finetune.enabled=false"])
-    assert stage.upstream_for(off) == () and "not needed" in str(stage.status(off))
+    assert stage.upstream_for(RunContext(off)) == () and "not needed" in str(stage.status(RunContext(off)))
     from stages.extract import ExtractStage, backbone_config
 
-    assert ExtractStage().upstream_for(off) == ("decode",) and backbone_config(off)["vace_checkpoint"] is None
-    assert ExtractStage().upstream_for(cfg) == ("decode", "finetune")
+    assert (
+        ExtractStage().upstream_for(RunContext(off)) == ("decode",) and backbone_config(off)["vace_checkpoint"] is None
+    )
+    assert ExtractStage().upstream_for(ctx) == ("decode", "finetune")
     assert backbone_config(cfg)["vace_checkpoint"] == str(root / "finetune" / "mesh" / "vace.safetensors")
     explicit = load_config([a for a in args if not a.startswith("ray.")] + ["extract.vace_checkpoint=/x/v.safetensors"])
-    assert ExtractStage().upstream_for(explicit) == ("decode",)
+    assert ExtractStage().upstream_for(RunContext(explicit)) == ("decode",)
     assert backbone_config(explicit)["vace_checkpoint"] == "/x/v.safetensors"
 
     # A phase with nothing to learn from is refused on the driver, with what the cache holds.

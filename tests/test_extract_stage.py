@@ -91,7 +91,7 @@ def test_features_match_the_library_and_resume_after_a_crash(decoded):
         taps,
         "ray.max_retries=0",
         *common(crashed, clips),
-        env={"VIDIHAND_CRASH_AFTER_DATA": "video/a/000005"},
+        "+faults.crash_after_data='video/a/000005'",
     )
     assert died.returncode == 1 and "video/a/000005" in died.stderr
     resumed = run_cli("run", "stage=extract", taps, *common(crashed, clips))
