@@ -59,6 +59,8 @@ SWEEP_SUMMARY = "summary.md"  # decoders/: one row per trained tap
 # Evaluation outputs.
 METRICS_FILE = "metrics.json"
 REPORT_FILE = "report.md"
+COMPARISON_FILE = "comparison.json"  # with evaluate.compare: every method's metrics, per-side F1, pairs
+COMPARISON_REPORT = "comparison.md"
 
 
 def target_kind(targets_root: str | Path, kind: str) -> Path:

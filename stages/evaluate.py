@@ -18,7 +18,7 @@ import pyarrow.compute as pc
 from cache_schema import artifact as art
 from cache_schema import predictions as preds
 from cache_schema import tables
-from cache_schema.layout import METRICS_FILE
+from cache_schema.layout import COMPARISON_FILE, METRICS_FILE
 from cache_schema.segments import CAMERAS, HANDS
 from pipeline.context import RunContext
 from pipeline.stage import PipelineError, Stage, StageStatus, register
@@ -27,6 +27,17 @@ from stages.common import hand_model_folder, hand_model_hash
 
 def _explicit(settings: dict) -> bool:
     return bool(settings.get("predictions"))
+
+
+def _compare_tables(settings: dict) -> dict[str, Path]:
+    """`evaluate.compare`: {method name: its `hands` table}, scored beside ours on the same ground truth."""
+    compare = settings.get("compare") or {}
+    if not isinstance(compare, dict):
+        raise PipelineError(
+            f"evaluate.compare must map method names to hands tables (e.g. +evaluate.compare.HaMeR=PRED.parquet), "
+            f"got {compare!r}"
+        )
+    return {str(name): Path(path) for name, path in sorted(compare.items())}
 
 
 def _split_filter(cameras: pa.Table, hands: pa.Table, split: str) -> tuple[pa.Table, pa.Table]:
@@ -61,6 +72,7 @@ class EvaluateStage(Stage):
                 "predictions": Path(s["predictions"]),
                 "cameras": Path(s["cameras"]),
                 "split": None,
+                "compare": _compare_tables(s),
             }
         seg_root = ctx.layout.segments
         return {
@@ -68,17 +80,21 @@ class EvaluateStage(Stage):
             "cameras": seg_root / CAMERAS,
             "predictions": ctx.layout.predictions(ctx.cfg["decoder"]["tap"]) / preds.HANDS,
             "split": s.get("split", "test"),
+            "compare": _compare_tables(s),
         }
 
     def _provenance(self, inputs: dict) -> dict:
         def digest(path: Path) -> str | None:
             return art.file_sha256(path) if path.exists() else None
 
-        return {
+        body = {
             "inputs": {k: digest(v) for k, v in inputs.items() if isinstance(v, Path)},
             "split": inputs["split"],
             "protocol": "EVALUATION.md v1",
         }
+        if inputs["compare"]:  # only then, so that a plain evaluation keeps its provenance
+            body["compare"] = {name: digest(path) for name, path in inputs["compare"].items()}
+        return body
 
     def status(self, ctx: RunContext) -> StageStatus:
         out = self.output_dir(ctx)
@@ -127,7 +143,30 @@ class EvaluateStage(Stage):
         art.atomic_write_text(out / METRICS_FILE, json.dumps(body, indent=1))
         print(f"evaluate: {_summary(metrics)} (tp={metrics['tp']} fn={metrics['fn']} fp={metrics['fp']}) -> {out}")
         print(f"evaluate: all-miss placeholder floor: {_summary(all_miss)}")
+        if inputs["compare"]:
+            self._compare(inputs, cameras, ground_truth, predictions, models, s, dataset_name, out)
         return 0
+
+    def _compare(self, inputs, cameras, ground_truth, predictions, models, s, dataset_name, out) -> None:
+        """Our method beside every table of `evaluate.compare` (paper Tabs. main, per-side F1, co-predicted)."""
+        from vidihand.metrics import compare_methods, metrics_to_jsonable
+        from vidihand.report import write_comparison_report
+
+        ours = s.get("method_name", "ours")
+        methods = {ours: predictions}
+        for name, path in inputs["compare"].items():
+            if name in methods:
+                raise PipelineError(f"evaluate.compare.{name}: the name is taken by evaluate.method_name")
+            table = tables.read_hands(path, cameras=cameras)
+            if inputs["split"] is not None:
+                _, table = _split_filter(cameras, table, inputs["split"])
+            methods[name] = table
+        comparison = compare_methods(ground_truth, methods, cameras, models, reference=ours)
+        report = write_comparison_report(out, comparison, dataset_name)
+        art.atomic_write_text(out / COMPARISON_FILE, json.dumps(metrics_to_jsonable(comparison), indent=1))
+        for pair in comparison["co_predicted"]:
+            print(f"evaluate: {pair['a']} vs {pair['b']}: {pair['samples']} co-predicted hand(s)")
+        print(f"evaluate: {len(methods)} methods compared -> {report}")
 
 
 def _summary(metrics: dict) -> str:

@@ -105,3 +105,24 @@ def test_bad_prediction_table_is_a_clear_error(scored_case):
     result = run_cli(*_args(folder, mano, "bad.parquet"))
     assert result.returncode == 2
     assert "bad.parquet: row 3" in result.stderr and "unknown side 'middle'" in result.stderr
+
+
+def test_compares_other_methods_beside_ours(scored_case):
+    folder, mano = scored_case
+    out = folder / "compared"
+    result = run_cli(
+        *_args(
+            folder, mano, "pred.parquet", f"evaluate.output={out}", f"+evaluate.compare.Oracle={folder / 'gt.parquet'}"
+        )
+    )
+    assert result.returncode == 0, result.stderr
+    comparison = json.loads((out / "comparison.json").read_text())
+    ours, oracle = comparison["metrics"]["ViDiHand (ours)"], comparison["metrics"]["Oracle"]
+    assert (ours["tp"], ours["fn"]) == (9, 1) and (oracle["tp"], oracle["fn"], oracle["fp"]) == (10, 0, 0)
+    assert comparison["per_side_f1"]["Oracle"] == {"left": 1.0, "right": 1.0, "total": 1.0}
+    (pair,) = comparison["co_predicted"]
+    assert (pair["a"], pair["b"], pair["samples"]) == ("Oracle", "ViDiHand (ours)", 9)
+    assert pair["a_metrics"]["mpjpe"] == pytest.approx(0.0, abs=1e-6) == pair["b_metrics"]["mpjpe"]
+    assert "Oracle" in (out / "comparison.md").read_text()
+    # Our own metrics are the same as without the comparison.
+    assert json.loads((out / "metrics.json").read_text())["tp"] == 9

@@ -11,3 +11,5 @@ split: test
 method_name: ViDiHand (ours)
 dataset_name: null    # default: ${dataset.name}; arctic/hot3d/hoi4d add the paper's published rows
 timeline_segments: 4
+compare: {}          # other methods' hands tables to score beside ours: {name: PRED.parquet}
+                      # -> OUT/comparison.md + comparison.json (main metrics, per-side F1, co-predicted pairs)
