@@ -1,62 +1,44 @@
-"""Shared fixtures: run the real CLI as a subprocess, write small videos with OpenCV."""
+"""Session setup: the shared Ray head of CLI runs (tests/helpers.py), and the `slow` marker.
+
+`make test-fast` runs `-m "not slow"`. A test is slow when it, or a fixture it uses, runs the
+CLI in a subprocess or starts Ray (it calls one of SLOW_CALLS): found from the code itself, so a
+new CLI test is never mistaken for a unit test. A unit test that is slow for another reason
+carries `@pytest.mark.slow` itself.
+"""
 
 from __future__ import annotations
 
-import json
-import os
-import subprocess
-import sys
-from pathlib import Path
-
 import pytest
+from helpers import shutdown_shared_ray
 
-REPO = Path(__file__).resolve().parent.parent
-
-
-SHARED_RAY = {"address": None}  # set by the session fixture below
+SLOW_CALLS = {"run_cli", "Cluster"}
 
 
-def run_cli(
-    *args: str, cwd: Path | None = None, env: dict | None = None, timeout: int = 300
-) -> subprocess.CompletedProcess:
-    """`python -m pipeline ARGS` in a fresh process, as a user would type it.
-
-    Unless the test names its own `ray.address`, the run joins the session's shared local Ray
-    instance instead of starting one (saves seconds per call; `ray=local` startup itself is
-    exercised by tests/test_cluster.py's local runs and by `make demo`).
-    """
-    if SHARED_RAY["address"] and not any(a.startswith("ray.address=") for a in args) and args and args[0] == "run":
-        args = (args[0], f"ray.address={SHARED_RAY['address']}", *args[1:])
-    full_env = dict(os.environ, PYTHONPATH=str(REPO), RAY_DISABLE_DOCKER_CPU_WARNING="1")
-    full_env.update(env or {})
-    return subprocess.run(
-        [sys.executable, "-m", "pipeline", *args],
-        cwd=cwd or REPO,
-        env=full_env,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
+def _calls_slow(func, module, seen: set) -> bool:
+    """Whether `func` calls one of SLOW_CALLS, directly or through functions of the test module."""
+    code = getattr(func, "__code__", None)
+    if code is None or code in seen:
+        return False
+    seen.add(code)
+    names = set(code.co_names) | {n for c in code.co_consts if hasattr(c, "co_names") for n in c.co_names}
+    if SLOW_CALLS & names:
+        return True
+    local = [getattr(module, n) for n in names if callable(getattr(module, n, None))]
+    return any(_calls_slow(f, module, seen) for f in local if getattr(f, "__module__", None) == module.__name__)
 
 
-def last_run_record(artifact_root: Path) -> dict:
-    records = sorted((Path(artifact_root) / "runs").glob("*.json"))
-    assert records, f"no run record under {artifact_root}"
-    return json.loads(records[-1].read_text())
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.get_closest_marker("slow"):
+            continue
+        seen: set = set()
+        funcs = [getattr(item, "function", None)]
+        info = getattr(item, "_fixtureinfo", None)
+        for defs in info.name2fixturedefs.values() if info else ():
+            funcs += [d.func for d in defs]
+        if any(_calls_slow(f, item.module, seen) for f in funcs):
+            item.add_marker(pytest.mark.slow)
 
 
-@pytest.fixture(scope="session", autouse=True)
-def shared_ray():
-    """One local Ray head (2 CPUs) for every CLI run of the session."""
-    from ray.cluster_utils import Cluster
-
-    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 2, "include_dashboard": False})
-    SHARED_RAY["address"] = cluster.address
-    yield cluster.address
-    SHARED_RAY["address"] = None
-    cluster.shutdown()
-
-
-@pytest.fixture
-def cli():
-    return run_cli
+def pytest_sessionfinish(session, exitstatus):
+    shutdown_shared_ray()

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import pytest
-from conftest import last_run_record, run_cli
+from helpers import last_run_record, run_cli
 from ray.cluster_utils import Cluster
 
 from cache_schema.segments import SegmentStore

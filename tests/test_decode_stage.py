@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 import zarr
-from conftest import last_run_record, run_cli
+from helpers import last_run_record, run_cli
 
 from cache_schema import artifact as art
 from cache_schema.segments import SegmentStore

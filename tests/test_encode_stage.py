@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import last_run_record, run_cli
+from helpers import last_run_record, run_cli
 
 from cache_schema import artifact as art
 from cache_schema import latents as lat

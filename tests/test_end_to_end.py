@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 
-from conftest import run_cli
+from helpers import run_cli
 
 SMALL = [
     "dataset.kwargs.num_sequences=4",

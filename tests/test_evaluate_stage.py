@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from conftest import run_cli
+from helpers import run_cli
 
 from cache_schema import tables
 from vidihand.hand_model import load_hand_models, write_synthetic_mano

@@ -8,7 +8,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
-from conftest import last_run_record, run_cli
+from helpers import last_run_record, run_cli
 
 from cache_schema import artifact as art
 from cache_schema import features as feat

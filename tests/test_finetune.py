@@ -10,8 +10,8 @@ import numpy as np
 import pyarrow as pa
 import pytest
 import torch
-from conftest import run_cli
 from diffusers import WanVACETransformer3DModel
+from helpers import run_cli
 from safetensors.torch import load_file
 
 from cache_schema import artifact as art

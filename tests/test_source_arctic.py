@@ -17,7 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import run_cli
+from helpers import run_cli
 
 from cache_schema import artifact as art
 from cache_schema.segments import SegmentStore

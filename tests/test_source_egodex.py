@@ -15,7 +15,7 @@ import cv2
 import h5py
 import numpy as np
 import pytest
-from conftest import run_cli
+from helpers import run_cli
 from scipy.spatial.transform import Rotation
 
 from cache_schema import artifact as art

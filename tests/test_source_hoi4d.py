@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from conftest import run_cli
+from helpers import run_cli
 
 from cache_schema import artifact as art
 from cache_schema.segments import SegmentStore

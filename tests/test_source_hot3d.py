@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from conftest import run_cli
+from helpers import run_cli
 from scipy.spatial.transform import Rotation
 
 from cache_schema import artifact as art
