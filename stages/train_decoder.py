@@ -79,7 +79,7 @@ class TrainDecoderStage(Stage):
             "decoder": decoder_config(cfg, feature_channels(froot)) if fmeta else None,
             "train": train_settings(cfg),
             "hand_model_sha256": hand_model_hash(hand_model_folder(cfg)),
-            "world_size": int(self.settings(cfg).get("num_workers", 1)),
+            "world_size": int(dict(cfg.get(self.name) or {}).get("num_workers", 1)),
         }
 
     def status(self, ctx) -> StageStatus:
@@ -107,7 +107,7 @@ class TrainDecoderStage(Stage):
         from ray.train import RunConfig, ScalingConfig
         from ray.train.torch import TorchTrainer
 
-        s = self.settings(cfg)
+        s = dict(cfg.get(self.name) or {})
         out = decoder_dir(cfg)
         provenance = self.provenance(cfg)
         lock = art.ArtifactLock(out, stale_after_s=float(cfg.get("lock_stale_after_s", 120))).acquire()
