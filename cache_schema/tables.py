@@ -16,9 +16,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-SIDES = ("left", "right")
-NUM_JOINTS = 21
-NUM_VERTICES = 778
+from vidihand.conventions import NUM_JOINTS, NUM_VERTICES, SIDES
 
 CAMERAS_SCHEMA = pa.schema(
     [
