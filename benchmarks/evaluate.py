@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import torch  # noqa: E402
 
 from cache_schema.tables import cameras_table, hands_table  # noqa: E402
-from vidihand.metrics import evaluate  # noqa: E402
+from vidihand.evaluation.metrics import evaluate  # noqa: E402
 
 W, H, FX, CX, CY = 672, 480, 600.0, 336.0, 240.0  # ARCTIC-like egocentric frames after resize
 

@@ -20,9 +20,10 @@ import time
 import numpy as np
 import torch
 
-from vidihand.geometry import axis_angle_to_matrix
-from vidihand.hand_model import load_hand_models, write_synthetic_mano
-from vidihand.render import draw_mesh_overlay, draw_skeleton_overlay, rasterize
+from vidihand.hands.geometry import axis_angle_to_matrix
+from vidihand.hands.mano import load_hand_models
+from vidihand.hands.render import draw_mesh_overlay, draw_skeleton_overlay, rasterize
+from vidihand.hands.synthetic import write_synthetic_mano
 
 BUDGET_MS = 20.0
 H, W = 480, 672

@@ -25,7 +25,7 @@ def hand_model_folder(cfg: dict) -> Path:
     hm = cfg["hand_model"]
     folder = Path(hm["path"])
     if hm.get("kind") == "synthetic" and not all((folder / f).exists() for f in MANO_FILES):
-        from vidihand.hand_model import write_synthetic_mano
+        from vidihand.hands.synthetic import write_synthetic_mano
 
         folder.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=".hand_model-", dir=folder.parent))

@@ -21,7 +21,7 @@ from cache_schema import segments as seg
 from cache_schema import tables
 from pipeline.runtime import maybe_crash_after_data, resolve
 from pipeline.stage import PipelineError, Plan, Stage, WorkItem, register
-from vidihand import preprocess as pre
+from vidihand.sources import preprocess as pre
 from vidihand.sources.base import SequenceInfo, Source, SourceError
 
 log = logging.getLogger("pipeline.decode")

@@ -100,9 +100,9 @@ class EvaluateStage(Stage):
         return StageStatus("complete", 1, 1, str(out))
 
     def run(self, cfg: dict, runtime) -> int:
-        from vidihand.hand_model import load_hand_models
-        from vidihand.metrics import evaluate_details, metrics_to_jsonable
-        from vidihand.report import write_report
+        from vidihand.evaluation.metrics import evaluate_details, metrics_to_jsonable
+        from vidihand.evaluation.report import write_report
+        from vidihand.hands.mano import load_hand_models
 
         s = self.settings(cfg)
         inputs = self._inputs(cfg)

@@ -126,7 +126,7 @@ def setup_actor(payload: dict) -> dict:
     import torch
 
     from vidihand.decoder import DecoderConfig, HandDecoder
-    from vidihand.hand_model import load_hand_models
+    from vidihand.hands.mano import load_hand_models
     from vidihand.training import load_decoder_weights
 
     torch.set_num_threads(max(1, payload["torch_threads"]))

@@ -124,14 +124,14 @@ _MODELS: dict[str, dict] = {}
 
 def _faces(folder: str) -> dict[str, np.ndarray]:
     if folder not in _MODELS:
-        from vidihand.hand_model import load_hand_models
+        from vidihand.hands.mano import load_hand_models
 
         _MODELS[folder] = {side: m.faces for side, m in load_hand_models(folder).items()}
     return _MODELS[folder]
 
 
 def render_item(payload: dict) -> dict:
-    from vidihand.render import draw_mesh_overlay, draw_skeleton_overlay
+    from vidihand.hands.render import draw_mesh_overlay, draw_skeleton_overlay
 
     store = seg.SegmentStore(payload["segments_root"])
     sid = payload["segment_id"]

@@ -12,8 +12,9 @@ from vidihand.decoder.fusion import MutualFusion
 from vidihand.decoder.heatmap_branch import DirectJointRegression, JointHeatmapBranch, soft_argmax
 from vidihand.decoder.tokenizer import ray_angles, sinusoidal_ray_encoding
 from vidihand.decoder.upsampler import TemporalUpsampler, interpolate_to_frames, latent_to_frame_weights
-from vidihand.geometry import solve_inplane_translation
-from vidihand.hand_model import load_hand_models, write_synthetic_mano
+from vidihand.hands.geometry import solve_inplane_translation
+from vidihand.hands.mano import load_hand_models
+from vidihand.hands.synthetic import write_synthetic_mano
 from vidihand.losses import LossConfig, Targets, decoder_loss, training_solve_mask
 
 B, C, F, H, W = 2, 16, 3, 4, 5

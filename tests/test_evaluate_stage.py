@@ -10,7 +10,8 @@ import torch
 from conftest import run_cli
 
 from cache_schema import tables
-from vidihand.hand_model import load_hand_models, write_synthetic_mano
+from vidihand.hands.mano import load_hand_models
+from vidihand.hands.synthetic import write_synthetic_mano
 
 
 @pytest.fixture(scope="module")

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from vidihand.geometry import (
+from vidihand.hands.geometry import (
     axis_angle_to_matrix,
     geodesic_distance,
     matrix_to_axis_angle,

@@ -7,17 +7,15 @@ import numpy as np
 import pytest
 import torch
 
-from vidihand.hand_model import (
-    MANO_TO_OPENPOSE,
-    TIP_VERTEX_IDS,
+from vidihand.conventions import MANO_TO_OPENPOSE, TIP_VERTEX_IDS
+from vidihand.hands.mano import (
     HandModel,
     HandModelError,
     fix_left_shapedirs,
     load_hand_models,
     load_mano_pickle,
-    mirror_model,
-    write_synthetic_mano,
 )
+from vidihand.hands.synthetic import mirror_model, write_synthetic_mano
 
 
 @pytest.fixture(scope="module")

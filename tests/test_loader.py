@@ -368,7 +368,8 @@ def test_joints_only_row_has_no_mano(store):
 
 def test_batch_trains_the_decoder(store, tmp_path):
     from vidihand.decoder import DecoderConfig, HandDecoder
-    from vidihand.hand_model import load_hand_models, write_synthetic_mano
+    from vidihand.hands.mano import load_hand_models
+    from vidihand.hands.synthetic import write_synthetic_mano
     from vidihand.losses import decoder_loss, training_solve_mask
 
     write_synthetic_mano(tmp_path, seed=0)

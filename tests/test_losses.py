@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from vidihand.decoder.model import DecoderOutput
-from vidihand.geometry import axis_angle_to_matrix
+from vidihand.hands.geometry import axis_angle_to_matrix
 from vidihand.losses import (
     LOSS_TERMS,
     PAPER_WEIGHTS,

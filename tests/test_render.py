@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from vidihand.render import (
+from vidihand.hands.render import (
     FINGER_COLORS,
     LEFT_COLOR,
     RIGHT_COLOR,

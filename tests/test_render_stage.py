@@ -11,7 +11,7 @@ from conftest import last_run_record, run_cli
 from cache_schema import artifact as art
 from cache_schema import tables
 from cache_schema.segments import SegmentStore
-from vidihand.geometry import project_points
+from vidihand.hands.geometry import project_points
 
 SMALL = [
     "dataset.kwargs.num_sequences=3",

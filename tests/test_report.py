@@ -7,9 +7,15 @@ import pytest
 from matplotlib.image import imread
 
 from cache_schema.tables import cameras_table, hands_table
-from vidihand import metrics as M
-from vidihand import published as P
-from vidihand.report import PLOT_FILES, TIMELINE_STATES, timeline_states, write_comparison_report, write_report
+from vidihand.evaluation import metrics as M
+from vidihand.evaluation import published as P
+from vidihand.evaluation.report import (
+    PLOT_FILES,
+    TIMELINE_STATES,
+    timeline_states,
+    write_comparison_report,
+    write_report,
+)
 
 SEG = "arctic/s01_box/000000"
 

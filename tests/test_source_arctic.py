@@ -21,9 +21,10 @@ from conftest import run_cli
 
 from cache_schema import artifact as art
 from cache_schema.segments import SegmentStore
-from vidihand.geometry import axis_angle_to_matrix
-from vidihand.hand_model import load_hand_models, load_mano_pickle, write_synthetic_mano
-from vidihand.sources.camera_utils import Undistorter, rational_distort, undistortion_maps
+from vidihand.hands.geometry import axis_angle_to_matrix
+from vidihand.hands.mano import load_hand_models, load_mano_pickle
+from vidihand.hands.synthetic import write_synthetic_mano
+from vidihand.sources.undistort import Undistorter, rational_distort, undistortion_maps
 
 W, H = 280, 200  # raw ego frames (ARCTIC's 2800x2000 aspect)
 OUT_H, OUT_W = 160, 224  # after decode's resize (scale 0.8)

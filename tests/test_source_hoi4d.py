@@ -22,8 +22,9 @@ from conftest import run_cli
 
 from cache_schema import artifact as art
 from cache_schema.segments import SegmentStore
-from vidihand.geometry import axis_angle_to_matrix
-from vidihand.hand_model import load_hand_models, load_mano_pickle, write_synthetic_mano
+from vidihand.hands.geometry import axis_angle_to_matrix
+from vidihand.hands.mano import load_hand_models, load_mano_pickle
+from vidihand.hands.synthetic import write_synthetic_mano
 
 W, H = 320, 180  # raw frames (HOI4D's 1920x1080 aspect)
 OUT_W, OUT_H = 214, 120  # 320·120/180 = 213.3 → nearest even width 214 (as 1920x1080 → 854x480)

@@ -24,7 +24,8 @@ from scipy.spatial.transform import Rotation
 from cache_schema import artifact as art
 from cache_schema import tables
 from cache_schema.segments import SegmentStore
-from vidihand.hand_model import load_hand_models, load_mano_pickle, write_synthetic_mano
+from vidihand.hands.mano import load_hand_models, load_mano_pickle
+from vidihand.hands.synthetic import write_synthetic_mano
 from vidihand.sources.base import SourceError
 from vidihand.sources.hot3d import Fisheye624, Hot3dClipsSource, pca_to_hand_pose, seeded_test_split
 

@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from vidihand.geometry import project_points
-from vidihand.hand_model import load_hand_models, write_synthetic_mano
+from vidihand.hands.geometry import project_points
+from vidihand.hands.mano import load_hand_models
+from vidihand.hands.synthetic import write_synthetic_mano
 from vidihand.sources.base import SequenceInfo, Source, SourceError
 from vidihand.sources.synthetic import (
     LABEL_BACKGROUND,
@@ -183,7 +184,7 @@ def test_bad_sequence_names_are_rejected(source):
 
 def test_mesh_overlay_of_the_ground_truth_covers_occluded_hands(source, rendered):
     """What the render stage will do: the GT overlay is drawn over occluders too, at its own pixels."""
-    from vidihand.render import LEFT_COLOR, RIGHT_COLOR, draw_mesh_overlay
+    from vidihand.hands.render import LEFT_COLOR, RIGHT_COLOR, draw_mesh_overlay
 
     K = source.intrinsics(source.sequences()[0])
     models = source.models()

@@ -25,7 +25,7 @@ import torch.nn.functional as F
 
 from vidihand.decoder.heatmap_branch import heatmap_representable
 from vidihand.decoder.model import DecoderOutput
-from vidihand.geometry import project_points
+from vidihand.hands.geometry import project_points
 
 LOSS_TERMS = ("orient", "pose", "shape", "trans", "joints3d", "reproj", "joints2d", "vis", "acc", "shape_con")
 PAPER_WEIGHTS = {

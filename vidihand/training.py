@@ -24,7 +24,7 @@ from safetensors.torch import load_file, save_file
 
 from .data import build_loader
 from .decoder import DecoderConfig, HandDecoder
-from .hand_model import load_hand_models
+from .hands.mano import load_hand_models
 from .losses import LossConfig, decoder_loss, training_solve_mask
 
 CHECKPOINTS = "checkpoints"

@@ -21,7 +21,7 @@ from torch import nn
 from vidihand.decoder.config import DecoderConfig
 from vidihand.decoder.hand_branch import DecoderLayer, run_decoder_layers
 from vidihand.decoder.upsampler import TemporalUpsampler, interpolate_to_frames
-from vidihand.geometry import matrix_to_rot6d, rot6d_to_matrix, solve_inplane_translation
+from vidihand.hands.geometry import matrix_to_rot6d, rot6d_to_matrix, solve_inplane_translation
 
 NUM_HAND_JOINT_ROTATIONS = 15
 

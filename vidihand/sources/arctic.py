@@ -7,7 +7,7 @@
       meta/misc.json                        per subject: ioi_offset, image_size, ...
       splits_json/protocol_<p>.json         {"train": [...], "val": [...], "test": ["<sid>/<seq>", ...]}
 
-What this source does with it (DESIGN.md §3 conventions):
+What this source does with it (in the conventions of `vidihand.sources.base`):
 - Frames: image `i` shows annotation frame `vidx = i − ioi_offset` (ARCTIC's own loaders); we
   keep images `i ∈ [trim, F − trim)` like ARCTIC's split builder (the first/last 10 are often
   black) and with `0 ≤ vidx < F`. Our frame t is image `first_image + t`.
@@ -35,9 +35,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from vidihand.geometry import axis_angle_to_matrix
-from vidihand.sources.base import SIDES, HandAnnotation, Intrinsics, SequenceInfo, Source, SourceError
-from vidihand.sources.camera_utils import DatasetHandModels, Undistorter, load_npy
+from vidihand.conventions import SIDES
+from vidihand.hands.geometry import axis_angle_to_matrix
+from vidihand.sources.base import HandAnnotation, Intrinsics, SequenceInfo, Source, SourceError
+from vidihand.sources.files import load_npy
+from vidihand.sources.hand_models import DatasetHandModels
+from vidihand.sources.undistort import Undistorter
 
 log = logging.getLogger(__name__)
 

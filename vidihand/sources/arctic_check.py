@@ -16,8 +16,8 @@ import logging
 
 import numpy as np
 
+from vidihand.hands.drawing import draw_hands, project, save_montage
 from vidihand.sources.arctic import ArcticSource
-from vidihand.sources.camera_utils import draw_hands, project, save_montage
 
 
 def preview(root: str, hand_model_path: str, out: str, sequence: str | None = None, frames: int = 4) -> list[str]:

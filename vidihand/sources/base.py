@@ -3,9 +3,10 @@
 A `Source` lists the sequences of one dataset and reads each one: its frames (RGB uint8 at the
 original resolution, already undistorted to a pinhole camera), the pinhole intrinsics of those
 frames, and — where the dataset has labels — the per-frame hand annotations in the camera frame
-(DESIGN.md §3 conventions: meters, OpenCV axes, OpenPose joints, rotation matrices, flat-hand
-pose). Resizing, padding and cutting into segments are the `decode` stage's job, not the source's:
-3D annotations do not change under a resize, only the intrinsics do.
+(in the project's conventions: meters, OpenCV camera axes, the 21 OpenPose-ordered joints of
+`vidihand.conventions`, rotation matrices, flat-hand pose). Resizing, padding and cutting into
+segments are the `decode` stage's job, not the source's: 3D annotations do not change under a
+resize, only the intrinsics do.
 """
 
 from __future__ import annotations
@@ -16,8 +17,6 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
-
-SIDES = ("left", "right")
 
 
 class SourceError(Exception):
@@ -38,7 +37,7 @@ class Intrinsics:
     cy: float
 
     def scaled(self, sx: float, sy: float) -> Intrinsics:
-        # u = fx·x/z + cx with no half-pixel shift (DESIGN.md §3): scaling the image by s
+        # u = fx·x/z + cx with no half-pixel shift: scaling the image by s
         # scales every term of u, so cx scales exactly like fx.
         return Intrinsics(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy)
 

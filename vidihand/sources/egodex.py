@@ -26,7 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .base import SIDES, HandAnnotation, Intrinsics, SequenceInfo, Source, SourceError, sanitize_sequence_name
+from vidihand.conventions import SIDES
+
+from .base import HandAnnotation, Intrinsics, SequenceInfo, Source, SourceError, sanitize_sequence_name
 from .video import probe_video, read_video_frames
 
 log = logging.getLogger(__name__)
@@ -72,7 +74,16 @@ def joint_names(side: str) -> list[str]:
 
 
 def world_to_camera(points: np.ndarray, camera_to_world: np.ndarray, axes: np.ndarray) -> np.ndarray:
-    """points [T, J, 3] world, camera_to_world [T, 4, 4] → [T, J, 3] in the OpenCV camera frame."""
+    """World points into the OpenCV camera frame.
+
+    Args:
+        points: [T, J, 3] world frame.
+        camera_to_world: [T, 4, 4] per-frame camera pose.
+        axes: [3, 3] rotation from the pose's camera axes to OpenCV's.
+
+    Returns:
+        [T, J, 3] camera frame.
+    """
     world_to_cam = np.linalg.inv(camera_to_world)  # X_cam = T_cam⁻¹ X_world
     R = axes @ world_to_cam[:, :3, :3]
     t = world_to_cam[:, :3, 3] @ axes.T
@@ -80,10 +91,18 @@ def world_to_camera(points: np.ndarray, camera_to_world: np.ndarray, axes: np.nd
 
 
 def confident_frames(confidence: np.ndarray, threshold: float, min_joints: int) -> np.ndarray:
-    """confidence [T, 21] → bool [T]: the wrist and at least `min_joints` joints are tracked.
+    """Frames where the wrist and at least `min_joints` joints are tracked.
 
     ARKit keeps placeholder positions for untracked joints (confidence ≈ 0.003), so a frame whose
     hand is mostly untracked would draw a skeleton in the wrong place: leave it unannotated.
+
+    Args:
+        confidence: [T, 21] per-joint confidences.
+        threshold: a joint is tracked at confidence ≥ threshold.
+        min_joints: tracked joints a frame needs.
+
+    Returns:
+        [T] bool.
     """
     tracked = confidence >= threshold
     return tracked[:, 0] & (tracked.sum(1) >= min_joints)

@@ -10,7 +10,7 @@
 <seq> is `ZY2021080000<c>/H<h>/C<cls>/N<inst>/S<room>/s<layout>/T<task>`; pickle `<t>` is the
 0-based video frame (unpadded, zero-padded names are read too). The fits are manopth with
 `flat_hand_mean=True`, no PCA, in the camera frame: global rotation = poseCoeff[:3], the 15 joint
-rotations = poseCoeff[3:] (already flat-hand relative, DESIGN.md §3), and the wrist sits at
+rotations = poseCoeff[3:] (already flat-hand relative, as our hand model wants), and the wrist sits at
 J0(β) + trans (manopth rotates about the rest wrist and adds `trans` after). Frames without a
 pickle have no ground truth for that hand (the hand is absent or not annotated). Every sequence
 goes to the `test` split: HOI4D is never trained on.
@@ -25,9 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from vidihand.geometry import axis_angle_to_matrix
+from vidihand.conventions import SIDES
+from vidihand.hands.geometry import axis_angle_to_matrix
 from vidihand.sources.base import (
-    SIDES,
     HandAnnotation,
     Intrinsics,
     SequenceInfo,
@@ -35,7 +35,8 @@ from vidihand.sources.base import (
     SourceError,
     sanitize_sequence_name,
 )
-from vidihand.sources.camera_utils import DatasetHandModels, load_npy, load_pickle
+from vidihand.sources.files import load_npy, load_pickle
+from vidihand.sources.hand_models import DatasetHandModels
 from vidihand.sources.video import probe_video, read_video_frames
 
 log = logging.getLogger(__name__)

@@ -18,11 +18,14 @@ import logging
 
 import numpy as np
 
-from vidihand.sources.camera_utils import draw_hands, load_pickle, project, save_montage
+from vidihand.conventions import MANO_TO_OPENPOSE
+from vidihand.hands.drawing import draw_hands, project, save_montage
+from vidihand.sources.files import load_pickle
 from vidihand.sources.hoi4d import HOI4DSource, pickle_frames
 
-# kps2D read as MANO order (16 kinematic joints + tips thumb, index, middle, ring, pinky) → OpenPose.
-MANO21_TO_OPENPOSE = [0, 13, 14, 15, 16, 1, 2, 3, 17, 4, 5, 6, 18, 10, 11, 12, 19, 7, 8, 9, 20]
+# kps2D read as MANO order (16 kinematic joints + tips thumb, index, middle, ring, pinky) → OpenPose:
+# the permutation our hand model applies; a list, so that it indexes rows.
+MANO21_TO_OPENPOSE = list(MANO_TO_OPENPOSE)
 
 
 def preview(root: str, hand_model_path: str, out: str, sequence: str | None = None, frames: int = 4) -> list[str]:

@@ -11,8 +11,8 @@ images; they are warped to a linear pinhole camera with the fisheye's focal leng
 `focal_scale`), optionally turned upright (90° clockwise, as HOT3D's own viewer shows them), so the
 Source contract's "already undistorted" frames come with exact pinhole intrinsics. Hands: 15 MANO
 PCA coefficients (smplx `use_pca`, non-flat) and the smplx `global_orient`/`transl` of the wrist in
-the world frame, converted to flat-hand rotations and camera-frame wrist positions (DESIGN.md §3)
-with the per-frame `T_world_from_camera`. The left-hand shapedirs fix HOT3D applies is applied by
+the world frame, converted to flat-hand rotations and camera-frame wrist positions (the Source
+contract) with the per-frame `T_world_from_camera`. The left-hand shapedirs fix HOT3D applies is applied by
 `HandModel.from_mano` (same test, scale-free form).
 
 Split: HOT3D releases no ground truth for its official test clips, so (paper, supplementary) a
@@ -33,10 +33,11 @@ import cv2
 import numpy as np
 import torch
 
-from vidihand.geometry import axis_angle_to_matrix
-from vidihand.hand_model import MANO_FILES, HandModel, HandModelError, load_hand_models, load_mano_pickle
+from vidihand.conventions import MANO_FILES, SIDES
+from vidihand.hands.geometry import axis_angle_to_matrix
+from vidihand.hands.mano import HandModel, HandModelError, load_hand_models, load_mano_pickle
 
-from .base import SIDES, HandAnnotation, Intrinsics, SequenceInfo, Source, SourceError, sanitize_sequence_name
+from .base import HandAnnotation, Intrinsics, SequenceInfo, Source, SourceError, sanitize_sequence_name
 
 log = logging.getLogger(__name__)
 
@@ -179,10 +180,18 @@ def pose_matrix(pose: dict, where: str) -> np.ndarray:
 
 
 def pca_to_hand_pose(thetas: np.ndarray, components: np.ndarray, mean: np.ndarray) -> np.ndarray:
-    """thetas [N, 15] PCA coefficients → hand_pose [N, 15, 3, 3] relative to the flat hand.
+    """MANO PCA coefficients → joint rotations relative to the flat hand.
 
     smplx (use_pca, flat_hand_mean=False) poses the hand with θ·C[:15] + hands_mean; our layer
     takes rotations relative to the flat hand, which is that same sum.
+
+    Args:
+        thetas: [N, 15] PCA coefficients.
+        components: [45, 45] the model's `hands_components` (rows = components).
+        mean: [45] the model's `hands_mean`.
+
+    Returns:
+        hand_pose [N, 15, 3, 3].
     """
     aa = thetas @ components[: thetas.shape[1]] + mean  # [N, 45]
     return axis_angle_to_matrix(aa.reshape(-1, 15, 3))
@@ -195,10 +204,17 @@ def rest_wrist(model: HandModel, betas: np.ndarray) -> np.ndarray:
 
 
 def wrist_to_camera(wrist_xform: np.ndarray, j0: np.ndarray, cam_from_world: np.ndarray):
-    """smplx (global_orient, transl) in the world [N, 6] → camera-frame (orientation [N, 3, 3], wrist [N, 3]).
+    """smplx (global_orient, transl) in the world → camera-frame orientation and wrist.
 
     smplx rotates about J0 and then adds transl, so the world wrist is J0 + transl (not transl).
-    cam_from_world: [N, 4, 4] per frame.
+
+    Args:
+        wrist_xform: [N, 6] world-frame (global_orient axis-angle, transl).
+        j0: [3] the shaped rest wrist (`rest_wrist`).
+        cam_from_world: [N, 4, 4] per frame.
+
+    Returns:
+        Orientation [N, 3, 3] and wrist [N, 3], camera frame.
     """
     R_w = axis_angle_to_matrix(wrist_xform[:, :3])
     wrist_w = j0[None] + wrist_xform[:, 3:]

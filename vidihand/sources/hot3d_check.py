@@ -16,32 +16,11 @@ import sys
 import cv2
 import numpy as np
 
+from vidihand.conventions import HAND_BONES
+
 from .base import Intrinsics, Source, SourceError
 
-# OpenPose hand bones (parent, child); left hands blue, right hands red (RGB).
-BONES = [
-    (0, 1),
-    (1, 2),
-    (2, 3),
-    (3, 4),
-    (0, 5),
-    (5, 6),
-    (6, 7),
-    (7, 8),
-    (0, 9),
-    (9, 10),
-    (10, 11),
-    (11, 12),
-    (0, 13),
-    (13, 14),
-    (14, 15),
-    (15, 16),
-    (0, 17),
-    (17, 18),
-    (18, 19),
-    (19, 20),
-]
-COLORS = {"left": (60, 120, 255), "right": (255, 60, 60)}
+COLORS = {"left": (60, 120, 255), "right": (255, 60, 60)}  # RGB: left hands blue, right hands red
 
 
 def project(joints: np.ndarray, k: Intrinsics) -> np.ndarray:
@@ -56,7 +35,7 @@ def draw_hands(frame: np.ndarray, hands, k: Intrinsics) -> np.ndarray:
     thickness = max(1, frame.shape[0] // 300)
     for hand in hands:
         uv = project(hand.joints3d, k)
-        for a, b in BONES:
+        for a, b in HAND_BONES:
             if np.all(np.isfinite(uv[[a, b]])):
                 cv2.line(
                     out,

@@ -3,7 +3,7 @@
 Each sequence is a pure function of (seed, sequence index): a panning textured background, 0, 1
 or 2 hands of the MANO layer with smooth articulated motion at 0.3–0.8 m, some entering or
 leaving the frame, boxes passing between the camera and the hands, and slowly changing light.
-Everything is rendered by `vidihand.render.rasterize`, on the fly, so nothing is stored and the
+Everything is rendered by `vidihand.hands.render.rasterize`, on the fly, so nothing is stored and the
 same seed gives the same bytes. Ground truth covers every hand in every frame, also when it is
 occluded or off screen.
 """
@@ -18,9 +18,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from vidihand.geometry import axis_angle_to_matrix
-from vidihand.hand_model import HandModel, load_hand_models
-from vidihand.render import lambert, rasterize, vertex_normals
+from vidihand.conventions import SIDES
+from vidihand.hands.geometry import axis_angle_to_matrix
+from vidihand.hands.mano import HandModel, load_hand_models
+from vidihand.hands.render import lambert, rasterize, vertex_normals
 from vidihand.sources.base import HandAnnotation, Intrinsics, SequenceInfo, Source, SourceError
 
 LABEL_BACKGROUND, LABEL_LEFT, LABEL_RIGHT, LABEL_OCCLUDER = 0, 1, 2, 3
@@ -103,7 +104,7 @@ def _hand_pose_track(rng, side, T, fps):
 
 
 class SyntheticSource(Source):
-    """The embedded default dataset (DESIGN.md §1), deterministic in `seed`."""
+    """The embedded default dataset, deterministic in `seed`."""
 
     dataset = "synthetic"
 
@@ -220,7 +221,7 @@ class SyntheticSource(Source):
         T, fps = self.frames_per_sequence, self.fps
         K = self.intrinsics(None)
         n_hands = rng.choice(3, p=np.asarray(self.hand_count_probs) / sum(self.hand_count_probs))
-        sides = ["left", "right"] if n_hands == 2 else [str(rng.choice(["left", "right"]))] * int(n_hands)
+        sides = list(SIDES) if n_hands == 2 else [str(rng.choice(list(SIDES)))] * int(n_hands)
         hands = [self._make_hand(rng, side, T, fps, K) for side in sides]
         self._pose_hands(hands)
         occluders = []

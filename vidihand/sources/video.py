@@ -190,12 +190,23 @@ def read_video_frames(
     fix: str = "re-encode it",
     stride: int = 1,
 ) -> Iterator[np.ndarray]:
-    """Frames `start … stop-1` of a video file as RGB uint8 `[height, width, 3]`, counting only
-    every `stride`-th container frame (a 30 fps file read at 15 fps: stride 2).
+    """Frames `start … stop-1` of a video file, counting only every `stride`-th container frame.
 
     Decodes from the start and drops frames before `start`: seeking lands on key frames for
     many codecs, and exact, reproducible frames matter more than the time saved. Stops early
     (yielding fewer frames) where the file ends; a frame of another size is an error.
+
+    Args:
+        path: the video file.
+        width: expected frame width (px).
+        height: expected frame height (px).
+        start: first frame (in strided frames).
+        stop: one past the last frame; None reads to the end.
+        fix: what the error messages tell the user to do.
+        stride: container frames per frame (a 30 fps file read at 15 fps: stride 2).
+
+    Yields:
+        [height, width, 3] RGB uint8 frames.
     """
     capture = cv2.VideoCapture(str(path))
     if not capture.isOpened():

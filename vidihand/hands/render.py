@@ -1,7 +1,7 @@
 """A vectorised z-buffered triangle rasterizer (numpy, no OpenGL), Lambert shading, and the hand
-overlays the VACE fine-tune learns to draw (DESIGN.md §4.3): a semi-transparent shaded mesh or a
-skeleton, alpha-blended on top of the frame *everywhere* the hand projects — also where the scene
-occludes it — in fixed, distinct left/right colours.
+overlays the VACE fine-tune learns to draw (`vidihand.conventions.OVERLAY_KINDS`): a
+semi-transparent shaded mesh or a skeleton, alpha-blended on top of the frame *everywhere* the
+hand projects — also where the scene occludes it — in fixed, distinct left/right colours.
 
 Pixel convention: pixel (row i, column j) covers [j, j+1) × [i, i+1) in the continuous image
 coordinates of `project_points` (u = fx·x/z + cx, no half-pixel shift), so it is sampled at its
@@ -16,6 +16,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from vidihand.conventions import HAND_BONES, NUM_JOINTS
+
 LEFT_COLOR = (60, 140, 255)  # RGB, mesh overlay of the left hand
 RIGHT_COLOR = (255, 120, 50)  # and of the right hand
 SIDE_COLORS = {"left": LEFT_COLOR, "right": RIGHT_COLOR}
@@ -25,8 +27,6 @@ FINGER_COLORS = {
     "left": ((0, 200, 255), (40, 110, 255), (40, 220, 130), (150, 240, 40), (20, 255, 220)),
     "right": ((255, 60, 60), (255, 150, 30), (255, 225, 40), (255, 90, 190), (190, 80, 255)),
 }
-# OpenPose hand bones: per finger wrist→base→…→tip.
-BONES = tuple((0 if k == 0 else 4 * f + k, 4 * f + k + 1) for f in range(5) for k in range(4))
 
 _FACE_BITS = 22  # face index bits inside the packed z-buffer key (≤ 4M faces per raster)
 _DEPTH_LEVELS = float(2**40)  # quantisation of 1/z for the z-test (exact depth is recomputed)
@@ -80,13 +80,24 @@ def rasterize(
 ) -> Raster:
     """Z-buffer rasterization of a triangle mesh given in the camera frame.
 
-    vertices [V, 3] (meters, OpenCV camera frame), faces [F, 3] int, K = (fx, fy, cx, cy).
     Faces with a vertex closer than `near` are dropped (no near-plane clipping: hands and props
-    live far in front of the camera). Both windings are drawn unless `cull_back`, which drops
-    faces whose (counter-clockwise, right-handed) normal points away from the camera — about half
-    the work for a closed, outward-oriented mesh.
-    Vectorised over faces *and* pixels: each face is cut into pixel rows, each row's covered
-    span is solved in closed form, and all spans are expanded into one flat pixel array.
+    live far in front of the camera). Vectorised over faces *and* pixels: each face is cut into
+    pixel rows, each row's covered span is solved in closed form, and all spans are expanded
+    into one flat pixel array.
+
+    Args:
+        vertices: [V, 3] meters, OpenCV camera frame.
+        faces: [F, 3] int vertex indices.
+        K: (fx, fy, cx, cy).
+        height: image rows.
+        width: image columns.
+        near: smallest vertex depth (m) of a drawn face.
+        cull_back: drop faces whose (counter-clockwise, right-handed) normal points away from
+            the camera — about half the work for a closed, outward-oriented mesh; otherwise
+            both windings are drawn.
+
+    Returns:
+        The `Raster` of the visible faces.
     """
     fx, fy, cx, cy = _intrinsics(K)
     v = np.asarray(vertices, dtype=np.float64)
@@ -179,15 +190,24 @@ def rasterize(
 
 
 def outward_faces(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """`faces` wound so that normals point out of the (nearly closed) mesh: by the sign of the
-    enclosed volume. A mirrored (left) hand that reuses the right hand's faces gets them flipped."""
+    """`faces` wound so that normals point out of the (nearly closed) mesh, by the sign of the enclosed volume.
+
+    A mirrored (left) hand that reuses the right hand's faces gets them flipped.
+
+    Args:
+        vertices: [V, 3] mesh.
+        faces: [F, 3] int vertex indices.
+
+    Returns:
+        [F, 3] `faces`, or `faces` with two corners swapped.
+    """
     v = vertices - vertices.mean(0)
     volume = np.einsum("ij,ij->", v[faces[:, 0]], np.cross(v[faces[:, 1]], v[faces[:, 2]]))
     return faces if volume >= 0 else faces[:, [0, 2, 1]]
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals [V, 3]."""
+    """Area-weighted unit vertex normals: vertices [V, 3], faces [F, 3] → [V, 3]."""
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
     fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # length = 2·area
@@ -205,14 +225,24 @@ def lambert(
     ambient: float = 0.35,
     diffuse: float = 0.65,
 ) -> np.ndarray:
-    """Lambert intensity [N] of each covered pixel of `raster`: ambient + diffuse·|n·l|.
+    """Lambert intensity of each covered pixel of `raster`: ambient + diffuse·|n·l|.
 
     Gouraud: n·l is evaluated at the vertices and interpolated with the perspective-correct
     barycentrics (the dot with the interpolated normal, not renormalised — invisible on a
     smooth mesh like MANO, and a fraction of the per-pixel work). Give hard-edged meshes one
     vertex per face corner so that their vertex normals are the face normals.
-    `light_dir` points from the surface towards the light (camera frame; the default is a
-    headlight). Two-sided (|n·l|): mirrored (left) meshes and open edges light the same way.
+    Two-sided (|n·l|): mirrored (left) meshes and open edges light the same way.
+
+    Args:
+        raster: the rasterized mesh.
+        normals: [V, 3] unit vertex normals.
+        faces: [F, 3] the faces `raster` was drawn from.
+        light_dir: [3] from the surface towards the light (camera frame; the default is a headlight).
+        ambient: intensity everywhere.
+        diffuse: intensity added at |n·l| = 1.
+
+    Returns:
+        [N] intensity per covered pixel, in the order of `raster.pixels`.
     """
     light = np.asarray(light_dir, dtype=np.float64)
     corner_dots = (normals @ (light / np.linalg.norm(light)))[np.asarray(faces, dtype=np.int64)]  # [F, 3]
@@ -243,11 +273,20 @@ def draw_mesh_overlay(
     K,
     alpha: float = 0.6,
 ) -> np.ndarray:
-    """Alpha-blend shaded hand meshes over `frame` (uint8 [H, W, 3]); returns a new frame.
+    """Alpha-blend shaded hand meshes over `frame`; returns a new frame.
 
-    meshes: [(side, vertices_cam [778, 3]), …]; faces: one [F, 3] array for all, or {side: faces}.
     The hands are z-tested against each other only, never against the scene, so the overlay is
     drawn where the hand is occluded too.
+
+    Args:
+        frame: [H, W, 3] uint8.
+        meshes: [(side, vertices_cam [778, 3]), …].
+        faces: one [F, 3] array for all, or {side: [F, 3]}.
+        K: (fx, fy, cx, cy).
+        alpha: opacity of the overlay.
+
+    Returns:
+        [H, W, 3] uint8.
     """
     frame = _check_frame(frame)
     if not meshes:
@@ -286,8 +325,18 @@ def draw_skeleton_overlay(
 ) -> np.ndarray:
     """Alpha-blend hand skeletons (bones + joints, one colour per finger) over `frame`.
 
-    skeletons: [(side, joints_cam [21, 3] OpenPose order), …]. Bones are drawn far to near so a
-    nearer finger covers a farther one; line width scales with the image (3 px at 480 rows).
+    Bones are drawn far to near so a nearer finger covers a farther one; line width scales with
+    the image (3 px at 480 rows).
+
+    Args:
+        frame: [H, W, 3] uint8.
+        skeletons: [(side, joints_cam [21, 3] OpenPose order), …].
+        K: (fx, fy, cx, cy).
+        alpha: opacity of the overlay.
+        near: bones are clipped to depths ≥ `near` (m); joints nearer are not drawn.
+
+    Returns:
+        [H, W, 3] uint8.
     """
     frame = _check_frame(frame)
     H, W = frame.shape[:2]
@@ -305,12 +354,12 @@ def draw_skeleton_overlay(
 
     items = []  # (depth, kind, data)
     for side, joints in skeletons:
-        j = np.asarray(joints, dtype=np.float64).reshape(21, 3)
-        for bone_idx, (a, b) in enumerate(BONES):
+        j = np.asarray(joints, dtype=np.float64).reshape(NUM_JOINTS, 3)
+        for bone_idx, (a, b) in enumerate(HAND_BONES):  # finger by finger: bone i belongs to finger i // 4
             seg = _clip_to_near(j[a], j[b], near)
             if seg is not None:
                 items.append((0.5 * (seg[0][2] + seg[1][2]), "bone", (seg, FINGER_COLORS[side][bone_idx // 4])))
-        for k in range(21):
+        for k in range(NUM_JOINTS):
             if j[k, 2] >= near:
                 color = SIDE_COLORS[side] if k == 0 else FINGER_COLORS[side][(k - 1) // 4]
                 items.append((j[k, 2], "joint", (j[k], color)))

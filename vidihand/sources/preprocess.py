@@ -1,8 +1,9 @@
-"""Frame preprocessing shared by every dataset (DESIGN.md §3).
+"""Frame preprocessing shared by every dataset.
 
 Resize to a fixed height keeping the aspect ratio (intrinsics scaled), then pad right/bottom
-with black to multiples of 16 (intrinsics unchanged: padding adds pixels after the image, it
-moves no pixel). The unpadded size is what metrics use as the image bounds.
+with black to multiples of 16 — one backbone token per 16 × 16 pixels — (intrinsics unchanged:
+padding adds pixels after the image, it moves no pixel). The unpadded size is what metrics use
+as the image bounds.
 """
 
 from __future__ import annotations
@@ -13,7 +14,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .sources.base import Intrinsics
+from vidihand.conventions import PATCH_SIZE, VAE_SPATIAL_STRIDE, VAE_TEMPORAL_STRIDE
+
+from .base import Intrinsics
+
+TOKEN_PIXELS = VAE_SPATIAL_STRIDE * PATCH_SIZE[1]  # 16: the side of the square one token covers
 
 
 @dataclass(frozen=True)
@@ -32,8 +37,15 @@ def _round_up(value: int, multiple: int) -> int:
     return -(-value // multiple) * multiple
 
 
-def frame_geometry(width: int, height: int, target_height: int, pad_multiple: int = 16) -> FrameGeometry:
-    """Sizes after resizing `width × height` to `target_height` rows and padding."""
+def frame_geometry(width: int, height: int, target_height: int, pad_multiple: int = TOKEN_PIXELS) -> FrameGeometry:
+    """Sizes after resizing a frame to `target_height` rows and padding.
+
+    Args:
+        width: source frame width (px).
+        height: source frame height (px).
+        target_height: rows after resizing.
+        pad_multiple: the padded width and height are multiples of this.
+    """
     if width <= 0 or height <= 0:
         raise ValueError(f"invalid frame size {width}x{height}")
     new_h = int(target_height)
@@ -52,7 +64,15 @@ def frame_geometry(width: int, height: int, target_height: int, pad_multiple: in
 
 
 def preprocess_frame(frame: np.ndarray, geometry: FrameGeometry) -> np.ndarray:
-    """`[H, W, 3]` uint8 → `[H_pad, W_pad, 3]` uint8 resized (area filter when shrinking)."""
+    """Resize (area filter when shrinking) and pad one frame.
+
+    Args:
+        frame: [H, W, 3] uint8 source frame.
+        geometry: its `frame_geometry`.
+
+    Returns:
+        [H_pad, W_pad, 3] uint8.
+    """
     h, w = frame.shape[:2]
     if (w, h) != (geometry.width, geometry.height):
         shrinking = geometry.width < w
@@ -70,7 +90,7 @@ def preprocess_intrinsics(k: Intrinsics, geometry: FrameGeometry) -> Intrinsics:
 
 def check_segment_length(num_frames: int) -> None:
     """Segments must hold 4k+1 frames: the Wan VAE maps them to k+1 latent frames."""
-    if num_frames < 1 or (num_frames - 1) % 4 != 0:
+    if num_frames < 1 or (num_frames - 1) % VAE_TEMPORAL_STRIDE != 0:
         raise ValueError(
             f"segment.num_frames={num_frames} is not of the form 4k+1 (e.g. 17, 33, 81): the Wan VAE "
             "compresses time 4x after the first frame"

@@ -3,7 +3,7 @@
 Same keys, shapes and kinematic tree as the official MANO files, 778 vertices and 1538 faces,
 fingertips at the standard vertex ids, a sparse J_regressor, pickled with the class paths of the
 official Python-2-era files so that it exercises the same restricted loader
-(`vidihand.hand_model.load_mano_pickle`). Left = mirror of right.
+(`vidihand.hands.mano.load_mano_pickle`). Left = mirror of right.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .hand_model import MANO_FILES, MANO_PARENTS, NUM_FACES, NUM_VERTICES, TIP_VERTEX_IDS
+from vidihand.conventions import MANO_FILES, MANO_PARENTS, NUM_FACES, NUM_VERTICES, TIP_VERTEX_IDS
 
 # =========================================================================== synthetic MANO pair
 #
@@ -87,9 +87,16 @@ def _zip_faces(a, b):
 
 
 def build_synthetic_right_hand(rng: np.random.Generator) -> dict:
-    """The synthetic right hand: v_template [778,3], faces [1538,3], weights [778,16],
-    j_regressor [16,778], finger_axis [778,3] (unit digit direction per vertex, for shape
-    blend shapes), in the final vertex order with the tips at TIP_VERTEX_IDS."""
+    """The synthetic right hand's mesh, skinning and joint regressor.
+
+    Args:
+        rng: draws the small random variations (finger lengths, radius) of this hand.
+
+    Returns:
+        {"v_template": [778, 3], "faces": [1538, 3], "weights": [778, 16], "j_regressor":
+        [16, 778], "finger_axis": [778, 3] (unit digit direction per vertex, for the shape blend
+        shapes)}, in the final vertex order with the tips at TIP_VERTEX_IDS.
+    """
     verts, weights, axis, faces = [], [], [], []
     regress = {}  # joint → vertex ids averaged
 

@@ -1,7 +1,7 @@
 """Rotations, projection, Procrustes alignment and the mixed-projection in-plane solve.
 
-Conventions (DESIGN.md §3): OpenCV camera frame, meters, K = (fx, fy, cx, cy), u = fx·x/z + cx
-with no half-pixel shift, rotations as 3×3 matrices, 6D = the first two *columns* of R.
+Conventions: OpenCV camera frame (x right, y down, z forward), meters, K = (fx, fy, cx, cy),
+u = fx·x/z + cx with no half-pixel shift, rotations as 3×3 matrices, 6D = the first two *columns* of R.
 
 Every public function takes torch tensors; the ones marked "np or torch" also take numpy arrays
 and then return numpy arrays (computed in torch, in the input's float precision).
@@ -66,8 +66,11 @@ def _float(x: torch.Tensor) -> torch.Tensor:
 def rot6d_to_matrix(x: torch.Tensor) -> torch.Tensor:
     """6D rotation → matrix by Gram–Schmidt.
 
-    x: [..., 6] with x[..., 0:3] the (unnormalised) first column and x[..., 3:6] the second.
-    Returns R: [..., 3, 3] with columns (b1, b2, b1 × b2).
+    Args:
+        x: [..., 6], x[..., 0:3] the (unnormalised) first column and x[..., 3:6] the second.
+
+    Returns:
+        R [..., 3, 3] with columns (b1, b2, b1 × b2).
     """
     a1, a2 = x[..., 0:3], x[..., 3:6]
     b1 = F.normalize(a1, dim=-1)
@@ -79,7 +82,14 @@ def rot6d_to_matrix(x: torch.Tensor) -> torch.Tensor:
 
 @_np_or_torch
 def matrix_to_rot6d(R: torch.Tensor) -> torch.Tensor:
-    """R: [..., 3, 3] → [..., 6] = (first column, second column)."""
+    """Matrix → 6D rotation.
+
+    Args:
+        R: [..., 3, 3] rotations.
+
+    Returns:
+        [..., 6] = (first column, second column).
+    """
     return torch.cat([R[..., :, 0], R[..., :, 1]], dim=-1)
 
 
@@ -99,11 +109,17 @@ def _skew(v: torch.Tensor) -> torch.Tensor:
 
 @_np_or_torch
 def axis_angle_to_matrix(aa: torch.Tensor) -> torch.Tensor:
-    """Rodrigues: aa [..., 3] (axis · angle) → R [..., 3, 3].
+    """Rodrigues: axis-angle → rotation matrix.
 
     R = I + a·[w]× + b·[w]×², a = sin θ / θ, b = (1 − cos θ) / θ², written on the unnormalised
     w = aa so no axis has to be divided out; near θ = 0 the coefficients switch to their Taylor
     series, which keeps values and gradients finite at exactly zero.
+
+    Args:
+        aa: [..., 3] axis · angle.
+
+    Returns:
+        R [..., 3, 3].
     """
     aa = _float(aa)
     theta2 = (aa * aa).sum(-1)
@@ -150,10 +166,16 @@ def _matrix_to_quaternion(R: torch.Tensor) -> torch.Tensor:
 
 @_np_or_torch
 def matrix_to_axis_angle(R: torch.Tensor) -> torch.Tensor:
-    """R [..., 3, 3] → axis·angle [..., 3], angle in [0, π].
+    """Rotation matrix → axis-angle.
 
     Via the quaternion: θ = 2·atan2(|v|, w) is well conditioned everywhere, and near θ = 0 the
     factor θ/|v| tends to 2/w (its Taylor value), which we use below |v| < 1e-7.
+
+    Args:
+        R: [..., 3, 3] rotations.
+
+    Returns:
+        [..., 3] axis · angle, angle in [0, π].
     """
     q = _matrix_to_quaternion(_float(R))
     w, v = q[..., 0], q[..., 1:]
@@ -167,7 +189,15 @@ def matrix_to_axis_angle(R: torch.Tensor) -> torch.Tensor:
 
 @_np_or_torch
 def geodesic_distance(R1: torch.Tensor, R2: torch.Tensor) -> torch.Tensor:
-    """Angle (radians) of R1ᵀR2: arccos(clamp((tr(R1ᵀ R2) − 1) / 2, −1, 1)). R1, R2: [..., 3, 3]."""
+    """Angle of R1ᵀR2: arccos(clamp((tr(R1ᵀ R2) − 1) / 2, −1, 1)).
+
+    Args:
+        R1: [..., 3, 3] rotations.
+        R2: [..., 3, 3] rotations.
+
+    Returns:
+        [...] angles (radians).
+    """
     dtype = torch.promote_types(_float(R1).dtype, _float(R2).dtype)
     trace = (R1.to(dtype) * R2.to(dtype)).sum(dim=(-1, -2))  # tr(AᵀB) = Σ_ij A_ij B_ij
     return torch.arccos(((trace - 1.0) / 2.0).clamp(-1.0, 1.0))
@@ -187,9 +217,16 @@ def _align_intrinsics(K: torch.Tensor, ndim: int) -> torch.Tensor:
 def project_points(points: torch.Tensor, K: torch.Tensor, z_floor: float = 0.01) -> torch.Tensor:
     """Pinhole projection with a depth floor.
 
-    points: [*B, *N, 3] camera frame; K: [*B, 4] (fx, fy, cx, cy), aligned on the leading dims.
-    Returns uv [*B, *N, 2] with u = fx·x / max(z, z_floor) + cx (the floor keeps points behind
-    the camera finite, as EVALUATION.md §2 and §5 require).
+    The floor keeps points behind the camera finite, as the evaluation protocol requires for
+    boxes and EPE (docs/evaluation.md).
+
+    Args:
+        points: [*B, *N, 3] camera frame.
+        K: [*B, 4] (fx, fy, cx, cy), aligned on the leading dims of `points`.
+        z_floor: the smallest depth divided by.
+
+    Returns:
+        uv [*B, *N, 2] with u = fx·x / max(z, z_floor) + cx.
     """
     K = _align_intrinsics(K.to(points.dtype), points.dim())
     z = points[..., 2:3].clamp_min(z_floor)
@@ -201,10 +238,17 @@ def project_points(points: torch.Tensor, K: torch.Tensor, z_floor: float = 0.01)
 
 @_np_or_torch
 def procrustes_align(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Similarity-align `pred` onto `target` (EVALUATION.md §4, to the letter).
+    """Similarity-align `pred` onto `target` (the PA-MPJPE alignment of docs/evaluation.md, to the letter).
 
-    pred, target: [..., J, 3]. Centre both; H = P̂cᵀ T*c = U S Vᵀ; R = V diag(1, 1, det(V Uᵀ)) Uᵀ;
-    s = tr(R H) / tr(P̂cᵀ P̂c); aligned = s · P̂c Rᵀ + μ*. Returns aligned pred [..., J, 3].
+    Centre both; H = P̂cᵀ T*c = U S Vᵀ; R = V diag(1, 1, det(V Uᵀ)) Uᵀ; s = tr(R H) / tr(P̂cᵀ P̂c);
+    aligned = s · P̂c Rᵀ + μ*.
+
+    Args:
+        pred: [..., J, 3] points to align.
+        target: [..., J, 3] points to align onto.
+
+    Returns:
+        [..., J, 3] aligned `pred`.
     """
     dtype = torch.promote_types(_float(pred).dtype, _float(target).dtype)
     pred, target = pred.to(dtype), target.to(dtype)
@@ -237,14 +281,21 @@ def solve_inplane_translation(
 ) -> torch.Tensor:
     """Closed-form (t^x, t^y) of the supplementary's mixed-projection head (eq. supp-mixed-proj).
 
-    joints_rel: [..., J, 3] root-relative joints (X̂, Ŷ, Ẑ); uv: [..., J, 2] 2D anchors in
-    *pixels* (the caller converts normalised heatmap coordinates with W, H); tz: [...] depth of
-    the wrist; K: [..., 4]; mask: [..., J] (bool or {0, 1} weights, M^dir).
-
     With z_j = Ẑ_j + t^z the projection u_j = f_x (X̂_j + t^x) / z_j + c_x is linear in t^x, so
     t^x = Σ_j M_j (f_x/z_j)(û_j − c_x − f_x X̂_j / z_j) / Σ_j M_j (f_x/z_j)², and the same in y.
-    Returns t_xy [..., 2]. A sample with no unmasked joint gets (0, 0) — with finite values and
-    gradients, because masked joints are replaced by harmless numbers *before* any division.
+    A sample with no unmasked joint gets (0, 0) — with finite values and gradients, because
+    masked joints are replaced by harmless numbers *before* any division.
+
+    Args:
+        joints_rel: [..., J, 3] root-relative joints (X̂, Ŷ, Ẑ).
+        uv: [..., J, 2] 2D anchors in *pixels* (the caller converts normalised heatmap
+            coordinates with W, H).
+        tz: [...] depth of the wrist.
+        K: [..., 4] (fx, fy, cx, cy).
+        mask: [..., J] bool or {0, 1} weights (M^dir).
+
+    Returns:
+        t_xy [..., 2].
     """
     dtype = joints_rel.dtype
     m = mask.to(dtype)

@@ -1,13 +1,13 @@
 """Figures published in the ViDiHand paper, for reference beside our own numbers.
 
-Transcribed from `shared/paper/vidihand.tex`: the main comparison table ("Comparison on three
+Transcribed from the paper (docs/paper_map.md): the main comparison table ("Comparison on three
 egocentric benchmarks", tab:main-comparison) and the supplementary per-side detection F1 table
 (tab:detection-summary). These are the paper's numbers, not ones this code computed.
 """
 
 from __future__ import annotations
 
-# Column order of the paper's main table (keys as in vidihand.metrics output).
+# Column order of the paper's main table (keys as in vidihand.evaluation.metrics output).
 COLUMNS = ("facc", "recall", "f1", "mpjpe_p", "pa_mpjpe_p", "epe_p", "go_p", "ct_p", "jitter")
 COLUMN_TITLES = {
     "facc": "FAcc",

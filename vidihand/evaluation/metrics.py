@@ -1,9 +1,9 @@
-"""Coverage-aware evaluation of a `hands` table against ground truth.
+"""Coverage-aware evaluation of one method's `hands` table against ground truth.
 
-Implements /work/shared/EVALUATION.md to the letter (the paper's supplementary "Evaluation
-Protocol and Metric Definitions", "Prediction--Ground-Truth Alignment", "Coverage-Aware
-Evaluation Protocol", "Per-Side Hand Detection Analysis" and "Pairwise Comparison on
-Co-Predicted Hands"). Every step is vectorised over the whole corpus:
+Implements the protocol of docs/evaluation.md to the letter (the paper's supplementary
+"Evaluation Protocol and Metric Definitions", "Prediction--Ground-Truth Alignment",
+"Coverage-Aware Evaluation Protocol" and "Per-Side Hand Detection Analysis"; the comparison of
+several methods is `vidihand.evaluation.comparison`). Every step is vectorised over the whole corpus:
 
   1. resolve the tables against the cameras (segment index, global frame id, side code)
   2. per row: on-screen flag from the 21 joints, matching box from the 778 vertices
@@ -23,23 +23,15 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from cache_schema.tables import (
-    NUM_JOINTS,
-    NUM_VERTICES,
-    SIDES,
-    TableError,
-    hand_array,
-    validate_cameras,
-    validate_hands,
-)
-from vidihand.geometry import geodesic_distance, procrustes_align, project_points
+from cache_schema.tables import TableError, hand_array, validate_cameras, validate_hands
+from vidihand.conventions import NUM_JOINTS, NUM_VERTICES, SIDES
+from vidihand.hands.geometry import geodesic_distance, procrustes_align, project_points
 
 SCORE_THRESHOLD = 0.5  # prediction rows with score <= 0.5 (or NaN) are "no hand"
 Z_MIN = 0.01  # m: a joint must be farther than this to be on screen; depths are floored here
 IOU_THRESHOLD = 0.1  # a candidate pair needs box IoU strictly above this
 GT_BOX_SCALE = 1.1  # ground-truth boxes grow by 10% in width and height about their centre
 METRIC_KEYS = ("facc", "recall", "f1", "mpjpe_p", "pa_mpjpe_p", "epe_p", "go_p", "ct_p", "jitter")
-PAIRWISE_KEYS = ("mpjpe", "pa_mpjpe", "epe", "go", "ct")
 _BOX_CHUNK = 4096  # rows of vertices converted to float64 at a time (≈75 MB), bounds memory
 
 
@@ -49,8 +41,13 @@ _BOX_CHUNK = 4096  # rows of vertices converted to float64 at a time (≈75 MB),
 def joints_on_screen(joints: np.ndarray, K: np.ndarray, size: np.ndarray) -> np.ndarray:
     """Which joints are in front of the camera and project into the unpadded image.
 
-    joints: [N, J, 3] camera frame (m); K: [N, 4] (fx, fy, cx, cy); size: [N, 2] (width, height).
-    Returns [N, J] bool: z > 0.01 and (u, v) in [0, W) × [0, H).
+    Args:
+        joints: [N, J, 3] camera frame (m).
+        K: [N, 4] (fx, fy, cx, cy).
+        size: [N, 2] (width, height) of the unpadded image.
+
+    Returns:
+        [N, J] bool: z > 0.01 and (u, v) in [0, W) × [0, H).
     """
     in_front = joints[..., 2] > Z_MIN
     # The floor only keeps the division finite; joints it changes are masked out by `in_front`.
@@ -62,8 +59,13 @@ def joints_on_screen(joints: np.ndarray, K: np.ndarray, size: np.ndarray) -> np.
 def projected_boxes(vertices: np.ndarray, K: np.ndarray, scale: float = 1.0) -> np.ndarray:
     """Image box of a mesh: min/max of its projected vertices, z floored at 0.01 m, not clipped.
 
-    vertices: [N, V, 3]; K: [N, 4]. Returns [N, 4] (x0, y0, x1, y1), scaled by `scale` about
-    the box centre (width and height each multiplied by `scale`).
+    Args:
+        vertices: [N, V, 3] camera frame (m).
+        K: [N, 4] (fx, fy, cx, cy).
+        scale: factor on the box's width and height, about its centre.
+
+    Returns:
+        [N, 4] boxes (x0, y0, x1, y1).
     """
     uv = project_points(vertices, K, Z_MIN)  # [N, V, 2]
     # Reduce u and v separately: a min over the middle axis of [N, V, 2] is ~6× slower in numpy.
@@ -74,7 +76,15 @@ def projected_boxes(vertices: np.ndarray, K: np.ndarray, scale: float = 1.0) -> 
 
 
 def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """IoU of paired boxes a[i], b[i] ([N, 4] each), continuous coordinates; zero union gives 0."""
+    """IoU of paired boxes a[i], b[i], in continuous coordinates; a zero union gives 0.
+
+    Args:
+        a: [N, 4] boxes (x0, y0, x1, y1).
+        b: [N, 4] boxes.
+
+    Returns:
+        [N] IoU.
+    """
     iw = np.clip(np.minimum(a[:, 2], b[:, 2]) - np.maximum(a[:, 0], b[:, 0]), 0, None)
     ih = np.clip(np.minimum(a[:, 3], b[:, 3]) - np.maximum(a[:, 1], b[:, 1]), 0, None)
     inter = iw * ih
@@ -83,20 +93,29 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def root_relative(joints: np.ndarray) -> np.ndarray:
-    """[N, 21, 3] → joints minus the wrist (row 0 becomes zero)."""
+    """Joints minus the wrist: [N, 21, 3] → [N, 21, 3] (row 0 becomes zero)."""
     return joints - joints[:, :1]
 
 
 def mean_joint_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """[N, J, 3] × [N, J, 3] → [N] mean Euclidean distance over the J joints."""
+    """Mean Euclidean distance over the joints: [N, J, 3] × [N, J, 3] → [N]."""
     return np.linalg.norm(a - b, axis=-1).mean(axis=-1)
 
 
 def joint_pixel_errors(pred_joints, gt_joints, K, size) -> tuple[np.ndarray, np.ndarray]:
-    """Per-joint 2D errors for EPE: [N, 21] clamped distances and [N, 21] on-screen GT mask.
+    """Per-joint 2D errors for EPE.
 
     The predicted depth is floored at 0.01 m before projection; each distance is clamped at the
     image diagonal d_img = sqrt(W² + H²) so a joint projected from near z = 0 cannot dominate.
+
+    Args:
+        pred_joints: [N, 21, 3] predicted, camera frame (m).
+        gt_joints: [N, 21, 3] ground truth, camera frame (m).
+        K: [N, 4] (fx, fy, cx, cy).
+        size: [N, 2] (width, height).
+
+    Returns:
+        [N, 21] clamped distances (px) and [N, 21] bool, the on-screen ground-truth joints.
     """
     mask = joints_on_screen(gt_joints, K, size)
     d_img = np.hypot(size[:, 0], size[:, 1])[:, None]
@@ -222,17 +241,22 @@ def _boxes(hands: _Hands, sub: pa.Table, scale: float) -> np.ndarray:
 
 
 def match_hands(gt_key: np.ndarray, gt_box: np.ndarray, pred_key: np.ndarray, pred_box: np.ndarray):
-    """Greedy per-frame IoU matching (EVALUATION.md §2).
-
-    gt_key [G], pred_key [P]: ids of (segment, frame, side), ground-truth ids unique; boxes [·, 4]
-    (ground truth already scaled). Predictions are indexed in table-row order.
-    Returns gt_match [G] (matched prediction index or -1) and gt_iou [G] (0 where unmatched).
+    """Greedy per-frame IoU matching (docs/evaluation.md, matching).
 
     Why one sort replaces the per-frame loop: a pair needs the same side and ground truth has at
     most one row per (segment, frame, side), so each prediction has at most one candidate pair.
     In the greedy pass (IoU descending, ties by prediction row, then side) a prediction is thus
     never taken before its own pair comes up, and a pair is accepted exactly when it is the
     first one of its ground truth in that order — its best-IoU, lowest-row candidate.
+
+    Args:
+        gt_key: [G] ids of (segment, frame, side), unique.
+        gt_box: [G, 4] ground-truth boxes, already scaled.
+        pred_key: [P] ids of the predictions, indexed in table-row order.
+        pred_box: [P, 4] prediction boxes.
+
+    Returns:
+        gt_match [G] (matched prediction index or -1) and gt_iou [G] (0 where unmatched).
     """
     gt_match, gt_iou = np.full(len(gt_key), -1, np.int64), np.zeros(len(gt_key))
     if len(gt_key) == 0 or len(pred_key) == 0:
@@ -316,7 +340,19 @@ def _per_side(det: _Detection) -> dict:
 
 
 def _pair_errors(pred_joints, pred_orient, gt_joints, gt_orient, K, size) -> dict:
-    """Errors of predicted hands against their ground truth, per sample ([N] each)."""
+    """Errors of predicted hands against their ground truth, per sample.
+
+    Args:
+        pred_joints: [N, 21, 3] predicted, camera frame (m).
+        pred_orient: [N, 3, 3] predicted wrist rotations.
+        gt_joints: [N, 21, 3] ground truth, camera frame (m).
+        gt_orient: [N, 3, 3] ground-truth wrist rotations.
+        K: [N, 4] (fx, fy, cx, cy).
+        size: [N, 2] (width, height).
+
+    Returns:
+        {"mpjpe", "pa_mpjpe" (mm), "go" (deg), "ct" (m), "epe_sum" (px), "epe_count"}, [N] each.
+    """
     p_hat, p_star = root_relative(pred_joints), root_relative(gt_joints)
     pix, mask = joint_pixel_errors(pred_joints, gt_joints, K, size)
     return {
@@ -362,9 +398,18 @@ def _placeholder_errors(gt: _Hands, idx: np.ndarray, gt_orient: np.ndarray, hand
 def jitter_samples(segment, side, frame, joints) -> np.ndarray:
     """Per interior frame of every TP run: mean over joints of ‖J_{t+1} − 2J_t + J_{t−1}‖ (m).
 
-    Inputs [N] / [N, 21, 3] for the TP samples (predicted camera-frame joints). A run is a maximal
-    stretch of consecutive frames of one (segment, side); a run of length L yields L − 2 samples,
-    so runs shorter than 3 yield none and the mean of all samples is the (L − 2)-weighted mean.
+    A run is a maximal stretch of consecutive frames of one (segment, side); a run of length L
+    yields L − 2 samples, so runs shorter than 3 yield none and the mean of all samples is the
+    (L − 2)-weighted mean.
+
+    Args:
+        segment: [N] segment index of each TP sample.
+        side: [N] side code (0 left, 1 right).
+        frame: [N] frame within the segment.
+        joints: [N, 21, 3] predicted camera-frame joints (m).
+
+    Returns:
+        [M] jitter samples (m/frame²), M = Σ_runs (L − 2).
     """
     order = np.lexsort((frame, side, segment))
     s, d, f, j = segment[order], side[order], frame[order], joints[order]
@@ -402,10 +447,19 @@ def _mean_or_none(total: float, count: int) -> float | None:
 
 
 def evaluate_details(ground_truth: pa.Table, predictions: pa.Table, cameras: pa.Table, hand_models: Mapping):
-    """Score a predictions `hands` table → (metrics dict of EVALUATION.md §7, EvaluationDetails).
+    """Score a predictions `hands` table.
 
-    hand_models: {"left": m, "right": m}, m.canonical_joints() → [21, 3] root-relative flat hand.
-    Raises cache_schema.tables.TableError for tables that break their contract.
+    Args:
+        ground_truth: `hands` table of the ground truth.
+        predictions: `hands` table of one method.
+        cameras: `cameras` table of the segments both refer to.
+        hand_models: {"left": m, "right": m}, m.canonical_joints() → [21, 3] root-relative flat hand.
+
+    Returns:
+        The metrics dict (the outputs listed in docs/evaluation.md) and the `EvaluationDetails`.
+
+    Raises:
+        cache_schema.tables.TableError: a table breaks its contract.
     """
     # 1-3. resolve, on-screen flags, boxes, matching
     cams, gt = _validated_cameras_and_gt(ground_truth, cameras)
@@ -452,7 +506,7 @@ def evaluate_details(ground_truth: pa.Table, predictions: pa.Table, cameras: pa.
 
 
 def evaluate(ground_truth: pa.Table, predictions: pa.Table, cameras: pa.Table, hand_models: Mapping) -> dict:
-    """The metrics of EVALUATION.md §7 (see `evaluate_details`)."""
+    """The metrics dict of `evaluate_details` (the outputs listed in docs/evaluation.md)."""
     return evaluate_details(ground_truth, predictions, cameras, hand_models)[0]
 
 
@@ -501,124 +555,6 @@ def _details(det: _Detection, tp_idx, fn_idx, errs_tp, errs_fn) -> EvaluationDet
         }
     )
     return EvaluationDetails(samples=samples, frames=frames)
-
-
-# --------------------------------------------------------------------------- several methods
-
-
-def per_side_f1_table(ground_truth: pa.Table, predictions: Mapping[str, pa.Table], cameras: pa.Table) -> dict:
-    """Per-side detection F1 of N methods (paper Tab. "Per-side hand detection F1").
-
-    Returns {method: {"left": f1, "right": f1, "total": f1}} under the matching of §2.
-    """
-    cams, gt = _validated_cameras_and_gt(ground_truth, cameras)
-    out = {}
-    for name, table in predictions.items():
-        det = _detect(cams, gt, table, cameras, f"predictions of {name}")
-        sides = _per_side(det)
-        total = _detection_scores(int(det.tp.sum()), int(det.fn.sum()), int(det.fp.sum()))
-        out[name] = {"left": sides["left"]["f1"], "right": sides["right"]["f1"], "total": total["f1"]}
-    return out
-
-
-def _identity_errors(cams: _Cameras, gt: _Hands, table: pa.Table, cameras: pa.Table, where: str) -> dict:
-    """Each on-screen GT hand against the method's same-side prediction of its frame, if any.
-
-    Identity pairing, no spatial gate (supplementary "Pairwise Comparison on Co-Predicted Hands").
-    A method with several kept rows for one (segment, frame, side) is represented by its
-    highest-score row (ties: the first row) — our choice; the paper's methods emit one per side.
-    Returns {"has": [G] bool, error name: [G] (NaN where not paired)}.
-    """
-    pred = _resolve_hands(table, cams, _kept_prediction_rows(table, cameras, where), where, None)
-    o = np.lexsort((pred.row, -pred.score, pred.key))
-    first = np.ones(len(o), bool)
-    first[1:] = pred.key[o][1:] != pred.key[o][:-1]
-    best = o[first]  # one prediction per key, keys ascending
-    has = np.zeros(len(gt.key), bool)
-    pos = np.zeros(len(gt.key), np.int64)
-    if len(best):
-        pos = np.minimum(np.searchsorted(pred.key[best], gt.key), len(best) - 1)
-        has = gt.on_screen & (pred.key[best][pos] == gt.key)
-    gi = np.flatnonzero(has)
-    pi = best[pos[gi]]
-    errs = _pair_errors(
-        pred.joints[pi],
-        pred.orient(pi, "GO needs the predicted wrist rotation"),
-        gt.joints[gi],
-        gt.orient(gi, "GO needs the ground-truth wrist rotation"),
-        gt.K[gi],
-        gt.size[gi],
-    )
-    out = {"has": has}
-    for name, values in errs.items():
-        out[name] = np.full(len(gt.key), np.nan)
-        out[name][gi] = values
-    return out
-
-
-def _pair_summary(errs: dict, mask: np.ndarray) -> dict:
-    n = int(mask.sum())
-    out = {name: _mean_or_none(errs[name][mask].sum(), n) for name in ("mpjpe", "pa_mpjpe", "go", "ct")}
-    out["epe"] = _mean_or_none(errs["epe_sum"][mask].sum(), int(errs["epe_count"][mask].sum()))
-    return out
-
-
-def co_predicted_comparison(
-    ground_truth: pa.Table, predictions: Mapping[str, pa.Table], cameras: pa.Table, reference: str | None = None
-) -> list[dict]:
-    """Pairwise comparison on co-predicted hands for N methods.
-
-    For each pair of methods (each other method against `reference`, or every unordered pair
-    when it is None) both are scored on the (segment, frame, side) samples where both emit a
-    kept same-side prediction and the ground-truth hand is on screen: MPJPE, PA-MPJPE (mm,
-    Procrustes on TPs, no placeholder), EPE (px, per on-screen joint, clamped at d_img), GO
-    (deg), CT (m, unclamped as in the paper's tables). Returns a list of
-    {"a", "b", "samples", "a_metrics": {...}, "b_metrics": {...}} (None where no sample).
-    """
-    cams, gt = _validated_cameras_and_gt(ground_truth, cameras)
-    names = list(predictions)
-    if reference is not None and reference not in predictions:
-        raise ValueError(f"reference method {reference!r} is not among the predictions {names}")
-    errs = {n: _identity_errors(cams, gt, predictions[n], cameras, f"predictions of {n}") for n in names}
-    if reference is None:
-        pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1 :]]
-    else:
-        pairs = [(n, reference) for n in names if n != reference]
-    out = []
-    for a, b in pairs:
-        mask = errs[a]["has"] & errs[b]["has"]
-        out.append(
-            {
-                "a": a,
-                "b": b,
-                "samples": int(mask.sum()),
-                "a_metrics": _pair_summary(errs[a], mask),
-                "b_metrics": _pair_summary(errs[b], mask),
-            }
-        )
-    return out
-
-
-def compare_methods(
-    ground_truth: pa.Table,
-    predictions: Mapping[str, pa.Table],
-    cameras: pa.Table,
-    hand_models: Mapping,
-    reference: str | None = None,
-) -> dict:
-    """Everything the paper reports across methods: {"metrics": {name: evaluate(...)},
-    "per_side_f1": per_side_f1_table(...), "co_predicted": co_predicted_comparison(...)}."""
-    metrics = {n: evaluate(ground_truth, t, cameras, hand_models) for n, t in predictions.items()}
-    # Same numbers as per_side_f1_table, read off the evaluations instead of matching again.
-    per_side = {
-        n: {"left": m["per_side"]["left"]["f1"], "right": m["per_side"]["right"]["f1"], "total": m["f1"]}
-        for n, m in metrics.items()
-    }
-    return {
-        "metrics": metrics,
-        "per_side_f1": per_side,
-        "co_predicted": co_predicted_comparison(ground_truth, predictions, cameras, reference),
-    }
 
 
 def metrics_to_jsonable(value):

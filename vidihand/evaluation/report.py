@@ -1,4 +1,4 @@
-"""Human-readable evaluation report: report.md plus PNG plots (EVALUATION.md §7).
+"""Human-readable evaluation report: report.md plus PNG plots (the report docs/evaluation.md asks for).
 
 The Markdown table follows the paper's column order. For the paper's datasets (ARCTIC, HOT3D,
 HOI4D) the paper's published rows are listed beside ours and labelled as published figures, so
@@ -17,8 +17,9 @@ from matplotlib.colors import ListedColormap
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
-from vidihand.metrics import EvaluationDetails
-from vidihand.published import (
+from vidihand.conventions import SIDES
+from vidihand.evaluation.metrics import EvaluationDetails
+from vidihand.evaluation.published import (
     COLUMN_TITLES,
     COLUMNS,
     HIGHER_IS_BETTER,
@@ -56,7 +57,7 @@ def metrics_table(metrics: Mapping, method_name: str, dataset_name: str) -> list
 
 def per_side_table(metrics: Mapping, method_name: str, dataset_name: str) -> list[str]:
     lines = [_row(["Method", "Source", "Side", "Recall", "Precision", "F1", "TP", "FN", "FP"]), _row(["---"] * 9)]
-    for side in ("left", "right"):
+    for side in SIDES:
         s = metrics["per_side"][side]
         lines.append(
             _row(
@@ -165,8 +166,8 @@ def _pair_cell(a, b) -> str:
 
 
 def write_comparison_report(out_dir, comparison: Mapping, dataset_name: str) -> Path:
-    """OUT/comparison.md from `vidihand.metrics.compare_methods`: the nine metrics of every method,
-    per-side detection F1, and the pairwise co-predicted table (cells "A / B", lower in bold)."""
+    """OUT/comparison.md from `vidihand.evaluation.comparison.compare_methods`: the nine metrics of
+    every method, per-side detection F1, and the pairwise co-predicted table (cells "A / B", lower in bold)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     lines = [
@@ -295,7 +296,7 @@ def plot_detection_timeline(path, details: EvaluationDetails, segments: int = 4)
         ax.imshow(
             grids[s], aspect="auto", cmap=cmap, vmin=-0.5, vmax=len(TIMELINE_STATES) - 0.5, interpolation="nearest"
         )
-        ax.set_yticks([0, 1], ["left", "right"], fontsize=7)
+        ax.set_yticks([0, 1], list(SIDES), fontsize=7)  # row 0 left, row 1 right
         ax.set_title(f"{s} ({errors[s]} frame-sides with an error)", fontsize=8)
         if k == len(chosen) - 1:
             ax.set_xlabel("frame")
