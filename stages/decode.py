@@ -23,7 +23,7 @@ from pipeline.context import RunContext
 from pipeline.runtime import resolve
 from pipeline.stage import ItemizedStage, PipelineError, Plan, WorkItem, record_done, register
 from stages.common import hand_model_folder, hand_model_hash
-from vidihand import preprocess as pre
+from vidihand.sources import preprocess as pre
 from vidihand.sources.base import SequenceInfo, Source, SourceError
 
 log = logging.getLogger("pipeline.decode")

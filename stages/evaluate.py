@@ -111,9 +111,9 @@ class EvaluateStage(Stage):
         return StageStatus("complete", 1, 1, str(out))
 
     def run(self, ctx: RunContext, runtime) -> int:
-        from vidihand.hand_model import load_hand_models
-        from vidihand.metrics import evaluate_details, metrics_to_jsonable
-        from vidihand.report import write_report
+        from vidihand.evaluation.metrics import evaluate_details, metrics_to_jsonable
+        from vidihand.evaluation.report import write_report
+        from vidihand.hands.mano import load_hand_models
 
         s = self.settings(ctx)
         inputs = self._inputs(ctx)
@@ -149,8 +149,9 @@ class EvaluateStage(Stage):
 
     def _compare(self, inputs, cameras, ground_truth, predictions, models, s, dataset_name, out) -> None:
         """Our method beside every table of `evaluate.compare` (paper Tabs. main, per-side F1, co-predicted)."""
-        from vidihand.metrics import compare_methods, metrics_to_jsonable
-        from vidihand.report import write_comparison_report
+        from vidihand.evaluation.comparison import compare_methods
+        from vidihand.evaluation.metrics import metrics_to_jsonable
+        from vidihand.evaluation.report import write_comparison_report
 
         ours = s.get("method_name", "ours")
         methods = {ours: predictions}

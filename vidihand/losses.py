@@ -25,7 +25,7 @@ import torch.nn.functional as F
 
 from vidihand.decoder.heatmap_branch import heatmap_representable
 from vidihand.decoder.model import DecoderOutput
-from vidihand.geometry import project_points
+from vidihand.hands.geometry import project_points
 
 LOSS_TERMS = ("orient", "pose", "shape", "trans", "joints3d", "reproj", "joints2d", "vis", "acc", "shape_con")
 PAPER_WEIGHTS = {
@@ -203,7 +203,7 @@ def masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 def geodesic_for_training(R_pred: torch.Tensor, R_true: torch.Tensor, eps: float) -> torch.Tensor:
     """arccos((tr(R_pred^T R_true) - 1) / 2) with the cosine kept inside [-1 + eps, 1 - eps].
 
-    vidihand.geometry.geodesic_distance (the metric) clamps to [-1, 1], whose arccos has an
+    vidihand.hands.geometry.geodesic_distance (the metric) clamps to [-1, 1], whose arccos has an
     infinite derivative at a perfect prediction; a small eps keeps training gradients finite
     (value error at zero angle: sqrt(2 eps) ~ 1.4 mrad for eps = 1e-6). [..., 3, 3] -> [...].
     """

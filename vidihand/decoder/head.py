@@ -8,7 +8,7 @@ Two branches read the fused hand tokens Q~hand [B, F_lat, 2, C]:
 The decoder layers cross-attend to the frame's tokens X_l (the visibility branch to a detached
 copy), exactly like the hand-token branch.
 The in-plane shift (t^x, t^y) is not regressed: `solve_translation` fits it in closed form
-(vidihand.geometry.solve_inplane_translation) to the refined heatmap anchors.
+(vidihand.hands.geometry.solve_inplane_translation) to the refined heatmap anchors.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from torch import nn
 from vidihand.decoder.config import DecoderConfig
 from vidihand.decoder.hand_branch import DecoderLayer, run_decoder_layers
 from vidihand.decoder.upsampler import TemporalUpsampler, interpolate_to_frames
-from vidihand.geometry import matrix_to_rot6d, rot6d_to_matrix, solve_inplane_translation
+from vidihand.hands.geometry import matrix_to_rot6d, rot6d_to_matrix, solve_inplane_translation
 
 NUM_HAND_JOINT_ROTATIONS = 15
 
