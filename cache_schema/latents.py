@@ -32,6 +32,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import zarr
 
+from vidihand.conventions import OVERLAY_KINDS
+
 from .artifact import ArtifactError
 
 SCHEMA = "latent_cache"
@@ -41,7 +43,7 @@ INDEX = "index.parquet"
 PROMPT = "prompt_embedding.safetensors"
 CONTROL = "control"
 INACTIVE = "inactive"
-KINDS = ("skeleton", "mesh")
+KINDS = OVERLAY_KINDS  # one latent array per overlay target kind
 LATENT_CHANNELS = 16  # Wan VAE z_dim
 MASK_CHANNELS = 64  # VACE mask: the 8x8 pixel cell of each latent, all "generate"
 DTYPES = ("float32", "float16")

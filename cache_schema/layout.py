@@ -29,6 +29,7 @@ from cache_schema import features as feat
 from cache_schema import latents as lat
 from cache_schema import predictions as preds
 from cache_schema import segments as seg
+from vidihand.conventions import OVERLAY_KINDS
 
 
 @dataclass(frozen=True)
@@ -46,7 +47,7 @@ DECODER = ArtifactSchema("decoder_checkpoint", 1)
 PREDICTIONS = ArtifactSchema(preds.SCHEMA, preds.VERSION)
 
 # The overlay target kinds (`targets/{kind}/`), also the latent names of their VAE encodings.
-TARGET_KINDS = lat.KINDS
+TARGET_KINDS = OVERLAY_KINDS
 
 # Files a training artifact (finetune phase, decoder) holds beside its checkpoints.
 RESULT_FILE = "result.json"  # the finished run: steps, losses, parameter counts, provenance

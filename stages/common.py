@@ -15,8 +15,7 @@ from cache_schema import artifact as art
 from cache_schema.checkpoints import VACE_FILE
 from cache_schema.layout import RunLayout
 from pipeline.stage import PipelineError
-
-MANO_FILES = ("MANO_RIGHT.pkl", "MANO_LEFT.pkl")
+from vidihand.conventions import MANO_FILE_NAMES
 
 
 def hand_model_folder(cfg: dict) -> Path:
@@ -28,7 +27,7 @@ def hand_model_folder(cfg: dict) -> Path:
     """
     hm = cfg["hand_model"]
     folder = Path(hm["path"])
-    if hm.get("kind") == "synthetic" and not all((folder / f).exists() for f in MANO_FILES):
+    if hm.get("kind") == "synthetic" and not all((folder / f).exists() for f in MANO_FILE_NAMES):
         from vidihand.hands.synthetic import write_synthetic_mano
 
         folder.parent.mkdir(parents=True, exist_ok=True)
@@ -37,12 +36,12 @@ def hand_model_folder(cfg: dict) -> Path:
         try:
             os.replace(tmp, folder)
         except OSError:  # another run got there first, or a partial folder exists
-            if not all((folder / f).exists() for f in MANO_FILES):
+            if not all((folder / f).exists() for f in MANO_FILE_NAMES):
                 folder.mkdir(parents=True, exist_ok=True)
-                for f in MANO_FILES:
+                for f in MANO_FILE_NAMES:
                     os.replace(tmp / f, folder / f)
             shutil.rmtree(tmp, ignore_errors=True)
-    missing = [f for f in MANO_FILES if not (folder / f).exists()]
+    missing = [f for f in MANO_FILE_NAMES if not (folder / f).exists()]
     if missing:
         raise PipelineError(
             f"hand_model.path={folder}: missing {missing}. Download the MANO model files (mano.is.tue.mpg.de) "
@@ -54,7 +53,7 @@ def hand_model_folder(cfg: dict) -> Path:
 def hand_model_hash(folder: Path) -> str:
     """Content hash of the MANO pair: part of the provenance of everything computed with it."""
     h = hashlib.sha256()
-    for name in MANO_FILES:
+    for name in MANO_FILE_NAMES:
         h.update((Path(folder) / name).read_bytes())
     return h.hexdigest()
 

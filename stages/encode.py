@@ -19,16 +19,15 @@ from cache_schema import segments as seg
 from pipeline.context import RunContext
 from pipeline.stage import ItemizedStage, PipelineError, Plan, StageStatus, WorkItem, record_done, register
 from stages.common import cached_file_hash, ensure_prompt_embedding, finetune_enabled
+from vidihand.conventions import PATCH_SIZE, latent_size
 
 log = logging.getLogger("pipeline.encode")
-
-VAE_TEMPORAL, VAE_SPATIAL = 4, 8  # Wan VAE compression (DESIGN.md §3)
 
 
 def latent_grid(segment_grid: str) -> str:
     """Segment grid `T×H_pad×W_pad` → latent grid `F_lat×H/8×W/8`."""
     t, h, w = seg.parse_grid(segment_grid)
-    return lat.grid_name((t - 1) // VAE_TEMPORAL + 1, h // VAE_SPATIAL, w // VAE_SPATIAL)
+    return lat.grid_name(*latent_size(t, h, w))
 
 
 def vae_identity(bb: dict) -> dict:
@@ -169,7 +168,7 @@ class EncodeStage(ItemizedStage):
     def actor_payload(self, ctx: RunContext, plan: Plan) -> dict:
         s = self.settings(ctx)
         bb = dict(ctx.cfg["backbone"])
-        patch = (bb.get("transformer") or {}).get("patch_size") or [1, 2, 2]
+        patch = (bb.get("transformer") or {}).get("patch_size") or list(PATCH_SIZE)
         return {
             "backbone": bb,
             "patch_size": list(patch),

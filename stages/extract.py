@@ -25,17 +25,15 @@ from cache_schema import segments as seg
 from pipeline.context import RunContext
 from pipeline.stage import ItemizedStage, PipelineError, Plan, WorkItem, record_done, register
 from stages.common import cached_file_hash, ensure_prompt_embedding, final_vace_checkpoint, finetune_enabled
+from vidihand.conventions import WAN_NUM_LAYERS, token_grid
 
 log = logging.getLogger("pipeline.extract")
-
-VAE_STRIDE = 8  # Wan VAE spatial compression
-PATCH = 2  # transformer spatial patch size: one token per 16×16 pixels
 
 
 def feature_grid(segment_grid: str) -> str:
     """Segment grid `T×H_pad×W_pad` → feature grid `F_lat×H_pat×W_pat` (DESIGN.md §3)."""
     t, h, w = seg.parse_grid(segment_grid)
-    return feat.grid_name((t - 1) // 4 + 1, h // (VAE_STRIDE * PATCH), w // (VAE_STRIDE * PATCH))
+    return feat.grid_name(*token_grid(t, h, w))
 
 
 def sampler_settings(cfg: dict) -> dict:
@@ -131,7 +129,7 @@ class ExtractStage(ItemizedStage):
             cameras = {r["segment_id"]: r for r in store.cameras().to_pylist()}
             splits = s.get("splits")
             num_steps = SamplerSettings.from_dict(sampler_settings(cfg)).num_steps
-            taps = [t.name for t in parse_taps(tap_names(cfg), 30, num_steps)]  # Wan2.1-VACE: 30 blocks
+            taps = [t.name for t in parse_taps(tap_names(cfg), WAN_NUM_LAYERS, num_steps)]
             rows, items, grids = [], [], {}
             seg_grids = seg_meta.extra.get("grids", {})
             for grid in seg_grids:

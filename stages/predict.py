@@ -24,8 +24,7 @@ from cache_schema.checkpoints import MODEL_FILE
 from pipeline.context import RunContext
 from pipeline.stage import ItemizedStage, PipelineError, Plan, WorkItem, record_done, register
 from stages.common import hand_model_folder
-
-SIDES = ("left", "right")  # decoder slot order (DESIGN.md §3)
+from vidihand.conventions import SIDES
 
 
 class PredictStage(ItemizedStage):

@@ -41,3 +41,14 @@ VAE_SPATIAL_STRIDE = 8
 PATCH_SIZE = (1, 2, 2)  # (time, height, width) of a DiT patch in latents: one token per 16 × 16 px
 WAN_NUM_LAYERS = 30  # base DiT blocks of Wan2.1-VACE-1.3B
 VACE_BRANCH_PREFIXES = ("vace_blocks.", "vace_patch_embedding.")  # parameter names of the VACE branch
+
+
+def latent_size(num_frames: int, height: int, width: int) -> tuple[int, int, int]:
+    """(frames, height, width) of a clip's VAE latents: 4k+1 frames -> k+1, 8x smaller in space."""
+    return (num_frames - 1) // VAE_TEMPORAL_STRIDE + 1, height // VAE_SPATIAL_STRIDE, width // VAE_SPATIAL_STRIDE
+
+
+def token_grid(num_frames: int, height: int, width: int) -> tuple[int, int, int]:
+    """(frames, height, width) of a clip's DiT tokens (the feature grid): latents cut into patches."""
+    f, h, w = latent_size(num_frames, height, width)
+    return f // PATCH_SIZE[0], h // PATCH_SIZE[1], w // PATCH_SIZE[2]
