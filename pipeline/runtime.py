@@ -196,6 +196,35 @@ class Runtime:
             for actor in actors:
                 ray.kill(actor)
 
+    # ----------------------------------------------------------------- Ray Train
+
+    def fit(
+        self,
+        loop_fn: Callable[[dict], None],
+        loop_config: dict,
+        num_workers: int,
+        use_gpu: bool,
+        resources_per_worker: dict[str, float],
+        storage_path: str,
+    ) -> Any:
+        """Run `loop_fn(loop_config)` on `num_workers` Ray Train workers (TorchTrainer: one torch
+        process group, gloo on CPUs, NCCL on GPUs); Ray Train keeps its own records under
+        `storage_path/train`. Raises when a worker dies or raises; returns Ray Train's result.
+        """
+        from ray.train import RunConfig, ScalingConfig
+        from ray.train.torch import TorchTrainer
+
+        self.start()
+        trainer = TorchTrainer(
+            loop_fn,
+            train_loop_config=loop_config,
+            scaling_config=ScalingConfig(
+                num_workers=num_workers, use_gpu=use_gpu, resources_per_worker=dict(resources_per_worker)
+            ),
+            run_config=RunConfig(storage_path=str(storage_path), name="train"),
+        )
+        return trainer.fit()
+
     # ----------------------------------------------------------------- progress
 
     def _drain(self, desc: str, pending: dict, total: int, on_done: Callable | None = None) -> list[dict]:

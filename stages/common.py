@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 import shutil
 import tempfile
 from pathlib import Path
 
-from cache_schema import artifact as art
+from pipeline.identity import cached_file_hash  # noqa: F401 — moved; stages still import it from here
 from pipeline.stage import PipelineError
 
 MANO_FILES = ("MANO_RIGHT.pkl", "MANO_LEFT.pkl")
@@ -76,15 +75,3 @@ def ensure_prompt_embedding(backbone_cfg: dict, path: Path) -> Path:
     save_file({"prompt_embeds": embeds.float().contiguous()}, str(tmp))
     os.replace(tmp, path)
     return path
-
-
-def cached_file_hash(path: Path) -> str:
-    """SHA-256 of a large weights file, remembered by (path, size, mtime) across runs."""
-    cache = Path(os.environ.get("VIDIHAND_CACHE", Path.home() / ".cache" / "vidihand")) / "file_hashes.json"
-    stat = path.stat()
-    key = f"{path.resolve()}:{stat.st_size}:{stat.st_mtime_ns}"
-    known = json.loads(cache.read_text()) if cache.exists() else {}
-    if key not in known:
-        known[key] = art.file_sha256(path)
-        art.atomic_write_text(cache, json.dumps(known))
-    return known[key]

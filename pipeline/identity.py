@@ -1,0 +1,57 @@
+"""What determines a model's weights, as provenance: content hashes, never paths.
+
+`backbone_identity` is the frozen backbone's identity that the `finetune` and `extract` stages
+record; `cached_file_hash` hashes a large weights file once per (path, size, mtime).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from cache_schema import artifact as art
+from pipeline.stage import PipelineError
+
+
+def cached_file_hash(path: Path) -> str:
+    """SHA-256 of a large weights file, remembered by (path, size, mtime) across runs."""
+    cache = Path(os.environ.get("VIDIHAND_CACHE", Path.home() / ".cache" / "vidihand")) / "file_hashes.json"
+    stat = path.stat()
+    key = f"{path.resolve()}:{stat.st_size}:{stat.st_mtime_ns}"
+    known = json.loads(cache.read_text()) if cache.exists() else {}
+    if key not in known:
+        known[key] = art.file_sha256(path)
+        art.atomic_write_text(cache, json.dumps(known))
+    return known[key]
+
+
+def backbone_identity(bb: dict) -> dict:
+    """What determines the backbone's weights, without loading a real model: for `tiny`, the
+    seeded configs and the hash of the weights they build; for a folder, the content hashes
+    of its weight files (cached by size and mtime). Never the folder's path."""
+    from vidihand.backbone import build_backbone, check_local_folder
+
+    if bb.get("source") == "tiny":
+        backbone = build_backbone(bb | {"vace_checkpoint": None})
+        ident = {k: v for k, v in backbone.identity().items() if k != "vace_checkpoint_hash"}
+    else:
+        if not bb.get("path"):
+            raise PipelineError("backbone.path is not set: point it at a local diffusers-format Wan2.1-VACE folder")
+        try:
+            folder = check_local_folder(bb["path"])
+        except FileNotFoundError as exc:
+            raise PipelineError(str(exc)) from None
+        weights = sorted(p for sub in ("transformer", "vae") for p in (folder / sub).glob("*.safetensors"))
+        ident = {
+            "source": "folder",
+            "precision": bb.get("precision"),
+            "prompt": bb.get("prompt", ""),
+            "weights": {f"{p.parent.name}/{p.name}": cached_file_hash(p) for p in weights},
+            "configs": {sub: json.loads((folder / sub / "config.json").read_text()) for sub in ("transformer", "vae")},
+        }
+    ckpt = bb.get("vace_checkpoint")
+    if ckpt and not Path(ckpt).exists():
+        raise PipelineError(f"VACE checkpoint {ckpt} does not exist; run stage=finetune or fix extract.vace_checkpoint")
+    ident["vace_checkpoint_sha256"] = art.file_sha256(Path(ckpt)) if ckpt else None
+    return ident
