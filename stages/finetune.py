@@ -6,7 +6,8 @@ under `finetune.phases.NAME` (conf/finetune/{tiny,paper}.yaml). Each phase is it
 from (the previous phase's result), so retraining the joint phase invalidates the mesh phase.
 A finished phase leaves `vace.safetensors` (the VACE branch only) and `result.json`; the last
 phase's file is what `extract` applies (stages/extract.py: backbone_config). A killed run
-resumes from the phase's last checkpoint with the same step count (vidihand/finetune.py).
+resumes from the phase's last checkpoint with the same step count (vidihand/finetune/loop.py).
+The Ray Train skeleton is pipeline/trained.py's.
 """
 
 from __future__ import annotations
@@ -14,24 +15,16 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import sys
-import time
 from pathlib import Path
 
 from cache_schema import artifact as art
-from pipeline.stage import PipelineError, Stage, StageStatus, register
-from stages.encode import finetune_enabled, latents_root
+from cache_schema.checkpoints import VACE_FILE
+from cache_schema.layout import FINETUNE, LOSS_LOG, RESULT_FILE, RunLayout
+from pipeline.identity import backbone_identity
+from pipeline.stage import PipelineError, StageStatus, register
+from pipeline.trained import JsonLinesLog, TrainedStage, TrainingJob, TrainWorker, finetune_enabled
 
-SCHEMA = "vace_finetune"
-VERSION = 1
-RESULT_FILE = "result.json"
-LOOP_RESULT = "loop_result.json"
-LOSS_LOG = "losses.jsonl"
 STRATEGIES = ("ddp", "fsdp")
-
-
-def finetune_root(cfg: dict) -> Path:
-    return Path(cfg["paths"]["root"]) / "finetune"
 
 
 def phase_names(cfg: dict) -> list[str]:
@@ -49,7 +42,7 @@ def phase_names(cfg: dict) -> list[str]:
 def final_checkpoint(cfg: dict) -> Path | None:
     """The VACE branch the finished curriculum leaves (the last phase's), or None without phases."""
     names = phase_names(cfg)
-    return finetune_root(cfg) / names[-1] / "vace.safetensors" if names else None
+    return RunLayout.of(cfg).finetune_phase(names[-1]) / VACE_FILE if names else None
 
 
 def resolved_runtime(cfg: dict) -> dict:
@@ -70,10 +63,11 @@ def resolved_runtime(cfg: dict) -> dict:
     return {"use_gpu": use_gpu, "strategy": strategy, "precision": precision, "gradient_checkpointing": checkpointing}
 
 
-class FinetuneStage(Stage):
+class FinetuneStage(TrainedStage):
     name = "finetune"
     upstream = ("encode",)
     description = "fine-tune the VACE branch on hand overlays (joint, then mesh)"
+    progress_key = "loss"
 
     def upstream_for(self, cfg: dict) -> tuple[str, ...]:
         return self.upstream if finetune_enabled(cfg) else ()
@@ -81,7 +75,7 @@ class FinetuneStage(Stage):
     # ----------------------------------------------------------------- per phase
 
     def phase_settings(self, cfg: dict, name: str):
-        from vidihand.finetune import PhaseSettings
+        from vidihand.finetune.settings import PhaseSettings
 
         try:
             return PhaseSettings.from_dict(cfg["finetune"]["phases"][name])
@@ -97,15 +91,15 @@ class FinetuneStage(Stage):
                 f"finetune.phases.{name}.init_from={parent!r} must name an earlier phase of "
                 f"finetune.order {phase_names(cfg)}"
             )
-        return finetune_root(cfg) / parent / "vace.safetensors"
+        return RunLayout.of(cfg).finetune_phase(parent) / VACE_FILE
 
     def provenance(self, cfg: dict, name: str) -> dict:
         init = self.init_checkpoint(cfg, name)
-        lmeta = art.read_meta(latents_root(cfg))
+        lmeta = art.read_meta(RunLayout.of(cfg).latents)
         runtime = resolved_runtime(cfg)
         return {
-            "schema": SCHEMA,
-            "version": VERSION,
+            "schema": FINETUNE.name,
+            "version": FINETUNE.version,
             "phase": name,
             "backbone": _base_identity(cfg),
             "latents": lmeta.provenance if lmeta else None,
@@ -117,19 +111,13 @@ class FinetuneStage(Stage):
         }
 
     def phase_status(self, cfg: dict, name: str) -> StageStatus:
-        from vidihand.training import STATE_FILE, latest_checkpoint
-
-        out = finetune_root(cfg) / name
         total = self.phase_settings(cfg, name).steps
-        meta = art.read_meta(out)
-        if meta is None:
-            return StageStatus("missing", 0, total, str(out))
-        if meta.provenance != art.stable_hash(self.provenance(cfg, name)):
-            return StageStatus("stale", 0, total, f"{out} was trained with another config or start point")
-        latest = latest_checkpoint(out)
-        step = json.loads((latest / STATE_FILE).read_text())["step"] if latest else 0
-        done = step >= total and (out / RESULT_FILE).exists() and (out / "vace.safetensors").exists()
-        return StageStatus("complete" if done else "partial", step, total, f"{step} of {total} steps")
+        return self.training_status(
+            RunLayout.of(cfg).finetune_phase(name),
+            total,
+            lambda: self.provenance(cfg, name),
+            outputs=(RESULT_FILE, VACE_FILE),
+        )
 
     # ----------------------------------------------------------------- stage
 
@@ -138,7 +126,8 @@ class FinetuneStage(Stage):
             return StageStatus("complete", detail="disabled (finetune.enabled=false)")
         states = [(n, self.phase_status(cfg, n)) for n in phase_names(cfg)]
         done, total = sum(s.done for _, s in states), sum(s.total for _, s in states)
-        detail = ", ".join(f"{n}: {s.state} {s.done}/{s.total}" for n, s in states) + f" -> {finetune_root(cfg)}"
+        detail = ", ".join(f"{n}: {s.state} {s.done}/{s.total}" for n, s in states)
+        detail += f" -> {RunLayout.of(cfg).finetune}"
         if all(s.state == "complete" for _, s in states):
             return StageStatus("complete", done, total, detail)
         if all(s.state == "missing" for _, s in states):
@@ -156,15 +145,13 @@ class FinetuneStage(Stage):
             if status.state == "complete" and not cfg.get("force", False):
                 print(f"finetune: phase {name} complete, skipped")
                 continue
-            self.run_phase(cfg, name, runtime)
+            code = self.run_phase(cfg, name, runtime)
+            if code != 0:
+                return code
         return 0
 
-    def run_phase(self, cfg: dict, name: str, runtime) -> None:
-        from ray.train import RunConfig, ScalingConfig
-        from ray.train.torch import TorchTrainer
-
+    def run_phase(self, cfg: dict, name: str, runtime) -> int:
         s = cfg["finetune"]
-        out = finetune_root(cfg) / name
         init = self.init_checkpoint(cfg, name)
         if init is not None and not init.exists():
             raise PipelineError(
@@ -172,47 +159,36 @@ class FinetuneStage(Stage):
             )
         self._check_data(cfg, name)
         provenance = self.provenance(cfg, name)
-        lock = art.ArtifactLock(out, stale_after_s=float(cfg.get("lock_stale_after_s", 120))).acquire()
-        try:
-            art.open_or_create(out, SCHEMA, VERSION, provenance, force=bool(cfg.get("force", False)))
-            runtime.start()
-            rt = resolved_runtime(cfg)
-            loop_config = {
-                "out_dir": str(out.resolve()),
-                "latents_root": str(latents_root(cfg).resolve()),
+        rt = resolved_runtime(cfg)
+        resources = {"CPU": float(s.get("cpus_per_worker", 1))}
+        if rt["use_gpu"]:
+            resources["GPU"] = 1.0
+        job = TrainingJob(
+            out=RunLayout.of(cfg).finetune_phase(name),
+            schema=FINETUNE,
+            provenance=provenance,
+            loop_config={
+                "latents_root": str(RunLayout.of(cfg).latents.resolve()),
                 "backbone": _plain_backbone(cfg),
                 "settings": provenance["settings"],
                 "init": str(init.resolve()) if init is not None else None,
-                "config_hash": art.stable_hash(provenance),
-                "torch_threads": int(s.get("torch_threads", 1)),
-                "phase": name,
                 **rt,
-            }
-            workers = int(s.get("num_workers", 1))
-            resources = {"CPU": float(s.get("cpus_per_worker", 1))}
-            if rt["use_gpu"]:
-                resources["GPU"] = 1.0
-            trainer = TorchTrainer(
-                train_loop,
-                train_loop_config=loop_config,
-                scaling_config=ScalingConfig(
-                    num_workers=workers, use_gpu=rt["use_gpu"], resources_per_worker=resources
-                ),
-                run_config=RunConfig(storage_path=str((out / "ray_train").resolve()), name="train"),
-            )
-            started = time.time()
-            trainer.fit()  # raises if a worker failed
-            loop = json.loads((out / LOOP_RESULT).read_text())
-            self._publish(out, loop, provenance, workers, time.time() - started)
-        finally:
-            lock.release()
+            },
+            num_workers=int(s.get("num_workers", 1)),
+            use_gpu=rt["use_gpu"],
+            resources_per_worker=resources,
+            torch_threads=int(s.get("torch_threads", 1)),
+            label=f"finetune/{name}",
+        )
+        return self.train(cfg, runtime, job)
 
     def _check_data(self, cfg: dict, name: str) -> None:
         """Refuse, before any worker starts, a phase that has no segment to learn from."""
         from cache_schema import latents as lat
 
         ph = self.phase_settings(cfg, name)
-        index = lat.LatentCache(latents_root(cfg)).index().to_pylist()
+        latents = RunLayout.of(cfg).latents
+        index = lat.LatentCache(latents).index().to_pylist()
         rows = [
             r
             for r in index
@@ -223,16 +199,69 @@ class FinetuneStage(Stage):
             raise PipelineError(
                 f"finetune phase {name}: {len(rows)} {ph.kind} segment(s) of split {ph.split!r}"
                 + (f" in datasets {ph.datasets}" if ph.datasets else "")
-                + f" in {latents_root(cfg)} (it holds (dataset, split) {present}); a phase needs at least "
+                + f" in {latents} (it holds (dataset, split) {present}); a phase needs at least "
                 "batch_size x num_workers. Fine-tuning needs labelled training segments: for unlabelled footage "
                 "pass finetune.enabled=false (and extract.vace_checkpoint=FILE to apply a fine-tuned branch)"
             )
 
-    def _publish(self, out: Path, loop: dict, provenance: dict, workers: int, seconds: float) -> None:
-        """The phase's final VACE branch beside its checkpoints, and its result (loss numbers)."""
-        from vidihand.finetune import VACE_FILE
-        from vidihand.training import latest_checkpoint
+    # ----------------------------------------------------------------- on each worker
 
+    def loop_settings(self, config: dict):
+        from vidihand.finetune.settings import PhaseSettings
+
+        return PhaseSettings.from_dict(config["settings"])
+
+    def scalar_log(self, out_dir: Path) -> JsonLinesLog:
+        return JsonLinesLog(out_dir / LOSS_LOG)
+
+    def worker_loop(self, config: dict, settings, worker: TrainWorker) -> dict:
+        from vidihand.finetune.loop import train_vace_phase
+
+        def wrap(model):
+            if worker.world_size == 1:
+                return model
+            import ray.train.torch
+
+            if config["strategy"] == "fsdp":
+                from diffusers.models.transformers.transformer_wan import WanTransformerBlock
+                from diffusers.models.transformers.transformer_wan_vace import WanVACETransformerBlock
+                from torch.distributed.fsdp.wrap import ModuleWrapPolicy
+
+                # One FSDP unit per block; use_orig_params because frozen and trainable tensors share units.
+                kwargs = {
+                    "use_orig_params": True,
+                    "auto_wrap_policy": ModuleWrapPolicy({WanTransformerBlock, WanVACETransformerBlock}),
+                }
+                return ray.train.torch.prepare_model(
+                    model, move_to_device=False, parallel_strategy="fsdp", parallel_strategy_kwargs=kwargs
+                )
+            return ray.train.torch.prepare_model(model, move_to_device=False, parallel_strategy="ddp")
+
+        return train_vace_phase(
+            worker.out_dir,
+            config["backbone"],
+            config["latents_root"],
+            settings,
+            worker.config_hash,
+            init_checkpoint=config["init"],
+            rank=worker.rank,
+            world_size=worker.world_size,
+            device=worker.device,
+            precision=config["precision"],
+            gradient_checkpointing=config["gradient_checkpointing"],
+            wrap_model=wrap,
+            barrier=worker.barrier,
+            log=worker.log,
+            after_checkpoint=worker.after_checkpoint,
+        )
+
+    # ----------------------------------------------------------------- on the driver
+
+    def publish(self, cfg: dict, job: TrainingJob, loop: dict, seconds: float) -> None:
+        """The phase's final VACE branch beside its checkpoints, and its result (loss numbers)."""
+        from vidihand.training.checkpoint import latest_checkpoint
+
+        out, provenance = job.out, job.provenance
         final = out / VACE_FILE
         tmp = final.with_name(f".{final.name}.tmp{os.getpid()}")
         shutil.copyfile(latest_checkpoint(out) / VACE_FILE, tmp)
@@ -241,7 +270,7 @@ class FinetuneStage(Stage):
         body = {
             "phase": provenance["phase"],
             "steps": loop["step"],
-            "world_size": workers,
+            "world_size": job.num_workers,
             "seconds": seconds,
             "kind": provenance["settings"]["kind"],
             "probe_loss_start": loop.get("probe_start"),
@@ -251,7 +280,7 @@ class FinetuneStage(Stage):
             "last_logged": logged[-1] if logged else None,
             "parameters": loop["parameters"],
             "vace_sha256": art.file_sha256(final),
-            "provenance": art.stable_hash(provenance),
+            "provenance": job.config_hash,
         }
         art.atomic_write_text(out / RESULT_FILE, json.dumps(body, indent=1))
         print(
@@ -273,8 +302,6 @@ def _plain_backbone(cfg: dict) -> dict:
 
 def _base_identity(cfg: dict) -> dict:
     """The frozen base model's identity (extract's, without any VACE checkpoint), computed once per config."""
-    from stages.extract import backbone_identity
-
     bb = _plain_backbone(cfg)
     key = art.stable_hash(bb)
     if key not in _IDENTITY:
@@ -293,73 +320,6 @@ def _read_losses(out: Path) -> list[dict]:
             entry = json.loads(line)
             by_step[entry["step"]] = entry
     return [by_step[k] for k in sorted(by_step)]
-
-
-def train_loop(config: dict) -> None:
-    """Runs on every Ray Train worker."""
-    import ray.train
-    import ray.train.torch
-    import torch
-    import torch.distributed as dist
-    from tqdm import tqdm
-
-    from vidihand.finetune import PhaseSettings, train_vace_phase
-
-    torch.set_num_threads(max(1, config["torch_threads"]))
-    ctx = ray.train.get_context()
-    rank, world = ctx.get_world_rank(), ctx.get_world_size()
-    settings = PhaseSettings.from_dict(config["settings"])
-    out = Path(config["out_dir"])
-    bar = (
-        tqdm(total=settings.steps, desc=f"finetune/{config['phase']}", unit="step", file=sys.stderr, mininterval=1.0)
-        if rank == 0
-        else None
-    )
-
-    def log(step: int, scalars: dict) -> None:
-        with open(out / LOSS_LOG, "a") as fh:
-            fh.write(json.dumps({"step": step, **scalars}) + "\n")
-        bar.n = step
-        bar.set_postfix(loss=f"{scalars['loss']:.4f}")
-        bar.refresh()
-
-    def wrap(model):
-        if world == 1:
-            return model
-        if config["strategy"] == "fsdp":
-            from diffusers.models.transformers.transformer_wan import WanTransformerBlock
-            from diffusers.models.transformers.transformer_wan_vace import WanVACETransformerBlock
-            from torch.distributed.fsdp.wrap import ModuleWrapPolicy
-
-            # One FSDP unit per block; use_orig_params because frozen and trainable tensors share units.
-            kwargs = {
-                "use_orig_params": True,
-                "auto_wrap_policy": ModuleWrapPolicy({WanTransformerBlock, WanVACETransformerBlock}),
-            }
-            return ray.train.torch.prepare_model(
-                model, move_to_device=False, parallel_strategy="fsdp", parallel_strategy_kwargs=kwargs
-            )
-        return ray.train.torch.prepare_model(model, move_to_device=False, parallel_strategy="ddp")
-
-    result = train_vace_phase(
-        out,
-        config["backbone"],
-        config["latents_root"],
-        settings,
-        config["config_hash"],
-        init_checkpoint=config["init"],
-        rank=rank,
-        world_size=world,
-        device=ray.train.torch.get_device(),
-        precision=config["precision"],
-        gradient_checkpointing=config["gradient_checkpointing"],
-        wrap_model=wrap,
-        barrier=(dist.barrier if world > 1 else (lambda: None)),
-        log=log,
-    )
-    if rank == 0:
-        bar.close()
-        art.atomic_write_text(out / LOOP_RESULT, json.dumps(result))
 
 
 register(FinetuneStage())

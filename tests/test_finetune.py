@@ -16,6 +16,7 @@ from safetensors.torch import load_file
 
 from cache_schema import artifact as art
 from cache_schema import latents as lat
+from cache_schema.checkpoints import STATE_FILE, VACE_FILE
 from vidihand.backbone import (
     TINY_BACKBONE,
     VACE_BRANCH_PREFIXES,
@@ -24,18 +25,11 @@ from vidihand.backbone import (
     prompt_embeddings,
     vace_branch_parameter_names,
 )
-from vidihand.finetune import (
-    VACE_FILE,
-    LatentEncoder,
-    PhaseSettings,
-    load_vae,
-    loss_weights,
-    parameter_counts,
-    train_vace_phase,
-    trainable_vace_parameters,
-    training_sigmas,
-)
-from vidihand.training import STATE_FILE, latest_checkpoint
+from vidihand.backbone.vae import LatentEncoder, load_vae
+from vidihand.finetune.loop import parameter_counts, train_vace_phase, trainable_vace_parameters
+from vidihand.finetune.objective import loss_weights, training_sigmas
+from vidihand.finetune.settings import PhaseSettings
+from vidihand.training.checkpoint import latest_checkpoint
 
 
 @pytest.fixture(autouse=True)
@@ -63,7 +57,7 @@ def test_trainable_set_is_exactly_the_vace_branch():
     assert sum(p.numel() for p in params) == parameter_counts(transformer)["trainable"] == 224_576
     assert parameter_counts(transformer)["frozen"] == 412_704
 
-    # The real Wan2.1-VACE-1.3B from its config alone (meta device, no weights): wan_vace.md §1.2.
+    # The real Wan2.1-VACE-1.3B from its config alone (meta device, no weights): its published parameter split.
     with torch.device("meta"):
         real = WanVACETransformer3DModel(**WAN2_1_VACE_1_3B_TRANSFORMER)
     assert parameter_counts(real) == {"trainable": 734_975_232, "frozen": 1_418_996_800}
@@ -77,7 +71,7 @@ def test_training_grid_and_wan_loss_weight():
     weights = loss_weights(sigmas, "wan")
     assert weights.mean().item() == pytest.approx(1.0, abs=1e-5)  # normalised over the grid
     assert weights[0].item() == 0.0  # t = 1000: pure noise carries no weight
-    # The bell of DiffSynth's Wan trainer (wan_vace.md §5.1): ≈2.08 at t=500, ≈1.66 at t=702.
+    # The bell of DiffSynth's Wan trainer (docs/paper_map.md): ≈2.08 at t=500, ≈1.66 at t=702.
     probe = loss_weights(torch.tensor([0.5, 0.702]), "wan")
     assert probe[0].item() == pytest.approx(2.08, abs=0.01) and probe[1].item() == pytest.approx(1.66, abs=0.01)
     assert torch.equal(loss_weights(sigmas, "none"), torch.ones(1000))
@@ -217,7 +211,7 @@ def test_finetune_stage_resumes_after_a_kill_and_extract_applies_its_checkpoint(
     refused = run_cli("run", "stage=extract", *args)
     assert refused.returncode == 2 and "needs the output of stage 'finetune'" in refused.stderr
 
-    killed = run_cli("run", "stage=finetune", *args, env={"VIDIHAND_CRASH_AT_STEP": "1"})
+    killed = run_cli("run", "stage=finetune", *args, "+faults.crash_at_step=1")
     assert killed.returncode != 0
     joint = root / "finetune" / "joint"
     assert json.loads((latest_checkpoint(joint) / STATE_FILE).read_text())["step"] == 1

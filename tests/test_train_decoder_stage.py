@@ -12,7 +12,7 @@ from conftest import run_cli
 from safetensors.torch import load_file
 
 from cache_schema import tables
-from vidihand.training import latest_checkpoint
+from vidihand.training.checkpoint import latest_checkpoint
 
 SMALL = [
     "dataset.kwargs.num_sequences=4",
@@ -102,7 +102,7 @@ def test_killed_training_resumes_at_its_step_with_identical_parameters(cache, tm
     assert run_cli("run", "stage=train_decoder", f"paths.root={straight}", *SMALL).returncode == 0
 
     killed = copy_of(cache, tmp_path, "killed")
-    died = run_cli("run", "stage=train_decoder", f"paths.root={killed}", *SMALL, env={"VIDIHAND_CRASH_AT_STEP": "4"})
+    died = run_cli("run", "stage=train_decoder", f"paths.root={killed}", *SMALL, "+faults.crash_at_step=4")
     assert died.returncode != 0
     state = json.loads((latest_checkpoint(killed / "decoders" / "L15_s2") / "state.json").read_text())
     assert state["step"] == 4

@@ -91,7 +91,7 @@ class HandDecoder(nn.Module):
         intrinsics: [B, 4] (fx, fy, cx, cy) of the padded frames.
         num_frames: T, must be 4 (F_lat - 1) + 1 (default: that value).
         solve_mask: [B, T, 2, 21] training gate of the in-plane solve (M^dir from ground
-            truth, see vidihand.losses.training_solve_mask). None at inference: the gate is
+            truth, see vidihand.decoder.losses.training_solve_mask). None at inference: the gate is
             then computed from predictions (anchor in the image, z_j > 0.05 m).
         image_size: [B, 2] unpadded (width, height) in pixels bounding the inference gate;
             default: the padded frame.

@@ -1,0 +1,314 @@
+"""The trained-stage contract: stages whose artifact one library training loop makes, on Ray Train.
+
+`train_decoder` trains one decoder per tap, `finetune` one VACE branch per curriculum phase; each
+training run is a `TrainingJob` (its artifact folder, schema, provenance, a plain loop config and
+the workers it runs on). A `TrainedStage` implements only what differs between them:
+
+    loop_settings(config)                   on each worker: the loop's settings, from the loop config
+    worker_loop(config, settings, worker)   on each worker: run the library loop, return its result
+    scalar_log(out_dir)                     rank 0's sink for logged scalars (default: none)
+    publish(cfg, job, loop, seconds)        on the driver, once the fit is over: result.json etc.
+
+and the base owns the rest: the writer lock and `open_or_create`, the status (the newest
+checkpoint's step against the total, and the result files), `Runtime.fit`, rank 0's progress bar,
+reading `loop_result.json` back, the fault callbacks of tests (`+faults.crash_at_step=N`,
+pipeline/faults.py), and one failure path: a fit that fails (a worker died or raised) prints what
+is kept and the command that resumes, and the stage returns exit code 1.
+"""
+
+from __future__ import annotations
+
+import json
+import shlex
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from cache_schema import artifact as art
+from cache_schema.checkpoints import CHECKPOINTS, step_folder_name
+from cache_schema.layout import LOOP_RESULT, RAY_TRAIN_DIR, RESULT_FILE, ArtifactSchema
+from pipeline import faults
+from pipeline.stage import PipelineError, Stage, StageStatus
+
+
+def finetune_enabled(cfg: dict) -> bool:
+    """Whether this config fine-tunes the VACE branch (`finetune.enabled`): the finetune stage runs,
+    and the stages around it (encode feeds it, extract applies its result) follow."""
+    return bool((cfg.get("finetune") or {}).get("enabled", False))
+
+
+@dataclass
+class TrainingJob:
+    """One training run: the artifact it builds and how its loop runs."""
+
+    out: Path  # the artifact folder
+    schema: ArtifactSchema
+    provenance: dict
+    loop_config: dict  # plain values the stage's worker_loop reads (never Hydra objects)
+    num_workers: int
+    use_gpu: bool
+    resources_per_worker: dict[str, float]
+    torch_threads: int  # intra-op threads per worker
+    label: str  # the progress bar's title
+
+    @property
+    def config_hash(self) -> str:
+        return art.stable_hash(self.provenance)
+
+
+@dataclass
+class TrainWorker:
+    """What a stage's worker loop gets on each Ray Train rank: pass these to the library loop."""
+
+    rank: int
+    world_size: int
+    device: Any
+    out_dir: Path
+    config_hash: str
+    log: Callable[[int, dict], None]  # rank 0: the scalar log and the progress bar
+    barrier: Callable[[], None]
+    after_checkpoint: Callable[[int], None]
+
+
+class ScalarLog:
+    """Rank 0's sink for the scalars a loop logs; this one keeps nothing."""
+
+    def write(self, step: int, scalars: dict) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+class JsonLinesLog(ScalarLog):
+    """One JSON line per logged step, appended (a resumed run appends to the same file)."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+
+    def write(self, step: int, scalars: dict) -> None:
+        with open(self.path, "a") as fh:
+            fh.write(json.dumps({"step": step, **scalars}) + "\n")
+
+
+class TensorBoardLog(ScalarLog):
+    """TensorBoard scalars in a folder."""
+
+    def __init__(self, folder: Path):
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.writer = SummaryWriter(str(folder))
+
+    def write(self, step: int, scalars: dict) -> None:
+        for key, value in scalars.items():
+            self.writer.add_scalar(key, value, step)
+
+    def close(self) -> None:
+        self.writer.close()
+
+
+class TrainedStage(Stage):
+    """A stage that runs a library training loop on Ray Train (see the module docstring)."""
+
+    progress_key: str = "loss"  # the logged scalar the progress bar shows
+
+    # -- to implement: on each worker ---------------------------------------------------
+    def loop_settings(self, config: dict):
+        """The loop's settings (a vidihand.training.LoopSettings) from the job's loop config."""
+        raise NotImplementedError
+
+    def worker_loop(self, config: dict, settings, worker: TrainWorker) -> dict:
+        """Run the library loop on this rank; rank 0's return value becomes `loop_result.json`."""
+        raise NotImplementedError
+
+    def scalar_log(self, out_dir: Path) -> ScalarLog:
+        return ScalarLog()
+
+    # -- to implement: on the driver ----------------------------------------------------
+    def publish(self, cfg: dict, job: TrainingJob, loop: dict, seconds: float) -> None:
+        """After a finished fit: write the artifact's results from the loop's result."""
+        raise NotImplementedError
+
+    # -- shared -------------------------------------------------------------------------
+    def training_status(
+        self,
+        out: Path,
+        total: int,
+        provenance: Callable[[], dict],
+        outputs: tuple[str, ...] = (RESULT_FILE,),
+        stale_on_error: bool = False,
+    ) -> StageStatus:
+        """One training artifact: missing, stale, partial (step of total) or complete.
+
+        Args:
+            out: The artifact folder.
+            total: The steps a finished run has trained.
+            provenance: Computes the provenance this config expects.
+            outputs: Files a finished run leaves in `out` (besides its checkpoints).
+            stale_on_error: Report a PipelineError of `provenance` (an upstream that does not
+                hold what this config needs) as a stale artifact instead of raising it.
+        """
+        from vidihand.training.checkpoint import checkpoint_step
+
+        meta = art.read_meta(out)
+        if meta is None:
+            return StageStatus("missing", 0, total, str(out))
+        try:
+            expected = art.stable_hash(provenance())
+        except PipelineError as exc:
+            if not stale_on_error:
+                raise
+            return StageStatus("stale", 0, total, str(exc))
+        if meta.provenance != expected:
+            return StageStatus("stale", 0, total, f"{out} was trained with another config")
+        step = checkpoint_step(out)
+        done = step >= total and all((out / name).exists() for name in outputs)
+        return StageStatus("complete" if done else "partial", step, total, f"{step} of {total} steps, {out}")
+
+    def train(self, cfg: dict, runtime, job: TrainingJob) -> int:
+        """Build (or resume) one training artifact; returns 0, or 1 when the fit failed."""
+        lock = art.ArtifactLock(job.out, stale_after_s=float(cfg.get("lock_stale_after_s", 120))).acquire()
+        try:
+            art.open_or_create(
+                job.out, job.schema.name, job.schema.version, job.provenance, force=bool(cfg.get("force", False))
+            )
+            runtime.start()
+            config = {
+                "loop": job.loop_config,
+                "out_dir": str(job.out.resolve()),
+                "config_hash": job.config_hash,
+                "torch_threads": job.torch_threads,
+                "label": job.label,
+            }
+            started = time.time()
+            try:
+                runtime.fit(
+                    _train_loop_per_worker(self, self.after_checkpoint(cfg)),
+                    config,
+                    job.num_workers,
+                    job.use_gpu,
+                    job.resources_per_worker,
+                    str((job.out / RAY_TRAIN_DIR).resolve()),
+                )
+            except Exception as exc:  # a worker died or raised: the checkpoints up to then are kept
+                print(self.failure_message(cfg, job, exc), file=sys.stderr)
+                return 1
+            # Rank 0 left its final numbers beside the checkpoints (Ray Train keeps metrics only
+            # with checkpoints, and ours live in the artifact, not in Ray's storage).
+            loop = json.loads((job.out / LOOP_RESULT).read_text())
+            self.publish(cfg, job, loop, time.time() - started)
+            return 0
+        finally:
+            lock.release()
+
+    def after_checkpoint(self, cfg: dict) -> Callable[[int], None]:
+        """What every rank calls after each checkpoint: a test's crash (`faults.crash_at_step`), else nothing."""
+        step = (cfg.get("faults") or {}).get("crash_at_step")
+        return faults.crash_at_step(step) if step is not None else _carry_on
+
+    def failure_message(self, cfg: dict, job: TrainingJob, exc: Exception) -> str:
+        """One paragraph: what failed, what the artifact keeps, the command that resumes."""
+        from vidihand.training.checkpoint import checkpoint_step
+
+        lines = str(exc).strip().splitlines()
+        last = lines[-1] if lines else ""
+        if len(last) > 200:  # Ray's explanations of a dead worker run on: its first sentence says it
+            last = last.split(". ")[0].rstrip(".")
+        reason = f"{type(exc).__name__}: {last}" if last else type(exc).__name__
+        step = checkpoint_step(job.out)
+        if step:
+            kept = f"it keeps the checkpoints up to step {step} ({job.out / CHECKPOINTS / step_folder_name(step)})"
+        else:
+            kept = "no checkpoint was written yet, so a rerun starts at step 0"
+        return (
+            f"{self.name}: training failed ({reason}). The artifact {job.out} is left as it is: {kept}. "
+            f"Resume with: {self.resume_command(cfg)}"
+        )
+
+    def resume_command(self, cfg: dict) -> str:
+        """`python -m pipeline run stage=NAME` with this job's overrides (less any test fault)."""
+        overrides = _job_overrides()
+        if overrides is None:
+            return f"python -m pipeline run stage={self.name} (with the same overrides as this run)"
+        kept = [o for o in overrides if _override_key(o) != "stage" and _override_key(o).split(".")[0] != "faults"]
+        return " ".join(["python -m pipeline run", f"stage={self.name}", *map(shlex.quote, kept)])
+
+
+# --------------------------------------------------------------------------- worker side
+
+
+def _carry_on(step: int) -> None:
+    """The after-checkpoint callback of a run without faults."""
+
+
+def _train_loop_per_worker(stage: TrainedStage, after_checkpoint: Callable[[int], None]) -> Callable[[dict], None]:
+    def train_loop(config: dict) -> None:
+        _run_worker(stage, after_checkpoint, config)
+
+    return train_loop
+
+
+def _run_worker(stage: TrainedStage, after_checkpoint: Callable[[int], None], config: dict) -> None:
+    """Runs on every Ray Train worker: the stage's loop, with rank 0's scalar log and progress bar."""
+    import ray.train
+    import ray.train.torch
+    import torch
+    import torch.distributed as dist
+    from tqdm import tqdm
+
+    torch.set_num_threads(max(1, config["torch_threads"]))
+    ctx = ray.train.get_context()
+    rank, world = ctx.get_world_rank(), ctx.get_world_size()
+    settings = stage.loop_settings(config["loop"])
+    out = Path(config["out_dir"])
+    sink = bar = None
+    if rank == 0:
+        sink = stage.scalar_log(out)
+        bar = tqdm(total=settings.steps, desc=config["label"], unit="step", file=sys.stderr, mininterval=1.0)
+
+    def log(step: int, scalars: dict) -> None:
+        sink.write(step, scalars)
+        bar.n = step
+        bar.set_postfix(loss=f"{scalars[stage.progress_key]:.4f}")
+        bar.refresh()
+
+    def no_barrier() -> None:
+        pass
+
+    worker = TrainWorker(
+        rank=rank,
+        world_size=world,
+        device=ray.train.torch.get_device(),
+        out_dir=out,
+        config_hash=config["config_hash"],
+        log=log,
+        barrier=dist.barrier if world > 1 else no_barrier,
+        after_checkpoint=after_checkpoint,
+    )
+    result = stage.worker_loop(config["loop"], settings, worker)
+    if rank == 0:
+        sink.close()
+        bar.close()
+        art.atomic_write_text(out / LOOP_RESULT, json.dumps(result))
+
+
+# --------------------------------------------------------------------------- the resume command
+
+
+def _job_overrides() -> list[str] | None:
+    """The Hydra overrides of the running job (in a sweep: this job's), or None outside the CLI."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+    except ImportError:
+        return None
+    if not HydraConfig.initialized():
+        return None
+    return list(HydraConfig.get().overrides.task)
+
+
+def _override_key(override: str) -> str:
+    """`+faults.crash_at_step=3` -> `faults.crash_at_step`."""
+    return override.split("=", 1)[0].lstrip("+~")

@@ -1,0 +1,43 @@
+"""Hand-overlay fine-tuning of the VACE branch (paper §3.2, Stage 1a / 1b), free of Ray and Hydra.
+
+Modules: `settings` (PhaseSettings: one curriculum phase), `objective` (rectified-flow matching:
+training sigmas, loss weights, the loss, the probe loss), `data` (LatentBatches from the latent
+cache), `distributed` (FSDP state gathering and loading), `loop` (train_vace_phase, the trainable
+set). `load_vae` and `LatentEncoder` live in vidihand.backbone.vae; they are re-exported here
+while stages/encode.py still imports them from this package.
+"""
+
+from vidihand.backbone.vae import LatentEncoder, load_vae
+from vidihand.finetune.data import LatentBatches
+from vidihand.finetune.loop import parameter_counts, train_vace_phase, trainable_vace_parameters
+from vidihand.finetune.objective import (
+    LOSS_WEIGHTINGS,
+    PROBE_SIGMAS,
+    TIMESTEP_SCHEMES,
+    flow_matching_loss,
+    loss_weights,
+    probe_loss,
+    sample_sigmas,
+    step_generator,
+    training_sigmas,
+)
+from vidihand.finetune.settings import PhaseSettings
+
+__all__ = [
+    "LOSS_WEIGHTINGS",
+    "PROBE_SIGMAS",
+    "TIMESTEP_SCHEMES",
+    "LatentBatches",
+    "LatentEncoder",
+    "PhaseSettings",
+    "flow_matching_loss",
+    "load_vae",
+    "loss_weights",
+    "parameter_counts",
+    "probe_loss",
+    "sample_sigmas",
+    "step_generator",
+    "train_vace_phase",
+    "trainable_vace_parameters",
+    "training_sigmas",
+]

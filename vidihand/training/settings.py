@@ -1,0 +1,50 @@
+"""The settings every training loop shares: schedule, cadence, seed and the data it reads.
+
+Each loop subclasses `LoopSettings` with its own defaults and fields (the decoder's
+`TrainSettings`, the fine-tune's `PhaseSettings`). `from_dict` is strict: a key that is not a
+field is an error naming it, so a typo in a config never trains with a silent default.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, fields
+from typing import Any, ClassVar, Self
+
+
+@dataclass(kw_only=True)
+class LoopSettings:
+    """Fields without a default here are set by each loop's subclass."""
+
+    label: ClassVar[str] = "training settings"  # how an unknown-key error names these settings
+
+    steps: int
+    batch_size: int  # per rank
+    lr: float
+    weight_decay: float = 0.01
+    warmup_steps: int
+    min_lr_ratio: float = 0.0
+    grad_clip: float = 1.0  # 0: no clipping
+    checkpoint_every: int
+    log_every: int
+    seed: int = 0
+    split: str = "train"
+    dataset_weights: dict | None = None  # e.g. {arctic: 0.283, hot3d: 0.717}; None: segment-proportional
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any] | None) -> Self:
+        """Settings from a config mapping; unknown keys and invalid values raise ValueError."""
+        values = dict(values or {})
+        known = sorted(f.name for f in fields(cls))
+        unknown = set(values) - set(known)
+        if unknown:
+            raise ValueError(f"unknown {cls.label} {sorted(unknown)}; known: {known}")
+        settings = cls(**values)
+        settings.check()
+        return settings
+
+    def check(self) -> None:
+        """Raise ValueError for a value out of its range (subclasses check their own fields)."""
+
+    def to_dict(self) -> dict:
+        return asdict(self)
