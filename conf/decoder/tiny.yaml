@@ -17,4 +17,4 @@ train:
   split: train
   dataset_weights: null   # null: every segment once per epoch; {arctic: 0.283, hot3d: 0.717} for a mix
   loader_workers: 0
-  losses: {}              # LossConfig overrides, e.g. {disable: [accel]} for the loss ablation
+  losses: {}              # LossConfig overrides, e.g. {disable: [acc]} for the loss ablation
