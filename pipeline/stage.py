@@ -22,6 +22,7 @@ from pathlib import Path
 
 from cache_schema import artifact as art
 from cache_schema.layout import ArtifactSchema
+from pipeline import faults
 from pipeline.context import RunContext
 
 log = logging.getLogger("pipeline")
@@ -266,8 +267,8 @@ class ItemizedStage(Stage):
 
     def _execute(self, ctx: RunContext, plan: Plan, todo: list[WorkItem], runtime) -> list[dict]:
         settings = self.settings(ctx)
-        faults = dict(ctx.cfg.get("faults") or {})  # test-only fault injection (pipeline/faults.py)
-        payloads = [dict(p, faults=faults) if faults else p for p in self.payloads(ctx, plan, todo)]
+        injected = dict(ctx.cfg.get("faults") or {})  # test-only fault injection (pipeline/faults.py)
+        payloads = [dict(p, faults=injected) if injected else p for p in self.payloads(ctx, plan, todo)]
         num_cpus = float(settings.get("num_cpus", 1))
         num_gpus = float(settings.get("num_gpus", 0))
         if self.actor_setup:
@@ -308,13 +309,5 @@ def record_done(payload: dict, root: str | Path, item_id: str, checksum: str, in
     A test may ask (config `faults.crash_after_data`, carried in the payload) for the worker to
     die right here, between data and record, as `kill -9` would.
     """
-    crash_before_record(payload.get("faults"), item_id)
+    faults.crash_before_record(payload.get("faults"), item_id)
     art.write_done(root, item_id, checksum, info)
-
-
-def crash_before_record(faults: dict | None, item_id: str) -> None:
-    target = (faults or {}).get("crash_after_data")
-    if target and str(target) in item_id:
-        import os
-
-        os._exit(137)  # what kill -9 would leave behind: data on disk, no completion record

@@ -4,14 +4,11 @@ embedding, and how the fine-tune curriculum is configured (which `encode`, `fine
 
 from __future__ import annotations
 
-import hashlib
-import json
 import os
 import shutil
 import tempfile
 from pathlib import Path
 
-from cache_schema import artifact as art
 from cache_schema.checkpoints import VACE_FILE
 from cache_schema.layout import RunLayout
 from pipeline.stage import PipelineError
@@ -50,14 +47,6 @@ def hand_model_folder(cfg: dict) -> Path:
     return folder
 
 
-def hand_model_hash(folder: Path) -> str:
-    """Content hash of the MANO pair: part of the provenance of everything computed with it."""
-    h = hashlib.sha256()
-    for name in MANO_FILE_NAMES:
-        h.update((Path(folder) / name).read_bytes())
-    return h.hexdigest()
-
-
 def ensure_prompt_embedding(backbone_cfg: dict, path: Path) -> Path:
     """The fixed prompt embedding, computed once and stored at `path` (fine-tuning and
     extraction must condition on the same one): a seeded tensor for `backbone=tiny`, the
@@ -79,18 +68,6 @@ def ensure_prompt_embedding(backbone_cfg: dict, path: Path) -> Path:
     save_file({"prompt_embeds": embeds.float().contiguous()}, str(tmp))
     os.replace(tmp, path)
     return path
-
-
-def cached_file_hash(path: Path) -> str:
-    """SHA-256 of a large weights file, remembered by (path, size, mtime) across runs."""
-    cache = Path(os.environ.get("VIDIHAND_CACHE", Path.home() / ".cache" / "vidihand")) / "file_hashes.json"
-    stat = path.stat()
-    key = f"{path.resolve()}:{stat.st_size}:{stat.st_mtime_ns}"
-    known = json.loads(cache.read_text()) if cache.exists() else {}
-    if key not in known:
-        known[key] = art.file_sha256(path)
-        art.atomic_write_text(cache, json.dumps(known))
-    return known[key]
 
 
 def finetune_enabled(cfg: dict) -> bool:

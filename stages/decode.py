@@ -20,9 +20,10 @@ from cache_schema import artifact as art
 from cache_schema import layout, tables
 from cache_schema import segments as seg
 from pipeline.context import RunContext
+from pipeline.identity import hand_model_hash
 from pipeline.runtime import resolve
 from pipeline.stage import ItemizedStage, PipelineError, Plan, WorkItem, record_done, register
-from stages.common import hand_model_folder, hand_model_hash
+from stages.common import hand_model_folder
 from vidihand.sources import preprocess as pre
 from vidihand.sources.base import SequenceInfo, Source, SourceError
 

@@ -17,8 +17,9 @@ from cache_schema import latents as lat
 from cache_schema import layout
 from cache_schema import segments as seg
 from pipeline.context import RunContext
-from pipeline.stage import ItemizedStage, PipelineError, Plan, StageStatus, WorkItem, record_done, register
-from stages.common import cached_file_hash, ensure_prompt_embedding, finetune_enabled
+from pipeline.identity import vae_identity
+from pipeline.stage import ItemizedStage, Plan, StageStatus, WorkItem, record_done, register
+from stages.common import ensure_prompt_embedding, finetune_enabled
 from vidihand.conventions import PATCH_SIZE, latent_size
 
 log = logging.getLogger("pipeline.encode")
@@ -28,39 +29,6 @@ def latent_grid(segment_grid: str) -> str:
     """Segment grid `T×H_pad×W_pad` → latent grid `F_lat×H/8×W/8`."""
     t, h, w = seg.parse_grid(segment_grid)
     return lat.grid_name(*latent_size(t, h, w))
-
-
-def vae_identity(bb: dict) -> dict:
-    """What determines the latents' bytes: the VAE (weights + config), never a path. The prompt is
-    recorded too, since its embedding is stored beside the latents."""
-    if bb.get("source") == "tiny":
-        from vidihand.backbone import TINY_TRANSFORMER, tensors_hash
-        from vidihand.finetune import load_vae
-
-        vae = load_vae(bb)
-        return {
-            "source": "tiny",
-            "seed": int(bb.get("seed", 0)),
-            "vae_config": {k: v for k, v in dict(vae.config).items() if not k.startswith("_")},  # `_` keys: set order
-            "vae_weights": tensors_hash(vae.state_dict()),
-            "text": bb.get("text"),
-            "text_dim": int((bb.get("transformer") or TINY_TRANSFORMER)["text_dim"]),
-        }
-    from vidihand.backbone import check_local_folder
-
-    if not bb.get("path"):
-        raise PipelineError("backbone.path is not set: point it at a local diffusers-format Wan2.1-VACE folder")
-    try:
-        folder = check_local_folder(bb["path"], components=("vae",))
-    except FileNotFoundError as exc:
-        raise PipelineError(str(exc)) from None
-    weights = sorted((folder / "vae").glob("*.safetensors"))
-    return {
-        "source": "folder",
-        "prompt": bb.get("prompt", ""),
-        "vae_weights": {p.name: cached_file_hash(p) for p in weights},
-        "vae_config": (folder / "vae" / "config.json").read_text(),
-    }
 
 
 class EncodeStage(ItemizedStage):
@@ -200,7 +168,7 @@ def setup_actor(payload: dict):
     """Load the VAE once per actor (GPU when this actor was given one)."""
     import torch
 
-    from vidihand.finetune import LatentEncoder, load_vae
+    from vidihand.backbone.vae import LatentEncoder, load_vae
 
     torch.set_num_threads(max(1, payload["torch_threads"]))
     device = "cuda" if payload["num_gpus"] > 0 and torch.cuda.is_available() else "cpu"

@@ -21,8 +21,9 @@ from cache_schema import tables
 from cache_schema.layout import COMPARISON_FILE, METRICS_FILE
 from cache_schema.segments import CAMERAS, HANDS
 from pipeline.context import RunContext
+from pipeline.identity import hand_model_hash
 from pipeline.stage import PipelineError, Stage, StageStatus, register
-from stages.common import hand_model_folder, hand_model_hash
+from stages.common import hand_model_folder
 
 
 def _explicit(settings: dict) -> bool:

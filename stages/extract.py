@@ -9,7 +9,6 @@ into the segment's shard, and only a small manifest returns to the driver.
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from collections import defaultdict
@@ -23,8 +22,9 @@ from cache_schema import features as feat
 from cache_schema import layout
 from cache_schema import segments as seg
 from pipeline.context import RunContext
-from pipeline.stage import ItemizedStage, PipelineError, Plan, WorkItem, record_done, register
-from stages.common import cached_file_hash, ensure_prompt_embedding, final_vace_checkpoint, finetune_enabled
+from pipeline.identity import backbone_identity
+from pipeline.stage import ItemizedStage, Plan, WorkItem, record_done, register
+from stages.common import ensure_prompt_embedding, final_vace_checkpoint, finetune_enabled
 from vidihand.conventions import WAN_NUM_LAYERS, token_grid
 
 log = logging.getLogger("pipeline.extract")
@@ -67,37 +67,6 @@ def backbone_config(cfg: dict) -> dict:
         ckpt = str(final) if final is not None else None
     bb["vace_checkpoint"] = ckpt
     return bb
-
-
-def backbone_identity(bb: dict) -> dict:
-    """What determines the backbone's weights, without loading a real model: for `tiny`, the
-    seeded configs and the hash of the weights they build; for a folder, the content hashes
-    of its weight files (cached by size and mtime). Never the folder's path."""
-    from vidihand.backbone import build_backbone, check_local_folder
-
-    if bb.get("source") == "tiny":
-        backbone = build_backbone(bb | {"vace_checkpoint": None})
-        ident = {k: v for k, v in backbone.identity().items() if k != "vace_checkpoint_hash"}
-    else:
-        if not bb.get("path"):
-            raise PipelineError("backbone.path is not set: point it at a local diffusers-format Wan2.1-VACE folder")
-        try:
-            folder = check_local_folder(bb["path"])
-        except FileNotFoundError as exc:
-            raise PipelineError(str(exc)) from None
-        weights = sorted(p for sub in ("transformer", "vae") for p in (folder / sub).glob("*.safetensors"))
-        ident = {
-            "source": "folder",
-            "precision": bb.get("precision"),
-            "prompt": bb.get("prompt", ""),
-            "weights": {f"{p.parent.name}/{p.name}": cached_file_hash(p) for p in weights},
-            "configs": {sub: json.loads((folder / sub / "config.json").read_text()) for sub in ("transformer", "vae")},
-        }
-    ckpt = bb.get("vace_checkpoint")
-    if ckpt and not Path(ckpt).exists():
-        raise PipelineError(f"VACE checkpoint {ckpt} does not exist; run stage=finetune or fix extract.vace_checkpoint")
-    ident["vace_checkpoint_sha256"] = art.file_sha256(Path(ckpt)) if ckpt else None
-    return ident
 
 
 class ExtractStage(ItemizedStage):

@@ -114,8 +114,8 @@ def setup_actor(payload: dict) -> dict:
     import torch
 
     from vidihand.decoder import DecoderConfig, HandDecoder
+    from vidihand.decoder.training import load_decoder_weights
     from vidihand.hands.mano import load_hand_models
-    from vidihand.training import load_decoder_weights
 
     torch.set_num_threads(max(1, payload["torch_threads"]))
     device = torch.device("cuda" if payload["num_gpus"] > 0 and torch.cuda.is_available() else "cpu")

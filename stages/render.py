@@ -19,8 +19,9 @@ from cache_schema import layout, tables
 from cache_schema import segments as seg
 from cache_schema.layout import TARGET_KINDS
 from pipeline.context import RunContext
+from pipeline.identity import hand_model_hash
 from pipeline.stage import ItemizedStage, Plan, WorkItem, record_done, register
-from stages.common import hand_model_folder, hand_model_hash
+from stages.common import hand_model_folder
 
 
 def kind_store(targets_root: str | Path, kind: str) -> seg.SegmentStore:

@@ -10,12 +10,12 @@ from torch import nn
 from vidihand.decoder import DecoderConfig, HandDecoder, paper_parameter_count
 from vidihand.decoder.fusion import MutualFusion
 from vidihand.decoder.heatmap_branch import DirectJointRegression, JointHeatmapBranch, soft_argmax
+from vidihand.decoder.losses import LossConfig, Targets, decoder_loss, training_solve_mask
 from vidihand.decoder.tokenizer import ray_angles, sinusoidal_ray_encoding
 from vidihand.decoder.upsampler import TemporalUpsampler, interpolate_to_frames, latent_to_frame_weights
 from vidihand.hands.geometry import solve_inplane_translation
 from vidihand.hands.mano import load_hand_models
 from vidihand.hands.synthetic import write_synthetic_mano
-from vidihand.losses import LossConfig, Targets, decoder_loss, training_solve_mask
 
 B, C, F, H, W = 2, 16, 3, 4, 5
 T = 9  # 4 (F - 1) + 1

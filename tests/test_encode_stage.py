@@ -117,7 +117,7 @@ def test_verify_catches_a_corrupted_chunk_and_disabled_finetune_needs_no_latents
     from pipeline.stage import PipelineError
     from stages.finetune import FinetuneStage
 
-    FinetuneStage()._check_data(cfg, "joint")  # the synthetic training segments are enough
+    FinetuneStage()._check_data(ctx, "joint")  # the synthetic training segments are enough
     absent = load_config([a for a in args if not a.startswith("ray.")] + ["finetune=paper"])
     with pytest.raises(PipelineError, match=r"0 skeleton segment\(s\) of split 'train' in datasets \['egodex'\]"):
-        FinetuneStage()._check_data(absent, "joint")
+        FinetuneStage()._check_data(RunContext(absent), "joint")

@@ -368,9 +368,9 @@ def test_joints_only_row_has_no_mano(store):
 
 def test_batch_trains_the_decoder(store, tmp_path):
     from vidihand.decoder import DecoderConfig, HandDecoder
+    from vidihand.decoder.losses import decoder_loss, training_solve_mask
     from vidihand.hands.mano import load_hand_models
     from vidihand.hands.synthetic import write_synthetic_mano
-    from vidihand.losses import decoder_loss, training_solve_mask
 
     write_synthetic_mano(tmp_path, seed=0)
     torch.manual_seed(0)

@@ -5,9 +5,7 @@ import math
 import pytest
 import torch
 
-from vidihand.decoder.model import DecoderOutput
-from vidihand.hands.geometry import axis_angle_to_matrix
-from vidihand.losses import (
+from vidihand.decoder.losses import (
     LOSS_TERMS,
     PAPER_WEIGHTS,
     LossConfig,
@@ -25,6 +23,8 @@ from vidihand.losses import (
     trans_loss,
     vis_loss,
 )
+from vidihand.decoder.model import DecoderOutput
+from vidihand.hands.geometry import axis_angle_to_matrix
 
 B, T, S, J = 1, 5, 2, 21
 GRID = (4, 5)  # H_pat, W_pat -> padded frame 80 x 64 px
@@ -242,7 +242,7 @@ def test_shape_consistency_value_and_stop_gradient():
 
 def test_shape_consistency_mean_is_detached(monkeypatch):
     """The temporal mean must enter the loss with requires_grad=False (sg)."""
-    import vidihand.losses as losses
+    import vidihand.decoder.losses as losses
 
     seen = []
     real_detach = losses.torch.Tensor.detach

@@ -6,7 +6,7 @@
           batch.intrinsics          [B, 4] float32 fx, fy, cx, cy of the padded frames
           batch.image_size          [B, 2] float32 unpadded (width, height) px
           batch.num_frames          T (int), batch.padded_wh (W_pad, H_pad), batch.grid
-          batch.targets             vidihand.losses.Targets [B, T, 2, ...]
+          batch.targets             vidihand.decoder.losses.Targets [B, T, 2, ...]
           batch.segment_ids         list of B ids
 
 A batch is one (dataset, grid) group (vidihand.data.sampler). Each batch reads one shard per
@@ -42,7 +42,7 @@ from vidihand.data.buffers import BufferPool
 from vidihand.data.catalog import Catalog, build_catalog
 from vidihand.data.sampler import GridBatchSampler
 from vidihand.data.targets import GroundTruth
-from vidihand.losses import Targets
+from vidihand.decoder.losses import Targets
 
 log = logging.getLogger(__name__)
 _LAZY = threading.Lock()  # guards lazy per-process state of readers shared by thread workers

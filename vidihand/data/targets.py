@@ -24,7 +24,7 @@ import torch
 
 from cache_schema import segments as seg
 from cache_schema import tables
-from vidihand.losses import Targets
+from vidihand.decoder.losses import Targets
 
 MANO_COLUMNS = ("global_orient", "hand_pose", "betas")
 SHAPES = {"joints3d": (tables.NUM_JOINTS, 3), "global_orient": (3, 3), "hand_pose": (15, 3, 3), "betas": (10,)}

@@ -40,7 +40,7 @@ PAPER_WEIGHTS = {
     "acc": 0.3,
     "shape_con": 0.05,
 }
-ONSCREEN_MIN_DEPTH = 0.01  # metres: the on-screen rule of the evaluator (EVALUATION.md §1)
+ONSCREEN_MIN_DEPTH = 0.01  # metres: the evaluator's on-screen rule (vidihand/evaluation/metrics.py: Z_MIN)
 
 
 # ------------------------------------------------------------------------------- targets
