@@ -78,6 +78,8 @@ class DecodeStage(ItemizedStage):
                 "preprocess": ds["preprocess"],
                 "sequences": [(i.sequence, i.split, i.num_frames, i.width, i.height, i.problem) for i in infos],
             }
+            if any(i.frame_offset for i in infos):  # it numbers start_frame and ids; absent where all are 0
+                provenance["parts"][name]["frame_offsets"] = {i.sequence: i.frame_offset for i in infos}
         return Plan(root, layout.SEGMENTS, provenance, items, meta={"grids": grids})
 
     def _plan_part(self, ctx: RunContext, ds: dict, root: Path, grids: dict[str, int], per_item: int):
@@ -193,8 +195,9 @@ def decode_item(payload: dict) -> dict:
             f"kept {len(written)} of {len(rows)} planned segment(s)"
         )
 
-    # 2. Table rows of the segments actually written.
-    ids = [seg.segment_id(info.dataset, info.sequence, start) for start in written]
+    # 2. Table rows of the segments actually written, numbered in the dataset's own frames.
+    starts = [info.frame_offset + frame for frame in written]
+    ids = [seg.segment_id(info.dataset, info.sequence, start) for start in starts]
     cameras = tables.cameras_table(
         dict(
             segment_id=sid,
@@ -211,7 +214,7 @@ def decode_item(payload: dict) -> dict:
             cy=k.cy,
             split=info.split,
         )
-        for sid, start in zip(ids, written)
+        for sid, start in zip(ids, starts)
     )
     hands = _hands_rows(source.read_hands(info), ids, written, num_frames)
     index = pa.Table.from_pydict(

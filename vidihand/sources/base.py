@@ -57,6 +57,10 @@ class SequenceInfo:
     # extension, too short...): `decode` then reports it as a failed item naming the file,
     # and every other sequence still decodes. The message says what is wrong and what to do.
     problem: str = ""
+    # Where frame 0 sits in the dataset's own frame numbering (ARCTIC: its annotation row). Frames
+    # are still read and cut into segments from frame 0; `decode` adds this to every segment's
+    # `start_frame` (and so to its id), so that `start_frame + frame` is the dataset's frame index.
+    frame_offset: int = 0
     extra: dict = field(default_factory=dict, compare=False, hash=False)  # source-private
 
 
