@@ -5,7 +5,8 @@ The fixture designs each hand's camera-frame wrist track first, then derives the
 MANO translation ARCTIC would store (trans = R_w2cᵀ(wrist − T) − J0(β)), and paints a Gaussian
 blob at the *distorted* projection of every wrist into the raw JPEGs. After decode (undistort,
 trim, ioi_offset alignment, resize) the blobs must sit where the ground-truth joints project with
-the cameras table's intrinsics.
+the cameras table's intrinsics, and every segment's `start_frame + frame` is the ARCTIC annotation
+row (`vidx = image − ioi_offset`) of the labels it carries.
 """
 
 from __future__ import annotations
@@ -72,15 +73,19 @@ def world_to_cam(F: int, phase: float):
 
 
 def wrist_tracks(F: int) -> dict[str, np.ndarray]:
-    """Designed camera-frame wrists: ~6 raw px of motion per frame, left hand left, right hand right."""
+    """Designed camera-frame wrists: ~6 raw px of motion per frame, left hand left, right hand right;
+    both stay inside the frame over all 30 rows of the trim_frames=0 fixture."""
     t = np.arange(F) - F / 2
     return {
         "right": np.stack([0.10 + 0.0115 * t, 0.05 + 0.001 * t, 0.5 + 0.002 * t], 1),
-        "left": np.stack([-0.14 + 0.0115 * t, -0.03 - 0.001 * t, 0.55 - 0.002 * t], 1),
+        "left": np.stack([-0.10 + 0.0115 * t, -0.03 - 0.001 * t, 0.55 - 0.002 * t], 1),
     }
 
 
-def write_sequence(data: Path, raw: dict, sid: str, seq: str, F: int, seed: int, images: int | None = None):
+def write_sequence(
+    data: Path, raw: dict, sid: str, seq: str, F: int, seed: int, images: int | None = None, ioi: int = IOI
+):
+    """One sequence: F MANO/camera rows and `images` JPEGs (default F + ioi), image i painted with row i − ioi."""
     rng = np.random.default_rng(seed)
     R, Tc = world_to_cam(F, 0.05 * seed)
     wrists = wrist_tracks(F)
@@ -112,8 +117,8 @@ def write_sequence(data: Path, raw: dict, sid: str, seq: str, F: int, seed: int,
     np.save(data / "raw_seqs" / sid / f"{seq}.object.npy", rng.normal(size=(F, 7)).astype(np.float32))
     folder = data / "images" / sid / seq / "0"
     folder.mkdir(parents=True, exist_ok=True)
-    for i in range(F + IOI if images is None else images):  # images outnumber labels, as in ARCTIC
-        vidx = i - IOI
+    for i in range(F + ioi if images is None else images):  # images outnumber labels, as in ARCTIC
+        vidx = i - ioi
         centers = [distorted_pixels(wrists[s][vidx][None])[0] for s in ("left", "right")] if 0 <= vidx < F else []
         cv2.imwrite(
             str(folder / f"{i:05d}.jpg"), blob_image(np.array(centers).reshape(-1, 2)), [cv2.IMWRITE_JPEG_QUALITY, 97]
@@ -132,28 +137,52 @@ def write_mano_with_left_bug(folder: Path) -> Path:
     return folder
 
 
-@pytest.fixture(scope="module")
-def decoded(tmp_path_factory):
-    base = tmp_path_factory.mktemp("arctic")
-    mano_dir = write_mano_with_left_bug(base / "mano")
-    raw = {s: load_mano_pickle(mano_dir / f"MANO_{s.upper()}.pkl") for s in ("left", "right")}
-    data = base / "arctic_data" / "data"  # the layout ARCTIC's unzip script leaves
+def write_meta(data: Path, ioi: dict[str, int]) -> None:
+    """meta/misc.json ({subject: ioi_offset}) and splits_json/protocol_p2.json."""
     (data / "meta").mkdir(parents=True)
     misc = {
         sid: {
-            "ioi_offset": IOI,
+            "ioi_offset": offset,
             "image_size": [[W, H]] + [[2000, 2800]] * 8,
             "gender": "female",
             "world2cam": np.tile(np.eye(4), (8, 1, 1)).tolist(),
             "intris_mat": np.tile(K, (8, 1, 1)).tolist(),
         }
-        for sid in ("s01", "s02", "s05")
+        for sid, offset in ioi.items()
     }
     (data / "meta" / "misc.json").write_text(json.dumps(misc))
     (data / "splits_json").mkdir()
     (data / "splits_json" / "protocol_p2.json").write_text(
         json.dumps({"train": ["s01/box_grab_01"], "val": ["s05/box_use_01"], "test": ["s03/box_grab_01"]})
     )
+
+
+def decode(base: Path, mano_dir: Path, root: Path, *overrides: str):
+    """The real CLI's decode of the fixture under `base`: (result, store, {sequence: failure})."""
+    result = run_cli(
+        "run",
+        "stage=decode",
+        "dataset=arctic",
+        f"dataset.root={base}",
+        f"paths.root={root}",
+        "hand_model=mano",
+        f"hand_model.path={mano_dir}",
+        "ray.num_cpus=2",
+        f"dataset.segment.num_frames={T}",
+        f"dataset.preprocess.height={OUT_H}",
+        *overrides,
+    )
+    failures = {f["item"].split(":")[0]: f["error"] for f in art.read_failures(root / "segments")}
+    return result, SegmentStore(root / "segments"), failures
+
+
+@pytest.fixture(scope="module")
+def decoded(tmp_path_factory):
+    base = tmp_path_factory.mktemp("arctic")
+    mano_dir = write_mano_with_left_bug(base / "mano")
+    raw = {s: load_mano_pickle(mano_dir / f"MANO_{s.upper()}.pkl") for s in ("left", "right")}
+    data = base / "arctic_data" / "data"  # the layout ARCTIC's unzip script leaves
+    write_meta(data, {sid: IOI for sid in ("s01", "s02", "s05")})
     F = 32  # images 10..21 are kept (trim 10): 12 frames → 2 segments of 5, tail of 2 dropped
     seqs = {
         "s01/box_grab_01": write_sequence(data, raw, "s01", "box_grab_01", F, seed=1),
@@ -177,22 +206,10 @@ def decoded(tmp_path_factory):
     write_sequence(data, raw, "s02", "short_grab_01", 2 * TRIM + 4, seed=8)  # 4 usable frames < one segment
 
     root = base / "run"
-    result = run_cli(
-        "run",
-        "stage=decode",
-        "dataset=arctic",
-        f"dataset.root={base}",
-        f"paths.root={root}",
-        "hand_model=mano",
-        f"hand_model.path={mano_dir}",
-        "ray.num_cpus=2",
-        f"dataset.segment.num_frames={T}",
-        f"dataset.preprocess.height={OUT_H}",
-    )
-    failures = {f["item"].split(":")[0]: f["error"] for f in art.read_failures(root / "segments")}
+    result, store, failures = decode(base, mano_dir, root)  # the default trim (10)
     return {
         "result": result,
-        "store": SegmentStore(root / "segments"),
+        "store": store,
         "failures": failures,
         "seqs": seqs,
         "raw": raw,
@@ -200,6 +217,7 @@ def decoded(tmp_path_factory):
         "F": F,
         "base": base,
         "mano_dir": mano_dir,
+        "root": root,
     }
 
 
@@ -213,20 +231,21 @@ def _rows(store, sid):
 def test_splits_segments_and_intrinsics(decoded):
     assert decoded["result"].returncode == 1, decoded["result"].stderr  # the broken sequences fail
     cams = {c["segment_id"]: c for c in decoded["store"].cameras().to_pylist()}
+    # Numbered by ARCTIC annotation row: our frame 0 is image TRIM = row TRIM − IOI = 9.
     assert sorted(cams) == [
-        "arctic/s01/box_grab_01/000000",
-        "arctic/s01/box_grab_01/000005",
-        "arctic/s05/box_use_01/000000",
-        "arctic/s05/box_use_01/000005",
+        "arctic/s01/box_grab_01/000009",
+        "arctic/s01/box_grab_01/000014",
+        "arctic/s05/box_use_01/000009",
+        "arctic/s05/box_use_01/000014",
     ]
     # Official train → train, official val → our test.
     assert {c["sequence"]: c["split"] for c in cams.values()} == {"s01/box_grab_01": "train", "s05/box_use_01": "test"}
-    c = cams["arctic/s01/box_grab_01/000005"]
+    c = cams["arctic/s01/box_grab_01/000014"]
     assert (c["width"], c["height"], c["fps"]) == (OUT_W, OUT_H, 30.0)
     s = OUT_H / H
     assert (c["fx"], c["fy"], c["cx"], c["cy"]) == pytest.approx((K[0, 0] * s, K[1, 1] * s, K[0, 2] * s, K[1, 2] * s))
     # 2 frames per segment x 2 hands, every frame annotated.
-    assert len(decoded["store"].hands_for("arctic/s05/box_use_01/000005")) == 2 * T
+    assert len(decoded["store"].hands_for("arctic/s05/box_use_01/000014")) == 2 * T
 
 
 def _blob_centroid(frame: np.ndarray, u: float, v: float, radius: int = 6) -> tuple[float, float]:
@@ -238,11 +257,9 @@ def _blob_centroid(frame: np.ndarray, u: float, v: float, radius: int = 6) -> tu
     return float((xs * win).sum() / win.sum() + max(c0, 0)), float((ys * win).sum() / win.sum() + max(r0, 0))
 
 
-def test_projected_wrists_land_on_the_painted_blobs(decoded):
-    """Undistortion, trimming, ioi_offset and resize together: the GT wrist of every decoded frame
-    projects (cameras-table K) onto the blob painted at its distorted raw position, to a pixel.
-    A one-frame misalignment would miss by ~5 px."""
-    store = decoded["store"]
+def _blob_errors(store) -> list[float]:
+    """Pixel distance of every decoded GT wrist (projected with the cameras table's K) from the blob
+    painted at its distorted raw position."""
     errors = []
     for c in store.cameras().to_pylist():
         grid, row = store.index()[c["segment_id"]]
@@ -253,6 +270,14 @@ def test_projected_wrists_land_on_the_painted_blobs(decoded):
             u, v = c["fx"] * x / z + c["cx"], c["fy"] * y / z + c["cy"]
             bu, bv = _blob_centroid(frames[r["frame"]], u, v)
             errors.append(np.hypot(bu - u, bv - v))
+    return errors
+
+
+def test_projected_wrists_land_on_the_painted_blobs(decoded):
+    """Undistortion, trimming, ioi_offset and resize together: the GT wrist of every decoded frame
+    projects (cameras-table K) onto the blob painted at its distorted raw position, to a pixel.
+    A one-frame misalignment would miss by ~5 px."""
+    errors = _blob_errors(decoded["store"])
     assert len(errors) == 4 * 2 * T
     assert max(errors) < 0.5, max(errors)  # measured ~0.16 (JPEG + resize pixel-centre offset)
 
@@ -264,11 +289,11 @@ def test_world_to_camera_matches_an_independent_computation(decoded):
     mano, ego = decoded["seqs"]["s05/box_use_01"]
     import torch
 
-    for start in (0, 5):
+    for start in (TRIM - IOI, TRIM - IOI + T):  # segment ids count annotation rows
         rows = _rows(store, f"arctic/s05/box_use_01/{start:06d}")
         for side in ("left", "right"):
             got = [r for r in rows if r["side"] == side]
-            vidx = TRIM - IOI + start + np.array([r["frame"] for r in got])
+            vidx = start + np.array([r["frame"] for r in got])
             p = {k: np.asarray(v, np.float64) for k, v in mano[side].items()}
             betas = np.broadcast_to(p["shape"], (len(vidx), 10)).copy()
             orient_w = axis_angle_to_matrix(p["rot"][vidx])
@@ -292,6 +317,39 @@ def test_world_to_camera_matches_an_independent_computation(decoded):
             np.testing.assert_allclose(table("betas", 10), betas, atol=1e-7)
             # The designed wrist track, exactly: the wrist-offset correction is right.
             np.testing.assert_allclose(table("joints3d", 21, 3)[:, 0], wrist_tracks(F)[side][vidx], atol=1e-5)
+
+
+def _annotation_rows(store, cams: list[dict], mano: dict, raw: dict, F: int) -> set[int]:
+    """The rows `start_frame + frame` of every label in `cams`' segments, each checked against the
+    fixture's MANO file: its hand pose is that row's (pose + hands_mean) and its wrist that row's
+    designed track (a row off by one misses by ~1 cm)."""
+    seen = set()
+    for c in cams:
+        for r in store.hands_for(c["segment_id"]).to_pylist():
+            vidx, side = c["start_frame"] + r["frame"], r["side"]
+            pose = np.asarray(mano[side]["pose"][vidx], np.float64) + raw[side]["hands_mean"]
+            np.testing.assert_allclose(
+                np.reshape(r["hand_pose"], (15, 3, 3)), axis_angle_to_matrix(pose.reshape(15, 3)), atol=1e-6
+            )
+            np.testing.assert_allclose(np.reshape(r["joints3d"], (21, 3))[0], wrist_tracks(F)[side][vidx], atol=1e-5)
+            seen.add(vidx)
+    return seen
+
+
+def test_start_frame_plus_frame_is_the_annotation_row(decoded):
+    """Default trim (10) and ioi_offset 1: our frame 0 is image 10, annotation row 9; segments
+    start at rows 9 and 14 and every label they carry is row start_frame + frame."""
+    store = decoded["store"]
+    for seq in ("s01/box_grab_01", "s05/box_use_01"):
+        cams = [c for c in store.cameras().to_pylist() if c["sequence"] == seq]
+        assert sorted(c["start_frame"] for c in cams) == [TRIM - IOI, TRIM - IOI + T]
+        rows = _annotation_rows(store, cams, decoded["seqs"][seq][0], decoded["raw"], decoded["F"])
+        assert rows == set(range(TRIM - IOI, TRIM - IOI + 2 * T))
+    # Both choices are in the store's provenance: the trim from conf/dataset/arctic.yaml (not passed
+    # on the command line) and the numbering.
+    part = art.read_meta(decoded["root"] / "segments").provenance_inputs["parts"]["arctic"]
+    assert part["kwargs"]["trim_frames"] == TRIM
+    assert part["frame_offsets"]["s01/box_grab_01"] == part["frame_offsets"]["s05/box_use_01"] == TRIM - IOI
 
 
 def test_left_wrist_uses_the_unfixed_model_arctic_fitted_with(decoded):
@@ -354,8 +412,85 @@ def test_check_script_draws_and_prints_the_wrist_pixels(decoded):
     out = decoded["base"] / "check.png"
     lines = preview(str(decoded["base"]), str(decoded["mano_dir"]), str(out), sequence="s05/box_use_01", frames=2)
     assert lines[0].startswith("s05/box_use_01 (test): 12 frames from image 00010.jpg, ioi_offset 1")
+    assert "annotation rows 9…20" in lines[0]
     first = next(ln for ln in lines if "frame    0" in ln and "right" in ln)
     c = wrist_tracks(decoded["F"])["right"][TRIM - IOI]  # image 10 shows annotation frame 9
     u, v = K[0, 0] * c[0] / c[2] + K[0, 2], K[1, 1] * c[1] / c[2] + K[1, 2]
     assert f"({u:7.1f}, {v:7.1f}) px" in first, (first, u, v)
     assert cv2.imread(str(out)).shape == (H, 2 * W, 3)
+
+
+# --------------------------------------------------------------------------- trim_frames=0
+
+IOI2 = 2  # this fixture's subject
+F2 = 30  # rows per sequence, a multiple of T: every labelled frame fills whole segments
+FOLDERS = {  # sequence: images in its folder
+    "s01/all_grab_01": F2 + IOI2,  # images up to F + ioi − 1: every row has its image
+    "s01/plusone_grab_01": F2 + 1,  # one image more than rows (arctic#13): rows 0…F − 2
+    "s01/exact_grab_01": F2,  # exactly F images: rows 0…F − 1 − ioi, today's bound
+}
+
+
+@pytest.fixture(scope="module")
+def untrimmed(tmp_path_factory):
+    base = tmp_path_factory.mktemp("arctic_untrimmed")
+    mano_dir = write_mano_with_left_bug(base / "mano")
+    raw = {s: load_mano_pickle(mano_dir / f"MANO_{s.upper()}.pkl") for s in ("left", "right")}
+    data = base / "data"
+    write_meta(data, {"s01": IOI2})
+    seqs = {
+        name: write_sequence(data, raw, *name.split("/"), F2, seed=10 + n, images=images, ioi=IOI2)
+        for n, (name, images) in enumerate(FOLDERS.items())
+    }
+    root = base / "run"
+    result, store, failures = decode(base, mano_dir, root, "dataset.kwargs.trim_frames=0")
+    return {"result": result, "store": store, "failures": failures, "seqs": seqs, "raw": raw}, base, mano_dir
+
+
+def test_no_trim_keeps_every_labelled_frame_whose_image_exists(untrimmed):
+    """trim_frames=0: a folder with images up to F + ioi − 1 gives all F rows (6 segments of 5, where
+    the old end bound min(F, F + ioi) kept F − ioi = 28 rows, 5 segments); one with F + 1 images
+    gives F − 1 rows; one with exactly F images keeps today's bound, F − ioi rows."""
+    run, _, _ = untrimmed
+    assert run["result"].returncode == 0, run["result"].stderr
+    store = run["store"]
+    expected_rows = {"s01/all_grab_01": F2, "s01/plusone_grab_01": F2 - 1, "s01/exact_grab_01": F2 - IOI2}
+    part = art.read_meta(store.root).provenance_inputs["parts"]["arctic"]
+    assert {s[0]: s[2] for s in part["sequences"]} == expected_rows
+    assert part["kwargs"]["trim_frames"] == 0
+    assert "frame_offsets" not in part  # our frame 0 is image ioi = row 0: numbering unchanged
+    for seq, n in expected_rows.items():
+        cams = [c for c in store.cameras().to_pylist() if c["sequence"] == seq]
+        assert sorted(c["start_frame"] for c in cams) == list(range(0, n // T * T, T))
+        assert _annotation_rows(store, cams, run["seqs"][seq][0], run["raw"], F2) == set(range(n // T * T))
+    errors = _blob_errors(store)  # the images past F − 1 are read and show the rows they label
+    assert len(errors) == 2 * (F2 + 5 * T + 5 * T)
+    assert max(errors) < 0.5, max(errors)
+
+
+def test_default_trim_numbers_from_row_trim_minus_ioi(untrimmed):
+    """The same folders with the default trim: ARCTIC's split builder window, images [10, F − 10),
+    whatever the folder holds past F; our frame 0 is row 10 − 2 = 8 and read_hands labels row 8 + t."""
+    run, base, mano_dir = untrimmed
+    from vidihand.sources.arctic import ArcticSource
+
+    source = ArcticSource(str(base), str(mano_dir))
+    for info in source.sequences():
+        assert (info.num_frames, info.frame_offset, info.extra["first_image"]) == (F2 - 2 * TRIM, TRIM - IOI2, TRIM)
+        mano = run["seqs"][info.sequence][0]
+        for h in source.read_hands(info)[::7]:
+            want = axis_angle_to_matrix(
+                (
+                    np.asarray(mano[h.side]["pose"][info.frame_offset + h.frame], np.float64)
+                    + run["raw"][h.side]["hands_mean"]
+                ).reshape(15, 3)
+            )
+            np.testing.assert_allclose(h.hand_pose, want, atol=1e-6)
+
+
+def test_negative_trim_is_refused():
+    from vidihand.sources.arctic import ArcticSource
+    from vidihand.sources.base import SourceError
+
+    with pytest.raises(SourceError, match="trim_frames=-1"):
+        ArcticSource("/nowhere", "/nowhere", trim_frames=-1)

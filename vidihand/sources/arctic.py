@@ -8,9 +8,14 @@
       splits_json/protocol_<p>.json         {"train": [...], "val": [...], "test": ["<sid>/<seq>", ...]}
 
 What this source does with it (in the conventions of `vidihand.sources.base`):
-- Frames: image `i` shows annotation frame `vidx = i − ioi_offset` (ARCTIC's own loaders); we
-  keep images `i ∈ [trim, F − trim)` like ARCTIC's split builder (the first/last 10 are often
-  black) and with `0 ≤ vidx < F`. Our frame t is image `first_image + t`.
+- Frames: image `i` shows annotation row `vidx = i − ioi_offset` (ARCTIC's own loaders), for the
+  `F` rows of the MANO file. With `trim_frames` t > 0 we keep the images ARCTIC's split builder
+  keeps, `i ∈ [t, F − t)` ("the first/last 10 may be entirely black"), that have a row
+  (`0 ≤ vidx < F`); they must all exist. `trim_frames=0` keeps every labelled frame: images
+  `i ∈ [ioi_offset, F + ioi_offset)`, those past image F − 1 as far as the folder holds them (a
+  folder of exactly F images ends at F − 1). Our frame t is image `first_image + t`, annotation row
+  `frame_offset + t` (`frame_offset = first_image − ioi_offset`), and `decode` numbers segments by
+  that row: a segment's `start_frame + frame` is the ARCTIC annotation row of its labels.
 - The raw ego frames are distorted (8-coefficient rational model); they are undistorted to the
   pinhole camera with the same K, the space ARCTIC's own 2D/3D ground truth lives in.
 - MANO: ARCTIC's layer is smplx with `flat_hand_mean=False` in the *world* frame. Per frame,
@@ -201,6 +206,8 @@ class ArcticSource(Source):
         self.hand_model_path = str(hand_model_path)
         self.protocol, self.view, self.fps = str(protocol), int(view), float(fps)
         self.trim_frames = int(trim_frames)
+        if self.trim_frames < 0:
+            raise SourceError(f"ARCTIC: trim_frames={trim_frames} — give 0 (keep every labelled frame) or more")
         self.splits = None if splits is None else [str(s) for s in splits]
         self.subjects = None if subjects is None else [str(s) for s in subjects]
         self.wrist_without_left_fix = bool(wrist_without_left_fix)
@@ -262,11 +269,13 @@ class ArcticSource(Source):
 
         log.info(
             "ARCTIC: fps %.1f (ASSUMED, not stated by the dataset); our test split = official %s val "
-            "(test subject hidden); frames trimmed by %d at both ends; view %d undistorted with dist8 as "
-            "OpenCV rational [k1,k2,p1,p2,k3,k4,k5,k6]",
+            "(test subject hidden); %s; segments numbered by annotation row (image − ioi_offset); view %d "
+            "undistorted with dist8 as OpenCV rational [k1,k2,p1,p2,k3,k4,k5,k6]",
             self.fps,
             self.protocol,
-            self.trim_frames,
+            f"images [{self.trim_frames}, F − {self.trim_frames}) kept, as ARCTIC's split builder"
+            if self.trim_frames
+            else "every labelled frame kept (trim_frames=0)",
             self.view,
         )
         infos = []
@@ -319,16 +328,15 @@ class ArcticSource(Source):
                 f"{paths['egocam']}: has {len(cam['R'])} camera frames but {paths['mano'].name} has {F} MANO "
                 "frames; the two files of a sequence must cover the same frames (re-extract raw_seqs.zip)"
             )
+        # Images [first, stop): ARCTIC's split builder keeps range(trim, F − trim), of which those
+        # showing a row (vidx = i − ioi ∈ [0, F)); all of them must exist.
         first, stop = max(self.trim_frames, ioi), min(F - self.trim_frames, F + ioi)
-        count = max(0, stop - first)
         extra.update(first_image=first, ioi_offset=ioi, mano_frames=F)
         if not paths["images"].is_dir():
             return bad(
                 f"{paths['images']}: missing; unzip ARCTIC's images_zips/{sid}/{seq}.zip into "
                 f"{self.data_dir / 'images' / sid}"
             )
-        if count == 0:
-            return SequenceInfo(self.dataset, f"{sid}/{seq}", split, 0, 1, 1, self.fps, extra=extra)
         present = image_indices(paths["images"])
         missing = [i for i in range(first, stop) if i not in present]
         if missing:
@@ -338,6 +346,14 @@ class ArcticSource(Source):
                 f"{missing[0]:05d}.jpg, folder holds {len(present)}); frame counts of images and labels "
                 "disagree — re-extract the image zip"
             )
+        if self.trim_frames == 0:  # no trim: also the last rows, shown by images past F − 1 if present
+            while stop < F + ioi and stop in present:
+                stop += 1
+        count = max(0, stop - first)
+        # Our frame 0 is annotation row first − ioi: decode numbers start_frame (and ids) from it.
+        info = dict(split=split, fps=self.fps, frame_offset=first - ioi, extra=extra)
+        if count == 0:
+            return SequenceInfo(self.dataset, f"{sid}/{seq}", num_frames=0, width=1, height=1, **info)
         try:
             from PIL import Image  # reads only the header
 
@@ -345,7 +361,7 @@ class ArcticSource(Source):
                 width, height = im.size
         except Exception as exc:
             return bad(f"{paths['images'] / f'{first:05d}.jpg'}: unreadable image ({exc}); re-extract the image zip")
-        return SequenceInfo(self.dataset, f"{sid}/{seq}", split, count, width, height, self.fps, extra=extra)
+        return SequenceInfo(self.dataset, f"{sid}/{seq}", num_frames=count, width=width, height=height, **info)
 
     # ----------------------------------------------------------------- reading
 
@@ -374,7 +390,7 @@ class ArcticSource(Source):
         mano = read_mano_params(paths["mano"])
         cam = self._camera(info)
         n = info.num_frames
-        vidx = info.extra["first_image"] - info.extra["ioi_offset"] + np.arange(n)  # annotation frame of our t
+        vidx = info.frame_offset + np.arange(n)  # annotation row of our frame t (image first_image + t)
         R, T = cam["R"][vidx], cam["T"][vidx]
         hands = self._hand_models()
         out: list[HandAnnotation] = []

@@ -34,7 +34,8 @@ def preview(root: str, hand_model_path: str, out: str, sequence: str | None = No
     picks = np.linspace(0, info.num_frames - 1, max(1, frames)).round().astype(int)
     lines = [
         f"{info.sequence} ({info.split}): {info.num_frames} frames from image "
-        f"{info.extra['first_image']:05d}.jpg, ioi_offset {info.extra['ioi_offset']}, "
+        f"{info.extra['first_image']:05d}.jpg, ioi_offset {info.extra['ioi_offset']}, annotation rows "
+        f"{info.frame_offset}…{info.frame_offset + info.num_frames - 1}, "
         f"K fx={k.fx:.1f} fy={k.fy:.1f} cx={k.cx:.1f} cy={k.cy:.1f}"
     ]
     drawn = []
@@ -45,7 +46,8 @@ def preview(root: str, hand_model_path: str, out: str, sequence: str | None = No
         for h in mine:
             u, v = project(h.joints3d[:1], k.fx, k.fy, k.cx, k.cy)[0]
             lines.append(
-                f"  frame {t:4d} (image {info.extra['first_image'] + t:05d}.jpg) {h.side:5s} wrist "
+                f"  frame {t:4d} (image {info.extra['first_image'] + t:05d}.jpg, row {info.frame_offset + t}) "
+                f"{h.side:5s} wrist "
                 f"({u:7.1f}, {v:7.1f}) px at depth {h.joints3d[0, 2]:.3f} m"
             )
     save_montage(drawn, out)
