@@ -4,7 +4,7 @@
                                                           # (without a CUDA device it prints a skip notice)
     python benchmarks/extract_gpu.py --tiny --device cpu  # the same logic on the tiny config (a CPU smoke test)
 
-Builds WanVACETransformer3DModel with the 1.3B config (shared/research/wan_vace.md §1.1) and the real Wan2.1
+Builds WanVACETransformer3DModel with the 1.3B config (docs/wan_vace.md §1.1) and the real Wan2.1
 VAE config, random weights (seeded, initialised directly on the device), and measures the seconds one
 81-frame 480x672 segment takes through ``Backbone.extract_segment``: VACE context (VAE encode, float32) +
 34 full bf16 transformer calls + one call stopped after block 15. Random weights give the real cost (the

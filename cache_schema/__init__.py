@@ -1,1 +1,1 @@
-"""On-disk contracts of every artifact (DESIGN.md §4)."""
+"""On-disk contracts of every artifact (docs/architecture.md §2)."""

@@ -1,4 +1,4 @@
-"""What every artifact folder has in common (DESIGN.md §4–5).
+"""What every artifact folder has in common (docs/architecture.md §2–3).
 
 ```
 <artifact>/

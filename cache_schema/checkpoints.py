@@ -1,4 +1,4 @@
-"""Training checkpoints (DESIGN.md §4.6): the file names every training artifact shares.
+"""Training checkpoints (docs/architecture.md §2.2): the file names every training artifact shares.
 
 ```
 {artifact}/checkpoints/

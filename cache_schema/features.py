@@ -1,4 +1,4 @@
-"""The feature cache (DESIGN.md §4.5): backbone activations per segment and tap.
+"""The feature cache (docs/architecture.md §2): backbone activations per segment and tap.
 
 ```
 features/

@@ -1,11 +1,11 @@
-"""The latent cache (DESIGN.md §4.4): what fine-tuning reads instead of running the VAE encoder.
+"""The latent cache (docs/architecture.md §2): what fine-tuning reads instead of running the VAE encoder.
 
 ```
 latents/
   artifact.json                 provenance: VAE identity, segment store + overlay targets provenance,
                                 kinds, splits, dtype
   latents.zarr/{grid}/control   [N, 16, F_lat, H_lat, W_lat]  norm(E(input clip)): the reactive half of
-                                the VACE context (DESIGN.md §3: mask all ones, the whole clip edited)
+                                the VACE context (docs/conventions.md: mask all ones, the whole clip edited)
   latents.zarr/{grid}/{kind}    [N, 16, F_lat, H_lat, W_lat]  norm(E(overlay target)), kind = skeleton | mesh:
                                 the flow-matching x0
   latents.zarr/{grid}/inactive  [1, 16, F_lat, H_lat, W_lat]  norm(E(all-zero clip)): the inactive half, the

@@ -1,4 +1,4 @@
-"""The predictions artifact: a `hands` table (DESIGN.md §4.1) per decoder and split.
+"""The predictions artifact: a `hands` table (docs/architecture.md §2.3) per decoder and split.
 
 ```
 predictions/<run name>/

@@ -1,11 +1,11 @@
-"""The segment store (DESIGN.md §4.2): decoded, preprocessed frames cut into segments.
+"""The segment store (docs/architecture.md §2): decoded, preprocessed frames cut into segments.
 
 ```
 segments/
   artifact.json           schema, provenance, and `extra.grids` {grid: {rows, T, H, W}}
   frames.zarr/{grid}      uint8 [N, T, H_pad, W_pad, 3]; chunk = one frame, shard = one segment
   items/<item>/           per work item: cameras.parquet, hands.parquet, index.parquet
-  cameras.parquet         merged over complete items (DESIGN.md §4.1)
+  cameras.parquet         merged over complete items (docs/architecture.md §2.3)
   hands.parquet           ground truth, merged (may be empty)
   index.parquet           segment_id -> (grid, row)
   done/<item>.json        completion records (artifact.py)

@@ -1,4 +1,4 @@
-"""The `cameras` and `hands` tables (DESIGN.md §4.1): schemas, construction, Parquet I/O, validation.
+"""The `cameras` and `hands` tables (docs/architecture.md §2.3): schemas, construction, Parquet I/O, validation.
 
 Every other module imports column names from here; nobody spells them out by hand.
 Validation errors name the file, the row (segment, frame, side) and the problem, because a

@@ -2,7 +2,7 @@
 overrides, `--cfg job`, and (for `run`) `-m` multirun sweeps.
 
 Hydra is only the front end: each job turns its config into a plain dict before any stage
-sees it, and stages hand workers plain dicts, never Hydra objects (DESIGN.md §6).
+sees it, and stages hand workers plain dicts, never Hydra objects (docs/architecture.md).
 """
 
 from __future__ import annotations

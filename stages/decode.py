@@ -1,4 +1,4 @@
-"""`decode`: dataset source → segment store (DESIGN.md §4.2).
+"""`decode`: dataset source → segment store (docs/architecture.md §2).
 
 One work item per sequence, or per range of `decode.max_segments_per_item` segments for long
 ones. A worker reads its frames from the source, resizes and pads them, writes each segment
@@ -30,7 +30,7 @@ from vidihand.sources.base import SequenceInfo, Source, SourceError
 log = logging.getLogger("pipeline.decode")
 
 # Keys of a source's kwargs that name where data lives: left out of provenance so that an
-# artifact moved or copied elsewhere is still recognised (DESIGN.md §4).
+# artifact moved or copied elsewhere is still recognised (docs/architecture.md §2).
 PATH_KEYS = {"root", "inputs", "path", "paths", "hand_model_path"}
 
 

@@ -1,4 +1,4 @@
-"""`encode`: segment store + overlay targets → latent cache (DESIGN.md §4.4) on a pool of VAE actors.
+"""`encode`: segment store + overlay targets → latent cache (docs/architecture.md §2) on a pool of VAE actors.
 
 Per training segment: the normalised VAE latents of the input clip (the reactive half of its VACE
 context) and of each overlay target kind it has (the flow-matching x0). Per grid, once: the

@@ -91,7 +91,7 @@ class EvaluateStage(Stage):
         body = {
             "inputs": {k: digest(v) for k, v in inputs.items() if isinstance(v, Path)},
             "split": inputs["split"],
-            "protocol": "EVALUATION.md v1",
+            "protocol": "EVALUATION.md v1",  # the protocol's id (hashed): docs/evaluation.md
         }
         if inputs["compare"]:  # only then, so that a plain evaluation keeps its provenance
             body["compare"] = {name: digest(path) for name, path in inputs["compare"].items()}
@@ -130,7 +130,7 @@ class EvaluateStage(Stage):
         models = load_hand_models(folder)
         metrics, details = evaluate_details(ground_truth, predictions, cameras, models)
         # The floor any method must clear: predicting nothing, so that every on-screen hand is a
-        # miss charged the canonical placeholder (EVALUATION.md §4).
+        # miss charged the canonical placeholder (docs/evaluation.md §4).
         all_miss = evaluate_details(ground_truth, tables.empty_hands_table(), cameras, models)[0]
         out = self.output_dir(ctx)
         dataset_name = s.get("dataset_name") or ctx.cfg["dataset"].get("name", "")

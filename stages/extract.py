@@ -1,4 +1,4 @@
-"""`extract`: segment store → feature cache (DESIGN.md §4.5) on a pool of backbone actors.
+"""`extract`: segment store → feature cache (docs/architecture.md §2) on a pool of backbone actors.
 
 Work items are (segment, tap) pairs, so adding a tap to an existing cache computes only the
 new pairs. The missing taps of one segment are captured together in one sampling pass (the
@@ -31,7 +31,7 @@ log = logging.getLogger("pipeline.extract")
 
 
 def feature_grid(segment_grid: str) -> str:
-    """Segment grid `T×H_pad×W_pad` → feature grid `F_lat×H_pat×W_pat` (DESIGN.md §3)."""
+    """Segment grid `T×H_pad×W_pad` → feature grid `F_lat×H_pat×W_pat` (docs/conventions.md)."""
     t, h, w = seg.parse_grid(segment_grid)
     return feat.grid_name(*token_grid(t, h, w))
 

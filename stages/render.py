@@ -1,4 +1,4 @@
-"""`render`: segment store → overlay targets `targets/{skeleton,mesh}` (DESIGN.md §4.3).
+"""`render`: segment store → overlay targets `targets/{skeleton,mesh}` (docs/architecture.md §2).
 
 Per segment: the input frames with every annotated hand alpha-blended on top — drawn also
 where the scene occludes it — once as a skeleton and once as a shaded MANO mesh. Segments

@@ -114,7 +114,7 @@ def test_procrustes_recovers_known_similarity():
     T = s[:, None, None] * P @ R.transpose(0, 2, 1) + t
     aligned = procrustes_align(P, T)
     assert np.allclose(aligned, T, atol=1e-10)
-    # Against a hand-unrolled version of EVALUATION.md §4 on noisy data (a reflection case too).
+    # Against a hand-unrolled version of docs/evaluation.md §4 on noisy data (a reflection case too).
     T_noisy = T + rng.normal(scale=0.05, size=T.shape)
     T_noisy[3] = T_noisy[3] * np.array([-1.0, 1.0, 1.0])
     for b in range(4):

@@ -1,4 +1,4 @@
-"""Every rule of EVALUATION.md on a case whose numbers are worked out by hand in the test.
+"""Every rule of docs/evaluation.md on a case whose numbers are worked out by hand in the test.
 
 Scene: one camera W=100, H=80, fx=fy=100, cx=50, cy=40, so d_img = sqrt(100² + 80²). A hand
 `at(u, v)` has its 778 vertices split between two image points (u∓10, v∓10) at depth 1 m, so
@@ -232,7 +232,7 @@ def test_ground_truth_box_is_scaled_about_its_centre():
 
 
 def _reference_greedy(gt_key, gt_box, pred_key, pred_box, gt_side_order):
-    """EVALUATION.md §2 written literally: all pairs, sort, accept."""
+    """docs/evaluation.md §2 written literally: all pairs, sort, accept."""
     pairs = []
     for p in range(len(pred_key)):
         for g in range(len(gt_key)):

@@ -1,4 +1,4 @@
-# Score a predictions `hands` table against ground truth (EVALUATION.md).
+# Score a predictions `hands` table against ground truth (docs/evaluation.md).
 # With explicit files it scores any method's table:
 #   python -m pipeline run stage=evaluate evaluate.ground_truth=GT.parquet \
 #     evaluate.predictions=PRED.parquet evaluate.cameras=CAMERAS.parquet hand_model.path=DIR evaluate.output=OUT

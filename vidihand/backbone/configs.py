@@ -2,7 +2,7 @@
 
 Two architectures share one code path:
 - ``WAN2_1_VACE_1_3B_TRANSFORMER`` / ``WAN2_1_VAE``: the real Wan2.1-VACE-1.3B layout (diffusers
-  conversion-script values, see shared/research/wan_vace.md §1.1) and the Wan2.1 VAE (class defaults).
+  conversion-script values, see docs/wan_vace.md §1.1) and the Wan2.1 VAE (class defaults).
 - ``TINY_TRANSFORMER`` / ``TINY_VAE``: random-init stand-ins for CPU tests and the embedded demo. They keep the
   REAL block count (30) and VACE-layer pattern (0, 2, ..., 28) so tap names, early-exit depths and block-count
   arithmetic are those of the real model; only the widths shrink (hidden 32 instead of 1536).
@@ -103,7 +103,7 @@ TINY_VAE: dict = {
     "num_res_blocks": 1,
 }
 
-# Prompt-embedding layout: umT5 output zero-padded to 512 rows (wan_vace.md §4.3).
+# Prompt-embedding layout: umT5 output zero-padded to 512 rows (docs/wan_vace.md §4.3).
 TEXT_SEQ_LEN = 512
 
 # Sampler defaults (DESIGN §3): UniPC flow prediction, 50 steps, shift 5, no guidance.

@@ -2,7 +2,7 @@
 
 Real model: umT5-XXL, as diffusers' ``WanVACEPipeline._get_t5_prompt_embeds`` with ``max_sequence_length=512``
 (the ``__call__`` default): tokenise to 512, encode with the attention mask, keep the rows of the real tokens
-(incl. ``</s>``) and zero the rest. The zero rows matter: cross-attention has no mask (wan_vace.md §4.3).
+(incl. ``</s>``) and zero the rest. The zero rows matter: cross-attention has no mask (docs/wan_vace.md §4.3).
 
 Tiny model: no text encoder exists, so the embedding is a seeded standard-normal tensor in the same layout,
 ``num_tokens`` non-zero rows followed by zero rows up to 512. It only has to be fixed and of the right shape.

@@ -1,4 +1,4 @@
-"""Data for decoder training: the streaming feature-cache loader (DESIGN.md §4.5)."""
+"""Data for decoder training: the streaming feature-cache loader (docs/architecture.md §2)."""
 
 from cache_schema.shards import ShardReader
 from vidihand.data.catalog import Catalog, build_catalog

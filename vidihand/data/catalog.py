@@ -4,7 +4,7 @@ For each segment the loader needs where its features are (feature grid, row), it
 the sampling weights), its camera (intrinsics of the padded frames, unpadded image size) and
 its exact padded frame size and frame count — the segment store's grid `T x H_pad x W_pad`,
 not a guess from the patch grid. Only segments whose (segment, tap) completion record exists
-are trusted (DESIGN.md §5); a partial cache is an error unless the caller opts to skip.
+are trusted (docs/architecture.md §3); a partial cache is an error unless the caller opts to skip.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from cache_schema import features as feat
 from cache_schema import segments as seg
 
 log = logging.getLogger(__name__)
-FRAMES_PER_LATENT = 4  # Wan VAE: 4k+1 frames -> k+1 latent frames (DESIGN.md §3)
+FRAMES_PER_LATENT = 4  # Wan VAE: 4k+1 frames -> k+1 latent frames (docs/conventions.md)
 
 
 @dataclass

@@ -1,4 +1,4 @@
-"""Streaming loader over the feature cache for decoder training (DESIGN.md §4.5).
+"""Streaming loader over the feature cache for decoder training (docs/architecture.md §2).
 
     build_loader(...) -> FeatureLoader
       for batch in loader:          # one epoch (or what is left of it after a resume)

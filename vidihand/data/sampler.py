@@ -1,4 +1,4 @@
-"""Which segments go together in a batch, in which order, on which rank (DESIGN.md §4.5).
+"""Which segments go together in a batch, in which order, on which rank (docs/architecture.md §2).
 
 A *group* is the set of catalog rows that may share a batch: one dataset and one feature grid
 (the decoder needs one grid per batch, and the paper draws each batch from a single dataset).

@@ -5,7 +5,7 @@ the columns the losses use: `vertices` would be ~11x the rest) into float32 arra
 segment, so a clip's rows are one contiguous slice found by a dict lookup. A loader built
 before its worker processes start shares these arrays with them (fork, copy-on-write).
 
-Slots follow DESIGN.md §3: slot 0 left, slot 1 right. A hand is `present` where it has a row;
+Slots follow docs/conventions.md: slot 0 left, slot 1 right. A hand is `present` where it has a row;
 `has_mano` where that row has a wrist rotation, a pose and a shape (joint-only labels such as
 EgoDex's have them null). Entries without a label are NaN, which `Targets.finite()` zeroes
 before any loss sees them.

@@ -1,6 +1,6 @@
 """Hand-token branch: two slot queries read the token grid through shared decoder layers.
 
-Slot 0 is the left hand, slot 1 the right (DESIGN.md §3); identity is fixed by the query row,
+Slot 0 is the left hand, slot 1 the right (docs/conventions.md); identity is fixed by the query row,
 so no handedness classifier exists anywhere in the decoder.
 """
 

@@ -29,7 +29,7 @@ from vidihand.decoder.heatmap_branch import AnchorOffset, DirectJointRegression,
 from vidihand.decoder.tokenizer import SpatioTemporalTokenizer
 from vidihand.decoder.upsampler import interpolate_to_frames, num_video_frames
 
-SLOT_SIDES = ("left", "right")  # slot s -> hand model side (DESIGN.md §3)
+SLOT_SIDES = ("left", "right")  # slot s -> hand model side (docs/conventions.md)
 
 
 @dataclass

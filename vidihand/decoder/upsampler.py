@@ -1,6 +1,6 @@
 """Temporal upsampling from latent frames to video frames (supplementary "Mixed-Projection Head").
 
-Wan VAE mapping (DESIGN.md §3): T = 4 (F_lat - 1) + 1 frames; latent 0 is frame 0 and latent
+Wan VAE mapping (docs/conventions.md): T = 4 (F_lat - 1) + 1 frames; latent 0 is frame 0 and latent
 l >= 1 covers frames 4l-3 .. 4l. Linear interpolation therefore places latent 0 at frame 0 and
 latent l >= 1 at the centre of the frames it covers, 4l - 1.5; frames before the first or after
 the last centre take the nearest latent (no extrapolation).

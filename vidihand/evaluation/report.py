@@ -121,7 +121,7 @@ def write_report(
     lines = [
         f"# Evaluation of {method_name} on {dataset_name}",
         "",
-        "Coverage-aware protocol (EVALUATION.md): every on-screen ground-truth hand is scored; a missed one "
+        "Coverage-aware protocol (docs/evaluation.md): every on-screen ground-truth hand is scored; a missed one "
         "is charged the canonical-hand placeholder. Detection is higher-better, the rest lower-better.",
         "",
         f"Counts: {metrics['tp']} TP, {metrics['fn']} FN, {metrics['fp']} FP over {metrics['frames']} frames "
