@@ -18,6 +18,7 @@ import shutil
 from pathlib import Path
 
 from cache_schema import artifact as art
+from cache_schema import latents as lat
 from cache_schema.checkpoints import VACE_FILE
 from cache_schema.layout import FINETUNE, LOSS_LOG, RESULT_FILE, RunLayout
 from pipeline.context import RunContext
@@ -176,8 +177,6 @@ class FinetuneStage(TrainedStage):
 
     def _check_data(self, ctx: RunContext, name: str) -> None:
         """Refuse, before any worker starts, a phase that has no segment to learn from."""
-        from cache_schema import latents as lat
-
         cfg = ctx.cfg
         ph = self.phase_settings(ctx, name)
         latents = RunLayout.of(cfg).latents

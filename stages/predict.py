@@ -20,6 +20,7 @@ from cache_schema import artifact as art
 from cache_schema import features as feat
 from cache_schema import layout, tables
 from cache_schema import predictions as preds
+from cache_schema import segments as seg
 from cache_schema.checkpoints import MODEL_FILE
 from pipeline.context import RunContext
 from pipeline.stage import ItemizedStage, PipelineError, Plan, WorkItem, record_done, register
@@ -127,10 +128,8 @@ def setup_actor(payload: dict) -> dict:
 def predict_item(context: dict, payload: dict) -> dict:
     import torch
 
-    from cache_schema.segments import SegmentStore
-
     sid = payload["segment_id"]
-    camera = _camera(SegmentStore(payload["segments_root"]), sid)
+    camera = _camera(seg.SegmentStore(payload["segments_root"]), sid)
     features = feat.FeatureCache(payload["features_root"]).read(payload["grid"], payload["tap"], payload["row"])
     device = context["device"]
     x = torch.from_numpy(features.astype(np.float32))[None].to(device)

@@ -22,6 +22,7 @@ from pipeline.context import RunContext
 from pipeline.identity import hand_model_hash
 from pipeline.stage import ItemizedStage, Plan, WorkItem, record_done, register
 from stages.common import hand_model_folder
+from vidihand.hands.render import draw_mesh_overlay, draw_skeleton_overlay
 
 
 def kind_store(targets_root: str | Path, kind: str) -> seg.SegmentStore:
@@ -116,8 +117,6 @@ def _faces(folder: str) -> dict[str, np.ndarray]:
 
 
 def render_item(payload: dict) -> dict:
-    from vidihand.hands.render import draw_mesh_overlay, draw_skeleton_overlay
-
     store = seg.SegmentStore(payload["segments_root"])
     sid = payload["segment_id"]
     frames = store.read_segment(payload["grid"], payload["row"])
