@@ -11,7 +11,7 @@ from vidihand.decoder import DecoderConfig, HandDecoder, paper_parameter_count
 from vidihand.decoder.fusion import MutualFusion
 from vidihand.decoder.heatmap_branch import DirectJointRegression, JointHeatmapBranch, soft_argmax
 from vidihand.decoder.losses import LossConfig, Targets, decoder_loss, training_solve_mask
-from vidihand.decoder.tokenizer import ray_angles, sinusoidal_ray_encoding
+from vidihand.decoder.tokenizer import ray_angles, resize_spatial_table, sinusoidal_ray_encoding
 from vidihand.decoder.upsampler import TemporalUpsampler, interpolate_to_frames, latent_to_frame_weights
 from vidihand.hands.geometry import solve_inplane_translation
 from vidihand.hands.mano import load_hand_models
@@ -115,6 +115,7 @@ def test_paper_preset_has_the_papers_37m_parameters():
     # The paper says "a 37-million-parameter network": a figure rounded to the million, so the
     # count must lie in [36.5 M, 37.5 M). Ours is 36.92 M.
     assert 36.5e6 <= count < 37.5e6
+    assert count == 36_917_144  # the same for every input grid: the spatial table is interpolated
 
 
 def test_head_inplane_solve_is_the_geometry_function(hand_models):
@@ -242,12 +243,34 @@ def test_hand_models_are_not_in_the_checkpoint(hand_models):
         bare(features(), K, T)
 
 
-def test_grid_beyond_the_positional_tables_is_refused(hand_models):
-    model = make_decoder(hand_models)  # tiny: max grid 8 x 8
-    with pytest.raises(ValueError, match="exceeds the decoder's positional tables"):
-        model(torch.randn(1, C, F, 9, 4), K[:1], T)
-    out = model(torch.randn(1, C, 2, 8, 3), K[:1])  # any smaller grid works, T defaults to 5
-    assert out.transl.shape == (1, 5, 2, 3)
+def test_every_grid_decodes_through_the_reference_tables(hand_models):
+    """The spatial table is interpolated: a decoder whose table was sized at a 30x42-like grid
+    (tiny: 6 x 8) runs on wider (6 x 11, a 16:9 30x54-like grid) and portrait (11 x 6) grids with
+    the same weights; the temporal table still bounds the latent frame count."""
+    model = make_decoder(hand_models, max_grid_hw=(6, 8))
+    perturb_zero_inits(model)  # as after training: the ray code and heads are non-zero
+    count = model.num_parameters()
+    state = {k: v.clone() for k, v in model.state_dict().items()}
+    fresh = make_decoder(hand_models, seed=3, max_grid_hw=(6, 8))
+    fresh.load_state_dict(state)  # a checkpoint of the reference grid loads unchanged
+    model.eval(), fresh.eval()
+    for h, w in [(6, 11), (11, 6), (6, 8), (3, 4)]:
+        feats = torch.randn(1, C, 2, h, w, generator=torch.Generator().manual_seed(h * 100 + w))
+        k = torch.tensor([[8.0 * w, 8.0 * w, 8.0 * w, 8.0 * h]])
+        with torch.no_grad():
+            out, again = model(feats, k), fresh(feats, k)
+        assert out.grid_hw == (h, w) and out.image_wh == (16 * w, 16 * h)
+        assert out.transl.shape == (1, 5, 2, 3) and torch.isfinite(out.transl).all()
+        assert torch.equal(out.transl, again.transl)
+    assert model.num_parameters() == count  # no table grows with the grid
+    # Identity at the reference grid, bilinear interpolation elsewhere
+    table = model.tokenizer.spatial_pe
+    assert torch.equal(resize_spatial_table(table, (6, 8)), table.flatten(1).T)
+    wide = resize_spatial_table(table, (6, 11)).T.reshape(-1, 6, 11)
+    expected = torch.nn.functional.interpolate(table[None], size=(6, 11), mode="bilinear", align_corners=False)[0]
+    assert torch.allclose(wide, expected)
+    with pytest.raises(ValueError, match="more than the decoder's temporal table"):
+        model(torch.randn(1, C, 22, 6, 11), K[:1])
 
 
 def test_ablation_ray_pe_off(hand_models):

@@ -18,7 +18,9 @@ class DecoderConfig:
     in_channels: int = 1536  # DiT hidden size C (Wan2.1-VACE-1.3B)
     width: int = 512  # decoder width h
     patch_px: int = 16  # pixels per token side: VAE x8 times DiT patch x2
-    max_grid_hw: tuple[int, int] = (30, 42)  # largest (H_pat, W_pat): 480x672 px (ARCTIC)
+    # Reference grid (H_pat, W_pat) of the learned spatial table: 480x672 px (ARCTIC). Not a limit:
+    # every other grid (portrait, 16:9 = 30x54, 21:9) interpolates the table, see tokenizer.py.
+    max_grid_hw: tuple[int, int] = (30, 42)
     max_latent_frames: int = 21  # F_lat of an 81-frame clip
     frames_per_latent: int = 4  # Wan VAE: 4k+1 frames -> k+1 latents
 

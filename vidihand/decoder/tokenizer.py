@@ -88,8 +88,14 @@ class RayPositionalEncoding(nn.Module):
 
 
 def resize_spatial_table(table: torch.Tensor, grid_hw: tuple[int, int]) -> torch.Tensor:
-    """One learned table [width, H_max, W_max] serves every grid up to the maximum by bilinear
-    interpolation (identity at the maximum grid). Returns [H * W, width]."""
+    """One learned table [width, H_ref, W_ref] serves every grid by bilinear interpolation.
+
+    The table is a code over the frame's extent, sampled at the reference grid (`max_grid_hw`):
+    a token's learned spatial code depends on its relative position in the frame, so a narrower
+    grid (portrait, 4:3) and a wider one (16:9 at 30 x 54, 21:9) both read it by interpolation
+    (identity at the reference grid). Absolute camera geometry comes from the ray code g_ray,
+    which is computed at the actual grid. Returns [H * W, width].
+    """
     h, w = grid_hw
     if (h, w) != tuple(table.shape[-2:]):
         table = F.interpolate(table[None], size=(h, w), mode="bilinear", align_corners=False)[0]
@@ -117,18 +123,21 @@ class SpatioTemporalTokenizer(nn.Module):
         self.ray_pe = RayPositionalEncoding(cfg) if cfg.ray_pe else None
 
     def check_grid(self, features: torch.Tensor) -> None:
+        """Any spatial grid is accepted (the spatial table interpolates); the latent frame count
+        is bounded by the temporal table, which is only ever shortened."""
         if features.ndim != 5 or features.shape[1] != self.cfg.in_channels:
             raise ValueError(
                 f"decoder input must be [B, C={self.cfg.in_channels}, F_lat, H_pat, W_pat]; got "
                 f"{tuple(features.shape)}. Check that decoder.in_channels matches the backbone hidden size."
             )
         _, _, f, h, w = features.shape
-        h_max, w_max = self.cfg.max_grid_hw
-        if f > self.cfg.max_latent_frames or h > h_max or w > w_max:
+        if min(f, h, w) < 1:
+            raise ValueError(f"feature grid (F_lat={f}, H_pat={h}, W_pat={w}) is empty.")
+        if f > self.cfg.max_latent_frames:
             raise ValueError(
-                f"feature grid (F_lat={f}, H_pat={h}, W_pat={w}) exceeds the decoder's positional tables "
-                f"(max_latent_frames={self.cfg.max_latent_frames}, max_grid_hw={self.cfg.max_grid_hw}); "
-                "raise those config values (and retrain) or use shorter/smaller clips."
+                f"feature clip has F_lat={f} latent frames, more than the decoder's temporal table "
+                f"(max_latent_frames={self.cfg.max_latent_frames}); use segments of at most "
+                f"{self.cfg.frames_per_latent * (self.cfg.max_latent_frames - 1) + 1} frames."
             )
 
     def forward(self, features: torch.Tensor, intrinsics: torch.Tensor) -> torch.Tensor:
