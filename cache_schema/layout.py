@@ -12,6 +12,8 @@ Stages never join `paths.root` by hand; they ask a `RunLayout`:
   decoders/{tap}/            decoder checkpoint       (checkpoints/, result.json); summary.md
   predictions/{tap}/         predictions hands table  (cache_schema/predictions.py)
   evaluation/{tap}/          metrics.json, report.md, plots
+  model/                     the trained-model bundle (export): bundle.json, decoder/VACE weights, prompt
+  infer/{video}/             inference outputs (infer.output elsewhere): hands.parquet, summary.json, overlay.mp4
 ```
 
 Each artifact folder also holds the files of `cache_schema/artifact.py` (artifact.json, done/,
@@ -45,6 +47,8 @@ FINETUNE = ArtifactSchema("vace_finetune", 1)
 FEATURES = ArtifactSchema(feat.SCHEMA, feat.VERSION)
 DECODER = ArtifactSchema("decoder_checkpoint", 1)
 PREDICTIONS = ArtifactSchema(preds.SCHEMA, preds.VERSION)
+MODEL = ArtifactSchema("model_bundle", 1)
+INFER = ArtifactSchema("inference", 1)
 
 # The overlay target kinds (`targets/{kind}/`), also the latent names of their VAE encodings.
 TARGET_KINDS = OVERLAY_KINDS
@@ -62,6 +66,29 @@ METRICS_FILE = "metrics.json"
 REPORT_FILE = "report.md"
 COMPARISON_FILE = "comparison.json"  # with evaluate.compare: every method's metrics, per-side F1, pairs
 COMPARISON_REPORT = "comparison.md"
+
+# The model bundle (`model/`, written by `export`, read by `infer`): one JSON and the files it
+# lists with their SHA-256. The prompt embedding travels with it so that features reproduce.
+BUNDLE_FILE = "bundle.json"
+BUNDLE_DECODER = "decoder.safetensors"
+BUNDLE_VACE = "vace.safetensors"  # only when the features were extracted with a fine-tuned VACE branch
+BUNDLE_PROMPT = "prompt_embedding.safetensors"
+
+# Inference outputs, one folder per input video under the output folder.
+INFER_HANDS = "hands.parquet"
+INFER_SUMMARY = "summary.json"
+INFER_OVERLAY = "overlay.mp4"
+INFER_WINDOWS = "windows"  # per-window partial results (resume), merged into hands.parquet
+
+
+def infer_video(output: str | Path, video: str) -> Path:
+    """The folder of one input video's inference outputs."""
+    return Path(output) / video
+
+
+def infer_window(output: str | Path, video: str, start: int) -> Path:
+    """One window's partial rows (frames start .. start + T - 1 of the original video)."""
+    return infer_video(output, video) / INFER_WINDOWS / f"{start:07d}.parquet"
 
 
 def target_kind(targets_root: str | Path, kind: str) -> Path:
@@ -120,3 +147,12 @@ class RunLayout:
 
     def evaluation(self, tap: str) -> Path:
         return self.root / "evaluation" / tap
+
+    # -- the trained-model bundle and inference ------------------------------------------
+    @property
+    def model(self) -> Path:
+        return self.root / "model"
+
+    @property
+    def infer(self) -> Path:
+        return self.root / "infer"

@@ -19,6 +19,7 @@ defaults:
   - stages@train_decoder: train_decoder
   - stages@predict: predict
   - stages@evaluate: evaluate
+  - stages@export: export
   - _self_
 
 stage: all                     # which stage to run: all (DAG order) or one name

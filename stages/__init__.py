@@ -14,5 +14,6 @@ from . import (  # noqa: F401, I001 — imported for their registration, listed 
     train_decoder,
     predict,
     evaluate,
+    export,
     validate,
 )
