@@ -20,6 +20,7 @@ defaults:
   - stages@predict: predict
   - stages@evaluate: evaluate
   - stages@export: export
+  - stages@infer: infer
   - _self_
 
 stage: all                     # which stage to run: all (DAG order) or one name

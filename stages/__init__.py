@@ -15,5 +15,6 @@ from . import (  # noqa: F401, I001 — imported for their registration, listed 
     predict,
     evaluate,
     export,
+    infer,
     validate,
 )

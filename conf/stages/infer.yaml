@@ -1,0 +1,12 @@
+# A model bundle on your videos (stages/infer.py, vidihand/inference.py):
+#   python -m pipeline run stage=infer infer.inputs=[clips/] infer.model=runs/synthetic/model
+inputs: []            # video files (mp4/mov/mkv/avi), folders of frames, or folders holding either
+model: null           # the bundle folder; null: this run's ${paths.root}/model (stage=export)
+output: null          # null: ${paths.root}/infer; one folder per video inside
+intrinsics: null      # {fx, fy, cx, cy} in original pixels, for inputs without a sidecar JSON
+hfov_deg: null        # else a horizontal field of view (centred principal point); else 70 degrees, with a warning
+frames_fps: 30.0      # frame rate of folders of frames
+score_threshold: 0.5  # a hand counts as present above this score (summary.json)
+num_actors: 1         # each holds the backbone and the decoder
+num_cpus: 1
+num_gpus: 0

@@ -1,0 +1,346 @@
+"""`infer`: a model bundle + the user's videos → both hands, every frame, per video.
+
+    python -m pipeline run stage=infer infer.inputs=[DIR_OR_FILES...] infer.model=PATH
+        backbone=... backbone.path=... hand_model=... hand_model.path=...
+
+One work item per input video (mp4/mov/mkv/avi or a folder of frames), on a pool of actors
+that each hold the backbone and the decoder. In the worker, frames are preprocessed as the
+bundle's training data was, cut into windows of the bundle's segment length
+(vidihand/inference.py states the window, overlap and padding rules), and each window's
+features go from the extractor (one sampling pass, early exit at the tap) straight to the
+decoder in memory; no feature cache is written. Each finished window's rows are kept under
+`windows/` so that a killed run resumes per window; `hands.parquet` and `summary.json` are
+written last. The output folder's provenance is the bundle's hash: a second run with another
+bundle into the same output is refused unless `force=true`.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from cache_schema import artifact as art
+from cache_schema import layout, tables
+from cache_schema import segments as seg
+from pipeline.context import RunContext
+from pipeline.identity import backbone_identity, hand_model_hash
+from pipeline.stage import ItemizedStage, PipelineError, Plan, WorkItem, record_done, register
+from stages.common import hand_model_folder
+
+log = logging.getLogger("pipeline.infer")
+
+# Columns `infer` adds to the `hands` schema (cache_schema/tables.py) in its hands.parquet.
+EXTRA_COLUMNS = {"transl": 3, "joints2d": 42, "global_orient_aa": 3, "hand_pose_aa": 45}
+
+
+def bundle_folder(ctx: RunContext) -> Path:
+    chosen = (ctx.cfg.get("infer") or {}).get("model")
+    return Path(chosen) if chosen else ctx.layout.model
+
+
+def load_bundle(folder: Path) -> dict:
+    """bundle.json of a model bundle, every listed file present with its recorded SHA-256."""
+    path = folder / layout.BUNDLE_FILE
+    if not path.exists():
+        raise PipelineError(
+            f"infer.model={folder}: no {layout.BUNDLE_FILE}; point infer.model at a folder written by "
+            "python -m pipeline run stage=export"
+        )
+    try:
+        bundle = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise PipelineError(f"{path}: not valid JSON ({exc}); export the bundle again") from None
+    if bundle.get("schema") != layout.MODEL.name or bundle.get("version") != layout.MODEL.version:
+        raise PipelineError(
+            f"{path}: a {bundle.get('schema')} v{bundle.get('version')} file, this code reads "
+            f"{layout.MODEL.name} v{layout.MODEL.version}; export the bundle again"
+        )
+    for name, sha in sorted((bundle.get("files") or {}).items()):
+        file = folder / name
+        if not file.exists():
+            raise PipelineError(f"model bundle {folder}: {name} is missing; copy the whole bundle folder")
+        if art.file_sha256(file) != sha:
+            raise PipelineError(f"model bundle {folder}: {name} does not match its SHA-256 in {layout.BUNDLE_FILE}")
+    return bundle
+
+
+class InferStage(ItemizedStage):
+    name = "infer"
+    upstream = ()
+    in_all = False  # runs on the user's videos, with a bundle: never part of stage=all
+    description = "a model bundle on your videos: hands.parquet and summary.json per video"
+    work_fn = "stages.infer:infer_item"
+    actor_setup = "stages.infer:setup_actor"
+
+    def _bundle(self, ctx: RunContext) -> tuple[Path, dict]:
+        folder = bundle_folder(ctx)
+        return folder, ctx.once(("bundle", str(folder)), lambda: load_bundle(folder))
+
+    def _backbone_config(self, ctx: RunContext, folder: Path, bundle: dict) -> dict:
+        bb = {k: v for k, v in ctx.cfg["backbone"].items() if k not in ("sampler", "default_taps")}
+        vace = folder / layout.BUNDLE_VACE
+        bb["vace_checkpoint"] = str(vace) if layout.BUNDLE_VACE in bundle["files"] else None
+        return bb
+
+    def plan(self, ctx: RunContext) -> Plan:
+        from vidihand.inference import find_inputs
+        from vidihand.sources.base import sanitize_sequence_name
+
+        s = self.settings(ctx)
+        folder, bundle = self._bundle(ctx)
+        inputs = s.get("inputs") or []
+        if isinstance(inputs, str):
+            inputs = [inputs]
+        if not inputs:
+            raise PipelineError("infer.inputs is empty: name video files or folders, e.g. infer.inputs=[clips/]")
+        items, names = [], {}
+        for path in find_inputs(list(inputs)):
+            name = sanitize_sequence_name(path.name if path.is_dir() else path.stem)
+            if name in names:
+                raise PipelineError(f"inputs {names[name]} and {path} both give the video name {name!r}; rename one")
+            names[name] = path
+            items.append(WorkItem(name, {"video": name, "path": str(path)}))
+        output = Path(s["output"]) if s.get("output") else ctx.layout.infer
+        provenance = {
+            "schema": layout.INFER.name,
+            "version": layout.INFER.version,
+            "bundle_sha256": art.file_sha256(folder / layout.BUNDLE_FILE),
+            "intrinsics": s.get("intrinsics"),
+            "hfov_deg": s.get("hfov_deg"),
+            "frames_fps": float(s.get("frames_fps", 30.0)),
+        }
+        return Plan(output, layout.INFER, provenance, items, data={"bundle": bundle, "folder": folder})
+
+    def prepare(self, ctx: RunContext, plan: Plan) -> None:
+        """Refuse a bundle made for another backbone or hand model, naming both."""
+        bundle, folder = plan.data["bundle"], plan.data["folder"]
+        bb = self._backbone_config(ctx, folder, bundle)
+        given = ctx.once(("backbone_identity", art.stable_hash(bb)), lambda: backbone_identity(bb))
+        if given != bundle["backbone"]:
+            diff = art.describe_difference(bundle["backbone"], given)
+            raise PipelineError(
+                f"model bundle {folder} was made for backbone {art.stable_hash(bundle['backbone'])[:16]}, but "
+                f"backbone={ctx.cfg['backbone'].get('source')} (path {ctx.cfg['backbone'].get('path')}) is "
+                f"{art.stable_hash(given)[:16]} ({diff}); pass the backbone the bundle was trained with"
+            )
+        hm = hand_model_hash(hand_model_folder(ctx.cfg))
+        if bundle.get("hand_model_sha256") and hm != bundle["hand_model_sha256"]:
+            raise PipelineError(
+                f"model bundle {folder} was trained with hand model {bundle['hand_model_sha256'][:16]}, "
+                f"hand_model.path={ctx.cfg['hand_model']['path']} is {hm[:16]}; pass the MANO files it was trained with"
+            )
+
+    def actor_payload(self, ctx: RunContext, plan: Plan) -> dict:
+        s = self.settings(ctx)
+        folder, bundle = plan.data["folder"], plan.data["bundle"]
+        return {
+            "backbone": self._backbone_config(ctx, folder, bundle),
+            "bundle": bundle,
+            "bundle_folder": str(folder),
+            "bundle_sha256": plan.provenance_inputs["bundle_sha256"],
+            "hand_model": str(hand_model_folder(ctx.cfg)),
+            "num_gpus": float(s.get("num_gpus", 0)),
+            "torch_threads": int(s.get("num_cpus", 1)),
+        }
+
+    def payloads(self, ctx: RunContext, plan: Plan, todo: list[WorkItem]) -> list[dict]:
+        s = self.settings(ctx)
+        common = {
+            "root": str(plan.root),
+            "intrinsics": s.get("intrinsics"),
+            "hfov_deg": s.get("hfov_deg"),
+            "frames_fps": float(s.get("frames_fps", 30.0)),
+            "score_threshold": float(s.get("score_threshold", 0.5)),
+        }
+        return [dict(it.payload, item_id=it.item_id, **common) for it in todo]
+
+    def verify(self, plan: Plan, item: WorkItem, record: dict) -> bool:
+        path = layout.infer_video(plan.root, item.item_id) / layout.INFER_HANDS
+        return path.exists() and art.file_sha256(path) == record["checksum"]
+
+
+# --------------------------------------------------------------------------- actor side
+
+
+def setup_actor(payload: dict) -> dict:
+    import torch
+    from safetensors.torch import load_file
+
+    from vidihand.backbone import build_backbone
+    from vidihand.decoder import DecoderConfig, HandDecoder
+    from vidihand.hands.mano import load_hand_models
+
+    torch.set_num_threads(max(1, payload["torch_threads"]))
+    device = "cuda" if payload["num_gpus"] > 0 and torch.cuda.is_available() else "cpu"
+    folder = Path(payload["bundle_folder"])
+    bundle = payload["bundle"]
+    decoder = HandDecoder(DecoderConfig.from_dict(bundle["decoder"]), load_hand_models(payload["hand_model"]))
+    decoder.load_state_dict(load_file(str(folder / layout.BUNDLE_DECODER)))
+    return {
+        "backbone": build_backbone(payload["backbone"], device=device),
+        "decoder": decoder.to(device).eval(),
+        "device": torch.device(device),
+        "prompt": load_file(str(folder / layout.BUNDLE_PROMPT))["prompt_embeds"],
+        "bundle": bundle,
+        "bundle_sha256": payload["bundle_sha256"],
+    }
+
+
+def infer_item(context: dict, payload: dict) -> dict:
+    """One video: read, window, extract → decode per window (resumable), assemble, summarise."""
+    from vidihand import inference as inf
+    from vidihand.sources import preprocess as pre
+
+    bundle = context["bundle"]
+    seconds = {"read": 0.0, "preprocess": 0.0, "features": 0.0, "decoder": 0.0, "assembly": 0.0}
+    t0 = time.perf_counter()
+    path, video, root = Path(payload["path"]), payload["video"], payload["root"]
+    clip = inf.read_input(path, payload["frames_fps"])
+    n, height, width = clip.frames.shape[:3]
+    k, k_source = inf.resolve_intrinsics(path, width, height, payload["intrinsics"], payload["hfov_deg"])
+    if k_source == "default":
+        log.warning(
+            "%s: no intrinsics (no sidecar %s, infer.intrinsics or infer.hfov_deg); assuming a %.0f-degree "
+            "horizontal field of view with a centred principal point",
+            path,
+            inf.sidecar_path(path).name,
+            inf.DEFAULT_HFOV_DEG,
+        )
+    seconds["read"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    prep = bundle["preprocess"]
+    geo = pre.frame_geometry(width, height, int(prep["height"]), int(prep.get("pad_multiple", 16)))
+    k_pad = pre.preprocess_intrinsics(k, geo)
+    frames = np.stack([pre.preprocess_frame(f, geo) for f in clip.frames])
+    seconds["preprocess"] = time.perf_counter() - t0
+
+    windows = inf.plan_windows(n, int(bundle["segment"]["num_frames"]))
+    parts = []
+    for w in windows:
+        part_path = layout.infer_window(root, video, w.start)
+        if part_path.exists():  # resumed: this window finished before a kill
+            parts.append(pq.read_table(part_path))
+            continue
+        table = _predict_window(context, inf.window_frames(frames, w), w, video, k_pad, geo, seconds)
+        tables.write_table(table, part_path)
+        parts.append(table)
+
+    t0 = time.perf_counter()
+    hands = _assemble(pa.concat_tables(parts), clip.times, k)
+    meta = {
+        "video": video,
+        "path": str(path),
+        "kind": clip.kind,
+        "fps": clip.fps,
+        "width": width,
+        "height": height,
+        "num_frames": n,
+        "intrinsics": {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy},
+        "intrinsics_source": k_source,
+        "bundle_sha256": context["bundle_sha256"],
+        "conventions": bundle["conventions"],
+        "windows": [[w.start, w.keep_from, w.keep_to] for w in windows],
+    }
+    hands = hands.replace_schema_metadata({b"vidihand": json.dumps(meta, sort_keys=True).encode()})
+    out = layout.infer_video(root, video)
+    tables.write_table(hands, out / layout.INFER_HANDS)
+    seconds["assembly"] = time.perf_counter() - t0
+    score = np.asarray(hands.column("score"), dtype=np.float64)
+    sides = hands.column("side").to_pylist()
+    summary = {
+        **{k2: meta[k2] for k2 in ("video", "path", "fps", "width", "height", "intrinsics", "intrinsics_source")},
+        "frames": n,
+        "windows": len(windows),
+        "window_length": int(bundle["segment"]["num_frames"]),
+        "padded_frames": max(0, int(bundle["segment"]["num_frames"]) - n),
+        "score_threshold": payload["score_threshold"],
+        "hand_fraction": {
+            side: float(np.mean([s > payload["score_threshold"] for s, sd in zip(score, sides) if sd == side]))
+            for side in ("left", "right")
+        },
+        "seconds": {k2: round(v, 4) for k2, v in seconds.items()},
+        "bundle_sha256": context["bundle_sha256"],
+    }
+    art.atomic_write_text(out / layout.INFER_SUMMARY, json.dumps(summary, indent=1, sort_keys=True))
+    record_done(payload, root, payload["item_id"], art.file_sha256(out / layout.INFER_HANDS), {"frames": n})
+    warning = None
+    if k_source == "default":
+        warning = f"no intrinsics given; assumed a {inf.DEFAULT_HFOV_DEG:.0f}-degree horizontal field of view"
+    return {"frames": n, "windows": len(windows), "warning": warning}
+
+
+def _predict_window(context, frames, w, video, k_pad, geo, seconds) -> pa.Table:
+    """Features of one window in memory → decoder → the kept frames' rows (frame = original index)."""
+    import torch
+
+    bundle = context["bundle"]
+    t0 = time.perf_counter()
+    sampler = {k: v for k, v in bundle["sampler"].items() if k != "schedule"}
+    sid = seg.segment_id("video", video, w.start)  # the id decode gives this window: the same noise seed
+    activations = context["backbone"].extract_segment(frames, sid, context["prompt"], [bundle["tap"]], sampler=sampler)
+    # As the cache stores them (then read back as float32): streamed and cached features decode alike.
+    array = activations[bundle["tap"]].float().numpy().astype(np.dtype(bundle.get("features_dtype") or "float32"))
+    seconds["features"] += time.perf_counter() - t0
+    t0 = time.perf_counter()
+    device = context["device"]
+    x = torch.from_numpy(array.astype(np.float32))[None].to(device)
+    k = torch.tensor([[k_pad.fx, k_pad.fy, k_pad.cx, k_pad.cy]], dtype=torch.float32, device=device)
+    size = torch.tensor([[geo.width, geo.height]], dtype=torch.float32, device=device)
+    with torch.no_grad():
+        out = context["decoder"](x, k, w.length, image_size=size)
+    score = torch.sigmoid(out.vis_logit[0]).float().cpu().numpy()
+    arrays = {
+        name: getattr(out, name)[0].float().cpu().numpy()
+        for name in ("joints3d", "vertices", "global_orient", "hand_pose", "betas")
+    }
+    rows: dict[str, list] = {name: [] for name in ("segment_id", "frame", "side", "score", *arrays)}
+    for local in range(w.keep_from - w.start, w.keep_to - w.start):
+        for slot, side in enumerate(("left", "right")):
+            rows["segment_id"].append(video)
+            rows["frame"].append(w.start + local)
+            rows["side"].append(side)
+            rows["score"].append(float(score[local, slot]))
+            for name, values in arrays.items():
+                rows[name].append(values[local, slot])
+    seconds["decoder"] += time.perf_counter() - t0
+    return tables.hands_table(**rows)
+
+
+def _fixed(values: np.ndarray, length: int) -> pa.Array:
+    flat = pa.array(np.ascontiguousarray(values, dtype=np.float32).reshape(-1), pa.float32())
+    return pa.FixedSizeListArray.from_arrays(flat, length)
+
+
+def _assemble(hands: pa.Table, times: np.ndarray, k) -> pa.Table:
+    """The `hands` columns, then time_s, transl (camera-frame wrist, m), joints2d (original pixels)
+    and the rotations as axis-angle (MANO's own parameterisation)."""
+    import torch
+
+    from vidihand import inference as inf
+    from vidihand.hands.geometry import matrix_to_axis_angle
+
+    hands = tables.conform(hands, tables.HANDS_SCHEMA, "infer", "hands")
+    frame = np.asarray(hands.column("frame"), dtype=np.int64)
+    joints = tables.hand_array(hands, "joints3d")  # [N, 21, 3]
+    go = torch.from_numpy(tables.hand_array(hands, "global_orient"))
+    hp = torch.from_numpy(tables.hand_array(hands, "hand_pose"))
+    hands = hands.append_column(pa.field("time_s", pa.float64(), nullable=False), pa.array(times[frame], pa.float64()))
+    extra = {
+        "transl": joints[:, 0],
+        "joints2d": inf.project(joints, k),
+        "global_orient_aa": matrix_to_axis_angle(go).numpy(),
+        "hand_pose_aa": matrix_to_axis_angle(hp).numpy(),
+    }
+    for name, length in EXTRA_COLUMNS.items():
+        hands = hands.append_column(pa.field(name, pa.list_(pa.float32(), length)), _fixed(extra[name], length))
+    return hands
+
+
+register(InferStage())
