@@ -9,9 +9,10 @@ bundle's training data was, cut into windows of the bundle's segment length
 (vidihand/inference.py states the window, overlap and padding rules), and each window's
 features go from the extractor (one sampling pass, early exit at the tap) straight to the
 decoder in memory; no feature cache is written. Each finished window's rows are kept under
-`windows/` so that a killed run resumes per window; `hands.parquet` and `summary.json` are
-written last. The output folder's provenance is the bundle's hash: a second run with another
-bundle into the same output is refused unless `force=true`.
+`windows/` so that a killed run resumes per window; `hands.parquet`, `overlay.mp4` (unless
+`infer.overlay=false`) and `summary.json` are written last. The output folder's provenance is
+the bundle's hash: a second run with another bundle into the same output is refused
+unless `force=true`.
 """
 
 from __future__ import annotations
@@ -157,6 +158,7 @@ class InferStage(ItemizedStage):
             "hfov_deg": s.get("hfov_deg"),
             "frames_fps": float(s.get("frames_fps", 30.0)),
             "score_threshold": float(s.get("score_threshold", 0.5)),
+            "overlay": bool(s.get("overlay", True)),
         }
         return [dict(it.payload, item_id=it.item_id, **common) for it in todo]
 
@@ -180,11 +182,13 @@ def setup_actor(payload: dict) -> dict:
     device = "cuda" if payload["num_gpus"] > 0 and torch.cuda.is_available() else "cpu"
     folder = Path(payload["bundle_folder"])
     bundle = payload["bundle"]
-    decoder = HandDecoder(DecoderConfig.from_dict(bundle["decoder"]), load_hand_models(payload["hand_model"]))
+    hand_models = load_hand_models(payload["hand_model"])
+    decoder = HandDecoder(DecoderConfig.from_dict(bundle["decoder"]), hand_models)
     decoder.load_state_dict(load_file(str(folder / layout.BUNDLE_DECODER)))
     return {
         "backbone": build_backbone(payload["backbone"], device=device),
         "decoder": decoder.to(device).eval(),
+        "faces": {side: model.faces for side, model in hand_models.items()},
         "device": torch.device(device),
         "prompt": load_file(str(folder / layout.BUNDLE_PROMPT))["prompt_embeds"],
         "bundle": bundle,
@@ -252,6 +256,9 @@ def infer_item(context: dict, payload: dict) -> dict:
     out = layout.infer_video(root, video)
     tables.write_table(hands, out / layout.INFER_HANDS)
     seconds["assembly"] = time.perf_counter() - t0
+    codec = None
+    if payload["overlay"]:
+        codec = _write_overlay(context, clip, hands, k, payload["score_threshold"], out / layout.INFER_OVERLAY, seconds)
     score = np.asarray(hands.column("score"), dtype=np.float64)
     sides = hands.column("side").to_pylist()
     summary = {
@@ -266,13 +273,17 @@ def infer_item(context: dict, payload: dict) -> dict:
             for side in ("left", "right")
         },
         "seconds": {k2: round(v, 4) for k2, v in seconds.items()},
+        "overlay_codec": codec,
         "bundle_sha256": context["bundle_sha256"],
     }
     art.atomic_write_text(out / layout.INFER_SUMMARY, json.dumps(summary, indent=1, sort_keys=True))
     record_done(payload, root, payload["item_id"], art.file_sha256(out / layout.INFER_HANDS), {"frames": n})
-    warning = None
+    warnings = []
     if k_source == "default":
-        warning = f"no intrinsics given; assumed a {inf.DEFAULT_HFOV_DEG:.0f}-degree horizontal field of view"
+        warnings.append(f"no intrinsics given; assumed a {inf.DEFAULT_HFOV_DEG:.0f}-degree horizontal field of view")
+    if codec not in (None, "h264"):
+        warnings.append(f"no H.264 encoder in this OpenCV build: {layout.INFER_OVERLAY} is {codec}")
+    warning = "; ".join(warnings) or None
     return {"frames": n, "windows": len(windows), "warning": warning}
 
 
@@ -311,6 +322,33 @@ def _predict_window(context, frames, w, video, k_pad, geo, seconds) -> pa.Table:
                 rows[name].append(values[local, slot])
     seconds["decoder"] += time.perf_counter() - t0
     return tables.hands_table(**rows)
+
+
+def _write_overlay(context, clip, hands: pa.Table, k, threshold: float, path: Path, seconds: dict) -> str:
+    """overlay.mp4: the original frames at the original fps and size, with the hands scoring above
+    the threshold drawn (mesh and skeleton, one colour per side). Returns the codec used."""
+    import cv2
+
+    from vidihand import inference as inf
+
+    t0 = time.perf_counter()
+    frame_idx = np.asarray(hands.column("frame"), dtype=np.int64)
+    score = np.asarray(hands.column("score"), dtype=np.float64)
+    sides = hands.column("side").to_pylist()
+    vertices, joints = tables.hand_array(hands, "vertices"), tables.hand_array(hands, "joints3d")
+    shown: dict[int, list] = {}
+    for i in np.flatnonzero(score > threshold):
+        shown.setdefault(int(frame_idx[i]), []).append((sides[i], vertices[i], joints[i]))
+    n, height, width = clip.frames.shape[:3]
+    writer, codec = inf.open_overlay_writer(path, clip.fps, width, height)
+    try:
+        for i in range(n):
+            drawn = inf.overlay_frame(clip.frames[i], shown.get(i, []), context["faces"], k)
+            writer.write(cv2.cvtColor(drawn, cv2.COLOR_RGB2BGR))
+    finally:
+        writer.release()
+    seconds["overlay"] = time.perf_counter() - t0
+    return codec
 
 
 def _fixed(values: np.ndarray, length: int) -> pa.Array:

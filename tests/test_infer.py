@@ -133,9 +133,14 @@ def write_clip(path, frames, fps=20.0):
 
 
 def moving_frames(n, w, h, seed=0):
-    rng = np.random.default_rng(seed)
-    base = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
-    return [np.roll(base, 2 * i, axis=1) for i in range(n)]
+    """A smooth pattern drifting right (smooth, so that lossy codecs change it little)."""
+    y, x = np.mgrid[0:h, 0:w].astype(np.float64)
+    out = []
+    for i in range(n):
+        phase = 2 * np.pi * (x + 2 * i) / w
+        channels = [np.sin(phase + c + seed) * np.cos(2 * np.pi * y / h + c) for c in (0.0, 2.0, 4.0)]
+        out.append(np.ascontiguousarray((127 + 100 * np.stack(channels, -1)).astype(np.uint8)))
+    return out
 
 
 @pytest.fixture(scope="module")
@@ -208,6 +213,46 @@ def test_short_video_is_padded_and_sidecar_intrinsics_give_joints2d(inferred):
     assert torch.allclose(axis_angle_to_matrix(aa.double()), go, atol=1e-4)
     summary = json.loads((out / "short" / "summary.json").read_text())
     assert summary["frames"] == 5 and summary["windows"] == 1 and summary["padded_frames"] == 4
+
+
+def read_video(path):
+    import cv2
+
+    capture = cv2.VideoCapture(str(path))
+    fps, frames = capture.get(cv2.CAP_PROP_FPS), []
+    while True:
+        ok, frame = capture.read()
+        if not ok:
+            break
+        frames.append(frame.astype(np.int16))
+    capture.release()
+    return fps, np.stack(frames)
+
+
+def test_overlay_draws_the_hands_over_the_original_frames(inferred):
+    clips, out, _ = inferred
+    fps, overlay = read_video(out / "long" / "overlay.mp4")
+    _, original = read_video(clips / "long.mp4")
+    assert overlay.shape == original.shape == (40, 64, 96, 3) and fps == pytest.approx(20.0)
+    hands = pq.read_table(out / "long" / "hands.parquet")
+    meta = json.loads(hands.schema.metadata[b"vidihand"])
+    k = meta["intrinsics"]
+    score = np.asarray(hands.column("score"))
+    frame = np.asarray(hands.column("frame"))
+    points = np.concatenate([tables.hand_array(hands, "vertices"), tables.hand_array(hands, "joints3d")], axis=1)
+    near = np.zeros(original.shape[:3], bool)  # the projected hands' boxes, 3 px margin
+    for i in np.flatnonzero(score > 0.5):
+        p = points[i][points[i][:, 2] > 0.01]
+        u, v = k["fx"] * p[:, 0] / p[:, 2] + k["cx"], k["fy"] * p[:, 1] / p[:, 2] + k["cy"]
+        u0, u1 = int(np.clip(np.floor(u.min()) - 3, 0, 96)), int(np.clip(np.ceil(u.max()) + 3, 0, 96))
+        v0, v1 = int(np.clip(np.floor(v.min()) - 3, 0, 64)), int(np.clip(np.ceil(v.max()) + 3, 0, 64))
+        near[frame[i], v0:v1, u0:u1] = True
+    diff = np.abs(overlay - original).max(axis=-1)
+    assert near.any(), "the tiny model's hands should land in the frame"
+    assert diff[~near].mean() < 4.0  # away from the hands: the input, up to re-encoding
+    assert diff[near].mean() > 3 * diff[~near].mean()
+    summary = json.loads((out / "long" / "summary.json").read_text())
+    assert summary["overlay_codec"] in ("h264", "mpeg4") and "overlay" in summary["seconds"]
 
 
 def test_infer_rerun_skips_and_another_bundle_is_refused(trained, inferred, tmp_path):

@@ -180,3 +180,40 @@ def project(points: np.ndarray, k: Intrinsics) -> np.ndarray:
     """Pinhole projection [..., 3] -> [..., 2] pixels (OpenCV camera, no distortion)."""
     z = points[..., 2]
     return np.stack([k.fx * points[..., 0] / z + k.cx, k.fy * points[..., 1] / z + k.cy], axis=-1)
+
+
+def overlay_frame(frame: np.ndarray, hands: list[tuple[str, np.ndarray, np.ndarray]], faces: dict, k: Intrinsics):
+    """One original frame with each given hand drawn: its shaded mesh, then its skeleton, in the
+    side's colour (left blue, right red).
+
+    Args:
+        frame: [H, W, 3] RGB uint8.
+        hands: [(side, vertices [778, 3], joints3d [21, 3]) ...], camera frame, metres.
+        faces: {side: [F, 3]} MANO faces.
+        k: intrinsics of `frame`.
+    """
+    from types import SimpleNamespace
+
+    from vidihand.hands.drawing import draw_hands
+    from vidihand.hands.render import draw_mesh_overlay
+
+    if not hands:
+        return frame.copy()
+    K = (k.fx, k.fy, k.cx, k.cy)
+    out = draw_mesh_overlay(frame, [(side, v) for side, v, _ in hands], faces, K)
+    return draw_hands(out, [SimpleNamespace(side=side, joints3d=j) for side, _, j in hands], K)
+
+
+# H.264 first (what browsers play); OpenCV builds without an H.264 encoder fall back to MPEG-4 Part 2.
+OVERLAY_CODECS = (("avc1", "h264"), ("mp4v", "mpeg4"))
+
+
+def open_overlay_writer(path: Path, fps: float, width: int, height: int):
+    """(cv2.VideoWriter, codec name) for an mp4 at the input's fps and size."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    for fourcc, name in OVERLAY_CODECS:
+        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), float(fps), (int(width), int(height)))
+        if writer.isOpened():
+            return writer, name
+        writer.release()
+    raise RuntimeError(f"{path}: this OpenCV build can encode neither H.264 nor MPEG-4; set infer.overlay=false")

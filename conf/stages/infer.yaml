@@ -6,7 +6,8 @@ output: null          # null: ${paths.root}/infer; one folder per video inside
 intrinsics: null      # {fx, fy, cx, cy} in original pixels, for inputs without a sidecar JSON
 hfov_deg: null        # else a horizontal field of view (centred principal point); else 70 degrees, with a warning
 frames_fps: 30.0      # frame rate of folders of frames
-score_threshold: 0.5  # a hand counts as present above this score (summary.json)
+score_threshold: 0.5  # a hand counts as present above this score (summary.json, overlay.mp4)
+overlay: true         # overlay.mp4: the original frames with both predicted hands drawn
 num_actors: 1         # each holds the backbone and the decoder
 num_cpus: 1
 num_gpus: 0
