@@ -91,6 +91,11 @@ def infer_window(output: str | Path, video: str, start: int) -> Path:
     return infer_video(output, video) / INFER_WINDOWS / f"{start:07d}.parquet"
 
 
+def infer_window_features(output: str | Path, video: str, start: int) -> Path:
+    """One window's features as the cache would store them (only with `infer.keep_features=true`)."""
+    return infer_video(output, video) / INFER_WINDOWS / f"{start:07d}.features.npy"
+
+
 def target_kind(targets_root: str | Path, kind: str) -> Path:
     """The overlay frames of one kind (`skeleton` or `mesh`), laid out like the segment store."""
     return Path(targets_root) / kind

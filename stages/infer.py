@@ -159,6 +159,7 @@ class InferStage(ItemizedStage):
             "frames_fps": float(s.get("frames_fps", 30.0)),
             "score_threshold": float(s.get("score_threshold", 0.5)),
             "overlay": bool(s.get("overlay", True)),
+            "keep_features": bool(s.get("keep_features", False)),
         }
         return [dict(it.payload, item_id=it.item_id, **common) for it in todo]
 
@@ -232,7 +233,8 @@ def infer_item(context: dict, payload: dict) -> dict:
         if part_path.exists():  # resumed: this window finished before a kill
             parts.append(pq.read_table(part_path))
             continue
-        table = _predict_window(context, inf.window_frames(frames, w), w, video, k_pad, geo, seconds)
+        keep = layout.infer_window_features(root, video, w.start) if payload["keep_features"] else None
+        table = _predict_window(context, inf.window_frames(frames, w), w, video, k_pad, geo, seconds, keep)
         tables.write_table(table, part_path)
         parts.append(table)
 
@@ -287,8 +289,9 @@ def infer_item(context: dict, payload: dict) -> dict:
     return {"frames": n, "windows": len(windows), "warning": warning}
 
 
-def _predict_window(context, frames, w, video, k_pad, geo, seconds) -> pa.Table:
-    """Features of one window in memory → decoder → the kept frames' rows (frame = original index)."""
+def _predict_window(context, frames, w, video, k_pad, geo, seconds, keep: Path | None = None) -> pa.Table:
+    """Features of one window in memory → decoder → the kept frames' rows (frame = original index).
+    With `keep`, the features are also saved there (`infer.keep_features=true`)."""
     import torch
 
     bundle = context["bundle"]
@@ -298,6 +301,9 @@ def _predict_window(context, frames, w, video, k_pad, geo, seconds) -> pa.Table:
     activations = context["backbone"].extract_segment(frames, sid, context["prompt"], [bundle["tap"]], sampler=sampler)
     # As the cache stores them (then read back as float32): streamed and cached features decode alike.
     array = activations[bundle["tap"]].float().numpy().astype(np.dtype(bundle.get("features_dtype") or "float32"))
+    if keep is not None:
+        keep.parent.mkdir(parents=True, exist_ok=True)
+        np.save(keep, array)
     seconds["features"] += time.perf_counter() - t0
     t0 = time.perf_counter()
     device = context["device"]

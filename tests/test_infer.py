@@ -319,3 +319,64 @@ def test_infer_rerun_skips_and_another_bundle_is_refused(trained, inferred, tmp_
         *SMALL,
     )
     assert wrong.returncode == 2 and "was made for backbone" in wrong.stderr, wrong.stderr[-2000:]
+
+
+def test_streaming_equals_extract_then_predict(trained, tmp_path):
+    """The features infer streams for a window equal those `extract` caches for the same segment
+    (same preprocessing, prompt, sampler and per-segment noise seed), and so do the predictions."""
+    from safetensors.torch import load_file
+
+    from cache_schema import features as feat
+    from cache_schema import segments as seg
+    from vidihand.decoder import DecoderConfig, HandDecoder
+    from vidihand.hands.mano import load_hand_models
+
+    write_clip(tmp_path / "clip.mp4", moving_frames(9, 96, 64, seed=3))
+    cached = tmp_path / "cached"
+    video = [
+        "dataset=video",
+        f"dataset.kwargs.inputs=[{tmp_path / 'clip.mp4'}]",
+        "dataset.kwargs.hfov_deg=70",
+        "dataset.segment.num_frames=9",
+        "dataset.preprocess.height=64",
+        "extract.sampler.num_steps=3",
+        "extract.taps=[L15_s2]",
+        "finetune.enabled=false",
+        f"paths.root={cached}",
+    ]
+    for stage in ("decode", "extract"):
+        result = run_cli("run", f"stage={stage}", *video)
+        assert result.returncode == 0, stage + result.stderr[-3000:]
+    out = tmp_path / "out"
+    streamed = run_cli(
+        "run",
+        "stage=infer",
+        f"infer.inputs=[{tmp_path / 'clip.mp4'}]",
+        f"infer.output={out}",
+        "infer.keep_features=true",
+        "infer.overlay=false",
+        f"paths.root={trained}",
+        *SMALL,
+    )
+    assert streamed.returncode == 0, streamed.stderr[-3000:]
+    assert not (out / "clip" / "overlay.mp4").exists()
+    cache = feat.FeatureCache(cached / "features")
+    ((sid, (grid, row)),) = seg.SegmentStore(cached / "segments").index().items()
+    assert sid == "video/clip/000000"
+    stored = cache.read(feat.grid_name(3, 4, 6), "L15_s2", row)
+    kept = np.load(out / "clip" / "windows" / "0000000.features.npy")
+    assert kept.dtype == stored.dtype and np.array_equal(kept, stored)
+
+    bundle = json.loads((trained / "model" / "bundle.json").read_text())
+    decoder = HandDecoder(DecoderConfig.from_dict(bundle["decoder"]), load_hand_models(trained / "hand_model"))
+    decoder.load_state_dict(load_file(str(trained / "model" / "decoder.safetensors")))
+    cam = tables.read_cameras(cached / "segments" / "cameras.parquet").to_pylist()[0]
+    k = torch.tensor([[cam["fx"], cam["fy"], cam["cx"], cam["cy"]]], dtype=torch.float32)
+    size = torch.tensor([[cam["width"], cam["height"]]], dtype=torch.float32)
+    with torch.no_grad():
+        pred = decoder.eval()(torch.from_numpy(stored.astype(np.float32))[None], k, 9, image_size=size)
+    hands = pq.read_table(out / "clip" / "hands.parquet")
+    joints = tables.hand_array(hands, "joints3d").reshape(9, 2, 21, 3)
+    assert np.allclose(joints, pred.joints3d[0].double().numpy(), atol=1e-5)
+    score = np.asarray(hands.column("score")).reshape(9, 2)
+    assert np.allclose(score, torch.sigmoid(pred.vis_logit[0]).numpy(), atol=1e-6)

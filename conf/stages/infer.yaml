@@ -7,6 +7,7 @@ intrinsics: null      # {fx, fy, cx, cy} in original pixels, for inputs without 
 hfov_deg: null        # else a horizontal field of view (centred principal point); else 70 degrees, with a warning
 frames_fps: 30.0      # frame rate of folders of frames
 score_threshold: 0.5  # a hand counts as present above this score (summary.json, overlay.mp4)
+keep_features: false  # true: also save each window's features (windows/*.features.npy, as the cache stores them)
 overlay: true         # overlay.mp4: the original frames with both predicted hands drawn
 num_actors: 1         # each holds the backbone and the decoder
 num_cpus: 1
