@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import json
 
+import cv2
+import numpy as np
+import pyarrow.parquet as pq
 from helpers import run_cli
 
 SMALL = [
@@ -30,6 +33,18 @@ def test_stage_all_runs_every_stage_then_skips_them(tmp_path):
     assert metrics["tp"] + metrics["fn"] > 0
     assert metrics["reference_all_miss"]["recall"] == 0.0
     assert (root / "evaluation" / "L15_s2" / "report.md").exists()
+    bundle = json.loads((root / "model" / "bundle.json").read_text())  # stage=all ends by exporting
+    assert "vace.safetensors" in bundle["files"] and bundle["backbone"]["vace_checkpoint_sha256"]
+
+    # The bundle, fine-tuned VACE branch included, on a new video
+    clip = tmp_path / "clip"
+    clip.mkdir()
+    for i in range(20):
+        cv2.imwrite(str(clip / f"{i:03d}.png"), np.full((64, 80, 3), 10 * i, np.uint8))
+    inferred = run_cli("run", "stage=infer", f"infer.inputs=[{clip}]", f"paths.root={root}", *SMALL)
+    assert inferred.returncode == 0, inferred.stderr[-3000:]
+    hands = pq.read_table(root / "infer" / "clip" / "hands.parquet")
+    assert sorted(set(hands.column("frame").to_pylist())) == list(range(20))
 
     status = run_cli("status", f"paths.root={root}", *SMALL).stdout
     lines = [line for line in status.splitlines() if line.strip()]
