@@ -75,6 +75,8 @@ class Runtime:
         self._started = False
 
     def start(self) -> None:
+        """Join the cluster `address` names (`ray=cluster`, `ray.address=...`), or else start a
+        private local instance; never join a Ray that happens to run on this machine."""
         import ray
 
         if self._started or ray.is_initialized():
@@ -104,7 +106,10 @@ class Runtime:
                 kwargs["num_gpus"] = int(self.cfg["num_gpus"])
             if self.cfg.get("object_store_memory"):
                 kwargs["object_store_memory"] = int(self.cfg["object_store_memory"])
-            ray.init(**kwargs)
+            # "local" always starts a private instance: ray.init() with no address would join any Ray
+            # already running on this machine (RAY_ADDRESS, or the last `ray start`), someone
+            # else's included, whose workers would run our items and whose results we unpickle.
+            ray.init(address="local", **kwargs)
         self._started = True
 
     def shutdown(self) -> None:

@@ -29,6 +29,12 @@ def shared_ray_address() -> str:
     return _SHARED_RAY["cluster"].address
 
 
+def shared_ray_node_ids() -> set[str]:
+    """The node ids of the session's shared Ray head (started on first use)."""
+    shared_ray_address()
+    return {n.node_id for n in _SHARED_RAY["cluster"].list_all_nodes()}
+
+
 def shutdown_shared_ray() -> None:
     if _SHARED_RAY["cluster"] is not None:
         _SHARED_RAY["cluster"].shutdown()
