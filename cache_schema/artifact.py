@@ -169,15 +169,21 @@ def open_or_create(
     extra: dict | None = None,
     force: bool = False,
 ) -> tuple[ArtifactMeta, bool]:
-    """Open the artifact at `root` for writing, creating it when absent.
+    """Open the artifact at `root` for writing, creating it when absent. Call with the lock held.
 
     Returns (meta, created). A folder made for another provenance or schema is refused with
-    an error naming both hashes; `force=True` deletes it and starts again.
+    an error naming both hashes; `force=True` deletes it (`clear_artifact`) and starts again,
+    but only when its `artifact.json` names a schema this project writes. A folder without
+    `artifact.json` that holds anything else than what this module leaves there is not ours:
+    it is refused, never adopted (and so never deleted later).
     """
     root = Path(root)
+    _finish_interrupted_clear(root)
     wanted = ArtifactMeta(schema, version, stable_hash(provenance_inputs), provenance_inputs, extra or {})
     existing = read_meta(root)
-    if existing is not None and not force:
+    if existing is None:
+        _refuse_foreign_folder(root)
+    elif not force:
         if existing.schema != schema or existing.version != version:
             raise ArtifactError(
                 f"{root}: holds a {existing.schema} v{existing.version} artifact, this code writes "
@@ -191,7 +197,15 @@ def open_or_create(
                 "rerun with force=true to rebuild it."
             )
         return existing, False
-    if existing is not None and force:
+    else:
+        from cache_schema.layout import KNOWN_SCHEMAS  # local: layout imports the stores, which import us
+
+        if existing.schema not in {s.name for s in KNOWN_SCHEMAS} | {schema}:
+            raise ArtifactError(
+                f"{root}: its {ARTIFACT_META} names schema {existing.schema!r}, which this project does not "
+                "write; force=true deletes only this project's artifacts. Move the folder away or choose "
+                "another paths.root."
+            )
         log.warning("force=true: deleting %s (provenance %s) to rebuild it", root, existing.provenance[:16])
         clear_artifact(root)
     root.mkdir(parents=True, exist_ok=True)
@@ -199,15 +213,59 @@ def open_or_create(
     return wanted, True
 
 
+# Names an artifact folder may hold before its artifact.json exists: the lock, and what an
+# interrupted `write_meta` or `clear_artifact` left.
+_TRASH_PREFIX = ".deleting-"
+
+
+def _ours_without_meta(name: str) -> bool:
+    return name == LOCK_FILE or name.startswith(f".{ARTIFACT_META}.tmp") or name.startswith(_TRASH_PREFIX)
+
+
+def _refuse_foreign_folder(root: Path) -> None:
+    if not root.is_dir():
+        if root.exists():
+            raise ArtifactError(f"{root}: exists and is not a folder; move it away or choose another paths.root")
+        return
+    foreign = sorted(c.name for c in root.iterdir() if not _ours_without_meta(c.name))
+    if foreign:
+        shown = ", ".join(foreign[:5]) + (", ..." if len(foreign) > 5 else "")
+        raise ArtifactError(
+            f"{root}: exists, holds files ({shown}) and no {ARTIFACT_META}, so it is not an artifact of this "
+            "project; it is left alone. Move it away or choose another paths.root."
+        )
+
+
 def clear_artifact(root: Path) -> None:
-    """Delete everything in the artifact folder except the lock we hold."""
-    for child in Path(root).iterdir():
-        if child.name == LOCK_FILE:
-            continue
-        if child.is_dir():
-            shutil.rmtree(child)
-        else:
-            child.unlink()
+    """Delete everything in the artifact folder except the lock we hold; call with the lock held.
+
+    The delete cannot be left half done: `artifact.json` moves first (one atomic rename) into a
+    trash folder inside the artifact, which from then on is no artifact at all; everything else
+    follows by rename (a symbolic link moves as a link, never followed), then the trash goes.
+    A delete interrupted at any point is finished by the next `open_or_create`.
+    """
+    root = Path(root)
+    trash = root / f"{_TRASH_PREFIX}{os.getpid()}-{time.time_ns()}"
+    trash.mkdir()
+    if (root / ARTIFACT_META).exists():
+        os.rename(root / ARTIFACT_META, trash / ARTIFACT_META)
+    _finish_interrupted_clear(root)
+
+
+def _finish_interrupted_clear(root: Path) -> None:
+    """Finish a `clear_artifact` that was interrupted: empty a committed trash, drop any trash."""
+    if not root.is_dir():
+        return
+    trashes = [c for c in root.iterdir() if c.name.startswith(_TRASH_PREFIX) and c.is_dir() and not c.is_symlink()]
+    if not trashes:
+        return
+    committed = [t for t in trashes if (t / ARTIFACT_META).exists()]
+    if committed:  # artifact.json was moved out: the rest of the folder goes after it
+        for child in root.iterdir():
+            if child.name != LOCK_FILE and child not in trashes:
+                os.rename(child, committed[0] / child.name)
+    for trash in trashes:
+        shutil.rmtree(trash)  # never follows a symbolic link inside
 
 
 def describe_difference(old: dict, new: dict, prefix: str = "") -> str:

@@ -46,6 +46,9 @@ FEATURES = ArtifactSchema(feat.SCHEMA, feat.VERSION)
 DECODER = ArtifactSchema("decoder_checkpoint", 1)
 PREDICTIONS = ArtifactSchema(preds.SCHEMA, preds.VERSION)
 
+# Every schema this project writes: the only artifact folders `force=true` may delete.
+KNOWN_SCHEMAS = (SEGMENTS, TARGETS, LATENTS, FINETUNE, FEATURES, DECODER, PREDICTIONS)
+
 # The overlay target kinds (`targets/{kind}/`), also the latent names of their VAE encodings.
 TARGET_KINDS = OVERLAY_KINDS
 

@@ -50,6 +50,7 @@ def run_job(cfg: dict) -> int:
     ctx = RunContext(cfg)
     runtime = Runtime(cfg.get("ray") or {})
     try:
+        _ = ctx.force  # a malformed force= is refused before any work
         if name == "all":
             for stage in dag_order():
                 absent = [u for u in stage.upstream_for(ctx) if u not in REGISTRY]

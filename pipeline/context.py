@@ -14,6 +14,24 @@ from cache_schema.layout import RunLayout
 
 T = TypeVar("T")
 
+_TRUE = {"true", "yes", "on", "1"}
+_FALSE = {"false", "no", "off", "0", ""}
+
+
+def parse_bool(key: str, value: Any) -> bool:
+    """A yes/no setting, parsed strictly: true/false, yes/no, on/off, 1/0 (any case); else PipelineError."""
+    if isinstance(value, bool):
+        return value
+    if value is None:
+        return False
+    if isinstance(value, int) and value in (0, 1):
+        return bool(value)
+    if isinstance(value, str) and value.strip().lower() in _TRUE | _FALSE:
+        return value.strip().lower() in _TRUE
+    from pipeline.stage import PipelineError  # local: stage imports this module
+
+    raise PipelineError(f"{key}={value!r} is not a yes/no value; use {key}=true or {key}=false")
+
 
 class RunContext:
     """What one CLI job (or one call from Python) works with."""
@@ -28,7 +46,7 @@ class RunContext:
 
     @property
     def force(self) -> bool:
-        return bool(self.cfg.get("force", False))
+        return parse_bool("force", self.cfg.get("force", False))
 
     @property
     def lock_stale_after_s(self) -> float:

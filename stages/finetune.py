@@ -134,7 +134,7 @@ class FinetuneStage(TrainedStage):
             return 0
         for name in finetune_phases(cfg):
             status = self.phase_status(ctx, name)
-            if status.state == "complete" and not cfg.get("force", False):
+            if status.state == "complete" and not ctx.force:
                 print(f"finetune: phase {name} complete, skipped")
                 continue
             code = self.run_phase(ctx, name, runtime)

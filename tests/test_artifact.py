@@ -123,3 +123,114 @@ def test_artifact_metadata_refuses_values_that_are_not_plain_json(tmp_path):
     assert not (tmp_path / "x" / art.ARTIFACT_META).exists()
     meta, created = art.open_or_create(tmp_path / "y", "demo", 1, {"k": 1}, {"grids": {"9x16x16": 2}})
     assert created and art.read_meta(tmp_path / "y").extra == {"grids": {"9x16x16": 2}}
+
+
+@pytest.mark.parametrize(
+    ("value", "expected"),
+    [
+        (True, True),
+        (False, False),
+        (None, False),
+        (1, True),
+        (0, False),
+        ("true", True),
+        ("no", False),
+        ("off", False),
+        ("false", False),
+        ("False", False),
+        ("yes", True),
+        ("ON", True),
+        ("0", False),
+    ],
+)
+def test_force_is_parsed_strictly(value, expected):
+    assert RunContext({"force": value}).force is expected
+
+
+@pytest.mark.parametrize("value", ["maybe", "nein", 2, 0.5, [1]])
+def test_force_refuses_what_is_not_yes_or_no_naming_the_value(value):
+    with pytest.raises(st.PipelineError, match=r"force=.*is not a yes/no value; use force=true or force=false") as err:
+        _ = RunContext({"force": value}).force
+    assert repr(value) in str(err.value)
+
+
+def test_a_users_folder_is_never_adopted_nor_deleted(tmp_path):
+    root = tmp_path / "segments"
+    root.mkdir()
+    (root / "holiday.mp4").write_bytes(b"mine")
+    for force in (False, True):
+        with pytest.raises(art.ArtifactError, match=r"holiday\.mp4.*not an artifact of this project"):
+            art.open_or_create(root, "segment_store", 1, {"a": 1}, force=force)
+    assert sorted(p.name for p in root.iterdir()) == ["holiday.mp4"]
+
+
+def test_force_deletes_only_artifacts_of_a_known_schema(tmp_path):
+    root = tmp_path / "segments"
+    art.open_or_create(root, "someone_elses_tool", 3, {"a": 1})
+    (root / "theirs.bin").write_bytes(b"x")
+    with pytest.raises(art.ArtifactError, match="'someone_elses_tool', which this project does not write"):
+        art.open_or_create(root, "segment_store", 1, {"a": 2}, force=True)
+    assert (root / "theirs.bin").exists() and art.read_meta(root).schema == "someone_elses_tool"
+
+
+def test_force_does_not_follow_a_symlinked_child(tmp_path):
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    (outside / "precious.txt").write_text("keep")
+    root = tmp_path / "artifact"
+    art.open_or_create(root, "segment_store", 1, {"a": 1})
+    (root / "link").symlink_to(outside, target_is_directory=True)
+    (root / "filelink").symlink_to(outside / "precious.txt")
+    art.open_or_create(root, "segment_store", 1, {"a": 2}, force=True)
+    assert (outside / "precious.txt").read_text() == "keep"
+    assert sorted(p.name for p in root.iterdir()) == [art.ARTIFACT_META]
+
+
+class _Interrupted(Exception):
+    pass
+
+
+def test_an_interrupted_force_delete_is_never_half_done(tmp_path, monkeypatch):
+    """Interrupted at each file operation in turn: the artifact is whole, or the next open finishes the delete."""
+    real = {name: getattr(os, name) for name in ("rename", "replace", "unlink", "remove", "rmdir")}
+    for k in range(200):
+        root = tmp_path / f"a{k}"
+        art.open_or_create(root, "segment_store", 1, {"a": 1})
+        for rel in ("data.bin", "sub/x.bin", "sub/deeper/y.bin", "done/i.json"):
+            (root / rel).parent.mkdir(parents=True, exist_ok=True)
+            (root / rel).write_bytes(rel.encode())
+        (root / art.LOCK_FILE).write_text("{}")  # the lock the writer holds is kept
+        calls = {"n": 0}
+
+        def counted(name):
+            def op(*args, **kwargs):
+                calls["n"] += 1
+                if calls["n"] > k:
+                    raise _Interrupted(name)
+                return real[name](*args, **kwargs)
+
+            return op
+
+        for name in real:
+            monkeypatch.setattr(os, name, counted(name))
+        try:
+            art.open_or_create(root, "segment_store", 1, {"a": 2}, force=True)
+            interrupted = False
+        except _Interrupted:
+            interrupted = True
+        finally:
+            for name, fn in real.items():
+                monkeypatch.setattr(os, name, fn)
+        meta = art.read_meta(root)
+        if meta is not None and meta.provenance == art.stable_hash({"a": 1}):
+            assert interrupted
+            assert (root / "sub/deeper/y.bin").read_bytes() == b"sub/deeper/y.bin"
+            assert (root / "data.bin").exists() and (root / "done/i.json").exists()
+            continue
+        if meta is None:  # the delete was under way: the next run's open finishes it
+            art.open_or_create(root, "segment_store", 1, {"a": 2})
+        assert sorted(p.name for p in root.iterdir()) == [art.LOCK_FILE, art.ARTIFACT_META]
+        if not interrupted:
+            break
+    else:
+        pytest.fail("the delete never completed")

@@ -166,6 +166,11 @@ def test_provenance_change_is_refused_unless_forced(clips, tmp_path):
     assert run_cli(*decode_args(tmp_path, [clips])).returncode == 0
     other = run_cli(*decode_args(tmp_path, [clips], "dataset.preprocess.height=32"))
     assert other.returncode == 2
+    for no in ("force=no", "force=off", "force='false'"):  # each a no, never a yes that deletes
+        kept = run_cli(*decode_args(tmp_path, [clips], "dataset.preprocess.height=32", no))
+        assert kept.returncode == 2 and "force=true" in kept.stderr, (no, kept.stderr)
+    unclear = run_cli(*decode_args(tmp_path, [clips], "dataset.preprocess.height=32", "force=maybe"))
+    assert unclear.returncode == 2 and "force='maybe' is not a yes/no value" in unclear.stderr
     meta = art.read_meta(tmp_path / "segments")
     assert f"provenance {meta.provenance[:16]}" in other.stderr and "force=true" in other.stderr
     assert "preprocess.height: 64 -> 32" in other.stderr
