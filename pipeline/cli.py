@@ -80,20 +80,40 @@ def run_job(cfg: dict) -> int:
 
 
 def status_job(cfg: dict) -> int:
+    """Print every stage's state. Never requires upstream outputs: a stage that cannot be planned
+    because an upstream stage is not complete is reported as missing, waiting for it. Exit 2 only
+    when a stage whose upstream is complete cannot report (a config error, a damaged artifact)."""
     import stages  # noqa: F401 — registers the stages
+    from cache_schema.artifact import ArtifactError
+    from cache_schema.tables import TableError
     from pipeline.context import RunContext
-    from pipeline.stage import PipelineError, dag_order
+    from pipeline.stage import REGISTRY, PipelineError, StageStatus, dag_order
 
     _setup_logging(cfg)
     ctx = RunContext(cfg)
     width = max(len(s.name) for s in dag_order())
-    try:
-        for stage in dag_order():
-            print(f"{stage.name:<{width}}  {stage.status(ctx)}")
-    except PipelineError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    return 0
+    states: dict[str, str] = {}
+    errors = []
+    for stage in dag_order():
+        try:
+            status = stage.status(ctx)
+        except (PipelineError, ArtifactError, TableError) as exc:
+            waiting = [
+                f"{u} ({states.get(u, 'not in this checkout' if u not in REGISTRY else 'unknown')})"
+                for u in stage.upstream_for(ctx)
+                if states.get(u) != "complete"
+            ]
+            if not waiting:
+                errors.append(f"{stage.name}: {exc}")
+                states[stage.name] = "error"
+                print(f"{stage.name:<{width}}  error — {exc}")
+                continue
+            status = StageStatus("missing", detail=f"waits for {', '.join(waiting)}")
+        states[stage.name] = status.state
+        print(f"{stage.name:<{width}}  {status}")
+    for error in errors:
+        print(f"error: {error}", file=sys.stderr)
+    return 2 if errors else 0
 
 
 _EXIT = {"code": 0}

@@ -226,3 +226,16 @@ def test_a_composed_dataset_keeps_each_parts_segments_and_grid(clips, tmp_path):
     assert store.hands().num_rows > 0  # the synthetic part's labels
     meta = art.read_meta(root / "segments")
     assert sorted(meta.provenance_inputs["parts"]) == ["synthetic", "video"]
+
+
+def test_status_reports_on_a_fresh_root_and_after_a_decode_only_run(clips, tmp_path):
+    overrides = decode_args(tmp_path, [clips])[2:]
+    fresh = run_cli("status", *overrides)
+    assert fresh.returncode == 0, fresh.stderr
+    assert "decode" in fresh.stdout and "evaluate" in fresh.stdout and "waits for decode (missing)" in fresh.stdout
+    assert run_cli(*decode_args(tmp_path, [clips])).returncode == 0
+    after = run_cli("status", *overrides)
+    assert after.returncode == 0, after.stderr
+    lines = dict(line.split(None, 1) for line in after.stdout.splitlines() if line.strip())
+    assert lines["decode"].startswith("complete") and lines["extract"].startswith("missing — waits for finetune")
+    assert lines["evaluate"].startswith("missing")
