@@ -28,7 +28,7 @@ from vidihand.conventions import (
     SIDES,
     TIP_VERTEX_IDS,
 )
-from vidihand.hands.unpickle import MANO_PICKLES, RefusedGlobalError, plain_arrays, restricted_loads
+from vidihand.hands.unpickle import MANO_PICKLES, UnsafePickleError, plain_arrays, restricted_loads
 
 # Named after the stable interface `vidihand.hand_model`, which is where users (and their log
 # configurations) know this layer from; the module itself moved.
@@ -72,8 +72,8 @@ def load_mano_pickle(path: str | Path) -> dict:
     raw = path.read_bytes()
     try:
         data = restricted_loads(raw, MANO_PICKLES)
-    except RefusedGlobalError as exc:
-        raise HandModelError(f"{path}: {exc}") from exc
+    except UnsafePickleError as exc:  # a refused global or value, or a bound exceeded
+        raise HandModelError(f"{path}: {exc}; this is not a MANO file as published (or it was tampered with)") from None
     except Exception as exc:  # truncated or not a pickle at all
         raise HandModelError(f"{path}: not a readable MANO pickle ({type(exc).__name__}: {exc})") from exc
     if not isinstance(data, dict):
