@@ -43,6 +43,7 @@ def run_job(cfg: dict) -> int:
     from cache_schema.tables import TableError
     from pipeline.context import RunContext
     from pipeline.runtime import Runtime
+    from pipeline.settings import validate
     from pipeline.stage import REGISTRY, PipelineError, check_upstream, dag_order, get_stage
 
     _setup_logging(cfg)
@@ -50,7 +51,7 @@ def run_job(cfg: dict) -> int:
     ctx = RunContext(cfg)
     runtime = Runtime(cfg.get("ray") or {})
     try:
-        _ = ctx.force  # a malformed force= is refused before any work
+        validate(cfg)  # a malformed value is refused (exit 2) before any work
         if name == "all":
             for stage in dag_order():
                 absent = [u for u in stage.upstream_for(ctx) if u not in REGISTRY]
@@ -87,9 +88,15 @@ def status_job(cfg: dict) -> int:
     from cache_schema.artifact import ArtifactError
     from cache_schema.tables import TableError
     from pipeline.context import RunContext
+    from pipeline.settings import validate
     from pipeline.stage import REGISTRY, PipelineError, StageStatus, dag_order
 
     _setup_logging(cfg)
+    try:
+        validate(cfg)
+    except PipelineError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     ctx = RunContext(cfg)
     width = max(len(s.name) for s in dag_order())
     states: dict[str, str] = {}

@@ -8,6 +8,7 @@ resolution, or else from a configured horizontal field of view (centred principa
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import re
@@ -75,7 +76,25 @@ class VideoSource(Source):
     def sequences(self) -> list[SequenceInfo]:
         infos = []
         for path, base in self._candidates():
-            name = sanitize_sequence_name(path.name if path.is_dir() else str(path.relative_to(base).with_suffix("")))
+            raw_name = path.name if path.is_dir() else str(path.relative_to(base).with_suffix(""))
+            try:
+                name = sanitize_sequence_name(raw_name)
+            except ValueError:  # `_.mp4`: this input fails alone, the others go on
+                name = f"unnamed-{hashlib.sha256(str(path).encode()).hexdigest()[:8]}"
+                infos.append(
+                    SequenceInfo(
+                        self.dataset,
+                        name,
+                        self.split,
+                        0,
+                        0,
+                        0,
+                        0.0,
+                        problem=f"{path}: its name {raw_name!r} has no letter or digit to name a sequence; rename it",
+                        extra={"path": str(path)},
+                    )
+                )
+                continue
             infos.append(self._probe(path, name))
         names = [i.sequence for i in infos]
         dupes = {n for n in names if names.count(n) > 1}

@@ -1,0 +1,112 @@
+"""One validation layer for the config values the pipeline reads as numbers, flags or inputs.
+
+`validate(cfg)` runs before any stage plans: a value of the wrong type or out of range is a
+`PipelineError` (exit 2) naming the key, the value given and what is allowed — never a
+traceback, and never a silent conversion (`num_frames=17.5` is not 17, `true` is not 1).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from pipeline.context import parse_bool
+from pipeline.stage import PipelineError
+
+MISSING = "???"  # Hydra's mark of a mandatory value nobody set
+
+
+def _show(value: Any) -> str:
+    if value is None or isinstance(value, bool):
+        return {None: "null", True: "true", False: "false"}[value]
+    text = repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+def _get(cfg: dict, dotted: str) -> tuple[bool, Any]:
+    node: Any = cfg
+    for part in dotted.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return False, None
+        node = node[part]
+    return True, node
+
+
+def _int(key: str, value: Any, low: int, high: int | None = None) -> str | None:
+    allowed = f"an integer from {low}" + (f" to {high}" if high is not None else " up")
+    if isinstance(value, bool) or not isinstance(value, int):
+        return f"{key}={_show(value)} is not an integer; allowed: {allowed}"
+    if value < low or (high is not None and value > high):
+        return f"{key}={value} is out of range; allowed: {allowed}"
+    return None
+
+
+def _number(key: str, value: Any, low_exclusive: float) -> str | None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        return f"{key}={_show(value)} is not a number; allowed: a number of seconds above {low_exclusive:g}"
+    if value <= low_exclusive:
+        return f"{key}={value} is out of range; allowed: a number of seconds above {low_exclusive:g}"
+    return None
+
+
+def _dataset_parts(cfg: dict) -> list[tuple[str, dict]]:
+    ds = cfg.get("dataset")
+    if not isinstance(ds, dict):
+        return []
+    parts = ds.get("parts")
+    if isinstance(parts, dict) and parts:
+        return [(f"dataset.parts.{name}", part) for name, part in parts.items() if isinstance(part, dict)]
+    return [("dataset", ds)]
+
+
+def _unset(prefix: str, node: Any) -> list[str]:
+    """Every key under `node` still holding Hydra's `???`."""
+    if node == MISSING:
+        return [prefix]
+    if isinstance(node, dict):
+        return [k for name, v in node.items() for k in _unset(f"{prefix}.{name}", v)]
+    if isinstance(node, list):
+        return [k for i, v in enumerate(node) for k in _unset(f"{prefix}[{i}]", v)]
+    return []
+
+
+def problems(cfg: dict) -> list[str]:
+    """What is wrong with `cfg`, one line per key (empty when every checked value is allowed)."""
+    found: list[str] = []
+    for key in ("force", "allow_partial_upstream"):
+        present, value = _get(cfg, key)
+        if present:
+            try:
+                parse_bool(key, value)
+            except PipelineError as exc:
+                found.append(str(exc))
+    present, value = _get(cfg, "lock_stale_after_s")
+    if present:
+        found.append(_number("lock_stale_after_s", value, 0))
+    present, value = _get(cfg, "decode.max_segments_per_item")
+    if present:
+        found.append(_int("decode.max_segments_per_item", value, 1))
+    for prefix, part in _dataset_parts(cfg):
+        for key in _unset(prefix, part):
+            found.append(f"{key} is not set (???); give it on the command line, e.g. {key}=...")
+        checks = (("segment.num_frames", 1, None), ("preprocess.height", 8, 4320), ("preprocess.pad_multiple", 1, 256))
+        for sub, low, high in checks:
+            present, value = _get(part, sub)
+            if present:
+                found.append(_int(f"{prefix}.{sub}", value, low, high))
+        present, inputs = _get(part, "kwargs.inputs")
+        if present and inputs != MISSING:
+            if isinstance(inputs, str):
+                inputs = [inputs]
+            if not isinstance(inputs, list) or not inputs:
+                found.append(f"{prefix}.kwargs.inputs={_show(inputs)}: allowed: a non-empty list of files or folders")
+            elif not all(isinstance(p, str) and p.strip() for p in inputs):
+                found.append(f"{prefix}.kwargs.inputs={_show(inputs)}: every entry must be a file or folder path")
+    return [p for p in found if p]
+
+
+def validate(cfg: dict) -> None:
+    """Raise PipelineError naming every config value that is not allowed."""
+    found = problems(cfg)
+    if found:
+        raise PipelineError("invalid config:\n  " + "\n  ".join(found))
