@@ -7,6 +7,7 @@
   failures.json        the last run's deterministic failures (item, error)
   runs/<stamp>.json    one run record per run: per-item manifests (node, pid, seconds)
   .lock                held by the one run that may write (host, pid, start time, heartbeat)
+  .lock.guard          flock'ed while a run takes, judges or releases .lock (never deleted)
 ```
 
 A completion record carries the checksum of what its item wrote plus a checksum of the record
@@ -219,7 +220,12 @@ _TRASH_PREFIX = ".deleting-"
 
 
 def _ours_without_meta(name: str) -> bool:
-    return name == LOCK_FILE or name.startswith(f".{ARTIFACT_META}.tmp") or name.startswith(_TRASH_PREFIX)
+    return _is_lock_file(name) or name.startswith(f".{ARTIFACT_META}.tmp") or name.startswith(_TRASH_PREFIX)
+
+
+def _is_lock_file(name: str) -> bool:
+    """The lock, its guard and a lock being written: never moved or deleted by `clear_artifact`."""
+    return name in (LOCK_FILE, f"{LOCK_FILE}.guard") or name.startswith(f".{LOCK_FILE}.tmp")
 
 
 def _refuse_foreign_folder(root: Path) -> None:
@@ -262,7 +268,7 @@ def _finish_interrupted_clear(root: Path) -> None:
     committed = [t for t in trashes if (t / ARTIFACT_META).exists()]
     if committed:  # artifact.json was moved out: the rest of the folder goes after it
         for child in root.iterdir():
-            if child.name != LOCK_FILE and child not in trashes:
+            if not _is_lock_file(child.name) and child not in trashes:
                 os.rename(child, committed[0] / child.name)
     for trash in trashes:
         shutil.rmtree(trash)  # never follows a symbolic link inside
@@ -317,41 +323,87 @@ def read_run_records(root: Path) -> list[dict]:
 
 
 def _pid_alive(pid: int) -> bool:
+    if pid <= 0:
+        return False
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
-    except PermissionError:
-        return True
+    except (PermissionError, OverflowError):
+        return pid > 0
     return True
 
 
-class ArtifactLock:
-    """One writer per artifact. Held by an exclusive-create file naming host, pid and start.
+def _process_start(pid: int) -> str | None:
+    """When process `pid` started (clock ticks since boot, /proc), to tell a reused pid apart."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[19]
+    except (OSError, IndexError):
+        return None
 
-    The holder touches the file every `heartbeat_s`. A lock is stale — and is taken over with
-    a warning — when its holder is a dead process on this host, or when its heartbeat is older
-    than `stale_after_s` (the only evidence available for a holder on another host).
+
+class ArtifactLock:
+    """One writer per artifact: the `.lock` file names its holder (host, pid, start, a token).
+
+    Every decision on the lock — create it, judge it stale, take it over, release it — is made
+    under an exclusive `flock` of a guard file beside it (`.lock.guard`, never deleted), so two
+    runs can never both win; the lock file itself is always written whole (a temporary file
+    renamed over it), so no reader sees it empty. A holder on this host is stale only when its
+    process is gone (a stopped or slow process keeps its lock, whatever its heartbeat says); a
+    holder on another host, only when its heartbeat (touched every `heartbeat_s`) is older than
+    `stale_after_s`, which must be at least three heartbeats. Unreadable lock contents are
+    taken over with a warning.
     """
 
     def __init__(self, root: Path, heartbeat_s: float = 10.0, stale_after_s: float = 120.0):
+        if stale_after_s < 3 * heartbeat_s:
+            raise ArtifactError(
+                f"lock_stale_after_s={stale_after_s:g} is below three heartbeats ({3 * heartbeat_s:g} s): a live "
+                f"writer on another host would lose its lock; use lock_stale_after_s={3 * heartbeat_s:g} or more"
+            )
         self.path = Path(root) / LOCK_FILE
+        self.guard_path = Path(root) / f"{LOCK_FILE}.guard"
         self.heartbeat_s = heartbeat_s
         self.stale_after_s = stale_after_s
+        self.token = f"{socket.gethostname()}-{os.getpid()}-{time.time_ns()}-{threading.get_ident()}"
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
+    def _guard(self):
+        import fcntl  # local: POSIX only, like the rest of the pipeline
+
+        class _Guard:
+            def __enter__(guard):
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                guard.fd = os.open(self.guard_path, os.O_CREAT | os.O_RDWR, 0o644)
+                fcntl.flock(guard.fd, fcntl.LOCK_EX)
+                return guard
+
+            def __exit__(guard, *exc):
+                fcntl.flock(guard.fd, fcntl.LOCK_UN)
+                os.close(guard.fd)
+
+        return _Guard()
+
     def holder(self) -> dict | None:
+        """The lock's holder as recorded, or None when there is no lock or its contents are unreadable."""
         try:
-            return json.loads(self.path.read_text())
-        except (FileNotFoundError, json.JSONDecodeError):
+            body = json.loads(self.path.read_text())
+        except (OSError, ValueError):  # ValueError: bad JSON or bad UTF-8
             return None
+        return body if isinstance(body, dict) else None
 
     def _is_stale(self, holder: dict | None) -> bool:
-        if holder is None:  # torn write: nobody can hold it meaningfully
+        if holder is None:  # unreadable: always written whole, so this is damage, not a writer at work
             return True
-        if holder.get("host") == socket.gethostname() and not _pid_alive(int(holder.get("pid", -1))):
+        pid = holder.get("pid")
+        if not isinstance(pid, int) or isinstance(pid, bool):
             return True
+        if holder.get("host") == socket.gethostname():
+            if not _pid_alive(pid):
+                return True
+            started = holder.get("process_start")
+            return started is not None and _process_start(pid) not in (None, started)  # pid reused
         try:
             age = time.time() - self.path.stat().st_mtime
         except FileNotFoundError:
@@ -359,36 +411,38 @@ class ArtifactLock:
         return age > self.stale_after_s
 
     def acquire(self) -> ArtifactLock:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         me = {
             "host": socket.gethostname(),
             "pid": os.getpid(),
+            "process_start": _process_start(os.getpid()),
             "started": time.strftime("%Y-%m-%d %H:%M:%S"),
             "started_unix": time.time(),
+            "token": self.token,
         }
-        for _ in range(2):
-            try:
-                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-            except FileExistsError:
+        with self._guard():
+            if self.path.exists() or self.path.is_symlink():
                 holder = self.holder()
                 if not self._is_stale(holder):
                     raise LockHeld(
                         f"{self.path.parent}: another run is writing this artifact (host "
                         f"{holder.get('host')}, pid {holder.get('pid')}, started {holder.get('started')}). "
                         f"Wait for it, or if that run is gone, delete {self.path}."
-                    ) from None
+                    )
                 log.warning("taking over stale lock %s (holder %s)", self.path, holder)
-                self.path.unlink(missing_ok=True)
-                continue
-            with os.fdopen(fd, "w") as fh:
-                json.dump(me, fh)
-            self._thread = threading.Thread(target=self._beat, daemon=True)
-            self._thread.start()
-            return self
-        raise LockHeld(f"{self.path}: could not take the lock (raced with another run); retry")
+            atomic_write_text(self.path, json.dumps(me))
+        self._thread = threading.Thread(target=self._beat, daemon=True)
+        self._thread.start()
+        return self
+
+    def _mine(self) -> bool:
+        holder = self.holder()
+        return holder is not None and holder.get("token") == self.token
 
     def _beat(self) -> None:
         while not self._stop.wait(self.heartbeat_s):
+            if not self._mine():
+                log.error("%s: this run no longer holds the lock (holder now %s)", self.path, self.holder())
+                return
             try:
                 os.utime(self.path)
             except FileNotFoundError:
@@ -396,9 +450,9 @@ class ArtifactLock:
 
     def release(self) -> None:
         self._stop.set()
-        holder = self.holder()
-        if holder and holder.get("pid") == os.getpid() and holder.get("host") == socket.gethostname():
-            self.path.unlink(missing_ok=True)
+        with self._guard():
+            if self._mine():
+                self.path.unlink(missing_ok=True)
 
     def __enter__(self) -> ArtifactLock:
         return self.acquire()

@@ -15,7 +15,7 @@ Stages never join `paths.root` by hand; they ask a `RunLayout`:
 ```
 
 Each artifact folder also holds the files of `cache_schema/artifact.py` (artifact.json, done/,
-runs/, failures.json, .lock). The folder names and schema versions below are part of the
+runs/, failures.json, .lock, .lock.guard). The folder names and schema versions below are part of the
 on-disk contract: changing one is a schema change.
 """
 

@@ -24,7 +24,8 @@ defaults:
 stage: all                     # which stage to run: all (DAG order) or one name
 force: false                   # true: rebuild artifacts whose provenance differs (deletes them)
 allow_partial_upstream: false  # true: run a stage on the complete part of a partial upstream
-lock_stale_after_s: 120        # a writer lock whose heartbeat is older than this is stale
+lock_stale_after_s: 120        # a lock held from another host whose heartbeat is older is stale (>= 30);
+                               # one held by a live process on this host never is
 log_level: INFO
 
 hydra:

@@ -41,11 +41,11 @@ def _int(key: str, value: Any, low: int, high: int | None = None) -> str | None:
     return None
 
 
-def _number(key: str, value: Any, low_exclusive: float) -> str | None:
+def _number(key: str, value: Any, low: float) -> str | None:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        return f"{key}={_show(value)} is not a number; allowed: a number of seconds above {low_exclusive:g}"
-    if value <= low_exclusive:
-        return f"{key}={value} is out of range; allowed: a number of seconds above {low_exclusive:g}"
+        return f"{key}={_show(value)} is not a number; allowed: a number of seconds, at least {low:g}"
+    if value < low:
+        return f"{key}={value} is out of range; allowed: a number of seconds, at least {low:g}"
     return None
 
 
@@ -82,7 +82,7 @@ def problems(cfg: dict) -> list[str]:
                 found.append(str(exc))
     present, value = _get(cfg, "lock_stale_after_s")
     if present:
-        found.append(_number("lock_stale_after_s", value, 0))
+        found.append(_number("lock_stale_after_s", value, 30))  # three 10 s heartbeats: see ArtifactLock
     present, value = _get(cfg, "decode.max_segments_per_item")
     if present:
         found.append(_int("decode.max_segments_per_item", value, 1))

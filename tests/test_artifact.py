@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -234,3 +235,83 @@ def test_an_interrupted_force_delete_is_never_half_done(tmp_path, monkeypatch):
             break
     else:
         pytest.fail("the delete never completed")
+
+
+_CONTENDER = """
+import json, os, sys, time
+from cache_schema.artifact import ArtifactLock, LockHeld
+root, log, start = sys.argv[1], sys.argv[2], float(sys.argv[3])
+while time.time() < start:
+    pass
+try:
+    lock = ArtifactLock(root).acquire()
+except LockHeld:
+    sys.exit(0)
+entered = time.time()
+time.sleep(0.3)
+with open(log, "a") as fh:
+    fh.write(json.dumps([entered, time.time(), os.getpid()]) + "\\n")
+lock.release()
+"""
+
+
+def test_taking_over_a_stale_lock_admits_one_writer_at_a_time(tmp_path):
+    """Several runs find the same stale lock (a dead pid here) at once: their holds never overlap."""
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    env = dict(os.environ, PYTHONPATH=os.getcwd())
+    overlaps = []
+    for trial in range(6):
+        root = tmp_path / f"t{trial}"
+        root.mkdir()
+        (root / art.LOCK_FILE).write_text(json.dumps({"host": socket.gethostname(), "pid": int(dead.stdout)}))
+        log = root / "holds.jsonl"
+        start = time.time() + 1.5
+        procs = [
+            subprocess.Popen([sys.executable, "-c", _CONTENDER, str(root), str(log), str(start)], env=env)
+            for _ in range(5)
+        ]
+        for p in procs:
+            assert p.wait(timeout=600) == 0
+        holds = sorted(json.loads(line) for line in log.read_text().splitlines())
+        assert holds, "nobody took the stale lock"
+        overlaps += [(a, b) for a, b in zip(holds, holds[1:], strict=False) if b[0] < a[1]]
+    assert not overlaps, f"{len(overlaps)} overlapping holders"
+
+
+def test_a_live_holder_on_this_host_keeps_its_lock_when_its_heartbeat_is_late(tmp_path):
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import time; from cache_schema.artifact import ArtifactLock; "
+            f"l=ArtifactLock({str(tmp_path)!r}).acquire(); print('held', flush=True); time.sleep(600)",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+        env=dict(os.environ, PYTHONPATH=os.getcwd()),
+    )
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        os.kill(holder.pid, signal.SIGSTOP)  # stopped: no heartbeat
+        old = time.time() - 3600
+        os.utime(tmp_path / art.LOCK_FILE, (old, old))
+        with pytest.raises(art.LockHeld, match=f"pid {holder.pid}"):
+            art.ArtifactLock(tmp_path, stale_after_s=60).acquire()
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+def test_a_stale_bound_below_three_heartbeats_is_refused(tmp_path):
+    with pytest.raises(art.ArtifactError, match="lock_stale_after_s=2 is below three heartbeats"):
+        art.ArtifactLock(tmp_path, stale_after_s=2)
+
+
+@pytest.mark.parametrize("garbage", [b"", b"\xff\xfe\x00garbage", b"[]", b'{"pid": "x"}', b'{"host": 3}', b"null"])
+def test_garbage_lock_contents_are_taken_over_without_a_traceback(tmp_path, garbage, caplog):
+    (tmp_path / art.LOCK_FILE).write_bytes(garbage)
+    with caplog.at_level("WARNING"):
+        lock = art.ArtifactLock(tmp_path).acquire()
+    assert lock.holder()["pid"] == os.getpid() and "taking over stale lock" in caplog.text
+    lock.release()
+    assert not (tmp_path / art.LOCK_FILE).exists()

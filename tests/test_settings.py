@@ -28,6 +28,7 @@ VIDEO = ["dataset=video", "dataset.kwargs.inputs=[clips]"]
         ("decode.max_segments_per_item=0", "decode.max_segments_per_item=0 is out of range"),
         ("lock_stale_after_s=abc", "lock_stale_after_s='abc' is not a number; allowed: a number of seconds"),
         ("lock_stale_after_s=-1", "lock_stale_after_s=-1 is out of range"),
+        ("lock_stale_after_s=2", "lock_stale_after_s=2 is out of range; allowed: a number of seconds, at least 30"),
         ("allow_partial_upstream=perhaps", "allow_partial_upstream='perhaps' is not a yes/no value"),
         ("dataset.kwargs.inputs=[]", "dataset.kwargs.inputs=[]: allowed: a non-empty list of files or folders"),
     ],
