@@ -50,6 +50,10 @@ class LockHeld(ArtifactError):
     pass
 
 
+class DamagedMeta(ArtifactError):
+    """An artifact.json that cannot be read; `force=true` rebuilds the artifact."""
+
+
 # --------------------------------------------------------------------------- hashing
 
 
@@ -133,15 +137,24 @@ def read_meta(root: Path) -> ArtifactMeta | None:
         return None
     try:
         body = json.loads(path.read_text())
-        return ArtifactMeta(
+        if not isinstance(body, dict):
+            raise ValueError(f"holds a JSON {type(body).__name__}, not an object")
+        meta = ArtifactMeta(
             body["schema"],
             int(body["version"]),
             body["provenance"],
             body.get("provenance_inputs", {}),
             body.get("extra", {}),
         )
-    except (json.JSONDecodeError, KeyError, ValueError) as exc:
-        raise ArtifactError(f"{path}: unreadable artifact metadata ({exc}); rerun with force=true to rebuild") from exc
+        if not all(isinstance(v, t) for v, t in ((meta.schema, str), (meta.provenance, str))):
+            raise ValueError("schema and provenance must be strings")
+        if not isinstance(meta.provenance_inputs, dict) or not isinstance(meta.extra, dict):
+            raise ValueError("provenance_inputs and extra must be objects")
+        return meta
+    except (OSError, KeyError, TypeError, ValueError) as exc:  # ValueError: bad JSON or UTF-8 too
+        raise DamagedMeta(
+            f"{path}: unreadable artifact metadata ({type(exc).__name__}: {exc}); rerun with force=true to rebuild"
+        ) from None
 
 
 def write_meta(root: Path, meta: ArtifactMeta) -> None:
@@ -181,7 +194,14 @@ def open_or_create(
     root = Path(root)
     _finish_interrupted_clear(root)
     wanted = ArtifactMeta(schema, version, stable_hash(provenance_inputs), provenance_inputs, extra or {})
-    existing = read_meta(root)
+    try:
+        existing = read_meta(root)
+    except DamagedMeta:
+        if not force or not _looks_like_an_artifact(root):
+            raise
+        log.warning("force=true: %s has a damaged %s; deleting it to rebuild", root, ARTIFACT_META)
+        clear_artifact(root)
+        existing = None
     if existing is None:
         _refuse_foreign_folder(root)
     elif not force:
@@ -226,6 +246,11 @@ def _ours_without_meta(name: str) -> bool:
 def _is_lock_file(name: str) -> bool:
     """The lock, its guard and a lock being written: never moved or deleted by `clear_artifact`."""
     return name in (LOCK_FILE, f"{LOCK_FILE}.guard") or name.startswith(f".{LOCK_FILE}.tmp")
+
+
+def _looks_like_an_artifact(root: Path) -> bool:
+    """A folder with a (damaged) artifact.json and the records only this module writes."""
+    return any((root / name).exists() for name in (DONE_DIR, RUNS_DIR, FINALIZED_FILE, FAILURES_FILE))
 
 
 def _refuse_foreign_folder(root: Path) -> None:

@@ -58,7 +58,7 @@ def run_job(cfg: dict) -> int:
                 if absent:
                     print(f"{stage.name}: skipped (needs stage(s) {absent}, not in this checkout)")
                     continue
-                if stage.status(ctx).state == "complete" and not ctx.force:
+                if not ctx.force and stage.status(ctx).state == "complete":  # force: even a damaged one reruns
                     print(f"{stage.name}: complete, skipped")
                     continue
                 code = stage.run(ctx, runtime)
@@ -85,7 +85,7 @@ def status_job(cfg: dict) -> int:
     because an upstream stage is not complete is reported as missing, waiting for it. Exit 2 only
     when a stage whose upstream is complete cannot report (a config error, a damaged artifact)."""
     import stages  # noqa: F401 — registers the stages
-    from cache_schema.artifact import ArtifactError
+    from cache_schema.artifact import ArtifactError, DamagedMeta
     from cache_schema.tables import TableError
     from pipeline.context import RunContext
     from pipeline.settings import validate
@@ -104,6 +104,8 @@ def status_job(cfg: dict) -> int:
     for stage in dag_order():
         try:
             status = stage.status(ctx)
+        except DamagedMeta as exc:  # reported, and repaired by a run with force=true
+            status = StageStatus("damaged", detail=str(exc))
         except (PipelineError, ArtifactError, TableError) as exc:
             waiting = [
                 f"{u} ({states.get(u, 'not in this checkout' if u not in REGISTRY else 'unknown')})"

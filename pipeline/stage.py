@@ -57,7 +57,7 @@ class Plan:
 
 @dataclass
 class StageStatus:
-    state: str  # complete | partial | missing | stale
+    state: str  # complete | partial | missing | stale | damaged (status only: unreadable artifact.json)
     done: int = 0
     total: int = 0
     detail: str = ""

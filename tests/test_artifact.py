@@ -315,3 +315,25 @@ def test_garbage_lock_contents_are_taken_over_without_a_traceback(tmp_path, garb
     assert lock.holder()["pid"] == os.getpid() and "taking over stale lock" in caplog.text
     lock.release()
     assert not (tmp_path / art.LOCK_FILE).exists()
+
+
+@pytest.mark.parametrize("body", [b"[]", b'"x"', b'{"schema": 1}', b"\xff\x00", b'{"schema": "s", "version": "v"}'])
+def test_damaged_metadata_is_an_error_naming_the_file_and_force_repairs_it(tmp_path, body):
+    root = tmp_path / "artifact"
+    art.open_or_create(root, "segment_store", 1, {"a": 1})
+    art.write_done(root, "item", "abc")
+    (root / art.ARTIFACT_META).write_bytes(body)
+    with pytest.raises(art.ArtifactError, match=r"artifact\.json: unreadable artifact metadata .*force=true"):
+        art.read_meta(root)
+    with pytest.raises(art.ArtifactError, match="force=true"):
+        art.open_or_create(root, "segment_store", 1, {"a": 1})
+    meta, created = art.open_or_create(root, "segment_store", 1, {"a": 1}, force=True)
+    assert created and art.read_meta(root) == meta and art.read_done(root, "item") is None
+
+
+def test_force_does_not_delete_a_folder_with_only_a_damaged_artifact_json(tmp_path):
+    (tmp_path / art.ARTIFACT_META).write_text("[]")
+    (tmp_path / "notes.txt").write_text("mine")
+    with pytest.raises(art.ArtifactError, match="unreadable artifact metadata"):
+        art.open_or_create(tmp_path, "segment_store", 1, {"a": 1}, force=True)
+    assert (tmp_path / "notes.txt").exists()

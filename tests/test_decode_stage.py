@@ -239,3 +239,17 @@ def test_status_reports_on_a_fresh_root_and_after_a_decode_only_run(clips, tmp_p
     lines = dict(line.split(None, 1) for line in after.stdout.splitlines() if line.strip())
     assert lines["decode"].startswith("complete") and lines["extract"].startswith("missing — waits for finetune")
     assert lines["evaluate"].startswith("missing")
+
+
+def test_a_damaged_artifact_json_is_reported_by_status_and_repaired_by_force(clips, tmp_path):
+    assert run_cli(*decode_args(tmp_path, [clips])).returncode == 0
+    before = store_bytes(tmp_path)
+    (tmp_path / "segments" / art.ARTIFACT_META).write_text("[]")
+    status = run_cli("status", *decode_args(tmp_path, [clips])[2:])
+    assert status.returncode == 0 and "Traceback" not in status.stderr, status.stderr
+    assert "decode" in status.stdout and "damaged" in status.stdout and "force=true" in status.stdout
+    plain = run_cli(*decode_args(tmp_path, [clips]))
+    assert plain.returncode == 2 and "unreadable artifact metadata" in plain.stderr and "Traceback" not in plain.stderr
+    forced = run_cli(*decode_args(tmp_path, [clips], "force=true"))
+    assert forced.returncode == 0, forced.stderr
+    assert store_bytes(tmp_path) == before
