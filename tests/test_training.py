@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -157,3 +158,21 @@ def test_failure_message_names_the_folder_the_step_kept_and_the_resume_command(t
 def test_after_checkpoint_is_a_crash_only_when_the_config_asks():
     assert _Stage().after_checkpoint(RunContext({})) is trained._carry_on
     assert _Stage().after_checkpoint(RunContext({"faults": {"crash_at_step": 3}})) is not trained._carry_on
+
+
+def test_rewriting_a_step_killed_midway_keeps_the_old_checkpoint(tmp_path, monkeypatch):
+    weights = {"w": torch.ones(2)}
+    write_checkpoint(tmp_path, 2, MODEL_FILE, weights, {"n": 1}, {"step": 2, "version": "old"})
+    real_replace = os.replace
+
+    def killed(src, dst):  # the kill lands between removing the old folder and renaming the new in
+        if Path(dst).name == "step_0000002":
+            raise KeyboardInterrupt
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", killed)
+    with pytest.raises(KeyboardInterrupt):
+        write_checkpoint(tmp_path, 2, MODEL_FILE, weights, {"n": 2}, {"step": 2, "version": "new"})
+    monkeypatch.setattr(os, "replace", real_replace)
+    folder = latest_checkpoint(tmp_path)
+    assert folder is not None and read_state(folder)["version"] == "old" and checkpoint_step(tmp_path) == 2

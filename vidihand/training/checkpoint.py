@@ -4,8 +4,10 @@ A checkpoint is a step folder under `out_dir/checkpoints/` (names: cache_schema/
 the weights file (`model.safetensors` for the decoder, `vace.safetensors` for the VACE branch
 only), `optimizer.pt` (optimizer, LR schedule and, for the decoder, RNG states; read back with
 `weights_only=True`) and `state.json` (step, data position, config hash, ...: each loop owns its
-keys). The folder is written under a temporary name and renamed, then `checkpoints/latest` is
-replaced, so a kill at any moment leaves the previous checkpoint whole.
+keys). The folder is written under a temporary name, fsynced and renamed, then `checkpoints/latest`
+is replaced, so a kill at any moment leaves the previous checkpoint whole; a step written again
+(a resumed run) moves its old folder aside first, and `latest_checkpoint` puts it back if the
+kill came before the new one was in.
 """
 
 from __future__ import annotations
@@ -48,22 +50,50 @@ def write_checkpoint(
     save_file({k: v.detach().cpu().contiguous() for k, v in weights.items()}, str(tmp / weights_file))
     torch.save(optimizer_payload, tmp / OPTIM_FILE)
     (tmp / STATE_FILE).write_text(json.dumps(state, indent=1))
+    for path in (tmp / weights_file, tmp / OPTIM_FILE, tmp / STATE_FILE, tmp):
+        _fsync(path)
     final = root / name
-    shutil.rmtree(final, ignore_errors=True)
+    aside = root / f".{name}{_ASIDE}{os.getpid()}"
+    if final.exists():  # the same step again (a resumed run): the old copy stays until the new one is in
+        shutil.rmtree(aside, ignore_errors=True)
+        os.rename(final, aside)
     os.replace(tmp, final)
     pointer = root / f".{LATEST}.tmp{os.getpid()}"
     pointer.write_text(name)
+    _fsync(pointer)
     os.replace(pointer, root / LATEST)
+    _fsync(root)
+    shutil.rmtree(aside, ignore_errors=True)
     return final
+
+
+_ASIDE = ".old"  # `.step_NNNNNNN.old<pid>`: a step folder moved aside while it is rewritten
+
+
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def latest_checkpoint(out_dir: str | Path) -> Path | None:
     """The newest complete step folder of an artifact, or None before its first checkpoint."""
-    pointer = Path(out_dir) / CHECKPOINTS / LATEST
+    root = Path(out_dir) / CHECKPOINTS
+    pointer = root / LATEST
     if not pointer.exists():
         return None
-    folder = Path(out_dir) / CHECKPOINTS / pointer.read_text().strip()
-    return folder if (folder / STATE_FILE).exists() else None
+    name = pointer.read_text().strip()
+    folder = root / name
+    if (folder / STATE_FILE).exists():
+        return folder
+    # Killed while rewriting that step: its old copy was moved aside; put it back.
+    for aside in sorted(root.glob(f".{name}{_ASIDE}*")):
+        if (aside / STATE_FILE).exists() and not folder.exists():
+            os.rename(aside, folder)
+            return folder
+    return None
 
 
 def read_state(folder: str | Path) -> dict:
