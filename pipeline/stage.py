@@ -153,6 +153,11 @@ class ItemizedStage(Stage):
     def prepare(self, ctx: RunContext, plan: Plan) -> None:
         """Driver-side setup after the artifact is opened (e.g. create arrays)."""
 
+    def fresh(self, plan: Plan, item: WorkItem, record: dict) -> bool:
+        """A cheap check (no data read) that a completion record still answers this plan's item,
+        e.g. that its input did not change; `status` counts only fresh records as done."""
+        return True
+
     def verify(self, plan: Plan, item: WorkItem, record: dict) -> bool:
         """Whether an item with a completion record really holds what the record promises."""
         return True
@@ -186,7 +191,8 @@ class ItemizedStage(Stage):
                 f"{plan.root} has {meta.provenance[:12]}, config expects "
                 f"{art.stable_hash(plan.provenance_inputs)[:12]}",
             )
-        done = sum(art.read_done(plan.root, it.item_id) is not None for it in plan.items)
+        records = ((it, art.read_done(plan.root, it.item_id)) for it in plan.items)
+        done = sum(r is not None and self.fresh(plan, it, r) for it, r in records)
         finalized = art.read_finalized(plan.root) == art.stable_hash(sorted(it.item_id for it in plan.items))
         if done == len(plan.items) and finalized:
             return StageStatus("complete", done, len(plan.items), str(plan.root))

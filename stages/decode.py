@@ -9,6 +9,7 @@ completion record last. Rows in the frame arrays are assigned here, at planning 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import logging
 from pathlib import Path
 
@@ -101,6 +102,7 @@ class DecodeStage(ItemizedStage):
             base = {
                 "dataset": ds,
                 "info": dataclasses.asdict(info),
+                "input_identity": input_identity(info.extra.get("path")),
                 "root": str(root),
                 "num_cpus": self.settings(ctx).get("num_cpus", 1),
                 "num_frames": num_frames,
@@ -135,11 +137,46 @@ class DecodeStage(ItemizedStage):
     def prepare(self, ctx: RunContext, plan: Plan) -> None:
         seg.SegmentStore(plan.root).create_arrays(plan.meta["grids"])
 
+    def fresh(self, plan: Plan, item: WorkItem, record: dict) -> bool:
+        """Whether the item's input is the one its record was made from (replaced footage is redone)."""
+        return record.get("info", {}).get("input_identity") == item.payload.get("input_identity")
+
     def verify(self, plan: Plan, item: WorkItem, record: dict) -> bool:
+        if not self.fresh(plan, item, record):
+            log.warning("decode: %s: its input changed since it was decoded; redoing it", item.item_id)
+            return False
         return item_checksum(seg.SegmentStore(plan.root), item.item_id, record["info"]) == record["checksum"]
 
     def finalize(self, ctx: RunContext, plan: Plan, complete: list[WorkItem]) -> None:
         seg.SegmentStore(plan.root).finalize([_stem(it.item_id) for it in complete])
+
+
+SAMPLE_BYTES = 1 << 20  # hashed from the start, the middle and the end of each input file
+
+
+def input_identity(path: str | None) -> str | None:
+    """What tells replaced footage of the same size and length apart: the size and mtime of the
+    input file (of every file of a folder of frames) and a hash of a bounded sample (start, middle
+    and end; of the first and last file of a folder). None without a path."""
+    if not path:
+        return None
+    root = Path(path)
+    try:
+        files = sorted(p for p in root.iterdir() if p.is_file()) if root.is_dir() else [root]
+        h = hashlib.sha256()
+        for file in files:
+            stat = file.stat()
+            h.update(f"{file.name}\0{stat.st_size}\0{stat.st_mtime_ns}\0".encode())
+            if file is files[0] or file is files[-1] or len(files) == 1:
+                with open(file, "rb") as fh:
+                    for offset in sorted(
+                        {0, max(0, stat.st_size // 2 - SAMPLE_BYTES // 2), max(0, stat.st_size - SAMPLE_BYTES)}
+                    ):
+                        fh.seek(offset)
+                        h.update(fh.read(SAMPLE_BYTES))
+        return h.hexdigest()
+    except OSError:  # unreadable: the item fails on its own when it runs
+        return None
 
 
 def _stem(item_id: str) -> str:
@@ -226,6 +263,7 @@ def decode_item(payload: dict) -> dict:
     # 3. The completion record, last. Its checksum covers exactly what `item_checksum`
     # recomputes from disk on resume.
     record = {"grid": payload["grid"], "rows": rows[: len(ids)], "segments": ids}
+    record["input_identity"] = payload.get("input_identity")
     checksum = art.stable_hash(checksums + [table_sum])
     record_done(payload, payload["root"], payload["item_id"], checksum, record)
     return {"segments": len(ids), "frames": len(ids) * num_frames, "warning": warning}

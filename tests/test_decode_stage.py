@@ -253,3 +253,22 @@ def test_a_damaged_artifact_json_is_reported_by_status_and_repaired_by_force(cli
     forced = run_cli(*decode_args(tmp_path, [clips], "force=true"))
     assert forced.returncode == 0, forced.stderr
     assert store_bytes(tmp_path) == before
+
+
+def test_replaced_footage_of_the_same_size_and_length_is_redone(tmp_path):
+    inputs = tmp_path / "clips"
+    write_clip(inputs / "v.mp4", T, 96, 72, seed=1)
+    write_clip(inputs / "w.mp4", T, 96, 72, seed=2)
+    assert run_cli(*decode_args(tmp_path, [inputs])).returncode == 0
+    before = store_bytes(tmp_path)
+    write_clip(inputs / "v.mp4", T, 96, 72, seed=3)  # other footage, same size, length and name
+    status = run_cli("status", *decode_args(tmp_path, [inputs])[2:])
+    assert status.returncode == 0 and "decode         partial 1 of 2" in status.stdout, status.stdout
+    again = run_cli(*decode_args(tmp_path, [inputs]))
+    assert again.returncode == 0, again.stderr
+    record = last_run_record(tmp_path / "segments")
+    assert (record["ran"], record["skipped"]) == (1, 1)
+    assert store_bytes(tmp_path) != before
+    assert last_run_record(tmp_path / "segments") == record
+    assert run_cli(*decode_args(tmp_path, [inputs])).returncode == 0
+    assert last_run_record(tmp_path / "segments")["ran"] == 0
