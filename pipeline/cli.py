@@ -182,5 +182,9 @@ def main(argv: list[str]) -> int:
         return 2
     sys.argv = [f"python -m pipeline {command}"] + flags_first(rest)
     _EXIT["code"] = 0
-    _hydra_entry(jobs[command])()
+    try:
+        _hydra_entry(jobs[command])()
+    except KeyboardInterrupt:  # Ctrl-C: not "some items failed" (exit 1), and never silent
+        print("\ninterrupted; rerun the same command to resume (complete work is kept)", file=sys.stderr)
+        return 130
     return _EXIT["code"]

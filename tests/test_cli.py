@@ -1,5 +1,7 @@
 """Command-line parsing details that Hydra alone gets wrong."""
 
+import sys
+
 from pipeline.cli import flags_first
 
 
@@ -13,3 +15,15 @@ def test_flags_move_before_overrides_keeping_their_values():
     assert flags_first(["--info", "defaults", "a=1"]) == ["--info", "defaults", "a=1"]
     assert flags_first(["--info", "a=1"]) == ["--info", "a=1"]
     assert flags_first(["a=-1", "+b=2", "~c"]) == ["a=-1", "+b=2", "~c"]
+
+
+def test_ctrl_c_exits_130_saying_how_to_resume(tmp_path, monkeypatch, capsys):
+    from pipeline import cli
+
+    def interrupted(cfg):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "run_job", interrupted)
+    monkeypatch.setattr(sys, "argv", ["python -m pipeline"])
+    assert cli.main(["run", "stage=decode", f"paths.root={tmp_path}"]) == 130
+    assert "interrupted; rerun the same command to resume" in capsys.readouterr().err
