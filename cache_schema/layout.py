@@ -17,7 +17,7 @@ Stages never join `paths.root` by hand; they ask a `RunLayout`:
 ```
 
 Each artifact folder also holds the files of `cache_schema/artifact.py` (artifact.json, done/,
-runs/, failures.json, .lock). The folder names and schema versions below are part of the
+runs/, failures.json, .lock, .lock.guard). The folder names and schema versions below are part of the
 on-disk contract: changing one is a schema change.
 """
 
@@ -49,6 +49,9 @@ DECODER = ArtifactSchema("decoder_checkpoint", 1)
 PREDICTIONS = ArtifactSchema(preds.SCHEMA, preds.VERSION)
 MODEL = ArtifactSchema("model_bundle", 1)
 INFER = ArtifactSchema("inference", 1)
+
+# Every schema this project writes: the only artifact folders `force=true` may delete.
+KNOWN_SCHEMAS = (SEGMENTS, TARGETS, LATENTS, FINETUNE, FEATURES, DECODER, PREDICTIONS)
 
 # The overlay target kinds (`targets/{kind}/`), also the latent names of their VAE encodings.
 TARGET_KINDS = OVERLAY_KINDS

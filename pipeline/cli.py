@@ -43,6 +43,7 @@ def run_job(cfg: dict) -> int:
     from cache_schema.tables import TableError
     from pipeline.context import RunContext
     from pipeline.runtime import Runtime
+    from pipeline.settings import validate
     from pipeline.stage import REGISTRY, PipelineError, check_upstream, dag_order, get_stage
 
     _setup_logging(cfg)
@@ -50,13 +51,14 @@ def run_job(cfg: dict) -> int:
     ctx = RunContext(cfg)
     runtime = Runtime(cfg.get("ray") or {})
     try:
+        validate(cfg)  # a malformed value is refused (exit 2) before any work
         if name == "all":
             for stage in dag_order():
                 absent = [u for u in stage.upstream_for(ctx) if u not in REGISTRY]
                 if absent:
                     print(f"{stage.name}: skipped (needs stage(s) {absent}, not in this checkout)")
                     continue
-                if stage.status(ctx).state == "complete" and not ctx.force:
+                if not ctx.force and stage.status(ctx).state == "complete":  # force: even a damaged one reruns
                     print(f"{stage.name}: complete, skipped")
                     continue
                 code = stage.run(ctx, runtime)
@@ -79,20 +81,48 @@ def run_job(cfg: dict) -> int:
 
 
 def status_job(cfg: dict) -> int:
+    """Print every stage's state. Never requires upstream outputs: a stage that cannot be planned
+    because an upstream stage is not complete is reported as missing, waiting for it. Exit 2 only
+    when a stage whose upstream is complete cannot report (a config error, a damaged artifact)."""
     import stages  # noqa: F401 — registers the stages
+    from cache_schema.artifact import ArtifactError, DamagedMeta
+    from cache_schema.tables import TableError
     from pipeline.context import RunContext
-    from pipeline.stage import PipelineError, dag_order
+    from pipeline.settings import validate
+    from pipeline.stage import REGISTRY, PipelineError, StageStatus, dag_order
 
     _setup_logging(cfg)
-    ctx = RunContext(cfg)
-    width = max(len(s.name) for s in dag_order())
     try:
-        for stage in dag_order():
-            print(f"{stage.name:<{width}}  {stage.status(ctx)}")
+        validate(cfg)
     except PipelineError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    return 0
+    ctx = RunContext(cfg)
+    width = max(len(s.name) for s in dag_order())
+    states: dict[str, str] = {}
+    errors = []
+    for stage in dag_order():
+        try:
+            status = stage.status(ctx)
+        except DamagedMeta as exc:  # reported, and repaired by a run with force=true
+            status = StageStatus("damaged", detail=str(exc))
+        except (PipelineError, ArtifactError, TableError) as exc:
+            waiting = [
+                f"{u} ({states.get(u, 'not in this checkout' if u not in REGISTRY else 'unknown')})"
+                for u in stage.upstream_for(ctx)
+                if states.get(u) != "complete"
+            ]
+            if not waiting:
+                errors.append(f"{stage.name}: {exc}")
+                states[stage.name] = "error"
+                print(f"{stage.name:<{width}}  error — {exc}")
+                continue
+            status = StageStatus("missing", detail=f"waits for {', '.join(waiting)}")
+        states[stage.name] = status.state
+        print(f"{stage.name:<{width}}  {status}")
+    for error in errors:
+        print(f"error: {error}", file=sys.stderr)
+    return 2 if errors else 0
 
 
 _EXIT = {"code": 0}
@@ -152,5 +182,9 @@ def main(argv: list[str]) -> int:
         return 2
     sys.argv = [f"python -m pipeline {command}"] + flags_first(rest)
     _EXIT["code"] = 0
-    _hydra_entry(jobs[command])()
+    try:
+        _hydra_entry(jobs[command])()
+    except KeyboardInterrupt:  # Ctrl-C: not "some items failed" (exit 1), and never silent
+        print("\ninterrupted; rerun the same command to resume (complete work is kept)", file=sys.stderr)
+        return 130
     return _EXIT["code"]

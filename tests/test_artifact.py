@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -123,3 +124,216 @@ def test_artifact_metadata_refuses_values_that_are_not_plain_json(tmp_path):
     assert not (tmp_path / "x" / art.ARTIFACT_META).exists()
     meta, created = art.open_or_create(tmp_path / "y", "demo", 1, {"k": 1}, {"grids": {"9x16x16": 2}})
     assert created and art.read_meta(tmp_path / "y").extra == {"grids": {"9x16x16": 2}}
+
+
+@pytest.mark.parametrize(
+    ("value", "expected"),
+    [
+        (True, True),
+        (False, False),
+        (None, False),
+        (1, True),
+        (0, False),
+        ("true", True),
+        ("no", False),
+        ("off", False),
+        ("false", False),
+        ("False", False),
+        ("yes", True),
+        ("ON", True),
+        ("0", False),
+    ],
+)
+def test_force_is_parsed_strictly(value, expected):
+    assert RunContext({"force": value}).force is expected
+
+
+@pytest.mark.parametrize("value", ["maybe", "nein", 2, 0.5, [1]])
+def test_force_refuses_what_is_not_yes_or_no_naming_the_value(value):
+    with pytest.raises(st.PipelineError, match=r"force=.*is not a yes/no value; use force=true or force=false") as err:
+        _ = RunContext({"force": value}).force
+    assert repr(value) in str(err.value)
+
+
+def test_a_users_folder_is_never_adopted_nor_deleted(tmp_path):
+    root = tmp_path / "segments"
+    root.mkdir()
+    (root / "holiday.mp4").write_bytes(b"mine")
+    for force in (False, True):
+        with pytest.raises(art.ArtifactError, match=r"holiday\.mp4.*not an artifact of this project"):
+            art.open_or_create(root, "segment_store", 1, {"a": 1}, force=force)
+    assert sorted(p.name for p in root.iterdir()) == ["holiday.mp4"]
+
+
+def test_force_deletes_only_artifacts_of_a_known_schema(tmp_path):
+    root = tmp_path / "segments"
+    art.open_or_create(root, "someone_elses_tool", 3, {"a": 1})
+    (root / "theirs.bin").write_bytes(b"x")
+    with pytest.raises(art.ArtifactError, match="'someone_elses_tool', which this project does not write"):
+        art.open_or_create(root, "segment_store", 1, {"a": 2}, force=True)
+    assert (root / "theirs.bin").exists() and art.read_meta(root).schema == "someone_elses_tool"
+
+
+def test_force_does_not_follow_a_symlinked_child(tmp_path):
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    (outside / "precious.txt").write_text("keep")
+    root = tmp_path / "artifact"
+    art.open_or_create(root, "segment_store", 1, {"a": 1})
+    (root / "link").symlink_to(outside, target_is_directory=True)
+    (root / "filelink").symlink_to(outside / "precious.txt")
+    art.open_or_create(root, "segment_store", 1, {"a": 2}, force=True)
+    assert (outside / "precious.txt").read_text() == "keep"
+    assert sorted(p.name for p in root.iterdir()) == [art.ARTIFACT_META]
+
+
+class _Interrupted(Exception):
+    pass
+
+
+def test_an_interrupted_force_delete_is_never_half_done(tmp_path, monkeypatch):
+    """Interrupted at each file operation in turn: the artifact is whole, or the next open finishes the delete."""
+    real = {name: getattr(os, name) for name in ("rename", "replace", "unlink", "remove", "rmdir")}
+    for k in range(200):
+        root = tmp_path / f"a{k}"
+        art.open_or_create(root, "segment_store", 1, {"a": 1})
+        for rel in ("data.bin", "sub/x.bin", "sub/deeper/y.bin", "done/i.json"):
+            (root / rel).parent.mkdir(parents=True, exist_ok=True)
+            (root / rel).write_bytes(rel.encode())
+        (root / art.LOCK_FILE).write_text("{}")  # the lock the writer holds is kept
+        calls = {"n": 0}
+
+        def counted(name):
+            def op(*args, **kwargs):
+                calls["n"] += 1
+                if calls["n"] > k:
+                    raise _Interrupted(name)
+                return real[name](*args, **kwargs)
+
+            return op
+
+        for name in real:
+            monkeypatch.setattr(os, name, counted(name))
+        try:
+            art.open_or_create(root, "segment_store", 1, {"a": 2}, force=True)
+            interrupted = False
+        except _Interrupted:
+            interrupted = True
+        finally:
+            for name, fn in real.items():
+                monkeypatch.setattr(os, name, fn)
+        meta = art.read_meta(root)
+        if meta is not None and meta.provenance == art.stable_hash({"a": 1}):
+            assert interrupted
+            assert (root / "sub/deeper/y.bin").read_bytes() == b"sub/deeper/y.bin"
+            assert (root / "data.bin").exists() and (root / "done/i.json").exists()
+            continue
+        if meta is None:  # the delete was under way: the next run's open finishes it
+            art.open_or_create(root, "segment_store", 1, {"a": 2})
+        assert sorted(p.name for p in root.iterdir()) == [art.LOCK_FILE, art.ARTIFACT_META]
+        if not interrupted:
+            break
+    else:
+        pytest.fail("the delete never completed")
+
+
+_CONTENDER = """
+import json, os, sys, time
+from cache_schema.artifact import ArtifactLock, LockHeld
+root, log, start = sys.argv[1], sys.argv[2], float(sys.argv[3])
+while time.time() < start:
+    pass
+try:
+    lock = ArtifactLock(root).acquire()
+except LockHeld:
+    sys.exit(0)
+entered = time.time()
+time.sleep(0.3)
+with open(log, "a") as fh:
+    fh.write(json.dumps([entered, time.time(), os.getpid()]) + "\\n")
+lock.release()
+"""
+
+
+def test_taking_over_a_stale_lock_admits_one_writer_at_a_time(tmp_path):
+    """Several runs find the same stale lock (a dead pid here) at once: their holds never overlap."""
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    env = dict(os.environ, PYTHONPATH=os.getcwd())
+    overlaps = []
+    for trial in range(6):
+        root = tmp_path / f"t{trial}"
+        root.mkdir()
+        (root / art.LOCK_FILE).write_text(json.dumps({"host": socket.gethostname(), "pid": int(dead.stdout)}))
+        log = root / "holds.jsonl"
+        start = time.time() + 1.5
+        procs = [
+            subprocess.Popen([sys.executable, "-c", _CONTENDER, str(root), str(log), str(start)], env=env)
+            for _ in range(5)
+        ]
+        for p in procs:
+            assert p.wait(timeout=600) == 0
+        holds = sorted(json.loads(line) for line in log.read_text().splitlines())
+        assert holds, "nobody took the stale lock"
+        overlaps += [(a, b) for a, b in zip(holds, holds[1:], strict=False) if b[0] < a[1]]
+    assert not overlaps, f"{len(overlaps)} overlapping holders"
+
+
+def test_a_live_holder_on_this_host_keeps_its_lock_when_its_heartbeat_is_late(tmp_path):
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import time; from cache_schema.artifact import ArtifactLock; "
+            f"l=ArtifactLock({str(tmp_path)!r}).acquire(); print('held', flush=True); time.sleep(600)",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+        env=dict(os.environ, PYTHONPATH=os.getcwd()),
+    )
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        os.kill(holder.pid, signal.SIGSTOP)  # stopped: no heartbeat
+        old = time.time() - 3600
+        os.utime(tmp_path / art.LOCK_FILE, (old, old))
+        with pytest.raises(art.LockHeld, match=f"pid {holder.pid}"):
+            art.ArtifactLock(tmp_path, stale_after_s=60).acquire()
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+def test_a_stale_bound_below_three_heartbeats_is_refused(tmp_path):
+    with pytest.raises(art.ArtifactError, match="lock_stale_after_s=2 is below three heartbeats"):
+        art.ArtifactLock(tmp_path, stale_after_s=2)
+
+
+@pytest.mark.parametrize("garbage", [b"", b"\xff\xfe\x00garbage", b"[]", b'{"pid": "x"}', b'{"host": 3}', b"null"])
+def test_garbage_lock_contents_are_taken_over_without_a_traceback(tmp_path, garbage, caplog):
+    (tmp_path / art.LOCK_FILE).write_bytes(garbage)
+    with caplog.at_level("WARNING"):
+        lock = art.ArtifactLock(tmp_path).acquire()
+    assert lock.holder()["pid"] == os.getpid() and "taking over stale lock" in caplog.text
+    lock.release()
+    assert not (tmp_path / art.LOCK_FILE).exists()
+
+
+@pytest.mark.parametrize("body", [b"[]", b'"x"', b'{"schema": 1}', b"\xff\x00", b'{"schema": "s", "version": "v"}'])
+def test_damaged_metadata_is_an_error_naming_the_file_and_force_repairs_it(tmp_path, body):
+    root = tmp_path / "artifact"
+    art.open_or_create(root, "segment_store", 1, {"a": 1})
+    art.write_done(root, "item", "abc")
+    (root / art.ARTIFACT_META).write_bytes(body)
+    with pytest.raises(art.ArtifactError, match=r"artifact\.json: unreadable artifact metadata .*force=true"):
+        art.read_meta(root)
+    with pytest.raises(art.ArtifactError, match="force=true"):
+        art.open_or_create(root, "segment_store", 1, {"a": 1})
+    meta, created = art.open_or_create(root, "segment_store", 1, {"a": 1}, force=True)
+    assert created and art.read_meta(root) == meta and art.read_done(root, "item") is None
+
+
+def test_force_does_not_delete_a_folder_with_only_a_damaged_artifact_json(tmp_path):
+    (tmp_path / art.ARTIFACT_META).write_text("[]")
+    (tmp_path / "notes.txt").write_text("mine")
+    with pytest.raises(art.ArtifactError, match="unreadable artifact metadata"):
+        art.open_or_create(tmp_path, "segment_store", 1, {"a": 1}, force=True)
+    assert (tmp_path / "notes.txt").exists()

@@ -166,6 +166,11 @@ def test_provenance_change_is_refused_unless_forced(clips, tmp_path):
     assert run_cli(*decode_args(tmp_path, [clips])).returncode == 0
     other = run_cli(*decode_args(tmp_path, [clips], "dataset.preprocess.height=32"))
     assert other.returncode == 2
+    for no in ("force=no", "force=off", "force='false'"):  # each a no, never a yes that deletes
+        kept = run_cli(*decode_args(tmp_path, [clips], "dataset.preprocess.height=32", no))
+        assert kept.returncode == 2 and "force=true" in kept.stderr, (no, kept.stderr)
+    unclear = run_cli(*decode_args(tmp_path, [clips], "dataset.preprocess.height=32", "force=maybe"))
+    assert unclear.returncode == 2 and "force='maybe' is not a yes/no value" in unclear.stderr
     meta = art.read_meta(tmp_path / "segments")
     assert f"provenance {meta.provenance[:16]}" in other.stderr and "force=true" in other.stderr
     assert "preprocess.height: 64 -> 32" in other.stderr
@@ -221,3 +226,49 @@ def test_a_composed_dataset_keeps_each_parts_segments_and_grid(clips, tmp_path):
     assert store.hands().num_rows > 0  # the synthetic part's labels
     meta = art.read_meta(root / "segments")
     assert sorted(meta.provenance_inputs["parts"]) == ["synthetic", "video"]
+
+
+def test_status_reports_on_a_fresh_root_and_after_a_decode_only_run(clips, tmp_path):
+    overrides = decode_args(tmp_path, [clips])[2:]
+    fresh = run_cli("status", *overrides)
+    assert fresh.returncode == 0, fresh.stderr
+    assert "decode" in fresh.stdout and "evaluate" in fresh.stdout and "waits for decode (missing)" in fresh.stdout
+    assert run_cli(*decode_args(tmp_path, [clips])).returncode == 0
+    after = run_cli("status", *overrides)
+    assert after.returncode == 0, after.stderr
+    lines = dict(line.split(None, 1) for line in after.stdout.splitlines() if line.strip())
+    assert lines["decode"].startswith("complete") and lines["extract"].startswith("missing — waits for finetune")
+    assert lines["evaluate"].startswith("missing")
+
+
+def test_a_damaged_artifact_json_is_reported_by_status_and_repaired_by_force(clips, tmp_path):
+    assert run_cli(*decode_args(tmp_path, [clips])).returncode == 0
+    before = store_bytes(tmp_path)
+    (tmp_path / "segments" / art.ARTIFACT_META).write_text("[]")
+    status = run_cli("status", *decode_args(tmp_path, [clips])[2:])
+    assert status.returncode == 0 and "Traceback" not in status.stderr, status.stderr
+    assert "decode" in status.stdout and "damaged" in status.stdout and "force=true" in status.stdout
+    plain = run_cli(*decode_args(tmp_path, [clips]))
+    assert plain.returncode == 2 and "unreadable artifact metadata" in plain.stderr and "Traceback" not in plain.stderr
+    forced = run_cli(*decode_args(tmp_path, [clips], "force=true"))
+    assert forced.returncode == 0, forced.stderr
+    assert store_bytes(tmp_path) == before
+
+
+def test_replaced_footage_of_the_same_size_and_length_is_redone(tmp_path):
+    inputs = tmp_path / "clips"
+    write_clip(inputs / "v.mp4", T, 96, 72, seed=1)
+    write_clip(inputs / "w.mp4", T, 96, 72, seed=2)
+    assert run_cli(*decode_args(tmp_path, [inputs])).returncode == 0
+    before = store_bytes(tmp_path)
+    write_clip(inputs / "v.mp4", T, 96, 72, seed=3)  # other footage, same size, length and name
+    status = run_cli("status", *decode_args(tmp_path, [inputs])[2:])
+    assert status.returncode == 0 and "decode         partial 1 of 2" in status.stdout, status.stdout
+    again = run_cli(*decode_args(tmp_path, [inputs]))
+    assert again.returncode == 0, again.stderr
+    record = last_run_record(tmp_path / "segments")
+    assert (record["ran"], record["skipped"]) == (1, 1)
+    assert store_bytes(tmp_path) != before
+    assert last_run_record(tmp_path / "segments") == record
+    assert run_cli(*decode_args(tmp_path, [inputs])).returncode == 0
+    assert last_run_record(tmp_path / "segments")["ran"] == 0
