@@ -29,6 +29,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from cache_schema.layout import KNOWN_SCHEMAS
+
 log = logging.getLogger(__name__)
 
 ARTIFACT_META = "artifact.json"
@@ -219,8 +221,6 @@ def open_or_create(
             )
         return existing, False
     else:
-        from cache_schema.layout import KNOWN_SCHEMAS  # local: layout imports the stores, which import us
-
         if existing.schema not in {s.name for s in KNOWN_SCHEMAS} | {schema}:
             raise ArtifactError(
                 f"{root}: its {ARTIFACT_META} names schema {existing.schema!r}, which this project does not "

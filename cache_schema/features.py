@@ -27,10 +27,12 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import zarr
 
+from cache_schema.layout import FEATURES
+
 from .artifact import ArtifactError
 
-SCHEMA = "feature_cache"
-VERSION = 1
+SCHEMA = FEATURES.name  # the artifact schema is cache_schema/layout.py's
+VERSION = FEATURES.version
 FEATURES = "features.zarr"
 INDEX = "index.parquet"
 PROMPT = "prompt_embedding.safetensors"

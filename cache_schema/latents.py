@@ -32,12 +32,13 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import zarr
 
+from cache_schema.layout import LATENTS
 from vidihand.conventions import OVERLAY_KINDS
 
 from .artifact import ArtifactError
 
-SCHEMA = "latent_cache"
-VERSION = 1
+SCHEMA = LATENTS.name  # the artifact schema is cache_schema/layout.py's
+VERSION = LATENTS.version
 LATENTS = "latents.zarr"
 INDEX = "index.parquet"
 PROMPT = "prompt_embedding.safetensors"

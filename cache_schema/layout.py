@@ -27,10 +27,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from cache_schema import features as feat
-from cache_schema import latents as lat
-from cache_schema import predictions as preds
-from cache_schema import segments as seg
 from vidihand.conventions import OVERLAY_KINDS
 
 
@@ -40,13 +36,14 @@ class ArtifactSchema:
     version: int
 
 
-SEGMENTS = ArtifactSchema(seg.SCHEMA, seg.VERSION)
+SEGMENTS = ArtifactSchema("segment_store", 1)
 TARGETS = ArtifactSchema("overlay_targets", 1)
-LATENTS = ArtifactSchema(lat.SCHEMA, lat.VERSION)
+LATENTS = ArtifactSchema("latent_cache", 1)
 FINETUNE = ArtifactSchema("vace_finetune", 1)
-FEATURES = ArtifactSchema(feat.SCHEMA, feat.VERSION)
+FEATURES = ArtifactSchema("feature_cache", 1)
 DECODER = ArtifactSchema("decoder_checkpoint", 1)
-PREDICTIONS = ArtifactSchema(preds.SCHEMA, preds.VERSION)
+PREDICTIONS = ArtifactSchema("predictions", 1)
+PREDICTIONS_DIR = "predictions"
 MODEL = ArtifactSchema("model_bundle", 1)
 INFER = ArtifactSchema("inference", 1)
 
@@ -151,7 +148,7 @@ class RunLayout:
 
     # -- results ---------------------------------------------------------------------
     def predictions(self, tap: str) -> Path:
-        return self.root / preds.DIR / tap
+        return self.root / PREDICTIONS_DIR / tap
 
     def evaluation(self, tap: str) -> Path:
         return self.root / "evaluation" / tap

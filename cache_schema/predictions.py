@@ -13,10 +13,11 @@ from __future__ import annotations
 from pathlib import Path
 
 from cache_schema.artifact import item_filename
+from cache_schema.layout import PREDICTIONS, PREDICTIONS_DIR
 
-SCHEMA = "predictions"
-VERSION = 1
-DIR = "predictions"
+SCHEMA = PREDICTIONS.name  # the artifact schema is cache_schema/layout.py's
+VERSION = PREDICTIONS.version
+DIR = PREDICTIONS_DIR
 HANDS = "hands.parquet"
 ITEMS_DIR = "items"
 

@@ -26,11 +26,13 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import zarr
 
+from cache_schema.layout import SEGMENTS
+
 from . import tables
 from .artifact import ArtifactError
 
-SCHEMA = "segment_store"
-VERSION = 1
+SCHEMA = SEGMENTS.name  # the artifact schema is cache_schema/layout.py's
+VERSION = SEGMENTS.version
 FRAMES = "frames.zarr"
 ITEMS_DIR = "items"
 CAMERAS = "cameras.parquet"

@@ -11,6 +11,7 @@ from collections.abc import Callable, Hashable
 from typing import Any, TypeVar
 
 from cache_schema.layout import RunLayout
+from pipeline.errors import PipelineError
 
 T = TypeVar("T")
 
@@ -28,7 +29,6 @@ def parse_bool(key: str, value: Any) -> bool:
         return bool(value)
     if isinstance(value, str) and value.strip().lower() in _TRUE | _FALSE:
         return value.strip().lower() in _TRUE
-    from pipeline.stage import PipelineError  # local: stage imports this module
 
     raise PipelineError(f"{key}={value!r} is not a yes/no value; use {key}=true or {key}=false")
 

@@ -24,12 +24,9 @@ from cache_schema import artifact as art
 from cache_schema.layout import ArtifactSchema
 from pipeline import faults
 from pipeline.context import RunContext
+from pipeline.errors import PipelineError  # noqa: F401 — part of this module's interface
 
 log = logging.getLogger("pipeline")
-
-
-class PipelineError(Exception):
-    """A user-facing error: printed as is, without a traceback, exit code 2."""
 
 
 @dataclass

@@ -69,7 +69,12 @@ class DecodeStage(ItemizedStage):
         items: list[WorkItem] = []
         grids: dict[str, int] = {}  # shared row counters: parts of one shape share a grid array
         root = ctx.layout.segments
-        provenance = {"schema": seg.SCHEMA, "version": seg.VERSION, "hand_model_sha256": hand_model, "parts": {}}
+        provenance = {
+            "schema": layout.SEGMENTS.name,
+            "version": layout.SEGMENTS.version,
+            "hand_model_sha256": hand_model,
+            "parts": {},
+        }
         for name, ds in parts.items():
             part_items, infos = self._plan_part(ctx, ds, root, grids, per_item)
             items += part_items
