@@ -13,7 +13,7 @@ import sys
 
 from cache_schema import artifact as art
 from pipeline.context import RunContext
-from pipeline.stage import REGISTRY, ItemizedStage, Stage, StageStatus, register
+from pipeline.stage import REGISTRY, ItemizedStage, PipelineError, Stage, StageStatus, register
 
 
 class ValidateStage(Stage):
@@ -30,7 +30,11 @@ class ValidateStage(Stage):
         for stage in REGISTRY.values():
             if not isinstance(stage, ItemizedStage):
                 continue
-            plan = stage.planned(ctx)
+            try:
+                plan = stage.planned(ctx)
+            except PipelineError as exc:  # e.g. infer without a bundle: nothing of it to check
+                print(f"{stage.name}: not checked ({exc})")
+                continue
             meta = art.read_meta(plan.root)
             repair = f"python -m pipeline run stage={stage.name}"
             if meta is None:
