@@ -3,14 +3,19 @@
 Tests switch a fault on with a hidden config key passed as a Hydra override:
 `+faults.crash_at_step=3` (read by pipeline/trained.py: the training loops get the callback) or
 `+faults.crash_after_data=ITEM` (carried in every work payload: the item whose id contains ITEM
-dies between its data and its completion record, pipeline/stage.py: record_done). The library
-only ever sees the callback it is handed, never a variable it reads itself.
+dies between its data and its completion record, pipeline/stage.py: record_done), or
+`+faults.stall_on_node=NODE_ID` (every item on that Ray node stops there, as if hung, until the
+node is taken away: a lost-node test's way to have items in flight on the node it removes).
+`crash_item` is a work function that dies like a segfault. The library only ever sees the
+callback it is handed, never a variable it reads itself.
 """
 
 from __future__ import annotations
 
 import os
+import time
 from collections.abc import Callable
+from pathlib import Path
 
 KILLED = 137  # the exit status of a process killed by SIGKILL
 
@@ -33,3 +38,25 @@ def crash_before_record(faults: dict | None, item_id: str) -> None:
     target = (faults or {}).get("crash_after_data")
     if target and str(target) in item_id:
         os._exit(KILLED)
+    stall_on = (faults or {}).get("stall_on_node")
+    if stall_on:
+        import ray
+
+        if ray.is_initialized() and ray.get_runtime_context().get_node_id() == str(stall_on):
+            marker = Path(str((faults or {}).get("stall_marker") or os.devnull))
+            if marker != Path(os.devnull):
+                marker.parent.mkdir(parents=True, exist_ok=True)
+                marker.write_text(item_id)
+            time.sleep(3600)  # until the node goes away
+
+
+def crash_item(*args) -> dict:
+    """A work function (task: `(payload)`, actor: `(context, payload)`) whose process dies as a
+    segfault would, after counting its attempt in `payload["attempts_file"]`; with
+    `payload["crash"]` false it returns its pid instead."""
+    payload = args[-1]
+    with open(payload["attempts_file"], "a") as fh:
+        fh.write(f"{payload['item_id']} {os.getpid()}\n")
+    if payload.get("crash", True):
+        os._exit(139)
+    return {"pid": os.getpid()}

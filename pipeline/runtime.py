@@ -3,8 +3,12 @@
 Work functions are named by dotted path (`"stages.decode:decode_item"`) and imported inside
 the worker, so nothing but small plain payloads travels through Ray. Each returns a small
 manifest dict; the wrapper adds where and how long it ran. A deterministic failure is caught
-in the worker and comes back as a manifest with `ok: False`; a worker that dies (kill -9, lost
-node) is retried by Ray up to `ray.max_retries` times.
+in the worker and comes back as a manifest with `ok: False`. A worker that dies is judged by
+why (`failure_kind`): an item whose node was lost is resubmitted (up to `ray.max_retries`
+times: that is transient), one killed by Ray's memory monitor once (`ray.oom_retries`), and
+one whose process crashed on a node that stayed up (a segfault in native code: deterministic
+for that input) is not retried unless `ray.crash_retries` asks; each is reported for what it
+was. The driver resubmits, not Ray, so that the reason is known before a retry is spent.
 """
 
 from __future__ import annotations
@@ -35,6 +39,76 @@ def _describe(exc: BaseException) -> str:
     if type(exc).__name__ not in expected:
         text += "\n" + "".join(traceback.format_exception(exc)[-3:])
     return text
+
+
+def failure_kind(exc: BaseException) -> str:
+    """Why a worker died while running an item: "node" (its node was lost: transient), "oom"
+    (killed by Ray's memory monitor), "setup" (an actor's model could not be built) or "crash"
+    (its process died on a live node)."""
+    from ray import exceptions as rx
+
+    if isinstance(exc, (rx.NodeDiedError, rx.LocalRayletDiedError)):
+        return "node"
+    if isinstance(exc, rx.OutOfMemoryError):
+        return "oom"
+    if isinstance(exc, rx.ActorUnavailableError):
+        return "node"
+    if isinstance(exc, rx.RayActorError):
+        if exc.actor_init_failed:
+            return "setup"
+        # Ray says which in words: "... because its worker process has died" (a crash) or
+        # "... because its node has died" (ActorUnavailableError, above, while it is unreachable).
+        text = str(exc).lower()
+        if exc.preempted or "its node has died" in text or "node died" in text:
+            return "node"
+        return "crash"
+    return "crash"
+
+
+def _death_message(kind: str, exc: BaseException, attempts: int) -> str:
+    first = str(exc).splitlines()[0] if str(exc) else ""
+    cause = f"{type(exc).__name__}: {first}"
+    tries = f"{attempts} attempt{'s' if attempts != 1 else ''}"
+    if kind == "node":
+        return f"worker died: its node was lost on each of {tries} ({cause}); transient, rerun to retry"
+    if kind == "setup":
+        return f"the worker could not be set up ({cause}); fix the cause and rerun"
+    if kind == "oom":
+        return (
+            f"worker died: killed for memory on {tries} ({cause}); give the stage more memory per worker "
+            "(fewer actors/tasks per node, or num_cpus per task) and rerun"
+        )
+    return (
+        f"worker died: its process crashed on a node that stayed up, {tries} ({cause}). Not retried: a crash "
+        "in native code is deterministic for this input, so rerunning fails the same way until the input or "
+        "the code changes; the worker's log (python-core-worker-*.log in the Ray session folder) has the "
+        "native trace. Rerun to retry (ray.crash_retries=N retries such crashes)"
+    )
+
+
+class _Retries:
+    """How many resubmissions each kind of worker death gets (`ray.max_retries` for lost nodes)."""
+
+    def __init__(self, cfg: dict, max_retries: int | None = None):
+        self.limits = {
+            "node": int(cfg.get("max_retries", 3) if max_retries is None else max_retries),
+            "oom": int(cfg.get("oom_retries", 1)),
+            "crash": int(cfg.get("crash_retries", 0)),
+            "setup": 0,
+        }
+        self.used: dict[tuple[str, str], int] = {}
+        self.history: dict[str, list[dict]] = {}  # item -> its deaths (kind, error), for the run record
+
+    def allow(self, item_id: str, kind: str, exc: BaseException) -> bool:
+        """Count one death of `item_id`; True when it may be resubmitted."""
+        first = str(exc).splitlines()[0] if str(exc) else ""
+        self.history.setdefault(item_id, []).append({"kind": kind, "error": f"{type(exc).__name__}: {first}"})
+        key = (item_id, kind)
+        self.used[key] = self.used.get(key, 0) + 1
+        return self.used[key] <= self.limits[kind]
+
+    def deaths(self, item_id: str) -> int:
+        return sum(n for (item, _), n in self.used.items() if item == item_id)
 
 
 def run_item(fn_path: str, payload: dict, context: Any = None) -> dict:
@@ -112,6 +186,17 @@ class Runtime:
             ray.init(address="local", **kwargs)
         self._started = True
 
+    def nodes(self) -> list[dict]:
+        """The cluster's nodes as Ray sees them now (for run records: which nodes a run saw, lost)."""
+        import ray
+
+        if not ray.is_initialized():
+            return []
+        return [
+            {"node_id": n["NodeID"], "address": n.get("NodeManagerAddress"), "alive": bool(n["Alive"])}
+            for n in ray.nodes()
+        ]
+
     def shutdown(self) -> None:
         import ray
 
@@ -134,12 +219,15 @@ class Runtime:
         import ray
 
         self.start()
-        retries = self.cfg.get("max_retries", 3) if max_retries is None else max_retries
-        remote = ray.remote(run_item).options(
-            num_cpus=num_cpus, num_gpus=num_gpus, max_retries=retries, retry_exceptions=False
-        )
+        # Ray retries nothing itself: _drain resubmits by the reason a worker died.
+        remote = ray.remote(run_item).options(num_cpus=num_cpus, num_gpus=num_gpus, max_retries=0)
+        by_id = {p["item_id"]: p for p in payloads}
         pending = {remote.remote(fn_path, p): p["item_id"] for p in payloads}
-        return self._drain(desc, pending, len(payloads))
+
+        def resubmit(ref, item_id: str) -> None:
+            pending[remote.remote(fn_path, by_id[item_id])] = item_id
+
+        return self._drain(desc, pending, len(payloads), _Retries(self.cfg, max_retries), resubmit)
 
     # ----------------------------------------------------------------- actors
 
@@ -158,15 +246,19 @@ class Runtime:
         import ray
 
         self.start()
-        retries = self.cfg.get("max_retries", 3)
-        actor_cls = ray.remote(_Worker).options(
-            num_cpus=num_cpus, num_gpus=num_gpus, max_restarts=retries, max_task_retries=retries
-        )
+        # Ray restarts nothing itself: an actor that dies is dropped, its item resubmitted or
+        # reported by _drain according to why it died, and a replacement started; the
+        # replacement takes work only once it is up (a probe), so that no item waits on an actor
+        # the cluster has no room for while the survivors drain the queue.
+        actor_cls = ray.remote(_Worker).options(num_cpus=num_cpus, num_gpus=num_gpus, max_restarts=0)
         count = max(1, min(num_actors, len(payloads)))
         actors = [actor_cls.remote(setup_path, setup_payload) for _ in range(count)]
+        by_id = {p["item_id"]: p for p in payloads}
         queue = list(payloads)
         pending: dict = {}
         owner: dict = {}
+        probes: dict = {}
+        last_death = {"error": "no worker could be started"}
 
         def feed(actor) -> None:
             if queue:
@@ -175,20 +267,51 @@ class Runtime:
                 pending[ref] = payload["item_id"]
                 owner[ref] = actor
 
-        def on_done(ref, died: bool) -> None:
-            actor = owner.pop(ref)
-            if died:  # Ray gave up restarting it: its item is reported, the queue moves to a new actor
-                actors.remove(actor)
-                actor = actor_cls.remote(setup_path, setup_payload)
-                actors.append(actor)
+        def abandoned() -> list[dict]:
+            """Fail the queue when no actor is left or coming: nothing would ever run it."""
+            if actors or probes or not queue:
+                return []
+            failed = [
+                {"item": p["item_id"], "ok": False, "error": f"not run: every worker died ({last_death['error']})"}
+                for p in queue
+            ]
+            queue.clear()
+            return failed
+
+        def on_probe(ref) -> list[dict]:
+            actor = probes.pop(ref)
+            try:
+                ray.get(ref)
+            except Exception as exc:  # noqa: BLE001 — the replacement could not start either
+                log.warning("%s: a replacement worker could not start (%s)", desc, type(exc).__name__)
+                return abandoned()
+            actors.append(actor)
             feed(actor)
+            return []
+
+        def on_done(ref, died: bool, manifest: dict | None = None) -> list[dict]:
+            actor = owner.pop(ref)
+            if not died:
+                feed(actor)
+                return []
+            actors.remove(actor)
+            if manifest is not None:
+                last_death["error"] = manifest.get("error", "")
+            if manifest is None or manifest.get("death") != "setup":  # a setup failure would only repeat
+                fresh = actor_cls.remote(setup_path, setup_payload)
+                probes[fresh.__ray_ready__.remote()] = fresh
+            return abandoned()
+
+        def resubmit(ref, item_id: str) -> None:
+            queue.insert(0, by_id[item_id])  # first in line for the next free actor
+            on_done(ref, True)
 
         for actor in actors:
             feed(actor)
         try:
-            return self._drain(desc, pending, len(payloads), on_done=on_done)
+            return self._drain(desc, pending, len(payloads), _Retries(self.cfg), resubmit, on_done, probes, on_probe)
         finally:
-            for actor in actors:
+            for actor in actors + list(probes.values()):
                 ray.kill(actor)
 
     # ----------------------------------------------------------------- Ray Train
@@ -222,32 +345,64 @@ class Runtime:
 
     # ----------------------------------------------------------------- progress
 
-    def _drain(self, desc: str, pending: dict, total: int, on_done: Callable | None = None) -> list[dict]:
-        """Wait for every ref, with one progress bar (done/total, rate, ETA) over all workers."""
+    def _drain(
+        self,
+        desc: str,
+        pending: dict,
+        total: int,
+        retries: _Retries,
+        resubmit: Callable[[Any, str], None],
+        on_done: Callable[..., list[dict]] | None = None,
+        probes: dict | None = None,
+        on_probe: Callable[[Any], list[dict]] | None = None,
+    ) -> list[dict]:
+        """Wait until every item has its manifest, with one progress bar (done/total, rate, ETA).
+
+        A ref whose worker died is resubmitted when `retries` allows its kind of death, else
+        reported as a failed manifest that says what happened (`_death_message`). `probes` are
+        refs the caller waits on besides the items (actors coming up); `on_done` and `on_probe`
+        return the manifests of items they had to give up.
+        """
         import ray
 
+        probes = probes if probes is not None else {}
         manifests: list[dict] = []
         bar = tqdm(total=total, desc=desc, unit="item", dynamic_ncols=True, mininterval=0.5)
+
+        def add(found: list[dict]) -> None:
+            manifests.extend(found)
+            bar.update(len(found))
+
         try:
-            while pending:
-                ready, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)
+            while len(manifests) < total and (pending or probes):
+                ready, _ = ray.wait(list(pending) + list(probes), num_returns=1, timeout=1.0)
                 for ref in ready:
+                    if ref in probes:
+                        add(on_probe(ref))
+                        continue
                     item_id = pending.pop(ref)
                     died = False
                     try:
                         manifest = ray.get(ref)
-                    except Exception as exc:  # the worker died more often than Ray retries
+                    except Exception as exc:  # noqa: BLE001 — the worker died; why decides what next
+                        kind = failure_kind(exc)
+                        if retries.allow(item_id, kind, exc):
+                            log.warning("%s: %s: worker died (%s); resubmitting", desc, item_id, kind)
+                            resubmit(ref, item_id)
+                            continue
                         died = True
                         manifest = {
                             "item": item_id,
                             "ok": False,
-                            "error": f"worker died while running this item ({type(exc).__name__}: "
-                            f"{str(exc).splitlines()[0] if str(exc) else ''}); rerun to retry",
+                            "death": kind,
+                            "error": _death_message(kind, exc, retries.deaths(item_id)),
                         }
-                    manifests.append(manifest)
-                    bar.update(1)
+                    attempts = retries.deaths(item_id) + (not died)  # every death was an attempt
+                    if attempts > 1:
+                        manifest.update(attempts=attempts, deaths=retries.history[item_id])
+                    add([manifest])
                     if on_done is not None:
-                        on_done(ref, died)
+                        add(on_done(ref, died, manifest))
         finally:
             bar.close()
         return manifests

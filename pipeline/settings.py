@@ -83,6 +83,10 @@ def problems(cfg: dict) -> list[str]:
     present, value = _get(cfg, "lock_stale_after_s")
     if present:
         found.append(_number("lock_stale_after_s", value, 30))  # three 10 s heartbeats: see ArtifactLock
+    for key in ("ray.max_retries", "ray.oom_retries", "ray.crash_retries"):
+        present, value = _get(cfg, key)
+        if present:
+            found.append(_int(key, value, 0, 100))
     present, value = _get(cfg, "decode.max_segments_per_item")
     if present:
         found.append(_int("decode.max_segments_per_item", value, 1))

@@ -231,6 +231,7 @@ class ItemizedStage(Stage):
                     "skipped": skipped,
                     "ran": len(todo),
                     "failed": len(failures),
+                    "nodes": runtime.nodes() if todo else [],  # every node the run saw, and which it lost
                     "manifests": manifests,
                 },
             )

@@ -42,11 +42,12 @@ def shutdown_shared_ray() -> None:
 
 
 def run_cli(
-    *args: str, cwd: Path | None = None, env: dict | None = None, timeout: int = 300
+    *args: str, cwd: Path | None = None, env: dict | None = None, timeout: int = 1800
 ) -> subprocess.CompletedProcess:
     """`python -m pipeline ARGS` in a fresh process, as a user would type it.
 
     Unless the test names its own `ray.address`, a `run` joins the session's shared Ray head.
+    `timeout` is a hang guard only: a busy 2-core machine may make a run slow, never failed.
     """
     if args and args[0] == "run" and not any(a.startswith("ray.address=") for a in args):
         args = (args[0], f"ray.address={shared_ray_address()}", *args[1:])

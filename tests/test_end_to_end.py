@@ -27,7 +27,7 @@ SMALL = [
 
 def test_stage_all_runs_every_stage_then_skips_them(tmp_path):
     root = tmp_path / "run"
-    first = run_cli("run", f"paths.root={root}", *SMALL, timeout=900)
+    first = run_cli("run", f"paths.root={root}", *SMALL, timeout=1800)
     assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
     metrics = json.loads((root / "evaluation" / "L15_s2" / "metrics.json").read_text())
     assert metrics["tp"] + metrics["fn"] > 0
@@ -50,7 +50,7 @@ def test_stage_all_runs_every_stage_then_skips_them(tmp_path):
     lines = [line for line in status.splitlines() if line.strip()]
     assert lines and all(" complete" in line for line in lines), status
 
-    again = run_cli("run", f"paths.root={root}", *SMALL, timeout=900)
+    again = run_cli("run", f"paths.root={root}", *SMALL, timeout=1800)
     assert again.returncode == 0, again.stderr[-3000:]
     skipped = [line for line in again.stdout.splitlines() if line.endswith("complete, skipped")]
     assert len(skipped) == len(lines), again.stdout

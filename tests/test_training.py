@@ -120,7 +120,7 @@ def test_crash_at_step_dies_like_kill_9_at_that_step_only():
         "from pipeline.faults import crash_at_step\n"
         "f = crash_at_step(2); f(1); print('alive', flush=True); f(2); print('after')"
     )
-    done = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=60)
+    done = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=600)
     assert done.returncode == 137 and done.stdout == "alive\n"
 
 

@@ -2,6 +2,8 @@
 address: auto
 num_cpus: null
 num_gpus: null
-max_retries: 3
+max_retries: 3         # resubmissions of an item whose node was lost (transient)
+oom_retries: 1         # ... of one killed by Ray's memory monitor
+crash_retries: 0       # ... of one whose process crashed on a live node (deterministic: not retried)
 log_to_driver: true
 runtime_env: null      # e.g. {working_dir: .} when the nodes do not share this checkout

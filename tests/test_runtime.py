@@ -1,0 +1,55 @@
+"""How the runtime answers a worker that dies: by why it died (pipeline/runtime.py)."""
+
+from __future__ import annotations
+
+import pytest
+from helpers import shared_ray_address
+
+from pipeline.runtime import Runtime
+
+
+@pytest.fixture
+def runtime():
+    rt = Runtime({"address": shared_ray_address(), "log_to_driver": False})
+    yield rt
+    rt.shutdown()
+
+
+def attempts(path) -> int:
+    return len(path.read_text().splitlines()) if path.exists() else 0
+
+
+def test_a_crash_on_a_live_node_is_not_retried_and_is_reported_as_deterministic(runtime, tmp_path):
+    counter = tmp_path / "attempts.txt"
+    payloads = [{"item_id": "seg/a", "attempts_file": str(counter)}]
+    [manifest] = runtime.map_tasks("crash", "pipeline.faults:crash_item", payloads)
+    assert attempts(counter) == 1  # the old runtime let Ray run it 4 times
+    assert manifest["ok"] is False and manifest["death"] == "crash"
+    assert "crashed on a node that stayed up" in manifest["error"] and "Not retried" in manifest["error"]
+    assert "transient" not in manifest["error"]
+
+
+def test_crash_retries_asks_for_more_attempts_and_the_report_counts_them(tmp_path):
+    rt = Runtime({"address": shared_ray_address(), "log_to_driver": False, "crash_retries": 2})
+    counter = tmp_path / "attempts.txt"
+    try:
+        [manifest] = rt.map_tasks(
+            "crash", "pipeline.faults:crash_item", [{"item_id": "x", "attempts_file": str(counter)}]
+        )
+    finally:
+        rt.shutdown()
+    assert attempts(counter) == 3
+    assert manifest["attempts"] == 3 and "3 attempts" in manifest["error"]
+
+
+def test_an_actor_that_crashes_is_replaced_and_the_other_items_still_run(runtime, tmp_path):
+    counter = tmp_path / "attempts.txt"
+    items = [{"item_id": "bad", "attempts_file": str(counter)}] + [
+        {"item_id": f"ok{i}", "attempts_file": str(counter), "crash": False} for i in range(3)
+    ]
+    manifests = runtime.map_actors("crash", "builtins:dict", {}, "pipeline.faults:crash_item", items, 1)
+    by_item = {m["item"]: m for m in manifests}
+    assert by_item["bad"]["death"] == "crash" and by_item["bad"]["ok"] is False
+    assert all(by_item[f"ok{i}"]["ok"] for i in range(3))
+    ran = [line.split()[0] for line in counter.read_text().splitlines()]
+    assert ran.count("bad") == 1 and sorted(ran) == ["bad", "ok0", "ok1", "ok2"]
