@@ -17,6 +17,7 @@ import importlib
 import logging
 import os
 import socket
+import threading
 import time
 import traceback
 from collections.abc import Callable, Sequence
@@ -341,7 +342,25 @@ class Runtime:
             ),
             run_config=RunConfig(storage_path=str(storage_path), name="train"),
         )
-        return trainer.fit()
+        # fit() runs in a thread of its own: on the main thread Ray Train replaces the SIGINT
+        # handler with a "graceful abort" that ignores Ctrl-C while its workers start (and then
+        # exits 0). Here Ctrl-C raises KeyboardInterrupt in this thread at once (the CLI exits
+        # 130); the training workers end with this driver, the last checkpoint stays on disk.
+        outcome: dict[str, Any] = {}
+
+        def fit() -> None:
+            try:
+                outcome["result"] = trainer.fit()
+            except BaseException as exc:  # noqa: BLE001 — handed to the caller's thread below
+                outcome["error"] = exc
+
+        thread = threading.Thread(target=fit, name="ray-train-fit", daemon=True)
+        thread.start()
+        while thread.is_alive():
+            thread.join(timeout=0.2)
+        if "error" in outcome:
+            raise outcome["error"]
+        return outcome["result"]
 
     # ----------------------------------------------------------------- progress
 

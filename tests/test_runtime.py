@@ -2,8 +2,14 @@
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
+import sys
+import time
+
 import pytest
-from helpers import shared_ray_address
+from helpers import REPO, shared_ray_address
 
 from pipeline.runtime import Runtime
 
@@ -53,3 +59,40 @@ def test_an_actor_that_crashes_is_replaced_and_the_other_items_still_run(runtime
     assert all(by_item[f"ok{i}"]["ok"] for i in range(3))
     ran = [line.split()[0] for line in counter.read_text().splitlines()]
     assert ran.count("bad") == 1 and sorted(ran) == ["bad", "ok0", "ok1", "ok2"]
+
+
+INTERRUPTED_FIT = """
+import sys, time
+from pipeline.runtime import Runtime
+
+def loop(config):
+    time.sleep(3600)
+
+runtime = Runtime({"num_cpus": 1, "log_to_driver": False})
+runtime.start()
+print("starting", flush=True)
+try:
+    runtime.fit(loop, {}, 1, False, {"CPU": 1}, sys.argv[1])
+except KeyboardInterrupt:
+    print("interrupted", flush=True)
+    sys.exit(130)
+"""
+
+
+def test_ctrl_c_while_ray_train_starts_interrupts_the_fit(tmp_path):
+    """Ray Train's own SIGINT handler ignored Ctrl-C for as long as its workers took to start."""
+    script = tmp_path / "fit.py"
+    script.write_text(INTERRUPTED_FIT)
+    env = dict(os.environ, PYTHONPATH=str(REPO), RAY_DISABLE_DOCKER_CPU_WARNING="1")
+    proc = subprocess.Popen(
+        [sys.executable, str(script), str(tmp_path / "train")], cwd=REPO, env=env, stdout=subprocess.PIPE, text=True
+    )
+    assert proc.stdout.readline().strip() == "starting"
+    time.sleep(2.0)  # inside fit(): Ray Train is bringing up its controller and worker group
+    proc.send_signal(signal.SIGINT)
+    try:
+        out, _ = proc.communicate(timeout=600)  # a hang guard: before the fix it waited out the loop
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        raise
+    assert proc.returncode == 130 and "interrupted" in out
