@@ -20,6 +20,7 @@ import hashlib
 import json
 import logging
 import os
+import secrets
 import shutil
 import socket
 import threading
@@ -29,12 +30,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from cache_schema import records
 from cache_schema.layout import KNOWN_SCHEMAS
 
 log = logging.getLogger(__name__)
 
 ARTIFACT_META = "artifact.json"
-DONE_DIR = "done"
+DONE_DIR = records.DONE_DIR
 FAILURES_FILE = "failures.json"
 RUNS_DIR = "runs"
 LOCK_FILE = ".lock"
@@ -66,6 +68,7 @@ def stable_hash(value: Any) -> str:
 
 
 def atomic_write_text(path: Path, text: str) -> None:
+    """Write a small file whole or not at all, durably: data fsynced, renamed in, folder fsynced."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}.{threading.get_ident()}")
     with open(tmp, "w") as fh:
@@ -73,52 +76,79 @@ def atomic_write_text(path: Path, text: str) -> None:
         fh.flush()
         os.fsync(fh.fileno())
     os.replace(tmp, path)
+    records.fsync_dir(path.parent)
 
 
-def item_filename(item_id: str) -> str:
-    """A work item id (may contain '/') as one flat, reversible file name."""
-    return item_id.replace("%", "%25").replace("/", "%2F") + ".json"
+item_filename = records.item_filename  # a work item id as one flat, reversible file name
 
 
 # --------------------------------------------------------------------------- completion records
+#
+# The record files and the completion index live in cache_schema/records.py; these are the
+# per-item forms the stages and the loader call.
 
 
-def write_done(root: Path, item_id: str, checksum: str, info: dict | None = None) -> None:
+def write_done(root: Path, item_id: str, checksum: str, info: dict | None = None, files: list | None = None) -> None:
     """Write the completion record of one item. Call only after all its data is on disk."""
-    body = {"item": item_id, "checksum": checksum, "info": info or {}, "written_at": time.time()}
-    body["record_sha256"] = stable_hash(body)
-    atomic_write_text(Path(root) / DONE_DIR / item_filename(item_id), json.dumps(body, indent=1))
+    records.write_record(root, [records.entry(item_id, checksum, info, files)])
+
+
+def write_done_many(root: Path, entries: list[dict]) -> Path:
+    """One completion record for several items (`records.entry` dicts), after all their data."""
+    return records.write_record(root, entries)
+
+
+# One index per artifact root, reloaded when `done/` changes (its mtime), so a driver that asks
+# for many items' records one by one (a loader's catalog, a plan) reads the records once.
+_INDEXES: dict[str, tuple[int, records.CompletionIndex]] = {}
+
+
+def completion_index(root: Path) -> records.CompletionIndex:
+    """The artifact's completion index (reconciled with `done/`), cached while `done/` is unchanged."""
+    key = str(Path(root).resolve())
+    try:
+        mtime = (Path(root) / DONE_DIR).stat().st_mtime_ns
+    except FileNotFoundError:
+        _INDEXES.pop(key, None)
+        return records.CompletionIndex(Path(root), records.INDEX_SCHEMA.empty_table())
+    cached = _INDEXES.get(key)
+    if cached is not None and cached[0] == mtime:
+        return cached[1]
+    index = records.CompletionIndex.load(root)
+    after = (Path(root) / DONE_DIR).stat().st_mtime_ns
+    # A folder changed less than a second ago may change again within its mtime's granularity:
+    # trust the cache only for a folder that had been quiet.
+    if time.time_ns() - after > 1_000_000_000:
+        _INDEXES[key] = (after, index)
+    else:
+        _INDEXES.pop(key, None)
+    return index
+
+
+def forget_index(root: Path) -> None:
+    _INDEXES.pop(str(Path(root).resolve()), None)
 
 
 def read_done(root: Path, item_id: str) -> dict | None:
-    """The completion record of an item, or None if absent, torn or tampered with."""
-    path = Path(root) / DONE_DIR / item_filename(item_id)
-    try:
-        body = json.loads(path.read_text())
-    except (FileNotFoundError, json.JSONDecodeError, UnicodeDecodeError):
-        return None
-    claimed = body.pop("record_sha256", None)
-    if claimed != stable_hash(body) or body.get("item") != item_id:
-        log.warning("ignoring damaged completion record %s", path)
-        return None
-    return body
+    """The completion record of an item ({item, checksum, info, files}), or None if absent, torn or
+    tampered with."""
+    index = completion_index(root)
+    row = index.find(item_id)
+    return index.record(row) if row >= 0 else None
 
 
 def remove_done(root: Path, item_id: str) -> None:
-    (Path(root) / DONE_DIR / item_filename(item_id)).unlink(missing_ok=True)
+    remove_done_many(root, [item_id])
+
+
+def remove_done_many(root: Path, item_ids: list[str]) -> None:
+    """Drop these items' records (a batch record keeps its other items). Driver only, under the lock."""
+    records.remove_items(root, item_ids, completion_index(root))
+    forget_index(root)
 
 
 def list_done(root: Path) -> list[str]:
-    folder = Path(root) / DONE_DIR
-    if not folder.is_dir():
-        return []
-    ids = []
-    for path in sorted(folder.glob("*.json")):
-        try:
-            ids.append(json.loads(path.read_text())["item"])
-        except Exception:
-            continue
-    return ids
+    return completion_index(root).table.column("item").to_pylist()
 
 
 # --------------------------------------------------------------------------- meta and provenance
@@ -333,7 +363,14 @@ def read_failures(root: Path) -> list[dict]:
 
 
 def write_run_record(root: Path, record: dict) -> Path:
-    stamp = time.strftime("%Y%m%d-%H%M%S") + f"-{os.getpid()}"
+    """`runs/<UTC stamp to the microsecond>-<host>-<pid>-<random>.json`: names sort by time, and two
+    runs on two hosts (or two in one second on one host) never share a name."""
+    now = time.time()
+    host = "".join(c if c.isalnum() or c in "-_." else "_" for c in socket.gethostname())[:64] or "host"
+    stamp = (
+        time.strftime("%Y%m%d-%H%M%S", time.gmtime(now))
+        + f".{int(now % 1 * 1e6):06d}-{host}-{os.getpid()}-{secrets.token_hex(4)}"
+    )
     path = Path(root) / RUNS_DIR / f"{stamp}.json"
     atomic_write_text(path, json.dumps(record, indent=1, default=str))
     return path

@@ -9,7 +9,8 @@ features/
                                 disk, one read), inner chunk = one latent frame
   index.parquet                 segment_id -> (grid, row, split, num_frames)
   prompt_embedding.safetensors  the fixed text embedding, computed once
-  done/<segment_id>|<tap>.json  one completion record per (segment, tap)
+  done/                         one completion record per extract payload (k segments, all their
+                                taps; cache_schema/records.py), and the completion index
 ```
 
 Taps are not part of the provenance: adding a tap to an existing cache computes only the new
@@ -29,6 +30,7 @@ import zarr
 
 from cache_schema.layout import FEATURES
 
+from . import integrity, records
 from .artifact import ArtifactError
 
 SCHEMA = FEATURES.name  # the artifact schema is cache_schema/layout.py's
@@ -115,7 +117,9 @@ class FeatureCache:
                     chunks=(1, channels, 1, h, w),
                     shards=(1, channels, f, h, w),
                     compressors=_compressors(codec),
-                    fill_value=0,
+                    # NaN, never a value an activation takes: zarr leaves out a shard that is all
+                    # fill value, and a segment of real zeros must still be a file on disk.
+                    fill_value=float("nan") if np.dtype(dtype).kind == "f" else 0,
                 )
         new = [t for t in taps if t not in present]
         group.attrs.update(
@@ -138,18 +142,55 @@ class FeatureCache:
     # ----------------------------------------------------------------- workers
 
     def write(self, grid: str, tap: str, row: int, array: np.ndarray) -> str:
+        """Write one segment's shard whole and durably (fsynced with its folders); returns its checksum.
+
+        A shard left damaged by an earlier run (truncated, bad index) is deleted first: zarr would
+        otherwise read it back to merge into, and fail on it forever."""
         target = zarr.open_array(self.root / FEATURES / grid / tap, mode="r+")
         if tuple(array.shape) != tuple(target.shape[1:]):
             raise ValueError(f"feature {tap} for grid {grid} has shape {array.shape}, expected {target.shape[1:]}")
         array = np.ascontiguousarray(array.astype(target.dtype, copy=False))
+        shard = self.shard_path(grid, tap, row)
+        default_keys = self._default_keys(target)
+        if default_keys:
+            integrity.remove_shard(shard)
         target[row] = array
+        if default_keys:
+            if not shard.exists():
+                raise ValueError(
+                    f"{shard}: zarr wrote no shard (every value equals the array's fill value "
+                    f"{target.fill_value}); such features cannot be told from a lost shard"
+                )
+            integrity.fsync_path(shard, up_to=self.root / FEATURES / grid / tap)
         return array_checksum(array)
+
+    def shard_stamps(self, grid: str, tap: str, row: int) -> list[list]:
+        """The size/mtime stamp of one segment's shard file (for its completion record)."""
+        shard = self.shard_path(grid, tap, row)
+        return [records.stamp(self.root, shard)] if shard.exists() else []
+
+    @staticmethod
+    def _default_keys(array) -> bool:
+        """Whether shard files sit where `shard_path` says (zarr v3 default keys, '/' separator)."""
+        keys = array.metadata.to_dict().get("chunk_key_encoding", {})
+        return keys.get("name") == "default" and keys.get("configuration", {}).get("separator", "/") == "/"
 
     # ----------------------------------------------------------------- readers
 
     def read(self, grid: str, tap: str, row: int) -> np.ndarray:
-        """One segment's activation `[C, F_lat, H_pat, W_pat]` (one shard, one read)."""
-        return np.asarray(zarr.open_array(self.root / FEATURES / grid / tap, mode="r")[row])
+        """One segment's activation `[C, F_lat, H_pat, W_pat]` (one shard, one read). A missing
+        shard is an error naming it (zarr alone would return the fill value: zeros)."""
+        array = zarr.open_array(self.root / FEATURES / grid / tap, mode="r")
+        if self._default_keys(array):
+            integrity.require_shard(
+                self.shard_path(grid, tap, row), f"row {row} of {grid}/{tap}", "python -m pipeline run stage=extract"
+            )
+        elif array.nchunks_initialized == 0:
+            raise integrity.MissingShard(
+                f"{self.root / FEATURES / grid / tap}: holds no shard at all; rebuild: "
+                "python -m pipeline run stage=extract"
+            )
+        return np.asarray(array[row])
 
     def attrs(self) -> dict:
         return dict(zarr.open_group(self.root / FEATURES, mode="r").attrs)
@@ -158,6 +199,7 @@ class FeatureCache:
         return list(self.attrs().get("taps", []))
 
     def index(self) -> pa.Table:
+        integrity.check_table(self.root / INDEX)  # size and mtime as recorded when extract finished
         return pq.read_table(self.root / INDEX).cast(INDEX_SCHEMA)
 
     def shard_path(self, grid: str, tap: str, row: int) -> Path:

@@ -20,6 +20,7 @@ import sys
 import numpy as np
 import zarr
 
+from . import integrity
 from .features import FEATURES, FeatureCache, parse_grid
 
 EMPTY = 2**64 - 1  # index entry of an inner chunk that was never written (reads as fill_value)
@@ -88,9 +89,11 @@ class ShardReader:
         path = self.cache.shard_path(self.grid, self.tap, row)
         try:
             fd = os.open(path, os.O_RDONLY)
-        except FileNotFoundError:  # zarr does not store a shard that is all fill value
-            out[...] = self.fill_value
-            return
+        except FileNotFoundError:  # never zeros: zarr would read a lost shard as its fill value
+            integrity.require_shard(
+                path, f"row {row} of {self.grid}/{self.tap}", "python -m pipeline run stage=extract"
+            )
+            raise
         try:
             self._read_shard(fd, out, str(path))
         finally:

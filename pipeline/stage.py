@@ -20,7 +20,11 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+import pyarrow as pa
+
 from cache_schema import artifact as art
+from cache_schema import integrity
 from cache_schema.layout import ArtifactSchema
 from pipeline import faults
 from pipeline.context import RunContext
@@ -188,12 +192,35 @@ class ItemizedStage(Stage):
                 f"{plan.root} has {meta.provenance[:12]}, config expects "
                 f"{art.stable_hash(plan.provenance_inputs)[:12]}",
             )
-        records = ((it, art.read_done(plan.root, it.item_id)) for it in plan.items)
-        done = sum(r is not None and self.fresh(plan, it, r) for it, r in records)
+        done = int(self._cheap_check(plan)[1].sum())
         finalized = art.read_finalized(plan.root) == art.stable_hash(sorted(it.item_id for it in plan.items))
-        if done == len(plan.items) and finalized:
+        tables = integrity.table_problems(plan.root, full=False)
+        if done == len(plan.items) and finalized and not tables:
             return StageStatus("complete", done, len(plan.items), str(plan.root))
-        return StageStatus("partial", done, len(plan.items), str(plan.root))
+        detail = str(plan.root) + (f"; {tables[0]}" if tables else "")
+        return StageStatus("partial", done, len(plan.items), detail)
+
+    def _cheap_check(self, plan: Plan, index=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per planned item: (its completion-index row or -1, trusted, stamped). Trusted: a record
+        vouches for it, its input is unchanged (`fresh`) and its stamped data files still have
+        their recorded size and mtime (one stat each; an item without stamps is trusted on its
+        record). No data is read: this is what `status` and `stage=all` check."""
+        index = index if index is not None else art.completion_index(plan.root)
+        rows = index.positions([it.item_id for it in plan.items])
+        have = rows >= 0
+        stamped = np.zeros(len(rows), dtype=bool)
+        if not have.any():
+            return rows, have, stamped
+        sel = np.flatnonzero(have)
+        files = index.table.column("files").combine_chunks().take(pa.array(rows[sel]))
+        stamped[sel] = np.asarray(files.value_lengths().fill_null(0)) > 0
+        ok = np.where(stamped[sel], index.stamps_hold(rows[sel]), True)
+        if type(self).fresh is not ItemizedStage.fresh:  # only stages that check inputs pay for records
+            for j, i in enumerate(sel):
+                if ok[j]:
+                    ok[j] = self.fresh(plan, plan.items[i], index.record(int(rows[i])))
+        have[sel] = ok
+        return rows, have, stamped
 
     def run(self, ctx: RunContext, runtime) -> int:
         """Run the missing items; returns 0, or 1 when some items failed."""
@@ -234,10 +261,23 @@ class ItemizedStage(Stage):
                     "manifests": manifests,
                 },
             )
-            complete = [it for it in plan.items if art.read_done(plan.root, it.item_id) is not None]
-            self.finalize(ctx, plan, complete)
-            if len(complete) == len(plan.items):
-                art.write_finalized(plan.root, sorted(it.item_id for it in plan.items))
+            art.forget_index(plan.root)
+            rows = art.completion_index(plan.root).positions([it.item_id for it in plan.items])
+            complete = [it for it, r in zip(plan.items, rows) if r >= 0]
+            everything = art.stable_hash(sorted(it.item_id for it in plan.items))
+            # Nothing ran, the merged outputs already reflect every item and their tables hold:
+            # merging again would only rewrite (and re-hash) the same tables.
+            up_to_date = (
+                not todo
+                and len(complete) == len(plan.items)
+                and art.read_finalized(plan.root) == everything
+                and not integrity.table_problems(plan.root, full=False)
+            )
+            if not up_to_date:
+                self.finalize(ctx, plan, complete)
+                integrity.record_tables(plan.root, f"python -m pipeline run stage={self.name}")
+                if len(complete) == len(plan.items):
+                    art.write_finalized(plan.root, sorted(it.item_id for it in plan.items))
         finally:
             lock.release()
             ctx.forget()  # this artifact changed: downstream plans must read it again
@@ -256,16 +296,27 @@ class ItemizedStage(Stage):
         return 0
 
     def _todo(self, plan: Plan) -> list[WorkItem]:
-        """The items without a trusted completion record (a record whose data fails `verify` is dropped)."""
-        todo = []
-        for item in plan.items:
-            record = art.read_done(plan.root, item.item_id)
-            if record is not None and self.verify(plan, item, record):
+        """The items without a trusted completion record. An item whose stamped files and input
+        are unchanged (`_cheap_check`) is skipped unread; any other item with a record is
+        verified in full (`verify`), and its record is dropped when that fails, so the item is
+        redone (its damaged shard rewritten whole)."""
+        index = art.completion_index(plan.root)
+        rows, trusted, stamped = self._cheap_check(plan, index)
+        todo, dropped = [], []
+        for item, row, ok, has_stamps in zip(plan.items, rows, trusted, stamped):
+            if row < 0:
+                todo.append(item)
                 continue
-            if record is not None:
-                log.warning("%s: item %s failed verification; redoing it", self.name, item.item_id)
-                art.remove_done(plan.root, item.item_id)
+            if ok and has_stamps:
+                continue
+            record = index.record(int(row))
+            if self.fresh(plan, item, record) and self.verify(plan, item, record):
+                continue
+            log.warning("%s: item %s failed verification; redoing it", self.name, item.item_id)
+            dropped.append(item.item_id)
             todo.append(item)
+        if dropped:
+            art.remove_done_many(plan.root, dropped)
         return todo
 
     def _execute(self, ctx: RunContext, plan: Plan, todo: list[WorkItem], runtime) -> list[dict]:
@@ -306,11 +357,24 @@ def check_upstream(stage: Stage, ctx: RunContext) -> None:
         )
 
 
-def record_done(payload: dict, root: str | Path, item_id: str, checksum: str, info: dict | None = None) -> None:
+def record_done(
+    payload: dict, root: str | Path, item_id: str, checksum: str, info: dict | None = None, files: list | None = None
+) -> None:
     """Worker side: an item's completion record, written after all of its data.
 
-    A test may ask (config `faults.crash_after_data`, carried in the payload) for the worker to
-    die right here, between data and record, as `kill -9` would.
+    `files` are `cache_schema.records.stamp`s of the data files the item wrote (checked cheaply
+    on resume and by `status`). A test may ask (config `faults.crash_after_data`, carried in the
+    payload) for the worker to die right here, between data and record, as `kill -9` would.
     """
     faults.crash_before_record(payload.get("faults"), item_id)
-    art.write_done(root, item_id, checksum, info)
+    art.write_done(root, item_id, checksum, info, files)
+
+
+def record_done_many(payload: dict, root: str | Path, entries: list[dict]) -> None:
+    """Worker side: ONE completion record for every item a payload finished (`records.entry`
+    dicts), after all of their data. The fault switch applies to each item as in `record_done`;
+    a kill here loses the records of the whole payload, i.e. of the items in flight."""
+    for e in entries:
+        faults.crash_before_record(payload.get("faults"), e["item"])
+    if entries:
+        art.write_done_many(root, entries)

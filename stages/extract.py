@@ -19,15 +19,21 @@ import pyarrow as pa
 
 from cache_schema import artifact as art
 from cache_schema import features as feat
-from cache_schema import layout
+from cache_schema import layout, records
 from cache_schema import segments as seg
 from pipeline.context import RunContext
 from pipeline.identity import backbone_identity
-from pipeline.stage import ItemizedStage, Plan, WorkItem, record_done, register
+from pipeline.stage import ItemizedStage, PipelineError, Plan, WorkItem, record_done_many, register
 from stages.common import ensure_prompt_embedding, final_vace_checkpoint, finetune_enabled
 from vidihand.conventions import WAN_NUM_LAYERS, token_grid
 
 log = logging.getLogger("pipeline.extract")
+
+# Segments per payload (one actor call, one completion record). A kill loses at most this many
+# segments per actor (on a GPU about a minute each at 81x480x672), while the record files of a
+# run shrink k-fold (1 M segments: 125 k records instead of 1 M per tap). 8 keeps the loss to
+# minutes per actor and the records far below the shard files in number.
+SEGMENTS_PER_ITEM = 8
 
 
 def feature_grid(segment_grid: str) -> str:
@@ -95,41 +101,36 @@ class ExtractStage(ItemizedStage):
             items, grids, index = [], {}, pa.Table.from_pylist([], schema=feat.INDEX_SCHEMA)
         else:
             store = seg.SegmentStore(seg_root)
-            cameras = {r["segment_id"]: r for r in store.cameras().to_pylist()}
+            # Columns, not rows: at a million segments a dict per camera row costs gigabytes.
+            cameras = store.cameras()
+            camera_of = {sid: i for i, sid in enumerate(cameras.column("segment_id").to_pylist())}
+            cam_split = cameras.column("split").to_pylist()
+            cam_frames = cameras.column("num_frames").to_pylist()
             splits = s.get("splits")
             num_steps = SamplerSettings.from_dict(sampler_settings(cfg)).num_steps
             taps = [t.name for t in parse_taps(tap_names(cfg), WAN_NUM_LAYERS, num_steps)]
-            rows, items, grids = [], [], {}
+            items, grids = [], {}
             seg_grids = seg_meta.extra.get("grids", {})
             for grid in seg_grids:
                 grids[feature_grid(grid)] = seg_grids[grid]
-            for sid, (grid, row) in sorted(store.index().items()):
-                cam = cameras[sid]
-                if splits and cam["split"] not in splits:
+            feature_grids = {g: feature_grid(g) for g in seg_grids}
+            seg_index = store.index_table().sort_by("segment_id")
+            columns = {"segment_id": [], "grid": [], "row": [], "split": [], "num_frames": []}
+            for sid, grid, row in zip(*(seg_index.column(c).to_pylist() for c in ("segment_id", "grid", "row"))):
+                i = camera_of[sid]
+                if splits and cam_split[i] not in splits:
                     continue
-                rows.append(
-                    {
-                        "segment_id": sid,
-                        "grid": feature_grid(grid),
-                        "row": row,
-                        "split": cam["split"],
-                        "num_frames": cam["num_frames"],
-                    }
-                )
+                fgrid = feature_grids.get(grid) or feature_grid(grid)
+                for key, value in zip(columns, (sid, fgrid, row, cam_split[i], cam_frames[i])):
+                    columns[key].append(value)
                 for tap in taps:
                     items.append(
                         WorkItem(
                             feat.item_id(sid, tap),
-                            {
-                                "segment_id": sid,
-                                "tap": tap,
-                                "segment_grid": grid,
-                                "grid": feature_grid(grid),
-                                "row": row,
-                            },
+                            {"segment_id": sid, "tap": tap, "segment_grid": grid, "grid": fgrid, "row": row},
                         )
                     )
-            index = pa.Table.from_pylist(rows, schema=feat.INDEX_SCHEMA)
+            index = pa.Table.from_pydict(columns, schema=feat.INDEX_SCHEMA)
         provenance = {
             "schema": layout.FEATURES.name,
             "version": layout.FEATURES.version,
@@ -171,25 +172,42 @@ class ExtractStage(ItemizedStage):
         ensure_prompt_embedding(ctx.cfg["backbone"], plan.root / feat.PROMPT)
 
     def payloads(self, ctx: RunContext, plan: Plan, todo: list[WorkItem]) -> list[dict]:
+        """The missing taps of a segment share one sampling pass; `extract.segments_per_item`
+        segments of one grid (consecutive rows) share one payload, one actor call and ONE
+        completion record, so a run of N segments writes about N / k record files."""
+        per_item = int(self.settings(ctx).get("segments_per_item", SEGMENTS_PER_ITEM))
+        if per_item < 1:
+            raise PipelineError(f"extract.segments_per_item={per_item} must be at least 1")
         by_segment: dict[str, list[WorkItem]] = defaultdict(list)
         for item in todo:
             by_segment[item.payload["segment_id"]].append(item)
-        out = []
+        by_grid: dict[str, list[dict]] = defaultdict(list)
         for sid, items in by_segment.items():
             first = items[0].payload
-            out.append(
+            by_grid[first["grid"]].append(
                 {
-                    "item_id": sid,
-                    "item_ids": [i.item_id for i in items],
-                    "taps": [i.payload["tap"] for i in items],
                     "segment_id": sid,
                     "segment_grid": first["segment_grid"],
-                    "grid": first["grid"],
                     "row": first["row"],
-                    "root": str(plan.root),
-                    "segments_root": str(ctx.layout.segments),
+                    "item_ids": [i.item_id for i in items],
+                    "taps": [i.payload["tap"] for i in items],
                 }
             )
+        out = []
+        for grid, segments in sorted(by_grid.items()):
+            segments.sort(key=lambda x: x["row"])
+            for start in range(0, len(segments), per_item):
+                group = segments[start : start + per_item]
+                name = group[0]["segment_id"] + (f"+{len(group) - 1}" if len(group) > 1 else "")
+                out.append(
+                    {
+                        "item_id": name,
+                        "grid": grid,
+                        "segments": group,
+                        "root": str(plan.root),
+                        "segments_root": str(ctx.layout.segments),
+                    }
+                )
         return out
 
     def actor_payload(self, ctx: RunContext, plan: Plan) -> dict:
@@ -229,28 +247,54 @@ def setup_actor(payload: dict) -> dict:
 
 
 def extract_item(context: dict, payload: dict) -> dict:
-    """All missing taps of one segment in one pass; one record per (segment, tap), last."""
+    """The segments of one payload, each with all its missing taps in one pass; then ONE
+    completion record for every (segment, tap) written. A segment that fails does not stop the
+    others: theirs are recorded, and the error names the failed ones (they are redone on rerun)."""
     store = seg.SegmentStore(payload["segments_root"])
     cache = feat.FeatureCache(payload["root"])
-    frames = store.read_segment(payload["segment_grid"], payload["row"])
+    entries, errors, seconds = [], [], 0.0
+    for segment in payload["segments"]:
+        try:
+            done, took = extract_segment(context, store, cache, payload["grid"], segment)
+        except Exception as exc:  # noqa: BLE001 — one segment's failure is reported, the others go on
+            if len(payload["segments"]) == 1:
+                raise
+            errors.append(f"{segment['segment_id']}: {type(exc).__name__}: {exc}")
+            continue
+        entries += done
+        seconds += took
+    record_done_many(payload, payload["root"], entries)
+    if errors:
+        raise RuntimeError(
+            f"{len(errors)} of {len(payload['segments'])} segment(s) failed (the others are complete): "
+            + "; ".join(errors)
+        )
+    return {"taps": sorted({feat.split_item_id(e["item"])[1] for e in entries}), "extract_seconds": seconds}
+
+
+def extract_segment(context: dict, store, cache, grid: str, segment: dict) -> tuple[list[dict], float]:
+    """One segment: its frames through the backbone, every asked tap captured in one pass, each
+    tap's shard written whole and fsynced. Returns its record entries (checksum, grid/row, the
+    shard file's stamp) and the seconds the backbone took."""
+    frames = store.read_segment(segment["segment_grid"], segment["row"])
     started = time.perf_counter()
     activations = context["backbone"].extract_segment(
-        frames, payload["segment_id"], context["prompt"], payload["taps"], sampler=context["sampler"]
+        frames, segment["segment_id"], context["prompt"], segment["taps"], sampler=context["sampler"]
     )
     seconds = time.perf_counter() - started
-    sums = {}
+    entries = []
     for tap, tensor in activations.items():
         array = tensor.float().numpy().astype(np.dtype(context["dtype"]))
-        sums[tap] = cache.write(payload["grid"], tap, payload["row"], array)
-    for tap, checksum in sums.items():
-        record_done(
-            payload,
-            payload["root"],
-            feat.item_id(payload["segment_id"], tap),
-            checksum,
-            {"grid": payload["grid"], "row": payload["row"]},
+        checksum = cache.write(grid, tap, segment["row"], array)
+        entries.append(
+            records.entry(
+                feat.item_id(segment["segment_id"], tap),
+                checksum,
+                {"grid": grid, "row": segment["row"]},
+                cache.shard_stamps(grid, tap, segment["row"]),
+            )
         )
-    return {"taps": sorted(sums), "extract_seconds": seconds}
+    return entries, seconds
 
 
 register(ExtractStage())

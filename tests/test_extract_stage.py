@@ -93,11 +93,15 @@ def test_features_match_the_library_and_resume_after_a_crash(decoded):
         *common(crashed, clips),
         "+faults.crash_after_data='video/a/000005'",
     )
-    assert died.returncode == 1 and "video/a/000005" in died.stderr
+    assert died.returncode == 1 and "video/a/000000+1" in died.stderr
     resumed = run_cli("run", "stage=extract", taps, *common(crashed, clips))
     assert resumed.returncode == 0, resumed.stderr
-    assert [m["item"] for m in last_run_record(crashed / "features")["manifests"]] == ["video/a/000005"]
+    # One payload per grid here (segments_per_item=8 > 2): the one in flight — a/000000 and
+    # a/000005, both taps, one record — is redone; b's payload is not.
+    assert [m["item"] for m in last_run_record(crashed / "features")["manifests"]] == ["video/a/000000+1"]
     assert cache_bytes(crashed) == cache_bytes(clean)
+    records = sorted(p.name for p in (crashed / "features" / "done").glob("*.json"))
+    assert len(records) == 2  # one record file per payload, not one per (segment, tap)
 
     # Adding a tap computes only the new (segment, tap) pairs, and says so.
     more = run_cli("run", "stage=extract", "extract.taps=[L3_s1,L15_s3,L29_s2]", *common(clean, clips))
@@ -105,7 +109,7 @@ def test_features_match_the_library_and_resume_after_a_crash(decoded):
     assert "adding tap(s) ['L29_s2']" in more.stdout + more.stderr
     record = last_run_record(clean / "features")
     assert record["skipped"] == 6 and record["ran"] == 3
-    assert sorted(m["taps"] == ["L29_s2"] for m in record["manifests"]) == [True] * 3
+    assert sorted(m["taps"] == ["L29_s2"] for m in record["manifests"]) == [True] * 2
 
 
 def test_other_checkpoint_refused_and_validate_catches_corruption(decoded, tmp_path):

@@ -1,0 +1,164 @@
+"""What keeps damage between runs visible: missing shards, changed merged tables, durable writes.
+
+- A reader never turns a missing shard into zeros: zarr reads an absent shard file as its fill
+  value, so every reader of a sharded store first calls `require_shard` (an `ArtifactError`
+  naming the file and the command that rebuilds it).
+- Every merged Parquet table of an artifact (the segment store's cameras, hands and index, the
+  feature cache's index, a predictions table, ...) has its SHA-256, size and mtime recorded in
+  `artifact.json` (`extra.tables`, keyed by its path inside the artifact) when its stage
+  finishes. Each open checks size and mtime (one `stat`, `check_table`); `validate` checks the
+  SHA-256 (`verify_table`). A table that changed is an error naming it and the repair command.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from .artifact import ARTIFACT_META, ArtifactError, file_sha256, read_meta, write_meta
+from .records import fsync_dir
+
+TABLES_KEY = "tables"  # artifact.json extra: {relative path: {sha256, size, mtime_ns}}
+REPAIR_KEY = "repair"  # artifact.json extra: the command that rebuilds this artifact
+
+
+class MissingShard(ArtifactError):
+    """A shard a completion record vouches for is not on disk."""
+
+
+class ChangedTable(ArtifactError):
+    """A merged table whose bytes are not the ones its stage recorded."""
+
+
+def require_shard(path: str | Path, what: str, repair: str) -> None:
+    """Raise `MissingShard` unless the shard file `path` exists (zarr would read it as zeros)."""
+    if not os.path.exists(path):
+        raise MissingShard(
+            f"{path}: the shard of {what} is missing (a store never reads it as zeros); rebuild it: {repair}"
+        )
+
+
+def remove_shard(path: str | Path) -> None:
+    """Delete a shard file before it is written whole again, so a damaged (truncated, bad index)
+    shard is replaced instead of being read back by zarr's read-modify-write."""
+    Path(path).unlink(missing_ok=True)
+
+
+def fsync_path(path: str | Path, up_to: str | Path | None = None) -> None:
+    """fsync a written file, then its folder and each parent up to `up_to` (new folders' entries)."""
+    path = Path(path)
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    stop = Path(up_to) if up_to is not None else path.parent
+    folder = path.parent
+    while True:
+        fsync_dir(folder)
+        if folder == stop or folder == folder.parent or stop not in folder.parents:
+            break
+        folder = folder.parent
+
+
+# --------------------------------------------------------------------------- merged tables
+
+
+def table_stamp(path: Path, with_hash: bool = True) -> dict:
+    st = Path(path).stat()
+    out = {"size": int(st.st_size), "mtime_ns": int(st.st_mtime_ns)}
+    if with_hash:
+        out["sha256"] = file_sha256(path)
+    return out
+
+
+def merged_tables(root: Path) -> list[str]:
+    """The artifact's merged Parquet tables, relative to it: at its top and one folder down
+    (targets/{kind}/index.parquet), never the per-item parts or the completion index."""
+    root = Path(root)
+    found = [p for p in root.glob("*.parquet")]
+    for sub in root.iterdir() if root.is_dir() else []:
+        if sub.is_dir() and not sub.name.startswith(".") and sub.name not in ("items", "done", "runs"):
+            if not sub.name.endswith(".zarr"):
+                found += list(sub.glob("*.parquet"))
+    return sorted(str(p.relative_to(root)) for p in found if not p.name.startswith("."))
+
+
+def record_tables(root: Path, repair: str) -> dict:
+    """Record stamps (SHA-256 only where size or mtime changed) of the merged tables in artifact.json."""
+    root = Path(root)
+    meta = read_meta(root)
+    if meta is None:
+        return {}
+    old = dict(meta.extra.get(TABLES_KEY) or {})
+    new = {}
+    for rel in merged_tables(root):
+        cheap = table_stamp(root / rel, with_hash=False)
+        prev = old.get(rel) or {}
+        if prev.get("size") == cheap["size"] and prev.get("mtime_ns") == cheap["mtime_ns"] and prev.get("sha256"):
+            new[rel] = prev
+        else:
+            new[rel] = dict(cheap, sha256=file_sha256(root / rel))
+    if new != old or meta.extra.get(REPAIR_KEY) != repair:
+        meta.extra[TABLES_KEY] = new
+        meta.extra[REPAIR_KEY] = repair
+        write_meta(root, meta)
+    return new
+
+
+def _owner(path: Path) -> tuple[Path, str] | None:
+    """The artifact folder holding `path` (itself or up to two levels above) and its key there."""
+    path = Path(path)
+    for parent in list(path.parents)[:2]:
+        if (parent / ARTIFACT_META).exists():
+            return parent, str(path.relative_to(parent))
+    return None
+
+
+def _recorded(path: Path) -> tuple[dict, str] | None:
+    owner = _owner(path)
+    if owner is None:
+        return None
+    root, key = owner
+    try:
+        body = json.loads((root / ARTIFACT_META).read_text())
+        extra = body.get("extra") or {}
+        stamp = (extra.get(TABLES_KEY) or {}).get(key)
+        repair = extra.get(REPAIR_KEY) or "rerun the stage that wrote it"
+    except (OSError, ValueError, AttributeError):
+        return None  # a damaged artifact.json is reported by the artifact's own checks
+    return (stamp, repair) if isinstance(stamp, dict) else None
+
+
+def check_table(path: str | Path) -> None:
+    """Cheap check on open: a merged table whose size or mtime differ from its record is refused."""
+    recorded = _recorded(Path(path))
+    if recorded is None:
+        return  # not (yet) recorded: a table of a running stage, or a user's own table
+    stamp, repair = recorded
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise ChangedTable(f"{path}: missing, though its artifact records it; rebuild it: {repair}") from None
+    if st.st_size != stamp.get("size") or st.st_mtime_ns != stamp.get("mtime_ns"):
+        raise ChangedTable(
+            f"{path}: changed since its stage wrote it ({st.st_size} bytes, recorded {stamp.get('size')}; "
+            f"mtime differs: {st.st_mtime_ns != stamp.get('mtime_ns')}); rebuild it: {repair}"
+        )
+
+
+def table_problems(root: Path, full: bool) -> list[str]:
+    """Every recorded merged table of the artifact that is missing or changed (SHA-256 with `full`)."""
+    root = Path(root)
+    meta = read_meta(root)
+    problems = []
+    for rel, stamp in sorted(((meta.extra.get(TABLES_KEY) or {}) if meta else {}).items()):
+        path = root / rel
+        try:
+            check_table(path)
+            if full and file_sha256(path) != stamp.get("sha256"):
+                problems.append(f"{rel}: its SHA-256 differs from the one recorded (bytes changed)")
+        except ChangedTable as exc:
+            problems.append(f"{rel}: {str(exc).split(': ', 1)[1]}")
+    return problems

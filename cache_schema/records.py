@@ -1,0 +1,383 @@
+"""Completion records, batched per work payload, and the compact completion index.
+
+```
+<artifact>/done/
+  <item>.json                       a record of one item (the old one-item layout, still read)
+  <first item>+<n-1>~<hash>.json    one record for every item of a payload of n items
+  .index.parquet                    the completion index: one row per completed item
+```
+
+A record file holds, for each of its items, the checksum of what it wrote, the stage's info
+and — where the stage gives them — the size and mtime of the data files it wrote ("stamps"),
+plus a SHA-256 of the record itself: a torn or edited record vouches for nothing. A worker that
+owns k items writes one record for all of them, after all their data (a run of N items makes
+about N / k record files), so a kill loses at most the items in flight.
+
+The index is a cache of the record files, never a source of truth: it lists each record file
+with its size and mtime, and is reconciled with a listing of `done/` on every load (new files
+are parsed, vanished or changed ones dropped), so status and resume parse only the records
+written since the index was last saved. Lookups are vectorised over Arrow arrays (no per-item
+Python objects are kept); the table is sorted by item so one item is found by bisection.
+"""
+
+from __future__ import annotations
+
+import bisect
+import json
+import logging
+import os
+import time
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+log = logging.getLogger(__name__)
+
+DONE_DIR = "done"
+INDEX_FILE = ".index.parquet"  # hidden: never taken for a record file
+RECORD_VERSION = 2
+MAX_STEM = 120  # bytes of the first item's name kept in a batch record's file name (255 is the limit)
+
+INDEX_SCHEMA = pa.schema(
+    [
+        ("item", pa.string()),
+        ("checksum", pa.string()),
+        ("info", pa.string()),  # the stage's info, JSON
+        ("files", pa.list_(pa.string())),  # stamped data files, relative to the artifact root
+        ("sizes", pa.list_(pa.int64())),
+        ("mtimes", pa.list_(pa.int64())),  # st_mtime_ns
+        ("record", pa.string()),  # the record file (name under done/) that vouches for the item
+        ("record_size", pa.int64()),
+        ("record_mtime", pa.int64()),
+    ]
+)
+
+
+def _hash(value) -> str:
+    from .artifact import stable_hash  # artifact imports this module
+
+    return stable_hash(value)
+
+
+def item_filename(item_id: str) -> str:
+    """A work item id (may contain '/') as one flat, reversible file name."""
+    return item_id.replace("%", "%25").replace("/", "%2F") + ".json"
+
+
+def record_name(item_ids: Sequence[str]) -> str:
+    """The record file of a payload: the item's own name for one item (the old layout's name),
+    else the first item's name, the count and a hash of the whole set (a payload redone with
+    other items gets another name, so no two record files are ever written under one name by
+    payloads of different items)."""
+    ids = sorted(item_ids)
+    if len(ids) == 1:
+        return item_filename(ids[0])
+    stem = item_filename(ids[0])[: -len(".json")].encode()[:MAX_STEM].decode(errors="ignore")
+    return f"{stem}+{len(ids) - 1}~{_hash(ids)[:16]}.json"
+
+
+def stamp(root: str | Path, path: str | Path) -> list:
+    """[path relative to the artifact root, size, mtime_ns] of a data file just written."""
+    path = Path(path)
+    st = path.stat()
+    return [os.path.relpath(path, root), int(st.st_size), int(st.st_mtime_ns)]
+
+
+def fsync_dir(path: str | Path) -> None:
+    """Make a directory entry (a file created or renamed into `path`) durable."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:  # some file systems do not fsync directories; nothing more can be done there
+        pass
+    finally:
+        os.close(fd)
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}.{time.time_ns()}")
+    with open(tmp, "w") as fh:
+        fh.write(text)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    fsync_dir(path.parent)
+
+
+# --------------------------------------------------------------------------- record files
+
+
+def entry(item_id: str, checksum: str, info: dict | None = None, files: Iterable[list] | None = None) -> dict:
+    """One item's part of a record: its checksum, info and optional data-file stamps."""
+    out = {"item": item_id, "checksum": checksum, "info": info or {}}
+    if files:
+        out["files"] = [list(f) for f in files]
+    return out
+
+
+def write_record(root: str | Path, entries: Sequence[dict]) -> Path:
+    """Write one record file for `entries` (call only after all of their data is on disk, fsynced)."""
+    if not entries:
+        raise ValueError("a completion record needs at least one item")
+    ids = [e["item"] for e in entries]
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"a completion record lists an item twice: {sorted(ids)[:5]}")
+    body = {"version": RECORD_VERSION, "items": sorted(entries, key=lambda e: e["item"]), "written_at": time.time()}
+    body["record_sha256"] = _hash(body)
+    path = Path(root) / DONE_DIR / record_name(ids)
+    _atomic_write(path, json.dumps(body, separators=(",", ":")))
+    return path
+
+
+def parse_record(path: Path) -> list[dict] | None:
+    """The entries a record file vouches for, or None when it is torn, edited or misnamed.
+
+    Reads both layouts: the one-item record of schema v1 stores (`{"item", "checksum", "info",
+    "written_at", "record_sha256"}`) and the batched record (`{"version": 2, "items": [...]}`).
+    """
+    try:
+        body = json.loads(Path(path).read_text())
+        if not isinstance(body, dict):
+            return None
+        claimed = body.pop("record_sha256", None)
+        if claimed != _hash(body):
+            return None
+        if "items" in body:
+            entries = body["items"]
+            if not isinstance(entries, list) or not entries:
+                return None
+            ok = all(isinstance(e, dict) and isinstance(e.get("item"), str) for e in entries)
+            if not ok or Path(path).name != record_name([e["item"] for e in entries]):
+                return None  # a record copied under another name vouches for nothing
+            return entries
+        if isinstance(body.get("item"), str) and Path(path).name == item_filename(body["item"]):
+            return [{"item": body["item"], "checksum": body.get("checksum"), "info": body.get("info") or {}}]
+    except (OSError, ValueError, TypeError, AttributeError):
+        return None
+    return None
+
+
+def list_record_files(root: str | Path) -> dict[str, tuple[int, int]]:
+    """{record file name: (size, mtime_ns)} of `done/` (one scandir; temporary files skipped)."""
+    folder = Path(root) / DONE_DIR
+    out: dict[str, tuple[int, int]] = {}
+    try:
+        with os.scandir(folder) as it:
+            for e in it:
+                if e.name.startswith(".") or not e.name.endswith(".json"):
+                    continue
+                try:
+                    st = e.stat()
+                except FileNotFoundError:
+                    continue
+                out[e.name] = (int(st.st_size), int(st.st_mtime_ns))
+    except FileNotFoundError:
+        pass
+    return out
+
+
+# --------------------------------------------------------------------------- the index
+
+
+def _rows_of(name: str, size: int, mtime: int, entries: list[dict]) -> dict[str, list]:
+    cols: dict[str, list] = {f.name: [] for f in INDEX_SCHEMA}
+    for e in entries:
+        files = e.get("files") or []
+        cols["item"].append(e["item"])
+        cols["checksum"].append(str(e.get("checksum")))
+        cols["info"].append(json.dumps(e.get("info") or {}, sort_keys=True, separators=(",", ":")))
+        cols["files"].append([str(f[0]) for f in files])
+        cols["sizes"].append([int(f[1]) for f in files])
+        cols["mtimes"].append([int(f[2]) for f in files])
+        cols["record"].append(name)
+        cols["record_size"].append(size)
+        cols["record_mtime"].append(mtime)
+    return cols
+
+
+class CompletionIndex:
+    """The completed items of one artifact, as an Arrow table sorted by item."""
+
+    def __init__(self, root: Path, table: pa.Table):
+        self.root = Path(root)
+        self.table = table
+        self._items = table.column("item").combine_chunks() if table.num_rows else pa.array([], pa.string())
+
+    def __len__(self) -> int:
+        return self.table.num_rows
+
+    # ----------------------------------------------------------------- building
+
+    @classmethod
+    def load(cls, root: str | Path, save: bool = True) -> CompletionIndex:
+        """The index, reconciled with the record files now in `done/` (and saved when it changed)."""
+        root = Path(root)
+        listing = list_record_files(root)
+        path = root / DONE_DIR / INDEX_FILE
+        table = None
+        if path.exists():
+            try:
+                table = pq.read_table(path).cast(INDEX_SCHEMA)
+            except Exception as exc:  # a damaged cache: rebuilt from the records
+                log.warning("%s: unreadable completion index (%s); rebuilding it from the records", path, exc)
+        changed = table is None
+        kept: set[str] = set()
+        if table is not None and table.num_rows:
+            # one row per record file: its name, size and mtime as indexed, against the listing
+            files = table.group_by("record").aggregate([("record_size", "max"), ("record_mtime", "max")])
+            for name, size, mtime in zip(
+                files.column("record").to_pylist(),
+                files.column("record_size_max").to_pylist(),
+                files.column("record_mtime_max").to_pylist(),
+            ):
+                if listing.get(name) == (size, mtime):
+                    kept.add(name)
+            if len(kept) != files.num_rows:
+                changed = True
+                names = table.column("record").combine_chunks()
+                table = table.filter(pc.is_in(names, value_set=pa.array(sorted(kept), pa.string())))
+        new = sorted(set(listing) - kept)
+        parts = [table] if table is not None and table.num_rows else []
+        fresh_cols: dict[str, list] = {f.name: [] for f in INDEX_SCHEMA}
+        for name in new:
+            entries = parse_record(root / DONE_DIR / name)
+            if entries is None:
+                log.warning("ignoring damaged completion record %s", root / DONE_DIR / name)
+                continue
+            for key, values in _rows_of(name, *listing[name], entries).items():
+                fresh_cols[key] += values
+        if new:
+            changed = True
+            parts.append(pa.Table.from_pydict(fresh_cols, schema=INDEX_SCHEMA))
+        table = pa.concat_tables(parts) if parts else INDEX_SCHEMA.empty_table()
+        if changed:
+            table = _dedupe(table)
+            if save and (root / DONE_DIR).is_dir():
+                try:
+                    from .tables import write_table
+
+                    write_table(table, path)
+                except OSError as exc:  # a read-only store: the index is a cache, we live without it
+                    log.debug("cannot save the completion index %s: %s", path, exc)
+        return cls(root, table)
+
+    # ----------------------------------------------------------------- lookups
+
+    def positions(self, item_ids: Sequence[str] | pa.Array) -> np.ndarray:
+        """Row of each item in the index, -1 where it has no record (one hash join)."""
+        if not len(self) or not len(item_ids):
+            return np.full(len(item_ids), -1, dtype=np.int64)
+        ids = item_ids if isinstance(item_ids, pa.Array) else pa.array(list(item_ids), pa.string())
+        pos = pc.index_in(ids, value_set=self._items)
+        return np.asarray(pos.fill_null(-1), dtype=np.int64)
+
+    def find(self, item_id: str) -> int:
+        """Row of one item, -1 when absent (bisection on the sorted item column)."""
+        i = bisect.bisect_left(_ArrowSeq(self._items), item_id)
+        return i if i < len(self) and self._items[i].as_py() == item_id else -1
+
+    def record(self, row: int) -> dict:
+        """One row as the record dict stages take: {item, checksum, info, files}."""
+        r = {name: self.table.column(name)[row].as_py() for name in ("item", "checksum", "info", "files")}
+        sizes = self.table.column("sizes")[row].as_py() or []
+        mtimes = self.table.column("mtimes")[row].as_py() or []
+        r["info"] = json.loads(r["info"])
+        r["files"] = [[f, s, m] for f, s, m in zip(r["files"] or [], sizes, mtimes)]
+        r["record_file"] = self.table.column("record")[row].as_py()
+        return r
+
+    def stamps_hold(self, rows: np.ndarray) -> np.ndarray:
+        """For each row: True when it stamps its data files and each still has its recorded size and
+        mtime (one stat per file), False when one differs or is gone, and for unstamped rows."""
+        out = np.zeros(len(rows), dtype=bool)
+        if not len(rows):
+            return out
+        sub = self.table.take(pa.array(rows, pa.int64()))
+        files = sub.column("files").combine_chunks()
+        counts = np.asarray(pc.list_value_length(files).fill_null(0))
+        flat_files = pc.list_flatten(files).to_pylist()
+        sizes = np.asarray(pc.list_flatten(sub.column("sizes").combine_chunks()), dtype=np.int64)
+        mtimes = np.asarray(pc.list_flatten(sub.column("mtimes").combine_chunks()), dtype=np.int64)
+        ok = np.zeros(len(flat_files), dtype=bool)
+        root = str(self.root)
+        for i, rel in enumerate(flat_files):
+            try:
+                st = os.stat(os.path.join(root, rel))
+            except OSError:
+                continue
+            ok[i] = st.st_size == sizes[i] and st.st_mtime_ns == mtimes[i]
+        # per row: every one of its files held (rows without stamps stay False)
+        ends = np.cumsum(counts)
+        bad = np.concatenate([[0], np.cumsum(~ok)])
+        failures = bad[ends] - bad[ends - counts]
+        out[:] = (counts > 0) & (failures == 0)
+        return out
+
+    def record_files_of(self, rows: Iterable[int]) -> list[str]:
+        rows = list(rows)
+        if not rows:
+            return []
+        return sorted(set(self.table.column("record").take(pa.array(rows, pa.int64())).to_pylist()))
+
+
+class _ArrowSeq:
+    """A read-only sequence view of an Arrow string array, for `bisect`."""
+
+    def __init__(self, array: pa.Array):
+        self.array = array
+
+    def __len__(self) -> int:
+        return len(self.array)
+
+    def __getitem__(self, i: int) -> str:
+        return self.array[i].as_py()
+
+
+def _dedupe(table: pa.Table) -> pa.Table:
+    """Sort by item; where two record files claim one item (a payload retried after it wrote its
+    record), the newer record wins."""
+    if not table.num_rows:
+        return table
+    table = table.sort_by([("item", "ascending"), ("record_mtime", "descending"), ("record", "ascending")])
+    items = table.column("item").combine_chunks()
+    if len(pc.unique(items)) == len(items):
+        return table
+    keep = np.ones(len(items), dtype=bool)
+    arr = items.to_numpy(zero_copy_only=False)
+    keep[1:] = arr[1:] != arr[:-1]
+    return table.filter(pa.array(keep))
+
+
+# --------------------------------------------------------------------------- removal
+
+
+def remove_items(root: str | Path, item_ids: Iterable[str], index: CompletionIndex | None = None) -> None:
+    """Drop the records of `item_ids`: a record file that vouches for other items too is rewritten
+    without them (under its new name), one that vouches only for them is deleted. Driver only,
+    under the writer lock."""
+    root = Path(root)
+    wanted = set(item_ids)
+    if not wanted:
+        return
+    index = index or CompletionIndex.load(root, save=False)
+    rows = index.positions(sorted(wanted))
+    files = index.record_files_of(int(r) for r in rows if r >= 0)
+    for name in files:
+        path = root / DONE_DIR / name
+        entries = parse_record(path) or []
+        rest = [e for e in entries if e["item"] not in wanted]
+        if rest:
+            write_record(root, rest)
+        path.unlink(missing_ok=True)
+    # also a one-item record of the old layout that the index did not know (e.g. torn index)
+    for item in wanted:
+        (root / DONE_DIR / item_filename(item)).unlink(missing_ok=True)
+    fsync_dir(root / DONE_DIR)
