@@ -23,6 +23,7 @@ Python objects are kept); the table is sorted by item so one item is found by bi
 from __future__ import annotations
 
 import bisect
+import hashlib
 import json
 import logging
 import os
@@ -40,6 +41,7 @@ log = logging.getLogger(__name__)
 DONE_DIR = "done"
 INDEX_FILE = ".index.parquet"  # hidden: never taken for a record file
 RECORD_VERSION = 2
+SELF_KEY = "record_sha256"
 MAX_STEM = 120  # bytes of the first item's name kept in a batch record's file name (255 is the limit)
 
 INDEX_SCHEMA = pa.schema(
@@ -77,7 +79,7 @@ def record_name(item_ids: Sequence[str]) -> str:
     if len(ids) == 1:
         return item_filename(ids[0])
     stem = item_filename(ids[0])[: -len(".json")].encode()[:MAX_STEM].decode(errors="ignore")
-    return f"{stem}+{len(ids) - 1}~{_hash(ids)[:16]}.json"
+    return f"{stem}+{len(ids) - 1}~{hashlib.sha256(chr(10).join(ids).encode()).hexdigest()[:16]}.json"
 
 
 def stamp(root: str | Path, path: str | Path) -> list:
@@ -123,17 +125,26 @@ def entry(item_id: str, checksum: str, info: dict | None = None, files: Iterable
     return out
 
 
-def write_record(root: str | Path, entries: Sequence[dict]) -> Path:
-    """Write one record file for `entries` (call only after all of their data is on disk, fsynced)."""
+def record_body(entries: Sequence[dict]) -> tuple[str, str]:
+    """(file name, JSON text) of the one record file vouching for `entries`."""
     if not entries:
         raise ValueError("a completion record needs at least one item")
     ids = [e["item"] for e in entries]
     if len(set(ids)) != len(ids):
         raise ValueError(f"a completion record lists an item twice: {sorted(ids)[:5]}")
     body = {"version": RECORD_VERSION, "items": sorted(entries, key=lambda e: e["item"]), "written_at": time.time()}
-    body["record_sha256"] = _hash(body)
-    path = Path(root) / DONE_DIR / record_name(ids)
-    _atomic_write(path, json.dumps(body, separators=(",", ":")))
+    text = json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    # The record's own checksum covers its exact bytes (no re-serialisation to check it): the
+    # SHA-256 of the JSON text, appended as its last key.
+    digest = hashlib.sha256(text.encode()).hexdigest()
+    return record_name(ids), f'{text[:-1]},"{SELF_KEY}":"{digest}"}}'
+
+
+def write_record(root: str | Path, entries: Sequence[dict]) -> Path:
+    """Write one record file for `entries` (call only after all of their data is on disk, fsynced)."""
+    name, text = record_body(entries)
+    path = Path(root) / DONE_DIR / name
+    _atomic_write(path, text)
     return path
 
 
@@ -144,20 +155,25 @@ def parse_record(path: Path) -> list[dict] | None:
     "written_at", "record_sha256"}`) and the batched record (`{"version": 2, "items": [...]}`).
     """
     try:
-        body = json.loads(Path(path).read_text())
-        if not isinstance(body, dict):
-            return None
-        claimed = body.pop("record_sha256", None)
-        if claimed != _hash(body):
-            return None
-        if "items" in body:
-            entries = body["items"]
+        raw = Path(path).read_text()
+        tail = len(SELF_KEY) + 71  # ,"record_sha256":"<64 hex>"}
+        if raw.startswith('{"items":') and raw[-tail:].startswith(f',"{SELF_KEY}":"'):
+            text = raw[:-tail] + "}"
+            if hashlib.sha256(text.encode()).hexdigest() != raw[-66:-2]:
+                return None
+            entries = json.loads(text).get("items")
             if not isinstance(entries, list) or not entries:
                 return None
             ok = all(isinstance(e, dict) and isinstance(e.get("item"), str) for e in entries)
             if not ok or Path(path).name != record_name([e["item"] for e in entries]):
                 return None  # a record copied under another name vouches for nothing
             return entries
+        body = json.loads(raw)  # the one-item record of v1 stores
+        if not isinstance(body, dict) or "items" in body:
+            return None
+        claimed = body.pop(SELF_KEY, None)
+        if claimed != _hash(body):
+            return None
         if isinstance(body.get("item"), str) and Path(path).name == item_filename(body["item"]):
             return [{"item": body["item"], "checksum": body.get("checksum"), "info": body.get("info") or {}}]
     except (OSError, ValueError, TypeError, AttributeError):
@@ -381,3 +397,9 @@ def remove_items(root: str | Path, item_ids: Iterable[str], index: CompletionInd
     for item in wanted:
         (root / DONE_DIR / item_filename(item)).unlink(missing_ok=True)
     fsync_dir(root / DONE_DIR)
+
+
+def damaged_record_files(root: str | Path) -> list[str]:
+    """Record files in `done/` that vouch for nothing (torn, edited, misnamed): each is parsed."""
+    root = Path(root)
+    return [name for name in sorted(list_record_files(root)) if parse_record(root / DONE_DIR / name) is None]

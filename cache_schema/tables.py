@@ -147,18 +147,31 @@ def hand_array(table: pa.Table, name: str) -> np.ndarray:
 
 
 def write_table(table: pa.Table, path: str | os.PathLike, row_group_size: int | None = None) -> None:
-    """Write atomically (temp file + rename) so a reader never sees half a table."""
+    """Write atomically (temp file + rename) so a reader never sees half a table, and durably: the
+    bytes are fsynced before the rename and the folder after it, so a completion record written
+    next never vouches for a table a crash could still lose."""
+    from .records import fsync_dir
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     pq.write_table(table, tmp, row_group_size=row_group_size)
+    fd = os.open(tmp, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
     os.replace(tmp, path)
+    fsync_dir(path.parent)
 
 
 def _read(path: str | os.PathLike, schema: pa.Schema, what: str) -> pa.Table:
     path = Path(path)
     if not path.exists():
         raise TableError(f"{path}: {what} table not found")
+    from .integrity import check_table  # a merged table of an artifact: size and mtime as recorded
+
+    check_table(path)
     try:
         table = pq.read_table(path)
     except Exception as exc:  # pyarrow raises several types for a damaged file

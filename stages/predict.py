@@ -18,7 +18,7 @@ import pyarrow.parquet as pq
 
 from cache_schema import artifact as art
 from cache_schema import features as feat
-from cache_schema import layout, tables
+from cache_schema import layout, records, tables
 from cache_schema import predictions as preds
 from cache_schema import segments as seg
 from cache_schema.checkpoints import MODEL_FILE
@@ -158,7 +158,13 @@ def predict_item(context: dict, payload: dict) -> dict:
     table = tables.hands_table(**rows)
     path = preds.item_path(payload["root"], sid)
     tables.write_table(table, path)
-    record_done(payload, payload["root"], payload["item_id"], art.file_sha256(path))
+    record_done(
+        payload,
+        payload["root"],
+        payload["item_id"],
+        art.file_sha256(path),
+        files=[records.stamp(payload["root"], path)],
+    )
     return {"rows": table.num_rows}
 
 

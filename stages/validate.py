@@ -2,7 +2,9 @@
 
 For each itemized stage whose artifact exists: its provenance against the current config,
 then every item with a completion record against what is on disk (checksums recomputed from
-the data — shapes and dtypes are part of what they cover). Nothing is modified; the report
+the data — shapes and dtypes are part of what they cover; a missing shard is corrupt, never
+zeros), every record file's own checksum, and the SHA-256 of every merged table recorded in
+`artifact.json`. Nothing is modified (beyond the completion index, a cache); the report
 names the command that repairs each problem (rerunning a stage redoes exactly the items that
 fail verification).
 """
@@ -12,6 +14,7 @@ from __future__ import annotations
 import sys
 
 from cache_schema import artifact as art
+from cache_schema import integrity, records
 from pipeline.context import RunContext
 from pipeline.stage import REGISTRY, ItemizedStage, PipelineError, Stage, StageStatus, register
 
@@ -49,13 +52,18 @@ class ValidateStage(Stage):
                     f"{repair} force=true"
                 )
                 continue
+            index = art.completion_index(plan.root)
+            rows = index.positions([it.item_id for it in plan.items])
             corrupt, missing = [], []
-            for item in plan.items:
-                record = art.read_done(plan.root, item.item_id)
-                if record is None:
+            for item, row in zip(plan.items, rows):
+                if row < 0:
                     missing.append(item.item_id)
-                elif not stage.verify(plan, item, record):
+                    continue
+                record = index.record(int(row))
+                if not (stage.fresh(plan, item, record) and stage.verify(plan, item, record)):
                     corrupt.append(item.item_id)
+            damaged = records.damaged_record_files(plan.root)
+            tables = integrity.table_problems(plan.root, full=True)
             ok = len(plan.items) - len(corrupt) - len(missing)
             print(
                 f"{stage.name}: {ok} of {len(plan.items)} item(s) verified, {len(corrupt)} corrupt, "
@@ -67,7 +75,11 @@ class ValidateStage(Stage):
                 print(f"  missing {item_id} — build: {repair}")
             if len(missing) > 20:
                 print(f"  … and {len(missing) - 20} more missing")
-            problems += len(corrupt) + len(missing)
+            for name in damaged:
+                print(f"  DAMAGED completion record done/{name} (its items count as missing) — repair: {repair}")
+            for problem in tables:
+                print(f"  CORRUPT table {problem} — repair: {repair}")
+            problems += len(corrupt) + len(missing) + len(tables)
         if problems:
             print(f"validate: {problems} problem(s) found", file=sys.stderr)
             return 1
