@@ -265,13 +265,14 @@ class ItemizedStage(Stage):
             rows = art.completion_index(plan.root).positions([it.item_id for it in plan.items])
             complete = [it for it, r in zip(plan.items, rows) if r >= 0]
             everything = art.stable_hash(sorted(it.item_id for it in plan.items))
-            # Nothing ran, the merged outputs already reflect every item and their tables hold:
-            # merging again would only rewrite (and re-hash) the same tables.
+            # Nothing ran, the merged outputs already reflect every item and their tables hold
+            # (SHA-256: a rerun is how a user repairs what validate found): merging again would
+            # only rewrite the same tables.
             up_to_date = (
                 not todo
                 and len(complete) == len(plan.items)
                 and art.read_finalized(plan.root) == everything
-                and not integrity.table_problems(plan.root, full=False)
+                and not integrity.table_problems(plan.root, full=True)
             )
             if not up_to_date:
                 self.finalize(ctx, plan, complete)

@@ -337,3 +337,196 @@ def test_force_does_not_delete_a_folder_with_only_a_damaged_artifact_json(tmp_pa
     with pytest.raises(art.ArtifactError, match="unreadable artifact metadata"):
         art.open_or_create(tmp_path, "segment_store", 1, {"a": 1}, force=True)
     assert (tmp_path / "notes.txt").exists()
+
+
+# --------------------------------------------------------------------------- batched records (issue 12)
+
+
+def _old_layout_record(root, item_id, checksum, info):
+    """A one-item record exactly as schema-v1 stores wrote it (before batched records)."""
+    body = {"item": item_id, "checksum": checksum, "info": info, "written_at": 1.0}
+    body["record_sha256"] = art.stable_hash(body)
+    path = root / "done" / art.item_filename(item_id)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(body, indent=1))
+
+
+def test_a_payload_writes_one_record_and_old_one_item_records_are_still_read(tmp_path):
+    from cache_schema import records
+
+    art.write_done_many(tmp_path, [records.entry(f"ds/s|{t}", f"sum{t}", {"row": t}) for t in "abc"])
+    _old_layout_record(tmp_path, "ds/old|a", "legacy", {"row": 9})
+    files = sorted(p.name for p in (tmp_path / "done").glob("*.json"))
+    assert len(files) == 2  # one for the payload of three, one old one-item record
+    assert art.read_done(tmp_path, "ds/s|b")["checksum"] == "sumb"
+    assert art.read_done(tmp_path, "ds/old|a")["info"] == {"row": 9}
+    assert art.list_done(tmp_path) == ["ds/old|a", "ds/s|a", "ds/s|b", "ds/s|c"]
+
+    # Dropping one item of a batch keeps the others (its record is rewritten without it).
+    art.remove_done(tmp_path, "ds/s|b")
+    assert art.read_done(tmp_path, "ds/s|b") is None
+    assert [art.read_done(tmp_path, f"ds/s|{t}")["checksum"] for t in "ac"] == ["suma", "sumc"]
+    assert art.list_done(tmp_path) == ["ds/old|a", "ds/s|a", "ds/s|c"]
+
+    # A tampered batch record vouches for none of its items; validate lists it as damaged.
+    batch = next(p for p in (tmp_path / "done").glob("*.json") if "+" in p.name)
+    batch.write_text(batch.read_text().replace("suma", "sumx"))
+    assert art.read_done(tmp_path, "ds/s|a") is None and art.read_done(tmp_path, "ds/s|c") is None
+    assert records.damaged_record_files(tmp_path) == [batch.name]
+    # ... and one copied under another name neither
+    renamed = tmp_path / "done" / "ds%2Fs|z.json"
+    art.write_done_many(tmp_path, [records.entry("ds/s|y", "1"), records.entry("ds/s|w", "2")])
+    good = next(p for p in (tmp_path / "done").glob("ds%2Fs|w+1~*.json"))
+    good.rename(renamed)
+    assert art.read_done(tmp_path, "ds/s|w") is None
+
+
+def test_the_completion_index_follows_the_record_files(tmp_path):
+    from cache_schema import records
+
+    for start in range(0, 40, 8):
+        art.write_done_many(
+            tmp_path, [records.entry(f"seg{i:03d}|t", str(i), {"row": i}) for i in range(start, start + 8)]
+        )
+    index = records.CompletionIndex.load(tmp_path)
+    assert len(index) == 40 and (tmp_path / "done" / records.INDEX_FILE).exists()
+    rows = index.positions(["seg005|t", "nope", "seg039|t"])
+    assert rows[1] == -1 and index.record(int(rows[0]))["info"] == {"row": 5} and index.find("seg039|t") == rows[2]
+    # a record file deleted behind the index's back: its items leave the index on the next load
+    victim = next(p for p in (tmp_path / "done").glob("seg008*"))
+    victim.unlink()
+    assert len(records.CompletionIndex.load(tmp_path)) == 32
+    # a damaged index is rebuilt from the records
+    (tmp_path / "done" / records.INDEX_FILE).write_bytes(b"not parquet")
+    again = records.CompletionIndex.load(tmp_path)
+    assert sorted(again.table.column("item").to_pylist()) == [f"seg{i:03d}|t" for i in range(40) if not 8 <= i < 16]
+
+
+def test_status_trusts_stamped_files_by_stat_and_resume_verifies_in_full_only_when_they_changed(tmp_path):
+    from cache_schema import records
+
+    data = tmp_path / "art" / "data"
+    calls = []
+
+    class Toy(st.ItemizedStage):
+        name = "toy"
+
+        def plan(self, ctx):
+            items = [st.WorkItem(f"i{k}", {"k": k}) for k in range(4)]
+            return st.Plan(tmp_path / "art", st.ArtifactSchema("toy", 1), {"p": 1}, items)
+
+        def fresh(self, plan, item, record):  # the #13 hook: input unchanged
+            return item.item_id != "i3"
+
+        def verify(self, plan, item, record):
+            calls.append(item.item_id)
+            return (data / item.item_id).read_text() == record["checksum"]
+
+    stage = Toy()
+    plan = stage.plan(None)
+    art.open_or_create(plan.root, "toy", 1, plan.provenance_inputs)
+    data.mkdir()
+    entries = []
+    for k in range(4):
+        (data / f"i{k}").write_text(f"v{k}")
+        entries.append(records.entry(f"i{k}", f"v{k}", {}, [records.stamp(plan.root, data / f"i{k}")]))
+    art.write_done_many(plan.root, entries)
+    rows, trusted, stamped = stage._cheap_check(plan)
+    assert trusted.tolist() == [True, True, True, False] and stamped.all() and calls == []
+    (data / "i1").write_text("v1")  # same bytes, new mtime: the full check runs and passes
+    (data / "i2").write_text("XX")  # changed: verified in full, fails, redone
+    for name in ("i1", "i2"):  # a later mtime whatever the clock's granularity
+        os.utime(data / name, ns=(time.time_ns(), (data / name).stat().st_mtime_ns + 10**9))
+    todo = stage._todo(plan)
+    assert [t.item_id for t in todo] == ["i2", "i3"] and sorted(calls) == ["i1", "i2"]
+    assert art.read_done(plan.root, "i2") is None and art.read_done(plan.root, "i0") is not None
+
+
+def test_run_records_of_two_hosts_in_the_same_second_never_collide(tmp_path, monkeypatch):
+    monkeypatch.setattr(art.time, "time", lambda: 1_800_000_000.25)
+    paths = []
+    for host in ("node-a", "node-b", "node-b"):
+        monkeypatch.setattr(art.socket, "gethostname", lambda h=host: h)
+        paths.append(art.write_run_record(tmp_path, {"host": host}))
+    assert len({p.name for p in paths}) == 3
+    assert "node-a" in paths[0].name and paths[0].name.startswith("20270115-")
+    assert sorted(r["host"] for r in art.read_run_records(tmp_path)) == ["node-a", "node-b", "node-b"]
+
+
+def test_a_missing_feature_shard_is_an_error_never_zeros(tmp_path):
+    import numpy as np
+
+    from cache_schema import features as feat
+    from cache_schema.integrity import MissingShard
+    from cache_schema.shards import ShardReader
+
+    cache = feat.FeatureCache(tmp_path)
+    cache.create_arrays({"2x2x3": 2}, ["L1_s0"], 4, "float16")
+    for row in range(2):
+        cache.write("2x2x3", "L1_s0", row, np.full((4, 2, 2, 3), 0.0 if row else 1.5, np.float16))
+    np.testing.assert_array_equal(cache.read("2x2x3", "L1_s0", 1), 0.0)  # real zeros are stored
+    shard = cache.shard_path("2x2x3", "L1_s0", 1)
+    shard.unlink()
+    with pytest.raises(MissingShard, match=r"shard of row 1 of 2x2x3/L1_s0 is missing.*stage=extract") as exc:
+        cache.read("2x2x3", "L1_s0", 1)
+    assert str(shard) in str(exc.value)
+    reader = ShardReader(cache, "2x2x3", "L1_s0")
+    out = np.empty((2, 4, 2, 3), np.float16)
+    reader.read_into(0, out)
+    assert (out == 1.5).all()
+    with pytest.raises(MissingShard, match=str(shard)):
+        reader.read_into(1, out)
+
+
+def test_merged_tables_are_checked_cheaply_on_open_and_fully_by_validate(tmp_path):
+    import random
+
+    import pyarrow as pa
+
+    from cache_schema import integrity, tables
+
+    root = tmp_path / "segments"
+    art.open_or_create(root, "segment_store", 1, {"p": 1})
+    cams = tables.cameras_table(
+        [
+            dict(
+                segment_id=f"d/s/{i:06d}",
+                dataset="d",
+                sequence="s",
+                start_frame=i,
+                num_frames=5,
+                fps=30.0,
+                width=64,
+                height=48,
+                fx=50.0,
+                fy=50.0,
+                cx=32.0,
+                cy=24.0,
+                split="train",
+            )
+            for i in range(50)
+        ]
+    )
+    tables.write_table(cams, root / "cameras.parquet")
+    tables.write_table(pa.table({"x": [1, 2, 3]}), root / "hands.parquet")
+    recorded = integrity.record_tables(root, "python -m pipeline run stage=decode")
+    assert sorted(recorded) == ["cameras.parquet", "hands.parquet"] and len(recorded["hands.parquet"]["sha256"]) == 64
+    assert tables.read_cameras(root / "cameras.parquet").num_rows == 50
+    assert integrity.table_problems(root, full=True) == []
+
+    # Bit rot (bytes flipped, size and mtime kept): only the full check sees it.
+    path = root / "hands.parquet"
+    st_before = path.stat()
+    blob = bytearray(path.read_bytes())
+    for i in random.Random(0).sample(range(len(blob)), 3):
+        blob[i] ^= 0xFF
+    path.write_bytes(bytes(blob))
+    os.utime(path, ns=(st_before.st_atime_ns, st_before.st_mtime_ns))
+    assert integrity.table_problems(root, full=False) == []
+    problems = integrity.table_problems(root, full=True)
+    assert len(problems) == 1 and problems[0].startswith("hands.parquet: its SHA-256 differs")
+
+    # A table rewritten behind the artifact's back is refused on open, naming it and the repair.
+    tables.write_table(cams.slice(0, 10), root / "cameras.parquet")
+    with pytest.raises(integrity.ChangedTable, match=r"cameras.parquet: changed since.*stage=decode"):
+        tables.read_cameras(root / "cameras.parquet")

@@ -3,6 +3,8 @@ adding taps, provenance of the fine-tune checkpoint, and validate catching a cor
 
 from __future__ import annotations
 
+import os
+import random
 import shutil
 
 import numpy as np
@@ -12,6 +14,7 @@ from helpers import last_run_record, run_cli
 
 from cache_schema import artifact as art
 from cache_schema import features as feat
+from cache_schema.integrity import MissingShard
 from cache_schema.segments import SegmentStore
 from vidihand.backbone import TINY_BACKBONE, build_backbone, prompt_embeddings, save_vace_checkpoint
 from vidihand.sources.clips import write_clip
@@ -145,4 +148,33 @@ def test_other_checkpoint_refused_and_validate_catches_corruption(decoded, tmp_p
     assert repaired.returncode == 0
     assert [m["item"] for m in last_run_record(root / "features")["manifests"]] == ["video/b/000000"]
     assert art.read_done(root / "features", "video/b/000000|L15_s3") is not None
+    assert run_cli("run", "stage=validate", "extract.taps=[L15_s3]", *common(root, clips)).returncode == 0
+
+    # Damage between runs (issue 13, points 5-6): bit rot in the merged hands table (size and
+    # mtime kept), a deleted shard, a truncated one. validate names each; reruns repair them all.
+    before = cache_bytes(root)
+    hands = root / "segments" / "hands.parquet"
+    stamp = hands.stat()
+    blob = bytearray(hands.read_bytes())
+    for i in random.Random(1).sample(range(len(blob)), 4):
+        blob[i] ^= 0xFF
+    hands.write_bytes(bytes(blob))
+    os.utime(hands, ns=(stamp.st_atime_ns, stamp.st_mtime_ns))
+    rows = {r["segment_id"]: r for r in cache.index().to_pylist()}
+    lost = cache.shard_path(rows["video/a/000000"]["grid"], "L15_s3", rows["video/a/000000"]["row"])
+    lost.unlink()
+    with pytest.raises(MissingShard, match="is missing.*python -m pipeline run stage=extract"):
+        cache.read(rows["video/a/000000"]["grid"], "L15_s3", rows["video/a/000000"]["row"])
+    cut = cache.shard_path(rows["video/a/000005"]["grid"], "L15_s3", rows["video/a/000005"]["row"])
+    cut.write_bytes(cut.read_bytes()[: cut.stat().st_size // 2])
+    check = run_cli("run", "stage=validate", "extract.taps=[L15_s3]", *common(root, clips))
+    assert check.returncode == 1
+    assert "CORRUPT table hands.parquet: its SHA-256 differs" in check.stdout
+    for sid in ("video/a/000000", "video/a/000005"):
+        assert f"CORRUPT {sid}|L15_s3 — repair: python -m pipeline run stage=extract" in check.stdout
+    assert run_cli("run", "stage=decode", *common(root, clips)).returncode == 0
+    again = run_cli("run", "stage=extract", "extract.taps=[L15_s3]", *common(root, clips))
+    assert again.returncode == 0, again.stderr
+    assert [m["item"] for m in last_run_record(root / "features")["manifests"]] == ["video/a/000000+1"]
+    assert cache_bytes(root) == before
     assert run_cli("run", "stage=validate", "extract.taps=[L15_s3]", *common(root, clips)).returncode == 0
