@@ -102,7 +102,41 @@ def problems(cfg: dict) -> list[str]:
                 found.append(f"{prefix}.kwargs.inputs={_show(inputs)}: allowed: a non-empty list of files or folders")
             elif not all(isinstance(p, str) and p.strip() for p in inputs):
                 found.append(f"{prefix}.kwargs.inputs={_show(inputs)}: every entry must be a file or folder path")
+    found += _batch_problems(cfg)
     return [p for p in found if p]
+
+
+def _batch_problems(cfg: dict) -> list[str]:
+    """Global batches the workers x accumulation steps do not divide (vidihand/training/batching.py)."""
+    from vidihand.training.batching import BatchPlanError, batch_plan
+
+    def check(key: str, train: Any, workers: Any, workers_key: str) -> str | None:
+        if not isinstance(train, dict) or "batch_size" not in train:
+            return None
+        bad = _int(workers_key, workers, 1)
+        if bad:
+            return bad
+        try:
+            batch_plan(train["batch_size"], workers, train.get("grad_accum"), train.get("micro_batch"), key=key)
+        except BatchPlanError as exc:
+            return f"{exc} ({workers_key}={workers})"
+        return None
+
+    found = []
+    present, train = _get(cfg, "decoder.train")
+    if present:
+        workers = (cfg.get("train_decoder") or {}).get("num_workers", 1)
+        found.append(check("decoder.train.batch_size", train, workers, "train_decoder.num_workers"))
+    ft = cfg.get("finetune")
+    if isinstance(ft, dict) and ft.get("enabled", True) and isinstance(ft.get("phases"), dict):
+        per_phase = ft.get("phase_workers") or {}
+        for name, phase in ft["phases"].items():
+            if per_phase.get(name) is not None:
+                workers, workers_key = per_phase[name], f"finetune.phase_workers.{name}"
+            else:
+                workers, workers_key = ft.get("num_workers", 1), "finetune.num_workers"
+            found.append(check(f"finetune.phases.{name}.batch_size", phase, workers, workers_key))
+    return found
 
 
 def validate(cfg: dict) -> None:

@@ -28,6 +28,12 @@ from pipeline.trained import JsonLinesLog, TrainedStage, TrainingJob, TrainWorke
 from stages.common import finetune_enabled, finetune_phases
 
 STRATEGIES = ("ddp", "fsdp")
+RESOURCE_SETTINGS = ("grad_accum", "micro_batch")  # how the global batch is spread: not provenance
+
+
+def _is_path(value: str) -> bool:
+    """An init_from that names a file rather than a phase."""
+    return "/" in value or value.endswith(".safetensors")
 
 
 def resolved_runtime(cfg: dict) -> dict:
@@ -70,33 +76,55 @@ class FinetuneStage(TrainedStage):
             raise PipelineError(f"finetune.phases.{name}: {exc}") from None
 
     def init_checkpoint(self, ctx: RunContext, name: str) -> Path | None:
+        """The VACE branch a phase starts from: an earlier phase's result, or an external file."""
         cfg = ctx.cfg
         parent = self.phase_settings(ctx, name).init_from
         if parent is None:
             return None
-        if parent not in finetune_phases(cfg) or finetune_phases(cfg).index(parent) >= finetune_phases(cfg).index(name):
-            raise PipelineError(
-                f"finetune.phases.{name}.init_from={parent!r} must name an earlier phase of "
-                f"finetune.order {finetune_phases(cfg)}"
-            )
-        return RunLayout.of(cfg).finetune_phase(parent) / VACE_FILE
+        order = finetune_phases(cfg)
+        if parent in order and order.index(parent) < order.index(name):
+            return RunLayout.of(cfg).finetune_phase(parent) / VACE_FILE
+        if _is_path(parent):
+            path = Path(parent).expanduser()
+            if not path.is_file():
+                raise PipelineError(
+                    f"finetune.phases.{name}.init_from={parent}: no such file; give the VACE-branch safetensors "
+                    "of a finished phase (e.g. RUN/finetune/joint/vace.safetensors) or an earlier phase name"
+                )
+            return path
+        raise PipelineError(
+            f"finetune.phases.{name}.init_from={parent!r} must name an earlier phase of finetune.order "
+            f"{order} or a VACE-branch .safetensors file"
+        )
+
+    def num_workers(self, ctx: RunContext, name: str) -> int:
+        """The phase's worker count: finetune.phase_workers.NAME, else finetune.num_workers."""
+        s = ctx.cfg["finetune"]
+        per_phase = (s.get("phase_workers") or {}).get(name)
+        return int(per_phase if per_phase is not None else s.get("num_workers", 1))
 
     def provenance(self, ctx: RunContext, name: str) -> dict:
+        """What a phase's bytes depend on. Not its resources (workers, GPUs, strategy, accumulation):
+        the global batch fixes the data and noise of every step (vidihand/training/batching.py), so
+        they change the result by float noise only and a finished phase is reused on other resources."""
         cfg = ctx.cfg
         init = self.init_checkpoint(ctx, name)
         lmeta = art.read_meta(RunLayout.of(cfg).latents)
         runtime = resolved_runtime(cfg)
+        settings = self.phase_settings(ctx, name).to_dict()
+        for key in RESOURCE_SETTINGS:
+            settings.pop(key, None)
+        if settings["init_from"] is not None and init is not None and _is_path(settings["init_from"]):
+            settings["init_from"] = "file"  # the file is identified by its hash below, not by where it lies
         return {
             "schema": FINETUNE.name,
             "version": FINETUNE.version,
             "phase": name,
             "backbone": _base_identity(ctx),
             "latents": lmeta.provenance if lmeta else None,
-            "settings": self.phase_settings(ctx, name).to_dict(),
+            "settings": settings,
             "init_sha256": art.file_sha256(init) if init is not None and init.exists() else None,
             "precision": runtime["precision"],
-            "strategy": runtime["strategy"],
-            "world_size": int(cfg["finetune"].get("num_workers", 1)),
         }
 
     def phase_status(self, ctx: RunContext, name: str) -> StageStatus:
@@ -151,6 +179,11 @@ class FinetuneStage(TrainedStage):
                 f"finetune phase {name} starts from {init}, which does not exist: run the earlier phase"
             )
         self._check_data(ctx, name)
+        workers = self.num_workers(ctx, name)
+        try:
+            plan = self.phase_settings(ctx, name).plan(workers, key=f"finetune.phases.{name}.batch_size")
+        except ValueError as exc:
+            raise PipelineError(f"{exc} (finetune.phase_workers.{name} / finetune.num_workers={workers})") from None
         provenance = self.provenance(ctx, name)
         rt = resolved_runtime(cfg)
         resources = {"CPU": float(s.get("cpus_per_worker", 1))}
@@ -163,11 +196,12 @@ class FinetuneStage(TrainedStage):
             loop_config={
                 "latents_root": str(RunLayout.of(cfg).latents.resolve()),
                 "backbone": _plain_backbone(cfg),
-                "settings": provenance["settings"],
+                "settings": self.phase_settings(ctx, name).to_dict(),
                 "init": str(init.resolve()) if init is not None else None,
+                "plan": {"world_size": workers, "grad_accum": plan.grad_accum, "micro_batch": plan.micro_batch},
                 **rt,
             },
-            num_workers=int(s.get("num_workers", 1)),
+            num_workers=workers,
             use_gpu=rt["use_gpu"],
             resources_per_worker=resources,
             torch_threads=int(s.get("torch_threads", 1)),
@@ -186,13 +220,13 @@ class FinetuneStage(TrainedStage):
             for r in index
             if r["split"] == ph.split and ph.kind in r["kinds"] and (not ph.datasets or r["dataset"] in ph.datasets)
         ]
-        if len(rows) < ph.batch_size * int(cfg["finetune"].get("num_workers", 1)):
+        if len(rows) < ph.batch_size:
             present = sorted({(r["dataset"], r["split"]) for r in index})
             raise PipelineError(
                 f"finetune phase {name}: {len(rows)} {ph.kind} segment(s) of split {ph.split!r}"
                 + (f" in datasets {ph.datasets}" if ph.datasets else "")
                 + f" in {latents} (it holds (dataset, split) {present}); a phase needs at least "
-                "batch_size x num_workers. Fine-tuning needs labelled training segments: for unlabelled footage "
+                "batch_size (the global batch). Fine-tuning needs labelled training segments: for unlabelled footage "
                 "pass finetune.enabled=false (and extract.vace_checkpoint=FILE to apply a fine-tuned branch)"
             )
 
@@ -263,6 +297,10 @@ class FinetuneStage(TrainedStage):
             "phase": provenance["phase"],
             "steps": loop["step"],
             "world_size": job.num_workers,
+            "grad_accum": job.loop_config["plan"]["grad_accum"],
+            "micro_batch": job.loop_config["plan"]["micro_batch"],
+            "init_from": job.loop_config["init"],
+            "init_sha256": provenance["init_sha256"],
             "seconds": seconds,
             "kind": provenance["settings"]["kind"],
             "probe_loss_start": loop.get("probe_start"),

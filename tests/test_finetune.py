@@ -5,6 +5,7 @@ applies the finished checkpoint and refuses a cache made with another one."""
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pyarrow as pa
@@ -206,17 +207,17 @@ def test_finetune_stage_resumes_after_a_kill_and_extract_applies_its_checkpoint(
     root = tmp_path / "run"
     args = [f"paths.root={root}", *SMALL]
     for stage in ("decode", "render", "encode"):
-        done = run_cli("run", f"stage={stage}", *args)
+        done = run_cli("run", f"stage={stage}", *args, timeout=1200)
         assert done.returncode == 0, done.stdout + done.stderr[-3000:]
-    refused = run_cli("run", "stage=extract", *args)
+    refused = run_cli("run", "stage=extract", *args, timeout=1200)
     assert refused.returncode == 2 and "needs the output of stage 'finetune'" in refused.stderr
 
-    killed = run_cli("run", "stage=finetune", *args, "+faults.crash_at_step=1")
+    killed = run_cli("run", "stage=finetune", *args, "+faults.crash_at_step=1", timeout=1200)
     assert killed.returncode != 0
     joint = root / "finetune" / "joint"
     assert json.loads((latest_checkpoint(joint) / STATE_FILE).read_text())["step"] == 1
     assert not (joint / VACE_FILE).exists()
-    resumed = run_cli("run", "stage=finetune", *args)
+    resumed = run_cli("run", "stage=finetune", *args, timeout=1200)
     assert resumed.returncode == 0, resumed.stdout + resumed.stderr[-3000:]
     logged = [json.loads(line)["step"] for line in (joint / "losses.jsonl").read_text().splitlines()]
     assert logged == [1, 2]  # the resumed run logged step 2 only: it continued the count
@@ -228,14 +229,58 @@ def test_finetune_stage_resumes_after_a_kill_and_extract_applies_its_checkpoint(
         joint / VACE_FILE
     )
 
-    extracted = run_cli("run", "stage=extract", *args)
+    extracted = run_cli("run", "stage=extract", *args, timeout=1200)
     assert extracted.returncode == 0, extracted.stderr[-3000:]
     backbone = art.read_meta(root / "features").provenance_inputs["backbone"]
     assert backbone["vace_checkpoint_sha256"] == art.file_sha256(mesh_ckpt)
 
-    other = run_cli("run", "stage=extract", f"extract.vace_checkpoint={joint / VACE_FILE}", *args)
+    other = run_cli("run", "stage=extract", f"extract.vace_checkpoint={joint / VACE_FILE}", *args, timeout=1200)
     assert other.returncode == 2
     assert "vace_checkpoint_sha256" in other.stderr and "force=true" in other.stderr
+
+    # Issue 15, point 2: phases on their own resources. A later 1b on 2 workers (global batch 2)
+    # reuses the finished 1a, trained on 1 worker: resources are not part of its provenance.
+    joint_meta = art.read_meta(joint).provenance
+    assert "world_size" not in art.read_meta(joint).provenance_inputs
+    shutil.rmtree(root / "finetune" / "mesh")
+    two = [*args, "finetune.phase_workers.mesh=2", "finetune.phases.mesh.batch_size=2"]
+    assert "joint: complete" in run_cli("status", *two, timeout=1200).stdout
+    later = run_cli("run", "stage=finetune", *two, timeout=1200)
+    assert later.returncode == 0, later.stdout + later.stderr[-3000:]
+    assert "phase joint complete, skipped" in later.stdout
+    assert art.read_meta(joint).provenance == joint_meta
+    mesh = json.loads((root / "finetune" / "mesh" / "result.json").read_text())
+    assert mesh["world_size"] == 2 and mesh["micro_batch"] == 1 and mesh["steps"] == 2
+    assert mesh["init_sha256"] == art.file_sha256(joint / VACE_FILE)
+    odd = run_cli(
+        "run",
+        "stage=finetune",
+        *args,
+        "finetune.phase_workers.mesh=3",
+        "finetune.phases.mesh.batch_size=2",
+        timeout=1200,
+    )
+    assert odd.returncode == 2 and "finetune.phases.mesh.batch_size=2" in odd.stderr and "3 rank" in odd.stderr
+
+    # 1b from an external 1a checkpoint: its hash is the provenance, the path is in result.json.
+    external = tmp_path / "elsewhere" / "joint.safetensors"
+    external.parent.mkdir()
+    shutil.copyfile(joint / VACE_FILE, external)
+    ext = [*args, "finetune.order=[mesh]", f"finetune.phases.mesh.init_from={external}", "force=true"]
+    started = run_cli("run", "stage=finetune", *ext, timeout=1200)
+    assert started.returncode == 0, started.stdout + started.stderr[-3000:]
+    inputs = art.read_meta(root / "finetune" / "mesh").provenance_inputs
+    assert inputs["init_sha256"] == art.file_sha256(external) and inputs["settings"]["init_from"] == "file"
+    assert json.loads((root / "finetune" / "mesh" / "result.json").read_text())["init_from"] == str(external)
+    missing = run_cli(
+        "run",
+        "stage=finetune",
+        *args,
+        "finetune.order=[mesh]",
+        "finetune.phases.mesh.init_from=/no/x.safetensors",
+        timeout=1200,
+    )
+    assert missing.returncode == 2 and "/no/x.safetensors: no such file" in missing.stderr
 
 
 def test_bf16_autocast_and_gradient_checkpointing_keep_fp32_master_weights(latents, tmp_path):

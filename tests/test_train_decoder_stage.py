@@ -38,7 +38,7 @@ SMALL = [
 def cache(tmp_path_factory):
     root = tmp_path_factory.mktemp("train") / "base"
     for stage in ("decode", "extract"):
-        result = run_cli("run", f"stage={stage}", f"paths.root={root}", *SMALL)
+        result = run_cli("run", f"stage={stage}", f"paths.root={root}", *SMALL, timeout=1200)
         assert result.returncode == 0, result.stdout + result.stderr
     return root
 
@@ -55,14 +55,18 @@ def weights(root):
 
 def test_two_worker_ddp_run_then_predict_and_evaluate(cache, tmp_path):
     root = copy_of(cache, tmp_path, "ddp")
-    trained = run_cli("run", "stage=train_decoder", "train_decoder.num_workers=2", f"paths.root={root}", *SMALL)
+    trained = run_cli(
+        "run", "stage=train_decoder", "train_decoder.num_workers=2", f"paths.root={root}", *SMALL, timeout=1200
+    )
     assert trained.returncode == 0, trained.stdout + trained.stderr[-3000:]
     result = json.loads((root / "decoders" / "L15_s2" / "result.json").read_text())
     assert result["world_size"] == 2 and result["steps"] == 6
     assert (root / "decoders" / "L15_s2" / "tensorboard").is_dir()
     assert "| L15_s2 | 6 |" in (root / "decoders" / "summary.md").read_text()
 
-    predicted = run_cli("run", "stage=predict", "train_decoder.num_workers=2", f"paths.root={root}", *SMALL)
+    predicted = run_cli(
+        "run", "stage=predict", "train_decoder.num_workers=2", f"paths.root={root}", *SMALL, timeout=1200
+    )
     assert predicted.returncode == 0, predicted.stderr[-3000:]
     hands = tables.read_hands(root / "predictions" / "L15_s2" / "hands.parquet")
     cams = tables.read_cameras(root / "segments" / "cameras.parquet")
@@ -70,11 +74,11 @@ def test_two_worker_ddp_run_then_predict_and_evaluate(cache, tmp_path):
     assert set(hands.column("segment_id").to_pylist()) == test_segments
     assert hands.num_rows == len(test_segments) * 9 * 2  # every frame, both slots, with a score
 
-    scored = run_cli("run", "stage=evaluate", "train_decoder.num_workers=2", f"paths.root={root}", *SMALL)
+    scored = run_cli("run", "stage=evaluate", "train_decoder.num_workers=2", f"paths.root={root}", *SMALL, timeout=1200)
     assert scored.returncode == 0, scored.stderr[-3000:]
     metrics = json.loads((root / "evaluation" / "L15_s2" / "metrics.json").read_text())
     assert metrics["tp"] + metrics["fn"] > 0 and "reference_all_miss" in metrics
-    status = run_cli("status", "train_decoder.num_workers=2", f"paths.root={root}", *SMALL).stdout
+    status = run_cli("status", "train_decoder.num_workers=2", f"paths.root={root}", *SMALL, timeout=1200).stdout
     assert "train_decoder  complete" in status and "evaluate       complete" in status
 
 
@@ -89,6 +93,7 @@ def test_multirun_sweep_over_taps_trains_one_decoder_each_and_tabulates(cache, t
         "decoder.train.steps=2",
         f"paths.root={root}",
         *[a for a in args if not a.startswith("decoder.train.steps")],
+        timeout=1200,
     )
     assert swept.returncode == 0, swept.stdout[-2000:] + swept.stderr[-3000:]
     for tap in ("L15_s2", "L8_s2"):
@@ -99,15 +104,17 @@ def test_multirun_sweep_over_taps_trains_one_decoder_each_and_tabulates(cache, t
 
 def test_killed_training_resumes_at_its_step_with_identical_parameters(cache, tmp_path):
     straight = copy_of(cache, tmp_path, "straight")
-    assert run_cli("run", "stage=train_decoder", f"paths.root={straight}", *SMALL).returncode == 0
+    assert run_cli("run", "stage=train_decoder", f"paths.root={straight}", *SMALL, timeout=1200).returncode == 0
 
     killed = copy_of(cache, tmp_path, "killed")
-    died = run_cli("run", "stage=train_decoder", f"paths.root={killed}", *SMALL, "+faults.crash_at_step=4")
+    died = run_cli(
+        "run", "stage=train_decoder", f"paths.root={killed}", *SMALL, "+faults.crash_at_step=4", timeout=1200
+    )
     assert died.returncode != 0
     state = json.loads((latest_checkpoint(killed / "decoders" / "L15_s2") / "state.json").read_text())
     assert state["step"] == 4
-    assert "partial 4 of 6" in run_cli("status", f"paths.root={killed}", *SMALL).stdout
-    resumed = run_cli("run", "stage=train_decoder", f"paths.root={killed}", *SMALL)
+    assert "partial 4 of 6" in run_cli("status", f"paths.root={killed}", *SMALL, timeout=1200).stdout
+    resumed = run_cli("run", "stage=train_decoder", f"paths.root={killed}", *SMALL, timeout=1200)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     a, b = weights(straight), weights(killed)
     assert a.keys() == b.keys()

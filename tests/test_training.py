@@ -64,6 +64,8 @@ def test_settings_defaults_are_pinned_and_unknown_keys_are_named():
         "kind": "skeleton",
         "steps": 25000,
         "batch_size": 1,
+        "grad_accum": None,
+        "micro_batch": None,
         "lr": 1e-4,
         "weight_decay": 0.01,
         "warmup_steps": 500,
@@ -83,6 +85,8 @@ def test_settings_defaults_are_pinned_and_unknown_keys_are_named():
     assert TrainSettings().to_dict() == {
         "steps": 30000,
         "batch_size": 16,
+        "grad_accum": None,
+        "micro_batch": None,
         "lr": 2e-4,
         "weight_decay": 0.01,
         "warmup_steps": 200,

@@ -5,7 +5,9 @@ tap: ${backbone.default_taps[0]}
 model: {}                 # e.g. {ray_pe: false} / {heatmap_branch: false} / {fusion: false} / {mixed_projection: false}
 train:
   steps: 30000
-  batch_size: 16
+  batch_size: 16            # global: per worker batch_size / (train_decoder.num_workers x grad_accum)
+  grad_accum: null        # null: derived from micro_batch, else 1
+  micro_batch: null       # segments per worker and forward pass
   lr: 2.0e-4
   weight_decay: 0.01
   warmup_steps: 200

@@ -6,7 +6,9 @@ model:                    # DecoderConfig overrides (vidihand/decoder/config.py)
   max_latent_frames: 21
 train:
   steps: 300
-  batch_size: 8
+  batch_size: 8            # global: per worker batch_size / (train_decoder.num_workers x grad_accum)
+  grad_accum: null        # null: derived from micro_batch, else 1
+  micro_batch: null       # segments per worker and forward pass
   lr: 1.0e-3
   weight_decay: 0.01
   warmup_steps: 20

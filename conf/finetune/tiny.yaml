@@ -5,7 +5,9 @@ phases:
   joint:                  # Stage 1a: joint-skeleton overlays
     kind: skeleton
     steps: 6
-    batch_size: 1
+    batch_size: 1         # global: per worker batch_size / (workers x grad_accum)
+    grad_accum: null      # null: derived from micro_batch, else 1
+    micro_batch: null
     lr: 1.0e-3
     weight_decay: 0.01
     warmup_steps: 1
@@ -23,7 +25,9 @@ phases:
   mesh:                   # Stage 1b: MANO mesh overlays, from the finished joint phase
     kind: mesh
     steps: 6
-    batch_size: 1
+    batch_size: 1         # global: per worker batch_size / (workers x grad_accum)
+    grad_accum: null      # null: derived from micro_batch, else 1
+    micro_batch: null
     lr: 1.0e-3
     weight_decay: 0.01
     warmup_steps: 1

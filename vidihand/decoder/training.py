@@ -8,6 +8,7 @@ position, config hash). A resumed run continues with the same step count and dat
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -18,10 +19,12 @@ from safetensors.torch import load_file
 
 from cache_schema.checkpoints import MODEL_FILE
 from vidihand.data import build_loader
+from vidihand.data.loader import FeatureLoader
 from vidihand.decoder.config import DecoderConfig
 from vidihand.decoder.losses import LossConfig, decoder_loss, training_solve_mask
 from vidihand.decoder.model import HandDecoder
 from vidihand.hands.mano import load_hand_models
+from vidihand.training.batching import BatchPlan, MicroBatchSampler
 from vidihand.training.callbacks import keep_model, no_after_checkpoint, no_barrier, no_log
 from vidihand.training.checkpoint import read_optimizer_payload, resume_point, write_checkpoint
 from vidihand.training.schedule import Cadence, lr_scheduler
@@ -31,7 +34,7 @@ from vidihand.training.settings import LoopSettings
 @dataclass(kw_only=True)
 class TrainSettings(LoopSettings):
     steps: int = 30000
-    batch_size: int = 16
+    batch_size: int = 16  # global (paper tex:1102): per rank batch_size / (workers x grad_accum)
     lr: float = 2e-4
     warmup_steps: int = 200
     checkpoint_every: int = 1000
@@ -46,9 +49,19 @@ def load_decoder_weights(model: torch.nn.Module, folder: Path) -> None:
 
 
 def save_decoder_checkpoint(
-    out_dir: Path, model: torch.nn.Module, optimizer, scheduler, loader, step: int, config_hash: str
+    out_dir: Path,
+    model: torch.nn.Module,
+    optimizer,
+    scheduler,
+    loader,
+    step: int,
+    config_hash: str,
+    plan: BatchPlan | None = None,
 ) -> Path:
-    """Rank 0: the decoder's weights, optimizer/schedule/RNG states and loader position."""
+    """Rank 0: the decoder's weights, optimizer/schedule/RNG states and loader position (in steps)."""
+    position = loader.state_dict()
+    if plan is not None:  # micro-batches of this rank -> optimizer steps of the epoch (resource-free)
+        position["steps_done"] = position.pop("batches_done") // plan.grad_accum
     return write_checkpoint(
         out_dir,
         step,
@@ -58,11 +71,58 @@ def save_decoder_checkpoint(
         {
             "step": step,
             "epoch": loader.epoch,
-            "loader": loader.state_dict(),
+            "loader": position,
             "config_hash": config_hash,
             "saved_at": time.time(),
         },
     )
+
+
+def _micro_step(trained: torch.nn.Module, batch, loss_cfg: LossConfig, grad_accum: int) -> dict:
+    """Forward and backward of one micro-batch; its loss scaled by 1 / grad_accum (equal parts)."""
+    targets = batch.targets
+    grid_hw = tuple(batch.features.shape[-2:])
+    out = trained(
+        batch.features.float(),
+        batch.intrinsics,
+        batch.num_frames,
+        solve_mask=training_solve_mask(targets, grid_hw),
+        image_size=batch.image_size,
+    )
+    result = decoder_loss(out, targets, batch.intrinsics, loss_cfg)
+    (result.total / grad_accum).backward()
+    terms = {"total": float(result.total.detach())}
+    terms.update({k: float(v.detach()) for k, v in result.terms.items()})
+    return terms
+
+
+def global_batch_loader(
+    features_root, segments_root, tap: str, plan: BatchPlan, rank: int, *, split, seed, num_workers, dataset_weights
+) -> FeatureLoader:
+    """The loader of this rank's micro-batches (vidihand/training/batching.py): the epoch is cut into
+    global batches as one process would cut it, then each is split into world x accum parts."""
+    base = build_loader(
+        features_root,
+        segments_root,
+        tap,
+        split=split,
+        batch_size=plan.global_batch,
+        seed=seed,
+        rank=0,
+        world_size=1,
+        num_workers=0,
+        dataset_weights=dataset_weights,
+        drop_last=False,
+    )
+    sampler = MicroBatchSampler(base.sampler, plan, rank)
+    return FeatureLoader(base.reader, sampler, num_workers=num_workers)
+
+
+def load_loader_position(loader: FeatureLoader, saved: dict, plan: BatchPlan) -> None:
+    """A saved position counts optimizer steps of the epoch; this rank's loader counts micro-batches."""
+    saved = dict(saved)
+    saved["batches_done"] = int(saved.pop("steps_done", saved["batches_done"])) * plan.grad_accum
+    loader.load_state_dict(saved)
 
 
 def train_decoder(
@@ -94,21 +154,23 @@ def train_decoder(
     model = HandDecoder(DecoderConfig.from_dict(decoder_config), load_hand_models(hand_model_path)).to(device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
     scheduler = lr_scheduler(optimizer, settings)
-    loader = build_loader(
+    plan = settings.plan(world_size, key="decoder.train.batch_size")
+    loader = global_batch_loader(
         features_root,
         segments_root,
         tap,
+        plan,
+        rank,
         split=settings.split,
-        batch_size=settings.batch_size,
         seed=settings.seed,
-        rank=rank,
-        world_size=world_size,
         num_workers=settings.loader_workers,
         dataset_weights=settings.dataset_weights,
-        drop_last=False,
     )
     if len(loader) == 0:
-        raise ValueError(f"no training batches: split {settings.split!r} of {features_root} is empty for tap {tap}")
+        raise ValueError(
+            f"no training batches: split {settings.split!r} of {features_root} has no global batch of "
+            f"{plan.global_batch} (in {plan.parts} equal parts) for tap {tap}"
+        )
     loss_cfg = LossConfig.from_dict(settings.losses)
 
     # 2. Resume from the last checkpoint, if any (same step count, same data position).
@@ -121,43 +183,41 @@ def train_decoder(
         optimizer.load_state_dict(extra["optimizer"])
         scheduler.load_state_dict(extra["scheduler"])
         torch.set_rng_state(extra["torch_rng"])
-        loader.load_state_dict(state["loader"])  # the loader keeps its own epoch and position
+        load_loader_position(loader, state["loader"], plan)  # the loader keeps its own epoch and position
         step = int(state["step"])
     trained = wrap_model(model)
 
     # 3. Steps.
     cadence = Cadence.of(settings)
     last_terms: dict = {}
+    micro = iter(())
     while step < settings.steps:
-        for batch in loader:  # one epoch (or its remainder after a resume)
-            batch = batch.to(device)
-            targets = batch.targets
-            grid_hw = tuple(batch.features.shape[-2:])
-            out = trained(
-                batch.features.float(),
-                batch.intrinsics,
-                batch.num_frames,
-                solve_mask=training_solve_mask(targets, grid_hw),
-                image_size=batch.image_size,
-            )
-            result = decoder_loss(out, targets, batch.intrinsics, loss_cfg)
-            optimizer.zero_grad(set_to_none=True)
-            result.total.backward()
-            if settings.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), settings.grad_clip)
-            optimizer.step()
-            scheduler.step()
-            step += 1
-            last_terms = {"loss/total": float(result.total.detach())}
-            last_terms.update({f"loss/{k}": float(v.detach()) for k, v in result.terms.items()})
-            last_terms["lr"] = scheduler.get_last_lr()[0]
-            if rank == 0 and cadence.log(step):
-                log(step, last_terms)
-            if cadence.checkpoint(step):
-                if rank == 0:
-                    save_decoder_checkpoint(out_dir, model, optimizer, scheduler, loader, step, config_hash)
-                barrier()
-                after_checkpoint(step)
-            if step >= settings.steps:
-                break
+        # One optimizer step: grad_accum micro-batches on this rank, gradients synchronised once.
+        optimizer.zero_grad(set_to_none=True)
+        totals: dict = {}
+        for a in range(plan.grad_accum):
+            batch = next(micro, None)
+            if batch is None:  # the epoch ended (or a resume left none of it): the next one
+                micro = iter(loader)
+                batch = next(micro)
+            sync = a == plan.grad_accum - 1
+            with contextlib.nullcontext() if sync or not hasattr(trained, "no_sync") else trained.no_sync():
+                result = _micro_step(trained, batch.to(device), loss_cfg, plan.grad_accum)
+            for key, value in result.items():
+                totals[key] = totals.get(key, 0.0) + value / plan.grad_accum
+        if settings.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), settings.grad_clip)
+        optimizer.step()
+        scheduler.step()  # once per optimizer step: the schedule counts steps, not micro-batches
+        step += 1
+        last_terms = {"loss/total": totals.pop("total")}
+        last_terms.update({f"loss/{k}": v for k, v in totals.items()})
+        last_terms["lr"] = scheduler.get_last_lr()[0]
+        if rank == 0 and cadence.log(step):
+            log(step, last_terms)
+        if cadence.checkpoint(step):
+            if rank == 0:
+                save_decoder_checkpoint(out_dir, model, optimizer, scheduler, loader, step, config_hash, plan)
+            barrier()
+            after_checkpoint(step)
     return {"step": step, "losses": last_terms, "parameters": model.num_parameters()}

@@ -10,6 +10,7 @@ import torch
 from cache_schema import latents as lat
 from vidihand.data.sampler import GridBatchSampler
 from vidihand.finetune.settings import PhaseSettings
+from vidihand.training.batching import MicroBatchSampler
 
 
 class LatentBatches:
@@ -17,6 +18,9 @@ class LatentBatches:
     batch, dataset weights, rank sharding and exact resume (vidihand.data.sampler)."""
 
     def __init__(self, root: str | Path, settings: PhaseSettings, rank: int = 0, world_size: int = 1):
+        # Global batches cut as one process would, each split into world x grad_accum equal parts
+        # (vidihand/training/batching.py): the data of a step does not depend on the resources.
+        self.plan = settings.plan(world_size, key=f"fine-tune batch_size ({settings.kind} phase)")
         self.cache = lat.LatentCache(root)
         self.kind = settings.kind
         rows = [
@@ -33,15 +37,19 @@ class LatentBatches:
                 + "; run stage=encode, or check the phase's split/datasets/kind"
             )
         self.rows = rows
-        self.sampler = GridBatchSampler(
-            [r["dataset"] for r in rows],
-            [r["grid"] for r in rows],
-            settings.batch_size,
-            seed=settings.seed,
-            rank=rank,
-            world_size=world_size,
-            dataset_weights=settings.dataset_weights,
-            drop_last=True,
+        self.sampler = MicroBatchSampler(
+            GridBatchSampler(
+                [r["dataset"] for r in rows],
+                [r["grid"] for r in rows],
+                settings.batch_size,
+                seed=settings.seed,
+                rank=0,
+                world_size=1,
+                dataset_weights=settings.dataset_weights,
+                drop_last=True,
+            ),
+            self.plan,
+            rank,
         )
         self._inactive: dict[str, np.ndarray] = {}
 
@@ -58,9 +66,13 @@ class LatentBatches:
         return torch.from_numpy(np.stack(x0)), torch.from_numpy(np.stack(context))
 
     def stream(self, epoch: int, done: int):
-        """(epoch, batches_done_after, positions) from a saved position on, forever."""
+        """(epoch, steps_done_after, [(first, positions) per micro-batch]) per optimizer step, from a
+        saved position (in steps of the epoch) on, forever. `first` is the micro-batch's offset in
+        its global batch: per-sample randomness is keyed by it, not by the rank."""
+        size = self.plan.micro_batch
         while True:
-            batches = self.sampler.rank_batches(epoch)
-            for index in range(done, len(batches)):
-                yield epoch, index + 1, batches[index]
+            steps = self.sampler.step_batches(epoch)
+            for index in range(done, len(steps)):
+                first = self.sampler.rank * self.plan.grad_accum * size
+                yield epoch, index + 1, [(first + a * size, micro) for a, micro in enumerate(steps[index])]
             epoch, done = epoch + 1, 0

@@ -7,13 +7,16 @@ and gets no optimizer state, so its weights stay bit-identical. The gradient sti
 the frozen base blocks (hint k enters after block 2k), hence gradient checkpointing on GPU.
 
 Checkpoints (vidihand/training/checkpoint.py) hold `vace.safetensors` (the VACE branch only),
-`optimizer.pt` (AdamW + LR schedule) and `state.json` (step, data position, config hash, last
-losses, the probe loss before training). Per-step randomness is a pure function of
-(seed, rank, step), so a resumed run continues exactly as an uninterrupted one.
+`optimizer.pt` (AdamW + LR schedule) and `state.json` (step, data position in optimizer steps of
+the epoch, config hash, last losses, the probe loss before training). Per-sample randomness is a
+pure function of (seed, the sample's offset in its global batch, step), so a resumed run continues
+exactly as an uninterrupted one, on any resources (`batch_size` is the global batch:
+vidihand/training/batching.py).
 """
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -60,6 +63,18 @@ def parameter_counts(transformer: torch.nn.Module) -> dict[str, int]:
 
 
 # --------------------------------------------------------------------------- the loop
+
+
+def sample_noise(settings: PhaseSettings, step: int, first: int, shape) -> tuple[torch.Tensor, torch.Tensor]:
+    """Sigmas [B] and noise `shape` of a micro-batch whose first sample sits at offset `first` of the
+    step's global batch: each sample's draws come from its own (seed, offset, step) generator, so a
+    global batch gets the same noise on any number of ranks and accumulation steps."""
+    sigmas, noise = [], []
+    for i in range(shape[0]):
+        generator = step_generator(settings.seed, first + i, step)
+        sigmas.append(sample_sigmas(1, generator, settings.timestep_scheme, settings.shift))
+        noise.append(torch.randn(tuple(shape[1:]), generator=generator))
+    return torch.cat(sigmas), torch.stack(noise)
 
 
 def train_vace_phase(
@@ -110,7 +125,10 @@ def train_vace_phase(
     if point is not None:
         resumed, state = point
         apply_vace_checkpoint(transformer, resumed / VACE_FILE)
-        step, position = int(state["step"]), (int(state["epoch"]), int(state["batches_done"]))
+        step, position = (
+            int(state["step"]),
+            (int(state["epoch"]), int(state.get("steps_done", state.get("batches_done", 0)))),
+        )
     batches = LatentBatches(latents_root, settings, rank, world_size)
     text_one = load_file(str(Path(latents_root) / lat.PROMPT))["prompt_embeds"].to(device)  # [1, S, text_dim]
     if resumed is None:
@@ -133,30 +151,34 @@ def train_vace_phase(
     last: dict = {}
     stream = batches.stream(*position)
     while step < settings.steps:
-        epoch, done, positions = next(stream)
-        x0, context = batches.read(positions)
-        generator = step_generator(settings.seed, rank, step)
-        sigmas = sample_sigmas(len(positions), generator, settings.timestep_scheme, settings.shift)
-        noise = torch.randn(x0.shape, generator=generator)
-        weights = loss_weights(sigmas, settings.loss_weighting, settings.shift)
-        text = text_one.expand(len(positions), -1, -1)
-        loss = flow_matching_loss(
-            wrapped,
-            x0.to(device),
-            context.to(device),
-            text,
-            sigmas.to(device),
-            noise.to(device),
-            weights.to(device),
-            autocast_dtype,
-        )
+        epoch, done, micro_batches = next(stream)
         optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+        loss_sum, sigma_sum = 0.0, 0.0
+        for a, (first, positions) in enumerate(micro_batches):
+            x0, context = batches.read(positions)
+            sigmas, noise = sample_noise(settings, step, first, x0.shape)
+            weights = loss_weights(sigmas, settings.loss_weighting, settings.shift)
+            sync = a == len(micro_batches) - 1
+            with contextlib.nullcontext() if sync or not hasattr(wrapped, "no_sync") else wrapped.no_sync():
+                loss = flow_matching_loss(
+                    wrapped,
+                    x0.to(device),
+                    context.to(device),
+                    text_one.expand(len(positions), -1, -1),
+                    sigmas.to(device),
+                    noise.to(device),
+                    weights.to(device),
+                    autocast_dtype,
+                )
+                (loss / len(micro_batches)).backward()  # equal parts: the mean over the global batch
+            loss_sum += float(loss.detach())
+            sigma_sum += float(sigmas.mean())
         clip_gradients(wrapped, params, settings.grad_clip)
         optimizer.step()
-        scheduler.step()
+        scheduler.step()  # once per optimizer step: the schedule counts steps, not micro-batches
         step += 1
-        last = {"loss": float(loss.detach()), "sigma": float(sigmas.mean()), "lr": scheduler.get_last_lr()[0]}
+        parts = len(micro_batches)
+        last = {"loss": loss_sum / parts, "sigma": sigma_sum / parts, "lr": scheduler.get_last_lr()[0]}
         if rank == 0 and cadence.log(step):
             log(step, last)
         if cadence.checkpoint(step, stop_at):
@@ -171,7 +193,7 @@ def train_vace_phase(
                     {
                         "step": step,
                         "epoch": epoch,
-                        "batches_done": done,
+                        "steps_done": done,  # optimizer steps of this epoch: resource-free
                         "config_hash": config_hash,
                         "losses": last,
                         "saved_at": time.time(),

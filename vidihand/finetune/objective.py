@@ -14,7 +14,8 @@ shift the sampler uses), with the loss weight w(t) = exp(-2((t-500)/1000)^2) - m
 mean 1 over the grid. `timestep_scheme` / `loss_weighting` switch to logit-normal or uniform
 sigmas and to unit weights.
 
-Per-step randomness (sigmas, noise) is a pure function of (seed, rank, step): `step_generator`.
+Per-sample randomness (sigma, noise) is a pure function of (seed, the sample's offset in its global
+batch, step): `step_generator`, so it does not depend on how many ranks share the batch.
 """
 
 from __future__ import annotations
@@ -111,9 +112,10 @@ def flow_matching_loss(
     return per_sample.mean()
 
 
-def step_generator(seed: int, rank: int, step: int) -> torch.Generator:
-    """The CPU generator of one (rank, step): sigmas and noise never depend on what ran before."""
-    digest = hashlib.sha256(f"vidihand-finetune:{seed}:{rank}:{step}".encode()).digest()
+def step_generator(seed: int, sample: int, step: int) -> torch.Generator:
+    """The CPU generator of one (sample offset in the global batch, step): sigma and noise never
+    depend on what ran before, nor on the rank that holds the sample."""
+    digest = hashlib.sha256(f"vidihand-finetune:{seed}:{sample}:{step}".encode()).digest()
     return torch.Generator(device="cpu").manual_seed(int.from_bytes(digest[:8], "big") & ((1 << 63) - 1))
 
 

@@ -21,7 +21,7 @@ class PhaseSettings(LoopSettings):
     label = "fine-tune phase settings"
 
     steps: int = 25000
-    batch_size: int = 1  # per rank
+    batch_size: int = 1  # the global batch (paper: 1a 32 on 32 GPUs, 1b 8 on 8 GPUs, tex:1094-1098)
     lr: float = 1e-4
     warmup_steps: int = 500
     checkpoint_every: int = 500

@@ -19,7 +19,9 @@ class LoopSettings:
     label: ClassVar[str] = "training settings"  # how an unknown-key error names these settings
 
     steps: int
-    batch_size: int  # per rank
+    batch_size: int  # the GLOBAL batch of one optimizer step (vidihand/training/batching.py)
+    grad_accum: int | None = None  # micro-batches per rank and step; None: from micro_batch, else 1
+    micro_batch: int | None = None  # segments per rank and forward pass; None: from grad_accum
     lr: float
     weight_decay: float = 0.01
     warmup_steps: int
@@ -45,6 +47,12 @@ class LoopSettings:
 
     def check(self) -> None:
         """Raise ValueError for a value out of its range (subclasses check their own fields)."""
+
+    def plan(self, world_size: int = 1, key: str = "batch_size"):
+        """The BatchPlan of these settings on `world_size` ranks (BatchPlanError when it does not divide)."""
+        from vidihand.training.batching import batch_plan
+
+        return batch_plan(self.batch_size, world_size, self.grad_accum, self.micro_batch, key=key)
 
     def to_dict(self) -> dict:
         return asdict(self)
