@@ -43,8 +43,50 @@ def _compare_tables(settings: dict) -> dict[str, Path]:
 
 def _split_filter(cameras: pa.Table, hands: pa.Table, split: str) -> tuple[pa.Table, pa.Table]:
     cams = cameras.filter(pc.equal(cameras.column("split"), split))
-    keep = pc.is_in(hands.column("segment_id"), value_set=cams.column("segment_id"))
-    return cams, hands.filter(keep)
+    return cams, _segments_of(cams, hands)
+
+
+def _segments_of(cams: pa.Table, hands: pa.Table) -> pa.Table:
+    """The rows of `hands` whose segment is in `cams`."""
+    return hands.filter(pc.is_in(hands.column("segment_id"), value_set=cams.column("segment_id")))
+
+
+def _dataset_filter(cameras: pa.Table, datasets: list[str] | None, where: Path) -> pa.Table:
+    """`evaluate.datasets`: the cameras of those datasets (all when None); a name not present is an error."""
+    if not datasets:
+        return cameras
+    present = sorted(set(cameras.column("dataset").to_pylist()))
+    unknown = sorted(set(datasets) - set(present))
+    if unknown:
+        raise PipelineError(f"evaluate.datasets names {unknown}, which {where} does not hold; it holds {present}")
+    return cameras.filter(pc.is_in(cameras.column("dataset"), value_set=pa.array(list(datasets))))
+
+
+def _check_scores(table: pa.Table, path: Path) -> None:
+    """Scores are presence probabilities: one outside [0, 1] (or NaN) is refused, naming the row (exit 2)."""
+    if table.num_rows == 0:
+        return
+    score = np.asarray(table.column("score").to_numpy(zero_copy_only=False), dtype=np.float64)
+    bad = np.flatnonzero(~((score >= 0) & (score <= 1)))
+    if len(bad):
+        i = int(bad[0])
+        row = {k: table.column(k)[i].as_py() for k in ("segment_id", "frame", "side")}
+        raise PipelineError(
+            f"{path}: row {i} (segment {row['segment_id']}, frame {row['frame']}, {row['side']}): score {score[i]} "
+            f"is outside [0, 1] ({len(bad)} such row(s)); a score is the presence probability — pass "
+            "probabilities (e.g. a sigmoid of logits), not logits or percentages"
+        )
+
+
+def _datasets_setting(settings: dict) -> list[str] | None:
+    value = settings.get("datasets")
+    if value is None:
+        return None
+    if isinstance(value, str):
+        value = [value]
+    if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) and v for v in value):
+        raise PipelineError(f"evaluate.datasets must be a list of dataset names or null, got {value!r}")
+    return sorted(value)
 
 
 class EvaluateStage(Stage):
@@ -74,6 +116,7 @@ class EvaluateStage(Stage):
                 "cameras": Path(s["cameras"]),
                 "split": None,
                 "compare": _compare_tables(s),
+                "datasets": _datasets_setting(s),
             }
         seg_root = ctx.layout.segments
         return {
@@ -82,6 +125,7 @@ class EvaluateStage(Stage):
             "predictions": ctx.layout.predictions(ctx.cfg["decoder"]["tap"]) / preds.HANDS,
             "split": s.get("split", "test"),
             "compare": _compare_tables(s),
+            "datasets": _datasets_setting(s),
         }
 
     def _provenance(self, inputs: dict) -> dict:
@@ -95,6 +139,8 @@ class EvaluateStage(Stage):
         }
         if inputs["compare"]:  # only then, so that a plain evaluation keeps its provenance
             body["compare"] = {name: digest(path) for name, path in inputs["compare"].items()}
+        if inputs.get("datasets"):  # likewise
+            body["datasets"] = inputs["datasets"]
         return body
 
     def status(self, ctx: RunContext) -> StageStatus:
@@ -121,6 +167,10 @@ class EvaluateStage(Stage):
         cameras = tables.read_cameras(inputs["cameras"])
         ground_truth = tables.read_hands(inputs["ground_truth"], cameras=cameras, ground_truth=True)
         predictions = tables.read_hands(inputs["predictions"], cameras=cameras)
+        _check_scores(predictions, inputs["predictions"])
+        if inputs["datasets"]:
+            cameras = _dataset_filter(cameras, inputs["datasets"], inputs["cameras"])
+            ground_truth, predictions = _segments_of(cameras, ground_truth), _segments_of(cameras, predictions)
         if inputs["split"] is not None:
             cameras, ground_truth = _split_filter(cameras, ground_truth, inputs["split"])
             _, predictions = _split_filter(cameras, predictions, inputs["split"])
@@ -134,16 +184,28 @@ class EvaluateStage(Stage):
         all_miss = evaluate_details(ground_truth, tables.empty_hands_table(), cameras, models)[0]
         out = self.output_dir(ctx)
         dataset_name = s.get("dataset_name") or ctx.cfg["dataset"].get("name", "")
+        per_dataset = _per_dataset(ground_truth, predictions, cameras, models)
         write_report(
-            out, metrics, details, dataset_name, s.get("method_name", "ours"), int(s.get("timeline_segments", 4))
+            out,
+            metrics,
+            details,
+            dataset_name,
+            s.get("method_name", "ours"),
+            int(s.get("timeline_segments", 4)),
+            floor=all_miss,
+            per_dataset=per_dataset,
         )
         body = metrics_to_jsonable(metrics)
         body["reference_all_miss"] = metrics_to_jsonable(all_miss)
+        if per_dataset:
+            body["datasets"] = {name: _dataset_block(name, block) for name, block in per_dataset.items()}
         body["provenance"] = art.stable_hash(self._provenance(inputs))
         body["hand_model_sha256"] = hand_model_hash(folder)
         art.atomic_write_text(out / METRICS_FILE, json.dumps(body, indent=1))
         print(f"evaluate: {_summary(metrics)} (tp={metrics['tp']} fn={metrics['fn']} fp={metrics['fp']}) -> {out}")
         print(f"evaluate: all-miss placeholder floor: {_summary(all_miss)}")
+        for name, block in per_dataset.items():
+            print(f"evaluate: {name}: {_summary(block['metrics'])} (all-miss floor f1={block['floor']['f1']:.4g})")
         if inputs["compare"]:
             self._compare(inputs, cameras, ground_truth, predictions, models, s, dataset_name, out)
         return 0
@@ -160,15 +222,45 @@ class EvaluateStage(Stage):
             if name in methods:
                 raise PipelineError(f"evaluate.compare.{name}: the name is taken by evaluate.method_name")
             table = tables.read_hands(path, cameras=cameras)
-            if inputs["split"] is not None:
-                _, table = _split_filter(cameras, table, inputs["split"])
-            methods[name] = table
+            _check_scores(table, path)
+            methods[name] = _segments_of(cameras, table)  # the split and datasets scored for ours
         comparison = compare_methods(ground_truth, methods, cameras, models, reference=ours)
         report = write_comparison_report(out, comparison, dataset_name)
         art.atomic_write_text(out / COMPARISON_FILE, json.dumps(metrics_to_jsonable(comparison), indent=1))
         for pair in comparison["co_predicted"]:
             print(f"evaluate: {pair['a']} vs {pair['b']}: {pair['samples']} co-predicted hand(s)")
         print(f"evaluate: {len(methods)} methods compared -> {report}")
+
+
+def _per_dataset(ground_truth: pa.Table, predictions: pa.Table, cameras: pa.Table, models) -> dict:
+    """{dataset: {metrics, details, floor}} when the scored segments come from several datasets
+    (a `dataset=mix` run), else {}: the paper reports every benchmark on its own (tab:main-comparison)."""
+    from vidihand.evaluation.metrics import evaluate_details
+
+    names = sorted(set(cameras.column("dataset").to_pylist()))
+    if len(names) < 2:
+        return {}
+    out = {}
+    for name in names:
+        cams = cameras.filter(pc.equal(cameras.column("dataset"), name))
+        gt = _segments_of(cams, ground_truth)
+        metrics, details = evaluate_details(gt, _segments_of(cams, predictions), cams, models)
+        floor = evaluate_details(gt, tables.empty_hands_table(), cams, models)[0]
+        out[name] = {"metrics": metrics, "details": details, "floor": floor}
+    return out
+
+
+def _dataset_block(name: str, block: dict) -> dict:
+    """One dataset's entry of metrics.json: its metrics and floor, and the paper's rows for it (labelled)."""
+    from vidihand.evaluation.metrics import metrics_to_jsonable
+    from vidihand.evaluation.published import SOURCE, published_per_side_f1, published_rows
+
+    body = metrics_to_jsonable(block["metrics"])
+    body["reference_all_miss"] = metrics_to_jsonable(block["floor"])
+    published = published_rows(name)
+    if published:
+        body["published"] = {"source": SOURCE, "rows": published, "per_side_f1": published_per_side_f1(name)}
+    return body
 
 
 def _summary(metrics: dict) -> str:

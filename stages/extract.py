@@ -97,6 +97,7 @@ class ExtractStage(ItemizedStage):
             store = seg.SegmentStore(seg_root)
             cameras = {r["segment_id"]: r for r in store.cameras().to_pylist()}
             splits = s.get("splits")
+            datasets = s.get("datasets")  # e.g. [arctic, hot3d]: a train-only EgoDex is never extracted
             num_steps = SamplerSettings.from_dict(sampler_settings(cfg)).num_steps
             taps = [t.name for t in parse_taps(tap_names(cfg), WAN_NUM_LAYERS, num_steps)]
             rows, items, grids = [], [], {}
@@ -105,7 +106,7 @@ class ExtractStage(ItemizedStage):
                 grids[feature_grid(grid)] = seg_grids[grid]
             for sid, (grid, row) in sorted(store.index().items()):
                 cam = cameras[sid]
-                if splits and cam["split"] not in splits:
+                if (splits and cam["split"] not in splits) or (datasets and cam["dataset"] not in datasets):
                     continue
                 rows.append(
                     {

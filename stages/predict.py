@@ -47,6 +47,11 @@ class PredictStage(ItemizedStage):
         if (froot / feat.INDEX).exists():
             index = feat.FeatureCache(froot).index()
             index = index.filter(pc.equal(index.column("split"), s.get("split", "test")))
+            datasets = s.get("datasets")
+            if datasets:  # predict.datasets: only these datasets' segments (the cameras table names them)
+                cams = seg.SegmentStore(ctx.layout.segments).cameras()
+                keep = cams.filter(pc.is_in(cams.column("dataset"), value_set=pa.array(list(datasets))))
+                index = index.filter(pc.is_in(index.column("segment_id"), value_set=keep.column("segment_id")))
             for row in index.to_pylist():
                 items.append(
                     WorkItem(
@@ -63,6 +68,8 @@ class PredictStage(ItemizedStage):
             "decoder": result.get("provenance"),
             "checkpoint_sha256": art.file_sha256(checkpoint / MODEL_FILE) if checkpoint else None,
         }
+        if s.get("datasets"):  # only then, so that an unfiltered run keeps its provenance
+            provenance["datasets"] = sorted(s["datasets"])
         return Plan(
             ctx.layout.predictions(tap),
             layout.PREDICTIONS,

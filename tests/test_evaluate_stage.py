@@ -14,16 +14,15 @@ from vidihand.hands.mano import load_hand_models
 from vidihand.hands.synthetic import write_synthetic_mano
 
 
-@pytest.fixture(scope="module")
-def scored_case(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("eval")
-    mano = write_synthetic_mano(folder / "mano", seed=0)
+def _write_case(folder, mano, segments):
+    """cameras.parquet, gt.parquet (two flat hands per frame, 5 frames per segment) and pred.parquet
+    (perfect but for the right hand of frame 4 in the first segment) for `segments`: (dataset, id)."""
     models = load_hand_models(mano)
     cams = tables.cameras_table(
         [
             dict(
-                segment_id="synthetic/s/000000",
-                dataset="synthetic",
+                segment_id=sid,
+                dataset=dataset,
                 sequence="s",
                 start_frame=0,
                 num_frames=5,
@@ -36,32 +35,52 @@ def scored_case(tmp_path_factory):
                 cy=64,
                 split="test",
             )
+            for dataset, sid in segments
         ]
     )
     rows = {
         k: [] for k in ("segment_id", "frame", "side", "joints3d", "vertices", "global_orient", "hand_pose", "betas")
     }
-    for frame in range(5):
-        for side, x in (("left", -0.08), ("right", 0.08)):
-            out = models[side](
-                torch.eye(3)[None].double(), torch.eye(3).expand(1, 15, 3, 3).double(), torch.zeros(1, 10).double()
-            )
-            transl = np.array([x, 0.0, 0.5 + 0.01 * frame])
-            rows["segment_id"].append("synthetic/s/000000")
-            rows["frame"].append(frame)
-            rows["side"].append(side)
-            rows["joints3d"].append(out.joints[0].numpy() + transl)
-            rows["vertices"].append(out.vertices[0].numpy() + transl)
-            rows["global_orient"].append(np.eye(3))
-            rows["hand_pose"].append(np.tile(np.eye(3), (15, 1, 1)))
-            rows["betas"].append(np.zeros(10))
+    for _, sid in segments:
+        for frame in range(5):
+            for side, x in (("left", -0.08), ("right", 0.08)):
+                out = models[side](
+                    torch.eye(3)[None].double(), torch.eye(3).expand(1, 15, 3, 3).double(), torch.zeros(1, 10).double()
+                )
+                transl = np.array([x, 0.0, 0.5 + 0.01 * frame])
+                rows["segment_id"].append(sid)
+                rows["frame"].append(frame)
+                rows["side"].append(side)
+                rows["joints3d"].append(out.joints[0].numpy() + transl)
+                rows["vertices"].append(out.vertices[0].numpy() + transl)
+                rows["global_orient"].append(np.eye(3))
+                rows["hand_pose"].append(np.tile(np.eye(3), (15, 1, 1)))
+                rows["betas"].append(np.zeros(10))
     gt = tables.hands_table(**rows)
     tables.write_table(cams, folder / "cameras.parquet")
     tables.write_table(gt, folder / "gt.parquet")
-    # A method that misses the right hand in frame 4 and is otherwise perfect.
-    keep = [i for i in range(gt.num_rows) if not (rows["frame"][i] == 4 and rows["side"][i] == "right")]
+    # A method that misses the right hand in frame 4 of the first segment and is otherwise perfect.
+    first = segments[0][1]
+    keep = [
+        i
+        for i in range(gt.num_rows)
+        if not (rows["segment_id"][i] == first and rows["frame"][i] == 4 and rows["side"][i] == "right")
+    ]
     tables.write_table(gt.take(keep), folder / "pred.parquet")
     return folder, mano
+
+
+@pytest.fixture(scope="module")
+def scored_case(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("eval")
+    return _write_case(folder, write_synthetic_mano(folder / "mano", seed=0), [("synthetic", "synthetic/s/000000")])
+
+
+@pytest.fixture(scope="module")
+def mixed_case(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("mix")
+    segments = [("arctic", "arctic/s1/s/000000"), ("hot3d", "hot3d/s/000000")]
+    return _write_case(folder, write_synthetic_mano(folder / "mano", seed=0), segments)
 
 
 def _args(folder, mano, pred="pred.parquet", *extra):
@@ -81,7 +100,7 @@ def _args(folder, mano, pred="pred.parquet", *extra):
 
 def test_scores_any_methods_table_and_writes_the_report(scored_case):
     folder, mano = scored_case
-    result = run_cli(*_args(folder, mano, "pred.parquet", "evaluate.dataset_name=arctic"))
+    result = run_cli(*_args(folder, mano, "pred.parquet", "evaluate.dataset_name=arctic"), timeout=1200)
     assert result.returncode == 0, result.stderr
     metrics = json.loads((folder / "out" / "metrics.json").read_text())
     assert (metrics["tp"], metrics["fn"], metrics["fp"], metrics["frames"]) == (9, 1, 0, 5)
@@ -127,3 +146,53 @@ def test_compares_other_methods_beside_ours(scored_case):
     assert "Oracle" in (out / "comparison.md").read_text()
     # Our own metrics are the same as without the comparison.
     assert json.loads((out / "metrics.json").read_text())["tp"] == 9
+
+
+def test_a_mix_run_reports_each_dataset_beside_its_published_rows_and_the_floor(mixed_case):
+    folder, mano = mixed_case
+    result = run_cli(*_args(folder, mano, "pred.parquet", "evaluate.dataset_name=mix"), timeout=1200)
+    assert result.returncode == 0, result.stderr
+    metrics = json.loads((folder / "out" / "metrics.json").read_text())
+    assert (metrics["tp"], metrics["fn"]) == (19, 1)  # pooled
+    arctic, hot3d = metrics["datasets"]["arctic"], metrics["datasets"]["hot3d"]
+    assert (arctic["tp"], arctic["fn"], arctic["per_side"]["right"]["fn"]) == (9, 1, 1)
+    assert (hot3d["tp"], hot3d["fn"], hot3d["f1"]) == (10, 0, 1.0)
+    assert arctic["reference_all_miss"]["tp"] == 0 and arctic["reference_all_miss"]["fn"] == 10
+    assert arctic["published"]["rows"]["WiLoR"]["f1"] == 0.974
+    assert hot3d["published"]["per_side_f1"]["ViDiHand"]["left"] == 0.981
+    report = (folder / "out" / "report.md").read_text()
+    assert "## Main metrics (pooled over every dataset)" in report
+    arctic_md = report.split("## Dataset: arctic")[1].split("## Dataset: hot3d")[0]
+    assert "| WiLoR | published (paper) | 0.919 |" in arctic_md and "| all-miss floor |" in arctic_md
+    assert "| **ViDiHand (ours)** | this run | right | 0.800 |" in arctic_md  # 4 of 5 right hands
+    assert "0.948" in report.split("## Dataset: hot3d")[1]  # HOT3D's published ViDiHand FAcc
+    assert (folder / "out" / "metrics_bars_arctic.png").is_file()
+    assert (folder / "out" / "metrics_bars_hot3d.png").is_file()
+
+    # evaluate.datasets keeps one; the metrics are then that dataset's alone.
+    only = run_cli(
+        *_args(folder, mano, "pred.parquet", f"evaluate.output={folder / 'only'}", "evaluate.datasets=[hot3d]"),
+        timeout=1200,
+    )
+    assert only.returncode == 0, only.stderr
+    alone = json.loads((folder / "only" / "metrics.json").read_text())
+    assert (alone["tp"], alone["fn"]) == (10, 0) and "datasets" not in alone
+    unknown = run_cli(*_args(folder, mano, "pred.parquet", "evaluate.datasets=[egodex]"), timeout=1200)
+    assert unknown.returncode == 2 and "evaluate.datasets names ['egodex']" in unknown.stderr
+
+
+def test_scores_outside_0_1_and_frames_outside_the_segment_are_named_errors(scored_case):
+    folder, mano = scored_case
+    table = tables.read_hands(folder / "pred.parquet")
+    scores = table.column("score").to_pylist()
+    scores[2] = 3.5  # a logit or a percentage, not a probability
+    tables.write_table(table.set_column(table.schema.get_field_index("score"), "score", [scores]), folder / "s.parquet")
+    result = run_cli(*_args(folder, mano, "s.parquet"), timeout=1200)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert "s.parquet: row 2 (segment synthetic/s/000000, frame 1, left): score 3.5 is outside [0, 1]" in result.stderr
+    frames = table.column("frame").to_pylist()
+    frames[0] = 5  # the segment has frames 0..4
+    tables.write_table(table.set_column(table.schema.get_field_index("frame"), "frame", [frames]), folder / "f.parquet")
+    result = run_cli(*_args(folder, mano, "f.parquet"), timeout=1200)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert "f.parquet: row 0" in result.stderr and "frame 5 is outside 0…4 of its segment" in result.stderr

@@ -8,6 +8,8 @@ predictions: null
 cameras: null
 output: null          # default: ${paths.root}/evaluation/${decoder.tap}
 split: test
+datasets: null        # e.g. [arctic, hot3d]: score only these; a run over several datasets (dataset=mix)
+                      # writes one block per dataset (metrics, per-side F1, the paper's rows) + the pooled one
 method_name: ViDiHand (ours)
 dataset_name: null    # default: ${dataset.name}; arctic/hot3d/hoi4d add the paper's published rows
 timeline_segments: 4

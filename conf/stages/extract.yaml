@@ -9,6 +9,7 @@ sampler:                 # null values: the backbone group's schedule (backbone.
 dtype: float16           # storage dtype of the cache
 codec: none              # none | zstd (activations compress poorly; see README)
 splits: null             # null: every segment; e.g. [train, test]
+datasets: null           # null: every dataset; e.g. [arctic, hot3d] (EgoDex is fine-tune only: not extracted)
 vace_checkpoint: null    # overrides backbone.vace_checkpoint
 num_actors: 2            # one backbone per actor: set to the number of GPUs on a cluster
 num_cpus: 1

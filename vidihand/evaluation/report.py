@@ -28,6 +28,7 @@ from vidihand.evaluation.published import (
     published_rows,
 )
 
+FLOOR_NAME = "all-miss floor"  # predicting nothing: every hand a miss charged the placeholder
 PLOT_FILES = {
     "bars": "metrics_bars.png",
     "visibility": "error_vs_visible_joints.png",
@@ -46,10 +47,13 @@ def _row(cells: Sequence[str]) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
-def metrics_table(metrics: Mapping, method_name: str, dataset_name: str) -> list[str]:
-    """Markdown lines: our row, then the paper's published rows for this dataset (if any)."""
+def metrics_table(metrics: Mapping, method_name: str, dataset_name: str, floor: Mapping | None = None) -> list[str]:
+    """Markdown lines: our row, the all-miss floor (when given), then the paper's published rows for
+    this dataset (if any)."""
     lines = [_row(["Method", "Source"] + [COLUMN_TITLES[c] for c in COLUMNS]), _row(["---"] * (len(COLUMNS) + 2))]
     lines.append(_row([f"**{method_name}**", "this run"] + [_fmt(metrics.get(c)) for c in COLUMNS]))
+    if floor is not None:
+        lines.append(_row([FLOOR_NAME, "this run (no prediction)"] + [_fmt(floor.get(c)) for c in COLUMNS]))
     for method, values in published_rows(dataset_name).items():
         lines.append(_row([method, "published (paper)"] + [_fmt(values[c]) for c in COLUMNS]))
     return lines
@@ -110,11 +114,18 @@ def write_report(
     dataset_name: str,
     method_name: str,
     timeline_segments: int = 4,
+    floor: Mapping | None = None,
+    per_dataset: Mapping[str, Mapping] | None = None,
 ) -> Path:
-    """Write OUT/report.md and the PNG plots it links; return the report's path."""
+    """Write OUT/report.md and the PNG plots it links; return the report's path.
+
+    floor: the all-miss metrics (predicting nothing), shown beside ours in the table and the plot.
+    per_dataset: {dataset: {"metrics", "floor"}} of a run over several datasets: one section each,
+    with that dataset's published rows, after the pooled block.
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    plot_metric_bars(out / PLOT_FILES["bars"], metrics, method_name, dataset_name)
+    plot_metric_bars(out / PLOT_FILES["bars"], metrics, method_name, dataset_name, floor)
     plot_error_vs_visibility(out / PLOT_FILES["visibility"], details, method_name)
     plot_detection_timeline(out / PLOT_FILES["timeline"], details, timeline_segments)
     has_published = bool(published_rows(dataset_name))
@@ -127,9 +138,9 @@ def write_report(
         f"Counts: {metrics['tp']} TP, {metrics['fn']} FN, {metrics['fp']} FP over {metrics['frames']} frames "
         "with an on-screen ground-truth hand.",
         "",
-        "## Main metrics",
+        "## Main metrics" + (" (pooled over every dataset)" if per_dataset else ""),
         "",
-        *metrics_table(metrics, method_name, dataset_name),
+        *metrics_table(metrics, method_name, dataset_name, floor),
         "",
     ]
     if has_published:
@@ -152,9 +163,32 @@ def write_report(
         f"![per-frame detection timeline]({PLOT_FILES['timeline']})",
         "",
     ]
+    for name, block in (per_dataset or {}).items():
+        lines += dataset_section(out, name, block, method_name)
     path = out / "report.md"
     path.write_text("\n".join(lines), encoding="utf-8")
     return path
+
+
+def dataset_section(out: Path, name: str, block: Mapping, method_name: str) -> list[str]:
+    """Markdown of one dataset of a multi-dataset run (and its bar plot): metrics beside the all-miss
+    floor and the paper's rows for that dataset, per-side detection."""
+    m, floor = block["metrics"], block.get("floor")
+    plot = f"metrics_bars_{name}.png"
+    plot_metric_bars(out / plot, m, method_name, name, floor)
+    lines = [
+        f"## Dataset: {name}",
+        "",
+        f"Counts: {m['tp']} TP, {m['fn']} FN, {m['fp']} FP over {m['frames']} frames with an on-screen "
+        "ground-truth hand.",
+        "",
+        *metrics_table(m, method_name, name, floor),
+        "",
+    ]
+    if published_rows(name):
+        lines += [f"Rows marked *published (paper)* are the {SOURCE} figures for {name}, not this run's.", ""]
+    lines += [*per_side_table(m, method_name, name), "", f"![{name} metrics]({plot})", ""]
+    return lines
 
 
 def _pair_cell(a, b) -> str:
@@ -219,24 +253,29 @@ def _save(fig: Figure, path: Path, rect=(0, 0, 1, 1)) -> None:
     fig.savefig(path, dpi=100)
 
 
-def plot_metric_bars(path, metrics: Mapping, method_name: str, dataset_name: str) -> None:
-    """One panel per metric: our value (highlighted) beside each published row of the dataset."""
+def plot_metric_bars(path, metrics: Mapping, method_name: str, dataset_name: str, floor: Mapping | None = None) -> None:
+    """One panel per metric: our value (highlighted) beside the all-miss floor (grey; what predicting
+    nothing scores) and each published row of the dataset (blue), so every panel compares."""
     published = published_rows(dataset_name)
-    names = list(published) + [f"{method_name} (this run)"]
+    floors = [FLOOR_NAME] if floor is not None else []
+    names = list(published) + floors + [f"{method_name} (this run)"]
     fig = Figure(figsize=(15, 10))
     for k, column in enumerate(COLUMNS):
         ax = fig.add_subplot(3, 3, k + 1)
-        values = [published[m][column] for m in published] + [metrics.get(column)]
+        values = [published[m][column] for m in published] + [floor.get(column) for _ in floors] + [metrics.get(column)]
         heights = [np.nan if v is None else v for v in values]
-        colours = ["#9ecae1"] * len(published) + ["#d62728"]
+        colours = ["#9ecae1"] * len(published) + ["#bdbdbd"] * len(floors) + ["#d62728"]
         ax.barh(np.arange(len(names)), heights, color=colours)
         ax.set_yticks(np.arange(len(names)), names, fontsize=7)
         better = "higher" if column in HIGHER_IS_BETTER else "lower"
         ax.set_title(f"{COLUMN_TITLES[column]} ({better} is better)", fontsize=9)
         if metrics.get(column) is None:
             ax.text(0.5, 0.02, "this run: n/a (empty denominator)", transform=ax.transAxes, ha="center", fontsize=7)
-    if published:
-        fig.suptitle(f"{dataset_name}: this run (red) vs published paper figures (blue)", fontsize=11)
+    against = [
+        t for t, on in (("the all-miss floor (grey)", floors), ("published paper figures (blue)", published)) if on
+    ]
+    if against:
+        fig.suptitle(f"{dataset_name}: this run (red) vs {' and '.join(against)}", fontsize=11)
     _save(fig, Path(path), rect=(0, 0, 1, 0.96))
 
 
