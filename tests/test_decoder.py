@@ -383,3 +383,37 @@ def test_solve_with_no_gated_joint_falls_back_to_joints_in_front():
         solve_translation(joints, anchors, tz, k, partial)[..., :2],
         solve_inplane_translation(joints, anchors, tz, k, partial),
     )
+
+
+def test_anchor_offset_applies_at_video_frame_rate_as_the_paper(hand_models):
+    """tex:172-177: P_final_t = P_init_t + h_off(Q~joint_t) after upsampling; the ablation refines per
+    latent frame and interpolates. h_off is nonlinear, so the two differ once it is trained."""
+    from vidihand.decoder.upsampler import interpolate_to_frames
+
+    x = features()
+    outs = {}
+    for rate in ("frame", "latent"):
+        model = make_decoder(hand_models, anchor_offset_rate=rate)
+        perturb_zero_inits(model)
+        seen = []
+        model.anchor_offset.register_forward_hook(lambda m, inp, out: seen.append((inp[0].detach(), out.detach())))
+        with torch.no_grad():
+            outs[rate] = out = model(x, K, T)
+        offsets = out.joints2d - out.joints2d_init
+        if rate == "frame":
+            q_frames, h = seen[-1]
+            assert q_frames.shape[:2] == (B, T)  # h_off saw one descriptor per video frame
+            q_latent = seen[0][0]
+            assert q_latent.shape[:2] == (B, F)
+            torch.testing.assert_close(q_frames, interpolate_to_frames(q_latent, T, 4, dim=1))
+            torch.testing.assert_close(offsets, h.float())
+        else:
+            ((q_latent, h),) = seen
+            assert q_latent.shape[:2] == (B, F)
+            torch.testing.assert_close(offsets, interpolate_to_frames(h.float(), T, 4, dim=1))
+    # Same weights, same latent-frame anchors (frame 0 and every 4th frame sit on a latent centre
+    # only at frame 0): in between, the paper's path differs from interpolating refined anchors.
+    torch.testing.assert_close(outs["frame"].joints2d[:, 0], outs["latent"].joints2d[:, 0])
+    assert (outs["frame"].joints2d[:, 1:] - outs["latent"].joints2d[:, 1:]).abs().max() > 1e-4
+    with pytest.raises(ValueError, match="anchor_offset_rate"):
+        tiny(anchor_offset_rate="video")

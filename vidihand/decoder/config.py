@@ -56,6 +56,10 @@ class DecoderConfig:
     heatmap_branch: bool = True  # False: "w/o Joint-Heatmap Branch" (direct 2D regression)
     fusion: bool = True  # False: "w/o Hand-Joint Fusion"
     mixed_projection: bool = True  # False: "w/o Mixed-Projection solve" (free t_xy regression)
+    # Where h_off refines the 2D anchors: "frame" (the paper, tex:172-177: P_final_t = P_init_t +
+    # h_off(Q~joint_t) after temporal upsampling to video frames) or "latent" (the earlier path:
+    # refine per latent frame, then interpolate the refined anchors), kept as an ablation.
+    anchor_offset_rate: str = "frame"
 
     def __post_init__(self) -> None:
         if self.width % self.num_heads != 0:
@@ -67,6 +71,10 @@ class DecoderConfig:
             raise ValueError("DecoderConfig: temporal kernels must be odd so that frames stay centred.")
         if len(self.max_grid_hw) != 2 or min(self.max_grid_hw) < 1:
             raise ValueError(f"DecoderConfig: max_grid_hw must be two positive ints, got {self.max_grid_hw}.")
+        if self.anchor_offset_rate not in ("frame", "latent"):
+            raise ValueError(
+                f"DecoderConfig: anchor_offset_rate must be 'frame' or 'latent', got {self.anchor_offset_rate!r}."
+            )
         for name in ("hand_layers", "vis_layers", "reg_layers", "max_latent_frames", "frames_per_latent"):
             if getattr(self, name) < 1:
                 raise ValueError(f"DecoderConfig: {name} must be >= 1, got {getattr(self, name)}.")

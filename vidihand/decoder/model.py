@@ -4,8 +4,8 @@
       -> tokens X                 (tokenizer: LN(F W^T) + P_sp + P_tmp + g_ray(Gamma(K)))
       -> Q_hand [B,F,2,C]         (hand-token branch)       | heatmaps, P_init, Q_joint (joint-heatmap branch)
       -> Q~hand, Q~joint          (mutual fusion)
-      -> P_final = P_init + h_off(Q~joint)
       -> MANO params, log-depth, visibility per video frame (mixed-projection head + upsampler)
+      -> P_final_t = P_init_t + h_off(Q~joint_t) per video frame (anchors and descriptors interpolated)
       -> MANO forward, closed-form (t^x, t^y), camera-frame joints and vertices.
 
 The hand models (left for slot 0, right for slot 1) are fixed geometry, not learned weights: they
@@ -109,12 +109,20 @@ class HandDecoder(nn.Module):
         # 2. Mutual fusion, then anchor refinement
         if self.fusion is not None:
             q_hand, q_joint = self.fusion(q_hand, q_joint)
-        p_final_latent = p_init + self.anchor_offset(q_joint)  # [B, F, 2, J, 2]
-        # 3. Head at video frame rate; anchors follow by linear interpolation
+        p_final_latent = (p_init + self.anchor_offset(q_joint)).float()  # [B, F, 2, J, 2]
+        # 3. Head at video frame rate
         head = self.head(q_hand, tokens, t)  # float32 outputs
-        p_final_latent, p_init = p_final_latent.float(), p_init.float()
-        p_final = interpolate_to_frames(p_final_latent, t, cfg.frames_per_latent, dim=1)
+        p_init = p_init.float()
         p_init_frames = interpolate_to_frames(p_init, t, cfg.frames_per_latent, dim=1)
+        if cfg.anchor_offset_rate == "frame":
+            # The paper (tex:172-177): P_final_t = P_init_t + h_off(Q~joint_t) on video frames. The joint
+            # descriptors are brought to frame rate by the upsampler's parameter-free first stage
+            # (linear interpolation): the paper names no refinement convolutions for them, and the
+            # head's belong to its regression tokens (this keeps the published parameter count).
+            q_joint_frames = interpolate_to_frames(q_joint, t, cfg.frames_per_latent, dim=1)
+            p_final = p_init_frames + self.anchor_offset(q_joint_frames).float()
+        else:  # ablation: refine at latent rate, then interpolate the refined anchors
+            p_final = interpolate_to_frames(p_final_latent, t, cfg.frames_per_latent, dim=1)
         with torch.autocast(features.device.type, enabled=False):
             # 4. MANO forward per slot (root-relative)
             joints_rel, verts_rel = self.run_hand_models(head["global_orient"], head["hand_pose"], head["betas"])
