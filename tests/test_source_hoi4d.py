@@ -318,3 +318,21 @@ def test_check_script_agrees_with_the_stored_2d_keypoints(decoded):
     image = cv2.imread(str(out))
     assert image.shape == (H, 3 * W, 3)
     assert sum("right wrist" in ln for ln in lines) == 3
+
+
+def test_seeded_train_test_split_option_for_the_in_domain_table(decoded):
+    """HOI4D stays test-only by default; split=seeded holds out a seeded share of the sequences."""
+    from vidihand.sources.base import SourceError
+    from vidihand.sources.hoi4d import HOI4DSource
+    from vidihand.sources.hot3d import seeded_test_split
+
+    data, mano = str(decoded["data"]), str(decoded["mano_dir"])
+    held_out = HOI4DSource(data, mano).sequences()
+    assert {i.split for i in held_out} == {"test"}
+    infos = HOI4DSource(data, mano, split="seeded", test_fraction=0.5, split_seed=2).sequences()
+    names = [i.sequence for i in infos]
+    test = seeded_test_split(names, 0.5, 2)
+    assert {i.sequence: i.split for i in infos} == {n: ("test" if n in test else "train") for n in names}
+    assert 0 < len(test) < len(names)
+    with pytest.raises(SourceError, match="split='val'; allowed"):
+        HOI4DSource(data, mano, split="val")

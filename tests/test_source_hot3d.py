@@ -199,7 +199,14 @@ def test_decode_projects_ground_truth_onto_the_markers_and_splits(mano, tmp_path
     for i, scene in scenes.items():
         write_clip(data / "train_aria" / f"clip-{i:06d}.tar", scene)
     root = tmp_path / "run"
-    result = decode(root, data, mano, "dataset.kwargs.test_fraction=0.5", "dataset.kwargs.split_seed=3")
+    result = decode(
+        root,
+        data,
+        mano,
+        "dataset.kwargs.test_fraction=0.5",
+        "dataset.kwargs.split_seed=3",
+        "dataset.kwargs.split_by=clip",
+    )
     assert result.returncode == 0, result.stderr
     store = SegmentStore(root / "segments")
     cams = {c["segment_id"]: c for c in store.cameras().to_pylist()}
@@ -237,6 +244,34 @@ def test_decode_projects_ground_truth_onto_the_markers_and_splits(mano, tmp_path
         assert np.linalg.norm(blob_centroid(image, uv) - uv) < 1.0, (sid, f, side)
         checked += 1
     assert checked == 4 * 2 * T * 2  # 4 clips x 2 segments x T frames x 2 hands; the tail frame is dropped
+
+
+def test_test_split_is_by_recording_by_default_and_names_where_it_looked(mano, tmp_path, caplog):
+    """tex:203, tex:893: 5% of the sequences. Clips 1-2 are one recording (clip_definitions.json), clip 3
+    another (its info.json), clip 4 names none (split on its own, with a warning saying where we looked)."""
+    data = tmp_path / "hot3d"
+    for i in range(1, 5):
+        info = {"device": "Aria"} | ({"sequence_id": "P0003_b"} if i == 3 else {})
+        write_clip(
+            data / "train_aria" / f"clip-{i:06d}.tar",
+            make_scene(i, T, mano),
+            replace={f"{t:06d}.info.json": json.dumps(info).encode() for t in range(T)},
+        )
+    (data / "clip_definitions.json").write_text(
+        json.dumps({"1": {"sequence_id": "P0001_a"}, "2": {"sequence_id": "P0001_a"}})
+    )
+    with caplog.at_level("WARNING", logger="vidihand.sources.hot3d"):
+        infos = Hot3dClipsSource(str(data), str(mano), test_fraction=0.5, split_seed=1).sequences()
+    split = {i.sequence: i.split for i in infos}
+    assert split["train_aria/clip-000001"] == split["train_aria/clip-000002"]  # one recording, one side
+    groups = ["P0001_a", "P0001_a", "P0003_b", "train_aria/clip-000004"]
+    test = seeded_test_split(groups, 0.5, 1)  # round(0.5 x 3 recordings) = 2 of them
+    assert len(test) == 2
+    assert split == {f"train_aria/clip-{i:06d}": ("test" if groups[i - 1] in test else "train") for i in range(1, 5)}
+    (warning,) = [r.getMessage() for r in caplog.records if "no recording id" in r.getMessage()]
+    assert "clip-000004.tar" in warning and "clip_definitions.json" in warning and "000000.info.json" in warning
+    by_clip = Hot3dClipsSource(str(data), str(mano), test_fraction=0.5, split_seed=1, split_by="clip").sequences()
+    assert sum(i.split == "test" for i in by_clip) == 2  # round(0.5 x 4 clips)
 
 
 def test_bad_clips_fail_by_file_and_the_rest_decodes(mano, tmp_path):

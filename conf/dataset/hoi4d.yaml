@@ -11,7 +11,10 @@ kwargs:
   root: ${..root}             # relative: stays right when composed under dataset.parts (mix)
   hand_model_path: ${hand_model.path}
   fps: 15.0
-  split: test               # HOI4D is never trained on
+  split: test               # test: held out (main tables) | seeded: test_fraction of the sequences is test,
+                            # the rest train (the in-domain capacity table) | train
+  test_fraction: 0.2        # split=seeded only; the paper does not state the in-domain share (our choice)
+  split_seed: 0
   sequences_file: null      # optional list of sequences (one per line); default: every sequence with hand poses
   exclude: []               # sequences to leave out (e.g. ones with damaged pose pickles)
   wrist_without_left_fix: true  # J0(beta) of the left hand as manopth computes it (no shapedirs fix)

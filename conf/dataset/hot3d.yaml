@@ -2,7 +2,7 @@
 #   python -m pipeline run stage=decode dataset=hot3d dataset.kwargs.root=/data/hot3d \
 #       hand_model=mano hand_model.path=/data/mano/models
 # Frames: FISHEYE624 → linear pinhole (fisheye focal length, centred principal point), turned
-# upright, 1408×1408 → 480×480 (fx ≈ 207.8). Split: a seeded 5% of the labelled clips is `test`.
+# upright, 1408×1408 → 480×480 (fx ≈ 207.8). Split: a seeded 5% of the labelled recordings is `test`.
 name: hot3d
 source: vidihand.sources.hot3d:Hot3dClipsSource
 needs_hand_model: true        # decode writes/checks the hand model (MANO files, PCA basis)
@@ -12,9 +12,10 @@ kwargs:
   dataset: ${..name}           # relative: stays right when this config is composed under another key
   subsets: [train_aria]       # folders under root to read (official test clips have no hands)
   stream: "214-1"             # Aria RGB
-  test_fraction: 0.05         # share of labelled clips held out as our test split
+  test_fraction: 0.05         # share of labelled recordings held out as our test split (paper: 5% of the sequences)
   split_seed: 0
-  split_by: clip              # clip | recording (keep all clips of one recording on one side)
+  split_by: recording         # recording (all clips of one recording on one side; id from root/clip_definitions.json
+                              # or each clip's info.json, else the clip alone, with a warning) | clip
   focal_scale: 1.0            # pinhole focal = fisheye focal x this
   principal_point: image_center   # image_center ((W-1)/2, (H-1)/2) | calibration (the fisheye's c)
   upright: true               # turn frames 90° clockwise (sensor images are stored on their side)

@@ -13,7 +13,9 @@
 rotations = poseCoeff[3:] (already flat-hand relative, as our hand model wants), and the wrist sits at
 J0(β) + trans (manopth rotates about the rest wrist and adds `trans` after). Frames without a
 pickle have no ground truth for that hand (the hand is absent or not annotated). Every sequence
-goes to the `test` split: HOI4D is never trained on.
+goes to the `test` split by default: HOI4D is held out from training (the paper's main tables).
+`split=seeded` draws a seeded `test_fraction` of the sequences as `test` and trains on the rest, for
+the supplementary in-domain capacity table (tab:hoi4d-train-vs-heldout).
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from __future__ import annotations
 import logging
 import re
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +40,7 @@ from vidihand.sources.base import (
 )
 from vidihand.sources.files import load_npy, load_pickle
 from vidihand.sources.hand_models import DatasetHandModels
+from vidihand.sources.hot3d import seeded_test_split
 from vidihand.sources.video import probe_video, read_video_frames
 
 log = logging.getLogger(__name__)
@@ -44,6 +48,7 @@ log = logging.getLogger(__name__)
 _PICKLE = re.compile(r"^(\d+)\.pickle$")
 # Where the hand pose trees have been seen (the first that exists wins). The README's names come
 # first; `handpose_right_hand` is one user's raw download (EgoVLA #14) — partly UNCONFIRMED.
+SPLIT_MODES = ("test", "train", "seeded")  # every sequence test | every sequence train | seeded test share
 POSE_DIRS = {
     "right": (
         "handpose/refinehandpose_right",
@@ -121,6 +126,8 @@ class HOI4DSource(Source):
         sequences_file: str | None = None,
         exclude: list[str] | None = None,
         wrist_without_left_fix: bool = True,
+        test_fraction: float = 0.2,
+        split_seed: int = 0,
     ):
         if not root:
             raise SourceError(
@@ -130,6 +137,15 @@ class HOI4DSource(Source):
         self.root = str(root)
         self.hand_model_path = str(hand_model_path)
         self.fps, self.split = float(fps), str(split)
+        if self.split not in SPLIT_MODES:
+            raise SourceError(
+                f"HOI4D: split={self.split!r}; allowed: {SPLIT_MODES} (test: held out, the paper's main tables; "
+                "seeded: a seeded test_fraction of the sequences is test and the rest train, for the in-domain "
+                "capacity table)"
+            )
+        if not 0.0 <= float(test_fraction) <= 1.0:
+            raise SourceError(f"HOI4D: test_fraction must lie in [0, 1], got {test_fraction}")
+        self.test_fraction, self.split_seed = float(test_fraction), int(split_seed)
         self.sequences_file = None if sequences_file is None else str(sequences_file)
         self.exclude = set(exclude or [])
         self.wrist_without_left_fix = bool(wrist_without_left_fix)
@@ -176,7 +192,21 @@ class HOI4DSource(Source):
             {s: str(d) if d else None for s, d in dirs.items()},
             self.fps,
         )
-        return [self._probe(name) for name in self._listed() if name not in self.exclude]
+        infos = [self._probe(name) for name in self._listed() if name not in self.exclude]
+        if self.split != "seeded":
+            return infos
+        # The in-domain capacity reference (supplementary tab:hoi4d-train-vs-heldout): HOI4D trained on.
+        # Drawn by sequence (a sequence's segments never straddle the split), among every listed one.
+        test = seeded_test_split([i.sequence for i in infos], self.test_fraction, self.split_seed)
+        out = [replace(i, split="test" if i.sequence in test else "train") for i in infos]
+        log.info(
+            "HOI4D: split=seeded: %d of %d sequences are test (fraction %.3f, seed %d), the rest train",
+            len(test),
+            len(out),
+            self.test_fraction,
+            self.split_seed,
+        )
+        return out
 
     def _probe(self, name: str) -> SequenceInfo:
         root = Path(self.root)
@@ -187,8 +217,10 @@ class HOI4DSource(Source):
         seq = sanitize_sequence_name(name)
         extra = {"path": str(video), "name": name}
 
+        split = "test" if self.split == "seeded" else self.split  # seeded: drawn in sequences()
+
         def bad(problem: str) -> SequenceInfo:
-            return SequenceInfo(self.dataset, seq, self.split, 0, 0, 0, self.fps, problem=problem, extra=extra)
+            return SequenceInfo(self.dataset, seq, split, 0, 0, 0, self.fps, problem=problem, extra=extra)
 
         if not video.is_file():
             return bad(f"{video}: missing (the sequence has hand poses but no video); extract HOI4D_release")
@@ -227,7 +259,7 @@ class HOI4DSource(Source):
                 "and its hand poses disagree (frame counts differ) — re-extract both"
             )
         extra.update(stride=stride, camera=name.split("/")[0])
-        return SequenceInfo(self.dataset, seq, self.split, frames, width, height, self.fps, extra=extra)
+        return SequenceInfo(self.dataset, seq, split, frames, width, height, self.fps, extra=extra)
 
     # ----------------------------------------------------------------- reading
 

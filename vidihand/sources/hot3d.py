@@ -15,9 +15,12 @@ the world frame, converted to flat-hand rotations and camera-frame wrist positio
 contract) with the per-frame `T_world_from_camera`. The left-hand shapedirs fix HOT3D applies is applied by
 `HandModel.from_mano` (same test, scale-free form).
 
-Split: HOT3D releases no ground truth for its official test clips, so (paper, supplementary) a
-seeded `test_fraction` of the labelled clips is our `test` split and the rest `train`; the split of
-every clip lands in the segment store's provenance (its `sequences` list).
+Split: HOT3D releases no ground truth for its official test clips, so (paper tex:203, tex:893: "5 %
+of the sequences") a seeded `test_fraction` of the labelled *recordings* is our `test` split and the
+rest `train` (`split_by=recording`, the default: every clip of a recording on one side, the id read
+from `clip_definitions.json` or the clip's `info.json`; a clip without one is split on its own with
+a warning); `split_by=clip` draws clips instead. The split of every clip lands in the segment
+store's provenance (its `sequences` list).
 """
 
 from __future__ import annotations
@@ -288,6 +291,9 @@ def seeded_test_split(groups: Sequence[str], test_fraction: float, seed: int) ->
     return {unique[i] for i in order[:count]}
 
 
+CLIP_DEFINITIONS = "clip_definitions.json"  # HOT3D-Clips: clip number -> {sequence_id, device, timestamps}
+
+
 class Hot3dClipsSource(Source):
     """HOT3D-Clips tars under `root/<subset>/clip-*.tar` (see the module docstring)."""
 
@@ -299,7 +305,7 @@ class Hot3dClipsSource(Source):
         stream: str = "214-1",
         test_fraction: float = 0.05,
         split_seed: int = 0,
-        split_by: str = "clip",
+        split_by: str = "recording",
         focal_scale: float = 1.0,
         principal_point: str = "image_center",
         upright: bool = True,
@@ -324,6 +330,7 @@ class Hot3dClipsSource(Source):
         )
         self._models = self._pca = None
         self._maps: dict = {}
+        self._definitions: dict | None = None
 
     def __getstate__(self):  # models and maps are rebuilt where the source lands (a Ray worker)
         return dict(self.__dict__, _models=None, _pca=None, _maps={})
@@ -336,7 +343,7 @@ class Hot3dClipsSource(Source):
                 f"{self.root}: HOT3D-Clips root not found; set dataset.kwargs.root to the folder "
                 "holding train_aria/ (the Hugging Face download)"
             )
-        infos, groups = [], {}
+        infos, groups, ungrouped = [], {}, []
         for subset in self.subsets:
             folder = self.root / subset
             if not folder.is_dir():
@@ -348,6 +355,17 @@ class Hot3dClipsSource(Source):
                 info, group = self._probe(path, subset)
                 infos.append(info)
                 groups[info.sequence] = group
+                if self.split_by == "recording" and group == info.sequence and not info.problem:
+                    ungrouped.append(path.name)
+        if ungrouped:
+            log.warning(
+                "hot3d: split_by=recording, but no recording id for %d clip(s) (e.g. %s): looked in %s "
+                "(key: the clip number) and in each clip's 000000.info.json (key: sequence_id); those clips "
+                "are split on their own, as split_by=clip would",
+                len(ungrouped),
+                ", ".join(ungrouped[:3]),
+                self.root / CLIP_DEFINITIONS,
+            )
         labelled = [i for i in infos if i.problem or i.extra.get("labelled")]
         test_groups = seeded_test_split([groups[i.sequence] for i in labelled], self.test_fraction, self.split_seed)
         out = []
@@ -413,17 +431,37 @@ class Hot3dClipsSource(Source):
             self.principal_point,
             self.upright,
         )
-        group = name
-        if self.split_by == "recording":
-            # UNCONFIRMED key: info.json is said to carry the recording's `sequence_id`.
-            info = clip.json("000000.info.json") if "000000.info.json" in clip.members else {}
-            group = str(info.get("sequence_id") or name) if isinstance(info, dict) else name
-            if group == name:
-                log.warning("%s: no sequence_id in 000000.info.json; splitting this clip on its own", clip.path)
+        group = self._recording(clip) if self.split_by == "recording" else None
+        group = group or name
         extra = {"path": str(clip.path), "labelled": labelled, "calibration": calib}
         return SequenceInfo(
             self.dataset, name, "train", len(frames), out.width, out.height, self.fps, extra=extra
         ), group
+
+    def _recording(self, clip: ClipTar) -> str | None:
+        """The recording a clip was cut from (paper tex:203, tex:893: the test split holds 5% of the
+        sequences, so all clips of a recording fall on one side): HOT3D-Clips' `clip_definitions.json`
+        at the root ({"1849": {"sequence_id": "P0001_23fa0ee8", ...}}), else the clip's own
+        `000000.info.json` `sequence_id`; None when neither names it."""
+        if self._definitions is None:
+            path = self.root / CLIP_DEFINITIONS
+            self._definitions = {}
+            if path.is_file():
+                try:
+                    body = json.loads(path.read_text())
+                except (OSError, ValueError) as exc:
+                    raise SourceError(f"{path}: not readable JSON ({exc}); download it again or remove it") from None
+                if not isinstance(body, dict):
+                    raise SourceError(f"{path}: expected an object of clip number -> definition")
+                self._definitions = body
+        number = clip.path.stem.removeprefix("clip-")
+        entry = self._definitions.get(number.lstrip("0") or "0") or self._definitions.get(number)
+        if isinstance(entry, dict) and entry.get("sequence_id"):
+            return str(entry["sequence_id"])
+        info = clip.json("000000.info.json") if "000000.info.json" in clip.members else {}
+        if isinstance(info, dict) and info.get("sequence_id"):
+            return str(info["sequence_id"])
+        return None
 
     def _calibration(self, cameras, where: str) -> dict:
         try:
