@@ -121,7 +121,8 @@ def global_batch_loader(
 def load_loader_position(loader: FeatureLoader, saved: dict, plan: BatchPlan) -> None:
     """A saved position counts optimizer steps of the epoch; this rank's loader counts micro-batches."""
     saved = dict(saved)
-    saved["batches_done"] = int(saved.pop("steps_done", saved["batches_done"])) * plan.grad_accum
+    steps = saved.pop("steps_done") if "steps_done" in saved else saved["batches_done"]  # older: per-rank batches
+    saved["batches_done"] = int(steps) * plan.grad_accum
     loader.load_state_dict(saved)
 
 
