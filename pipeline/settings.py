@@ -103,7 +103,24 @@ def problems(cfg: dict) -> list[str]:
             elif not all(isinstance(p, str) and p.strip() for p in inputs):
                 found.append(f"{prefix}.kwargs.inputs={_show(inputs)}: every entry must be a file or folder path")
     found += _batch_problems(cfg)
+    found += _backbone_problems(cfg)
     return [p for p in found if p]
+
+
+def _backbone_problems(cfg: dict) -> list[str]:
+    """The backbone-comparison switches (vidihand/backbone/modes.py): a known mode, DINOv3 refused."""
+    bb = cfg.get("backbone")
+    if not isinstance(bb, dict):
+        return []
+    from vidihand.backbone.modes import DINOV3_MISSING, EXTRACTION_MODES
+
+    found = []
+    if bb.get("source") == "dinov3":
+        found.append(f"backbone.source=dinov3: {DINOV3_MISSING}")
+    mode = bb.get("extraction")
+    if mode is not None and mode not in EXTRACTION_MODES:
+        found.append(f"backbone.extraction={_show(mode)} is not allowed; allowed: {', '.join(EXTRACTION_MODES)}")
+    return found
 
 
 def _batch_problems(cfg: dict) -> list[str]:

@@ -85,7 +85,7 @@ class ExtractStage(ItemizedStage):
         return ctx.once(("backbone_identity", art.stable_hash(bb)), lambda: backbone_identity(bb))
 
     def plan(self, ctx: RunContext) -> Plan:
-        from vidihand.backbone import SamplerSettings, parse_taps, schedule_provenance
+        from vidihand.backbone import SamplerSettings, extraction_provenance, parse_taps, schedule_provenance
 
         cfg = ctx.cfg
         s = self.settings(ctx)
@@ -141,6 +141,7 @@ class ExtractStage(ItemizedStage):
             },
             "dtype": s.get("dtype", "float16"),
             "segments": seg_meta.provenance if seg_meta else None,
+            **extraction_provenance(backbone_config(cfg)),  # the backbone-comparison rows only
         }
         return Plan(
             ctx.layout.features,
@@ -231,12 +232,19 @@ def setup_actor(payload: dict) -> dict:
 
 def extract_item(context: dict, payload: dict) -> dict:
     """All missing taps of one segment in one pass; one record per (segment, tap), last."""
+    from vidihand.backbone import extract_features
+
     store = seg.SegmentStore(payload["segments_root"])
     cache = feat.FeatureCache(payload["root"])
     frames = store.read_segment(payload["segment_grid"], payload["row"])
     started = time.perf_counter()
-    activations = context["backbone"].extract_segment(
-        frames, payload["segment_id"], context["prompt"], payload["taps"], sampler=context["sampler"]
+    activations = extract_features(  # sampling pass, or a backbone-comparison mode (vidihand/backbone/modes.py)
+        context["backbone"],
+        frames,
+        payload["segment_id"],
+        context["prompt"],
+        payload["taps"],
+        sampler=context["sampler"],
     )
     seconds = time.perf_counter() - started
     sums = {}

@@ -22,6 +22,7 @@ from .configs import (
     WAN2_1_VACE_1_3B_BACKBONE,
     WAN2_1_VACE_1_3B_TRANSFORMER,
     WAN2_1_VAE,
+    config_copy,
 )
 from .extractor import PRECISIONS, Backbone, taps_by_step
 from .folder import check_local_folder, missing_folder_parts
@@ -37,6 +38,15 @@ from .models import (
     vace_branch_state_dict,
     weights_hash,
 )
+from .modes import (
+    DINOV3_MISSING,
+    EXTRACTION_MODES,
+    extract_features,
+    extract_noised_latents,
+    extraction_mode,
+    extraction_provenance,
+    randomly_initialised,
+)
 from .sampling import SamplerSettings, Tap, make_scheduler, parse_taps, schedule_provenance, segment_noise, segment_seed
 from .text import encode_prompt, tiny_prompt_embeds
 
@@ -45,7 +55,15 @@ def build_backbone(config: Mapping, device: str = "cpu") -> Backbone:
     """A Backbone from a plain config dict (``TINY_BACKBONE`` or ``WAN2_1_VACE_1_3B_BACKBONE`` with a path)."""
     source = config.get("source")
     precision = config.get("precision", "fp32")
-    if source == "tiny":
+    extraction_mode(config)  # an unknown mode fails here, before any weight is read
+    if source == "dinov3":
+        raise ValueError(DINOV3_MISSING)
+    if config.get("random_init"):  # the backbone-comparison row: same architecture, fresh weights, pretrained VAE
+        transformer, vae = _models_of(config)
+        transformer = randomly_initialised(transformer, int(config.get("random_seed", 0)))
+        origin = {"source": source, "random_init": True, "random_seed": int(config.get("random_seed", 0))}
+        backbone = Backbone(transformer, vae, device=device, precision=precision, source=origin)
+    elif source == "tiny":
         backbone = Backbone.tiny(
             int(config.get("seed", 0)),
             device=device,
@@ -61,7 +79,23 @@ def build_backbone(config: Mapping, device: str = "cpu") -> Backbone:
         raise ValueError(f"backbone source must be 'tiny' or 'folder', got {source!r}")
     if config.get("vace_checkpoint"):
         backbone.apply_vace_checkpoint(config["vace_checkpoint"])
+    backbone.extraction = extraction_mode(config)  # read by modes.extract_features
     return backbone
+
+
+def _models_of(config: Mapping):
+    """(transformer, VAE) of a tiny or folder config, on the CPU, as built or loaded."""
+    if config.get("source") == "tiny":
+        from .models import build_tiny_models
+
+        transformer_config = config_copy(dict(config.get("transformer") or TINY_TRANSFORMER))
+        vae_config = config_copy(dict(config.get("vae") or TINY_VAE))
+        return build_tiny_models(transformer_config, vae_config, seed=int(config.get("seed", 0)))
+    if config.get("source") == "folder" and config.get("path"):
+        from .models import load_folder_models
+
+        return load_folder_models(config["path"])
+    raise ValueError(f"backbone random_init needs source 'tiny' or 'folder' with a path, got {dict(config)!r}")
 
 
 def prompt_embeddings(config: Mapping, backbone: Backbone, device: str = "cpu"):
@@ -76,6 +110,8 @@ def prompt_embeddings(config: Mapping, backbone: Backbone, device: str = "cpu"):
 
 __all__ = [
     "Backbone",
+    "DINOV3_MISSING",
+    "EXTRACTION_MODES",
     "ForwardResult",
     "PRECISIONS",
     "SAMPLER_DEFAULTS",
@@ -96,6 +132,10 @@ __all__ = [
     "cast_transformer",
     "check_local_folder",
     "encode_prompt",
+    "extract_features",
+    "extract_noised_latents",
+    "extraction_mode",
+    "extraction_provenance",
     "frames_to_video",
     "latent_shape",
     "make_scheduler",
@@ -103,6 +143,7 @@ __all__ = [
     "missing_folder_parts",
     "parse_taps",
     "prompt_embeddings",
+    "randomly_initialised",
     "read_vace_checkpoint",
     "save_vace_checkpoint",
     "schedule_provenance",
