@@ -50,6 +50,11 @@ INDEX_SCHEMA = pa.schema(
 CODECS = ("none", "zstd")
 
 
+# bfloat16 has no numpy/zarr dtype here (no ml_dtypes): stored as its raw 16 bits, attrs["dtype"] says
+# "bfloat16" (vidihand/backbone/cast.py converts both ways).
+STORAGE_DTYPES = {"bfloat16": "uint16"}
+
+
 def grid_name(latent_frames: int, height: int, width: int) -> str:
     return f"{latent_frames}x{height}x{width}"
 
@@ -111,7 +116,7 @@ class FeatureCache:
                 sub.create_array(
                     tap,
                     shape=(rows, channels, f, h, w),
-                    dtype=dtype,
+                    dtype=STORAGE_DTYPES.get(dtype, dtype),
                     chunks=(1, channels, 1, h, w),
                     shards=(1, channels, f, h, w),
                     compressors=_compressors(codec),
@@ -141,6 +146,8 @@ class FeatureCache:
         target = zarr.open_array(self.root / FEATURES / grid / tap, mode="r+")
         if tuple(array.shape) != tuple(target.shape[1:]):
             raise ValueError(f"feature {tap} for grid {grid} has shape {array.shape}, expected {target.shape[1:]}")
+        if target.dtype == np.uint16 and array.dtype != np.uint16:  # a bfloat16 cache takes its bits only
+            raise ValueError(f"{tap}/{grid}: a bfloat16 cache stores uint16 bits, got {array.dtype}")
         array = np.ascontiguousarray(array.astype(target.dtype, copy=False))
         target[row] = array
         return array_checksum(array)

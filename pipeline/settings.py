@@ -83,6 +83,9 @@ def problems(cfg: dict) -> list[str]:
     present, value = _get(cfg, "lock_stale_after_s")
     if present:
         found.append(_number("lock_stale_after_s", value, 30))  # three 10 s heartbeats: see ArtifactLock
+    present, value = _get(cfg, "extract.dtype")
+    if present and value not in ("float16", "bfloat16", "float32"):  # vidihand/backbone/cast.py: CACHE_DTYPES
+        found.append(f"extract.dtype={_show(value)} is not allowed; allowed: float16, bfloat16, float32")
     present, value = _get(cfg, "decode.max_segments_per_item")
     if present:
         found.append(_int("decode.max_segments_per_item", value, 1))

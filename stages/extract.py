@@ -14,7 +14,6 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-import numpy as np
 import pyarrow as pa
 
 from cache_schema import artifact as art
@@ -233,6 +232,7 @@ def setup_actor(payload: dict) -> dict:
 def extract_item(context: dict, payload: dict) -> dict:
     """All missing taps of one segment in one pass; one record per (segment, tap), last."""
     from vidihand.backbone import extract_features
+    from vidihand.backbone.cast import cast_report, to_cache_array
 
     store = seg.SegmentStore(payload["segments_root"])
     cache = feat.FeatureCache(payload["root"])
@@ -247,17 +247,17 @@ def extract_item(context: dict, payload: dict) -> dict:
         sampler=context["sampler"],
     )
     seconds = time.perf_counter() - started
-    sums = {}
+    sums, casts = {}, {}
     for tap, tensor in activations.items():
-        array = tensor.float().numpy().astype(np.dtype(context["dtype"]))
-        sums[tap] = cache.write(payload["grid"], tap, payload["row"], array)
+        casts[tap] = cast_report(tensor, context["dtype"], f"extract: {payload['segment_id']} {tap}")  # fp16 overflow
+        sums[tap] = cache.write(payload["grid"], tap, payload["row"], to_cache_array(tensor, context["dtype"]))
     for tap, checksum in sums.items():
         record_done(
             payload,
             payload["root"],
             feat.item_id(payload["segment_id"], tap),
             checksum,
-            {"grid": payload["grid"], "row": payload["row"]},
+            {"grid": payload["grid"], "row": payload["row"], "cast": casts[tap]},
         )
     return {"taps": sorted(sums), "extract_seconds": seconds}
 

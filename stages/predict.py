@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
@@ -137,9 +136,12 @@ def predict_item(context: dict, payload: dict) -> dict:
 
     sid = payload["segment_id"]
     camera = _camera(seg.SegmentStore(payload["segments_root"]), sid)
-    features = feat.FeatureCache(payload["features_root"]).read(payload["grid"], payload["tap"], payload["row"])
+    from vidihand.backbone.cast import from_cache_array
+
+    cache = feat.FeatureCache(payload["features_root"])
+    features = cache.read(payload["grid"], payload["tap"], payload["row"])
     device = context["device"]
-    x = torch.from_numpy(features.astype(np.float32))[None].to(device)
+    x = from_cache_array(features, cache.attrs().get("dtype", "float16")).float()[None].to(device)  # bf16: uint16 bits
     K = torch.tensor([[camera["fx"], camera["fy"], camera["cx"], camera["cy"]]], dtype=torch.float32, device=device)
     size = torch.tensor([[camera["width"], camera["height"]]], dtype=torch.float32, device=device)
     with torch.no_grad():

@@ -109,6 +109,7 @@ class FeatureBatchReader(Dataset):
         self._pool: ThreadPoolExecutor | None = None
         self._pool_pid = 0  # a forked worker inherits the object but not its threads
         self.buffers = BufferPool()  # batch buffers: recycled here, shared memory in a worker
+        self.bfloat16 = self.cache.attrs().get("dtype") == "bfloat16"
 
     def __getstate__(self):  # threads do not cross process boundaries; workers make their own
         return {**self.__dict__, "_pool": None}
@@ -149,6 +150,8 @@ class FeatureBatchReader(Dataset):
             for i in range(len(positions)):
                 read(i)
         features = buffer.permute(0, 2, 1, 3, 4)
+        if self.bfloat16:  # a bfloat16 cache holds the raw bits as uint16 (cache_schema/features.py)
+            features = features.view(torch.bfloat16)
         return features.contiguous() if self.contiguous else features
 
     def __getitem__(self, positions: Sequence[int]) -> Batch:
