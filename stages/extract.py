@@ -14,7 +14,6 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-import numpy as np
 import pyarrow as pa
 
 from cache_schema import artifact as art
@@ -91,7 +90,7 @@ class ExtractStage(ItemizedStage):
         return ctx.once(("backbone_identity", art.stable_hash(bb)), lambda: backbone_identity(bb))
 
     def plan(self, ctx: RunContext) -> Plan:
-        from vidihand.backbone import SamplerSettings, parse_taps, schedule_provenance
+        from vidihand.backbone import SamplerSettings, extraction_provenance, parse_taps, schedule_provenance
 
         cfg = ctx.cfg
         s = self.settings(ctx)
@@ -106,7 +105,9 @@ class ExtractStage(ItemizedStage):
             camera_of = {sid: i for i, sid in enumerate(cameras.column("segment_id").to_pylist())}
             cam_split = cameras.column("split").to_pylist()
             cam_frames = cameras.column("num_frames").to_pylist()
+            cam_dataset = cameras.column("dataset").to_pylist()
             splits = s.get("splits")
+            datasets = s.get("datasets")  # e.g. [arctic, hot3d]: a train-only EgoDex is never extracted
             num_steps = SamplerSettings.from_dict(sampler_settings(cfg)).num_steps
             taps = [t.name for t in parse_taps(tap_names(cfg), WAN_NUM_LAYERS, num_steps)]
             items, grids = [], {}
@@ -118,7 +119,7 @@ class ExtractStage(ItemizedStage):
             columns = {"segment_id": [], "grid": [], "row": [], "split": [], "num_frames": []}
             for sid, grid, row in zip(*(seg_index.column(c).to_pylist() for c in ("segment_id", "grid", "row"))):
                 i = camera_of[sid]
-                if splits and cam_split[i] not in splits:
+                if (splits and cam_split[i] not in splits) or (datasets and cam_dataset[i] not in datasets):
                     continue
                 fgrid = feature_grids.get(grid) or feature_grid(grid)
                 for key, value in zip(columns, (sid, fgrid, row, cam_split[i], cam_frames[i])):
@@ -141,6 +142,7 @@ class ExtractStage(ItemizedStage):
             },
             "dtype": s.get("dtype", "float16"),
             "segments": seg_meta.provenance if seg_meta else None,
+            **extraction_provenance(backbone_config(cfg)),  # the backbone-comparison rows only
         }
         return Plan(
             ctx.layout.features,
@@ -276,21 +278,29 @@ def extract_segment(context: dict, store, cache, grid: str, segment: dict) -> tu
     """One segment: its frames through the backbone, every asked tap captured in one pass, each
     tap's shard written whole and fsynced. Returns its record entries (checksum, grid/row, the
     shard file's stamp) and the seconds the backbone took."""
+    from vidihand.backbone import extract_features
+    from vidihand.backbone.cast import cast_report, to_cache_array
+
     frames = store.read_segment(segment["segment_grid"], segment["row"])
     started = time.perf_counter()
-    activations = context["backbone"].extract_segment(
-        frames, segment["segment_id"], context["prompt"], segment["taps"], sampler=context["sampler"]
+    activations = extract_features(  # sampling pass, or a backbone-comparison mode (vidihand/backbone/modes.py)
+        context["backbone"],
+        frames,
+        segment["segment_id"],
+        context["prompt"],
+        segment["taps"],
+        sampler=context["sampler"],
     )
     seconds = time.perf_counter() - started
     entries = []
     for tap, tensor in activations.items():
-        array = tensor.float().numpy().astype(np.dtype(context["dtype"]))
-        checksum = cache.write(grid, tap, segment["row"], array)
+        cast = cast_report(tensor, context["dtype"], f"extract: {segment['segment_id']} {tap}")  # fp16 overflow
+        checksum = cache.write(grid, tap, segment["row"], to_cache_array(tensor, context["dtype"]))
         entries.append(
             records.entry(
                 feat.item_id(segment["segment_id"], tap),
                 checksum,
-                {"grid": grid, "row": segment["row"]},
+                {"grid": grid, "row": segment["row"], "cast": cast},
                 cache.shard_stamps(grid, tap, segment["row"]),
             )
         )

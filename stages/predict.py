@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
@@ -47,6 +46,11 @@ class PredictStage(ItemizedStage):
         if (froot / feat.INDEX).exists():
             index = feat.FeatureCache(froot).index()
             index = index.filter(pc.equal(index.column("split"), s.get("split", "test")))
+            datasets = s.get("datasets")
+            if datasets:  # predict.datasets: only these datasets' segments (the cameras table names them)
+                cams = seg.SegmentStore(ctx.layout.segments).cameras()
+                keep = cams.filter(pc.is_in(cams.column("dataset"), value_set=pa.array(list(datasets))))
+                index = index.filter(pc.is_in(index.column("segment_id"), value_set=keep.column("segment_id")))
             for row in index.to_pylist():
                 items.append(
                     WorkItem(
@@ -63,6 +67,8 @@ class PredictStage(ItemizedStage):
             "decoder": result.get("provenance"),
             "checkpoint_sha256": art.file_sha256(checkpoint / MODEL_FILE) if checkpoint else None,
         }
+        if s.get("datasets"):  # only then, so that an unfiltered run keeps its provenance
+            provenance["datasets"] = sorted(s["datasets"])
         return Plan(
             ctx.layout.predictions(tap),
             layout.PREDICTIONS,
@@ -130,9 +136,12 @@ def predict_item(context: dict, payload: dict) -> dict:
 
     sid = payload["segment_id"]
     camera = _camera(seg.SegmentStore(payload["segments_root"]), sid)
-    features = feat.FeatureCache(payload["features_root"]).read(payload["grid"], payload["tap"], payload["row"])
+    from vidihand.backbone.cast import from_cache_array
+
+    cache = feat.FeatureCache(payload["features_root"])
+    features = cache.read(payload["grid"], payload["tap"], payload["row"])
     device = context["device"]
-    x = torch.from_numpy(features.astype(np.float32))[None].to(device)
+    x = from_cache_array(features, cache.attrs().get("dtype", "float16")).float()[None].to(device)  # bf16: uint16 bits
     K = torch.tensor([[camera["fx"], camera["fy"], camera["cx"], camera["cy"]]], dtype=torch.float32, device=device)
     size = torch.tensor([[camera["width"], camera["height"]]], dtype=torch.float32, device=device)
     with torch.no_grad():
