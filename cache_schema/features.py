@@ -81,6 +81,14 @@ def array_checksum(array: np.ndarray) -> str:
     return h.hexdigest()
 
 
+def _nan_fill(dtype: str):
+    """The array's fill value: NaN in the cache dtype (bfloat16's quiet-NaN bits, 0x7FC0, where it
+    is stored as uint16), never a value an activation takes."""
+    if dtype == "bfloat16":
+        return 0x7FC0
+    return float("nan") if np.dtype(dtype).kind == "f" else 0
+
+
 def _compressors(codec: str):
     if codec == "none":
         return None
@@ -124,7 +132,7 @@ class FeatureCache:
                     compressors=_compressors(codec),
                     # NaN, never a value an activation takes: zarr leaves out a shard that is all
                     # fill value, and a segment of real zeros must still be a file on disk.
-                    fill_value=float("nan") if np.dtype(dtype).kind == "f" else 0,
+                    fill_value=_nan_fill(dtype),
                 )
         new = [t for t in taps if t not in present]
         group.attrs.update(
