@@ -2,8 +2,9 @@
 
 ```
 latents/
-  artifact.json                 provenance: VAE identity, segment store + overlay targets provenance,
-                                kinds, splits, dtype
+  artifact.json                 provenance: VAE identity, segment store + overlay targets provenance
+                                (or, with encode.targets=render, the in-memory renderer's settings),
+                                kinds, splits, dtype (float32 | float16 | bfloat16, stored as uint16 bits)
   latents.zarr/{grid}/control   [N, 16, F_lat, H_lat, W_lat]  norm(E(input clip)): the reactive half of
                                 the VACE context (docs/conventions.md: mask all ones, the whole clip edited)
   latents.zarr/{grid}/{kind}    [N, 16, F_lat, H_lat, W_lat]  norm(E(overlay target)), kind = skeleton | mesh:
@@ -47,7 +48,24 @@ INACTIVE = "inactive"
 KINDS = OVERLAY_KINDS  # one latent array per overlay target kind
 LATENT_CHANNELS = 16  # Wan VAE z_dim
 MASK_CHANNELS = 64  # VACE mask: the 8x8 pixel cell of each latent, all "generate"
-DTYPES = ("float32", "float16")
+DTYPES = ("float32", "float16", "bfloat16")
+# zarr (and numpy) have no bfloat16: such a cache stores the upper 16 bits of each float32 as
+# uint16 (round to nearest even) and says so in its group attribute `dtype`; readers get float32,
+# which holds every bfloat16 value exactly.
+STORAGE_DTYPES = {"float32": "float32", "float16": "float16", "bfloat16": "uint16"}
+
+
+def to_bfloat16_bits(array: np.ndarray) -> np.ndarray:
+    """float32 -> bfloat16 bit patterns (uint16), rounded to nearest even (as torch rounds)."""
+    bits = np.ascontiguousarray(array, dtype=np.float32).view(np.uint32).astype(np.uint64)
+    rounded = (bits + 0x7FFF + ((bits >> 16) & 1)) >> 16
+    return rounded.astype(np.uint16)
+
+
+def from_bfloat16_bits(bits: np.ndarray) -> np.ndarray:
+    """bfloat16 bit patterns (uint16) -> float32, exactly."""
+    return (np.asarray(bits, dtype=np.uint16).astype(np.uint32) << 16).view(np.float32)
+
 
 INDEX_SCHEMA = pa.schema(
     [
@@ -108,15 +126,21 @@ class LatentCache:
             sub = group.require_group(grid)
             for name, n in [(CONTROL, rows), (INACTIVE, 1)] + [(k, rows) for k in kinds]:
                 shape = (n, LATENT_CHANNELS, f, h, w)
+                stored = STORAGE_DTYPES[dtype]
                 if name in sub:
-                    if tuple(sub[name].shape) != shape or str(sub[name].dtype) != dtype:
+                    if tuple(sub[name].shape) != shape or str(sub[name].dtype) != stored:
                         raise ArtifactError(
                             f"{self.root / LATENTS}/{grid}/{name}: has {sub[name].shape} "
                             f"{sub[name].dtype}, the plan needs {shape} {dtype}; rerun with force=true"
                         )
                     continue
                 sub.create_array(
-                    name, shape=shape, dtype=dtype, chunks=(1, LATENT_CHANNELS, f, h, w), fill_value=0
+                    name,
+                    shape=shape,
+                    dtype=stored,
+                    chunks=(1, LATENT_CHANNELS, f, h, w),
+                    fill_value=0,
+                    attributes={"dtype": dtype},
                 )  # one chunk = one segment's latents: one object, one read
         group.attrs.update({"schema": SCHEMA, "version": VERSION, "dtype": dtype, "kinds": sorted(kinds)})
 
@@ -132,6 +156,10 @@ class LatentCache:
         target = zarr.open_array(self.root / LATENTS / grid / name, mode="r+")
         if tuple(array.shape) != tuple(target.shape[1:]):
             raise ValueError(f"latent {name} for grid {grid} has shape {array.shape}, expected {target.shape[1:]}")
+        if target.attrs.get("dtype") == "bfloat16":
+            bits = to_bfloat16_bits(np.asarray(array, dtype=np.float32))
+            target[row] = bits
+            return array_checksum(from_bfloat16_bits(bits))  # what `read` returns
         array = np.ascontiguousarray(np.asarray(array).astype(target.dtype, copy=False))
         target[row] = array
         return array_checksum(array)
@@ -139,8 +167,11 @@ class LatentCache:
     # ----------------------------------------------------------------- readers
 
     def read(self, grid: str, name: str, row: int) -> np.ndarray:
-        """One stored latent [16, F_lat, H_lat, W_lat] in the cache's dtype."""
-        return np.asarray(zarr.open_array(self.root / LATENTS / grid / name, mode="r")[row])
+        """One stored latent [16, F_lat, H_lat, W_lat] in the cache's dtype (float32 for bfloat16)."""
+        array = zarr.open_array(self.root / LATENTS / grid / name, mode="r")
+        if array.attrs.get("dtype") == "bfloat16":
+            return from_bfloat16_bits(np.asarray(array[row]))
+        return np.asarray(array[row])
 
     def read_context(self, grid: str, row: int) -> np.ndarray:
         """The segment's full VACE context [96, F_lat, H_lat, W_lat] float32."""

@@ -3,7 +3,8 @@
 ```
 segments/
   artifact.json           schema, provenance, and `extra.grids` {grid: {rows, T, H, W}}
-  frames.zarr/{grid}      uint8 [N, T, H_pad, W_pad, 3]; chunk = one frame, shard = one segment
+  frames.zarr/{grid}      uint8 [N, T, H_pad, W_pad, 3]; chunk = one frame, shard = one segment;
+                          codec lossless (zstd) or one JPEG / JPEG XL image per frame (codecs.py)
   items/<item>/           per work item: cameras.parquet, hands.parquet, index.parquet
   cameras.parquet         merged over complete items (docs/architecture.md §2.3)
   hands.parquet           ground truth, merged (may be empty)
@@ -28,7 +29,7 @@ import zarr
 
 from cache_schema.layout import SEGMENTS
 
-from . import tables
+from . import codecs, tables
 from .artifact import ArtifactError
 
 SCHEMA = SEGMENTS.name  # the artifact schema is cache_schema/layout.py's
@@ -72,8 +73,10 @@ class SegmentStore:
 
     # ----------------------------------------------------------------- creation (driver only)
 
-    def create_arrays(self, grids: dict[str, int]) -> None:
-        """Create (or reopen) one array per grid with `rows` segments; idempotent."""
+    def create_arrays(self, grids: dict[str, int], codec: dict | None = None) -> None:
+        """Create (or reopen) one array per grid with `rows` segments, stored with `codec`
+        (cache_schema/codecs.py; lossless when None); idempotent."""
+        spec = codecs.normalize(codec)
         group = zarr.open_group(self.root / FRAMES, mode="a")
         for name, rows in grids.items():
             t, h, w = parse_grid(name)
@@ -84,6 +87,12 @@ class SegmentStore:
                         f"{self.root / FRAMES}/{name}: has shape {group[name].shape}, the plan needs {shape}; "
                         "rerun with force=true to rebuild"
                     )
+                stored = array_codec(group[name])
+                if stored != spec:
+                    raise ArtifactError(
+                        f"{self.root / FRAMES}/{name}: is stored with codec {stored}, the config asks for {spec}; "
+                        "rerun with force=true to rebuild"
+                    )
                 continue
             group.create_array(
                 name,
@@ -92,12 +101,14 @@ class SegmentStore:
                 chunks=(1, 1, h, w, 3),
                 shards=(1, t, h, w, 3),
                 fill_value=0,
+                **codecs.array_codecs(spec),
             )
 
     # ----------------------------------------------------------------- worker writes
 
     def write_segment(self, grid: str, row: int, frames: np.ndarray) -> str:
-        """Write one segment's frames `[T, H, W, 3]` uint8 into its shard; returns its checksum."""
+        """Write one segment's frames `[T, H, W, 3]` uint8 into its shard; returns the checksum of
+        what a reader gets back (with a lossy codec: the decoded frames, read back once)."""
         array = zarr.open_array(self.root / FRAMES / grid, mode="r+")
         expected = tuple(array.shape[1:])
         if frames.shape != expected or frames.dtype != np.uint8:
@@ -105,6 +116,8 @@ class SegmentStore:
                 f"segment for grid {grid} has shape {frames.shape} {frames.dtype}, expected {expected} uint8"
             )
         array[row] = frames
+        if not codecs.is_lossless(array_codec(array)):
+            frames = np.asarray(array[row])
         return frames_checksum(frames)
 
     def item_dir(self, item_file_stem: str) -> Path:
@@ -150,6 +163,14 @@ class SegmentStore:
     def cameras(self) -> pa.Table:
         return tables.read_cameras(self.root / CAMERAS)
 
+    def camera(self, segment_id: str) -> dict:
+        """One segment's `cameras` row, reading only the row groups that can hold it."""
+        table = pq.read_table(self.root / CAMERAS, filters=[("segment_id", "=", segment_id)])
+        rows = tables.conform(table, tables.CAMERAS_SCHEMA, str(self.root / CAMERAS), "cameras").to_pylist()
+        if not rows:
+            raise KeyError(f"{self.root / CAMERAS}: no camera row for segment {segment_id!r}")
+        return rows[0]
+
     def hands(self) -> pa.Table:
         return tables.read_hands(self.root / HANDS, ground_truth=True)
 
@@ -166,6 +187,36 @@ class SegmentStore:
         return {
             s: (g, int(r)) for s, g, r in zip(*(table.column(c).to_pylist() for c in ("segment_id", "grid", "row")))
         }
+
+
+def overlay_hands(hands: pa.Table) -> list[tuple[int, str, np.ndarray, np.ndarray | None]]:
+    """A segment's `hands` rows as `vidihand.hands.render.overlay_targets` takes them:
+    [(frame, side, joints [21, 3], vertices [778, 3] or None)]."""
+    if not hands.num_rows:
+        return []
+    joints = tables.hand_array(hands, "joints3d")
+    vertices = tables.hand_array(hands, "vertices")
+    valid = np.asarray(hands.column("vertices").is_valid())
+    frames = hands.column("frame").to_pylist()
+    sides = hands.column("side").to_pylist()
+    return [(frames[i], sides[i], joints[i], vertices[i] if valid[i] else None) for i in range(hands.num_rows)]
+
+
+def array_codec(array: zarr.Array) -> dict:
+    """The codec setting (cache_schema/codecs.py) a frame array was created with."""
+    for codec in _inner_codecs(array):
+        if isinstance(codec, codecs.ImageCodec):
+            config = codec.to_dict()["configuration"]
+            return codecs.normalize({"name": config.pop("format"), **config})
+    return codecs.normalize(codecs.LOSSLESS)
+
+
+def _inner_codecs(array: zarr.Array) -> list:
+    out = []
+    for codec in getattr(array.metadata, "codecs", ()):
+        out.append(codec)
+        out.extend(getattr(codec, "codecs", ()))  # the sharding codec's inner pipeline
+    return out
 
 
 def table_checksum(*parts: pa.Table) -> str:

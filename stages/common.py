@@ -91,3 +91,29 @@ def final_vace_checkpoint(cfg: dict) -> Path | None:
     """The VACE branch the finished curriculum leaves (the last phase's), or None without phases."""
     names = finetune_phases(cfg)
     return RunLayout.of(cfg).finetune_phase(names[-1]) / VACE_FILE if names else None
+
+
+_FACES: dict[str, dict] = {}
+
+
+def segment_overlays(
+    store, segment_id: str, grid: str, row: int, kinds, hand_model: str, alpha: float, frames=None
+) -> dict:
+    """{kind: [T, H, W, 3] uint8}: the overlay targets of one segment of a segment store, drawn in
+    memory from its frames (read from the store unless given) and ground truth. `render` stores them; `encode` with
+    `encode.targets=render` encodes them straight away (the same function: the same pixels)."""
+    from cache_schema.segments import overlay_hands
+    from vidihand.hands.render import overlay_targets
+
+    frames = store.read_segment(grid, row) if frames is None else frames
+    camera = store.camera(segment_id)
+    hands = overlay_hands(store.hands_for(segment_id))
+    faces = None
+    if "mesh" in kinds:
+        if hand_model not in _FACES:  # loaded once per worker process
+            from vidihand.hands.mano import load_hand_models
+
+            _FACES[hand_model] = {side: m.faces for side, m in load_hand_models(hand_model).items()}
+        faces = _FACES[hand_model]
+    K = (camera["fx"], camera["fy"], camera["cx"], camera["cy"])
+    return overlay_targets(frames, hands, K, camera["width"], camera["height"], list(kinds), faces, alpha)

@@ -18,7 +18,7 @@ import numpy as np
 import pyarrow as pa
 
 from cache_schema import artifact as art
-from cache_schema import layout, tables
+from cache_schema import codecs, layout, tables
 from cache_schema import segments as seg
 from pipeline.context import RunContext
 from pipeline.identity import hand_model_hash
@@ -75,6 +75,9 @@ class DecodeStage(ItemizedStage):
             "hand_model_sha256": hand_model,
             "parts": {},
         }
+        codec = frames_codec(self.settings(ctx), ctx.cfg["dataset"])
+        if not codecs.is_lossless(codec):  # absent when lossless: stores made before codecs stay valid
+            provenance["codec"] = codec
         for name, ds in parts.items():
             part_items, infos = self._plan_part(ctx, ds, root, grids, per_item)
             items += part_items
@@ -87,7 +90,7 @@ class DecodeStage(ItemizedStage):
             }
             if any(i.frame_offset for i in infos):  # it numbers start_frame and ids; absent where all are 0
                 provenance["parts"][name]["frame_offsets"] = {i.sequence: i.frame_offset for i in infos}
-        return Plan(root, layout.SEGMENTS, provenance, items, meta={"grids": grids})
+        return Plan(root, layout.SEGMENTS, provenance, items, meta={"grids": grids, "codec": codec})
 
     def _plan_part(self, ctx: RunContext, ds: dict, root: Path, grids: dict[str, int], per_item: int):
         """Work items of one dataset (rows continue the shared per-grid counters)."""
@@ -140,7 +143,7 @@ class DecodeStage(ItemizedStage):
         return items, infos
 
     def prepare(self, ctx: RunContext, plan: Plan) -> None:
-        seg.SegmentStore(plan.root).create_arrays(plan.meta["grids"])
+        seg.SegmentStore(plan.root).create_arrays(plan.meta["grids"], plan.meta["codec"])
 
     def fresh(self, plan: Plan, item: WorkItem, record: dict) -> bool:
         """Whether the item's input is the one its record was made from (replaced footage is redone)."""
@@ -154,6 +157,14 @@ class DecodeStage(ItemizedStage):
 
     def finalize(self, ctx: RunContext, plan: Plan, complete: list[WorkItem]) -> None:
         seg.SegmentStore(plan.root).finalize([_stem(it.item_id) for it in complete])
+
+
+def frames_codec(settings: dict, dataset_cfg: dict) -> dict:
+    """`decode.codec`, else the dataset's `storage.frames` default (cache_schema/codecs.py)."""
+    try:
+        return codecs.resolve(settings.get("codec"), dataset_cfg, "frames", "decode.codec")
+    except codecs.CodecError as exc:
+        raise PipelineError(str(exc)) from None
 
 
 SAMPLE_BYTES = 1 << 20  # hashed from the start, the middle and the end of each input file

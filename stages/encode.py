@@ -4,6 +4,17 @@ Per training segment: the normalised VAE latents of the input clip (the reactive
 context) and of each overlay target kind it has (the flow-matching x0). Per grid, once: the
 inactive half of the context (the VAE of an all-zero clip). Fine-tuning then never runs the VAE.
 Actors load only the VAE; each writes its segment's chunks and then its completion record.
+
+Where the overlay targets come from is `encode.targets`:
+- `render` (default): the actor draws them in memory from the segment's frames and ground truth
+  with the very function `render` uses (stages/common.py: segment_overlays), so the x0 latents
+  are bit-identical to encoding a lossless `targets/` store, and no `targets/` store is needed
+  (render's ~78 MB per segment and kind, lossless at 480x672x81, is never written). Drawing costs
+  ~20 ms per frame and kind on one core (benchmarks/render.py) against a VAE pass per kind
+  anyway, and needs no read of a second store: cheaper in bytes and in I/O, and not subject to
+  the targets codec's loss.
+- `store`: read `targets/{kind}` as `render` wrote them (needs stage=render first).
+The provenance records which path made the bytes (`targets`: render settings, or the store's provenance).
 """
 
 from __future__ import annotations
@@ -17,12 +28,23 @@ from cache_schema import latents as lat
 from cache_schema import layout
 from cache_schema import segments as seg
 from pipeline.context import RunContext
-from pipeline.identity import vae_identity
-from pipeline.stage import ItemizedStage, Plan, StageStatus, WorkItem, record_done, register
-from stages.common import ensure_prompt_embedding, finetune_enabled
+from pipeline.identity import hand_model_hash, vae_identity
+from pipeline.stage import ItemizedStage, PipelineError, Plan, StageStatus, WorkItem, record_done, register
+from stages.common import ensure_prompt_embedding, finetune_enabled, hand_model_folder, segment_overlays
 from vidihand.conventions import PATCH_SIZE, latent_size
 
 log = logging.getLogger("pipeline.encode")
+
+
+TARGET_SOURCES = ("render", "store")
+
+
+def targets_source(cfg: dict) -> str:
+    """`encode.targets`: `render` (draw the overlay targets in memory) or `store` (read targets/)."""
+    value = str((cfg.get("encode") or {}).get("targets", "render"))
+    if value not in TARGET_SOURCES:
+        raise PipelineError(f"encode.targets={value!r}: use one of {list(TARGET_SOURCES)}")
+    return value
 
 
 def latent_grid(segment_grid: str) -> str:
@@ -39,7 +61,9 @@ class EncodeStage(ItemizedStage):
     actor_setup = "stages.encode:setup_actor"
 
     def upstream_for(self, ctx: RunContext) -> tuple[str, ...]:
-        return self.upstream if finetune_enabled(ctx.cfg) else ()
+        if not finetune_enabled(ctx.cfg):
+            return ()
+        return self.upstream if targets_source(ctx.cfg) == "store" else ("decode",)
 
     def status(self, ctx: RunContext) -> StageStatus:
         if not finetune_enabled(ctx.cfg):
@@ -56,10 +80,13 @@ class EncodeStage(ItemizedStage):
         s = self.settings(ctx)
         kinds = [k for k in s.get("kinds", list(layout.TARGET_KINDS))]
         splits = s.get("splits")
+        source = targets_source(ctx.cfg)
+        in_memory = source == "render"
         seg_root, tgt_root = ctx.layout.segments, ctx.layout.targets
-        seg_meta, tgt_meta = art.read_meta(seg_root), art.read_meta(tgt_root)
+        seg_meta = art.read_meta(seg_root)
+        tgt_meta = None if in_memory else art.read_meta(tgt_root)
         items, rows, grids = [], [], {}
-        if seg_meta is not None and tgt_meta is not None and (seg_root / seg.INDEX).exists():
+        if seg_meta is not None and (in_memory or tgt_meta is not None) and (seg_root / seg.INDEX).exists():
             store = seg.SegmentStore(seg_root)
             cameras = {r["segment_id"]: r for r in store.cameras().to_pylist()}
             for grid, count in seg_meta.extra.get("grids", {}).items():
@@ -69,8 +96,11 @@ class EncodeStage(ItemizedStage):
                 cam = cameras[sid]
                 if splits and cam["split"] not in splits:
                     continue
-                record = art.read_done(tgt_root, sid)  # which kinds render drew for this segment
-                have = [k for k in kinds if k in ((record or {}).get("info") or {}).get("kinds", [])]
+                if in_memory:  # the worker draws what the labels allow (mesh needs every hand's vertices)
+                    have = list(kinds)
+                else:
+                    record = art.read_done(tgt_root, sid)  # which kinds render drew for this segment
+                    have = [k for k in kinds if k in ((record or {}).get("info") or {}).get("kinds", [])]
                 if not have:
                     continue
                 used.add(latent_grid(grid))
@@ -99,12 +129,24 @@ class EncodeStage(ItemizedStage):
                     )
                 )
         bb = dict(ctx.cfg["backbone"])
+        if in_memory:
+            r = dict(ctx.cfg.get("render") or {})
+            folder = hand_model_folder(ctx.cfg) if "mesh" in kinds else None
+            targets = {  # what determines the in-memory targets' pixels, beside the segment store
+                "path": "render",
+                "schema": layout.TARGETS.name,
+                "version": layout.TARGETS.version,
+                "alpha": float(r.get("alpha", 0.6)),
+                "hand_model_sha256": hand_model_hash(folder) if folder else None,
+            }
+        else:
+            targets = tgt_meta.provenance if tgt_meta else None
         provenance = {
             "schema": layout.LATENTS.name,
             "version": layout.LATENTS.version,
             "vae": ctx.once(("vae_identity", art.stable_hash(bb)), lambda: vae_identity(bb)),
             "segments": seg_meta.provenance if seg_meta else None,
-            "targets": tgt_meta.provenance if tgt_meta else None,
+            "targets": targets,
             "kinds": sorted(kinds),
             "splits": sorted(splits) if splits else None,
             "dtype": s.get("dtype", "float32"),
@@ -115,14 +157,15 @@ class EncodeStage(ItemizedStage):
             layout.LATENTS,
             provenance,
             items,
-            meta={"grids": grids, "kinds": kinds},
-            data={"index": index},
+            meta={"grids": grids, "kinds": kinds, "targets": source},
+            data={"index": index, "hand_model": str(folder) if in_memory and folder else None},
         )
 
     def prepare(self, ctx: RunContext, plan: Plan) -> None:
         cache = lat.LatentCache(plan.root)
         cache.create_arrays(plan.meta["grids"], plan.meta["kinds"], self.settings(ctx).get("dtype", "float32"))
-        cache.write_index(plan.data["index"])
+        if plan.meta["targets"] == "store":  # in memory, a segment's kinds are known once it is encoded: finalize
+            cache.write_index(plan.data["index"])
         ensure_prompt_embedding(ctx.cfg["backbone"], plan.root / lat.PROMPT)
 
     def payloads(self, ctx: RunContext, plan: Plan, todo: list[WorkItem]) -> list[dict]:
@@ -130,6 +173,9 @@ class EncodeStage(ItemizedStage):
             "root": str(plan.root),
             "segments_root": str(ctx.layout.segments),
             "targets_root": str(ctx.layout.targets),
+            "targets": plan.meta["targets"],
+            "hand_model": plan.data.get("hand_model"),
+            "alpha": float((ctx.cfg.get("render") or {}).get("alpha", 0.6)),
         }
         return [dict(it.payload, item_id=it.item_id, **common) for it in todo]
 
@@ -146,9 +192,20 @@ class EncodeStage(ItemizedStage):
 
     def verify(self, plan: Plan, item: WorkItem, record: dict) -> bool:
         try:
-            return _checksum(lat.LatentCache(plan.root), item.payload) == record["checksum"]
+            kinds = (record.get("info") or {}).get("kinds", item.payload["kinds"])  # what the worker drew
+            return _checksum(lat.LatentCache(plan.root), dict(item.payload, kinds=kinds)) == record["checksum"]
         except Exception:
             return False
+
+    def finalize(self, ctx: RunContext, plan: Plan, complete: list[WorkItem]) -> None:
+        if plan.meta["targets"] == "store":
+            return  # the index was written at prepare time from render's records
+        done = {it.item_id: (art.read_done(plan.root, it.item_id) or {}).get("info", {}) for it in complete}
+        rows = []
+        for row in plan.data["index"].to_pylist():
+            if row["segment_id"] in done:
+                rows.append(dict(row, kinds=[k for k in row["kinds"] if k in done[row["segment_id"]].get("kinds", [])]))
+        lat.LatentCache(plan.root).write_index(pa.Table.from_pylist(rows, schema=lat.INDEX_SCHEMA))
 
 
 def _names(payload: dict) -> list[str]:
@@ -182,18 +239,33 @@ def encode_item(encoder, payload: dict) -> dict:
     if payload.get("inactive"):
         sums = {lat.INACTIVE: cache.write(grid, lat.INACTIVE, 0, encoder.inactive(*payload["shape"]))}
     else:
-        frames = seg.SegmentStore(payload["segments_root"]).read_segment(payload["segment_grid"], row)
+        store = seg.SegmentStore(payload["segments_root"])
+        frames = store.read_segment(payload["segment_grid"], row)
         sums = {lat.CONTROL: cache.write(grid, lat.CONTROL, row, encoder.latents(frames))}
+        if payload.get("targets", "store") == "render":
+            drawn = segment_overlays(
+                store,
+                payload["segment_id"],
+                payload["segment_grid"],
+                row,
+                payload["kinds"],
+                payload["hand_model"],
+                payload["alpha"],
+                frames=frames,
+            )
+        else:
+            drawn = {
+                kind: seg.SegmentStore(layout.target_kind(payload["targets_root"], kind)).read_segment(
+                    payload["segment_grid"], row
+                )
+                for kind in payload["kinds"]
+            }
         for kind in payload["kinds"]:
-            target_store = seg.SegmentStore(layout.target_kind(payload["targets_root"], kind))
-            target = target_store.read_segment(payload["segment_grid"], row)
-            sums[kind] = cache.write(grid, kind, row, encoder.latents(target))
+            if kind in drawn:
+                sums[kind] = cache.write(grid, kind, row, encoder.latents(drawn[kind]))
+    kinds = [k for k in payload["kinds"] if k in sums]
     record_done(
-        payload,
-        payload["root"],
-        payload["item_id"],
-        art.stable_hash(sums),
-        {"grid": grid, "row": row, "kinds": payload["kinds"]},
+        payload, payload["root"], payload["item_id"], art.stable_hash(sums), {"grid": grid, "row": row, "kinds": kinds}
     )
     return {"latents": sorted(sums)}
 

@@ -10,19 +10,17 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
 from cache_schema import artifact as art
-from cache_schema import layout, tables
+from cache_schema import codecs, layout, tables
 from cache_schema import segments as seg
 from cache_schema.layout import TARGET_KINDS
 from pipeline.context import RunContext
 from pipeline.identity import hand_model_hash
-from pipeline.stage import ItemizedStage, Plan, WorkItem, record_done, register
-from stages.common import hand_model_folder
-from vidihand.hands.render import draw_mesh_overlay, draw_skeleton_overlay
+from pipeline.stage import ItemizedStage, PipelineError, Plan, StageStatus, WorkItem, record_done, register
+from stages.common import finetune_enabled, hand_model_folder, segment_overlays
 
 
 def kind_store(targets_root: str | Path, kind: str) -> seg.SegmentStore:
@@ -35,6 +33,27 @@ class RenderStage(ItemizedStage):
     upstream = ("decode",)
     description = "draw skeleton and mesh hand overlays onto every labelled segment"
     work_fn = "stages.render:render_item"
+
+    def needed_by_all(self, ctx: RunContext) -> bool:
+        """Whether `stage=all` must materialise the targets: only when `encode` reads them from the
+        store (`encode.targets=store` with fine-tuning on); otherwise `encode` draws them in memory
+        and `stage=render` materialises them on request (previews, another consumer)."""
+        encode = dict(ctx.cfg.get("encode") or {})
+        return str(encode.get("targets", "render")) == "store" and finetune_enabled(ctx.cfg)
+
+    def status(self, ctx: RunContext) -> StageStatus:
+        state = super().status(ctx)
+        if state.state == "missing" and not self.needed_by_all(ctx):
+            return StageStatus("complete", detail="not needed (encode.targets=render); stage=render materialises them")
+        return state
+
+    def run(self, ctx: RunContext, runtime) -> int:
+        if str(ctx.cfg.get("stage", "all")) == "all" and not self.needed_by_all(ctx):
+            print(
+                "render: skipped (encode draws the targets in memory: encode.targets=render); stage=render writes them"
+            )
+            return 0
+        return super().run(ctx, runtime)
 
     def plan(self, ctx: RunContext) -> Plan:
         s = self.settings(ctx)
@@ -53,18 +72,21 @@ class RenderStage(ItemizedStage):
             "kinds": list(s.get("kinds", TARGET_KINDS)),
             "hand_model_sha256": hand_model_hash(folder),
         }
+        codec = targets_codec(s, ctx.cfg["dataset"])
+        if not codecs.is_lossless(codec):  # absent when lossless: targets made before codecs stay valid
+            provenance["codec"] = codec
         return Plan(
             ctx.layout.targets,
             layout.TARGETS,
             provenance,
             items,
-            meta={"grids": meta.extra.get("grids", {}) if meta else {}},
+            meta={"grids": meta.extra.get("grids", {}) if meta else {}, "codec": codec},
             data={"hand_model": str(folder), "segments_root": str(seg_root)},
         )
 
     def prepare(self, ctx: RunContext, plan: Plan) -> None:
         for kind in self.settings(ctx).get("kinds", TARGET_KINDS):
-            kind_store(plan.root, kind).create_arrays(plan.meta["grids"])
+            kind_store(plan.root, kind).create_arrays(plan.meta["grids"], plan.meta["codec"])
 
     def payloads(self, ctx: RunContext, plan: Plan, todo: list[WorkItem]) -> list[dict]:
         s = self.settings(ctx)
@@ -103,61 +125,29 @@ class RenderStage(ItemizedStage):
             tables.write_table(index, folder / seg.INDEX)
 
 
+def targets_codec(settings: dict, dataset_cfg: dict) -> dict:
+    """`render.codec`, else the dataset's `storage.targets` default (cache_schema/codecs.py)."""
+    try:
+        return codecs.resolve(settings.get("codec"), dataset_cfg, "targets", "render.codec")
+    except codecs.CodecError as exc:
+        raise PipelineError(str(exc)) from None
+
+
 # --------------------------------------------------------------------------- worker side
-
-_MODELS: dict[str, dict] = {}
-
-
-def _faces(folder: str) -> dict[str, np.ndarray]:
-    if folder not in _MODELS:
-        from vidihand.hands.mano import load_hand_models
-
-        _MODELS[folder] = {side: m.faces for side, m in load_hand_models(folder).items()}
-    return _MODELS[folder]
 
 
 def render_item(payload: dict) -> dict:
     store = seg.SegmentStore(payload["segments_root"])
     sid = payload["segment_id"]
-    frames = store.read_segment(payload["grid"], payload["row"])
-    camera = _camera(store, sid)
-    hands = store.hands_for(sid)
-    joints = tables.hand_array(hands, "joints3d")
-    vertices = tables.hand_array(hands, "vertices")
-    has_mesh = np.asarray(hands.column("vertices").is_valid()) if hands.num_rows else np.zeros(0, bool)
-    sides = hands.column("side").to_pylist()
-    frame_of = np.asarray(hands.column("frame").to_numpy(zero_copy_only=False)) if hands.num_rows else np.zeros(0, int)
-    K = (camera["fx"], camera["fy"], camera["cx"], camera["cy"])
-    w, h = camera["width"], camera["height"]
-    # Meshes need every labelled hand of the segment to have vertices: a target with some hands
-    # missing would teach the model to drop them.
-    kinds = [k for k in payload["kinds"] if k == "skeleton" or (k == "mesh" and has_mesh.all())]
-    out = {kind: frames.copy() for kind in kinds}
-    faces = _faces(payload["hand_model"]) if "mesh" in kinds else None
-    for t in range(frames.shape[0]):
-        rows = np.flatnonzero(frame_of == t)
-        if not len(rows):
-            continue
-        view = frames[t, :h, :w]  # draw on the unpadded image; padding stays black
-        if "skeleton" in out:
-            out["skeleton"][t, :h, :w] = draw_skeleton_overlay(
-                view, [(sides[i], joints[i]) for i in rows], K, alpha=payload["alpha"]
-            )
-        if "mesh" in out:
-            out["mesh"][t, :h, :w] = draw_mesh_overlay(
-                view, [(sides[i], vertices[i]) for i in rows], faces, K, alpha=payload["alpha"]
-            )
+    out = segment_overlays(
+        store, sid, payload["grid"], payload["row"], payload["kinds"], payload["hand_model"], payload["alpha"]
+    )
     sums = [
-        kind_store(payload["root"], kind).write_segment(payload["grid"], payload["row"], out[kind]) for kind in kinds
+        kind_store(payload["root"], kind).write_segment(payload["grid"], payload["row"], frames)
+        for kind, frames in out.items()
     ]
-    record_done(payload, payload["root"], payload["item_id"], art.stable_hash(sums), {"kinds": kinds})
-    return {"kinds": kinds}
-
-
-def _camera(store: seg.SegmentStore, sid: str) -> dict:
-    cams = store.cameras()
-    row = cams.filter(pc.equal(cams.column("segment_id"), sid)).to_pylist()
-    return row[0]
+    record_done(payload, payload["root"], payload["item_id"], art.stable_hash(sums), {"kinds": list(out)})
+    return {"kinds": list(out)}
 
 
 register(RenderStage())

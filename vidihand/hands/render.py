@@ -376,3 +376,46 @@ def draw_skeleton_overlay(
             cv2.circle(mask, to_px(p), radius << shift, 255, -1, cv2.LINE_8, shift)
     pixels = np.flatnonzero(mask)
     return _blend(frame, layer.reshape(-1, 3)[pixels].astype(np.float32), pixels, alpha)
+
+
+def overlay_targets(
+    frames: np.ndarray,
+    hands: Sequence[tuple[int, str, np.ndarray, np.ndarray | None]],
+    K,
+    width: int,
+    height: int,
+    kinds: Sequence[str],
+    faces: np.ndarray | Mapping[str, np.ndarray] | None = None,
+    alpha: float = 0.6,
+) -> dict[str, np.ndarray]:
+    """The overlay targets of one segment (the `render` stage's, and `encode`'s when it renders in memory).
+
+    Args:
+        frames: [T, H_pad, W_pad, 3] uint8; overlays are drawn on the unpadded `[:height, :width]`
+            image, the padding stays as it is.
+        hands: [(frame, side, joints_cam [21, 3], vertices_cam [778, 3] or None), …].
+        kinds: the wanted kinds among `skeleton`, `mesh`. A mesh target is drawn only when every
+            hand of the segment has vertices: one with some hands missing would teach the model
+            to drop them.
+        faces: one [F, 3] array or {side: [F, 3]} (needed for `mesh`).
+
+    Returns:
+        {kind: [T, H_pad, W_pad, 3] uint8} for the kinds drawn.
+    """
+    has_mesh = all(v is not None and np.isfinite(v).all() for _, _, _, v in hands)
+    kinds = [k for k in kinds if k == "skeleton" or (k == "mesh" and has_mesh)]
+    out = {kind: np.array(frames, copy=True) for kind in kinds}
+    by_frame: dict[int, list] = {}
+    for hand in hands:
+        by_frame.setdefault(int(hand[0]), []).append(hand)
+    for t, rows in sorted(by_frame.items()):
+        view = frames[t, :height, :width]
+        if "skeleton" in out:
+            out["skeleton"][t, :height, :width] = draw_skeleton_overlay(
+                view, [(side, joints) for _, side, joints, _ in rows], K, alpha=alpha
+            )
+        if "mesh" in out:
+            out["mesh"][t, :height, :width] = draw_mesh_overlay(
+                view, [(side, verts) for _, side, _, verts in rows], faces, K, alpha=alpha
+            )
+    return out
