@@ -207,8 +207,12 @@ def measure_part(name, segments, specs, models, args, work: Path, with_targets: 
     return out
 
 
-def latent_bytes(models: Models, frames: np.ndarray, hands, K, faces, work: Path) -> dict[str, int]:
-    """Bytes on disk of control + skeleton + mesh latents of one full segment, per storage dtype."""
+def latent_bytes(models: Models, frames: np.ndarray, hands, K, faces, work: Path, count: int) -> dict[str, float]:
+    """Bytes on disk of control + skeleton + mesh latents per storage dtype, measured on the first
+    `count` frames and scaled to the whole segment by its number of latent frames."""
+    full = (len(frames) - 1) // 4 + 1
+    frames = crop(frames, count, None)
+    hands = [hand for hand in hands if hand[0] < len(frames)]
     h, w = frames.shape[1:3]
     drawn = overlay_targets(frames, hands, K, w, h, KINDS, faces)
     z = {"control": models.latent(frames), **{k: models.latent(drawn[k]) for k in KINDS}}
@@ -220,7 +224,8 @@ def latent_bytes(models: Models, frames: np.ndarray, hands, K, faces, work: Path
         cache.create_arrays({grid: 1}, list(KINDS), dtype)
         for name, value in z.items():
             cache.write(grid, name, 0, value)
-        out[dtype] = sum(folder_bytes(work / f"latents_{dtype}" / lat.LATENTS / grid / n) for n in z)
+        measured = sum(folder_bytes(work / f"latents_{dtype}" / lat.LATENTS / grid / n) for n in z)
+        out[dtype] = measured * full / f
     return out
 
 
@@ -286,8 +291,11 @@ def main() -> None:
             print(f"\n## Demo clips ({len(demo)} segments of 17x128x176, frames only: no labels)\n")
             print_table(measure_part("demo", demo, specs, models, args, work, with_targets=False), False)
         frames, hands, K, faces = real[0]
-        sizes = latent_bytes(models, frames, hands, K, faces, work)
-        print("\n## Latents per segment (control + skeleton + mesh, tiny VAE values, bytes on disk)\n")
+        sizes = latent_bytes(models, frames, hands, K, faces, work, args.latent_frames)
+        print(
+            "\n## Latents per segment (control + skeleton + mesh, tiny VAE values, bytes on disk, "
+            f"measured on {args.latent_frames} frames and scaled to {args.frames})\n"
+        )
         print("| dtype | MB |\n|---|---|")
         for dtype, value in sizes.items():
             print(f"| {dtype} | {mb(value)} |")

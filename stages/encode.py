@@ -47,6 +47,15 @@ def targets_source(cfg: dict) -> str:
     return value
 
 
+def latent_dtype(cfg: dict) -> str:
+    """`encode.dtype`, else the dataset's `storage.latents` default (conf/dataset/*.yaml), else float32."""
+    value = (cfg.get("encode") or {}).get("dtype") or ((cfg.get("dataset") or {}).get("storage") or {}).get("latents")
+    value = str(value or "float32")
+    if value not in lat.DTYPES:
+        raise PipelineError(f"encode.dtype={value!r}: use one of {list(lat.DTYPES)}")
+    return value
+
+
 def latent_grid(segment_grid: str) -> str:
     """Segment grid `T×H_pad×W_pad` → latent grid `F_lat×H/8×W/8`."""
     t, h, w = seg.parse_grid(segment_grid)
@@ -149,7 +158,7 @@ class EncodeStage(ItemizedStage):
             "targets": targets,
             "kinds": sorted(kinds),
             "splits": sorted(splits) if splits else None,
-            "dtype": s.get("dtype", "float32"),
+            "dtype": latent_dtype(ctx.cfg),
         }
         index = pa.Table.from_pylist(rows, schema=lat.INDEX_SCHEMA)
         return Plan(
@@ -163,7 +172,7 @@ class EncodeStage(ItemizedStage):
 
     def prepare(self, ctx: RunContext, plan: Plan) -> None:
         cache = lat.LatentCache(plan.root)
-        cache.create_arrays(plan.meta["grids"], plan.meta["kinds"], self.settings(ctx).get("dtype", "float32"))
+        cache.create_arrays(plan.meta["grids"], plan.meta["kinds"], latent_dtype(ctx.cfg))
         if plan.meta["targets"] == "store":  # in memory, a segment's kinds are known once it is encoded: finalize
             cache.write_index(plan.data["index"])
         ensure_prompt_embedding(ctx.cfg["backbone"], plan.root / lat.PROMPT)

@@ -121,3 +121,35 @@ def test_verify_catches_a_corrupted_chunk_and_disabled_finetune_needs_no_latents
     absent = load_config([a for a in args if not a.startswith("ray.")] + ["finetune=paper"])
     with pytest.raises(PipelineError, match=r"0 skeleton segment\(s\) of split 'train' in datasets \['egodex'\]"):
         FinetuneStage()._check_data(RunContext(absent), "joint")
+
+
+def test_in_memory_targets_are_the_stored_lossless_targets_and_provenance_names_the_path(encoded):
+    """encode.targets=render (the default) draws exactly the pixels render stores losslessly, needs
+    no render upstream, and its provenance says which path made the latents."""
+    from stages.common import hand_model_folder, segment_overlays
+    from stages.encode import EncodeStage
+
+    root, args, train, _, _ = encoded
+    plain = [a for a in args if not a.startswith("ray.")]
+    cfg = load_config(plain)
+    store = SegmentStore(root / "segments")
+    compared = 0
+    for sid in train:
+        grid, row = store.index()[sid]
+        drawn = segment_overlays(store, sid, grid, row, ["skeleton", "mesh"], str(hand_model_folder(cfg)), 0.6)
+        assert sorted(drawn) == sorted(art.read_done(root / "targets", sid)["info"]["kinds"])
+        for kind, frames in drawn.items():
+            np.testing.assert_array_equal(frames, SegmentStore(root / "targets" / kind).read_segment(grid, row))
+            compared += 1
+    assert compared == 2 * len(train)
+    meta = art.read_meta(root / "latents")
+    assert meta.provenance_inputs["targets"]["path"] == "render"
+    assert meta.extra["targets"] == "render"
+
+    stored = load_config(plain + ["encode.targets=store"])
+    stage = EncodeStage()
+    assert stage.upstream_for(RunContext(cfg)) == ("decode",)
+    assert stage.upstream_for(RunContext(stored)) == ("decode", "render")
+    plan = stage.plan(RunContext(stored))
+    assert plan.provenance_inputs["targets"] == art.read_meta(root / "targets").provenance
+    assert art.stable_hash(plan.provenance_inputs) != meta.provenance  # another path: another cache
