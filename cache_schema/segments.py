@@ -73,9 +73,10 @@ class SegmentStore:
 
     # ----------------------------------------------------------------- creation (driver only)
 
-    def create_arrays(self, grids: dict[str, int], codec: dict | None = None) -> None:
+    def create_arrays(self, grids: dict[str, int], codec: dict | None = None, shard_segments: int = 1) -> None:
         """Create (or reopen) one array per grid with `rows` segments, stored with `codec`
-        (cache_schema/codecs.py; lossless when None); idempotent."""
+        (cache_schema/codecs.py; lossless when None), `shard_segments` segments per shard file;
+        idempotent."""
         spec = codecs.normalize(codec)
         group = zarr.open_group(self.root / FRAMES, mode="a")
         for name, rows in grids.items():
@@ -86,6 +87,12 @@ class SegmentStore:
                     raise ArtifactError(
                         f"{self.root / FRAMES}/{name}: has shape {group[name].shape}, the plan needs {shape}; "
                         "rerun with force=true to rebuild"
+                    )
+                have = shard_rows(group[name])
+                if have != shard_segments:
+                    raise ArtifactError(
+                        f"{self.root / FRAMES}/{name}: holds {have} segment(s) per shard, the config asks for "
+                        f"{shard_segments} (decode.shard_segments); rebuild it with the same command and force=true"
                     )
                 stored = array_codec(group[name])
                 if stored != spec:
@@ -99,7 +106,7 @@ class SegmentStore:
                 shape=shape,
                 dtype="uint8",
                 chunks=(1, 1, h, w, 3),
-                shards=(1, t, h, w, 3),
+                shards=(shard_segments, t, h, w, 3),
                 fill_value=0,
                 **codecs.array_codecs(spec),
             )
@@ -119,6 +126,28 @@ class SegmentStore:
         if not codecs.is_lossless(array_codec(array)):
             frames = np.asarray(array[row])
         return frames_checksum(frames)
+
+    def write_segments(self, grid: str, segments: dict[int, np.ndarray]) -> list[str]:
+        """Write several segments `{row: [T, H, W, 3]}` of one item in one zarr write (rows
+        inside one shard: the shard file is written once); returns their checksums in row order,
+        of what a reader gets back."""
+        array = zarr.open_array(self.root / FRAMES / grid, mode="r+")
+        rows = sorted(segments)
+        if not rows:
+            return []
+        first, last = rows[0], rows[-1] + 1
+        block = np.zeros((last - first, *array.shape[1:]), dtype=np.uint8)  # holes stay fill: not stored
+        for row in rows:
+            if segments[row].shape != tuple(array.shape[1:]) or segments[row].dtype != np.uint8:
+                raise ValueError(
+                    f"segment for grid {grid} has shape {segments[row].shape} {segments[row].dtype}, "
+                    f"expected {tuple(array.shape[1:])} uint8"
+                )
+            block[row - first] = segments[row]
+        array[first:last] = block
+        if not codecs.is_lossless(array_codec(array)):
+            block = np.asarray(array[first:last])
+        return [frames_checksum(block[row - first]) for row in rows]
 
     def item_dir(self, item_file_stem: str) -> Path:
         return self.root / ITEMS_DIR / item_file_stem
@@ -209,6 +238,12 @@ def array_codec(array: zarr.Array) -> dict:
             config = codec.to_dict()["configuration"]
             return codecs.normalize({"name": config.pop("format"), **config})
     return codecs.normalize(codecs.LOSSLESS)
+
+
+def shard_rows(array: zarr.Array) -> int:
+    """Segments per shard file of a frame array (1 in stores made before shards were batched)."""
+    shards = getattr(array, "shards", None)
+    return int(shards[0]) if shards else 1
 
 
 def _inner_codecs(array: zarr.Array) -> list:

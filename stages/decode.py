@@ -62,6 +62,7 @@ class DecodeStage(ItemizedStage):
 
     def plan(self, ctx: RunContext) -> Plan:
         per_item = int(self.settings(ctx).get("max_segments_per_item", 64))
+        shard = shard_segments(self.settings(ctx), ctx.cfg["dataset"], per_item)
         parts = dataset_parts(ctx.cfg["dataset"])
         hand_model = None
         if any(part.get("needs_hand_model") for part in parts.values()):
@@ -78,8 +79,10 @@ class DecodeStage(ItemizedStage):
         codec = frames_codec(self.settings(ctx), ctx.cfg["dataset"])
         if not codecs.is_lossless(codec):  # absent when lossless: stores made before codecs stay valid
             provenance["codec"] = codec
+        if shard > 1:  # the row layout (rows aligned to shards, holes after short items); absent for 1
+            provenance["shard_segments"] = shard
         for name, ds in parts.items():
-            part_items, infos = self._plan_part(ctx, ds, root, grids, per_item)
+            part_items, infos = self._plan_part(ctx, ds, root, grids, per_item, shard)
             items += part_items
             provenance["parts"][name] = {
                 "source": ds["source"],
@@ -90,10 +93,17 @@ class DecodeStage(ItemizedStage):
             }
             if any(i.frame_offset for i in infos):  # it numbers start_frame and ids; absent where all are 0
                 provenance["parts"][name]["frame_offsets"] = {i.sequence: i.frame_offset for i in infos}
-        return Plan(root, layout.SEGMENTS, provenance, items, meta={"grids": grids, "codec": codec})
+        meta = {"grids": grids, "codec": codec, "shard_segments": shard}
+        return Plan(root, layout.SEGMENTS, provenance, items, meta=meta)
 
-    def _plan_part(self, ctx: RunContext, ds: dict, root: Path, grids: dict[str, int], per_item: int):
-        """Work items of one dataset (rows continue the shared per-grid counters)."""
+    def _plan_part(self, ctx: RunContext, ds: dict, root: Path, grids: dict[str, int], per_item: int, shard: int):
+        """Work items of one dataset (rows continue the shared per-grid counters).
+
+        With `shard` = k > 1 an item is one shard of k rows: a long sequence is cut into items of
+        k segments and consecutive short sequences of one grid are grouped into one item of at
+        most k segments (EgoDex's are 1-2 segments long). Each item's rows start at a multiple of
+        k, so no two items ever write the same shard; an item of fewer than k segments leaves
+        the rest of its shard unwritten (rows nobody indexes, no bytes on disk)."""
         num_frames = int(ds["segment"]["num_frames"])
         try:
             pre.check_segment_length(num_frames)
@@ -106,6 +116,32 @@ class DecodeStage(ItemizedStage):
         except SourceError as exc:
             raise PipelineError(str(exc)) from None
         items: list[WorkItem] = []
+        group: list[dict] = []  # members of the shard being filled (shard > 1)
+
+        def flush() -> None:
+            if not group:
+                return
+            grid = group[0]["grid"]
+            start = grids.get(grid, 0)
+            grids[grid] = start + shard
+            first = group[0]
+            item_id = (
+                f"{first['info']['dataset']}/{first['info']['sequence']}:{first['first_segment'] * num_frames:06d}"
+            )
+            if len(group) > 1:
+                item_id += f"..{group[-1]['info']['sequence']}"
+            rows, at = [], start
+            for m in group:
+                m["rows"] = list(range(at, at + m["count"]))
+                at += m["count"]
+                rows += m["rows"]
+            common = {k: v for k, v in first.items() if k not in ("info", "input_identity", "first_segment", "count")}
+            keep = ("info", "input_identity", "first_segment", "rows")
+            payload = dict(common, rows=rows, members=[{k: m[k] for k in keep} for m in group])
+            payload["input_identity"] = [m["input_identity"] for m in group]
+            items.append(WorkItem(item_id, payload))
+            group.clear()
+
         for info in infos:
             base = {
                 "dataset": ds,
@@ -130,6 +166,13 @@ class DecodeStage(ItemizedStage):
                 continue
             geo = pre.frame_geometry(info.width, info.height, height, pad)
             grid = seg.grid_name(num_frames, geo.padded_height, geo.padded_width)
+            if shard > 1:
+                for first in range(0, count, shard):
+                    n = min(count, first + shard) - first
+                    if group and (group[0]["grid"] != grid or sum(m["count"] for m in group) + n > shard):
+                        flush()
+                    group.append(dict(base, grid=grid, first_segment=first, count=n))
+                continue
             for first in range(0, count, per_item):
                 last = min(count, first + per_item)
                 rows = list(range(grids.get(grid, 0), grids.get(grid, 0) + last - first))
@@ -140,10 +183,11 @@ class DecodeStage(ItemizedStage):
                         dict(base, grid=grid, rows=rows, first_segment=first),
                     )
                 )
+        flush()
         return items, infos
 
     def prepare(self, ctx: RunContext, plan: Plan) -> None:
-        seg.SegmentStore(plan.root).create_arrays(plan.meta["grids"], plan.meta["codec"])
+        seg.SegmentStore(plan.root).create_arrays(plan.meta["grids"], plan.meta["codec"], plan.meta["shard_segments"])
 
     def fresh(self, plan: Plan, item: WorkItem, record: dict) -> bool:
         """Whether the item's input is the one its record was made from (replaced footage is redone)."""
@@ -157,6 +201,18 @@ class DecodeStage(ItemizedStage):
 
     def finalize(self, ctx: RunContext, plan: Plan, complete: list[WorkItem]) -> None:
         seg.SegmentStore(plan.root).finalize([_stem(it.item_id) for it in complete])
+
+
+def shard_segments(settings: dict, dataset_cfg: dict, per_item: int) -> int:
+    """`decode.shard_segments` (k), else the dataset's `storage.shard_segments`, else 1: how many
+    segments one shard file of frames.zarr holds (and one decode item at most)."""
+    value = settings.get("shard_segments")
+    if value is None:
+        value = ((dataset_cfg or {}).get("storage") or {}).get("shard_segments", 1)
+    value = int(value)
+    if value < 1:
+        raise PipelineError(f"decode.shard_segments={value} must be at least 1")
+    return value
 
 
 def frames_codec(settings: dict, dataset_cfg: dict) -> dict:
@@ -213,76 +269,93 @@ def item_checksum(store: seg.SegmentStore, item_id: str, info: dict) -> str:
 
 
 def decode_item(payload: dict) -> dict:
-    info = SequenceInfo(**payload["info"])
-    if info.problem:
-        raise SourceError(info.problem)
+    """One work item: a run of one sequence's segments, or (shard_segments > 1) one shard's worth of
+    consecutive sequences, written in one zarr write. Tables, then the completion record, last."""
+    batched = "members" in payload
+    members = payload["members"] if batched else [payload]
+    for m in members:
+        if m["info"]["problem"]:
+            raise SourceError(m["info"]["problem"])
     source = build_source(payload["dataset"])
     store = seg.SegmentStore(payload["root"])
     num_frames = payload["num_frames"]
-    rows = payload["rows"]
-    first_frame = payload["first_segment"] * num_frames
-    geo = pre.frame_geometry(info.width, info.height, payload["height"], payload["pad_multiple"])
-    k = pre.preprocess_intrinsics(source.intrinsics(info), geo)
-    where = info.extra.get("path", info.sequence)
-
     # One OpenCV thread per Ray CPU: parallelism comes from running items side by side.
     cv2.setNumThreads(max(1, int(payload.get("num_cpus", 1))))
 
-    # 1. Frames → one shard per segment.
-    written, checksums, buffer, frames_read = [], [], [], 0
-    for frame in source.read_frames(info, first_frame, first_frame + len(rows) * num_frames):
-        frames_read += 1
-        buffer.append(pre.preprocess_frame(frame, geo))
-        if len(buffer) == num_frames:
-            checksums.append(store.write_segment(payload["grid"], rows[len(written)], np.stack(buffer)))
-            written.append(first_frame + len(written) * num_frames)
-            buffer = []
-    if not written:
-        raise SourceError(
-            f"{where}: decoded {frames_read} frame(s) from frame {first_frame}, fewer than one segment of "
-            f"{num_frames} (the file is shorter than its header says: truncated or corrupt?); re-encode it"
-        )
-    warning = None
-    if len(written) < len(rows):
-        warning = (
-            f"{where}: file ended after {first_frame + frames_read} frames, header said {info.num_frames}; "
-            f"kept {len(written)} of {len(rows)} planned segment(s)"
-        )
+    ids, rows, checksums, cameras, hands, warnings = [], [], [], [], [], []
+    shard = {}  # row -> frames, written at the end in one write (batched items)
+    for m in members:
+        info = SequenceInfo(**m["info"])
+        geo = pre.frame_geometry(info.width, info.height, payload["height"], payload["pad_multiple"])
+        k = pre.preprocess_intrinsics(source.intrinsics(info), geo)
+        first_frame = m["first_segment"] * num_frames
+        planned = m["rows"]
+        written = []
+        # 1. Frames: one shard per segment, written as each segment completes (k = 1), or
+        # buffered for the item's one shard write (k > 1).
+        buffer, frames_read = [], 0
+        for frame in source.read_frames(info, first_frame, first_frame + len(planned) * num_frames):
+            frames_read += 1
+            buffer.append(pre.preprocess_frame(frame, geo))
+            if len(buffer) == num_frames:
+                row = planned[len(written)]
+                if batched:
+                    shard[row] = np.stack(buffer)
+                else:
+                    checksums.append(store.write_segment(payload["grid"], row, np.stack(buffer)))
+                written.append(first_frame + len(written) * num_frames)
+                buffer = []
+        where = info.extra.get("path", info.sequence)
+        if not written:
+            raise SourceError(
+                f"{where}: decoded {frames_read} frame(s) from frame {first_frame}, fewer than one segment of "
+                f"{num_frames} (the file is shorter than its header says: truncated or corrupt?); re-encode it"
+            )
+        if len(written) < len(planned):
+            warnings.append(
+                f"{where}: file ended after {first_frame + frames_read} frames, header said {info.num_frames}; "
+                f"kept {len(written)} of {len(planned)} planned segment(s)"
+            )
+        # 2. Table rows of the segments actually written, numbered in the dataset's own frames.
+        starts = [info.frame_offset + frame for frame in written]
+        member_ids = [seg.segment_id(info.dataset, info.sequence, start) for start in starts]
+        cameras += [
+            dict(
+                segment_id=sid,
+                dataset=info.dataset,
+                sequence=info.sequence,
+                start_frame=start,
+                num_frames=num_frames,
+                fps=info.fps,
+                width=geo.width,
+                height=geo.height,
+                fx=k.fx,
+                fy=k.fy,
+                cx=k.cx,
+                cy=k.cy,
+                split=info.split,
+            )
+            for sid, start in zip(member_ids, starts)
+        ]
+        hands.append(_hands_rows(source.read_hands(info), member_ids, written, num_frames))
+        ids += member_ids
+        rows += planned[: len(written)]
+    if batched:
+        checksums = store.write_segments(payload["grid"], shard)
 
-    # 2. Table rows of the segments actually written, numbered in the dataset's own frames.
-    starts = [info.frame_offset + frame for frame in written]
-    ids = [seg.segment_id(info.dataset, info.sequence, start) for start in starts]
-    cameras = tables.cameras_table(
-        dict(
-            segment_id=sid,
-            dataset=info.dataset,
-            sequence=info.sequence,
-            start_frame=start,
-            num_frames=num_frames,
-            fps=info.fps,
-            width=geo.width,
-            height=geo.height,
-            fx=k.fx,
-            fy=k.fy,
-            cx=k.cx,
-            cy=k.cy,
-            split=info.split,
-        )
-        for sid, start in zip(ids, starts)
-    )
-    hands = _hands_rows(source.read_hands(info), ids, written, num_frames)
     index = pa.Table.from_pydict(
-        {"segment_id": ids, "grid": [payload["grid"]] * len(ids), "row": rows[: len(ids)]}, schema=seg.INDEX_SCHEMA
+        {"segment_id": ids, "grid": [payload["grid"]] * len(ids), "row": rows}, schema=seg.INDEX_SCHEMA
     )
-    table_sum = store.write_item_tables(_stem(payload["item_id"]), cameras, hands, index)
+    hands_table = pa.concat_tables(hands) if len(hands) > 1 else hands[0]
+    table_sum = store.write_item_tables(_stem(payload["item_id"]), tables.cameras_table(cameras), hands_table, index)
 
     # 3. The completion record, last. Its checksum covers exactly what `item_checksum`
     # recomputes from disk on resume.
-    record = {"grid": payload["grid"], "rows": rows[: len(ids)], "segments": ids}
+    record = {"grid": payload["grid"], "rows": rows, "segments": ids}
     record["input_identity"] = payload.get("input_identity")
     checksum = art.stable_hash(checksums + [table_sum])
     record_done(payload, payload["root"], payload["item_id"], checksum, record)
-    return {"segments": len(ids), "frames": len(ids) * num_frames, "warning": warning}
+    return {"segments": len(ids), "frames": len(ids) * num_frames, "warning": "; ".join(warnings) or None}
 
 
 def _hands_rows(annotations, ids: list[str], starts: list[int], num_frames: int) -> pa.Table:

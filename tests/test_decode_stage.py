@@ -272,3 +272,41 @@ def test_replaced_footage_of_the_same_size_and_length_is_redone(tmp_path):
     assert last_run_record(tmp_path / "segments") == record
     assert run_cli(*decode_args(tmp_path, [inputs])).returncode == 0
     assert last_run_record(tmp_path / "segments")["ran"] == 0
+
+
+def segments_by_id(root: Path) -> dict[str, bytes]:
+    store = SegmentStore(root / "segments")
+    return {sid: store.read_segment(grid, row).tobytes() for sid, (grid, row) in store.index().items()}
+
+
+def test_batched_shards_read_back_equal_and_a_kill_inside_one_redoes_only_it(clips, tmp_path):
+    """decode.shard_segments=2: a.mp4's 2 segments are one item and one shard file; b.avi and
+    c_frames (one segment each) are grouped into another. A worker killed inside the second item loses only
+    it; the rerun gives the bytes of an uninterrupted run, and of the one-shard-per-segment layout."""
+    single, batched = tmp_path / "single", tmp_path / "batched"
+    assert run_cli(*decode_args(single, [clips])).returncode == 0
+    k2 = ["decode.shard_segments=2"]
+    died = run_cli(*decode_args(batched, [clips], *k2, "ray.max_retries=0", "+faults.crash_after_data='video/b:'"))
+    assert died.returncode == 1 and "video/b:000000..c_frames" in died.stderr, died.stderr
+    assert art.read_done(batched / "segments", "video/a:000000") is not None
+    resumed = run_cli(*decode_args(batched, [clips], *k2))
+    assert resumed.returncode == 0, resumed.stderr
+    assert [m["item"] for m in last_run_record(batched / "segments")["manifests"]] == ["video/b:000000..c_frames"]
+
+    assert segments_by_id(batched) == segments_by_id(single)  # every segment reads back the same
+    for name in ("cameras.parquet", "hands.parquet"):
+        assert (batched / "segments" / name).read_bytes() == (single / "segments" / name).read_bytes()
+    index = SegmentStore(batched / "segments").index()
+    assert index["video/a/000000"][1] == 0 and index["video/a/000009"][1] == 1  # shard 0 of its grid
+
+    # Files: one shard per segment before, one per item now (all three inputs share the 9x64x96 grid).
+    def shard_files(root: Path) -> list[Path]:
+        return [p for p in (root / "segments" / "frames.zarr").rglob("*") if p.is_file() and p.name != "zarr.json"]
+
+    assert len(shard_files(single)) == 4 and len(shard_files(batched)) == 2
+
+    # A store in the old layout (one shard per segment) is still read as it is; asked for another
+    # layout it is refused with the command that rebuilds it.
+    assert "complete" in run_cli("status", *decode_args(single, [clips])[2:]).stdout
+    other = run_cli(*decode_args(single, [clips], *k2))
+    assert other.returncode == 2 and "shard_segments: null -> 2" in other.stderr and "force=true" in other.stderr

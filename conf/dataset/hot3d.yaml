@@ -25,3 +25,13 @@ segment:
 preprocess:
   height: 480
   pad_multiple: 16
+# How the pixels and latents of this dataset are stored (cache_schema/codecs.py, docs/architecture.md
+# §2.4): JPEG q90 4:4:4 per frame is ~6.6x smaller than lossless at ~35 dB PSNR on real-size
+# segments, encodes ~150 and decodes ~190 frames/s per core (benchmarks/storage.py); float16 latents
+# halve the cache for a ~4e-6 relative change of the fine-tune loss. decode.codec / render.codec /
+# encode.dtype override these; `lossless` / float32 restore the exact stores.
+storage:
+  frames: {name: jpeg, quality: 90, subsampling: "444"}
+  targets: {name: jpeg, quality: 90, subsampling: "444"}
+  latents: float16
+  shard_segments: 8           # decode: 8 segments per frames.zarr shard file and work item (~0.6 GB buffered)

@@ -17,3 +17,10 @@ segment:
 preprocess:
   height: 128
   pad_multiple: 16
+# Stored pixels and latents: lossless frames and targets, float32 latents (the exact stores: tiny
+# clips, where bytes do not matter and tests compare pixels). For real-size footage pass
+# decode.codec={name:jpeg,quality:90} (see conf/dataset/arctic.yaml `storage`).
+storage:
+  frames: lossless
+  targets: lossless
+  latents: float32

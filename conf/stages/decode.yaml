@@ -5,3 +5,9 @@ max_segments_per_item: 64    # long videos are split into items of at most this 
 # default (conf/dataset/*.yaml), else e.g. {name: jpeg, quality: 90, subsampling: "444"},
 # {name: jpegxl, quality: 90, effort: 3} or lossless. Part of the store's provenance.
 codec: null
+# Segments per shard file of frames.zarr (k): 1 = one shard file per segment, one item per run of
+# at most max_segments_per_item segments of a sequence. k > 1: an item is one shard of at most k
+# segments (long sequences cut into k, consecutive short ones grouped), written in one zarr write
+# (the worker buffers k decoded segments: k x 78 MB at 480x672, lossless in memory whatever the
+# codec), so a run makes ~N/k frame files. null = the dataset's `storage.shard_segments`, else 1.
+shard_segments: null
