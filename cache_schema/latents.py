@@ -112,9 +112,12 @@ class LatentCache:
 
     # ----------------------------------------------------------------- driver side
 
-    def create_arrays(self, grids: dict[str, int], kinds: list[str], dtype: str = "float32") -> None:
+    def create_arrays(
+        self, grids: dict[str, int], kinds: list[str], dtype: str = "float32", shard_segments: int = 1
+    ) -> None:
         """Create (or reopen) control / kind arrays with `rows` segments per grid and the
-        one-row inactive array; idempotent."""
+        one-row inactive array; idempotent. With `shard_segments` = k > 1 the per-segment arrays
+        hold k segments per shard file (rows aligned with the segment store's shards)."""
         if dtype not in DTYPES:
             raise ValueError(f"latent dtype must be one of {DTYPES}, got {dtype!r}")
         unknown = sorted(set(kinds) - set(KINDS))
@@ -127,6 +130,13 @@ class LatentCache:
             for name, n in [(CONTROL, rows), (INACTIVE, 1)] + [(k, rows) for k in kinds]:
                 shape = (n, LATENT_CHANNELS, f, h, w)
                 stored = STORAGE_DTYPES[dtype]
+                per_shard = shard_segments if name != INACTIVE else 1
+                have = int(sub[name].shards[0]) if name in sub and sub[name].shards else 1
+                if name in sub and have != per_shard:
+                    raise ArtifactError(
+                        f"{self.root / LATENTS}/{grid}/{name}: holds {have} segment(s) per shard, the segment "
+                        f"store's layout needs {per_shard}; rerun stage=encode with force=true to rebuild it"
+                    )
                 if name in sub:
                     if tuple(sub[name].shape) != shape or str(sub[name].dtype) != stored:
                         raise ArtifactError(
@@ -139,6 +149,7 @@ class LatentCache:
                     shape=shape,
                     dtype=stored,
                     chunks=(1, LATENT_CHANNELS, f, h, w),
+                    shards=(per_shard, LATENT_CHANNELS, f, h, w) if per_shard > 1 else None,
                     fill_value=0,
                     attributes={"dtype": dtype},
                 )  # one chunk = one segment's latents: one object, one read
@@ -163,6 +174,25 @@ class LatentCache:
         array = np.ascontiguousarray(np.asarray(array).astype(target.dtype, copy=False))
         target[row] = array
         return array_checksum(array)
+
+    def write_rows(self, grid: str, name: str, rows: dict[int, np.ndarray]) -> dict[int, str]:
+        """Write several segments' latents `{row: [16, F, H, W]}` of one shard in one zarr write;
+        returns {row: checksum of what `read` gives back}."""
+        target = zarr.open_array(self.root / LATENTS / grid / name, mode="r+")
+        order = sorted(rows)
+        first, last = order[0], order[-1] + 1
+        bfloat16 = target.attrs.get("dtype") == "bfloat16"
+        block = np.zeros((last - first, *target.shape[1:]), dtype=target.dtype)  # holes: fill, not stored
+        for row in order:
+            if tuple(rows[row].shape) != tuple(target.shape[1:]):
+                raise ValueError(
+                    f"latent {name} for grid {grid} has shape {rows[row].shape}, expected {target.shape[1:]}"
+                )
+            value = np.asarray(rows[row], dtype=np.float32)
+            block[row - first] = to_bfloat16_bits(value) if bfloat16 else value.astype(target.dtype)
+        target[first:last] = block
+        decoded = from_bfloat16_bits(block) if bfloat16 else block
+        return {row: array_checksum(np.ascontiguousarray(decoded[row - first])) for row in order}
 
     # ----------------------------------------------------------------- readers
 

@@ -129,6 +129,9 @@ class EncodeStage(ItemizedStage):
                         {"segment_id": sid, "segment_grid": grid, "grid": latent_grid(grid), "row": row, "kinds": have},
                     )
                 )
+            shard = int(seg_meta.extra.get("shard_segments", 1))
+            if shard > 1:  # one item per shard of the segment store's rows: one latent shard file per array
+                items = group_by_shard(items, shard)
             for grid in sorted(used):
                 t, h, w = next(seg.parse_grid(g) for g in seg_meta.extra["grids"] if latent_grid(g) == grid)
                 items.append(
@@ -166,13 +169,18 @@ class EncodeStage(ItemizedStage):
             layout.LATENTS,
             provenance,
             items,
-            meta={"grids": grids, "kinds": kinds, "targets": source},
+            meta={
+                "grids": grids,
+                "kinds": kinds,
+                "targets": source,
+                "shard_segments": int(seg_meta.extra.get("shard_segments", 1)) if seg_meta else 1,
+            },
             data={"index": index, "hand_model": str(folder) if in_memory and folder else None},
         )
 
     def prepare(self, ctx: RunContext, plan: Plan) -> None:
         cache = lat.LatentCache(plan.root)
-        cache.create_arrays(plan.meta["grids"], plan.meta["kinds"], latent_dtype(ctx.cfg))
+        cache.create_arrays(plan.meta["grids"], plan.meta["kinds"], latent_dtype(ctx.cfg), plan.meta["shard_segments"])
         if plan.meta["targets"] == "store":  # in memory, a segment's kinds are known once it is encoded: finalize
             cache.write_index(plan.data["index"])
         ensure_prompt_embedding(ctx.cfg["backbone"], plan.root / lat.PROMPT)
@@ -201,20 +209,53 @@ class EncodeStage(ItemizedStage):
 
     def verify(self, plan: Plan, item: WorkItem, record: dict) -> bool:
         try:
-            kinds = (record.get("info") or {}).get("kinds", item.payload["kinds"])  # what the worker drew
-            return _checksum(lat.LatentCache(plan.root), dict(item.payload, kinds=kinds)) == record["checksum"]
+            cache, info = lat.LatentCache(plan.root), record.get("info") or {}
+            if "members" in item.payload:
+                drawn = info.get("segments", {})
+                sums = {
+                    m["segment_id"]: _checksum(cache, dict(m, kinds=drawn.get(m["segment_id"], [])))
+                    for m in item.payload["members"]
+                }
+                return art.stable_hash(sums) == record["checksum"]
+            kinds = info.get("kinds", item.payload["kinds"])  # what the worker drew
+            return _checksum(cache, dict(item.payload, kinds=kinds)) == record["checksum"]
         except Exception:
             return False
 
     def finalize(self, ctx: RunContext, plan: Plan, complete: list[WorkItem]) -> None:
         if plan.meta["targets"] == "store":
             return  # the index was written at prepare time from render's records
-        done = {it.item_id: (art.read_done(plan.root, it.item_id) or {}).get("info", {}) for it in complete}
+        drawn: dict[str, list] = {}  # segment -> kinds its complete record promises
+        for it in complete:
+            info = (art.read_done(plan.root, it.item_id) or {}).get("info", {})
+            if "members" in it.payload:
+                drawn.update(info.get("segments", {}))
+            elif not it.payload.get("inactive"):
+                drawn[it.item_id] = info.get("kinds", [])
         rows = []
         for row in plan.data["index"].to_pylist():
-            if row["segment_id"] in done:
-                rows.append(dict(row, kinds=[k for k in row["kinds"] if k in done[row["segment_id"]].get("kinds", [])]))
+            if row["segment_id"] in drawn:
+                rows.append(dict(row, kinds=[k for k in row["kinds"] if k in drawn[row["segment_id"]]]))
         lat.LatentCache(plan.root).write_index(pa.Table.from_pylist(rows, schema=lat.INDEX_SCHEMA))
+
+
+def group_by_shard(items: list[WorkItem], shard: int) -> list[WorkItem]:
+    """Segment items -> one item per (latent grid, shard of `shard` rows); the segment store's rows
+    are aligned to its shards (stages/decode.py), so the latent shards line up with them and no two
+    items share one."""
+    groups: dict[tuple[str, int], list[WorkItem]] = {}
+    for item in items:
+        groups.setdefault((item.payload["grid"], item.payload["row"] // shard), []).append(item)
+    out = []
+    for (grid, index), members in sorted(groups.items()):
+        payload = {
+            "grid": grid,
+            "segment_grid": members[0].payload["segment_grid"],
+            "kinds": sorted({k for m in members for k in m.payload["kinds"]}),
+            "members": [m.payload for m in members],
+        }
+        out.append(WorkItem(f"shard:{grid}:{index * shard:09d}", payload))
+    return out
 
 
 def _names(payload: dict) -> list[str]:
@@ -242,41 +283,69 @@ def setup_actor(payload: dict):
 
 
 def encode_item(encoder, payload: dict) -> dict:
-    """One segment's control + target latents (or one grid's inactive half); record last."""
+    """One segment's control + target latents (or one grid's inactive half, or one shard's
+    segments, written in one zarr write per array); record last."""
     cache = lat.LatentCache(payload["root"])
+    if "members" in payload:
+        return _encode_shard(encoder, cache, payload)
     grid, row = payload["grid"], payload["row"]
     if payload.get("inactive"):
         sums = {lat.INACTIVE: cache.write(grid, lat.INACTIVE, 0, encoder.inactive(*payload["shape"]))}
     else:
-        store = seg.SegmentStore(payload["segments_root"])
-        frames = store.read_segment(payload["segment_grid"], row)
-        sums = {lat.CONTROL: cache.write(grid, lat.CONTROL, row, encoder.latents(frames))}
-        if payload.get("targets", "store") == "render":
-            drawn = segment_overlays(
-                store,
-                payload["segment_id"],
-                payload["segment_grid"],
-                row,
-                payload["kinds"],
-                payload["hand_model"],
-                payload["alpha"],
-                frames=frames,
-            )
-        else:
-            drawn = {
-                kind: seg.SegmentStore(layout.target_kind(payload["targets_root"], kind)).read_segment(
-                    payload["segment_grid"], row
-                )
-                for kind in payload["kinds"]
-            }
-        for kind in payload["kinds"]:
-            if kind in drawn:
-                sums[kind] = cache.write(grid, kind, row, encoder.latents(drawn[kind]))
+        latents = _segment_latents(encoder, payload, row)
+        sums = {name: cache.write(grid, name, row, value) for name, value in latents.items()}
     kinds = [k for k in payload["kinds"] if k in sums]
     record_done(
         payload, payload["root"], payload["item_id"], art.stable_hash(sums), {"grid": grid, "row": row, "kinds": kinds}
     )
     return {"latents": sorted(sums)}
+
+
+def _encode_shard(encoder, cache: lat.LatentCache, payload: dict) -> dict:
+    by_name: dict[str, dict[int, object]] = {}
+    drawn = {}
+    for member in payload["members"]:
+        latents = _segment_latents(encoder, dict(payload, **member), member["row"])
+        drawn[member["segment_id"]] = [k for k in member["kinds"] if k in latents]
+        for name, value in latents.items():
+            by_name.setdefault(name, {})[member["row"]] = value
+    row_sums = {name: cache.write_rows(payload["grid"], name, values) for name, values in by_name.items()}
+    sums = {
+        m["segment_id"]: art.stable_hash({n: row_sums[n][m["row"]] for n in [lat.CONTROL, *drawn[m["segment_id"]]]})
+        for m in payload["members"]
+    }
+    info = {"grid": payload["grid"], "segments": drawn}
+    record_done(payload, payload["root"], payload["item_id"], art.stable_hash(sums), info)
+    return {"latents": sorted(by_name), "segments": len(sums)}
+
+
+def _segment_latents(encoder, payload: dict, row: int) -> dict:
+    """{control | kind: [16, F, H, W] float32} of one segment (the kinds its labels allow)."""
+    store = seg.SegmentStore(payload["segments_root"])
+    frames = store.read_segment(payload["segment_grid"], row)
+    out = {lat.CONTROL: encoder.latents(frames)}
+    if payload.get("targets", "store") == "render":
+        drawn = segment_overlays(
+            store,
+            payload["segment_id"],
+            payload["segment_grid"],
+            row,
+            payload["kinds"],
+            payload["hand_model"],
+            payload["alpha"],
+            frames=frames,
+        )
+    else:
+        drawn = {
+            kind: seg.SegmentStore(layout.target_kind(payload["targets_root"], kind)).read_segment(
+                payload["segment_grid"], row
+            )
+            for kind in payload["kinds"]
+        }
+    for kind in payload["kinds"]:
+        if kind in drawn:
+            out[kind] = encoder.latents(drawn[kind])
+    return out
 
 
 register(EncodeStage())

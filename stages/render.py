@@ -41,10 +41,15 @@ class RenderStage(ItemizedStage):
         encode = dict(ctx.cfg.get("encode") or {})
         return str(encode.get("targets", "render")) == "store" and finetune_enabled(ctx.cfg)
 
+    def _why(self, ctx: RunContext) -> str:
+        if not finetune_enabled(ctx.cfg):
+            return "finetune.enabled=false: nothing reads the targets"
+        return "encode.targets=render: encode draws the targets in memory"
+
     def status(self, ctx: RunContext) -> StageStatus:
         state = super().status(ctx)
         if state.state == "missing" and not self.needed_by_all(ctx):
-            return StageStatus("complete", detail="not needed (encode.targets=render); stage=render materialises them")
+            return StageStatus("complete", detail=f"not needed ({self._why(ctx)}); stage=render materialises them")
         return state
 
     def run(self, ctx: RunContext, runtime) -> int:

@@ -153,3 +153,40 @@ def test_in_memory_targets_are_the_stored_lossless_targets_and_provenance_names_
     plan = stage.plan(RunContext(stored))
     assert plan.provenance_inputs["targets"] == art.read_meta(root / "targets").provenance
     assert art.stable_hash(plan.provenance_inputs) != meta.provenance  # another path: another cache
+
+
+def test_shards_of_k_segments_give_the_same_latents_and_a_kill_redoes_only_its_shard(encoded, tmp_path):
+    """decode.shard_segments=2: encode items are shards of the segment store's rows, one zarr write
+    per array; a worker killed inside one is redone alone and every segment's latents equal the
+    one-shard-per-segment cache's."""
+    single_root, args, train, _, _ = encoded
+    root = tmp_path / "run"
+    k2 = [f"paths.root={root}", *SMALL, "decode.shard_segments=2"]
+    assert run_cli("run", "stage=decode", *k2).returncode == 0
+    plan_items = [a for a in k2 if not a.startswith("ray.")]
+    from stages.encode import EncodeStage
+
+    items = [i.item_id for i in EncodeStage().plan(RunContext(load_config(plan_items))).items]
+    shards = [i for i in items if i.startswith("shard:")]
+    assert shards and all(i.startswith("shard:2x4x6:") for i in shards)
+    victim = shards[-1]
+    died = run_cli("run", "stage=encode", "ray.max_retries=0", *k2, f"+faults.crash_after_data='{victim}'")
+    assert died.returncode == 1 and victim in died.stderr
+    assert run_cli("run", "stage=encode", *k2).returncode == 0
+    record = last_run_record(root / "latents")
+    assert victim in [m["item"] for m in record["manifests"]] and record["skipped"] >= 1
+
+    one, batched = lat.LatentCache(single_root / "latents"), lat.LatentCache(root / "latents")
+    rows_one = {r["segment_id"]: r for r in one.index().to_pylist()}
+    rows_k = {r["segment_id"]: r for r in batched.index().to_pylist()}
+    assert sorted(rows_k) == sorted(rows_one) == train
+    for sid in train:
+        assert rows_k[sid]["kinds"] == rows_one[sid]["kinds"]
+        for name in ("control", *rows_k[sid]["kinds"]):
+            np.testing.assert_array_equal(
+                batched.read(rows_k[sid]["grid"], name, rows_k[sid]["row"]),
+                one.read(rows_one[sid]["grid"], name, rows_one[sid]["row"]),
+            )
+    control = root / "latents" / lat.LATENTS / "2x4x6" / "control"
+    files = [p for p in control.rglob("*") if p.is_file() and p.name != "zarr.json"]
+    assert len(files) == len(shards)  # one file per shard, not one per segment

@@ -9,5 +9,6 @@ codec: null
 # at most max_segments_per_item segments of a sequence. k > 1: an item is one shard of at most k
 # segments (long sequences cut into k, consecutive short ones grouped), written in one zarr write
 # (the worker buffers k decoded segments: k x 78 MB at 480x672, lossless in memory whatever the
-# codec), so a run makes ~N/k frame files. null = the dataset's `storage.shard_segments`, else 1.
+# codec), so a run makes ~N/k frame files; encode follows it (one latent shard file per k
+# segments per array). null = the dataset's `storage.shard_segments`, else 1.
 shard_segments: null
