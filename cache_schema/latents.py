@@ -2,8 +2,9 @@
 
 ```
 latents/
-  artifact.json                 provenance: VAE identity, segment store + overlay targets provenance,
-                                kinds, splits, dtype
+  artifact.json                 provenance: VAE identity, segment store + overlay targets provenance
+                                (or, with encode.targets=render, the in-memory renderer's settings),
+                                kinds, splits, dtype (float32 | float16 | bfloat16, stored as uint16 bits)
   latents.zarr/{grid}/control   [N, 16, F_lat, H_lat, W_lat]  norm(E(input clip)): the reactive half of
                                 the VACE context (docs/conventions.md: mask all ones, the whole clip edited)
   latents.zarr/{grid}/{kind}    [N, 16, F_lat, H_lat, W_lat]  norm(E(overlay target)), kind = skeleton | mesh:
@@ -47,7 +48,24 @@ INACTIVE = "inactive"
 KINDS = OVERLAY_KINDS  # one latent array per overlay target kind
 LATENT_CHANNELS = 16  # Wan VAE z_dim
 MASK_CHANNELS = 64  # VACE mask: the 8x8 pixel cell of each latent, all "generate"
-DTYPES = ("float32", "float16")
+DTYPES = ("float32", "float16", "bfloat16")
+# zarr (and numpy) have no bfloat16: such a cache stores the upper 16 bits of each float32 as
+# uint16 (round to nearest even) and says so in its group attribute `dtype`; readers get float32,
+# which holds every bfloat16 value exactly.
+STORAGE_DTYPES = {"float32": "float32", "float16": "float16", "bfloat16": "uint16"}
+
+
+def to_bfloat16_bits(array: np.ndarray) -> np.ndarray:
+    """float32 -> bfloat16 bit patterns (uint16), rounded to nearest even (as torch rounds)."""
+    bits = np.ascontiguousarray(array, dtype=np.float32).view(np.uint32).astype(np.uint64)
+    rounded = (bits + 0x7FFF + ((bits >> 16) & 1)) >> 16
+    return rounded.astype(np.uint16)
+
+
+def from_bfloat16_bits(bits: np.ndarray) -> np.ndarray:
+    """bfloat16 bit patterns (uint16) -> float32, exactly."""
+    return (np.asarray(bits, dtype=np.uint16).astype(np.uint32) << 16).view(np.float32)
+
 
 INDEX_SCHEMA = pa.schema(
     [
@@ -94,9 +112,12 @@ class LatentCache:
 
     # ----------------------------------------------------------------- driver side
 
-    def create_arrays(self, grids: dict[str, int], kinds: list[str], dtype: str = "float32") -> None:
+    def create_arrays(
+        self, grids: dict[str, int], kinds: list[str], dtype: str = "float32", shard_segments: int = 1
+    ) -> None:
         """Create (or reopen) control / kind arrays with `rows` segments per grid and the
-        one-row inactive array; idempotent."""
+        one-row inactive array; idempotent. With `shard_segments` = k > 1 the per-segment arrays
+        hold k segments per shard file (rows aligned with the segment store's shards)."""
         if dtype not in DTYPES:
             raise ValueError(f"latent dtype must be one of {DTYPES}, got {dtype!r}")
         unknown = sorted(set(kinds) - set(KINDS))
@@ -108,15 +129,29 @@ class LatentCache:
             sub = group.require_group(grid)
             for name, n in [(CONTROL, rows), (INACTIVE, 1)] + [(k, rows) for k in kinds]:
                 shape = (n, LATENT_CHANNELS, f, h, w)
+                stored = STORAGE_DTYPES[dtype]
+                per_shard = shard_segments if name != INACTIVE else 1
+                have = int(sub[name].shards[0]) if name in sub and sub[name].shards else 1
+                if name in sub and have != per_shard:
+                    raise ArtifactError(
+                        f"{self.root / LATENTS}/{grid}/{name}: holds {have} segment(s) per shard, the segment "
+                        f"store's layout needs {per_shard}; rerun stage=encode with force=true to rebuild it"
+                    )
                 if name in sub:
-                    if tuple(sub[name].shape) != shape or str(sub[name].dtype) != dtype:
+                    if tuple(sub[name].shape) != shape or str(sub[name].dtype) != stored:
                         raise ArtifactError(
                             f"{self.root / LATENTS}/{grid}/{name}: has {sub[name].shape} "
                             f"{sub[name].dtype}, the plan needs {shape} {dtype}; rerun with force=true"
                         )
                     continue
                 sub.create_array(
-                    name, shape=shape, dtype=dtype, chunks=(1, LATENT_CHANNELS, f, h, w), fill_value=0
+                    name,
+                    shape=shape,
+                    dtype=stored,
+                    chunks=(1, LATENT_CHANNELS, f, h, w),
+                    shards=(per_shard, LATENT_CHANNELS, f, h, w) if per_shard > 1 else None,
+                    fill_value=0,
+                    attributes={"dtype": dtype},
                 )  # one chunk = one segment's latents: one object, one read
         group.attrs.update({"schema": SCHEMA, "version": VERSION, "dtype": dtype, "kinds": sorted(kinds)})
 
@@ -132,15 +167,41 @@ class LatentCache:
         target = zarr.open_array(self.root / LATENTS / grid / name, mode="r+")
         if tuple(array.shape) != tuple(target.shape[1:]):
             raise ValueError(f"latent {name} for grid {grid} has shape {array.shape}, expected {target.shape[1:]}")
+        if target.attrs.get("dtype") == "bfloat16":
+            bits = to_bfloat16_bits(np.asarray(array, dtype=np.float32))
+            target[row] = bits
+            return array_checksum(from_bfloat16_bits(bits))  # what `read` returns
         array = np.ascontiguousarray(np.asarray(array).astype(target.dtype, copy=False))
         target[row] = array
         return array_checksum(array)
 
+    def write_rows(self, grid: str, name: str, rows: dict[int, np.ndarray]) -> dict[int, str]:
+        """Write several segments' latents `{row: [16, F, H, W]}` of one shard in one zarr write;
+        returns {row: checksum of what `read` gives back}."""
+        target = zarr.open_array(self.root / LATENTS / grid / name, mode="r+")
+        order = sorted(rows)
+        first, last = order[0], order[-1] + 1
+        bfloat16 = target.attrs.get("dtype") == "bfloat16"
+        block = np.zeros((last - first, *target.shape[1:]), dtype=target.dtype)  # holes: fill, not stored
+        for row in order:
+            if tuple(rows[row].shape) != tuple(target.shape[1:]):
+                raise ValueError(
+                    f"latent {name} for grid {grid} has shape {rows[row].shape}, expected {target.shape[1:]}"
+                )
+            value = np.asarray(rows[row], dtype=np.float32)
+            block[row - first] = to_bfloat16_bits(value) if bfloat16 else value.astype(target.dtype)
+        target[first:last] = block
+        decoded = from_bfloat16_bits(block) if bfloat16 else block
+        return {row: array_checksum(np.ascontiguousarray(decoded[row - first])) for row in order}
+
     # ----------------------------------------------------------------- readers
 
     def read(self, grid: str, name: str, row: int) -> np.ndarray:
-        """One stored latent [16, F_lat, H_lat, W_lat] in the cache's dtype."""
-        return np.asarray(zarr.open_array(self.root / LATENTS / grid / name, mode="r")[row])
+        """One stored latent [16, F_lat, H_lat, W_lat] in the cache's dtype (float32 for bfloat16)."""
+        array = zarr.open_array(self.root / LATENTS / grid / name, mode="r")
+        if array.attrs.get("dtype") == "bfloat16":
+            return from_bfloat16_bits(np.asarray(array[row]))
+        return np.asarray(array[row])
 
     def read_context(self, grid: str, row: int) -> np.ndarray:
         """The segment's full VACE context [96, F_lat, H_lat, W_lat] float32."""

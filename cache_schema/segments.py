@@ -3,7 +3,8 @@
 ```
 segments/
   artifact.json           schema, provenance, and `extra.grids` {grid: {rows, T, H, W}}
-  frames.zarr/{grid}      uint8 [N, T, H_pad, W_pad, 3]; chunk = one frame, shard = one segment
+  frames.zarr/{grid}      uint8 [N, T, H_pad, W_pad, 3]; chunk = one frame, shard = one segment;
+                          codec lossless (zstd) or one JPEG / JPEG XL image per frame (codecs.py)
   items/<item>/           per work item: cameras.parquet, hands.parquet, index.parquet
   cameras.parquet         merged over complete items (docs/architecture.md §2.3)
   hands.parquet           ground truth, merged (may be empty)
@@ -28,7 +29,7 @@ import zarr
 
 from cache_schema.layout import SEGMENTS
 
-from . import tables
+from . import codecs, tables
 from .artifact import ArtifactError
 
 SCHEMA = SEGMENTS.name  # the artifact schema is cache_schema/layout.py's
@@ -72,8 +73,11 @@ class SegmentStore:
 
     # ----------------------------------------------------------------- creation (driver only)
 
-    def create_arrays(self, grids: dict[str, int]) -> None:
-        """Create (or reopen) one array per grid with `rows` segments; idempotent."""
+    def create_arrays(self, grids: dict[str, int], codec: dict | None = None, shard_segments: int = 1) -> None:
+        """Create (or reopen) one array per grid with `rows` segments, stored with `codec`
+        (cache_schema/codecs.py; lossless when None), `shard_segments` segments per shard file;
+        idempotent."""
+        spec = codecs.normalize(codec)
         group = zarr.open_group(self.root / FRAMES, mode="a")
         for name, rows in grids.items():
             t, h, w = parse_grid(name)
@@ -84,20 +88,34 @@ class SegmentStore:
                         f"{self.root / FRAMES}/{name}: has shape {group[name].shape}, the plan needs {shape}; "
                         "rerun with force=true to rebuild"
                     )
+                have = shard_rows(group[name])
+                if have != shard_segments:
+                    raise ArtifactError(
+                        f"{self.root / FRAMES}/{name}: holds {have} segment(s) per shard, the config asks for "
+                        f"{shard_segments} (decode.shard_segments); rebuild it with the same command and force=true"
+                    )
+                stored = array_codec(group[name])
+                if stored != spec:
+                    raise ArtifactError(
+                        f"{self.root / FRAMES}/{name}: is stored with codec {stored}, the config asks for {spec}; "
+                        "rerun with force=true to rebuild"
+                    )
                 continue
             group.create_array(
                 name,
                 shape=shape,
                 dtype="uint8",
                 chunks=(1, 1, h, w, 3),
-                shards=(1, t, h, w, 3),
+                shards=(shard_segments, t, h, w, 3),
                 fill_value=0,
+                **codecs.array_codecs(spec),
             )
 
     # ----------------------------------------------------------------- worker writes
 
     def write_segment(self, grid: str, row: int, frames: np.ndarray) -> str:
-        """Write one segment's frames `[T, H, W, 3]` uint8 into its shard; returns its checksum."""
+        """Write one segment's frames `[T, H, W, 3]` uint8 into its shard; returns the checksum of
+        what a reader gets back (with a lossy codec: the decoded frames, read back once)."""
         array = zarr.open_array(self.root / FRAMES / grid, mode="r+")
         expected = tuple(array.shape[1:])
         if frames.shape != expected or frames.dtype != np.uint8:
@@ -105,7 +123,31 @@ class SegmentStore:
                 f"segment for grid {grid} has shape {frames.shape} {frames.dtype}, expected {expected} uint8"
             )
         array[row] = frames
+        if not codecs.is_lossless(array_codec(array)):
+            frames = np.asarray(array[row])
         return frames_checksum(frames)
+
+    def write_segments(self, grid: str, segments: dict[int, np.ndarray]) -> list[str]:
+        """Write several segments `{row: [T, H, W, 3]}` of one item in one zarr write (rows
+        inside one shard: the shard file is written once); returns their checksums in row order,
+        of what a reader gets back."""
+        array = zarr.open_array(self.root / FRAMES / grid, mode="r+")
+        rows = sorted(segments)
+        if not rows:
+            return []
+        first, last = rows[0], rows[-1] + 1
+        block = np.zeros((last - first, *array.shape[1:]), dtype=np.uint8)  # holes stay fill: not stored
+        for row in rows:
+            if segments[row].shape != tuple(array.shape[1:]) or segments[row].dtype != np.uint8:
+                raise ValueError(
+                    f"segment for grid {grid} has shape {segments[row].shape} {segments[row].dtype}, "
+                    f"expected {tuple(array.shape[1:])} uint8"
+                )
+            block[row - first] = segments[row]
+        array[first:last] = block
+        if not codecs.is_lossless(array_codec(array)):
+            block = np.asarray(array[first:last])
+        return [frames_checksum(block[row - first]) for row in rows]
 
     def item_dir(self, item_file_stem: str) -> Path:
         return self.root / ITEMS_DIR / item_file_stem
@@ -150,6 +192,14 @@ class SegmentStore:
     def cameras(self) -> pa.Table:
         return tables.read_cameras(self.root / CAMERAS)
 
+    def camera(self, segment_id: str) -> dict:
+        """One segment's `cameras` row, reading only the row groups that can hold it."""
+        table = pq.read_table(self.root / CAMERAS, filters=[("segment_id", "=", segment_id)])
+        rows = tables.conform(table, tables.CAMERAS_SCHEMA, str(self.root / CAMERAS), "cameras").to_pylist()
+        if not rows:
+            raise KeyError(f"{self.root / CAMERAS}: no camera row for segment {segment_id!r}")
+        return rows[0]
+
     def hands(self) -> pa.Table:
         return tables.read_hands(self.root / HANDS, ground_truth=True)
 
@@ -166,6 +216,42 @@ class SegmentStore:
         return {
             s: (g, int(r)) for s, g, r in zip(*(table.column(c).to_pylist() for c in ("segment_id", "grid", "row")))
         }
+
+
+def overlay_hands(hands: pa.Table) -> list[tuple[int, str, np.ndarray, np.ndarray | None]]:
+    """A segment's `hands` rows as `vidihand.hands.render.overlay_targets` takes them:
+    [(frame, side, joints [21, 3], vertices [778, 3] or None)]."""
+    if not hands.num_rows:
+        return []
+    joints = tables.hand_array(hands, "joints3d")
+    vertices = tables.hand_array(hands, "vertices")
+    valid = np.asarray(hands.column("vertices").is_valid())
+    frames = hands.column("frame").to_pylist()
+    sides = hands.column("side").to_pylist()
+    return [(frames[i], sides[i], joints[i], vertices[i] if valid[i] else None) for i in range(hands.num_rows)]
+
+
+def array_codec(array: zarr.Array) -> dict:
+    """The codec setting (cache_schema/codecs.py) a frame array was created with."""
+    for codec in _inner_codecs(array):
+        if isinstance(codec, codecs.ImageCodec):
+            config = codec.to_dict()["configuration"]
+            return codecs.normalize({"name": config.pop("format"), **config})
+    return codecs.normalize(codecs.LOSSLESS)
+
+
+def shard_rows(array: zarr.Array) -> int:
+    """Segments per shard file of a frame array (1 in stores made before shards were batched)."""
+    shards = getattr(array, "shards", None)
+    return int(shards[0]) if shards else 1
+
+
+def _inner_codecs(array: zarr.Array) -> list:
+    out = []
+    for codec in getattr(array.metadata, "codecs", ()):
+        out.append(codec)
+        out.extend(getattr(codec, "codecs", ()))  # the sharding codec's inner pipeline
+    return out
 
 
 def table_checksum(*parts: pa.Table) -> str:
