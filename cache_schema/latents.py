@@ -214,5 +214,5 @@ class LatentCache:
         return pq.read_table(self.root / INDEX).cast(INDEX_SCHEMA)
 
     def chunk_path(self, grid: str, name: str, row: int) -> Path:
-        """The file holding one segment's latent (default zarr v3 chunk key encoding)."""
+        """The file holding one segment's latent (default zarr v3 chunk key encoding; the k = 1 layout)."""
         return self.root / LATENTS / grid / name / "c" / str(row) / "0" / "0" / "0" / "0"
