@@ -126,8 +126,8 @@ def test_the_codec_is_part_of_the_provenance_of_frames_and_targets(tmp_path):
     assert stable_hash(r0.provenance_inputs) != stable_hash(r1.provenance_inputs)
     # A dataset's storage default applies when the stage names none, and a stage setting wins.
     (d2, _), (d3, _) = (
-        plans("+dataset.storage.frames=jpeg"),
-        plans("+dataset.storage.frames=jpeg", "decode.codec=lossless"),
+        plans("dataset.storage.frames=jpeg"),
+        plans("dataset.storage.frames=jpeg", "decode.codec=lossless"),
     )
     assert d2.meta["codec"]["name"] == "jpeg" and d3.meta["codec"]["name"] == "lossless"
     from pipeline.stage import PipelineError
