@@ -90,6 +90,9 @@ def problems(cfg: dict) -> list[str]:
     present, value = _get(cfg, "extract.dtype")
     if present and value not in ("float16", "bfloat16", "float32"):  # vidihand/backbone/cast.py: CACHE_DTYPES
         found.append(f"extract.dtype={_show(value)} is not allowed; allowed: float16, bfloat16, float32")
+    present, value = _get(cfg, "decode.input_hash")
+    if present and value not in ("sample", "full"):
+        found.append(f"decode.input_hash={_show(value)} is not allowed; allowed: sample, full")
     present, value = _get(cfg, "decode.max_segments_per_item")
     if present:
         found.append(_int("decode.max_segments_per_item", value, 1))

@@ -142,11 +142,12 @@ class DecodeStage(ItemizedStage):
             items.append(WorkItem(item_id, payload))
             group.clear()
 
+        full_hash = self.settings(ctx).get("input_hash", "sample") == "full"
         for info in infos:
             base = {
                 "dataset": ds,
                 "info": dataclasses.asdict(info),
-                "input_identity": input_identity(info.extra.get("path")),
+                "input_identity": input_identity(info.extra.get("path"), full=full_hash),
                 "root": str(root),
                 "num_cpus": self.settings(ctx).get("num_cpus", 1),
                 "num_frames": num_frames,
@@ -224,22 +225,29 @@ def frames_codec(settings: dict, dataset_cfg: dict) -> dict:
 
 
 SAMPLE_BYTES = 1 << 20  # hashed from the start, the middle and the end of each input file
+FULL_HASH_BLOCK = 4 << 20
 
 
-def input_identity(path: str | None) -> str | None:
+def input_identity(path: str | None, full: bool = False) -> str | None:
     """What tells replaced footage of the same size and length apart: the size and mtime of the
     input file (of every file of a folder of frames) and a hash of a bounded sample (start, middle
-    and end; of the first and last file of a folder). None without a path."""
+    and end; of the first and last file of a folder) or, with `full` (`decode.input_hash=full`),
+    of every byte of every file. None without a path. The two never compare equal, so switching
+    `decode.input_hash` redoes each item once."""
     if not path:
         return None
     root = Path(path)
     try:
         files = sorted(p for p in root.iterdir() if p.is_file()) if root.is_dir() else [root]
-        h = hashlib.sha256()
+        h = hashlib.sha256(b"full\0" if full else b"")
         for file in files:
             stat = file.stat()
             h.update(f"{file.name}\0{stat.st_size}\0{stat.st_mtime_ns}\0".encode())
-            if file is files[0] or file is files[-1] or len(files) == 1:
+            if full:
+                with open(file, "rb") as fh:
+                    while block := fh.read(FULL_HASH_BLOCK):
+                        h.update(block)
+            elif file is files[0] or file is files[-1] or len(files) == 1:
                 with open(file, "rb") as fh:
                     for offset in sorted(
                         {0, max(0, stat.st_size // 2 - SAMPLE_BYTES // 2), max(0, stat.st_size - SAMPLE_BYTES)}

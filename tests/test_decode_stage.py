@@ -310,3 +310,21 @@ def test_batched_shards_read_back_equal_and_a_kill_inside_one_redoes_only_it(cli
     assert "complete" in run_cli("status", *decode_args(single, [clips])[2:]).stdout
     other = run_cli(*decode_args(single, [clips], *k2))
     assert other.returncode == 2 and "shard_segments: null -> 2" in other.stderr and "force=true" in other.stderr
+
+
+def test_a_full_input_hash_sees_a_change_the_bounded_sample_misses(tmp_path):
+    """decode.input_hash=full: footage changed outside the sampled 3 MiB (same size, same mtime) is
+    still told apart; the default sample cannot see it, and the two modes never compare equal."""
+    from stages.decode import input_identity
+
+    data = bytearray(np.random.default_rng(0).integers(0, 256, 8 << 20, dtype=np.uint8).tobytes())
+    a, b = tmp_path / "a.mp4", tmp_path / "b" / "a.mp4"
+    b.parent.mkdir()
+    a.write_bytes(bytes(data))
+    data[2 << 20] ^= 0xFF  # between the start and the middle sample
+    b.write_bytes(bytes(data))
+    for path in (a, b):
+        os.utime(path, ns=(1_700_000_000_000_000_000, 1_700_000_000_000_000_000))
+    assert input_identity(str(a)) == input_identity(str(b))
+    assert input_identity(str(a), full=True) != input_identity(str(b), full=True)
+    assert input_identity(str(a), full=True) != input_identity(str(a))
