@@ -19,12 +19,15 @@ preprocess:
   height: 480
   pad_multiple: 16
 # How the pixels and latents of this dataset are stored (cache_schema/codecs.py, docs/architecture.md
-# §2.4): JPEG q90 4:4:4 per frame is ~6.6x smaller than lossless at ~35 dB PSNR on real-size
-# segments, encodes ~150 and decodes ~190 frames/s per core (benchmarks/storage.py); float16 latents
-# halve the cache for a ~4e-6 relative change of the fine-tune loss. decode.codec / render.codec /
-# encode.dtype override these; `lossless` / float32 restore the exact stores.
+# §2.4). EgoDex is Stage 1a only (never feature-extracted) and is ~0.91 M segments, so its frames
+# take JPEG XL q80 (~3.8 MB per 480x864 segment, ~31.6 dB PSNR, ~25 frames/s per core each way),
+# which with float16 control + skeleton latents (~7.5 MB) and in-memory targets keeps Stage 1a at
+# ~11.3 MB per segment, under the 12 MB budget; JPEG q90 4:4:4 (~35 dB) would be ~21 MB
+# (benchmarks/storage.py). Measured with the tiny models on the CPU: re-measure the latent error
+# with the real VAE. decode.codec / render.codec / encode.dtype override these; `lossless` /
+# float32 restore the exact stores.
 storage:
-  frames: {name: jpeg, quality: 90, subsampling: "444"}
+  frames: {name: jpegxl, quality: 80, effort: 3}
   targets: {name: jpeg, quality: 90, subsampling: "444"}
   latents: float16
   shard_segments: 8           # decode: 8 segments per frames.zarr shard file and work item (~0.6 GB buffered)
