@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup demo test test-fast lint format bench clean
+.PHONY: setup demo demo-picture test test-fast lint format bench clean
 
 setup: $(STAMP)
 
@@ -20,6 +20,10 @@ $(STAMP): pyproject.toml
 # The embedded default: synthetic data, tiny models, every stage (README "The embedded default").
 demo: setup
 	$(PY) -m pipeline run
+
+# The README's picture: a frame of overlay.mp4 from `stage=infer` with the demo's bundle (docs/overlay_frame.py).
+demo-picture: demo
+	$(PY) docs/overlay_frame.py
 
 test: setup
 	$(PY) -m pytest -q

@@ -4,21 +4,25 @@
 
 Runs `stages.infer:infer_item` — the worker of `stage=infer`, so the same code path — on a
 generated clip with a random-init tiny Wan2.1-VACE (seeded) and a random-init tiny decoder, and
-reports its phases per frame: read, preprocess, features (VACE context + sampling to the tap),
-decoder, assembly, overlay (render + encode). Then, on the same windows, the extract-then-predict
+reports its phases per frame: read (PyAV decode), preprocess, VACE context (VAE-encoding each
+window's control video, timed inside the backbone), sampling to the tap (noise + denoising steps
+with early exit), features_copy (the fp16 cast), decoder, assembly, overlay render (mesh + skeleton
+drawing) and overlay encode (H.264 with PyAV). Then, on the same windows, the extract-then-predict
 path: features written to a `FeatureCache` (float16, as `extract` writes them), read back and
-decoded; the ratio is streaming / cached (features + decoder time on both sides).
+decoded; the ratio is streaming / cached (everything from the preprocessed frames to the decoder's
+outputs on both sides). `--repeats N` alternates the two paths N times and keeps each one's fastest
+run (the machine is shared: the minimum is the least disturbed).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import tempfile
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 
@@ -32,16 +36,67 @@ from vidihand.hands.synthetic import write_synthetic_mano
 from vidihand.sources import preprocess as pre
 
 TAP = "L15_s7"
+PHASES = (
+    "read",
+    "preprocess",
+    "vace_context",
+    "sampling",
+    "features_copy",
+    "decoder",
+    "assembly",
+    "overlay_render",
+    "overlay_encode",
+)
+STREAMED = ("vace_context", "sampling", "features_copy", "decoder")  # what the cached path also does
 
 
 def write_clip(path: Path, frames: int, width: int, height: int, fps: float = 30.0) -> None:
+    """A drifting smooth pattern as H.264 (what a phone writes), with PyAV."""
+    import av
+
     y, x = np.mgrid[0:height, 0:width].astype(np.float64)
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height))
-    for i in range(frames):
-        phase = 2 * np.pi * (x + 3 * i) / width
-        img = 127 + 100 * np.stack([np.sin(phase + c) * np.cos(2 * np.pi * y / height) for c in (0, 2, 4)], -1)
-        writer.write(img.astype(np.uint8))
-    writer.release()
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream("libx264", rate=int(fps))
+        stream.width, stream.height, stream.pix_fmt = width, height, "yuv420p"
+        for i in range(frames):
+            phase = 2 * np.pi * (x + 3 * i) / width
+            img = 127 + 100 * np.stack([np.sin(phase + c) * np.cos(2 * np.pi * y / height) for c in (0, 2, 4)], -1)
+            for packet in stream.encode(av.VideoFrame.from_ndarray(img.astype(np.uint8), format="rgb24")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+
+
+def extract_then_predict(backbone, decoder, prompt, clip: Path, args, bundle: dict, sampler: dict, cache_dir: Path):
+    """The cached path on the same windows: extract -> FeatureCache (fp16) -> read -> decoder. (extract s, predict s)"""
+    shutil.rmtree(cache_dir, ignore_errors=True)
+    clip_frames = inf.read_input(clip).frames
+    geo = pre.frame_geometry(args.width, args.height, args.height)
+    frames = np.stack([pre.preprocess_frame(f, geo) for f in clip_frames])
+    windows = inf.plan_windows(len(frames), args.window)
+    k = pre.preprocess_intrinsics(inf.hfov_intrinsics(args.width, args.height, 70.0), geo)
+    channels = backbone.transformer.config.num_attention_heads * backbone.transformer.config.attention_head_dim
+    cache = feat.FeatureCache(cache_dir)
+    grid = None
+    t0 = time.perf_counter()
+    for row, w in enumerate(windows):
+        acts = backbone.extract_segment(
+            inf.window_frames(frames, w), f"video/clip/{w.start:06d}", prompt, [bundle["tap"]], sampler=sampler
+        )
+        array = acts[bundle["tap"]].float().numpy().astype(np.float16)
+        if grid is None:
+            grid = feat.grid_name(*array.shape[1:])
+            cache.create_arrays({grid: len(windows)}, [bundle["tap"]], channels, "float16", "none")
+        cache.write(grid, bundle["tap"], row, array)
+    extract_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    kt = torch.tensor([[k.fx, k.fy, k.cx, k.cy]], dtype=torch.float32)
+    size = torch.tensor([[geo.width, geo.height]], dtype=torch.float32)
+    for row, _ in enumerate(windows):
+        x = torch.from_numpy(cache.read(grid, bundle["tap"], row).astype(np.float32))[None]
+        with torch.no_grad():
+            decoder(x, kt, args.window, image_size=size)
+    return extract_s, time.perf_counter() - t0, len(windows)
 
 
 def main() -> None:
@@ -52,6 +107,7 @@ def main() -> None:
     parser.add_argument("--width", type=int, default=224)
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -98,54 +154,36 @@ def main() -> None:
         "overlay": True,
         "keep_features": False,
     }
-    started = time.perf_counter()
-    infer_item(context, payload)
-    total = time.perf_counter() - started
-    summary = json.loads((work / "out" / "clip" / "summary.json").read_text())
-    phases = summary["seconds"]
-
-    # Extract-then-predict through a feature cache, on the same windows.
-    clip_frames = inf.read_input(clip).frames
-    geo = pre.frame_geometry(args.width, args.height, args.height)
-    frames = np.stack([pre.preprocess_frame(f, geo) for f in clip_frames])
-    windows = inf.plan_windows(len(frames), args.window)
-    k = pre.preprocess_intrinsics(inf.hfov_intrinsics(args.width, args.height, 70.0), geo)
-    cache = feat.FeatureCache(work / "cache")
-    grid = None
-    t0 = time.perf_counter()
-    for row, w in enumerate(windows):
-        acts = backbone.extract_segment(
-            inf.window_frames(frames, w), f"video/clip/{w.start:06d}", prompt, [bundle["tap"]], sampler=sampler
+    streamed, cached_runs, extracts = [], [], []
+    for _ in range(args.repeats):
+        shutil.rmtree(work / "out", ignore_errors=True)
+        started = time.perf_counter()
+        infer_item(context, payload)
+        total_s = time.perf_counter() - started
+        phases_s = json.loads((work / "out" / "clip" / "summary.json").read_text())["seconds"]
+        streamed.append((sum(phases_s[k] for k in STREAMED), total_s, phases_s))
+        extract_s, predict_s, num_windows = extract_then_predict(
+            backbone, decoder, prompt, clip, args, bundle, sampler, work / "cache"
         )
-        array = acts[bundle["tap"]].float().numpy().astype(np.float16)
-        if grid is None:
-            grid = feat.grid_name(*array.shape[1:])
-            cache.create_arrays({grid: len(windows)}, [bundle["tap"]], channels, "float16", "none")
-        cache.write(grid, bundle["tap"], row, array)
-    extract_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    kt = torch.tensor([[k.fx, k.fy, k.cx, k.cy]], dtype=torch.float32)
-    size = torch.tensor([[geo.width, geo.height]], dtype=torch.float32)
-    for row, _ in enumerate(windows):
-        x = torch.from_numpy(cache.read(grid, bundle["tap"], row).astype(np.float32))[None]
-        with torch.no_grad():
-            decoder(x, kt, args.window, image_size=size)
-    predict_s = time.perf_counter() - t0
-    streaming = phases["features"] + phases["decoder"]
-    cached = extract_s + predict_s
+        cached_runs.append(extract_s + predict_s)
+        extracts.append((extract_s, predict_s))
+    streaming, total, phases = min(streamed, key=lambda r: r[0])
+    cached = min(cached_runs)
 
     n = args.frames
     print(
         f"tiny backbone, CPU ({args.threads} thread(s)): {n} frames {args.width}x{args.height}, windows of "
-        f"{args.window} ({len(windows)} windows), {args.steps} steps, tap {bundle['tap']}"
+        f"{args.window} ({num_windows} windows), {args.steps} steps, tap {bundle['tap']}, best of {args.repeats}"
     )
-    print(f"{'phase':<12} {'s/frame':>10} {'share':>7}")
-    for name in ("read", "preprocess", "features", "decoder", "assembly", "overlay"):
-        print(f"{name:<12} {phases[name] / n:>10.5f} {phases[name] / total:>7.1%}")
-    print(f"{'total':<12} {total / n:>10.5f}   ({n / total:.2f} frames/s)")
+    print(f"| {'phase':<15} | {'s/frame':>10} | {'share':>7} |")
+    print(f"|{'-' * 17}|{'-' * 12}|{'-' * 9}|")
+    for name in PHASES:
+        print(f"| {name:<15} | {phases[name] / n:>10.5f} | {phases[name] / total:>7.1%} |")
+    print(f"| {'total':<15} | {total / n:>10.5f} | {n / total:>5.2f} frames/s |")
     print(
-        f"streaming (features+decoder) {streaming:.3f} s; extract->cache->predict {cached:.3f} s; "
-        f"ratio streaming/cached = {streaming / cached:.3f}"
+        f"streaming (context+sampling+copy+decoder) {streaming:.3f} s; extract->cache->predict {cached:.3f} s; "
+        f"ratio streaming/cached = {streaming / cached:.3f} (each run: streaming "
+        f"{[round(r[0], 3) for r in streamed]}, cached {[round(c, 3) for c in cached_runs]})"
     )
     if args.json:
         args.json.write_text(
@@ -154,9 +192,10 @@ def main() -> None:
                     "phases_s": phases,
                     "total_s": total,
                     "frames": n,
-                    "windows": len(windows),
+                    "windows": num_windows,
                     "streaming_s": streaming,
                     "cached_s": cached,
+                    "runs": {"streaming_s": [r[0] for r in streamed], "extract_predict_s": extracts},
                 },
                 indent=1,
             )

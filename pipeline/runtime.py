@@ -16,7 +16,7 @@ import socket
 import time
 import traceback
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, Protocol
 
 from tqdm import tqdm
 
@@ -129,8 +129,9 @@ class Runtime:
         num_cpus: float = 1,
         num_gpus: float = 0,
         max_retries: int | None = None,
+        progress: Progress | None = None,
     ) -> list[dict]:
-        """One Ray task per payload; returns manifests in completion order."""
+        """One Ray task per payload; returns manifests in completion order. `progress`: see `_drain`."""
         import ray
 
         self.start()
@@ -139,7 +140,7 @@ class Runtime:
             num_cpus=num_cpus, num_gpus=num_gpus, max_retries=retries, retry_exceptions=False
         )
         pending = {remote.remote(fn_path, p): p["item_id"] for p in payloads}
-        return self._drain(desc, pending, len(payloads))
+        return self._drain(desc, pending, len(payloads), progress=progress)
 
     # ----------------------------------------------------------------- actors
 
@@ -153,8 +154,9 @@ class Runtime:
         num_actors: int,
         num_cpus: float = 1,
         num_gpus: float = 0,
+        progress: Progress | None = None,
     ) -> list[dict]:
-        """A pool of `num_actors` actors, each built once, fed items as they free up."""
+        """A pool of `num_actors` actors, each built once, fed items as they free up. `progress`: see `_drain`."""
         import ray
 
         self.start()
@@ -186,7 +188,7 @@ class Runtime:
         for actor in actors:
             feed(actor)
         try:
-            return self._drain(desc, pending, len(payloads), on_done=on_done)
+            return self._drain(desc, pending, len(payloads), on_done=on_done, progress=progress)
         finally:
             for actor in actors:
                 ray.kill(actor)
@@ -222,12 +224,29 @@ class Runtime:
 
     # ----------------------------------------------------------------- progress
 
-    def _drain(self, desc: str, pending: dict, total: int, on_done: Callable | None = None) -> list[dict]:
-        """Wait for every ref, with one progress bar (done/total, rate, ETA) over all workers."""
+    def _drain(
+        self,
+        desc: str,
+        pending: dict,
+        total: int,
+        on_done: Callable | None = None,
+        progress: Progress | None = None,
+    ) -> list[dict]:
+        """Wait for every ref, with one progress bar (done/total, rate, ETA) over all workers.
+
+        The bar counts items, or, with `progress`, the units it counts (e.g. video frames): polled
+        here on the driver about once a second and after each finished item, so a stage whose
+        items are long shows work finished inside them without any message from the workers.
+        """
         import ray
 
         manifests: list[dict] = []
-        bar = tqdm(total=total, desc=desc, unit="item", dynamic_ncols=True, mininterval=0.5)
+        if progress is None:
+            bar = tqdm(total=total, desc=desc, unit="item", dynamic_ncols=True, mininterval=0.5)
+        else:
+            done = progress.poll()  # a resumed run's finished work: not part of the rate
+            bar = tqdm(total=progress.total, initial=done, desc=desc, unit=progress.unit, dynamic_ncols=True)
+            bar.set_postfix_str(f"0/{total} items", refresh=False)
         try:
             while pending:
                 ready, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)
@@ -245,9 +264,23 @@ class Runtime:
                             f"{str(exc).splitlines()[0] if str(exc) else ''}); rerun to retry",
                         }
                     manifests.append(manifest)
-                    bar.update(1)
+                    if progress is None:
+                        bar.update(1)
+                    else:
+                        bar.set_postfix_str(f"{len(manifests)}/{total} items", refresh=False)
                     if on_done is not None:
                         on_done(ref, died)
+                if progress is not None:
+                    bar.update(progress.poll() - bar.n)
         finally:
             bar.close()
         return manifests
+
+
+class Progress(Protocol):
+    """What `Runtime._drain` counts instead of items: `total` units, `poll()` → units finished so far."""
+
+    total: int
+    unit: str
+
+    def poll(self) -> int: ...

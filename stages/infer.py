@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import time
 from pathlib import Path
 
@@ -167,6 +168,71 @@ class InferStage(ItemizedStage):
         path = layout.infer_video(plan.root, item.item_id) / layout.INFER_HANDS
         return path.exists() and art.file_sha256(path) == record["checksum"]
 
+    def _execute(self, ctx: RunContext, plan: Plan, todo: list[WorkItem], runtime) -> list[dict]:
+        """As every itemized stage, but the bar counts frames (all videos'), advanced per finished window."""
+        window = int(plan.data["bundle"]["segment"]["num_frames"])
+        progress = FrameProgress(plan.root, {it.item_id: count_frames(Path(it.payload["path"])) for it in todo}, window)
+        return super()._execute(ctx, plan, todo, _WithProgress(runtime, progress))
+
+
+def count_frames(path: Path) -> int:
+    """Frames of an input as its header says (0 where it cannot be read: the worker names the problem)."""
+    from vidihand.sources.base import SourceError
+    from vidihand.sources.video import _images_in, probe_header
+
+    try:
+        return len(_images_in(path)) if path.is_dir() else probe_header(path, "re-encode it").count
+    except (SourceError, OSError):
+        return 0
+
+
+class FrameProgress:
+    """Frames of the videos whose windows are on disk (`windows/*.parquet`, each worth the frames it
+    keeps), polled on the driver: the workers send nothing, and a resumed run starts at what is done.
+    The totals come from the headers, so a file whose header overstates its length ends short of 100 %."""
+
+    unit = "frame"
+
+    def __init__(self, root: Path, frames: dict[str, int], window: int):
+        from vidihand.inference import plan_windows
+
+        self.root, self.total = Path(root), sum(frames.values())
+        self.kept = {  # video -> {window file name: frames it keeps}
+            video: {
+                layout.infer_window(root, video, w.start).name: w.keep_to - w.keep_from for w in plan_windows(n, window)
+            }
+            for video, n in frames.items()
+            if n > 0
+        }
+        self.done: dict[str, int] = {}  # video -> frames of its windows found so far
+        self.complete: set[str] = set()
+
+    def poll(self) -> int:
+        for video, kept in self.kept.items():
+            if video in self.complete:
+                continue
+            try:
+                names = {e.name for e in os.scandir(layout.infer_window(self.root, video, 0).parent)}
+            except FileNotFoundError:
+                continue
+            self.done[video] = sum(frames for name, frames in kept.items() if name in names)
+            if all(name in names for name in kept):
+                self.complete.add(video)
+        return sum(self.done.values())
+
+
+class _WithProgress:
+    """The runtime, with `progress` handed to its actor pool (ItemizedStage._execute left as it is)."""
+
+    def __init__(self, runtime, progress: FrameProgress):
+        self._runtime, self._progress = runtime, progress
+
+    def __getattr__(self, name):
+        return getattr(self._runtime, name)
+
+    def map_actors(self, *args, **kwargs):
+        return self._runtime.map_actors(*args, progress=self._progress, **kwargs)
+
 
 # --------------------------------------------------------------------------- actor side
 
@@ -203,7 +269,11 @@ def infer_item(context: dict, payload: dict) -> dict:
     from vidihand.sources import preprocess as pre
 
     bundle = context["bundle"]
-    seconds = {"read": 0.0, "preprocess": 0.0, "features": 0.0, "decoder": 0.0, "assembly": 0.0}
+    # Phases (s): the VACE context (VAE-encoding each window's control video) and the sampling to the
+    # tap are timed inside the backbone; features_copy is the fp16 cast (and the keep_features write).
+    seconds = dict.fromkeys(
+        ("read", "preprocess", "vace_context", "sampling", "features_copy", "decoder", "assembly"), 0.0
+    )
     t0 = time.perf_counter()
     path, video, root = Path(payload["path"]), payload["video"], payload["root"]
     clip = inf.read_input(path, payload["frames_fps"])
@@ -245,6 +315,8 @@ def infer_item(context: dict, payload: dict) -> dict:
         "path": str(path),
         "kind": clip.kind,
         "fps": clip.fps,
+        "variable_frame_rate": clip.variable_rate,
+        "rotation_deg": 90 * clip.rotation,
         "width": width,
         "height": height,
         "num_frames": n,
@@ -258,13 +330,19 @@ def infer_item(context: dict, payload: dict) -> dict:
     out = layout.infer_video(root, video)
     tables.write_table(hands, out / layout.INFER_HANDS)
     seconds["assembly"] = time.perf_counter() - t0
-    codec = None
+    overlay = None
     if payload["overlay"]:
-        codec = _write_overlay(context, clip, hands, k, payload["score_threshold"], out / layout.INFER_OVERLAY, seconds)
+        overlay = _write_overlay(
+            context, clip, hands, k, payload["score_threshold"], out / layout.INFER_OVERLAY, seconds
+        )
     score = np.asarray(hands.column("score"), dtype=np.float64)
     sides = hands.column("side").to_pylist()
     summary = {
-        **{k2: meta[k2] for k2 in ("video", "path", "fps", "width", "height", "intrinsics", "intrinsics_source")},
+        **{
+            k2: meta[k2]
+            for k2 in ("video", "path", "fps", "variable_frame_rate", "rotation_deg", "width", "height")
+            + ("intrinsics", "intrinsics_source")
+        },
         "frames": n,
         "windows": len(windows),
         "window_length": int(bundle["segment"]["num_frames"]),
@@ -275,7 +353,8 @@ def infer_item(context: dict, payload: dict) -> dict:
             for side in ("left", "right")
         },
         "seconds": {k2: round(v, 4) for k2, v in seconds.items()},
-        "overlay_codec": codec,
+        "overlay_codec": overlay and overlay["codec"],
+        "overlay_size": overlay and overlay["size"],
         "bundle_sha256": context["bundle_sha256"],
     }
     art.atomic_write_text(out / layout.INFER_SUMMARY, json.dumps(summary, indent=1, sort_keys=True))
@@ -283,8 +362,8 @@ def infer_item(context: dict, payload: dict) -> dict:
     warnings = []
     if k_source == "default":
         warnings.append(f"no intrinsics given; assumed a {inf.DEFAULT_HFOV_DEG:.0f}-degree horizontal field of view")
-    if codec not in (None, "h264"):
-        warnings.append(f"no H.264 encoder in this OpenCV build: {layout.INFER_OVERLAY} is {codec}")
+    if overlay and overlay["codec"] != "h264":
+        warnings.append(f"no libx264 in this PyAV build: {layout.INFER_OVERLAY} is {overlay['codec']}, not H.264")
     warning = "; ".join(warnings) or None
     return {"frames": n, "windows": len(windows), "warning": warning}
 
@@ -295,16 +374,18 @@ def _predict_window(context, frames, w, video, k_pad, geo, seconds, keep: Path |
     import torch
 
     bundle = context["bundle"]
-    t0 = time.perf_counter()
     sampler = {k: v for k, v in bundle["sampler"].items() if k != "schedule"}
     sid = seg.segment_id("video", video, w.start)  # the id decode gives this window: the same noise seed
-    activations = context["backbone"].extract_segment(frames, sid, context["prompt"], [bundle["tap"]], sampler=sampler)
+    activations = context["backbone"].extract_segment(
+        frames, sid, context["prompt"], [bundle["tap"]], sampler=sampler, timings=seconds
+    )
+    t0 = time.perf_counter()
     # As the cache stores them (then read back as float32): streamed and cached features decode alike.
     array = activations[bundle["tap"]].float().numpy().astype(np.dtype(bundle.get("features_dtype") or "float32"))
     if keep is not None:
         keep.parent.mkdir(parents=True, exist_ok=True)
         np.save(keep, array)
-    seconds["features"] += time.perf_counter() - t0
+    seconds["features_copy"] += time.perf_counter() - t0
     t0 = time.perf_counter()
     device = context["device"]
     x = torch.from_numpy(array.astype(np.float32))[None].to(device)
@@ -330,14 +411,12 @@ def _predict_window(context, frames, w, video, k_pad, geo, seconds, keep: Path |
     return tables.hands_table(**rows)
 
 
-def _write_overlay(context, clip, hands: pa.Table, k, threshold: float, path: Path, seconds: dict) -> str:
-    """overlay.mp4: the original frames at the original fps and size, with the hands scoring above
-    the threshold drawn (mesh and skeleton, one colour per side). Returns the codec used."""
-    import cv2
-
+def _write_overlay(context, clip, hands: pa.Table, k, threshold: float, path: Path, seconds: dict) -> dict:
+    """overlay.mp4: the original frames at their original times and size, with the hands scoring
+    above the threshold drawn (mesh and skeleton, one colour per side). Returns the codec and the
+    written size (odd sizes gain a pixel: `OverlayWriter`)."""
     from vidihand import inference as inf
 
-    t0 = time.perf_counter()
     frame_idx = np.asarray(hands.column("frame"), dtype=np.int64)
     score = np.asarray(hands.column("score"), dtype=np.float64)
     sides = hands.column("side").to_pylist()
@@ -346,15 +425,23 @@ def _write_overlay(context, clip, hands: pa.Table, k, threshold: float, path: Pa
     for i in np.flatnonzero(score > threshold):
         shown.setdefault(int(frame_idx[i]), []).append((sides[i], vertices[i], joints[i]))
     n, height, width = clip.frames.shape[:3]
-    writer, codec = inf.open_overlay_writer(path, clip.fps, width, height)
+    render = encode = 0.0
+    writer = inf.OverlayWriter(path, clip.fps, width, height)
     try:
         for i in range(n):
+            t0 = time.perf_counter()
             drawn = inf.overlay_frame(clip.frames[i], shown.get(i, []), context["faces"], k)
-            writer.write(cv2.cvtColor(drawn, cv2.COLOR_RGB2BGR))
-    finally:
-        writer.release()
-    seconds["overlay"] = time.perf_counter() - t0
-    return codec
+            t1 = time.perf_counter()
+            writer.write(drawn, float(clip.times[i]))
+            render, encode = render + t1 - t0, encode + time.perf_counter() - t1
+    except BaseException:
+        writer.close(keep=False)
+        raise
+    t1 = time.perf_counter()
+    writer.close()
+    encode += time.perf_counter() - t1
+    seconds["overlay_render"], seconds["overlay_encode"] = render, encode
+    return {"codec": writer.name, "size": list(writer.size)}
 
 
 def _fixed(values: np.ndarray, length: int) -> pa.Array:

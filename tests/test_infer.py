@@ -4,7 +4,14 @@ on a small synthetic run (tiny backbone, tiny decoder trained for a few steps)."
 from __future__ import annotations
 
 import json
+import os
+import re
 import shutil
+import signal
+import subprocess
+import sys
+import time
+from fractions import Fraction
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -87,6 +94,23 @@ def test_windows_cover_every_frame_once():
     assert padded.shape == (17, 2, 2, 3) and (padded[5:] == 4).all() and (padded[:5] == frames).all()
 
 
+def test_frame_progress_counts_the_frames_of_finished_windows(tmp_path):
+    from stages.infer import FrameProgress
+
+    progress = FrameProgress(tmp_path, {"a": 40, "b": 5, "broken": 0}, 9)
+    assert progress.total == 45 and progress.poll() == 0
+    windows = tmp_path / "a" / "windows"
+    windows.mkdir(parents=True)
+    (windows / "0000000.parquet").write_bytes(b"")
+    (windows / "0000000.features.npy").write_bytes(b"")  # kept features are not windows
+    assert progress.poll() == 9
+    for start in (9, 18, 27, 31):  # the last window keeps 4 frames (36..39)
+        (windows / f"{start:07d}.parquet").write_bytes(b"")
+    (tmp_path / "b" / "windows").mkdir(parents=True)
+    (tmp_path / "b" / "windows" / "0000000.parquet").write_bytes(b"")
+    assert progress.poll() == 45 and progress.complete == {"a", "b"}
+
+
 def test_intrinsics_are_resolved_in_order(tmp_path):
     from vidihand.inference import DEFAULT_HFOV_DEG, resolve_intrinsics
 
@@ -106,15 +130,77 @@ def test_intrinsics_are_resolved_in_order(tmp_path):
         resolve_intrinsics(video, 640, 480)
 
 
+def write_clip(path, frames, fps=20.0, times=None, rotation=0):
+    """An H.264 mp4 of RGB `frames` written with PyAV: at `fps`, or at `times` (seconds, any
+    spacing: a variable frame rate) on a 1/1000 s grid; `rotation` sets the display matrix
+    (counter-clockwise degrees, as a phone writes it)."""
+    import av
+
+    base = Fraction(1, 1000)
+    times = np.arange(len(frames)) / fps if times is None else np.asarray(times)
+    container = av.open(str(path), "w")
+    stream = container.add_stream("libx264", rate=Fraction(fps).limit_denominator(1000))
+    stream.height, stream.width = frames[0].shape[:2]
+    stream.pix_fmt, stream.time_base, stream.codec_context.time_base = "yuv420p", base, base
+    stream.codec_context.options = {"crf": "10"}
+    if rotation:
+        stream.set_display_rotation(rotation)
+    for frame, t in zip(frames, times):
+        out = av.VideoFrame.from_ndarray(frame, format="rgb24")
+        out.pts, out.time_base = int(round(t / base)), base
+        for packet in stream.encode(out):
+            container.mux(packet)
+    for packet in stream.encode():
+        container.mux(packet)
+    container.close()
+
+
+def write_audio_only(path):
+    """An mp4 holding one AAC stream and no video."""
+    import av
+
+    container = av.open(str(path), "w")
+    stream = container.add_stream("aac", rate=16000)
+    for i in range(8):
+        frame = av.AudioFrame.from_ndarray(np.zeros((1, 1024), np.float32), format="fltp", layout="mono")
+        frame.sample_rate, frame.pts = 16000, i * 1024
+        for packet in stream.encode(frame):
+            container.mux(packet)
+    for packet in stream.encode():
+        container.mux(packet)
+    container.close()
+
+
+def read_video(path):
+    """What a player sees: codec, pixel format, average rate, frame times (from the first) and RGB frames."""
+    import av
+
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        info = {"codec": stream.codec_context.name, "pix_fmt": stream.codec_context.pix_fmt}
+        info["fps"], info["rotation"] = float(stream.average_rate), []
+        frames, times = [], []
+        for frame in container.decode(stream):
+            frames.append(frame.to_ndarray(format="rgb24").astype(np.int16))
+            times.append(float(frame.time))
+            info["rotation"].append(frame.rotation)
+    return info, np.asarray(times) - times[0], np.stack(frames)
+
+
 def test_bad_inputs_are_named(tmp_path):
     from vidihand.inference import read_input
 
     (tmp_path / "notes.txt").write_text("hello")
     with pytest.raises(SourceError, match="notes.txt: unsupported extension"):
         read_input(tmp_path / "notes.txt")
-    (tmp_path / "cut.mp4").write_bytes(b"\x00\x00\x00\x18ftypmp42" + bytes(64))
-    with pytest.raises(SourceError, match="cut.mp4: "):
+    write_clip(tmp_path / "whole.mp4", moving_frames(30, 64, 48))
+    blob = (tmp_path / "whole.mp4").read_bytes()
+    (tmp_path / "cut.mp4").write_bytes(blob[: len(blob) // 2])  # a real mp4 cut in half
+    with pytest.raises(SourceError, match="cut.mp4: cannot be opened as a video"):
         read_input(tmp_path / "cut.mp4")
+    write_audio_only(tmp_path / "voice.mp4")
+    with pytest.raises(SourceError, match=r"voice.mp4: has no video stream \(an audio-only container\? streams: audio"):
+        read_input(tmp_path / "voice.mp4")
     (tmp_path / "empty").mkdir()
     with pytest.raises(SourceError, match="empty: a folder without"):
         read_input(tmp_path / "empty")
@@ -122,14 +208,34 @@ def test_bad_inputs_are_named(tmp_path):
         read_input(tmp_path / "gone.mp4")
 
 
-def write_clip(path, frames, fps=20.0):
-    import cv2
+def test_container_timestamps_and_rotation_are_honoured(tmp_path):
+    """A variable-frame-rate clip keeps its timestamps; a clip whose display matrix says 90 degrees
+    comes out turned (upright), in `infer` and in `dataset=video` alike (one decoder)."""
+    from vidihand.inference import read_input
+    from vidihand.sources.video import VideoSource, probe_header
 
-    h, w = frames[0].shape[:2]
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
-    for f in frames:
-        writer.write(f)
-    writer.release()
+    times = [0.0, 0.04, 0.1, 0.11, 0.3, 0.31, 0.32, 0.5, 0.7, 0.75]
+    frames = moving_frames(10, 64, 48)
+    write_clip(tmp_path / "vfr.mp4", frames, times=times)
+    clip = read_input(tmp_path / "vfr.mp4")
+    assert np.allclose(clip.times, times, atol=1e-6) and clip.variable_rate and clip.rotation == 0
+    _, coded_times, _ = read_video(tmp_path / "vfr.mp4")
+    assert np.array_equal(clip.times, coded_times)  # exactly the container's pts
+    for rotation, turns in ((90, 1), (-90, 3), (180, 2)):
+        write_clip(tmp_path / "phone.mp4", frames, rotation=rotation)
+        header = probe_header(tmp_path / "phone.mp4", "re-encode it")
+        clip = read_input(tmp_path / "phone.mp4")
+        upright = np.rot90(np.stack(frames), turns, axes=(1, 2))
+        assert header.rotation == clip.rotation == turns and clip.frames.shape == upright.shape
+        assert (header.width, header.height) == (upright.shape[2], upright.shape[1])
+        error = np.abs(clip.frames.astype(int) - upright).mean()  # the written frames, turned (4:2:0 chroma loss)
+        wrong = np.abs(clip.frames.astype(int) - np.rot90(np.stack(frames), turns + 2, axes=(1, 2))).mean()
+        assert error < 4.0 and wrong > 5 * error, (error, wrong)
+        assert np.allclose(clip.times, np.arange(10) / 20.0) and not clip.variable_rate
+        source = VideoSource([str(tmp_path / "phone.mp4")], hfov_deg=70)
+        (info,) = source.sequences()
+        assert (info.width, info.height, info.num_frames) == (header.width, header.height, 10)
+        assert np.array_equal(np.stack(list(source.read_frames(info))), clip.frames)
 
 
 def moving_frames(n, w, h, seed=0):
@@ -156,6 +262,14 @@ def inferred(trained, tmp_path_factory):
     for i, f in enumerate(moving_frames(9, 48, 80, seed=2)):
         cv2.imwrite(str(portrait / f"{i:03d}.png"), f)
     (clips / "broken.mp4").write_bytes(b"not a video at all")
+    vfr = [0.0, 0.05, 0.08, 0.2, 0.21, 0.22, 0.4, 0.45, 0.5, 0.52, 0.7]  # 11 frames, uneven
+    write_clip(clips / "vfr.mp4", moving_frames(11, 64, 48, seed=4), times=vfr)
+    write_clip(clips / "phone.mp4", moving_frames(9, 96, 64, seed=5), rotation=-90)  # shown as 64 wide, 96 high
+    write_audio_only(clips / "voice.mp4")
+    write_clip(clips / "whole.mp4", moving_frames(30, 64, 48))
+    blob = (clips / "whole.mp4").read_bytes()
+    (clips / "cut.mp4").write_bytes(blob[: len(blob) // 2])
+    (clips / "whole.mp4").unlink()
     mixed = clips / "mixed"
     mixed.mkdir()
     cv2.imwrite(str(mixed / "000.png"), moving_frames(1, 48, 80)[0])
@@ -172,6 +286,15 @@ def test_infer_predicts_every_frame_of_every_video(inferred):
     assert result.returncode == 1, result.stdout + result.stderr[-3000:]  # two bad inputs, the rest complete
     assert "broken: " in result.stderr and "cannot be opened as a video" in result.stderr
     assert "mixed: " in result.stderr and "all frames of a folder must share one size" in result.stderr
+    assert "voice: " in result.stderr and "has no video stream (an audio-only container?" in result.stderr
+    assert "cut: " in result.stderr and "cut.mp4: cannot be opened as a video" in result.stderr
+    done = {json.loads(r.read_text())["item"] for r in (out / "done").glob("*.json")}
+    assert done == {"long", "short", "portrait", "vfr", "phone"}
+    # One bar over the frames of every input (headers: 40 + 5 + 9 + 11 + 9 + the 2 of `mixed`), with
+    # an ETA; the frames of the videos that completed are counted.
+    rate = r"[\d.?]+ *(?:frame/s|s/frame)"
+    bars = re.findall(r"infer: +\d+%\|[^|]*\| (\d+)/(\d+) \[[\d:]+<[\d:?]+, +" + rate, result.stderr)
+    assert bars and bars[-1] == ("74", "76"), result.stderr[-2000:]
     hands = pq.read_table(out / "long" / "hands.parquet")
     frames = hands.column("frame").to_pylist()
     assert sorted(frames) == sorted(list(range(40)) * 2)  # every frame, both slots, once
@@ -183,10 +306,16 @@ def test_infer_predicts_every_frame_of_every_video(inferred):
     assert meta["intrinsics_source"] == "default" and meta["width"] == 96 and meta["fps"] == pytest.approx(20.0)
     summary = json.loads((out / "long" / "summary.json").read_text())
     assert summary["frames"] == 40 and summary["windows"] == 5 and set(summary["hand_fraction"]) == {"left", "right"}
-    assert set(summary["seconds"]) >= {"read", "features", "decoder", "assembly"}
+    assert set(summary["seconds"]) >= {"read", "vace_context", "sampling", "decoder", "assembly"}
     portrait = pq.read_table(out / "portrait" / "hands.parquet")  # a 3-wide grid the decoder never saw
     assert sorted(portrait.column("frame").to_pylist()) == sorted(list(range(9)) * 2)
     assert np.isfinite(np.asarray(portrait.column("transl").combine_chunks().flatten())).all()
+    vfr = pq.read_table(out / "vfr" / "hands.parquet")
+    assert np.allclose(np.asarray(vfr.column("time_s"))[::2], read_video(clips / "vfr.mp4")[1], atol=1e-9)
+    assert json.loads(vfr.schema.metadata[b"vidihand"])["variable_frame_rate"] is True
+    phone = json.loads(pq.read_table(out / "phone" / "hands.parquet").schema.metadata[b"vidihand"])
+    assert (phone["width"], phone["height"], phone["rotation_deg"]) == (64, 96, 270)  # upright, as displayed
+    assert (phone["intrinsics"]["cx"], phone["intrinsics"]["cy"]) == (32.0, 48.0)  # K of the upright frames
 
 
 def test_short_video_is_padded_and_sidecar_intrinsics_give_joints2d(inferred):
@@ -215,25 +344,13 @@ def test_short_video_is_padded_and_sidecar_intrinsics_give_joints2d(inferred):
     assert summary["frames"] == 5 and summary["windows"] == 1 and summary["padded_frames"] == 4
 
 
-def read_video(path):
-    import cv2
-
-    capture = cv2.VideoCapture(str(path))
-    fps, frames = capture.get(cv2.CAP_PROP_FPS), []
-    while True:
-        ok, frame = capture.read()
-        if not ok:
-            break
-        frames.append(frame.astype(np.int16))
-    capture.release()
-    return fps, np.stack(frames)
-
-
 def test_overlay_draws_the_hands_over_the_original_frames(inferred):
     clips, out, _ = inferred
-    fps, overlay = read_video(out / "long" / "overlay.mp4")
-    _, original = read_video(clips / "long.mp4")
-    assert overlay.shape == original.shape == (40, 64, 96, 3) and fps == pytest.approx(20.0)
+    info, times, overlay = read_video(out / "long" / "overlay.mp4")
+    source_info, source_times, original = read_video(clips / "long.mp4")
+    assert (info["codec"], info["pix_fmt"]) == ("h264", "yuv420p")  # what browsers play
+    assert overlay.shape == original.shape == (40, 64, 96, 3) and info["fps"] == source_info["fps"] == 20.0
+    assert np.allclose(times, source_times, atol=1e-4)
     hands = pq.read_table(out / "long" / "hands.parquet")
     meta = json.loads(hands.schema.metadata[b"vidihand"])
     k = meta["intrinsics"]
@@ -252,7 +369,13 @@ def test_overlay_draws_the_hands_over_the_original_frames(inferred):
     assert diff[~near].mean() < 4.0  # away from the hands: the input, up to re-encoding
     assert diff[near].mean() > 3 * diff[~near].mean()
     summary = json.loads((out / "long" / "summary.json").read_text())
-    assert summary["overlay_codec"] in ("h264", "mpeg4") and "overlay" in summary["seconds"]
+    assert summary["overlay_codec"] == "h264" and summary["overlay_size"] == [96, 64]
+    assert {"overlay_render", "overlay_encode"} <= set(summary["seconds"])
+    # A variable frame rate stays variable; a rotated phone clip is drawn upright.
+    info, times, _ = read_video(out / "vfr" / "overlay.mp4")
+    assert np.allclose(times, read_video(clips / "vfr.mp4")[1], atol=1e-4) and len(times) == 11
+    info, _, phone = read_video(out / "phone" / "overlay.mp4")
+    assert phone.shape == (9, 96, 64, 3) and set(info["rotation"]) == {0}
 
 
 def test_infer_rerun_skips_and_another_bundle_is_refused(trained, inferred, tmp_path):
@@ -323,7 +446,10 @@ def test_infer_rerun_skips_and_another_bundle_is_refused(trained, inferred, tmp_
 
 def test_streaming_equals_extract_then_predict(trained, tmp_path):
     """The features infer streams for a window equal those `extract` caches for the same segment
-    (same preprocessing, prompt, sampler and per-segment noise seed), and so do the predictions."""
+    (same preprocessing, prompt, sampler and per-segment noise seed), and so do the predictions.
+    The clip has HOI4D's aspect (16:9; 112x64 here, 854x480 there): its 4x7 token grid is wider
+    than the 4x5 the decoder was trained on (30x54 against 30x42 at real size), and it decodes
+    through the `predict` stage's worker as well as through `infer`."""
     from safetensors.torch import load_file
 
     from cache_schema import features as feat
@@ -331,7 +457,7 @@ def test_streaming_equals_extract_then_predict(trained, tmp_path):
     from vidihand.decoder import DecoderConfig, HandDecoder
     from vidihand.hands.mano import load_hand_models
 
-    write_clip(tmp_path / "clip.mp4", moving_frames(9, 96, 64, seed=3))
+    write_clip(tmp_path / "clip.mp4", moving_frames(9, 112, 64, seed=3))
     cached = tmp_path / "cached"
     video = [
         "dataset=video",
@@ -361,9 +487,13 @@ def test_streaming_equals_extract_then_predict(trained, tmp_path):
     assert streamed.returncode == 0, streamed.stderr[-3000:]
     assert not (out / "clip" / "overlay.mp4").exists()
     cache = feat.FeatureCache(cached / "features")
-    ((sid, (grid, row)),) = seg.SegmentStore(cached / "segments").index().items()
+    ((sid, _),) = seg.SegmentStore(cached / "segments").index().items()
     assert sid == "video/clip/000000"
-    stored = cache.read(feat.grid_name(3, 4, 6), "L15_s2", row)
+    (entry,) = cache.index().to_pylist()  # what `predict` plans from
+    grid, row = entry["grid"], entry["row"]
+    assert grid == feat.grid_name(3, 4, 7)
+    assert set(feat.FeatureCache(trained / "features").index().column("grid").to_pylist()) == {feat.grid_name(3, 4, 5)}
+    stored = cache.read(grid, "L15_s2", row)
     kept = np.load(out / "clip" / "windows" / "0000000.features.npy")
     assert kept.dtype == stored.dtype and np.array_equal(kept, stored)
 
@@ -380,3 +510,74 @@ def test_streaming_equals_extract_then_predict(trained, tmp_path):
     assert np.allclose(joints, pred.joints3d[0].double().numpy(), atol=1e-5)
     score = np.asarray(hands.column("score")).reshape(9, 2)
     assert np.allclose(score, torch.sigmoid(pred.vis_logit[0]).numpy(), atol=1e-6)
+
+    # The same cache through `predict`'s worker, with the trained run's latest checkpoint.
+    from stages import predict
+    from vidihand.training import latest_checkpoint
+
+    decoders = trained / "decoders" / "L15_s2"
+    context = predict.setup_actor(
+        {
+            "checkpoint": str(latest_checkpoint(decoders)),
+            "decoder": art.read_meta(decoders).provenance_inputs["decoder"],
+            "hand_model": str(trained / "hand_model"),
+            "num_gpus": 0,
+            "torch_threads": 1,
+        }
+    )
+    payload = {"segment_id": sid, "grid": grid, "row": row, "tap": "L15_s2", "item_id": sid}
+    payload.update(root=str(tmp_path / "predictions"), features_root=str(cached / "features"))
+    payload["segments_root"] = str(cached / "segments")
+    assert predict.predict_item(context, payload) == {"rows": 18}
+    (part,) = (tmp_path / "predictions").rglob("*.parquet")
+    predicted = pq.read_table(part)
+    assert predicted.column("frame").to_pylist() == [f for f in range(9) for _ in range(2)]
+    assert np.allclose(tables.hand_array(predicted, "joints3d").reshape(9, 2, 21, 3), joints, atol=1e-5)
+    assert np.allclose(np.asarray(predicted.column("score")).reshape(9, 2), score, atol=1e-6)
+
+
+def test_kill_9_mid_video_then_rerun_gives_the_same_files(trained, inferred, tmp_path):
+    """A real kill -9 of the driver after the first window's rows are on disk: the rerun resumes
+    per window and writes the same bytes as the uninterrupted run (summary.json: all but the
+    seconds it measured)."""
+    from helpers import REPO, shared_ray_address
+
+    clips, out, _ = inferred
+    killed = tmp_path / "killed"
+    args = [
+        "run",
+        f"ray.address={shared_ray_address()}",
+        "stage=infer",
+        f"infer.inputs=[{clips / 'long.mp4'}]",
+        f"infer.output={killed}",
+        f"paths.root={trained}",
+        *SMALL,
+    ]
+    env = dict(os.environ, PYTHONPATH=str(REPO), RAY_DISABLE_DOCKER_CPU_WARNING="1")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pipeline", *args],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    windows = killed / "long" / "windows"
+    deadline = time.monotonic() + 600  # hang guard only
+    try:
+        while not (windows / "0000000.parquet").exists():
+            assert proc.poll() is None, f"infer exited ({proc.returncode}) before its first window"
+            assert time.monotonic() < deadline, "no window written in 600 s"
+            time.sleep(0.02)
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.kill()
+        proc.wait()
+    assert not (killed / "long" / "hands.parquet").exists() and len(list(windows.glob("*.parquet"))) < 5
+    resumed = run_cli(*args[:1], *args[2:])
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    for name in ("hands.parquet", "overlay.mp4", *(f"windows/{w.name}" for w in (out / "long" / "windows").iterdir())):
+        assert (killed / "long" / name).read_bytes() == (out / "long" / name).read_bytes(), name
+    summaries = [json.loads((root / "long" / "summary.json").read_text()) for root in (killed, out)]
+    assert [{k: v for k, v in s.items() if k != "seconds"} for s in summaries] == [
+        {k: v for k, v in summaries[1].items() if k != "seconds"}
+    ] * 2

@@ -18,7 +18,9 @@ horizontal field of view (centred principal point), else `DEFAULT_HFOV_DEG` with
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
+from fractions import Fraction
 from pathlib import Path
 
 import cv2
@@ -95,12 +97,14 @@ def resolve_intrinsics(
 
 @dataclass
 class VideoFrames:
-    """A whole input, read once: frames (RGB uint8) and their times in seconds."""
+    """A whole input, read once: frames (RGB uint8, upright) and their times in seconds."""
 
     frames: np.ndarray  # [N, H, W, 3]
-    times: np.ndarray  # [N] seconds from the container's timestamps (frame folders: i / fps)
-    fps: float  # nominal rate (container header; frame folders: the configured one)
+    times: np.ndarray  # [N] seconds from the first frame, from the container's timestamps (frame folders: i / fps)
+    fps: float  # nominal rate (the container's average rate; frame folders: the configured one)
     kind: str  # video | frames
+    rotation: int = 0  # counter-clockwise quarter turns the container's display matrix asked for (applied)
+    variable_rate: bool = False  # the frame intervals differ by more than 1 % of the nominal one
 
 
 def find_inputs(inputs: list[str]) -> list[Path]:
@@ -123,9 +127,10 @@ def find_inputs(inputs: list[str]) -> list[Path]:
 def read_input(path: Path, frames_fps: float = 30.0) -> VideoFrames:
     """Read a video file or a frame folder whole; every problem is a `SourceError` naming the file.
 
-    Videos are decoded by OpenCV's FFmpeg backend, which applies the container's rotation
-    metadata (phone videos come out upright); frame times are each frame's presentation time,
-    so a variable-frame-rate file keeps its real times.
+    Videos are decoded with PyAV (`vidihand.sources.video.decode_video`, as `dataset=video`
+    decodes them): frames are turned upright by the container's display matrix (phone videos),
+    and each frame's time is its presentation timestamp, so a variable-frame-rate file keeps its
+    real times (the first frame is time 0). Intrinsics refer to the upright frames.
     """
     if not path.exists():
         raise SourceError(f"{path}: no such file or folder")
@@ -150,30 +155,27 @@ def read_input(path: Path, frames_fps: float = 30.0) -> VideoFrames:
             f"{path}: unsupported extension {path.suffix!r}; use a video ({', '.join(sorted(VIDEO_EXTENSIONS))}) "
             f"or a folder of {'/'.join(sorted(IMAGE_EXTENSIONS))} frames"
         )
-    capture = cv2.VideoCapture(str(path))
-    try:
-        if not capture.isOpened():
-            raise SourceError(f"{path}: cannot be opened as a video (corrupt, truncated or not a video); re-encode it")
-        fps = float(capture.get(cv2.CAP_PROP_FPS)) or 0.0
-        frames, times = [], []
-        while True:
-            ok, frame = capture.read()
-            if not ok or frame is None:
-                break
-            if frames and frame.shape != frames[0].shape:
-                raise SourceError(f"{path}: frame {len(frames)} changes size; re-encode it at one size")
-            times.append(float(capture.get(cv2.CAP_PROP_POS_MSEC)) / 1000.0)
-            frames.append(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB))
-    finally:
-        capture.release()
+    from vidihand.sources.video import decode_video, probe_header
+
+    header = probe_header(path, fix="re-encode it")
+    frames, times = [], []
+    for frame, time_s in decode_video(path, fix="re-encode it"):
+        if frames and frame.shape != frames[0].shape:
+            raise SourceError(f"{path}: frame {len(frames)} changes size; re-encode it at one size")
+        frames.append(frame)
+        times.append(time_s)
     if not frames:
+        raise SourceError(f"{path}: has no decodable video frames (empty, corrupt or truncated); re-encode it")
+    fps = header.fps or 30.0
+    times = np.asarray(times, dtype=np.float64) - times[0]  # time 0 = the first frame shown
+    if len(times) > 1 and not np.all(np.diff(times) > 0):
         raise SourceError(
-            f"{path}: has no decodable video frames (empty, audio-only, corrupt or truncated); re-encode it"
+            f"{path}: frame timestamps do not increase (frame {int(np.argmin(np.diff(times) > 0)) + 1}); "
+            "the container is damaged — re-encode it"
         )
-    times = np.asarray(times, dtype=np.float64)
-    if len(times) > 1 and not np.all(np.diff(times) > 0):  # a backend without timestamps: the nominal rate
-        times = np.arange(len(frames)) / (fps or 30.0)
-    return VideoFrames(np.stack(frames), times - times[0], fps or 30.0, "video")
+    gaps = np.diff(times)
+    variable = bool(len(gaps) and np.abs(gaps - 1.0 / fps).max() > 0.01 / fps)
+    return VideoFrames(np.stack(frames), times, fps, "video", header.rotation, variable)
 
 
 def project(points: np.ndarray, k: Intrinsics) -> np.ndarray:
@@ -204,16 +206,76 @@ def overlay_frame(frame: np.ndarray, hands: list[tuple[str, np.ndarray, np.ndarr
     return draw_hands(out, [SimpleNamespace(side=side, joints3d=j) for side, _, j in hands], K)
 
 
-# H.264 first (what browsers play); OpenCV builds without an H.264 encoder fall back to MPEG-4 Part 2.
-OVERLAY_CODECS = (("avc1", "h264"), ("mp4v", "mpeg4"))
+# H.264 in yuv420p is what every browser plays. A PyAV whose FFmpeg lacks libx264 falls back
+# to MPEG-4 Part 2 (FFmpeg's own encoder, always built in), which browsers do not play: said by a warning.
+OVERLAY_CODEC = "libx264"
+OVERLAY_FALLBACK_CODEC = "mpeg4"
+# Same pixels -> same bytes (a resumed run rewrites the overlay): x264's output depends on its
+# thread count, so the count is fixed; and with this PyAV's x264 the macroblock-tree rate control
+# (mbtree) made identical frames encode differently from run to run (seen here: 4 runs of the same
+# 40 frames, 3 different files; the C-only build `asm=0` was repeatable, so it is x264's SIMD
+# reading memory it never wrote). Without mbtree, CRF 18 gave one file over 8 runs and runs at the
+# same speed (109 frames/s at 640x480 on one core here) at a somewhat higher bitrate.
+OVERLAY_X264_OPTIONS = {"crf": "18", "preset": "veryfast", "threads": "2", "x264-params": "mbtree=0"}
 
 
-def open_overlay_writer(path: Path, fps: float, width: int, height: int):
-    """(cv2.VideoWriter, codec name) for an mp4 at the input's fps and size."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    for fourcc, name in OVERLAY_CODECS:
-        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), float(fps), (int(width), int(height)))
-        if writer.isOpened():
-            return writer, name
-        writer.release()
-    raise RuntimeError(f"{path}: this OpenCV build can encode neither H.264 nor MPEG-4; set infer.overlay=false")
+class OverlayWriter:
+    """overlay.mp4 with PyAV: H.264 (libx264), yuv420p, the input's size and frame times.
+
+    Frame times: each frame is written at its source timestamp (`times`, seconds from the first
+    frame) on the source's time grid, so a variable-frame-rate input stays variable and a
+    constant one keeps its exact average rate. Size: 4:2:0 chroma needs even dimensions, so an
+    odd width or height is padded by one pixel (a copy of the last column/row) on the right or
+    bottom; `size` is what was written. The file appears whole at `close` (written beside it,
+    then renamed), so a killed run never leaves half a video under the final name.
+    """
+
+    def __init__(self, path: Path, fps: float, width: int, height: int):
+        import av
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.path, self.tmp = path, path.with_name(f".{path.name}.tmp{os.getpid()}")
+        self.width, self.height = int(width), int(height)
+        self.size = (self.width + self.width % 2, self.height + self.height % 2)
+        self.codec = OVERLAY_CODEC if OVERLAY_CODEC in av.codecs_available else OVERLAY_FALLBACK_CODEC
+        # 1/90000 s, MPEG's clock: fine enough that rounding a timestamp moves it by < 6 us.
+        self.time_base = Fraction(1, 90000)
+        rate = Fraction(fps).limit_denominator(1001 * 1000)
+        self.container = av.open(str(self.tmp), "w", format="mp4", options={"movflags": "+faststart"})
+        self.stream = self.container.add_stream(self.codec, rate=rate)
+        self.stream.width, self.stream.height = self.size
+        self.stream.pix_fmt = "yuv420p"
+        self.stream.time_base = self.time_base
+        self.stream.codec_context.time_base = self.time_base
+        if self.codec == OVERLAY_CODEC:
+            self.stream.codec_context.options = dict(OVERLAY_X264_OPTIONS)
+        self.name = "h264" if self.codec == OVERLAY_CODEC else self.codec
+
+    def write(self, rgb: np.ndarray, time_s: float) -> None:
+        import av
+
+        if rgb.shape[:2] != (self.size[1], self.size[0]):
+            rgb = np.pad(rgb, ((0, self.size[1] - rgb.shape[0]), (0, self.size[0] - rgb.shape[1]), (0, 0)), mode="edge")
+        frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(rgb), format="rgb24").reformat(format="yuv420p")
+        # The rows of FFmpeg's frame buffers are padded to an alignment and the padding is left
+        # uninitialised; zeroed, nothing but the pixels reaches the encoder.
+        for plane in frame.planes:
+            if plane.line_size > plane.width:
+                np.frombuffer(plane, np.uint8).reshape(-1, plane.line_size)[:, plane.width :] = 0
+        frame.pts = int(round(time_s / self.time_base))
+        frame.time_base = self.time_base
+        for packet in self.stream.encode(frame):
+            self.container.mux(packet)
+
+    def close(self, keep: bool = True) -> None:
+        """Flush and close; `keep=False` (an error while writing) deletes the partial file."""
+        try:
+            if keep:
+                for packet in self.stream.encode():
+                    self.container.mux(packet)
+        finally:
+            self.container.close()
+        if keep:
+            os.replace(self.tmp, self.path)
+        else:
+            self.tmp.unlink(missing_ok=True)

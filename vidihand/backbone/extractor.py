@@ -14,6 +14,7 @@ L when L is a VACE layer (DESIGN §3), returned as [C, F_lat, H_pat, W_pat] per 
 from __future__ import annotations
 
 import contextlib
+import time
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
@@ -265,15 +266,27 @@ class Backbone:
         taps: Iterable,
         *,
         sampler: SamplerSettings | Mapping | None = None,
+        timings: dict[str, float] | None = None,
         **kwargs,
     ) -> dict[str, torch.Tensor]:
-        """Frames [T, H, W, 3] uint8 of one segment -> {tap name: [C, F_lat, H_pat, W_pat]}."""
+        """Frames [T, H, W, 3] uint8 of one segment -> {tap name: [C, F_lat, H_pat, W_pat]}.
+
+        `timings`, when given, gains the seconds spent here (instrumentation only, e.g. for
+        benchmarks/infer.py): `vace_context` (VAE-encoding the control video and mask) and
+        `sampling` (the noise and the denoising steps up to the last tap).
+        """
         if not isinstance(sampler, SamplerSettings):
             sampler = SamplerSettings.from_dict(sampler)
         num_frames, height, width = frames.shape[:3]
+        t0 = time.perf_counter()
         context = self.vace_context(frames)
+        t1 = time.perf_counter()
         noise = self.initial_noise(segment_id, num_frames, height, width, base_seed=sampler.base_seed)
-        return self.extract(context, prompt_embeds, taps, noise=noise, sampler=sampler, **kwargs)
+        out = self.extract(context, prompt_embeds, taps, noise=noise, sampler=sampler, **kwargs)
+        if timings is not None:
+            timings["vace_context"] = timings.get("vace_context", 0.0) + t1 - t0
+            timings["sampling"] = timings.get("sampling", 0.0) + time.perf_counter() - t1
+        return out
 
     # ----- cost model (for benchmarks) ----------------------------------------------------------------------
     def pass_block_count(self, taps: Iterable, num_steps: int, guidance: bool = False, early_exit: bool = True) -> int:

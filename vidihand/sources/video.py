@@ -13,6 +13,8 @@ import json
 import math
 import re
 from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from fractions import Fraction
 from pathlib import Path
 
 import cv2
@@ -180,24 +182,121 @@ class VideoSource(Source):
             yield cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
 
 
-def probe_video(path: Path, fix: str) -> tuple[int, int, int, float]:
-    """(frame count from the header, width, height, fps or 0.0 when the container has none).
+@dataclass(frozen=True)
+class VideoHeader:
+    """What a video file says about itself, as displayed (rotation metadata applied)."""
 
-    Raises `SourceError` naming the file when it does not open or yields no frame; `fix` says
-    what to do (e.g. "re-encode it").
-    """
-    capture = cv2.VideoCapture(str(path))
+    count: int  # frames (the container's count; counted from the packets where it has none)
+    width: int  # px, upright
+    height: int  # px, upright
+    fps: float  # the container's average rate, 0.0 where it has none
+    rate: Fraction | None  # the same, exact
+    rotation: int  # quarter turns counter-clockwise applied to each decoded frame (0..3)
+
+
+def _open_video(path: Path, fix: str):
+    """(PyAV container, its first video stream); a `SourceError` naming the file otherwise."""
+    import av
+
     try:
-        if not capture.isOpened():
-            raise SourceError(f"{path}: cannot be opened as a video (corrupt, truncated or not a video); {fix}")
-        count = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
-        fps = float(capture.get(cv2.CAP_PROP_FPS))
-        ok, frame = capture.read()
-        if not ok or frame is None:
-            raise SourceError(f"{path}: has no decodable frames (empty, corrupt or truncated); {fix}")
-        return count, frame.shape[1], frame.shape[0], fps
+        container = av.open(str(path))
+    except (av.error.FFmpegError, OSError, UnicodeDecodeError) as exc:
+        raise SourceError(
+            f"{path}: cannot be opened as a video (corrupt, truncated or not a video: {exc}); {fix}"
+        ) from None
+    if not container.streams.video:
+        kinds = sorted({s.type for s in container.streams}) or ["none"]
+        container.close()
+        raise SourceError(
+            f"{path}: has no video stream (an audio-only container? streams: {', '.join(kinds)}); "
+            f"point the input at a video, or {fix}"
+        )
+    stream = container.streams.video[0]
+    stream.thread_type = "AUTO"  # frame/slice threads change speed only, never the decoded pixels
+    return container, stream
+
+
+def quarter_turns(rotation: float | None) -> int:
+    """Counter-clockwise quarter turns that show a decoded frame upright, from FFmpeg's display
+    matrix angle (counter-clockwise degrees; a phone's portrait clip says -90 or 270). Phones
+    write quarter turns only; any other angle is rounded to the nearest one."""
+    return int(round((rotation or 0.0) / 90.0)) % 4
+
+
+def _upright(frame, turns: int) -> np.ndarray:
+    rgb = frame.to_ndarray(format="rgb24")
+    return np.ascontiguousarray(np.rot90(rgb, turns)) if turns else rgb
+
+
+def decode_video(path: Path, fix: str = "re-encode it", stride: int = 1) -> Iterator[tuple[np.ndarray, float]]:
+    """Every `stride`-th frame of a video file, upright, with its presentation time.
+
+    Decoded with PyAV (FFmpeg): frames come out in presentation order, each turned by the
+    stream's display matrix (phone videos), its time the container's timestamp in seconds (not
+    shifted: a stream whose first frame is at 0.5 s says 0.5), so a variable frame rate keeps
+    its real times. A frame without a timestamp gets the previous time plus one nominal frame.
+
+    Yields:
+        ([H, W, 3] RGB uint8, time in seconds).
+    """
+    import av
+
+    container, stream = _open_video(path, fix)
+    step = 1.0 / float(stream.average_rate or stream.guessed_rate or 30)
+    index, last = 0, None
+    try:
+        frames = container.decode(stream)
+        while True:
+            try:
+                frame = next(frames)
+            except StopIteration:
+                break
+            except av.error.FFmpegError as exc:
+                raise SourceError(
+                    f"{path}: decoding failed after {index} frames ({exc}); the file is corrupt or truncated; {fix}"
+                ) from None
+            time_s = frame.time if frame.time is not None else (0.0 if last is None else last + step)
+            last = time_s
+            if index % stride == 0:
+                yield _upright(frame, quarter_turns(frame.rotation)), float(time_s)
+            index += 1
     finally:
-        capture.release()
+        container.close()
+
+
+def probe_header(path: Path, fix: str) -> VideoHeader:
+    """The header of a video file, checked by decoding its first frame.
+
+    Raises `SourceError` naming the file when it does not open, has no video stream or yields
+    no frame; `fix` says what to do (e.g. "re-encode it").
+    """
+    import av
+
+    container, stream = _open_video(path, fix)
+    try:
+        rate = stream.average_rate or None
+        count = int(stream.frames or 0)
+        try:
+            first = next(container.decode(stream), None)
+        except av.error.FFmpegError:
+            first = None
+        if first is None:
+            raise SourceError(f"{path}: has no decodable frames (empty, corrupt or truncated); {fix}")
+        turns = quarter_turns(first.rotation)
+        width, height = (first.height, first.width) if turns % 2 else (first.width, first.height)
+        if count <= 0:  # Matroska and some AVIs carry no count: count the packets (no decoding)
+            container.seek(0)
+            count = sum(1 for packet in container.demux(stream) if packet.size)
+    finally:
+        container.close()
+    return VideoHeader(count, width, height, float(rate) if rate else 0.0, Fraction(rate) if rate else None, turns)
+
+
+def probe_video(path: Path, fix: str) -> tuple[int, int, int, float]:
+    """(frame count, upright width, upright height, fps or 0.0 when the container has none);
+    see `probe_header`."""
+    h = probe_header(path, fix)
+    return h.count, h.width, h.height, h.fps
 
 
 def read_video_frames(
@@ -213,12 +312,13 @@ def read_video_frames(
 
     Decodes from the start and drops frames before `start`: seeking lands on key frames for
     many codecs, and exact, reproducible frames matter more than the time saved. Stops early
-    (yielding fewer frames) where the file ends; a frame of another size is an error.
+    (yielding fewer frames) where the file ends; a frame of another size is an error. Frames are
+    upright and decoded as `decode_video` does (`dataset=video` and `infer` see the same pixels).
 
     Args:
         path: the video file.
-        width: expected frame width (px).
-        height: expected frame height (px).
+        width: expected (upright) frame width (px).
+        height: expected (upright) frame height (px).
         start: first frame (in strided frames).
         stop: one past the last frame; None reads to the end.
         fix: what the error messages tell the user to do.
@@ -227,25 +327,17 @@ def read_video_frames(
     Yields:
         [height, width, 3] RGB uint8 frames.
     """
-    capture = cv2.VideoCapture(str(path))
-    if not capture.isOpened():
-        raise SourceError(f"{path}: cannot be opened as a video; {fix}")
-    try:
-        index = 0
-        while stop is None or index < stop * stride:
-            ok, frame = capture.read()
-            if not ok or frame is None:
-                break
-            if index % stride == 0 and index >= start * stride:
-                if frame.shape[:2] != (height, width):
-                    raise SourceError(
-                        f"{path}: frame {index} is {frame.shape[1]}x{frame.shape[0]}, "
-                        f"earlier frames are {width}x{height}"
-                    )
-                yield cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
-            index += 1
-    finally:
-        capture.release()
+    for index, (frame, _) in enumerate(decode_video(path, fix, stride)):
+        if stop is not None and index >= stop:
+            break
+        if index < start:
+            continue
+        if frame.shape[:2] != (height, width):
+            raise SourceError(
+                f"{path}: frame {index * stride} is {frame.shape[1]}x{frame.shape[0]}, "
+                f"earlier frames are {width}x{height}"
+            )
+        yield frame
 
 
 def _read_sidecar(path: Path, width: int, height: int) -> Intrinsics:
