@@ -207,9 +207,15 @@ def _open_video(path: Path, fix: str):
     if not container.streams.video:
         kinds = sorted({s.type for s in container.streams}) or ["none"]
         container.close()
+        if "audio" in kinds:
+            raise SourceError(
+                f"{path}: has no video stream (an audio-only container? streams: {', '.join(kinds)}); "
+                f"point the input at a video, or {fix}"
+            )
+        # No stream, or only an unidentified data stream: what a cut-short mp4 header leaves.
         raise SourceError(
-            f"{path}: has no video stream (an audio-only container? streams: {', '.join(kinds)}); "
-            f"point the input at a video, or {fix}"
+            f"{path}: cannot be opened as a video (no video stream; streams: {', '.join(kinds)}: corrupt, "
+            f"truncated or not a video); {fix}"
         )
     stream = container.streams.video[0]
     stream.thread_type = "AUTO"  # frame/slice threads change speed only, never the decoded pixels
