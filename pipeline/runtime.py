@@ -21,7 +21,7 @@ import threading
 import time
 import traceback
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, Protocol
 
 from tqdm import tqdm
 
@@ -215,8 +215,9 @@ class Runtime:
         num_cpus: float = 1,
         num_gpus: float = 0,
         max_retries: int | None = None,
+        progress: Progress | None = None,
     ) -> list[dict]:
-        """One Ray task per payload; returns manifests in completion order."""
+        """One Ray task per payload; returns manifests in completion order. `progress`: see `_drain`."""
         import ray
 
         self.start()
@@ -228,7 +229,7 @@ class Runtime:
         def resubmit(ref, item_id: str) -> None:
             pending[remote.remote(fn_path, by_id[item_id])] = item_id
 
-        return self._drain(desc, pending, len(payloads), _Retries(self.cfg, max_retries), resubmit)
+        return self._drain(desc, pending, len(payloads), _Retries(self.cfg, max_retries), resubmit, progress=progress)
 
     # ----------------------------------------------------------------- actors
 
@@ -242,8 +243,9 @@ class Runtime:
         num_actors: int,
         num_cpus: float = 1,
         num_gpus: float = 0,
+        progress: Progress | None = None,
     ) -> list[dict]:
-        """A pool of `num_actors` actors, each built once, fed items as they free up."""
+        """A pool of `num_actors` actors, each built once, fed items as they free up. `progress`: see `_drain`."""
         import ray
 
         self.start()
@@ -310,7 +312,9 @@ class Runtime:
         for actor in actors:
             feed(actor)
         try:
-            return self._drain(desc, pending, len(payloads), _Retries(self.cfg), resubmit, on_done, probes, on_probe)
+            return self._drain(
+                desc, pending, len(payloads), _Retries(self.cfg), resubmit, on_done, probes, on_probe, progress
+            )
         finally:
             for actor in actors + list(probes.values()):
                 ray.kill(actor)
@@ -374,6 +378,7 @@ class Runtime:
         on_done: Callable[..., list[dict]] | None = None,
         probes: dict | None = None,
         on_probe: Callable[[Any], list[dict]] | None = None,
+        progress: Progress | None = None,
     ) -> list[dict]:
         """Wait until every item has its manifest, with one progress bar (done/total, rate, ETA).
 
@@ -381,16 +386,28 @@ class Runtime:
         reported as a failed manifest that says what happened (`_death_message`). `probes` are
         refs the caller waits on besides the items (actors coming up); `on_done` and `on_probe`
         return the manifests of items they had to give up.
+
+        The bar counts items, or, with `progress`, the units it counts (e.g. video frames): polled
+        here on the driver about once a second and after each finished item, so a stage whose
+        items are long shows work finished inside them without any message from the workers.
         """
         import ray
 
         probes = probes if probes is not None else {}
         manifests: list[dict] = []
-        bar = tqdm(total=total, desc=desc, unit="item", dynamic_ncols=True, mininterval=0.5)
+        if progress is None:
+            bar = tqdm(total=total, desc=desc, unit="item", dynamic_ncols=True, mininterval=0.5)
+        else:
+            done = progress.poll()  # a resumed run's finished work: not part of the rate
+            bar = tqdm(total=progress.total, initial=done, desc=desc, unit=progress.unit, dynamic_ncols=True)
+            bar.set_postfix_str(f"0/{total} items", refresh=False)
 
         def add(found: list[dict]) -> None:
             manifests.extend(found)
-            bar.update(len(found))
+            if progress is None:
+                bar.update(len(found))
+            elif found:
+                bar.set_postfix_str(f"{len(manifests)}/{total} items", refresh=False)
 
         try:
             while len(manifests) < total and (pending or probes):
@@ -422,6 +439,17 @@ class Runtime:
                     add([manifest])
                     if on_done is not None:
                         add(on_done(ref, died, manifest))
+                if progress is not None:
+                    bar.update(progress.poll() - bar.n)
         finally:
             bar.close()
         return manifests
+
+
+class Progress(Protocol):
+    """What `Runtime._drain` counts instead of items: `total` units, `poll()` → units finished so far."""
+
+    total: int
+    unit: str
+
+    def poll(self) -> int: ...
