@@ -74,6 +74,9 @@ class DecodeStage(ItemizedStage):
             "schema": layout.SEGMENTS.name,
             "version": layout.SEGMENTS.version,
             "hand_model_sha256": hand_model,
+            # Videos are decoded and converted to RGB by PyAV (vidihand/sources/video.py); stores an
+            # OpenCV reader made (pixels ±1 apart) are another provenance: rebuilt with force=true.
+            "video_reader": "pyav",
             "parts": {},
         }
         codec = frames_codec(self.settings(ctx), ctx.cfg["dataset"])
