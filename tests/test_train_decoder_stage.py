@@ -120,3 +120,28 @@ def test_killed_training_resumes_at_its_step_with_identical_parameters(cache, tm
     assert a.keys() == b.keys()
     for key in a:
         assert torch.equal(a[key], b[key]), key
+
+
+def test_datasets_filters_and_the_cast_report_of_each_extracted_item(cache):
+    """extract/predict take `datasets` filters (a train-only dataset is never extracted), and every
+    extracted (segment, tap) record carries its float16 cast report (issue 15, points 3 and 8)."""
+    from cache_schema import artifact as art
+    from pipeline.config import load_config
+    from pipeline.context import RunContext
+    from stages.extract import ExtractStage
+    from stages.predict import PredictStage
+
+    base = [f"paths.root={cache}", *[a for a in SMALL if not a.startswith("ray.")]]
+
+    def plan(stage, *extra):
+        return stage.plan(RunContext(load_config([*base, *extra])))
+
+    everything = plan(ExtractStage())
+    assert len(everything.items) == 4 * 2  # 4 segments x 2 taps
+    assert plan(ExtractStage(), "extract.datasets=[egodex]").items == []
+    assert len(plan(ExtractStage(), "extract.datasets=[synthetic]").items) == 8
+    assert plan(PredictStage(), "predict.datasets=[egodex]").items == []
+    assert len(plan(PredictStage(), "predict.datasets=[synthetic]").items) == len(plan(PredictStage()).items) > 0
+    for item in everything.items:
+        cast = art.read_done(everything.root, item.item_id)["info"]["cast"]
+        assert cast["dtype"] == "float16" and cast["overflow"] == 0 and len(cast["channel_max_abs"]) == 32
