@@ -122,7 +122,7 @@ def _backbone_problems(cfg: dict) -> list[str]:
     bb = cfg.get("backbone")
     if not isinstance(bb, dict):
         return []
-    from vidihand.backbone.modes import DINOV3_MISSING, EXTRACTION_MODES
+    from vidihand.conventions import DINOV3_MISSING, EXTRACTION_MODES
 
     found = []
     if bb.get("source") == "dinov3":

@@ -381,14 +381,17 @@ def _predict_window(context, frames, w, video, k_pad, geo, seconds, keep: Path |
     )
     t0 = time.perf_counter()
     # As the cache stores them (then read back as float32): streamed and cached features decode alike.
-    array = activations[bundle["tap"]].float().numpy().astype(np.dtype(bundle.get("features_dtype") or "float32"))
+    from vidihand.backbone.cast import from_cache_array, to_cache_array
+
+    dtype = bundle.get("features_dtype") or "float32"
+    array = to_cache_array(activations[bundle["tap"]], dtype)  # bfloat16: its uint16 bits, as cached
     if keep is not None:
         keep.parent.mkdir(parents=True, exist_ok=True)
         np.save(keep, array)
     seconds["features_copy"] += time.perf_counter() - t0
     t0 = time.perf_counter()
     device = context["device"]
-    x = torch.from_numpy(array.astype(np.float32))[None].to(device)
+    x = from_cache_array(array, dtype).float()[None].to(device)
     k = torch.tensor([[k_pad.fx, k_pad.fy, k_pad.cx, k_pad.cy]], dtype=torch.float32, device=device)
     size = torch.tensor([[geo.width, geo.height]], dtype=torch.float32, device=device)
     with torch.no_grad():

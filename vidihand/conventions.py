@@ -52,3 +52,16 @@ def token_grid(num_frames: int, height: int, width: int) -> tuple[int, int, int]
     """(frames, height, width) of a clip's DiT tokens (the feature grid): latents cut into patches."""
     f, h, w = latent_size(num_frames, height, width)
     return f // PATCH_SIZE[0], h // PATCH_SIZE[1], w // PATCH_SIZE[2]
+
+
+# The backbone-comparison switches (vidihand/backbone/modes.py), here so that config validation
+# (pipeline/settings.py) can name them without importing torch and diffusers.
+EXTRACTION_MODES = ("sample", "noised_latents")
+
+DINOV3_MISSING = (
+    "backbone source 'dinov3' (the DINOv3-H+ row of the backbone-comparison table) is not available: it needs "
+    "the DINOv3-H+ (840M) image weights, which are not in this environment and are never downloaded, and a "
+    "per-frame patch-feature extractor mapping its 16 px patches onto the decoder's [C, F_lat, H, W] grid, "
+    "which this repository does not implement. Use backbone=wan2_1_vace_1_3b, backbone=wan2_1_t2v_noised "
+    "or backbone=wan2_1_random_init"
+)

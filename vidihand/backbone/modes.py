@@ -21,18 +21,10 @@ from collections.abc import Iterable, Mapping
 
 import torch
 
+from vidihand.conventions import DINOV3_MISSING, EXTRACTION_MODES  # noqa: F401 — light: config validation reads them
+
 from .extractor import Backbone, taps_by_step
 from .sampling import SamplerSettings, Tap, make_scheduler, parse_taps
-
-EXTRACTION_MODES = ("sample", "noised_latents")
-
-DINOV3_MISSING = (
-    "backbone source 'dinov3' (the DINOv3-H+ row of the backbone-comparison table) is not available: it needs "
-    "the DINOv3-H+ (840M) image weights, which are not in this environment and are never downloaded, and a "
-    "per-frame patch-feature extractor mapping its 16 px patches onto the decoder's [C, F_lat, H, W] grid, "
-    "which this repository does not implement. Use backbone=wan2_1_vace_1_3b, backbone=wan2_1_t2v_noised "
-    "or backbone=wan2_1_random_init"
-)
 
 
 def extraction_mode(config: Mapping) -> str:
