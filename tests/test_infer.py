@@ -288,7 +288,7 @@ def test_infer_predicts_every_frame_of_every_video(inferred):
     assert "mixed: " in result.stderr and "all frames of a folder must share one size" in result.stderr
     assert "voice: " in result.stderr and "has no video stream (an audio-only container?" in result.stderr
     assert "cut: " in result.stderr and "cut.mp4: cannot be opened as a video" in result.stderr
-    done = {json.loads(r.read_text())["item"] for r in (out / "done").glob("*.json")}
+    done = set(art.list_done(out))
     assert done == {"long", "short", "portrait", "vfr", "phone"}
     # One bar over the frames of every input (headers: 40 + 5 + 9 + 11 + 9 + the 2 of `mixed`), with
     # an ETA; the frames of the videos that completed are counted.
@@ -393,9 +393,7 @@ def test_infer_rerun_skips_and_another_bundle_is_refused(trained, inferred, tmp_
     assert (out / "long" / "hands.parquet").read_bytes() == before
     # Killed after its windows, before the table: the rerun reuses the windows, same bytes
     (out / "long" / "hands.parquet").unlink()
-    for record in (out / "done").glob("*.json"):
-        if json.loads(record.read_text())["item"] == "long":
-            record.unlink()
+    art.remove_done(out, "long")
     resumed = run_cli(
         "run",
         "stage=infer",
