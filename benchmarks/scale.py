@@ -10,6 +10,7 @@ Fabricates, with the stores' own code paths where it matters:
               segment, stamped in batched completion records of `--segments-per-item` segments
               (cache_schema/records.py's record format, without the fsync per record)
 then times, each through the pipeline's own code:
+  identity       the backbone identity the plan hashes (once per run, independent of N)
   plan           ExtractStage.plan: N work items from the segment store's tables
   status         ExtractStage.status: saved completion index + one stat per shard + table checks
   index rebuild  the completion index rebuilt from the record files alone (index deleted)
@@ -166,6 +167,7 @@ def run(n: int, root: Path, per_item: int = 8, per_decode_item: int = 8) -> dict
 
     stage = ExtractStage()
     ctx = RunContext(cfg)
+    timed("identity", lambda: stage._identity(ctx), results)  # the tiny backbone's hash: once per run, any N
     plan = timed("plan", lambda: stage.planned(ctx), results)
     results["items"] = len(plan.items)
     art.forget_index(plan.root)

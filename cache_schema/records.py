@@ -155,17 +155,15 @@ def parse_record(path: Path) -> list[dict] | None:
     "written_at", "record_sha256"}`) and the batched record (`{"version": 2, "items": [...]}`).
     """
     try:
-        raw = Path(path).read_text()
+        with open(path) as fh:
+            raw = fh.read()
         tail = len(SELF_KEY) + 71  # ,"record_sha256":"<64 hex>"}
         if raw.startswith('{"items":') and raw[-tail:].startswith(f',"{SELF_KEY}":"'):
             text = raw[:-tail] + "}"
             if hashlib.sha256(text.encode()).hexdigest() != raw[-66:-2]:
                 return None
-            entries = json.loads(text).get("items")
-            if not isinstance(entries, list) or not entries:
-                return None
-            ok = all(isinstance(e, dict) and isinstance(e.get("item"), str) for e in entries)
-            if not ok or Path(path).name != record_name([e["item"] for e in entries]):
+            entries = json.loads(text)["items"]  # past the checksum: written by `record_body`
+            if os.path.basename(path) != record_name([e["item"] for e in entries]):
                 return None  # a record copied under another name vouches for nothing
             return entries
         body = json.loads(raw)  # the one-item record of v1 stores
@@ -174,9 +172,9 @@ def parse_record(path: Path) -> list[dict] | None:
         claimed = body.pop(SELF_KEY, None)
         if claimed != _hash(body):
             return None
-        if isinstance(body.get("item"), str) and Path(path).name == item_filename(body["item"]):
+        if isinstance(body.get("item"), str) and os.path.basename(path) == item_filename(body["item"]):
             return [{"item": body["item"], "checksum": body.get("checksum"), "info": body.get("info") or {}}]
-    except (OSError, ValueError, TypeError, AttributeError):
+    except (OSError, ValueError, TypeError, AttributeError, KeyError):
         return None
     return None
 
@@ -203,20 +201,19 @@ def list_record_files(root: str | Path) -> dict[str, tuple[int, int]]:
 # --------------------------------------------------------------------------- the index
 
 
-def _rows_of(name: str, size: int, mtime: int, entries: list[dict]) -> dict[str, list]:
-    cols: dict[str, list] = {f.name: [] for f in INDEX_SCHEMA}
+def _append_rows(cols: dict[str, list], name: str, size: int, mtime: int, entries: list[dict]) -> None:
     for e in entries:
-        files = e.get("files") or []
+        files = e.get("files") or ()
         cols["item"].append(e["item"])
         cols["checksum"].append(str(e.get("checksum")))
-        cols["info"].append(json.dumps(e.get("info") or {}, sort_keys=True, separators=(",", ":")))
-        cols["files"].append([str(f[0]) for f in files])
-        cols["sizes"].append([int(f[1]) for f in files])
-        cols["mtimes"].append([int(f[2]) for f in files])
-        cols["record"].append(name)
-        cols["record_size"].append(size)
-        cols["record_mtime"].append(mtime)
-    return cols
+        cols["info"].append(json.dumps(e.get("info") or {}, separators=(",", ":")))
+        cols["files"].append([f[0] for f in files])
+        cols["sizes"].append([f[1] for f in files])
+        cols["mtimes"].append([f[2] for f in files])
+    n = len(entries)
+    cols["record"] += [name] * n
+    cols["record_size"] += [size] * n
+    cols["record_mtime"] += [mtime] * n
 
 
 class CompletionIndex:
@@ -263,13 +260,13 @@ class CompletionIndex:
         new = sorted(set(listing) - kept)
         parts = [table] if table is not None and table.num_rows else []
         fresh_cols: dict[str, list] = {f.name: [] for f in INDEX_SCHEMA}
+        folder = os.path.join(root, DONE_DIR)
         for name in new:
-            entries = parse_record(root / DONE_DIR / name)
+            entries = parse_record(os.path.join(folder, name))
             if entries is None:
-                log.warning("ignoring damaged completion record %s", root / DONE_DIR / name)
+                log.warning("ignoring damaged completion record %s", os.path.join(folder, name))
                 continue
-            for key, values in _rows_of(name, *listing[name], entries).items():
-                fresh_cols[key] += values
+            _append_rows(fresh_cols, name, *listing[name], entries)
         if new:
             changed = True
             parts.append(pa.Table.from_pydict(fresh_cols, schema=INDEX_SCHEMA))

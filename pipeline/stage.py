@@ -304,13 +304,12 @@ class ItemizedStage(Stage):
         index = art.completion_index(plan.root)
         rows, trusted, stamped = self._cheap_check(plan, index)
         todo, dropped = [], []
-        for item, row, ok, has_stamps in zip(plan.items, rows, trusted, stamped):
+        for i in np.flatnonzero(~(trusted & stamped)).tolist():  # only what the cheap check cannot clear
+            item, row = plan.items[i], int(rows[i])
             if row < 0:
                 todo.append(item)
                 continue
-            if ok and has_stamps:
-                continue
-            record = index.record(int(row))
+            record = index.record(row)
             if self.fresh(plan, item, record) and self.verify(plan, item, record):
                 continue
             log.warning("%s: item %s failed verification; redoing it", self.name, item.item_id)

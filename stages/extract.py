@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from cache_schema import artifact as art
 from cache_schema import features as feat
@@ -101,28 +102,37 @@ class ExtractStage(ItemizedStage):
             items, grids, index = [], {}, pa.Table.from_pylist([], schema=feat.INDEX_SCHEMA)
         else:
             store = seg.SegmentStore(seg_root)
-            # Columns, not rows: at a million segments a dict per camera row costs gigabytes.
+            # Arrow columns, not rows: at a million segments a dict per row costs gigabytes.
             cameras = store.cameras()
-            camera_of = {sid: i for i, sid in enumerate(cameras.column("segment_id").to_pylist())}
-            cam_split = cameras.column("split").to_pylist()
-            cam_frames = cameras.column("num_frames").to_pylist()
-            splits = s.get("splits")
+            seg_index = store.index_table().sort_by("segment_id")
+            at = pc.index_in(seg_index.column("segment_id"), value_set=cameras.column("segment_id"))
+            if at.null_count:
+                raise PipelineError(
+                    f"{seg_root}: its index names segments its cameras table lacks; rebuild it: "
+                    "python -m pipeline run stage=decode force=true"
+                )
+            split = cameras.column("split").take(at)
+            keep = pc.is_in(split, value_set=pa.array(list(s["splits"]), pa.string())) if s.get("splits") else None
             num_steps = SamplerSettings.from_dict(sampler_settings(cfg)).num_steps
             taps = [t.name for t in parse_taps(tap_names(cfg), WAN_NUM_LAYERS, num_steps)]
-            items, grids = [], {}
             seg_grids = seg_meta.extra.get("grids", {})
-            for grid in seg_grids:
-                grids[feature_grid(grid)] = seg_grids[grid]
-            feature_grids = {g: feature_grid(g) for g in seg_grids}
-            seg_index = store.index_table().sort_by("segment_id")
-            columns = {"segment_id": [], "grid": [], "row": [], "split": [], "num_frames": []}
-            for sid, grid, row in zip(*(seg_index.column(c).to_pylist() for c in ("segment_id", "grid", "row"))):
-                i = camera_of[sid]
-                if splits and cam_split[i] not in splits:
-                    continue
-                fgrid = feature_grids.get(grid) or feature_grid(grid)
-                for key, value in zip(columns, (sid, fgrid, row, cam_split[i], cam_frames[i])):
-                    columns[key].append(value)
+            grids = {feature_grid(g): seg_grids[g] for g in seg_grids}
+            columns = {
+                "segment_id": seg_index.column("segment_id"),
+                "segment_grid": seg_index.column("grid"),
+                "row": seg_index.column("row"),
+                "split": split,
+                "num_frames": cameras.column("num_frames").take(at),
+            }
+            if keep is not None:
+                columns = {k: pc.filter(v, keep) for k, v in columns.items()}
+            known = sorted(set(pc.unique(columns["segment_grid"]).to_pylist()))
+            fgrids = pa.array([feature_grid(g) for g in known], pa.string())
+            columns["grid"] = fgrids.take(pc.index_in(columns["segment_grid"], value_set=pa.array(known, pa.string())))
+            items = []
+            for sid, grid, fgrid, row in zip(
+                *(columns[c].to_pylist() for c in ("segment_id", "segment_grid", "grid", "row"))
+            ):
                 for tap in taps:
                     items.append(
                         WorkItem(
@@ -130,7 +140,8 @@ class ExtractStage(ItemizedStage):
                             {"segment_id": sid, "tap": tap, "segment_grid": grid, "grid": fgrid, "row": row},
                         )
                     )
-            index = pa.Table.from_pydict(columns, schema=feat.INDEX_SCHEMA)
+            columns.pop("segment_grid")
+            index = pa.table(columns).select(feat.INDEX_SCHEMA.names).cast(feat.INDEX_SCHEMA)
         provenance = {
             "schema": layout.FEATURES.name,
             "version": layout.FEATURES.version,
