@@ -3,9 +3,11 @@
 ```
 <artifact>/
   artifact.json        schema name + version, provenance hash and the values it was made from
-  done/<item>.json     one completion record per work item, written last, atomically
+  done/                completion records, one per work payload (cache_schema/records.py), written
+                       last, atomically, and the completion index
   failures.json        the last run's deterministic failures (item, error)
-  runs/<stamp>.json    one run record per run: per-item manifests (node, pid, seconds)
+  runs/<stamp>.json    one run record per run: per-item manifests (node, pid, seconds); the stamp
+                       (UTC microseconds, host, pid, random) never collides across hosts
   .lock                held by the one run that may write (host, pid, start time, heartbeat)
   .lock.guard          flock'ed while a run takes, judges or releases .lock (never deleted)
 ```
