@@ -157,6 +157,10 @@ class EgoDexSource(Source):
         return folders
 
     def sequences(self) -> list[SequenceInfo]:
+        """Every episode, probed once: a probe (HDF5 datasets, video header and first frame, tens
+        of ms) is remembered by the two files' size and mtime in a listing cache (`probe_cache`),
+        so planning EgoDex's 338 k files again costs two `stat`s per episode, not two opens."""
+        cache = _ProbeCache(self.root)
         infos = []
         for part in self._part_folders():
             for task in sorted(
@@ -164,16 +168,46 @@ class EgoDexSource(Source):
             ):
                 stems = {p.stem for p in task.iterdir() if p.suffix in (".hdf5", ".mp4")}
                 for stem in sorted(stems, key=lambda s: (not s.isdigit(), int(s) if s.isdigit() else 0, s)):
-                    infos.append(
-                        self._probe(
-                            task / f"{stem}.hdf5",
-                            task / f"{stem}.mp4",
-                            sanitize_sequence_name(f"{part.name}/{task.name}/{stem}"),
-                        )
-                    )
+                    labels, video = task / f"{stem}.hdf5", task / f"{stem}.mp4"
+                    name = sanitize_sequence_name(f"{part.name}/{task.name}/{stem}")
+                    key = f"{part.name}/{task.name}/{stem}"
+                    stamp = _stamp(labels) + _stamp(video)
+                    probed = cache.get(key, stamp)
+                    if probed is None:
+                        probed = self._probe_fields(labels, video)
+                        cache.put(key, stamp, probed)
+                    infos.append(self._info(name, labels, video, probed))
+        cache.save()
         if not infos:
             log.warning("%s: no EgoDex episodes (N.hdf5 + N.mp4) found", self.root)
         return infos
+
+    def _info(self, name: str, labels: Path, video: Path, probed: dict) -> SequenceInfo:
+        extra = {"path": str(video), "labels": str(labels)}
+        if probed.get("problem"):
+            return SequenceInfo(self.dataset, name, self.split, 0, 0, 0, 30.0, problem=probed["problem"], extra=extra)
+        return SequenceInfo(
+            self.dataset,
+            name,
+            self.split,
+            probed["num_frames"],
+            probed["width"],
+            probed["height"],
+            probed["fps"],
+            extra=dict(extra, k=list(probed["k"])),
+        )
+
+    def _probe_fields(self, labels: Path, video: Path) -> dict:
+        info = self._probe(labels, video, "")
+        if info.problem:
+            return {"problem": info.problem}
+        return {
+            "num_frames": info.num_frames,
+            "width": info.width,
+            "height": info.height,
+            "fps": info.fps,
+            "k": list(info.extra["k"]),
+        }
 
     def _probe(self, labels: Path, video: Path, name: str) -> SequenceInfo:
         try:
@@ -328,3 +362,64 @@ def _intrinsics(dataset, labels: Path) -> tuple | None:
             "focal lengths (or an empty dataset, for which the constant K is used)"
         )
     return float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
+
+
+def _stamp(path: Path) -> list:
+    try:
+        st = path.stat()
+    except OSError:
+        return [None, None]
+    return [int(st.st_size), int(st.st_mtime_ns)]
+
+
+PROBE_CACHE_VERSION = 1
+
+
+class _ProbeCache:
+    """Probe results of one EgoDex root, keyed by `part/task/N`, valid while both files keep their
+    size and mtime. Kept outside the dataset (which may be read-only) in `$VIDIHAND_CACHE`
+    (default `~/.cache/vidihand`), one JSON per dataset root; an unreadable or unwritable cache
+    only costs the probes again."""
+
+    def __init__(self, root: Path):
+        import hashlib
+        import os
+
+        folder = Path(os.environ.get("VIDIHAND_CACHE", Path.home() / ".cache" / "vidihand"))
+        digest = hashlib.sha256(str(Path(root).resolve()).encode()).hexdigest()[:16]
+        self.path = folder / f"egodex-probes-{digest}.json"
+        self.entries: dict = {}
+        self.changed = False
+        try:
+            import json
+
+            body = json.loads(self.path.read_text())
+            if body.get("version") == PROBE_CACHE_VERSION and isinstance(body.get("entries"), dict):
+                self.entries = body["entries"]
+        except (OSError, ValueError, AttributeError):
+            pass
+
+    def get(self, key: str, stamp: list) -> dict | None:
+        hit = self.entries.get(key)
+        if hit is None or hit[0] != stamp or None in stamp:
+            return None
+        return hit[1]
+
+    def put(self, key: str, stamp: list, probed: dict) -> None:
+        if None not in stamp:  # a missing file: probed (and reported) every time
+            self.entries[key] = [stamp, probed]
+            self.changed = True
+
+    def save(self) -> None:
+        if not self.changed:
+            return
+        import json
+        import os
+
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = self.path.with_name(f".{self.path.name}.tmp{os.getpid()}")
+            tmp.write_text(json.dumps({"version": PROBE_CACHE_VERSION, "entries": self.entries}))
+            os.replace(tmp, self.path)
+        except OSError as exc:
+            log.info("%s: cannot save the EgoDex probe cache (%s); the next plan probes again", self.path, exc)
