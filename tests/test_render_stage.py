@@ -9,7 +9,7 @@ import pyarrow.compute as pc
 from helpers import last_run_record, run_cli
 
 from cache_schema import artifact as art
-from cache_schema import tables
+from cache_schema import integrity, tables
 from cache_schema.segments import SegmentStore
 from vidihand.hands.geometry import project_points
 
@@ -44,6 +44,7 @@ def test_overlays_resume_and_joints_only_segments(tmp_path):
         )
         gt = gt.set_column(gt.schema.get_field_index(name), name, nulled)
     tables.write_table(gt, root / "segments" / "hands.parquet")
+    integrity.record_tables(root / "segments", "python -m pipeline run stage=decode")  # an edit the store vouches for
 
     result = run_cli("run", "stage=render", f"paths.root={root}", *SMALL)
     assert result.returncode == 0, result.stderr
