@@ -270,9 +270,7 @@ def test_infer_rerun_skips_and_another_bundle_is_refused(trained, inferred, tmp_
     assert (out / "long" / "hands.parquet").read_bytes() == before
     # Killed after its windows, before the table: the rerun reuses the windows, same bytes
     (out / "long" / "hands.parquet").unlink()
-    for record in (out / "done").glob("*.json"):
-        if json.loads(record.read_text())["item"] == "long":
-            record.unlink()
+    art.remove_done(out, "long")  # its completion record (records are batched: cache_schema/records.py)
     resumed = run_cli(
         "run",
         "stage=infer",
