@@ -39,6 +39,38 @@ def require_shard(path: str | Path, what: str, repair: str) -> None:
         )
 
 
+def shard_file(array_root: str | Path, array, row: int) -> Path:
+    """The file holding `row` of a zarr v3 array whose outer chunk (shard, or chunk when it is
+    unsharded) spans whole rows on axis 0 and everything on the other axes (default chunk keys)."""
+    per = int((array.shards or array.chunks)[0])
+    return Path(array_root).joinpath("c", str(int(row) // per), *["0"] * (array.ndim - 1))
+
+
+def ensure_shard(shard: Path, array) -> None:
+    """After a whole-shard write: zarr stores no file for a shard that is all fill value (a black
+    segment of frames, an all-zero latent), which `require_shard` would then take for a lost one.
+    Write the empty shard zarr itself would read as fill: an index of "never written" entries
+    (2**64 - 1 twice per inner chunk) and its crc32c, the sharding codec's default index layout."""
+    if shard.exists():
+        return
+    if array.shards is None:  # unsharded: one chunk per file; write_empty_chunks cannot be avoided here
+        return
+    import google_crc32c  # zarr's own dependency for the crc32c codec
+
+    inner = 1
+    for outer, chunk in zip(array.shards, array.chunks):
+        inner *= int(outer) // int(chunk)
+    index = b"\xff" * (16 * inner)
+    shard.parent.mkdir(parents=True, exist_ok=True)
+    shard.write_bytes(index + int(google_crc32c.value(index)).to_bytes(4, "little"))
+
+
+def repair_command(root: str | Path, default: str) -> str:
+    """The command that rebuilds the artifact at `root`, as its stage recorded it (else `default`)."""
+    meta = read_meta(Path(root))
+    return str((meta.extra.get(REPAIR_KEY) if meta else None) or default)
+
+
 def remove_shard(path: str | Path) -> None:
     """Delete a shard file before it is written whole again, so a damaged (truncated, bad index)
     shard is replaced instead of being read back by zarr's read-modify-write."""

@@ -36,6 +36,7 @@ import zarr
 from cache_schema.layout import LATENTS
 from vidihand.conventions import OVERLAY_KINDS
 
+from . import integrity
 from .artifact import ArtifactError
 
 SCHEMA = LATENTS.name  # the artifact schema is cache_schema/layout.py's
@@ -169,11 +170,25 @@ class LatentCache:
             raise ValueError(f"latent {name} for grid {grid} has shape {array.shape}, expected {target.shape[1:]}")
         if target.attrs.get("dtype") == "bfloat16":
             bits = to_bfloat16_bits(np.asarray(array, dtype=np.float32))
-            target[row] = bits
+            self._write_whole(grid, name, target, {row}, row, bits)
             return array_checksum(from_bfloat16_bits(bits))  # what `read` returns
         array = np.ascontiguousarray(np.asarray(array).astype(target.dtype, copy=False))
-        target[row] = array
+        self._write_whole(grid, name, target, {row}, row, array)
         return array_checksum(array)
+
+    def _write_whole(self, grid: str, name: str, target, rows: set[int], at, value) -> None:
+        """`target[at] = value` for rows whose shard (or chunk) files this item owns whole: each
+        file is removed first (a damaged one is replaced, never patched), always stored (even all
+        zeros: a reader takes a missing file for a lost one) and fsynced."""
+        folder = self.root / LATENTS / grid / name
+        files = sorted({integrity.shard_file(folder, target, row) for row in rows})
+        for path in files:
+            integrity.remove_shard(path)
+        with zarr.config.set({"array.write_empty_chunks": True}):  # read when an array is opened
+            zarr.open_array(folder, mode="r+")[at] = value
+        for path in files:
+            integrity.ensure_shard(path, target)
+            integrity.fsync_path(path, up_to=folder)
 
     def write_rows(self, grid: str, name: str, rows: dict[int, np.ndarray]) -> dict[int, str]:
         """Write several segments' latents `{row: [16, F, H, W]}` of one shard in one zarr write;
@@ -190,15 +205,31 @@ class LatentCache:
                 )
             value = np.asarray(rows[row], dtype=np.float32)
             block[row - first] = to_bfloat16_bits(value) if bfloat16 else value.astype(target.dtype)
-        target[first:last] = block
+        self._write_whole(grid, name, target, set(order), slice(first, last), block)
         decoded = from_bfloat16_bits(block) if bfloat16 else block
         return {row: array_checksum(np.ascontiguousarray(decoded[row - first])) for row in order}
+
+    def stamps(self, grid: str, names: list[str], rows: list[int]) -> list[list]:
+        """Size/mtime stamps of the files holding `rows` of each named array (for a record)."""
+        from .records import stamp
+
+        files = set()
+        for name in names:
+            folder = self.root / LATENTS / grid / name
+            array = zarr.open_array(folder, mode="r")
+            files |= {integrity.shard_file(folder, array, row) for row in rows}
+        return [stamp(self.root, path) for path in sorted(files) if path.exists()]
 
     # ----------------------------------------------------------------- readers
 
     def read(self, grid: str, name: str, row: int) -> np.ndarray:
         """One stored latent [16, F_lat, H_lat, W_lat] in the cache's dtype (float32 for bfloat16)."""
         array = zarr.open_array(self.root / LATENTS / grid / name, mode="r")
+        integrity.require_shard(
+            integrity.shard_file(self.root / LATENTS / grid / name, array, row),
+            f"row {row} of {self.root.name}/{LATENTS}/{grid}/{name}",
+            integrity.repair_command(self.root, "python -m pipeline run stage=encode"),
+        )
         if array.attrs.get("dtype") == "bfloat16":
             return from_bfloat16_bits(np.asarray(array[row]))
         return np.asarray(array[row])

@@ -29,7 +29,7 @@ import zarr
 
 from cache_schema.layout import SEGMENTS
 
-from . import codecs, tables
+from . import codecs, integrity, tables
 from .artifact import ArtifactError
 
 SCHEMA = SEGMENTS.name  # the artifact schema is cache_schema/layout.py's
@@ -122,7 +122,12 @@ class SegmentStore:
             raise ValueError(
                 f"segment for grid {grid} has shape {frames.shape} {frames.dtype}, expected {expected} uint8"
             )
-        array[row] = frames
+        shard = integrity.shard_file(self.root / FRAMES / grid, array, row)
+        integrity.remove_shard(shard)  # written whole: a damaged shard is replaced, never patched
+        with zarr.config.set({"array.write_empty_chunks": True}):  # read when an array is opened
+            zarr.open_array(self.root / FRAMES / grid, mode="r+")[row] = frames
+        integrity.ensure_shard(shard, array)
+        integrity.fsync_path(shard, up_to=self.root / FRAMES / grid)
         if not codecs.is_lossless(array_codec(array)):
             frames = np.asarray(array[row])
         return frames_checksum(frames)
@@ -144,10 +149,34 @@ class SegmentStore:
                     f"expected {tuple(array.shape[1:])} uint8"
                 )
             block[row - first] = segments[row]
-        array[first:last] = block
+        # The item owns whole shards (rows aligned at plan time): each is removed, written whole, fsynced.
+        shards = sorted({integrity.shard_file(self.root / FRAMES / grid, array, row) for row in rows})
+        for shard in shards:
+            integrity.remove_shard(shard)
+        with zarr.config.set({"array.write_empty_chunks": True}):  # read when an array is opened
+            zarr.open_array(self.root / FRAMES / grid, mode="r+")[first:last] = block
+        for shard in shards:
+            integrity.ensure_shard(shard, array)
+            integrity.fsync_path(shard, up_to=self.root / FRAMES / grid)
         if not codecs.is_lossless(array_codec(array)):
             block = np.asarray(array[first:last])
         return [frames_checksum(block[row - first]) for row in rows]
+
+    def stamps(
+        self, grid: str, rows: list[int], item_file_stem: str | None = None, artifact_root: Path | None = None
+    ) -> list[list]:
+        """Size/mtime stamps (cache_schema/records.py) of the shard files holding `rows` and of an
+        item's table files: what a completion record lists so that resume and `status` check an
+        item with a few `stat`s instead of reading its pixels back. Paths are relative to
+        `artifact_root` (default: this store's folder; a target kind's store sits inside one)."""
+        from .records import stamp
+
+        array = zarr.open_array(self.root / FRAMES / grid, mode="r")
+        files = sorted({integrity.shard_file(self.root / FRAMES / grid, array, row) for row in rows})
+        if item_file_stem is not None:
+            folder = self.item_dir(item_file_stem)
+            files += [folder / CAMERAS, folder / HANDS, folder / INDEX]
+        return [stamp(artifact_root or self.root, path) for path in files if path.exists()]
 
     def item_dir(self, item_file_stem: str) -> Path:
         return self.root / ITEMS_DIR / item_file_stem
@@ -163,7 +192,14 @@ class SegmentStore:
     # ----------------------------------------------------------------- reads
 
     def read_segment(self, grid: str, row: int) -> np.ndarray:
-        return np.asarray(zarr.open_array(self.root / FRAMES / grid, mode="r")[row])
+        """One segment `[T, H, W, 3]` uint8; a missing shard is an error, never zeros."""
+        array = zarr.open_array(self.root / FRAMES / grid, mode="r")
+        integrity.require_shard(
+            integrity.shard_file(self.root / FRAMES / grid, array, row),
+            f"row {row} of {self.root.name}/{FRAMES}/{grid}",
+            integrity.repair_command(self.root, "rerun the stage that wrote it (decode, or render for targets)"),
+        )
+        return np.asarray(array[row])
 
     def read_item_tables(self, item_file_stem: str) -> tuple[pa.Table, pa.Table, pa.Table]:
         folder = self.item_dir(item_file_stem)
@@ -194,6 +230,7 @@ class SegmentStore:
 
     def camera(self, segment_id: str) -> dict:
         """One segment's `cameras` row, reading only the row groups that can hold it."""
+        integrity.check_table(self.root / CAMERAS)
         table = pq.read_table(self.root / CAMERAS, filters=[("segment_id", "=", segment_id)])
         rows = tables.conform(table, tables.CAMERAS_SCHEMA, str(self.root / CAMERAS), "cameras").to_pylist()
         if not rows:
@@ -205,13 +242,16 @@ class SegmentStore:
 
     def hands_for(self, segment_id: str) -> pa.Table:
         """The ground-truth rows of one segment, reading only the row groups that can hold it."""
+        integrity.check_table(self.root / HANDS)
         table = pq.read_table(self.root / HANDS, filters=[("segment_id", "=", segment_id)])
         return tables.conform(table, tables.HANDS_SCHEMA, str(self.root / HANDS), "hands")
 
     def index_table(self) -> pa.Table:
+        integrity.check_table(self.root / INDEX)
         return pq.read_table(self.root / INDEX).cast(INDEX_SCHEMA)
 
     def index(self) -> dict[str, tuple[str, int]]:
+        integrity.check_table(self.root / INDEX)
         table = pq.read_table(self.root / INDEX)
         return {
             s: (g, int(r)) for s, g, r in zip(*(table.column(c).to_pylist() for c in ("segment_id", "grid", "row")))

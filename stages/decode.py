@@ -365,7 +365,8 @@ def decode_item(payload: dict) -> dict:
     record = {"grid": payload["grid"], "rows": rows, "segments": ids}
     record["input_identity"] = payload.get("input_identity")
     checksum = art.stable_hash(checksums + [table_sum])
-    record_done(payload, payload["root"], payload["item_id"], checksum, record)
+    files = store.stamps(payload["grid"], rows, _stem(payload["item_id"]))  # resume checks these cheaply
+    record_done(payload, payload["root"], payload["item_id"], checksum, record, files)
     return {"segments": len(ids), "frames": len(ids) * num_frames, "warning": "; ".join(warnings) or None}
 
 

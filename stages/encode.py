@@ -295,9 +295,9 @@ def encode_item(encoder, payload: dict) -> dict:
         latents = _segment_latents(encoder, payload, row)
         sums = {name: cache.write(grid, name, row, value) for name, value in latents.items()}
     kinds = [k for k in payload["kinds"] if k in sums]
-    record_done(
-        payload, payload["root"], payload["item_id"], art.stable_hash(sums), {"grid": grid, "row": row, "kinds": kinds}
-    )
+    info = {"grid": grid, "row": row, "kinds": kinds}
+    files = cache.stamps(grid, sorted(sums), [0 if payload.get("inactive") else row])  # cheap resume check
+    record_done(payload, payload["root"], payload["item_id"], art.stable_hash(sums), info, files)
     return {"latents": sorted(sums)}
 
 
@@ -315,7 +315,8 @@ def _encode_shard(encoder, cache: lat.LatentCache, payload: dict) -> dict:
         for m in payload["members"]
     }
     info = {"grid": payload["grid"], "segments": drawn}
-    record_done(payload, payload["root"], payload["item_id"], art.stable_hash(sums), info)
+    files = cache.stamps(payload["grid"], sorted(by_name), [m["row"] for m in payload["members"]])
+    record_done(payload, payload["root"], payload["item_id"], art.stable_hash(sums), info, files)
     return {"latents": sorted(by_name), "segments": len(sums)}
 
 

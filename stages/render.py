@@ -151,7 +151,14 @@ def render_item(payload: dict) -> dict:
         kind_store(payload["root"], kind).write_segment(payload["grid"], payload["row"], frames)
         for kind, frames in out.items()
     ]
-    record_done(payload, payload["root"], payload["item_id"], art.stable_hash(sums), {"kinds": list(out)})
+    files = [
+        stamp
+        for kind in out
+        for stamp in kind_store(payload["root"], kind).stamps(
+            payload["grid"], [payload["row"]], artifact_root=Path(payload["root"])
+        )
+    ]  # resume and status check these with a stat each
+    record_done(payload, payload["root"], payload["item_id"], art.stable_hash(sums), {"kinds": list(out)}, files)
     return {"kinds": list(out)}
 
 
