@@ -211,10 +211,10 @@ class SegmentStore:
 
     def finalize(self, item_file_stems: list[str]) -> None:
         """Merge the per-item tables of the given (complete) items into the store's tables."""
-        parts = [self.read_item_tables(stem) for stem in item_file_stems]
-        cams = [p[0] for p in parts] or [tables.CAMERAS_SCHEMA.empty_table()]
-        hands = [p[1] for p in parts] or [tables.empty_hands_table()]
-        index = [p[2] for p in parts] or [INDEX_SCHEMA.empty_table()]
+        cams, hands, index = (
+            [self._read_parts(item_file_stems, name, schema)]
+            for name, schema in ((CAMERAS, tables.CAMERAS_SCHEMA), (HANDS, tables.HANDS_SCHEMA), (INDEX, INDEX_SCHEMA))
+        )
         merged_cams = pa.concat_tables(cams).sort_by("segment_id")
         tables.write_table(merged_cams, self.root / CAMERAS)
         # Small row groups, sorted by segment: a reader of one segment's hands (`hands_for`)
@@ -224,6 +224,21 @@ class SegmentStore:
         )
         tables.write_table(merged_hands, self.root / HANDS, row_group_size=HANDS_ROW_GROUP)
         tables.write_table(pa.concat_tables(index).sort_by("segment_id"), self.root / INDEX)
+
+    def _read_parts(self, stems: list[str], name: str, schema: pa.Schema) -> pa.Table:
+        """One table over every item's part, read as one multi-threaded dataset scan: at 1 M
+        segments the parts are tens of thousands of small files, and opening them one by one
+        dominates the merge (benchmarks/scale.py). Parts whose schema differs (an older store)
+        are read and cast one by one."""
+        import pyarrow.dataset as pads
+
+        if not stems:
+            return schema.empty_table()
+        files = [str(self.item_dir(stem) / name) for stem in stems]
+        try:
+            return pads.dataset(files, schema=schema, format="parquet").to_table(use_threads=True)
+        except (pa.ArrowInvalid, pa.ArrowTypeError, pa.ArrowNotImplementedError):
+            return pa.concat_tables([pq.read_table(f).cast(schema) for f in files])
 
     def cameras(self) -> pa.Table:
         return tables.read_cameras(self.root / CAMERAS)
