@@ -13,6 +13,7 @@ import zarr
 from helpers import last_run_record, run_cli
 
 from cache_schema import artifact as art
+from cache_schema import integrity
 from cache_schema.segments import SegmentStore
 from vidihand.sources.clips import write_clip
 
@@ -328,3 +329,33 @@ def test_a_full_input_hash_sees_a_change_the_bounded_sample_misses(tmp_path):
     assert input_identity(str(a)) == input_identity(str(b))
     assert input_identity(str(a), full=True) != input_identity(str(b), full=True)
     assert input_identity(str(a), full=True) != input_identity(str(a))
+
+
+def test_a_lost_and_a_truncated_frame_shard_are_named_by_validate_and_repaired_by_a_rerun(clips, tmp_path):
+    """Issue 13, points 5-6, for the segment store: no zeros for a lost shard, no rerun stuck on
+    a truncated one."""
+    assert run_cli(*decode_args(tmp_path, [clips])).returncode == 0
+    before = store_bytes(tmp_path)
+    store = SegmentStore(tmp_path / "segments")
+    index = store.index()
+    grid, row = index["video/a/000000"]
+    shard = lambda sid: integrity.shard_file(  # noqa: E731
+        tmp_path / "segments" / "frames.zarr" / index[sid][0],
+        zarr.open_array(tmp_path / "segments" / "frames.zarr" / index[sid][0], mode="r"),
+        index[sid][1],
+    )
+    shard("video/a/000000").unlink()
+    cut = shard("video/b/000000")
+    cut.write_bytes(cut.read_bytes()[: cut.stat().st_size // 2])
+    with pytest.raises(integrity.MissingShard, match="missing.*stage=decode"):
+        store.read_segment(grid, row)
+    check = run_cli(*decode_args(tmp_path, [clips])[:1], "stage=validate", *decode_args(tmp_path, [clips])[2:])
+    assert check.returncode == 1, check.stdout + check.stderr
+    assert "CORRUPT video/a:000000" in check.stdout and "CORRUPT video/b:000000" in check.stdout, check.stdout
+    again = run_cli(*decode_args(tmp_path, [clips]))
+    assert again.returncode == 0, again.stderr
+    assert sorted(m["item"] for m in last_run_record(tmp_path / "segments")["manifests"]) == [
+        "video/a:000000",
+        "video/b:000000",
+    ]
+    assert store_bytes(tmp_path) == before
