@@ -2,19 +2,23 @@
 
 ```
 segments/
-  artifact.json           schema, provenance, and `extra.grids` {grid: {rows, T, H, W}}
-  frames.zarr/{grid}      uint8 [N, T, H_pad, W_pad, 3]; chunk = one frame, shard = one segment;
-                          codec lossless (zstd) or one JPEG / JPEG XL image per frame (codecs.py)
+  artifact.json           schema, provenance, `extra.grids` {grid: {rows, T, H, W}}, codec, and
+                          the merged tables' SHA-256/size/mtime (cache_schema/integrity.py)
+  frames.zarr/{grid}      uint8 [N, T, H_pad, W_pad, 3]; chunk = one frame, shard = k segments
+                          (`decode.shard_segments`); codec lossless (zstd) or one JPEG / JPEG XL
+                          image per frame (codecs.py)
   items/<item>/           per work item: cameras.parquet, hands.parquet, index.parquet
   cameras.parquet         merged over complete items (docs/architecture.md §2.3)
   hands.parquet           ground truth, merged (may be empty)
   index.parquet           segment_id -> (grid, row)
-  done/<item>.json        completion records (artifact.py)
+  done/                   completion records and their index (records.py)
 ```
 
-A grid is named `{T}x{H_pad}x{W_pad}`. Rows are assigned at planning time, so every segment
-owns one shard and no two workers ever write the same object. The overlay targets
-(`targets/{skeleton|mesh}`) use this same layout.
+A grid is named `{T}x{H_pad}x{W_pad}`. Rows are assigned at planning time, aligned to shards,
+so every work item owns whole shard files and no two workers ever write the same object. A
+shard is always written whole (a damaged one is removed first) and always stored, even when
+it is all fill value; a reader refuses a missing one instead of returning zeros. The overlay
+targets (`targets/{skeleton|mesh}`) use this same layout.
 """
 
 from __future__ import annotations
