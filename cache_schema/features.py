@@ -32,6 +32,7 @@ from cache_schema.layout import FEATURES
 
 from . import integrity, records
 from .artifact import ArtifactError
+from .dtypes import STORAGE_DTYPES  # bfloat16 as uint16 bits, as the latent cache stores it
 
 SCHEMA = FEATURES.name  # the artifact schema is cache_schema/layout.py's
 VERSION = FEATURES.version
@@ -50,11 +51,6 @@ INDEX_SCHEMA = pa.schema(
 )
 
 CODECS = ("none", "zstd")
-
-
-# bfloat16 has no numpy/zarr dtype here (no ml_dtypes): stored as its raw 16 bits, attrs["dtype"] says
-# "bfloat16" (vidihand/backbone/cast.py converts both ways).
-STORAGE_DTYPES = {"bfloat16": "uint16"}
 
 
 def grid_name(latent_frames: int, height: int, width: int) -> str:

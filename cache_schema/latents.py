@@ -38,6 +38,7 @@ from vidihand.conventions import OVERLAY_KINDS
 
 from . import integrity
 from .artifact import ArtifactError
+from .dtypes import CACHE_DTYPES, STORAGE_DTYPES, from_bfloat16_bits, to_bfloat16_bits  # noqa: F401
 
 SCHEMA = LATENTS.name  # the artifact schema is cache_schema/layout.py's
 VERSION = LATENTS.version
@@ -49,23 +50,7 @@ INACTIVE = "inactive"
 KINDS = OVERLAY_KINDS  # one latent array per overlay target kind
 LATENT_CHANNELS = 16  # Wan VAE z_dim
 MASK_CHANNELS = 64  # VACE mask: the 8x8 pixel cell of each latent, all "generate"
-DTYPES = ("float32", "float16", "bfloat16")
-# zarr (and numpy) have no bfloat16: such a cache stores the upper 16 bits of each float32 as
-# uint16 (round to nearest even) and says so in its group attribute `dtype`; readers get float32,
-# which holds every bfloat16 value exactly.
-STORAGE_DTYPES = {"float32": "float32", "float16": "float16", "bfloat16": "uint16"}
-
-
-def to_bfloat16_bits(array: np.ndarray) -> np.ndarray:
-    """float32 -> bfloat16 bit patterns (uint16), rounded to nearest even (as torch rounds)."""
-    bits = np.ascontiguousarray(array, dtype=np.float32).view(np.uint32).astype(np.uint64)
-    rounded = (bits + 0x7FFF + ((bits >> 16) & 1)) >> 16
-    return rounded.astype(np.uint16)
-
-
-def from_bfloat16_bits(bits: np.ndarray) -> np.ndarray:
-    """bfloat16 bit patterns (uint16) -> float32, exactly."""
-    return (np.asarray(bits, dtype=np.uint16).astype(np.uint32) << 16).view(np.float32)
+DTYPES = CACHE_DTYPES  # bfloat16 is stored as uint16 bits (cache_schema/dtypes.py); readers get float32
 
 
 INDEX_SCHEMA = pa.schema(

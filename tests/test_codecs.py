@@ -13,7 +13,7 @@ import pytest
 import torch
 import zarr
 
-from cache_schema import codecs
+from cache_schema import codecs, integrity
 from cache_schema import latents as lat
 from cache_schema import segments as seg
 from pipeline.config import load_config
@@ -52,7 +52,8 @@ def test_lossy_round_trip_is_a_zarr_read_and_checksums_what_reads_back(tmp_path,
     assert checksum == seg.frames_checksum(back) != exact_sum  # the record promises the decoded bytes
     assert np.array_equal(exact.read_segment(grid, 1), frames)  # lossless stays bit exact
     assert np.array_equal(back, codecs.roundtrip(frames, codecs.normalize(spec)))
-    assert lossy.read_segment(grid, 0).max() == 0  # an unwritten row reads as the fill value
+    with pytest.raises(integrity.MissingShard):  # an unwritten row is an error, never the fill value
+        lossy.read_segment(grid, 0)
 
     def size(store):
         return sum(p.stat().st_size for p in (store.root / seg.FRAMES / grid / "c").rglob("*") if p.is_file())

@@ -5,7 +5,7 @@ or sit below its smallest subnormal (2^-24 ~ 6e-8, flushed to 0). `cast_report` 
 (segment, tap), with the per-channel max |x| of the float32 activation, for the item's completion
 record; any overflow is a loud warning naming the fix, `extract.dtype=bfloat16` (float32's range,
 8 bits of mantissa). bfloat16 has no numpy dtype (and zarr none without ml_dtypes), so the cache
-stores its raw 16 bits as uint16 (cache_schema/features.py: STORAGE_DTYPES) and readers view them
+stores its raw 16 bits as uint16 (cache_schema/dtypes.py, shared with the latent cache) and readers view them
 back as torch.bfloat16 (`from_cache_array`).
 """
 
