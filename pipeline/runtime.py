@@ -261,14 +261,17 @@ class Runtime:
         pending: dict = {}
         owner: dict = {}
         probes: dict = {}
+        idle: list = []  # live actors with nothing to do (the queue was empty when they finished)
         last_death = {"error": "no worker could be started"}
 
         def feed(actor) -> None:
-            if queue:
-                payload = queue.pop(0)
-                ref = actor.run.remote(fn_path, payload)
-                pending[ref] = payload["item_id"]
-                owner[ref] = actor
+            if not queue:
+                idle.append(actor)
+                return
+            payload = queue.pop(0)
+            ref = actor.run.remote(fn_path, payload)
+            pending[ref] = payload["item_id"]
+            owner[ref] = actor
 
         def abandoned() -> list[dict]:
             """Fail the queue when no actor is left or coming: nothing would ever run it."""
@@ -308,6 +311,8 @@ class Runtime:
         def resubmit(ref, item_id: str) -> None:
             queue.insert(0, by_id[item_id])  # first in line for the next free actor
             on_done(ref, True)
+            if idle and queue:  # a survivor that already ran out of work takes it now: the
+                feed(idle.pop(0))  # replacement may never find room while the survivors live
 
         for actor in actors:
             feed(actor)
