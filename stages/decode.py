@@ -195,7 +195,9 @@ class DecodeStage(ItemizedStage):
 
     def fresh(self, plan: Plan, item: WorkItem, record: dict) -> bool:
         """Whether the item's input is the one its record was made from (replaced footage is redone)."""
-        return record.get("info", {}).get("input_identity") == item.payload.get("input_identity")
+        info = record.get("info", {})
+        # A grouped item with a failed sequence is done only in part: not fresh, redone on rerun.
+        return not info.get("failed") and info.get("input_identity") == item.payload.get("input_identity")
 
     def verify(self, plan: Plan, item: WorkItem, record: dict) -> bool:
         if not self.fresh(plan, item, record):
@@ -284,73 +286,89 @@ def decode_item(payload: dict) -> dict:
     consecutive sequences, written in one zarr write. Tables, then the completion record, last."""
     batched = "members" in payload
     members = payload["members"] if batched else [payload]
-    for m in members:
-        if m["info"]["problem"]:
-            raise SourceError(m["info"]["problem"])
+    if not batched and payload["info"]["problem"]:
+        raise SourceError(payload["info"]["problem"])
     source = build_source(payload["dataset"])
     store = seg.SegmentStore(payload["root"])
     num_frames = payload["num_frames"]
     # One OpenCV thread per Ray CPU: parallelism comes from running items side by side.
     cv2.setNumThreads(max(1, int(payload.get("num_cpus", 1))))
 
-    ids, rows, checksums, cameras, hands, warnings = [], [], [], [], [], []
+    ids, rows, checksums, cameras, hands, warnings, failed = [], [], [], [], [], [], []
     shard = {}  # row -> frames, written at the end in one write (batched items)
     for m in members:
-        info = SequenceInfo(**m["info"])
-        geo = pre.frame_geometry(info.width, info.height, payload["height"], payload["pad_multiple"])
-        k = pre.preprocess_intrinsics(source.intrinsics(info), geo)
-        first_frame = m["first_segment"] * num_frames
-        planned = m["rows"]
-        written = []
-        # 1. Frames: one shard per segment, written as each segment completes (k = 1), or
-        # buffered for the item's one shard write (k > 1).
-        buffer, frames_read = [], 0
-        for frame in source.read_frames(info, first_frame, first_frame + len(planned) * num_frames):
-            frames_read += 1
-            buffer.append(pre.preprocess_frame(frame, geo))
-            if len(buffer) == num_frames:
-                row = planned[len(written)]
-                if batched:
-                    shard[row] = np.stack(buffer)
-                else:
-                    checksums.append(store.write_segment(payload["grid"], row, np.stack(buffer)))
-                written.append(first_frame + len(written) * num_frames)
-                buffer = []
-        where = info.extra.get("path", info.sequence)
-        if not written:
-            raise SourceError(
-                f"{where}: decoded {frames_read} frame(s) from frame {first_frame}, fewer than one segment of "
-                f"{num_frames} (the file is shorter than its header says: truncated or corrupt?); re-encode it"
-            )
-        if len(written) < len(planned):
-            warnings.append(
-                f"{where}: file ended after {first_frame + frames_read} frames, header said {info.num_frames}; "
-                f"kept {len(written)} of {len(planned)} planned segment(s)"
-            )
-        # 2. Table rows of the segments actually written, numbered in the dataset's own frames.
-        starts = [info.frame_offset + frame for frame in written]
-        member_ids = [seg.segment_id(info.dataset, info.sequence, start) for start in starts]
-        cameras += [
-            dict(
-                segment_id=sid,
-                dataset=info.dataset,
-                sequence=info.sequence,
-                start_frame=start,
-                num_frames=num_frames,
-                fps=info.fps,
-                width=geo.width,
-                height=geo.height,
-                fx=k.fx,
-                fy=k.fy,
-                cx=k.cx,
-                cy=k.cy,
-                split=info.split,
-            )
-            for sid, start in zip(member_ids, starts)
-        ]
-        hands.append(_hands_rows(source.read_hands(info), member_ids, written, num_frames))
-        ids += member_ids
-        rows += planned[: len(written)]
+        # A sequence of a grouped item that fails (corrupt file, bad labels) does not take the
+        # others down: its rows stay empty, the others are written and recorded, and the record
+        # names it, so the item is not fresh and a rerun redoes the shard whole (decode.fresh).
+        mark = [len(part) for part in (ids, rows, cameras, hands, warnings)]
+        try:
+            if m["info"]["problem"]:
+                raise SourceError(m["info"]["problem"])
+            info = SequenceInfo(**m["info"])
+            geo = pre.frame_geometry(info.width, info.height, payload["height"], payload["pad_multiple"])
+            k = pre.preprocess_intrinsics(source.intrinsics(info), geo)
+            first_frame = m["first_segment"] * num_frames
+            planned = m["rows"]
+            written = []
+            # 1. Frames: one shard per segment, written as each segment completes (k = 1), or
+            # buffered for the item's one shard write (k > 1).
+            buffer, frames_read = [], 0
+            for frame in source.read_frames(info, first_frame, first_frame + len(planned) * num_frames):
+                frames_read += 1
+                buffer.append(pre.preprocess_frame(frame, geo))
+                if len(buffer) == num_frames:
+                    row = planned[len(written)]
+                    if batched:
+                        shard[row] = np.stack(buffer)
+                    else:
+                        checksums.append(store.write_segment(payload["grid"], row, np.stack(buffer)))
+                    written.append(first_frame + len(written) * num_frames)
+                    buffer = []
+            where = info.extra.get("path", info.sequence)
+            if not written:
+                raise SourceError(
+                    f"{where}: decoded {frames_read} frame(s) from frame {first_frame}, fewer than one segment of "
+                    f"{num_frames} (the file is shorter than its header says: truncated or corrupt?); re-encode it"
+                )
+            if len(written) < len(planned):
+                warnings.append(
+                    f"{where}: file ended after {first_frame + frames_read} frames, header said {info.num_frames}; "
+                    f"kept {len(written)} of {len(planned)} planned segment(s)"
+                )
+            # 2. Table rows of the segments actually written, numbered in the dataset's own frames.
+            starts = [info.frame_offset + frame for frame in written]
+            member_ids = [seg.segment_id(info.dataset, info.sequence, start) for start in starts]
+            cameras += [
+                dict(
+                    segment_id=sid,
+                    dataset=info.dataset,
+                    sequence=info.sequence,
+                    start_frame=start,
+                    num_frames=num_frames,
+                    fps=info.fps,
+                    width=geo.width,
+                    height=geo.height,
+                    fx=k.fx,
+                    fy=k.fy,
+                    cx=k.cx,
+                    cy=k.cy,
+                    split=info.split,
+                )
+                for sid, start in zip(member_ids, starts)
+            ]
+            hands.append(_hands_rows(source.read_hands(info), member_ids, written, num_frames))
+            ids += member_ids
+            rows += planned[: len(written)]
+        except Exception as exc:  # noqa: BLE001 — one member's failure is reported, the others go on
+            if not batched:
+                raise
+            for row in m["rows"]:
+                shard.pop(row, None)
+            for part, n in zip((ids, rows, cameras, hands, warnings), mark):
+                del part[n:]
+            failed.append(f"{type(exc).__name__}: {exc}")
+    if batched and len(failed) == len(members):
+        raise SourceError("; ".join(failed))
     if batched:
         checksums = store.write_segments(payload["grid"], shard)
 
@@ -364,9 +382,16 @@ def decode_item(payload: dict) -> dict:
     # recomputes from disk on resume.
     record = {"grid": payload["grid"], "rows": rows, "segments": ids}
     record["input_identity"] = payload.get("input_identity")
+    if failed:
+        record["failed"] = failed
     checksum = art.stable_hash(checksums + [table_sum])
     files = store.stamps(payload["grid"], rows, _stem(payload["item_id"]))  # resume checks these cheaply
     record_done(payload, payload["root"], payload["item_id"], checksum, record, files)
+    if failed:
+        raise SourceError(
+            f"{len(failed)} of {len(members)} sequence(s) of this shard failed (the others are decoded and kept; "
+            "a rerun redoes the shard): " + "; ".join(failed)
+        )
     return {"segments": len(ids), "frames": len(ids) * num_frames, "warning": "; ".join(warnings) or None}
 
 

@@ -359,3 +359,30 @@ def test_a_lost_and_a_truncated_frame_shard_are_named_by_validate_and_repaired_b
         "video/b:000000",
     ]
     assert store_bytes(tmp_path) == before
+
+
+def test_a_bad_sequence_in_a_grouped_item_fails_alone_and_a_rerun_redoes_its_shard(tmp_path):
+    """decode.shard_segments=2 groups two one-segment clips into one item and shard; the second is cut
+    short. The first is decoded and kept, the failure names the second, status says partial,
+    and once the file is fixed a rerun redoes the shard whole."""
+    inputs = tmp_path / "clips"
+    write_clip(inputs / "a.mp4", T, 96, 72, seed=1)
+    frames = inputs / "b_frames"
+    frames.mkdir()
+    rng = np.random.default_rng(3)
+    for i in range(T):
+        cv2.imwrite(str(frames / f"{i}.png"), rng.integers(0, 255, (72, 96, 3), dtype=np.uint8))
+    (frames / "intrinsics.json").write_text(json.dumps({"fx": 80, "fy": 80, "cx": 48, "cy": 36}))
+    good = (frames / "5.png").read_bytes()
+    (frames / "5.png").write_bytes(good[:200])  # the folder plans fine; frame 5 fails to decode
+    args = decode_args(tmp_path, [inputs], "decode.shard_segments=2")
+    first = run_cli(*args)
+    assert first.returncode == 1, first.stderr
+    assert "1 of 2 sequence(s) of this shard failed" in first.stderr and "5.png" in first.stderr, first.stderr
+    assert sorted(SegmentStore(tmp_path / "segments").index()) == ["video/a/000000"]
+    status = run_cli("status", *args[2:])
+    assert "decode         partial 0 of 1" in status.stdout, status.stdout
+    (frames / "5.png").write_bytes(good)
+    again = run_cli(*args)
+    assert again.returncode == 0, again.stderr
+    assert sorted(SegmentStore(tmp_path / "segments").index()) == ["video/a/000000", "video/b_frames/000000"]

@@ -31,4 +31,4 @@ storage:
   frames: {name: jpeg, quality: 90, subsampling: "444"}
   targets: {name: jpeg, quality: 90, subsampling: "444"}
   latents: float16
-  shard_segments: 8           # decode: 8 segments per frames.zarr shard file and work item (~0.6 GB buffered)
+  shard_segments: 1           # one item per sequence: a bad sequence fails alone, named by its id (a few k segments: file counts are no concern; EgoDex takes 8)
