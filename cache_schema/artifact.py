@@ -69,16 +69,7 @@ def stable_hash(value: Any) -> str:
     return hashlib.sha256(blob).hexdigest()
 
 
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write a small file whole or not at all, durably: data fsynced, renamed in, folder fsynced."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}.{threading.get_ident()}")
-    with open(tmp, "w") as fh:
-        fh.write(text)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-    records.fsync_dir(path.parent)
+atomic_write_text = records.atomic_write_text  # one durable small-file write, shared with records
 
 
 item_filename = records.item_filename  # a work item id as one flat, reversible file name

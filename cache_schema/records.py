@@ -27,6 +27,7 @@ import hashlib
 import json
 import logging
 import os
+import threading
 import time
 from collections.abc import Iterable, Sequence
 from pathlib import Path
@@ -103,9 +104,13 @@ def fsync_dir(path: str | Path) -> None:
         os.close(fd)
 
 
-def _atomic_write(path: Path, text: str) -> None:
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write a small file whole or not at all, durably: data fsynced, renamed in, folder fsynced."""
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}.{time.time_ns()}")
+    # One temporary name per writer (pid, thread): a write interrupted before its rename leaves a
+    # file that the same writer's next write of this path replaces, never a growing litter.
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}.{threading.get_ident()}")
     with open(tmp, "w") as fh:
         fh.write(text)
         fh.flush()
@@ -144,7 +149,7 @@ def write_record(root: str | Path, entries: Sequence[dict]) -> Path:
     """Write one record file for `entries` (call only after all of their data is on disk, fsynced)."""
     name, text = record_body(entries)
     path = Path(root) / DONE_DIR / name
-    _atomic_write(path, text)
+    atomic_write_text(path, text)
     return path
 
 
