@@ -13,9 +13,11 @@ was. The driver resubmits, not Ray, so that the reason is known before a retry i
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import logging
 import os
+import signal
 import socket
 import threading
 import time
@@ -85,6 +87,36 @@ def _death_message(kind: str, exc: BaseException, attempts: int) -> str:
         "the code changes; the worker's log (python-core-worker-*.log in the Ray session folder) has the "
         "native trace. Rerun to retry (ray.crash_retries=N retries such crashes)"
     )
+
+
+class _SigintFlag:
+    """Set by Ctrl-C while `_deferred_sigint` is active; `check()` raises it at a safe point."""
+
+    def __init__(self) -> None:
+        self.event = threading.Event()
+
+    def check(self) -> None:
+        if self.event.is_set():
+            raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def _deferred_sigint():
+    """Turn SIGINT into a flag for the duration (main thread only; elsewhere a no-op flag).
+
+    Leaving the block with the flag set and no other exception raises KeyboardInterrupt, so a
+    Ctrl-C that arrived during the last statement is never lost.
+    """
+    flag = _SigintFlag()
+    if threading.current_thread() is not threading.main_thread():
+        yield flag
+        return
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: flag.event.set())
+    try:
+        yield flag
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    flag.check()
 
 
 class _Retries:
@@ -339,34 +371,43 @@ class Runtime:
         process group, gloo on CPUs, NCCL on GPUs); Ray Train keeps its own records under
         `storage_path/train`. Raises when a worker dies or raises; returns Ray Train's result.
         """
-        from ray.train import RunConfig, ScalingConfig
-        from ray.train.torch import TorchTrainer
+        # Ctrl-C only sets a flag while this runs, and KeyboardInterrupt is raised here, between
+        # Python statements. A KeyboardInterrupt raised by the default handler inside a C++
+        # extension's initialiser (importing ray.train.torch initialises torch.distributed's
+        # pybind module) escapes as a C++ exception and aborts the process (SIGABRT, seen in CI).
+        with _deferred_sigint() as interrupted:
+            from ray.train import RunConfig, ScalingConfig
+            from ray.train.torch import TorchTrainer
 
-        self.start()
-        trainer = TorchTrainer(
-            loop_fn,
-            train_loop_config=loop_config,
-            scaling_config=ScalingConfig(
-                num_workers=num_workers, use_gpu=use_gpu, resources_per_worker=dict(resources_per_worker)
-            ),
-            run_config=RunConfig(storage_path=str(storage_path), name="train"),
-        )
-        # fit() runs in a thread of its own: on the main thread Ray Train replaces the SIGINT
-        # handler with a "graceful abort" that ignores Ctrl-C while its workers start (and then
-        # exits 0). Here Ctrl-C raises KeyboardInterrupt in this thread at once (the CLI exits
-        # 130); the training workers end with this driver, the last checkpoint stays on disk.
-        outcome: dict[str, Any] = {}
+            interrupted.check()
+            self.start()
+            interrupted.check()
+            trainer = TorchTrainer(
+                loop_fn,
+                train_loop_config=loop_config,
+                scaling_config=ScalingConfig(
+                    num_workers=num_workers, use_gpu=use_gpu, resources_per_worker=dict(resources_per_worker)
+                ),
+                run_config=RunConfig(storage_path=str(storage_path), name="train"),
+            )
+            # fit() runs in a thread of its own: on the main thread Ray Train replaces the SIGINT
+            # handler with a "graceful abort" that ignores Ctrl-C while its workers start (and then
+            # exits 0). Here Ctrl-C raises KeyboardInterrupt in this thread at once (the CLI exits
+            # 130); the training workers end with this driver, the last checkpoint stays on disk.
+            outcome: dict[str, Any] = {}
 
-        def fit() -> None:
-            try:
-                outcome["result"] = trainer.fit()
-            except BaseException as exc:  # noqa: BLE001 — handed to the caller's thread below
-                outcome["error"] = exc
+            def fit() -> None:
+                try:
+                    outcome["result"] = trainer.fit()
+                except BaseException as exc:  # noqa: BLE001 — handed to the caller's thread below
+                    outcome["error"] = exc
 
-        thread = threading.Thread(target=fit, name="ray-train-fit", daemon=True)
-        thread.start()
-        while thread.is_alive():
-            thread.join(timeout=0.2)
+            interrupted.check()
+            thread = threading.Thread(target=fit, name="ray-train-fit", daemon=True)
+            thread.start()
+            while thread.is_alive():
+                interrupted.check()
+                thread.join(timeout=0.2)
         if "error" in outcome:
             raise outcome["error"]
         return outcome["result"]

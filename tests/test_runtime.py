@@ -79,8 +79,11 @@ except KeyboardInterrupt:
 """
 
 
-def test_ctrl_c_while_ray_train_starts_interrupts_the_fit(tmp_path):
-    """Ray Train's own SIGINT handler ignored Ctrl-C for as long as its workers took to start."""
+@pytest.mark.parametrize("delay_s", [0.0, 2.0])
+def test_ctrl_c_while_ray_train_starts_interrupts_the_fit(tmp_path, delay_s):
+    """Ray Train's own SIGINT handler ignored Ctrl-C for as long as its workers took to start;
+    a Ctrl-C during the import of ray.train.torch (torch.distributed's C++ initialiser) aborted
+    the process with SIGABRT instead of exiting 130."""
     script = tmp_path / "fit.py"
     script.write_text(INTERRUPTED_FIT)
     env = dict(os.environ, PYTHONPATH=str(REPO), RAY_DISABLE_DOCKER_CPU_WARNING="1")
@@ -88,7 +91,7 @@ def test_ctrl_c_while_ray_train_starts_interrupts_the_fit(tmp_path):
         [sys.executable, str(script), str(tmp_path / "train")], cwd=REPO, env=env, stdout=subprocess.PIPE, text=True
     )
     assert proc.stdout.readline().strip() == "starting"
-    time.sleep(2.0)  # inside fit(): Ray Train is bringing up its controller and worker group
+    time.sleep(delay_s)  # 0: inside fit()'s imports; 2 s: Ray Train is starting its worker group
     proc.send_signal(signal.SIGINT)
     try:
         out, _ = proc.communicate(timeout=600)  # a hang guard: before the fix it waited out the loop
@@ -96,3 +99,25 @@ def test_ctrl_c_while_ray_train_starts_interrupts_the_fit(tmp_path):
         proc.kill()
         raise
     assert proc.returncode == 130 and "interrupted" in out
+
+
+def test_ctrl_c_inside_fit_is_deferred_to_a_safe_point():
+    """While fit() imports and starts Ray Train, SIGINT only sets a flag: a KeyboardInterrupt
+    raised inside a C++ initialiser (torch.distributed's, on import) aborts the process."""
+    from pipeline.runtime import _deferred_sigint
+
+    reached = []
+    with pytest.raises(KeyboardInterrupt):
+        with _deferred_sigint() as interrupted:
+            os.kill(os.getpid(), signal.SIGINT)
+            for _ in range(1000):  # Python bytecode runs; the default handler would raise here
+                reached.append(1)
+            assert interrupted.event.is_set()
+            interrupted.check()
+            reached.append("after check")  # never reached
+    assert len(reached) == 1000
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+    with pytest.raises(KeyboardInterrupt):  # a Ctrl-C during the last statement is not lost
+        with _deferred_sigint():
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)
