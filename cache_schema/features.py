@@ -5,13 +5,20 @@ features/
   artifact.json                 provenance: backbone identity + weights hash, fine-tune checkpoint
                                 hash, sampler, preprocessing, dtype, segment store provenance
   features.zarr/                group attrs: schema version, channels, dtype, codec, taps present
-    {grid}/{tap}                [N, C, F_lat, H_pat, W_pat]; shard = one segment (one object on
-                                disk, one read), inner chunk = one latent frame
+    {grid}/{tap}                [N, C, F_lat, H_pat, W_pat]; shard = k consecutive segments (one
+                                file; `extract.shard_segments`, group attr `shard_segments`),
+                                inner chunk = one latent frame of one segment (one read per
+                                segment: cache_schema/sharding.py)
   index.parquet                 segment_id -> (grid, row, split, num_frames)
   prompt_embedding.safetensors  the fixed text embedding, computed once
-  done/                         one completion record per extract payload (k segments, all their
-                                taps; cache_schema/records.py), and the completion index
+  done/                         one completion record per extract payload (the segments of one
+                                shard, all their taps; cache_schema/records.py), and the index
+.partial/                       shards being written (renamed into place when whole)
 ```
+
+A cache made before shards held several segments (no `shard_segments` attr) has one segment
+per shard; it is read and extended as it is (`shard_segments` of the group wins over the
+config, so its arrays never mix layouts).
 
 Taps are not part of the provenance: adding a tap to an existing cache computes only the new
 (segment, tap) pairs. A grid is named `{F_lat}x{H_pat}x{W_pat}`; rows are those of the
@@ -21,6 +28,8 @@ segment store's frame arrays, so one index serves both.
 from __future__ import annotations
 
 import hashlib
+import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +39,7 @@ import zarr
 
 from cache_schema.layout import FEATURES
 
-from . import integrity, records
+from . import integrity, records, sharding
 from .artifact import ArtifactError
 from .dtypes import STORAGE_DTYPES  # bfloat16 as uint16 bits, as the latent cache stores it
 
@@ -102,11 +111,22 @@ class FeatureCache:
     # ----------------------------------------------------------------- driver side
 
     def create_arrays(
-        self, grids: dict[str, int], taps: list[str], channels: int, dtype: str, codec: str = "none"
+        self,
+        grids: dict[str, int],
+        taps: list[str],
+        channels: int,
+        dtype: str,
+        codec: str = "none",
+        shard_segments: int = 1,
     ) -> list[str]:
-        """Create missing `{grid}/{tap}` arrays; returns the taps that were new to the cache."""
+        """Create missing `{grid}/{tap}` arrays, `shard_segments` segments per shard file (an
+        existing cache keeps its own); returns the taps that were new to the cache."""
         group = zarr.open_group(self.root / FEATURES, mode="a")
         attrs = dict(group.attrs)
+        if attrs:  # one layout per cache; a cache from before batched shards has one segment each
+            shard_segments = int(attrs.get("shard_segments", 1))
+        if shard_segments < 1:
+            raise ValueError(f"shard_segments={shard_segments} must be at least 1")
         if attrs and (attrs.get("channels") != channels or attrs.get("dtype") != dtype):
             raise ArtifactError(
                 f"{self.root / FEATURES}: holds C={attrs.get('channels')} {attrs.get('dtype')} features, "
@@ -124,7 +144,7 @@ class FeatureCache:
                     shape=(rows, channels, f, h, w),
                     dtype=STORAGE_DTYPES.get(dtype, dtype),
                     chunks=(1, channels, 1, h, w),
-                    shards=(1, channels, f, h, w),
+                    shards=(shard_segments, channels, f, h, w),
                     compressors=_compressors(codec),
                     # NaN, never a value an activation takes: zarr leaves out a shard that is all
                     # fill value, and a segment of real zeros must still be a file on disk.
@@ -139,6 +159,7 @@ class FeatureCache:
                 "dtype": dtype,
                 "codec": codec,
                 "taps": sorted(present | set(taps)),
+                "shard_segments": shard_segments,
             }
         )
         return new
@@ -150,58 +171,71 @@ class FeatureCache:
 
     # ----------------------------------------------------------------- workers
 
-    def write(self, grid: str, tap: str, row: int, array: np.ndarray) -> str:
-        """Write one segment's shard whole and durably (fsynced with its folders); returns its checksum.
+    def layout(self, grid: str, tap: str) -> sharding.ShardLayout:
+        """How `{grid}/{tap}`'s shard files are laid out (from the array's metadata)."""
+        path = self.root / FEATURES / grid / tap
+        return sharding.ShardLayout.from_metadata(json_metadata(path), str(path))
 
-        A shard left damaged by an earlier run (truncated, bad index) is deleted first: zarr would
-        otherwise read it back to merge into, and fail on it forever."""
-        target = zarr.open_array(self.root / FEATURES / grid / tap, mode="r+")
+    def writer(self, grid: str, tap: str, shard: int) -> sharding.ShardWriter:
+        """A streaming writer of one shard file of `{grid}/{tap}` (cache_schema/sharding.py)."""
+        return sharding.ShardWriter(
+            self.root, self.root / FEATURES / grid / tap, shard, self.layout(grid, tap), f"{grid}.{tap}.{shard}"
+        )
+
+    def check_row(self, grid: str, tap: str, array: np.ndarray) -> np.ndarray:
+        """A segment's activation `[C, F, H, W]` in the array's storage dtype, shape checked."""
+        target = zarr.open_array(self.root / FEATURES / grid / tap, mode="r")
         if tuple(array.shape) != tuple(target.shape[1:]):
             raise ValueError(f"feature {tap} for grid {grid} has shape {array.shape}, expected {target.shape[1:]}")
         if target.dtype == np.uint16 and array.dtype != np.uint16:  # a bfloat16 cache takes its bits only
             raise ValueError(f"{tap}/{grid}: a bfloat16 cache stores uint16 bits, got {array.dtype}")
-        array = np.ascontiguousarray(array.astype(target.dtype, copy=False))
-        shard = self.shard_path(grid, tap, row)
-        default_keys = self._default_keys(target)
-        if default_keys:
-            integrity.remove_shard(shard)
-        target[row] = array
-        if default_keys:
-            if not shard.exists():
-                raise ValueError(
-                    f"{shard}: zarr wrote no shard (every value equals the array's fill value "
-                    f"{target.fill_value}); such features cannot be told from a lost shard"
-                )
-            integrity.fsync_path(shard, up_to=self.root / FEATURES / grid / tap)
+        return np.ascontiguousarray(array.astype(target.dtype, copy=False))
+
+    def write(self, grid: str, tap: str, row: int, array: np.ndarray) -> str:
+        """Write one segment `[C, F, H, W]` into its shard, durably; returns its checksum. The
+        other segments of the shard are kept (copied); extract streams whole shards instead
+        (`writer`). A damaged old shard is replaced, never merged into."""
+        array = self.check_row(grid, tap, array)
+        layout = self.layout(grid, tap)
+        writer = self.writer(grid, tap, layout.shard_of(row))
+        try:
+            writer.add_row(row, array.transpose(1, 0, 2, 3))
+            writer.keep_rows_from_existing()
+            writer.commit()
+        except BaseException:
+            writer.abort()
+            raise
         return array_checksum(array)
 
     def shard_stamps(self, grid: str, tap: str, row: int) -> list[list]:
-        """The size/mtime stamp of one segment's shard file (for its completion record)."""
+        """The size/mtime stamp of the shard file holding `row` (for its completion record)."""
         shard = self.shard_path(grid, tap, row)
         return [records.stamp(self.root, shard)] if shard.exists() else []
 
-    @staticmethod
-    def _default_keys(array) -> bool:
-        """Whether shard files sit where `shard_path` says (zarr v3 default keys, '/' separator)."""
-        keys = array.metadata.to_dict().get("chunk_key_encoding", {})
-        return keys.get("name") == "default" and keys.get("configuration", {}).get("separator", "/") == "/"
-
     # ----------------------------------------------------------------- readers
 
-    def read(self, grid: str, tap: str, row: int) -> np.ndarray:
-        """One segment's activation `[C, F_lat, H_pat, W_pat]` (one shard, one read). A missing
-        shard is an error naming it (zarr alone would return the fill value: zeros)."""
-        array = zarr.open_array(self.root / FEATURES / grid / tap, mode="r")
-        if self._default_keys(array):
-            integrity.require_shard(
-                self.shard_path(grid, tap, row), f"row {row} of {grid}/{tap}", "python -m pipeline run stage=extract"
-            )
-        elif array.nchunks_initialized == 0:
+    def require_row(self, grid: str, tap: str, row: int) -> None:
+        """MissingShard unless `row` of `{grid}/{tap}` is on disk: its shard file exists and its
+        index holds the row (zarr alone would return the fill value for either loss)."""
+        path = self.shard_path(grid, tap, row)
+        what = f"row {row} of {grid}/{tap}"
+        integrity.require_shard(path, what, REPAIR)
+        layout = self.layout(grid, tap)
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            index = sharding.read_index(fd, layout, str(path))
+        finally:
+            os.close(fd)
+        if not sharding.row_written(index, layout, row):
             raise integrity.MissingShard(
-                f"{self.root / FEATURES / grid / tap}: holds no shard at all; rebuild: "
-                "python -m pipeline run stage=extract"
+                f"{path}: holds no data for {what} (never written, or lost); rebuild: {REPAIR}"
             )
-        return np.asarray(array[row])
+
+    def read(self, grid: str, tap: str, row: int) -> np.ndarray:
+        """One segment's activation `[C, F_lat, H_pat, W_pat]`, through zarr. A segment that is
+        not on disk is an error naming it (never the fill value)."""
+        self.require_row(grid, tap, row)
+        return np.asarray(zarr.open_array(self.root / FEATURES / grid / tap, mode="r")[row])
 
     def attrs(self) -> dict:
         return dict(zarr.open_group(self.root / FEATURES, mode="r").attrs)
@@ -214,6 +248,16 @@ class FeatureCache:
         return pq.read_table(self.root / INDEX).cast(INDEX_SCHEMA)
 
     def shard_path(self, grid: str, tap: str, row: int) -> Path:
-        """The file holding one segment's shard (default zarr v3 chunk key encoding)."""
-        f, h, w = parse_grid(grid)
-        return self.root / FEATURES / grid / tap / "c" / str(row) / "0" / "0" / "0" / "0"
+        """The shard file holding `row` (zarr v3 default chunk keys)."""
+        return sharding.shard_path(self.root / FEATURES / grid / tap, self.layout(grid, tap).shard_of(row))
+
+
+REPAIR = "python -m pipeline run stage=extract"
+
+
+def json_metadata(array_root: Path) -> dict:
+    """A zarr v3 array's `zarr.json` (read directly: the readers of every row need it, cheaply)."""
+    try:
+        return json.loads((Path(array_root) / "zarr.json").read_text())
+    except (OSError, ValueError) as exc:
+        raise ArtifactError(f"{array_root}/zarr.json: unreadable ({exc}); rebuild: {REPAIR} force=true") from None

@@ -3,68 +3,28 @@
 `FeatureCache.read` goes through zarr's codec pipeline, which copies each inner chunk twice
 and runs on zarr's single event-loop thread; measured on a 23 MB shard it delivers a fraction
 of what a plain `read()` of the same file does (benchmarks/cache_read.py). For the layout the
-feature cache writes without a codec — one shard per segment, inner chunks of one latent frame
-`[1, C, 1, H, W]`, raw little-endian bytes, the shard index at the end (the zarr v3
-`sharding_indexed` spec) — the inner chunks are, back to back, exactly the array in
-`[F, C, H, W]` order. So we read them with `preadv` into a `[F, C, H, W]` buffer and hand the
-caller the permuted `[C, F, H, W]` view. Any other layout (a codec, another chunking, a
-big-endian host) falls back to `FeatureCache.read`, so the result is always the array zarr
-would return; tests/test_loader.py checks the two agree bit for bit.
+feature cache writes without a codec (cache_schema/sharding.py: k segments per shard file,
+inner chunks of one latent frame `[1, C, 1, H, W]`, raw little-endian bytes, the index at the
+end) one segment's inner chunks are, back to back, exactly its array in `[F, C, H, W]` order.
+So we read them with one `preadv` into a `[F, C, H, W]` buffer and hand the caller the permuted
+`[C, F, H, W]` view; the shard's index is read once per shard file and kept while the file is
+unchanged (size and mtime), so a segment costs one read request. Any other layout (a codec)
+falls back to `FeatureCache.read`, so the result is always the array zarr would return;
+tests/test_loader.py checks the two agree bit for bit.
 """
 
 from __future__ import annotations
 
 import os
-import sys
+from collections import OrderedDict
 
 import numpy as np
 import zarr
 
-from . import integrity
-from .features import FEATURES, FeatureCache, parse_grid
+from . import integrity, sharding
+from .features import FEATURES, REPAIR, FeatureCache
 
-EMPTY = 2**64 - 1  # index entry of an inner chunk that was never written (reads as fill_value)
-
-
-def fast_layout(metadata: dict, channels: int, grid: str) -> bool:
-    """True when the array's codecs are exactly the raw sharded layout this module can read."""
-    f, h, w = parse_grid(grid)
-    codecs = metadata.get("codecs") or []
-    if sys.byteorder != "little" or len(codecs) != 1 or codecs[0].get("name") != "sharding_indexed":
-        return False
-    config = codecs[0].get("configuration", {})
-    inner = config.get("codecs", [])
-    index = config.get("index_codecs", [])
-    return (
-        list(config.get("chunk_shape", [])) == [1, channels, 1, h, w]
-        and list(metadata["chunk_grid"]["configuration"]["chunk_shape"]) == [1, channels, f, h, w]
-        and len(inner) == 1
-        and inner[0].get("name") == "bytes"
-        and inner[0].get("configuration", {}).get("endian", "little") == "little"
-        and [c.get("name") for c in index] == ["bytes", "crc32c"]
-        and config.get("index_location", "end") == "end"
-        and metadata.get("chunk_key_encoding", {}).get("name") == "default"
-        and metadata["chunk_key_encoding"].get("configuration", {}).get("separator", "/") == "/"
-    )
-
-
-def _crc32c(data: bytes) -> int:
-    import google_crc32c  # zarr's own dependency for the crc32c codec
-
-    return int(google_crc32c.value(data))
-
-
-def pread_into(fd: int, buffer: memoryview, offset: int, where: str) -> None:
-    """Fill `buffer` from file offset `offset`, looping over short reads."""
-    done = 0
-    while done < len(buffer):
-        n = os.preadv(fd, [buffer[done:]], offset + done)
-        if n == 0:
-            raise OSError(
-                f"{where}: file ends {len(buffer) - done} bytes early; the shard is truncated, "
-                "re-extract this segment (remove its completion record and rerun extract)"
-            )
-        done += n
+INDEX_CACHE = 256  # shard indices kept per reader (a few KB each)
 
 
 class ShardReader:
@@ -75,8 +35,9 @@ class ShardReader:
         array = zarr.open_array(cache.root / FEATURES / grid / tap, mode="r")
         self.shape = tuple(int(s) for s in array.shape[1:])  # (C, F, H, W)
         self.dtype = np.dtype(str(array.dtype))
-        self.fill_value = array.fill_value
-        self.fast = fast_layout(array.metadata.to_dict(), self.shape[0], grid)
+        self.layout = cache.layout(grid, tap)
+        self.fast = self.layout.zstd_level is None
+        self._indices: OrderedDict[int, tuple[tuple[int, int, int], np.ndarray]] = OrderedDict()
 
     def read_into(self, row: int, out: np.ndarray) -> None:
         """One segment into `out` [F, C, H, W] (C-contiguous, this array's dtype)."""
@@ -90,40 +51,44 @@ class ShardReader:
         try:
             fd = os.open(path, os.O_RDONLY)
         except FileNotFoundError:  # never zeros: zarr would read a lost shard as its fill value
-            integrity.require_shard(
-                path, f"row {row} of {self.grid}/{self.tap}", "python -m pipeline run stage=extract"
-            )
+            integrity.require_shard(path, f"row {row} of {self.grid}/{self.tap}", REPAIR)
             raise
         try:
-            self._read_shard(fd, out, str(path))
+            self._read_row(fd, row, out, str(path))
         finally:
             os.close(fd)
 
-    def _read_shard(self, fd: int, out: np.ndarray, where: str) -> None:
-        f = out.shape[0]
+    def _index(self, fd: int, shard: int, where: str) -> np.ndarray:
+        st = os.fstat(fd)
+        key = (st.st_ino, st.st_size, st.st_mtime_ns)  # a shard rewritten since is another file
+        cached = self._indices.get(shard)
+        if cached is not None and cached[0] == key:
+            self._indices.move_to_end(shard)
+            return cached[1]
+        index = sharding.read_index(fd, self.layout, where)
+        self._indices[shard] = (key, index)
+        if len(self._indices) > INDEX_CACHE:
+            self._indices.popitem(last=False)
+        return index
+
+    def _read_row(self, fd: int, row: int, out: np.ndarray, where: str) -> None:
+        layout = self.layout
+        index = self._index(fd, layout.shard_of(row), where)
+        if not sharding.row_written(index, layout, row):
+            raise integrity.MissingShard(
+                f"{where}: holds no data for row {row} of {self.grid}/{self.tap}; rebuild: {REPAIR}"
+            )
+        entries = index[layout.entries_of(row)].astype(np.int64)
         chunk_bytes = out[0].nbytes
-        index_bytes = 16 * f + 4  # (offset, nbytes) uint64 per inner chunk, then crc32c
-        size = os.fstat(fd).st_size
-        if size < index_bytes:
-            raise OSError(f"{where}: {size} bytes is too short for a shard of {f} chunks; re-extract this segment")
-        raw_index = os.pread(fd, index_bytes, size - index_bytes)
-        if _crc32c(raw_index[:-4]) != int.from_bytes(raw_index[-4:], "little"):
-            raise OSError(f"{where}: shard index checksum mismatch (damaged file); re-extract this segment")
-        index = np.frombuffer(raw_index[:-4], dtype="<u8").reshape(f, 2)
-        flat = memoryview(out.reshape(-1).view(np.uint8))
-        offsets, sizes = index[:, 0].astype(object), index[:, 1].astype(object)
-        written = [i for i in range(f) if not (offsets[i] == EMPTY and sizes[i] == EMPTY)]
-        if any(sizes[i] != chunk_bytes for i in written):
+        if np.any(entries[:, 1] != chunk_bytes):
             raise OSError(
-                f"{where}: inner chunks of {sorted(set(sizes[i] for i in written))} bytes, expected "
+                f"{where}: inner chunks of {sorted(set(entries[:, 1].tolist()))} bytes, expected "
                 f"{chunk_bytes}; the shard does not match the array's metadata"
             )
-        contiguous = written == list(range(f)) and all(offsets[i] == offsets[0] + i * chunk_bytes for i in range(f))
-        if contiguous:  # the usual case: one syscall for the whole segment
-            pread_into(fd, flat, int(offsets[0]), where)
+        flat = memoryview(out.reshape(-1).view(np.uint8))
+        offsets = entries[:, 0]
+        if np.all(offsets == offsets[0] + chunk_bytes * np.arange(len(offsets))):  # the usual case
+            sharding.pread_into(fd, flat, int(offsets[0]), where)
             return
-        for i in range(f):
-            if i in written:
-                pread_into(fd, flat[i * chunk_bytes : (i + 1) * chunk_bytes], int(offsets[i]), where)
-            else:
-                out[i] = self.fill_value
+        for i, offset in enumerate(offsets.tolist()):
+            sharding.pread_into(fd, flat[i * chunk_bytes : (i + 1) * chunk_bytes], offset, where)

@@ -93,9 +93,10 @@ def problems(cfg: dict) -> list[str]:
     present, value = _get(cfg, "decode.input_hash")
     if present and value not in ("sample", "full"):
         found.append(f"decode.input_hash={_show(value)} is not allowed; allowed: sample, full")
-    present, value = _get(cfg, "decode.max_segments_per_item")
-    if present:
-        found.append(_int("decode.max_segments_per_item", value, 1))
+    for key in ("decode.max_segments_per_item", "extract.shard_segments"):
+        present, value = _get(cfg, key)
+        if present:
+            found.append(_int(key, value, 1))
     for prefix, part in _dataset_parts(cfg):
         for key in _unset(prefix, part):
             found.append(f"{key} is not set (???); give it on the command line, e.g. {key}=...")

@@ -3,8 +3,11 @@
 Work items are (segment, tap) pairs, so adding a tap to an existing cache computes only the
 new pairs. The missing taps of one segment are captured together in one sampling pass (the
 pass stops at the last tap's step, and its last transformer call at the deepest layer still
-needed). Each actor loads the backbone once; activations are written by the actor straight
-into the segment's shard, and only a small manifest returns to the driver.
+needed). Each actor loads the backbone once. A payload is the missing work of ONE feature
+shard (`extract.shard_segments` consecutive rows of a grid): the actor streams each segment's
+activations into that shard's file per tap as soon as its pass ends (one segment in memory),
+puts the files in place when the shard is whole and writes one completion record for all of
+it; only a small manifest returns to the driver.
 """
 
 from __future__ import annotations
@@ -29,11 +32,12 @@ from vidihand.conventions import WAN_NUM_LAYERS, token_grid
 
 log = logging.getLogger("pipeline.extract")
 
-# Segments per payload (one actor call, one completion record). A kill loses at most this many
-# segments per actor (on a GPU about a minute each at 81x480x672), while the record files of a
-# run shrink k-fold (1 M segments: 125 k records instead of 1 M per tap). 8 keeps the loss to
-# minutes per actor and the records far below the shard files in number.
-SEGMENTS_PER_ITEM = 8
+# Segments per feature shard file, and so per payload (one actor call, one completion record).
+# A kill loses at most this many segments per actor (on a GPU about a minute each at
+# 81x480x672); the files of a run shrink k-fold (1 M segments, one tap: 125 k shard files and
+# 125 k records instead of 1 M of each); a shard is k x 81 MB (650 MB), a size parallel file
+# systems serve well, and the loader still reads one segment with one request.
+SHARD_SEGMENTS = 8
 
 
 def feature_grid(segment_grid: str) -> str:
@@ -174,9 +178,18 @@ class ExtractStage(ItemizedStage):
         ident = self._identity(ctx)
         config = ident.get("transformer_config") or ident["configs"]["transformer"]
         channels = int(config["num_attention_heads"]) * int(config["attention_head_dim"])
+        k = self.prepare_shard_segments(ctx)
         new = cache.create_arrays(
-            plan.meta["grids"], plan.meta["taps"], channels, s.get("dtype", "float16"), s.get("codec", "none")
+            plan.meta["grids"], plan.meta["taps"], channels, s.get("dtype", "float16"), s.get("codec", "none"), k
         )
+        if cache.attrs().get("shard_segments", 1) != k:
+            log.info(
+                "extract: the cache at %s keeps its %s segment(s) per shard (extract.shard_segments=%s applies "
+                "to a new cache)",
+                plan.root,
+                cache.attrs().get("shard_segments", 1),
+                k,
+            )
         if had_taps and new:
             log.info(
                 "extract: adding tap(s) %s to an existing cache with %s; only the missing (segment, tap) "
@@ -187,43 +200,64 @@ class ExtractStage(ItemizedStage):
         cache.write_index(plan.data["index"])
         ensure_prompt_embedding(ctx.cfg["backbone"], plan.root / feat.PROMPT)
 
+    def prepare_shard_segments(self, ctx: RunContext) -> int:
+        value = int(self.settings(ctx).get("shard_segments", SHARD_SEGMENTS))
+        if value < 1:
+            raise PipelineError(f"extract.shard_segments={value} must be at least 1")
+        return value
+
     def payloads(self, ctx: RunContext, plan: Plan, todo: list[WorkItem]) -> list[dict]:
-        """The missing taps of a segment share one sampling pass; `extract.segments_per_item`
-        segments of one grid (consecutive rows) share one payload, one actor call and ONE
-        completion record, so a run of N segments writes about N / k record files."""
-        per_item = int(self.settings(ctx).get("segments_per_item", SEGMENTS_PER_ITEM))
-        if per_item < 1:
-            raise PipelineError(f"extract.segments_per_item={per_item} must be at least 1")
-        by_segment: dict[str, list[WorkItem]] = defaultdict(list)
+        """One payload per feature shard with missing work: its segments (consecutive rows of one
+        grid) with their missing taps, all written by one actor call under ONE completion record,
+        so a run of N segments makes about N / k shard files per tap and N / k record files.
+
+        `keep` lists, per tap, the planned segments of the shard that are complete: a shard
+        rewritten for some of its segments (a failed one, damage found by verify) copies those
+        byte for byte and records them again with the new file's stamp."""
+        k = feat.FeatureCache(plan.root).attrs().get("shard_segments", 1)
+        by_shard: dict[tuple[str, int], dict[str, dict]] = defaultdict(dict)
         for item in todo:
-            by_segment[item.payload["segment_id"]].append(item)
-        by_grid: dict[str, list[dict]] = defaultdict(list)
-        for sid, items in by_segment.items():
-            first = items[0].payload
-            by_grid[first["grid"]].append(
+            p = item.payload
+            segments = by_shard[(p["grid"], p["row"] // k)]
+            entry = segments.setdefault(
+                p["segment_id"],
                 {
-                    "segment_id": sid,
-                    "segment_grid": first["segment_grid"],
-                    "row": first["row"],
-                    "item_ids": [i.item_id for i in items],
-                    "taps": [i.payload["tap"] for i in items],
+                    "segment_id": p["segment_id"],
+                    "segment_grid": p["segment_grid"],
+                    "row": p["row"],
+                    "item_ids": [],
+                    "taps": [],
+                },
+            )
+            entry["item_ids"].append(item.item_id)
+            entry["taps"].append(p["tap"])
+        todo_ids = {item.item_id for item in todo}
+        keep: dict[tuple[str, int], dict[str, list]] = defaultdict(lambda: defaultdict(list))
+        index = None
+        for item in plan.items:  # the complete neighbours of work in flight (none when k = 1)
+            p = item.payload
+            key = (p["grid"], p["row"] // k)
+            if key in by_shard and item.item_id not in todo_ids:
+                if index is None:
+                    index = art.completion_index(plan.root)
+                row = index.find(item.item_id)
+                info = index.record(row)["info"] if row >= 0 else {}
+                keep[key][p["tap"]].append([p["segment_id"], p["row"], {"cast": info.get("cast")}])
+        out = []
+        for (grid, shard), segments in sorted(by_shard.items()):
+            group = sorted(segments.values(), key=lambda x: x["row"])
+            name = group[0]["segment_id"] + (f"+{len(group) - 1}" if len(group) > 1 else "")
+            out.append(
+                {
+                    "item_id": name,
+                    "grid": grid,
+                    "shard": shard,
+                    "segments": group,
+                    "keep": {tap: rows for tap, rows in sorted(keep[(grid, shard)].items())},
+                    "root": str(plan.root),
+                    "segments_root": str(ctx.layout.segments),
                 }
             )
-        out = []
-        for grid, segments in sorted(by_grid.items()):
-            segments.sort(key=lambda x: x["row"])
-            for start in range(0, len(segments), per_item):
-                group = segments[start : start + per_item]
-                name = group[0]["segment_id"] + (f"+{len(group) - 1}" if len(group) > 1 else "")
-                out.append(
-                    {
-                        "item_id": name,
-                        "grid": grid,
-                        "segments": group,
-                        "root": str(plan.root),
-                        "segments_root": str(ctx.layout.segments),
-                    }
-                )
         return out
 
     def actor_payload(self, ctx: RunContext, plan: Plan) -> dict:
@@ -263,35 +297,61 @@ def setup_actor(payload: dict) -> dict:
 
 
 def extract_item(context: dict, payload: dict) -> dict:
-    """The segments of one payload, each with all its missing taps in one pass; then ONE
-    completion record for every (segment, tap) written. A segment that fails does not stop the
-    others: theirs are recorded, and the error names the failed ones (they are redone on rerun)."""
+    """The missing work of one feature shard: each segment's frames through the backbone (all its
+    missing taps in one pass), streamed into the shard's file per tap; the files put in place
+    when the shard is whole; then ONE completion record. A segment that fails does not stop the
+    others: theirs are recorded, and the error names the failed ones (a rerun redoes them and
+    copies the rest of the shard)."""
     store = seg.SegmentStore(payload["segments_root"])
     cache = feat.FeatureCache(payload["root"])
-    entries, errors, seconds = [], [], 0.0
-    for segment in payload["segments"]:
-        try:
-            done, took = extract_segment(context, store, cache, payload["grid"], segment)
-        except Exception as exc:  # noqa: BLE001 — one segment's failure is reported, the others go on
-            if len(payload["segments"]) == 1:
-                raise
-            errors.append(f"{segment['segment_id']}: {type(exc).__name__}: {exc}")
-            continue
-        entries += done
-        seconds += took
+    grid, shard = payload["grid"], int(payload["shard"])
+    taps = sorted({tap for segment in payload["segments"] for tap in segment["taps"]})
+    writers = {tap: cache.writer(grid, tap, shard) for tap in taps}
+    done: dict[str, list[tuple[str, int, str, dict]]] = {tap: [] for tap in taps}  # tap -> (item, row, sum, info)
+    errors, seconds = [], 0.0
+    try:
+        for segment in payload["segments"]:
+            try:
+                seconds += extract_segment(context, store, cache, grid, segment, writers, done)
+            except Exception as exc:  # noqa: BLE001 — one segment's failure is reported, the others go on
+                if len(payload["segments"]) == 1:
+                    raise
+                errors.append(f"{segment['segment_id']}: {type(exc).__name__}: {exc}")
+        redo = {tap: {s["row"] for s in payload["segments"] if tap in s["taps"]} for tap in taps}
+        kept = {}
+        for tap, writer in writers.items():
+            # Every other row of the shard now in place is kept: the complete planned ones (recorded
+            # again below) and rows this plan does not cover (another dataset filter's).
+            kept[tap] = set(writer.keep_rows_from_existing([r for r in writer.rows if r not in redo[tap]]))
+            writer.commit()
+    except BaseException:
+        for writer in writers.values():
+            writer.abort()
+        raise
+    entries = []
+    for tap, writer in writers.items():
+        stamps = [records.stamp(payload["root"], writer.path)]
+        for item, row, checksum, info in done[tap]:
+            entries.append(records.entry(item, checksum, {"grid": grid, "row": row, **info}, stamps))
+        for sid, row, info in payload["keep"].get(tap, []):
+            if row in kept[tap]:  # read back: the checksum of what the new file holds
+                checksum = feat.array_checksum(cache.read(grid, tap, row))
+                entries.append(
+                    records.entry(feat.item_id(sid, tap), checksum, {"grid": grid, "row": row, **info}, stamps)
+                )
     record_done_many(payload, payload["root"], entries)
     if errors:
         raise RuntimeError(
             f"{len(errors)} of {len(payload['segments'])} segment(s) failed (the others are complete): "
             + "; ".join(errors)
         )
-    return {"taps": sorted({feat.split_item_id(e["item"])[1] for e in entries}), "extract_seconds": seconds}
+    return {"taps": taps, "extract_seconds": seconds}
 
 
-def extract_segment(context: dict, store, cache, grid: str, segment: dict) -> tuple[list[dict], float]:
+def extract_segment(context: dict, store, cache, grid: str, segment: dict, writers: dict, done: dict) -> float:
     """One segment: its frames through the backbone, every asked tap captured in one pass, each
-    tap's shard written whole and fsynced. Returns its record entries (checksum, grid/row, the
-    shard file's stamp) and the seconds the backbone took."""
+    tap's activation appended to its shard writer. Adds (item, row, checksum, info) per tap to
+    `done`; returns the seconds the backbone took."""
     from vidihand.backbone import extract_features
     from vidihand.backbone.cast import cast_report, to_cache_array
 
@@ -306,19 +366,17 @@ def extract_segment(context: dict, store, cache, grid: str, segment: dict) -> tu
         sampler=context["sampler"],
     )
     seconds = time.perf_counter() - started
-    entries = []
+    finished = []
     for tap, tensor in activations.items():
         cast = cast_report(tensor, context["dtype"], f"extract: {segment['segment_id']} {tap}")  # fp16 overflow
-        checksum = cache.write(grid, tap, segment["row"], to_cache_array(tensor, context["dtype"]))
-        entries.append(
-            records.entry(
-                feat.item_id(segment["segment_id"], tap),
-                checksum,
-                {"grid": grid, "row": segment["row"], "cast": cast},
-                cache.shard_stamps(grid, tap, segment["row"]),
-            )
+        array = cache.check_row(grid, tap, to_cache_array(tensor, context["dtype"]))
+        finished.append((tap, array, cast))
+    for tap, array, cast in finished:  # all taps or none: a segment is in the shard whole
+        writers[tap].add_row(segment["row"], array.transpose(1, 0, 2, 3))
+        done[tap].append(
+            (feat.item_id(segment["segment_id"], tap), segment["row"], feat.array_checksum(array), {"cast": cast})
         )
-    return entries, seconds
+    return seconds
 
 
 register(ExtractStage())

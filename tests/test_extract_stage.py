@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import random
+import re
 import shutil
 
 import numpy as np
@@ -15,6 +16,7 @@ from helpers import last_run_record, run_cli
 from cache_schema import artifact as art
 from cache_schema import features as feat
 from cache_schema.integrity import MissingShard
+from cache_schema.sharding import read_index
 from cache_schema.segments import SegmentStore
 from vidihand.backbone import TINY_BACKBONE, build_backbone, prompt_embeddings, save_vace_checkpoint
 from vidihand.sources.clips import write_clip
@@ -99,7 +101,7 @@ def test_features_match_the_library_and_resume_after_a_crash(decoded):
     assert died.returncode == 1 and "video/a/000000+1" in died.stderr
     resumed = run_cli("run", "stage=extract", taps, *common(crashed, clips))
     assert resumed.returncode == 0, resumed.stderr
-    # One payload per grid here (segments_per_item=8 > 2): the one in flight — a/000000 and
+    # One payload per shard here (extract.shard_segments=8 > 2 rows per grid): the one in flight — a/000000 and
     # a/000005, both taps, one record — is redone; b's payload is not.
     assert [m["item"] for m in last_run_record(crashed / "features")["manifests"]] == ["video/a/000000+1"]
     assert cache_bytes(crashed) == cache_bytes(clean)
@@ -133,22 +135,34 @@ def test_other_checkpoint_refused_and_validate_catches_corruption(decoded, tmp_p
     assert refused.returncode == 2
     assert "vace_checkpoint_sha256: null ->" in refused.stderr and "force=true" in refused.stderr
 
-    # Flip bytes inside one shard: validate names the item and the repair command.
+    # Flip a byte of one segment inside a batched shard (a/000000 and a/000005 share one file):
+    # validate names that segment alone; a rerun recomputes it alone and keeps its neighbour's
+    # bytes, recorded again under the new file's stamp.
     cache = feat.FeatureCache(root / "features")
-    row = {r["segment_id"]: r for r in cache.index().to_pylist()}["video/b/000000"]
-    shard = cache.shard_path(row["grid"], "L15_s3", row["row"])
+    rows = {r["segment_id"]: r for r in cache.index().to_pylist()}
+    grid, row = rows["video/a/000005"]["grid"], rows["video/a/000005"]["row"]
+    shard = cache.shard_path(grid, "L15_s3", row)
+    assert shard == cache.shard_path(grid, "L15_s3", rows["video/a/000000"]["row"])
+    before = cache_bytes(root)
+    layout = cache.layout(grid, "L15_s3")
+    with open(shard, "rb") as f:
+        offset = int(read_index(f.fileno(), layout, str(shard))[layout.entries_of(row).start][0])
     blob = bytearray(shard.read_bytes())
-    blob[len(blob) // 2] ^= 0xFF
+    blob[offset + 5] ^= 0xFF
     shard.write_bytes(bytes(blob))
     check = run_cli("run", "stage=validate", "extract.taps=[L15_s3]", *common(root, clips))
     assert check.returncode == 1
-    assert "CORRUPT video/b/000000|L15_s3 — repair: python -m pipeline run stage=extract" in check.stdout
+    assert "CORRUPT video/a/000005|L15_s3 — repair: python -m pipeline run stage=extract" in check.stdout
+    assert "video/a/000000|L15_s3" not in check.stdout
     assert "decode: 2 of 2 item(s) verified" in check.stdout
     repaired = run_cli("run", "stage=extract", "extract.taps=[L15_s3]", *common(root, clips))
     assert repaired.returncode == 0
-    assert [m["item"] for m in last_run_record(root / "features")["manifests"]] == ["video/b/000000"]
-    assert art.read_done(root / "features", "video/b/000000|L15_s3") is not None
+    assert [m["item"] for m in last_run_record(root / "features")["manifests"]] == ["video/a/000005"]
+    assert art.read_done(root / "features", "video/a/000005|L15_s3") is not None
+    assert cache_bytes(root) == before
     assert run_cli("run", "stage=validate", "extract.taps=[L15_s3]", *common(root, clips)).returncode == 0
+    status = run_cli("status", "extract.taps=[L15_s3]", *common(root, clips))
+    assert re.search(r"^extract\s+complete", status.stdout, re.M), status.stdout  # the kept row's new stamp holds
 
     # Damage between runs (issue 13, points 5-6): bit rot in the merged hands table (size and
     # mtime kept), a deleted shard, a truncated one. validate names each; reruns repair them all.
@@ -160,21 +174,21 @@ def test_other_checkpoint_refused_and_validate_catches_corruption(decoded, tmp_p
         blob[i] ^= 0xFF
     hands.write_bytes(bytes(blob))
     os.utime(hands, ns=(stamp.st_atime_ns, stamp.st_mtime_ns))
-    rows = {r["segment_id"]: r for r in cache.index().to_pylist()}
     lost = cache.shard_path(rows["video/a/000000"]["grid"], "L15_s3", rows["video/a/000000"]["row"])
-    lost.unlink()
+    lost.unlink()  # the shard of both a segments
     with pytest.raises(MissingShard, match="is missing.*python -m pipeline run stage=extract"):
         cache.read(rows["video/a/000000"]["grid"], "L15_s3", rows["video/a/000000"]["row"])
-    cut = cache.shard_path(rows["video/a/000005"]["grid"], "L15_s3", rows["video/a/000005"]["row"])
+    cut = cache.shard_path(rows["video/b/000000"]["grid"], "L15_s3", rows["video/b/000000"]["row"])
     cut.write_bytes(cut.read_bytes()[: cut.stat().st_size // 2])
     check = run_cli("run", "stage=validate", "extract.taps=[L15_s3]", *common(root, clips))
     assert check.returncode == 1
     assert "CORRUPT table hands.parquet: its SHA-256 differs" in check.stdout
-    for sid in ("video/a/000000", "video/a/000005"):
+    for sid in ("video/a/000000", "video/a/000005", "video/b/000000"):
         assert f"CORRUPT {sid}|L15_s3 — repair: python -m pipeline run stage=extract" in check.stdout
     assert run_cli("run", "stage=decode", *common(root, clips)).returncode == 0
     again = run_cli("run", "stage=extract", "extract.taps=[L15_s3]", *common(root, clips))
     assert again.returncode == 0, again.stderr
-    assert [m["item"] for m in last_run_record(root / "features")["manifests"]] == ["video/a/000000+1"]
+    manifests = sorted(m["item"] for m in last_run_record(root / "features")["manifests"])
+    assert manifests == ["video/a/000000+1", "video/b/000000"]
     assert cache_bytes(root) == before
     assert run_cli("run", "stage=validate", "extract.taps=[L15_s3]", *common(root, clips)).returncode == 0

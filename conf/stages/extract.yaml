@@ -9,7 +9,8 @@ sampler:                 # null values: the backbone group's schedule (backbone.
 dtype: float16           # storage dtype of the cache
 codec: none              # none | zstd (activations compress poorly; see README)
 splits: null             # null: every segment; e.g. [train, test]
-segments_per_item: 8     # segments per actor call and per completion record (a kill redoes at most this many per actor)
+shard_segments: 8        # segments per feature shard file, per actor call and per completion record (a kill redoes
+                         # at most this many per actor); an existing cache keeps the layout it was made with
 datasets: null           # null: every dataset; e.g. [arctic, hot3d] (EgoDex is fine-tune only: not extracted)
 vace_checkpoint: null    # overrides backbone.vace_checkpoint
 num_actors: 2            # one backbone per actor: set to the number of GPUs on a cluster
