@@ -16,8 +16,8 @@ from helpers import last_run_record, run_cli
 from cache_schema import artifact as art
 from cache_schema import features as feat
 from cache_schema.integrity import MissingShard
-from cache_schema.sharding import read_index
 from cache_schema.segments import SegmentStore
+from cache_schema.sharding import read_index
 from vidihand.backbone import TINY_BACKBONE, build_backbone, prompt_embeddings, save_vace_checkpoint
 from vidihand.sources.clips import write_clip
 

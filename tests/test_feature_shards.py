@@ -9,8 +9,8 @@ import zarr
 
 from cache_schema import features as feat
 from cache_schema.integrity import MissingShard
-from cache_schema.shards import ShardReader
 from cache_schema.sharding import PARTIAL_DIR, ShardFormatError
+from cache_schema.shards import ShardReader
 
 GRID, C = "3x2x4", 8  # F_lat=3, H=2, W=4
 
