@@ -1,13 +1,13 @@
 """Plans, status, resume and merged tables at corpus scale: a fabricated N-segment run, no pixels.
 
-    python benchmarks/scale.py [--n 1000000] [--segments-per-item 8] [--segments-per-decode-item 8]
+    python benchmarks/scale.py [--n 1000000] [--shard-segments 8] [--segments-per-decode-item 8]
                                [--root DIR] [--keep]
 
 Fabricates, with the stores' own code paths where it matters:
   segments/   artifact.json, cameras.parquet + index.parquet of N segments (one EgoDex-size grid),
               and the per-item table parts of the decode items (N / segments-per-decode-item)
   features/   the feature cache of one tap as extract leaves it: one (empty) shard file per
-              segment, stamped in batched completion records of `--segments-per-item` segments
+              `--shard-segments` segments, stamped in one completion record per shard
               (cache_schema/records.py's record format, without the fsync per record)
 then times, each through the pipeline's own code:
   identity       the backbone identity the plan hashes (once per run, independent of N)
@@ -16,7 +16,8 @@ then times, each through the pipeline's own code:
   index rebuild  the completion index rebuilt from the record files alone (index deleted)
   resume-verify  ExtractStage._todo: what a rerun skips (cheap check: size + mtime per shard)
   merge          SegmentStore.finalize over every decode item's table parts (the merged tables)
-and counts files per artifact (today's layout: one record per (segment, tap), for comparison),
+and counts files per artifact (and the layout before batching, one shard and one record per
+(segment, tap), for comparison),
 and reports the peak RSS of this process. The test suite runs the same code at N = 20,000
 (tests/test_scale.py).
 """
@@ -105,7 +106,7 @@ def fabricate_segments(root: Path, n: int, per_decode_item: int) -> list[str]:
     return stems
 
 
-def fabricate_features(root: Path, ctx: RunContext, per_item: int) -> int:
+def fabricate_features(root: Path, ctx: RunContext, shard_segments: int) -> int:
     """The feature artifact as a finished extract leaves it (one tap); returns record files written."""
     from stages.extract import ExtractStage
 
@@ -114,22 +115,22 @@ def fabricate_features(root: Path, ctx: RunContext, per_item: int) -> int:
     froot = plan.root
     art.open_or_create(froot, plan.schema.name, plan.schema.version, plan.provenance_inputs, plan.meta)
     feat.FeatureCache(froot).write_index(plan.data["index"])
-    shards = froot / "shards"  # a flat stand-in for zarr's c/<row>/0/0/0/0 (same stat per file)
+    shards = froot / "shards"  # a flat stand-in for zarr's c/<shard>/0/0/0/0 (same stat per file)
     (froot / records.DONE_DIR).mkdir(exist_ok=True)
     count = 0
-    for start in range(0, len(plan.items), per_item):
-        entries = []
-        for item in plan.items[start : start + per_item]:
-            row = item.payload["row"]
-            path = shards / str(row // 1000) / str(row % 1000)
-            if not path.parent.is_dir():
-                path.parent.mkdir(parents=True)
-            path.touch()
-            entries.append(
-                records.entry(
-                    item.item_id, "0" * 64, {"grid": item.payload["grid"], "row": row}, [records.stamp(froot, path)]
-                )
-            )
+    by_shard: dict[int, list] = {}  # one grid: rows [s*k, (s+1)*k) are one shard, one payload, one record
+    for item in plan.items:
+        by_shard.setdefault(item.payload["row"] // shard_segments, []).append(item)
+    for shard, items in sorted(by_shard.items()):
+        path = shards / str(shard // 1000) / str(shard % 1000)
+        if not path.parent.is_dir():
+            path.parent.mkdir(parents=True)
+        path.touch()
+        stamp = [records.stamp(froot, path)]
+        entries = [
+            records.entry(item.item_id, "0" * 64, {"grid": item.payload["grid"], "row": item.payload["row"]}, stamp)
+            for item in items
+        ]
         name, text = records.record_body(entries)
         (froot / records.DONE_DIR / name).write_text(text)  # no fsync: fabrication only
         count += 1
@@ -153,15 +154,15 @@ def timed(name: str, fn, results: dict):
     return value
 
 
-def run(n: int, root: Path, per_item: int = 8, per_decode_item: int = 8) -> dict:
+def run(n: int, root: Path, shard_segments: int = 8, per_decode_item: int = 8) -> dict:
     from stages.extract import ExtractStage
 
-    results: dict = {"n": n, "segments_per_item": per_item}
+    results: dict = {"n": n, "shard_segments": shard_segments}
     print(f"fabricating a {n:,}-segment run under {root} ...", flush=True)
     started = time.perf_counter()
     stems = fabricate_segments(root, n, per_decode_item)
     cfg = load_config(overrides(root))
-    records_written = fabricate_features(root, RunContext(cfg), per_item)
+    records_written = fabricate_features(root, RunContext(cfg), shard_segments)
     results["fabricate_s"] = time.perf_counter() - started
     print(f"  (fabricated in {results['fabricate_s']:.0f} s)")
 
@@ -186,14 +187,14 @@ def run(n: int, root: Path, per_item: int = 8, per_decode_item: int = 8) -> dict
     results["files"] = files
     results["record_files"] = records_written
     results["files_per_segment"] = {k: v / n for k, v in files.items()}
-    # today's layout for comparison: one record file per (segment, tap) instead of one per payload
-    results["features_files_old_layout"] = files["features"] - records_written + len(plan.items)
+    # the layout before batching: one shard and one record file per (segment, tap), not per k
+    results["features_files_old_layout"] = files["features"] + 2 * (len(plan.items) - records_written)
     results["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"  peak RSS        {results['peak_rss_mb']:8.0f} MB")
     print(
         f"  files: segments {files['segments']:,} ({files['segments'] / n:.3f}/segment), features "
         f"{files['features']:,} ({files['features'] / n:.3f}/segment; {records_written:,} record files; "
-        f"one record per item would make it {results['features_files_old_layout']:,})"
+        f"one shard and one record per segment would make it {results['features_files_old_layout']:,})"
     )
     return results
 
@@ -201,14 +202,14 @@ def run(n: int, root: Path, per_item: int = 8, per_decode_item: int = 8) -> dict
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--n", type=int, default=1_000_000)
-    parser.add_argument("--segments-per-item", type=int, default=8)
+    parser.add_argument("--shard-segments", type=int, default=8)
     parser.add_argument("--segments-per-decode-item", type=int, default=8)
     parser.add_argument("--root", type=Path, default=None)
     parser.add_argument("--keep", action="store_true")
     args = parser.parse_args()
     root = args.root or Path(tempfile.mkdtemp(prefix="vidihand-scale-"))
     try:
-        results = run(args.n, root, args.segments_per_item, args.segments_per_decode_item)
+        results = run(args.n, root, args.shard_segments, args.segments_per_decode_item)
         print(json.dumps(results, indent=1))
     finally:
         if not args.keep:

@@ -19,14 +19,14 @@ N = 20_000
 
 @pytest.mark.slow
 def test_a_20k_segment_run_plans_reports_and_resumes_through_batched_records(tmp_path):
-    result = scale.run(N, tmp_path, per_item=8, per_decode_item=64)
+    result = scale.run(N, tmp_path, shard_segments=8, per_decode_item=64)
     assert result["items"] == N
     assert (result["status_state"], result["status_done"]) == ("complete", N)
     assert result["index_rows"] == N and result["todo"] == 0
     assert result["record_files"] == N // 8
-    # one shard per segment, one record per 8, plus the artifact's few fixed files
-    assert N + N // 8 <= result["files"]["features"] <= N + N // 8 + 10
-    assert result["features_files_old_layout"] - result["files"]["features"] == N - N // 8
+    # one shard and one record per 8 segments, plus the artifact's few fixed files
+    assert 2 * (N // 8) <= result["files"]["features"] <= 2 * (N // 8) + 10
+    assert result["features_files_old_layout"] - result["files"]["features"] == 2 * (N - N // 8)
     merged = pq.read_table(tmp_path / "segments" / "cameras.parquet")
     assert merged.num_rows == N and merged.column("segment_id").to_pylist() == sorted(scale.segment_ids(N))
 
