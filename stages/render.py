@@ -4,28 +4,46 @@ Per segment: the input frames with every annotated hand alpha-blended on top —
 where the scene occludes it — once as a skeleton and once as a shaded MANO mesh. Segments
 whose labels are joints only (EgoDex-style) get a skeleton target only; their completion
 record says so. Rows and grids are those of the segment store, so one index serves all.
+
+Shards follow the segment store's (`extra.shard_segments` = k, decode's `decode.shard_segments`):
+a target shard file holds the k rows of one segment-store shard. Work items stay one per segment
+(status and plan count segments); the driver sends one payload per target shard (its planned
+segments), the worker writes one shard file per kind and ONE completion record for them.
 """
 
 from __future__ import annotations
 
+import logging
+from collections import defaultdict
 from pathlib import Path
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
+import pyarrow.json as pajson
 
 from cache_schema import artifact as art
-from cache_schema import codecs, layout, tables
+from cache_schema import codecs, layout, records, tables
 from cache_schema import segments as seg
 from cache_schema.layout import TARGET_KINDS
 from pipeline.context import RunContext
 from pipeline.identity import hand_model_hash
-from pipeline.stage import ItemizedStage, PipelineError, Plan, StageStatus, WorkItem, record_done, register
+from pipeline.stage import ItemizedStage, PipelineError, Plan, StageStatus, WorkItem, record_done_many, register
 from stages.common import finetune_enabled, hand_model_folder, segment_overlays
+
+log = logging.getLogger("pipeline.render")
+
+REBUILD = "python -m pipeline run stage=render force=true"
 
 
 def kind_store(targets_root: str | Path, kind: str) -> seg.SegmentStore:
     """The overlay frames of one kind, laid out like the segment store's frames."""
     return seg.SegmentStore(layout.target_kind(targets_root, kind))
+
+
+def segments_shard(meta) -> int:
+    """k: segments per shard file of the segment store (1 for stores made before shards were batched)."""
+    return int((meta.extra if meta else {}).get("shard_segments", 1) or 1)
 
 
 class RenderStage(ItemizedStage):
@@ -58,6 +76,8 @@ class RenderStage(ItemizedStage):
                 "render: skipped (encode draws the targets in memory: encode.targets=render); stage=render writes them"
             )
             return 0
+        if not ctx.force:  # before the generic provenance refusal: say what differs and the command
+            self._refuse_other_layout(self.planned(ctx))
         return super().run(ctx, runtime)
 
     def plan(self, ctx: RunContext) -> Plan:
@@ -80,21 +100,79 @@ class RenderStage(ItemizedStage):
         codec = targets_codec(s, ctx.cfg["dataset"])
         if not codecs.is_lossless(codec):  # absent when lossless: targets made before codecs stay valid
             provenance["codec"] = codec
+        shard = segments_shard(meta)
+        # The shard layout, as decode records its own: absent for k = 1, so targets made before
+        # shards were batched stay valid over a k = 1 segment store; over a k > 1 store such
+        # (one-shard-per-segment) targets are another provenance, refused with REBUILD.
+        if shard > 1:
+            provenance["shard_segments"] = shard
         return Plan(
             ctx.layout.targets,
             layout.TARGETS,
             provenance,
             items,
-            meta={"grids": meta.extra.get("grids", {}) if meta else {}, "codec": codec},
+            meta={"grids": meta.extra.get("grids", {}) if meta else {}, "codec": codec, "shard_segments": shard},
             data={"hand_model": str(folder), "segments_root": str(seg_root)},
         )
 
+    def _refuse_other_layout(self, plan: Plan) -> None:
+        """A targets store whose shards hold another number of segments than the segment store's
+        (e.g. one shard per segment, made before render batched its shards, over a k = 8 store) is
+        refused with the command that rebuilds it: its rows cannot be rewritten shard by shard."""
+        import zarr
+
+        if art.read_meta(plan.root) is None:
+            return
+        want = plan.meta["shard_segments"]
+        for kind in TARGET_KINDS:
+            group_path = layout.target_kind(plan.root, kind) / seg.FRAMES
+            if not group_path.exists():
+                continue
+            group = zarr.open_group(group_path, mode="r")
+            for name in group.array_keys():
+                have = seg.shard_rows(group[name])
+                if have != want:
+                    raise PipelineError(
+                        f"{group_path / name}: holds {have} segment(s) per shard file, the segment store "
+                        f"{plan.data['segments_root']} holds {want} (its decode.shard_segments); targets/ follows "
+                        f"the segment store's layout. Rebuild it: {REBUILD} (same overrides)"
+                    )
+
     def prepare(self, ctx: RunContext, plan: Plan) -> None:
         for kind in self.settings(ctx).get("kinds", TARGET_KINDS):
-            kind_store(plan.root, kind).create_arrays(plan.meta["grids"], plan.meta["codec"])
+            try:
+                kind_store(plan.root, kind).create_arrays(
+                    plan.meta["grids"], plan.meta["codec"], plan.meta["shard_segments"]
+                )
+            except art.ArtifactError as exc:
+                raise PipelineError(f"{exc} (for targets: {REBUILD})") from None
+
+    def _todo(self, plan: Plan) -> list[WorkItem]:
+        """The items to run, plus the complete items sharing a target shard with one of them: a
+        shard is written whole (cache_schema/segments.py), so the payload re-renders every planned
+        row of it (deterministic: the same bytes) rather than reading the complete rows back from
+        a shard that may be the damaged one. Their records are dropped first, so each item is
+        vouched for by one record file only (≈ N / k files) and a kill loses only the shard."""
+        todo = super()._todo(plan)
+        k = plan.meta["shard_segments"]
+        if k == 1 or not todo:
+            return todo
+        shards = {(it.payload["grid"], it.payload["row"] // k) for it in todo}
+        queued = {it.item_id for it in todo}
+        mates = [
+            it
+            for it in plan.items
+            if it.item_id not in queued and (it.payload["grid"], it.payload["row"] // k) in shards
+        ]
+        if mates:
+            log.info("render: re-rendering %d complete segment(s) sharing a shard with the items to run", len(mates))
+            art.remove_done_many(plan.root, [it.item_id for it in mates])
+        return todo + mates
 
     def payloads(self, ctx: RunContext, plan: Plan, todo: list[WorkItem]) -> list[dict]:
+        """One payload per target shard: the todo segments of rows [s*k, (s+1)*k) of one grid."""
         s = self.settings(ctx)
+        k = plan.meta["shard_segments"]
         common = {
             "root": str(plan.root),
             "segments_root": plan.data["segments_root"],
@@ -102,7 +180,16 @@ class RenderStage(ItemizedStage):
             "alpha": float(s.get("alpha", 0.6)),
             "kinds": list(s.get("kinds", TARGET_KINDS)),
         }
-        return [dict(it.payload, item_id=it.item_id, **common) for it in todo]
+        groups: dict[tuple[str, int], list[WorkItem]] = defaultdict(list)
+        for it in todo:
+            groups[(it.payload["grid"], it.payload["row"] // k)].append(it)
+        out = []
+        for (grid, _), members in sorted(groups.items()):
+            members.sort(key=lambda it: it.payload["row"])
+            name = members[0].item_id + (f"+{len(members) - 1}" if len(members) > 1 else "")
+            segments = [{"segment_id": it.item_id, "row": it.payload["row"]} for it in members]
+            out.append(dict(common, item_id=name, grid=grid, segments=segments))
+        return out
 
     def verify(self, plan: Plan, item: WorkItem, record: dict) -> bool:
         sums = []
@@ -116,18 +203,49 @@ class RenderStage(ItemizedStage):
 
     def finalize(self, ctx: RunContext, plan: Plan, complete: list[WorkItem]) -> None:
         seg_root = Path(plan.data["segments_root"])
+        drawn = drawn_kinds(art.completion_index(plan.root), [it.item_id for it in complete])
+        index = seg.SegmentStore(seg_root).index_table()
         for kind in self.settings(ctx).get("kinds", TARGET_KINDS):
             folder = layout.target_kind(plan.root, kind)
             folder.mkdir(parents=True, exist_ok=True)
             # The kind's index lists the segments that have a target of that kind.
-            have = {
-                it.item_id
-                for it in complete
-                if kind in (art.read_done(plan.root, it.item_id) or {}).get("info", {}).get("kinds", [])
-            }
-            index = seg.SegmentStore(seg_root).index_table()
-            index = index.filter(pc.is_in(index.column("segment_id"), value_set=pa.array(sorted(have), pa.string())))
-            tables.write_table(index, folder / seg.INDEX)
+            have = drawn.get(kind, pa.array([], pa.string()))
+            tables.write_table(index.filter(pc.is_in(index.column("segment_id"), value_set=have)), folder / seg.INDEX)
+
+
+def drawn_kinds(index: records.CompletionIndex, item_ids: list[str]) -> dict[str, pa.Array]:
+    """{kind: the ids among `item_ids` whose completion record says that kind was drawn}, from one
+    Arrow pass over the completion index's `info` column (one JSON parse of all of them, no
+    per-item record lookup: at 1 M segments a per-item parse dominated finalize)."""
+    ids = pa.array(item_ids, pa.string())
+    rows = index.positions(ids)
+    keep = np.flatnonzero(rows >= 0)
+    if not len(keep):
+        return {}
+    ids = ids.take(pa.array(keep))
+    info = index.table.column("info").combine_chunks().take(pa.array(rows[keep]))
+    # One newline-delimited JSON buffer of every info (json.dumps escapes newlines inside strings).
+    lines = pc.binary_join_element_wise(
+        info.cast(pa.large_string()), pa.scalar("", pa.large_string()), pa.scalar("\n", pa.large_string())
+    )
+    parsed = pajson.read_json(
+        pa.BufferReader(_utf8_data(lines)),
+        parse_options=pajson.ParseOptions(
+            explicit_schema=pa.schema([("kinds", pa.list_(pa.string()))]), unexpected_field_behavior="ignore"
+        ),
+    )
+    kinds = parsed.column("kinds").combine_chunks()
+    if len(kinds) != len(ids):
+        raise RuntimeError(f"{index.root}: completion index info column parsed into {len(kinds)} rows, not {len(ids)}")
+    flat = pc.list_flatten(kinds)
+    owner = pc.list_parent_indices(kinds)
+    return {kind: ids.take(owner.filter(pc.equal(flat, kind))) for kind in pc.unique(flat).to_pylist()}
+
+
+def _utf8_data(strings: pa.Array) -> pa.Buffer:
+    """The concatenated bytes of a large_string array without nulls (its data buffer, as sliced)."""
+    offsets = np.frombuffer(strings.buffers()[1], dtype=np.int64)[strings.offset : strings.offset + len(strings) + 1]
+    return strings.buffers()[2].slice(int(offsets[0]), int(offsets[-1] - offsets[0]))
 
 
 def targets_codec(settings: dict, dataset_cfg: dict) -> dict:
@@ -142,24 +260,66 @@ def targets_codec(settings: dict, dataset_cfg: dict) -> dict:
 
 
 def render_item(payload: dict) -> dict:
+    """One target shard: its segments rendered one by one, kind by kind, each kind's shard file
+    written in ONE zarr write, then ONE completion record for every segment that rendered.
+
+    Memory: kind-major, so at most the k segments of ONE kind are buffered, plus the block
+    `write_segments` assembles from them: about 2 * k * T*H*W*3 bytes (k = 8 at 81x480x672:
+    ~1.3 GB; at EgoDex's 480x864: ~1.6 GB), not one per kind at once (3 * k segments with two
+    kinds). The price is one more read of a segment's input frames per extra kind (~0.1-0.4 s
+    against ~1.6 s of drawing per kind and segment).
+
+    A segment that fails (bad labels, a missing camera row) fails alone: its rows stay empty, the
+    others are recorded, the error names it; a rerun re-renders its shard whole (`_todo`)."""
     store = seg.SegmentStore(payload["segments_root"])
-    sid = payload["segment_id"]
-    out = segment_overlays(
-        store, sid, payload["grid"], payload["row"], payload["kinds"], payload["hand_model"], payload["alpha"]
-    )
-    sums = [
-        kind_store(payload["root"], kind).write_segment(payload["grid"], payload["row"], frames)
-        for kind, frames in out.items()
-    ]
-    files = [
-        stamp
-        for kind in out
-        for stamp in kind_store(payload["root"], kind).stamps(
-            payload["grid"], [payload["row"]], artifact_root=Path(payload["root"])
+    root, grid, segments = Path(payload["root"]), payload["grid"], payload["segments"]
+    drawn: dict[str, list[str]] = {s["segment_id"]: [] for s in segments}
+    sums: dict[str, list[str]] = {s["segment_id"]: [] for s in segments}
+    errors: dict[str, str] = {}
+    stamps: dict[str, list] = {}  # kind -> stamps of its shard file (every segment here shares it)
+    for kind in payload["kinds"]:
+        shard: dict[int, np.ndarray] = {}  # row -> this kind's frames, for the one write of its shard
+        owner: dict[int, str] = {}
+        for s in segments:
+            sid = s["segment_id"]
+            if sid in errors:
+                continue
+            try:
+                out = segment_overlays(store, sid, grid, s["row"], [kind], payload["hand_model"], payload["alpha"])
+            except Exception as exc:  # noqa: BLE001 — one segment's failure is reported, the others go on
+                if len(segments) == 1:
+                    raise
+                errors[sid] = f"{sid}: {type(exc).__name__}: {exc}"
+                continue
+            if kind in out:  # a mesh needs every hand's vertices: joints-only labels get a skeleton only
+                shard[s["row"]], owner[s["row"]] = out[kind], sid
+        if not shard:
+            continue
+        for row, checksum in zip(sorted(shard), kind_store(root, kind).write_segments(grid, shard)):
+            sums[owner[row]].append(checksum)
+            drawn[owner[row]].append(kind)
+        del shard
+        # resume and status check these with a stat each
+        stamps[kind] = kind_store(root, kind).stamps(grid, [segments[0]["row"]], artifact_root=root)
+    entries = [
+        records.entry(
+            s["segment_id"],
+            art.stable_hash(sums[s["segment_id"]]),  # as `verify` recomputes: one checksum per drawn kind
+            {"kinds": drawn[s["segment_id"]]},
+            [f for kind in drawn[s["segment_id"]] for f in stamps[kind]],
         )
-    ]  # resume and status check these with a stat each
-    record_done(payload, payload["root"], payload["item_id"], art.stable_hash(sums), {"kinds": list(out)}, files)
-    return {"kinds": list(out)}
+        for s in segments
+        if s["segment_id"] not in errors
+    ]
+    if errors and not entries:
+        raise RuntimeError(f"every segment of this shard failed: {'; '.join(errors.values())}")
+    record_done_many(payload, root, entries)
+    if errors:
+        raise RuntimeError(
+            f"{len(errors)} of {len(segments)} segment(s) of this shard failed (the others are rendered and "
+            f"recorded; a rerun re-renders the shard): " + "; ".join(errors.values())
+        )
+    return {"segments": len(entries), "kinds": sorted({k for e in entries for k in e["info"]["kinds"]})}
 
 
 register(RenderStage())
