@@ -263,11 +263,13 @@ def render_item(payload: dict) -> dict:
     """One target shard: its segments rendered one by one, kind by kind, each kind's shard file
     written in ONE zarr write, then ONE completion record for every segment that rendered.
 
-    Memory: kind-major, so at most the k segments of ONE kind are buffered, plus the block
-    `write_segments` assembles from them: about 2 * k * T*H*W*3 bytes (k = 8 at 81x480x672:
-    ~1.3 GB; at EgoDex's 480x864: ~1.6 GB), not one per kind at once (3 * k segments with two
-    kinds). The price is one more read of a segment's input frames per extra kind (~0.1-0.4 s
-    against ~1.6 s of drawing per kind and segment).
+    Memory: kind-major, so at most the k segments of ONE kind are buffered (k * T*H*W*3 bytes:
+    627 MB for k = 8 at 81x480x672), never both kinds' (another 627 MB). `write_segments` then
+    adds ~3x that while it encodes the shard (its block copy, zarr's encoded shard): measured peak
+    RSS ~2.6 GB for one k = 8 payload at 81x480x672, the same as a k = 8 decode item's write.
+    The price is one more read of a segment's input frames (and camera, hands) per extra kind:
+    ~0.3 s per segment against ~5.6 s per segment for the whole payload (both measured on one
+    core of this machine; see the render-batch report in issue #12).
 
     A segment that fails (bad labels, a missing camera row) fails alone: its rows stay empty, the
     others are recorded, the error names it; a rerun re-renders its shard whole (`_todo`)."""
