@@ -186,3 +186,24 @@ def test_batched_target_shards_fail_alone_resume_validate_and_refuse_the_old_lay
     for sid in by_row:
         for kind, frames in expected[sid].items():
             assert SegmentStore(targets / kind).read_segment(*index[sid]).tobytes() == frames.tobytes(), (sid, kind)
+
+
+def test_drawn_kinds_reads_the_completion_index_in_one_pass(tmp_path):
+    """finalize's kinds per segment come from the completion index's info column (batched and
+    one-item records alike): joints-only segments are skeleton-only, items without a record and
+    other info keys are ignored, and the result keeps the caller's order."""
+    from cache_schema import records
+    from stages.render import drawn_kinds
+
+    ids = [f"synthetic/seq_{i:04d}/000000" for i in range(7)]
+    kinds = [["skeleton", "mesh"], ["skeleton"], [], ["skeleton", "mesh"], ["skeleton"], ["mesh"]]
+    entries = [records.entry(sid, "c", {"kinds": k, "note": "a\nb"}) for sid, k in zip(ids, kinds)]
+    art.write_done_many(tmp_path, entries[:4])
+    art.write_done(tmp_path, ids[4], "c", {"kinds": kinds[4]})
+    art.write_done(tmp_path, ids[5], "c", {"kinds": kinds[5]})
+    got = drawn_kinds(art.completion_index(tmp_path), list(reversed(ids)))  # ids[6] has no record
+    assert {kind: arr.to_pylist() for kind, arr in got.items()} == {
+        "skeleton": [ids[4], ids[3], ids[1], ids[0]],
+        "mesh": [ids[5], ids[3], ids[0]],
+    }
+    assert drawn_kinds(art.completion_index(tmp_path), [ids[6]]) == {}
