@@ -101,6 +101,13 @@ class EncodeStage(ItemizedStage):
             for grid, count in seg_meta.extra.get("grids", {}).items():
                 grids[latent_grid(grid)] = int(count)
             used = set()
+            if not in_memory:  # which kinds render drew, per segment: one pass over its completion index
+                from stages.render import drawn_kinds
+
+                drawn = {
+                    kind: set(ids.to_pylist())
+                    for kind, ids in drawn_kinds(art.completion_index(tgt_root), sorted(cameras)).items()
+                }
             for sid, (grid, row) in sorted(store.index().items()):
                 cam = cameras[sid]
                 if splits and cam["split"] not in splits:
@@ -108,8 +115,7 @@ class EncodeStage(ItemizedStage):
                 if in_memory:  # the worker draws what the labels allow (mesh needs every hand's vertices)
                     have = list(kinds)
                 else:
-                    record = art.read_done(tgt_root, sid)  # which kinds render drew for this segment
-                    have = [k for k in kinds if k in ((record or {}).get("info") or {}).get("kinds", [])]
+                    have = [k for k in kinds if sid in drawn.get(k, ())]
                 if not have:
                     continue
                 used.add(latent_grid(grid))
