@@ -1,10 +1,11 @@
 """Feature-cache read throughput: GB/s of feature tensors out of the loader vs raw reads of the same files.
 
     python benchmarks/cache_read.py [--segments 64] [--channels 1536] [--grid 6x30x42] [--batch-size 8]
-                                    [--workers 2,4] [--repeats 3] [--root DIR] [--keep]
+                                    [--workers 2,4] [--repeats 3] [--shard-segments 8] [--root DIR] [--keep]
 
-Builds a feature cache with `FeatureCache` (random float16 activations, one shard per segment,
-no codec: the extract stage's default) plus the small segment-store tables the loader joins,
+Builds a feature cache with `FeatureCache` (random float16 activations, `--shard-segments`
+segments per shard file written by the extract stage's streaming writer, no codec: the extract
+stage's defaults) plus the small segment-store tables the loader joins,
 then in the same run, over the same files:
   raw        open() + read() of every shard file, one after the other (the baseline)
   raw xN     the same with N threads (what N parallel readers could get from the disk)
@@ -37,7 +38,7 @@ from vidihand.data import build_loader
 TAP = "L15_s34"
 
 
-def build_cache(root: Path, segments: int, channels: int, grid: str) -> list[Path]:
+def build_cache(root: Path, segments: int, channels: int, grid: str, shard_segments: int = 8) -> list[Path]:
     f, h, w = feat.parse_grid(grid)
     t, h_pad, w_pad = 4 * (f - 1) + 1, 16 * h, 16 * w
     seg_grid = seg.grid_name(t, h_pad, w_pad)
@@ -66,7 +67,7 @@ def build_cache(root: Path, segments: int, channels: int, grid: str) -> list[Pat
     )
     store.write_item_tables("bench", tables.cameras_table(cams), tables.empty_hands_table(), index)
     store.finalize(["bench"])
-    cache.create_arrays({grid: segments}, [TAP], channels, "float16")
+    cache.create_arrays({grid: segments}, [TAP], channels, "float16", shard_segments=shard_segments)
     cache.write_index(
         pa.Table.from_pylist(
             [dict(segment_id=s, grid=grid, row=i, split="train", num_frames=t) for i, s in enumerate(ids)],
@@ -75,12 +76,22 @@ def build_cache(root: Path, segments: int, channels: int, grid: str) -> list[Pat
     )
     rng = np.random.default_rng(0)
     base = rng.standard_normal((channels, f, h, w), dtype=np.float32).astype(np.float16)
-    for i, sid in enumerate(ids):
-        array = np.roll(base, i, axis=0)  # distinct bytes per segment without 64 RNG passes
-        checksum = cache.write(grid, TAP, i, array)
+    entries = []
+    for first in range(0, segments, shard_segments):
+        writer = cache.writer(grid, TAP, first // shard_segments)  # as an extract actor streams a shard
+        for i in range(first, min(first + shard_segments, segments)):
+            array = np.roll(base, i, axis=0)  # distinct bytes per segment without 64 RNG passes
+            writer.add_row(i, np.ascontiguousarray(array.transpose(1, 0, 2, 3)))
+            entries.append((ids[i], i, feat.array_checksum(array)))
+        writer.commit()
+    for sid, i, checksum in entries:
         art.write_done(root / "features", feat.item_id(sid, TAP), checksum, {"grid": grid, "row": i})
     os.sync()
-    return [cache.shard_path(grid, TAP, i) for i in range(segments)]
+    return shard_files(cache, grid, segments)
+
+
+def shard_files(cache: feat.FeatureCache, grid: str, segments: int) -> list[Path]:
+    return sorted({cache.shard_path(grid, TAP, i) for i in range(segments)})
 
 
 def drop_page_cache(files: list[Path]) -> str:
@@ -107,16 +118,19 @@ def read_raw(files: list[Path], threads: int = 1) -> int:
         return sum(pool.map(one, files))
 
 
-def read_raw_batched(files: list[Path], batch_size: int) -> int:
-    """Raw bytes into one reused batch-sized buffer: the destination footprint a loader must have
-    (B segments alive at once), where `raw` re-reads into one cache-resident segment buffer."""
-    size = max(p.stat().st_size for p in files)
-    view = memoryview(bytearray(size * batch_size))
-    total = 0
-    for i, path in enumerate(files):
+def read_raw_batched(files: list[Path], batch_size: int, segment_bytes: int) -> int:
+    """Raw bytes, one segment's worth per read, into one reused batch-sized buffer: the
+    destination footprint a loader must have (B segments alive at once), where `raw` re-reads
+    whole files into one cache-resident buffer."""
+    view = memoryview(bytearray(segment_bytes * batch_size))
+    total, slot = 0, 0
+    for path in files:
         fd = os.open(path, os.O_RDONLY)
-        slot = view[(i % batch_size) * size :][: os.fstat(fd).st_size]
-        total += os.preadv(fd, [slot], 0)
+        size = os.fstat(fd).st_size
+        for offset in range(0, size, segment_bytes):
+            n = min(segment_bytes, size - offset)
+            total += os.preadv(fd, [view[slot * segment_bytes :][:n]], offset)
+            slot = (slot + 1) % batch_size
         os.close(fd)
     return total
 
@@ -157,6 +171,7 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--workers", default="2,4", help="comma-separated worker counts to try")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--shard-segments", type=int, default=8, help="segments per shard file")
     parser.add_argument("--root", default=None, help="where to build the cache (default: a temp folder)")
     parser.add_argument("--keep", action="store_true", help="keep the cache for another run")
     parser.add_argument("--no-cold", action="store_true")
@@ -166,14 +181,17 @@ def main() -> None:
     try:
         if not (root / "features" / feat.INDEX).exists():
             built = time.perf_counter()
-            files = build_cache(root, args.segments, args.channels, args.grid)
+            files = build_cache(root, args.segments, args.channels, args.grid, args.shard_segments)
             print(f"built cache in {time.perf_counter() - built:.1f} s")
         else:
-            files = [feat.FeatureCache(root / "features").shard_path(args.grid, TAP, i) for i in range(args.segments)]
+            files = shard_files(feat.FeatureCache(root / "features"), args.grid, args.segments)
         total = sum(p.stat().st_size for p in files) / 1e9
+        f, h, w = feat.parse_grid(args.grid)
+        segment_bytes = args.channels * f * h * w * 2  # float16
         methods = {"raw": lambda: read_raw(files)}
         methods.update({f"raw x{n} threads": (lambda n=n: read_raw(files, n)) for n in workers})
-        methods[f"raw -> batch buffer (B={args.batch_size})"] = lambda: read_raw_batched(files, args.batch_size)
+        batched = f"raw -> batch buffer (B={args.batch_size})"
+        methods[batched] = lambda: read_raw_batched(files, args.batch_size, segment_bytes)
         methods["zarr FeatureCache.read"] = lambda: read_zarr(root, args.grid, args.segments)
         loaders = {"loader, in process": make_loader(root, args.batch_size)}
         for n in workers:
@@ -192,11 +210,11 @@ def main() -> None:
             methods["raw"]()  # warm the page cache (and every import) before the warm table
             rows = {name: measure(fn, files, args.repeats, cold) for name, fn in methods.items()}
             baseline, how = rows["raw"]
-            batched = rows[f"raw -> batch buffer (B={args.batch_size})"][0]
+            batched_gbs = rows[batched][0]
             print(f"\n{'cold (' + how + ')' if cold else 'warm page cache'}:")
             print(f"  {'method':34s} {'GB/s':>7s} {'vs raw':>7s} {'vs raw->batch':>14s}")
             for name, (gbs, _) in rows.items():
-                print(f"  {name:34s} {gbs:7.2f} {gbs / baseline:7.2f} {gbs / batched:14.2f}")
+                print(f"  {name:34s} {gbs:7.2f} {gbs / baseline:7.2f} {gbs / batched_gbs:14.2f}")
     finally:
         if not args.keep:
             shutil.rmtree(root, ignore_errors=True)
