@@ -120,7 +120,9 @@ class ShardLayout:
                 f"{where}: {problem}; rebuild the cache: python -m pipeline run stage=extract force=true"
             )
         dtype = metadata.get("data_type")
-        itemsize = np.dtype(dtype if isinstance(dtype, str) else "float16").itemsize
+        if dtype not in ("float16", "uint16", "float32"):  # what the cache writes (bfloat16 as uint16 bits)
+            raise ShardFormatError(f"{where}: data type {dtype!r} is not one the feature cache writes")
+        itemsize = np.dtype(dtype).itemsize
         return cls(
             rows_per_shard=int(grid[0]),
             frames=int(f),
