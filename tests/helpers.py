@@ -67,3 +67,16 @@ def last_run_record(artifact_root: Path) -> dict:
     records = sorted((Path(artifact_root) / "runs").glob("*.json"))
     assert records, f"no run record under {artifact_root}"
     return json.loads(records[-1].read_text())
+
+
+def rot_bits(path: Path, flips: int, seed: int) -> None:
+    """Bit rot: `flips` random bytes of `path` inverted, its size and mtime kept (what a cheap
+    size/mtime check cannot see)."""
+    import random
+
+    st = path.stat()
+    blob = bytearray(path.read_bytes())
+    for i in random.Random(seed).sample(range(len(blob)), flips):
+        blob[i] ^= 0xFF
+    path.write_bytes(bytes(blob))
+    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns))

@@ -11,6 +11,7 @@ import sys
 import time
 
 import pytest
+from helpers import rot_bits
 
 from cache_schema import artifact as art
 from pipeline import stage as st
@@ -479,7 +480,6 @@ def test_a_missing_feature_shard_is_an_error_never_zeros(tmp_path):
 
 
 def test_merged_tables_are_checked_cheaply_on_open_and_fully_by_validate(tmp_path):
-    import random
 
     import pyarrow as pa
 
@@ -515,13 +515,7 @@ def test_merged_tables_are_checked_cheaply_on_open_and_fully_by_validate(tmp_pat
     assert integrity.table_problems(root, full=True) == []
 
     # Bit rot (bytes flipped, size and mtime kept): only the full check sees it.
-    path = root / "hands.parquet"
-    st_before = path.stat()
-    blob = bytearray(path.read_bytes())
-    for i in random.Random(0).sample(range(len(blob)), 3):
-        blob[i] ^= 0xFF
-    path.write_bytes(bytes(blob))
-    os.utime(path, ns=(st_before.st_atime_ns, st_before.st_mtime_ns))
+    rot_bits(root / "hands.parquet", 3, seed=0)
     assert integrity.table_problems(root, full=False) == []
     problems = integrity.table_problems(root, full=True)
     assert len(problems) == 1 and problems[0].startswith("hands.parquet: its SHA-256 differs")

@@ -3,15 +3,13 @@ adding taps, provenance of the fine-tune checkpoint, and validate catching a cor
 
 from __future__ import annotations
 
-import os
-import random
 import re
 import shutil
 
 import numpy as np
 import pytest
 import torch
-from helpers import last_run_record, run_cli
+from helpers import last_run_record, rot_bits, run_cli
 
 from cache_schema import artifact as art
 from cache_schema import features as feat
@@ -167,13 +165,7 @@ def test_other_checkpoint_refused_and_validate_catches_corruption(decoded, tmp_p
     # Damage between runs (issue 13, points 5-6): bit rot in the merged hands table (size and
     # mtime kept), a deleted shard, a truncated one. validate names each; reruns repair them all.
     before = cache_bytes(root)
-    hands = root / "segments" / "hands.parquet"
-    stamp = hands.stat()
-    blob = bytearray(hands.read_bytes())
-    for i in random.Random(1).sample(range(len(blob)), 4):
-        blob[i] ^= 0xFF
-    hands.write_bytes(bytes(blob))
-    os.utime(hands, ns=(stamp.st_atime_ns, stamp.st_mtime_ns))
+    rot_bits(root / "segments" / "hands.parquet", 4, seed=1)
     lost = cache.shard_path(rows["video/a/000000"]["grid"], "L15_s3", rows["video/a/000000"]["row"])
     lost.unlink()  # the shard of both a segments
     with pytest.raises(MissingShard, match="is missing.*python -m pipeline run stage=extract"):
