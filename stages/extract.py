@@ -178,7 +178,7 @@ class ExtractStage(ItemizedStage):
         ident = self._identity(ctx)
         config = ident.get("transformer_config") or ident["configs"]["transformer"]
         channels = int(config["num_attention_heads"]) * int(config["attention_head_dim"])
-        k = self.prepare_shard_segments(ctx)
+        k = int(s.get("shard_segments", SHARD_SEGMENTS))  # validated >= 1 by pipeline/settings.py
         new = cache.create_arrays(
             plan.meta["grids"], plan.meta["taps"], channels, s.get("dtype", "float16"), s.get("codec", "none"), k
         )
@@ -199,12 +199,6 @@ class ExtractStage(ItemizedStage):
             )
         cache.write_index(plan.data["index"])
         ensure_prompt_embedding(ctx.cfg["backbone"], plan.root / feat.PROMPT)
-
-    def prepare_shard_segments(self, ctx: RunContext) -> int:
-        value = int(self.settings(ctx).get("shard_segments", SHARD_SEGMENTS))
-        if value < 1:
-            raise PipelineError(f"extract.shard_segments={value} must be at least 1")
-        return value
 
     def payloads(self, ctx: RunContext, plan: Plan, todo: list[WorkItem]) -> list[dict]:
         """One payload per feature shard with missing work: its segments (consecutive rows of one
@@ -232,12 +226,13 @@ class ExtractStage(ItemizedStage):
             entry["item_ids"].append(item.item_id)
             entry["taps"].append(p["tap"])
         todo_ids = {item.item_id for item in todo}
+        rewritten = {key: {t for s in segments.values() for t in s["taps"]} for key, segments in by_shard.items()}
         keep: dict[tuple[str, int], dict[str, list]] = defaultdict(lambda: defaultdict(list))
         index = None
-        for item in plan.items:  # the complete neighbours of work in flight (none when k = 1)
+        for item in plan.items:  # the complete neighbours, in the shard files being rewritten
             p = item.payload
             key = (p["grid"], p["row"] // k)
-            if key in by_shard and item.item_id not in todo_ids:
+            if p["tap"] in rewritten.get(key, ()) and item.item_id not in todo_ids:
                 if index is None:
                     index = art.completion_index(plan.root)
                 row = index.find(item.item_id)
