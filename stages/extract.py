@@ -205,9 +205,9 @@ class ExtractStage(ItemizedStage):
         grid) with their missing taps, all written by one actor call under ONE completion record,
         so a run of N segments makes about N / k shard files per tap and N / k record files.
 
-        `keep` lists, per tap, the planned segments of the shard that are complete: a shard
-        rewritten for some of its segments (a failed one, damage found by verify) copies those
-        byte for byte and records them again with the new file's stamp."""
+        `keep` lists, per tap, the planned segments of the shard that are complete (with their
+        recorded checksum): a shard rewritten for some of its segments (a failed one, damage found
+        by verify) copies those byte for byte and records them again with the new file's stamp."""
         k = feat.FeatureCache(plan.root).attrs().get("shard_segments", 1)
         by_shard: dict[tuple[str, int], dict[str, dict]] = defaultdict(dict)
         for item in todo:
@@ -236,8 +236,10 @@ class ExtractStage(ItemizedStage):
                 if index is None:
                     index = art.completion_index(plan.root)
                 row = index.find(item.item_id)
-                info = index.record(row)["info"] if row >= 0 else {}
-                keep[key][p["tap"]].append([p["segment_id"], p["row"], {"cast": info.get("cast")}])
+                record = index.record(row) if row >= 0 else {"info": {}, "checksum": None}
+                keep[key][p["tap"]].append(
+                    [p["segment_id"], p["row"], record["checksum"], {"cast": record["info"].get("cast")}]
+                )
         out = []
         for (grid, shard), segments in sorted(by_shard.items()):
             group = sorted(segments.values(), key=lambda x: x["row"])
@@ -328,11 +330,12 @@ def extract_item(context: dict, payload: dict) -> dict:
         stamps = [records.stamp(payload["root"], writer.path)]
         for item, row, checksum, info in done[tap]:
             entries.append(records.entry(item, checksum, {"grid": grid, "row": row, **info}, stamps))
-        for sid, row, info in payload["keep"].get(tap, []):
-            if row in kept[tap]:  # read back: the checksum of what the new file holds
-                checksum = feat.array_checksum(cache.read(grid, tap, row))
+        for sid, row, recorded, info in payload["keep"].get(tap, []):
+            # Recorded again only if the copy reads back as its record promised: a row that rotted
+            # unseen keeps its old record, whose stale stamp sends it to full verification next run.
+            if row in kept[tap] and feat.array_checksum(cache.read(grid, tap, row)) == recorded:
                 entries.append(
-                    records.entry(feat.item_id(sid, tap), checksum, {"grid": grid, "row": row, **info}, stamps)
+                    records.entry(feat.item_id(sid, tap), recorded, {"grid": grid, "row": row, **info}, stamps)
                 )
     record_done_many(payload, payload["root"], entries)
     if errors:

@@ -3,6 +3,7 @@ adding taps, provenance of the fine-tune checkpoint, and validate catching a cor
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 
@@ -161,6 +162,25 @@ def test_other_checkpoint_refused_and_validate_catches_corruption(decoded, tmp_p
     assert run_cli("run", "stage=validate", "extract.taps=[L15_s3]", *common(root, clips)).returncode == 0
     status = run_cli("status", "extract.taps=[L15_s3]", *common(root, clips))
     assert re.search(r"^extract\s+complete", status.stdout, re.M), status.stdout  # the kept row's new stamp holds
+
+    # A kept neighbour is never laundered: a/000000 rots unseen (mtime kept) while a/000005 must
+    # be redone (its record gone); the rewrite copies a/000000 but does not vouch for it again,
+    # so validate still names it and the next run repairs it.
+    with open(shard, "rb") as f:
+        offset = int(
+            read_index(f.fileno(), layout, str(shard))[layout.entries_of(rows["video/a/000000"]["row"]).start][0]
+        )
+    st = shard.stat()
+    blob = bytearray(shard.read_bytes())
+    blob[offset + 3] ^= 0xFF
+    shard.write_bytes(bytes(blob))
+    os.utime(shard, ns=(st.st_atime_ns, st.st_mtime_ns))
+    art.remove_done(root / "features", "video/a/000005|L15_s3")
+    assert run_cli("run", "stage=extract", "extract.taps=[L15_s3]", *common(root, clips)).returncode == 0
+    check = run_cli("run", "stage=validate", "extract.taps=[L15_s3]", *common(root, clips))
+    assert check.returncode == 1 and "CORRUPT video/a/000000|L15_s3" in check.stdout, check.stdout
+    assert run_cli("run", "stage=extract", "extract.taps=[L15_s3]", *common(root, clips)).returncode == 0
+    assert cache_bytes(root) == before
 
     # Damage between runs (issue 13, points 5-6): bit rot in the merged hands table (size and
     # mtime kept), a deleted shard, a truncated one. validate names each; reruns repair them all.
