@@ -217,10 +217,10 @@ class FeatureCache:
     def require_row(self, grid: str, tap: str, row: int) -> None:
         """MissingShard unless `row` of `{grid}/{tap}` is on disk: its shard file exists and its
         index holds the row (zarr alone would return the fill value for either loss)."""
-        path = self.shard_path(grid, tap, row)
+        layout = self.layout(grid, tap)
+        path = sharding.shard_path(self.root / FEATURES / grid / tap, layout.shard_of(row))
         what = f"row {row} of {grid}/{tap}"
         integrity.require_shard(path, what, REPAIR)
-        layout = self.layout(grid, tap)
         fd = os.open(path, os.O_RDONLY)
         try:
             index = sharding.read_index(fd, layout, str(path))

@@ -35,7 +35,8 @@ class ShardReader:
         array = zarr.open_array(cache.root / FEATURES / grid / tap, mode="r")
         self.shape = tuple(int(s) for s in array.shape[1:])  # (C, F, H, W)
         self.dtype = np.dtype(str(array.dtype))
-        self.layout = cache.layout(grid, tap)
+        self.layout = cache.layout(grid, tap)  # read once: the per-segment path needs no metadata I/O
+        self.array_root = cache.root / FEATURES / grid / tap
         self.fast = self.layout.zstd_level is None
         self._indices: OrderedDict[int, tuple[tuple[int, int, int], np.ndarray]] = OrderedDict()
 
@@ -47,7 +48,7 @@ class ShardReader:
         if not self.fast:
             out[...] = self.cache.read(self.grid, self.tap, row).transpose(1, 0, 2, 3)
             return
-        path = self.cache.shard_path(self.grid, self.tap, row)
+        path = sharding.shard_path(self.array_root, self.layout.shard_of(row))
         try:
             fd = os.open(path, os.O_RDONLY)
         except FileNotFoundError:  # never zeros: zarr would read a lost shard as its fill value
