@@ -9,7 +9,7 @@ carries `@pytest.mark.slow` itself.
 from __future__ import annotations
 
 import pytest
-from helpers import shutdown_shared_ray
+from helpers import shutdown_forkserver, shutdown_shared_ray
 
 SLOW_CALLS = {"run_cli", "Cluster"}
 
@@ -41,4 +41,5 @@ def pytest_collection_modifyitems(config, items):
 
 
 def pytest_sessionfinish(session, exitstatus):
+    shutdown_forkserver()
     shutdown_shared_ray()

@@ -41,26 +41,110 @@ def shutdown_shared_ray() -> None:
         _SHARED_RAY["cluster"] = None
 
 
-def run_cli(
-    *args: str, cwd: Path | None = None, env: dict | None = None, timeout: int = 1800
-) -> subprocess.CompletedProcess:
-    """`python -m pipeline ARGS` in a fresh process, as a user would type it.
+_FORKSERVER: dict = {"proc": None, "socket": None, "dir": None}
 
+
+def _forkserver_socket(env: dict) -> str:
+    """The session's warm CLI (tests/cli_forkserver.py), started on first use."""
+    proc = _FORKSERVER["proc"]
+    if proc is not None and proc.poll() is None:
+        return _FORKSERVER["socket"]
+    import tempfile
+
+    folder = tempfile.mkdtemp(prefix="vidihand-cli-")
+    path = os.path.join(folder, "cli.sock")
+    proc = subprocess.Popen(
+        [sys.executable, str(REPO / "tests" / "cli_forkserver.py"), path],
+        cwd=REPO,
+        env=env,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    ready = proc.stdout.readline()  # blocks until the imports are done (or the server died)
+    if ready.strip() != "ready":
+        proc.kill()
+        raise RuntimeError(f"tests/cli_forkserver.py did not start (exit {proc.wait()}); run it by hand to see why")
+    _FORKSERVER.update(proc=proc, socket=path, dir=folder)
+    return path
+
+
+def shutdown_forkserver() -> None:
+    proc = _FORKSERVER["proc"]
+    if proc is not None:
+        proc.kill()
+        proc.wait()
+        import shutil
+
+        shutil.rmtree(_FORKSERVER["dir"], ignore_errors=True)
+    _FORKSERVER.update(proc=None, socket=None, dir=None)
+
+
+def _cli_env(env: dict | None) -> dict:
+    full_env = dict(os.environ, PYTHONPATH=str(REPO), RAY_DISABLE_DOCKER_CPU_WARNING="1")
+    full_env.update(env or {})
+    return full_env
+
+
+def run_cli(
+    *args: str, cwd: Path | None = None, env: dict | None = None, timeout: int = 1800, fresh: bool = False
+) -> subprocess.CompletedProcess:
+    """`python -m pipeline ARGS` in a process of its own, as a user would type it.
+
+    The process is forked from the session's warm CLI (tests/cli_forkserver.py), which has
+    imported torch, Ray, Hydra and diffusers once: the command runs the same `pipeline.cli.main`
+    in its own process, cwd and environment, without paying the imports again. `fresh=True` (and
+    any PYTHON* variable in `env`, which only a new interpreter reads) runs a new interpreter.
     Unless the test names its own `ray.address`, a `run` joins the session's shared Ray head.
     `timeout` is a hang guard only: a busy 2-core machine may make a run slow, never failed.
     """
     if args and args[0] == "run" and not any(a.startswith("ray.address=") for a in args):
         args = (args[0], f"ray.address={shared_ray_address()}", *args[1:])
-    full_env = dict(os.environ, PYTHONPATH=str(REPO), RAY_DISABLE_DOCKER_CPU_WARNING="1")
-    full_env.update(env or {})
-    return subprocess.run(
-        [sys.executable, "-m", "pipeline", *args],
-        cwd=cwd or REPO,
-        env=full_env,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
+    full_env = _cli_env(env)
+    if fresh or any(k.startswith("PYTHON") and k != "PYTHONPATH" for k in env or {}):
+        return subprocess.run(
+            [sys.executable, "-m", "pipeline", *args],
+            cwd=cwd or REPO,
+            env=full_env,
+            capture_output=True,
+            text=True,
+            timeout=timeout,
+        )
+    return _forked_cli(list(args), cwd or REPO, full_env, timeout)
+
+
+def _forked_cli(args: list[str], cwd: Path, env: dict, timeout: int) -> subprocess.CompletedProcess:
+    import signal
+    import socket
+    import tempfile
+
+    path = _forkserver_socket(_cli_env(None))
+    with tempfile.TemporaryDirectory(prefix="vidihand-cli-out-") as out:
+        request = {
+            "argv": args,
+            "cwd": str(Path(cwd).resolve()),
+            "env": env,
+            "stdout": os.path.join(out, "stdout"),
+            "stderr": os.path.join(out, "stderr"),
+        }
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as conn:
+            conn.settimeout(timeout)
+            conn.connect(path)
+            stream = conn.makefile("rwb")
+            stream.write((json.dumps(request) + "\n").encode())
+            stream.flush()
+            pid = int(stream.readline().split()[1])
+            try:
+                reply = stream.readline()
+            except TimeoutError:
+                os.kill(pid, signal.SIGKILL)
+                raise subprocess.TimeoutExpired(["python", "-m", "pipeline", *args], timeout) from None
+            if not reply.startswith(b"exit "):
+                raise RuntimeError(f"tests/cli_forkserver.py died while running {args}")
+            code = int(reply.split()[1])
+        stdout = Path(request["stdout"]).read_text(errors="replace")
+        stderr = Path(request["stderr"]).read_text(errors="replace")
+    return subprocess.CompletedProcess(["python", "-m", "pipeline", *args], code, stdout, stderr)
 
 
 def last_run_record(artifact_root: Path) -> dict:
