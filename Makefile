@@ -4,18 +4,55 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup demo demo-picture test test-fast lint format bench clean
+LOCK   := requirements/lock.txt
+TORCH  := requirements/torch.txt
+
+.PHONY: setup lock demo demo-picture test test-fast lint format bench clean
 
 setup: $(STAMP)
 
-# Torch first, as the CPU build 2.13.0 when the venv has none (a plain `torch` requirement
-# would pull a multi-GB CUDA build); then the project and its test extra, editable.
-$(STAMP): pyproject.toml
+# The locked environment: every release exact, every file checked against its hash
+# ($(LOCK), written by `make lock`), so two machines a month apart install the same bytes.
+# pyproject.toml keeps its ranges: they are what a user installs vidihand against.
+#
+# Torch is the one package outside the lock, pinned by version only ($(TORCH)). Its build
+# depends on the machine: here pip's find-links (/opt/wheels) holds the CPU build 2.13.0+cpu, a
+# local wheel whose hash is not PyPI's, while elsewhere pip finds PyPI's build of 2.13.0 (CUDA on
+# Linux, with nvidia-* dependencies that the CPU build does not have). A hash of either file would
+# refuse the other machine's, so the lock leaves torch out and it is installed after the lock:
+# the dependencies they share are the lock's by then, so pip adds torch (and, for a CUDA build,
+# its nvidia-* libraries) and changes nothing else.
+#
+# 1. the lock, hash-checked; --no-deps: the lock is the whole set, nothing is resolved again
+#    (it also brings the locked pip, setuptools and wheel);
+# 2. torch at the pinned version, whichever build pip's configuration finds;
+# 3. the project itself, editable, without dependencies and built with the locked setuptools;
+# 4. pip check: fails when pyproject.toml asks for something the lock lacks (run `make lock`).
+# The stamp depends on the lock, so a changed lock reinstalls. The lock is resolved on Linux,
+# Python 3.11 (its header); another Python may need `make lock` run there.
+$(STAMP): pyproject.toml $(LOCK) $(TORCH)
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m pip install --quiet --require-hashes --no-deps -r $(LOCK)
+	$(PY) -m pip install --quiet -r $(TORCH)
+	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
+	$(PY) -m pip check || { echo "make setup: $(LOCK) does not satisfy pyproject.toml; run make lock" >&2; exit 1; }
 	touch $(STAMP)
+
+# Refresh $(LOCK) after a change to pyproject.toml's dependencies or to requirements/*.in.
+# pip-compile keeps the pins already in the lock where they still fit; to move them, e.g.
+# `make lock LOCK_ARGS=--upgrade` (every package) or `LOCK_ARGS="--upgrade-package ray"`.
+# Why pip-tools and not uv: uv has its own resolver and installer, which do not read pip's
+# configuration, so they do not see this machine's find-links CPU torch wheel; a plain `torch`
+# requirement resolved by uv pulls a multi-GB CUDA build from PyPI. pip-compile resolves with
+# pip's own finder and configuration (find-links, extra indexes, the constraint file), exactly
+# what `make setup` then installs with. pip-tools is installed into the venv when missing (it is
+# in the dev extra, not in the lock: the lock is what the project and its tests run on).
+lock:
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -c "import piptools" 2>/dev/null || $(PY) -m pip install --quiet "pip-tools>=7.4"
+	CUSTOM_COMPILE_COMMAND="make lock" $(PY) -m piptools compile --quiet --generate-hashes \
+	  --extra test --strip-extras --unsafe-package torch --no-emit-index-url --no-emit-find-links \
+	  $(LOCK_ARGS) --output-file $(LOCK) pyproject.toml requirements/lock.in
 
 # The embedded default: synthetic data, tiny models, every stage (README "The embedded default").
 demo: setup
