@@ -27,6 +27,7 @@ from cache_schema import artifact as art
 from cache_schema import latents as lat
 from cache_schema import layout
 from cache_schema import segments as seg
+from cache_schema.targets import drawn_kinds
 from pipeline.context import RunContext
 from pipeline.identity import hand_model_hash, vae_identity
 from pipeline.stage import ItemizedStage, PipelineError, Plan, StageStatus, WorkItem, record_done, register
@@ -102,8 +103,6 @@ class EncodeStage(ItemizedStage):
                 grids[latent_grid(grid)] = int(count)
             used = set()
             if not in_memory:  # which kinds render drew, per segment: one pass over its completion index
-                from stages.render import drawn_kinds
-
                 drawn = {
                     kind: set(ids.to_pylist())
                     for kind, ids in drawn_kinds(art.completion_index(tgt_root), sorted(cameras)).items()

@@ -193,7 +193,7 @@ def test_drawn_kinds_reads_the_completion_index_in_one_pass(tmp_path):
     one-item records alike): joints-only segments are skeleton-only, items without a record and
     other info keys are ignored, and the result keeps the caller's order."""
     from cache_schema import records
-    from stages.render import drawn_kinds
+    from cache_schema.targets import drawn_kinds
 
     ids = [f"synthetic/seq_{i:04d}/000000" for i in range(7)]
     kinds = [["skeleton", "mesh"], ["skeleton"], [], ["skeleton", "mesh"], ["skeleton"], ["mesh"]]

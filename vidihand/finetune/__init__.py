@@ -10,9 +10,7 @@ runs (`load_vae`, `LatentEncoder`) lives in vidihand.backbone.vae.
 from vidihand.finetune.data import LatentBatches
 from vidihand.finetune.loop import parameter_counts, train_vace_phase, trainable_vace_parameters
 from vidihand.finetune.objective import (
-    LOSS_WEIGHTINGS,
     PROBE_SIGMAS,
-    TIMESTEP_SCHEMES,
     flow_matching_loss,
     loss_weights,
     probe_loss,
@@ -20,7 +18,7 @@ from vidihand.finetune.objective import (
     step_generator,
     training_sigmas,
 )
-from vidihand.finetune.settings import PhaseSettings
+from vidihand.finetune.settings import LOSS_WEIGHTINGS, TIMESTEP_SCHEMES, PhaseSettings
 
 __all__ = [
     "LOSS_WEIGHTINGS",

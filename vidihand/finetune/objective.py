@@ -26,11 +26,11 @@ from typing import TYPE_CHECKING
 
 import torch
 
+from vidihand.finetune.settings import LOSS_WEIGHTINGS, TIMESTEP_SCHEMES
+
 if TYPE_CHECKING:
     from vidihand.finetune.data import LatentBatches
 
-TIMESTEP_SCHEMES = ("shifted_grid", "logit_normal", "uniform")
-LOSS_WEIGHTINGS = ("wan", "none")
 PROBE_SIGMAS = (0.25, 0.5, 0.75)  # fixed noise levels of the before/after "probe" loss
 
 

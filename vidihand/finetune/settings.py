@@ -10,8 +10,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from cache_schema import latents as lat
-from vidihand.finetune.objective import LOSS_WEIGHTINGS, TIMESTEP_SCHEMES
 from vidihand.training.settings import LoopSettings
+
+# The objective's switches (vidihand/finetune/objective.py implements them). They live here, the
+# bottom of the package, so that settings imports no other finetune module: objective and data
+# import settings, never the other way round.
+TIMESTEP_SCHEMES = ("shifted_grid", "logit_normal", "uniform")
+LOSS_WEIGHTINGS = ("wan", "none")
 
 
 @dataclass(kw_only=True)
