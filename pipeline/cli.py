@@ -44,7 +44,7 @@ def run_job(cfg: dict) -> int:
     from pipeline.context import RunContext
     from pipeline.runtime import Runtime
     from pipeline.settings import validate
-    from pipeline.stage import REGISTRY, PipelineError, check_upstream, dag_order, get_stage
+    from pipeline.stage import REGISTRY, PipelineError, check_config, check_upstream, dag_order, get_stage
 
     _setup_logging(cfg)
     name = str(cfg.get("stage", "all"))
@@ -53,6 +53,9 @@ def run_job(cfg: dict) -> int:
     try:
         validate(cfg)  # a malformed value is refused (exit 2) before any work
         if name == "all":
+            # Every stage this job may run checks its config before the first one runs: a refusal
+            # the config alone decides must not wait for hours of upstream work.
+            check_config([s for s in dag_order() if all(u in REGISTRY for u in s.upstream_for(ctx))], ctx)
             for stage in dag_order():
                 absent = [u for u in stage.upstream_for(ctx) if u not in REGISTRY]
                 if absent:
@@ -71,6 +74,7 @@ def run_job(cfg: dict) -> int:
                     return code
             return 0
         stage = get_stage(name)
+        check_config([stage], ctx)
         check_upstream(stage, ctx)
         return stage.run(ctx, runtime)
     except (PipelineError, ArtifactError, TableError) as exc:

@@ -133,6 +133,19 @@ class Stage:
         """The upstream stages this config needs (some stages need none in some modes)."""
         return self.upstream
 
+    def config_problems(self, ctx: RunContext, running: frozenset[str]) -> list[str]:
+        """What in this config would make the stage refuse to run, one line each naming what to
+        change (empty: nothing found).
+
+        The job calls it for every stage it will run before the first one runs (`check_config`),
+        so that a refusal the config alone decides (a fine-tune phase on a dataset the run does
+        not decode, a tap beyond the sampling schedule) comes before hours of upstream work
+        instead of after it. A check reads the config and at most an artifact's metadata: no
+        data, no model weights, and it writes nothing. `running` names the stages of this job,
+        for checks that depend on what an upstream stage of the same job will produce.
+        """
+        return []
+
     def status(self, ctx: RunContext) -> StageStatus:
         raise NotImplementedError
 
@@ -338,6 +351,17 @@ class ItemizedStage(Stage):
                 num_gpus,
             )
         return runtime.map_tasks(self.name, self.work_fn, payloads, num_cpus, num_gpus)
+
+
+def check_config(stages: list[Stage], ctx: RunContext) -> None:
+    """Refuse (PipelineError, exit 2) a job any of whose stages' `config_problems` finds something,
+    naming every problem of every stage at once, before any of them has run."""
+    running = frozenset(s.name for s in stages)
+    found = [f"{s.name}: {problem}" for s in stages for problem in s.config_problems(ctx, running)]
+    if found:
+        raise PipelineError(
+            "this config cannot run (nothing was run; change what is named and rerun):\n  " + "\n  ".join(found)
+        )
 
 
 def check_upstream(stage: Stage, ctx: RunContext) -> None:

@@ -4,6 +4,8 @@ embedding, and how the fine-tune curriculum is configured (which `encode`, `fine
 
 from __future__ import annotations
 
+import importlib
+import inspect
 import os
 import shutil
 import tempfile
@@ -12,7 +14,7 @@ from pathlib import Path
 from cache_schema.checkpoints import VACE_FILE
 from cache_schema.layout import RunLayout
 from pipeline.stage import PipelineError
-from vidihand.conventions import MANO_FILE_NAMES
+from vidihand.conventions import MANO_FILE_NAMES, WAN_NUM_LAYERS
 
 
 def hand_model_folder(cfg: dict) -> Path:
@@ -68,6 +70,84 @@ def ensure_prompt_embedding(backbone_cfg: dict, path: Path) -> Path:
     save_file({"prompt_embeds": embeds.float().contiguous()}, str(tmp))
     os.replace(tmp, path)
     return path
+
+
+def source_dataset_name(dataset_cfg: dict) -> str | None:
+    """The name one dataset's source gives its segments (the segment store's `dataset` column),
+    from the config alone: `kwargs.dataset` where the config passes one, else the source class's
+    own (its `dataset` attribute or keyword default); None when neither says."""
+    kwargs = dataset_cfg.get("kwargs") or {}
+    if isinstance(kwargs.get("dataset"), str):
+        return kwargs["dataset"]
+    module, _, attr = str(dataset_cfg.get("source") or "").partition(":")
+    try:
+        cls = getattr(importlib.import_module(module), attr)
+    except (ImportError, AttributeError, ValueError):
+        return None  # decode names a source it cannot import; this check has nothing to say
+    if isinstance(getattr(cls, "dataset", None), str):
+        return cls.dataset
+    param = inspect.signature(cls).parameters.get("dataset")
+    return param.default if param is not None and isinstance(param.default, str) else None
+
+
+def run_dataset_names(cfg: dict) -> set[str] | None:
+    """The dataset names this run's segment store will hold (every part of a composed dataset), or
+    None when one of them cannot be told from the config (checks against them are then skipped)."""
+    ds = cfg.get("dataset") or {}
+    parts = ds.get("parts") or {"": ds}
+    names = {source_dataset_name(part) for part in parts.values()}
+    return None if None in names else names
+
+
+def unknown_datasets(
+    key: str, wanted, cfg: dict, within: list | None = None, within_key: str = "extract.datasets"
+) -> str | None:
+    """A problem line when `wanted` (the value of `key`: dataset names) names a dataset this run
+    will not hold; `within` (the value of `within_key`) narrows what it holds. None when all are held."""
+    names = run_dataset_names(cfg)
+    if not wanted or names is None:
+        return None
+    have = names if not within else names & set(within)
+    absent = sorted(set(wanted) - have)
+    if not absent:
+        return None
+    holds = f"dataset={cfg['dataset'].get('name')} gives {sorted(names)}"
+    if within:
+        holds += f", of which {within_key} keeps {sorted(have)}"
+    return f"{key} names {absent}, which this run will not hold ({holds}); name only datasets it holds"
+
+
+def sampler_settings(cfg: dict) -> dict:
+    """The sampling schedule: the backbone group's, with any non-null `extract.sampler` value on top."""
+    chosen = dict(cfg["backbone"].get("sampler") or {})
+    chosen.update({k: v for k, v in ((cfg.get("extract") or {}).get("sampler") or {}).items() if v is not None})
+    return chosen
+
+
+def tap_names(cfg: dict) -> list:
+    return list((cfg.get("extract") or {}).get("taps") or cfg["backbone"].get("default_taps") or [])
+
+
+def schedule_problems(cfg: dict, setting: str, taps: list) -> list[str]:
+    """Why `taps` (the value of `setting`, as `key=value`) cannot be captured with this run's
+    sampling schedule, if they cannot."""
+    from vidihand.backbone import SamplerSettings, parse_taps
+
+    try:
+        num_steps = SamplerSettings.from_dict(sampler_settings(cfg)).num_steps
+    except (ValueError, TypeError) as exc:
+        return [f"backbone.sampler / extract.sampler: {exc}"]
+    try:
+        parse_taps(taps, WAN_NUM_LAYERS, num_steps)
+    except ValueError as exc:
+        explicit = ((cfg.get("extract") or {}).get("sampler") or {}).get("num_steps")
+        steps_key = "extract.sampler.num_steps" if explicit is not None else "backbone.sampler.num_steps"
+        return [
+            f"{setting}: {exc} ({steps_key}={num_steps}); name taps of this schedule (this backbone's "
+            f"default: {cfg['backbone'].get('default_taps')}), or pick the backbone they belong to "
+            "(s34 is the paper's step of 50: backbone=wan2_1_vace_1_3b)"
+        ]
+    return []
 
 
 def finetune_enabled(cfg: dict) -> bool:

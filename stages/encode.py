@@ -74,6 +74,18 @@ class EncodeStage(ItemizedStage):
             return ()
         return self.upstream if targets_source(ctx.cfg) == "store" else ("decode",)
 
+    def config_problems(self, ctx: RunContext, running: frozenset[str]) -> list[str]:
+        """A target source or latent dtype that does not exist (known before `decode` runs)."""
+        if not finetune_enabled(ctx.cfg):
+            return []
+        found = []
+        for check in (targets_source, latent_dtype):
+            try:
+                check(ctx.cfg)
+            except PipelineError as exc:
+                found.append(str(exc))
+        return found
+
     def status(self, ctx: RunContext) -> StageStatus:
         if not finetune_enabled(ctx.cfg):
             return StageStatus("complete", detail="not needed (finetune.enabled=false)")

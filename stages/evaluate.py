@@ -23,7 +23,7 @@ from cache_schema.segments import CAMERAS, HANDS
 from pipeline.context import RunContext
 from pipeline.identity import hand_model_hash
 from pipeline.stage import PipelineError, Stage, StageStatus, register
-from stages.common import hand_model_folder
+from stages.common import hand_model_folder, unknown_datasets
 
 
 def _explicit(settings: dict) -> bool:
@@ -97,27 +97,47 @@ class EvaluateStage(Stage):
     def upstream_for(self, ctx: RunContext) -> tuple[str, ...]:
         return () if _explicit(self.settings(ctx)) else self.upstream
 
+    def config_problems(self, ctx: RunContext, running: frozenset[str]) -> list[str]:
+        """Explicit tables given only in part, a malformed `evaluate.compare` or `evaluate.datasets`,
+        and (scoring this run's predictions) datasets this run will not hold."""
+        try:
+            inputs = self._explicit_inputs(ctx) if _explicit(self.settings(ctx)) else None
+            wanted = _datasets_setting(self.settings(ctx))
+            _compare_tables(self.settings(ctx))
+        except PipelineError as exc:
+            return [str(exc)]
+        if inputs is not None:
+            return []
+        extracted = (ctx.cfg.get("extract") or {}).get("datasets")
+        problem = unknown_datasets("evaluate.datasets", wanted, ctx.cfg, within=extracted)
+        return [problem] if problem else []
+
     def output_dir(self, ctx: RunContext) -> Path:
         out = self.settings(ctx).get("output")
         return Path(out) if out else ctx.layout.evaluation(ctx.cfg["decoder"]["tap"])
+
+    def _explicit_inputs(self, ctx: RunContext) -> dict:
+        """The tables `evaluate.predictions`, `.ground_truth` and `.cameras` name (all three, or an error)."""
+        s = self.settings(ctx)
+        missing = [k for k in ("ground_truth", "cameras") if not s.get(k)]
+        if missing:
+            raise PipelineError(
+                f"evaluate.predictions is set, so evaluate.{' and evaluate.'.join(missing)} must be too"
+            )
+        return {
+            "ground_truth": Path(s["ground_truth"]),
+            "predictions": Path(s["predictions"]),
+            "cameras": Path(s["cameras"]),
+            "split": None,
+            "compare": _compare_tables(s),
+            "datasets": _datasets_setting(s),
+        }
 
     def _inputs(self, ctx: RunContext) -> dict:
         """Paths of (ground truth, predictions, cameras), and the split to keep (None: all)."""
         s = self.settings(ctx)
         if _explicit(s):
-            missing = [k for k in ("ground_truth", "cameras") if not s.get(k)]
-            if missing:
-                raise PipelineError(
-                    f"evaluate.predictions is set, so evaluate.{' and evaluate.'.join(missing)} must be too"
-                )
-            return {
-                "ground_truth": Path(s["ground_truth"]),
-                "predictions": Path(s["predictions"]),
-                "cameras": Path(s["cameras"]),
-                "split": None,
-                "compare": _compare_tables(s),
-                "datasets": _datasets_setting(s),
-            }
+            return self._explicit_inputs(ctx)
         seg_root = ctx.layout.segments
         return {
             "ground_truth": seg_root / HANDS,

@@ -27,7 +27,15 @@ from cache_schema import segments as seg
 from pipeline.context import RunContext
 from pipeline.identity import backbone_identity
 from pipeline.stage import ItemizedStage, PipelineError, Plan, WorkItem, record_done_many, register
-from stages.common import ensure_prompt_embedding, final_vace_checkpoint, finetune_enabled
+from stages.common import (
+    ensure_prompt_embedding,
+    final_vace_checkpoint,
+    finetune_enabled,
+    sampler_settings,
+    schedule_problems,
+    tap_names,
+    unknown_datasets,
+)
 from vidihand.conventions import WAN_NUM_LAYERS, token_grid
 
 log = logging.getLogger("pipeline.extract")
@@ -44,17 +52,6 @@ def feature_grid(segment_grid: str) -> str:
     """Segment grid `T×H_pad×W_pad` → feature grid `F_lat×H_pat×W_pat` (docs/conventions.md)."""
     t, h, w = seg.parse_grid(segment_grid)
     return feat.grid_name(*token_grid(t, h, w))
-
-
-def sampler_settings(cfg: dict) -> dict:
-    """The sampling schedule: the backbone group's, with any non-null `extract.sampler` value on top."""
-    chosen = dict(cfg["backbone"].get("sampler") or {})
-    chosen.update({k: v for k, v in ((cfg.get("extract") or {}).get("sampler") or {}).items() if v is not None})
-    return chosen
-
-
-def tap_names(cfg: dict) -> list:
-    return list((cfg.get("extract") or {}).get("taps") or cfg["backbone"].get("default_taps") or [])
 
 
 def explicit_vace_checkpoint(cfg: dict) -> str | None:
@@ -88,6 +85,15 @@ class ExtractStage(ItemizedStage):
 
     def upstream_for(self, ctx: RunContext) -> tuple[str, ...]:
         return ("decode", "finetune") if finetune_applies(ctx.cfg) else ("decode",)
+
+    def config_problems(self, ctx: RunContext, running: frozenset[str]) -> list[str]:
+        """Taps the sampling schedule does not reach (an `s34` tap on the 10-step tiny backbone) and
+        datasets to extract that the run does not hold: known before `decode` runs."""
+        cfg = ctx.cfg
+        key = "extract.taps" if (cfg.get("extract") or {}).get("taps") else "backbone.default_taps"
+        found = schedule_problems(cfg, f"{key}=[{','.join(tap_names(cfg))}]", tap_names(cfg))
+        problem = unknown_datasets("extract.datasets", (cfg.get("extract") or {}).get("datasets"), cfg)
+        return found + ([problem] if problem else [])
 
     def _identity(self, ctx: RunContext) -> dict:
         """The backbone's identity (hashes its weights: once per run)."""

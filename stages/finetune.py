@@ -25,7 +25,7 @@ from pipeline.context import RunContext
 from pipeline.identity import backbone_identity
 from pipeline.stage import PipelineError, StageStatus, register
 from pipeline.trained import JsonLinesLog, TrainedStage, TrainingJob, TrainWorker
-from stages.common import finetune_enabled, finetune_phases
+from stages.common import finetune_enabled, finetune_phases, unknown_datasets
 
 STRATEGIES = ("ddp", "fsdp")
 RESOURCE_SETTINGS = ("grad_accum", "micro_batch")  # how the global batch is spread: not provenance
@@ -63,6 +63,58 @@ class FinetuneStage(TrainedStage):
     def upstream_for(self, ctx: RunContext) -> tuple[str, ...]:
         cfg = ctx.cfg
         return self.upstream if finetune_enabled(cfg) else ()
+
+    def config_problems(self, ctx: RunContext, running: frozenset[str]) -> list[str]:
+        """Phases that cannot train on what this run encodes: a dataset it does not decode (the
+        paper's Stage 1a trains on EgoDex, which an ARCTIC run lacks), a kind or split `encode`
+        leaves out, a start (`init_from`) that is neither an earlier phase nor a file; and the
+        runtime switches. All known before `decode` and `encode` run."""
+        cfg = ctx.cfg
+        if not finetune_enabled(cfg):
+            return []
+        try:
+            order = finetune_phases(cfg)
+        except PipelineError as exc:
+            return [str(exc)]
+        found = []
+        try:
+            resolved_runtime(cfg)
+        except PipelineError as exc:
+            found.append(str(exc))
+        encode = cfg.get("encode") or {}
+        remedy = (
+            f", or fine-tune only the phases this run can feed (finetune.order={order}: e.g. finetune.order=[mesh] "
+            "with finetune.phases.mesh.init_from=null or =FILE.safetensors), or pass finetune.enabled=false"
+        )
+        for name in order:
+            key = f"finetune.phases.{name}"
+            try:
+                ph = self.phase_settings(ctx, name)
+                self.init_checkpoint(ctx, name)  # an earlier phase of the order, or a file that exists
+            except PipelineError as exc:
+                found.append(str(exc))
+                continue
+            if ph.kind not in (encode.get("kinds") or []):
+                found.append(
+                    f"{key}.kind={ph.kind}: encode.kinds={list(encode.get('kinds') or [])} does not encode those "
+                    f"targets; add {ph.kind} to encode.kinds"
+                )
+            if ph.split not in (encode.get("splits") or []):
+                found.append(
+                    f"{key}.split={ph.split}: encode.splits={list(encode.get('splits') or [])} does not encode that "
+                    f"split; add it to encode.splits"
+                )
+            problem = unknown_datasets(f"{key}.datasets", ph.datasets, cfg)
+            if problem:
+                found.append(problem + remedy)
+                continue
+            weights = sorted(ph.dataset_weights or {})
+            problem = unknown_datasets(
+                f"{key}.dataset_weights", weights, cfg, within=ph.datasets, within_key=f"{key}.datasets"
+            )
+            if problem:
+                found.append(problem + f", or pass {key}.dataset_weights=null (every segment once per epoch)")
+        return found
 
     # ----------------------------------------------------------------- per phase
 

@@ -23,7 +23,7 @@ from cache_schema import segments as seg
 from cache_schema.checkpoints import MODEL_FILE
 from pipeline.context import RunContext
 from pipeline.stage import ItemizedStage, PipelineError, Plan, WorkItem, record_done, register
-from stages.common import hand_model_folder
+from stages.common import hand_model_folder, unknown_datasets
 from vidihand.conventions import SIDES
 
 
@@ -33,6 +33,13 @@ class PredictStage(ItemizedStage):
     description = "run the trained decoder on a split and write a predictions hands table"
     work_fn = "stages.predict:predict_item"
     actor_setup = "stages.predict:setup_actor"
+
+    def config_problems(self, ctx: RunContext, running: frozenset[str]) -> list[str]:
+        """`predict.datasets` naming a dataset whose features this run will not hold."""
+        cfg = ctx.cfg
+        wanted = self.settings(ctx).get("datasets")
+        problem = unknown_datasets("predict.datasets", wanted, cfg, within=(cfg.get("extract") or {}).get("datasets"))
+        return [problem] if problem else []
 
     def plan(self, ctx: RunContext) -> Plan:
         from vidihand.training import latest_checkpoint

@@ -19,7 +19,7 @@ from pipeline.context import RunContext
 from pipeline.identity import hand_model_hash
 from pipeline.stage import PipelineError, StageStatus, register
 from pipeline.trained import TensorBoardLog, TrainedStage, TrainingJob, TrainWorker
-from stages.common import hand_model_folder
+from stages.common import hand_model_folder, schedule_problems, tap_names, unknown_datasets
 
 
 def decoder_dir(cfg: dict) -> Path:
@@ -55,6 +55,28 @@ class TrainDecoderStage(TrainedStage):
     upstream = ("extract",)
     description = "train the dual-branch hand decoder on one cached tap"
     progress_key = "loss/total"
+
+    def config_problems(self, ctx: RunContext, running: frozenset[str]) -> list[str]:
+        """A tap the schedule does not reach, or that the job's `extract` will not cache (nor has
+        cached), and dataset weights naming datasets the features will not hold: known before
+        `decode` runs."""
+        cfg = ctx.cfg
+        tap = cfg["decoder"]["tap"]
+        found = schedule_problems(cfg, f"decoder.tap={tap}", [tap])
+        if not found and "extract" in running and tap not in tap_names(cfg):
+            froot = RunLayout.of(cfg).features
+            cached = feat.FeatureCache(froot).taps() if art.read_meta(froot) is not None else []
+            if tap not in cached:
+                found.append(
+                    f"decoder.tap={tap} is neither among the taps extract will cache ({tap_names(cfg)}) nor in "
+                    f"the feature cache; add it: extract.taps=[{','.join([*tap_names(cfg), tap])}]"
+                )
+        weights = sorted(train_settings(cfg).get("dataset_weights") or {})
+        extracted = (cfg.get("extract") or {}).get("datasets")
+        problem = unknown_datasets("decoder.train.dataset_weights", weights, cfg, within=extracted)
+        if problem:
+            found.append(problem + ", or pass decoder.train.dataset_weights=null")
+        return found
 
     def provenance(self, ctx: RunContext) -> dict:
         cfg = ctx.cfg
