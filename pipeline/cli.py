@@ -26,7 +26,11 @@ log = logging.getLogger("pipeline")
 
 
 def _plain(cfg: DictConfig) -> dict:
-    return OmegaConf.to_container(cfg, resolve=True)
+    """The job's config as plain values, every path option absolute (pipeline/paths.py: workers on
+    other nodes must not resolve a relative path against their own working directory)."""
+    from pipeline.paths import absolute_paths
+
+    return absolute_paths(OmegaConf.to_container(cfg, resolve=True))
 
 
 def _setup_logging(cfg: dict) -> None:

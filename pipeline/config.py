@@ -3,13 +3,19 @@
 from __future__ import annotations
 
 from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
+from omegaconf import DictConfig, OmegaConf
 
 from pipeline.cli import CONF_DIR
+from pipeline.paths import absolute_paths
 
 
 def load_config(overrides: list[str] | None = None) -> dict:
-    """The resolved, plain-dict config for these Hydra overrides."""
+    """The resolved, plain-dict config for these Hydra overrides, path options absolute (as a CLI job's)."""
+    return absolute_paths(OmegaConf.to_container(compose_config(overrides), resolve=True))
+
+
+def compose_config(overrides: list[str] | None = None) -> DictConfig:
+    """The composed Hydra config for these overrides, unresolved: what the CLI composes for one job.
+    An override naming a key or a group option that does not exist raises Hydra's error."""
     with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
-        cfg = compose(config_name="config", overrides=list(overrides or []))
-    return OmegaConf.to_container(cfg, resolve=True)
+        return compose(config_name="config", overrides=list(overrides or []))
