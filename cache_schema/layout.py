@@ -12,7 +12,7 @@ Stages never join `paths.root` by hand; they ask a `RunLayout`:
   decoders/{tap}/            decoder checkpoint       (checkpoints/, result.json); summary.md
   predictions/{tap}/         predictions hands table  (cache_schema/predictions.py)
   evaluation/{tap}/          metrics.json, report.md, plots
-  model/                     the trained-model bundle (export): bundle.json, decoder/VACE weights, prompt
+  model/{tap}/               the trained-model bundle (export): bundle.json, decoder/VACE weights, prompt
   infer/{video}/             inference outputs (infer.output elsewhere): hands.parquet, summary.json, overlay.mp4
 ```
 
@@ -44,7 +44,10 @@ FEATURES = ArtifactSchema("feature_cache", 1)
 DECODER = ArtifactSchema("decoder_checkpoint", 1)
 PREDICTIONS = ArtifactSchema("predictions", 1)
 PREDICTIONS_DIR = "predictions"
-MODEL = ArtifactSchema("model_bundle", 1)
+# v2: one bundle per tap, `model/{tap}/` (v1 was `model/` itself, so a sweep's second tap collided
+# with the first). bundle.json's body did not change: `infer` reads a v1 bundle wherever it lies.
+MODEL = ArtifactSchema("model_bundle", 2)
+BUNDLE_VERSIONS_READ = (1, 2)
 INFER = ArtifactSchema("inference", 1)
 
 # Every schema this project writes: the only artifact folders `force=true` may delete.
@@ -67,7 +70,7 @@ REPORT_FILE = "report.md"
 COMPARISON_FILE = "comparison.json"  # with evaluate.compare: every method's metrics, per-side F1, pairs
 COMPARISON_REPORT = "comparison.md"
 
-# The model bundle (`model/`, written by `export`, read by `infer`): one JSON and the files it
+# The model bundle (`model/{tap}/`, written by `export`, read by `infer`): one JSON and the files it
 # lists with their SHA-256. The prompt embedding travels with it so that features reproduce.
 BUNDLE_FILE = "bundle.json"
 BUNDLE_DECODER = "decoder.safetensors"
@@ -155,8 +158,12 @@ class RunLayout:
 
     # -- the trained-model bundle and inference ------------------------------------------
     @property
-    def model(self) -> Path:
+    def models(self) -> Path:
         return self.root / "model"
+
+    def model(self, tap: str) -> Path:
+        """The bundle of the decoder trained on `tap` (one per tap, as `decoders/{tap}/`)."""
+        return self.models / tap
 
     @property
     def infer(self) -> Path:

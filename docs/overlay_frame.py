@@ -6,7 +6,7 @@
 (It lives in docs/, not benchmarks/: `make bench` runs every script there, and this one needs a
 finished demo.)
 
-After `make demo` (which ends by exporting `ROOT/model/`), this writes one held-out synthetic
+After `make demo` (which ends by exporting `ROOT/model/{tap}/`), this writes one held-out synthetic
 test sequence of the demo's dataset as an H.264 mp4 with its true intrinsics as the sidecar
 JSON (what a user's clip and its calibration look like), runs
 `python -m pipeline run stage=infer` on it with the demo's bundle, and saves the frame of
@@ -59,8 +59,15 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=REPO / "docs" / "overlay_frame.png")
     args = parser.parse_args()
     root = args.root.resolve()
-    if not (root / "model" / "bundle.json").exists():
-        sys.exit(f"{root}/model/bundle.json: no bundle; run `make demo` first (it ends with stage=export)")
+    sys.path.insert(0, str(REPO))
+    from cache_schema.layout import BUNDLE_FILE, RunLayout
+    from pipeline.config import load_config
+
+    # The demo's bundle: the one of its decoder's tap (conf/decoder/tiny.yaml: the backbone's default tap).
+    tap = load_config([f"paths.root={root}"])["decoder"]["tap"]
+    bundle = RunLayout(root).model(tap)
+    if not (bundle / BUNDLE_FILE).exists():
+        sys.exit(f"{bundle / BUNDLE_FILE}: no bundle; run `make demo` first (it ends with stage=export)")
 
     from vidihand.sources.synthetic import SyntheticSource
 
@@ -74,7 +81,16 @@ def main() -> None:
     clip.with_suffix(".json").write_text(json.dumps({"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy}))
 
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    command = [sys.executable, "-m", "pipeline", "run", "stage=infer", f"infer.inputs=[{clip}]", f"paths.root={root}"]
+    command = [
+        sys.executable,
+        "-m",
+        "pipeline",
+        "run",
+        "stage=infer",
+        f"infer.inputs=[{clip}]",
+        f"infer.model={bundle}",
+        f"paths.root={root}",
+    ]
     print("$", " ".join(command[1:]), flush=True)
     subprocess.run(command, cwd=REPO, env=env, check=True)
 

@@ -1,10 +1,10 @@
-"""`export`: a finished run → the trained-model bundle `model/` that `infer` loads.
+"""`export`: a finished run → the trained-model bundle `model/{tap}/` that `infer` loads.
 
 The bundle is everything inference needs to reproduce this run's features and predictions on
 new videos, and nothing that points back into the run tree:
 
 ```
-model/
+model/{tap}/                     one bundle per trained tap (decoder.tap), as decoders/{tap}/
   bundle.json                    what to rebuild and how (below), and the SHA-256 of every file
   decoder.safetensors            the decoder's weights (train_decoder's latest checkpoint)
   vace.safetensors               the fine-tuned VACE branch, when the features were extracted with one
@@ -76,7 +76,7 @@ def _training_part(segments_inputs: dict, wanted: str | None) -> tuple[str, dict
 class ExportStage(Stage):
     name = "export"
     upstream = ("train_decoder", "extract")
-    description = "write the trained-model bundle model/ (decoder, VACE branch, bundle.json) that infer loads"
+    description = "write the trained-model bundle model/{tap}/ (decoder, VACE branch, bundle.json) that infer loads"
 
     def _sources(self, ctx: RunContext) -> dict:
         """What the bundle is made of, read from the upstream artifacts (once per run)."""
@@ -143,7 +143,7 @@ class ExportStage(Stage):
         }
 
     def status(self, ctx: RunContext) -> StageStatus:
-        out = ctx.layout.model
+        out = ctx.layout.model(ctx.cfg["decoder"]["tap"])
         try:
             expected = art.stable_hash(self.provenance(ctx))
         except PipelineError as exc:
@@ -157,7 +157,7 @@ class ExportStage(Stage):
 
     def run(self, ctx: RunContext, runtime) -> int:
         src = self._sources(ctx)
-        out = ctx.layout.model
+        out = ctx.layout.model(ctx.cfg["decoder"]["tap"])
         lock = art.ArtifactLock(out, stale_after_s=ctx.lock_stale_after_s).acquire()
         try:
             art.open_or_create(out, layout.MODEL.name, layout.MODEL.version, self.provenance(ctx), force=ctx.force)

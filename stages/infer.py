@@ -42,26 +42,29 @@ EXTRA_COLUMNS = {"transl": 3, "joints2d": 42, "global_orient_aa": 3, "hand_pose_
 
 
 def bundle_folder(ctx: RunContext) -> Path:
+    """`infer.model`, else this run's bundle of `decoder.tap` (`model/{tap}/`, as `export` writes it)."""
     chosen = (ctx.cfg.get("infer") or {}).get("model")
-    return Path(chosen) if chosen else ctx.layout.model
+    return Path(chosen) if chosen else ctx.layout.model(ctx.cfg["decoder"]["tap"])
 
 
 def load_bundle(folder: Path) -> dict:
     """bundle.json of a model bundle, every listed file present with its recorded SHA-256."""
     path = folder / layout.BUNDLE_FILE
     if not path.exists():
+        older = folder.parent / layout.BUNDLE_FILE  # a v1 export wrote model/ itself, not model/{tap}/
+        hint = f" ({older} is a bundle exported before bundles went per tap: infer.model={older.parent})"
         raise PipelineError(
             f"infer.model={folder}: no {layout.BUNDLE_FILE}; point infer.model at a folder written by "
-            "python -m pipeline run stage=export"
+            "python -m pipeline run stage=export" + (hint if older.exists() else "")
         )
     try:
         bundle = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
         raise PipelineError(f"{path}: not valid JSON ({exc}); export the bundle again") from None
-    if bundle.get("schema") != layout.MODEL.name or bundle.get("version") != layout.MODEL.version:
+    if bundle.get("schema") != layout.MODEL.name or bundle.get("version") not in layout.BUNDLE_VERSIONS_READ:
         raise PipelineError(
             f"{path}: a {bundle.get('schema')} v{bundle.get('version')} file, this code reads "
-            f"{layout.MODEL.name} v{layout.MODEL.version}; export the bundle again"
+            f"{layout.MODEL.name} v{'/v'.join(map(str, layout.BUNDLE_VERSIONS_READ))}; export the bundle again"
         )
     for name, sha in sorted((bundle.get("files") or {}).items()):
         file = folder / name

@@ -33,7 +33,7 @@ def test_stage_all_runs_every_stage_then_skips_them(tmp_path):
     assert metrics["tp"] + metrics["fn"] > 0
     assert metrics["reference_all_miss"]["recall"] == 0.0
     assert (root / "evaluation" / "L15_s2" / "report.md").exists()
-    bundle = json.loads((root / "model" / "bundle.json").read_text())  # stage=all ends by exporting
+    bundle = json.loads((root / "model" / "L15_s2" / "bundle.json").read_text())  # stage=all ends by exporting
     assert "vace.safetensors" in bundle["files"] and bundle["backbone"]["vace_checkpoint_sha256"]
 
     # The bundle, fine-tuned VACE branch included, on a new video

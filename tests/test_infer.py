@@ -54,7 +54,7 @@ def trained(tmp_path_factory):
 
 
 def test_export_writes_a_self_describing_bundle(trained):
-    model = trained / "model"
+    model = trained / "model" / "L15_s2"  # one bundle per tap
     bundle = json.loads((model / "bundle.json").read_text())
     assert set(bundle["files"]) == {"decoder.safetensors", "prompt_embedding.safetensors"}  # no fine-tune ran
     for name, sha in bundle["files"].items():
@@ -76,6 +76,34 @@ def test_export_writes_a_self_describing_bundle(trained):
     assert "export         complete" in status
     again = run_cli("run", "stage=export", f"paths.root={trained}", *SMALL)
     assert again.returncode == 0 and (model / "bundle.json").read_text() == json.dumps(bundle, indent=1, sort_keys=True)
+
+
+def test_one_bundle_per_tap_and_older_bundles_still_load(tmp_path):
+    """A sweep over decoder.tap exports one bundle per tap (model/{tap}/), so the second job's
+    export does not collide with the first's; a v1 bundle (model/ itself) still loads."""
+    from pipeline.config import load_config
+    from pipeline.context import RunContext
+    from pipeline.stage import PipelineError
+    from stages.infer import bundle_folder, load_bundle
+
+    folders = {
+        tap: bundle_folder(RunContext(load_config([f"paths.root={tmp_path}", f"decoder.tap={tap}"])))
+        for tap in ("L14_s7", "L15_s7")
+    }
+    assert folders == {tap: tmp_path / "model" / tap for tap in folders}
+    chosen = load_config([f"paths.root={tmp_path}", f"infer.model={tmp_path / 'elsewhere'}"])
+    assert bundle_folder(RunContext(chosen)) == tmp_path / "elsewhere"
+    old = tmp_path / "model"
+    (old / "decoder.safetensors").parent.mkdir(parents=True, exist_ok=True)
+    (old / "decoder.safetensors").write_bytes(b"weights")
+    files = {"decoder.safetensors": art.file_sha256(old / "decoder.safetensors")}
+    (old / "bundle.json").write_text(json.dumps({"schema": "model_bundle", "version": 1, "files": files}))
+    assert load_bundle(old)["version"] == 1
+    with pytest.raises(PipelineError, match=r"exported before bundles went per tap: infer.model=.*/model\)"):
+        load_bundle(folders["L15_s7"])
+    (old / "bundle.json").write_text(json.dumps({"schema": "model_bundle", "version": 3, "files": files}))
+    with pytest.raises(PipelineError, match="this code reads model_bundle v1/v2; export the bundle again"):
+        load_bundle(old)
 
 
 def test_windows_cover_every_frame_once():
@@ -404,7 +432,7 @@ def test_infer_rerun_skips_and_another_bundle_is_refused(trained, inferred, tmp_
     )
     assert resumed.returncode == 0 and (out / "long" / "hands.parquet").read_bytes() == before
     other = tmp_path / "model"
-    shutil.copytree(trained / "model", other)
+    shutil.copytree(trained / "model" / "L15_s2", other)
     bundle = json.loads((other / "bundle.json").read_text())
     bundle["training"]["steps"] = 999
     (other / "bundle.json").write_text(json.dumps(bundle))
@@ -428,7 +456,7 @@ def test_infer_rerun_skips_and_another_bundle_is_refused(trained, inferred, tmp_
         *SMALL,
     )
     assert missing.returncode == 2 and "decoder.safetensors is missing" in missing.stderr
-    shutil.copytree(trained / "model", tmp_path / "model2")
+    shutil.copytree(trained / "model" / "L15_s2", tmp_path / "model2")
     wrong = run_cli(
         "run",
         "stage=infer",
@@ -495,9 +523,9 @@ def test_streaming_equals_extract_then_predict(trained, tmp_path):
     kept = np.load(out / "clip" / "windows" / "0000000.features.npy")
     assert kept.dtype == stored.dtype and np.array_equal(kept, stored)
 
-    bundle = json.loads((trained / "model" / "bundle.json").read_text())
+    bundle = json.loads((trained / "model" / "L15_s2" / "bundle.json").read_text())
     decoder = HandDecoder(DecoderConfig.from_dict(bundle["decoder"]), load_hand_models(trained / "hand_model"))
-    decoder.load_state_dict(load_file(str(trained / "model" / "decoder.safetensors")))
+    decoder.load_state_dict(load_file(str(trained / "model" / "L15_s2" / "decoder.safetensors")))
     cam = tables.read_cameras(cached / "segments" / "cameras.parquet").to_pylist()[0]
     k = torch.tensor([[cam["fx"], cam["fy"], cam["cx"], cam["cy"]]], dtype=torch.float32)
     size = torch.tensor([[cam["width"], cam["height"]]], dtype=torch.float32)

@@ -1,7 +1,7 @@
 # A model bundle on your videos (stages/infer.py, vidihand/inference.py):
-#   python -m pipeline run stage=infer infer.inputs=[clips/] infer.model=runs/synthetic/model
+#   python -m pipeline run stage=infer infer.inputs=[demo_data/clips] infer.model=runs/synthetic/model/L15_s7
 inputs: []            # video files (mp4/mov/mkv/avi), folders of frames, or folders holding either
-model: null           # the bundle folder; null: this run's ${paths.root}/model (stage=export)
+model: null           # the bundle folder; null: this run's ${paths.root}/model/${decoder.tap} (stage=export)
 output: null          # null: ${paths.root}/infer; one folder per video inside
 intrinsics: null      # {fx, fy, cx, cy} in original pixels, for inputs without a sidecar JSON
 hfov_deg: null        # else a horizontal field of view (centred principal point); else 70 degrees, with a warning
