@@ -21,6 +21,29 @@ from pipeline.stage import PipelineError, StageStatus, register
 from pipeline.trained import TensorBoardLog, TrainedStage, TrainingJob, TrainWorker
 from stages.common import hand_model_folder, schedule_problems, tap_names, unknown_datasets
 
+# Switches conf/decoder/*.yaml spells out at their defaults, so that an ablation is a plain
+# `decoder.model.ray_pe=false` or `decoder.train.losses.disable=[acc]` (no Hydra `+`). At their
+# defaults they are left out of the provenance: a decoder trained before the YAML named them is
+# the same model and keeps its identity.
+MODEL_SWITCHES = ("ray_pe", "heatmap_branch", "fusion", "mixed_projection", "anchor_offset_rate")
+LOSS_SWITCHES = ("disable", "rotation_loss")
+
+
+def _switch_defaults() -> tuple[dict, dict]:
+    """The library's defaults of MODEL_SWITCHES (DecoderConfig) and LOSS_SWITCHES (LossConfig)."""
+    import dataclasses
+
+    from vidihand.decoder.config import DecoderConfig
+    from vidihand.decoder.losses import LossConfig
+
+    model = {f.name: f.default for f in dataclasses.fields(DecoderConfig) if f.name in MODEL_SWITCHES}
+    losses = {f.name: f.default for f in dataclasses.fields(LossConfig) if f.name in LOSS_SWITCHES}
+    return model, {**losses, "disable": []}  # `disable` is LossConfig.from_dict's shorthand: nothing disabled
+
+
+def _without_defaults(values: dict, defaults: dict) -> dict:
+    return {k: v for k, v in values.items() if not (k in defaults and v == defaults[k])}
+
 
 def decoder_dir(cfg: dict) -> Path:
     return RunLayout.of(cfg).decoder(cfg["decoder"]["tap"])
@@ -30,14 +53,16 @@ def decoder_config(cfg: dict, channels: int) -> dict:
     """The DecoderConfig dict: preset + overrides, input width from the cache."""
     return {
         "preset": cfg["decoder"].get("preset", "tiny"),
-        **(cfg["decoder"].get("model") or {}),
+        **_without_defaults(dict(cfg["decoder"].get("model") or {}), _switch_defaults()[0]),
         "in_channels": int(channels),
     }
 
 
 def train_settings(cfg: dict) -> dict:
-    """decoder.train, with a composed dataset's `sampling_weights` when none are given."""
+    """decoder.train, with a composed dataset's `sampling_weights` when none are given (and the loss
+    switches at their defaults left out, as in `decoder_config`)."""
     train = dict(cfg["decoder"].get("train") or {})
+    train["losses"] = _without_defaults(dict(train.get("losses") or {}), _switch_defaults()[1])
     if train.get("dataset_weights") is None and cfg["dataset"].get("sampling_weights"):
         train["dataset_weights"] = dict(cfg["dataset"]["sampling_weights"])
     return train

@@ -145,3 +145,34 @@ def test_datasets_filters_and_the_cast_report_of_each_extracted_item(cache):
     for item in everything.items:
         cast = art.read_done(everything.root, item.item_id)["info"]["cast"]
         assert cast["dtype"] == "float16" and cast["overflow"] == 0 and len(cast["channel_max_abs"]) == 32
+
+
+def test_ablation_switches_are_plain_overrides_and_their_defaults_keep_the_provenance():
+    """conf/decoder/*.yaml spells out the ablation switches (no Hydra `+` needed) at the library's
+    defaults; at those defaults they stay out of the decoder's provenance, so decoders trained
+    before keep their identity, and a switch that is flipped enters it."""
+    from pipeline.config import load_config
+    from stages.train_decoder import LOSS_SWITCHES, MODEL_SWITCHES, _switch_defaults, decoder_config, train_settings
+
+    model_defaults, loss_defaults = _switch_defaults()
+    for preset in ("tiny", "paper"):
+        cfg = load_config([f"decoder={preset}"])
+        assert {k: cfg["decoder"]["model"][k] for k in MODEL_SWITCHES} == model_defaults, preset
+        assert {k: cfg["decoder"]["train"]["losses"][k] for k in LOSS_SWITCHES} == loss_defaults, preset
+    tiny = load_config([])
+    assert decoder_config(tiny, 32) == {
+        "preset": "tiny",
+        "max_grid_hw": [16, 16],
+        "max_latent_frames": 21,
+        "in_channels": 32,
+    }
+    assert train_settings(tiny)["losses"] == {}
+    assert decoder_config(load_config(["decoder=paper"]), 1536) == {"preset": "paper", "in_channels": 1536}
+    ablated = load_config(
+        ["decoder.model.ray_pe=false", "decoder.model.anchor_offset_rate=latent", "decoder.train.losses.disable=[acc]"]
+    )
+    assert (
+        decoder_config(ablated, 32)["ray_pe"] is False and decoder_config(ablated, 32)["anchor_offset_rate"] == "latent"
+    )
+    assert train_settings(ablated)["losses"] == {"disable": ["acc"]}
+    assert train_settings(load_config(["decoder.train.losses.rotation_loss=mse"]))["losses"] == {"rotation_loss": "mse"}

@@ -2,7 +2,15 @@
 # AdamW lr 2e-4, 30k steps, batch 16, cosine with 200 warmup steps.
 preset: paper
 tap: ${backbone.default_taps[0]}
-model: {}                 # e.g. {ray_pe: false} / {heatmap_branch: false} / {fusion: false} / {mixed_projection: false}
+model:                    # DecoderConfig overrides (vidihand/decoder/config.py); in_channels comes from the cache
+  # The decoder-component ablations (paper Tab. "Decoder-component ablation"), spelled out at
+  # their defaults so that `decoder.model.ray_pe=false` works without Hydra's `+`; at these
+  # values they are left out of the decoder's provenance (stages/train_decoder.py).
+  ray_pe: true              # false: w/o ray-space PE
+  heatmap_branch: true      # false: w/o Joint-Heatmap Branch (direct 2D regression)
+  fusion: true              # false: w/o Hand-Joint Fusion
+  mixed_projection: true    # false: w/o Mixed-Projection solve (free t_xy regression)
+  anchor_offset_rate: frame # latent: h_off per latent frame, then interpolated (the paper: per video frame)
 train:
   steps: 30000
   batch_size: 16            # global: per worker batch_size / (train_decoder.num_workers x grad_accum)
@@ -18,4 +26,8 @@ train:
   split: train
   dataset_weights: null
   loader_workers: 4
-  losses: {}
+  losses:                 # LossConfig overrides (vidihand/decoder/losses.py); others with +, e.g. +decoder.train.losses.weights.acc=0.5
+    # The loss ablations, at their defaults (plain `decoder.train.losses.disable=[acc]` works;
+    # at these values they are left out of the provenance). Term names: docs/paper_map.md §3.
+    disable: []             # terms dropped from the total, e.g. [acc] or [joints3d]
+    rotation_loss: geodesic # mse: the paper's "w/o geodesic" row
