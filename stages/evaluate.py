@@ -1,8 +1,9 @@
 """`evaluate`: score a predictions `hands` table → `metrics.json` + `report.md` + plots.
 
 Two modes. With `evaluate.predictions` (and `ground_truth`, `cameras`) set, it scores any
-method's table against any ground truth — nothing else in the pipeline is needed. Without
-them it scores the `predict` stage's output on `evaluate.split` against the segment store.
+method's table against any ground truth — nothing else in the pipeline is needed — on every
+segment the cameras table lists, or on `evaluate.split` of them when that is set. Without them
+it scores the `predict` stage's output on `evaluate.split` (null: test) against the segment store.
 One computation, no Ray: scoring a full test split takes seconds (benchmarks/evaluate.py).
 """
 
@@ -128,7 +129,7 @@ class EvaluateStage(Stage):
             "ground_truth": Path(s["ground_truth"]),
             "predictions": Path(s["predictions"]),
             "cameras": Path(s["cameras"]),
-            "split": None,
+            "split": s.get("split"),  # null: every segment of evaluate.cameras; e.g. test: only those
             "compare": _compare_tables(s),
             "datasets": _datasets_setting(s),
         }
@@ -143,7 +144,7 @@ class EvaluateStage(Stage):
             "ground_truth": seg_root / HANDS,
             "cameras": seg_root / CAMERAS,
             "predictions": ctx.layout.predictions(ctx.cfg["decoder"]["tap"]) / preds.HANDS,
-            "split": s.get("split", "test"),
+            "split": s.get("split") or "test",
             "compare": _compare_tables(s),
             "datasets": _datasets_setting(s),
         }

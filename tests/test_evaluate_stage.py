@@ -196,3 +196,32 @@ def test_scores_outside_0_1_and_frames_outside_the_segment_are_named_errors(scor
     result = run_cli(*_args(folder, mano, "f.parquet"), timeout=1200)
     assert result.returncode == 2 and "Traceback" not in result.stderr
     assert "f.parquet: row 0" in result.stderr and "frame 5 is outside 0…4 of its segment" in result.stderr
+
+
+def test_explicit_tables_are_scored_on_evaluate_split_when_it_is_set(tmp_path, capsys):
+    """The segment store's tables hold every split: with `evaluate.split=test` only the test
+    segments are scored (a method predicting the test split is not charged the train split's
+    hands as misses); left unset, every segment of `evaluate.cameras` is scored, as before."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    from pipeline.cli import run_job
+    from pipeline.config import load_config
+
+    segments = [("synthetic", "synthetic/s/000000"), ("synthetic", "synthetic/s/000005")]
+    folder, mano = _write_case(tmp_path, write_synthetic_mano(tmp_path / "mano", seed=0), segments)
+    cams = tables.read_cameras(folder / "cameras.parquet")
+    split = pa.array(["test", "train"])
+    tables.write_table(
+        cams.set_column(cams.schema.get_field_index("split"), "split", split), folder / "cameras.parquet"
+    )
+    pred = tables.read_hands(folder / "pred.parquet")
+    tables.write_table(pred.filter(pc.equal(pred.column("segment_id"), "synthetic/s/000000")), folder / "pred.parquet")
+
+    def score(*extra):
+        assert run_job(load_config(_args(folder, mano, "pred.parquet", *extra)[1:])) == 0, capsys.readouterr().err
+        metrics = json.loads((folder / "out" / "metrics.json").read_text())
+        return metrics["tp"], metrics["fn"], metrics["frames"]
+
+    assert score("evaluate.split=test") == (9, 1, 5)
+    assert score() == (9, 11, 10)  # the train segment's 10 hands are misses

@@ -7,7 +7,8 @@ ground_truth: null
 predictions: null
 cameras: null
 output: null          # default: ${paths.root}/evaluation/${decoder.tap}
-split: test
+split: null           # null: test for this run's predictions, every segment of evaluate.cameras for explicit
+                      # tables; e.g. test: score only that split (the segment store's tables hold every split)
 datasets: null        # e.g. [arctic, hot3d]: score only these; a run over several datasets (dataset=mix)
                       # writes one block per dataset (metrics, per-side F1, the paper's rows) + the pooled one
 method_name: ViDiHand (ours)
