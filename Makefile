@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
-# The embedded default: synthetic data, tiny models, every stage (README "The embedded default").
+# The embedded default: synthetic data, tiny models, every stage (docs/running.md "The embedded default").
 demo: setup
 	$(PY) -m pipeline run
 
@@ -28,7 +28,7 @@ demo-picture: demo
 test: setup
 	$(PY) -m pytest -q
 
-# The edit-test loop: unit tests only (no CLI subprocess, no Ray), a few minutes on 2 cores.
+# The edit-test loop: unit tests only (no CLI subprocess, no Ray, no training loop).
 test-fast: setup
 	$(PY) -m pytest -q -m "not slow"
 

@@ -7,7 +7,7 @@ sampler:                 # null values: the backbone group's schedule (backbone.
   base_seed: null        # per-segment noise = SHA-256(base_seed, segment_id)
   conditioning_scale: null
 dtype: float16           # storage dtype of the cache
-codec: none              # none | zstd (activations compress poorly; see README)
+codec: none              # none | zstd (activations compress poorly)
 splits: null             # null: every segment; e.g. [train, test]
 shard_segments: 8        # segments per feature shard file, per actor call and per completion record (a kill redoes
                          # at most this many per actor); an existing cache keeps the layout it was made with
