@@ -3,7 +3,9 @@
 # paper's (1a: 32 GPUs x 1 = 32, 1b: 8 GPUs x 1 = 8, tex:1094-1098), one clip per GPU and forward
 # pass (micro_batch: 1), so on fewer GPUs gradient accumulation makes up the rest (16 GPUs: 2 steps).
 # Each phase runs on its own resources, in one run tree, at different times: workers and GPUs are
-# not part of a phase's provenance, so a 1a finished on 32 GPUs is reused by a 1b started later on 8:
+# not part of a phase's provenance, so a 1a finished on 32 GPUs is reused by a 1b started later on 8
+# (on a run tree whose datasets feed both phases, EgoDex and ARCTIC + HOT3D: docs/cluster.md; a run
+# that lacks a phase's datasets is refused before any stage runs, e.g. ARCTIC alone: docs/datasets.md):
 #   python -m pipeline run stage=finetune finetune=paper finetune.use_gpu=true finetune.order=[joint] finetune.num_workers=32
 #   python -m pipeline run stage=finetune finetune=paper finetune.use_gpu=true finetune.num_workers=8
 # (or in one command: finetune.phase_workers.joint=32 finetune.phase_workers.mesh=8). 1b can also
