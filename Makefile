@@ -54,7 +54,7 @@ lock:
 	  --extra test --strip-extras --unsafe-package torch --no-emit-index-url --no-emit-find-links \
 	  $(LOCK_ARGS) --output-file $(LOCK) pyproject.toml requirements/lock.in
 
-# The embedded default: synthetic data, tiny models, every stage (README "The embedded default").
+# The embedded default: synthetic data, tiny models, every stage (docs/running.md "The embedded default").
 demo: setup
 	$(PY) -m pipeline run
 
@@ -65,7 +65,7 @@ demo-picture: demo
 test: setup
 	$(PY) -m pytest -q
 
-# The edit-test loop: unit tests only (no CLI subprocess, no Ray), a few minutes on 2 cores.
+# The edit-test loop: unit tests only (no CLI subprocess, no Ray, no training loop).
 test-fast: setup
 	$(PY) -m pytest -q -m "not slow"
 

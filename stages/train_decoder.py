@@ -19,7 +19,30 @@ from pipeline.context import RunContext
 from pipeline.identity import hand_model_hash
 from pipeline.stage import PipelineError, StageStatus, register
 from pipeline.trained import TensorBoardLog, TrainedStage, TrainingJob, TrainWorker
-from stages.common import hand_model_folder
+from stages.common import hand_model_folder, schedule_problems, tap_names, unknown_datasets
+
+# Switches conf/decoder/*.yaml spells out at their defaults, so that an ablation is a plain
+# `decoder.model.ray_pe=false` or `decoder.train.losses.disable=[acc]` (no Hydra `+`). At their
+# defaults they are left out of the provenance: a decoder trained before the YAML named them is
+# the same model and keeps its identity.
+MODEL_SWITCHES = ("ray_pe", "heatmap_branch", "fusion", "mixed_projection", "anchor_offset_rate")
+LOSS_SWITCHES = ("disable", "rotation_loss")
+
+
+def _switch_defaults() -> tuple[dict, dict]:
+    """The library's defaults of MODEL_SWITCHES (DecoderConfig) and LOSS_SWITCHES (LossConfig)."""
+    import dataclasses
+
+    from vidihand.decoder.config import DecoderConfig
+    from vidihand.decoder.losses import LossConfig
+
+    model = {f.name: f.default for f in dataclasses.fields(DecoderConfig) if f.name in MODEL_SWITCHES}
+    losses = {f.name: f.default for f in dataclasses.fields(LossConfig) if f.name in LOSS_SWITCHES}
+    return model, {**losses, "disable": []}  # `disable` is LossConfig.from_dict's shorthand: nothing disabled
+
+
+def _without_defaults(values: dict, defaults: dict) -> dict:
+    return {k: v for k, v in values.items() if not (k in defaults and v == defaults[k])}
 
 
 def decoder_dir(cfg: dict) -> Path:
@@ -30,14 +53,16 @@ def decoder_config(cfg: dict, channels: int) -> dict:
     """The DecoderConfig dict: preset + overrides, input width from the cache."""
     return {
         "preset": cfg["decoder"].get("preset", "tiny"),
-        **(cfg["decoder"].get("model") or {}),
+        **_without_defaults(dict(cfg["decoder"].get("model") or {}), _switch_defaults()[0]),
         "in_channels": int(channels),
     }
 
 
 def train_settings(cfg: dict) -> dict:
-    """decoder.train, with a composed dataset's `sampling_weights` when none are given."""
+    """decoder.train, with a composed dataset's `sampling_weights` when none are given (and the loss
+    switches at their defaults left out, as in `decoder_config`)."""
     train = dict(cfg["decoder"].get("train") or {})
+    train["losses"] = _without_defaults(dict(train.get("losses") or {}), _switch_defaults()[1])
     if train.get("dataset_weights") is None and cfg["dataset"].get("sampling_weights"):
         train["dataset_weights"] = dict(cfg["dataset"]["sampling_weights"])
     return train
@@ -55,6 +80,28 @@ class TrainDecoderStage(TrainedStage):
     upstream = ("extract",)
     description = "train the dual-branch hand decoder on one cached tap"
     progress_key = "loss/total"
+
+    def config_problems(self, ctx: RunContext, running: frozenset[str]) -> list[str]:
+        """A tap the schedule does not reach, or that the job's `extract` will not cache (nor has
+        cached), and dataset weights naming datasets the features will not hold: known before
+        `decode` runs."""
+        cfg = ctx.cfg
+        tap = cfg["decoder"]["tap"]
+        found = schedule_problems(cfg, f"decoder.tap={tap}", [tap])
+        if not found and "extract" in running and tap not in tap_names(cfg):
+            froot = RunLayout.of(cfg).features
+            cached = feat.FeatureCache(froot).taps() if art.read_meta(froot) is not None else []
+            if tap not in cached:
+                found.append(
+                    f"decoder.tap={tap} is neither among the taps extract will cache ({tap_names(cfg)}) nor in "
+                    f"the feature cache; add it: extract.taps=[{','.join([*tap_names(cfg), tap])}]"
+                )
+        weights = sorted(train_settings(cfg).get("dataset_weights") or {})
+        extracted = (cfg.get("extract") or {}).get("datasets")
+        problem = unknown_datasets("decoder.train.dataset_weights", weights, cfg, within=extracted)
+        if problem:
+            found.append(problem + ", or pass decoder.train.dataset_weights=null")
+        return found
 
     def provenance(self, ctx: RunContext) -> dict:
         cfg = ctx.cfg
