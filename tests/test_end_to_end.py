@@ -1,56 +1,96 @@
-"""The embedded default end to end through the real CLI (`python -m pipeline run`, stage=all),
-at a reduced size: every stage completes, a rerun recomputes nothing, and status agrees."""
+"""The README's and docs/' demo-scale commands, run as written through the real CLI, at a reduced
+data size: `stage=all` completes every stage, `status` agrees, the demo bundle runs on the demo
+clips, a rerun recomputes nothing, and the one-line layer sweep of docs/sweeps.md trains, scores
+and exports one decoder per tap without two jobs colliding on an artifact.
+
+Each command is looked up among the commands the documents show (tests/test_docs_commands.py
+extracts them), so a command edited in the docs fails here until this test runs the new one. The
+only thing appended is SIZE, which shrinks the synthetic data and the decoder's schedule; every
+path is the command's own, relative to a fresh working directory.
+"""
 
 from __future__ import annotations
 
 import json
+import shlex
+import subprocess
+import sys
 
-import cv2
-import numpy as np
 import pyarrow.parquet as pq
-from helpers import run_cli
+from helpers import REPO, run_cli
+from test_docs_commands import ALL_COMMANDS
 
-SMALL = [
+SIZE = [
     "dataset.kwargs.num_sequences=4",
     "dataset.kwargs.frames_per_sequence=17",
     "dataset.kwargs.width=96",
     "dataset.kwargs.height=64",
     "dataset.preprocess.height=64",
     "dataset.kwargs.test_fraction=0.25",
-    "extract.sampler.num_steps=3",
-    "extract.taps=[L15_s2]",
-    "decoder.tap=L15_s2",
     "decoder.train.steps=10",
     "decoder.train.batch_size=2",
 ]
+TAP = "L15_s7"  # the demo's tap (conf/backbone/tiny.yaml)
+SWEEP_TAPS = ["L8_s7", "L15_s7", "L22_s7", "L29_s7"]
 
 
-def test_stage_all_runs_every_stage_then_skips_them(tmp_path):
-    root = tmp_path / "run"
-    first = run_cli("run", f"paths.root={root}", *SMALL, timeout=1800)
-    assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
-    metrics = json.loads((root / "evaluation" / "L15_s2" / "metrics.json").read_text())
+def documented(command: str) -> list[str]:
+    """The arguments after `python -m pipeline` of a command the README or docs/ show verbatim."""
+    shown = {" ".join(c.text.split()) for c in ALL_COMMANDS}
+    assert command in shown, f"no document shows {command!r} any more: update this test with the docs"
+    return shlex.split(command)[3:]
+
+
+def test_the_documented_demo_commands_run_as_written(tmp_path):
+    def cli(command: str, **kw):
+        result = run_cli(*documented(command), *SIZE, cwd=tmp_path, timeout=1800, **kw)
+        assert result.returncode == 0, command + "\n" + result.stdout[-3000:] + result.stderr[-3000:]
+        return result
+
+    root = tmp_path / "runs" / "synthetic"  # paths.root's default, relative to the working directory
+
+    # `make demo`: every stage, in DAG order.
+    cli("python -m pipeline run")
+    metrics = json.loads((root / "evaluation" / TAP / "metrics.json").read_text())
     assert metrics["tp"] + metrics["fn"] > 0
     assert metrics["reference_all_miss"]["recall"] == 0.0
-    assert (root / "evaluation" / "L15_s2" / "report.md").exists()
-    bundle = json.loads((root / "model" / "L15_s2" / "bundle.json").read_text())  # stage=all ends by exporting
+    assert (root / "evaluation" / TAP / "report.md").exists()
+    bundle = json.loads((root / "model" / TAP / "bundle.json").read_text())  # stage=all ends by exporting
     assert "vace.safetensors" in bundle["files"] and bundle["backbone"]["vace_checkpoint_sha256"]
 
-    # The bundle, fine-tuned VACE branch included, on a new video
-    clip = tmp_path / "clip"
-    clip.mkdir()
-    for i in range(20):
-        cv2.imwrite(str(clip / f"{i:03d}.png"), np.full((64, 80, 3), 10 * i, np.uint8))
-    inferred = run_cli("run", "stage=infer", f"infer.inputs=[{clip}]", f"paths.root={root}", *SMALL)
-    assert inferred.returncode == 0, inferred.stderr[-3000:]
-    hands = pq.read_table(root / "infer" / "clip" / "hands.parquet")
-    assert sorted(set(hands.column("frame").to_pylist())) == list(range(20))
-
-    status = run_cli("status", f"paths.root={root}", *SMALL).stdout
+    status = cli("python -m pipeline status").stdout
     lines = [line for line in status.splitlines() if line.strip()]
     assert lines and all(" complete" in line for line in lines), status
+    printed = cli("python -m pipeline run stage=decode --cfg job").stdout
+    assert "stage: decode" in printed
 
-    again = run_cli("run", f"paths.root={root}", *SMALL, timeout=1800)
-    assert again.returncode == 0, again.stderr[-3000:]
+    # The README's infer example: the demo bundle, fine-tuned VACE branch included, on the demo clips.
+    made = subprocess.run(
+        [sys.executable, "-m", "vidihand.sources.clips", "demo_data/clips"],
+        cwd=tmp_path,
+        env={"PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin"},
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert made.returncode == 0, made.stderr
+    clips = sorted(p.stem for p in (tmp_path / "demo_data" / "clips").glob("*.mp4"))
+    assert clips
+    cli(f"python -m pipeline run stage=infer infer.inputs=[demo_data/clips] infer.model=runs/synthetic/model/{TAP}")
+    for name in clips:
+        summary = json.loads((root / "infer" / name / "summary.json").read_text())
+        frames = set(pq.read_table(root / "infer" / name / "hands.parquet").column("frame").to_pylist())
+        assert frames == set(range(summary["frames"])), name  # every frame of every clip, once
+
+    again = cli("python -m pipeline run")
     skipped = [line for line in again.stdout.splitlines() if line.endswith("complete, skipped")]
     assert len(skipped) == len(lines), again.stdout
+
+    # docs/sweeps.md's one line: one stage=all job per tap, each with its own decoder, score and bundle.
+    taps = ",".join(SWEEP_TAPS)
+    cli(f"python -m pipeline run -m extract.taps=[{taps}] decoder.tap={taps}")
+    for tap in SWEEP_TAPS:
+        assert json.loads((root / "evaluation" / tap / "metrics.json").read_text())["tp"] >= 0
+        assert json.loads((root / "model" / tap / "bundle.json").read_text())["tap"] == tap
+    summary = (root / "decoders" / "summary.md").read_text()
+    assert all(tap in summary for tap in SWEEP_TAPS), summary
