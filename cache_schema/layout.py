@@ -11,9 +11,10 @@ Stages never join `paths.root` by hand; they ask a `RunLayout`:
   features/                  feature cache            (cache_schema/features.py)
   decoders/{tap}/            decoder checkpoint       (checkpoints/, result.json); summary.md
   predictions/{tap}/         predictions hands table  (cache_schema/predictions.py)
-  evaluation/{tap}/          metrics.json, report.md, plots
+  evaluation/{tap}/          metrics.json, report.md, plots, qualitative/ panels, recording.rrd
   model/{tap}/               the trained-model bundle (export): bundle.json, decoder/VACE weights, prompt
-  infer/{video}/             inference outputs (infer.output elsewhere): hands.parquet, summary.json, overlay.mp4
+  infer/{video}/             inference outputs (infer.output elsewhere): hands.parquet, summary.json, overlay.mp4,
+                             qualitative/ panels, recording.rrd
 ```
 
 Each artifact folder also holds the files of `cache_schema/artifact.py` (artifact.json, done/,
@@ -69,6 +70,19 @@ METRICS_FILE = "metrics.json"
 REPORT_FILE = "report.md"
 COMPARISON_FILE = "comparison.json"  # with evaluate.compare: every method's metrics, per-side F1, pairs
 COMPARISON_REPORT = "comparison.md"
+
+# Looking at the hands (evaluate and infer alike): qualitative panels, one PNG per chosen frame and a
+# contact sheet of them all, under `qualitative/`; the 3D recording for the Rerun viewer.
+QUALITATIVE_DIR = "qualitative"
+CONTACT_SHEET = "contact_sheet.png"
+RECORDING_FILE = "recording.rrd"
+
+
+def qualitative_panel(folder: str | Path, index: int, segment: str, frame: int) -> Path:
+    """One panel's PNG: `qualitative/{index:02d}_{segment, slashes as _}_f{frame:05d}.png`."""
+    name = segment.replace("/", "_").replace("\\", "_")
+    return Path(folder) / QUALITATIVE_DIR / f"{index:02d}_{name}_f{frame:05d}.png"
+
 
 # The model bundle (`model/{tap}/`, written by `export`, read by `infer`): one JSON and the files it
 # lists with their SHA-256. The prompt embedding travels with it so that features reproduce.

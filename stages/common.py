@@ -197,3 +197,40 @@ def segment_overlays(
         faces = _FACES[hand_model]
     K = (camera["fx"], camera["fy"], camera["cx"], camera["cy"])
     return overlay_targets(frames, hands, K, camera["width"], camera["height"], list(kinds), faces, alpha)
+
+
+def looking_settings(settings: dict, stage: str) -> dict:
+    """`{stage}.qualitative` and `{stage}.recording`, parsed: {count, frames, cell_height, recording}.
+
+    `frames` stays as given (evaluate: SEGMENT:FRAME strings, infer: frame numbers); a malformed
+    value is a PipelineError naming the key (exit 2).
+    """
+    from pipeline.context import parse_bool
+
+    q = settings.get("qualitative") or {}
+    if not isinstance(q, dict):
+        raise PipelineError(f"{stage}.qualitative must hold count, frames and cell_height, got {q!r}")
+    count, cell = q.get("count", 0), q.get("cell_height", 240)
+    for key, value, low, high in (("count", count, 0, 200), ("cell_height", cell, 64, 2160)):
+        if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+            raise PipelineError(f"{stage}.qualitative.{key}={value!r}: allowed: an integer from {low} to {high}")
+    frames = q.get("frames") or []
+    if not isinstance(frames, (list, tuple)):
+        frames = [frames]
+    return {
+        "count": count,
+        "frames": list(frames),
+        "cell_height": cell,
+        "recording": parse_bool(f"{stage}.recording", settings.get("recording", False)),
+    }
+
+
+def viewer_problem(stage: str) -> str | None:
+    """Why `{stage}.recording=true` cannot run here (no rerun-sdk), or None; found without importing it."""
+    import importlib.util
+
+    from vidihand.evaluation.recording import VIEWER_HINT
+
+    if importlib.util.find_spec("rerun") is None:
+        return f"{stage}.recording=true writes a Rerun .rrd file, but the rerun-sdk is not installed: {VIEWER_HINT}"
+    return None

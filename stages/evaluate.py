@@ -17,14 +17,15 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from cache_schema import artifact as art
+from cache_schema import layout, tables
 from cache_schema import predictions as preds
-from cache_schema import tables
+from cache_schema import segments as seg
 from cache_schema.layout import COMPARISON_FILE, METRICS_FILE
 from cache_schema.segments import CAMERAS, HANDS
 from pipeline.context import RunContext
 from pipeline.identity import hand_model_hash
 from pipeline.stage import PipelineError, Stage, StageStatus, register
-from stages.common import hand_model_folder, unknown_datasets
+from stages.common import hand_model_folder, looking_settings, unknown_datasets, viewer_problem
 
 
 def _explicit(settings: dict) -> bool:
@@ -105,8 +106,12 @@ class EvaluateStage(Stage):
             inputs = self._explicit_inputs(ctx) if _explicit(self.settings(ctx)) else None
             wanted = _datasets_setting(self.settings(ctx))
             _compare_tables(self.settings(ctx))
+            looking = looking_settings(self.settings(ctx), "evaluate")
+            _given_frames(looking)
         except PipelineError as exc:
             return [str(exc)]
+        if looking["recording"] and viewer_problem("evaluate"):
+            return [viewer_problem("evaluate")]
         if inputs is not None:
             return []
         extracted = (ctx.cfg.get("extract") or {}).get("datasets")
@@ -176,6 +181,16 @@ class EvaluateStage(Stage):
         recorded = json.loads(meta_path.read_text()).get("provenance")
         if recorded != art.stable_hash(self._provenance(inputs)):
             return StageStatus("stale", 0, 1, f"{out}: inputs changed since it was written")
+        try:
+            looking = looking_settings(self.settings(ctx), "evaluate")
+        except PipelineError as exc:
+            return StageStatus("missing", 0, 1, str(exc))
+        wanted = [layout.RECORDING_FILE] if looking["recording"] else []
+        if looking["count"] or looking["frames"]:
+            wanted.append(f"{layout.QUALITATIVE_DIR}/{layout.CONTACT_SHEET}")
+        absent = [name for name in wanted if not (out / name).exists()]
+        if absent:
+            return StageStatus("partial", 0, 1, f"{out}: no {', '.join(absent)} yet")
         return StageStatus("complete", 1, 1, str(out))
 
     def run(self, ctx: RunContext, runtime) -> int:
@@ -206,15 +221,19 @@ class EvaluateStage(Stage):
         out = self.output_dir(ctx)
         dataset_name = s.get("dataset_name") or ctx.cfg["dataset"].get("name", "")
         per_dataset = _per_dataset(ground_truth, predictions, cameras, models)
+        ours = s.get("method_name", "ours")
+        compared = self._compared_tables(inputs, cameras, ours)
+        looked = _look(ctx, s, inputs, cameras, ground_truth, {ours: predictions, **compared}, details, models, out)
         write_report(
             out,
             metrics,
             details,
             dataset_name,
-            s.get("method_name", "ours"),
+            ours,
             int(s.get("timeline_segments", 4)),
             floor=all_miss,
             per_dataset=per_dataset,
+            looked=looked,
         )
         body = metrics_to_jsonable(metrics)
         body["reference_all_miss"] = metrics_to_jsonable(all_miss)
@@ -227,30 +246,161 @@ class EvaluateStage(Stage):
         print(f"evaluate: all-miss placeholder floor: {_summary(all_miss)}")
         for name, block in per_dataset.items():
             print(f"evaluate: {name}: {_summary(block['metrics'])} (all-miss floor f1={block['floor']['f1']:.4g})")
-        if inputs["compare"]:
-            self._compare(inputs, cameras, ground_truth, predictions, models, s, dataset_name, out)
+        for line in looked.get("lines", []):
+            print(f"evaluate: {line}")
+        if compared:
+            self._compare({ours: predictions, **compared}, cameras, ground_truth, models, ours, dataset_name, out)
         return 0
 
-    def _compare(self, inputs, cameras, ground_truth, predictions, models, s, dataset_name, out) -> None:
+    def _compared_tables(self, inputs: dict, cameras: pa.Table, ours: str) -> dict[str, pa.Table]:
+        """{name: table} of `evaluate.compare`, each cut to the split and datasets scored for ours."""
+        methods = {}
+        for name, path in inputs["compare"].items():
+            if name == ours:
+                raise PipelineError(f"evaluate.compare.{name}: the name is taken by evaluate.method_name")
+            table = tables.read_hands(path, cameras=cameras)
+            _check_scores(table, path)
+            methods[name] = _segments_of(cameras, table)
+        return methods
+
+    def _compare(self, methods, cameras, ground_truth, models, ours, dataset_name, out) -> None:
         """Our method beside every table of `evaluate.compare` (paper Tabs. main, per-side F1, co-predicted)."""
         from vidihand.evaluation.comparison import compare_methods
         from vidihand.evaluation.metrics import metrics_to_jsonable
         from vidihand.evaluation.report import write_comparison_report
 
-        ours = s.get("method_name", "ours")
-        methods = {ours: predictions}
-        for name, path in inputs["compare"].items():
-            if name in methods:
-                raise PipelineError(f"evaluate.compare.{name}: the name is taken by evaluate.method_name")
-            table = tables.read_hands(path, cameras=cameras)
-            _check_scores(table, path)
-            methods[name] = _segments_of(cameras, table)  # the split and datasets scored for ours
         comparison = compare_methods(ground_truth, methods, cameras, models, reference=ours)
         report = write_comparison_report(out, comparison, dataset_name)
         art.atomic_write_text(out / COMPARISON_FILE, json.dumps(metrics_to_jsonable(comparison), indent=1))
         for pair in comparison["co_predicted"]:
             print(f"evaluate: {pair['a']} vs {pair['b']}: {pair['samples']} co-predicted hand(s)")
         print(f"evaluate: {len(methods)} methods compared -> {report}")
+
+
+def _given_frames(looking: dict) -> list[tuple[str, int]]:
+    """`evaluate.qualitative.frames` as [(segment, frame)] (a malformed entry: PipelineError)."""
+    from vidihand.evaluation.frame_choice import parse_frames
+
+    try:
+        return parse_frames(looking["frames"], "evaluate.qualitative.frames")
+    except ValueError as exc:
+        raise PipelineError(str(exc)) from None
+
+
+def _frames_reader(roots: list[Path], cameras: pa.Table):
+    """segment id -> its unpadded frames [T, H, W, 3] from the first segment store of `roots` that holds
+    it, or None (no store holds it: its panels are drawn on grey, its recording has no images)."""
+    stores = []
+    for root in roots:
+        if (root / seg.FRAMES).exists() and (root / seg.INDEX).exists() and all(root != r for r, _, _ in stores):
+            store = seg.SegmentStore(root)
+            stores.append((root, store, store.index()))
+    size = {
+        r["segment_id"]: (r["height"], r["width"])
+        for r in cameras.select(["segment_id", "height", "width"]).to_pylist()
+    }
+
+    def frames_of(segment: str):
+        h, w = size[segment]
+        for _, store, index in stores:
+            if segment in index:
+                frames = store.read_segment(*index[segment])
+                if frames.shape[1] >= h and frames.shape[2] >= w:
+                    return frames[:, :h, :w]
+        return None
+
+    return frames_of
+
+
+def _recording_segments(s: dict, cameras: pa.Table, where: Path) -> list[str]:
+    """`evaluate.recording_segments` (null: every scored segment, in the cameras' order), checked."""
+    scored = cameras.column("segment_id").to_pylist()
+    chosen = s.get("recording_segments")
+    if chosen is None:
+        return scored
+    chosen = [chosen] if isinstance(chosen, str) else list(chosen)
+    unknown = [c for c in chosen if c not in set(scored)]
+    if unknown:
+        raise PipelineError(
+            f"evaluate.recording_segments names {unknown[:3]}, not among the scored segments of {where} "
+            f"(e.g. {scored[:2]})"
+        )
+    return [str(c) for c in chosen]
+
+
+def _look(ctx, s, inputs, cameras, ground_truth, methods, details, models, out) -> dict:
+    """The qualitative panels and the 3D recording of this evaluation (docs/evaluation.md, "Looking at
+    the hands"); returns what report.md lists: {"panels", "sheet", "rule", "recording", "lines"}."""
+    from vidihand.evaluation import frame_choice, inspection
+    from vidihand.evaluation.metrics import evaluate_details
+    from vidihand.evaluation.qualitative import contact_sheet, write_png
+
+    looking = looking_settings(s, "evaluate")
+    given = _given_frames(looking)
+    count = len(given) or looking["count"]
+    if not count and not looking["recording"]:
+        return {}
+    names = list(methods)
+    every = {names[0]: details}
+    for name in names[1:]:  # the compared methods' TP/FN/FP states, for the rule, the captions and errors
+        every[name] = evaluate_details(ground_truth, methods[name], cameras, models)[1]
+    # The segment store of this run, or (explicit tables) the one the ground truth was taken from.
+    roots = [ctx.layout.segments] if not _explicit(s) else [inputs["ground_truth"].parent, ctx.layout.segments]
+    frames_of = _frames_reader(roots, cameras)
+    faces = {side: m.faces for side, m in models.items()}
+    looked: dict = {"lines": []}
+    if count:
+        try:
+            choices = inspection.evaluation_choices(every, looking["count"], given or None)
+        except ValueError as exc:
+            raise PipelineError(f"{exc}; name frames as SEGMENT:FRAME of {inputs['cameras']}") from None
+        reasons = [inspection.choice_reason(c, len(names) > 1, bool(given)) for c in choices]
+        panels, entries = [], []
+        folder = out / layout.QUALITATIVE_DIR
+        for old in folder.glob("*.png") if folder.exists() else []:
+            old.unlink()  # panels of an earlier choice of frames
+        images = inspection.evaluation_panels(
+            ground_truth,
+            methods,
+            every,
+            cameras,
+            frames_of,
+            faces,
+            choices,
+            reasons,
+            cell_height=looking["cell_height"],
+        )
+        for k, (choice, reason, image) in enumerate(zip(choices, reasons, images)):
+            path = layout.qualitative_panel(out, k + 1, choice.segment_id, choice.frame)
+            write_png(path, image)
+            panels.append(image)
+            entries.append({"segment_id": choice.segment_id, "frame": choice.frame, "reason": reason, "file": path})
+        if panels:
+            write_png(folder / layout.CONTACT_SHEET, contact_sheet(panels))
+        looked.update(
+            panels=entries,
+            sheet=folder / layout.CONTACT_SHEET if panels else None,
+            rule="evaluate.qualitative.frames" if given else frame_choice.EVALUATION_RULE,
+        )
+        looked["lines"].append(f"{len(entries)} qualitative panel(s) -> {folder}")
+    if looking["recording"]:
+        from vidihand.evaluation.recording import ViewerMissing, write_recording
+
+        segment_ids = _recording_segments(s, cameras, inputs["cameras"])
+        path = out / layout.RECORDING_FILE
+        try:
+            written = write_recording(
+                path,
+                inspection.evaluation_recording(ground_truth, methods, every, cameras, frames_of, segment_ids),
+                faces,
+                recording_id=art.stable_hash({"evaluation": str(out), "segments": segment_ids})[:32],
+            )
+        except ViewerMissing as exc:
+            raise PipelineError(str(exc)) from None
+        looked["recording"] = dict(written, file=path)
+        mb = written["bytes"] / 1e6
+        looked["lines"].append(f"recording of {written['frames']} frames ({mb:.1f} MB) -> {path}; open: rerun {path}")
+    return looked
 
 
 def _per_dataset(ground_truth: pa.Table, predictions: pa.Table, cameras: pa.Table, models) -> dict:

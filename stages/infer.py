@@ -33,7 +33,7 @@ from cache_schema import segments as seg
 from pipeline.context import RunContext
 from pipeline.identity import backbone_identity, hand_model_hash
 from pipeline.stage import ItemizedStage, PipelineError, Plan, WorkItem, record_done, register
-from stages.common import hand_model_folder
+from stages.common import hand_model_folder, looking_settings, viewer_problem
 
 log = logging.getLogger("pipeline.infer")
 
@@ -83,6 +83,15 @@ class InferStage(ItemizedStage):
     work_fn = "stages.infer:infer_item"
     actor_setup = "stages.infer:setup_actor"
 
+    def config_problems(self, ctx: RunContext, running: frozenset[str]) -> list[str]:
+        """A malformed `infer.qualitative`, its frames not frame numbers, or a recording without rerun."""
+        try:
+            looking = _looking(self.settings(ctx))
+        except PipelineError as exc:
+            return [str(exc)]
+        problem = viewer_problem("infer") if looking["recording"] else None
+        return [problem] if problem else []
+
     def _bundle(self, ctx: RunContext) -> tuple[Path, dict]:
         folder = bundle_folder(ctx)
         return folder, ctx.once(("bundle", str(folder)), lambda: load_bundle(folder))
@@ -120,7 +129,13 @@ class InferStage(ItemizedStage):
             "hfov_deg": s.get("hfov_deg"),
             "frames_fps": float(s.get("frames_fps", 30.0)),
         }
-        return Plan(output, layout.INFER, provenance, items, data={"bundle": bundle, "folder": folder})
+        data = {"bundle": bundle, "folder": folder, "looking": _looking(s)}
+        return Plan(output, layout.INFER, provenance, items, data=data)
+
+    def fresh(self, plan: Plan, item: WorkItem, record: dict) -> bool:
+        """A finished video has the panels and the recording this run asks for (else it is redone, from
+        its finished windows: only the outputs after the model are written again)."""
+        return (record.get("info") or {}).get("looked") == _looked(plan.data["looking"])
 
     def prepare(self, ctx: RunContext, plan: Plan) -> None:
         """Refuse a bundle made for another backbone or hand model, naming both."""
@@ -164,6 +179,7 @@ class InferStage(ItemizedStage):
             "score_threshold": float(s.get("score_threshold", 0.5)),
             "overlay": bool(s.get("overlay", True)),
             "keep_features": bool(s.get("keep_features", False)),
+            "looking": _looking(s),
         }
         return [dict(it.payload, item_id=it.item_id, **common) for it in todo]
 
@@ -176,6 +192,23 @@ class InferStage(ItemizedStage):
         window = int(plan.data["bundle"]["segment"]["num_frames"])
         progress = FrameProgress(plan.root, {it.item_id: count_frames(Path(it.payload["path"])) for it in todo}, window)
         return super()._execute(ctx, plan, todo, _WithProgress(runtime, progress))
+
+
+def _looking(settings: dict) -> dict:
+    """`infer.qualitative` and `infer.recording` (stages/common.py), its frames as frame numbers."""
+    looking = looking_settings(settings, "infer")
+    frames = looking["frames"]
+    if not all(isinstance(f, int) and not isinstance(f, bool) and f >= 0 for f in frames):
+        raise PipelineError(f"infer.qualitative.frames={frames!r}: allowed: frame numbers of the videos, e.g. [0, 40]")
+    return looking
+
+
+def _looked(looking: dict) -> dict:
+    """What a video's completion record says was drawn: compared with the plan's wish by `fresh`."""
+    return {
+        "qualitative": [looking["count"], looking["frames"], looking["cell_height"]],
+        "recording": looking["recording"],
+    }
 
 
 def count_frames(path: Path) -> int:
@@ -338,6 +371,7 @@ def infer_item(context: dict, payload: dict) -> dict:
         overlay = _write_overlay(
             context, clip, hands, k, payload["score_threshold"], out / layout.INFER_OVERLAY, seconds
         )
+    looked = _look(context, payload, video, clip, hands, k, out, seconds)
     score = np.asarray(hands.column("score"), dtype=np.float64)
     sides = hands.column("side").to_pylist()
     summary = {
@@ -359,9 +393,11 @@ def infer_item(context: dict, payload: dict) -> dict:
         "overlay_codec": overlay and overlay["codec"],
         "overlay_size": overlay and overlay["size"],
         "bundle_sha256": context["bundle_sha256"],
+        **looked,
     }
     art.atomic_write_text(out / layout.INFER_SUMMARY, json.dumps(summary, indent=1, sort_keys=True))
-    record_done(payload, root, payload["item_id"], art.file_sha256(out / layout.INFER_HANDS), {"frames": n})
+    info = {"frames": n, "looked": _looked(payload["looking"])}
+    record_done(payload, root, payload["item_id"], art.file_sha256(out / layout.INFER_HANDS), info)
     warnings = []
     if k_source == "default":
         warnings.append(f"no intrinsics given; assumed a {inf.DEFAULT_HFOV_DEG:.0f}-degree horizontal field of view")
@@ -369,6 +405,59 @@ def infer_item(context: dict, payload: dict) -> dict:
         warnings.append(f"no libx264 in this PyAV build: {layout.INFER_OVERLAY} is {overlay['codec']}, not H.264")
     warning = "; ".join(warnings) or None
     return {"frames": n, "windows": len(windows), "warning": warning}
+
+
+def _look(context, payload, video, clip, hands: pa.Table, k, out: Path, seconds: dict) -> dict:
+    """The video's qualitative panels and 3D recording, as `infer.qualitative` / `infer.recording` ask
+    (docs/infer.md, "Looking at the hands"); returns what summary.json lists about them."""
+    from vidihand.evaluation import frame_choice, inspection
+    from vidihand.evaluation.qualitative import contact_sheet, write_png
+
+    looking, threshold = payload["looking"], payload["score_threshold"]
+    K = (k.fx, k.fy, k.cx, k.cy)
+    body: dict = {}
+    t0 = time.perf_counter()
+    folder = out / layout.QUALITATIVE_DIR
+    for old in folder.glob("*.png") if folder.exists() else []:
+        old.unlink()  # panels of an earlier choice of frames
+    if looking["count"] or looking["frames"]:
+        n = len(clip.frames)
+        chosen = inspection.video_frames(hands, n, looking["count"], looking["frames"], threshold)
+        images = inspection.video_panels(
+            video,
+            clip.frames,
+            K,
+            hands,
+            context["faces"],
+            chosen,
+            threshold,
+            inspection.OURS,
+            given=bool(looking["frames"]),
+            cell_height=looking["cell_height"],
+        )
+        panels, files = [], []
+        for index, (frame, image) in enumerate(zip(chosen, images)):
+            path = layout.qualitative_panel(out, index + 1, video, frame)
+            write_png(path, image)
+            panels.append(image)
+            files.append(path.relative_to(out).as_posix())
+        if panels:
+            write_png(folder / layout.CONTACT_SHEET, contact_sheet(panels))
+        rule = "infer.qualitative.frames" if looking["frames"] else frame_choice.VIDEO_RULE
+        body["qualitative"] = {"frames": chosen, "files": files, "rule": rule}
+        if panels:
+            body["qualitative"]["contact_sheet"] = f"{layout.QUALITATIVE_DIR}/{layout.CONTACT_SHEET}"
+    seconds["qualitative"] = time.perf_counter() - t0
+    if looking["recording"]:
+        from vidihand.evaluation.recording import write_recording
+
+        t0 = time.perf_counter()
+        segment = inspection.video_recording(video, clip.frames, clip.times, K, hands, inspection.OURS)
+        recording_id = art.stable_hash({"video": video, "bundle": context["bundle_sha256"]})[:32]
+        written = write_recording(out / layout.RECORDING_FILE, [segment], context["faces"], threshold, recording_id)
+        body["recording"] = {"file": layout.RECORDING_FILE, **written}
+        seconds["recording"] = time.perf_counter() - t0
+    return body
 
 
 def _predict_window(context, frames, w, video, k_pad, geo, seconds, keep: Path | None = None) -> pa.Table:

@@ -16,3 +16,12 @@ dataset_name: null    # default: ${dataset.name}; arctic/hot3d/hoi4d add the pap
 timeline_segments: 4
 compare: {}          # other methods' hands tables to score beside ours: {name: PRED.parquet}
                       # -> OUT/comparison.md + comparison.json (main metrics, per-side F1, co-predicted pairs)
+# Looking at the hands (docs/evaluation.md, "Looking at the hands"):
+qualitative:          # panels -> OUT/qualitative/NN_SEGMENT_fFRAME.png + contact_sheet.png, listed in report.md
+  count: 4            # frames drawn, by the stated rule (most ground-truth hands ours detects and a compared
+                      # method misses, spread over segments); 0: no panels
+  frames: null        # or exactly these, as SEGMENT:FRAME, e.g. [arctic/s01_box_grab_01/000000:40]
+  cell_height: 240    # pixels of one cell (a panel is 5 cells high, one column per method)
+recording: false      # true: OUT/recording.rrd, a 3D recording of the split for the Rerun viewer
+                      # (rerun OUT/recording.rrd; needs pip install 'vidihand[viewer]')
+recording_segments: null  # null: every scored segment in the recording; or [SEGMENT, ...]

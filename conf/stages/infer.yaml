@@ -12,3 +12,9 @@ overlay: true         # overlay.mp4: the original frames with both predicted han
 num_actors: 1         # each holds the backbone and the decoder
 num_cpus: 1
 num_gpus: 0
+# Looking at the hands (docs/infer.md, "Looking at the hands"):
+qualitative:          # panels of our hands -> OUT/{video}/qualitative/*.png + contact_sheet.png
+  count: 4            # frames spread over the video (from each stretch, the one with the most hands); 0: none
+  frames: null        # or exactly these frame numbers of every video, e.g. [0, 40]
+  cell_height: 240    # pixels of one cell
+recording: false      # true: OUT/{video}/recording.rrd for the Rerun viewer (pip install 'vidihand[viewer]')

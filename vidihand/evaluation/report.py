@@ -116,12 +116,14 @@ def write_report(
     timeline_segments: int = 4,
     floor: Mapping | None = None,
     per_dataset: Mapping[str, Mapping] | None = None,
+    looked: Mapping | None = None,
 ) -> Path:
     """Write OUT/report.md and the PNG plots it links; return the report's path.
 
     floor: the all-miss metrics (predicting nothing), shown beside ours in the table and the plot.
     per_dataset: {dataset: {"metrics", "floor"}} of a run over several datasets: one section each,
     with that dataset's published rows, after the pooled block.
+    looked: the qualitative panels and the recording (`looking_section`), listed after the plots.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -163,11 +165,60 @@ def write_report(
         f"![per-frame detection timeline]({PLOT_FILES['timeline']})",
         "",
     ]
+    lines += looking_section(out, looked or {})
     for name, block in (per_dataset or {}).items():
         lines += dataset_section(out, name, block, method_name)
     path = out / "report.md"
     path.write_text("\n".join(lines), encoding="utf-8")
     return path
+
+
+def looking_section(out: Path, looked: Mapping) -> list[str]:
+    """Markdown listing the qualitative panels (contact sheet, one row per frame with why it was
+    chosen) and the 3D recording (how to open it), when this evaluation made them.
+
+    looked: {"panels": [{"segment_id", "frame", "reason", "file"}], "sheet": path, "rule": text,
+    "recording": {"file", "frames", "bytes", "rerun_version"}} (any part may be absent).
+    """
+    from vidihand.evaluation.qualitative import VIEWPOINTS
+
+    def rel(path) -> str:
+        return Path(path).relative_to(out).as_posix()
+
+    lines = []
+    if looked.get("panels"):
+        views = "; ".join(f"View {v.name}: {v.label}" for v in VIEWPOINTS)
+        lines += [
+            "## Qualitative panels",
+            "",
+            "One panel per frame: a column per method (ground truth, ours, every compared method), five rows — "
+            f"the projected 2D joints, the mesh overlay and three novel viewpoints about the hands ({views}; "
+            "floor grid, the camera and its line of sight drawn in). Left hands blue, right red, as in overlay.mp4; "
+            "a missed hand is left out, its slot outlined where the ground truth projects.",
+            "",
+            f"Frames: {looked.get('rule', '')}.",
+            "",
+        ]
+        if looked.get("sheet"):
+            lines += [f"![contact sheet of the panels]({rel(looked['sheet'])})", ""]
+        lines += [_row(["#", "Segment", "Frame", "Why", "Panel"]), _row(["---"] * 5)]
+        for k, e in enumerate(looked["panels"]):
+            file = rel(e["file"])
+            lines.append(
+                _row([str(k + 1), e["segment_id"], str(e["frame"]), e["reason"], f"[{Path(file).name}]({file})"])
+            )
+        lines.append("")
+    rec = looked.get("recording")
+    if rec:
+        lines += [
+            "## 3D recording",
+            "",
+            f"[{rel(rec['file'])}]({rel(rec['file'])}): {rec['frames']} frames, {rec['bytes'] / 1e6:.1f} MB, "
+            f"written with rerun-sdk {rec['rerun_version']}. Open it with `rerun {rel(rec['file'])}` (the viewer of "
+            "the same rerun-sdk release: `pip install 'vidihand[viewer]'`).",
+            "",
+        ]
+    return lines
 
 
 def dataset_section(out: Path, name: str, block: Mapping, method_name: str) -> list[str]:
