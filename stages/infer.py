@@ -133,9 +133,11 @@ class InferStage(ItemizedStage):
         return Plan(output, layout.INFER, provenance, items, data=data)
 
     def fresh(self, plan: Plan, item: WorkItem, record: dict) -> bool:
-        """A finished video has the panels and the recording this run asks for (else it is redone, from
-        its finished windows: only the outputs after the model are written again)."""
-        return (record.get("info") or {}).get("looked") == _looked(plan.data["looking"])
+        """A finished video has the panels this run asks for, and its recording when one is asked for
+        (else it is redone from its finished windows: only the outputs after the model are rewritten)."""
+        done, wanted = (record.get("info") or {}).get("looked") or {}, _looked(plan.data["looking"])
+        recorded = bool(done.get("recording")) or not wanted["recording"]
+        return done.get("qualitative") == wanted["qualitative"] and recorded
 
     def prepare(self, ctx: RunContext, plan: Plan) -> None:
         """Refuse a bundle made for another backbone or hand model, naming both."""

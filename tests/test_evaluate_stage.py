@@ -225,3 +225,61 @@ def test_explicit_tables_are_scored_on_evaluate_split_when_it_is_set(tmp_path, c
 
     assert score("evaluate.split=test") == (9, 1, 5)
     assert score() == (9, 11, 10)  # the train segment's 10 hands are misses
+
+
+def test_panels_and_a_recording_of_the_split_beside_a_compared_method(tmp_path, capsys):
+    """In process: `evaluate.qualitative` draws one panel per chosen frame (ground truth, ours, the
+    compared method) listed in report.md with a contact sheet; `evaluate.recording=true` writes an .rrd
+    whose timeline, meshes and pinholes are the run's (read back with rerun's own reader)."""
+    pytest.importorskip("rerun", reason="the recording needs the rerun-sdk (pip install 'vidihand[viewer]')")
+    from rerun.chunk import RrdReader
+
+    from pipeline.cli import run_job
+    from pipeline.config import load_config
+
+    segments = [("synthetic", "synthetic/s/000000"), ("synthetic", "synthetic/s/000005")]
+    folder, mano = _write_case(tmp_path, write_synthetic_mano(tmp_path / "mano", seed=0), segments)
+    gt = tables.read_hands(folder / "gt.parquet")
+    # A baseline that misses the left hand of frame 2 in the second segment, where ours is perfect.
+    miss = [
+        i
+        for i, (s, f, side) in enumerate(zip(*(gt.column(c).to_pylist() for c in ("segment_id", "frame", "side"))))
+        if (s, f, side) == ("synthetic/s/000005", 2, "left")
+    ]
+    tables.write_table(gt.take([i for i in range(gt.num_rows) if i not in miss]), folder / "base.parquet")
+    extra = [
+        f"+evaluate.compare.Baseline={folder / 'base.parquet'}",
+        "evaluate.qualitative.count=2",
+        "evaluate.qualitative.cell_height=96",
+        "evaluate.recording=true",
+    ]
+    assert run_job(load_config(_args(folder, mano, "pred.parquet", *extra)[1:])) == 0, capsys.readouterr().err
+    out = folder / "out"
+    report = (out / "report.md").read_text()
+    assert "## Qualitative panels" in report and "(qualitative/contact_sheet.png)" in report
+    # The rule: first the frame where ours detects what the baseline misses, then the other segment's middle.
+    assert "| 1 | synthetic/s/000005 | 2 | 2 on-screen hand(s), ours detects 2, 1 of them missed" in report
+    assert "| 2 | synthetic/s/000000 | 2 |" in report
+    panels = sorted((out / "qualitative").glob("0*.png"))
+    assert [p.name for p in panels] == ["01_synthetic_s_000005_f00002.png", "02_synthetic_s_000000_f00002.png"]
+    assert (out / "qualitative" / "contact_sheet.png").is_file()
+    assert "## 3D recording" in report and "`rerun recording.rrd`" in report
+
+    cams = tables.read_cameras(folder / "cameras.parquet").to_pylist()
+    by_entity: dict[str, list] = {}
+    for chunk in RrdReader(out / "recording.rrd").stream().to_chunks():
+        by_entity.setdefault(chunk.entity_path, []).append(chunk.to_record_batch())
+
+    def column(entity, name):
+        return [v for b in by_entity[entity] if name in b.schema.names for v in b.column(name).to_pylist()]
+
+    assert {"/world/hands/ground\\ truth/left/mesh", "/world/hands/Baseline/right/joints"} <= set(by_entity)
+    assert "/plots/epe_px/ViDiHand\\ \\(ours\\)/left" in by_entity  # per-frame errors of the TP hands
+    assert sorted(column("/world/hands/ground\\ truth/left/mesh", "frame")) == list(range(10))  # 2 x 5 frames
+    verts = column("/world/hands/Baseline/left/mesh", "Mesh3D:vertex_positions")
+    assert len([v for v in verts if v]) == 9 and {len(v) for v in verts if v} == {778}  # the miss is not drawn
+    assert {len(f) for f in column("/world/hands/Baseline/left/mesh", "Mesh3D:triangle_indices") if f} == {1538}
+    pinholes = column("/world/camera", "Pinhole:image_from_camera")
+    assert len(pinholes) == len(cams)  # one per segment, at its first frame; column-major 3x3, float32
+    for (pinhole,), c in zip(pinholes, cams):
+        assert pinhole == pytest.approx([c["fx"], 0.0, 0.0, 0.0, c["fy"], 0.0, c["cx"], c["cy"], 1.0], rel=1e-6)

@@ -406,6 +406,55 @@ def test_overlay_draws_the_hands_over_the_original_frames(inferred):
     assert phone.shape == (9, 96, 64, 3) and set(info["rotation"]) == {0}
 
 
+def test_infer_draws_qualitative_panels_spread_over_each_video(inferred):
+    """`infer.qualitative.count=4` (the default): from each quarter of the video, the frame with the
+    most hands above the threshold; one PNG each and a contact sheet, listed in summary.json."""
+    from matplotlib.image import imread
+
+    _, out, _ = inferred
+    summary = json.loads((out / "long" / "summary.json").read_text())
+    q = summary["qualitative"]
+    hands = pq.read_table(out / "long" / "hands.parquet")
+    present = np.bincount(np.asarray(hands.column("frame"))[np.asarray(hands.column("score")) > 0.5], minlength=40)
+    assert len(q["frames"]) == 4
+    for k, f in enumerate(q["frames"]):  # 40 frames: stretches 0-9, 10-19, 20-29, 30-39
+        assert 10 * k <= f < 10 * (k + 1) and present[f] == present[10 * k : 10 * (k + 1)].max()
+    assert q["files"] == [f"qualitative/{k + 1:02d}_long_f{f:05d}.png" for k, f in enumerate(q["frames"])]
+    image = imread(out / "long" / q["files"][0])
+    assert image.shape[0] > 5 * 240 and image.shape[1] > 240 * 96 / 64  # five rows of 240 px, one column
+    assert (out / "long" / q["contact_sheet"]).is_file()
+
+
+def _check_recording(folder):
+    """The video's .rrd read back with rerun's own reader: frames on the timeline, meshes, intrinsics."""
+    pytest.importorskip("rerun", reason="the recording needs the rerun-sdk (pip install 'vidihand[viewer]')")
+    from rerun.chunk import RrdReader
+
+    meta = json.loads(pq.read_table(folder / "hands.parquet").schema.metadata[b"vidihand"])
+    summary = json.loads((folder / "summary.json").read_text())
+    assert summary["recording"]["file"] == "recording.rrd" and summary["recording"]["frames"] == 40
+    batches: dict[str, list] = {}
+    for chunk in RrdReader(folder / "recording.rrd").stream().to_chunks():
+        batches.setdefault(chunk.entity_path, []).append(chunk.to_record_batch())
+
+    def column(entity, name):
+        return [v for b in batches[entity] if name in b.schema.names for v in b.column(name).to_pylist()]
+
+    image = "/world/camera/image"
+    assert sorted(column(image, "frame")) == list(range(40)) and len(column(image, "EncodedImage:blob")) == 40
+    times = sorted(t.total_seconds() for t in column(image, "time"))  # a duration timeline: the frames' times
+    assert np.allclose(times, np.arange(40) / 20.0, atol=1e-3)
+    k = meta["intrinsics"]
+    (pinhole,) = column("/world/camera", "Pinhole:image_from_camera")  # column-major 3x3, float32
+    assert pinhole[0] == pytest.approx([k["fx"], 0.0, 0.0, 0.0, k["fy"], 0.0, k["cx"], k["cy"], 1.0], rel=1e-6)
+    assert column("/world/camera", "Pinhole:resolution") == [[[96.0, 64.0]]]
+    ours = [e for e in batches if e.startswith("/world/hands/") and e.endswith("/mesh")]
+    assert ours and all(e.startswith("/world/hands/ViDiHand\\ \\(ours\\)/") for e in ours)
+    verts = [v for e in ours for v in column(e, "Mesh3D:vertex_positions") if v]
+    assert verts and {len(v) for v in verts} == {778}
+    assert "/plots/score/ViDiHand\\ \\(ours\\)/left" in batches
+
+
 def test_infer_rerun_skips_and_another_bundle_is_refused(trained, inferred, tmp_path):
     clips, out, _ = inferred
     before = (out / "long" / "hands.parquet").read_bytes()
@@ -419,6 +468,19 @@ def test_infer_rerun_skips_and_another_bundle_is_refused(trained, inferred, tmp_
     )
     assert again.returncode == 0 and "1 already done" in again.stdout, again.stderr[-2000:]
     assert (out / "long" / "hands.parquet").read_bytes() == before
+    # Asking for a recording redoes the video from its finished windows (same rows) and writes it.
+    recorded = run_cli(
+        "run",
+        "stage=infer",
+        f"infer.inputs=[{clips / 'long.mp4'}]",
+        f"infer.output={out}",
+        f"paths.root={trained}",
+        "infer.recording=true",
+        *SMALL,
+    )
+    assert recorded.returncode == 0 and "1 run" in recorded.stdout, recorded.stderr[-2000:]
+    assert (out / "long" / "hands.parquet").read_bytes() == before
+    _check_recording(out / "long")
     # Killed after its windows, before the table: the rerun reuses the windows, same bytes
     (out / "long" / "hands.parquet").unlink()
     art.remove_done(out, "long")

@@ -388,32 +388,30 @@ def row_labels() -> list[tuple[str, str]]:
     return [("2D joints", "projected"), ("mesh", "overlay"), *views]
 
 
-def qualitative_panel(
+@dataclass
+class PanelCells:
+    """The cells of one panel before they are laid out: cells[column][row], each [ch, cw, 3] uint8.
+
+    K: the (fx, fy, cx, cy) the 2D rows were drawn with (the frame's, scaled to the cell);
+    scene: the 3D views' shared framing and cameras.
+    """
+
+    cells: list[list[np.ndarray]]
+    K: tuple[float, float, float, float]
+    scene: Scene
+
+
+def panel_cells(
     frame: np.ndarray | None,
     K,
     size: tuple[int, int],
     columns: Sequence[PanelColumn],
     faces: Mapping[str, np.ndarray],
-    title: str = "",
     reference: int | None = 0,
     cell_height: int = 240,
-) -> np.ndarray:
-    """The five-row, one-column-per-method panel of one frame.
-
-    Args:
-        frame: [H, W, 3] uint8 unpadded frame, or None (a grey canvas of `size`).
-        K: (fx, fy, cx, cy) of `frame`.
-        size: (W, H) of the frame.
-        columns: the methods, left to right (the ground truth first where there is one).
-        faces: {side: [F, 3]} MANO faces.
-        title: the line above the panel (what frame this is, why it was chosen).
-        reference: index of the column the 3D views centre on and whose hands outline a missed slot
-            (the ground truth), or None (infer: the views centre on the first column's hands).
-        cell_height: rows of one cell; the width follows the frame's aspect.
-
-    Returns:
-        [H_panel, W_panel, 3] uint8 RGB.
-    """
+) -> PanelCells:
+    """Every cell of one panel (arguments as `qualitative_panel`): per column, the 2D joints and mesh
+    overlay over the frame (a missed side outlined where the reference hand projects), then Views A–C."""
     W, H = int(size[0]), int(size[1])
     if frame is None:
         frame = np.full((H, W, 3), 96, np.uint8)
@@ -424,8 +422,7 @@ def qualitative_panel(
     others = [h for i, c in enumerate(columns) if i != reference for h in c.hands]
     scene = panel_scene(ref_hands, others, K, W, H, (cw, ch))
     ref_by_side = {side: v for side, v, _ in ref_hands}
-
-    grid_rows = []
+    grid = []
     for column in columns:
         cells = [joints_cell(small, Ks, column.hands), mesh_cell(small, Ks, column.hands, faces)]
         for side in column.missed:
@@ -433,8 +430,39 @@ def qualitative_panel(
                 for cell in cells:
                     draw_missed(cell, projected_box(ref_by_side[side], Ks), f"{side} missed")
         cells += [render_view(column.hands, faces, scene, v.name, (cw, ch)) for v in VIEWPOINTS]
-        grid_rows.append(cells)
+        grid.append(cells)
+    return PanelCells(grid, Ks, scene)
 
+
+def qualitative_panel(
+    frame: np.ndarray | None,
+    K,
+    size: tuple[int, int],
+    columns: Sequence[PanelColumn],
+    faces: Mapping[str, np.ndarray],
+    title: str = "",
+    reference: int | None = 0,
+    cell_height: int = 240,
+) -> np.ndarray:
+    """The five-row, one-column-per-method panel of one frame, with its title, column names and
+    captions, row labels and the side legend.
+
+    Args:
+        frame: [H, W, 3] uint8 unpadded frame, or None (a grey canvas of `size`).
+        K: (fx, fy, cx, cy) of `frame`.
+        size: (W, H) of the frame.
+        columns: the methods, left to right (the ground truth first where there is one).
+        faces: {side: [F, 3]} MANO faces.
+        title: the line(s) above the panel (what frame this is, why it was chosen).
+        reference: index of the column the 3D views centre on and whose hands outline a missed slot
+            (the ground truth), or None (infer: the views centre on the first column's hands).
+        cell_height: rows of one cell; the width follows the frame's aspect.
+
+    Returns:
+        [H_panel, W_panel, 3] uint8 RGB.
+    """
+    grid_rows = panel_cells(frame, K, size, columns, faces, reference, cell_height).cells
+    ch, cw = grid_rows[0][0].shape[:2]
     gap = max(2, ch // 80)
     scale = 0.45 * ch / 240
     line_h = int(round(26 * scale / 0.45 * 0.9))
