@@ -58,7 +58,7 @@ lock:
 demo: setup
 	$(PY) -m pipeline run
 
-# The README's picture: a frame of overlay.mp4 from `stage=infer` with the demo's bundle (docs/overlay_frame.py).
+# The README's picture: a qualitative panel of the demo's evaluation, ground truth beside ours (docs/overlay_frame.py).
 demo-picture: demo
 	$(PY) docs/overlay_frame.py
 

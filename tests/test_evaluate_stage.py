@@ -236,6 +236,8 @@ def test_panels_and_a_recording_of_the_split_beside_a_compared_method(tmp_path, 
 
     from pipeline.cli import run_job
     from pipeline.config import load_config
+    from pipeline.context import RunContext
+    from pipeline.stage import get_stage
 
     segments = [("synthetic", "synthetic/s/000000"), ("synthetic", "synthetic/s/000005")]
     folder, mano = _write_case(tmp_path, write_synthetic_mano(tmp_path / "mano", seed=0), segments)
@@ -253,8 +255,14 @@ def test_panels_and_a_recording_of_the_split_beside_a_compared_method(tmp_path, 
         "evaluate.qualitative.cell_height=96",
         "evaluate.recording=true",
     ]
-    assert run_job(load_config(_args(folder, mano, "pred.parquet", *extra)[1:])) == 0, capsys.readouterr().err
+    cfg = load_config(_args(folder, mano, "pred.parquet", *extra)[1:])
+    assert run_job(cfg) == 0, capsys.readouterr().err
     out = folder / "out"
+    stage = get_stage("evaluate")
+    assert stage.status(RunContext(cfg)).state == "complete"
+    (out / "recording.rrd").rename(out / "kept.rrd")  # a recording asked for and absent: not complete
+    assert stage.status(RunContext(cfg)).state == "partial"
+    (out / "kept.rrd").rename(out / "recording.rrd")
     report = (out / "report.md").read_text()
     assert "## Qualitative panels" in report and "(qualitative/contact_sheet.png)" in report
     # The rule: first the frame where ours detects what the baseline misses, then the other segment's middle.
