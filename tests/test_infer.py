@@ -425,16 +425,46 @@ def test_infer_draws_qualitative_panels_spread_over_each_video(inferred):
     assert (out / "long" / q["contact_sheet"]).is_file()
 
 
-def _check_recording(folder):
-    """The video's .rrd read back with rerun's own reader: frames on the timeline, meshes, intrinsics."""
+def test_infer_records_a_finished_video_in_3d(trained, inferred, tmp_path):
+    """`infer.recording=true`: the worker's last step (`stages.infer._look`) run in process on the
+    fixture's `long` video; the .rrd read back with rerun's own reader has every frame on the timeline
+    at its time, our meshes, and the pinhole of the intrinsics used. A finished video whose record
+    lacks the recording (or has other panels) is not fresh: a rerun redoes it from its windows."""
     pytest.importorskip("rerun", reason="the recording needs the rerun-sdk (pip install 'vidihand[viewer]')")
+    from types import SimpleNamespace
+
     from rerun.chunk import RrdReader
 
-    meta = json.loads(pq.read_table(folder / "hands.parquet").schema.metadata[b"vidihand"])
-    summary = json.loads((folder / "summary.json").read_text())
-    assert summary["recording"]["file"] == "recording.rrd" and summary["recording"]["frames"] == 40
+    from stages.infer import InferStage, _look, _looked
+    from vidihand.hands.mano import load_hand_models
+    from vidihand.inference import read_input
+    from vidihand.sources.base import Intrinsics
+
+    clips, out, _ = inferred
+    hands = pq.read_table(out / "long" / "hands.parquet")
+    meta = json.loads(hands.schema.metadata[b"vidihand"])
+    k = meta["intrinsics"]
+    faces = {side: m.faces for side, m in load_hand_models(trained / "hand_model").items()}
+    looking = {"count": 0, "frames": [], "cell_height": 240, "recording": True}
+    body = _look(
+        {"faces": faces, "bundle_sha256": meta["bundle_sha256"]},
+        {"looking": looking, "score_threshold": 0.5},
+        "long",
+        read_input(clips / "long.mp4"),
+        hands,
+        Intrinsics(k["fx"], k["fy"], k["cx"], k["cy"]),
+        tmp_path,
+        {},
+    )
+    assert body["recording"]["file"] == "recording.rrd" and body["recording"]["frames"] == 40
+    stage, without = InferStage(), dict(looking, recording=False)
+    wants = SimpleNamespace(data={"looking": looking})
+    assert not stage.fresh(wants, None, {"info": {"looked": _looked(without)}})  # redone, to add it
+    assert not stage.fresh(wants, None, {"info": {"frames": 40}})  # a record from before panels existed
+    assert stage.fresh(wants, None, {"info": {"looked": _looked(looking)}})
+    assert stage.fresh(SimpleNamespace(data={"looking": without}), None, {"info": {"looked": _looked(looking)}})
     batches: dict[str, list] = {}
-    for chunk in RrdReader(folder / "recording.rrd").stream().to_chunks():
+    for chunk in RrdReader(tmp_path / "recording.rrd").stream().to_chunks():
         batches.setdefault(chunk.entity_path, []).append(chunk.to_record_batch())
 
     def column(entity, name):
@@ -468,19 +498,6 @@ def test_infer_rerun_skips_and_another_bundle_is_refused(trained, inferred, tmp_
     )
     assert again.returncode == 0 and "1 already done" in again.stdout, again.stderr[-2000:]
     assert (out / "long" / "hands.parquet").read_bytes() == before
-    # Asking for a recording redoes the video from its finished windows (same rows) and writes it.
-    recorded = run_cli(
-        "run",
-        "stage=infer",
-        f"infer.inputs=[{clips / 'long.mp4'}]",
-        f"infer.output={out}",
-        f"paths.root={trained}",
-        "infer.recording=true",
-        *SMALL,
-    )
-    assert recorded.returncode == 0 and "1 run" in recorded.stdout, recorded.stderr[-2000:]
-    assert (out / "long" / "hands.parquet").read_bytes() == before
-    _check_recording(out / "long")
     # Killed after its windows, before the table: the rerun reuses the windows, same bytes
     (out / "long" / "hands.parquet").unlink()
     art.remove_done(out, "long")
