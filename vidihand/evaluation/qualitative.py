@@ -1,9 +1,9 @@
 """Qualitative panels: one frame, a column per method, five rows — the paper's qualitative figures.
 
 Rows (`ROWS`): the projected 2D joints over the frame, the reprojected mesh overlay, and three
-novel-viewpoint renderings (`VIEWPOINTS`, Views A–C) of the hands' 3D in the camera frame, about
-the reference hands' centroid (the ground truth where there is one), with a floor grid, the
-camera's frustum and its line of sight to the hands drawn in: a hand can project perfectly and
+novel-viewpoint renderings (`VIEWPOINTS`, Views A–C) of the hands' 3D in the camera frame, aimed at
+the middle of the hands, with a floor grid, the camera's frustum and its line of sight to the
+reference hands' centroid (the ground truth where there is one) drawn in: a hand can project perfectly and
 still sit at the wrong depth or bend the wrong way, and only the 3D views show it.
 
 Viewpoints, in the camera frame (x right, y down, z forward; "up" is −y):
