@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed
 LOCK   := requirements/lock.txt
 TORCH  := requirements/torch.txt
 
-.PHONY: setup lock demo demo-picture test test-fast lint format bench clean
+.PHONY: setup lock demo demo-picture test test-fast test-durations lint format bench clean
 
 setup: $(STAMP)
 
@@ -62,12 +62,20 @@ demo: setup
 demo-picture: demo
 	$(PY) docs/overlay_frame.py
 
+# Two pytest workers (pytest-xdist), one test file each at a time: a file's module fixtures are
+# built once, and while one worker's CLI run waits on Ray (actor and Ray Train start-up, polls)
+# the other computes. Measured 1.35x on the four heaviest CLI files on this 2-core machine.
+PYTEST_WORKERS ?= 2
 test: setup
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(PYTEST_WORKERS) --dist loadfile
 
 # The edit-test loop: unit tests only (no CLI subprocess, no Ray, no training loop).
 test-fast: setup
 	$(PY) -m pytest -q -m "not slow"
+
+# The whole suite, then its 15 slowest tests (setup and call timed apart): where the time goes.
+test-durations: setup
+	$(PY) -m pytest -q -n $(PYTEST_WORKERS) --dist loadfile --durations=15
 
 # ruff (settings in pyproject.toml): lint and format check, as CI would see them.
 lint: setup

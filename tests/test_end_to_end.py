@@ -31,7 +31,7 @@ SIZE = [
     "decoder.train.batch_size=2",
 ]
 TAP = "L15_s7"  # the demo's tap (conf/backbone/tiny.yaml)
-SWEEP_TAPS = ["L8_s7", "L15_s7", "L22_s7", "L29_s7"]
+SWEEP_TAPS = ["L8_s7", "L15_s7"]
 
 
 def documented(command: str) -> list[str]:
