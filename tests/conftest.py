@@ -27,7 +27,32 @@ def _calls_slow(func, module, seen: set) -> bool:
     return any(_calls_slow(f, module, seen) for f in local if getattr(f, "__module__", None) == module.__name__)
 
 
+# The files that take longest (`make test-durations`), run first: `make test`'s two xdist workers
+# take whole files in collection order, so starting with the long ones leaves short files to
+# even out the end instead of one worker finishing a long file alone. Order only, never selection.
+LONGEST_FIRST = [
+    "test_end_to_end.py",
+    "test_finetune.py",
+    "test_train_decoder_stage.py",
+    "test_infer.py",
+    "test_cluster.py",
+    "test_extract_stage.py",
+    "test_decode_stage.py",
+    "test_encode_stage.py",
+    "test_render_stage.py",
+    "test_runtime.py",
+    "test_evaluate_stage.py",
+    "test_global_batch.py",
+]
+
+
+def _file_rank(item) -> int:
+    name = item.path.name
+    return LONGEST_FIRST.index(name) if name in LONGEST_FIRST else len(LONGEST_FIRST)
+
+
 def pytest_collection_modifyitems(config, items):
+    items.sort(key=_file_rank)  # stable: a file's tests keep their order
     for item in items:
         if item.get_closest_marker("slow"):
             continue
