@@ -65,9 +65,13 @@ demo-picture: demo
 # Two pytest workers (pytest-xdist), one test file each at a time: a file's module fixtures are
 # built once, and while one worker's CLI run waits on Ray (actor and Ray Train start-up, polls)
 # the other computes. Measured 1.35x on the four heaviest CLI files on this 2-core machine.
+# --no-loadscope-reorder: files go out in collection order, longest first (tests/conftest.py's
+# LONGEST_FIRST), not xdist's default of most tests first (which left the one-test end-to-end
+# file, the longest, for last).
 PYTEST_WORKERS ?= 2
+XDIST := -n $(PYTEST_WORKERS) --dist loadfile --no-loadscope-reorder
 test: setup
-	$(PY) -m pytest -q -n $(PYTEST_WORKERS) --dist loadfile
+	$(PY) -m pytest -q $(XDIST)
 
 # The edit-test loop: unit tests only (no CLI subprocess, no Ray, no training loop).
 test-fast: setup
@@ -75,7 +79,7 @@ test-fast: setup
 
 # The whole suite, then its 15 slowest tests (setup and call timed apart): where the time goes.
 test-durations: setup
-	$(PY) -m pytest -q -n $(PYTEST_WORKERS) --dist loadfile --durations=15
+	$(PY) -m pytest -q $(XDIST) --durations=15
 
 # ruff (settings in pyproject.toml): lint and format check, as CI would see them.
 lint: setup
