@@ -35,7 +35,7 @@ import cv2
 import numpy as np
 
 from vidihand.hands.drawing import draw_hands
-from vidihand.hands.render import SIDE_COLORS, draw_mesh_overlay
+from vidihand.hands.render import SIDE_COLORS, clip_to_near, draw_mesh_overlay
 
 # (side, vertices [778, 3], joints [21, 3]) in the camera frame, metres.
 Hand = tuple[str, np.ndarray, np.ndarray]
@@ -218,17 +218,6 @@ def camera_glyph(K, width: int, height: int, depth: float, floor_y: float) -> np
     return np.asarray([np.stack(s) for s in rays + rim + mark + drop], dtype=np.float64)
 
 
-def _clip_segment(p: np.ndarray, q: np.ndarray, near: float):
-    """The part of segment p–q (view frame) at z ≥ near; None when it lies wholly behind."""
-    if p[2] < near and q[2] < near:
-        return None
-    if p[2] < near:
-        p = p + (q - p) * (near - p[2]) / (q[2] - p[2])
-    elif q[2] < near:
-        q = q + (p - q) * (near - q[2]) / (p[2] - q[2])
-    return p, q
-
-
 def draw_segments(image: np.ndarray, segments: np.ndarray, K, color, thickness: int = 1, near: float = 0.01) -> None:
     """Draw view-frame 3D segments [N, 2, 3] on `image` in place (anti-aliased, clipped to z ≥ near)."""
     fx, fy, cx, cy = K
@@ -240,7 +229,7 @@ def draw_segments(image: np.ndarray, segments: np.ndarray, K, color, thickness: 
         return int(round(u * (1 << shift))), int(round(v * (1 << shift)))
 
     for p, q in segments:
-        seg = _clip_segment(p, q, near)
+        seg = clip_to_near(p, q, near)
         if seg is not None:
             cv2.line(image, px(seg[0]), px(seg[1]), color, thickness, cv2.LINE_AA, shift)
 

@@ -309,7 +309,7 @@ def draw_mesh_overlay(
     return _blend(frame, color, raster.pixels, alpha)
 
 
-def _clip_to_near(p: np.ndarray, q: np.ndarray, near: float):
+def clip_to_near(p: np.ndarray, q: np.ndarray, near: float):
     """Clip the 3D segment p–q to z ≥ near; None when it lies wholly behind."""
     if p[2] < near and q[2] < near:
         return None
@@ -356,7 +356,7 @@ def draw_skeleton_overlay(
     for side, joints in skeletons:
         j = np.asarray(joints, dtype=np.float64).reshape(NUM_JOINTS, 3)
         for bone_idx, (a, b) in enumerate(HAND_BONES):  # finger by finger: bone i belongs to finger i // 4
-            seg = _clip_to_near(j[a], j[b], near)
+            seg = clip_to_near(j[a], j[b], near)
             if seg is not None:
                 items.append((0.5 * (seg[0][2] + seg[1][2]), "bone", (seg, FINGER_COLORS[side][bone_idx // 4])))
         for k in range(NUM_JOINTS):
