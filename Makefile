@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed
 LOCK   := requirements/lock.txt
 TORCH  := requirements/torch.txt
 
-.PHONY: setup lock demo demo-picture test test-fast test-durations lint format bench clean
+.PHONY: setup lock demo demo-picture test test-fast test-e2e test-durations lint format bench clean
 
 setup: $(STAMP)
 
@@ -71,15 +71,20 @@ demo-picture: demo
 PYTEST_WORKERS ?= 2
 XDIST := -n $(PYTEST_WORKERS) --dist loadfile --no-loadscope-reorder
 test: setup
-	$(PY) -m pytest -q $(XDIST)
+	$(PY) -m pytest -q $(XDIST) -m "not e2e"
+
+# The long end-to-end scenarios (marked e2e: a whole experiment on every dataset, run trees on an
+# object store, the real-size model). Not in the inner loop; CI runs them after make test.
+test-e2e: setup
+	$(PY) -m pytest -q $(XDIST) -m e2e
 
 # The edit-test loop: unit tests only (no CLI subprocess, no Ray, no training loop).
 test-fast: setup
-	$(PY) -m pytest -q -m "not slow"
+	$(PY) -m pytest -q -m "not slow and not e2e"
 
 # The whole suite, then its 15 slowest tests (setup and call timed apart): where the time goes.
 test-durations: setup
-	$(PY) -m pytest -q $(XDIST) --durations=15
+	$(PY) -m pytest -q $(XDIST) -m "not e2e" --durations=15
 
 # ruff (settings in pyproject.toml): lint and format check, as CI would see them.
 lint: setup
