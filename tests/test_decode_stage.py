@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from pathlib import Path
 
 import cv2
@@ -49,15 +50,32 @@ def clips(tmp_path_factory) -> Path:
     return folder
 
 
+@pytest.fixture(scope="module")
+def decoded(clips, tmp_path_factory) -> Path:
+    """One decode of `clips` with the default arguments, shared read-only: the tests that start
+    from a decoded root take a copy (`copy_decoded`) instead of decoding again."""
+    root = tmp_path_factory.mktemp("decoded") / "run"
+    result = run_cli(*decode_args(root, [clips]))
+    assert result.returncode == 0, result.stdout + result.stderr
+    return root
+
+
+def copy_decoded(decoded: Path, root: Path) -> Path:
+    """A copy of the shared decoded root at `root`, mtimes kept (stamps are size + mtime), as if
+    decode had run there: a run tree names its files by relative path."""
+    shutil.copytree(decoded, root, symlinks=True, dirs_exist_ok=True)
+    return root
+
+
 def store_bytes(root: Path) -> dict[str, bytes]:
     group = zarr.open_group(root / "segments" / "frames.zarr", mode="r")
     return {name: np.asarray(group[name][:]).tobytes() for name in group.array_keys()}
 
 
-def test_decode_end_to_end_resume_and_redo_one_item(clips, tmp_path):
-    root = tmp_path / "run"
-    first = run_cli(*decode_args(root, [clips]))
-    assert first.returncode == 0, first.stderr
+def test_decode_end_to_end_resume_and_redo_one_item(clips, decoded, tmp_path):
+    root = copy_decoded(decoded, tmp_path / "run")
+    first = last_run_record(root / "segments")
+    assert first["ran"] == 3 and first["skipped"] == 0
     seg_root = root / "segments"
     store = SegmentStore(seg_root)
     cams = store.cameras().to_pylist()
@@ -101,9 +119,8 @@ def test_decode_end_to_end_resume_and_redo_one_item(clips, tmp_path):
     assert "complete" in run_cli("status", *decode_args(root, [clips])[2:]).stdout
 
 
-def test_crash_between_data_and_record_is_redone_with_equal_bytes(clips, tmp_path):
-    clean, crashed = tmp_path / "clean", tmp_path / "crashed"
-    assert run_cli(*decode_args(clean, [clips])).returncode == 0
+def test_crash_between_data_and_record_is_redone_with_equal_bytes(clips, decoded, tmp_path):
+    clean, crashed = decoded, tmp_path / "crashed"
     # The item dies (os._exit, like kill -9) after writing its shards, before its record.
     died = run_cli(*decode_args(crashed, [clips], "ray.max_retries=0", "+faults.crash_after_data='video/a:'"))
     assert died.returncode == 1
@@ -163,8 +180,8 @@ def test_segment_length_must_be_4k_plus_1(clips, tmp_path):
     assert "num_frames=10 is not of the form 4k+1" in result.stderr
 
 
-def test_provenance_change_is_refused_unless_forced(clips, tmp_path):
-    assert run_cli(*decode_args(tmp_path, [clips])).returncode == 0
+def test_provenance_change_is_refused_unless_forced(clips, decoded, tmp_path):
+    copy_decoded(decoded, tmp_path)
     other = run_cli(*decode_args(tmp_path, [clips], "dataset.preprocess.height=32"))
     assert other.returncode == 2
     for no in ("force=no", "force=off", "force='false'"):  # each a no, never a yes that deletes
@@ -229,12 +246,12 @@ def test_a_composed_dataset_keeps_each_parts_segments_and_grid(clips, tmp_path):
     assert sorted(meta.provenance_inputs["parts"]) == ["synthetic", "video"]
 
 
-def test_status_reports_on_a_fresh_root_and_after_a_decode_only_run(clips, tmp_path):
+def test_status_reports_on_a_fresh_root_and_after_a_decode_only_run(clips, decoded, tmp_path):
     overrides = decode_args(tmp_path, [clips])[2:]
     fresh = run_cli("status", *overrides)
     assert fresh.returncode == 0, fresh.stderr
     assert "decode" in fresh.stdout and "evaluate" in fresh.stdout and "waits for decode (missing)" in fresh.stdout
-    assert run_cli(*decode_args(tmp_path, [clips])).returncode == 0
+    copy_decoded(decoded, tmp_path)
     after = run_cli("status", *overrides)
     assert after.returncode == 0, after.stderr
     lines = dict(line.split(None, 1) for line in after.stdout.splitlines() if line.strip())
@@ -242,8 +259,8 @@ def test_status_reports_on_a_fresh_root_and_after_a_decode_only_run(clips, tmp_p
     assert lines["evaluate"].startswith("missing")
 
 
-def test_a_damaged_artifact_json_is_reported_by_status_and_repaired_by_force(clips, tmp_path):
-    assert run_cli(*decode_args(tmp_path, [clips])).returncode == 0
+def test_a_damaged_artifact_json_is_reported_by_status_and_repaired_by_force(clips, decoded, tmp_path):
+    copy_decoded(decoded, tmp_path)
     before = store_bytes(tmp_path)
     (tmp_path / "segments" / art.ARTIFACT_META).write_text("[]")
     status = run_cli("status", *decode_args(tmp_path, [clips])[2:])
@@ -280,12 +297,11 @@ def segments_by_id(root: Path) -> dict[str, bytes]:
     return {sid: store.read_segment(grid, row).tobytes() for sid, (grid, row) in store.index().items()}
 
 
-def test_batched_shards_read_back_equal_and_a_kill_inside_one_redoes_only_it(clips, tmp_path):
+def test_batched_shards_read_back_equal_and_a_kill_inside_one_redoes_only_it(clips, decoded, tmp_path):
     """decode.shard_segments=2: a.mp4's 2 segments are one item and one shard file; b.avi and
     c_frames (one segment each) are grouped into another. A worker killed inside the second item loses only
     it; the rerun gives the bytes of an uninterrupted run, and of the one-shard-per-segment layout."""
-    single, batched = tmp_path / "single", tmp_path / "batched"
-    assert run_cli(*decode_args(single, [clips])).returncode == 0
+    single, batched = copy_decoded(decoded, tmp_path / "single"), tmp_path / "batched"
     k2 = ["decode.shard_segments=2"]
     died = run_cli(*decode_args(batched, [clips], *k2, "ray.max_retries=0", "+faults.crash_after_data='video/b:'"))
     assert died.returncode == 1 and "video/b:000000..c_frames" in died.stderr, died.stderr
@@ -331,10 +347,10 @@ def test_a_full_input_hash_sees_a_change_the_bounded_sample_misses(tmp_path):
     assert input_identity(str(a), full=True) != input_identity(str(a))
 
 
-def test_a_lost_and_a_truncated_frame_shard_are_named_by_validate_and_repaired_by_a_rerun(clips, tmp_path):
+def test_a_lost_and_a_truncated_frame_shard_are_named_by_validate_and_repaired_by_a_rerun(clips, decoded, tmp_path):
     """Issue 13, points 5-6, for the segment store: no zeros for a lost shard, no rerun stuck on
     a truncated one."""
-    assert run_cli(*decode_args(tmp_path, [clips])).returncode == 0
+    copy_decoded(decoded, tmp_path)
     before = store_bytes(tmp_path)
     store = SegmentStore(tmp_path / "segments")
     index = store.index()
