@@ -205,7 +205,7 @@ SMALL = [
 
 def test_finetune_stage_resumes_after_a_kill_and_extract_applies_its_checkpoint(tmp_path):
     root = tmp_path / "run"
-    args = [f"paths.root={root}", *SMALL]
+    args = [f"paths.root={root}", *SMALL, "finetune.phases.mesh.batch_size=2"]
     for stage in ("decode", "render", "encode"):
         done = run_cli("run", f"stage={stage}", *args, timeout=1200)
         assert done.returncode == 0, done.stdout + done.stderr[-3000:]
@@ -217,17 +217,31 @@ def test_finetune_stage_resumes_after_a_kill_and_extract_applies_its_checkpoint(
     joint = root / "finetune" / "joint"
     assert json.loads((latest_checkpoint(joint) / STATE_FILE).read_text())["step"] == 1
     assert not (joint / VACE_FILE).exists()
-    resumed = run_cli("run", "stage=finetune", *args, timeout=1200)
+    # Issue 15, point 2: phases on their own resources. The resumed run trains 1b (global batch 2)
+    # on 2 workers after finishing 1a on 1: resources are not part of a phase's provenance, so a
+    # later run on 1 worker each (1b by gradient accumulation) reuses both, and extract accepts them.
+    two = [*args, "finetune.phase_workers.mesh=2"]
+    resumed = run_cli("run", "stage=finetune", *two, timeout=1200)
     assert resumed.returncode == 0, resumed.stdout + resumed.stderr[-3000:]
     logged = [json.loads(line)["step"] for line in (joint / "losses.jsonl").read_text().splitlines()]
     assert logged == [1, 2]  # the resumed run logged step 2 only: it continued the count
     for phase in ("joint", "mesh"):
         result = json.loads((root / "finetune" / phase / "result.json").read_text())
         assert result["steps"] == 2 and result["parameters"] == {"trainable": 224_576, "frozen": 412_704}
+    mesh = json.loads((root / "finetune" / "mesh" / "result.json").read_text())
+    assert mesh["world_size"] == 2 and mesh["micro_batch"] == 1
+    assert "world_size" not in art.read_meta(joint).provenance_inputs
     mesh_ckpt = root / "finetune" / "mesh" / VACE_FILE
+    assert mesh["init_sha256"] == art.file_sha256(joint / VACE_FILE)
     assert art.read_meta(root / "finetune" / "mesh").provenance_inputs["init_sha256"] == art.file_sha256(
         joint / VACE_FILE
     )
+    joint_meta = art.read_meta(joint).provenance
+    assert "joint: complete" in run_cli("status", *args, timeout=1200).stdout
+    again = run_cli("run", "stage=finetune", *args, timeout=1200)  # 1 worker each: nothing to redo
+    assert again.returncode == 0, again.stdout + again.stderr[-3000:]
+    assert "phase joint complete, skipped" in again.stdout and "phase mesh complete, skipped" in again.stdout
+    assert art.read_meta(joint).provenance == joint_meta
 
     extracted = run_cli("run", "stage=extract", *args, timeout=1200)
     assert extracted.returncode == 0, extracted.stderr[-3000:]
@@ -238,20 +252,6 @@ def test_finetune_stage_resumes_after_a_kill_and_extract_applies_its_checkpoint(
     assert other.returncode == 2
     assert "vace_checkpoint_sha256" in other.stderr and "force=true" in other.stderr
 
-    # Issue 15, point 2: phases on their own resources. A later 1b on 2 workers (global batch 2)
-    # reuses the finished 1a, trained on 1 worker: resources are not part of its provenance.
-    joint_meta = art.read_meta(joint).provenance
-    assert "world_size" not in art.read_meta(joint).provenance_inputs
-    shutil.rmtree(root / "finetune" / "mesh")
-    two = [*args, "finetune.phase_workers.mesh=2", "finetune.phases.mesh.batch_size=2"]
-    assert "joint: complete" in run_cli("status", *two, timeout=1200).stdout
-    later = run_cli("run", "stage=finetune", *two, timeout=1200)
-    assert later.returncode == 0, later.stdout + later.stderr[-3000:]
-    assert "phase joint complete, skipped" in later.stdout
-    assert art.read_meta(joint).provenance == joint_meta
-    mesh = json.loads((root / "finetune" / "mesh" / "result.json").read_text())
-    assert mesh["world_size"] == 2 and mesh["micro_batch"] == 1 and mesh["steps"] == 2
-    assert mesh["init_sha256"] == art.file_sha256(joint / VACE_FILE)
     odd = run_cli(
         "run",
         "stage=finetune",
