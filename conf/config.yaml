@@ -22,6 +22,9 @@ defaults:
   - stages@export: export
   - stages@infer: infer
   - _self_
+  # A complete recipe on top of everything above (conf/experiment/*.yaml, docs/reproducing.md):
+  # experiment=vidihand_paper (the paper's main result), experiment=ablation_layer, … , experiment=demo.
+  - experiment: null
 
 stage: all                     # which stage to run: all (DAG order) or one name
 force: false                   # true: rebuild artifacts whose provenance differs (deletes them)

@@ -27,10 +27,25 @@ log = logging.getLogger("pipeline")
 
 def _plain(cfg: DictConfig) -> dict:
     """The job's config as plain values, every path option absolute (pipeline/paths.py: workers on
-    other nodes must not resolve a relative path against their own working directory)."""
+    other nodes must not resolve a relative path against their own working directory).
+
+    A mandatory value nobody set (`???`) that another value refers to (e.g. `hand_model.path`, which
+    each MANO dataset passes its source) cannot be resolved: that is a PipelineError naming every
+    unset key, not OmegaConf's traceback."""
+    from omegaconf.errors import MissingMandatoryValue
+
+    from pipeline.errors import PipelineError
     from pipeline.paths import absolute_paths
 
-    return absolute_paths(OmegaConf.to_container(cfg, resolve=True))
+    try:
+        plain = OmegaConf.to_container(cfg, resolve=True)
+    except MissingMandatoryValue:  # InterpolationToMissingValueError included
+        unset = sorted(k for k in OmegaConf.missing_keys(cfg) if not k.startswith("hydra."))
+        raise PipelineError(
+            "invalid config:\n  "
+            + "\n  ".join(f"{key} is not set (???); give it on the command line, e.g. {key}=..." for key in unset)
+        ) from None
+    return absolute_paths(plain)
 
 
 def _setup_logging(cfg: dict) -> None:
@@ -139,7 +154,15 @@ _EXIT = {"code": 0}
 def _hydra_entry(job):
     @hydra.main(version_base=None, config_path=CONF_DIR, config_name="config")
     def entry(cfg: DictConfig) -> None:
-        code = job(_plain(cfg))
+        from pipeline.errors import PipelineError
+
+        try:
+            plain = _plain(cfg)
+        except PipelineError as exc:  # nothing ran: exit 2, as for any other config error
+            print(f"error: {exc}", file=sys.stderr)
+            _EXIT["code"] = max(_EXIT["code"], 2)
+            return
+        code = job(plain)
         _EXIT["code"] = max(_EXIT["code"], code)
 
     return entry

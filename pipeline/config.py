@@ -3,15 +3,15 @@
 from __future__ import annotations
 
 from hydra import compose, initialize_config_dir
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
-from pipeline.cli import CONF_DIR
-from pipeline.paths import absolute_paths
+from pipeline.cli import CONF_DIR, _plain
 
 
 def load_config(overrides: list[str] | None = None) -> dict:
-    """The resolved, plain-dict config for these Hydra overrides, path options absolute (as a CLI job's)."""
-    return absolute_paths(OmegaConf.to_container(compose_config(overrides), resolve=True))
+    """The resolved, plain-dict config for these Hydra overrides, path options absolute (as a CLI job's);
+    a mandatory value left unset that another refers to is a PipelineError naming it."""
+    return _plain(compose_config(overrides))
 
 
 def compose_config(overrides: list[str] | None = None) -> DictConfig:

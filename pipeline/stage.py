@@ -146,6 +146,14 @@ class Stage:
         """
         return []
 
+    def input_problems(self, ctx: RunContext, running: frozenset[str]) -> list[str]:
+        """What the config points at that is not there, one line each naming the key to change: a
+        dataset root that does not exist or lacks its release's layout, a checkpoint file that is
+        missing. Checked with `config_problems`, before any stage runs, by a few `stat`s and
+        directory listings (no data read); separate because a config can be right while the
+        machine it is checked on lacks the data (documented commands name placeholder paths)."""
+        return []
+
     def status(self, ctx: RunContext) -> StageStatus:
         raise NotImplementedError
 
@@ -353,11 +361,14 @@ class ItemizedStage(Stage):
         return runtime.map_tasks(self.name, self.work_fn, payloads, num_cpus, num_gpus)
 
 
-def check_config(stages: list[Stage], ctx: RunContext) -> None:
-    """Refuse (PipelineError, exit 2) a job any of whose stages' `config_problems` finds something,
-    naming every problem of every stage at once, before any of them has run."""
+def check_config(stages: list[Stage], ctx: RunContext, inputs: bool = True) -> None:
+    """Refuse (PipelineError, exit 2) a job any of whose stages' `config_problems` (and, with
+    `inputs`, `input_problems`) finds something, naming every problem of every stage at once,
+    before any of them has run."""
     running = frozenset(s.name for s in stages)
     found = [f"{s.name}: {problem}" for s in stages for problem in s.config_problems(ctx, running)]
+    if inputs:
+        found += [f"{s.name}: {problem}" for s in stages for problem in s.input_problems(ctx, running)]
     if found:
         raise PipelineError(
             "this config cannot run (nothing was run; change what is named and rerun):\n  " + "\n  ".join(found)

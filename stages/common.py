@@ -117,6 +117,33 @@ def unknown_datasets(
     return f"{key} names {absent}, which this run will not hold ({holds}); name only datasets it holds"
 
 
+def _only_split(dataset_cfg: dict) -> str | None:
+    """The one split a dataset's source gives every segment, where its config fixes it (EgoDex:
+    `train`; HOI4D by default and your own footage: `test`); None where it gives several (ARCTIC,
+    HOT3D, HOI4D with `split=seeded`) or the config does not say."""
+    split = (dataset_cfg.get("kwargs") or {}).get("split")
+    return split if split in ("train", "test") else None
+
+
+def split_problems(key: str, wanted, split: str, cfg: dict) -> list[str]:
+    """A problem line per dataset named in `wanted` (the value of `key`) that cannot give a segment
+    of `split`, because its source puts every segment in the other split: a role the dataset does
+    not play (HOI4D, held out, in a training phase; EgoDex, train-only, among the test sets)."""
+    ds = cfg.get("dataset") or {}
+    parts = ds.get("parts") or {ds.get("name", ""): ds}
+    found = []
+    for name in sorted(set(wanted or [])):
+        prefix = f"dataset.parts.{name}" if ds.get("parts") else "dataset"
+        part = next((p for n, p in parts.items() if n == name or source_dataset_name(p) == name), None)
+        only = _only_split(part) if isinstance(part, dict) else None
+        if only is not None and only != split:
+            found.append(
+                f"{key} names {name}, whose segments are all {only} ({prefix}.kwargs.split={only}), so it has none "
+                f"of split {split!r}; leave {name} out of {key}"
+            )
+    return found
+
+
 def sampler_settings(cfg: dict) -> dict:
     """The sampling schedule: the backbone group's, with any non-null `extract.sampler` value on top."""
     chosen = dict(cfg["backbone"].get("sampler") or {})

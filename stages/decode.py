@@ -45,6 +45,23 @@ def dataset_parts(dataset_cfg: dict) -> dict[str, dict]:
     return {name: parts[name] for name in sorted(parts)}
 
 
+def _parts_with_prefix(cfg: dict) -> list[tuple[str, str, dict]]:
+    """(config key prefix, part name, dataset config) of every dataset this run decodes."""
+    composed = bool((cfg.get("dataset") or {}).get("parts"))
+    return [
+        (f"dataset.parts.{name}" if composed else "dataset", name, ds)
+        for name, ds in dataset_parts(cfg["dataset"]).items()
+    ]
+
+
+def _root_key(cfg: dict, prefix: str, name: str, ds: dict) -> tuple[str, str]:
+    """The key a user sets for this dataset's root (`paths.datasets.NAME`, conf/paths/default.yaml;
+    `PREFIX.root` for a dataset config of one's own), and the dataset's name."""
+    dataset = ds.get("name", name)
+    known = (cfg.get("paths") or {}).get("datasets") or {}
+    return (f"paths.datasets.{dataset}" if dataset in known else f"{prefix}.root"), dataset
+
+
 def build_source(dataset_cfg: dict) -> Source:
     cls = resolve(dataset_cfg["source"])
     return cls(**dict(dataset_cfg.get("kwargs") or {}))
@@ -59,6 +76,38 @@ class DecodeStage(ItemizedStage):
     upstream = ()
     description = "decode videos/datasets into the segment store"
     work_fn = "stages.decode:decode_item"
+
+    def config_problems(self, ctx: RunContext, running: frozenset[str]) -> list[str]:
+        """Segment lengths the VAE cannot take and dataset roots nobody set (`paths.datasets.NAME`):
+        known before any stage runs."""
+        found = []
+        for prefix, name, ds in _parts_with_prefix(ctx.cfg):
+            try:
+                pre.check_segment_length(int(ds["segment"]["num_frames"]))
+            except (ValueError, TypeError, KeyError) as exc:
+                found.append(f"{prefix}.segment.num_frames: {exc}")
+            if "root" in ds and ds.get("source") and not ds.get("root"):
+                key, dataset = _root_key(ctx.cfg, prefix, name, ds)
+                found.append(f"{key} is not set: give the folder of the {dataset} release, e.g. {key}=/data/{dataset}")
+        return found
+
+    def input_problems(self, ctx: RunContext, running: frozenset[str]) -> list[str]:
+        """Dataset roots that do not exist or lack their release's layout (each source's
+        `layout_problems`: a few `stat`s), so that a wrong root is one line before any stage runs,
+        not a failure hours into a run."""
+        found = []
+        for prefix, name, ds in _parts_with_prefix(ctx.cfg):
+            if not ds.get("root") or not ds.get("source"):
+                continue  # unset: config_problems says so; no root (synthetic, your footage): nothing to check
+            key, dataset = _root_key(ctx.cfg, prefix, name, ds)
+            try:
+                cls = resolve(ds["source"])
+            except (ImportError, AttributeError, ValueError) as exc:
+                found.append(f"{prefix}.source={ds['source']}: cannot be imported ({exc})")
+                continue
+            for problem in cls.layout_problems(dict(ds.get("kwargs") or {})):
+                found.append(f"{key}={ds['root']}: {problem}; point {key} at the {dataset} release")
+        return found
 
     def plan(self, ctx: RunContext) -> Plan:
         per_item = int(self.settings(ctx).get("max_segments_per_item", 64))

@@ -25,7 +25,7 @@ from cache_schema.segments import CAMERAS, HANDS
 from pipeline.context import RunContext
 from pipeline.identity import hand_model_hash
 from pipeline.stage import PipelineError, Stage, StageStatus, register
-from stages.common import hand_model_folder, looking_settings, unknown_datasets, viewer_problem
+from stages.common import hand_model_folder, looking_settings, split_problems, unknown_datasets, viewer_problem
 
 
 def _explicit(settings: dict) -> bool:
@@ -116,7 +116,10 @@ class EvaluateStage(Stage):
             return []
         extracted = (ctx.cfg.get("extract") or {}).get("datasets")
         problem = unknown_datasets("evaluate.datasets", wanted, ctx.cfg, within=extracted)
-        return [problem] if problem else []
+        if problem:
+            return [problem]
+        split = self.settings(ctx).get("split") or (ctx.cfg.get("predict") or {}).get("split", "test")
+        return split_problems("evaluate.datasets", wanted, str(split), ctx.cfg)
 
     def output_dir(self, ctx: RunContext) -> Path:
         out = self.settings(ctx).get("output")

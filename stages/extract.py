@@ -95,6 +95,23 @@ class ExtractStage(ItemizedStage):
         problem = unknown_datasets("extract.datasets", (cfg.get("extract") or {}).get("datasets"), cfg)
         return found + ([problem] if problem else [])
 
+    def input_problems(self, ctx: RunContext, running: frozenset[str]) -> list[str]:
+        """An explicit VACE checkpoint that is not there (the ablation presets read the main run's)."""
+        cfg = ctx.cfg
+        ckpt = explicit_vace_checkpoint(cfg)
+        if ckpt is None or Path(ckpt).is_file():
+            return []
+        key = (
+            "extract.vace_checkpoint"
+            if (cfg.get("extract") or {}).get("vace_checkpoint")
+            else "backbone.vace_checkpoint"
+        )
+        return [
+            f"{key}={ckpt}: no such file; give a fine-tuned VACE branch (a phase's vace.safetensors). The "
+            "ablation presets read the main run's Stage 1b: run experiment=vidihand_paper first (up to "
+            "stage=finetune is enough), or point extract.vace_checkpoint at that run's finetune/mesh/vace.safetensors"
+        ]
+
     def _identity(self, ctx: RunContext) -> dict:
         """The backbone's identity (hashes its weights: once per run)."""
         bb = backbone_config(ctx.cfg)

@@ -25,7 +25,7 @@ from pipeline.context import RunContext
 from pipeline.identity import backbone_identity
 from pipeline.stage import PipelineError, StageStatus, register
 from pipeline.trained import JsonLinesLog, TrainedStage, TrainingJob, TrainWorker
-from stages.common import finetune_enabled, finetune_phases, unknown_datasets
+from stages.common import finetune_enabled, finetune_phases, split_problems, unknown_datasets
 
 STRATEGIES = ("ddp", "fsdp")
 RESOURCE_SETTINGS = ("grad_accum", "micro_batch")  # how the global batch is spread: not provenance
@@ -108,6 +108,7 @@ class FinetuneStage(TrainedStage):
             if problem:
                 found.append(problem + remedy)
                 continue
+            found += split_problems(f"{key}.datasets", ph.datasets or sorted(ph.dataset_weights or {}), ph.split, cfg)
             weights = sorted(ph.dataset_weights or {})
             problem = unknown_datasets(
                 f"{key}.dataset_weights", weights, cfg, within=ph.datasets, within_key=f"{key}.datasets"

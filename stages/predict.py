@@ -23,7 +23,7 @@ from cache_schema import segments as seg
 from cache_schema.checkpoints import MODEL_FILE
 from pipeline.context import RunContext
 from pipeline.stage import ItemizedStage, PipelineError, Plan, WorkItem, record_done, register
-from stages.common import hand_model_folder, unknown_datasets
+from stages.common import hand_model_folder, split_problems, unknown_datasets
 from vidihand.conventions import SIDES
 
 
@@ -35,11 +35,14 @@ class PredictStage(ItemizedStage):
     actor_setup = "stages.predict:setup_actor"
 
     def config_problems(self, ctx: RunContext, running: frozenset[str]) -> list[str]:
-        """`predict.datasets` naming a dataset whose features this run will not hold."""
+        """`predict.datasets` naming a dataset whose features this run will not hold, or one with no
+        segment of `predict.split` (EgoDex is train-only: it is never a test set)."""
         cfg = ctx.cfg
         wanted = self.settings(ctx).get("datasets")
         problem = unknown_datasets("predict.datasets", wanted, cfg, within=(cfg.get("extract") or {}).get("datasets"))
-        return [problem] if problem else []
+        if problem:
+            return [problem]
+        return split_problems("predict.datasets", wanted, str(self.settings(ctx).get("split", "test")), cfg)
 
     def plan(self, ctx: RunContext) -> Plan:
         from vidihand.training import latest_checkpoint

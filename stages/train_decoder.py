@@ -19,7 +19,7 @@ from pipeline.context import RunContext
 from pipeline.identity import hand_model_hash
 from pipeline.stage import PipelineError, StageStatus, register
 from pipeline.trained import TensorBoardLog, TrainedStage, TrainingJob, TrainWorker
-from stages.common import hand_model_folder, schedule_problems, tap_names, unknown_datasets
+from stages.common import hand_model_folder, schedule_problems, split_problems, tap_names, unknown_datasets
 
 # Switches conf/decoder/*.yaml spells out at their defaults, so that an ablation is a plain
 # `decoder.model.ray_pe=false` or `decoder.train.losses.disable=[acc]` (no Hydra `+`). At their
@@ -101,6 +101,9 @@ class TrainDecoderStage(TrainedStage):
         problem = unknown_datasets("decoder.train.dataset_weights", weights, cfg, within=extracted)
         if problem:
             found.append(problem + ", or pass decoder.train.dataset_weights=null")
+        else:
+            split = str(train_settings(cfg).get("split", "train"))
+            found += split_problems("decoder.train.dataset_weights", weights, split, cfg)
         return found
 
     def provenance(self, ctx: RunContext) -> dict:

@@ -2,7 +2,8 @@
 tell: it composes (a key or group option that does not exist fails, naming the file, the line
 and the command), each job of a `-m` sweep included, its values pass `pipeline/settings.py`, and
 the stages it would run accept it (`check_config`: e.g. a fine-tune phase on a dataset the run
-does not decode, a tap beyond the schedule). Paths are placeholders: nothing is read or run.
+does not decode, a tap beyond the schedule). Paths are placeholders: nothing is read or run, and
+the checks of what they point at (`input_problems`: dataset roots and their layouts) are left out.
 
 Also: every relative link of those documents names a file of this repository (and a heading
 of it where the link has an anchor), so the documentation stands alone.
@@ -170,9 +171,11 @@ def test_documented_command_composes_and_is_accepted(command, compose, tmp_path)
         name = str(cfg.get("stage", "all"))
         try:
             if name == "all":
-                check_config([s for s in dag_order() if all(u in REGISTRY for u in s.upstream_for(ctx))], ctx)
+                check_config(
+                    [s for s in dag_order() if all(u in REGISTRY for u in s.upstream_for(ctx))], ctx, inputs=False
+                )
             else:
-                check_config([get_stage(name)], ctx)
+                check_config([get_stage(name)], ctx, inputs=False)
         except PipelineError as exc:
             pytest.fail(f"{command}\n  is refused ({job}):\n  {exc}")
     assert not (tmp_path / "run").exists(), f"{command}: checking it wrote {tmp_path / 'run'}"

@@ -60,8 +60,8 @@ def test_dataset_roots_and_interpolated_paths_of_every_part(tmp_path, monkeypatc
     mix = load_config(
         [
             "dataset=mix",
-            "dataset.parts.arctic.root=data/arctic",
-            "dataset.parts.hot3d.kwargs.root=data/hot3d",
+            "paths.datasets.arctic=data/arctic",
+            "paths.datasets.hot3d=data/hot3d",
             "hand_model=mano",
             "hand_model.path=mano",
         ]

@@ -11,7 +11,7 @@ from pipeline.config import load_config
 from pipeline.context import RunContext
 from pipeline.stage import PipelineError, check_config, dag_order
 
-ARCTIC = ["dataset=arctic", "dataset.root=/data/arctic", "hand_model=mano", "hand_model.path=/models/mano"]
+ARCTIC = ["dataset=arctic", "paths.datasets.arctic=/data/arctic", "hand_model=mano", "hand_model.path=/models/mano"]
 REAL = ["backbone=wan2_1_vace_1_3b", "backbone.path=/models/Wan2.1-VACE-1.3B-diffusers"]
 # Stage 1b alone on ARCTIC, from the pretrained VACE branch (the README's real-data run).
 MESH_ONLY = [
@@ -29,7 +29,7 @@ def problems_of(overrides: list[str]) -> str:
 
     ctx = RunContext(load_config(overrides))
     try:
-        check_config(dag_order(), ctx)
+        check_config(dag_order(), ctx, inputs=False)
     except PipelineError as exc:
         return str(exc)
     return ""
@@ -79,7 +79,7 @@ def test_every_problem_of_every_stage_is_named_at_once():
     [
         [],
         ["dataset=demo_video"],
-        ["dataset=mix", "dataset.parts.arctic.root=/a", "dataset.parts.hot3d.kwargs.root=/h", *REAL],
+        ["dataset=mix", "paths.datasets.arctic=/a", "paths.datasets.hot3d=/h", *REAL],
         [*ARCTIC, *REAL, "decoder=paper", *MESH_ONLY],
     ],
 )

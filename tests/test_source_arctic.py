@@ -163,7 +163,7 @@ def decode(base: Path, mano_dir: Path, root: Path, *overrides: str):
         "run",
         "stage=decode",
         "dataset=arctic",
-        f"dataset.root={base}",
+        f"paths.datasets.arctic={base}",
         f"paths.root={root}",
         "hand_model=mano",
         f"hand_model.path={mano_dir}",

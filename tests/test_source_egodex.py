@@ -111,7 +111,7 @@ def decode(root: Path, data: Path, *extra: str):
         "run",
         "stage=decode",
         "dataset=egodex",
-        f"dataset.kwargs.root={data}",
+        f"paths.datasets.egodex={data}",
         f"paths.root={root}",
         "ray.num_cpus=2",
         f"dataset.segment.num_frames={T}",

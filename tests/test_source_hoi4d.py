@@ -167,7 +167,7 @@ def decoded(tmp_path_factory):
         "run",
         "stage=decode",
         "dataset=hoi4d",
-        f"dataset.root={data}",
+        f"paths.datasets.hoi4d={data}",
         f"paths.root={root}",
         "hand_model=mano",
         f"hand_model.path={mano_dir}",

@@ -116,7 +116,7 @@ def decode(root: Path, data: Path, mano: Path, *extra: str):
         "run",
         "stage=decode",
         "dataset=hot3d",
-        f"dataset.kwargs.root={data}",
+        f"paths.datasets.hot3d={data}",
         f"paths.root={root}",
         "hand_model=mano",
         f"hand_model.path={mano}",

@@ -1,12 +1,12 @@
 # ARCTIC, egocentric view 0, read from the unpacked release (vidihand/sources/arctic.py):
-#   python -m pipeline run stage=decode dataset=arctic dataset.root=/data/arctic hand_model=mano hand_model.path=/data/mano
+#   python -m pipeline run stage=decode dataset=arctic paths.datasets.arctic=/data/arctic hand_model=mano hand_model.path=/data/mano
 # Frames are undistorted (8-coefficient rational model) to the pinhole camera with ARCTIC's K and
 # resized 2800x2000 -> 672x480 (fx ~ 579.4). Our `test` split is the official val list (the official
 # test subject s03 is withheld by ARCTIC); `train` is the official train list.
 name: arctic
 source: vidihand.sources.arctic:ArcticSource
 needs_hand_model: true      # decode checks the MANO files and records their hash
-root: null                  # the folder holding raw_seqs/, images/, meta/, splits_json/ (or its parent)
+root: ${paths.datasets.arctic}   # set paths.datasets.arctic=DIR (conf/paths/default.yaml)
 kwargs:
   root: ${..root}             # relative: stays right when composed under dataset.parts (mix)
   hand_model_path: ${hand_model.path}

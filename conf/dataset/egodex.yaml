@@ -1,11 +1,12 @@
 # EgoDex (joint-only labels): N.hdf5 + N.mp4 pairs under <root>/<part>/<task>/.
-#   python -m pipeline run stage=decode dataset=egodex dataset.kwargs.root=/data/egodex
+#   python -m pipeline run stage=decode dataset=egodex paths.datasets.egodex=/data/egodex
 # The 21 OpenPose joints per hand come from the ARKit joint transforms (no MANO), so these
 # segments give skeleton overlay targets only; every segment is `train` (Stage 1a).
 name: egodex
 source: vidihand.sources.egodex:EgoDexSource
+root: ${paths.datasets.egodex}   # set paths.datasets.egodex=DIR (conf/paths/default.yaml)
 kwargs:
-  root: ???                   # folder holding part1/ ... part5/, test/, extra/
+  root: ${..root}             # relative: stays right when composed under dataset.parts
   dataset: ${..name}           # relative: stays right when this config is composed under another key
   parts: null                 # null: every part folder under root; or a list, e.g. [part1, part2]
   tasks: null                 # null: every task folder; or a list of task names, e.g. [basic_pick_place]

@@ -1,12 +1,12 @@
 # HOI4D, held out: test split only (vidihand/sources/hoi4d.py):
-#   python -m pipeline run stage=decode dataset=hoi4d dataset.root=/data/hoi4d hand_model=mano hand_model.path=/data/mano
+#   python -m pipeline run stage=decode dataset=hoi4d paths.datasets.hoi4d=/data/hoi4d hand_model=mano hand_model.path=/data/mano
 # align_rgb/image.mp4 at 15 fps, 1920x1080 -> height 480 (width padded to 864 for the backbone;
 # metrics use the unpadded width); MANO hand poses (flat_hand_mean=True, camera frame) from the
 # per-frame right- and left-hand pickles; intrinsics from camera_params/<camera>/intrin.npy.
 name: hoi4d
 source: vidihand.sources.hoi4d:HOI4DSource
 needs_hand_model: true      # decode checks the MANO files and records their hash
-root: null                  # the folder holding HOI4D_release/, handpose/, camera_params/
+root: ${paths.datasets.hoi4d}   # set paths.datasets.hoi4d=DIR (conf/paths/default.yaml)
 kwargs:
   root: ${..root}             # relative: stays right when composed under dataset.parts (mix)
   hand_model_path: ${hand_model.path}

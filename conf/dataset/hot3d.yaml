@@ -1,13 +1,14 @@
 # HOT3D-Clips (Aria RGB): the Hugging Face webdataset tars, read in place (no unpacking).
-#   python -m pipeline run stage=decode dataset=hot3d dataset.kwargs.root=/data/hot3d \
+#   python -m pipeline run stage=decode dataset=hot3d paths.datasets.hot3d=/data/hot3d \
 #       hand_model=mano hand_model.path=/data/mano/models
 # Frames: FISHEYE624 → linear pinhole (fisheye focal length, centred principal point), turned
 # upright, 1408×1408 → 480×480 (fx ≈ 207.8). Split: a seeded 5% of the labelled recordings is `test`.
 name: hot3d
 source: vidihand.sources.hot3d:Hot3dClipsSource
 needs_hand_model: true        # decode writes/checks the hand model (MANO files, PCA basis)
+root: ${paths.datasets.hot3d}   # set paths.datasets.hot3d=DIR (conf/paths/default.yaml)
 kwargs:
-  root: ???                   # folder holding train_aria/clip-*.tar
+  root: ${..root}             # relative: stays right when composed under dataset.parts
   hand_model_path: ${hand_model.path}
   dataset: ${..name}           # relative: stays right when this config is composed under another key
   subsets: [train_aria]       # folders under root to read (official test clips have no hands)

@@ -61,7 +61,7 @@ def find_data_dir(root: str | Path) -> Path:
             return candidate
     raise SourceError(
         f"{root}: no raw_seqs/ folder here nor under data/ or arctic_data/data/; point "
-        "dataset.root at the unpacked ARCTIC data folder (the one holding raw_seqs/, images/, meta/)"
+        "paths.datasets.arctic at the unpacked ARCTIC data folder (the one holding raw_seqs/, images/, meta/)"
     )
 
 
@@ -180,6 +180,22 @@ class ArcticSource(Source):
 
     dataset = "arctic"
 
+    @classmethod
+    def layout_problems(cls, kwargs: dict) -> list[str]:
+        root = kwargs.get("root")
+        if not root:
+            return ["no data folder given (the unpacked data folder holding raw_seqs/, images/, meta/, splits_json/)"]
+        if not Path(root).is_dir():
+            return [f"{root}: no such folder"]
+        try:
+            data = find_data_dir(root)
+        except SourceError as exc:
+            return [str(exc)]
+        protocol = f"splits_json/protocol_{kwargs.get('protocol', 'p2')}.json"
+        wanted = ("images", "meta/misc.json", protocol)
+        missing = [rel for rel in wanted if not (data / rel).exists()]
+        return [f"{data}: missing {', '.join(missing)} (ARCTIC's unpacked release holds them)"] if missing else []
+
     def __init__(
         self,
         root: str | None,
@@ -194,7 +210,7 @@ class ArcticSource(Source):
     ):
         if not root:
             raise SourceError(
-                "ARCTIC: no data folder given; set dataset.root=/path/to/arctic (the unpacked data "
+                "ARCTIC: no data folder given; set paths.datasets.arctic=/path/to/arctic (the unpacked data "
                 "folder holding raw_seqs/, images/, meta/, splits_json/)"
             )
         if int(view) != 0:

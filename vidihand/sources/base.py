@@ -100,6 +100,13 @@ class Source(ABC):
         """Hand annotations of the sequence (empty for unlabelled video)."""
         return []
 
+    @classmethod
+    def layout_problems(cls, kwargs: dict) -> list[str]:
+        """What is missing from the released layout the source would read with these constructor
+        arguments, one line each (empty: it looks right). Cheap: a few `stat`s and directory
+        listings, no file is opened, so a run can check every dataset before any stage starts."""
+        return []
+
 
 _UNSAFE = re.compile(r"[^A-Za-z0-9_.\-]+")
 

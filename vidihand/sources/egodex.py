@@ -119,6 +119,26 @@ def _h5py():
 class EgoDexSource(Source):
     """EgoDex episodes under `root/<part>/<task>/` (see the module docstring)."""
 
+    @classmethod
+    def layout_problems(cls, kwargs: dict) -> list[str]:
+        root = kwargs.get("root")
+        if not root:
+            return ["no data folder given (the folder holding part1/ … part5/, test/, extra/)"]
+        root = Path(root)
+        if not root.is_dir():
+            return [f"{root}: no such folder"]
+        parts = kwargs.get("parts")
+        if parts:
+            folders = [root / p for p in ([parts] if isinstance(parts, str) else parts)]
+            missing = [str(f) for f in folders if not f.is_dir()]
+            if missing:
+                return [f"{missing}: no such EgoDex part folder(s) (dataset.kwargs.parts lists {list(parts)})"]
+        else:
+            folders = [p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")]
+        if not any(next(f.glob("*/*.hdf5"), None) is not None for f in folders):
+            return [f"{root}: no <part>/<task>/N.hdf5 episode (the archives hold part1/<task>/0.hdf5 + 0.mp4 …)"]
+        return []
+
     def __init__(
         self,
         root: str,
@@ -134,6 +154,8 @@ class EgoDexSource(Source):
             raise ValueError(f"camera_axes must be one of {sorted(CAMERA_AXES)}, got {camera_axes!r}")
         if not 1 <= int(min_confident_joints) <= 21:
             raise ValueError(f"min_confident_joints must lie in 1…21, got {min_confident_joints}")
+        if not root:
+            raise SourceError("EgoDex: no data folder given; set paths.datasets.egodex=/path/to/egodex")
         self.root = Path(root)
         self.parts = None if parts is None else ([parts] if isinstance(parts, str) else list(parts))
         self.tasks = None if tasks is None else set([tasks] if isinstance(tasks, str) else tasks)  # task-name filter
@@ -145,7 +167,7 @@ class EgoDexSource(Source):
     def _part_folders(self) -> list[Path]:
         if not self.root.is_dir():
             raise SourceError(
-                f"{self.root}: EgoDex root not found; set dataset.kwargs.root to the folder holding "
+                f"{self.root}: EgoDex root not found; set paths.datasets.egodex to the folder holding "
                 "part1/ … test/ (the unpacked archives)"
             )
         if self.parts is None:

@@ -117,6 +117,21 @@ class HOI4DSource(Source):
 
     dataset = "hoi4d"
 
+    @classmethod
+    def layout_problems(cls, kwargs: dict) -> list[str]:
+        root = kwargs.get("root")
+        if not root:
+            return ["no data folder given (the folder holding HOI4D_release/, handpose/ and camera_params/)"]
+        root = Path(root)
+        if not root.is_dir():
+            return [f"{root}: no such folder"]
+        found = []
+        if not any((root / rel).is_dir() for rel in POSE_DIRS["right"] + POSE_DIRS["left"]):
+            found.append(f"{root}: no hand pose folder (one of {', '.join(POSE_DIRS['right'])}, or their left twins)")
+        if not (root / "camera_params").is_dir():
+            found.append(f"{root}: no camera_params/ (the per-camera intrin.npy files)")
+        return found
+
     def __init__(
         self,
         root: str | None,
@@ -131,7 +146,7 @@ class HOI4DSource(Source):
     ):
         if not root:
             raise SourceError(
-                "HOI4D: no data folder given; set dataset.root=/path/to/hoi4d (the folder holding "
+                "HOI4D: no data folder given; set paths.datasets.hoi4d=/path/to/hoi4d (the folder holding "
                 "HOI4D_release/, handpose/ and camera_params/)"
             )
         self.root = str(root)
@@ -179,7 +194,7 @@ class HOI4DSource(Source):
         if not names:
             raise SourceError(
                 f"{self.root}: no hand pose folders ({', '.join(POSE_DIRS['right'])}) with sequences "
-                "<camera>/H*/C*/N*/S*/s*/T*; point dataset.root at the HOI4D folder holding handpose/"
+                "<camera>/H*/C*/N*/S*/s*/T*; point paths.datasets.hoi4d at the HOI4D folder holding handpose/"
             )
         return sorted(names)
 

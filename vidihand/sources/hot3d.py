@@ -297,6 +297,24 @@ CLIP_DEFINITIONS = "clip_definitions.json"  # HOT3D-Clips: clip number -> {seque
 class Hot3dClipsSource(Source):
     """HOT3D-Clips tars under `root/<subset>/clip-*.tar` (see the module docstring)."""
 
+    @classmethod
+    def layout_problems(cls, kwargs: dict) -> list[str]:
+        root = kwargs.get("root")
+        if not root:
+            return ["no data folder given (the HOT3D-Clips download holding train_aria/clip-*.tar)"]
+        root = Path(root)
+        if not root.is_dir():
+            return [f"{root}: no such folder"]
+        subsets = kwargs.get("subsets") or ["train_aria"]
+        found = []
+        for subset in [subsets] if isinstance(subsets, str) else subsets:
+            folder = root / subset
+            if not folder.is_dir():
+                found.append(f"{folder}: no such subset folder (dataset.kwargs.subsets lists {list(subsets)})")
+            elif next(folder.glob("clip-*.tar"), None) is None:
+                found.append(f"{folder}: no clip-*.tar (the Hugging Face download's clips)")
+        return found
+
     def __init__(
         self,
         root: str,
@@ -319,6 +337,8 @@ class Hot3dClipsSource(Source):
             raise ValueError(f"split_by must be 'clip' or 'recording', got {split_by!r}")
         if principal_point not in ("image_center", "calibration"):
             raise ValueError(f"principal_point must be 'image_center' or 'calibration', got {principal_point!r}")
+        if not root:
+            raise SourceError("HOT3D-Clips: no data folder given; set paths.datasets.hot3d=/path/to/hot3d")
         self.root, self.hand_model_path = Path(root), str(hand_model_path)
         self.subsets = [subsets] if isinstance(subsets, str) else list(subsets)
         self.stream, self.test_fraction, self.split_seed = str(stream), float(test_fraction), int(split_seed)
@@ -340,7 +360,7 @@ class Hot3dClipsSource(Source):
     def sequences(self) -> list[SequenceInfo]:
         if not self.root.is_dir():
             raise SourceError(
-                f"{self.root}: HOT3D-Clips root not found; set dataset.kwargs.root to the folder "
+                f"{self.root}: HOT3D-Clips root not found; set paths.datasets.hot3d to the folder "
                 "holding train_aria/ (the Hugging Face download)"
             )
         infos, groups, ungrouped = [], {}, []

@@ -1,0 +1,43 @@
+# @package _global_
+# Tab. "Decoder-component ablation" (README / docs/reproducing.md): each row removes one component of
+# the full decoder, same features (L15_s34 of the main run's Stage-1b backbone), same protocol as the
+# other ablations: decoder trained on ARCTIC alone, scored on the ARCTIC test split. One sweep, one
+# job per row (conf/ablation/decoder/*.yaml); a decoder folder holds one configuration, so each row
+# has its own run tree (which extracts ARCTIC's L15_s34 features again), the full row ablation_layer's:
+#   python -m pipeline run -m experiment=ablation_decoder paths.datasets.arctic=/data/arctic \
+#       hand_model.path=/models/mano backbone.path=/models/Wan2.1-VACE-1.3B-diffusers
+defaults:
+  - override /dataset: arctic
+  - override /hand_model: mano
+  - override /backbone: wan2_1_vace_1_3b
+  - override /decoder: paper
+  - override /ray: cluster
+
+paths:
+  root: runs/ablation_arctic
+finetune:
+  enabled: false                      # the backbone is the main run's Stage 1b, not trained again here
+extract:
+  # The main run's final Stage-1b VACE branch (experiment=vidihand_paper, paths.root=runs/vidihand_paper).
+  vace_checkpoint: runs/vidihand_paper/finetune/mesh/vace.safetensors
+  taps: [L15_s34]
+  num_actors: 8
+  num_gpus: 1
+decoder:
+  tap: L15_s34
+  train:
+    dataset_weights: {arctic: 1.0}    # the ablations' decoder sees ARCTIC alone (every ablation preset alike)
+train_decoder:
+  num_workers: 8
+  use_gpu: true
+predict:
+  datasets: [arctic]
+  num_actors: 8
+  num_gpus: 1
+evaluate:
+  datasets: [arctic]                  # the ARCTIC test set
+
+hydra:
+  sweeper:
+    params:
+      +ablation/decoder: full,no_ray_pe,no_heatmap_branch,no_fusion,no_mixed_projection

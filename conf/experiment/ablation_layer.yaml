@@ -1,0 +1,45 @@
+# @package _global_
+# Tab. "Layer ablation" (README / docs/reproducing.md): the DiT feature layer at τ ≈ 0.7 (step 34
+# of 50), one decoder per layer. The paper's ablation protocol: the Stage-1b VACE backbone of the
+# main run (experiment=vidihand_paper must have finished its Stage 1b), the decoder trained on
+# ARCTIC alone and scored on the ARCTIC test split. One sweep, one job per row:
+#   python -m pipeline run -m experiment=ablation_layer paths.datasets.arctic=/data/arctic \
+#       hand_model.path=/models/mano backbone.path=/models/Wan2.1-VACE-1.3B-diffusers
+# The first job extracts all four taps in one sampling pass per segment, the others find them
+# cached; each job trains, predicts, evaluates and exports its own tap. The run tree is shared
+# with experiment=ablation_step (same features, L15_s34's decoder trained once for both).
+defaults:
+  - override /dataset: arctic
+  - override /hand_model: mano
+  - override /backbone: wan2_1_vace_1_3b
+  - override /decoder: paper
+  - override /ray: cluster
+
+paths:
+  root: runs/ablation_arctic
+finetune:
+  enabled: false                      # the backbone is the main run's Stage 1b, not trained again here
+extract:
+  # The main run's final Stage-1b VACE branch (experiment=vidihand_paper, paths.root=runs/vidihand_paper).
+  vace_checkpoint: runs/vidihand_paper/finetune/mesh/vace.safetensors
+  taps: [L8_s34, L15_s34, L22_s34, L29_s34]
+  num_actors: 8
+  num_gpus: 1
+decoder:
+  tap: L15_s34                        # the sweep below sets it per job
+  train:
+    dataset_weights: {arctic: 1.0}    # the ablations' decoder sees ARCTIC alone (every ablation preset alike)
+train_decoder:
+  num_workers: 8
+  use_gpu: true
+predict:
+  datasets: [arctic]
+  num_actors: 8
+  num_gpus: 1
+evaluate:
+  datasets: [arctic]                  # the ARCTIC test set
+
+hydra:
+  sweeper:
+    params:
+      decoder.tap: L8_s34,L15_s34,L22_s34,L29_s34   # Tab. rows L8, L15 (selected), L22, L29

@@ -1,0 +1,43 @@
+# @package _global_
+# Tab. "Loss-term ablation on ARCTIC" (supplementary; README / docs/reproducing.md): each row drops
+# one loss term of the full objective (term names: docs/paper_map.md §3), same features and protocol
+# as the other ablations: decoder trained on ARCTIC alone, scored on the ARCTIC test split. One
+# sweep, one job per row (conf/ablation/loss/*.yaml), each row in its own run tree, the full row
+# ablation_layer's:
+#   python -m pipeline run -m experiment=ablation_loss paths.datasets.arctic=/data/arctic \
+#       hand_model.path=/models/mano backbone.path=/models/Wan2.1-VACE-1.3B-diffusers
+defaults:
+  - override /dataset: arctic
+  - override /hand_model: mano
+  - override /backbone: wan2_1_vace_1_3b
+  - override /decoder: paper
+  - override /ray: cluster
+
+paths:
+  root: runs/ablation_arctic
+finetune:
+  enabled: false                      # the backbone is the main run's Stage 1b, not trained again here
+extract:
+  # The main run's final Stage-1b VACE branch (experiment=vidihand_paper, paths.root=runs/vidihand_paper).
+  vace_checkpoint: runs/vidihand_paper/finetune/mesh/vace.safetensors
+  taps: [L15_s34]
+  num_actors: 8
+  num_gpus: 1
+decoder:
+  tap: L15_s34
+  train:
+    dataset_weights: {arctic: 1.0}    # the ablations' decoder sees ARCTIC alone (every ablation preset alike)
+train_decoder:
+  num_workers: 8
+  use_gpu: true
+predict:
+  datasets: [arctic]
+  num_actors: 8
+  num_gpus: 1
+evaluate:
+  datasets: [arctic]                  # the ARCTIC test set
+
+hydra:
+  sweeper:
+    params:
+      +ablation/loss: full,no_geodesic,no_joints3d,no_reproj,no_acc,no_shape_con
