@@ -56,7 +56,7 @@ lock:
 
 # The embedded default: synthetic data, tiny models, every stage (docs/running.md "The embedded default").
 demo: setup
-	$(PY) -m pipeline run
+	$(PY) -m pipeline run experiment=demo
 
 # The README's picture: a qualitative panel of the demo's evaluation, ground truth beside ours (docs/overlay_frame.py).
 demo-picture: demo

@@ -32,20 +32,29 @@ def _plain(cfg: DictConfig) -> dict:
     A mandatory value nobody set (`???`) that another value refers to (e.g. `hand_model.path`, which
     each MANO dataset passes its source) cannot be resolved: that is a PipelineError naming every
     unset key, not OmegaConf's traceback."""
-    from omegaconf.errors import MissingMandatoryValue
+    from omegaconf.errors import InterpolationToMissingValueError, MissingMandatoryValue
 
     from pipeline.errors import PipelineError
     from pipeline.paths import absolute_paths
 
     try:
         plain = OmegaConf.to_container(cfg, resolve=True)
-    except MissingMandatoryValue:  # InterpolationToMissingValueError included
-        unset = sorted(k for k in OmegaConf.missing_keys(cfg) if not k.startswith("hydra."))
+    except (MissingMandatoryValue, InterpolationToMissingValueError):
+        unset = [k for k in _unset_keys(OmegaConf.to_container(cfg, resolve=False)) if not k.startswith("hydra.")]
         raise PipelineError(
             "invalid config:\n  "
             + "\n  ".join(f"{key} is not set (???); give it on the command line, e.g. {key}=..." for key in unset)
         ) from None
     return absolute_paths(plain)
+
+
+def _unset_keys(node, prefix: str = "") -> list[str]:
+    """Every dotted key of an unresolved plain config that still holds Hydra's `???`."""
+    if node == "???":
+        return [prefix]
+    if isinstance(node, dict):
+        return [k for name, v in node.items() for k in _unset_keys(v, f"{prefix}.{name}" if prefix else str(name))]
+    return []
 
 
 def _setup_logging(cfg: dict) -> None:

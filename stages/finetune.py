@@ -362,6 +362,7 @@ class FinetuneStage(TrainedStage):
             "first_logged": logged[0] if logged else None,
             "last_logged": logged[-1] if logged else None,
             "parameters": loop["parameters"],
+            "datasets_drawn": loop.get("drawn"),  # {dataset: segments} the phase trained on
             "vace_sha256": art.file_sha256(final),
             "provenance": job.config_hash,
         }

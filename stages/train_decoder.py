@@ -208,6 +208,7 @@ class TrainDecoderStage(TrainedStage):
             "world_size": job.num_workers,
             "final_losses": loop["losses"],
             "parameters": loop["parameters"],
+            "datasets_drawn": loop.get("drawn"),  # {dataset: segments} the decoder trained on
             "provenance": job.config_hash,
         }
         art.atomic_write_text(job.out / RESULT_FILE, json.dumps(body, indent=1))

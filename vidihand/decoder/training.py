@@ -24,7 +24,7 @@ from vidihand.decoder.config import DecoderConfig
 from vidihand.decoder.losses import LossConfig, decoder_loss, training_solve_mask
 from vidihand.decoder.model import HandDecoder
 from vidihand.hands.mano import load_hand_models
-from vidihand.training.batching import BatchPlan, MicroBatchSampler
+from vidihand.training.batching import BatchPlan, MicroBatchSampler, datasets_drawn
 from vidihand.training.callbacks import keep_model, no_after_checkpoint, no_barrier, no_log
 from vidihand.training.checkpoint import read_optimizer_payload, resume_point, write_checkpoint
 from vidihand.training.schedule import Cadence, lr_scheduler
@@ -221,4 +221,5 @@ def train_decoder(
                 save_decoder_checkpoint(out_dir, model, optimizer, scheduler, loader, step, config_hash, plan)
             barrier()
             after_checkpoint(step)
-    return {"step": step, "losses": last_terms, "parameters": model.num_parameters()}
+    drawn = datasets_drawn(loader.sampler, loader.reader.catalog.datasets, step)  # {dataset: segments} trained on
+    return {"step": step, "losses": last_terms, "parameters": model.num_parameters(), "drawn": drawn}

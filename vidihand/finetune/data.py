@@ -10,7 +10,7 @@ import torch
 from cache_schema import latents as lat
 from vidihand.data.sampler import GridBatchSampler
 from vidihand.finetune.settings import PhaseSettings
-from vidihand.training.batching import MicroBatchSampler
+from vidihand.training.batching import MicroBatchSampler, datasets_drawn
 
 
 class LatentBatches:
@@ -64,6 +64,11 @@ class LatentBatches:
             x0.append(self.cache.read(grid, self.kind, row["row"]).astype(np.float32))
             context.append(lat.vace_context(self._inactive[grid], self.cache.read(grid, lat.CONTROL, row["row"])))
         return torch.from_numpy(np.stack(x0)), torch.from_numpy(np.stack(context))
+
+    def drawn(self, steps: int) -> dict[str, int]:
+        """{dataset: segments} the first `steps` optimizer steps draw, over every rank (recorded in the
+        phase's result: which datasets fed it, in which proportion)."""
+        return datasets_drawn(self.sampler, [r["dataset"] for r in self.rows], steps)
 
     def stream(self, epoch: int, done: int):
         """(epoch, steps_done_after, [(first, positions) per micro-batch]) per optimizer step, from a

@@ -205,4 +205,11 @@ def train_vace_phase(
         if step == stop_at:
             return {"step": step, "losses": last, "stopped": True, "parameters": counts}
     probe_end = probe_loss(wrapped, batches, text_one, device, autocast_dtype, settings.seed)  # every rank (FSDP)
-    return {"step": step, "losses": last, "probe_start": probe_start, "probe_end": probe_end, "parameters": counts}
+    return {
+        "step": step,
+        "losses": last,
+        "probe_start": probe_start,
+        "probe_end": probe_end,
+        "parameters": counts,
+        "drawn": batches.drawn(step),  # {dataset: segments} of the steps trained, every rank's
+    }

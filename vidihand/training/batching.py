@@ -151,3 +151,22 @@ class MicroBatchSampler:
 
     def settings(self) -> dict:
         return self.inner.settings()
+
+
+def datasets_drawn(sampler: MicroBatchSampler, datasets, steps: int) -> dict[str, int]:
+    """{dataset: segments} that the first `steps` optimizer steps of `sampler` draw over every rank
+    (its global batches replayed: seeded, no data read), `datasets[position]` naming each catalog
+    row's dataset. A training run records it so that one can see which datasets fed it, and in
+    which proportion; a resumed run replays the same steps and so records the same counts."""
+    counts: dict[str, int] = {}
+    epoch, left = 0, int(steps)
+    while left > 0:
+        batches = sampler.global_batches(epoch)
+        if not batches:
+            break
+        for batch in batches[:left]:
+            for position in batch:
+                counts[datasets[position]] = counts.get(datasets[position], 0) + 1
+        left -= min(left, len(batches))
+        epoch += 1
+    return dict(sorted(counts.items()))
