@@ -155,7 +155,8 @@ def test_the_decoder_never_saw_hoi4d_or_egodex(paper_run):
 def test_evaluation_has_one_block_per_test_dataset(paper_run):
     metrics = json.loads((paper_run["root"] / "evaluation" / TAP / "metrics.json").read_text())
     assert sorted(metrics["datasets"]) == ["arctic", "hoi4d", "hot3d"]
-    print(json.dumps(metrics["datasets"], indent=1)[:3000])
+    for name, block in metrics["datasets"].items():
+        assert block["tp"] + block["fn"] > 0, name  # each block scored that dataset's ground-truth hands
 
 
 def test_a_rerun_does_nothing(paper_run):
