@@ -223,3 +223,20 @@ def test_an_unset_model_folder_is_exit_2_not_a_traceback(tmp_path, capsys):
     err = capsys.readouterr().err
     assert code == 2 and "paths.datasets.egodex is not set" in err, err
     assert not root.exists()
+
+
+def test_datasets_drawn_counts_every_ranks_segments_in_the_weighted_proportion():
+    from vidihand.data.sampler import GridBatchSampler
+    from vidihand.training.batching import MicroBatchSampler, batch_plan, datasets_drawn
+
+    datasets = ["arctic"] * 6 + ["hot3d"] * 14 + ["hoi4d"] * 5
+    weights = {"arctic": 0.283, "hot3d": 0.717}  # hoi4d unnamed: never drawn
+
+    def drawn(world: int, steps: int) -> dict:
+        inner = GridBatchSampler(datasets, ["g"] * len(datasets), 2, seed=1, dataset_weights=weights, drop_last=True)
+        return datasets_drawn(MicroBatchSampler(inner, batch_plan(2, world, None, None), 0), datasets, steps)
+
+    many = drawn(1, 3000)
+    assert set(many) == {"arctic", "hot3d"} and sum(many.values()) == 6000
+    assert many["arctic"] / 6000 == pytest.approx(0.283, abs=0.025)  # 3000 batches: sd 0.008
+    assert drawn(2, 7) == drawn(1, 7) and sum(drawn(2, 7).values()) == 14  # every rank's, whatever the workers

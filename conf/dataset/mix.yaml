@@ -1,5 +1,6 @@
 # Several datasets decoded into one segment store, each keeping its own source, segment
-# length, preprocessing and grid (the paper's Stage-1b / Stage-2 training mix):
+# length, preprocessing and grid (the paper's Stage-1b / Stage-2 training mix; all four of the
+# paper's datasets with their roles: dataset=paper, experiment=vidihand_paper):
 #   python -m pipeline run dataset=mix paths.datasets.arctic=/data/arctic \
 #       paths.datasets.hot3d=/data/hot3d_clips hand_model=mano hand_model.path=/models/mano
 # Training stages draw each batch from one dataset with these probabilities (the paper's

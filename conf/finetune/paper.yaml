@@ -4,7 +4,8 @@
 # pass (micro_batch: 1), so on fewer GPUs gradient accumulation makes up the rest (16 GPUs: 2 steps).
 # Each phase runs on its own resources, in one run tree, at different times: workers and GPUs are
 # not part of a phase's provenance, so a 1a finished on 32 GPUs is reused by a 1b started later on 8
-# (on a run tree whose datasets feed both phases, EgoDex and ARCTIC + HOT3D: docs/cluster.md; a run
+# (on a run tree whose datasets feed both phases, EgoDex and ARCTIC + HOT3D: experiment=vidihand_paper,
+# docs/reproducing.md; a run
 # that lacks a phase's datasets is refused before any stage runs, e.g. ARCTIC alone: docs/datasets.md):
 #   python -m pipeline run stage=finetune finetune=paper finetune.use_gpu=true finetune.order=[joint] finetune.num_workers=32
 #   python -m pipeline run stage=finetune finetune=paper finetune.use_gpu=true finetune.num_workers=8
