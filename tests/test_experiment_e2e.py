@@ -169,3 +169,41 @@ def test_a_rerun_does_nothing(paper_run):
         result.stdout
     )  # decode render encode finetune extract train_decoder predict evaluate export
     assert snapshot(root) == before
+
+
+def test_an_ablation_sweep_runs_on_the_main_runs_stage_1b(paper_run, tmp_path):
+    """`-m experiment=ablation_layer`: one job per tap in one run tree, the main run's Stage-1b VACE
+    branch applied, the decoders on ARCTIC alone. The sweep's taps are the tiny backbone's (the
+    command line's value of the swept key replaces the preset's)."""
+    root, base = tmp_path / "ablation", paper_run["base"]
+    taps = ["L8_s7", TAP]
+    result = run_cli(
+        "run",
+        "-m",
+        "experiment=ablation_layer",
+        f"paths.datasets.arctic={base / 'arctic'}",
+        f"hand_model.path={base / 'mano'}",
+        f"paths.root={root}",
+        f"extract.vace_checkpoint={paper_run['root'] / 'finetune' / 'mesh' / 'vace.safetensors'}",
+        "backbone=tiny",
+        "decoder=tiny",
+        f"extract.taps=[{','.join(taps)}]",
+        f"decoder.tap={','.join(taps)}",
+        f"dataset.segment.num_frames={T}",
+        "dataset.preprocess.height=64",
+        "decoder.train.steps=2",
+        "decoder.train.batch_size=1",
+        "decoder.train.warmup_steps=1",
+        "evaluate.qualitative.count=0",
+        "train_decoder.num_workers=1",
+        "train_decoder.use_gpu=false",
+        *[f"{stage}.{k}={v}" for stage in ("extract", "predict") for k, v in (("num_actors", 1), ("num_gpus", 0))],
+        cwd=base,
+        timeout=3600,
+    )
+    assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-4000:]
+    assert not (root / "finetune").exists()  # Stage 1b is the main run's, not trained again
+    for tap in taps:
+        drawn = json.loads((root / "decoders" / tap / "result.json").read_text())["datasets_drawn"]
+        assert drawn == {"arctic": 2}, tap  # 2 steps x 1 segment, ARCTIC alone
+        assert (root / "evaluation" / tap / "metrics.json").exists()
