@@ -21,6 +21,10 @@ defaults:
   - stages@evaluate: evaluate
   - stages@export: export
   - stages@infer: infer
+  - sweep: default             # multirun sweeps: sweep.max_concurrent (docs/sweeps.md)
+  - report: default            # python -m pipeline report: the ablation tables
+  - ablation: none             # one decoder component or loss term removed (conf/ablation/)
+  - override hydra/launcher: vidihand   # -m jobs run concurrently (hydra_plugins/vidihand_launcher)
   - _self_
 
 stage: all                     # which stage to run: all (DAG order) or one name
@@ -29,6 +33,7 @@ allow_partial_upstream: false  # true: run a stage on the complete part of a par
 lock_stale_after_s: 120        # a lock held from another host whose heartbeat is older is stale (>= 30);
                                # one held by a live process on this host never is
 log_level: INFO
+stop_after: null               # stage=all stops after this stage (e.g. extract: the shared upstream of a sweep)
 
 hydra:
   job:

@@ -15,11 +15,14 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 
 CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
-USAGE = """usage: python -m pipeline {run,status} [stage=NAME] [group=option] [key=value ...]
+USAGE = """usage: python -m pipeline {run,status,report} [stage=NAME] [group=option] [key=value ...]
 
   run      run one stage (stage=NAME) or every stage in DAG order (stage=all, the default),
-           skipping complete work; -m for a multirun sweep; --cfg job prints the config
-  status   print each stage's artifact state for the current config
+           skipping complete work; -m for a multirun sweep (its jobs run concurrently on the
+           Ray cluster, docs/sweeps.md); --cfg job prints the config
+  status   print each stage's artifact state for the current config, and the last sweep's jobs
+  report   the paper's ablation tables from the evaluations of one or more run trees
+           (report.roots=[...], default paths.root; docs/sweeps.md)
 """
 
 log = logging.getLogger("pipeline")
@@ -59,8 +62,12 @@ def run_job(cfg: dict) -> int:
         if name == "all":
             # Every stage this job may run checks its config before the first one runs: a refusal
             # the config alone decides must not wait for hours of upstream work.
-            check_config([s for s in dag_order() if all(u in REGISTRY for u in s.upstream_for(ctx))], ctx)
-            for stage in dag_order():
+            stop_after = cfg.get("stop_after")
+            order = dag_order([str(stop_after)] if stop_after else None)
+            if stop_after and not get_stage(str(stop_after)).in_all:
+                raise PipelineError(f"stop_after={stop_after} is not a stage of stage=all")
+            check_config([s for s in order if all(u in REGISTRY for u in s.upstream_for(ctx))], ctx)
+            for stage in order:
                 absent = [u for u in stage.upstream_for(ctx) if u not in REGISTRY]
                 if absent:
                     print(f"{stage.name}: skipped (needs stage(s) {absent}, not in this checkout)")
@@ -128,9 +135,29 @@ def status_job(cfg: dict) -> int:
             status = StageStatus("missing", detail=f"waits for {', '.join(waiting)}")
         states[stage.name] = status.state
         print(f"{stage.name:<{width}}  {status}")
+    try:
+        from pipeline.sweep import status_lines
+
+        for line in status_lines(ctx.layout.root):
+            print(line)
+    except PipelineError as exc:
+        errors.append(str(exc))
     for error in errors:
         print(f"error: {error}", file=sys.stderr)
     return 2 if errors else 0
+
+
+def report_job(cfg: dict) -> int:
+    """Write the paper's ablation tables from the finished evaluations of `report.roots`."""
+    from pipeline.report import write_ablation_report
+    from pipeline.stage import PipelineError
+
+    _setup_logging(cfg)
+    try:
+        return write_ablation_report(cfg)
+    except PipelineError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
 
 
 _EXIT = {"code": 0}
@@ -184,15 +211,21 @@ def main(argv: list[str]) -> int:
         print(USAGE)
         return 0 if argv else 2
     command, rest = argv[0], argv[1:]
-    jobs = {"run": run_job, "status": status_job}
+    jobs = {"run": run_job, "status": status_job, "report": report_job}
     if command not in jobs:
         print(f"unknown command {command!r}\n\n{USAGE}", file=sys.stderr)
         return 2
+    from pipeline import sweep
+
     sys.argv = [f"python -m pipeline {command}"] + flags_first(rest)
     _EXIT["code"] = 0
+    # A `run -m` goes to our launcher (hydra_plugins/vidihand_launcher: concurrent jobs); any other
+    # command's multirun runs its jobs one by one in this process, as Hydra's basic launcher does.
+    sweep.COMMAND["name"] = command
+    sweep.RESULT["code"] = 0
     try:
         _hydra_entry(jobs[command])()
     except KeyboardInterrupt:  # Ctrl-C: not "some items failed" (exit 1), and never silent
         print("\ninterrupted; rerun the same command to resume (complete work is kept)", file=sys.stderr)
         return 130
-    return _EXIT["code"]
+    return max(_EXIT["code"], sweep.RESULT["code"])

@@ -29,9 +29,10 @@ PATH_OPTIONS = (
     "evaluate.predictions",
     "evaluate.cameras",
     "evaluate.output",
+    "report.output",
 )
 # Options that name a list of files or folders.
-PATH_LIST_OPTIONS = ("infer.inputs",)
+PATH_LIST_OPTIONS = ("infer.inputs", "report.roots")
 # The same, inside one dataset (`dataset`, or each `dataset.parts.NAME` of a composed one).
 DATASET_PATH_OPTIONS = ("root", "kwargs.root", "kwargs.hand_model_path")
 DATASET_PATH_LIST_OPTIONS = ("kwargs.inputs",)

@@ -88,7 +88,7 @@ def jobs_of(command: Command) -> tuple[str, list[tuple[list[str], dict]]]:
     from pipeline.cli import flags_first
 
     tokens = shlex.split(command.text)[len(PREFIX.split()) :]
-    assert tokens and tokens[0] in ("run", "status"), f"{command}: not `run` or `status`"
+    assert tokens and tokens[0] in ("run", "status", "report"), f"{command}: not `run`, `status` or `report`"
     args = flags_first(tokens[1:])
     flags = [a for a in args if a.startswith("-")]
     overrides = [a for a in args if not a.startswith("-") and a not in ("job", "hydra", "all")]

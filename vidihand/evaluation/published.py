@@ -108,3 +108,72 @@ def published_per_side_f1(dataset: str) -> dict[str, dict[str, float]]:
     """{method: {"left", "right", "total"}} of the paper's per-side F1 table ({} if absent)."""
     rows = PER_SIDE_F1.get(dataset.lower(), {})
     return {method: dict(zip(("left", "right", "total"), values)) for method, values in rows.items()}
+
+
+# --------------------------------------------------------------------------- the ablation study
+# The paper's ablation tables (§4.3 and the supplementary loss-term ablation): decoders trained on
+# ARCTIC alone, evaluated on the ARCTIC test set, four columns each. The selected configuration
+# (L15, τ ≈ 0.7, Joint+Mesh, full decoder, full loss) is the same row in every table.
+ABLATION_COLUMNS = ("facc", "mpjpe_p", "epe_p", "jitter")
+ABLATION_DATASET = "arctic"
+
+# tab:layer-ablation: DiT block at τ ≈ 0.7 -> (FAcc, MPJPE-p, EPE-p, Jitter).
+LAYER_ABLATION = {
+    8: (0.9972, 22.38, 13.60, 3.71),
+    15: (0.9979, 20.59, 11.93, 3.42),
+    22: (0.9978, 22.51, 12.85, 3.46),
+    29: (0.9972, 24.46, 14.29, 3.73),
+}
+# tab:timestep-ablation: normalised denoising step τ at L15.
+STEP_ABLATION = {
+    0.3: (0.9967, 20.93, 11.95, 3.39),
+    0.5: (0.9970, 20.73, 12.13, 3.39),
+    0.7: (0.9979, 20.59, 11.93, 3.42),
+    0.9: (0.9974, 22.17, 13.27, 3.41),
+}
+# tab:data-ablation: backbone and its adaptation, in the paper's row order.
+BACKBONE_ABLATION = {
+    "Randomly initialized": (0.9795, 36.39, 32.94, 14.68),
+    "DINOv3": (0.9852, 24.46, 18.93, 14.14),
+    "Pretrained T2V": (0.9932, 21.64, 15.15, 3.14),
+    "Pretrained VACE": (0.9846, 22.67, 16.60, 3.47),
+    "Mesh overlay": (0.9965, 21.23, 12.75, 3.20),
+    "Joint+Mesh overlay": (0.9979, 20.59, 11.93, 3.42),
+}
+# tab:decoder-ablation: the component removed (a decoder.model switch; None: the full decoder).
+DECODER_ABLATION = {
+    "ray_pe": (0.9829, 21.52, 12.36, 2.84),
+    "heatmap_branch": (0.9819, 22.20, 14.91, 3.41),
+    "fusion": (0.9809, 20.64, 13.82, 3.01),
+    "mixed_projection": (0.9767, 20.26, 16.26, 2.86),
+    None: (0.9979, 20.59, 11.93, 3.42),
+}
+# tab:loss-ablation-main (supplementary): the loss term removed ("geodesic": rotation_loss=mse;
+# the others are decoder.train.losses.disable term names; None: the full objective).
+LOSS_ABLATION = {
+    "geodesic": (0.9970, 21.43, 11.92, 3.49),
+    "joints3d": (0.9975, 21.15, 12.25, 3.39),
+    "reproj": (0.9507, 21.19, 11.98, 3.42),
+    "acc": (0.9479, 21.10, 11.84, 3.88),
+    "shape_con": (0.9979, 20.71, 12.01, 3.50),
+    None: (0.9979, 20.59, 11.93, 3.42),
+}
+ABLATION_SOURCES = {
+    "layer": "ViDiHand paper, Tab. layer-ablation",
+    "step": "ViDiHand paper, Tab. timestep-ablation",
+    "backbone": "ViDiHand paper, Tab. data-ablation",
+    "decoder": "ViDiHand paper, Tab. decoder-ablation",
+    "loss": "ViDiHand paper, supplementary Tab. loss-ablation-main",
+}
+
+
+def published_ablation(table: str) -> dict:
+    """{row key: {metric: value}} of one of the paper's ablation tables (`ABLATION_SOURCES` names them)."""
+    rows = {
+        "layer": LAYER_ABLATION,
+        "step": STEP_ABLATION,
+        "backbone": BACKBONE_ABLATION,
+        "decoder": DECODER_ABLATION,
+        "loss": LOSS_ABLATION,
+    }[table]
+    return {key: dict(zip(ABLATION_COLUMNS, values)) for key, values in rows.items()}

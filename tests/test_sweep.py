@@ -1,0 +1,177 @@
+"""Concurrent sweeps (pipeline/sweep.py) through the CLI, on a local Ray of 3 CPUs, 1 CPU per job:
+overlapping training, the same results as one job at a time, a failing job failing alone, and a
+kill -9 of the sweep's driver resumed job by job from the checkpoints."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+from helpers import REPO, _cli_env, run_cli
+from safetensors.torch import load_file
+
+from vidihand.training.checkpoint import checkpoint_step, latest_checkpoint
+
+pytestmark = pytest.mark.e2e
+
+TAPS = ("L15_s2", "L8_s2", "L22_s2")
+STEPS = 24
+SMALL = [
+    "dataset.kwargs.num_sequences=4",
+    "dataset.kwargs.frames_per_sequence=9",
+    "dataset.kwargs.width=80",
+    "dataset.kwargs.height=64",
+    "dataset.kwargs.test_fraction=0.25",
+    "dataset.segment.num_frames=9",
+    "dataset.preprocess.height=64",
+    "extract.sampler.num_steps=3",
+    f"extract.taps=[{','.join(TAPS)}]",
+    "decoder.train.batch_size=2",
+    f"decoder.train.steps={STEPS}",
+    "decoder.train.checkpoint_every=2",
+    "decoder.train.log_every=1",
+    "finetune.enabled=false",
+]
+# Each sweep starts its own local Ray of 3 CPUs; every job holds 1 (one Ray Train worker, one
+# predict actor), so all three fit at once.
+SWEEP = ["-m", "ray.address=null", "ray.num_cpus=3", "sweep.poll_s=0.5", f"decoder.tap={','.join(TAPS)}", *SMALL]
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    """Segments and the three taps' features, made once (the sweeps below find them complete)."""
+    root = tmp_path_factory.mktemp("sweep") / "base"
+    for stage in ("decode", "extract"):
+        result = run_cli("run", f"stage={stage}", f"paths.root={root}", *SMALL, timeout=1800)
+        assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-3000:]
+    return root
+
+
+@pytest.fixture(scope="module")
+def concurrent(cache):
+    root = cache.parent / "concurrent"
+    shutil.copytree(cache, root)
+    result = run_cli("run", *SWEEP, f"paths.root={root}", timeout=1800)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    return root
+
+
+def record(root):
+    return json.loads((root / "sweep.json").read_text())
+
+
+def weights(root, tap):
+    return load_file(str(latest_checkpoint(root / "decoders" / tap) / "model.safetensors"))
+
+
+def same_results(a, b):
+    for tap in TAPS:
+        wa, wb = weights(a, tap), weights(b, tap)
+        assert wa.keys() == wb.keys()
+        assert all((wa[k] == wb[k]).all() for k in wa), f"{tap}: the decoders differ"
+        ma = json.loads((a / "evaluation" / tap / "metrics.json").read_text())
+        mb = json.loads((b / "evaluation" / tap / "metrics.json").read_text())
+        assert {k: ma[k] for k in ("facc", "mpjpe_p", "epe_p", "jitter")} == {
+            k: mb[k] for k in ("facc", "mpjpe_p", "epe_p", "jitter")
+        }
+
+
+def test_jobs_train_at_once_and_match_one_at_a_time(cache, concurrent, tmp_path):
+    body = record(concurrent)
+    assert body["state"] == "finished" and body["cluster"]["cpus"] == 3
+    assert [j["state"] for j in body["jobs"]] == ["done"] * 3
+    assert [j["tap"] for j in body["jobs"]] == list(TAPS)
+    intervals = [(j["training"]["started"], j["training"]["ended"]) for j in body["jobs"]]
+    # Every two training runs overlap: the latest start comes before the earliest end.
+    assert max(s for s, _ in intervals) < min(e for _, e in intervals), intervals
+    for tap in TAPS:
+        assert json.loads((concurrent / "decoders" / tap / "result.json").read_text())["steps"] == STEPS
+        assert (concurrent / "model" / tap / "bundle.json").exists()
+    summary = (concurrent / "decoders" / "summary.md").read_text()
+    assert all(f"| {tap} | {STEPS} |" in summary for tap in TAPS)  # rewritten once all jobs ended
+    status = run_cli("status", f"paths.root={concurrent}", f"decoder.tap={TAPS[0]}", *SMALL).stdout
+    assert "sweep (finished" in status and "3/3 done, 0 running, 0 queued, 0 failed" in status
+
+    serial = tmp_path / "serial"
+    shutil.copytree(cache, serial)
+    one_by_one = run_cli("run", *SWEEP, "sweep.max_concurrent=1", f"paths.root={serial}", timeout=2400)
+    assert one_by_one.returncode == 0, one_by_one.stderr[-3000:]
+    runs = sorted((j["started"], j["ended"]) for j in record(serial)["jobs"])
+    assert all(a[1] <= b[0] for a, b in zip(runs, runs[1:])), runs  # one at a time
+    same_results(concurrent, serial)
+
+    rerun = run_cli("run", *SWEEP, f"paths.root={concurrent}", timeout=1200)
+    assert rerun.returncode == 0, rerun.stderr[-3000:]
+    assert "3 job(s) complete already, skipped" in rerun.stdout
+    assert [j["state"] for j in record(concurrent)["jobs"]] == ["skipped"] * 3
+
+
+def test_a_failing_job_fails_alone_and_a_rerun_runs_only_it(cache, tmp_path):
+    root = tmp_path / "faulty"
+    shutil.copytree(cache, root)
+    # Job #1's training process dies after its checkpoint of step 4, as a kill -9 would.
+    failed = run_cli(
+        "run", *SWEEP, f"paths.root={root}", "+faults.crash_at_step=4", "+faults.sweep_jobs=[1]", timeout=1800
+    )
+    assert failed.returncode == 1, failed.stdout[-2000:] + failed.stderr[-3000:]
+    assert f"job #1 (decoder.tap={TAPS[1]}) failed" in failed.stderr
+    states = {j["tap"]: j["state"] for j in record(root)["jobs"]}
+    assert states == {TAPS[0]: "done", TAPS[1]: "failed", TAPS[2]: "done"}
+    assert checkpoint_step(root / "decoders" / TAPS[1]) == 4
+    assert not (root / "decoders" / TAPS[1] / "result.json").exists()
+
+    rerun = run_cli("run", *SWEEP, f"paths.root={root}", timeout=1800)
+    assert rerun.returncode == 0, rerun.stderr[-3000:]
+    jobs = record(root)["jobs"]
+    assert [j["state"] for j in jobs] == ["skipped", "done", "skipped"]
+    assert jobs[1]["start_step"] == 4  # resumed from its own checkpoint
+    assert json.loads((root / "decoders" / TAPS[1] / "result.json").read_text())["steps"] == STEPS
+
+
+def test_killed_driver_resumes_every_job_from_its_checkpoint(cache, concurrent, tmp_path):
+    root = tmp_path / "killed"
+    shutil.copytree(cache, root)
+    driver = subprocess.Popen(
+        [sys.executable, "-m", "pipeline", "run", *SWEEP, f"paths.root={root}"],
+        cwd=REPO,
+        env=_cli_env(None),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    decoders = [root / "decoders" / tap for tap in TAPS]
+    deadline = time.time() + 1500
+    try:
+        # Kill once every job has a checkpoint and none has finished training.
+        while time.time() < deadline and driver.poll() is None:
+            steps = [checkpoint_step(d) if (d / "checkpoints").exists() else 0 for d in decoders]
+            if all(s >= 2 for s in steps):
+                break
+            time.sleep(0.2)
+        assert driver.poll() is None, "the sweep ended before every job had a checkpoint"
+        os.kill(driver.pid, signal.SIGKILL)
+        driver.wait()
+    finally:
+        if driver.poll() is None:
+            driver.kill()
+    at_kill = [checkpoint_step(d) for d in decoders]
+    assert not all((d / "result.json").exists() for d in decoders), "every job had finished before the kill"
+    time.sleep(5)  # the jobs die with the driver (PR_SET_PDEATHSIG); their last checkpoints stay
+    after = [checkpoint_step(d) for d in decoders]
+    time.sleep(3)
+    assert [checkpoint_step(d) for d in decoders] == after, "a job kept training after its driver was killed"
+
+    resumed = run_cli("run", *SWEEP, f"paths.root={root}", timeout=1800)
+    assert resumed.returncode == 0, resumed.stdout[-2000:] + resumed.stderr[-3000:]
+    jobs = record(root)["jobs"]
+    for job, step in zip(jobs, after):
+        assert job["state"] in ("done", "skipped")
+        if job["state"] == "done":
+            assert job["start_step"] == step and step >= at_kill[jobs.index(job)] >= 2
+    same_results(concurrent, root)  # resumed, every decoder is the one an uninterrupted sweep trains
