@@ -6,7 +6,7 @@ timed): once with `sweep.max_concurrent=1` (one job at a time, what Hydra's basi
 and once with no limit (as many as fit). Each sweep's time includes its jobs' start-up,
 training, predict, evaluate and export.
 
-python benchmarks/sweep.py [--cpus 4] [--steps 60]
+python benchmarks/sweep.py [--cpus N (default: this machine's)] [--steps 60]
 """
 
 from __future__ import annotations
@@ -57,7 +57,7 @@ def cli(*args: str) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--cpus", type=int, default=4, help="CPUs of the local Ray both sweeps run on")
+    parser.add_argument("--cpus", type=int, default=os.cpu_count(), help="CPUs of the local Ray both sweeps run on")
     parser.add_argument("--steps", type=int, default=60, help="training steps per decoder")
     args = parser.parse_args()
     work = Path(tempfile.mkdtemp(prefix="vidihand-bench-sweep-"))

@@ -30,6 +30,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import shlex
 import signal
 import socket
@@ -223,7 +224,8 @@ def check_jobs(jobs: list[SweepJob]) -> None:
             "this sweep would have two jobs write one artifact:\n  "
             + "\n  ".join(problems)
             + "\nA decoder folder is per tap and run tree: give each variant its own run tree, e.g. "
-            "paths.root='runs/ablation_${decoder.model.fusion}' (docs/sweeps.md)"
+            "paths.root='runs/ablate_${ablation_name}' with ablation=none,no_fusion,... (the sweep builds their "
+            "shared upstream once; docs/sweeps.md)"
         )
     first_of_root: dict[Path, SweepJob] = {}
     for job in jobs:
@@ -425,7 +427,7 @@ def write_records(jobs: list[SweepJob], sweep_dir: Path, started: float, state: 
     """`sweep.json` in every run tree of the sweep (and in the multirun folder)."""
     counts = {s: sum(j.state == s for j in jobs) for s in ("done", "skipped", "running", "queued", "failed")}
     body = {
-        "state": state,  # running | finished | interrupted
+        "state": state,  # running | finished | interrupted | refused (a job does not fit the cluster)
         "driver": {"host": socket.gethostname(), "pid": os.getpid()},
         "started": started,
         "updated": time.time(),
@@ -477,9 +479,12 @@ class Display:
             up = f"\x1b[{self.shown}F" if self.shown else ""
             self.stream.write(up + "".join(f"\x1b[2K{line}\n" for line in lines))
             self.shown = len(lines)
-        elif text != self.last:
+        else:  # a log: a new block when a job moves, not each time an ETA ticks
+            moved = re.sub(r"ETA \S+", "", text)
+            if moved == self.last:
+                return
             self.stream.write(text + "\n")
-        self.last = text
+            self.last = moved
         self.stream.flush()
 
 
@@ -528,12 +533,13 @@ def run_sweep(entries: list[tuple[list[str], dict]], sweep_dir: Path) -> int:
     state = "interrupted"
     try:
         if not todo:
-            write_records(jobs, sweep_dir, started, "finished", cluster)
+            state = "finished"
             return 0
         cluster.start()
         try:
             check_fits(todo, cluster)
         except PipelineError as exc:
+            state = "refused"
             print(f"error: {exc}", file=sys.stderr)
             return 2
         code = _run_upstream(todo, sweep_dir, cluster)

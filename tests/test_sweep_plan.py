@@ -132,3 +132,22 @@ def test_bad_sweep_settings_are_named(tmp_path):
     jobs = jobs_for(tmp_path, [([], cfg_of(tmp_path, sweep={"max_concurrent": 0, "poll_s": 1.0}))])
     with pytest.raises(PipelineError, match=r"sweep.max_concurrent=0 is out of range"):
         sweep.sweep_settings(jobs)
+
+
+def test_sweeper_params_reach_the_sweep_and_a_colliding_sweep_is_refused_before_any_work(tmp_path):
+    from helpers import run_cli
+
+    # Axes in `hydra.sweeper.params` of a preset expand like command-line ones: two variants of
+    # one tap in one run tree would write one decoder, so the sweep stops before Ray or any stage.
+    presets = tmp_path / "conf" / "preset"
+    presets.mkdir(parents=True)
+    (presets / "fusion.yaml").write_text(
+        "# @package _global_\nhydra:\n  sweeper:\n    params:\n      decoder.model.fusion: true,false\n"
+    )
+    root = tmp_path / "run"
+    refused = run_cli(
+        "run", "-m", "-cd", str(tmp_path / "conf"), "+preset=fusion", f"paths.root={root}", "ray.address=null"
+    )
+    assert refused.returncode == 2, refused.stdout + refused.stderr
+    assert "jobs #0 (decoder.model.fusion=True) and #1 (decoder.model.fusion=False) would both write" in refused.stderr
+    assert not (root / "segments").exists() and not (root / "sweep.json").exists()
