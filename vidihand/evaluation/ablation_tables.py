@@ -283,7 +283,7 @@ def plot_heatmaps(grids: Sequence[dict], path) -> None:
     for ax, grid in zip(axes[0], grids):
         column = grid["column"]
         data = np.array([[np.nan if v is None else v for v in row] for row in grid["values"]], dtype=float)
-        # Darker is better in both panels: FAcc is higher-better, MPJPE-p lower-better.
+        # Brighter is better in both panels: FAcc is higher-better, MPJPE-p lower-better.
         cmap = "viridis" if column in HIGHER_IS_BETTER else "viridis_r"
         image = ax.imshow(data, cmap=cmap, aspect="auto")
         ax.set_xticks(range(len(grid["steps"])), [f"s{s}\nτ={t:.2f}" for s, t in zip(grid["steps"], grid["taus"])])
