@@ -9,6 +9,7 @@ import socket
 import time
 
 import pytest
+from helpers import run_cli
 
 from pipeline import sweep
 from pipeline.errors import PipelineError
@@ -135,8 +136,6 @@ def test_bad_sweep_settings_are_named(tmp_path):
 
 
 def test_sweeper_params_reach_the_sweep_and_a_colliding_sweep_is_refused_before_any_work(tmp_path):
-    from helpers import run_cli
-
     # Axes in `hydra.sweeper.params` of a preset expand like command-line ones: two variants of
     # one tap in one run tree would write one decoder, so the sweep stops before Ray or any stage.
     presets = tmp_path / "conf" / "preset"
