@@ -134,6 +134,14 @@ def test_a_failing_job_fails_alone_and_a_rerun_runs_only_it(cache, tmp_path):
     assert json.loads((root / "decoders" / TAPS[1] / "result.json").read_text())["steps"] == STEPS
 
 
+def step_now(decoder):
+    """The decoder's checkpoint step while it trains (0 before the first, or while one is renamed in)."""
+    try:
+        return checkpoint_step(decoder)
+    except (OSError, ValueError, KeyError):
+        return 0
+
+
 def test_killed_driver_resumes_every_job_from_its_checkpoint(cache, concurrent, tmp_path):
     root = tmp_path / "killed"
     shutil.copytree(cache, root)
@@ -150,7 +158,7 @@ def test_killed_driver_resumes_every_job_from_its_checkpoint(cache, concurrent, 
     try:
         # Kill once every job has a checkpoint and none has finished training.
         while time.time() < deadline and driver.poll() is None:
-            steps = [checkpoint_step(d) if (d / "checkpoints").exists() else 0 for d in decoders]
+            steps = [step_now(d) for d in decoders]
             if all(s >= 2 for s in steps):
                 break
             time.sleep(0.2)
