@@ -2,8 +2,8 @@
 # Tab. "Decoder-component ablation" (README / docs/reproducing.md): each row removes one component of
 # the full decoder, same features (L15_s34 of the main run's Stage-1b backbone), same protocol as the
 # other ablations: decoder trained on ARCTIC alone, scored on the ARCTIC test split. One sweep, one
-# job per row (conf/ablation/decoder/*.yaml); a decoder folder holds one configuration, so each row
-# has its own run tree (which extracts ARCTIC's L15_s34 features again), the full row ablation_layer's:
+# job per row (conf/ablation/*.yaml, `none` the full design); a decoder folder holds one configuration, so each row
+# has its own run tree (the sweep builds their shared upstream once and links it into the others):
 #   python -m pipeline run -m experiment=ablation_decoder paths.datasets.arctic=/data/arctic \
 #       hand_model.path=/models/mano backbone.path=/models/Wan2.1-VACE-1.3B-diffusers
 defaults:
@@ -14,7 +14,7 @@ defaults:
   - override /ray: cluster
 
 paths:
-  root: runs/ablation_arctic
+  root: runs/ablation_arctic_${ablation_name}   # a run tree per row (a decoder folder holds one configuration); the sweep links their shared upstream
 finetune:
   enabled: false                      # the backbone is the main run's Stage 1b, not trained again here
 extract:
@@ -40,4 +40,4 @@ evaluate:
 hydra:
   sweeper:
     params:
-      +ablation/decoder: full,no_ray_pe,no_heatmap_branch,no_fusion,no_mixed_projection
+      ablation: none,no_ray_pe,no_heatmap_branch,no_fusion,no_mixed_projection

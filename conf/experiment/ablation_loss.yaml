@@ -2,8 +2,8 @@
 # Tab. "Loss-term ablation on ARCTIC" (supplementary; README / docs/reproducing.md): each row drops
 # one loss term of the full objective (term names: docs/paper_map.md §3), same features and protocol
 # as the other ablations: decoder trained on ARCTIC alone, scored on the ARCTIC test split. One
-# sweep, one job per row (conf/ablation/loss/*.yaml), each row in its own run tree, the full row
-# ablation_layer's:
+# sweep, one job per row (conf/ablation/*.yaml, `none` the full design), each row in its own run tree
+# (the sweep builds their shared upstream once and links it into the others):
 #   python -m pipeline run -m experiment=ablation_loss paths.datasets.arctic=/data/arctic \
 #       hand_model.path=/models/mano backbone.path=/models/Wan2.1-VACE-1.3B-diffusers
 defaults:
@@ -14,7 +14,7 @@ defaults:
   - override /ray: cluster
 
 paths:
-  root: runs/ablation_arctic
+  root: runs/ablation_arctic_${ablation_name}   # a run tree per row (a decoder folder holds one configuration); the sweep links their shared upstream
 finetune:
   enabled: false                      # the backbone is the main run's Stage 1b, not trained again here
 extract:
@@ -40,4 +40,4 @@ evaluate:
 hydra:
   sweeper:
     params:
-      +ablation/loss: full,no_geodesic,no_joints3d,no_reproj,no_acc,no_shape_con
+      ablation: none,no_geodesic,no_joints3d,no_reproj,no_acc,no_shape_con3d,no_reproj,no_acc,no_shape_con
