@@ -3,6 +3,7 @@ early exit, multi-tap passes, deterministic noise, local folders, VACE checkpoin
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import os
@@ -322,6 +323,29 @@ def test_local_folder_round_trip_and_missing_parts(backbone, tmp_path, frames, p
     assert "vae/diffusion_pytorch_model.safetensors" in message and "transformer/config.json" in message
     with pytest.raises(FileNotFoundError, match="text_encoder/ \\(the whole folder\\)"):
         check_local_folder(folder, components=("text_encoder",))
+
+
+def test_bf16_folder_loads_straight_into_the_backbone_precision(backbone, tmp_path):
+    """The real folder stores bfloat16. Loading it for precision=bf16 goes straight to bfloat16 (norms
+    and modulation float32) with the very tensors of the old path (load as float32, then cast), so a
+    real-size load never holds the model in both precisions; precision=fp32 gets float32 throughout."""
+    from vidihand.backbone.models import load_folder_models
+
+    folder = tmp_path / "wan_vace_bf16"
+    stored = copy.deepcopy(backbone.transformer).to(torch.bfloat16)
+    WanVACEPipeline(
+        tokenizer=None, text_encoder=None, vae=backbone.vae, scheduler=make_scheduler(50, 5.0), transformer=stored
+    ).save_pretrained(folder)
+
+    direct = Backbone.from_folder(folder, precision="bf16")
+    dtypes = {name: p.dtype for name, p in direct.transformer.named_parameters()}
+    assert dtypes["blocks.0.ffn.net.0.proj.weight"] == dtypes["vace_blocks.0.attn1.to_q.weight"] == torch.bfloat16
+    assert dtypes["scale_shift_table"] == dtypes["blocks.0.norm2.weight"] == torch.float32
+    assert dtypes["condition_embedder.time_embedder.linear_1.weight"] == torch.float32
+    transformer, vae = load_folder_models(folder, dtype=torch.float32)  # the old path: float32, then cast
+    assert all(p.dtype == torch.float32 for p in transformer.parameters())
+    assert direct.weights_hash() == Backbone(transformer, vae, precision="bf16").weights_hash()
+    assert all(p.dtype == torch.float32 for p in Backbone.from_folder(folder).transformer.parameters())
 
 
 def test_sharded_index_lists_missing_shards(tmp_path):

@@ -100,7 +100,9 @@ class Backbone:
     @classmethod
     def from_folder(cls, folder: str | Path, *, device="cpu", precision="fp32") -> Backbone:
         """A local diffusers-format Wan2.1-VACE folder (FileNotFoundError listing what is missing)."""
-        transformer, vae = load_folder_models(folder)
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
+        transformer, vae = load_folder_models(folder, dtype=PRECISIONS[precision])
         # The folder's location is not part of the identity (artifacts must survive being moved): the weights hash is.
         return cls(transformer, vae, device=device, precision=precision, source={"source": "folder"})
 

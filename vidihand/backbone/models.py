@@ -28,17 +28,24 @@ def build_tiny_models(transformer_config: Mapping, vae_config: Mapping, seed: in
     return transformer, vae
 
 
-def load_folder_models(folder: str | Path):
-    """Transformer and VAE from a local diffusers folder (float32, CPU, eval), never touching the network."""
+def load_folder_models(folder: str | Path, dtype: torch.dtype = torch.float32):
+    """Transformer and VAE from a local diffusers folder (CPU, eval), never touching the network.
+
+    The transformer is loaded straight into ``dtype`` (bfloat16 keeps ``_keep_in_fp32_modules`` in float32,
+    as ``cast_transformer`` does), so a bfloat16 folder is never held in two precisions at once: at real
+    size that would be 4.3 GB of bfloat16 plus 8.6 GB of float32. The VAE is always float32.
+    """
     folder = check_local_folder(folder, components=("transformer", "vae"))
     try:
         import accelerate  # noqa: F401  (diffusers 0.43 refuses to load this model class without it)
     except ImportError:
         raise ImportError("loading WanVACETransformer3DModel from a folder needs the `accelerate` package") from None
     common = {"local_files_only": True, "use_safetensors": True}
-    transformer = WanVACETransformer3DModel.from_pretrained(str(folder), subfolder="transformer", **common)
-    vae = AutoencoderKLWan.from_pretrained(str(folder), subfolder="vae", **common)
-    return transformer.float().eval(), vae.float().eval()
+    transformer = WanVACETransformer3DModel.from_pretrained(
+        str(folder), subfolder="transformer", torch_dtype=dtype, **common
+    )
+    vae = AutoencoderKLWan.from_pretrained(str(folder), subfolder="vae", torch_dtype=torch.float32, **common)
+    return transformer.eval(), vae.eval()
 
 
 def cast_transformer(transformer: torch.nn.Module, dtype: torch.dtype) -> torch.nn.Module:
