@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed
 LOCK   := requirements/lock.txt
 TORCH  := requirements/torch.txt
 
-.PHONY: setup lock demo demo-picture test test-fast test-e2e test-durations lint format bench clean
+.PHONY: setup lock demo demo-picture test test-fast test-e2e check-real-size test-durations lint format bench clean
 
 setup: $(STAMP)
 
@@ -77,6 +77,14 @@ test: setup
 # object store, the real-size model). Not in the inner loop; CI runs them after make test.
 test-e2e: setup
 	$(PY) -m pytest -q $(XDIST) -m e2e
+
+# The real Wan2.1-VACE-1.3B architecture (random weights) through the CLI on the CPU: extract at
+# L15_s34 and a VACE layer, a bundle, infer (tests/real_size/check.py). The 4.6 GB model folder is
+# written once under .cache/real_size/ (ignored by git) and reused. Add REAL_SIZE_ARGS=--finetune
+# for one real-size fine-tune step (float32 on the CPU: about 17 GiB).
+REAL_SIZE_ARGS ?=
+check-real-size: setup
+	$(PY) tests/real_size/check.py $(REAL_SIZE_ARGS)
 
 # The edit-test loop: unit tests only (no CLI subprocess, no Ray, no training loop).
 test-fast: setup

@@ -166,7 +166,7 @@ def pipeline_hook(backbone, frames, prompt, sampler, taps) -> dict:
     }
 
 
-def finetune_step(device, tiny: bool, frames_shape, seed: int) -> dict:
+def finetune_step(device, tiny: bool, frames_shape, seed: int, precision: str) -> dict:
     """Float32 master weights (a fresh model: the extraction one is bf16 and frozen), bf16 autocast,
     checkpointing, AdamW on the VACE branch only, batch 1 at the segment's latent grid."""
     from vidihand.finetune.loop import trainable_vace_parameters
@@ -186,11 +186,12 @@ def finetune_step(device, tiny: bool, frames_shape, seed: int) -> dict:
     sigmas = torch.tensor([0.5], device=device)
     noise = torch.randn(latent, generator=generator).to(device)
     weights = loss_weights(sigmas.cpu()).to(device)
+    autocast = torch.bfloat16 if precision == "bf16" else None
     del backbone  # keep only the transformer (and drop the VAE)
 
     def step():
         optimizer.zero_grad(set_to_none=True)
-        loss = flow_matching_loss(transformer, x0, context, text, sigmas, noise, weights, torch.bfloat16)
+        loss = flow_matching_loss(transformer, x0, context, text, sigmas, noise, weights, autocast)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, 1.0)
         optimizer.step()
@@ -204,7 +205,7 @@ def finetune_step(device, tiny: bool, frames_shape, seed: int) -> dict:
         "loss": loss,
         "trainable_parameters": sum(p.numel() for p in params),
         "latent_shape": list(latent),
-        "precision": "bf16 autocast, float32 master weights",
+        "precision": f"{'bf16 autocast' if autocast else 'float32'}, float32 master weights",
         "gradient_checkpointing": True,
     }
     return result  # the float32 copy, its gradients and AdamW state are freed with this frame
@@ -342,6 +343,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description="real-size Wan2.1-VACE-1.3B numbers on one GPU, as one JSON")
     parser.add_argument("--tiny", action="store_true", help="tiny configs, a small clip, on the CPU (dry run)")
     parser.add_argument("--device", default=None, help="default: cuda (tiny: cpu)")
+    parser.add_argument(
+        "--precision",
+        default=None,
+        choices=["bf16", "fp32"],
+        help="default bf16 on CUDA, fp32 on the CPU (a CPU without AVX512-BF16 runs bf16 matmuls ~10x slower)",
+    )
     parser.add_argument("--frames", type=int, default=None, help="default 81 (tiny: 17)")
     parser.add_argument("--height", type=int, default=None, help="default 480 (tiny: 64)")
     parser.add_argument("--width", type=int, default=None, help="default 672 (tiny: 80)")
@@ -372,7 +379,9 @@ def main() -> None:
     }
     report["segment"] = {"frames": num_frames, "height": height, "width": width}
 
-    t_build, backbone = timed(device, lambda: build(device, args.tiny, "bf16", args.seed))
+    precision = args.precision or ("bf16" if device.type == "cuda" else "fp32")
+    report["precision"] = precision
+    t_build, backbone = timed(device, lambda: build(device, args.tiny, precision, args.seed))
     report["build_seconds"] = round(t_build, 2)
     report["parameters"] = sum(p.numel() for p in backbone.transformer.parameters())
     frames = random_frames(num_frames, height, width, args.seed)
@@ -393,7 +402,9 @@ def main() -> None:
             "pipeline_hook": lambda: pipeline_hook(backbone, frames, prompt, sampler, FOUR_TAPS),
             "infer": lambda: infer(backbone, prompt, sampler, frames, args.tiny, work),
             "decoder_step": lambda: decoder_step(device, args.tiny, batch, feature_grid, backbone.hidden_size, work),
-            "finetune_step": lambda: finetune_step(device, args.tiny, (num_frames, height, width), args.seed),
+            "finetune_step": lambda: finetune_step(
+                device, args.tiny, (num_frames, height, width), args.seed, precision
+            ),
         }
         for name, fn in todo.items():
             if name in args.skip:
