@@ -11,10 +11,11 @@ width 4096), on one 9-frame 64x64 clip, small enough for a 2-core machine:
   decode, render, encode   the synthetic dataset at 64x64 (one sequence of 9 frames)
   finetune                 one step of finetune=paper's joint phase (VACE branch only, gradient
                            checkpointing on, batch 1), on that sequence's skeleton overlays
-  extract                  backbone=wan2_1_vace_1_3b at L15_s34 and L14_s34 (a VACE layer): 35
-                           transformer calls of the 50-step schedule, the last stopped after block 15
-  train_decoder, export    a tiny decoder on the 1536-channel features, one step: the bundle
-  infer                    that bundle on a 9-frame video
+  extract                  backbone=wan2_1_vace_1_3b at L15_s34 and L14_s34 (a VACE layer), and
+                           L15_s2, in one pass: 35 transformer calls of the 50-step schedule, the
+                           last stopped after block 15
+  train_decoder, export    a tiny decoder on L15_s2's 1536-channel features, one step: the bundle
+  infer                    that bundle on a 9-frame video (3 transformer calls: the bundle's step)
 
 and asserts on what each wrote: features [1536, 3, 4, 4] per tap and finite, a VACE-branch
 checkpoint of 0.73 B parameters whose tensors differ from the folder's, the bundle naming the
@@ -56,14 +57,22 @@ PARAMETERS, VACE_PARAMETERS = 2_153_972_032, 734_975_232
 FINETUNE_BYTES = 4 * PARAMETERS + 4 * VACE_PARAMETERS + 8 * VACE_PARAMETERS
 
 
+# The bundle's tap: infer samples up to its step for every window, so an early one keeps `infer` at
+# 3 transformer calls; it is captured in the same pass as the deep taps.
+BUNDLE_TAP = "L15_s2"
+
+
 def taps(step: int) -> tuple[str, str]:
     """Block 15 (no hint) and block 14 (a VACE layer: its hint is added) at one sampling step."""
     return f"L15_s{step}", f"L14_s{step}"
 
 
+def extract_taps(step: int) -> list[str]:
+    return sorted({*taps(step), BUNDLE_TAP})
+
+
 def overrides(root: Path, folder: Path, step: int, finetune: bool) -> list[str]:
     """The CLI's arguments shared by every stage (one run tree, one config)."""
-    tap, vace_tap = taps(step)
     tuning = [
         # One fine-tune step of the paper's joint phase on that sequence.
         "finetune=paper",
@@ -93,10 +102,10 @@ def overrides(root: Path, folder: Path, step: int, finetune: bool) -> list[str]:
         f"dataset.preprocess.height={SIZE}",
         *(tuning if finetune else ["finetune.enabled=false"]),
         # Both taps in one pass; one actor (each holds the whole model).
-        f"extract.taps=[{tap},{vace_tap}]",
+        f"extract.taps=[{','.join(extract_taps(step))}]",
         "extract.num_actors=1",
         "encode.num_actors=1",
-        f"decoder.tap={tap}",
+        f"decoder.tap={BUNDLE_TAP}",
         "decoder.train.batch_size=1",
         "decoder.train.steps=1",
         "decoder.train.checkpoint_every=1",
@@ -186,16 +195,15 @@ def check_features(root: Path, step: int) -> dict:
     grids = list(store.group_keys())
     assert len(grids) == 1, f"one clip size, one grid; found {grids}"
     group = store[grids[0]]
-    dtype = json.loads((root / "features" / "artifact.json").read_text()).get("provenance_inputs", {})
-    cache_dtype = (dtype.get("extract") or {}).get("dtype", "float16") if isinstance(dtype, dict) else "float16"
     shapes, values = {}, {}
     latent_frames, patches = (FRAMES - 1) // 4 + 1, SIZE // 16
     tap_names = taps(step)
-    for tap in tap_names:
+    for tap in extract_taps(step):
         array = group[tap][:]
         shapes[tap] = list(array.shape)
         expected = [1, HIDDEN, latent_frames, patches, patches]
         assert list(array.shape) == expected, f"{tap}: shape {list(array.shape)}, expected {expected}"
+        cache_dtype = "bfloat16" if array.dtype == np.uint16 else str(array.dtype)  # bf16 is stored as its bits
         values[tap] = from_cache_array(array, cache_dtype).float()
         assert bool(values[tap].isfinite().all()), f"{tap}: non-finite activations"
         assert float(values[tap].std()) > 0, f"{tap}: constant activations"
@@ -281,8 +289,8 @@ def main() -> None:
     print(json.dumps({"stage": "folder", "seconds": round(time.perf_counter() - t0, 1), "bytes": folder_bytes(folder)}))
     root = (args.root or Path(tempfile.mkdtemp(prefix="vidihand-real-size-"))).resolve()
     common = overrides(root / "run", folder, args.step, args.finetune)
-    tap = taps(args.step)[0]
-    stages, report = [], {"folder": str(folder), "taps": list(taps(args.step)), "finetune": args.finetune}
+    tap = BUNDLE_TAP
+    stages, report = [], {"folder": str(folder), "taps": extract_taps(args.step), "finetune": args.finetune}
     try:
         stages.append(run_stage("decode", common))
         if args.finetune:
