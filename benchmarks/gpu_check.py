@@ -354,6 +354,7 @@ def main() -> None:
     parser.add_argument("--width", type=int, default=None, help="default 672 (tiny: 80)")
     parser.add_argument("--decoder-batch", type=int, default=None, help="default 16 (tiny: 2)")
     parser.add_argument("--skip", nargs="*", default=[], help="sections to leave out")
+    parser.add_argument("--threads", type=int, default=1, help="CPU threads (a shared CPU stalls on more)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--output", type=Path, default=None, help="also write the JSON here")
     args = parser.parse_args()
@@ -362,9 +363,7 @@ def main() -> None:
     if device.type == "cuda" and not torch.cuda.is_available():
         print(json.dumps({"skipped": "no CUDA device; run on a GPU machine, or --tiny for the CPU dry run"}))
         return
-    if device.type == "cuda":
-        torch.backends.cuda.matmul.allow_tf32 = True  # the float32 VAE encode; the transformer runs in bf16
-        torch.backends.cudnn.allow_tf32 = True
+    torch.set_num_threads(args.threads)  # the CPU side: video decode, preprocessing, the dry run's compute
     from vidihand.backbone import SamplerSettings, tiny_prompt_embeds
 
     num_frames = args.frames or (17 if args.tiny else 81)
