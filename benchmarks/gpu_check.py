@@ -308,6 +308,7 @@ def infer(backbone, prompt, sampler, frames, tiny: bool, work: Path) -> dict:
         "score_threshold": 0.5,
         "overlay": False,  # the overlay video is CPU drawing and encoding, not the model's throughput
         "keep_features": False,
+        "looking": {"count": 0, "frames": [], "cell_height": 240, "recording": False},  # no panels either
     }
     seconds, _ = timed(backbone.device, lambda: infer_item(context, payload))
     summary = json.loads((work / "infer" / "clip" / "summary.json").read_text())
@@ -412,6 +413,8 @@ def main() -> None:
                 backbone = None
                 synchronize(device)
             section(report, name, device, fn)
+            if args.output:  # what is done so far survives a run cut off by the machine's time limit
+                args.output.write_text(json.dumps(report, indent=1) + "\n")
 
     one, four = report.get("extraction", {}), report.get("multi_tap", {})
     hooked, inferred = report.get("pipeline_hook", {}), report.get("infer", {})
