@@ -24,11 +24,11 @@ defaults:
   - sweep: default             # multirun sweeps: sweep.max_concurrent (docs/sweeps.md)
   - report: default            # python -m pipeline report: the ablation tables
   - ablation: none             # one decoder component or loss term removed (conf/ablation/)
-  - override hydra/launcher: vidihand   # -m jobs run concurrently (hydra_plugins/vidihand_launcher)
   - _self_
   # A complete recipe on top of everything above (conf/experiment/*.yaml, docs/reproducing.md):
   # experiment=vidihand_paper (the paper's main result), experiment=ablation_layer, … , experiment=demo.
   - experiment: null
+  - override hydra/launcher: vidihand   # -m jobs run concurrently (hydra_plugins/vidihand_launcher); Hydra wants overrides last
 
 stage: all                     # which stage to run: all (DAG order) or one name
 force: false                   # true: rebuild artifacts whose provenance differs (deletes them)
