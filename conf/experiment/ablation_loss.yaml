@@ -40,4 +40,4 @@ evaluate:
 hydra:
   sweeper:
     params:
-      ablation: none,no_geodesic,no_joints3d,no_reproj,no_acc,no_shape_con3d,no_reproj,no_acc,no_shape_con
+      ablation: none,no_geodesic,no_joints3d,no_reproj,no_acc,no_shape_con
