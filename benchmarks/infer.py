@@ -153,6 +153,7 @@ def main() -> None:
         "score_threshold": 0.5,
         "overlay": True,
         "keep_features": False,
+        "looking": {"count": 0, "frames": [], "cell_height": 240, "recording": False},  # panels are not timed here
     }
     streamed, cached_runs, extracts = [], [], []
     for _ in range(args.repeats):
