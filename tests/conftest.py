@@ -68,3 +68,25 @@ def pytest_collection_modifyitems(config, items):
 def pytest_sessionfinish(session, exitstatus):
     shutdown_forkserver()
     shutdown_shared_ray()
+
+
+# --------------------------------------------------------------------------- the loopback S3 server
+
+
+@pytest.fixture(scope="session")
+def s3_server():
+    """moto's S3 server on 127.0.0.1 (tests/s3server.py), started by the first test that asks
+    for it and stopped at the end of the session."""
+    from s3server import start_server
+
+    server = start_server()
+    yield server
+    server.stop()
+
+
+@pytest.fixture
+def s3_bucket(s3_server, monkeypatch):
+    """A fresh bucket, with the standard environment variables pointing at the server."""
+    for key, value in s3_server.env().items():
+        monkeypatch.setenv(key, value)
+    return s3_server.new_bucket()

@@ -1,0 +1,621 @@
+"""One storage layer for artifact bytes: a local folder, or a bucket of an object store.
+
+An artifact root is either a plain path (`/data/vidihand/arctic`, the default, written exactly as
+before) or a URL of an object store: `s3://bucket/prefix`, `gs://bucket/prefix`,
+`az://container/prefix`. `open_storage(root)` returns a `Storage` for it; every key is a
+'/'-separated path relative to that root, so an artifact tree names its files the same way on a
+disk and in a bucket (provenance and records hold keys, never absolute locations).
+
+The operations are the ones an artifact needs without rename or fsync:
+
+- `read`, `read_range`, `stat`, `list`, `delete`;
+- `put` / `put_file`: the object becomes visible whole or not at all (one PUT, or a completed
+  multipart upload, to its final key; on disk a temporary file fsynced and renamed into place);
+- `create`: create-if-absent (`ObjectExists` when the key is taken);
+- `swap`: compare-and-swap against the `Stamp` the caller read (`VersionMismatch` otherwise).
+
+A `Stamp` is (size, version): the version is the ETag (or the version id, where the store
+keeps versions) on an object store and `st_mtime_ns` on disk. On disk every write through this
+layer moves the file's mtime strictly forward, so a compare-and-swap never mistakes a newer file
+written within one clock tick for the one the caller read.
+
+Library: obstore (the Python binding of the Rust `object_store` crate). It speaks S3, GCS and
+Azure behind one API, has the conditional puts this layer needs (`mode="create"` is
+If-None-Match, an `UpdateVersion` is If-Match on the ETag), multipart uploads that are never
+visible until completed, bounded retries with backoff, and reads credentials and the endpoint
+from the standard environment variables (`AWS_ACCESS_KEY_ID`, `AWS_ENDPOINT_URL`,
+`AWS_ALLOW_HTTP`, `GOOGLE_APPLICATION_CREDENTIALS`, `AZURE_STORAGE_ACCOUNT_NAME`, ...); zarr's
+own `zarr.storage.ObjectStore` wraps the same object, so a zarr array on the store shares the
+connection. `StorageOptions` overrides the environment; its values never leave this module
+(`repr` and every message name only the URL).
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import threading
+import uuid
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from datetime import timedelta
+from pathlib import Path
+from typing import Any
+
+OBJECT_SCHEMES = ("s3", "gs", "az")  # the URL schemes `open_storage` takes to an object store
+_SCHEME_ALIASES = {"gcs": "gs", "abfs": "az", "azure": "az"}
+
+
+# --------------------------------------------------------------------------- errors
+
+
+class StorageError(RuntimeError):
+    """A storage operation that failed; the message names the object (URL) and what to do."""
+
+
+class MissingObject(StorageError, FileNotFoundError):
+    pass
+
+
+class ObjectExists(StorageError, FileExistsError):
+    """`create` found the key taken."""
+
+
+class VersionMismatch(StorageError):
+    """`swap` found another version than the one the caller read."""
+
+
+class MissingBucket(StorageError):
+    pass
+
+
+class AccessDenied(StorageError, PermissionError):
+    pass
+
+
+class Unreachable(StorageError, ConnectionError):
+    """The endpoint did not answer within the retry budget (bounded retries with backoff)."""
+
+
+# --------------------------------------------------------------------------- stamps and options
+
+
+@dataclass(frozen=True)
+class Stamp:
+    """What identifies one version of an object: its size and its version string (ETag or
+    version id on an object store, `st_mtime_ns` on disk)."""
+
+    size: int
+    version: str
+
+
+@dataclass(frozen=True)
+class StorageOptions:
+    """Explicit settings that override the environment (`paths.storage` in the config).
+
+    `config` takes the store's own keys (obstore's S3Config / GCSConfig / AzureConfig: e.g.
+    `endpoint`, `region`, `access_key_id`), `allow_http` permits a plain-http endpoint. Retries:
+    at most `max_retries` per request, with exponential backoff, and never longer than
+    `retry_timeout_s` in all; then the request fails with `Unreachable`.
+    """
+
+    config: dict = field(default_factory=dict)
+    allow_http: bool | None = None
+    max_retries: int = 4
+    retry_timeout_s: float = 30.0
+    connect_timeout_s: float = 5.0
+
+    @classmethod
+    def from_mapping(cls, values: dict | None) -> StorageOptions:
+        values = dict(values or {})
+        known = {"config", "allow_http", "max_retries", "retry_timeout_s", "connect_timeout_s"}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise StorageError(f"paths.storage: unknown option(s) {unknown}; known: {sorted(known)}")
+        return cls(
+            config={str(k): str(v) for k, v in dict(values.get("config") or {}).items() if v is not None},
+            allow_http=values.get("allow_http"),
+            max_retries=int(values.get("max_retries", 4)),
+            retry_timeout_s=float(values.get("retry_timeout_s", 30.0)),
+            connect_timeout_s=float(values.get("connect_timeout_s", 5.0)),
+        )
+
+    def __repr__(self) -> str:  # never the configured values: they may hold a secret
+        return f"StorageOptions(keys={sorted(self.config)}, allow_http={self.allow_http})"
+
+
+def scheme_of(root: str | os.PathLike) -> str | None:
+    """'s3', 'gs' or 'az' for an object-store URL, None for a local path."""
+    text = os.fspath(root)
+    if "://" not in text:
+        return None
+    scheme = text.split("://", 1)[0].lower()
+    scheme = _SCHEME_ALIASES.get(scheme, scheme)
+    if scheme == "file":
+        return None
+    if scheme not in OBJECT_SCHEMES:
+        raise StorageError(
+            f"{text}: unsupported storage scheme {scheme!r}; use a local path or one of "
+            + ", ".join(f"{s}://bucket/prefix" for s in OBJECT_SCHEMES)
+        )
+    return scheme
+
+
+def is_object_url(root: str | os.PathLike) -> bool:
+    return scheme_of(root) is not None
+
+
+def join_key(*parts: str) -> str:
+    """Join key parts with '/', dropping empty ones and stray slashes."""
+    return "/".join(p.strip("/") for p in parts if p and p.strip("/"))
+
+
+def open_storage(root: str | os.PathLike, options: StorageOptions | dict | None = None) -> Storage:
+    """The `Storage` of an artifact root: a local folder or an object-store prefix."""
+    if not isinstance(options, StorageOptions):
+        options = StorageOptions.from_mapping(options)
+    if scheme_of(root) is None:
+        text = os.fspath(root)
+        return LocalStorage(Path(text[len("file://") :] if text.startswith("file://") else text))
+    return ObjectStorage(os.fspath(root), options)
+
+
+# --------------------------------------------------------------------------- the interface
+
+
+class Storage:
+    """The operations on one root; keys are relative, '/'-separated."""
+
+    url: str
+
+    def describe(self, key: str = "") -> str:
+        """The object's location for messages: `root/key` (never a credential)."""
+        return f"{self.url.rstrip('/')}/{key}" if key else self.url
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.url!r})"
+
+    def read(self, key: str) -> bytes:
+        raise NotImplementedError
+
+    def read_stamped(self, key: str) -> tuple[bytes, Stamp]:
+        """The bytes and the stamp of the same version (one request on an object store)."""
+        raise NotImplementedError
+
+    def read_range(self, key: str, start: int, length: int) -> bytes:
+        raise NotImplementedError
+
+    def stat(self, key: str) -> Stamp | None:
+        raise NotImplementedError
+
+    def exists(self, key: str) -> bool:
+        return self.stat(key) is not None
+
+    def modified(self, key: str) -> float | None:
+        """When the object was last written (UNIX seconds, the store's clock), None when absent."""
+        raise NotImplementedError
+
+    def put(self, key: str, data: bytes) -> Stamp:
+        raise NotImplementedError
+
+    def put_file(self, key: str, local: Path) -> Stamp:
+        """Upload a file staged on local scratch to `key`, visible whole or not at all."""
+        raise NotImplementedError
+
+    def create(self, key: str, data: bytes) -> Stamp:
+        raise NotImplementedError
+
+    def swap(self, key: str, data: bytes, expected: Stamp) -> Stamp:
+        raise NotImplementedError
+
+    def list(self, prefix: str = "") -> dict[str, Stamp]:
+        """{key: stamp} of every object under `prefix` (recursively)."""
+        raise NotImplementedError
+
+    def delete(self, key: str) -> None:
+        """Remove `key`; a missing key is not an error."""
+        raise NotImplementedError
+
+    def local_path(self, key: str = "") -> Path | None:
+        """The file behind `key` on a local root (zarr, pyarrow and preadv read it in place);
+        None on an object store."""
+        return None
+
+    def zarr_store(self, key: str = "", read_only: bool = False):
+        """A zarr v3 store rooted at `key`."""
+        raise NotImplementedError
+
+
+# --------------------------------------------------------------------------- local folder
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:  # some file systems do not fsync directories
+        pass
+    finally:
+        os.close(fd)
+
+
+class LocalStorage(Storage):
+    """A folder on a POSIX file system: today's layout and bytes, durable by fsync and rename."""
+
+    def __init__(self, root: Path):
+        self.root = Path(root)
+        self.url = str(self.root)
+        self._guards = threading.Lock()
+
+    def describe(self, key: str = "") -> str:
+        return str(self.root / key) if key else str(self.root)
+
+    def path(self, key: str) -> Path:
+        return self.root / key if key else self.root
+
+    def local_path(self, key: str = "") -> Path | None:
+        return self.path(key)
+
+    @staticmethod
+    def _stamp(st: os.stat_result) -> Stamp:
+        return Stamp(int(st.st_size), str(int(st.st_mtime_ns)))
+
+    def read(self, key: str) -> bytes:
+        try:
+            return self.path(key).read_bytes()
+        except FileNotFoundError:
+            raise MissingObject(f"{self.describe(key)}: not found") from None
+
+    def read_stamped(self, key: str) -> tuple[bytes, Stamp]:
+        try:
+            with open(self.path(key), "rb") as fh:
+                return fh.read(), self._stamp(os.fstat(fh.fileno()))
+        except FileNotFoundError:
+            raise MissingObject(f"{self.describe(key)}: not found") from None
+
+    def read_range(self, key: str, start: int, length: int) -> bytes:
+        try:
+            fd = os.open(self.path(key), os.O_RDONLY)
+        except FileNotFoundError:
+            raise MissingObject(f"{self.describe(key)}: not found") from None
+        try:
+            return os.pread(fd, length, start)
+        finally:
+            os.close(fd)
+
+    def stat(self, key: str) -> Stamp | None:
+        try:
+            return self._stamp(os.stat(self.path(key)))
+        except FileNotFoundError:
+            return None
+
+    def modified(self, key: str) -> float | None:
+        try:
+            return os.stat(self.path(key)).st_mtime
+        except FileNotFoundError:
+            return None
+
+    def _staged(self, key: str, data: bytes | None = None, source: Path | None = None) -> Path:
+        """A temporary file beside `key` holding the new bytes, fsynced, its mtime after the
+        current file's (see the module doc), not yet visible under `key`."""
+        path = self.path(key)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp{os.getpid()}.{threading.get_ident()}.{uuid.uuid4().hex[:8]}")
+        with open(tmp, "wb") as fh:
+            if source is None:
+                fh.write(data)
+            else:
+                with open(source, "rb") as src:
+                    while block := src.read(1 << 22):
+                        fh.write(block)
+            fh.flush()
+            os.fsync(fh.fileno())
+        try:
+            before = os.stat(path).st_mtime_ns
+        except FileNotFoundError:
+            before = None
+        if before is not None and os.stat(tmp).st_mtime_ns <= before:
+            os.utime(tmp, ns=(before + 1, before + 1))
+        return tmp
+
+    def put(self, key: str, data: bytes) -> Stamp:
+        tmp = self._staged(key, data)
+        os.replace(tmp, self.path(key))
+        _fsync_dir(self.path(key).parent)
+        return self._stamp(os.stat(self.path(key)))
+
+    def put_file(self, key: str, local: Path) -> Stamp:
+        local = Path(local)
+        target = self.path(key)
+        if local.parent.resolve() == target.parent.resolve() or _same_device(local, target.parent):
+            target.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(local, target)  # staged on the same file system: a rename, no copy
+        else:
+            os.replace(self._staged(key, source=local), target)
+        _fsync_dir(target.parent)
+        return self._stamp(os.stat(target))
+
+    def create(self, key: str, data: bytes) -> Stamp:
+        tmp = self._staged(key, data)
+        try:
+            os.link(tmp, self.path(key))  # fails when the name exists: create-if-absent
+        except FileExistsError:
+            raise ObjectExists(f"{self.describe(key)}: already exists") from None
+        finally:
+            tmp.unlink(missing_ok=True)
+        _fsync_dir(self.path(key).parent)
+        return self._stamp(os.stat(self.path(key)))
+
+    def _guard(self, key: str):
+        import fcntl  # POSIX only, like the rest of the pipeline
+
+        path = self.path(key)
+        guard_path = path.with_name(f".{path.name}.guard")
+
+        class _Guard:
+            def __enter__(guard):
+                path.parent.mkdir(parents=True, exist_ok=True)
+                guard.fd = os.open(guard_path, os.O_CREAT | os.O_RDWR, 0o644)
+                fcntl.flock(guard.fd, fcntl.LOCK_EX)
+
+            def __exit__(guard, *exc):
+                fcntl.flock(guard.fd, fcntl.LOCK_UN)
+                os.close(guard.fd)
+
+        return _Guard()
+
+    def swap(self, key: str, data: bytes, expected: Stamp) -> Stamp:
+        with self._guard(key):  # every swap of this key decides under one flock
+            now = self.stat(key)
+            if now is None:
+                raise MissingObject(f"{self.describe(key)}: gone before it could be replaced")
+            if now != expected:
+                raise VersionMismatch(f"{self.describe(key)}: changed since it was read")
+            return self.put(key, data)
+
+    def list(self, prefix: str = "") -> dict[str, Stamp]:
+        base = self.path(prefix)
+        out: dict[str, Stamp] = {}
+        if base.is_file():
+            st = base.stat()
+            return {prefix: self._stamp(st)}
+        for folder, dirs, files in os.walk(base):
+            dirs.sort()
+            rel = os.path.relpath(folder, self.root)
+            for name in sorted(files):
+                try:
+                    st = os.stat(os.path.join(folder, name))
+                except FileNotFoundError:
+                    continue
+                out[name if rel == "." else f"{rel}/{name}".replace(os.sep, "/")] = self._stamp(st)
+        return out
+
+    def delete(self, key: str) -> None:
+        self.path(key).unlink(missing_ok=True)
+
+    def zarr_store(self, key: str = "", read_only: bool = False):
+        import zarr
+
+        return zarr.storage.LocalStore(self.path(key), read_only=read_only)
+
+
+def _same_device(a: Path, folder: Path) -> bool:
+    try:
+        while not folder.exists():
+            folder = folder.parent
+        return os.stat(a).st_dev == os.stat(folder).st_dev
+    except OSError:
+        return False
+
+
+# --------------------------------------------------------------------------- object store
+
+
+class ObjectStorage(Storage):
+    """A prefix of a bucket (S3 or S3-compatible, GCS, Azure Blob) through obstore."""
+
+    def __init__(self, url: str, options: StorageOptions | None = None):
+        import obstore.store
+
+        options = options or StorageOptions()
+        scheme = scheme_of(url)
+        rest = url.split("://", 1)[1]
+        bucket, _, prefix = rest.partition("/")
+        if not bucket:
+            raise StorageError(f"{url}: names no bucket; write {scheme}://bucket/prefix")
+        self.url = f"{scheme}://{bucket}/{prefix.strip('/')}".rstrip("/")
+        self.scheme, self.bucket, self.prefix = scheme, bucket, prefix.strip("/")
+        client: dict[str, Any] = {"connect_timeout": timedelta(seconds=options.connect_timeout_s)}
+        allow_http = options.allow_http
+        if allow_http is None and scheme == "s3":
+            # obstore reads AWS_ALLOW_HTTP itself; an endpoint given only in the explicit options
+            # inherits it the same way
+            allow_http = os.environ.get("AWS_ALLOW_HTTP", "").lower() in ("1", "true", "yes")
+        if allow_http:
+            client["allow_http"] = True
+        retry = {
+            "max_retries": options.max_retries,
+            "retry_timeout": timedelta(seconds=options.retry_timeout_s),
+            "backoff": {"init_backoff": timedelta(milliseconds=100), "max_backoff": timedelta(seconds=5), "base": 2},
+        }
+        config = dict(options.config)
+        if scheme == "s3" and "endpoint" not in config and "aws_endpoint" not in config:
+            # AWS_ENDPOINT_URL, as boto3 reads it (obstore reads AWS_ENDPOINT and AWS_ENDPOINT_URL_S3)
+            endpoint = os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL")
+            if endpoint:
+                config["endpoint"] = endpoint
+        kind = {"s3": obstore.store.S3Store, "gs": obstore.store.GCSStore, "az": obstore.store.AzureStore}[scheme]
+
+        def make(prefix: str):
+            return kind(bucket, prefix=prefix or None, config=config, client_options=client, retry_config=retry)
+
+        try:
+            self._store = make(self.prefix)
+        except Exception as exc:  # a bad key in the explicit options, an unparsable endpoint
+            raise StorageError(
+                f"{self.url}: cannot configure the store ({type(exc).__name__}); check paths.storage"
+            ) from None
+        self._make = make
+        self.requests = 0  # requests sent by this object (benchmarks and the scale bounds read it)
+
+    def __getstate__(self):  # a Ray task rebuilds the client from the URL and the environment
+        raise TypeError("ObjectStorage is not pickled; pass the root URL and open_storage() it in the task")
+
+    # ----------------------------------------------------------------- errors
+
+    def _error(self, exc: Exception, key: str, doing: str) -> StorageError:
+        from obstore import exceptions as ox
+
+        where = self.describe(key)
+        text = str(exc)
+        if isinstance(exc, ox.AlreadyExistsError):
+            return ObjectExists(f"{where}: already exists")
+        if isinstance(exc, ox.PreconditionError):
+            return VersionMismatch(f"{where}: changed since it was read")
+        if isinstance(exc, (ox.PermissionDeniedError, ox.UnauthenticatedError)) or "403" in text.split("Debug")[0]:
+            return AccessDenied(
+                f"{where}: access denied while trying to {doing}; check the credentials (AWS_ACCESS_KEY_ID / "
+                "AWS_PROFILE, GOOGLE_APPLICATION_CREDENTIALS, AZURE_STORAGE_*) or paths.storage.config"
+            )
+        if "NoSuchBucket" in text or "bucket does not exist" in text.lower():
+            return MissingBucket(
+                f"{self.scheme}://{self.bucket}: the bucket does not exist (while trying to {doing} {key}); "
+                "create it or correct paths.root"
+            )
+        if isinstance(exc, (ox.NotFoundError, FileNotFoundError)):
+            return MissingObject(f"{where}: not found")
+        if any(s in text for s in ("error sending request", "Connection refused", "timed out", "dns error", "connect")):
+            return Unreachable(
+                f"{where}: the endpoint did not answer while trying to {doing} (retried with backoff); "
+                "check AWS_ENDPOINT_URL / paths.storage.config.endpoint and the network"
+            )
+        return StorageError(f"{where}: {doing} failed: {type(exc).__name__}: {text.splitlines()[0][:300]}")
+
+    def _call(self, key: str, doing: str, fn, *args, **kwargs):
+        self.requests += 1
+        try:
+            return fn(*args, **kwargs)
+        except StorageError:
+            raise
+        except Exception as exc:
+            raise self._error(exc, key, doing) from None
+
+    @staticmethod
+    def _meta_stamp(meta) -> Stamp:
+        return Stamp(int(meta["size"]), str(meta.get("version") or meta.get("e_tag") or ""))
+
+    # ----------------------------------------------------------------- operations
+
+    def read(self, key: str) -> bytes:
+        return self.read_stamped(key)[0]
+
+    def read_stamped(self, key: str) -> tuple[bytes, Stamp]:
+        import obstore
+
+        result = self._call(key, "read", obstore.get, self._store, key)
+        data = self._call(key, "read", lambda: bytes(result.bytes()))
+        return data, self._meta_stamp(result.meta)
+
+    def read_range(self, key: str, start: int, length: int) -> bytes:
+        import obstore
+
+        if length <= 0:
+            return b""
+        return bytes(self._call(key, "read", obstore.get_range, self._store, key, start=start, length=length))
+
+    def stat(self, key: str) -> Stamp | None:
+        import obstore
+
+        try:
+            return self._meta_stamp(self._call(key, "stat", obstore.head, self._store, key))
+        except MissingObject:
+            return None
+
+    def modified(self, key: str) -> float | None:
+        import obstore
+
+        try:
+            meta = self._call(key, "stat", obstore.head, self._store, key)
+        except MissingObject:
+            return None
+        return meta["last_modified"].timestamp()
+
+    def _put(self, key: str, payload, mode, doing: str) -> Stamp:
+        import obstore
+
+        result = self._call(key, doing, obstore.put, self._store, key, payload, mode=mode)
+        if result.get("e_tag") or result.get("version"):
+            size = payload.stat().st_size if isinstance(payload, Path) else len(payload)
+            return Stamp(int(size), str(result.get("version") or result.get("e_tag")))
+        return self.stat(key)  # a store that returns no ETag on put
+
+    def put(self, key: str, data: bytes) -> Stamp:
+        return self._put(key, bytes(data), "overwrite", "write")
+
+    def put_file(self, key: str, local: Path) -> Stamp:
+        # obstore switches to a multipart upload above its chunk size; the object appears only
+        # when the upload completes, and an interrupted one is never visible under the key
+        return self._put(key, Path(local), "overwrite", "upload")
+
+    def create(self, key: str, data: bytes) -> Stamp:
+        return self._put(key, bytes(data), "create", "create")
+
+    def swap(self, key: str, data: bytes, expected: Stamp) -> Stamp:
+        mode = {"e_tag": expected.version} if expected.version.startswith('"') else {"version": expected.version}
+        try:
+            return self._put(key, bytes(data), mode, "replace")
+        except MissingObject:
+            raise MissingObject(f"{self.describe(key)}: gone before it could be replaced") from None
+
+    def list(self, prefix: str = "") -> dict[str, Stamp]:
+        import obstore
+
+        out: dict[str, Stamp] = {}
+        stream = self._call(prefix, "list", obstore.list, self._store, prefix or None, chunk_size=1000)
+        for batch in _guarded(stream, self, prefix):
+            for meta in batch:
+                out[meta["path"]] = self._meta_stamp(meta)
+        return out
+
+    def delete(self, key: str) -> None:
+        import obstore
+
+        try:
+            self._call(key, "delete", obstore.delete, self._store, key)
+        except MissingObject:
+            pass
+
+    def check(self) -> None:
+        """One request that tells a missing bucket, denied access and an unreachable endpoint
+        apart before a stage plans any work."""
+        import obstore
+
+        stream = self._call("", "list", obstore.list, self._store, None, chunk_size=1)
+        for _ in _guarded(stream, self, ""):
+            break
+
+    def zarr_store(self, key: str = "", read_only: bool = False):
+        import zarr
+
+        store = self._make(join_key(self.prefix, key)) if key else self._store
+        return zarr.storage.ObjectStore(store, read_only=read_only)
+
+
+def _guarded(stream, storage: ObjectStorage, prefix: str) -> Iterator:
+    """Iterate a listing stream, counting its requests and naming its errors."""
+    while True:
+        storage.requests += 1
+        try:
+            batch = next(stream)
+        except StopIteration:
+            return
+        except Exception as exc:
+            raise storage._error(exc, prefix, "list") from None
+        yield batch
+
+
+def is_disk_full(exc: BaseException) -> bool:
+    return isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)
