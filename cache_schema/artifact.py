@@ -18,7 +18,6 @@ itself, so a torn or hand-edited record is never trusted.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import os
@@ -33,19 +32,15 @@ from pathlib import Path
 from typing import Any
 
 from cache_schema import records
-from cache_schema.layout import KNOWN_SCHEMAS
+from cache_schema.errors import ArtifactError, file_sha256, stable_hash  # noqa: F401 (re-exported)
+from cache_schema.layout import ARTIFACT_META, KNOWN_SCHEMAS
 
 log = logging.getLogger(__name__)
 
-ARTIFACT_META = "artifact.json"
 DONE_DIR = records.DONE_DIR
 FAILURES_FILE = "failures.json"
 RUNS_DIR = "runs"
 LOCK_FILE = ".lock"
-
-
-class ArtifactError(RuntimeError):
-    """An artifact that cannot be used as asked (wrong schema, other provenance, locked)."""
 
 
 class ProvenanceMismatch(ArtifactError):
@@ -58,15 +53,6 @@ class LockHeld(ArtifactError):
 
 class DamagedMeta(ArtifactError):
     """An artifact.json that cannot be read; `force=true` rebuilds the artifact."""
-
-
-# --------------------------------------------------------------------------- hashing
-
-
-def stable_hash(value: Any) -> str:
-    """SHA-256 of a JSON-able value with sorted keys: the same on every machine and process."""
-    blob = json.dumps(value, sort_keys=True, separators=(",", ":"), default=str).encode()
-    return hashlib.sha256(blob).hexdigest()
 
 
 atomic_write_text = records.atomic_write_text  # one durable small-file write, shared with records
@@ -531,11 +517,3 @@ def read_finalized(root: Path) -> str | None:
         return json.loads((Path(root) / FINALIZED_FILE).read_text())["items_sha256"]
     except (FileNotFoundError, json.JSONDecodeError, KeyError):
         return None
-
-
-def file_sha256(path: Path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(chunk), b""):
-            h.update(block)
-    return h.hexdigest()

@@ -12,23 +12,18 @@
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
-from .artifact import ARTIFACT_META, ArtifactError, file_sha256, read_meta, write_meta
-from .records import fsync_dir
-
-TABLES_KEY = "tables"  # artifact.json extra: {relative path: {sha256, size, mtime_ns}}
-REPAIR_KEY = "repair"  # artifact.json extra: the command that rebuilds this artifact
+from .artifact import ArtifactError, file_sha256, read_meta, write_meta
+from .errors import ChangedTable
+from .layout import REPAIR_KEY, TABLES_KEY
+from .storage import fsync_dir
+from .tables import check_table
 
 
 class MissingShard(ArtifactError):
     """A shard a completion record vouches for is not on disk."""
-
-
-class ChangedTable(ArtifactError):
-    """A merged table whose bytes are not the ones its stage recorded."""
 
 
 def require_shard(path: str | Path, what: str, repair: str) -> None:
@@ -137,47 +132,6 @@ def record_tables(root: Path, repair: str) -> dict:
         meta.extra[REPAIR_KEY] = repair
         write_meta(root, meta)
     return new
-
-
-def _owner(path: Path) -> tuple[Path, str] | None:
-    """The artifact folder holding `path` (itself or up to two levels above) and its key there."""
-    path = Path(path)
-    for parent in list(path.parents)[:2]:
-        if (parent / ARTIFACT_META).exists():
-            return parent, str(path.relative_to(parent))
-    return None
-
-
-def _recorded(path: Path) -> tuple[dict, str] | None:
-    owner = _owner(path)
-    if owner is None:
-        return None
-    root, key = owner
-    try:
-        body = json.loads((root / ARTIFACT_META).read_text())
-        extra = body.get("extra") or {}
-        stamp = (extra.get(TABLES_KEY) or {}).get(key)
-        repair = extra.get(REPAIR_KEY) or "rerun the stage that wrote it"
-    except (OSError, ValueError, AttributeError):
-        return None  # a damaged artifact.json is reported by the artifact's own checks
-    return (stamp, repair) if isinstance(stamp, dict) else None
-
-
-def check_table(path: str | Path) -> None:
-    """Cheap check on open: a merged table whose size or mtime differ from its record is refused."""
-    recorded = _recorded(Path(path))
-    if recorded is None:
-        return  # not (yet) recorded: a table of a running stage, or a user's own table
-    stamp, repair = recorded
-    try:
-        st = os.stat(path)
-    except FileNotFoundError:
-        raise ChangedTable(f"{path}: missing, though its artifact records it; rebuild it: {repair}") from None
-    if st.st_size != stamp.get("size") or st.st_mtime_ns != stamp.get("mtime_ns"):
-        raise ChangedTable(
-            f"{path}: changed since its stage wrote it ({st.st_size} bytes, recorded {stamp.get('size')}; "
-            f"mtime differs: {st.st_mtime_ns != stamp.get('mtime_ns')}); rebuild it: {repair}"
-        )
 
 
 def table_problems(root: Path, full: bool) -> list[str]:

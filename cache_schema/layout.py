@@ -30,6 +30,10 @@ from typing import Any
 
 from vidihand.conventions import OVERLAY_KINDS
 
+ARTIFACT_META = "artifact.json"  # every artifact folder's schema, provenance and recorded table stamps
+TABLES_KEY = "tables"  # artifact.json extra: {relative path: {sha256, size, mtime_ns}}
+REPAIR_KEY = "repair"  # artifact.json extra: the command that rebuilds this artifact
+
 
 @dataclass(frozen=True)
 class ArtifactSchema:

@@ -37,6 +37,10 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from .errors import stable_hash
+from .storage import fsync_dir
+from .tables import write_table
+
 log = logging.getLogger(__name__)
 
 DONE_DIR = "done"
@@ -58,12 +62,6 @@ INDEX_SCHEMA = pa.schema(
         ("record_mtime", pa.int64()),
     ]
 )
-
-
-def _hash(value) -> str:
-    from .artifact import stable_hash  # artifact imports this module
-
-    return stable_hash(value)
 
 
 def item_filename(item_id: str) -> str:
@@ -88,20 +86,6 @@ def stamp(root: str | Path, path: str | Path) -> list:
     path = Path(path)
     st = path.stat()
     return [os.path.relpath(path, root), int(st.st_size), int(st.st_mtime_ns)]
-
-
-def fsync_dir(path: str | Path) -> None:
-    """Make a directory entry (a file created or renamed into `path`) durable."""
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:  # some file systems do not fsync directories; nothing more can be done there
-        pass
-    finally:
-        os.close(fd)
 
 
 def atomic_write_text(path: Path, text: str) -> None:
@@ -175,7 +159,7 @@ def parse_record(path: Path) -> list[dict] | None:
         if not isinstance(body, dict) or "items" in body:
             return None
         claimed = body.pop(SELF_KEY, None)
-        if claimed != _hash(body):
+        if claimed != stable_hash(body):
             return None
         if isinstance(body.get("item"), str) and os.path.basename(path) == item_filename(body["item"]):
             return [{"item": body["item"], "checksum": body.get("checksum"), "info": body.get("info") or {}}]
@@ -280,8 +264,6 @@ class CompletionIndex:
             table = _dedupe(table)
             if save and (root / DONE_DIR).is_dir():
                 try:
-                    from .tables import write_table
-
                     write_table(table, path)
                 except OSError as exc:  # a read-only store: the index is a cache, we live without it
                     log.debug("cannot save the completion index %s: %s", path, exc)

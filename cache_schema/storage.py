@@ -229,7 +229,8 @@ class Storage:
 # --------------------------------------------------------------------------- local folder
 
 
-def _fsync_dir(path: Path) -> None:
+def fsync_dir(path: str | os.PathLike) -> None:
+    """Make a directory entry (a file created or renamed into `path`) durable."""
     try:
         fd = os.open(path, os.O_RDONLY)
     except OSError:
@@ -324,7 +325,7 @@ class LocalStorage(Storage):
     def put(self, key: str, data: bytes) -> Stamp:
         tmp = self._staged(key, data)
         os.replace(tmp, self.path(key))
-        _fsync_dir(self.path(key).parent)
+        fsync_dir(self.path(key).parent)
         return self._stamp(os.stat(self.path(key)))
 
     def put_file(self, key: str, local: Path) -> Stamp:
@@ -335,7 +336,7 @@ class LocalStorage(Storage):
             os.replace(local, target)  # staged on the same file system: a rename, no copy
         else:
             os.replace(self._staged(key, source=local), target)
-        _fsync_dir(target.parent)
+        fsync_dir(target.parent)
         return self._stamp(os.stat(target))
 
     def create(self, key: str, data: bytes) -> Stamp:
@@ -346,7 +347,7 @@ class LocalStorage(Storage):
             raise ObjectExists(f"{self.describe(key)}: already exists") from None
         finally:
             tmp.unlink(missing_ok=True)
-        _fsync_dir(self.path(key).parent)
+        fsync_dir(self.path(key).parent)
         return self._stamp(os.stat(self.path(key)))
 
     def _guard(self, key: str):

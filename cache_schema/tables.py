@@ -7,6 +7,7 @@ wrong number in a metrics table is worse than no number.
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Iterable, Sequence
 from pathlib import Path
@@ -17,6 +18,10 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from vidihand.conventions import NUM_JOINTS, NUM_VERTICES, SIDES
+
+from .errors import ChangedTable, file_sha256
+from .layout import ARTIFACT_META, REPAIR_KEY, TABLES_KEY
+from .storage import fsync_dir, open_storage
 
 CAMERAS_SCHEMA = pa.schema(
     [
@@ -150,8 +155,6 @@ def write_table(table: pa.Table, path: str | os.PathLike, row_group_size: int | 
     """Write atomically (temp file + rename) so a reader never sees half a table, and durably: the
     bytes are fsynced before the rename and the folder after it, so a completion record written
     next never vouches for a table a crash could still lose."""
-    from .records import fsync_dir
-
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
@@ -165,13 +168,75 @@ def write_table(table: pa.Table, path: str | os.PathLike, row_group_size: int | 
     fsync_dir(path.parent)
 
 
+# A merged table's recorded stamp (cache_schema/integrity.py): checked here, where tables are read.
+
+
+def _owner(path: Path) -> tuple[Path, str] | None:
+    """The artifact folder holding `path` (itself or up to two levels above) and its key there."""
+    path = Path(path)
+    for parent in list(path.parents)[:2]:
+        if (parent / ARTIFACT_META).exists():
+            return parent, str(path.relative_to(parent))
+    return None
+
+
+def _recorded(path: Path) -> tuple[dict, str, Path, str] | None:
+    """(recorded stamp, repair command, artifact folder, key) of a merged table, or None."""
+    owner = _owner(path)
+    if owner is None:
+        return None
+    root, key = owner
+    try:
+        body = json.loads((root / ARTIFACT_META).read_text())
+        extra = body.get("extra") or {}
+        stamp = (extra.get(TABLES_KEY) or {}).get(key)
+        repair = extra.get(REPAIR_KEY) or "rerun the stage that wrote it"
+    except (OSError, ValueError, AttributeError):
+        return None  # a damaged artifact.json is reported by the artifact's own checks
+    return (stamp, repair, root, key) if isinstance(stamp, dict) else None
+
+
+def _restamp(root: Path, key: str, size: int, mtime_ns: int) -> None:
+    """Record a table's new mtime once its checksum proved the bytes unchanged (a copied run tree:
+    `cp -r`, `aws s3 sync`). Best effort: a read-only tree is settled by the checksum each time."""
+    try:
+        body = json.loads((root / ARTIFACT_META).read_text())
+        body["extra"][TABLES_KEY][key].update(size=size, mtime_ns=mtime_ns)
+        text = json.dumps(body, indent=1, sort_keys=True, allow_nan=False)  # as artifact.write_meta writes it
+        open_storage(root).put(ARTIFACT_META, text.encode())
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+
+
+def check_table(path: str | Path) -> None:
+    """Cheap check on open: a merged table whose size differs from its record, or whose mtime
+    differs and whose SHA-256 does too, is refused (see `_restamp`)."""
+    recorded = _recorded(Path(path))
+    if recorded is None:
+        return  # not (yet) recorded: a table of a running stage, or a user's own table
+    stamp, repair, root, key = recorded
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise ChangedTable(f"{path}: missing, though its artifact records it; rebuild it: {repair}") from None
+    if st.st_size == stamp.get("size") and st.st_mtime_ns != stamp.get("mtime_ns") and stamp.get("sha256"):
+        # same size, other mtime: a copy (new mtimes, same bytes) or an edit; the checksum settles it
+        # once, and a table proved unchanged is re-stamped, never rebuilt
+        if file_sha256(path) == stamp["sha256"]:
+            _restamp(root, key, int(st.st_size), int(st.st_mtime_ns))
+            return
+    if st.st_size != stamp.get("size") or st.st_mtime_ns != stamp.get("mtime_ns"):
+        raise ChangedTable(
+            f"{path}: changed since its stage wrote it ({st.st_size} bytes, recorded {stamp.get('size')}; "
+            f"mtime differs: {st.st_mtime_ns != stamp.get('mtime_ns')}); rebuild it: {repair}"
+        )
+
+
 def _read(path: str | os.PathLike, schema: pa.Schema, what: str) -> pa.Table:
     path = Path(path)
     if not path.exists():
         raise TableError(f"{path}: {what} table not found")
-    from .integrity import check_table  # a merged table of an artifact: size and mtime as recorded
-
-    check_table(path)
+    check_table(path)  # a merged table of an artifact: size and mtime as recorded
     try:
         table = pq.read_table(path)
     except Exception as exc:  # pyarrow raises several types for a damaged file

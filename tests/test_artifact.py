@@ -524,3 +524,31 @@ def test_merged_tables_are_checked_cheaply_on_open_and_fully_by_validate(tmp_pat
     tables.write_table(cams.slice(0, 10), root / "cameras.parquet")
     with pytest.raises(integrity.ChangedTable, match=r"cameras.parquet: changed since.*stage=decode"):
         tables.read_cameras(root / "cameras.parquet")
+
+
+def test_a_copied_table_is_settled_by_its_checksum_once_and_restamped(tmp_path):
+    """A run tree copied with `cp -r` (or synced from a bucket): new mtimes, same bytes. The
+    recorded SHA-256 settles it once and the table is re-stamped; the same size with other bytes
+    is still refused, naming the rebuild."""
+    import os
+
+    import pyarrow as pa
+
+    from cache_schema import integrity, tables
+
+    root = tmp_path / "segments"
+    art.open_or_create(root, "segment_store", 1, {"p": 1})
+    tables.write_table(pa.table({"x": [1, 2, 3]}), root / "hands.parquet")
+    integrity.record_tables(root, "python -m pipeline run stage=decode")
+    before = art.read_meta(root).extra["tables"]["hands.parquet"]
+    st = os.stat(root / "hands.parquet")
+    os.utime(root / "hands.parquet", ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))  # what a copy does
+    integrity.check_table(root / "hands.parquet")  # accepted: the checksum matches
+    after = art.read_meta(root).extra["tables"]["hands.parquet"]
+    assert after["mtime_ns"] == st.st_mtime_ns + 10**9 and after["sha256"] == before["sha256"]
+    assert integrity.table_problems(root, full=True) == []
+
+    rot_bits(root / "hands.parquet", 3, seed=1)  # same size, other bytes
+    os.utime(root / "hands.parquet", ns=(st.st_atime_ns, st.st_mtime_ns + 2 * 10**9))
+    with pytest.raises(integrity.ChangedTable, match=r"hands.parquet: changed since.*stage=decode"):
+        integrity.check_table(root / "hands.parquet")

@@ -163,3 +163,47 @@ def test_the_stage_check_sees_a_function_local_import(tmp_path):
         },
     )
     assert stage_imports_of_stages(tmp_path) == ["stages/b.py:5 imports stages.a"]
+
+
+# `cache_schema/` reads top-down: each module imports only modules below it in this order (the
+# bottom first). A module added to the folder must be placed here.
+CACHE_SCHEMA_ORDER = [
+    "cache_schema",
+    "cache_schema.errors",
+    "cache_schema.storage",
+    "cache_schema.lease",
+    "cache_schema.layout",
+    "cache_schema.dtypes",
+    "cache_schema.codecs",
+    "cache_schema.checkpoints",
+    "cache_schema.tables",
+    "cache_schema.records",
+    "cache_schema.targets",
+    "cache_schema.artifact",
+    "cache_schema.predictions",
+    "cache_schema.integrity",
+    "cache_schema.sharding",
+    "cache_schema.segments",
+    "cache_schema.latents",
+    "cache_schema.features",
+    "cache_schema.shards",
+]
+
+
+def upward_imports(graph: dict[str, set[str]], order: list[str]) -> list[str]:
+    """`a imports b` for every import of a module placed above the importer in `order`."""
+    rank = {name: i for i, name in enumerate(order)}
+    return sorted(f"{a} imports {b}" for a, targets in graph.items() for b in targets if rank[b] > rank[a])
+
+
+def test_cache_schema_reads_top_down():
+    graph = import_graph("cache_schema")
+    assert sorted(graph) == sorted(CACHE_SCHEMA_ORDER), "place new cache_schema modules in CACHE_SCHEMA_ORDER"
+    assert find_cycle(graph) is None
+    assert upward_imports(graph, CACHE_SCHEMA_ORDER) == []
+
+
+def test_the_order_check_sees_an_upward_import():
+    graph = {"p.low": {"p.high"}, "p.high": set()}
+    assert upward_imports(graph, ["p.low", "p.high"]) == ["p.low imports p.high"]
+    assert upward_imports(graph, ["p.high", "p.low"]) == []
