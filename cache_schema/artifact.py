@@ -34,6 +34,8 @@ from typing import Any
 from cache_schema import records
 from cache_schema.errors import ArtifactError, file_sha256, stable_hash  # noqa: F401 (re-exported)
 from cache_schema.layout import ARTIFACT_META, KNOWN_SCHEMAS
+from cache_schema.lease import Lease, LeaseHeld, LeaseLost
+from cache_schema.storage import MissingObject, is_object_url, storage_for
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +51,10 @@ class ProvenanceMismatch(ArtifactError):
 
 class LockHeld(ArtifactError):
     pass
+
+
+class LockLost(ArtifactError):
+    """This run's lock or lease was taken over: it stops writing."""
 
 
 class DamagedMeta(ArtifactError):
@@ -83,7 +89,10 @@ _INDEXES: dict[str, tuple[int, records.CompletionIndex]] = {}
 
 
 def completion_index(root: Path) -> records.CompletionIndex:
-    """The artifact's completion index (reconciled with `done/`), cached while `done/` is unchanged."""
+    """The artifact's completion index (reconciled with `done/`), cached while `done/` is unchanged.
+    On an object store (no folder mtime) each call reconciles: one listing and the new records."""
+    if is_object_url(root):
+        return records.CompletionIndex.load(str(root))
     key = str(Path(root).resolve())
     try:
         mtime = (Path(root) / DONE_DIR).stat().st_mtime_ns
@@ -105,7 +114,8 @@ def completion_index(root: Path) -> records.CompletionIndex:
 
 
 def forget_index(root: Path) -> None:
-    _INDEXES.pop(str(Path(root).resolve()), None)
+    if not is_object_url(root):
+        _INDEXES.pop(str(Path(root).resolve()), None)
 
 
 def read_done(root: Path, item_id: str) -> dict | None:
@@ -143,11 +153,18 @@ class ArtifactMeta:
 
 
 def read_meta(root: Path) -> ArtifactMeta | None:
-    path = Path(root) / ARTIFACT_META
-    if not path.exists():
-        return None
+    store = storage_for(root)
+    path = store.describe(ARTIFACT_META)
     try:
-        body = json.loads(path.read_text())
+        raw = store.read(ARTIFACT_META)
+    except MissingObject:
+        return None
+    except OSError as exc:  # a folder in its place, no permission
+        raise DamagedMeta(
+            f"{path}: unreadable artifact metadata ({type(exc).__name__}: {exc}); rerun with force=true to rebuild"
+        ) from None
+    try:
+        body = json.loads(raw)
         if not isinstance(body, dict):
             raise ValueError(f"holds a JSON {type(body).__name__}, not an object")
         meta = ArtifactMeta(
@@ -180,10 +197,10 @@ def write_meta(root: Path, meta: ArtifactMeta) -> None:
         text = json.dumps(body, indent=1, sort_keys=True, allow_nan=False)
     except (TypeError, ValueError) as exc:  # a table, an array, a NaN: nothing a reader could trust
         raise ArtifactError(
-            f"{Path(root) / ARTIFACT_META}: refusing to record a value that is not plain JSON ({exc}); "
-            "keep in-memory data in Plan.data, not Plan.meta"
+            f"{storage_for(root).describe(ARTIFACT_META)}: refusing to record a value that is not plain JSON "
+            f"({exc}); keep in-memory data in Plan.data, not Plan.meta"
         ) from None
-    atomic_write_text(Path(root) / ARTIFACT_META, text)
+    storage_for(root).put(ARTIFACT_META, text.encode())  # on disk: a temporary file fsynced, renamed in
 
 
 def open_or_create(
@@ -202,8 +219,10 @@ def open_or_create(
     `artifact.json` that holds anything else than what this module leaves there is not ours:
     it is refused, never adopted (and so never deleted later).
     """
-    root = Path(root)
-    _finish_interrupted_clear(root)
+    on_store = is_object_url(root)
+    root = root if on_store else Path(root)
+    if not on_store:
+        _finish_interrupted_clear(root)
     wanted = ArtifactMeta(schema, version, stable_hash(provenance_inputs), provenance_inputs, extra or {})
     try:
         existing = read_meta(root)
@@ -214,7 +233,10 @@ def open_or_create(
         clear_artifact(root)
         existing = None
     if existing is None:
-        _refuse_foreign_folder(root)
+        if on_store:
+            _refuse_foreign_prefix(root)
+        else:
+            _refuse_foreign_folder(root)
     elif not force:
         if existing.schema != schema or existing.version != version:
             raise ArtifactError(
@@ -238,7 +260,8 @@ def open_or_create(
             )
         log.warning("force=true: deleting %s (provenance %s) to rebuild it", root, existing.provenance[:16])
         clear_artifact(root)
-    root.mkdir(parents=True, exist_ok=True)
+    if not on_store:
+        root.mkdir(parents=True, exist_ok=True)
     write_meta(root, wanted)
     return wanted, True
 
@@ -276,6 +299,29 @@ def _refuse_foreign_folder(root: Path) -> None:
         )
 
 
+def _refuse_foreign_prefix(root: str) -> None:
+    """`_refuse_foreign_folder` for a prefix of an object store."""
+    foreign = sorted(
+        k for k in storage_for(root).list() if not _ours_without_meta(k.split("/")[0]) and k.split("/")[0] != DONE_DIR
+    )
+    if foreign:
+        shown = ", ".join(foreign[:5]) + (", ..." if len(foreign) > 5 else "")
+        raise ArtifactError(
+            f"{root}: holds objects ({shown}) and no {ARTIFACT_META}, so it is not an artifact of this project; "
+            "it is left alone. Move them away or choose another paths.root."
+        )
+
+
+def _clear_prefix(root: str) -> None:
+    """`clear_artifact` on an object store (no rename): the completion records go first, so an
+    interrupted clear leaves an artifact whose items are simply not done; `artifact.json` last."""
+    store = storage_for(root)
+    keys = [k for k in store.list() if not _is_lock_file(k)]
+    order = sorted(keys, key=lambda k: (not k.startswith(f"{DONE_DIR}/"), k == ARTIFACT_META, k))
+    for key in order:
+        store.delete(key)
+
+
 def clear_artifact(root: Path) -> None:
     """Delete everything in the artifact folder except the lock we hold; call with the lock held.
 
@@ -284,6 +330,8 @@ def clear_artifact(root: Path) -> None:
     follows by rename (a symbolic link moves as a link, never followed), then the trash goes.
     A delete interrupted at any point is finished by the next `open_or_create`.
     """
+    if is_object_url(root):
+        return _clear_prefix(str(root))
     root = Path(root)
     trash = root / f"{_TRASH_PREFIX}{os.getpid()}-{time.time_ns()}"
     trash.mkdir()
@@ -330,15 +378,17 @@ def _short(value: Any) -> str:
 # --------------------------------------------------------------------------- failures and run records
 
 
-def write_failures(root: Path, failures: Iterable[dict]) -> Path:
-    path = Path(root) / FAILURES_FILE
-    atomic_write_text(path, json.dumps(list(failures), indent=1))
-    return path
+def write_failures(root: Path, failures: Iterable[dict]) -> Path | str:
+    store = storage_for(root)
+    store.put(FAILURES_FILE, json.dumps(list(failures), indent=1).encode())
+    return store.local_path(FAILURES_FILE) or store.describe(FAILURES_FILE)
 
 
 def read_failures(root: Path) -> list[dict]:
-    path = Path(root) / FAILURES_FILE
-    return json.loads(path.read_text()) if path.exists() else []
+    try:
+        return json.loads(storage_for(root).read(FAILURES_FILE))
+    except MissingObject:
+        return []
 
 
 def write_run_record(root: Path, record: dict) -> Path:
@@ -350,14 +400,16 @@ def write_run_record(root: Path, record: dict) -> Path:
         time.strftime("%Y%m%d-%H%M%S", time.gmtime(now))
         + f".{int(now % 1 * 1e6):06d}-{host}-{os.getpid()}-{secrets.token_hex(4)}"
     )
-    path = Path(root) / RUNS_DIR / f"{stamp}.json"
-    atomic_write_text(path, json.dumps(record, indent=1, default=str))
-    return path
+    store = storage_for(root)
+    key = f"{RUNS_DIR}/{stamp}.json"
+    store.create(key, json.dumps(record, indent=1, default=str).encode())  # the name never collides
+    return store.local_path(key) or store.describe(key)
 
 
 def read_run_records(root: Path) -> list[dict]:
-    folder = Path(root) / RUNS_DIR
-    return [json.loads(p.read_text()) for p in sorted(folder.glob("*.json"))] if folder.is_dir() else []
+    store = storage_for(root)
+    keys = sorted(k for k in store.list(RUNS_DIR) if k.endswith(".json") and "/." not in k)
+    return [json.loads(store.read(k)) for k in keys]
 
 
 # --------------------------------------------------------------------------- the writer lock
@@ -402,6 +454,11 @@ class ArtifactLock:
                 f"lock_stale_after_s={stale_after_s:g} is below three heartbeats ({3 * heartbeat_s:g} s): a live "
                 f"writer on another host would lose its lock; use lock_stale_after_s={3 * heartbeat_s:g} or more"
             )
+        # On an object store: a lease (cache_schema/lease.py), the same contract without flock
+        self._lease = Lease(storage_for(root), "", heartbeat_s, stale_after_s) if is_object_url(root) else None
+        if self._lease is not None:
+            self.path = storage_for(root).describe(LOCK_FILE)
+            return
         self.path = Path(root) / LOCK_FILE
         self.guard_path = Path(root) / f"{LOCK_FILE}.guard"
         self.heartbeat_s = heartbeat_s
@@ -452,6 +509,12 @@ class ArtifactLock:
         return age > self.stale_after_s
 
     def acquire(self) -> ArtifactLock:
+        if self._lease is not None:
+            try:
+                self._lease.acquire()
+            except LeaseHeld as exc:
+                raise LockHeld(str(exc)) from None
+            return self
         me = {
             "host": socket.gethostname(),
             "pid": os.getpid(),
@@ -489,7 +552,20 @@ class ArtifactLock:
             except FileNotFoundError:
                 return
 
+    def ensure_held(self) -> None:
+        """Raise `LockLost` when another run took this artifact over (a lease that lost its heartbeat)."""
+        if self._lease is not None:
+            try:
+                self._lease.ensure_held()
+            except LeaseLost as exc:
+                raise LockLost(str(exc)) from None
+        elif self._thread is not None and not self._mine():
+            raise LockLost(f"{self.path}: another run took this artifact's lock over; this run stopped writing")
+
     def release(self) -> None:
+        if self._lease is not None:
+            self._lease.release()
+            return
         self._stop.set()
         with self._guard():
             if self._mine():
@@ -509,11 +585,12 @@ FINALIZED_FILE = "finalized.json"
 
 def write_finalized(root: Path, item_ids: list[str]) -> None:
     """Mark that the merged outputs reflect exactly these items (all planned ones)."""
-    atomic_write_text(Path(root) / FINALIZED_FILE, json.dumps({"items_sha256": stable_hash(sorted(item_ids))}))
+    body = json.dumps({"items_sha256": stable_hash(sorted(item_ids))})
+    storage_for(root).put(FINALIZED_FILE, body.encode())
 
 
 def read_finalized(root: Path) -> str | None:
     try:
-        return json.loads((Path(root) / FINALIZED_FILE).read_text())["items_sha256"]
-    except (FileNotFoundError, json.JSONDecodeError, KeyError):
+        return json.loads(storage_for(root).read(FINALIZED_FILE))["items_sha256"]
+    except (FileNotFoundError, json.JSONDecodeError, KeyError, TypeError):
         return None

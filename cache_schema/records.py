@@ -38,7 +38,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from .errors import stable_hash
-from .storage import fsync_dir
+from .storage import LocalStorage, MissingObject, Storage, fsync_dir, storage_for
 from .tables import write_table
 
 log = logging.getLogger(__name__)
@@ -60,6 +60,7 @@ INDEX_SCHEMA = pa.schema(
         ("record", pa.string()),  # the record file (name under done/) that vouches for the item
         ("record_size", pa.int64()),
         ("record_mtime", pa.int64()),
+        ("record_version", pa.string()),  # st_mtime_ns on disk, the ETag on an object store
     ]
 )
 
@@ -129,30 +130,36 @@ def record_body(entries: Sequence[dict]) -> tuple[str, str]:
     return record_name(ids), f'{text[:-1]},"{SELF_KEY}":"{digest}"}}'
 
 
-def write_record(root: str | Path, entries: Sequence[dict]) -> Path:
-    """Write one record file for `entries` (call only after all of their data is on disk, fsynced)."""
+def write_record(root: str | Path, entries: Sequence[dict]) -> Path | str:
+    """Write one record file for `entries` (call only after all of their data is written whole:
+    fsynced on disk, a completed PUT on an object store). Its name is fixed by its set of items,
+    so a retried payload replaces its own record whole, one write to the final key."""
     name, text = record_body(entries)
-    path = Path(root) / DONE_DIR / name
-    atomic_write_text(path, text)
-    return path
+    store = storage_for(root)
+    store.put(f"{DONE_DIR}/{name}", text.encode())
+    path = store.local_path(f"{DONE_DIR}/{name}")
+    return path if path is not None else store.describe(f"{DONE_DIR}/{name}")
 
 
-def parse_record(path: Path) -> list[dict] | None:
+def parse_record(path: str | Path, raw: str | None = None) -> list[dict] | None:
     """The entries a record file vouches for, or None when it is torn, edited or misnamed.
 
-    Reads both layouts: the one-item record of schema v1 stores (`{"item", "checksum", "info",
-    "written_at", "record_sha256"}`) and the batched record (`{"version": 2, "items": [...]}`).
+    `path` names the file (its base name is checked); `raw` is its text when already read
+    (from an object store). Reads both layouts: the one-item record of schema v1 stores
+    (`{"item", "checksum", "info", "written_at", "record_sha256"}`) and the batched record
+    (`{"version": 2, "items": [...]}`).
     """
     try:
-        with open(path) as fh:
-            raw = fh.read()
+        if raw is None:
+            with open(path) as fh:
+                raw = fh.read()
         tail = len(SELF_KEY) + 71  # ,"record_sha256":"<64 hex>"}
         if raw.startswith('{"items":') and raw[-tail:].startswith(f',"{SELF_KEY}":"'):
             text = raw[:-tail] + "}"
             if hashlib.sha256(text.encode()).hexdigest() != raw[-66:-2]:
                 return None
             entries = json.loads(text)["items"]  # past the checksum: written by `record_body`
-            if os.path.basename(path) != record_name([e["item"] for e in entries]):
+            if os.path.basename(str(path)) != record_name([e["item"] for e in entries]):
                 return None  # a record copied under another name vouches for nothing
             return entries
         body = json.loads(raw)  # the one-item record of v1 stores
@@ -161,7 +168,7 @@ def parse_record(path: Path) -> list[dict] | None:
         claimed = body.pop(SELF_KEY, None)
         if claimed != stable_hash(body):
             return None
-        if isinstance(body.get("item"), str) and os.path.basename(path) == item_filename(body["item"]):
+        if isinstance(body.get("item"), str) and os.path.basename(str(path)) == item_filename(body["item"]):
             return [{"item": body["item"], "checksum": body.get("checksum"), "info": body.get("info") or {}}]
     except (OSError, ValueError, TypeError, AttributeError, KeyError):
         return None
@@ -170,8 +177,21 @@ def parse_record(path: Path) -> list[dict] | None:
 
 def list_record_files(root: str | Path) -> dict[str, tuple[int, int]]:
     """{record file name: (size, mtime_ns)} of `done/` (one scandir; temporary files skipped)."""
-    folder = Path(root) / DONE_DIR
-    out: dict[str, tuple[int, int]] = {}
+    return {name: (size, mtime) for name, (size, mtime, _) in list_record_stamps(root).items()}
+
+
+def list_record_stamps(root: str | Path | Storage) -> dict[str, tuple[int, int, str]]:
+    """{record file name: (size, mtime_ns, version)}: one scandir on disk (version = mtime_ns), one
+    listing on an object store (a request per 1000 records; version = the ETag)."""
+    store = storage_for(root)
+    folder = store.local_path(DONE_DIR)
+    out: dict[str, tuple[int, int, str]] = {}
+    if folder is None:
+        for key, st in store.list(DONE_DIR).items():
+            name = key.rpartition("/")[2]
+            if "/" not in key[len(DONE_DIR) + 1 :] and not name.startswith(".") and name.endswith(".json"):
+                out[name] = (int(st.size), int(st.mtime_ns), st.version)
+        return out
     try:
         with os.scandir(folder) as it:
             for e in it:
@@ -181,7 +201,7 @@ def list_record_files(root: str | Path) -> dict[str, tuple[int, int]]:
                     st = e.stat()
                 except FileNotFoundError:
                     continue
-                out[e.name] = (int(st.st_size), int(st.st_mtime_ns))
+                out[e.name] = (int(st.st_size), int(st.st_mtime_ns), str(int(st.st_mtime_ns)))
     except FileNotFoundError:
         pass
     return out
@@ -190,7 +210,7 @@ def list_record_files(root: str | Path) -> dict[str, tuple[int, int]]:
 # --------------------------------------------------------------------------- the index
 
 
-def _append_rows(cols: dict[str, list], name: str, size: int, mtime: int, entries: list[dict]) -> None:
+def _append_rows(cols: dict[str, list], name: str, size: int, mtime: int, version: str, entries: list[dict]) -> None:
     for e in entries:
         files = e.get("files") or ()
         cols["item"].append(e["item"])
@@ -203,13 +223,14 @@ def _append_rows(cols: dict[str, list], name: str, size: int, mtime: int, entrie
     cols["record"] += [name] * n
     cols["record_size"] += [size] * n
     cols["record_mtime"] += [mtime] * n
+    cols["record_version"] += [version] * n
 
 
 class CompletionIndex:
     """The completed items of one artifact, as an Arrow table sorted by item."""
 
-    def __init__(self, root: Path, table: pa.Table):
-        self.root = Path(root)
+    def __init__(self, root: str | Path, table: pa.Table):
+        self.root = root if isinstance(root, str) and "://" in root else Path(root)
         self.table = table
         self._items = table.column("item").combine_chunks() if table.num_rows else pa.array([], pa.string())
 
@@ -220,27 +241,28 @@ class CompletionIndex:
 
     @classmethod
     def load(cls, root: str | Path, save: bool = True) -> CompletionIndex:
-        """The index, reconciled with the record files now in `done/` (and saved when it changed)."""
-        root = Path(root)
-        listing = list_record_files(root)
-        path = root / DONE_DIR / INDEX_FILE
-        table = None
-        if path.exists():
-            try:
-                table = pq.read_table(path).cast(INDEX_SCHEMA)
-            except Exception as exc:  # a damaged cache: rebuilt from the records
-                log.warning("%s: unreadable completion index (%s); rebuilding it from the records", path, exc)
+        """The index, reconciled with the record files now in `done/` (and saved when it changed).
+
+        Requests: one listing of `done/` (a request per 1000 records on an object store), one read
+        of the index, one read per record file written since it was saved, one write when it changed.
+        """
+        store = storage_for(root)
+        listing = list_record_stamps(store)
+        key = f"{DONE_DIR}/{INDEX_FILE}"
+        table = _read_index(store, key)
+        had_index = table is not None
         changed = table is None
         kept: set[str] = set()
         if table is not None and table.num_rows:
-            # one row per record file: its name, size and mtime as indexed, against the listing
-            files = table.group_by("record").aggregate([("record_size", "max"), ("record_mtime", "max")])
-            for name, size, mtime in zip(
+            # one row per record file: its name, size and version as indexed, against the listing
+            files = table.group_by("record").aggregate([("record_size", "max"), ("record_version", "max")])
+            for name, size, version in zip(
                 files.column("record").to_pylist(),
                 files.column("record_size_max").to_pylist(),
-                files.column("record_mtime_max").to_pylist(),
+                files.column("record_version_max").to_pylist(),
             ):
-                if listing.get(name) == (size, mtime):
+                now = listing.get(name)
+                if now is not None and (now[0], now[2]) == (size, version):
                     kept.add(name)
             if len(kept) != files.num_rows:
                 changed = True
@@ -249,11 +271,10 @@ class CompletionIndex:
         new = sorted(set(listing) - kept)
         parts = [table] if table is not None and table.num_rows else []
         fresh_cols: dict[str, list] = {f.name: [] for f in INDEX_SCHEMA}
-        folder = os.path.join(root, DONE_DIR)
         for name in new:
-            entries = parse_record(os.path.join(folder, name))
+            entries = _read_record(store, name)
             if entries is None:
-                log.warning("ignoring damaged completion record %s", os.path.join(folder, name))
+                log.warning("ignoring damaged completion record %s", store.describe(f"{DONE_DIR}/{name}"))
                 continue
             _append_rows(fresh_cols, name, *listing[name], entries)
         if new:
@@ -262,11 +283,8 @@ class CompletionIndex:
         table = pa.concat_tables(parts) if parts else INDEX_SCHEMA.empty_table()
         if changed:
             table = _dedupe(table)
-            if save and (root / DONE_DIR).is_dir():
-                try:
-                    write_table(table, path)
-                except OSError as exc:  # a read-only store: the index is a cache, we live without it
-                    log.debug("cannot save the completion index %s: %s", path, exc)
+            if save and (listing or had_index):
+                _save_index(store, key, table)
         return cls(root, table)
 
     # ----------------------------------------------------------------- lookups
@@ -307,6 +325,13 @@ class CompletionIndex:
         sizes = np.asarray(pc.list_flatten(sub.column("sizes").combine_chunks()), dtype=np.int64)
         mtimes = np.asarray(pc.list_flatten(sub.column("mtimes").combine_chunks()), dtype=np.int64)
         ok = np.zeros(len(flat_files), dtype=bool)
+        store = storage_for(self.root)
+        if store.local_path() is None:  # one listing of the artifact, not a request per file
+            listing = store.list()
+            for i, rel in enumerate(flat_files):
+                now = listing.get(rel)
+                ok[i] = now is not None and now.size == sizes[i] and (not mtimes[i] or now.mtime_ns == mtimes[i])
+            flat_files = []
         root = str(self.root)
         for i, rel in enumerate(flat_files):
             try:
@@ -363,7 +388,7 @@ def remove_items(root: str | Path, item_ids: Iterable[str], index: CompletionInd
     """Drop the records of `item_ids`: a record file that vouches for other items too is rewritten
     without them (under its new name), one that vouches only for them is deleted. Driver only,
     under the writer lock."""
-    root = Path(root)
+    store = storage_for(root)
     wanted = set(item_ids)
     if not wanted:
         return
@@ -371,19 +396,64 @@ def remove_items(root: str | Path, item_ids: Iterable[str], index: CompletionInd
     rows = index.positions(sorted(wanted))
     files = index.record_files_of(int(r) for r in rows if r >= 0)
     for name in files:
-        path = root / DONE_DIR / name
-        entries = parse_record(path) or []
+        entries = _read_record(store, name) or []
         rest = [e for e in entries if e["item"] not in wanted]
         if rest:
             write_record(root, rest)
-        path.unlink(missing_ok=True)
+        store.delete(f"{DONE_DIR}/{name}")
     # also a one-item record of the old layout that the index did not know (e.g. torn index)
     for item in wanted:
-        (root / DONE_DIR / item_filename(item)).unlink(missing_ok=True)
-    fsync_dir(root / DONE_DIR)
+        store.delete(f"{DONE_DIR}/{item_filename(item)}")
+    if isinstance(store, LocalStorage):
+        fsync_dir(store.path(DONE_DIR))
 
 
 def damaged_record_files(root: str | Path) -> list[str]:
     """Record files in `done/` that vouch for nothing (torn, edited, misnamed): each is parsed."""
-    root = Path(root)
-    return [name for name in sorted(list_record_files(root)) if parse_record(root / DONE_DIR / name) is None]
+    store = storage_for(root)
+    return [name for name in sorted(list_record_stamps(store)) if _read_record(store, name) is None]
+
+
+def _read_record(store: Storage, name: str) -> list[dict] | None:
+    key = f"{DONE_DIR}/{name}"
+    path = store.local_path(key)
+    if path is not None:
+        return parse_record(path)
+    try:
+        raw = store.read(key).decode()
+    except (MissingObject, UnicodeDecodeError):
+        return None
+    return parse_record(name, raw)
+
+
+def _read_index(store: Storage, key: str) -> pa.Table | None:
+    """The saved index, or None when absent or unreadable (a cache: rebuilt from the records)."""
+    path = store.local_path(key)
+    try:
+        if path is not None:
+            if not path.exists():
+                return None
+            table = pq.read_table(path)
+        else:
+            table = pq.read_table(pa.BufferReader(store.read(key)))
+        if "record_version" not in table.column_names:  # an index saved before object stores
+            table = table.append_column("record_version", pc.cast(table.column("record_mtime"), pa.string()))
+        return table.select(INDEX_SCHEMA.names).cast(INDEX_SCHEMA)
+    except MissingObject:
+        return None
+    except Exception as exc:  # a damaged cache: rebuilt from the records
+        log.warning("%s: unreadable completion index (%s); rebuilding it from the records", store.describe(key), exc)
+        return None
+
+
+def _save_index(store: Storage, key: str, table: pa.Table) -> None:
+    path = store.local_path(key)
+    try:
+        if path is not None:
+            write_table(table, path)
+        else:
+            sink = pa.BufferOutputStream()
+            pq.write_table(table, sink)
+            store.put(key, sink.getvalue().to_pybytes())
+    except OSError as exc:  # a read-only store: the index is a cache, we live without it
+        log.debug("cannot save the completion index %s: %s", store.describe(key), exc)

@@ -35,7 +35,7 @@ from __future__ import annotations
 import errno
 import os
 import threading
-import uuid
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from datetime import timedelta
@@ -87,6 +87,7 @@ class Stamp:
 
     size: int
     version: str
+    mtime_ns: int = field(default=0, compare=False)  # when it was written (whole seconds on S3), for ordering
 
 
 @dataclass(frozen=True)
@@ -148,6 +149,32 @@ def is_object_url(root: str | os.PathLike) -> bool:
 def join_key(*parts: str) -> str:
     """Join key parts with '/', dropping empty ones and stray slashes."""
     return "/".join(p.strip("/") for p in parts if p and p.strip("/"))
+
+
+_OPENED: dict[str, Storage] = {}
+_OPTIONS: list[StorageOptions] = [StorageOptions()]
+
+
+def configure(options: StorageOptions | dict | None) -> None:
+    """Set this process's explicit storage options (`paths.storage`) for `storage_for`."""
+    if not isinstance(options, StorageOptions):
+        options = StorageOptions.from_mapping(options)
+    if options != _OPTIONS[0]:
+        _OPTIONS[0] = options
+        _OPENED.clear()
+
+
+def storage_for(root: str | os.PathLike | Storage) -> Storage:
+    """The `Storage` of an artifact root, an object store's client opened once per process."""
+    if isinstance(root, Storage):
+        return root
+    if scheme_of(root) is None:
+        return open_storage(root)
+    url = os.fspath(root).rstrip("/")
+    found = _OPENED.get(url)
+    if found is None:
+        found = _OPENED[url] = ObjectStorage(url, _OPTIONS[0])
+    return found
 
 
 def open_storage(root: str | os.PathLike, options: StorageOptions | dict | None = None) -> Storage:
@@ -262,7 +289,7 @@ class LocalStorage(Storage):
 
     @staticmethod
     def _stamp(st: os.stat_result) -> Stamp:
-        return Stamp(int(st.st_size), str(int(st.st_mtime_ns)))
+        return Stamp(int(st.st_size), str(int(st.st_mtime_ns)), int(st.st_mtime_ns))
 
     def read(self, key: str) -> bytes:
         try:
@@ -304,7 +331,9 @@ class LocalStorage(Storage):
         current file's (see the module doc), not yet visible under `key`."""
         path = self.path(key)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp{os.getpid()}.{threading.get_ident()}.{uuid.uuid4().hex[:8]}")
+        # one temporary name per writer (pid, thread): a write interrupted before its rename leaves a
+        # file that the same writer's next write of this key replaces, never a growing litter
+        tmp = path.with_name(f".{path.name}.tmp{os.getpid()}.{threading.get_ident()}")
         with open(tmp, "wb") as fh:
             if source is None:
                 fh.write(data)
@@ -495,8 +524,8 @@ class ObjectStorage(Storage):
             )
         return StorageError(f"{where}: {doing} failed: {type(exc).__name__}: {text.splitlines()[0][:300]}")
 
-    def _call(self, key: str, doing: str, fn, *args, **kwargs):
-        self.requests += 1
+    def _call(self, key: str, doing: str, fn, *args, requests: int = 1, **kwargs):
+        self.requests += requests
         try:
             return fn(*args, **kwargs)
         except StorageError:
@@ -506,7 +535,9 @@ class ObjectStorage(Storage):
 
     @staticmethod
     def _meta_stamp(meta) -> Stamp:
-        return Stamp(int(meta["size"]), str(meta.get("version") or meta.get("e_tag") or ""))
+        modified = meta.get("last_modified")
+        mtime_ns = int(modified.timestamp() * 1e9) if modified is not None else 0
+        return Stamp(int(meta["size"]), str(meta.get("version") or meta.get("e_tag") or ""), mtime_ns)
 
     # ----------------------------------------------------------------- operations
 
@@ -517,7 +548,7 @@ class ObjectStorage(Storage):
         import obstore
 
         result = self._call(key, "read", obstore.get, self._store, key)
-        data = self._call(key, "read", lambda: bytes(result.bytes()))
+        data = self._call(key, "read", lambda: bytes(result.bytes()), requests=0)  # the body of the same GET
         return data, self._meta_stamp(result.meta)
 
     def read_range(self, key: str, start: int, length: int) -> bytes:
@@ -550,7 +581,7 @@ class ObjectStorage(Storage):
         result = self._call(key, doing, obstore.put, self._store, key, payload, mode=mode)
         if result.get("e_tag") or result.get("version"):
             size = payload.stat().st_size if isinstance(payload, Path) else len(payload)
-            return Stamp(int(size), str(result.get("version") or result.get("e_tag")))
+            return Stamp(int(size), str(result.get("version") or result.get("e_tag")), time.time_ns())
         return self.stat(key)  # a store that returns no ETag on put
 
     def put(self, key: str, data: bytes) -> Stamp:
@@ -575,7 +606,7 @@ class ObjectStorage(Storage):
         import obstore
 
         out: dict[str, Stamp] = {}
-        stream = self._call(prefix, "list", obstore.list, self._store, prefix or None, chunk_size=1000)
+        stream = self._call(prefix, "list", obstore.list, self._store, prefix or None, chunk_size=1000, requests=0)
         for batch in _guarded(stream, self, prefix):
             for meta in batch:
                 out[meta["path"]] = self._meta_stamp(meta)
@@ -594,7 +625,7 @@ class ObjectStorage(Storage):
         apart before a stage plans any work."""
         import obstore
 
-        stream = self._call("", "list", obstore.list, self._store, None, chunk_size=1)
+        stream = self._call("", "list", obstore.list, self._store, None, chunk_size=1, requests=0)
         for _ in _guarded(stream, self, ""):
             break
 
@@ -606,15 +637,17 @@ class ObjectStorage(Storage):
 
 
 def _guarded(stream, storage: ObjectStorage, prefix: str) -> Iterator:
-    """Iterate a listing stream, counting its requests and naming its errors."""
+    """Iterate a listing stream (one request per page of up to 1000 keys), naming its errors."""
+    pages = 0
     while True:
-        storage.requests += 1
         try:
             batch = next(stream)
         except StopIteration:
+            storage.requests += max(pages, 1)  # an empty listing is one request too
             return
         except Exception as exc:
             raise storage._error(exc, prefix, "list") from None
+        pages += 1
         yield batch
 
 
