@@ -23,6 +23,7 @@ import zarr
 
 from . import integrity, sharding
 from .features import FEATURES, REPAIR, FeatureCache
+from .node_cache import NodeCache
 
 INDEX_CACHE = 256  # shard indices kept per reader (a few KB each)
 
@@ -30,8 +31,11 @@ INDEX_CACHE = 256  # shard indices kept per reader (a few KB each)
 class ShardReader:
     """Reads rows of one `{grid}/{tap}` feature array into caller-owned `[F, C, H, W]` buffers."""
 
-    def __init__(self, cache: FeatureCache, grid: str, tap: str):
+    def __init__(self, cache: FeatureCache, grid: str, tap: str, node_cache: NodeCache | None = None):
+        """`node_cache`: read whole shard files through a node-local copy (cache_schema/node_cache.py)
+        instead of in place; the bytes read are the same."""
         self.cache, self.grid, self.tap = cache, grid, tap
+        self.node_cache = node_cache
         array = zarr.open_array(cache.root / FEATURES / grid / tap, mode="r")
         self.shape = tuple(int(s) for s in array.shape[1:])  # (C, F, H, W)
         self.dtype = np.dtype(str(array.dtype))
@@ -49,6 +53,8 @@ class ShardReader:
             out[...] = self.cache.read(self.grid, self.tap, row).transpose(1, 0, 2, 3)
             return
         path = sharding.shard_path(self.array_root, self.layout.shard_of(row))
+        if self.node_cache is not None:
+            return self._read_cached(row, out, path)
         try:
             fd = os.open(path, os.O_RDONLY)
         except FileNotFoundError:  # never zeros: zarr would read a lost shard as its fill value
@@ -58,6 +64,45 @@ class ShardReader:
             self._read_row(fd, row, out, str(path))
         finally:
             os.close(fd)
+
+    def shard_key(self, row: int) -> str:
+        """The shard file of `row`, relative to the feature cache's root (its node-cache key)."""
+        path = sharding.shard_path(self.array_root, self.layout.shard_of(row))
+        return os.path.relpath(path, self.cache.root).replace(os.sep, "/")
+
+    def prefetch(self, rows) -> None:
+        """Start fetching the shards of `rows` into the node cache (no-op without one)."""
+        if self.node_cache is not None:
+            self.node_cache.prefetch(dict.fromkeys(self.shard_key(r) for r in rows))
+
+    def _read_cached(self, row: int, out: np.ndarray, path) -> None:
+        key = self.shard_key(row)
+        damaged = False
+        for attempt in range(4):
+            try:
+                local = self.node_cache.fetch(key)
+            except FileNotFoundError:  # MissingObject too: never zeros
+                integrity.require_shard(path, f"row {row} of {self.grid}/{self.tap}", REPAIR)
+                raise
+            try:
+                fd = os.open(local, os.O_RDONLY)
+            except FileNotFoundError:  # evicted by another reader's fill between fetch and open
+                continue
+            try:
+                self._read_row(fd, row, out, str(local))
+                return
+            except integrity.MissingShard:
+                raise
+            except OSError:  # a damaged cached copy (index checksum, truncation): fetched again once
+                if damaged:
+                    raise
+                damaged = True
+                self.node_cache.invalidate(key)
+            finally:
+                os.close(fd)
+        raise OSError(
+            f"{self.node_cache.folder}: {key} was evicted again before it could be read; raise data.cache_limit_gb"
+        )
 
     def _index(self, fd: int, shard: int, where: str) -> np.ndarray:
         st = os.fstat(fd)

@@ -172,6 +172,7 @@ CACHE_SCHEMA_ORDER = [
     "cache_schema.errors",
     "cache_schema.storage",
     "cache_schema.lease",
+    "cache_schema.node_cache",
     "cache_schema.layout",
     "cache_schema.dtypes",
     "cache_schema.codecs",

@@ -101,8 +101,13 @@ class FeatureBatchReader(Dataset):
         ground_truth: GroundTruth,
         io_threads: int = 1,
         contiguous: bool = False,
+        node_cache: Mapping | None = None,
     ):
+        """`node_cache`: {cache_dir, limit_bytes, depth} to read whole shard files through a
+        node-local cache (cache_schema/node_cache.py; `data.cache_dir`, `data.cache_limit_gb`)."""
         self.catalog, self.tap, self.ground_truth = catalog, tap, ground_truth
+        self.node_cache_settings = dict(node_cache) if node_cache else None
+        self._node_cache = None
         self.cache = FeatureCache(features_root)
         self.io_threads, self.contiguous = max(1, int(io_threads)), bool(contiguous)
         self._readers: dict[str, ShardReader] = {}
@@ -112,7 +117,24 @@ class FeatureBatchReader(Dataset):
         self.bfloat16 = self.cache.attrs().get("dtype") == "bfloat16"
 
     def __getstate__(self):  # threads do not cross process boundaries; workers make their own
-        return {**self.__dict__, "_pool": None}
+        return {**self.__dict__, "_pool": None, "_node_cache": None, "_readers": {}}
+
+    def node_cache(self):
+        """This process's node cache (one per process; processes of a node share its folder)."""
+        if self.node_cache_settings is None:
+            return None
+        if self._node_cache is None:
+            from cache_schema.node_cache import NodeCache
+            from cache_schema.storage import storage_for
+
+            settings = self.node_cache_settings
+            self._node_cache = NodeCache(
+                storage_for(self.cache.root),
+                settings["cache_dir"],
+                int(settings["limit_bytes"]),
+                settings.get("depth", 2),
+            )
+        return self._node_cache
 
     def __len__(self) -> int:
         return len(self.catalog)
@@ -120,7 +142,7 @@ class FeatureBatchReader(Dataset):
     def shard_reader(self, grid: str) -> ShardReader:
         with _LAZY:
             if grid not in self._readers:
-                self._readers[grid] = ShardReader(self.cache, grid, self.tap)
+                self._readers[grid] = ShardReader(self.cache, grid, self.tap, self.node_cache())
             return self._readers[grid]
 
     def segment_pool(self) -> ThreadPoolExecutor:
@@ -143,6 +165,8 @@ class FeatureBatchReader(Dataset):
 
         def read(i: int) -> None:
             reader.read_into(int(cat.rows[positions[i]]), array[i])
+
+        reader.prefetch(int(cat.rows[p]) for p in positions)  # the batch's shards, fetched in parallel
 
         if self.io_threads > 1 and len(positions) > 1:
             list(self.segment_pool().map(read, range(len(positions))))
@@ -320,6 +344,7 @@ def build_loader(
     contiguous: bool = False,
     skip_incomplete: bool = False,
     multiprocessing_context=None,
+    node_cache: Mapping | None = None,
 ) -> FeatureLoader:
     """The decoder-training loader of one tap over one split (see vidihand.data.sampler for epochs).
 
@@ -333,6 +358,8 @@ def build_loader(
     (benchmarks/cache_read.py: ~1.5x raw cold with 4 threads vs ~0.65x for 4 processes, which pay
     fresh shared memory plus a remap per batch). io_threads > 1 also reads a batch's segments in
     parallel. pin_memory/device: batches are pinned and moved with non_blocking copies.
+    node_cache: {cache_dir, limit_bytes, depth}: shard files read through a node-local cache
+    (cache_schema/node_cache.py), the same bytes.
     """
     if isinstance(dataset_weights, str):
         if dataset_weights != "natural":
@@ -354,7 +381,9 @@ def build_loader(
         batches_per_epoch=batches_per_epoch,
     )
     truth = GroundTruth.load(segments_root, catalog.segment_ids)
-    reader = FeatureBatchReader(catalog, features_root, tap, truth, io_threads=io_threads, contiguous=contiguous)
+    reader = FeatureBatchReader(
+        catalog, features_root, tap, truth, io_threads=io_threads, contiguous=contiguous, node_cache=node_cache
+    )
     return FeatureLoader(
         reader,
         sampler,
