@@ -30,6 +30,9 @@ from typing import Any
 
 from vidihand.conventions import OVERLAY_KINDS
 
+from .errors import ArtifactError
+from .storage import scheme_of
+
 ARTIFACT_META = "artifact.json"  # every artifact folder's schema, provenance and recorded table stamps
 TABLES_KEY = "tables"  # artifact.json extra: {relative path: {sha256, size, mtime_ns}}
 REPAIR_KEY = "repair"  # artifact.json extra: the command that rebuilds this artifact
@@ -130,7 +133,14 @@ class RunLayout:
 
     @classmethod
     def of(cls, cfg: dict[str, Any]) -> RunLayout:
-        return cls(Path(cfg["paths"]["root"]))
+        root = str(cfg["paths"]["root"])
+        if scheme_of(root) is not None:  # Path() would fold "s3://lab/x" into a folder named "s3:"
+            raise ArtifactError(
+                f"paths.root={root}: the stages do not run on an object-store root yet; cache_schema's "
+                "storage layer, completion records, lease and node cache do (docs/object_storage.md). "
+                "Use a local or mounted path for paths.root"
+            )
+        return cls(Path(root))
 
     # -- data artifacts --------------------------------------------------------------
     @property

@@ -29,12 +29,16 @@ allow_partial_upstream: false  # true: run a stage on the complete part of a par
 lock_stale_after_s: 120        # a lock held from another host whose heartbeat is older is stale (>= 30);
                                # one held by a live process on this host never is
 log_level: INFO
+data:                          # the node-local feature cache of train_decoder (docs/object_storage.md)
+  cache_dir: null              # a folder on each node's local disk; null: shards are read in place
+  cache_limit_gb: 100          # least recently used shards are evicted beyond this
+  cache_prefetch: 2            # shards fetched at once, ahead of need
 
 hydra:
   job:
     chdir: false               # relative paths mean what the user typed
   run:
-    dir: ${paths.root}/logs/run-${now:%Y%m%d-%H%M%S}
+    dir: ${log_root:${paths.root}}/logs/run-${now:%Y%m%d-%H%M%S}
   sweep:
-    dir: ${paths.root}/logs/multirun-${now:%Y%m%d-%H%M%S}
+    dir: ${log_root:${paths.root}}/logs/multirun-${now:%Y%m%d-%H%M%S}
     subdir: ${hydra.job.num}

@@ -190,6 +190,9 @@ def main(argv: list[str]) -> int:
         return 2
     sys.argv = [f"python -m pipeline {command}"] + flags_first(rest)
     _EXIT["code"] = 0
+    from pipeline.paths import register_resolvers
+
+    register_resolvers()  # ${log_root:...} in hydra.run.dir
     try:
         _hydra_entry(jobs[command])()
     except KeyboardInterrupt:  # Ctrl-C: not "some items failed" (exit 1), and never silent

@@ -29,6 +29,7 @@ PATH_OPTIONS = (
     "evaluate.predictions",
     "evaluate.cameras",
     "evaluate.output",
+    "data.cache_dir",
 )
 # Options that name a list of files or folders.
 PATH_LIST_OPTIONS = ("infer.inputs",)
@@ -91,3 +92,21 @@ def absolute_paths(cfg: dict) -> dict:
         if isinstance(phase, dict) and _is_file_option(phase.get("init_from")):
             phase["init_from"] = absolute(phase["init_from"])
     return cfg
+
+
+def log_root(root: str) -> str:
+    """Where Hydra writes a run's logs (`hydra.run.dir`): under `paths.root` for a local root; for
+    an object-store root, a local folder named after it (`./logs-of/<scheme>/<bucket>/<prefix>`),
+    since Hydra writes with plain file calls and a URL would become a folder named "s3:"."""
+    text = str(root)
+    if "://" not in text or text.startswith("file://"):
+        return text
+    scheme, rest = text.split("://", 1)
+    return os.path.join("logs-of", scheme, rest.strip("/"))
+
+
+def register_resolvers() -> None:
+    """`${log_root:...}` for conf/config.yaml; call before Hydra composes the config."""
+    from omegaconf import OmegaConf
+
+    OmegaConf.register_new_resolver("log_root", log_root, replace=True)

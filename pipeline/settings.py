@@ -83,6 +83,18 @@ def problems(cfg: dict) -> list[str]:
     present, value = _get(cfg, "lock_stale_after_s")
     if present:
         found.append(_number("lock_stale_after_s", value, 30))  # three 10 s heartbeats: see ArtifactLock
+    present, value = _get(cfg, "paths.root")
+    if present and isinstance(value, str) and "://" in value and not value.startswith("file://"):
+        # the storage layer takes it (cache_schema/storage.py), the stages do not yet: refuse it here,
+        # before a stage's plan makes a folder literally named "s3:"
+        found.append(
+            f"paths.root={value}: the stages do not run on an object-store root yet (cache_schema's storage "
+            "layer, completion records, lease and node cache do: docs/object_storage.md); use a local or "
+            "mounted path"
+        )
+    present, value = _get(cfg, "data.cache_dir")
+    if present and isinstance(value, str) and "://" in value:
+        found.append(f"data.cache_dir={value}: must be a folder on each node's local disk, not a URL")
     for key in ("ray.max_retries", "ray.oom_retries", "ray.crash_retries"):
         present, value = _get(cfg, key)
         if present:

@@ -234,3 +234,20 @@ def viewer_problem(stage: str) -> str | None:
     if importlib.util.find_spec("rerun") is None:
         return f"{stage}.recording=true writes a Rerun .rrd file, but the rerun-sdk is not installed: {VIEWER_HINT}"
     return None
+
+
+def node_cache_settings(cfg) -> dict | None:
+    """`data.cache_dir` / `data.cache_limit_gb` / `data.cache_prefetch` as the loader takes them
+    (vidihand.data.loader.build_loader's node_cache), None when no cache_dir is set (the default)."""
+    data = cfg.get("data") or {}
+    folder = data.get("cache_dir")
+    if not folder:
+        return None
+    if "://" in str(folder):
+        raise PipelineError(f"data.cache_dir={folder}: must be a folder on the node's local disk, not a URL")
+    limit_gb, depth = data.get("cache_limit_gb", 100), data.get("cache_prefetch", 2)
+    if not isinstance(limit_gb, (int, float)) or isinstance(limit_gb, bool) or limit_gb <= 0:
+        raise PipelineError(f"data.cache_limit_gb={limit_gb!r}: must be a positive number of GB")
+    if not isinstance(depth, int) or isinstance(depth, bool) or depth < 1:
+        raise PipelineError(f"data.cache_prefetch={depth!r}: must be a whole number >= 1 (shards fetched at once)")
+    return {"cache_dir": str(folder), "limit_bytes": int(limit_gb * 1e9), "depth": depth}

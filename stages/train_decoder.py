@@ -19,7 +19,7 @@ from pipeline.context import RunContext
 from pipeline.identity import hand_model_hash
 from pipeline.stage import PipelineError, StageStatus, register
 from pipeline.trained import TensorBoardLog, TrainedStage, TrainingJob, TrainWorker
-from stages.common import hand_model_folder, schedule_problems, tap_names, unknown_datasets
+from stages.common import hand_model_folder, node_cache_settings, schedule_problems, tap_names, unknown_datasets
 
 # Switches conf/decoder/*.yaml spells out at their defaults, so that an ablation is a plain
 # `decoder.model.ray_pe=false` or `decoder.train.losses.disable=[acc]` (no Hydra `+`). At their
@@ -145,6 +145,7 @@ class TrainDecoderStage(TrainedStage):
                 "tap": cfg["decoder"]["tap"],
                 "decoder": provenance["decoder"],
                 "train": train_settings(cfg),
+                "node_cache": node_cache_settings(cfg),  # not provenance: the batches are the same
             },
             num_workers=int(s.get("num_workers", 1)),
             use_gpu=bool(s.get("use_gpu", False)),
@@ -192,6 +193,7 @@ class TrainDecoderStage(TrainedStage):
             barrier=worker.barrier,
             log=worker.log,
             after_checkpoint=worker.after_checkpoint,
+            node_cache=config.get("node_cache"),
         )
 
     # ----------------------------------------------------------------- on the driver

@@ -31,6 +31,8 @@ VIDEO = ["dataset=video", "dataset.kwargs.inputs=[clips]"]
         ("lock_stale_after_s=2", "lock_stale_after_s=2 is out of range; allowed: a number of seconds, at least 30"),
         ("allow_partial_upstream=perhaps", "allow_partial_upstream='perhaps' is not a yes/no value"),
         ("dataset.kwargs.inputs=[]", "dataset.kwargs.inputs=[]: allowed: a non-empty list of files or folders"),
+        ("paths.root=s3://lab/vidihand", "paths.root=s3://lab/vidihand: the stages do not run on an object-store"),
+        ("data.cache_dir=s3://lab/cache", "data.cache_dir=s3://lab/cache: must be a folder on each node's local"),
     ],
 )
 def test_each_bad_value_is_named_with_what_is_allowed(override, expected):
@@ -77,3 +79,16 @@ def test_an_input_without_a_usable_name_fails_alone(tmp_path):
     assert not good.problem and good.num_frames == 9
     (bad,) = infos.values()
     assert "_.mp4" in bad.problem and "rename it" in bad.problem
+
+
+def test_node_cache_settings_and_an_object_store_root_logs_locally():
+    from pipeline.paths import log_root
+    from stages.common import node_cache_settings
+
+    assert node_cache_settings(load_config([])) is None  # off by default
+    cfg = load_config(["data.cache_dir=/scratch/vidihand", "data.cache_limit_gb=2.5", "data.cache_prefetch=3"])
+    assert node_cache_settings(cfg) == {"cache_dir": "/scratch/vidihand", "limit_bytes": 2_500_000_000, "depth": 3}
+    with pytest.raises(PipelineError, match="data.cache_limit_gb=0: must be a positive number"):
+        node_cache_settings(load_config(["data.cache_dir=/scratch", "data.cache_limit_gb=0"]))
+    assert log_root("/data/runs/x") == "/data/runs/x"
+    assert log_root("s3://lab/vidihand/arctic") == "logs-of/s3/lab/vidihand/arctic"

@@ -97,7 +97,17 @@ def _micro_step(trained: torch.nn.Module, batch, loss_cfg: LossConfig, grad_accu
 
 
 def global_batch_loader(
-    features_root, segments_root, tap: str, plan: BatchPlan, rank: int, *, split, seed, num_workers, dataset_weights
+    features_root,
+    segments_root,
+    tap: str,
+    plan: BatchPlan,
+    rank: int,
+    *,
+    split,
+    seed,
+    num_workers,
+    dataset_weights,
+    node_cache: dict | None = None,
 ) -> FeatureLoader:
     """The loader of this rank's micro-batches (vidihand/training/batching.py): the epoch is cut into
     global batches as one process would cut it, then each is split into world x accum parts."""
@@ -113,6 +123,7 @@ def global_batch_loader(
         num_workers=0,
         dataset_weights=dataset_weights,
         drop_last=False,
+        node_cache=node_cache,
     )
     sampler = MicroBatchSampler(base.sampler, plan, rank)
     return FeatureLoader(base.reader, sampler, num_workers=num_workers)
@@ -142,10 +153,12 @@ def train_decoder(
     barrier: Callable[[], None] = no_barrier,
     log: Callable[[int, dict], None] = no_log,
     after_checkpoint: Callable[[int], None] = no_after_checkpoint,
+    node_cache: dict | None = None,
 ) -> dict:
     """Train (or resume training) one decoder on one tap; returns the final step and losses.
 
-    The callbacks are described in vidihand/training/callbacks.py.
+    The callbacks are described in vidihand/training/callbacks.py. `node_cache`: read the feature
+    shards through a node-local cache (vidihand.data.loader.build_loader); the batches are the same.
     """
     out_dir = Path(out_dir)
     device = torch.device(device)
@@ -166,6 +179,7 @@ def train_decoder(
         seed=settings.seed,
         num_workers=settings.loader_workers,
         dataset_weights=settings.dataset_weights,
+        node_cache=node_cache,
     )
     if len(loader) == 0:
         raise ValueError(
