@@ -289,6 +289,7 @@ class ItemizedStage(Stage):
                 and not integrity.table_problems(plan.root, full=True)
             )
             if not up_to_date:
+                lock.ensure_held()  # a run whose lock or lease was taken over writes no merged outputs
                 self.finalize(ctx, plan, complete)
                 integrity.record_tables(plan.root, f"python -m pipeline run stage={self.name}")
                 if len(complete) == len(plan.items):

@@ -112,3 +112,15 @@ def test_a_tree_copied_between_a_disk_and_a_bucket_is_recognised(root, tmp_path)
         storage_for(back).put(key, store.read(key))
     assert art.list_done(back) == art.list_done(local)
     assert art.open_or_create(back, "feature_cache", 1, {"p": 1})[1] is False
+
+
+def test_a_run_whose_lease_was_taken_over_stops(root):
+    lock = art.ArtifactLock(root, heartbeat_s=10, stale_after_s=30).acquire()
+    try:
+        storage_for(root).put(".lock", b'{"host": "elsewhere", "pid": 1, "token": "theirs"}')
+        assert not lock._lease.renew()  # the next heartbeat finds another ETag
+        with pytest.raises(art.LockLost, match="another run took this artifact's lease over"):
+            lock.ensure_held()
+    finally:
+        lock.release()
+    assert b"theirs" in storage_for(root).read(".lock")  # the winner's lease is left alone
