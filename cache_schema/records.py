@@ -60,7 +60,7 @@ INDEX_SCHEMA = pa.schema(
         ("record", pa.string()),  # the record file (name under done/) that vouches for the item
         ("record_size", pa.int64()),
         ("record_mtime", pa.int64()),
-        ("record_version", pa.string()),  # st_mtime_ns on disk, the ETag on an object store
+        ("record_version", pa.string()),  # the ETag on an object store (on disk: record_mtime, not saved)
     ]
 )
 
@@ -449,8 +449,8 @@ def _read_index(store: Storage, key: str) -> pa.Table | None:
 def _save_index(store: Storage, key: str, table: pa.Table) -> None:
     path = store.local_path(key)
     try:
-        if path is not None:
-            write_table(table, path)
+        if path is not None:  # on disk the version is the mtime: the index keeps its v2 columns
+            write_table(table.drop_columns(["record_version"]), path)
         else:
             sink = pa.BufferOutputStream()
             pq.write_table(table, sink)
