@@ -255,6 +255,9 @@ def main(argv: list[str]) -> int:
     # command's multirun runs its jobs one by one in this process, as Hydra's basic launcher does.
     sweep.COMMAND["name"] = command
     sweep.RESULT["code"] = 0
+    from pipeline.paths import register_resolvers
+
+    register_resolvers()  # ${log_root:...} in hydra.run.dir
     try:
         _hydra_entry(jobs[command])()
     except KeyboardInterrupt:  # Ctrl-C: not "some items failed" (exit 1), and never silent
