@@ -17,8 +17,14 @@ import subprocess
 import sys
 
 import pyarrow.parquet as pq
+import pytest
 from helpers import REPO, run_cli
 from test_docs_commands import ALL_COMMANDS
+
+# Four-plus minutes of the demo's every stage, infer and a sweep replayed as documented: the e2e
+# tier (make test-e2e, run by CI after make test). Each stage and command is also under test in
+# make test's own files; this is the whole of them, verbatim.
+pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 
 SIZE = [
     "dataset.kwargs.num_sequences=4",

@@ -107,6 +107,7 @@ def test_ctrl_c_inside_fit_is_deferred_to_a_safe_point():
     from pipeline.runtime import _deferred_sigint
 
     reached = []
+    before = signal.getsignal(signal.SIGINT)  # the default, unless an earlier test in this worker set another
     with pytest.raises(KeyboardInterrupt):
         with _deferred_sigint() as interrupted:
             os.kill(os.getpid(), signal.SIGINT)
@@ -116,7 +117,7 @@ def test_ctrl_c_inside_fit_is_deferred_to_a_safe_point():
             interrupted.check()
             reached.append("after check")  # never reached
     assert len(reached) == 1000
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+    assert signal.getsignal(signal.SIGINT) is before  # restored
     with pytest.raises(KeyboardInterrupt):  # a Ctrl-C during the last statement is not lost
         with _deferred_sigint():
             os.kill(os.getpid(), signal.SIGINT)
