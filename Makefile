@@ -73,8 +73,8 @@ XDIST := -n $(PYTEST_WORKERS) --dist loadfile --no-loadscope-reorder
 test: setup
 	$(PY) -m pytest -q $(XDIST) -m "not e2e"
 
-# The long end-to-end scenarios (marked e2e: a whole experiment on every dataset, run trees on an
-# object store, the real-size model). Not in the inner loop; CI runs them after make test.
+# The long end-to-end scenarios (marked e2e: a whole experiment on every dataset, concurrent sweeps,
+# the documented commands replayed). Not in the inner loop; CI runs them after make test.
 test-e2e: setup
 	$(PY) -m pytest -q $(XDIST) -m e2e
 
