@@ -106,6 +106,16 @@ def _mean(entries: Sequence[AblationEntry]) -> dict:
     return out
 
 
+def _switch_rows(rows, grouped, full_label: str, labels: dict):
+    """Rows of a one-switch-off table: the full design last, the paper's rows in its order."""
+    names = list(labels)
+    return rows(
+        grouped,
+        lambda k: full_label if k is None else labels.get(k, f"w/o {k}"),
+        lambda k: len(names) + 1 if k is None else (names.index(k) if k in names else len(names)),
+    )
+
+
 def _grouped(entries: Sequence[AblationEntry], key) -> dict:
     groups: dict = {}
     for entry in entries:
@@ -159,28 +169,17 @@ def ablation_tables(entries: Sequence[AblationEntry], reference_layer: int, refe
     if backbone:
         order = {b: i for i, b in enumerate(BACKBONES)}
         tables["backbone"] = rows(backbone, str, lambda k: order.get(k, len(order)))
-    decoder = _grouped(
-        [e for e in at_ref if e.backbone == main and not e.losses_off and len(e.decoder_off) <= 1],
-        lambda e: e.decoder_off[0] if e.decoder_off else None,
-    )
-    if decoder:
-        names = list(DECODER_ROWS)
-        tables["decoder"] = rows(
-            decoder,
-            lambda k: "Full decoder" if k is None else DECODER_ROWS.get(k, f"w/o {k}"),
-            lambda k: len(names) + 1 if k is None else (names.index(k) if k in names else len(names)),
+    # The decoder-component and loss-term tables: one switch removed at a time from the full design.
+    for name, removed, kept, full_label, labels in (
+        ("decoder", "decoder_off", "losses_off", "Full decoder", DECODER_ROWS),
+        ("loss", "losses_off", "decoder_off", "Full design", LOSS_ROWS),
+    ):
+        grouped = _grouped(
+            [e for e in at_ref if e.backbone == main and not getattr(e, kept) and len(getattr(e, removed)) <= 1],
+            lambda e, removed=removed: getattr(e, removed)[0] if getattr(e, removed) else None,
         )
-    loss = _grouped(
-        [e for e in at_ref if e.backbone == main and not e.decoder_off and len(e.losses_off) <= 1],
-        lambda e: e.losses_off[0] if e.losses_off else None,
-    )
-    if loss:
-        names = list(LOSS_ROWS)
-        tables["loss"] = rows(
-            loss,
-            lambda k: "Full design" if k is None else LOSS_ROWS.get(k, f"w/o {k}"),
-            lambda k: len(names) + 1 if k is None else (names.index(k) if k in names else len(names)),
-        )
+        if grouped:
+            tables[name] = _switch_rows(rows, grouped, full_label, labels)
     return tables
 
 
