@@ -81,7 +81,8 @@ test-e2e: setup
 # The real Wan2.1-VACE-1.3B architecture (random weights) through the CLI on the CPU: extract at
 # L15_s34 and a VACE layer, a bundle, infer (tests/real_size/check.py). The 4.6 GB model folder is
 # written once under .cache/real_size/ (ignored by git) and reused. Add REAL_SIZE_ARGS=--finetune
-# for one real-size fine-tune step (float32 on the CPU: about 17 GiB).
+# for one real-size fine-tune step (float32 on the CPU: about 17 GiB), or --finetune=auto (CI: the
+# step when the memory is there, else said and skipped).
 REAL_SIZE_ARGS ?=
 check-real-size: setup
 	$(PY) tests/real_size/check.py $(REAL_SIZE_ARGS)

@@ -11,6 +11,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
@@ -101,8 +102,9 @@ def run_cli(
     if args and args[0] == "run" and not any(a.startswith("ray.address=") for a in args):
         args = (args[0], f"ray.address={shared_ray_address()}", *args[1:])
     full_env = _cli_env(env)
+    start = time.perf_counter()
     if fresh or any(k.startswith("PYTHON") and k != "PYTHONPATH" for k in env or {}):
-        return subprocess.run(
+        done = subprocess.run(
             [sys.executable, "-m", "pipeline", *args],
             cwd=cwd or REPO,
             env=full_env,
@@ -110,7 +112,22 @@ def run_cli(
             text=True,
             timeout=timeout,
         )
-    return _forked_cli(list(args), cwd or REPO, full_env, timeout)
+    else:
+        done = _forked_cli(list(args), cwd or REPO, full_env, timeout)
+    _log_cli_time(args, time.perf_counter() - start, done.returncode)
+    return done
+
+
+def _log_cli_time(args, seconds: float, code: int) -> None:
+    """With VIDIHAND_CLI_TIMES=FILE, one JSON line per CLI run (the test, its arguments, seconds,
+    exit code): where a slow test spends its time (`make test-durations` says which tests are slow)."""
+    log = os.environ.get("VIDIHAND_CLI_TIMES")
+    if not log:
+        return
+    test = os.environ.get("PYTEST_CURRENT_TEST", "").split(" ")[0]
+    line = {"test": test, "args": [a for a in args if not a.startswith("ray.address=")], "seconds": round(seconds, 1)}
+    with open(log, "a") as f:
+        f.write(json.dumps({**line, "exit": code}) + "\n")
 
 
 def _forked_cli(args: list[str], cwd: Path, env: dict, timeout: int) -> subprocess.CompletedProcess:

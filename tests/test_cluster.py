@@ -102,6 +102,9 @@ def artifact_bytes(root: Path, skip=("runs", "done", ".lock", ".lock.guard", "ar
     }
 
 
+# The long scenario tier (about 95 s): make test keeps the two-node decode above and the
+# resubmission rules of tests/test_runtime.py (a crash on a live node, a replaced actor).
+@pytest.mark.e2e
 def test_losing_a_node_mid_decode_and_mid_extract_finishes_on_the_others_with_equal_bytes(tmp_path):
     cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1})
     try:

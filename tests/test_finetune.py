@@ -206,9 +206,9 @@ SMALL = [
 def test_finetune_stage_resumes_after_a_kill_and_extract_applies_its_checkpoint(tmp_path):
     root = tmp_path / "run"
     args = [f"paths.root={root}", *SMALL, "finetune.phases.mesh.batch_size=2"]
-    for stage in ("decode", "render", "encode"):
-        done = run_cli("run", f"stage={stage}", *args, timeout=1200)
-        assert done.returncode == 0, done.stdout + done.stderr[-3000:]
+    # The upstream in one driver (its Ray workers serve all three stages).
+    done = run_cli("run", "stage=all", "stop_after=encode", *args, timeout=1200)
+    assert done.returncode == 0, done.stdout + done.stderr[-3000:]
     refused = run_cli("run", "stage=extract", *args, timeout=1200)
     assert refused.returncode == 2 and "needs the output of stage 'finetune'" in refused.stderr
 

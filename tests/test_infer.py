@@ -47,9 +47,11 @@ SMALL = [
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     root = tmp_path_factory.mktemp("infer") / "run"
-    for stage in ("decode", "extract", "train_decoder", "export"):
-        result = run_cli("run", f"stage={stage}", f"paths.root={root}", *SMALL)
-        assert result.returncode == 0, stage + result.stdout + result.stderr[-3000:]
+    # decode, extract and train_decoder in one driver (finetune.enabled=false skips render and
+    # encode), then export alone: stage=all would predict and evaluate in between.
+    for stages in (["stage=all", "stop_after=train_decoder"], ["stage=export"]):
+        result = run_cli("run", *stages, f"paths.root={root}", *SMALL)
+        assert result.returncode == 0, " ".join(stages) + result.stdout + result.stderr[-3000:]
     return root
 
 
@@ -575,9 +577,8 @@ def test_streaming_equals_extract_then_predict(trained, tmp_path):
         "finetune.enabled=false",
         f"paths.root={cached}",
     ]
-    for stage in ("decode", "extract"):
-        result = run_cli("run", f"stage={stage}", *video)
-        assert result.returncode == 0, stage + result.stderr[-3000:]
+    result = run_cli("run", "stage=all", "stop_after=extract", *video)  # decode and extract, one driver
+    assert result.returncode == 0, result.stderr[-3000:]
     out = tmp_path / "out"
     streamed = run_cli(
         "run",

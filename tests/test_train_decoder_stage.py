@@ -37,9 +37,9 @@ SMALL = [
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory):
     root = tmp_path_factory.mktemp("train") / "base"
-    for stage in ("decode", "extract"):
-        result = run_cli("run", f"stage={stage}", f"paths.root={root}", *SMALL, timeout=1200)
-        assert result.returncode == 0, result.stdout + result.stderr
+    # decode and extract in one driver (render and encode are skipped: finetune.enabled=false).
+    result = run_cli("run", "stage=all", "stop_after=extract", f"paths.root={root}", *SMALL, timeout=1200)
+    assert result.returncode == 0, result.stdout + result.stderr
     return root
 
 
@@ -82,6 +82,9 @@ def test_two_worker_ddp_run_then_predict_and_evaluate(cache, tmp_path):
     assert "train_decoder  complete" in status and "evaluate       complete" in status
 
 
+# The long scenario tier: tests/test_sweep.py (e2e too) runs the same kind of sweep through the
+# concurrent launcher, with stage=all per job; this one sweeps a single stage.
+@pytest.mark.e2e
 def test_multirun_sweep_over_taps_trains_one_decoder_each_and_tabulates(cache, tmp_path):
     root = copy_of(cache, tmp_path, "sweep")
     args = [a for a in SMALL if not a.startswith("decoder.tap=")]

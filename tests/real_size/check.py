@@ -233,8 +233,24 @@ def check_finetune(root: Path, folder: Path) -> dict:
             changed += int(not torch.equal(after.float(), base.get_tensor(name).float()))
     assert changed > 0, "one AdamW step changed no VACE tensor"
     assert 7.0e8 < count < 7.7e8, f"VACE branch has {count} parameters, expected ~0.735 B"
-    result = json.loads((phase / "result.json").read_text()) if (phase / "result.json").exists() else {}
-    return {"vace_parameters": count, "vace_tensors_changed": changed, "finetune_result": result.get("losses")}
+    result = json.loads((phase / "result.json").read_text())
+    assert result["steps"] == 1 and result["parameters"]["trainable"] == count, result["parameters"]
+    losses = result["final_losses"]
+    assert losses and all(np.isfinite(v) for v in losses.values()), losses
+    return {
+        "vace_parameters": count,
+        "vace_tensors_changed": changed,
+        "finetune_losses": losses,
+        "finetune_vace_sha256": result["vace_sha256"],
+    }
+
+
+def check_extract_used(root: Path, vace_sha256: str) -> None:
+    """Extract ran the fine-tuned VACE branch: its provenance names the phase's checkpoint."""
+    from cache_schema import artifact as art
+
+    backbone = art.read_meta(root / "features").provenance_inputs["backbone"]
+    assert backbone["vace_checkpoint_sha256"] == vace_sha256, backbone
 
 
 def write_clip(path: Path) -> None:
@@ -271,11 +287,24 @@ def main() -> None:
     parser.add_argument("--step", type=int, default=34, help="the taps' sampling step (34: the paper's L15_s34)")
     parser.add_argument(
         "--finetune",
-        action="store_true",
-        help=f"also one real-size fine-tune step (needs {FINETUNE_BYTES / 2**30:.1f} GiB more than the rest)",
+        nargs="?",
+        const="yes",
+        default="no",
+        choices=("yes", "no", "auto"),
+        help=f"also one real-size fine-tune step (needs {FINETUNE_BYTES / 2**30:.1f} GiB more than the rest); "
+        "auto: when this machine has that much memory available, else said and skipped (CI)",
     )
     args = parser.parse_args()
-    if args.finetune and psutil.virtual_memory().available < FINETUNE_BYTES + 2 * 2**30:
+    available = psutil.virtual_memory().available
+    room = available >= FINETUNE_BYTES + 2 * 2**30
+    finetune = args.finetune == "yes" or (args.finetune == "auto" and room)
+    if args.finetune == "auto" and not room:
+        print(
+            f"--finetune=auto: {available / 2**30:.1f} GiB available, one real-size fine-tune step needs "
+            f"{(FINETUNE_BYTES + 2 * 2**30) / 2**30:.1f} GiB: skipping the fine-tune step",
+            flush=True,
+        )
+    if args.finetune == "yes" and not room:
         raise SystemExit(
             f"--finetune: one real-size fine-tune step on the CPU holds {FINETUNE_BYTES / 2**30:.1f} GiB (float32 "
             f"weights, VACE gradients and AdamW state) and this machine has "
@@ -288,17 +317,19 @@ def main() -> None:
     folder = write_folder(args.folder).resolve()
     print(json.dumps({"stage": "folder", "seconds": round(time.perf_counter() - t0, 1), "bytes": folder_bytes(folder)}))
     root = (args.root or Path(tempfile.mkdtemp(prefix="vidihand-real-size-"))).resolve()
-    common = overrides(root / "run", folder, args.step, args.finetune)
+    common = overrides(root / "run", folder, args.step, finetune)
     tap = BUNDLE_TAP
-    stages, report = [], {"folder": str(folder), "taps": extract_taps(args.step), "finetune": args.finetune}
+    stages, report = [], {"folder": str(folder), "taps": extract_taps(args.step), "finetune": finetune}
     try:
         stages.append(run_stage("decode", common))
-        if args.finetune:
+        if finetune:
             for stage in ("render", "encode", "finetune"):
                 stages.append(run_stage(stage, common))
             report.update(check_finetune(root / "run", folder))
         stages.append(run_stage("extract", common))
         report.update(check_features(root / "run", args.step))
+        if finetune:
+            check_extract_used(root / "run", report["finetune_vace_sha256"])
         for stage in ("train_decoder", "export"):
             stages.append(run_stage(stage, common))
         bundle = json.loads((root / "run" / "model" / tap / "bundle.json").read_text())
