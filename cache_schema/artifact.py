@@ -233,10 +233,7 @@ def open_or_create(
         clear_artifact(root)
         existing = None
     if existing is None:
-        if on_store:
-            _refuse_foreign_prefix(root)
-        else:
-            _refuse_foreign_folder(root)
+        _refuse_foreign(root)
     elif not force:
         if existing.schema != schema or existing.version != version:
             raise ArtifactError(
@@ -285,30 +282,25 @@ def _looks_like_an_artifact(root: Path) -> bool:
     return any((root / name).exists() for name in (DONE_DIR, RUNS_DIR, FINALIZED_FILE, FAILURES_FILE))
 
 
-def _refuse_foreign_folder(root: Path) -> None:
-    if not root.is_dir():
-        if root.exists():
+def _refuse_foreign(root) -> None:
+    """Refuse a folder (or an object-store prefix) without `artifact.json` that holds anything else
+    than what this module leaves there: it is not ours, so it is never adopted (and so never
+    deleted later). One listing of its top level on either storage (`Storage.list_dir`: one scandir,
+    or one delimited LIST request, never a walk of what may be a large foreign tree)."""
+    store = storage_for(root)
+    local = store.local_path()
+    if local is not None and not local.is_dir():
+        if local.exists():
             raise ArtifactError(f"{root}: exists and is not a folder; move it away or choose another paths.root")
         return
-    foreign = sorted(c.name for c in root.iterdir() if not _ours_without_meta(c.name))
+    files, folders = store.list_dir("")
+    foreign = sorted(name for name in [*files, *folders] if not _ours_without_meta(name))
     if foreign:
         shown = ", ".join(foreign[:5]) + (", ..." if len(foreign) > 5 else "")
+        what = "files" if local is not None else "objects"
         raise ArtifactError(
-            f"{root}: exists, holds files ({shown}) and no {ARTIFACT_META}, so it is not an artifact of this "
+            f"{root}: exists, holds {what} ({shown}) and no {ARTIFACT_META}, so it is not an artifact of this "
             "project; it is left alone. Move it away or choose another paths.root."
-        )
-
-
-def _refuse_foreign_prefix(root: str) -> None:
-    """`_refuse_foreign_folder` for a prefix of an object store."""
-    foreign = sorted(
-        k for k in storage_for(root).list() if not _ours_without_meta(k.split("/")[0]) and k.split("/")[0] != DONE_DIR
-    )
-    if foreign:
-        shown = ", ".join(foreign[:5]) + (", ..." if len(foreign) > 5 else "")
-        raise ArtifactError(
-            f"{root}: holds objects ({shown}) and no {ARTIFACT_META}, so it is not an artifact of this project; "
-            "it is left alone. Move them away or choose another paths.root."
         )
 
 

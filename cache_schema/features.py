@@ -29,12 +29,9 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 import zarr
 
 from cache_schema.layout import FEATURES
@@ -42,6 +39,8 @@ from cache_schema.layout import FEATURES
 from . import integrity, records, sharding
 from .artifact import ArtifactError
 from .dtypes import STORAGE_DTYPES  # bfloat16 as uint16 bits, as the latent cache stores it
+from .storage import MissingObject, location, zarr_location
+from .tables import read_parquet
 
 SCHEMA = FEATURES.name  # the artifact schema is cache_schema/layout.py's
 VERSION = FEATURES.version
@@ -105,8 +104,9 @@ def _compressors(codec: str):
 
 
 class FeatureCache:
-    def __init__(self, root: str | Path):
-        self.root = Path(root)
+    def __init__(self, root):
+        """`root`: a folder, or an object-store location (cache_schema/storage.py `location`)."""
+        self.root = location(root)
 
     # ----------------------------------------------------------------- driver side
 
@@ -121,7 +121,7 @@ class FeatureCache:
     ) -> list[str]:
         """Create missing `{grid}/{tap}` arrays, `shard_segments` segments per shard file (an
         existing cache keeps its own); returns the taps that were new to the cache."""
-        group = zarr.open_group(self.root / FEATURES, mode="a")
+        group = zarr.open_group(zarr_location(self.root / FEATURES), mode="a")
         attrs = dict(group.attrs)
         if attrs:  # one layout per cache; a cache from before batched shards has one segment each
             shard_segments = int(attrs.get("shard_segments", 1))
@@ -184,7 +184,7 @@ class FeatureCache:
 
     def check_row(self, grid: str, tap: str, array: np.ndarray) -> np.ndarray:
         """A segment's activation `[C, F, H, W]` in the array's storage dtype, shape checked."""
-        target = zarr.open_array(self.root / FEATURES / grid / tap, mode="r")
+        target = zarr.open_array(zarr_location(self.root / FEATURES / grid / tap), mode="r")
         if tuple(array.shape) != tuple(target.shape[1:]):
             raise ValueError(f"feature {tap} for grid {grid} has shape {array.shape}, expected {target.shape[1:]}")
         if target.dtype == np.uint16 and array.dtype != np.uint16:  # a bfloat16 cache takes its bits only
@@ -221,11 +221,15 @@ class FeatureCache:
         path = sharding.shard_path(self.root / FEATURES / grid / tap, layout.shard_of(row))
         what = f"row {row} of {grid}/{tap}"
         integrity.require_shard(path, what, REPAIR)
-        fd = os.open(path, os.O_RDONLY)
         try:
-            index = sharding.read_index(fd, layout, str(path))
+            source = sharding.open_source(path)
+        except (FileNotFoundError, MissingObject):  # removed since the check: the same refusal
+            integrity.require_shard(path, what, REPAIR)
+            raise
+        try:
+            index = sharding.read_index(source, layout, str(path))
         finally:
-            os.close(fd)
+            sharding.close_source(source)
         if not sharding.row_written(index, layout, row):
             raise integrity.MissingShard(
                 f"{path}: holds no data for {what} (never written, or lost); rebuild: {REPAIR}"
@@ -235,19 +239,19 @@ class FeatureCache:
         """One segment's activation `[C, F_lat, H_pat, W_pat]`, through zarr. A segment that is
         not on disk is an error naming it (never the fill value)."""
         self.require_row(grid, tap, row)
-        return np.asarray(zarr.open_array(self.root / FEATURES / grid / tap, mode="r")[row])
+        return np.asarray(zarr.open_array(zarr_location(self.root / FEATURES / grid / tap), mode="r")[row])
 
     def attrs(self) -> dict:
-        return dict(zarr.open_group(self.root / FEATURES, mode="r").attrs)
+        return dict(zarr.open_group(zarr_location(self.root / FEATURES), mode="r").attrs)
 
     def taps(self) -> list[str]:
         return list(self.attrs().get("taps", []))
 
     def index(self) -> pa.Table:
         integrity.check_table(self.root / INDEX)  # size and mtime as recorded when extract finished
-        return pq.read_table(self.root / INDEX).cast(INDEX_SCHEMA)
+        return read_parquet(self.root / INDEX).cast(INDEX_SCHEMA)
 
-    def shard_path(self, grid: str, tap: str, row: int) -> Path:
+    def shard_path(self, grid: str, tap: str, row: int):
         """The shard file holding `row` (zarr v3 default chunk keys)."""
         return sharding.shard_path(self.root / FEATURES / grid / tap, self.layout(grid, tap).shard_of(row))
 
@@ -255,9 +259,9 @@ class FeatureCache:
 REPAIR = "python -m pipeline run stage=extract"
 
 
-def json_metadata(array_root: Path) -> dict:
+def json_metadata(array_root) -> dict:
     """A zarr v3 array's `zarr.json` (read directly: the readers of every row need it, cheaply)."""
     try:
-        return json.loads((Path(array_root) / "zarr.json").read_text())
-    except (OSError, ValueError) as exc:
+        return json.loads((location(array_root) / "zarr.json").read_text())
+    except (OSError, ValueError, MissingObject) as exc:
         raise ArtifactError(f"{array_root}/zarr.json: unreadable ({exc}); rebuild: {REPAIR} force=true") from None

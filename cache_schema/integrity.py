@@ -15,11 +15,11 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from .artifact import ArtifactError, file_sha256, read_meta, write_meta
+from .artifact import ArtifactError, read_meta, write_meta
 from .errors import ChangedTable
 from .layout import REPAIR_KEY, TABLES_KEY
-from .storage import fsync_dir
-from .tables import check_table
+from .storage import ObjectPath, fsync_dir, location, on_object_store
+from .tables import check_table, current_stamp, file_checksum, version_field
 
 
 class MissingShard(ArtifactError):
@@ -28,7 +28,7 @@ class MissingShard(ArtifactError):
 
 def require_shard(path: str | Path, what: str, repair: str) -> None:
     """Raise `MissingShard` unless the shard file `path` exists (zarr would read it as zeros)."""
-    if not os.path.exists(path):
+    if not (location(path).is_file() if on_object_store(path) else os.path.exists(path)):
         raise MissingShard(
             f"{path}: the shard of {what} is missing (a store never reads it as zeros); rebuild it: {repair}"
         )
@@ -38,10 +38,10 @@ def shard_file(array_root: str | Path, array, row: int) -> Path:
     """The file holding `row` of a zarr v3 array whose outer chunk (shard, or chunk when it is
     unsharded) spans whole rows on axis 0 and everything on the other axes (default chunk keys)."""
     per = int((array.shards or array.chunks)[0])
-    return Path(array_root).joinpath("c", str(int(row) // per), *["0"] * (array.ndim - 1))
+    return location(array_root).joinpath("c", str(int(row) // per), *["0"] * (array.ndim - 1))
 
 
-def ensure_shard(shard: Path, array) -> None:
+def ensure_shard(shard: Path | ObjectPath, array) -> None:
     """After a whole-shard write: zarr stores no file for a shard that is all fill value (a black
     segment of frames, an all-zero latent), which `require_shard` would then take for a lost one.
     Write the empty shard zarr itself would read as fill: an index of "never written" entries
@@ -62,18 +62,21 @@ def ensure_shard(shard: Path, array) -> None:
 
 def repair_command(root: str | Path, default: str) -> str:
     """The command that rebuilds the artifact at `root`, as its stage recorded it (else `default`)."""
-    meta = read_meta(Path(root))
+    meta = read_meta(location(root))
     return str((meta.extra.get(REPAIR_KEY) if meta else None) or default)
 
 
 def remove_shard(path: str | Path) -> None:
     """Delete a shard file before it is written whole again, so a damaged (truncated, bad index)
     shard is replaced instead of being read back by zarr's read-modify-write."""
-    Path(path).unlink(missing_ok=True)
+    location(path).unlink(missing_ok=True)
 
 
 def fsync_path(path: str | Path, up_to: str | Path | None = None) -> None:
-    """fsync a written file, then its folder and each parent up to `up_to` (new folders' entries)."""
+    """fsync a written file, then its folder and each parent up to `up_to` (new folders' entries).
+    Nothing to do on an object store: a completed PUT is durable."""
+    if on_object_store(path):
+        return
     path = Path(path)
     fd = os.open(path, os.O_RDONLY)
     try:
@@ -92,17 +95,35 @@ def fsync_path(path: str | Path, up_to: str | Path | None = None) -> None:
 # --------------------------------------------------------------------------- merged tables
 
 
-def table_stamp(path: Path, with_hash: bool = True) -> dict:
-    st = Path(path).stat()
-    out = {"size": int(st.st_size), "mtime_ns": int(st.st_mtime_ns)}
+def table_stamp(path, with_hash: bool = True) -> dict:
+    """{size, mtime_ns} of a table on disk, {size, version} (its ETag) on an object store, and its
+    SHA-256 with `with_hash` (see tables.check_table)."""
+    now = current_stamp(path)
+    if now is None:
+        raise FileNotFoundError(f"{path}: not found")
+    out = {"size": now[0], version_field(path): now[1]}
     if with_hash:
-        out["sha256"] = file_sha256(path)
+        out["sha256"] = file_checksum(path)
     return out
 
 
-def merged_tables(root: Path) -> list[str]:
+def merged_tables(root) -> list[str]:
     """The artifact's merged Parquet tables, relative to it: at its top and one folder down
     (targets/{kind}/index.parquet), never the per-item parts or the completion index."""
+    if on_object_store(root):  # one listing of the artifact
+        found = []
+        for rel in location(root).rglob_files():
+            parts = rel.split("/")
+            if not parts[-1].endswith(".parquet") or parts[-1].startswith("."):
+                continue
+            if len(parts) == 1 or (
+                len(parts) == 2
+                and not parts[0].startswith(".")
+                and parts[0] not in ("items", "done", "runs")
+                and not parts[0].endswith(".zarr")
+            ):
+                found.append(rel)
+        return sorted(found)
     root = Path(root)
     found = [p for p in root.glob("*.parquet")]
     for sub in root.iterdir() if root.is_dir() else []:
@@ -112,21 +133,22 @@ def merged_tables(root: Path) -> list[str]:
     return sorted(str(p.relative_to(root)) for p in found if not p.name.startswith("."))
 
 
-def record_tables(root: Path, repair: str) -> dict:
-    """Record stamps (SHA-256 only where size or mtime changed) of the merged tables in artifact.json."""
-    root = Path(root)
+def record_tables(root, repair: str) -> dict:
+    """Record stamps (SHA-256 only where size or version changed) of the merged tables in artifact.json."""
+    root = location(root)
     meta = read_meta(root)
     if meta is None:
         return {}
+    field = version_field(root)
     old = dict(meta.extra.get(TABLES_KEY) or {})
     new = {}
     for rel in merged_tables(root):
         cheap = table_stamp(root / rel, with_hash=False)
         prev = old.get(rel) or {}
-        if prev.get("size") == cheap["size"] and prev.get("mtime_ns") == cheap["mtime_ns"] and prev.get("sha256"):
+        if prev.get("size") == cheap["size"] and prev.get(field) == cheap[field] and prev.get("sha256"):
             new[rel] = prev
         else:
-            new[rel] = dict(cheap, sha256=file_sha256(root / rel))
+            new[rel] = dict(cheap, sha256=file_checksum(root / rel))
     if new != old or meta.extra.get(REPAIR_KEY) != repair:
         meta.extra[TABLES_KEY] = new
         meta.extra[REPAIR_KEY] = repair
@@ -134,16 +156,16 @@ def record_tables(root: Path, repair: str) -> dict:
     return new
 
 
-def table_problems(root: Path, full: bool) -> list[str]:
+def table_problems(root, full: bool) -> list[str]:
     """Every recorded merged table of the artifact that is missing or changed (SHA-256 with `full`)."""
-    root = Path(root)
+    root = location(root)
     meta = read_meta(root)
     problems = []
     for rel, stamp in sorted(((meta.extra.get(TABLES_KEY) or {}) if meta else {}).items()):
         path = root / rel
         try:
             check_table(path)
-            if full and file_sha256(path) != stamp.get("sha256"):
+            if full and file_checksum(path) != stamp.get("sha256"):
                 problems.append(f"{rel}: its SHA-256 differs from the one recorded (bytes changed)")
         except ChangedTable as exc:
             problems.append(f"{rel}: {str(exc).split(': ', 1)[1]}")

@@ -30,7 +30,6 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 import zarr
 
 from cache_schema.layout import LATENTS
@@ -39,6 +38,8 @@ from vidihand.conventions import OVERLAY_KINDS
 from . import integrity
 from .artifact import ArtifactError
 from .dtypes import CACHE_DTYPES, STORAGE_DTYPES, from_bfloat16_bits, to_bfloat16_bits  # noqa: F401
+from .storage import location, zarr_location
+from .tables import read_parquet
 
 SCHEMA = LATENTS.name  # the artifact schema is cache_schema/layout.py's
 VERSION = LATENTS.version
@@ -94,7 +95,7 @@ def vace_context(inactive: np.ndarray, control: np.ndarray) -> np.ndarray:
 
 class LatentCache:
     def __init__(self, root: str | Path):
-        self.root = Path(root)
+        self.root = location(root)
 
     # ----------------------------------------------------------------- driver side
 
@@ -109,7 +110,7 @@ class LatentCache:
         unknown = sorted(set(kinds) - set(KINDS))
         if unknown:
             raise ValueError(f"unknown overlay kind(s) {unknown}; known: {list(KINDS)}")
-        group = zarr.open_group(self.root / LATENTS, mode="a")
+        group = zarr.open_group(zarr_location(self.root / LATENTS), mode="a")
         for grid, rows in grids.items():
             f, h, w = parse_grid(grid)
             sub = group.require_group(grid)
@@ -150,7 +151,7 @@ class LatentCache:
 
     def write(self, grid: str, name: str, row: int, array: np.ndarray) -> str:
         """Write one [16, F, H, W] latent (`name` = control, inactive or a kind); returns its checksum."""
-        target = zarr.open_array(self.root / LATENTS / grid / name, mode="r+")
+        target = zarr.open_array(zarr_location(self.root / LATENTS / grid / name), mode="r+")
         if tuple(array.shape) != tuple(target.shape[1:]):
             raise ValueError(f"latent {name} for grid {grid} has shape {array.shape}, expected {target.shape[1:]}")
         if target.attrs.get("dtype") == "bfloat16":
@@ -170,7 +171,7 @@ class LatentCache:
         for path in files:
             integrity.remove_shard(path)
         with zarr.config.set({"array.write_empty_chunks": True}):  # read when an array is opened
-            zarr.open_array(folder, mode="r+")[at] = value
+            zarr.open_array(zarr_location(folder), mode="r+")[at] = value
         for path in files:
             integrity.ensure_shard(path, target)
             integrity.fsync_path(path, up_to=folder)
@@ -178,7 +179,7 @@ class LatentCache:
     def write_rows(self, grid: str, name: str, rows: dict[int, np.ndarray]) -> dict[int, str]:
         """Write several segments' latents `{row: [16, F, H, W]}` of one shard in one zarr write;
         returns {row: checksum of what `read` gives back}."""
-        target = zarr.open_array(self.root / LATENTS / grid / name, mode="r+")
+        target = zarr.open_array(zarr_location(self.root / LATENTS / grid / name), mode="r+")
         order = sorted(rows)
         first, last = order[0], order[-1] + 1
         bfloat16 = target.attrs.get("dtype") == "bfloat16"
@@ -201,7 +202,7 @@ class LatentCache:
         files = set()
         for name in names:
             folder = self.root / LATENTS / grid / name
-            array = zarr.open_array(folder, mode="r")
+            array = zarr.open_array(zarr_location(folder), mode="r")
             files |= {integrity.shard_file(folder, array, row) for row in rows}
         return [stamp(self.root, path) for path in sorted(files) if path.exists()]
 
@@ -209,7 +210,7 @@ class LatentCache:
 
     def read(self, grid: str, name: str, row: int) -> np.ndarray:
         """One stored latent [16, F_lat, H_lat, W_lat] in the cache's dtype (float32 for bfloat16)."""
-        array = zarr.open_array(self.root / LATENTS / grid / name, mode="r")
+        array = zarr.open_array(zarr_location(self.root / LATENTS / grid / name), mode="r")
         integrity.require_shard(
             integrity.shard_file(self.root / LATENTS / grid / name, array, row),
             f"row {row} of {self.root.name}/{LATENTS}/{grid}/{name}",
@@ -224,10 +225,10 @@ class LatentCache:
         return vace_context(self.read(grid, INACTIVE, 0), self.read(grid, CONTROL, row))
 
     def attrs(self) -> dict:
-        return dict(zarr.open_group(self.root / LATENTS, mode="r").attrs)
+        return dict(zarr.open_group(zarr_location(self.root / LATENTS), mode="r").attrs)
 
     def index(self) -> pa.Table:
-        return pq.read_table(self.root / INDEX).cast(INDEX_SCHEMA)
+        return read_parquet(self.root / INDEX).cast(INDEX_SCHEMA)
 
     def chunk_path(self, grid: str, name: str, row: int) -> Path:
         """The file holding one segment's latent (default zarr v3 chunk key encoding; the k = 1 layout)."""

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from cache_schema.artifact import item_filename
 from cache_schema.layout import PREDICTIONS, PREDICTIONS_DIR
+from cache_schema.storage import location
 
 SCHEMA = PREDICTIONS.name  # the artifact schema is cache_schema/layout.py's
 VERSION = PREDICTIONS.version
@@ -24,4 +25,4 @@ ITEMS_DIR = "items"
 
 def item_path(root: str | Path, item_id: str) -> Path:
     """Where one segment's rows wait, under `items/`, until `hands.parquet` merges them."""
-    return Path(root) / ITEMS_DIR / (item_filename(item_id)[: -len(".json")] + ".parquet")
+    return location(root) / ITEMS_DIR / (item_filename(item_id)[: -len(".json")] + ".parquet")

@@ -38,7 +38,17 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from .errors import stable_hash
-from .storage import LocalStorage, MissingObject, Storage, fsync_dir, storage_for
+from .storage import (
+    LocalStorage,
+    MissingObject,
+    Stamp,
+    Storage,
+    fsync_dir,
+    location,
+    on_object_store,
+    storage_for,
+    version_token,
+)
 from .tables import write_table
 
 log = logging.getLogger(__name__)
@@ -82,11 +92,20 @@ def record_name(item_ids: Sequence[str]) -> str:
     return f"{stem}+{len(ids) - 1}~{hashlib.sha256(chr(10).join(ids).encode()).hexdigest()[:16]}.json"
 
 
-def stamp(root: str | Path, path: str | Path) -> list:
-    """[path relative to the artifact root, size, mtime_ns] of a data file just written."""
+def stamp(root, path) -> list:
+    """[path relative to the artifact root, size, version] of a data file just written: the version
+    is `st_mtime_ns` on disk, a hash of the ETag on an object store (`storage.version_token`; one
+    HEAD request)."""
+    if on_object_store(path):
+        path = location(path)
+        return [path.relative_to(location(root)), *_object_stamp(path.stat())]
     path = Path(path)
     st = path.stat()
     return [os.path.relpath(path, root), int(st.st_size), int(st.st_mtime_ns)]
+
+
+def _object_stamp(st: Stamp) -> list[int]:
+    return [int(st.size), version_token(st)]
 
 
 def atomic_write_text(path: Path, text: str) -> None:
@@ -230,7 +249,7 @@ class CompletionIndex:
     """The completed items of one artifact, as an Arrow table sorted by item."""
 
     def __init__(self, root: str | Path, table: pa.Table):
-        self.root = root if isinstance(root, str) and "://" in root else Path(root)
+        self.root = location(root)
         self.table = table
         self._items = table.column("item").combine_chunks() if table.num_rows else pa.array([], pa.string())
 
@@ -330,7 +349,7 @@ class CompletionIndex:
             listing = store.list()
             for i, rel in enumerate(flat_files):
                 now = listing.get(rel)
-                ok[i] = now is not None and now.size == sizes[i] and (not mtimes[i] or now.mtime_ns == mtimes[i])
+                ok[i] = now is not None and now.size == sizes[i] and version_token(now) == mtimes[i]
             flat_files = []
         root = str(self.root)
         for i, rel in enumerate(flat_files):

@@ -28,13 +28,14 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 import zarr
 
 from cache_schema.layout import SEGMENTS
 
 from . import codecs, integrity, tables
 from .artifact import ArtifactError
+from .storage import location, on_object_store, zarr_location
+from .tables import read_parquet
 
 SCHEMA = SEGMENTS.name  # the artifact schema is cache_schema/layout.py's
 VERSION = SEGMENTS.version
@@ -72,8 +73,9 @@ def frames_checksum(frames: np.ndarray) -> str:
 class SegmentStore:
     """Read/write access to one segment-store folder (frames, overlay targets share it)."""
 
-    def __init__(self, root: str | Path):
-        self.root = Path(root)
+    def __init__(self, root):
+        """`root`: a folder, or an object-store location (cache_schema/storage.py `location`)."""
+        self.root = location(root)
 
     # ----------------------------------------------------------------- creation (driver only)
 
@@ -82,7 +84,7 @@ class SegmentStore:
         (cache_schema/codecs.py; lossless when None), `shard_segments` segments per shard file;
         idempotent."""
         spec = codecs.normalize(codec)
-        group = zarr.open_group(self.root / FRAMES, mode="a")
+        group = zarr.open_group(zarr_location(self.root / FRAMES), mode="a")
         for name, rows in grids.items():
             t, h, w = parse_grid(name)
             shape = (rows, t, h, w, 3)
@@ -120,7 +122,7 @@ class SegmentStore:
     def write_segment(self, grid: str, row: int, frames: np.ndarray) -> str:
         """Write one segment's frames `[T, H, W, 3]` uint8 into its shard; returns the checksum of
         what a reader gets back (with a lossy codec: the decoded frames, read back once)."""
-        array = zarr.open_array(self.root / FRAMES / grid, mode="r+")
+        array = zarr.open_array(zarr_location(self.root / FRAMES / grid), mode="r+")
         expected = tuple(array.shape[1:])
         if frames.shape != expected or frames.dtype != np.uint8:
             raise ValueError(
@@ -129,7 +131,7 @@ class SegmentStore:
         shard = integrity.shard_file(self.root / FRAMES / grid, array, row)
         integrity.remove_shard(shard)  # written whole: a damaged shard is replaced, never patched
         with zarr.config.set({"array.write_empty_chunks": True}):  # read when an array is opened
-            zarr.open_array(self.root / FRAMES / grid, mode="r+")[row] = frames
+            zarr.open_array(zarr_location(self.root / FRAMES / grid), mode="r+")[row] = frames
         integrity.ensure_shard(shard, array)
         integrity.fsync_path(shard, up_to=self.root / FRAMES / grid)
         if not codecs.is_lossless(array_codec(array)):
@@ -140,7 +142,7 @@ class SegmentStore:
         """Write several segments `{row: [T, H, W, 3]}` of one item in one zarr write (rows
         inside one shard: the shard file is written once); returns their checksums in row order,
         of what a reader gets back."""
-        array = zarr.open_array(self.root / FRAMES / grid, mode="r+")
+        array = zarr.open_array(zarr_location(self.root / FRAMES / grid), mode="r+")
         rows = sorted(segments)
         if not rows:
             return []
@@ -158,7 +160,7 @@ class SegmentStore:
         for shard in shards:
             integrity.remove_shard(shard)
         with zarr.config.set({"array.write_empty_chunks": True}):  # read when an array is opened
-            zarr.open_array(self.root / FRAMES / grid, mode="r+")[first:last] = block
+            zarr.open_array(zarr_location(self.root / FRAMES / grid), mode="r+")[first:last] = block
         for shard in shards:
             integrity.ensure_shard(shard, array)
             integrity.fsync_path(shard, up_to=self.root / FRAMES / grid)
@@ -175,7 +177,7 @@ class SegmentStore:
         `artifact_root` (default: this store's folder; a target kind's store sits inside one)."""
         from .records import stamp
 
-        array = zarr.open_array(self.root / FRAMES / grid, mode="r")
+        array = zarr.open_array(zarr_location(self.root / FRAMES / grid), mode="r")
         files = sorted({integrity.shard_file(self.root / FRAMES / grid, array, row) for row in rows})
         if item_file_stem is not None:
             folder = self.item_dir(item_file_stem)
@@ -197,7 +199,7 @@ class SegmentStore:
 
     def read_segment(self, grid: str, row: int) -> np.ndarray:
         """One segment `[T, H, W, 3]` uint8; a missing shard is an error, never zeros."""
-        array = zarr.open_array(self.root / FRAMES / grid, mode="r")
+        array = zarr.open_array(zarr_location(self.root / FRAMES / grid), mode="r")
         integrity.require_shard(
             integrity.shard_file(self.root / FRAMES / grid, array, row),
             f"row {row} of {self.root.name}/{FRAMES}/{grid}",
@@ -208,9 +210,9 @@ class SegmentStore:
     def read_item_tables(self, item_file_stem: str) -> tuple[pa.Table, pa.Table, pa.Table]:
         folder = self.item_dir(item_file_stem)
         return (
-            pq.read_table(folder / CAMERAS).cast(tables.CAMERAS_SCHEMA),
-            pq.read_table(folder / HANDS).cast(tables.HANDS_SCHEMA),
-            pq.read_table(folder / INDEX).cast(INDEX_SCHEMA),
+            read_parquet(folder / CAMERAS).cast(tables.CAMERAS_SCHEMA),
+            read_parquet(folder / HANDS).cast(tables.HANDS_SCHEMA),
+            read_parquet(folder / INDEX).cast(INDEX_SCHEMA),
         )
 
     def finalize(self, item_file_stems: list[str]) -> None:
@@ -238,11 +240,13 @@ class SegmentStore:
 
         if not stems:
             return schema.empty_table()
+        if on_object_store(self.root):  # one GET per part (a dataset scan would need pyarrow's S3 client)
+            return pa.concat_tables([read_parquet(self.item_dir(stem) / name).cast(schema) for stem in stems])
         files = [str(self.item_dir(stem) / name) for stem in stems]
         try:
             return pads.dataset(files, schema=schema, format="parquet").to_table(use_threads=True)
         except (pa.ArrowInvalid, pa.ArrowTypeError, pa.ArrowNotImplementedError):
-            return pa.concat_tables([pq.read_table(f).cast(schema) for f in files])
+            return pa.concat_tables([read_parquet(f).cast(schema) for f in files])
 
     def cameras(self) -> pa.Table:
         return tables.read_cameras(self.root / CAMERAS)
@@ -250,7 +254,7 @@ class SegmentStore:
     def camera(self, segment_id: str) -> dict:
         """One segment's `cameras` row, reading only the row groups that can hold it."""
         integrity.check_table(self.root / CAMERAS)
-        table = pq.read_table(self.root / CAMERAS, filters=[("segment_id", "=", segment_id)])
+        table = read_parquet(self.root / CAMERAS, filters=[("segment_id", "=", segment_id)])
         rows = tables.conform(table, tables.CAMERAS_SCHEMA, str(self.root / CAMERAS), "cameras").to_pylist()
         if not rows:
             raise KeyError(f"{self.root / CAMERAS}: no camera row for segment {segment_id!r}")
@@ -262,16 +266,16 @@ class SegmentStore:
     def hands_for(self, segment_id: str) -> pa.Table:
         """The ground-truth rows of one segment, reading only the row groups that can hold it."""
         integrity.check_table(self.root / HANDS)
-        table = pq.read_table(self.root / HANDS, filters=[("segment_id", "=", segment_id)])
+        table = read_parquet(self.root / HANDS, filters=[("segment_id", "=", segment_id)])
         return tables.conform(table, tables.HANDS_SCHEMA, str(self.root / HANDS), "hands")
 
     def index_table(self) -> pa.Table:
         integrity.check_table(self.root / INDEX)
-        return pq.read_table(self.root / INDEX).cast(INDEX_SCHEMA)
+        return read_parquet(self.root / INDEX).cast(INDEX_SCHEMA)
 
     def index(self) -> dict[str, tuple[str, int]]:
         integrity.check_table(self.root / INDEX)
-        table = pq.read_table(self.root / INDEX)
+        table = read_parquet(self.root / INDEX)
         return {
             s: (g, int(r)) for s, g, r in zip(*(table.column(c).to_pylist() for c in ("segment_id", "grid", "row")))
         }

@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from . import integrity
+from .storage import MissingObject, ObjectPath, location, on_object_store
 
 EMPTY = 2**64 - 1  # an index entry of an inner chunk that was never written (reads as fill_value)
 INDEX_ENTRY_BYTES = 16  # (offset, nbytes), uint64 each
@@ -133,17 +134,75 @@ class ShardLayout:
         )
 
 
-def shard_path(array_root: Path, shard: int) -> Path:
+def shard_path(array_root, shard: int) -> Path | ObjectPath:
     """The file of shard `shard` of a 5-d array (zarr v3 default chunk keys)."""
-    return Path(array_root) / "c" / str(int(shard)) / "0" / "0" / "0" / "0"
+    return location(array_root) / "c" / str(int(shard)) / "0" / "0" / "0" / "0"
 
 
-def read_index(fd: int, layout: ShardLayout, where: str) -> np.ndarray:
-    """The shard index `[k·F, 2]` (offset, nbytes) of an open shard file, its crc32c checked."""
-    size = os.fstat(fd).st_size
+# A shard is read through a "source": an open local file (one `pread` per range), or an object on
+# a store (one ranged GET per range, `Storage.read_range`). Both say their size and a `key` that
+# changes when the file is replaced (inode, size, mtime on disk; size, ETag on a store), which is
+# what a reader's cache of shard indices is keyed by.
+
+
+class FileSource:
+    """An open shard file (the caller owns the descriptor)."""
+
+    def __init__(self, fd: int):
+        self.fd = fd
+        st = os.fstat(fd)
+        self.size = int(st.st_size)
+        self.key = (st.st_ino, st.st_size, st.st_mtime_ns)
+
+    def pread(self, length: int, offset: int) -> bytes:
+        return os.pread(self.fd, length, offset)
+
+    def read_into(self, buffer: memoryview, offset: int, where: str) -> None:
+        pread_into(self.fd, buffer, offset, where)
+
+
+class ObjectSource:
+    """A shard object on a store: one HEAD for its size and ETag, then ranged GETs."""
+
+    def __init__(self, loc: ObjectPath):
+        self.loc = loc
+        st = loc.stat()  # MissingObject (a FileNotFoundError) when it is gone
+        self.size = int(st.size)
+        self.key = (st.size, st.version)
+
+    def pread(self, length: int, offset: int) -> bytes:
+        return self.loc.storage.read_range(self.loc.key, offset, length)
+
+    def read_into(self, buffer: memoryview, offset: int, where: str) -> None:
+        data = self.pread(len(buffer), offset)
+        if len(data) != len(buffer):
+            raise OSError(
+                f"{where}: object ends {len(buffer) - len(data)} bytes early; the shard is truncated, re-extract"
+            )
+        buffer[:] = data
+
+
+def open_source(path) -> FileSource | ObjectSource:
+    """A source for the shard at `path`; FileNotFoundError when it is missing. A local one holds a
+    descriptor: close it with `close_source`."""
+    if on_object_store(path):
+        return ObjectSource(location(path))
+    return FileSource(os.open(path, os.O_RDONLY))
+
+
+def close_source(source) -> None:
+    if isinstance(source, FileSource):
+        os.close(source.fd)
+
+
+def read_index(fd, layout: ShardLayout, where: str) -> np.ndarray:
+    """The shard index `[k·F, 2]` (offset, nbytes) of an open shard file (a descriptor, or a source),
+    its crc32c checked."""
+    source = FileSource(fd) if isinstance(fd, int) else fd
+    size = source.size
     if size < layout.index_nbytes:
         raise OSError(f"{where}: {size} bytes is too short for a shard of {layout.chunks_per_shard} chunks; re-extract")
-    raw = os.pread(fd, layout.index_nbytes, size - layout.index_nbytes)
+    raw = source.pread(layout.index_nbytes, size - layout.index_nbytes)
     if _crc32c(raw[:-CRC_BYTES]) != int.from_bytes(raw[-CRC_BYTES:], "little"):
         raise OSError(f"{where}: shard index checksum mismatch (damaged file); re-extract")
     index = np.frombuffer(raw[:-CRC_BYTES], dtype="<u8").reshape(layout.chunks_per_shard, 2)
@@ -179,15 +238,21 @@ class ShardWriter:
     until `commit`, which fsyncs the file and renames it over the old one (a reader sees the old
     shard or the new, never a mix); `abort` (or a kill) leaves only a temporary file in
     `<artifact>/.partial/`, removed by the next writer of that shard.
+
+    On an object store there is no rename: the shard is staged on node-local scratch
+    (`scratch_dir()`) and `commit` uploads it whole with one `put_file` (one PUT, or a multipart
+    upload that becomes visible only when it completes), so no partial shard is ever visible under
+    its final key; a kill leaves only the local file, removed by the next writer on that node.
     """
 
-    def __init__(self, artifact_root: Path, array_root: Path, shard: int, layout: ShardLayout, tag: str):
+    def __init__(self, artifact_root, array_root, shard: int, layout: ShardLayout, tag: str):
         if sys.byteorder != "little":
             raise ShardFormatError("the feature cache is written on little-endian hosts only")
-        self.array_root, self.shard, self.layout = Path(array_root), int(shard), layout
+        self.array_root, self.shard, self.layout = location(array_root), int(shard), layout
         self.path = shard_path(self.array_root, self.shard)
         self.rows = range(self.shard * layout.rows_per_shard, (self.shard + 1) * layout.rows_per_shard)
-        partial = Path(artifact_root) / PARTIAL_DIR
+        self.remote = isinstance(self.path, ObjectPath)
+        partial = scratch_dir(artifact_root) if self.remote else Path(artifact_root) / PARTIAL_DIR
         partial.mkdir(parents=True, exist_ok=True)
         prefix = tag.replace("/", "_") + "."
         for stale in partial.glob(prefix + "*"):  # an earlier writer of this shard that was killed
@@ -232,13 +297,13 @@ class ShardWriter:
         """Copy rows of the shard now in place that this writer did not add (all of them, or only
         `rows`); returns the rows copied. A missing or damaged old shard copies nothing."""
         try:
-            fd = os.open(self.path, os.O_RDONLY)
-        except FileNotFoundError:
+            source = open_source(self.path)
+        except (FileNotFoundError, MissingObject):
             return []
         copied = []
         try:
             try:
-                old = read_index(fd, self.layout, str(self.path))
+                old = read_index(source, self.layout, str(self.path))
             except OSError:
                 return []
             wanted = self.rows if rows is None else rows
@@ -249,11 +314,11 @@ class ShardWriter:
                 for entry in range(self.layout.entries_of(row).start, self.layout.entries_of(row).stop):
                     offset, nbytes = (int(v) for v in old[entry])
                     data = bytearray(nbytes)
-                    pread_into(fd, memoryview(data), offset, str(self.path))
+                    source.read_into(memoryview(data), offset, str(self.path))
                     self._append(entry, data)
                 copied.append(row)
         finally:
-            os.close(fd)
+            close_source(source)
         return copied
 
     def commit(self) -> None:
@@ -262,6 +327,13 @@ class ShardWriter:
         self.file.write(raw)
         self.file.write(_crc32c(raw).to_bytes(CRC_BYTES, "little"))
         self.file.flush()
+        if self.remote:  # one upload of the whole file to its final key, then the scratch copy goes
+            self.file.close()
+            try:
+                self.path.upload(self.tmp)
+            finally:
+                self.tmp.unlink(missing_ok=True)
+            return
         os.fsync(self.file.fileno())
         self.file.close()
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -272,3 +344,21 @@ class ShardWriter:
         if not self.file.closed:
             self.file.close()
         self.tmp.unlink(missing_ok=True)
+
+
+SCRATCH_ENV = "VIDIHAND_SCRATCH"  # a node-local folder for files staged before their upload
+
+
+def scratch_dir(artifact_root=None) -> Path:
+    """Node-local scratch for shards staged before their upload to an object store:
+    `$VIDIHAND_SCRATCH` (a node's own disk), else the system's temporary folder. One subfolder per
+    artifact location, so two artifacts' writers never clear each other's files. It holds at most
+    the shards being written at once (one per extract actor and tap)."""
+    import hashlib
+    import tempfile
+
+    base = Path(os.environ.get(SCRATCH_ENV) or os.path.join(tempfile.gettempdir(), "vidihand-scratch"))
+    tag = hashlib.sha256(str(artifact_root).encode()).hexdigest()[:16] if artifact_root is not None else "any"
+    folder = base / "shards" / tag
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder

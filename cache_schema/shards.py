@@ -24,6 +24,7 @@ import zarr
 from . import integrity, sharding
 from .features import FEATURES, REPAIR, FeatureCache
 from .node_cache import NodeCache
+from .storage import ObjectPath, zarr_location
 
 INDEX_CACHE = 256  # shard indices kept per reader (a few KB each)
 
@@ -36,7 +37,7 @@ class ShardReader:
         instead of in place; the bytes read are the same."""
         self.cache, self.grid, self.tap = cache, grid, tap
         self.node_cache = node_cache
-        array = zarr.open_array(cache.root / FEATURES / grid / tap, mode="r")
+        array = zarr.open_array(zarr_location(cache.root / FEATURES / grid / tap), mode="r")
         self.shape = tuple(int(s) for s in array.shape[1:])  # (C, F, H, W)
         self.dtype = np.dtype(str(array.dtype))
         self.layout = cache.layout(grid, tap)  # read once: the per-segment path needs no metadata I/O
@@ -55,19 +56,21 @@ class ShardReader:
         path = sharding.shard_path(self.array_root, self.layout.shard_of(row))
         if self.node_cache is not None:
             return self._read_cached(row, out, path)
-        try:
-            fd = os.open(path, os.O_RDONLY)
-        except FileNotFoundError:  # never zeros: zarr would read a lost shard as its fill value
+        try:  # a local file, or an object read with ranged GETs (one HEAD, one GET per segment)
+            source = sharding.open_source(path)
+        except FileNotFoundError:  # MissingObject too; never zeros: zarr would read a lost shard as fill
             integrity.require_shard(path, f"row {row} of {self.grid}/{self.tap}", REPAIR)
             raise
         try:
-            self._read_row(fd, row, out, str(path))
+            self._read_row(source, row, out, str(path))
         finally:
-            os.close(fd)
+            sharding.close_source(source)
 
     def shard_key(self, row: int) -> str:
         """The shard file of `row`, relative to the feature cache's root (its node-cache key)."""
         path = sharding.shard_path(self.array_root, self.layout.shard_of(row))
+        if isinstance(path, ObjectPath):
+            return path.relative_to(self.cache.root)
         return os.path.relpath(path, self.cache.root).replace(os.sep, "/")
 
     def prefetch(self, rows) -> None:
@@ -89,7 +92,7 @@ class ShardReader:
             except FileNotFoundError:  # evicted by another reader's fill between fetch and open
                 continue
             try:
-                self._read_row(fd, row, out, str(local))
+                self._read_row(sharding.FileSource(fd), row, out, str(local))
                 return
             except integrity.MissingShard:
                 raise
@@ -104,22 +107,21 @@ class ShardReader:
             f"{self.node_cache.folder}: {key} was evicted again before it could be read; raise data.cache_limit_gb"
         )
 
-    def _index(self, fd: int, shard: int, where: str) -> np.ndarray:
-        st = os.fstat(fd)
-        key = (st.st_ino, st.st_size, st.st_mtime_ns)  # a shard rewritten since is another file
+    def _index(self, source, shard: int, where: str) -> np.ndarray:
+        key = source.key  # a shard rewritten since is another file (inode, mtime) or object (ETag)
         cached = self._indices.get(shard)
         if cached is not None and cached[0] == key:
             self._indices.move_to_end(shard)
             return cached[1]
-        index = sharding.read_index(fd, self.layout, where)
+        index = sharding.read_index(source, self.layout, where)
         self._indices[shard] = (key, index)
         if len(self._indices) > INDEX_CACHE:
             self._indices.popitem(last=False)
         return index
 
-    def _read_row(self, fd: int, row: int, out: np.ndarray, where: str) -> None:
+    def _read_row(self, source, row: int, out: np.ndarray, where: str) -> None:
         layout = self.layout
-        index = self._index(fd, layout.shard_of(row), where)
+        index = self._index(source, layout.shard_of(row), where)
         if not sharding.row_written(index, layout, row):
             raise integrity.MissingShard(
                 f"{where}: holds no data for row {row} of {self.grid}/{self.tap}; rebuild: {REPAIR}"
@@ -134,7 +136,7 @@ class ShardReader:
         flat = memoryview(out.reshape(-1).view(np.uint8))
         offsets = entries[:, 0]
         if np.all(offsets == offsets[0] + chunk_bytes * np.arange(len(offsets))):  # the usual case
-            sharding.pread_into(fd, flat, int(offsets[0]), where)
+            source.read_into(flat, int(offsets[0]), where)
             return
         for i, offset in enumerate(offsets.tolist()):
-            sharding.pread_into(fd, flat[i * chunk_bytes : (i + 1) * chunk_bytes], offset, where)
+            source.read_into(flat[i * chunk_bytes : (i + 1) * chunk_bytes], offset, where)

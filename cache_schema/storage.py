@@ -127,7 +127,7 @@ class StorageOptions:
 
 def scheme_of(root: str | os.PathLike) -> str | None:
     """'s3', 'gs' or 'az' for an object-store URL, None for a local path."""
-    text = os.fspath(root)
+    text = _text(root)
     if "://" not in text:
         return None
     scheme = text.split("://", 1)[0].lower()
@@ -140,6 +140,11 @@ def scheme_of(root: str | os.PathLike) -> str | None:
             + ", ".join(f"{s}://bucket/prefix" for s in OBJECT_SCHEMES)
         )
     return scheme
+
+
+def _text(root) -> str:
+    """A root as text: an `ObjectPath`'s URL (it has no `__fspath__`, on purpose), a path's string."""
+    return root.url if type(root).__name__ == "ObjectPath" else os.fspath(root)
 
 
 def is_object_url(root: str | os.PathLike) -> bool:
@@ -170,7 +175,7 @@ def storage_for(root: str | os.PathLike | Storage) -> Storage:
         return root
     if scheme_of(root) is None:
         return open_storage(root)
-    url = os.fspath(root).rstrip("/")
+    url = _text(root).rstrip("/")
     found = _OPENED.get(url)
     if found is None:
         found = _OPENED[url] = ObjectStorage(url, _OPTIONS[0])
@@ -184,7 +189,7 @@ def open_storage(root: str | os.PathLike, options: StorageOptions | dict | None 
     if scheme_of(root) is None:
         text = os.fspath(root)
         return LocalStorage(Path(text[len("file://") :] if text.startswith("file://") else text))
-    return ObjectStorage(os.fspath(root), options)
+    return ObjectStorage(_text(root), options)
 
 
 # --------------------------------------------------------------------------- the interface
@@ -241,6 +246,14 @@ class Storage:
 
     def delete(self, key: str) -> None:
         """Remove `key`; a missing key is not an error."""
+        raise NotImplementedError
+
+    def any_under(self, prefix: str) -> bool:
+        """Whether some object lies under the folder `prefix` (one request on an object store)."""
+        raise NotImplementedError
+
+    def list_dir(self, prefix: str = "") -> tuple[list[str], list[str]]:
+        """(names of the objects, names of the 'folders') directly under `prefix`, one level."""
         raise NotImplementedError
 
     def local_path(self, key: str = "") -> Path | None:
@@ -426,6 +439,16 @@ class LocalStorage(Storage):
     def delete(self, key: str) -> None:
         self.path(key).unlink(missing_ok=True)
 
+    def any_under(self, prefix: str) -> bool:
+        return self.path(prefix).is_dir()
+
+    def list_dir(self, prefix: str = "") -> tuple[list[str], list[str]]:
+        try:
+            children = sorted(os.scandir(self.path(prefix)), key=lambda e: e.name)
+        except (FileNotFoundError, NotADirectoryError):
+            return [], []
+        return [e.name for e in children if not e.is_dir()], [e.name for e in children if e.is_dir()]
+
     def zarr_store(self, key: str = "", read_only: bool = False):
         import zarr
 
@@ -489,6 +512,7 @@ class ObjectStorage(Storage):
                 f"{self.url}: cannot configure the store ({type(exc).__name__}); check paths.storage"
             ) from None
         self._make = make
+        self._zarr_stores: dict = {}  # zarr ObjectStores over this client (`zarr_location`)
         self.requests = 0  # requests sent by this object (benchmarks and the scale bounds read it)
 
     def __getstate__(self):  # a Ray task rebuilds the client from the URL and the environment
@@ -505,7 +529,11 @@ class ObjectStorage(Storage):
             return ObjectExists(f"{where}: already exists")
         if isinstance(exc, ox.PreconditionError):
             return VersionMismatch(f"{where}: changed since it was read")
-        if isinstance(exc, (ox.PermissionDeniedError, ox.UnauthenticatedError)) or "403" in text.split("Debug")[0]:
+        # the status itself, never a bare "403": a request id or host id in the body may contain it
+        denied = "403 Forbidden" in text.split("Debug")[0] or "status: 403" in text
+        if isinstance(exc, (ox.PermissionDeniedError, ox.UnauthenticatedError)) or (
+            denied and not isinstance(exc, ox.NotFoundError)
+        ):
             return AccessDenied(
                 f"{where}: access denied while trying to {doing}; check the credentials (AWS_ACCESS_KEY_ID / "
                 "AWS_PROFILE, GOOGLE_APPLICATION_CREDENTIALS, AZURE_STORAGE_*) or paths.storage.config"
@@ -620,6 +648,27 @@ class ObjectStorage(Storage):
         except MissingObject:
             pass
 
+    def any_under(self, prefix: str) -> bool:
+        import obstore
+
+        prefix = prefix.strip("/")
+        stream = self._call(
+            prefix, "list", obstore.list, self._store, (prefix + "/") if prefix else None, chunk_size=1, requests=0
+        )
+        for batch in _guarded(stream, self, prefix):
+            if batch:
+                return True
+        return False
+
+    def list_dir(self, prefix: str = "") -> tuple[list[str], list[str]]:
+        import obstore
+
+        prefix = prefix.strip("/")
+        found = self._call(prefix, "list", obstore.list_with_delimiter, self._store, prefix or None)
+        files = sorted(m["path"].rpartition("/")[2] for m in found["objects"])
+        folders = sorted(p.rstrip("/").rpartition("/")[2] for p in found["common_prefixes"])
+        return files, folders
+
     def check(self) -> None:
         """One request that tells a missing bucket, denied access and an unreachable endpoint
         apart before a stage plans any work."""
@@ -653,3 +702,234 @@ def _guarded(stream, storage: ObjectStorage, prefix: str) -> Iterator:
 
 def is_disk_full(exc: BaseException) -> bool:
     return isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)
+
+
+# --------------------------------------------------------------------------- locations
+#
+# Why a path type rather than (storage, key) pairs everywhere: the stages and data classes join,
+# name and compare locations (`layout.features / "index.parquet"`, `.name`, `.parent`) far more
+# often than they read or write one. On a local root a location stays a `pathlib.Path`, so the code
+# that serves a disk is the code of before (same calls, same bytes); on an object store it is an
+# `ObjectPath`, which joins and names like a `PurePosixPath` and answers the few file questions
+# stages ask (exists, read/write whole, unlink, iterdir) through this layer. It deliberately has no
+# `__fspath__`: a library handed an `ObjectPath` where it wants a file fails loudly instead of
+# writing a folder named "s3:" — such call sites branch on `local_file()` or use the helpers below.
+
+
+class ObjectPath:
+    """A location in an object store, `scheme://bucket/key`, with pathlib's arithmetic.
+
+    Picklable (only the URL travels; a worker opens its own client). Every file question goes to
+    the bucket's `ObjectStorage` (`storage_for`, opened once per process), key = the path after
+    the bucket."""
+
+    __slots__ = ("url",)
+
+    def __init__(self, url: str | ObjectPath):
+        text = str(url)
+        scheme = scheme_of(text)
+        if scheme is None:
+            raise StorageError(f"{text}: not an object-store URL")
+        rest = text.split("://", 1)[1]
+        bucket, _, key = rest.partition("/")
+        if not bucket:
+            raise StorageError(f"{text}: names no bucket; write {scheme}://bucket/prefix")
+        key = "/".join(p for p in key.split("/") if p and p != ".")
+        self.url = f"{scheme}://{bucket}/{key}".rstrip("/")
+
+    # ----------------------------------------------------------------- arithmetic
+    @property
+    def scheme(self) -> str:
+        return self.url.split("://", 1)[0]
+
+    @property
+    def bucket(self) -> str:
+        return self.url.split("://", 1)[1].partition("/")[0]
+
+    @property
+    def key(self) -> str:
+        return self.url.split("://", 1)[1].partition("/")[2]
+
+    def __truediv__(self, other) -> ObjectPath:
+        other = str(other)
+        if "://" in other or other.startswith("/"):
+            raise StorageError(f"{self.url}: cannot join the absolute location {other!r}")
+        return ObjectPath(f"{self.url}/{other}")
+
+    def joinpath(self, *parts) -> ObjectPath:
+        out = self
+        for part in parts:
+            out = out / part
+        return out
+
+    @property
+    def name(self) -> str:
+        return self.key.rpartition("/")[2]
+
+    @property
+    def stem(self) -> str:
+        name = self.name
+        return name[: name.rindex(".")] if "." in name[1:] else name
+
+    @property
+    def suffix(self) -> str:
+        name = self.name
+        return name[name.rindex(".") :] if "." in name[1:] else ""
+
+    @property
+    def parent(self) -> ObjectPath:
+        if not self.key:
+            return self
+        return ObjectPath(self.url.rpartition("/")[0] if "/" in self.key else f"{self.scheme}://{self.bucket}")
+
+    @property
+    def parents(self) -> list[ObjectPath]:
+        out, here = [], self
+        while here.key:
+            here = here.parent
+            out.append(here)
+        return out
+
+    def with_name(self, name: str) -> ObjectPath:
+        return self.parent / name
+
+    def with_suffix(self, suffix: str) -> ObjectPath:
+        return self.with_name(self.stem + suffix)
+
+    def relative_to(self, other) -> str:
+        """The '/'-separated key of this location under `other` (a str, as keys are)."""
+        base = ObjectPath(other).url
+        if self.url == base:
+            return ""
+        if not self.url.startswith(base + "/"):
+            raise ValueError(f"{self.url} is not under {base}")
+        return self.url[len(base) + 1 :]
+
+    def __str__(self) -> str:
+        return self.url
+
+    def __repr__(self) -> str:
+        return f"ObjectPath({self.url!r})"
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, ObjectPath) and other.url == self.url
+
+    def __hash__(self) -> int:
+        return hash(self.url)
+
+    def __lt__(self, other) -> bool:
+        return self.url < str(other)
+
+    def __reduce__(self):
+        return (ObjectPath, (self.url,))
+
+    # ----------------------------------------------------------------- file questions
+    @property
+    def storage(self) -> ObjectStorage:
+        return storage_for(f"{self.scheme}://{self.bucket}")  # type: ignore[return-value]
+
+    def stat(self) -> Stamp:
+        found = self.storage.stat(self.key)
+        if found is None:
+            raise MissingObject(f"{self.url}: not found")
+        return found
+
+    def is_file(self) -> bool:
+        return self.storage.stat(self.key) is not None
+
+    def is_dir(self) -> bool:
+        """A 'folder' exists on an object store when some object lies under it (one request)."""
+        return self.storage.any_under(self.key)
+
+    def exists(self) -> bool:
+        return self.is_file() or self.is_dir()
+
+    def is_symlink(self) -> bool:
+        return False
+
+    def mkdir(self, parents: bool = False, exist_ok: bool = False) -> None:
+        """Nothing to create: a prefix exists once an object is written under it."""
+
+    def read_bytes(self) -> bytes:
+        return self.storage.read(self.key)
+
+    def read_text(self, encoding: str = "utf-8") -> str:
+        return self.read_bytes().decode(encoding)
+
+    def write_bytes(self, data: bytes) -> int:
+        self.storage.put(self.key, bytes(data))
+        return len(data)
+
+    def write_text(self, text: str, encoding: str = "utf-8") -> int:
+        return self.write_bytes(text.encode(encoding))
+
+    def upload(self, local: str | os.PathLike) -> Stamp:
+        """Put a file staged on local scratch here, whole (`Storage.put_file`)."""
+        return self.storage.put_file(self.key, Path(local))
+
+    def unlink(self, missing_ok: bool = False) -> None:
+        if not missing_ok and not self.is_file():
+            raise MissingObject(f"{self.url}: not found")
+        self.storage.delete(self.key)
+
+    def iterdir(self) -> list[ObjectPath]:
+        """The objects and 'folders' directly under this location, sorted (one listing)."""
+        files, folders = self.storage.list_dir(self.key)
+        return sorted(self / n for n in [*files, *folders])
+
+    def glob(self, pattern: str) -> list[ObjectPath]:
+        """One level of `fnmatch` over `iterdir` (the only globs stages use: `*.parquet`)."""
+        import fnmatch
+
+        if "/" in pattern:
+            raise StorageError(f"{self.url}: ObjectPath.glob takes one level, not {pattern!r}")
+        return [p for p in self.iterdir() if fnmatch.fnmatch(p.name, pattern)]
+
+    def rglob_files(self) -> dict[str, Stamp]:
+        """{key relative to here: stamp} of every object under this location (one listing)."""
+        prefix = self.key
+        return {k[len(prefix) + 1 :] if prefix else k: s for k, s in self.storage.list(prefix).items()}
+
+
+Location = Path | ObjectPath  # a file or folder of a run tree: a local path or an object-store location
+
+
+def location(value: str | os.PathLike | ObjectPath) -> Location:
+    """A config value (a path or a URL), or a location, as a `Location`."""
+    if isinstance(value, (ObjectPath, Path)):
+        return value
+    text = os.fspath(value)
+    if scheme_of(text) is None:
+        return Path(text[len("file://") :] if text.startswith("file://") else text)
+    return ObjectPath(text)
+
+
+def on_object_store(value) -> bool:
+    return isinstance(value, ObjectPath) or (isinstance(value, (str, os.PathLike)) and is_object_url(value))
+
+
+def zarr_location(loc: str | os.PathLike | ObjectPath, read_only: bool = False):
+    """What `zarr.open_*` takes for a location: the path itself on disk (zarr's LocalStore, today's
+    bytes), on an object store a zarr `ObjectStore` whose root is the location's key. Rooted there,
+    as a LocalStore is rooted at its folder, because zarr writes the metadata of every parent group
+    up to its store's root: a store at the bucket would put `zarr.json` files above the artifact.
+    One client per (key, mode) and process."""
+    loc = location(loc)
+    if isinstance(loc, Path):
+        return loc
+    storage = loc.storage
+    found = storage._zarr_stores.get((loc.key, read_only))
+    if found is None:
+        found = storage._zarr_stores[(loc.key, read_only)] = storage.zarr_store(loc.key, read_only=read_only)
+    return found
+
+
+def version_token(stamp: Stamp) -> int:
+    """The int a completion record stores as a data file's 'mtime': `st_mtime_ns` on disk, a
+    63-bit hash of the ETag (or version id) on an object store, so a record's stamp is size + ETag
+    there, as docs/architecture.md §2.5 says, without changing the record's format."""
+    if stamp.version.isdigit() and int(stamp.version) == stamp.mtime_ns:
+        return int(stamp.mtime_ns)
+    import hashlib
+
+    return int.from_bytes(hashlib.sha256(stamp.version.encode()).digest()[:8], "little") & (2**63 - 1)

@@ -21,7 +21,7 @@ from vidihand.conventions import NUM_JOINTS, NUM_VERTICES, SIDES
 
 from .errors import ChangedTable, file_sha256
 from .layout import ARTIFACT_META, REPAIR_KEY, TABLES_KEY
-from .storage import fsync_dir, open_storage
+from .storage import ObjectPath, fsync_dir, location, on_object_store, storage_for
 
 CAMERAS_SCHEMA = pa.schema(
     [
@@ -151,10 +151,16 @@ def hand_array(table: pa.Table, name: str) -> np.ndarray:
 # --------------------------------------------------------------------------- I/O
 
 
-def write_table(table: pa.Table, path: str | os.PathLike, row_group_size: int | None = None) -> None:
+def write_table(table: pa.Table, path: str | os.PathLike | ObjectPath, row_group_size: int | None = None) -> None:
     """Write atomically (temp file + rename) so a reader never sees half a table, and durably: the
     bytes are fsynced before the rename and the folder after it, so a completion record written
-    next never vouches for a table a crash could still lose."""
+    next never vouches for a table a crash could still lose. On an object store: the same Parquet
+    bytes built in memory, then one PUT to the final key (visible whole or not at all)."""
+    if on_object_store(path):
+        sink = pa.BufferOutputStream()
+        pq.write_table(table, sink, row_group_size=row_group_size)
+        location(path).write_bytes(sink.getvalue().to_pybytes())
+        return
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
@@ -168,19 +174,49 @@ def write_table(table: pa.Table, path: str | os.PathLike, row_group_size: int | 
     fsync_dir(path.parent)
 
 
+def read_parquet(path: str | os.PathLike | ObjectPath, **kwargs) -> pa.Table:
+    """`pq.read_table` on either storage: in place on disk; on an object store one GET of the whole
+    file, then parsed from memory (`filters` still prune row groups, after the download)."""
+    if on_object_store(path):
+        return pq.read_table(pa.BufferReader(location(path).read_bytes()), **kwargs)
+    return pq.read_table(path, **kwargs)
+
+
 # A merged table's recorded stamp (cache_schema/integrity.py): checked here, where tables are read.
+# A stamp is the size plus the storage's version: `mtime_ns` on disk, `version` (the ETag) on an
+# object store. A stamp recorded on the other storage (a tree copied between a disk and a bucket)
+# lacks this storage's version, so its first read is settled by the SHA-256, then re-stamped.
 
 
-def _owner(path: Path) -> tuple[Path, str] | None:
+def version_field(path) -> str:
+    """The key of a table stamp's version on the storage holding `path`."""
+    return "version" if on_object_store(path) else "mtime_ns"
+
+
+def current_stamp(path) -> tuple[int, int | str] | None:
+    """(size, version) of a table file now, in `version_field`'s terms; None when it is missing."""
+    if on_object_store(path):
+        loc = location(path)
+        found = loc.storage.stat(loc.key)
+        return None if found is None else (int(found.size), found.version)
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        return None
+    return int(st.st_size), int(st.st_mtime_ns)
+
+
+def _owner(path) -> tuple[Path | ObjectPath, str] | None:
     """The artifact folder holding `path` (itself or up to two levels above) and its key there."""
-    path = Path(path)
+    path = location(path)
     for parent in list(path.parents)[:2]:
         if (parent / ARTIFACT_META).exists():
-            return parent, str(path.relative_to(parent))
+            rel = path.relative_to(parent)
+            return parent, str(rel)
     return None
 
 
-def _recorded(path: Path) -> tuple[dict, str, Path, str] | None:
+def _recorded(path) -> tuple[dict, str, Path | ObjectPath, str] | None:
     """(recorded stamp, repair command, artifact folder, key) of a merged table, or None."""
     owner = _owner(path)
     if owner is None:
@@ -196,49 +232,61 @@ def _recorded(path: Path) -> tuple[dict, str, Path, str] | None:
     return (stamp, repair, root, key) if isinstance(stamp, dict) else None
 
 
-def _restamp(root: Path, key: str, size: int, mtime_ns: int) -> None:
-    """Record a table's new mtime once its checksum proved the bytes unchanged (a copied run tree:
+def _restamp(root, key: str, size: int, field: str, version) -> None:
+    """Record a table's new version once its checksum proved the bytes unchanged (a copied run tree:
     `cp -r`, `aws s3 sync`). Best effort: a read-only tree is settled by the checksum each time."""
     try:
         body = json.loads((root / ARTIFACT_META).read_text())
-        body["extra"][TABLES_KEY][key].update(size=size, mtime_ns=mtime_ns)
+        body["extra"][TABLES_KEY][key].update({"size": size, field: version})
         text = json.dumps(body, indent=1, sort_keys=True, allow_nan=False)  # as artifact.write_meta writes it
-        open_storage(root).put(ARTIFACT_META, text.encode())
+        storage_for(root).put(ARTIFACT_META, text.encode())
     except (OSError, ValueError, KeyError, TypeError):
         pass
 
 
-def check_table(path: str | Path) -> None:
-    """Cheap check on open: a merged table whose size differs from its record, or whose mtime
-    differs and whose SHA-256 does too, is refused (see `_restamp`)."""
-    recorded = _recorded(Path(path))
+def file_checksum(path) -> str:
+    """SHA-256 of a file's bytes on either storage."""
+    if on_object_store(path):
+        import hashlib
+
+        return hashlib.sha256(location(path).read_bytes()).hexdigest()
+    return file_sha256(path)
+
+
+def check_table(path) -> None:
+    """Cheap check on open: a merged table whose size differs from its record, or whose version
+    (mtime on disk, ETag on an object store) differs and whose SHA-256 does too, is refused (see
+    `_restamp`)."""
+    recorded = _recorded(path)
     if recorded is None:
         return  # not (yet) recorded: a table of a running stage, or a user's own table
     stamp, repair, root, key = recorded
-    try:
-        st = os.stat(path)
-    except FileNotFoundError:
+    field = version_field(path)
+    now = current_stamp(path)
+    if now is None:
         raise ChangedTable(f"{path}: missing, though its artifact records it; rebuild it: {repair}") from None
-    if st.st_size == stamp.get("size") and st.st_mtime_ns != stamp.get("mtime_ns") and stamp.get("sha256"):
-        # same size, other mtime: a copy (new mtimes, same bytes) or an edit; the checksum settles it
-        # once, and a table proved unchanged is re-stamped, never rebuilt
-        if file_sha256(path) == stamp["sha256"]:
-            _restamp(root, key, int(st.st_size), int(st.st_mtime_ns))
+    size, version = now
+    if size == stamp.get("size") and version != stamp.get(field) and stamp.get("sha256"):
+        # same size, other version: a copy (new mtimes or ETags, same bytes) or an edit; the checksum
+        # settles it once, and a table proved unchanged is re-stamped, never rebuilt
+        if file_checksum(path) == stamp["sha256"]:
+            _restamp(root, key, size, field, version)
             return
-    if st.st_size != stamp.get("size") or st.st_mtime_ns != stamp.get("mtime_ns"):
+    if size != stamp.get("size") or version != stamp.get(field):
+        what = "mtime" if field == "mtime_ns" else "ETag"
         raise ChangedTable(
-            f"{path}: changed since its stage wrote it ({st.st_size} bytes, recorded {stamp.get('size')}; "
-            f"mtime differs: {st.st_mtime_ns != stamp.get('mtime_ns')}); rebuild it: {repair}"
+            f"{path}: changed since its stage wrote it ({size} bytes, recorded {stamp.get('size')}; "
+            f"{what} differs: {version != stamp.get(field)}); rebuild it: {repair}"
         )
 
 
-def _read(path: str | os.PathLike, schema: pa.Schema, what: str) -> pa.Table:
-    path = Path(path)
+def _read(path, schema: pa.Schema, what: str) -> pa.Table:
+    path = location(path)
     if not path.exists():
         raise TableError(f"{path}: {what} table not found")
     check_table(path)  # a merged table of an artifact: size and mtime as recorded
     try:
-        table = pq.read_table(path)
+        table = read_parquet(path)
     except Exception as exc:  # pyarrow raises several types for a damaged file
         raise TableError(f"{path}: not a readable Parquet file ({exc}); regenerate it") from exc
     return conform(table, schema, str(path), what)
