@@ -30,8 +30,7 @@ from typing import Any
 
 from vidihand.conventions import OVERLAY_KINDS
 
-from .errors import ArtifactError
-from .storage import scheme_of
+from .storage import Location, location
 
 ARTIFACT_META = "artifact.json"  # every artifact folder's schema, provenance and recorded table stamps
 TABLES_KEY = "tables"  # artifact.json extra: {relative path: {sha256, size, mtime_ns}}
@@ -88,7 +87,7 @@ RECORDING_FILE = "recording.rrd"
 def qualitative_panel(folder: str | Path, index: int, segment: str, frame: int) -> Path:
     """One panel's PNG: `qualitative/{index:02d}_{segment, slashes as _}_f{frame:05d}.png`."""
     name = segment.replace("/", "_").replace("\\", "_")
-    return Path(folder) / QUALITATIVE_DIR / f"{index:02d}_{name}_f{frame:05d}.png"
+    return location(folder) / QUALITATIVE_DIR / f"{index:02d}_{name}_f{frame:05d}.png"
 
 
 # The model bundle (`model/{tap}/`, written by `export`, read by `infer`): one JSON and the files it
@@ -107,7 +106,7 @@ INFER_WINDOWS = "windows"  # per-window partial results (resume), merged into ha
 
 def infer_video(output: str | Path, video: str) -> Path:
     """The folder of one input video's inference outputs."""
-    return Path(output) / video
+    return location(output) / video
 
 
 def infer_window(output: str | Path, video: str, start: int) -> Path:
@@ -122,25 +121,23 @@ def infer_window_features(output: str | Path, video: str, start: int) -> Path:
 
 def target_kind(targets_root: str | Path, kind: str) -> Path:
     """The overlay frames of one kind (`skeleton` or `mesh`), laid out like the segment store."""
-    return Path(targets_root) / kind
+    return location(targets_root) / kind
 
 
 @dataclass(frozen=True)
 class RunLayout:
-    """Paths of one run tree (`paths.root`); pure path arithmetic, nothing is created."""
+    """Paths of one run tree (`paths.root`); pure path arithmetic, nothing is created.
 
-    root: Path
+    `root` is a `Location` (cache_schema/storage.py): a `Path` for a local or mounted root, so
+    every stage's file calls there are those of before, or an `ObjectPath` for `s3://`, `gs://`,
+    `az://` (never `Path("s3://…")`, which would be a folder named "s3:"). Both join with `/` and
+    have `name`, `parent` and `str`, so the properties below serve either."""
+
+    root: Location
 
     @classmethod
     def of(cls, cfg: dict[str, Any]) -> RunLayout:
-        root = str(cfg["paths"]["root"])
-        if scheme_of(root) is not None:  # Path() would fold "s3://lab/x" into a folder named "s3:"
-            raise ArtifactError(
-                f"paths.root={root}: the stages do not run on an object-store root yet; cache_schema's "
-                "storage layer, completion records, lease and node cache do (docs/object_storage.md). "
-                "Use a local or mounted path for paths.root"
-            )
-        return cls(Path(root))
+        return cls(location(str(cfg["paths"]["root"])))
 
     # -- data artifacts --------------------------------------------------------------
     @property

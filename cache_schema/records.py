@@ -109,7 +109,11 @@ def _object_stamp(st: Stamp) -> list[int]:
 
 
 def atomic_write_text(path: Path, text: str) -> None:
-    """Write a small file whole or not at all, durably: data fsynced, renamed in, folder fsynced."""
+    """Write a small file whole or not at all, durably: data fsynced, renamed in, folder fsynced.
+    On an object store: one PUT to its key."""
+    if on_object_store(path):
+        location(path).write_text(text)
+        return
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     # One temporary name per writer (pid, thread): a write interrupted before its rename leaves a

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from . import integrity
-from .storage import MissingObject, ObjectPath, location, on_object_store
+from .storage import MissingObject, ObjectPath, location, on_object_store, scratch_root
 
 EMPTY = 2**64 - 1  # an index entry of an inner chunk that was never written (reads as fill_value)
 INDEX_ENTRY_BYTES = 16  # (offset, nbytes), uint64 each
@@ -346,19 +346,14 @@ class ShardWriter:
         self.tmp.unlink(missing_ok=True)
 
 
-SCRATCH_ENV = "VIDIHAND_SCRATCH"  # a node-local folder for files staged before their upload
-
-
 def scratch_dir(artifact_root=None) -> Path:
-    """Node-local scratch for shards staged before their upload to an object store:
-    `$VIDIHAND_SCRATCH` (a node's own disk), else the system's temporary folder. One subfolder per
-    artifact location, so two artifacts' writers never clear each other's files. It holds at most
-    the shards being written at once (one per extract actor and tap)."""
+    """Node-local scratch for shards staged before their upload to an object store
+    (`storage.scratch_root()`: `$VIDIHAND_SCRATCH`, a node's own disk, else the system's temporary
+    folder). One subfolder per artifact location, so two artifacts' writers never clear each
+    other's files. It holds at most the shards being written at once (one per extract actor and tap)."""
     import hashlib
-    import tempfile
 
-    base = Path(os.environ.get(SCRATCH_ENV) or os.path.join(tempfile.gettempdir(), "vidihand-scratch"))
     tag = hashlib.sha256(str(artifact_root).encode()).hexdigest()[:16] if artifact_root is not None else "any"
-    folder = base / "shards" / tag
+    folder = scratch_root() / "shards" / tag
     folder.mkdir(parents=True, exist_ok=True)
     return folder

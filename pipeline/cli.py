@@ -140,7 +140,13 @@ def status_job(cfg: dict) -> int:
     width = max(len(s.name) for s in dag_order())
     states: dict[str, str] = {}
     errors = []
+    from pipeline.stage import object_store_problems
+
     for stage in dag_order():
+        if object_store_problems(stage, ctx):  # a stage that cannot read a run tree on a store yet
+            states[stage.name] = "unavailable"
+            print(f"{stage.name:<{width}}  not on an object store yet (docs/object_storage.md)")
+            continue
         try:
             status = stage.status(ctx)
         except DamagedMeta as exc:  # reported, and repaired by a run with force=true

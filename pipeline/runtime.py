@@ -89,6 +89,9 @@ def _death_message(kind: str, exc: BaseException, attempts: int) -> str:
     )
 
 
+STORAGE_ENDPOINT_ENV = ("AWS_ENDPOINT_URL", "AWS_ENDPOINT_URL_S3", "AWS_ALLOW_HTTP", "AWS_REGION", "AWS_DEFAULT_REGION")
+
+
 class _SigintFlag:
     """Set by Ctrl-C while `_deferred_sigint` is active; `check()` raises it at a safe point."""
 
@@ -200,6 +203,10 @@ class Runtime:
         # Fault-injection switches travel to workers even on a cluster that was started
         # before this driver (whose workers do not inherit the driver's environment).
         forwarded = {k: v for k, v in os.environ.items() if k.startswith("VIDIHAND_")}
+        # Where the object store is (never who may use it): a driver's endpoint reaches workers of a
+        # cluster started before it. Credentials are not forwarded (Ray keeps a job's runtime_env in
+        # its job table and dashboard): each node reads its own, from the standard places.
+        forwarded |= {k: os.environ[k] for k in STORAGE_ENDPOINT_ENV if os.environ.get(k)}
         if forwarded:
             runtime_env["env_vars"] = {**forwarded, **dict(runtime_env.get("env_vars") or {})}
         if runtime_env:

@@ -124,6 +124,14 @@ class Stage:
     upstream: tuple[str, ...] = ()
     description: str = ""
     in_all: bool = True  # part of `stage=all`
+    # Runs with its artifacts on an object store (`paths.root=s3://…`, docs/object_storage.md). A stage
+    # whose data files still need a POSIX folder says False and is refused up front there, by name.
+    object_store: bool = False
+
+    def object_store_ready(self, ctx: RunContext) -> bool:
+        """Whether this job's use of the stage works on an object store (a stage with nothing to do
+        in this config, as encode without fine-tuning, says True)."""
+        return self.object_store
 
     def settings(self, ctx: RunContext) -> dict:
         """The stage's own config group (`conf/stages/NAME.yaml`, merged under `NAME`)."""
@@ -367,6 +375,11 @@ def check_config(stages: list[Stage], ctx: RunContext, inputs: bool = True) -> N
     `inputs`, `input_problems`) finds something, naming every problem of every stage at once,
     before any of them has run."""
     running = frozenset(s.name for s in stages)
+    found = [f"{s.name}: {problem}" for s in stages for problem in object_store_problems(s, ctx)]
+    if found:  # before any other check: those would read the store with a stage that cannot
+        raise PipelineError(
+            "this config cannot run (nothing was run; change what is named and rerun):\n  " + "\n  ".join(found)
+        )
     found = [f"{s.name}: {problem}" for s in stages for problem in s.config_problems(ctx, running)]
     if inputs:
         found += [f"{s.name}: {problem}" for s in stages for problem in s.input_problems(ctx, running)]
@@ -374,6 +387,33 @@ def check_config(stages: list[Stage], ctx: RunContext, inputs: bool = True) -> N
         raise PipelineError(
             "this config cannot run (nothing was run; change what is named and rerun):\n  " + "\n  ".join(found)
         )
+
+
+def object_store_problems(stage: Stage, ctx: RunContext) -> list[str]:
+    """A stage that does not run on an object store yet, asked to: `paths.root` or one of the
+    stage's own path options (`infer.output=s3://…`) is a URL."""
+    if stage.object_store_ready(ctx):
+        return []
+    from cache_schema.storage import is_object_url
+
+    named = [("paths.root", (ctx.cfg.get("paths") or {}).get("root"))]
+    own = ctx.cfg.get(stage.name) or {}
+    named += [(f"{stage.name}.{k}", v) for k, v in own.items() if isinstance(v, str)]
+    named += [(f"{stage.name}.{k}", x) for k, v in own.items() if isinstance(v, list) for x in v if isinstance(x, str)]
+
+    def is_url(value: str) -> bool:
+        try:
+            return is_object_url(value)
+        except Exception:  # another scheme (http://): not a storage location, other checks name it
+            return False
+
+    urls = [f"{key}={value}" for key, value in named if value and "://" in value and is_url(value)]
+    if not urls:
+        return []
+    return [
+        f"does not run on an object store yet ({', '.join(urls)}); docs/object_storage.md lists the stages that do. "
+        f"Run {stage.name} with a local or mounted paths.root (a copy of the run tree: aws s3 sync works either way)"
+    ]
 
 
 def check_upstream(stage: Stage, ctx: RunContext) -> None:

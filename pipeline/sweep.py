@@ -43,6 +43,7 @@ from typing import Any
 
 from cache_schema import artifact as art
 from cache_schema.layout import RESULT_FILE, RunLayout
+from cache_schema.storage import location
 from pipeline.errors import PipelineError
 
 log = logging.getLogger("pipeline")
@@ -753,8 +754,8 @@ def _write_summaries(jobs: list[SweepJob]) -> None:
 
 def read_record(root: Path) -> dict | None:
     """The run tree's sweep.json, or None."""
-    path = Path(root) / SWEEP_FILE
-    if not path.exists():
+    path = location(root) / SWEEP_FILE  # a folder or an object-store run tree
+    if not path.is_file():
         return None
     try:
         return json.loads(path.read_text())

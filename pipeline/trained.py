@@ -18,6 +18,7 @@ is kept and the command that resumes, and the stage returns exit code 1.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shlex
 import sys
@@ -30,6 +31,7 @@ from typing import Any
 from cache_schema import artifact as art
 from cache_schema.checkpoints import CHECKPOINTS, step_folder_name
 from cache_schema.layout import LOOP_RESULT, RAY_TRAIN_DIR, RESULT_FILE, ArtifactSchema
+from cache_schema.storage import location, on_object_store, scratch_root, staged_output
 from pipeline import faults
 from pipeline.context import RunContext
 from pipeline.stage import PipelineError, Stage, StageStatus
@@ -90,12 +92,15 @@ class JsonLinesLog(ScalarLog):
 
 
 class TensorBoardLog(ScalarLog):
-    """TensorBoard scalars in a folder."""
+    """TensorBoard scalars in a folder. On an object store the event file is written on node-local
+    scratch (TensorBoard appends to a file) and uploaded whole when the log closes; each run writes
+    its own event file, so a resumed run adds one beside the earlier run's."""
 
-    def __init__(self, folder: Path):
+    def __init__(self, folder):
         from torch.utils.tensorboard import SummaryWriter
 
-        self.writer = SummaryWriter(str(folder))
+        self._staged = staged_output(folder)
+        self.writer = SummaryWriter(str(self._staged.__enter__()))
 
     def write(self, step: int, scalars: dict) -> None:
         for key, value in scalars.items():
@@ -103,6 +108,7 @@ class TensorBoardLog(ScalarLog):
 
     def close(self) -> None:
         self.writer.close()
+        self._staged.__exit__(None, None, None)
 
 
 class TrainedStage(Stage):
@@ -184,7 +190,7 @@ class TrainedStage(Stage):
                     job.num_workers,
                     job.use_gpu,
                     job.resources_per_worker,
-                    str((job.out / RAY_TRAIN_DIR).resolve()),
+                    ray_train_storage(job.out),
                 )
             except Exception as exc:  # a worker died or raised: the checkpoints up to then are kept
                 print(self.failure_message(ctx, job, exc), file=sys.stderr)
@@ -232,6 +238,15 @@ class TrainedStage(Stage):
         return " ".join(["python -m pipeline run", f"stage={self.name}", *map(shlex.quote, kept)])
 
 
+def ray_train_storage(out) -> str:
+    """Ray Train's own storage folder. Ray Train keeps nothing of ours (checkpoints, metrics and
+    results live in the artifact), so for an artifact on an object store it is node-local scratch:
+    Ray Train would otherwise need pyarrow's S3 client, which ignores AWS_ENDPOINT_URL."""
+    if on_object_store(out):
+        return str(scratch_root() / RAY_TRAIN_DIR / hashlib.sha256(str(out).encode()).hexdigest()[:16])
+    return str((Path(out) / RAY_TRAIN_DIR).resolve())
+
+
 # --------------------------------------------------------------------------- worker side
 
 
@@ -258,7 +273,7 @@ def _run_worker(stage: TrainedStage, after_checkpoint: Callable[[int], None], co
     ctx = ray.train.get_context()
     rank, world = ctx.get_world_rank(), ctx.get_world_size()
     settings = stage.loop_settings(config["loop"])
-    out = Path(config["out_dir"])
+    out = location(config["out_dir"])
     sink = bar = None
     if rank == 0:
         sink = stage.scalar_log(out)

@@ -13,6 +13,7 @@ from pathlib import Path
 
 from cache_schema.checkpoints import VACE_FILE
 from cache_schema.layout import RunLayout
+from cache_schema.storage import location, on_object_store, stage_input, staged_output
 from pipeline.stage import PipelineError
 from vidihand.conventions import MANO_FILE_NAMES, WAN_NUM_LAYERS
 
@@ -25,6 +26,8 @@ def hand_model_folder(cfg: dict) -> Path:
     point at the official files.
     """
     hm = cfg["hand_model"]
+    if on_object_store(hm["path"]):
+        return _staged_hand_model(hm)
     folder = Path(hm["path"])
     if hm.get("kind") == "synthetic" and not all((folder / f).exists() for f in MANO_FILE_NAMES):
         from vidihand.hands.synthetic import write_synthetic_mano
@@ -49,14 +52,43 @@ def hand_model_folder(cfg: dict) -> Path:
     return folder
 
 
+def hand_model_source(cfg: dict) -> str:
+    """What a worker is sent to find the MANO pair (`hand_model_folder` checks it, and writes the
+    synthetic pair, on the driver): the folder on a local root, the object-store URL otherwise, which
+    each worker stages on its own node (`storage.stage_input`): the driver's scratch is not theirs."""
+    folder = hand_model_folder(cfg)
+    hm = cfg["hand_model"]
+    return str(location(hm["path"])) if on_object_store(hm["path"]) else str(folder.resolve())
+
+
+def _staged_hand_model(hm: dict) -> Path:
+    """`hand_model.path` on an object store (`hand_model=synthetic` under an `s3://` root): the MANO
+    pair is read (and, for the synthetic pair, written once) there, and used from a node-local copy
+    (`storage.stage_input`), since the MANO loader reads files. The synthetic pair is a pure function
+    of its seed, so two runs that write it at once write the same bytes."""
+    remote = location(hm["path"])
+    if hm.get("kind") == "synthetic" and not all((remote / f).is_file() for f in MANO_FILE_NAMES):
+        from vidihand.hands.synthetic import write_synthetic_mano
+
+        with staged_output(remote) as tmp:
+            write_synthetic_mano(tmp, seed=int(hm.get("seed", 0)))
+    missing = [f for f in MANO_FILE_NAMES if not (remote / f).is_file()]
+    if missing:
+        raise PipelineError(
+            f"hand_model.path={remote}: missing {missing}. Upload the MANO model files (mano.is.tue.mpg.de) "
+            "there, or point hand_model.path at a folder holding MANO_RIGHT.pkl and MANO_LEFT.pkl"
+        )
+    return stage_input(remote)
+
+
 def ensure_prompt_embedding(backbone_cfg: dict, path: Path) -> Path:
     """The fixed prompt embedding, computed once and stored at `path` (fine-tuning and
     extraction must condition on the same one): a seeded tensor for `backbone=tiny`, the
     folder's umT5 encoding of `backbone.prompt` for a real model."""
-    path = Path(path)
+    path = location(path)
     if path.exists():
         return path
-    from safetensors.torch import save_file
+    from safetensors.torch import save, save_file
 
     from vidihand.backbone import build_backbone, encode_prompt, prompt_embeddings
 
@@ -65,6 +97,9 @@ def ensure_prompt_embedding(backbone_cfg: dict, path: Path) -> Path:
         embeds = prompt_embeddings(bb, build_backbone(bb))
     else:
         embeds = encode_prompt(bb["path"], bb.get("prompt", ""))
+    if not isinstance(path, Path):  # an object store: the same bytes `save_file` writes, one PUT
+        path.write_bytes(save({"prompt_embeds": embeds.float().contiguous()}))
+        return path
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     save_file({"prompt_embeds": embeds.float().contiguous()}, str(tmp))

@@ -72,6 +72,7 @@ def _plain_kwargs(dataset_cfg: dict) -> dict:
 
 
 class DecodeStage(ItemizedStage):
+    object_store = True  # its data files go through cache_schema/storage.py (docs/object_storage.md)
     name = "decode"
     upstream = ()
     description = "decode videos/datasets into the segment store"

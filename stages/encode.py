@@ -64,6 +64,10 @@ def latent_grid(segment_grid: str) -> str:
 
 
 class EncodeStage(ItemizedStage):
+    def object_store_ready(self, ctx: RunContext) -> bool:
+        """Not on an object store yet; without fine-tuning it has nothing to do, and so nothing to refuse."""
+        return not finetune_enabled(ctx.cfg)
+
     name = "encode"
     upstream = ("decode", "render")
     description = "VAE latents of the input clips and overlay targets, for fine-tuning"

@@ -22,6 +22,7 @@ from cache_schema import predictions as preds
 from cache_schema import segments as seg
 from cache_schema.layout import COMPARISON_FILE, METRICS_FILE
 from cache_schema.segments import CAMERAS, HANDS
+from cache_schema.storage import ObjectPath, location, staged_output
 from pipeline.context import RunContext
 from pipeline.identity import hand_model_hash
 from pipeline.stage import PipelineError, Stage, StageStatus, register
@@ -40,7 +41,7 @@ def _compare_tables(settings: dict) -> dict[str, Path]:
             f"evaluate.compare must map method names to hands tables (e.g. +evaluate.compare.HaMeR=PRED.parquet), "
             f"got {compare!r}"
         )
-    return {str(name): Path(path) for name, path in sorted(compare.items())}
+    return {str(name): location(path) for name, path in sorted(compare.items())}
 
 
 def _split_filter(cameras: pa.Table, hands: pa.Table, split: str) -> tuple[pa.Table, pa.Table]:
@@ -92,6 +93,7 @@ def _datasets_setting(settings: dict) -> list[str] | None:
 
 
 class EvaluateStage(Stage):
+    object_store = True  # its data files go through cache_schema/storage.py (docs/object_storage.md)
     name = "evaluate"
     upstream = ("predict",)
     description = "score predictions with the coverage-aware protocol; write metrics.json and report.md"
@@ -123,7 +125,7 @@ class EvaluateStage(Stage):
 
     def output_dir(self, ctx: RunContext) -> Path:
         out = self.settings(ctx).get("output")
-        return Path(out) if out else ctx.layout.evaluation(ctx.cfg["decoder"]["tap"])
+        return location(out) if out else ctx.layout.evaluation(ctx.cfg["decoder"]["tap"])
 
     def _explicit_inputs(self, ctx: RunContext) -> dict:
         """The tables `evaluate.predictions`, `.ground_truth` and `.cameras` name (all three, or an error)."""
@@ -134,9 +136,9 @@ class EvaluateStage(Stage):
                 f"evaluate.predictions is set, so evaluate.{' and evaluate.'.join(missing)} must be too"
             )
         return {
-            "ground_truth": Path(s["ground_truth"]),
-            "predictions": Path(s["predictions"]),
-            "cameras": Path(s["cameras"]),
+            "ground_truth": location(s["ground_truth"]),
+            "predictions": location(s["predictions"]),
+            "cameras": location(s["cameras"]),
             "split": s.get("split"),  # null: every segment of evaluate.cameras; e.g. test: only those
             "compare": _compare_tables(s),
             "datasets": _datasets_setting(s),
@@ -162,7 +164,7 @@ class EvaluateStage(Stage):
             return art.file_sha256(path) if path.exists() else None
 
         body = {
-            "inputs": {k: digest(v) for k, v in inputs.items() if isinstance(v, Path)},
+            "inputs": {k: digest(v) for k, v in inputs.items() if isinstance(v, (Path, ObjectPath))},
             "split": inputs["split"],
             "protocol": "EVALUATION.md v1",  # the protocol's id (hashed): docs/evaluation.md
         }
@@ -197,8 +199,7 @@ class EvaluateStage(Stage):
         return StageStatus("complete", 1, 1, str(out))
 
     def run(self, ctx: RunContext, runtime) -> int:
-        from vidihand.evaluation.metrics import evaluate_details, metrics_to_jsonable
-        from vidihand.evaluation.report import write_report
+        from vidihand.evaluation.metrics import evaluate_details
         from vidihand.hands.mano import load_hand_models
 
         s = self.settings(ctx)
@@ -221,12 +222,28 @@ class EvaluateStage(Stage):
         # The floor any method must clear: predicting nothing, so that every on-screen hand is a
         # miss charged the canonical placeholder (docs/evaluation.md §4).
         all_miss = evaluate_details(ground_truth, tables.empty_hands_table(), cameras, models)[0]
-        out = self.output_dir(ctx)
+        # Every output is drawn into a local folder (matplotlib, PNGs, the recording write files); on an
+        # object store that is node-local scratch, uploaded whole with metrics.json last, since status
+        # takes metrics.json for a finished evaluation. On a disk it is the output folder itself.
+        with staged_output(self.output_dir(ctx), last=(METRICS_FILE,), replace=(layout.QUALITATIVE_DIR,)) as out:
+            return self._write(
+                ctx, s, inputs, cameras, ground_truth, predictions, models, folder, metrics, details, all_miss, out
+            )
+
+    def _write(
+        self, ctx, s, inputs, cameras, ground_truth, predictions, models, folder, metrics, details, all_miss, out
+    ) -> int:
+        from vidihand.evaluation.metrics import metrics_to_jsonable
+        from vidihand.evaluation.report import write_report
+
         dataset_name = s.get("dataset_name") or ctx.cfg["dataset"].get("name", "")
         per_dataset = _per_dataset(ground_truth, predictions, cameras, models)
         ours = s.get("method_name", "ours")
         compared = self._compared_tables(inputs, cameras, ours)
-        looked = _look(ctx, s, inputs, cameras, ground_truth, {ours: predictions, **compared}, details, models, out)
+        where = self.output_dir(ctx)  # `out` is node-local scratch when that is on an object store
+        looked = _look(
+            ctx, s, inputs, cameras, ground_truth, {ours: predictions, **compared}, details, models, out, where
+        )
         write_report(
             out,
             metrics,
@@ -245,7 +262,7 @@ class EvaluateStage(Stage):
         body["provenance"] = art.stable_hash(self._provenance(inputs))
         body["hand_model_sha256"] = hand_model_hash(folder)
         art.atomic_write_text(out / METRICS_FILE, json.dumps(body, indent=1))
-        print(f"evaluate: {_summary(metrics)} (tp={metrics['tp']} fn={metrics['fn']} fp={metrics['fp']}) -> {out}")
+        print(f"evaluate: {_summary(metrics)} (tp={metrics['tp']} fn={metrics['fn']} fp={metrics['fp']}) -> {where}")
         print(f"evaluate: all-miss placeholder floor: {_summary(all_miss)}")
         for name, block in per_dataset.items():
             print(f"evaluate: {name}: {_summary(block['metrics'])} (all-miss floor f1={block['floor']['f1']:.4g})")
@@ -331,7 +348,7 @@ def _recording_segments(s: dict, cameras: pa.Table, where: Path) -> list[str]:
     return [str(c) for c in chosen]
 
 
-def _look(ctx, s, inputs, cameras, ground_truth, methods, details, models, out) -> dict:
+def _look(ctx, s, inputs, cameras, ground_truth, methods, details, models, out, where=None) -> dict:
     """The qualitative panels and the 3D recording of this evaluation (docs/evaluation.md, "Looking at
     the hands"); returns what report.md lists: {"panels", "sheet", "rule", "recording", "lines"}."""
     from vidihand.evaluation import frame_choice, inspection
@@ -396,7 +413,7 @@ def _look(ctx, s, inputs, cameras, ground_truth, methods, details, models, out) 
                 path,
                 inspection.evaluation_recording(ground_truth, methods, every, cameras, frames_of, segment_ids),
                 faces,
-                recording_id=art.stable_hash({"evaluation": str(out), "segments": segment_ids})[:32],
+                recording_id=art.stable_hash({"evaluation": str(where or out), "segments": segment_ids})[:32],
             )
         except ViewerMissing as exc:
             raise PipelineError(str(exc)) from None

@@ -24,6 +24,7 @@ from cache_schema import artifact as art
 from cache_schema import features as feat
 from cache_schema import layout, records
 from cache_schema import segments as seg
+from cache_schema.storage import location
 from pipeline.context import RunContext
 from pipeline.identity import backbone_identity
 from pipeline.stage import ItemizedStage, PipelineError, Plan, WorkItem, record_done_many, register
@@ -77,6 +78,7 @@ def backbone_config(cfg: dict) -> dict:
 
 
 class ExtractStage(ItemizedStage):
+    object_store = True  # its data files go through cache_schema/storage.py (docs/object_storage.md)
     name = "extract"
     upstream = ("decode", "finetune")  # every possible input (for the DAG order); upstream_for: this config's
     description = "backbone activations at the configured taps → feature cache"
@@ -305,14 +307,14 @@ class ExtractStage(ItemizedStage):
 def setup_actor(payload: dict) -> dict:
     """Build the backbone once per actor (GPU when this actor was given one)."""
     import torch
-    from safetensors.torch import load_file
+    from safetensors.torch import load
 
     from vidihand.backbone import build_backbone
 
     torch.set_num_threads(max(1, payload["torch_threads"]))
     device = "cuda" if payload["num_gpus"] > 0 and torch.cuda.is_available() else "cpu"
     backbone = build_backbone(payload["backbone"], device=device)
-    prompt = load_file(str(Path(payload["root"]) / feat.PROMPT))["prompt_embeds"]
+    prompt = load((location(payload["root"]) / feat.PROMPT).read_bytes())["prompt_embeds"]  # either storage
     return {"backbone": backbone, "prompt": prompt, "sampler": payload["sampler"], "dtype": payload["dtype"]}
 
 

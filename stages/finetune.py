@@ -55,6 +55,10 @@ def resolved_runtime(cfg: dict) -> dict:
 
 
 class FinetuneStage(TrainedStage):
+    def object_store_ready(self, ctx: RunContext) -> bool:
+        """Not on an object store yet; without fine-tuning it has nothing to do, and so nothing to refuse."""
+        return not finetune_enabled(ctx.cfg)
+
     name = "finetune"
     upstream = ("encode",)
     description = "fine-tune the VACE branch on hand overlays (joint, then mesh)"

@@ -9,11 +9,9 @@ The result, `predictions/{tap}/hands.parquet`, is what `evaluate` scores.
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
 
 from cache_schema import artifact as art
 from cache_schema import features as feat
@@ -21,13 +19,15 @@ from cache_schema import layout, records, tables
 from cache_schema import predictions as preds
 from cache_schema import segments as seg
 from cache_schema.checkpoints import MODEL_FILE
+from cache_schema.storage import location, stage_input
 from pipeline.context import RunContext
 from pipeline.stage import ItemizedStage, PipelineError, Plan, WorkItem, record_done, register
-from stages.common import hand_model_folder, split_problems, unknown_datasets
+from stages.common import hand_model_source, split_problems, unknown_datasets
 from vidihand.conventions import SIDES
 
 
 class PredictStage(ItemizedStage):
+    object_store = True  # its data files go through cache_schema/storage.py (docs/object_storage.md)
     name = "predict"
     upstream = ("train_decoder",)
     description = "run the trained decoder on a split and write a predictions hands table"
@@ -96,7 +96,7 @@ class PredictStage(ItemizedStage):
         return {
             "checkpoint": plan.data["checkpoint"],
             "decoder": artifact.provenance_inputs["decoder"],
-            "hand_model": str(hand_model_folder(ctx.cfg)),
+            "hand_model": hand_model_source(ctx.cfg),
             "num_gpus": float(self.settings(ctx).get("num_gpus", 0)),
             "torch_threads": int(self.settings(ctx).get("num_cpus", 1)),
         }
@@ -115,7 +115,7 @@ class PredictStage(ItemizedStage):
         return path.exists() and art.file_sha256(path) == record["checksum"]
 
     def finalize(self, ctx: RunContext, plan: Plan, complete: list[WorkItem]) -> None:
-        parts = [pq.read_table(preds.item_path(plan.root, it.item_id)) for it in complete]
+        parts = [tables.read_parquet(preds.item_path(plan.root, it.item_id)) for it in complete]
         table = (
             pa.concat_tables([tables.conform(p, tables.HANDS_SCHEMA, "predictions", "hands") for p in parts])
             if parts
@@ -136,8 +136,10 @@ def setup_actor(payload: dict) -> dict:
 
     torch.set_num_threads(max(1, payload["torch_threads"]))
     device = torch.device("cuda" if payload["num_gpus"] > 0 and torch.cuda.is_available() else "cpu")
-    model = HandDecoder(DecoderConfig.from_dict(payload["decoder"]), load_hand_models(payload["hand_model"]))
-    load_decoder_weights(model, Path(payload["checkpoint"]))
+    model = HandDecoder(
+        DecoderConfig.from_dict(payload["decoder"]), load_hand_models(stage_input(payload["hand_model"]))
+    )
+    load_decoder_weights(model, location(payload["checkpoint"]))  # a folder, or a bucket's step folder
     return {"model": model.to(device).eval(), "device": device}
 
 

@@ -25,6 +25,7 @@ from cache_schema import artifact as art
 from cache_schema import codecs, layout, records, tables
 from cache_schema import segments as seg
 from cache_schema.layout import TARGET_KINDS
+from cache_schema.storage import location, zarr_location
 from cache_schema.targets import drawn_kinds
 from pipeline.context import RunContext
 from pipeline.identity import hand_model_hash
@@ -47,6 +48,7 @@ def segments_shard(meta) -> int:
 
 
 class RenderStage(ItemizedStage):
+    object_store = True  # its data files go through cache_schema/storage.py (docs/object_storage.md)
     name = "render"
     upstream = ("decode",)
     description = "draw skeleton and mesh hand overlays onto every labelled segment"
@@ -128,7 +130,7 @@ class RenderStage(ItemizedStage):
             group_path = layout.target_kind(plan.root, kind) / seg.FRAMES
             if not group_path.exists():
                 continue
-            group = zarr.open_group(group_path, mode="r")
+            group = zarr.open_group(zarr_location(group_path), mode="r")
             for name in group.array_keys():
                 have = seg.shard_rows(group[name])
                 if have != want:
@@ -202,7 +204,7 @@ class RenderStage(ItemizedStage):
         return art.stable_hash(sums) == record["checksum"]
 
     def finalize(self, ctx: RunContext, plan: Plan, complete: list[WorkItem]) -> None:
-        seg_root = Path(plan.data["segments_root"])
+        seg_root = location(plan.data["segments_root"])
         drawn = drawn_kinds(art.completion_index(plan.root), [it.item_id for it in complete])
         index = seg.SegmentStore(seg_root).index_table()
         for kind in self.settings(ctx).get("kinds", TARGET_KINDS):
@@ -239,7 +241,7 @@ def render_item(payload: dict) -> dict:
     A segment that fails (bad labels, a missing camera row) fails alone: its rows stay empty, the
     others are recorded, the error names it; a rerun re-renders its shard whole (`_todo`)."""
     store = seg.SegmentStore(payload["segments_root"])
-    root, grid, segments = Path(payload["root"]), payload["grid"], payload["segments"]
+    root, grid, segments = location(payload["root"]), payload["grid"], payload["segments"]
     drawn: dict[str, list[str]] = {s["segment_id"]: [] for s in segments}
     sums: dict[str, list[str]] = {s["segment_id"]: [] for s in segments}
     errors: dict[str, str] = {}

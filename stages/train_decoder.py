@@ -15,12 +15,14 @@ from pathlib import Path
 from cache_schema import artifact as art
 from cache_schema import features as feat
 from cache_schema.layout import DECODER, METRICS_FILE, RESULT_FILE, SWEEP_SUMMARY, TENSORBOARD_DIR, RunLayout
+from cache_schema.storage import stage_input
 from pipeline.context import RunContext
 from pipeline.identity import hand_model_hash
 from pipeline.stage import PipelineError, StageStatus, register
 from pipeline.trained import TensorBoardLog, TrainedStage, TrainingJob, TrainWorker
 from stages.common import (
     hand_model_folder,
+    hand_model_source,
     node_cache_settings,
     schedule_problems,
     split_problems,
@@ -83,6 +85,7 @@ def feature_channels(features_root: Path) -> int:
 
 
 class TrainDecoderStage(TrainedStage):
+    object_store = True  # its data files go through cache_schema/storage.py (docs/object_storage.md)
     name = "train_decoder"
     upstream = ("extract",)
     description = "train the dual-branch hand decoder on one cached tap"
@@ -151,7 +154,7 @@ class TrainDecoderStage(TrainedStage):
             loop_config={
                 "features_root": str(layout.features.resolve()),
                 "segments_root": str(layout.segments.resolve()),
-                "hand_model_path": str(hand_model_folder(cfg).resolve()),
+                "hand_model_path": hand_model_source(cfg),
                 "tap": cfg["decoder"]["tap"],
                 "decoder": provenance["decoder"],
                 "train": train_settings(cfg),
@@ -191,7 +194,7 @@ class TrainDecoderStage(TrainedStage):
             worker.out_dir,
             config["features_root"],
             config["segments_root"],
-            config["hand_model_path"],
+            stage_input(config["hand_model_path"]),  # a bucket's MANO pair: staged on this worker's node
             config["tap"],
             config["decoder"],
             settings,

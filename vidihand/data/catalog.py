@@ -20,6 +20,7 @@ import numpy as np
 from cache_schema import artifact as art
 from cache_schema import features as feat
 from cache_schema import segments as seg
+from cache_schema.storage import location
 
 log = logging.getLogger(__name__)
 FRAMES_PER_LATENT = 4  # Wan VAE: 4k+1 frames -> k+1 latent frames (docs/conventions.md)
@@ -72,7 +73,7 @@ def build_catalog(
     datasets: str | Sequence[str] | None = None,
     skip_incomplete: bool = False,
 ) -> Catalog:
-    features_root, segments_root = Path(features_root), Path(segments_root)
+    features_root, segments_root = location(features_root), location(segments_root)  # a folder or a bucket
     cache = feat.FeatureCache(features_root)
     if not (features_root / feat.INDEX).exists():
         raise FileNotFoundError(f"{features_root / feat.INDEX}: no feature index; run the extract stage first")

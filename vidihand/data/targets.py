@@ -24,6 +24,7 @@ import torch
 
 from cache_schema import segments as seg
 from cache_schema import tables
+from cache_schema.storage import location
 from vidihand.decoder.losses import Targets
 
 MANO_COLUMNS = ("global_orient", "hand_pose", "betas")
@@ -70,7 +71,7 @@ class GroundTruth:
     @classmethod
     def load(cls, segments_root: str | Path, segment_ids: Sequence[str] | None = None) -> GroundTruth:
         """Read the store's hands table (restricted to `segment_ids` when given)."""
-        path = Path(segments_root) / seg.HANDS
+        path = location(segments_root) / seg.HANDS
         if not path.exists():
             raise FileNotFoundError(
                 f"{path}: the segment store has no hands table; run the decode stage "

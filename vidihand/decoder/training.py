@@ -18,6 +18,7 @@ import torch
 from safetensors.torch import load_file
 
 from cache_schema.checkpoints import MODEL_FILE
+from cache_schema.storage import location
 from vidihand.data import build_loader
 from vidihand.data.loader import FeatureLoader
 from vidihand.decoder.config import DecoderConfig
@@ -45,7 +46,13 @@ class TrainSettings(LoopSettings):
 
 def load_decoder_weights(model: torch.nn.Module, folder: Path) -> None:
     """Load a checkpoint folder's `model.safetensors` into `model`."""
-    model.load_state_dict(load_file(str(Path(folder) / MODEL_FILE)))
+    path = location(folder) / MODEL_FILE
+    if isinstance(path, Path):
+        model.load_state_dict(load_file(str(path)))
+    else:  # a checkpoint on an object store: the same file, parsed from its bytes
+        from safetensors.torch import load
+
+        model.load_state_dict(load(path.read_bytes()))
 
 
 def save_decoder_checkpoint(
@@ -160,7 +167,7 @@ def train_decoder(
     The callbacks are described in vidihand/training/callbacks.py. `node_cache`: read the feature
     shards through a node-local cache (vidihand.data.loader.build_loader); the batches are the same.
     """
-    out_dir = Path(out_dir)
+    out_dir = location(out_dir)  # a folder, or an object-store location (checkpoints go there)
     device = torch.device(device)
     torch.manual_seed(settings.seed)  # identical initial weights on every rank
 

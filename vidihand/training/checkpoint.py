@@ -22,6 +22,7 @@ import torch
 from safetensors.torch import save_file
 
 from cache_schema.checkpoints import CHECKPOINTS, LATEST, OPTIM_FILE, STATE_FILE, step_folder_name
+from cache_schema.storage import location, on_object_store, scratch_root
 
 
 def write_checkpoint(
@@ -42,6 +43,8 @@ def write_checkpoint(
         optimizer_payload: What `optimizer.pt` holds (`torch.save`; plain tensors and containers only).
         state: The body of `state.json`, written as given (key order included).
     """
+    if on_object_store(out_dir):
+        return _write_checkpoint_to_store(location(out_dir), step, weights_file, weights, optimizer_payload, state)
     root = Path(out_dir) / CHECKPOINTS
     name = step_folder_name(step)
     tmp = root / f".{name}.tmp{os.getpid()}"
@@ -67,6 +70,28 @@ def write_checkpoint(
     return final
 
 
+def _write_checkpoint_to_store(out_dir, step, weights_file, weights, optimizer_payload, state):
+    """`write_checkpoint` on an object store (no rename): the step folder's files are written on
+    node-local scratch by the same calls, uploaded whole one by one with `state.json` last (a folder
+    without it is no checkpoint: `latest_checkpoint` requires it), then `latest` is replaced with one
+    PUT. A kill leaves `latest` naming the previous step, whose files are untouched. A step written
+    again (a resumed run reaching it once more) is rewritten file by file; resume is deterministic,
+    so it writes the same bytes."""
+    import tempfile
+
+    root = out_dir / CHECKPOINTS
+    name = step_folder_name(step)
+    with tempfile.TemporaryDirectory(prefix="ckpt-", dir=scratch_root()) as tmp:
+        tmp = Path(tmp)
+        save_file({k: v.detach().cpu().contiguous() for k, v in weights.items()}, str(tmp / weights_file))
+        torch.save(optimizer_payload, tmp / OPTIM_FILE)
+        (tmp / STATE_FILE).write_text(json.dumps(state, indent=1))
+        for file in (weights_file, OPTIM_FILE, STATE_FILE):
+            (root / name / file).upload(tmp / file)
+    (root / LATEST).write_text(name)
+    return root / name
+
+
 _ASIDE = ".old"  # `.step_NNNNNNN.old<pid>`: a step folder moved aside while it is rewritten
 
 
@@ -80,14 +105,16 @@ def _fsync(path: Path) -> None:
 
 def latest_checkpoint(out_dir: str | Path) -> Path | None:
     """The newest complete step folder of an artifact, or None before its first checkpoint."""
-    root = Path(out_dir) / CHECKPOINTS
+    root = location(out_dir) / CHECKPOINTS
     pointer = root / LATEST
-    if not pointer.exists():
+    if not pointer.is_file():
         return None
     name = pointer.read_text().strip()
     folder = root / name
-    if (folder / STATE_FILE).exists():
+    if (folder / STATE_FILE).is_file():
         return folder
+    if not isinstance(folder, Path):  # nothing is moved aside on an object store
+        return None
     # Killed while rewriting that step: its old copy was moved aside; put it back.
     for aside in sorted(root.glob(f".{name}{_ASIDE}*")):
         if (aside / STATE_FILE).exists() and not folder.exists():
@@ -98,12 +125,17 @@ def latest_checkpoint(out_dir: str | Path) -> Path | None:
 
 def read_state(folder: str | Path) -> dict:
     """The `state.json` of one step folder."""
-    return json.loads((Path(folder) / STATE_FILE).read_text())
+    return json.loads((location(folder) / STATE_FILE).read_text())
 
 
 def read_optimizer_payload(folder: str | Path) -> dict:
     """The `optimizer.pt` of one step folder (tensors and plain containers only: `weights_only=True`)."""
-    return torch.load(Path(folder) / OPTIM_FILE, weights_only=True)
+    path = location(folder) / OPTIM_FILE
+    if isinstance(path, Path):
+        return torch.load(path, weights_only=True)
+    import io
+
+    return torch.load(io.BytesIO(path.read_bytes()), weights_only=True)
 
 
 def checkpoint_step(out_dir: str | Path) -> int:

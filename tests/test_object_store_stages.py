@@ -1,0 +1,171 @@
+"""The stages on an object-store root (moto's S3 server on 127.0.0.1, tests/s3server.py): the demo's
+`stage=all` (fine-tuning off, up to evaluate) with `paths.root=s3://…` writes, byte for byte, the
+segments, features, tables, decoder weights, predictions and metrics of the same run on a local
+folder; a worker killed in extract between a shard's upload and its record loses nothing and never
+shows a partial shard under its final key; status and validate on the store name a deleted shard
+object and a replaced one (same size, other bytes).
+
+Each CLI run here starts a private Ray (`ray.address=null`): its workers inherit the driver's
+environment, the loopback endpoint and the test's dummy credentials included. The session's shared
+Ray head may have been started before the S3 fixture set them, and the pipeline forwards only the
+endpoint (never credentials) to workers of a cluster it joins.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+
+import pytest
+from helpers import run_cli
+
+from cache_schema import features as feat
+from cache_schema import sharding
+from cache_schema.storage import location, storage_for
+
+pytestmark = [pytest.mark.e2e, pytest.mark.slow]
+
+TAP = "L15_s7"  # the demo's tap (conf/backbone/tiny.yaml)
+SIZE = [  # tests/test_end_to_end.py's reduced demo
+    "dataset.kwargs.num_sequences=4",
+    "dataset.kwargs.frames_per_sequence=17",
+    "dataset.kwargs.width=96",
+    "dataset.kwargs.height=64",
+    "dataset.preprocess.height=64",
+    "dataset.kwargs.test_fraction=0.25",
+    "decoder.train.steps=10",
+    "decoder.train.batch_size=2",
+]
+DEMO = ["experiment=demo", "finetune.enabled=false", "stop_after=evaluate", "ray.address=null", *SIZE]
+
+
+def cli(*args, cwd, timeout=1800):
+    result = run_cli(*args, cwd=cwd, timeout=timeout)
+    return result
+
+
+def ok(result) -> str:
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    return result.stdout
+
+
+def files(root) -> dict[str, bytes]:
+    """{key: bytes} of a run tree's data files on either storage. Left out: what records when and
+    where a run ran (run records, completion records with their time, the lock, the logs), local
+    bookkeeping, and TensorBoard's event file (its name holds the host and the time)."""
+    store = storage_for(root)
+    skip = ("/runs/", "/done/", "/.", "/tensorboard/", "/ray_train/", "logs/")
+    return {
+        k: store.read(k)
+        for k in store.list()
+        if not any(s in f"/{k}" for s in skip)
+        and not k.endswith((".guard", "failures.json", "loop_result.json", "result.json", ".lock"))
+    }
+
+
+def test_the_demo_on_a_bucket_writes_the_bytes_of_a_local_run(s3_bucket, tmp_path):
+    local = tmp_path / "local"
+    remote = location(f"s3://{s3_bucket}/runs/demo")
+    ok(cli("run", *DEMO, f"paths.root={local}", cwd=tmp_path))
+    out = ok(cli("run", *DEMO, f"paths.root={remote}", cwd=tmp_path))
+    assert "evaluate:" in out
+
+    here, there = files(local), files(remote)
+    assert sorted(there) == sorted(here)
+    differ = sorted(k for k in here if here[k] != there[k])
+    # artifact.json records merged-table stamps: mtimes on a disk, ETags on the store
+    assert [k for k in differ if not k.endswith("artifact.json")] == []
+    for key in (
+        f"features/{feat.INDEX}",
+        f"features/{feat.PROMPT}",
+        "segments/cameras.parquet",
+        "segments/hands.parquet",
+        f"predictions/{TAP}/hands.parquet",
+        f"evaluation/{TAP}/metrics.json",
+        f"decoders/{TAP}/checkpoints/latest",
+    ):
+        assert key in there, key
+    assert any(k.startswith(f"features/features.zarr/") and "/c/" in k for k in there)
+    metrics = json.loads(there[f"evaluation/{TAP}/metrics.json"])
+    assert metrics["tp"] + metrics["fn"] > 0
+    for name in ("segments", "features", f"predictions/{TAP}"):
+        a, b = json.loads(here[f"{name}/artifact.json"]), json.loads(there[f"{name}/artifact.json"])
+        assert a["provenance"] == b["provenance"], name  # provenance holds no location
+        for rel, stamp in b["extra"].get("tables", {}).items():
+            assert stamp["sha256"] == a["extra"]["tables"][rel]["sha256"] and "version" in stamp, rel
+
+    status = ok(cli("status", *DEMO, f"paths.root={remote}", cwd=tmp_path))
+    for stage in ("decode", "extract", "train_decoder", "predict", "evaluate"):
+        assert any(line.startswith(stage) and " complete" in line for line in status.splitlines()), status
+    assert "secret" not in status.lower() and "testing" not in status  # the dummy credentials
+    ok(cli("run", "stage=validate", *DEMO, f"paths.root={remote}", cwd=tmp_path))
+
+    # A shard object deleted, another replaced by other bytes of the same size: status names the
+    # first (its stamp's object is gone), validate names both, and a rerun of extract repairs them.
+    store = storage_for(remote / "features")
+    shards = sorted(k for k in store.list("features.zarr") if "/c/" in k)
+    assert len(shards) >= 2
+    lost, replaced = shards[0], shards[-1]
+    store.delete(lost)
+    data = store.read(replaced)
+    store.put(replaced, data[:100] + bytes([data[100] ^ 0xFF]) + data[101:])
+    status = cli("status", *DEMO, f"paths.root={remote}", cwd=tmp_path).stdout
+    assert any(line.startswith("extract") and "partial" in line for line in status.splitlines()), status
+    checked = cli("run", "stage=validate", *DEMO, f"paths.root={remote}", cwd=tmp_path)
+    assert checked.returncode == 1, checked.stdout + checked.stderr
+    report = checked.stdout + checked.stderr
+    assert "extract" in report and "stage=extract" in report, report
+    ok(cli("run", "stage=extract", *DEMO, f"paths.root={remote}", cwd=tmp_path))
+    again = files(remote)
+    assert again[f"features/{lost}"] == here[f"features/{lost}"]
+    assert again[f"features/{replaced}"] == here[f"features/{replaced}"]
+
+
+def test_a_worker_killed_in_extract_on_the_bucket_loses_nothing_and_no_partial_shard_shows(s3_bucket, tmp_path):
+    local = tmp_path / "local"
+    remote = location(f"s3://{s3_bucket}/runs/demo")
+    upto = [*DEMO[:2], "stop_after=extract", *DEMO[3:]]
+    ok(cli("run", *upto, f"paths.root={local}", cwd=tmp_path))
+
+    # Every shard object that ever appears under its final key is whole: its index reads back with
+    # a good crc32c and points inside the object (a watcher polls the bucket while extract runs).
+    seen: dict[str, bool] = {}
+    stop = threading.Event()
+    features = remote / "features"
+
+    def watch() -> None:
+        store = storage_for(features)
+        while not stop.wait(0.1):
+            try:
+                keys = [k for k in store.list("features.zarr") if "/c/" in k]
+            except Exception:
+                continue
+            for key in keys:
+                if key in seen:
+                    continue
+                array = key.split("/c/")[0]
+                try:
+                    meta = json.loads(store.read(f"{array}/zarr.json"))
+                    layout = sharding.ShardLayout.from_metadata(meta, key)
+                    sharding.read_index(sharding.ObjectSource(features / key), layout, key)
+                    seen[key] = True
+                except FileNotFoundError:
+                    continue
+                except OSError:
+                    seen[key] = False
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
+    try:
+        ok(cli("run", *upto, "stop_after=decode", f"paths.root={remote}", cwd=tmp_path))
+        killed = cli("run", "stage=extract", *upto, "+faults.crash_after_data=synthetic", f"paths.root={remote}",
+                     cwd=tmp_path)
+        assert killed.returncode != 0, killed.stdout[-2000:]
+        ok(cli("run", "stage=extract", *upto, f"paths.root={remote}", cwd=tmp_path))
+    finally:
+        stop.set()
+        watcher.join(timeout=30)
+    assert seen and all(seen.values()), seen
+    here, there = files(local), files(remote)
+    keys = sorted(k for k in here if k.startswith("features/") and not k.endswith("artifact.json"))
+    assert keys and all(there.get(k) == here[k] for k in keys)
