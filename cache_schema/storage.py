@@ -884,12 +884,21 @@ class ObjectPath:
         return sorted(self / n for n in [*files, *folders])
 
     def glob(self, pattern: str) -> list[ObjectPath]:
-        """One level of `fnmatch` over `iterdir` (the only globs stages use: `*.parquet`)."""
+        """`fnmatch` per level, as `Path.glob` (no `**`): one level over `iterdir` (objects and
+        folders), several (`*/result.json`) over one recursive listing (objects only)."""
         import fnmatch
 
-        if "/" in pattern:
-            raise StorageError(f"{self.url}: ObjectPath.glob takes one level, not {pattern!r}")
-        return [p for p in self.iterdir() if fnmatch.fnmatch(p.name, pattern)]
+        if "/" not in pattern:
+            return [p for p in self.iterdir() if fnmatch.fnmatch(p.name, pattern)]
+        parts = pattern.split("/")
+        if "**" in parts:
+            raise StorageError(f"{self.url}: ObjectPath.glob does not take '**' ({pattern!r})")
+        found = []
+        for rel in self.rglob_files():
+            names = rel.split("/")
+            if len(names) == len(parts) and all(fnmatch.fnmatch(n, q) for n, q in zip(names, parts)):
+                found.append(self / rel)
+        return sorted(found)
 
     def rglob_files(self) -> dict[str, Stamp]:
         """{key relative to here: stamp} of every object under this location (one listing)."""
@@ -1014,6 +1023,9 @@ def upload_tree(folder: Path, loc, last: tuple[str, ...] = (), replace: tuple[st
     return files
 
 
+STAGE_LIMIT_ENV = "VIDIHAND_STAGE_LIMIT_GB"  # the most one staged input may take on scratch (default 50)
+
+
 def stage_input(loc, limit_bytes: int | None = None) -> Path:
     """A node-local copy of an input on an object store (a file, or every object under a folder),
     fetched once per node and kept while the objects keep their size and ETag; a local `loc` is
@@ -1027,6 +1039,8 @@ def stage_input(loc, limit_bytes: int | None = None) -> Path:
     loc = location(loc)
     if isinstance(loc, Path):
         return loc
+    if limit_bytes is None:
+        limit_bytes = int(float(os.environ.get(STAGE_LIMIT_ENV) or 50) * 1e9)
     storage = loc.storage
     single = storage.stat(loc.key)
     listing = {"": single} if single is not None else loc.rglob_files()
@@ -1050,15 +1064,13 @@ def stage_input(loc, limit_bytes: int | None = None) -> Path:
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".staging-", dir=target.parent))
     try:
-        if single is not None:
-            data = tmp / name
-            data.write_bytes(storage.read(loc.key))
-        else:
-            data = tmp / name
-            for rel in listing:
-                dest = data / rel
-                dest.parent.mkdir(parents=True, exist_ok=True)
-                dest.write_bytes(storage.read(f"{loc.key}/{rel}" if loc.key else rel))
+        data = tmp / name
+        for rel, st in listing.items():
+            dest = data / rel if rel else data
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            dest.write_bytes(storage.read(f"{loc.key}/{rel}".strip("/") if rel else loc.key))
+            if st.mtime_ns:  # the object's time: what an input's identity (size, mtime) then sees
+                os.utime(dest, ns=(st.mtime_ns, st.mtime_ns))
         if target.exists():
             shutil.rmtree(target) if target.is_dir() else target.unlink()
         os.replace(data, target)

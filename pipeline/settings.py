@@ -85,13 +85,14 @@ def problems(cfg: dict) -> list[str]:
         found.append(_number("lock_stale_after_s", value, 30))  # three 10 s heartbeats: see ArtifactLock
     present, value = _get(cfg, "paths.root")
     if present and isinstance(value, str) and "://" in value and not value.startswith("file://"):
-        # the storage layer takes it (cache_schema/storage.py), the stages do not yet: refuse it here,
-        # before a stage's plan makes a folder literally named "s3:"
-        found.append(
-            f"paths.root={value}: the stages do not run on an object-store root yet (cache_schema's storage "
-            "layer, completion records, lease and node cache do: docs/object_storage.md); use a local or "
-            "mounted path"
-        )
+        # an object store (cache_schema/storage.py); a stage that cannot run there yet refuses by name
+        # (pipeline/stage.py object_store_problems). Here only the URL itself is checked.
+        from cache_schema.storage import ObjectPath, StorageError
+
+        try:
+            ObjectPath(value)
+        except StorageError as exc:
+            found.append(f"paths.root: {exc}")
     present, value = _get(cfg, "data.cache_dir")
     if present and isinstance(value, str) and "://" in value:
         found.append(f"data.cache_dir={value}: must be a folder on each node's local disk, not a URL")

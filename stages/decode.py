@@ -20,6 +20,7 @@ import pyarrow as pa
 from cache_schema import artifact as art
 from cache_schema import codecs, layout, tables
 from cache_schema import segments as seg
+from cache_schema.storage import on_object_store, stage_input
 from pipeline.context import RunContext
 from pipeline.identity import hand_model_hash
 from pipeline.runtime import resolve
@@ -64,7 +65,21 @@ def _root_key(cfg: dict, prefix: str, name: str, ds: dict) -> tuple[str, str]:
 
 def build_source(dataset_cfg: dict) -> Source:
     cls = resolve(dataset_cfg["source"])
-    return cls(**dict(dataset_cfg.get("kwargs") or {}))
+    return cls(**_staged_kwargs(dict(dataset_cfg.get("kwargs") or {})))
+
+
+def _staged_kwargs(kwargs: dict) -> dict:
+    """A source reads files: each path option (PATH_KEYS) that names an object-store location is
+    replaced by a node-local copy of it (`storage.stage_input`: fetched once per node and input
+    version, bounded by VIDIHAND_STAGE_LIMIT_GB). Local paths are passed as they are."""
+    out = dict(kwargs)
+    for key in PATH_KEYS & set(kwargs):
+        value = kwargs[key]
+        if isinstance(value, str) and on_object_store(value):
+            out[key] = str(stage_input(value))
+        elif isinstance(value, list):
+            out[key] = [str(stage_input(v)) if isinstance(v, str) and on_object_store(v) else v for v in value]
+    return out
 
 
 def _plain_kwargs(dataset_cfg: dict) -> dict:

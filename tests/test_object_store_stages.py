@@ -85,7 +85,7 @@ def test_the_demo_on_a_bucket_writes_the_bytes_of_a_local_run(s3_bucket, tmp_pat
         f"decoders/{TAP}/checkpoints/latest",
     ):
         assert key in there, key
-    assert any(k.startswith(f"features/features.zarr/") and "/c/" in k for k in there)
+    assert any(k.startswith("features/features.zarr/") and "/c/" in k for k in there)
     metrics = json.loads(there[f"evaluation/{TAP}/metrics.json"])
     assert metrics["tp"] + metrics["fn"] > 0
     for name in ("segments", "features", f"predictions/{TAP}"):
@@ -158,8 +158,9 @@ def test_a_worker_killed_in_extract_on_the_bucket_loses_nothing_and_no_partial_s
     watcher.start()
     try:
         ok(cli("run", *upto, "stop_after=decode", f"paths.root={remote}", cwd=tmp_path))
-        killed = cli("run", "stage=extract", *upto, "+faults.crash_after_data=synthetic", f"paths.root={remote}",
-                     cwd=tmp_path)
+        killed = cli(
+            "run", "stage=extract", *upto, "+faults.crash_after_data=synthetic", f"paths.root={remote}", cwd=tmp_path
+        )
         assert killed.returncode != 0, killed.stdout[-2000:]
         ok(cli("run", "stage=extract", *upto, f"paths.root={remote}", cwd=tmp_path))
     finally:

@@ -19,12 +19,12 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
 import torch
 
 from cache_schema import segments as seg
 from cache_schema import tables
 from cache_schema.storage import location
+from cache_schema.tables import read_parquet
 from vidihand.decoder.losses import Targets
 
 MANO_COLUMNS = ("global_orient", "hand_pose", "betas")
@@ -78,7 +78,7 @@ class GroundTruth:
                 "(an unlabelled store still writes an empty one)"
             )
         columns = ["segment_id", "frame", "side", *SHAPES]
-        table = pq.read_table(path, columns=columns)
+        table = read_parquet(path, columns=columns)  # a folder or a bucket
         if segment_ids is not None:
             table = table.filter(
                 pc.is_in(table.column("segment_id"), value_set=pa.array(list(segment_ids), pa.string()))
