@@ -16,6 +16,8 @@ from __future__ import annotations
 import json
 import threading
 
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 from helpers import run_cli
 
@@ -36,7 +38,14 @@ SIZE = [  # tests/test_end_to_end.py's reduced demo
     "decoder.train.steps=10",
     "decoder.train.batch_size=2",
 ]
-DEMO = ["experiment=demo", "finetune.enabled=false", "stop_after=evaluate", "ray.address=null", *SIZE]
+DEMO = [
+    "experiment=demo",
+    "finetune.enabled=false",
+    "stop_after=evaluate",
+    "ray.address=null",
+    "extract.shard_segments=1",  # one shard object per segment: one to delete, another to replace
+    *SIZE,
+]
 
 
 def cli(*args, cwd, timeout=1800):
@@ -73,8 +82,12 @@ def test_the_demo_on_a_bucket_writes_the_bytes_of_a_local_run(s3_bucket, tmp_pat
     here, there = files(local), files(remote)
     assert sorted(there) == sorted(here)
     differ = sorted(k for k in here if here[k] != there[k])
-    # artifact.json records merged-table stamps: mtimes on a disk, ETags on the store
-    assert [k for k in differ if not k.endswith("artifact.json")] == []
+    # artifact.json records merged-table stamps (mtimes on a disk, ETags on the store), a checkpoint's
+    # state.json the time it was saved: compared below without those
+    assert [k for k in differ if not k.endswith(("artifact.json", "state.json"))] == []
+    for key in (k for k in differ if k.endswith("state.json")):
+        a, b = json.loads(here[key]), json.loads(there[key])
+        assert {**a, "saved_at": 0} == {**b, "saved_at": 0}, key
     for key in (
         f"features/{feat.INDEX}",
         f"features/{feat.PROMPT}",
@@ -110,11 +123,15 @@ def test_the_demo_on_a_bucket_writes_the_bytes_of_a_local_run(s3_bucket, tmp_pat
     data = store.read(replaced)
     store.put(replaced, data[:100] + bytes([data[100] ^ 0xFF]) + data[101:])
     status = cli("status", *DEMO, f"paths.root={remote}", cwd=tmp_path).stdout
-    assert any(line.startswith("extract") and "partial" in line for line in status.splitlines()), status
+    assert any(line.startswith("extract") and "partial 2 of 4" in line for line in status.splitlines()), status
     checked = cli("run", "stage=validate", *DEMO, f"paths.root={remote}", cwd=tmp_path)
     assert checked.returncode == 1, checked.stdout + checked.stderr
-    report = checked.stdout + checked.stderr
-    assert "extract" in report and "stage=extract" in report, report
+    index = pq.read_table(pa.BufferReader(there["features/index.parquet"])).to_pylist()
+    segment_of = {r["row"]: r["segment_id"] for r in index}
+    for key in (lost, replaced):
+        row = int(key.split("/c/")[1].split("/")[0])
+        assert f"CORRUPT {segment_of[row]}|{TAP} — repair: python -m pipeline run stage=extract" in checked.stdout
+    assert "extract: 2 of 4 item(s) verified, 2 corrupt" in checked.stdout, checked.stdout
     ok(cli("run", "stage=extract", *DEMO, f"paths.root={remote}", cwd=tmp_path))
     again = files(remote)
     assert again[f"features/{lost}"] == here[f"features/{lost}"]
