@@ -41,7 +41,6 @@ SIZE = [  # tests/test_end_to_end.py's reduced demo
 DEMO = [
     "experiment=demo",
     "finetune.enabled=false",
-    "stop_after=evaluate",
     "ray.address=null",
     "extract.shard_segments=1",  # one shard object per segment: one to delete, another to replace
     *SIZE,
@@ -75,8 +74,8 @@ def files(root) -> dict[str, bytes]:
 def test_the_demo_on_a_bucket_writes_the_bytes_of_a_local_run(s3_bucket, tmp_path):
     local = tmp_path / "local"
     remote = location(f"s3://{s3_bucket}/runs/demo")
-    ok(cli("run", *DEMO, f"paths.root={local}", cwd=tmp_path))
-    out = ok(cli("run", *DEMO, f"paths.root={remote}", cwd=tmp_path))
+    ok(cli("run", *DEMO, "stop_after=evaluate", f"paths.root={local}", cwd=tmp_path))
+    out = ok(cli("run", *DEMO, "stop_after=evaluate", f"paths.root={remote}", cwd=tmp_path))
     assert "evaluate:" in out
 
     here, there = files(local), files(remote)
@@ -141,8 +140,7 @@ def test_the_demo_on_a_bucket_writes_the_bytes_of_a_local_run(s3_bucket, tmp_pat
 def test_a_worker_killed_in_extract_on_the_bucket_loses_nothing_and_no_partial_shard_shows(s3_bucket, tmp_path):
     local = tmp_path / "local"
     remote = location(f"s3://{s3_bucket}/runs/demo")
-    upto = [*DEMO[:2], "stop_after=extract", *DEMO[3:]]
-    ok(cli("run", *upto, f"paths.root={local}", cwd=tmp_path))
+    ok(cli("run", *DEMO, "stop_after=extract", f"paths.root={local}", cwd=tmp_path))
 
     # Every shard object that ever appears under its final key is whole: its index reads back with
     # a good crc32c and points inside the object (a watcher polls the bucket while extract runs).
@@ -174,12 +172,13 @@ def test_a_worker_killed_in_extract_on_the_bucket_loses_nothing_and_no_partial_s
     watcher = threading.Thread(target=watch, daemon=True)
     watcher.start()
     try:
-        ok(cli("run", *upto, "stop_after=decode", f"paths.root={remote}", cwd=tmp_path))
-        killed = cli(
-            "run", "stage=extract", *upto, "+faults.crash_after_data=synthetic", f"paths.root={remote}", cwd=tmp_path
+        ok(cli("run", *DEMO, "stop_after=decode", f"paths.root={remote}", cwd=tmp_path))
+        killed = cli(  # the worker of one segment dies after its shard's upload, before its record
+            "run", "stage=extract", *DEMO, "+faults.crash_after_data=seq_0001", f"paths.root={remote}", cwd=tmp_path
         )
-        assert killed.returncode != 0, killed.stdout[-2000:]
-        ok(cli("run", "stage=extract", *upto, f"paths.root={remote}", cwd=tmp_path))
+        assert killed.returncode == 1, killed.stdout[-2000:] + killed.stderr[-2000:]
+        assert "1 of 4 item(s) failed" in killed.stdout + killed.stderr, killed.stdout[-2000:]
+        ok(cli("run", "stage=extract", *DEMO, f"paths.root={remote}", cwd=tmp_path))
     finally:
         stop.set()
         watcher.join(timeout=30)
