@@ -14,8 +14,8 @@ shard files of `--shard-mb` MB to a bucket and to a local folder, and prints:
 
 Loopback numbers say nothing about a cloud's bandwidth or latency: read the ratios and the
 request counts, not the GB/s. The local folder is read from the page cache after the write.
-decode and extract do not run on an object-store root yet (docs/object_storage.md), so they
-have no row here.
+decode and extract run on an object-store root now (docs/object_storage.md), but their
+requests per segment are not counted here yet.
 """
 
 from __future__ import annotations

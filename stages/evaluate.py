@@ -402,7 +402,7 @@ def _look(ctx, s, inputs, cameras, ground_truth, methods, details, models, out, 
             sheet=folder / layout.CONTACT_SHEET if panels else None,
             rule="evaluate.qualitative.frames" if given else frame_choice.EVALUATION_RULE,
         )
-        looked["lines"].append(f"{len(entries)} qualitative panel(s) -> {folder}")
+        looked["lines"].append(f"{len(entries)} qualitative panel(s) -> {(where or out) / layout.QUALITATIVE_DIR}")
     if looking["recording"]:
         from vidihand.evaluation.recording import ViewerMissing, write_recording
 
@@ -419,7 +419,8 @@ def _look(ctx, s, inputs, cameras, ground_truth, methods, details, models, out, 
             raise PipelineError(str(exc)) from None
         looked["recording"] = dict(written, file=path)
         mb = written["bytes"] / 1e6
-        looked["lines"].append(f"recording of {written['frames']} frames ({mb:.1f} MB) -> {path}; open: rerun {path}")
+        shown = (where or out) / layout.RECORDING_FILE  # where it ends up (`out` may be node-local scratch)
+        looked["lines"].append(f"recording of {written['frames']} frames ({mb:.1f} MB) -> {shown}; open: rerun {shown}")
     return looked
 
 

@@ -29,6 +29,7 @@ from cache_schema import artifact as art
 from cache_schema import features as feat
 from cache_schema import layout
 from cache_schema.checkpoints import MODEL_FILE
+from cache_schema.storage import location, stage_input
 from pipeline.context import RunContext
 from pipeline.stage import PipelineError, Stage, StageStatus, register
 from stages.common import final_vace_checkpoint
@@ -74,6 +75,7 @@ def _training_part(segments_inputs: dict, wanted: str | None) -> tuple[str, dict
 
 
 class ExportStage(Stage):
+    object_store = True  # its files go through cache_schema/storage.py (docs/object_storage.md)
     name = "export"
     upstream = ("train_decoder", "extract")
     description = "write the trained-model bundle model/{tap}/ (decoder, VACE branch, bundle.json) that infer loads"
@@ -104,7 +106,12 @@ class ExportStage(Stage):
             if (cfg.get("finetune") or {}).get("phases"):
                 candidates.append(final_vace_checkpoint(cfg))
             vace = next(
-                (Path(c) for c in candidates if c and Path(c).exists() and art.file_sha256(Path(c)) == vace_sha), None
+                (
+                    location(c)
+                    for c in candidates
+                    if c and location(c).exists() and art.file_sha256(location(c)) == vace_sha
+                ),
+                None,
             )
             if vace is None:
                 raise PipelineError(
@@ -205,10 +212,21 @@ def build_bundle(src: dict, files: dict[str, str]) -> dict:
     }
 
 
-def _copy(source: Path, target: Path) -> None:
-    tmp = target.with_name(f".{target.name}.tmp{os.getpid()}")
-    shutil.copyfile(source, tmp)
-    os.replace(tmp, target)
+def _copy(source, target) -> None:
+    """One bundle file, visible whole or not at all: on disk a temporary copy renamed in; with either
+    end on an object store, the source's node-local copy (`stage_input`) uploaded with one put."""
+    if isinstance(target, Path) and isinstance(source, Path):
+        tmp = target.with_name(f".{target.name}.tmp{os.getpid()}")
+        shutil.copyfile(source, tmp)
+        os.replace(tmp, target)
+        return
+    local = stage_input(source)
+    if isinstance(target, Path):
+        tmp = target.with_name(f".{target.name}.tmp{os.getpid()}")
+        shutil.copyfile(local, tmp)
+        os.replace(tmp, target)
+    else:
+        target.upload(local)
 
 
 register(ExportStage())

@@ -25,15 +25,15 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from cache_schema import artifact as art
 from cache_schema import layout, tables
 from cache_schema import segments as seg
+from cache_schema.storage import location, on_object_store, stage_input, staged_output
 from pipeline.context import RunContext
 from pipeline.identity import backbone_identity, hand_model_hash
 from pipeline.stage import ItemizedStage, PipelineError, Plan, WorkItem, record_done, register
-from stages.common import hand_model_folder, looking_settings, viewer_problem
+from stages.common import hand_model_folder, hand_model_source, looking_settings, viewer_problem
 
 log = logging.getLogger("pipeline.infer")
 
@@ -44,7 +44,7 @@ EXTRA_COLUMNS = {"transl": 3, "joints2d": 42, "global_orient_aa": 3, "hand_pose_
 def bundle_folder(ctx: RunContext) -> Path:
     """`infer.model`, else this run's bundle of `decoder.tap` (`model/{tap}/`, as `export` writes it)."""
     chosen = (ctx.cfg.get("infer") or {}).get("model")
-    return Path(chosen) if chosen else ctx.layout.model(ctx.cfg["decoder"]["tap"])
+    return location(chosen) if chosen else ctx.layout.model(ctx.cfg["decoder"]["tap"])
 
 
 def load_bundle(folder: Path) -> dict:
@@ -76,6 +76,7 @@ def load_bundle(folder: Path) -> dict:
 
 
 class InferStage(ItemizedStage):
+    object_store = True  # inputs, bundle and outputs may be on an object store (docs/object_storage.md)
     name = "infer"
     upstream = ()
     in_all = False  # runs on the user's videos, with a bundle: never part of stage=all
@@ -99,7 +100,8 @@ class InferStage(ItemizedStage):
     def _backbone_config(self, ctx: RunContext, folder: Path, bundle: dict) -> dict:
         bb = {k: v for k, v in ctx.cfg["backbone"].items() if k not in ("sampler", "default_taps")}
         vace = folder / layout.BUNDLE_VACE
-        bb["vace_checkpoint"] = str(vace) if layout.BUNDLE_VACE in bundle["files"] else None
+        # the backbone reads the file: a bundle on an object store lends a node-local copy of it
+        bb["vace_checkpoint"] = str(stage_input(vace)) if layout.BUNDLE_VACE in bundle["files"] else None
         return bb
 
     def plan(self, ctx: RunContext) -> Plan:
@@ -114,13 +116,16 @@ class InferStage(ItemizedStage):
         if not inputs:
             raise PipelineError("infer.inputs is empty: name video files or folders, e.g. infer.inputs=[clips/]")
         items, names = [], {}
-        for path in find_inputs(list(inputs)):
+        staged = {str(stage_video(i)): str(i) for i in inputs if on_object_store(i)}  # local copy -> URL
+        local = [k for i in inputs for k in _key_of(staged, i)]
+        for path in find_inputs(local):
             name = sanitize_sequence_name(path.name if path.is_dir() else path.stem)
             if name in names:
                 raise PipelineError(f"inputs {names[name]} and {path} both give the video name {name!r}; rename one")
-            names[name] = path
-            items.append(WorkItem(name, {"video": name, "path": str(path)}))
-        output = Path(s["output"]) if s.get("output") else ctx.layout.infer
+            source = _source_of(staged, path)  # the object-store URL a worker stages on its own node
+            names[name] = source or path
+            items.append(WorkItem(name, {"video": name, "path": str(path), "source": source}))
+        output = location(s["output"]) if s.get("output") else ctx.layout.infer
         provenance = {
             "schema": layout.INFER.name,
             "version": layout.INFER.version,
@@ -166,7 +171,7 @@ class InferStage(ItemizedStage):
             "bundle": bundle,
             "bundle_folder": str(folder),
             "bundle_sha256": plan.provenance_inputs["bundle_sha256"],
-            "hand_model": str(hand_model_folder(ctx.cfg)),
+            "hand_model": hand_model_source(ctx.cfg),
             "num_gpus": float(s.get("num_gpus", 0)),
             "torch_threads": int(s.get("num_cpus", 1)),
         }
@@ -213,6 +218,40 @@ def _looked(looking: dict) -> dict:
     }
 
 
+def stage_video(url) -> Path:
+    """A node-local copy of an input video (a file, or a folder of frames or videos) on an object
+    store, with the file's intrinsics sidecar (`<name>.json`) beside it when the store has one."""
+    from vidihand.inference import sidecar_path
+
+    loc = location(url)
+    local = stage_input(loc)
+    if local.is_file():
+        sidecar = loc.with_name(sidecar_path(Path(loc.name)).name)
+        if sidecar.is_file():
+            target = sidecar_path(local)
+            if not target.exists() or target.read_bytes() != sidecar.read_bytes():
+                target.write_bytes(sidecar.read_bytes())
+    return local
+
+
+def _key_of(staged: dict, value) -> list:
+    """`[the local copy of value]` when it was staged, else `[value]`."""
+    for key, url in staged.items():
+        if url == str(value):
+            return [key]
+    return [value]
+
+
+def _source_of(staged: dict, path: Path) -> str | None:
+    """The object-store URL of a found input whose local copy lies in a staged input, else None."""
+    for key, url in staged.items():
+        if str(path) == key:
+            return url
+        if str(path).startswith(key + os.sep):
+            return f"{url.rstrip('/')}/{Path(path).relative_to(key).as_posix()}"
+    return None
+
+
 def count_frames(path: Path) -> int:
     """Frames of an input as its header says (0 where it cannot be read: the worker names the problem)."""
     from vidihand.sources.base import SourceError
@@ -234,7 +273,7 @@ class FrameProgress:
     def __init__(self, root: Path, frames: dict[str, int], window: int):
         from vidihand.inference import plan_windows
 
-        self.root, self.total = Path(root), sum(frames.values())
+        self.root, self.total = location(root), sum(frames.values())
         self.kept = {  # video -> {window file name: frames it keeps}
             video: {
                 layout.infer_window(root, video, w.start).name: w.keep_to - w.keep_from for w in plan_windows(n, window)
@@ -249,8 +288,12 @@ class FrameProgress:
         for video, kept in self.kept.items():
             if video in self.complete:
                 continue
-            try:
-                names = {e.name for e in os.scandir(layout.infer_window(self.root, video, 0).parent)}
+            folder = layout.infer_window(self.root, video, 0).parent
+            try:  # one scandir, or one listing on an object store
+                if isinstance(folder, Path):
+                    names = {e.name for e in os.scandir(folder)}
+                else:
+                    names = {p.name for p in folder.iterdir()}
             except FileNotFoundError:
                 continue
             self.done[video] = sum(frames for name, frames in kept.items() if name in names)
@@ -285,9 +328,11 @@ def setup_actor(payload: dict) -> dict:
 
     torch.set_num_threads(max(1, payload["torch_threads"]))
     device = "cuda" if payload["num_gpus"] > 0 and torch.cuda.is_available() else "cpu"
-    folder = Path(payload["bundle_folder"])
+    folder = stage_input(payload["bundle_folder"])  # a bundle on an object store: this node's copy
     bundle = payload["bundle"]
-    hand_models = load_hand_models(payload["hand_model"])
+    if on_object_store(payload["bundle_folder"]) and payload["backbone"].get("vace_checkpoint"):
+        payload = {**payload, "backbone": {**payload["backbone"], "vace_checkpoint": str(folder / layout.BUNDLE_VACE)}}
+    hand_models = load_hand_models(stage_input(payload["hand_model"]))
     decoder = HandDecoder(DecoderConfig.from_dict(bundle["decoder"]), hand_models)
     decoder.load_state_dict(load_file(str(folder / layout.BUNDLE_DECODER)))
     return {
@@ -313,7 +358,10 @@ def infer_item(context: dict, payload: dict) -> dict:
         ("read", "preprocess", "vace_context", "sampling", "features_copy", "decoder", "assembly"), 0.0
     )
     t0 = time.perf_counter()
-    path, video, root = Path(payload["path"]), payload["video"], payload["root"]
+    video, root = payload["video"], location(payload["root"])
+    # an input on an object store is staged on this worker's node (the driver's copy is not here)
+    path = stage_video(payload["source"]) if payload.get("source") else Path(payload["path"])
+    shown = payload.get("source") or str(path)  # what summary.json and the table's metadata name
     clip = inf.read_input(path, payload["frames_fps"])
     n, height, width = clip.frames.shape[:3]
     k, k_source = inf.resolve_intrinsics(path, width, height, payload["intrinsics"], payload["hfov_deg"])
@@ -339,7 +387,7 @@ def infer_item(context: dict, payload: dict) -> dict:
     for w in windows:
         part_path = layout.infer_window(root, video, w.start)
         if part_path.exists():  # resumed: this window finished before a kill
-            parts.append(pq.read_table(part_path))
+            parts.append(tables.read_parquet(part_path))
             continue
         keep = layout.infer_window_features(root, video, w.start) if payload["keep_features"] else None
         table = _predict_window(context, inf.window_frames(frames, w), w, video, k_pad, geo, seconds, keep)
@@ -350,7 +398,7 @@ def infer_item(context: dict, payload: dict) -> dict:
     hands = _assemble(pa.concat_tables(parts), clip.times, k)
     meta = {
         "video": video,
-        "path": str(path),
+        "path": shown,
         "kind": clip.kind,
         "fps": clip.fps,
         "variable_frame_rate": clip.variable_rate,
@@ -369,11 +417,14 @@ def infer_item(context: dict, payload: dict) -> dict:
     tables.write_table(hands, out / layout.INFER_HANDS)
     seconds["assembly"] = time.perf_counter() - t0
     overlay = None
-    if payload["overlay"]:
-        overlay = _write_overlay(
-            context, clip, hands, k, payload["score_threshold"], out / layout.INFER_OVERLAY, seconds
-        )
-    looked = _look(context, payload, video, clip, hands, k, out, seconds)
+    # The overlay video and the panels are written as files (PyAV, PNG, rerun): into the output folder
+    # on a disk, into node-local scratch uploaded whole on an object store; summary.json comes after.
+    with staged_output(out, replace=(layout.QUALITATIVE_DIR,)) as drawn:
+        if payload["overlay"]:
+            overlay = _write_overlay(
+                context, clip, hands, k, payload["score_threshold"], drawn / layout.INFER_OVERLAY, seconds
+            )
+        looked = _look(context, payload, video, clip, hands, k, drawn, seconds)
     score = np.asarray(hands.column("score"), dtype=np.float64)
     sides = hands.column("side").to_pylist()
     summary = {
@@ -480,8 +531,15 @@ def _predict_window(context, frames, w, video, k_pad, geo, seconds, keep: Path |
     dtype = bundle.get("features_dtype") or "float32"
     array = to_cache_array(activations[bundle["tap"]], dtype)  # bfloat16: its uint16 bits, as cached
     if keep is not None:
-        keep.parent.mkdir(parents=True, exist_ok=True)
-        np.save(keep, array)
+        if isinstance(keep, Path):
+            keep.parent.mkdir(parents=True, exist_ok=True)
+            np.save(keep, array)
+        else:  # the same .npy bytes, one PUT
+            import io
+
+            buffer = io.BytesIO()
+            np.save(buffer, array)
+            keep.write_bytes(buffer.getvalue())
     seconds["features_copy"] += time.perf_counter() - t0
     t0 = time.perf_counter()
     device = context["device"]

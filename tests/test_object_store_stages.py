@@ -14,12 +14,14 @@ endpoint (never credentials) to workers of a cluster it joins.
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 import threading
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from helpers import run_cli
+from helpers import REPO, run_cli
 
 from cache_schema import features as feat
 from cache_schema import sharding
@@ -74,8 +76,8 @@ def files(root) -> dict[str, bytes]:
 def test_the_demo_on_a_bucket_writes_the_bytes_of_a_local_run(s3_bucket, tmp_path):
     local = tmp_path / "local"
     remote = location(f"s3://{s3_bucket}/runs/demo")
-    ok(cli("run", *DEMO, "stop_after=evaluate", f"paths.root={local}", cwd=tmp_path))
-    out = ok(cli("run", *DEMO, "stop_after=evaluate", f"paths.root={remote}", cwd=tmp_path))
+    ok(cli("run", *DEMO, f"paths.root={local}", cwd=tmp_path))
+    out = ok(cli("run", *DEMO, f"paths.root={remote}", cwd=tmp_path))
     assert "evaluate:" in out
 
     here, there = files(local), files(remote)
@@ -95,6 +97,8 @@ def test_the_demo_on_a_bucket_writes_the_bytes_of_a_local_run(s3_bucket, tmp_pat
         f"predictions/{TAP}/hands.parquet",
         f"evaluation/{TAP}/metrics.json",
         f"decoders/{TAP}/checkpoints/latest",
+        f"model/{TAP}/bundle.json",
+        f"model/{TAP}/decoder.safetensors",
     ):
         assert key in there, key
     assert any(k.startswith("features/features.zarr/") and "/c/" in k for k in there)
@@ -111,6 +115,52 @@ def test_the_demo_on_a_bucket_writes_the_bytes_of_a_local_run(s3_bucket, tmp_pat
         assert any(line.startswith(stage) and " complete" in line for line in status.splitlines()), status
     assert "secret" not in status.lower() and "testing" not in status  # the dummy credentials
     ok(cli("run", "stage=validate", *DEMO, f"paths.root={remote}", cwd=tmp_path))
+
+    # infer: a clip (and its intrinsics sidecar) on the bucket, the bundle there, the outputs there
+    clips = tmp_path / "clips"
+    made = subprocess.run(
+        [sys.executable, "-m", "vidihand.sources.clips", str(clips)],
+        env={"PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin"},
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert made.returncode == 0, made.stderr
+    bucket = storage_for(f"s3://{s3_bucket}")
+    for name in ("clip_00.mp4", "clip_00.json"):
+        bucket.put_file(f"inputs/{name}", clips / name)
+    ok(
+        cli(
+            "run",
+            "stage=infer",
+            f"infer.inputs=[{clips / 'clip_00.mp4'}]",
+            f"infer.model={local}/model/{TAP}",
+            f"infer.output={tmp_path / 'infer'}",
+            *DEMO,
+            f"paths.root={local}",
+            cwd=tmp_path,
+        )
+    )
+    ok(
+        cli(
+            "run",
+            "stage=infer",
+            f"infer.inputs=[s3://{s3_bucket}/inputs/clip_00.mp4]",
+            f"infer.model={remote}/model/{TAP}",
+            f"infer.output=s3://{s3_bucket}/infer",
+            *DEMO,
+            f"paths.root={remote}",
+            cwd=tmp_path,
+        )
+    )
+    mine = pq.read_table(tmp_path / "infer" / "clip_00" / "hands.parquet")
+    theirs = pq.read_table(pa.BufferReader(bucket.read("infer/clip_00/hands.parquet")))
+    assert theirs.replace_schema_metadata(None).equals(mine.replace_schema_metadata(None))
+    assert json.loads(theirs.schema.metadata[b"vidihand"])["path"] == f"s3://{s3_bucket}/inputs/clip_00.mp4"
+    a = json.loads((tmp_path / "infer" / "clip_00" / "summary.json").read_text())
+    b = json.loads(bucket.read("infer/clip_00/summary.json"))
+    assert b["intrinsics_source"] == "sidecar" and {**a, "seconds": 0, "path": 0} == {**b, "seconds": 0, "path": 0}
+    assert bucket.stat("infer/clip_00/overlay.mp4").size > 0
 
     # A shard object deleted, another replaced by other bytes of the same size: status names the
     # first (its stamp's object is gone), validate names both, and a rerun of extract repairs them.

@@ -31,11 +31,13 @@ VIDEO = ["dataset=video", "dataset.kwargs.inputs=[clips]"]
         ("lock_stale_after_s=2", "lock_stale_after_s=2 is out of range; allowed: a number of seconds, at least 30"),
         ("allow_partial_upstream=perhaps", "allow_partial_upstream='perhaps' is not a yes/no value"),
         ("dataset.kwargs.inputs=[]", "dataset.kwargs.inputs=[]: allowed: a non-empty list of files or folders"),
-        ("paths.root=s3://lab/vidihand", "paths.root=s3://lab/vidihand: the stages do not run on an object-store"),
+        ("paths.root=ftp://lab/vidihand", "paths.root: ftp://lab/vidihand: unsupported storage scheme 'ftp'"),
+        ("paths.root=s3://", "paths.root: s3://: names no bucket; write s3://bucket/prefix"),
         ("data.cache_dir=s3://lab/cache", "data.cache_dir=s3://lab/cache: must be a folder on each node's local"),
     ],
 )
 def test_each_bad_value_is_named_with_what_is_allowed(override, expected):
+    """(An object-store paths.root is a good value: the stages that cannot run there refuse by name.)"""
     found = problems(load_config([*VIDEO, override]))
     assert len(found) == 1 and found[0].startswith(expected), found
 
