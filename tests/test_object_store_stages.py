@@ -2,7 +2,8 @@
 `stage=all` (fine-tuning off, up to evaluate) with `paths.root=s3://…` writes, byte for byte, the
 segments, features, tables, decoder weights, predictions and metrics of the same run on a local
 folder; a worker killed in extract between a shard's upload and its record loses nothing and never
-shows a partial shard under its final key; status and validate on the store name a deleted shard
+shows a partial shard under its final key, and train_decoder killed after a checkpoint resumes from
+the bucket to the uninterrupted run's weights; status and validate on the store name a deleted shard
 object and a replaced one (same size, other bytes).
 
 Each CLI run here starts a private Ray (`ray.address=null`): its workers inherit the driver's
@@ -40,6 +41,7 @@ SIZE = [  # tests/test_end_to_end.py's reduced demo
     "decoder.train.steps=10",
     "decoder.train.batch_size=2",
 ]
+EVERY_5 = ["decoder.train.checkpoint_every=5"]
 DEMO = [
     "experiment=demo",
     "finetune.enabled=false",
@@ -78,7 +80,9 @@ def test_the_demo_on_a_bucket_writes_the_bytes_of_a_local_run(s3_bucket, tmp_pat
     remote = location(f"s3://{s3_bucket}/runs/demo")
     ok(cli("run", *DEMO, f"paths.root={local}", cwd=tmp_path))
     out = ok(cli("run", *DEMO, f"paths.root={remote}", cwd=tmp_path))
-    assert "evaluate:" in out
+    assert "evaluate:" in out and "export: model bundle" in out
+    for root in (local, remote):  # the overlay targets, which stage=all skips without fine-tuning
+        ok(cli("run", "stage=render", *DEMO, f"paths.root={root}", cwd=tmp_path))
 
     here, there = files(local), files(remote)
     assert sorted(there) == sorted(here)
@@ -99,12 +103,15 @@ def test_the_demo_on_a_bucket_writes_the_bytes_of_a_local_run(s3_bucket, tmp_pat
         f"decoders/{TAP}/checkpoints/latest",
         f"model/{TAP}/bundle.json",
         f"model/{TAP}/decoder.safetensors",
+        "targets/skeleton/index.parquet",
+        "targets/mesh/index.parquet",
     ):
         assert key in there, key
     assert any(k.startswith("features/features.zarr/") and "/c/" in k for k in there)
+    assert any(k.startswith("targets/skeleton/frames.zarr/") and "/c/" in k for k in there)
     metrics = json.loads(there[f"evaluation/{TAP}/metrics.json"])
     assert metrics["tp"] + metrics["fn"] > 0
-    for name in ("segments", "features", f"predictions/{TAP}"):
+    for name in ("segments", "targets", "features", f"predictions/{TAP}"):
         a, b = json.loads(here[f"{name}/artifact.json"]), json.loads(there[f"{name}/artifact.json"])
         assert a["provenance"] == b["provenance"], name  # provenance holds no location
         for rel, stamp in b["extra"].get("tables", {}).items():
@@ -187,10 +194,10 @@ def test_the_demo_on_a_bucket_writes_the_bytes_of_a_local_run(s3_bucket, tmp_pat
     assert again[f"features/{replaced}"] == here[f"features/{replaced}"]
 
 
-def test_a_worker_killed_in_extract_on_the_bucket_loses_nothing_and_no_partial_shard_shows(s3_bucket, tmp_path):
+def test_kills_in_extract_and_train_decoder_on_the_bucket_lose_nothing_and_no_partial_shard_shows(s3_bucket, tmp_path):
     local = tmp_path / "local"
     remote = location(f"s3://{s3_bucket}/runs/demo")
-    ok(cli("run", *DEMO, "stop_after=extract", f"paths.root={local}", cwd=tmp_path))
+    ok(cli("run", *DEMO, *EVERY_5, "stop_after=train_decoder", f"paths.root={local}", cwd=tmp_path))
 
     # Every shard object that ever appears under its final key is whole: its index reads back with
     # a good crc32c and points inside the object (a watcher polls the bucket while extract runs).
@@ -236,3 +243,14 @@ def test_a_worker_killed_in_extract_on_the_bucket_loses_nothing_and_no_partial_s
     here, there = files(local), files(remote)
     keys = sorted(k for k in here if k.startswith("features/") and not k.endswith("artifact.json"))
     assert keys and all(there.get(k) == here[k] for k in keys)
+
+    # train_decoder killed after its step-5 checkpoint went to the bucket: the rerun resumes from it
+    # and ends with the weights of the uninterrupted local run
+    killed = cli(
+        "run", "stage=train_decoder", *DEMO, *EVERY_5, "+faults.crash_at_step=5", f"paths.root={remote}", cwd=tmp_path
+    )
+    assert killed.returncode == 1 and "step 5" in killed.stderr, killed.stdout[-2000:] + killed.stderr[-2000:]
+    assert storage_for(remote).read(f"decoders/{TAP}/checkpoints/latest") == b"step_0000005"
+    ok(cli("run", "stage=train_decoder", *DEMO, *EVERY_5, f"paths.root={remote}", cwd=tmp_path))
+    weights = f"decoders/{TAP}/checkpoints/step_0000010/model.safetensors"
+    assert files(remote)[weights] == here[weights]
