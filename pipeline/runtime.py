@@ -97,10 +97,16 @@ class _SigintFlag:
 
     def __init__(self) -> None:
         self.event = threading.Event()
+        self.handler = None  # ours, while installed (main thread only)
 
     def check(self) -> None:
         if self.event.is_set():
             raise KeyboardInterrupt
+
+    def reclaim(self) -> None:
+        """Put our handler back if code run meanwhile replaced it (the next Ctrl-C is ours again)."""
+        if self.handler is not None and signal.getsignal(signal.SIGINT) is not self.handler:
+            signal.signal(signal.SIGINT, self.handler)
 
 
 @contextlib.contextmanager
@@ -114,7 +120,8 @@ def _deferred_sigint():
     if threading.current_thread() is not threading.main_thread():
         yield flag
         return
-    previous = signal.signal(signal.SIGINT, lambda signum, frame: flag.event.set())
+    flag.handler = lambda signum, frame: flag.event.set()
+    previous = signal.signal(signal.SIGINT, flag.handler)
     try:
         yield flag
     finally:
@@ -414,6 +421,7 @@ class Runtime:
             thread.start()
             while thread.is_alive():
                 interrupted.check()
+                interrupted.reclaim()
                 thread.join(timeout=0.2)
         if "error" in outcome:
             raise outcome["error"]
