@@ -87,9 +87,10 @@ REAL_SIZE_ARGS ?=
 check-real-size: setup
 	$(PY) tests/real_size/check.py $(REAL_SIZE_ARGS)
 
-# The edit-test loop: unit tests only (no CLI subprocess, no Ray, no training loop).
+# The edit-test loop: unit tests only (no CLI subprocess, no Ray, no training loop), on the same
+# two xdist workers (488 tests: 3 min 51 s in one process, over the loop's 3-minute budget).
 test-fast: setup
-	$(PY) -m pytest -q -m "not slow and not e2e"
+	$(PY) -m pytest -q $(XDIST) -m "not slow and not e2e"
 
 # The whole suite, then its 15 slowest tests (setup and call timed apart): where the time goes.
 test-durations: setup
