@@ -19,6 +19,20 @@ REPO = Path(__file__).resolve().parent.parent
 _SHARED_RAY: dict = {"cluster": None}
 
 
+# The demo at a reduced size (4 sequences of 17 frames at 96x64, 10 decoder steps): the end-to-end
+# replays of the documented commands and the demo on a bucket run it.
+REDUCED_DEMO = [
+    "dataset.kwargs.num_sequences=4",
+    "dataset.kwargs.frames_per_sequence=17",
+    "dataset.kwargs.width=96",
+    "dataset.kwargs.height=64",
+    "dataset.preprocess.height=64",
+    "dataset.kwargs.test_fraction=0.25",
+    "decoder.train.steps=10",
+    "decoder.train.batch_size=2",
+]
+
+
 def shared_ray_address() -> str:
     """The session's local Ray head (2 CPUs), started on first use."""
     if _SHARED_RAY["cluster"] is None:

@@ -18,7 +18,7 @@ import sys
 
 import pyarrow.parquet as pq
 import pytest
-from helpers import REPO, run_cli
+from helpers import REDUCED_DEMO, REPO, run_cli
 from test_docs_commands import ALL_COMMANDS
 
 # Four-plus minutes of the demo's every stage, infer and a sweep replayed as documented: the e2e
@@ -26,16 +26,7 @@ from test_docs_commands import ALL_COMMANDS
 # make test's own files; this is the whole of them, verbatim.
 pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 
-SIZE = [
-    "dataset.kwargs.num_sequences=4",
-    "dataset.kwargs.frames_per_sequence=17",
-    "dataset.kwargs.width=96",
-    "dataset.kwargs.height=64",
-    "dataset.preprocess.height=64",
-    "dataset.kwargs.test_fraction=0.25",
-    "decoder.train.steps=10",
-    "decoder.train.batch_size=2",
-]
+SIZE = REDUCED_DEMO
 TAP = "L15_s7"  # the demo's tap (conf/backbone/tiny.yaml)
 SWEEP_TAPS = ["L8_s7", "L15_s7"]
 

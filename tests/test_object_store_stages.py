@@ -22,7 +22,7 @@ import threading
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from helpers import REPO, run_cli
+from helpers import REDUCED_DEMO, REPO, run_cli
 
 from cache_schema import features as feat
 from cache_schema import sharding
@@ -31,16 +31,7 @@ from cache_schema.storage import location, storage_for
 pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 
 TAP = "L15_s7"  # the demo's tap (conf/backbone/tiny.yaml)
-SIZE = [  # tests/test_end_to_end.py's reduced demo
-    "dataset.kwargs.num_sequences=4",
-    "dataset.kwargs.frames_per_sequence=17",
-    "dataset.kwargs.width=96",
-    "dataset.kwargs.height=64",
-    "dataset.preprocess.height=64",
-    "dataset.kwargs.test_fraction=0.25",
-    "decoder.train.steps=10",
-    "decoder.train.batch_size=2",
-]
+SIZE = REDUCED_DEMO
 EVERY_5 = ["decoder.train.checkpoint_every=5"]
 DEMO = [
     "experiment=demo",
