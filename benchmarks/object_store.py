@@ -10,24 +10,29 @@ shard files of `--shard-mb` MB to a bucket and to a local folder, and prints:
   downloaded) and warm (every shard on the node's disk), each also as a ratio to local disk;
 - requests per segment: the loader's with a cold and a warm node cache, and a status's
   (`CompletionIndex.load`) over `--items` completed items in records of 100, the first time (the
-  index is built) and after.
+  index is built) and after;
+- the requests of `decode` and `extract` run through the CLI on the bucket (the demo's synthetic
+  dataset, `--sequences` and twice as many sequences of `--frames` frames, a private Ray),
+  counted by kind at the endpoint by a forwarding proxy (tests/s3server.py `EndpointProxy`):
+  every request of the driver and of its workers, zarr's included; the difference between the
+  two sizes is the cost per added segment. `--no-stages` leaves this part out.
 
 Loopback numbers say nothing about a cloud's bandwidth or latency: read the ratios and the
 request counts, not the GB/s. The local folder is read from the page cache after the write.
-decode and extract run on an object-store root now (docs/object_storage.md), but their
-requests per segment are not counted here yet.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the loopback server helper
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "tests"))  # the loopback server helper
 
 
 def timed_read(paths_or_keys, read) -> float:
@@ -42,6 +47,9 @@ def main() -> None:
     parser.add_argument("--shard-mb", type=float, default=16.0)
     parser.add_argument("--segments-per-shard", type=int, default=4)
     parser.add_argument("--items", type=int, default=20000)
+    parser.add_argument("--sequences", type=int, default=4, help="synthetic sequences of the smaller run (and 2x)")
+    parser.add_argument("--frames", type=int, default=51, help="frames per sequence (3 segments of 17)")
+    parser.add_argument("--no-stages", action="store_true", help="skip the decode and extract runs")
     args = parser.parse_args()
 
     from s3server import start_server
@@ -112,8 +120,69 @@ def main() -> None:
             print(f"| loader, node cache warm | {warm_requests / segments:.3f} | {warm_requests} |")
             print(f"| status, index built ({args.items} items) | {build / args.items:.4f} | {build} |")
             print(f"| status, index saved | {again / args.items:.5f} | {again} |")
+            if not args.no_stages:
+                stage_requests(server, f"s3://{bucket}/runs/demo", args.sequences, args.frames, Path(tmp))
     finally:
         server.stop()
+
+
+KINDS = ("GET", "ranged GET", "HEAD", "LIST", "PUT", "multipart part", "POST", "DELETE")
+
+
+def stage_requests(server, root: str, sequences: int, frames: int, tmp: Path) -> None:
+    """decode, then extract, through the CLI on two run trees, of `sequences` and twice as many
+    sequences; every request counted at the endpoint. The difference between the two sizes is
+    what one more segment costs; the rest is each run's fixed part (artifact.json, the lease, the
+    merged tables, the completion index, the run record)."""
+    from s3server import EndpointProxy
+
+    from cache_schema.segments import SegmentStore
+    from cache_schema.storage import location
+
+    proxy = EndpointProxy(server.endpoint)
+    env = {**os.environ, **server.env(), "AWS_ENDPOINT_URL": proxy.endpoint, "PYTHONPATH": str(REPO)}
+    counted: dict[tuple[str, int], dict] = {}
+    segments: dict[int, int] = {}
+    try:
+        for n in (sequences, 2 * sequences):
+            run_root = f"{root}-{n}"
+            size = [
+                "experiment=demo",
+                "finetune.enabled=false",
+                f"paths.root={run_root}",
+                "ray.address=null",
+                f"dataset.kwargs.num_sequences={n}",
+                f"dataset.kwargs.frames_per_sequence={frames}",
+                "dataset.kwargs.test_fraction=0.25",
+            ]
+            for stage in ("decode", "extract"):
+                proxy.counts.clear()
+                done = subprocess.run(
+                    [sys.executable, "-m", "pipeline", "run", f"stage={stage}", *size],
+                    cwd=tmp,
+                    env=env,
+                    capture_output=True,
+                    text=True,
+                )
+                if done.returncode != 0:
+                    raise SystemExit(f"{stage} failed:\n{done.stderr[-3000:]}")
+                counted[(stage, n)] = dict(proxy.counts)
+            segments[n] = len(SegmentStore(location(run_root) / "segments").index())
+    finally:
+        proxy.stop()
+    small, large = sequences, 2 * sequences
+    print(f"\nrequests of decode, then extract at the demo's tap, through the CLI ({frames} frames per sequence)\n")
+    print("| stage | segments | " + " | ".join(KINDS) + " | all |")
+    print("|---|---|" + "---|" * (len(KINDS) + 1))
+    for stage in ("decode", "extract"):
+        for n in (small, large):
+            counts = counted[(stage, n)]
+            cells = [str(counts.get(k, 0)) for k in KINDS]
+            print(f"| {stage} | {segments[n]} | " + " | ".join(cells) + f" | {sum(counts.values())} |")
+        more = segments[large] - segments[small]
+        extra = {k: counted[(stage, large)].get(k, 0) - counted[(stage, small)].get(k, 0) for k in KINDS}
+        cells = [f"{extra[k] / more:.2f}" for k in KINDS]
+        print(f"| {stage}, per added segment | 1 | " + " | ".join(cells) + f" | {sum(extra.values()) / more:.2f} |")
 
 
 if __name__ == "__main__":

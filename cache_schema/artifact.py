@@ -136,6 +136,12 @@ def remove_done_many(root: Path, item_ids: list[str]) -> None:
     forget_index(root)
 
 
+def restamp_done(root: Path, settled: list[dict]) -> None:
+    """Re-stamp the records of items proven unchanged by their checksums (`records.restamp_items`)."""
+    records.restamp_items(root, settled)
+    forget_index(root)
+
+
 def list_done(root: Path) -> list[str]:
     return completion_index(root).table.column("item").to_pylist()
 

@@ -7,7 +7,7 @@ shard files are fetched to a node-local disk ahead of need and read there with t
 cache size.
 
 ```
-{cache_dir}/{hash of the artifact root}/
+{cache_dir}/{hash of the artifact root}/      cache_dir: absolute, or relative to the node's scratch
   {key}              a shard file, byte for byte the object at `{root}/{key}`
   {key}.fill         its fill record: {size, version, sha256} of what was downloaded
   .{key}.lock        flock'ed while one process fills (or evicts) it
@@ -26,6 +26,10 @@ cache size.
   `limit_bytes`, never the shard being filled; a full disk (ENOSPC) evicts everything else and
   retries once, then fails naming the folder.
 - **prefetch**: `prefetch(keys)` fetches up to `depth` shards in background threads.
+
+A relative `cache_dir` is resolved in the process that opens the cache, against that node's
+scratch folder (`storage.scratch_root()`): one setting then names a folder on each node's own
+disk, wherever each node keeps its scratch (`node_cache_folder`).
 """
 
 from __future__ import annotations
@@ -40,7 +44,7 @@ import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
-from .storage import Stamp, Storage
+from .storage import Stamp, Storage, scratch_root
 
 log = logging.getLogger(__name__)
 
@@ -51,12 +55,20 @@ class NodeCacheError(OSError):
     """The node cache cannot hold a shard (too small, disk full); the message names the folder."""
 
 
+def node_cache_folder(cache_dir: str | os.PathLike) -> Path:
+    """`data.cache_dir` on this node: an absolute path as it is (`~` is this node's home), a
+    relative one under this node's scratch folder. Resolved here, on the worker, because the
+    driver's scratch is another node's disk."""
+    folder = Path(os.path.expanduser(os.fspath(cache_dir)))
+    return folder if folder.is_absolute() else scratch_root() / folder
+
+
 class NodeCache:
     def __init__(self, storage: Storage, cache_dir: str | os.PathLike, limit_bytes: int, depth: int = 2):
         if limit_bytes <= 0:
             raise ValueError(f"data.cache_limit_gb must be positive, got {limit_bytes} bytes")
         self.storage = storage
-        self.folder = Path(cache_dir) / hashlib.sha256(storage.url.encode()).hexdigest()[:16]
+        self.folder = node_cache_folder(cache_dir) / hashlib.sha256(storage.url.encode()).hexdigest()[:16]
         self.folder.mkdir(parents=True, exist_ok=True)
         self.limit_bytes = int(limit_bytes)
         self.downloads = 0  # shards this process downloaded (tests and the benchmark read it)

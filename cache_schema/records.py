@@ -431,6 +431,30 @@ def remove_items(root: str | Path, item_ids: Iterable[str], index: CompletionInd
         fsync_dir(store.path(DONE_DIR))
 
 
+def restamp_items(root: str | Path, settled: Iterable[dict]) -> None:
+    """Rewrite the records of items whose data files were proven unchanged by their checksums
+    after the files' stamps moved (`index.record` dicts; a copy of the tree: `cp -r`, `aws s3
+    sync`, a restore), with the stamps the files have now, so `status` trusts them unread again.
+
+    A record vouches for a set of items and is named by it, so rewriting one with the same set
+    replaces it whole, under the same key. Its other items keep their entries as they were
+    (verified or not: the caller drops the ones that failed). Driver only, under the writer lock.
+    """
+    store = storage_for(root)
+    items_of: dict[str, set[str]] = {}
+    for r in settled:
+        items_of.setdefault(r["record_file"], set()).add(r["item"])
+    base = location(root) if on_object_store(root) else Path(root)
+    for name, items in sorted(items_of.items()):
+        entries = _read_record(store, name)
+        if not entries:
+            continue  # torn since the index read it: its items are redone, not re-stamped
+        for e in entries:
+            if e["item"] in items and e.get("files"):
+                e["files"] = [stamp(root, base / f[0]) for f in e["files"]]
+        write_record(root, entries)
+
+
 def damaged_record_files(root: str | Path) -> list[str]:
     """Record files in `done/` that vouch for nothing (torn, edited, misnamed): each is parsed."""
     store = storage_for(root)

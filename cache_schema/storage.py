@@ -33,7 +33,9 @@ connection. `StorageOptions` overrides the environment; its values never leave t
 from __future__ import annotations
 
 import errno
+import json
 import os
+import re
 import threading
 import time
 from collections.abc import Iterator
@@ -92,7 +94,7 @@ class Stamp:
 
 @dataclass(frozen=True)
 class StorageOptions:
-    """Explicit settings that override the environment (`paths.storage` in the config).
+    """Explicit settings that override the environment (`storage.client` in the config).
 
     `config` takes the store's own keys (obstore's S3Config / GCSConfig / AzureConfig: e.g.
     `endpoint`, `region`, `access_key_id`), `allow_http` permits a plain-http endpoint. Retries:
@@ -112,7 +114,7 @@ class StorageOptions:
         known = {"config", "allow_http", "max_retries", "retry_timeout_s", "connect_timeout_s"}
         unknown = sorted(set(values) - known)
         if unknown:
-            raise StorageError(f"paths.storage: unknown option(s) {unknown}; known: {sorted(known)}")
+            raise StorageError(f"storage.client: unknown option(s) {unknown}; known: {sorted(known)}")
         return cls(
             config={str(k): str(v) for k, v in dict(values.get("config") or {}).items() if v is not None},
             allow_http=values.get("allow_http"),
@@ -156,17 +158,35 @@ def join_key(*parts: str) -> str:
     return "/".join(p.strip("/") for p in parts if p and p.strip("/"))
 
 
+OPTIONS_ENV = "VIDIHAND_STORAGE_OPTIONS"  # the driver's `storage.client`, as JSON, for its workers
+
 _OPENED: dict[str, Storage] = {}
-_OPTIONS: list[StorageOptions] = [StorageOptions()]
+_OPTIONS: list[StorageOptions] = []
 
 
 def configure(options: StorageOptions | dict | None) -> None:
-    """Set this process's explicit storage options (`paths.storage`) for `storage_for`."""
+    """Set this process's explicit storage options (`storage.client`) for `storage_for`. A mapping
+    is also put in the environment (`VIDIHAND_STORAGE_OPTIONS`), so the Ray workers this process
+    starts, or whose job it submits (the runtime forwards `VIDIHAND_*`), open stores the same way."""
     if not isinstance(options, StorageOptions):
-        options = StorageOptions.from_mapping(options)
-    if options != _OPTIONS[0]:
-        _OPTIONS[0] = options
+        mapping = dict(options or {})
+        options = StorageOptions.from_mapping(mapping)
+        if options == StorageOptions():
+            # the defaults: nothing to hand on. A job without variables of its own starts its Ray
+            # workers without a runtime-env setup of their own (the runtime forwards VIDIHAND_*)
+            os.environ.pop(OPTIONS_ENV, None)
+        else:
+            os.environ[OPTIONS_ENV] = json.dumps(mapping, sort_keys=True)
+    if not _OPTIONS or options != _OPTIONS[0]:
+        _OPTIONS[:] = [options]
         _OPENED.clear()
+
+
+def _current_options() -> StorageOptions:
+    """This process's options: set by `configure`, else a driver's from the environment, else none."""
+    if not _OPTIONS:
+        _OPTIONS.append(StorageOptions.from_mapping(json.loads(os.environ.get(OPTIONS_ENV) or "{}")))
+    return _OPTIONS[0]
 
 
 def storage_for(root: str | os.PathLike | Storage) -> Storage:
@@ -178,7 +198,7 @@ def storage_for(root: str | os.PathLike | Storage) -> Storage:
     url = _text(root).rstrip("/")
     found = _OPENED.get(url)
     if found is None:
-        found = _OPENED[url] = ObjectStorage(url, _OPTIONS[0])
+        found = _OPENED[url] = ObjectStorage(url, _current_options())
     return found
 
 
@@ -467,6 +487,63 @@ def _same_device(a: Path, folder: Path) -> bool:
 # --------------------------------------------------------------------------- object store
 
 
+def classify_error(exc: Exception, where: str, doing: str, bucket: str, key: str = "") -> StorageError:
+    """An obstore error as the layer's named error: `where` names the object, `doing` the
+    operation ("read", "list", ...), `bucket` the `scheme://bucket` for a missing bucket."""
+    from obstore import exceptions as ox
+
+    text = str(exc)
+    if isinstance(exc, ox.AlreadyExistsError):
+        return ObjectExists(f"{where}: already exists")
+    if isinstance(exc, ox.PreconditionError):
+        return VersionMismatch(f"{where}: changed since it was read")
+    # the status itself, never a bare "403": a request id or host id in the body may contain it
+    denied = "403 Forbidden" in text.split("Debug")[0] or "status: 403" in text
+    if isinstance(exc, (ox.PermissionDeniedError, ox.UnauthenticatedError)) or (
+        denied and not isinstance(exc, ox.NotFoundError)
+    ):
+        return AccessDenied(
+            f"{where}: access denied while trying to {doing}; check the credentials (AWS_ACCESS_KEY_ID / "
+            "AWS_PROFILE, GOOGLE_APPLICATION_CREDENTIALS, AZURE_STORAGE_*) or storage.client.config"
+        )
+    if "NoSuchBucket" in text or "bucket does not exist" in text.lower():
+        return MissingBucket(
+            f"{bucket}: the bucket does not exist (while trying to {doing} {key or where}); "
+            "create it or correct paths.root"
+        )
+    if isinstance(exc, (ox.NotFoundError, FileNotFoundError)):
+        return MissingObject(f"{where}: not found")
+    if any(s in text for s in ("error sending request", "Connection refused", "timed out", "dns error", "connect")):
+        return Unreachable(
+            f"{where}: the endpoint did not answer while trying to {doing} (retried with backoff); "
+            "check AWS_ENDPOINT_URL / storage.client.config.endpoint and the network"
+        )
+    return StorageError(f"{where}: {doing} failed: {type(exc).__name__}: {text.splitlines()[0][:300]}")
+
+
+_REQUEST = re.compile(r"Error performing (\w+) (\S+?)(?: in [\d.]+\w*s)?(?:,| -|$)", re.MULTILINE)
+_DOING = {"GET": "read", "HEAD": "stat", "PUT": "write", "POST": "write", "DELETE": "delete"}
+
+
+def named_error(exc: BaseException) -> StorageError | None:
+    """A storage failure raised below a library that holds its own client (zarr's `ObjectStore`
+    reads and writes chunks through obstore directly) as the layer's named error, naming the
+    request's URL; the error itself when it is one already; None for any other exception. A
+    worker's item failure then says "access denied" or "the endpoint did not answer" in one line,
+    not a page of obstore's debug output."""
+    if isinstance(exc, StorageError):
+        return exc
+    try:
+        from obstore import exceptions as ox
+    except ImportError:  # pragma: no cover - obstore is a dependency
+        return None
+    if not isinstance(exc, ox.BaseError):
+        return None
+    found = _REQUEST.search(str(exc))
+    method, url = (found.group(1), found.group(2)) if found else ("", "the store")
+    return classify_error(exc, url, _DOING.get(method, "reach it"), url)
+
+
 class ObjectStorage(Storage):
     """A prefix of a bucket (S3 or S3-compatible, GCS, Azure Blob) through obstore."""
 
@@ -509,7 +586,7 @@ class ObjectStorage(Storage):
             self._store = make(self.prefix)
         except Exception as exc:  # a bad key in the explicit options, an unparsable endpoint
             raise StorageError(
-                f"{self.url}: cannot configure the store ({type(exc).__name__}); check paths.storage"
+                f"{self.url}: cannot configure the store ({type(exc).__name__}); check storage.client"
             ) from None
         self._make = make
         self._zarr_stores: dict = {}  # zarr ObjectStores over this client (`zarr_location`)
@@ -521,36 +598,7 @@ class ObjectStorage(Storage):
     # ----------------------------------------------------------------- errors
 
     def _error(self, exc: Exception, key: str, doing: str) -> StorageError:
-        from obstore import exceptions as ox
-
-        where = self.describe(key)
-        text = str(exc)
-        if isinstance(exc, ox.AlreadyExistsError):
-            return ObjectExists(f"{where}: already exists")
-        if isinstance(exc, ox.PreconditionError):
-            return VersionMismatch(f"{where}: changed since it was read")
-        # the status itself, never a bare "403": a request id or host id in the body may contain it
-        denied = "403 Forbidden" in text.split("Debug")[0] or "status: 403" in text
-        if isinstance(exc, (ox.PermissionDeniedError, ox.UnauthenticatedError)) or (
-            denied and not isinstance(exc, ox.NotFoundError)
-        ):
-            return AccessDenied(
-                f"{where}: access denied while trying to {doing}; check the credentials (AWS_ACCESS_KEY_ID / "
-                "AWS_PROFILE, GOOGLE_APPLICATION_CREDENTIALS, AZURE_STORAGE_*) or paths.storage.config"
-            )
-        if "NoSuchBucket" in text or "bucket does not exist" in text.lower():
-            return MissingBucket(
-                f"{self.scheme}://{self.bucket}: the bucket does not exist (while trying to {doing} {key}); "
-                "create it or correct paths.root"
-            )
-        if isinstance(exc, (ox.NotFoundError, FileNotFoundError)):
-            return MissingObject(f"{where}: not found")
-        if any(s in text for s in ("error sending request", "Connection refused", "timed out", "dns error", "connect")):
-            return Unreachable(
-                f"{where}: the endpoint did not answer while trying to {doing} (retried with backoff); "
-                "check AWS_ENDPOINT_URL / paths.storage.config.endpoint and the network"
-            )
-        return StorageError(f"{where}: {doing} failed: {type(exc).__name__}: {text.splitlines()[0][:300]}")
+        return classify_error(exc, self.describe(key), doing, f"{self.scheme}://{self.bucket}", key)
 
     def _call(self, key: str, doing: str, fn, *args, requests: int = 1, **kwargs):
         self.requests += requests
@@ -962,7 +1010,11 @@ SCRATCH_ENV = "VIDIHAND_SCRATCH"  # a folder on the node's own disk (default: th
 
 def scratch_root() -> Path:
     """Node-local scratch: `$VIDIHAND_SCRATCH`, else `<tmp>/vidihand-scratch`. Bounded by what one
-    run stages at once: the files of one output folder, one input, one shard per writer."""
+    run stages at once: the files of one output folder, one input, one shard per writer.
+
+    Read from the environment because library code has no config: the pipeline turns
+    `storage.scratch_dir`, when set, into this variable for the driver and every Ray worker
+    (pipeline/settings.py `storage_env`); when null, each node's own variable holds."""
     import tempfile
 
     base = Path(os.environ.get(SCRATCH_ENV) or os.path.join(tempfile.gettempdir(), "vidihand-scratch"))
@@ -1024,6 +1076,20 @@ def upload_tree(folder: Path, loc, last: tuple[str, ...] = (), replace: tuple[st
 
 
 STAGE_LIMIT_ENV = "VIDIHAND_STAGE_LIMIT_GB"  # the most one staged input may take on scratch (default 50)
+STAGE_LIMIT_DEFAULT_GB = 50
+
+
+def stage_limit_bytes() -> int:
+    """What one staged input may take on scratch: `$VIDIHAND_STAGE_LIMIT_GB` (the pipeline sets it
+    from `storage.stage_limit_gb` when that is given, as for `scratch_root`), else 50 GB."""
+    text = os.environ.get(STAGE_LIMIT_ENV) or str(STAGE_LIMIT_DEFAULT_GB)
+    try:
+        gigabytes = float(text)
+    except ValueError:
+        gigabytes = float("nan")
+    if not gigabytes > 0 or gigabytes == float("inf"):  # nan fails the comparison too
+        raise StorageError(f"{STAGE_LIMIT_ENV}={text!r}: must be a positive number of GB (storage.stage_limit_gb)")
+    return int(gigabytes * 1e9)
 
 
 def stage_input(loc, limit_bytes: int | None = None) -> Path:
@@ -1040,7 +1106,7 @@ def stage_input(loc, limit_bytes: int | None = None) -> Path:
     if isinstance(loc, Path):
         return loc
     if limit_bytes is None:
-        limit_bytes = int(float(os.environ.get(STAGE_LIMIT_ENV) or 50) * 1e9)
+        limit_bytes = stage_limit_bytes()
     storage = loc.storage
     single = storage.stat(loc.key)
     listing = {"": single} if single is not None else loc.rglob_files()
@@ -1050,7 +1116,8 @@ def stage_input(loc, limit_bytes: int | None = None) -> Path:
     if limit_bytes is not None and total > limit_bytes:
         raise StorageError(
             f"{loc}: {total / 1e9:.2f} GB is more than the {limit_bytes / 1e9:.2f} GB a staged input may take "
-            f"on node-local scratch ({scratch_root()}); set {SCRATCH_ENV} to a larger disk"
+            f"on node-local scratch ({scratch_root()}); raise storage.stage_limit_gb ({STAGE_LIMIT_ENV}) on a "
+            f"larger disk (storage.scratch_dir, {SCRATCH_ENV}), or put the input on a disk every node mounts"
         )
     name = loc.name or loc.bucket
     target = scratch_root() / "inputs" / _tag(loc) / name

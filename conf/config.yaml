@@ -37,10 +37,22 @@ lock_stale_after_s: 120        # a lock held from another host whose heartbeat i
                                # one held by a live process on this host never is
 log_level: INFO
 stop_after: null               # stage=all stops after this stage (e.g. extract: the shared upstream of a sweep)
-data:                          # the node-local feature cache of train_decoder (docs/object_storage.md)
-  cache_dir: null              # a folder on each node's local disk; null: shards are read in place
+data:                          # the node-local feature cache of train_decoder and predict (docs/object_storage.md)
+  cache_dir: null              # a folder on each node's local disk, relative: under that node's scratch
+                               # (e.g. feature-cache); null: shards are read in place
   cache_limit_gb: 100          # least recently used shards are evicted beyond this
   cache_prefetch: 2            # shards fetched at once, ahead of need
+storage:                       # node-local scratch (docs/object_storage.md): staged inputs, outputs while they upload
+  scratch_dir: null            # one folder for every node; null: each node's VIDIHAND_SCRATCH, else the system temp folder
+  stage_limit_gb: null         # most one staged input may take; null: each node's VIDIHAND_STAGE_LIMIT_GB, else 50
+  client:                      # how object stores are opened, over the environment (AWS_ENDPOINT_URL, AWS_REGION, ...)
+    config:                    # the store's own keys; any other: +storage.client.config.KEY=VALUE. Never credentials
+      endpoint: null           #   (refused: a config lands in Hydra's log folder): those come from the environment
+      region: null             #   or the cloud's config files. null: the environment decides
+    allow_http: null           # null: AWS_ALLOW_HTTP decides (true for a plain-http endpoint)
+    max_retries: 4             # per request, with exponential backoff; then the request fails by name
+    retry_timeout_s: 30        # all retries of one request together
+    connect_timeout_s: 5
 
 hydra:
   job:

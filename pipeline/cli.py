@@ -67,10 +67,45 @@ def _setup_logging(cfg: dict) -> None:
     logging.getLogger("cache_schema").setLevel(level)
 
 
+def _use_storage_settings(cfg: dict) -> dict[str, str]:
+    """`storage.scratch_dir` / `storage.stage_limit_gb` as the variables the storage layer reads, set
+    in this process (the driver stages and uploads too) and returned for the Ray workers' env."""
+    import os
+
+    from pipeline.settings import storage_env
+
+    env = storage_env(cfg)
+    os.environ.update(env)
+    return env
+
+
+def _redact_logged_credentials(cfg: dict) -> None:
+    """Hydra wrote this run's overrides and config into its log folder before the job started; a
+    credential given there (`+storage.client.config.secret_access_key=…`, which validate refuses)
+    is replaced by `<redacted>` in those files, so the refusal leaves no secret on disk."""
+    from pipeline.settings import secret_storage_values
+
+    secrets = secret_storage_values(cfg)
+    if not secrets:
+        return
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        folder = Path(HydraConfig.get().runtime.output_dir) / ".hydra"
+    except (ImportError, ValueError):
+        return
+    for path in folder.glob("*.yaml"):
+        text = path.read_text()
+        for secret in secrets:
+            text = text.replace(secret, "<redacted>")
+        path.write_text(text)
+
+
 def run_job(cfg: dict) -> int:
     """Run the configured stage(s). Returns the process exit code."""
     import stages  # noqa: F401 — registers the stages
     from cache_schema.artifact import ArtifactError
+    from cache_schema.storage import StorageError
     from cache_schema.tables import TableError
     from pipeline.context import RunContext
     from pipeline.runtime import Runtime
@@ -81,8 +116,11 @@ def run_job(cfg: dict) -> int:
     name = str(cfg.get("stage", "all"))
     ctx = RunContext(cfg)
     runtime = Runtime(cfg.get("ray") or {})
+    _redact_logged_credentials(cfg)
     try:
         validate(cfg)  # a malformed value is refused (exit 2) before any work
+        runtime.worker_env.update(_use_storage_settings(cfg))
+        check_storage(cfg)
         if name == "all":
             # Every stage this job may run checks its config before the first one runs: a refusal
             # the config alone decides must not wait for hours of upstream work.
@@ -115,8 +153,58 @@ def run_job(cfg: dict) -> int:
     except (PipelineError, ArtifactError, TableError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except StorageError as exc:  # the store failed the driver mid-stage: what is recorded complete stays
+        print(f"error: {exc}\n(complete work is kept; rerun the same command to resume)", file=sys.stderr)
+        return 1
     finally:
         runtime.shutdown()
+
+
+def storage_urls(cfg: dict, prefix: str = "") -> list[tuple[str, str]]:
+    """(key, value) of every config value that names an object-store location."""
+    from cache_schema.storage import is_object_url
+
+    found = []
+    items = cfg.items() if isinstance(cfg, dict) else enumerate(cfg) if isinstance(cfg, list) else ()
+    for k, v in items:
+        key = f"{prefix}.{k}" if prefix and isinstance(k, str) else f"{prefix}[{k}]" if prefix else str(k)
+        if isinstance(v, (dict, list)):
+            found += storage_urls(v, key)
+        elif isinstance(v, str) and "://" in v:
+            try:
+                if is_object_url(v):
+                    found.append((key, v))
+            except Exception:  # another scheme (http://): not a storage location; other checks name it
+                continue
+    return found
+
+
+def check_storage(cfg: dict) -> None:
+    """One listing request per bucket the config names (`paths.root`, and any input or output
+    option that is a URL): a missing bucket, denied access or an endpoint that does not answer
+    (after the layer's bounded retries) is refused here, by name, before any stage plans work,
+    instead of failing every item hours in. Raises PipelineError (exit 2); writes nothing."""
+    from cache_schema.storage import ObjectPath, StorageError, configure, storage_for
+    from pipeline.stage import PipelineError
+
+    configure((cfg.get("storage") or {}).get("client"))  # validate has checked it
+
+    seen, found = set(), []
+    named = storage_urls({k: v for k, v in cfg.items() if k != "hydra"})
+    for key, url in sorted(named, key=lambda kv: kv[0] != "paths.root"):  # the root first: it names the bucket
+        try:
+            where = ObjectPath(url)
+        except StorageError:
+            continue  # a malformed URL: validate names it
+        if (where.scheme, where.bucket) in seen:
+            continue
+        seen.add((where.scheme, where.bucket))
+        try:
+            storage_for(url).check()
+        except StorageError as exc:
+            found.append(f"{key}={url}: {exc}")
+    if found:
+        raise PipelineError("the storage this config names cannot be used (nothing was run):\n  " + "\n  ".join(found))
 
 
 def status_job(cfg: dict) -> int:
@@ -131,11 +219,14 @@ def status_job(cfg: dict) -> int:
     from pipeline.stage import REGISTRY, PipelineError, StageStatus, dag_order
 
     _setup_logging(cfg)
+    _redact_logged_credentials(cfg)
     try:
         validate(cfg)
+        check_storage(cfg)
     except PipelineError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    _use_storage_settings(cfg)
     ctx = RunContext(cfg)
     width = max(len(s.name) for s in dag_order())
     states: dict[str, str] = {}

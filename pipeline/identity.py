@@ -14,6 +14,7 @@ import os
 from pathlib import Path
 
 from cache_schema import artifact as art
+from cache_schema.storage import location
 from pipeline.stage import PipelineError
 from vidihand.conventions import MANO_FILE_NAMES
 
@@ -54,10 +55,10 @@ def backbone_identity(bb: dict) -> dict:
             "weights": {f"{p.parent.name}/{p.name}": cached_file_hash(p) for p in weights},
             "configs": {sub: json.loads((folder / sub / "config.json").read_text()) for sub in ("transformer", "vae")},
         }
-    ckpt = bb.get("vace_checkpoint")
-    if ckpt and not Path(ckpt).exists():
+    ckpt = location(bb["vace_checkpoint"]) if bb.get("vace_checkpoint") else None  # a file, or an object on a store
+    if ckpt and not ckpt.exists():
         raise PipelineError(f"VACE checkpoint {ckpt} does not exist; run stage=finetune or fix extract.vace_checkpoint")
-    ident["vace_checkpoint_sha256"] = art.file_sha256(Path(ckpt)) if ckpt else None
+    ident["vace_checkpoint_sha256"] = art.file_sha256(ckpt) if ckpt else None
     return ident
 
 

@@ -30,8 +30,10 @@ PATH_OPTIONS = (
     "evaluate.cameras",
     "evaluate.output",
     "report.output",
-    "data.cache_dir",
+    "storage.scratch_dir",
 )
+# Not here: `data.cache_dir`. A relative one names a folder under each node's own scratch, resolved
+# on the worker (cache_schema/node_cache.py `node_cache_folder`), never the driver's folder.
 # Options that name a list of files or folders.
 PATH_LIST_OPTIONS = ("infer.inputs", "report.roots")
 # The same, inside one dataset (`dataset`, or each `dataset.parts.NAME` of a composed one).

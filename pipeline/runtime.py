@@ -37,9 +37,12 @@ def resolve(path: str) -> Callable:
 
 def _describe(exc: BaseException) -> str:
     """The error message a user needs; a short traceback only for unexpected exception types."""
+    from cache_schema.storage import StorageError, named_error
+
     expected = {"SourceError", "ValueError", "ArtifactError", "TableError", "FileNotFoundError"}
+    exc = named_error(exc) or exc  # a store's failure below zarr: named in one line, as the layer names it
     text = f"{type(exc).__name__}: {exc}"
-    if type(exc).__name__ not in expected:
+    if type(exc).__name__ not in expected and not isinstance(exc, StorageError):
         text += "\n" + "".join(traceback.format_exception(exc)[-3:])
     return text
 
@@ -90,6 +93,20 @@ def _death_message(kind: str, exc: BaseException, attempts: int) -> str:
 
 
 STORAGE_ENDPOINT_ENV = ("AWS_ENDPOINT_URL", "AWS_ENDPOINT_URL_S3", "AWS_ALLOW_HTTP", "AWS_REGION", "AWS_DEFAULT_REGION")
+# What a node says about its own disk: its scratch folder and how much one staged input may take
+# there. The driver's values name the driver's disk, so they are not sent to the workers of a
+# joined cluster; `storage.scratch_dir` / `storage.stage_limit_gb` set one value for every node.
+NODE_LOCAL_ENV = ("VIDIHAND_SCRATCH", "VIDIHAND_STAGE_LIMIT_GB")
+
+
+def worker_env_vars(environ, worker_env: dict | None = None, configured: dict | None = None) -> dict[str, str]:
+    """The variables a job's runtime env gives its Ray workers: the driver's `VIDIHAND_*` switches
+    (fault injection) except the node-local ones, the object store's endpoint (never credentials:
+    Ray keeps a job's runtime_env in its job table and dashboard), the run's own settings
+    (`worker_env`: the config's storage keys), and `ray.runtime_env.env_vars` (`configured`) last."""
+    forwarded = {k: v for k, v in environ.items() if k.startswith("VIDIHAND_") and k not in NODE_LOCAL_ENV}
+    forwarded |= {k: environ[k] for k in STORAGE_ENDPOINT_ENV if environ.get(k)}
+    return {**forwarded, **dict(worker_env or {}), **dict(configured or {})}
 
 
 class _SigintFlag:
@@ -187,8 +204,9 @@ class _Worker:
 class Runtime:
     """Owns the Ray connection for one CLI invocation."""
 
-    def __init__(self, ray_cfg: dict):
+    def __init__(self, ray_cfg: dict, worker_env: dict | None = None):
         self.cfg = dict(ray_cfg)
+        self.worker_env = dict(worker_env or {})  # set for every worker of the job (`worker_env_vars`)
         self._started = False
 
     def start(self) -> None:
@@ -207,15 +225,12 @@ class Runtime:
             logging_level=logging.WARNING,
         )
         runtime_env = dict(self.cfg.get("runtime_env") or {})
-        # Fault-injection switches travel to workers even on a cluster that was started
-        # before this driver (whose workers do not inherit the driver's environment).
-        forwarded = {k: v for k, v in os.environ.items() if k.startswith("VIDIHAND_")}
-        # Where the object store is (never who may use it): a driver's endpoint reaches workers of a
-        # cluster started before it. Credentials are not forwarded (Ray keeps a job's runtime_env in
-        # its job table and dashboard): each node reads its own, from the standard places.
-        forwarded |= {k: os.environ[k] for k in STORAGE_ENDPOINT_ENV if os.environ.get(k)}
+        # Fault-injection switches, the endpoint and the run's storage settings travel to workers
+        # even on a cluster that was started before this driver (whose workers do not inherit the
+        # driver's environment); credentials do not: each node reads its own, from the standard places.
+        forwarded = worker_env_vars(os.environ, self.worker_env, runtime_env.get("env_vars"))
         if forwarded:
-            runtime_env["env_vars"] = {**forwarded, **dict(runtime_env.get("env_vars") or {})}
+            runtime_env["env_vars"] = forwarded
         if runtime_env:
             kwargs["runtime_env"] = runtime_env
         if address:

@@ -93,9 +93,13 @@ def problems(cfg: dict) -> list[str]:
             ObjectPath(value)
         except StorageError as exc:
             found.append(f"paths.root: {exc}")
+    present, value = _get(cfg, "storage.client")
+    if present and value is not None:
+        found += storage_option_problems(value)
     present, value = _get(cfg, "data.cache_dir")
     if present and isinstance(value, str) and "://" in value:
         found.append(f"data.cache_dir={value}: must be a folder on each node's local disk, not a URL")
+    found += _scratch_problems(cfg)
     for key in ("ray.max_retries", "ray.oom_retries", "ray.crash_retries"):
         present, value = _get(cfg, key)
         if present:
@@ -129,6 +133,40 @@ def problems(cfg: dict) -> list[str]:
     found += _batch_problems(cfg)
     found += _backbone_problems(cfg)
     return [p for p in found if p]
+
+
+def _scratch_problems(cfg: dict) -> list[str]:
+    """`storage.scratch_dir`: null or a folder (not a URL: scratch is a node's own disk);
+    `storage.stage_limit_gb`: null or a positive number."""
+    found = []
+    present, value = _get(cfg, "storage.scratch_dir")
+    if present and value is not None:
+        if not isinstance(value, str) or not value.strip():
+            found.append(f"storage.scratch_dir={_show(value)}: allowed: null or a folder on each node's local disk")
+        elif "://" in value:
+            found.append(f"storage.scratch_dir={value}: must be a folder on each node's local disk, not a URL")
+    present, value = _get(cfg, "storage.stage_limit_gb")
+    if present and value is not None:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+            found.append(f"storage.stage_limit_gb={_show(value)}: allowed: null or a positive number of GB")
+    return found
+
+
+def storage_env(cfg: dict) -> dict[str, str]:
+    """The environment variables `storage.scratch_dir` and `storage.stage_limit_gb` become, for the
+    driver and every Ray worker of the run (`Runtime` puts them in the job's runtime env): library
+    code (`cache_schema.storage.scratch_root`, `stage_input`) has no config and reads these. Keys
+    left null give nothing, so each node's own `VIDIHAND_SCRATCH` / `VIDIHAND_STAGE_LIMIT_GB`
+    (else the defaults) hold there."""
+    from cache_schema.storage import SCRATCH_ENV, STAGE_LIMIT_ENV
+
+    storage = cfg.get("storage") or {}
+    env = {}
+    if storage.get("scratch_dir"):
+        env[SCRATCH_ENV] = str(storage["scratch_dir"])
+    if storage.get("stage_limit_gb") is not None:
+        env[STAGE_LIMIT_ENV] = repr(float(storage["stage_limit_gb"]))
+    return env
 
 
 def _backbone_problems(cfg: dict) -> list[str]:
@@ -177,6 +215,49 @@ def _batch_problems(cfg: dict) -> list[str]:
             else:
                 workers, workers_key = ft.get("num_workers", 1), "finetune.num_workers"
             found.append(check(f"finetune.phases.{name}.batch_size", phase, workers, workers_key))
+    return found
+
+
+# Keys of a store's own settings that hold (or are) credentials. A config is written to Hydra's
+# log folder and shown by --cfg, so these come from the environment or the cloud's own files instead.
+SECRET_OPTION = ("secret", "token", "password", "access_key", "account_key", "sas", "credential", "service_account")
+
+
+def _is_secret_option(key) -> bool:
+    return any(s in str(key).lower() for s in SECRET_OPTION)
+
+
+def secret_storage_values(cfg: dict) -> list[str]:
+    """The values of `storage.client.config` keys that hold credentials (to redact them from logs)."""
+    client = (cfg.get("storage") or {}).get("client")
+    config = client.get("config") if isinstance(client, dict) else None
+    if not isinstance(config, dict):
+        return []
+    return [str(v) for k, v in config.items() if _is_secret_option(k) and v not in (None, "")]
+
+
+def storage_option_problems(value) -> list[str]:
+    """`storage.client`: known options of the right types, and no credentials among `config`'s keys."""
+    from cache_schema.storage import StorageError, StorageOptions
+
+    if not isinstance(value, dict):
+        return [f"storage.client={_show(value)}: give a mapping (config, allow_http, max_retries, ...)"]
+    try:
+        StorageOptions.from_mapping(value)
+    except StorageError as exc:
+        return [str(exc)]
+    except (TypeError, ValueError) as exc:
+        return [f"storage.client: {exc}"]
+    found = []
+    if (value.get("max_retries") or 0) < 0 or (value.get("retry_timeout_s") or 1) <= 0:
+        found.append("storage.client: max_retries must be >= 0 and retry_timeout_s > 0")
+    secret = sorted(k for k in dict(value.get("config") or {}) if _is_secret_option(k))
+    if secret:
+        found.append(
+            f"storage.client.config: {secret} would put credentials in the config (and so in Hydra's log folder); "
+            "give them in the environment (AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY, GOOGLE_APPLICATION_CREDENTIALS, "
+            "AZURE_STORAGE_ACCOUNT_KEY) or the cloud's config files instead"
+        )
     return found
 
 

@@ -124,14 +124,10 @@ class Stage:
     upstream: tuple[str, ...] = ()
     description: str = ""
     in_all: bool = True  # part of `stage=all`
-    # Runs with its artifacts on an object store (`paths.root=s3://…`, docs/object_storage.md). A stage
-    # whose data files still need a POSIX folder says False and is refused up front there, by name.
+    # Runs with its artifacts on an object store (`paths.root=s3://…`, docs/object_storage.md). Every
+    # stage of this checkout does; a new stage whose data files still need a POSIX folder keeps the
+    # default and is refused up front there, by name (object_store_problems), until it says True.
     object_store: bool = False
-
-    def object_store_ready(self, ctx: RunContext) -> bool:
-        """Whether this job's use of the stage works on an object store (a stage with nothing to do
-        in this config, as encode without fine-tuning, says True)."""
-        return self.object_store
 
     def settings(self, ctx: RunContext) -> dict:
         """The stage's own config group (`conf/stages/NAME.yaml`, merged under `NAME`)."""
@@ -221,12 +217,18 @@ class ItemizedStage(Stage):
                 f"{plan.root} has {meta.provenance[:12]}, config expects "
                 f"{art.stable_hash(plan.provenance_inputs)[:12]}",
             )
-        done = int(self._cheap_check(plan)[1].sum())
+        rows, trusted, stamped = self._cheap_check(plan)
+        done = int(trusted.sum())
         finalized = art.read_finalized(plan.root) == art.stable_hash(sorted(it.item_id for it in plan.items))
         tables = integrity.table_problems(plan.root, full=False)
         if done == len(plan.items) and finalized and not tables:
             return StageStatus("complete", done, len(plan.items), str(plan.root))
         detail = str(plan.root) + (f"; {tables[0]}" if tables else "")
+        if restamped := int(((rows >= 0) & ~trusted & stamped).sum()):
+            detail += (
+                f"; {restamped} item(s) have records but files with other stamps (a copied tree?): "
+                f"python -m pipeline run stage={self.name} checks them by checksum and redoes only what differs"
+            )
         return StageStatus("partial", done, len(plan.items), detail)
 
     def _cheap_check(self, plan: Plan, index=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -334,7 +336,7 @@ class ItemizedStage(Stage):
         redone (its damaged shard rewritten whole)."""
         index = art.completion_index(plan.root)
         rows, trusted, stamped = self._cheap_check(plan, index)
-        todo, dropped = [], []
+        todo, dropped, settled = [], [], []
         for i in np.flatnonzero(~(trusted & stamped)).tolist():  # only what the cheap check cannot clear
             item, row = plan.items[i], int(rows[i])
             if row < 0:
@@ -342,10 +344,21 @@ class ItemizedStage(Stage):
                 continue
             record = index.record(row)
             if self.fresh(plan, item, record) and self.verify(plan, item, record):
+                if stamped[i] and not trusted[i]:  # same bytes under new stamps: a copied tree
+                    settled.append(record)
                 continue
             log.warning("%s: item %s failed verification; redoing it", self.name, item.item_id)
             dropped.append(item.item_id)
             todo.append(item)
+        if settled:
+            # Settled by the recorded checksums once, then re-stamped: the next status trusts them unread.
+            log.info(
+                "%s: %d item(s) whose files have new stamps (a copied tree?) hold their recorded checksums; "
+                "re-stamped, not redone",
+                self.name,
+                len(settled),
+            )
+            art.restamp_done(plan.root, settled)
         if dropped:
             art.remove_done_many(plan.root, dropped)
         return todo
@@ -392,7 +405,7 @@ def check_config(stages: list[Stage], ctx: RunContext, inputs: bool = True) -> N
 def object_store_problems(stage: Stage, ctx: RunContext) -> list[str]:
     """A stage that does not run on an object store yet, asked to: `paths.root` or one of the
     stage's own path options (`infer.output=s3://…`) is a URL."""
-    if stage.object_store_ready(ctx):
+    if stage.object_store:
         return []
     from cache_schema.storage import is_object_url
 

@@ -31,7 +31,7 @@ from typing import Any
 from cache_schema import artifact as art
 from cache_schema.checkpoints import CHECKPOINTS, step_folder_name
 from cache_schema.layout import LOOP_RESULT, RAY_TRAIN_DIR, RESULT_FILE, ArtifactSchema
-from cache_schema.storage import location, on_object_store, scratch_root, staged_output
+from cache_schema.storage import location, on_object_store, scratch_root, staged_output, upload_tree
 from pipeline import faults
 from pipeline.context import RunContext
 from pipeline.stage import PipelineError, Stage, StageStatus
@@ -76,25 +76,65 @@ class ScalarLog:
     def write(self, step: int, scalars: dict) -> None:
         pass
 
+    def checkpointed(self, step: int) -> None:
+        """Called on rank 0 after each checkpoint (before a test's crash): what is logged so far
+        must survive a kill from here on."""
+
     def close(self) -> None:
         pass
 
 
 class JsonLinesLog(ScalarLog):
-    """One JSON line per logged step, appended (a resumed run appends to the same file)."""
+    """One JSON line per logged step, appended (a resumed run appends to the same file).
 
-    def __init__(self, path: Path):
-        self.path = Path(path)
+    On an object store, where nothing can be appended to, the file is kept on node-local scratch:
+    filled at open with the object's earlier lines (a resumed run keeps them), appended to there,
+    and uploaded whole (one PUT) after each checkpoint and at close. Uploading at checkpoints, not
+    at every step, costs one PUT per checkpoint and keeps the object in step with the checkpoint a
+    resumed run starts from: the steps logged after it are lost with a kill, as they are trained
+    again and logged again by the resumed run. A kill between a checkpoint and its upload loses
+    those lines for good (the resumed run starts after them); `_read_losses` takes the log as
+    it finds it."""
+
+    def __init__(self, path):
+        self.path = location(path)
+        self._staged: Path | None = None
+        self._pending = False
+        if not isinstance(self.path, Path):
+            import tempfile
+
+            self._folder = Path(tempfile.mkdtemp(prefix="log-", dir=scratch_root()))
+            self._staged = self._folder / self.path.name
+            self._staged.write_bytes(self.path.read_bytes() if self.path.is_file() else b"")
 
     def write(self, step: int, scalars: dict) -> None:
-        with open(self.path, "a") as fh:
+        with open(self._staged or self.path, "a") as fh:
             fh.write(json.dumps({"step": step, **scalars}) + "\n")
+        self._pending = True
+
+    def checkpointed(self, step: int) -> None:
+        self._upload()
+
+    def close(self) -> None:
+        self._upload()
+        if self._staged is not None:
+            import shutil
+
+            shutil.rmtree(self._folder, ignore_errors=True)
+            self._staged = None
+
+    def _upload(self) -> None:
+        if self._staged is not None and self._pending:
+            self.path.upload(self._staged)
+            self._pending = False
 
 
 class TensorBoardLog(ScalarLog):
     """TensorBoard scalars in a folder. On an object store the event file is written on node-local
-    scratch (TensorBoard appends to a file) and uploaded whole when the log closes; each run writes
-    its own event file, so a resumed run adds one beside the earlier run's."""
+    scratch (TensorBoard appends to a file) and uploaded whole after each checkpoint and when the
+    log closes, so a killed run keeps its events up to its last checkpoint, as a local one keeps
+    what it flushed; each run writes its own event file, so a resumed run adds one beside the
+    earlier run's."""
 
     def __init__(self, folder):
         from torch.utils.tensorboard import SummaryWriter
@@ -105,6 +145,13 @@ class TensorBoardLog(ScalarLog):
     def write(self, step: int, scalars: dict) -> None:
         for key, value in scalars.items():
             self.writer.add_scalar(key, value, step)
+
+    def checkpointed(self, step: int) -> None:
+        self.writer.flush()
+        folder = self._staged.folder
+        if folder is None:  # a local folder: the flushed file is the log
+            return
+        upload_tree(folder, self._staged.loc)  # the event file so far, whole: one PUT
 
     def close(self) -> None:
         self.writer.close()
@@ -288,6 +335,11 @@ def _run_worker(stage: TrainedStage, after_checkpoint: Callable[[int], None], co
     def no_barrier() -> None:
         pass
 
+    def checkpointed(step: int) -> None:
+        if sink is not None:  # rank 0: the log is kept up to this checkpoint before any fault
+            sink.checkpointed(step)
+        after_checkpoint(step)
+
     worker = TrainWorker(
         rank=rank,
         world_size=world,
@@ -296,7 +348,7 @@ def _run_worker(stage: TrainedStage, after_checkpoint: Callable[[int], None], co
         config_hash=config["config_hash"],
         log=log,
         barrier=dist.barrier if world > 1 else no_barrier,
-        after_checkpoint=after_checkpoint,
+        after_checkpoint=checkpointed,
     )
     result = stage.worker_loop(config["loop"], settings, worker)
     if rank == 0:

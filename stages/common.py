@@ -61,6 +61,21 @@ def hand_model_source(cfg: dict) -> str:
     return str(location(hm["path"])) if on_object_store(hm["path"]) else str(folder.resolve())
 
 
+_STAGED_HAND_MODELS: dict[str, str] = {}
+
+
+def hand_model_here(source: str | None) -> str | None:
+    """Worker side: the MANO pair's folder on this node, from what `hand_model_source` sent: the
+    folder itself on a local root; on an object store the URL's node-local copy
+    (`storage.stage_input`: the driver's scratch is not this node's), looked up once per process
+    rather than once per segment."""
+    if source is None or not on_object_store(source):
+        return source
+    if source not in _STAGED_HAND_MODELS:
+        _STAGED_HAND_MODELS[source] = str(stage_input(source))
+    return _STAGED_HAND_MODELS[source]
+
+
 def _staged_hand_model(hm: dict) -> Path:
     """`hand_model.path` on an object store (`hand_model=synthetic` under an `s3://` root): the MANO
     pair is read (and, for the synthetic pair, written once) there, and used from a node-local copy

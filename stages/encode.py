@@ -31,7 +31,14 @@ from cache_schema.targets import drawn_kinds
 from pipeline.context import RunContext
 from pipeline.identity import hand_model_hash, vae_identity
 from pipeline.stage import ItemizedStage, PipelineError, Plan, StageStatus, WorkItem, record_done, register
-from stages.common import ensure_prompt_embedding, finetune_enabled, hand_model_folder, segment_overlays
+from stages.common import (
+    ensure_prompt_embedding,
+    finetune_enabled,
+    hand_model_folder,
+    hand_model_here,
+    hand_model_source,
+    segment_overlays,
+)
 from vidihand.conventions import PATCH_SIZE, latent_size
 
 log = logging.getLogger("pipeline.encode")
@@ -64,10 +71,7 @@ def latent_grid(segment_grid: str) -> str:
 
 
 class EncodeStage(ItemizedStage):
-    def object_store_ready(self, ctx: RunContext) -> bool:
-        """Not on an object store yet; without fine-tuning it has nothing to do, and so nothing to refuse."""
-        return not finetune_enabled(ctx.cfg)
-
+    object_store = True  # its data files go through cache_schema/storage.py (docs/object_storage.md)
     name = "encode"
     upstream = ("decode", "render")
     description = "VAE latents of the input clips and overlay targets, for fine-tuning"
@@ -196,7 +200,8 @@ class EncodeStage(ItemizedStage):
                 "targets": source,
                 "shard_segments": int(seg_meta.extra.get("shard_segments", 1)) if seg_meta else 1,
             },
-            data={"index": index, "hand_model": str(folder) if in_memory and folder else None},
+            # on an object store the URL, which each worker stages on its own node (hand_model_here)
+            data={"index": index, "hand_model": hand_model_source(ctx.cfg) if in_memory and folder else None},
         )
 
     def prepare(self, ctx: RunContext, plan: Plan) -> None:
@@ -353,7 +358,7 @@ def _segment_latents(encoder, payload: dict, row: int) -> dict:
             payload["segment_grid"],
             row,
             payload["kinds"],
-            payload["hand_model"],
+            hand_model_here(payload["hand_model"]),
             payload["alpha"],
             frames=frames,
         )

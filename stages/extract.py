@@ -15,7 +15,6 @@ from __future__ import annotations
 import logging
 import time
 from collections import defaultdict
-from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.compute as pc
@@ -24,7 +23,7 @@ from cache_schema import artifact as art
 from cache_schema import features as feat
 from cache_schema import layout, records
 from cache_schema import segments as seg
-from cache_schema.storage import location
+from cache_schema.storage import StorageError, location
 from pipeline.context import RunContext
 from pipeline.identity import backbone_identity
 from pipeline.stage import ItemizedStage, PipelineError, Plan, WorkItem, record_done_many, register
@@ -101,13 +100,16 @@ class ExtractStage(ItemizedStage):
         """An explicit VACE checkpoint that is not there (the ablation presets read the main run's)."""
         cfg = ctx.cfg
         ckpt = explicit_vace_checkpoint(cfg)
-        if ckpt is None or Path(ckpt).is_file():
-            return []
         key = (
             "extract.vace_checkpoint"
             if (cfg.get("extract") or {}).get("vace_checkpoint")
             else "backbone.vace_checkpoint"
         )
+        try:
+            if ckpt is None or location(ckpt).is_file():  # a local file or an object on a store
+                return []
+        except StorageError as exc:  # a URL of a scheme the storage layer does not take (http://)
+            return [f"{key}: {exc}"]
         return [
             f"{key}={ckpt}: no such file; give a fine-tuned VACE branch (a phase's vace.safetensors). The "
             "ablation presets read the main run's Stage 1b: run experiment=vidihand_paper first (up to "

@@ -12,6 +12,7 @@ The Ray Train skeleton is pipeline/trained.py's.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -21,6 +22,7 @@ from cache_schema import artifact as art
 from cache_schema import latents as lat
 from cache_schema.checkpoints import VACE_FILE
 from cache_schema.layout import FINETUNE, LOSS_LOG, RESULT_FILE, RunLayout
+from cache_schema.storage import Location, StorageError, location, on_object_store
 from pipeline.context import RunContext
 from pipeline.identity import backbone_identity
 from pipeline.stage import PipelineError, StageStatus, register
@@ -55,10 +57,7 @@ def resolved_runtime(cfg: dict) -> dict:
 
 
 class FinetuneStage(TrainedStage):
-    def object_store_ready(self, ctx: RunContext) -> bool:
-        """Not on an object store yet; without fine-tuning it has nothing to do, and so nothing to refuse."""
-        return not finetune_enabled(ctx.cfg)
-
+    object_store = True  # latents, checkpoints, log and results through cache_schema/storage.py
     name = "finetune"
     upstream = ("encode",)
     description = "fine-tune the VACE branch on hand overlays (joint, then mesh)"
@@ -132,8 +131,9 @@ class FinetuneStage(TrainedStage):
         except ValueError as exc:
             raise PipelineError(f"finetune.phases.{name}: {exc}") from None
 
-    def init_checkpoint(self, ctx: RunContext, name: str) -> Path | None:
-        """The VACE branch a phase starts from: an earlier phase's result, or an external file."""
+    def init_checkpoint(self, ctx: RunContext, name: str) -> Location | None:
+        """The VACE branch a phase starts from: an earlier phase's result, or an external file (a
+        local path, or an object-store URL: `s3://…/vace.safetensors`)."""
         cfg = ctx.cfg
         parent = self.phase_settings(ctx, name).init_from
         if parent is None:
@@ -142,7 +142,10 @@ class FinetuneStage(TrainedStage):
         if parent in order and order.index(parent) < order.index(name):
             return RunLayout.of(cfg).finetune_phase(parent) / VACE_FILE
         if _is_path(parent):
-            path = Path(parent).expanduser()
+            try:
+                path = location(parent) if on_object_store(parent) else Path(parent).expanduser()
+            except StorageError as exc:  # a URL of a scheme the storage layer does not take (http://)
+                raise PipelineError(f"finetune.phases.{name}.init_from: {exc}") from None
             if not path.is_file():
                 raise PipelineError(
                     f"finetune.phases.{name}.init_from={parent}: no such file; give the VACE-branch safetensors "
@@ -346,9 +349,15 @@ class FinetuneStage(TrainedStage):
 
         out, provenance = job.out, job.provenance
         final = out / VACE_FILE
-        tmp = final.with_name(f".{final.name}.tmp{os.getpid()}")
-        shutil.copyfile(latest_checkpoint(out) / VACE_FILE, tmp)
-        os.replace(tmp, final)
+        if on_object_store(final):  # no rename there: one GET of the checkpoint's copy, one PUT
+            data = (latest_checkpoint(out) / VACE_FILE).read_bytes()
+            final.write_bytes(data)
+            vace_sha256 = hashlib.sha256(data).hexdigest()  # what file_sha256 reads back, without a GET
+        else:
+            tmp = final.with_name(f".{final.name}.tmp{os.getpid()}")
+            shutil.copyfile(latest_checkpoint(out) / VACE_FILE, tmp)
+            os.replace(tmp, final)
+            vace_sha256 = art.file_sha256(final)
         logged = _read_losses(out)
         body = {
             "phase": provenance["phase"],
@@ -367,7 +376,7 @@ class FinetuneStage(TrainedStage):
             "last_logged": logged[-1] if logged else None,
             "parameters": loop["parameters"],
             "datasets_drawn": loop.get("drawn"),  # {dataset: segments} the phase trained on
-            "vace_sha256": art.file_sha256(final),
+            "vace_sha256": vace_sha256,
             "provenance": job.config_hash,
         }
         art.atomic_write_text(out / RESULT_FILE, json.dumps(body, indent=1))
@@ -391,7 +400,7 @@ def _base_identity(ctx: RunContext) -> dict:
     return ctx.once(("backbone_identity", art.stable_hash(bb)), lambda: backbone_identity(bb))
 
 
-def _read_losses(out: Path) -> list[dict]:
+def _read_losses(out: Location) -> list[dict]:
     """The logged steps, one entry per step (a resumed run may have logged a step twice: last wins)."""
     path = out / LOSS_LOG
     if not path.exists():

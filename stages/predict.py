@@ -4,6 +4,11 @@ Per segment, on a pool of actors that load the decoder once: every frame and bot
 rows (score = sigmoid of the visibility logit; the evaluator drops rows with score ≤ 0.5),
 with camera-frame joints and vertices from the hand model and the regressed MANO parameters.
 The result, `predictions/{tap}/hands.parquet`, is what `evaluate` scores.
+
+With `data.cache_dir` set, each actor reads features through its node's cache of whole shard
+files (cache_schema/node_cache.py), as train_decoder's loader does: a shard is fetched once per
+node instead of one ranged read per segment, and the features, so the predictions, are the same
+bytes.
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ from cache_schema.checkpoints import MODEL_FILE
 from cache_schema.storage import location, stage_input
 from pipeline.context import RunContext
 from pipeline.stage import ItemizedStage, PipelineError, Plan, WorkItem, record_done, register
-from stages.common import hand_model_source, split_problems, unknown_datasets
+from stages.common import hand_model_source, node_cache_settings, split_problems, unknown_datasets
 from vidihand.conventions import SIDES
 
 
@@ -99,6 +104,8 @@ class PredictStage(ItemizedStage):
             "hand_model": hand_model_source(ctx.cfg),
             "num_gpus": float(self.settings(ctx).get("num_gpus", 0)),
             "torch_threads": int(self.settings(ctx).get("num_cpus", 1)),
+            "features_root": str(ctx.layout.features),
+            "node_cache": node_cache_settings(ctx.cfg),  # not provenance: the features are the same bytes
         }
 
     def payloads(self, ctx: RunContext, plan: Plan, todo: list[WorkItem]) -> list[dict]:
@@ -140,7 +147,42 @@ def setup_actor(payload: dict) -> dict:
         DecoderConfig.from_dict(payload["decoder"]), load_hand_models(stage_input(payload["hand_model"]))
     )
     load_decoder_weights(model, location(payload["checkpoint"]))  # a folder, or a bucket's step folder
-    return {"model": model.to(device).eval(), "device": device}
+    return {"model": model.to(device).eval(), "device": device, "node_cache": open_node_cache(payload), "readers": {}}
+
+
+def open_node_cache(payload: dict):
+    """The actor's node cache of the features' shard files (`data.cache_dir`), None without one.
+    Opened here, on the actor's node: a relative cache_dir is under this node's scratch."""
+    settings = payload.get("node_cache")
+    if not settings:
+        return None
+    from cache_schema.node_cache import NodeCache
+    from cache_schema.storage import storage_for
+
+    storage, limit = storage_for(payload["features_root"]), int(settings["limit_bytes"])
+    return NodeCache(storage, settings["cache_dir"], limit, settings["depth"])
+
+
+def _read_features(context: dict, payload: dict):
+    """(one segment's features [C, F, H, W] as the cache stores them, the cache): through zarr in
+    place, or, with a node cache, from this node's copy of the segment's shard file (`ShardReader`:
+    the same array, tests/test_loader.py)."""
+    import numpy as np
+
+    cache = feat.FeatureCache(payload["features_root"])
+    node_cache = context.get("node_cache")
+    if node_cache is None:
+        return cache.read(payload["grid"], payload["tap"], payload["row"]), cache
+    from cache_schema.shards import ShardReader
+
+    key = (payload["features_root"], payload["grid"], payload["tap"])
+    reader = context["readers"].get(key)
+    if reader is None:  # its shard indices are kept across the items this actor runs
+        reader = context["readers"][key] = ShardReader(cache, payload["grid"], payload["tap"], node_cache)
+    c, f, h, w = reader.shape
+    out = np.empty((f, c, h, w), reader.dtype)
+    reader.read_into(int(payload["row"]), out)
+    return out.transpose(1, 0, 2, 3), cache
 
 
 def predict_item(context: dict, payload: dict) -> dict:
@@ -150,8 +192,9 @@ def predict_item(context: dict, payload: dict) -> dict:
     camera = _camera(seg.SegmentStore(payload["segments_root"]), sid)
     from vidihand.backbone.cast import from_cache_array
 
-    cache = feat.FeatureCache(payload["features_root"])
-    features = cache.read(payload["grid"], payload["tap"], payload["row"])
+    node_cache = context.get("node_cache")
+    before = (node_cache.downloads, node_cache.hits) if node_cache is not None else None
+    features, cache = _read_features(context, payload)
     device = context["device"]
     x = from_cache_array(features, cache.attrs().get("dtype", "float16")).float()[None].to(device)  # bf16: uint16 bits
     K = torch.tensor([[camera["fx"], camera["fy"], camera["cx"], camera["cy"]]], dtype=torch.float32, device=device)
@@ -186,7 +229,14 @@ def predict_item(context: dict, payload: dict) -> dict:
         art.file_sha256(path),
         files=[records.stamp(payload["root"], path)],
     )
-    return {"rows": table.num_rows}
+    manifest = {"rows": table.num_rows}
+    if before is not None:  # the run record then says what each node fetched
+        manifest["node_cache"] = {
+            "folder": str(node_cache.folder),
+            "downloads": node_cache.downloads - before[0],
+            "hits": node_cache.hits - before[1],
+        }
+    return manifest
 
 
 def _camera(store, sid: str) -> dict:

@@ -30,7 +30,7 @@ from cache_schema.targets import drawn_kinds
 from pipeline.context import RunContext
 from pipeline.identity import hand_model_hash
 from pipeline.stage import ItemizedStage, PipelineError, Plan, StageStatus, WorkItem, record_done_many, register
-from stages.common import finetune_enabled, hand_model_folder, segment_overlays
+from stages.common import finetune_enabled, hand_model_folder, hand_model_here, hand_model_source, segment_overlays
 
 log = logging.getLogger("pipeline.render")
 
@@ -114,7 +114,8 @@ class RenderStage(ItemizedStage):
             provenance,
             items,
             meta={"grids": meta.extra.get("grids", {}) if meta else {}, "codec": codec, "shard_segments": shard},
-            data={"hand_model": str(folder), "segments_root": str(seg_root)},
+            # on an object store the URL, which each worker stages on its own node (hand_model_here)
+            data={"hand_model": hand_model_source(ctx.cfg), "segments_root": str(seg_root)},
         )
 
     def _refuse_other_layout(self, plan: Plan) -> None:
@@ -254,7 +255,9 @@ def render_item(payload: dict) -> dict:
             if sid in errors:
                 continue
             try:
-                out = segment_overlays(store, sid, grid, s["row"], [kind], payload["hand_model"], payload["alpha"])
+                out = segment_overlays(
+                    store, sid, grid, s["row"], [kind], hand_model_here(payload["hand_model"]), payload["alpha"]
+                )
             except Exception as exc:  # noqa: BLE001 — one segment's failure is reported, the others go on
                 if len(segments) == 1:
                     raise

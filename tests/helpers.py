@@ -178,6 +178,30 @@ def _forked_cli(args: list[str], cwd: Path, env: dict, timeout: int) -> subproce
     return subprocess.CompletedProcess(["python", "-m", "pipeline", *args], code, stdout, stderr)
 
 
+def ok(result: subprocess.CompletedProcess) -> str:
+    """The stdout of a CLI run that must have succeeded (else the ends of its output, to see why)."""
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    return result.stdout
+
+
+def run_tree_files(root) -> dict[str, bytes]:
+    """{key: bytes} of a run tree's data files on either storage (a folder or an `s3://` prefix),
+    to compare a run on a disk with the same run on a bucket. Left out: what records when and where
+    a run ran (run records, completion records with their time, the lock, the logs), local
+    bookkeeping, TensorBoard's event file (its name holds the host and the time), and the result
+    files that hold seconds and locations (compared field by field by the tests)."""
+    from cache_schema.storage import storage_for
+
+    store = storage_for(root)
+    skip = ("/runs/", "/done/", "/.", "/tensorboard/", "/ray_train/", "logs/")
+    return {
+        k: store.read(k)
+        for k in store.list()
+        if not any(s in f"/{k}" for s in skip)
+        and not k.endswith((".guard", "failures.json", "loop_result.json", "result.json", ".lock"))
+    }
+
+
 def last_run_record(artifact_root: Path) -> dict:
     records = sorted((Path(artifact_root) / "runs").glob("*.json"))
     assert records, f"no run record under {artifact_root}"
@@ -195,3 +219,19 @@ def rot_bits(path: Path, flips: int, seed: int) -> None:
         blob[i] ^= 0xFF
     path.write_bytes(bytes(blob))
     os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns))
+
+
+def write_tuned_vace(path: Path) -> Path:
+    """A VACE-branch file that differs from the tiny backbone's own (its VACE weights nudged by
+    0.01), as a fine-tuned phase would leave one: what a run that applies a checkpoint reads."""
+    import torch
+
+    from vidihand.backbone import TINY_BACKBONE, build_backbone, save_vace_checkpoint
+
+    tuned = build_backbone(TINY_BACKBONE).transformer
+    with torch.no_grad():
+        for name, param in tuned.named_parameters():
+            if name.startswith("vace_"):
+                param.add_(0.01)
+    save_vace_checkpoint(tuned, path)
+    return path

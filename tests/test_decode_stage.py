@@ -119,6 +119,31 @@ def test_decode_end_to_end_resume_and_redo_one_item(clips, decoded, tmp_path):
     assert "complete" in run_cli("status", *decode_args(root, [clips])[2:]).stdout
 
 
+def test_a_copied_tree_is_settled_by_checksum_once_and_nothing_is_redone(clips, decoded, tmp_path):
+    """`cp -r` (or `aws s3 sync` back to a disk): the same bytes under new mtimes. Status says the
+    records no longer match their files' stamps and which run settles them; that run checks every
+    item against its recorded checksum, redoes none, and re-stamps the records, so the next status
+    is complete without reading data."""
+    root = tmp_path / "copied"
+    shutil.copytree(decoded, root, copy_function=shutil.copyfile)  # new mtimes, as `cp -r` gives
+    seg_root = root / "segments"
+    index = art.completion_index(seg_root)
+    rows = index.positions(art.list_done(seg_root))
+    assert len(rows) == 3 and not index.stamps_hold(rows).any()
+    status = run_cli("status", *decode_args(root, [clips])[2:])
+    assert "partial 0 of 3" in status.stdout and "checks them by checksum" in status.stdout, status.stdout
+    before = store_bytes(root)
+
+    settled = run_cli(*decode_args(root, [clips]))
+    assert settled.returncode == 0, settled.stderr
+    record = last_run_record(seg_root)
+    assert record["ran"] == 0 and record["skipped"] == 3
+    assert store_bytes(root) == before
+    index = art.completion_index(seg_root)
+    assert index.stamps_hold(index.positions(art.list_done(seg_root))).all()  # re-stamped
+    assert "complete" in run_cli("status", *decode_args(root, [clips])[2:]).stdout
+
+
 def test_crash_between_data_and_record_is_redone_with_equal_bytes(clips, decoded, tmp_path):
     clean, crashed = decoded, tmp_path / "crashed"
     # The item dies (os._exit, like kill -9) after writing its shards, before its record.

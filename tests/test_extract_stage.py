@@ -9,15 +9,14 @@ import shutil
 
 import numpy as np
 import pytest
-import torch
-from helpers import last_run_record, rot_bits, run_cli
+from helpers import last_run_record, rot_bits, run_cli, write_tuned_vace
 
 from cache_schema import artifact as art
 from cache_schema import features as feat
 from cache_schema.integrity import MissingShard
 from cache_schema.segments import SegmentStore
 from cache_schema.sharding import read_index
-from vidihand.backbone import TINY_BACKBONE, build_backbone, prompt_embeddings, save_vace_checkpoint
+from vidihand.backbone import TINY_BACKBONE, build_backbone, prompt_embeddings
 from vidihand.sources.clips import write_clip
 
 STEPS = "extract.sampler.num_steps=4"
@@ -121,13 +120,7 @@ def test_other_checkpoint_refused_and_validate_catches_corruption(decoded, tmp_p
     assert run_cli("run", "stage=extract", "extract.taps=[L15_s3]", *common(root, clips)).returncode == 0
 
     # A cache made without the fine-tuned VACE branch is refused for a run that applies one.
-    tuned = build_backbone(TINY_BACKBONE).transformer
-    with torch.no_grad():
-        for name, p in tuned.named_parameters():
-            if name.startswith("vace_"):
-                p.add_(0.01)
-    ckpt = tmp_path / "vace.safetensors"
-    save_vace_checkpoint(tuned, ckpt)
+    ckpt = write_tuned_vace(tmp_path / "vace.safetensors")
     refused = run_cli(
         "run", "stage=extract", "extract.taps=[L15_s3]", f"extract.vace_checkpoint={ckpt}", *common(root, clips)
     )

@@ -146,3 +146,51 @@ def test_a_full_disk_evicts_the_rest_or_fails_naming_the_folder(tmp_path, monkey
     cache.invalidate("c")
     with pytest.raises(NodeCacheError, match=str(cache.folder) + r": cannot store c .*No space left"):
         cache.fetch("c")
+
+
+def test_predict_through_the_node_cache_writes_the_bytes_of_predict_in_place(s3_bucket, tmp_path, monkeypatch):
+    """predict's actor reading features in place (ranged GETs on the bucket) and through a node cache
+    whose folder is relative (under this node's scratch): the same prediction files, byte for byte,
+    with each shard downloaded once."""
+    from test_loader import TAP, C
+
+    from cache_schema import predictions as preds
+    from cache_schema.storage import location, upload_tree
+    from stages.predict import open_node_cache, predict_item
+    from vidihand.decoder import DecoderConfig, HandDecoder
+    from vidihand.hands.mano import load_hand_models
+    from vidihand.hands.synthetic import write_synthetic_mano
+
+    store = make_store(tmp_path / "local")
+    features = location(f"s3://{s3_bucket}/runs/predict/features")
+    upload_tree(store["feat_root"], features)
+    write_synthetic_mano(tmp_path / "mano", seed=0)
+    torch.manual_seed(0)
+    config = DecoderConfig.tiny(
+        in_channels=C, width=32, ffn_dim=64, ray_hidden=32, offset_hidden=32, reg_hidden=32, vis_hidden=16
+    )
+    model = HandDecoder(config, load_hand_models(tmp_path / "mano")).eval()
+    monkeypatch.setenv("VIDIHAND_SCRATCH", str(tmp_path / "node-scratch"))
+    settings = {"cache_dir": "feature-cache", "limit_bytes": 10**9, "depth": 2}
+    node_cache = open_node_cache({"features_root": str(features), "node_cache": settings})
+    assert node_cache.folder.parent == tmp_path / "node-scratch" / "feature-cache"
+    contexts = {
+        "in-place": {"model": model, "device": torch.device("cpu")},
+        "cached": {"model": model, "device": torch.device("cpu"), "node_cache": node_cache, "readers": {}},
+    }
+    segments = sorted(store["features"].items())
+    manifests = []
+    for name, context in contexts.items():
+        (tmp_path / name).mkdir()
+        for sid, (grid, row, _) in segments:
+            payload = dict(segment_id=sid, grid=grid, row=row, item_id=sid, root=str(tmp_path / name), tap=TAP)
+            payload |= dict(features_root=str(features), segments_root=str(store["seg_root"]))
+            manifests.append(predict_item(context, payload))
+    for sid, _ in segments:
+        plain = preds.item_path(tmp_path / "in-place", sid).read_bytes()
+        assert preds.item_path(tmp_path / "cached", sid).read_bytes() == plain, sid
+    shards = {key for key in features.rglob_files() if "/c/" in key}
+    fetched = [m["node_cache"] for m in manifests if "node_cache" in m]
+    assert len(fetched) == len(segments) and sum(f["downloads"] for f in fetched) == len(shards)
+    assert sum(f["hits"] for f in fetched) == len(segments) - len(shards)
+    assert len([p for _, _, p in node_cache.cached()]) == len(shards)

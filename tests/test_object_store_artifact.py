@@ -114,6 +114,31 @@ def test_a_tree_copied_between_a_disk_and_a_bucket_is_recognised(root, tmp_path)
     assert art.open_or_create(back, "feature_cache", 1, {"p": 1})[1] is False
 
 
+def test_a_copied_trees_data_stamps_are_settled_then_restamped(root, tmp_path):
+    """Data files stamped on a disk (size, mtime) and synced to a bucket (size, ETag): the stamps
+    no longer hold; once a stage has checked the items by checksum, `restamp_items` rewrites their
+    record with the bucket's stamps, in place (the same record name), and they hold again."""
+    local = tmp_path / "features"
+    art.open_or_create(local, "feature_cache", 1, {"p": 1})
+    shard = local / "shards" / "s0.bin"
+    shard.parent.mkdir(parents=True)
+    shard.write_bytes(b"features of two segments")
+    stamped = [records.entry(f"d/s/{i:06d}", f"sum{i}", {}, [records.stamp(local, shard)]) for i in range(2)]
+    art.write_done_many(local, stamped)
+    store, disk = storage_for(root), storage_for(local)
+    for key in disk.list():
+        store.put(key, disk.read(key))
+    index = art.completion_index(root)
+    rows = index.positions(["d/s/000000", "d/s/000001"])
+    assert not index.stamps_hold(rows).any()  # the ETag is not the disk's mtime
+    names = store.list("done/")
+    art.restamp_done(root, [index.record(int(r)) for r in rows])
+    index = art.completion_index(root)
+    assert index.stamps_hold(index.positions(["d/s/000000", "d/s/000001"])).all()
+    assert sorted(store.list("done/")) == sorted(names)  # the same record, rewritten in place
+    assert [index.record(int(r))["checksum"] for r in rows] == ["sum0", "sum1"]
+
+
 def test_a_run_whose_lease_was_taken_over_stops(root):
     lock = art.ArtifactLock(root, heartbeat_s=10, stale_after_s=30).acquire()
     try:

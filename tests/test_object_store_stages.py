@@ -22,7 +22,8 @@ import threading
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from helpers import REDUCED_DEMO, REPO, run_cli
+from helpers import REDUCED_DEMO, REPO, ok, run_cli
+from helpers import run_tree_files as files
 
 from cache_schema import features as feat
 from cache_schema import sharding
@@ -45,25 +46,6 @@ DEMO = [
 def cli(*args, cwd, timeout=1800):
     result = run_cli(*args, cwd=cwd, timeout=timeout)
     return result
-
-
-def ok(result) -> str:
-    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    return result.stdout
-
-
-def files(root) -> dict[str, bytes]:
-    """{key: bytes} of a run tree's data files on either storage. Left out: what records when and
-    where a run ran (run records, completion records with their time, the lock, the logs), local
-    bookkeeping, and TensorBoard's event file (its name holds the host and the time)."""
-    store = storage_for(root)
-    skip = ("/runs/", "/done/", "/.", "/tensorboard/", "/ray_train/", "logs/")
-    return {
-        k: store.read(k)
-        for k in store.list()
-        if not any(s in f"/{k}" for s in skip)
-        and not k.endswith((".guard", "failures.json", "loop_result.json", "result.json", ".lock"))
-    }
 
 
 def test_the_demo_on_a_bucket_writes_the_bytes_of_a_local_run(s3_bucket, tmp_path):

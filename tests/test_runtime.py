@@ -151,3 +151,24 @@ def test_a_replaced_sigint_handler_is_reclaimed_while_fit_polls():
                 pass
             assert interrupted.event.is_set() and not seen
             interrupted.check()
+
+
+def test_the_runs_storage_settings_reach_a_joined_clusters_workers_and_the_drivers_own_scratch_does_not(
+    tmp_path, monkeypatch
+):
+    """`storage.stage_limit_gb` (as `Runtime.worker_env`, what pipeline/cli.py sets from the config)
+    reaches the workers of a cluster started before the driver; the driver's own VIDIHAND_SCRATCH names
+    the driver's disk and is left out, so each node's own holds there."""
+    import ray
+
+    address = shared_ray_address()  # started first: its raylet (and so its workers) never had the driver's
+    monkeypatch.setenv("VIDIHAND_SCRATCH", str(tmp_path / "driver-disk"))
+    rt = Runtime({"address": address, "log_to_driver": False}, {"VIDIHAND_STAGE_LIMIT_GB": "2.5"})
+    try:
+        rt.start()
+        keys = ("VIDIHAND_SCRATCH", "VIDIHAND_STAGE_LIMIT_GB")
+        seen = ray.get(ray.remote(lambda: {k: os.environ.get(k) for k in keys}).remote())
+    finally:
+        rt.shutdown()
+    assert seen["VIDIHAND_STAGE_LIMIT_GB"] == "2.5"
+    assert seen["VIDIHAND_SCRATCH"] != str(tmp_path / "driver-disk")

@@ -34,6 +34,11 @@ VIDEO = ["dataset=video", "dataset.kwargs.inputs=[clips]"]
         ("paths.root=ftp://lab/vidihand", "paths.root: ftp://lab/vidihand: unsupported storage scheme 'ftp'"),
         ("paths.root=s3://", "paths.root: s3://: names no bucket; write s3://bucket/prefix"),
         ("data.cache_dir=s3://lab/cache", "data.cache_dir=s3://lab/cache: must be a folder on each node's local"),
+        ("storage.scratch_dir=s3://lab/tmp", "storage.scratch_dir=s3://lab/tmp: must be a folder on each node's local"),
+        ("storage.scratch_dir=[a]", "storage.scratch_dir=['a']: allowed: null or a folder"),
+        ("storage.stage_limit_gb=0", "storage.stage_limit_gb=0: allowed: null or a positive number of GB"),
+        ("storage.stage_limit_gb=lots", "storage.stage_limit_gb='lots': allowed: null or a positive number"),
+        ("storage.stage_limit_gb=true", "storage.stage_limit_gb=true: allowed: null or a positive number"),
     ],
 )
 def test_each_bad_value_is_named_with_what_is_allowed(override, expected):
@@ -94,3 +99,41 @@ def test_node_cache_settings_and_an_object_store_root_logs_locally():
         node_cache_settings(load_config(["data.cache_dir=/scratch", "data.cache_limit_gb=0"]))
     assert log_root("/data/runs/x") == "/data/runs/x"
     assert log_root("s3://lab/vidihand/arctic") == "logs-of/s3/lab/vidihand/arctic"
+
+
+def test_scratch_keys_become_the_variables_every_worker_reads_and_null_leaves_each_node_its_own(tmp_path):
+    from pipeline.runtime import worker_env_vars
+    from pipeline.settings import storage_env
+
+    assert storage_env(load_config([])) == {}  # the defaults: nothing set, each node's own variables hold
+    cfg = load_config([f"storage.scratch_dir={tmp_path}/scratch", "storage.stage_limit_gb=2.5"])
+    env = storage_env(cfg)
+    assert env == {"VIDIHAND_SCRATCH": f"{tmp_path}/scratch", "VIDIHAND_STAGE_LIMIT_GB": "2.5"}
+    driver = {"VIDIHAND_SCRATCH": "/driver/disk", "VIDIHAND_STAGE_LIMIT_GB": "9", "VIDIHAND_X": "1"}
+    driver |= {"AWS_ENDPOINT_URL": "http://127.0.0.1:9", "AWS_SECRET_ACCESS_KEY": "secret"}
+    # the driver's own node-local variables (and its credentials) are not sent to a joined cluster's workers
+    assert worker_env_vars(driver) == {"VIDIHAND_X": "1", "AWS_ENDPOINT_URL": "http://127.0.0.1:9"}
+    # the config's keys are; ray.runtime_env.env_vars still has the last word
+    sent = worker_env_vars(driver, env, {"VIDIHAND_STAGE_LIMIT_GB": "7"})
+    assert sent["VIDIHAND_SCRATCH"] == f"{tmp_path}/scratch" and sent["VIDIHAND_STAGE_LIMIT_GB"] == "7"
+    # a relative scratch_dir is the driver's folder, as every path option; a relative data.cache_dir is
+    # left for each node to resolve under its own scratch (cache_schema/node_cache.py)
+    cfg = load_config(["storage.scratch_dir=rel/scratch", "data.cache_dir=feature-cache"])
+    assert cfg["storage"]["scratch_dir"].startswith("/") and cfg["data"]["cache_dir"] == "feature-cache"
+
+
+def test_scratch_and_stage_limit_follow_the_environment_the_keys_set(tmp_path, monkeypatch):
+    from cache_schema.node_cache import node_cache_folder
+    from cache_schema.storage import StorageError, scratch_root, stage_limit_bytes
+
+    monkeypatch.delenv("VIDIHAND_SCRATCH", raising=False)
+    monkeypatch.delenv("VIDIHAND_STAGE_LIMIT_GB", raising=False)
+    assert scratch_root().name == "vidihand-scratch" and stage_limit_bytes() == 50 * 10**9
+    monkeypatch.setenv("VIDIHAND_SCRATCH", str(tmp_path / "node-a"))
+    monkeypatch.setenv("VIDIHAND_STAGE_LIMIT_GB", "0.5")
+    assert scratch_root() == tmp_path / "node-a" and stage_limit_bytes() == 5 * 10**8
+    assert node_cache_folder("feature-cache") == tmp_path / "node-a" / "feature-cache"
+    assert node_cache_folder(tmp_path / "abs") == tmp_path / "abs"
+    monkeypatch.setenv("VIDIHAND_STAGE_LIMIT_GB", "-3")
+    with pytest.raises(StorageError, match=r"VIDIHAND_STAGE_LIMIT_GB='-3': must be a positive number of GB"):
+        stage_limit_bytes()

@@ -109,6 +109,39 @@ def test_named_errors_for_a_missing_bucket_and_an_unreachable_endpoint(s3_bucket
         assert time.monotonic() - started < 30  # bounded retries, then the error
 
 
+def test_a_failure_below_zarr_is_named_in_one_line(s3_server, s3_bucket, monkeypatch):
+    """zarr's ObjectStore reads and writes chunks through obstore itself; `named_error` turns what
+    obstore raises there into the layer's errors, naming the request's URL (a worker's item
+    failure is then one line, not obstore's debug dump). A denied chunk is an error, never a
+    fill value."""
+    import numpy as np
+    import zarr
+    from s3server import EndpointProxy
+
+    proxy = EndpointProxy(s3_server.endpoint)
+    try:
+        monkeypatch.setenv("AWS_ENDPOINT_URL", proxy.endpoint)
+        store = st.open_storage(f"s3://{s3_bucket}/p", {"max_retries": 1, "retry_timeout_s": 3})
+        array = zarr.create_array(store.zarr_store("a.zarr"), shape=(4, 4), chunks=(2, 2), dtype="f4")
+        array[:] = np.ones((4, 4), "f4")
+        proxy.deny = ["a.zarr/c/1/1"]
+        with pytest.raises(Exception) as raised:
+            zarr.open_array(store.zarr_store("a.zarr", read_only=True))[:]
+        named = st.named_error(raised.value)
+        assert isinstance(
+            named, st.AccessDenied
+        ) and f"/{s3_bucket}/p/a.zarr/c/1/1: access denied while trying to read" in str(named)
+        proxy.deny, proxy.drop = [], ["a.zarr/c/0/0"]
+        with pytest.raises(Exception) as raised:
+            array[:2, :2] = 2.0
+        named = st.named_error(raised.value)
+        assert isinstance(named, st.Unreachable) and "did not answer while trying to write" in str(named)
+        assert "\n" not in str(named)
+        assert st.named_error(ValueError("x")) is None
+    finally:
+        proxy.stop()
+
+
 class socket_closed:
     """A loopback port nobody listens on."""
 

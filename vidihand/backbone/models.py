@@ -86,13 +86,27 @@ def _listed(names, limit: int = 8) -> str:
     return shown + (f", ... ({len(names)} in all)" if len(names) > limit else "")
 
 
-def read_vace_checkpoint(transformer: torch.nn.Module, path: str | Path) -> dict[str, torch.Tensor]:
-    """Load and validate a VACE-branch checkpoint against ``transformer``; raises ``ValueError`` on any mismatch."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"VACE checkpoint {path} does not exist")
-    with safe_open(str(path), framework="pt") as handle:
-        tensors = {name: handle.get_tensor(name) for name in handle.keys()}
+def read_vace_checkpoint(transformer: torch.nn.Module, path) -> dict[str, torch.Tensor]:
+    """Load and validate a VACE-branch checkpoint against ``transformer``; raises ``ValueError`` on any mismatch.
+
+    ``path``: a local file, or an object-store location (``s3://…``, a ``cache_schema.storage.ObjectPath``)."""
+    from cache_schema.storage import location, on_object_store
+
+    if on_object_store(path):
+        # A fine-tuned branch in a bucket (the finetune phase's result on an `s3://` root): one GET
+        # through the storage layer, parsed from memory, so no stale copy is left on scratch.
+        from safetensors.torch import load
+
+        path = location(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"VACE checkpoint {path} does not exist")
+        tensors = load(path.read_bytes())
+    else:
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"VACE checkpoint {path} does not exist")
+        with safe_open(str(path), framework="pt") as handle:
+            tensors = {name: handle.get_tensor(name) for name in handle.keys()}
     expected = vace_branch_state_dict(transformer)
     problems = []
     outside = [name for name in tensors if not is_vace_branch(name)]

@@ -26,6 +26,7 @@ from safetensors.torch import load_file
 
 from cache_schema import latents as lat
 from cache_schema.checkpoints import VACE_FILE
+from cache_schema.storage import location, on_object_store
 from vidihand.backbone import apply_vace_checkpoint, build_backbone, vace_branch_parameter_names
 from vidihand.finetune.data import LatentBatches
 from vidihand.finetune.distributed import clip_gradients, gather_state, load_optimizer_state
@@ -103,7 +104,7 @@ def train_vace_phase(
     stop_at:         end after this step as a kill would (tests); the next call resumes
     The callbacks are described in vidihand/training/callbacks.py.
     """
-    out_dir = Path(out_dir)
+    out_dir = location(out_dir)  # a folder, or an object-store location (checkpoints go there)
     device = torch.device(device)
     autocast_dtype = {"fp32": None, "bf16": torch.bfloat16}[precision]
 
@@ -130,7 +131,7 @@ def train_vace_phase(
             (int(state["epoch"]), int(state.get("steps_done", state.get("batches_done", 0)))),
         )
     batches = LatentBatches(latents_root, settings, rank, world_size)
-    text_one = load_file(str(Path(latents_root) / lat.PROMPT))["prompt_embeds"].to(device)  # [1, S, text_dim]
+    text_one = _read_prompt(latents_root)["prompt_embeds"].to(device)  # [1, S, text_dim]
     if resumed is None:
         probe_start = probe_loss(transformer, batches, text_one, device, autocast_dtype, settings.seed)
     else:
@@ -213,3 +214,14 @@ def train_vace_phase(
         "parameters": counts,
         "drawn": batches.drawn(step),  # {dataset: segments} of the steps trained, every rank's
     }
+
+
+def _read_prompt(latents_root: str | Path) -> dict[str, torch.Tensor]:
+    """The prompt embedding stored beside the latents: read in place on a disk, with one GET
+    through the storage layer on an object store (safetensors reads only files or bytes)."""
+    path = location(latents_root) / lat.PROMPT
+    if on_object_store(path):
+        from safetensors.torch import load
+
+        return load(path.read_bytes())
+    return load_file(str(path))
