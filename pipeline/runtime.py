@@ -109,6 +109,46 @@ def worker_env_vars(environ, worker_env: dict | None = None, configured: dict | 
     return {**forwarded, **dict(worker_env or {}), **dict(configured or {})}
 
 
+# A user's own `ray.runtime_env.worker_process_setup_hook` (a dotted name): `pin_ray_address` runs it
+# after pinning, since a job has one hook.
+CHAINED_SETUP_HOOK_ENV = "VIDIHAND_RAY_SETUP_HOOK"
+
+
+def pin_ray_address() -> None:
+    """Every worker of the job (the `worker_process_setup_hook`): RAY_ADDRESS names the cluster the
+    worker belongs to.
+
+    Ray's state API, asked without an address, connects to the *latest* Ray instance started on the
+    machine. Ray Train's detached PlacementGroupCleaner asks it whether the run's controller is
+    alive; where another instance with a dashboard started after ours (a colleague's `ray start`, a
+    second job on a shared node, another test) it finds no such actor there, takes the controller
+    for dead and removes the run's placement group, killing the training workers mid-phase.
+    """
+    import ray
+
+    os.environ["RAY_ADDRESS"] = ray.get_runtime_context().gcs_address
+    chained = os.environ.get(CHAINED_SETUP_HOOK_ENV)
+    if chained:
+        module, _, name = chained.rpartition(".")
+        getattr(importlib.import_module(module), name)()
+
+
+def job_runtime_env(configured: dict | None, forwarded: dict[str, str]) -> dict:
+    """The job's runtime env: the configured one, the forwarded variables, and `pin_ray_address` as
+    its setup hook (a configured hook, given by dotted name, runs after it)."""
+    runtime_env = dict(configured or {})
+    env_vars = dict(forwarded)
+    user_hook = runtime_env.pop("worker_process_setup_hook", None)
+    if user_hook:
+        if not isinstance(user_hook, str):
+            raise ValueError("ray.runtime_env.worker_process_setup_hook: give a dotted name, e.g. mypkg.setup")
+        env_vars[CHAINED_SETUP_HOOK_ENV] = user_hook
+    if env_vars:
+        runtime_env["env_vars"] = env_vars
+    runtime_env["worker_process_setup_hook"] = f"{__name__}.pin_ray_address"
+    return runtime_env
+
+
 class _SigintFlag:
     """Set by Ctrl-C while `_deferred_sigint` is active; `check()` raises it at a safe point."""
 
@@ -224,15 +264,12 @@ class Runtime:
             configure_logging=True,
             logging_level=logging.WARNING,
         )
-        runtime_env = dict(self.cfg.get("runtime_env") or {})
+        configured = dict(self.cfg.get("runtime_env") or {})
         # Fault-injection switches, the endpoint and the run's storage settings travel to workers
         # even on a cluster that was started before this driver (whose workers do not inherit the
         # driver's environment); credentials do not: each node reads its own, from the standard places.
-        forwarded = worker_env_vars(os.environ, self.worker_env, runtime_env.get("env_vars"))
-        if forwarded:
-            runtime_env["env_vars"] = forwarded
-        if runtime_env:
-            kwargs["runtime_env"] = runtime_env
+        forwarded = worker_env_vars(os.environ, self.worker_env, configured.get("env_vars"))
+        kwargs["runtime_env"] = job_runtime_env(configured, forwarded)
         if address:
             ray.init(address=address, **kwargs)
         else:

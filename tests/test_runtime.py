@@ -172,3 +172,49 @@ def test_the_runs_storage_settings_reach_a_joined_clusters_workers_and_the_drive
         rt.shutdown()
     assert seen["VIDIHAND_STAGE_LIMIT_GB"] == "2.5"
     assert seen["VIDIHAND_SCRATCH"] != str(tmp_path / "driver-disk")
+
+
+def test_every_worker_of_a_job_names_its_own_cluster_for_rays_state_api():
+    """Ray's state API, asked without an address, connects to the latest Ray instance on the machine;
+    Ray Train's placement-group cleaner (a detached actor its controller starts, with a runtime env
+    of its own) asks it whether the controller lives, and another instance with a dashboard
+    answered "no such actor": the run's placement group was removed and its workers killed. Every
+    worker of the job, that cleaner's kind included, has RAY_ADDRESS pinned to its own cluster, and a
+    configured setup hook still runs."""
+    import ray
+
+    rt = Runtime(
+        {
+            "address": shared_ray_address(),
+            "log_to_driver": False,
+            # a hook whose effect a worker can see: tracemalloc.is_tracing()
+            "runtime_env": {"worker_process_setup_hook": "tracemalloc.start"},
+        }
+    )
+
+    @ray.remote(num_cpus=0)
+    class Probe:
+        def address(self):
+            return os.environ.get("RAY_ADDRESS")
+
+    @ray.remote(num_cpus=0)
+    class Controller:  # as Ray Train's: an actor with a runtime env of its own starts a detached one
+        def detached_probe_address(self):
+            probe = Probe.options(lifetime="detached", name=f"probe-{os.getpid()}").remote()
+            try:
+                return ray.get(probe.address.remote())
+            finally:
+                ray.kill(probe)
+
+    try:
+        rt.start()
+        own = ray.get_runtime_context().gcs_address
+        task_sees, hook_ran = ray.get(
+            ray.remote(lambda: (os.environ.get("RAY_ADDRESS"), __import__("tracemalloc").is_tracing())).remote()
+        )
+        controller = Controller.options(runtime_env={"env_vars": {"SOME_TRAIN_VAR": "1"}}).remote()
+        detached_sees = ray.get(controller.detached_probe_address.remote())
+    finally:
+        rt.shutdown()
+    assert task_sees == own and detached_sees == own
+    assert hook_ran
