@@ -487,6 +487,16 @@ def _same_device(a: Path, folder: Path) -> bool:
 # --------------------------------------------------------------------------- object store
 
 
+# Where each kind of store takes its endpoint, for the message of one that does not answer ("": a
+# request URL named by a library's error, whose scheme is http(s)).
+_ENDPOINT_HINT = {
+    "s3": "AWS_ENDPOINT_URL / storage.client.config.endpoint",
+    "az": "AZURE_STORAGE_ENDPOINT (AZURE_STORAGE_USE_EMULATOR for Azurite) / storage.client.config.endpoint",
+    "gs": "GOOGLE_APPLICATION_CREDENTIALS / storage.client.config",
+    "": "storage.client.config.endpoint (AWS_ENDPOINT_URL for S3)",
+}
+
+
 def classify_error(exc: Exception, where: str, doing: str, bucket: str, key: str = "") -> StorageError:
     """An obstore error as the layer's named error: `where` names the object, `doing` the
     operation ("read", "list", ...), `bucket` the `scheme://bucket` for a missing bucket."""
@@ -516,7 +526,7 @@ def classify_error(exc: Exception, where: str, doing: str, bucket: str, key: str
     if any(s in text for s in ("error sending request", "Connection refused", "timed out", "dns error", "connect")):
         return Unreachable(
             f"{where}: the endpoint did not answer while trying to {doing} (retried with backoff); "
-            "check AWS_ENDPOINT_URL / storage.client.config.endpoint and the network"
+            f"check {_ENDPOINT_HINT.get(bucket.split('://', 1)[0], _ENDPOINT_HINT[''])} and the network"
         )
     return StorageError(f"{where}: {doing} failed: {type(exc).__name__}: {text.splitlines()[0][:300]}")
 

@@ -109,6 +109,31 @@ def test_named_errors_for_a_missing_bucket_and_an_unreachable_endpoint(s3_bucket
         assert time.monotonic() - started < 30  # bounded retries, then the error
 
 
+def test_gcs_and_azure_roots_open_through_the_same_layer(monkeypatch):
+    """gs:// and az:// go through the same obstore code as s3:// (no emulator of either runs here, so
+    no request reaches a GCS API; an Azure request goes to a closed loopback port, in Azurite's
+    account, and is named with the Azure endpoint's setting, not S3's)."""
+    for name in [k for k in __import__("os").environ if k.startswith(("AZURE_", "GOOGLE_"))]:
+        monkeypatch.delenv(name)
+    gcs = st.open_storage("gs://lab/runs/arctic/")
+    assert (gcs.scheme, gcs.bucket, gcs.prefix, gcs.url) == ("gs", "lab", "runs/arctic", "gs://lab/runs/arctic")
+    assert gcs.describe("done/a.json") == "gs://lab/runs/arctic/done/a.json"
+    with socket_closed() as port:
+        options = {
+            "config": {"use_emulator": "true", "endpoint": f"http://127.0.0.1:{port}/devstoreaccount1"},
+            "allow_http": True,
+            "max_retries": 1,
+            "retry_timeout_s": 3,
+        }
+        azure = st.open_storage("az://container/runs/arctic", options)
+        assert (azure.scheme, azure.bucket, azure.prefix) == ("az", "container", "runs/arctic")
+        with pytest.raises(st.Unreachable) as raised:
+            azure.read("x")
+    message = str(raised.value)
+    assert message.startswith("az://container/runs/arctic/x: the endpoint did not answer while trying to read")
+    assert "AZURE_STORAGE_ENDPOINT" in message and "AWS_ENDPOINT_URL" not in message
+
+
 def test_a_failure_below_zarr_is_named_in_one_line(s3_server, s3_bucket, monkeypatch):
     """zarr's ObjectStore reads and writes chunks through obstore itself; `named_error` turns what
     obstore raises there into the layer's errors, naming the request's URL (a worker's item
