@@ -140,7 +140,7 @@ def stage_requests(server, root: str, sequences: int, frames: int, tmp: Path) ->
     from cache_schema.storage import location
 
     proxy = EndpointProxy(server.endpoint)
-    env = {**os.environ, **server.env(), "AWS_ENDPOINT_URL": proxy.endpoint, "PYTHONPATH": str(REPO)}
+    env = {**os.environ, **proxy.env(server), "PYTHONPATH": str(REPO)}
     counted: dict[tuple[str, int], dict] = {}
     segments: dict[int, int] = {}
     try:

@@ -44,7 +44,7 @@ import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
-from .storage import Stamp, Storage, scratch_root
+from .storage import Stamp, Storage, scratch_root, storage_for
 
 log = logging.getLogger(__name__)
 
@@ -64,6 +64,13 @@ def node_cache_folder(cache_dir: str | os.PathLike) -> Path:
 
 
 class NodeCache:
+    @classmethod
+    def open(cls, root, settings) -> NodeCache:
+        """The node cache of the shard files under `root` (a feature cache), from the settings the
+        pipeline hands its workers: {cache_dir, limit_bytes, depth} (stages/common.py
+        `node_cache_settings`)."""
+        return cls(storage_for(root), settings["cache_dir"], int(settings["limit_bytes"]), settings.get("depth", 2))
+
     def __init__(self, storage: Storage, cache_dir: str | os.PathLike, limit_bytes: int, depth: int = 2):
         if limit_bytes <= 0:
             raise ValueError(f"data.cache_limit_gb must be positive, got {limit_bytes} bytes")

@@ -444,7 +444,7 @@ def restamp_items(root: str | Path, settled: Iterable[dict]) -> None:
     items_of: dict[str, set[str]] = {}
     for r in settled:
         items_of.setdefault(r["record_file"], set()).add(r["item"])
-    base = location(root) if on_object_store(root) else Path(root)
+    base = location(root)
     for name, items in sorted(items_of.items()):
         entries = _read_record(store, name)
         if not entries:

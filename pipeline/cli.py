@@ -68,12 +68,16 @@ def _setup_logging(cfg: dict) -> None:
 
 
 def _use_storage_settings(cfg: dict) -> dict[str, str]:
-    """`storage.scratch_dir` / `storage.stage_limit_gb` as the variables the storage layer reads, set
-    in this process (the driver stages and uploads too) and returned for the Ray workers' env."""
+    """The `storage` keys in this process (the driver stages and uploads too): the client options
+    for every store it opens (`configure`, which also hands them to its workers), and
+    `storage.scratch_dir` / `storage.stage_limit_gb` as the variables the storage layer reads, also
+    returned for the Ray workers' env. After validate, which has checked them."""
     import os
 
+    from cache_schema.storage import configure
     from pipeline.settings import storage_env
 
+    configure((cfg.get("storage") or {}).get("client"))
     env = storage_env(cfg)
     os.environ.update(env)
     return env
@@ -184,10 +188,8 @@ def check_storage(cfg: dict) -> None:
     option that is a URL): a missing bucket, denied access or an endpoint that does not answer
     (after the layer's bounded retries) is refused here, by name, before any stage plans work,
     instead of failing every item hours in. Raises PipelineError (exit 2); writes nothing."""
-    from cache_schema.storage import ObjectPath, StorageError, configure, storage_for
+    from cache_schema.storage import ObjectPath, StorageError, storage_for
     from pipeline.stage import PipelineError
-
-    configure((cfg.get("storage") or {}).get("client"))  # validate has checked it
 
     seen, found = set(), []
     named = storage_urls({k: v for k, v in cfg.items() if k != "hydra"})
@@ -222,11 +224,11 @@ def status_job(cfg: dict) -> int:
     _redact_logged_credentials(cfg)
     try:
         validate(cfg)
+        _use_storage_settings(cfg)
         check_storage(cfg)
     except PipelineError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    _use_storage_settings(cfg)
     ctx = RunContext(cfg)
     width = max(len(s.name) for s in dag_order())
     states: dict[str, str] = {}

@@ -309,14 +309,14 @@ class ExtractStage(ItemizedStage):
 def setup_actor(payload: dict) -> dict:
     """Build the backbone once per actor (GPU when this actor was given one)."""
     import torch
-    from safetensors.torch import load
 
     from vidihand.backbone import build_backbone
+    from vidihand.training.checkpoint import read_safetensors
 
     torch.set_num_threads(max(1, payload["torch_threads"]))
     device = "cuda" if payload["num_gpus"] > 0 and torch.cuda.is_available() else "cpu"
     backbone = build_backbone(payload["backbone"], device=device)
-    prompt = load((location(payload["root"]) / feat.PROMPT).read_bytes())["prompt_embeds"]  # either storage
+    prompt = read_safetensors(location(payload["root"]) / feat.PROMPT)["prompt_embeds"]  # either storage
     return {"backbone": backbone, "prompt": prompt, "sampler": payload["sampler"], "dtype": payload["dtype"]}
 
 

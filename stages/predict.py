@@ -157,10 +157,8 @@ def open_node_cache(payload: dict):
     if not settings:
         return None
     from cache_schema.node_cache import NodeCache
-    from cache_schema.storage import storage_for
 
-    storage, limit = storage_for(payload["features_root"]), int(settings["limit_bytes"])
-    return NodeCache(storage, settings["cache_dir"], limit, settings["depth"])
+    return NodeCache.open(payload["features_root"], settings)
 
 
 def _read_features(context: dict, payload: dict):

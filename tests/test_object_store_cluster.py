@@ -20,7 +20,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
-from helpers import REDUCED_DEMO, REPO, run_cli
+from helpers import REDUCED_DEMO, REPO, ok, run_cli
 from ray.cluster_utils import Cluster
 
 from cache_schema import features as feat
@@ -95,7 +95,7 @@ def test_two_nodes_with_a_bucket_as_the_only_shared_place_keep_their_caches_and_
     remote = location(f"s3://{s3_bucket}/runs/demo")
     driver_scratch = tmp_path / "driver-scratch"
     local_run = run_cli("run", *DEMO, f"paths.root={local}", "ray.address=null", cwd=tmp_path)
-    assert local_run.returncode == 0, local_run.stdout[-3000:] + local_run.stderr[-3000:]
+    ok(local_run)
 
     scratch = {"head": tmp_path / "scratch-head", "worker": tmp_path / "scratch-worker"}
     with environment(VIDIHAND_SCRATCH=str(scratch["head"])):
@@ -125,7 +125,7 @@ def test_two_nodes_with_a_bucket_as_the_only_shared_place_keep_their_caches_and_
             cwd=tmp_path,
             env={"VIDIHAND_SCRATCH": str(driver_scratch)},
         )
-        assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+        ok(run)
     finally:
         cluster.shutdown()
 

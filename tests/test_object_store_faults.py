@@ -16,7 +16,7 @@ import time
 import uuid
 
 import pytest
-from helpers import REDUCED_DEMO, run_cli
+from helpers import REDUCED_DEMO, ok, run_cli
 from s3server import EndpointProxy
 
 from cache_schema import artifact as art
@@ -123,7 +123,7 @@ def test_denied_and_dropped_items_fail_by_name_the_others_complete_and_a_rerun_d
 
     faulty.deny, faulty.drop = [], []
     rerun = run_cli(*args, cwd=tmp_path, env=dead)
-    assert rerun.returncode == 0, rerun.stdout[-2000:] + rerun.stderr[-2000:]
+    ok(rerun)
     record = art.read_run_records(str(segments))[-1]
     assert record["ran"] == 2 and record["skipped"] == 2
     assert sorted(m["item"] for m in record["manifests"]) == sorted(report)

@@ -8,7 +8,6 @@ from pathlib import Path
 
 import torch
 from diffusers import AutoencoderKLWan, WanVACETransformer3DModel
-from safetensors import safe_open
 from safetensors.torch import save_file
 
 from .folder import check_local_folder
@@ -90,23 +89,13 @@ def read_vace_checkpoint(transformer: torch.nn.Module, path) -> dict[str, torch.
     """Load and validate a VACE-branch checkpoint against ``transformer``; raises ``ValueError`` on any mismatch.
 
     ``path``: a local file, or an object-store location (``s3://…``, a ``cache_schema.storage.ObjectPath``)."""
-    from cache_schema.storage import location, on_object_store
+    from cache_schema.storage import location
+    from vidihand.training.checkpoint import read_safetensors
 
-    if on_object_store(path):
-        # A fine-tuned branch in a bucket (the finetune phase's result on an `s3://` root): one GET
-        # through the storage layer, parsed from memory, so no stale copy is left on scratch.
-        from safetensors.torch import load
-
-        path = location(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"VACE checkpoint {path} does not exist")
-        tensors = load(path.read_bytes())
-    else:
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"VACE checkpoint {path} does not exist")
-        with safe_open(str(path), framework="pt") as handle:
-            tensors = {name: handle.get_tensor(name) for name in handle.keys()}
+    path = location(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"VACE checkpoint {path} does not exist")
+    tensors = read_safetensors(path)
     expected = vace_branch_state_dict(transformer)
     problems = []
     outside = [name for name in tensors if not is_vace_branch(name)]

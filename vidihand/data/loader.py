@@ -125,15 +125,8 @@ class FeatureBatchReader(Dataset):
             return None
         if self._node_cache is None:
             from cache_schema.node_cache import NodeCache
-            from cache_schema.storage import storage_for
 
-            settings = self.node_cache_settings
-            self._node_cache = NodeCache(
-                storage_for(self.cache.root),
-                settings["cache_dir"],
-                int(settings["limit_bytes"]),
-                settings.get("depth", 2),
-            )
+            self._node_cache = NodeCache.open(self.cache.root, self.node_cache_settings)
         return self._node_cache
 
     def __len__(self) -> int:

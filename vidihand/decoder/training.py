@@ -15,7 +15,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_file
 
 from cache_schema.checkpoints import MODEL_FILE
 from cache_schema.storage import location
@@ -27,7 +26,7 @@ from vidihand.decoder.model import HandDecoder
 from vidihand.hands.mano import load_hand_models
 from vidihand.training.batching import BatchPlan, MicroBatchSampler, datasets_drawn
 from vidihand.training.callbacks import keep_model, no_after_checkpoint, no_barrier, no_log
-from vidihand.training.checkpoint import read_optimizer_payload, resume_point, write_checkpoint
+from vidihand.training.checkpoint import read_optimizer_payload, read_safetensors, resume_point, write_checkpoint
 from vidihand.training.schedule import Cadence, lr_scheduler
 from vidihand.training.settings import LoopSettings
 
@@ -46,13 +45,7 @@ class TrainSettings(LoopSettings):
 
 def load_decoder_weights(model: torch.nn.Module, folder: Path) -> None:
     """Load a checkpoint folder's `model.safetensors` into `model`."""
-    path = location(folder) / MODEL_FILE
-    if isinstance(path, Path):
-        model.load_state_dict(load_file(str(path)))
-    else:  # a checkpoint on an object store: the same file, parsed from its bytes
-        from safetensors.torch import load
-
-        model.load_state_dict(load(path.read_bytes()))
+    model.load_state_dict(read_safetensors(location(folder) / MODEL_FILE))
 
 
 def save_decoder_checkpoint(

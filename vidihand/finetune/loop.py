@@ -22,18 +22,17 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_file
 
 from cache_schema import latents as lat
 from cache_schema.checkpoints import VACE_FILE
-from cache_schema.storage import location, on_object_store
+from cache_schema.storage import location
 from vidihand.backbone import apply_vace_checkpoint, build_backbone, vace_branch_parameter_names
 from vidihand.finetune.data import LatentBatches
 from vidihand.finetune.distributed import clip_gradients, gather_state, load_optimizer_state
 from vidihand.finetune.objective import flow_matching_loss, loss_weights, probe_loss, sample_sigmas, step_generator
 from vidihand.finetune.settings import PhaseSettings
 from vidihand.training.callbacks import keep_model, no_after_checkpoint, no_barrier, no_log
-from vidihand.training.checkpoint import read_optimizer_payload, resume_point, write_checkpoint
+from vidihand.training.checkpoint import read_optimizer_payload, read_safetensors, resume_point, write_checkpoint
 from vidihand.training.schedule import Cadence, lr_scheduler
 
 # --------------------------------------------------------------------------- the trainable set
@@ -131,7 +130,7 @@ def train_vace_phase(
             (int(state["epoch"]), int(state.get("steps_done", state.get("batches_done", 0)))),
         )
     batches = LatentBatches(latents_root, settings, rank, world_size)
-    text_one = _read_prompt(latents_root)["prompt_embeds"].to(device)  # [1, S, text_dim]
+    text_one = read_safetensors(location(latents_root) / lat.PROMPT)["prompt_embeds"].to(device)  # [1, S, text_dim]
     if resumed is None:
         probe_start = probe_loss(transformer, batches, text_one, device, autocast_dtype, settings.seed)
     else:
@@ -214,14 +213,3 @@ def train_vace_phase(
         "parameters": counts,
         "drawn": batches.drawn(step),  # {dataset: segments} of the steps trained, every rank's
     }
-
-
-def _read_prompt(latents_root: str | Path) -> dict[str, torch.Tensor]:
-    """The prompt embedding stored beside the latents: read in place on a disk, with one GET
-    through the storage layer on an object store (safetensors reads only files or bytes)."""
-    path = location(latents_root) / lat.PROMPT
-    if on_object_store(path):
-        from safetensors.torch import load
-
-        return load(path.read_bytes())
-    return load_file(str(path))

@@ -19,7 +19,7 @@ from collections.abc import Mapping
 from pathlib import Path
 
 import torch
-from safetensors.torch import save_file
+from safetensors.torch import load, load_file, save_file
 
 from cache_schema.checkpoints import CHECKPOINTS, LATEST, OPTIM_FILE, STATE_FILE, step_folder_name
 from cache_schema.storage import location, on_object_store, scratch_root
@@ -126,6 +126,16 @@ def latest_checkpoint(out_dir: str | Path) -> Path | None:
 def read_state(folder: str | Path) -> dict:
     """The `state.json` of one step folder."""
     return json.loads((location(folder) / STATE_FILE).read_text())
+
+
+def read_safetensors(path) -> dict[str, torch.Tensor]:
+    """A safetensors file's tensors: a local file read in place; an object on a store (a checkpoint,
+    a phase's `vace.safetensors`, the prompt embedding of an `s3://` root) with one GET, parsed
+    from memory, so no copy is left on scratch."""
+    path = location(path)
+    if isinstance(path, Path):
+        return load_file(str(path))
+    return load(path.read_bytes())
 
 
 def read_optimizer_payload(folder: str | Path) -> dict:
