@@ -1,7 +1,7 @@
 """The README's picture: a qualitative panel of the demo's evaluation (ground truth beside ours).
 
     make demo-picture          # = make demo, then: python docs/overlay_frame.py
-    python docs/overlay_frame.py [--root runs/synthetic] [--out docs/overlay_frame.png]
+    python docs/overlay_frame.py [--root runs/synthetic] [--out docs/overlay_frame.png] [--max-kb 250]
 
 (It lives in docs/, not benchmarks/: `make bench` runs every script there, and this one needs a
 finished demo.)
@@ -13,13 +13,15 @@ rule, docs/evaluation.md "Looking at the hands") and copies that panel here: a c
 ground truth and one for ours; rows for the projected 2D joints, the mesh overlay and the three
 novel viewpoints (left hand blue, right hand red, as in `overlay.mp4`). The demo's frames are
 160x128 and its decoder tiny and briefly trained: the picture shows the format, not the accuracy.
+
+The PNG is committed (the README shows it on a fresh clone), so it is written small: at PNG's
+strongest compression and, while it is over `--max-kb`, downscaled by area averaging.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -32,6 +34,7 @@ def main() -> None:
     parser.add_argument("--root", type=Path, default=REPO / "runs" / "synthetic", help="the demo's paths.root")
     parser.add_argument("--out", type=Path, default=REPO / "docs" / "overlay_frame.png")
     parser.add_argument("--cell-height", type=int, default=200, help="pixels of one panel cell")
+    parser.add_argument("--max-kb", type=int, default=250, help="the most the PNG may weigh (it is committed)")
     args = parser.parse_args()
     root = args.root.resolve()
     sys.path.insert(0, str(REPO))
@@ -64,8 +67,31 @@ def main() -> None:
     if not panels:
         sys.exit(f"{out / QUALITATIVE_DIR}: no panel was drawn (does the test split hold a hand?)")
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(panels[0], args.out)
-    print(f"{args.out}: {panels[0].name} of {out / 'report.md'}, {args.out.stat().st_size / 1024:.0f} KB")
+    width, height = write_small_png(panels[0], args.out, args.max_kb * 1024)
+    print(
+        f"{args.out}: {panels[0].name} of {out / 'report.md'}, {width}x{height}, "
+        f"{args.out.stat().st_size / 1024:.0f} KB"
+    )
+
+
+def write_small_png(source: Path, out: Path, max_bytes: int) -> tuple[int, int]:
+    """Write `source` to `out` as a PNG of at most `max_bytes` (deflate level 9, then area-downscaled
+    steps of 0.85 while it is larger); returns the written (width, height)."""
+    import cv2
+
+    image = cv2.imread(str(source), cv2.IMREAD_COLOR)
+    if image is None:
+        sys.exit(f"{source}: not a readable image")
+    while True:
+        ok, encoded = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 9])
+        if not ok:
+            sys.exit(f"{source}: could not encode a PNG")
+        if encoded.size <= max_bytes or min(image.shape[:2]) < 64:
+            break
+        size = (round(image.shape[1] * 0.85), round(image.shape[0] * 0.85))
+        image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+    out.write_bytes(encoded.tobytes())
+    return image.shape[1], image.shape[0]
 
 
 if __name__ == "__main__":
