@@ -1,7 +1,7 @@
 """The README's picture: a qualitative panel of the demo's evaluation (ground truth beside ours).
 
     make demo-picture          # = make demo, then: python docs/overlay_frame.py
-    python docs/overlay_frame.py [--root runs/synthetic] [--out docs/overlay_frame.png] [--max-kb 250]
+    python docs/overlay_frame.py [--root runs/synthetic] [--out docs/overlay_frame.png] [--max-kb 290]
 
 (It lives in docs/, not benchmarks/: `make bench` runs every script there, and this one needs a
 finished demo.)
@@ -34,7 +34,7 @@ def main() -> None:
     parser.add_argument("--root", type=Path, default=REPO / "runs" / "synthetic", help="the demo's paths.root")
     parser.add_argument("--out", type=Path, default=REPO / "docs" / "overlay_frame.png")
     parser.add_argument("--cell-height", type=int, default=200, help="pixels of one panel cell")
-    parser.add_argument("--max-kb", type=int, default=250, help="the most the PNG may weigh (it is committed)")
+    parser.add_argument("--max-kb", type=int, default=290, help="the most the PNG may weigh, kB (it is committed)")
     args = parser.parse_args()
     root = args.root.resolve()
     sys.path.insert(0, str(REPO))
@@ -67,10 +67,10 @@ def main() -> None:
     if not panels:
         sys.exit(f"{out / QUALITATIVE_DIR}: no panel was drawn (does the test split hold a hand?)")
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    width, height = write_small_png(panels[0], args.out, args.max_kb * 1024)
+    width, height = write_small_png(panels[0], args.out, args.max_kb * 1000)
     print(
         f"{args.out}: {panels[0].name} of {out / 'report.md'}, {width}x{height}, "
-        f"{args.out.stat().st_size / 1024:.0f} KB"
+        f"{args.out.stat().st_size / 1000:.0f} kB"
     )
 
 

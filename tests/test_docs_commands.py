@@ -23,7 +23,6 @@ REPO = Path(__file__).resolve().parent.parent
 DOCS = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
 SHELL_FENCES = {"", "bash", "sh", "shell", "console"}
 PREFIX = "python -m pipeline"
-GENERATED = {REPO / "docs" / "overlay_frame.png"}  # made by `make demo-picture`, git-ignored
 
 
 @dataclass(frozen=True)
@@ -214,7 +213,7 @@ def test_every_relative_link_names_a_file_of_the_repository():
             where = f"{doc.relative_to(REPO)}: ({target})"
             if REPO not in path.parents and path != REPO:
                 bad.append(f"{where} points outside the repository")
-            elif not path.exists() and path not in GENERATED:
+            elif not path.exists():
                 bad.append(f"{where}: no such file")
             elif anchor and path.suffix == ".md" and anchor not in _anchors(path):
                 bad.append(f"{where}: no heading #{anchor} in {path.relative_to(REPO)}")

@@ -140,3 +140,13 @@ def test_figures_in_code_fences_are_left_out_and_a_name_needs_a_figure():
     assert disagreements({"a.md": fence}) == []
     (problem,) = disagreements({"a.md": fence + "the <!--fig:z.total--> store"})
     assert problem == "a.md:4: fig:z.total is not followed by a number and its unit"
+
+
+def test_the_readme_picture_is_a_small_committed_png():
+    """The README shows docs/overlay_frame.png on a fresh clone, so it is in the repository, and
+    small (`make demo-picture` writes it under docs/overlay_frame.py's --max-kb, 290 kB)."""
+    picture = REPO / "docs" / "overlay_frame.png"
+    assert "](docs/overlay_frame.png)" in (REPO / "README.md").read_text()
+    data = picture.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n", f"{picture}: not a PNG"
+    assert len(data) <= 290_000, f"{picture}: {len(data)} bytes; rerun `make demo-picture` (it writes it small)"
