@@ -52,11 +52,15 @@ def _line(text: str, offset: int) -> int:
 
 
 def named_figures(name: str, text: str) -> tuple[list[Figure], list[str]]:
-    """(the named figures of one document, the names not followed by a figure)."""
+    """(the named figures of one document, the names misplaced or not followed by a figure)."""
     text = prose(text)
     found, malformed = [], []
     for tag in TAG.finditer(text):
         where = f"{name}:{_line(text, tag.start())}"
+        if not text[text.rfind("\n", 0, tag.start()) + 1 : tag.start()].strip():
+            # CommonMark: a line that starts with "<!--" opens a raw HTML block, which ends the
+            # paragraph and shows the rest of the line unrendered.
+            malformed.append(f"{where}: fig:{tag.group(1)} starts its line; put a word before it")
         figure = FIGURE.match(text, tag.end())
         if figure is None:
             malformed.append(f"{where}: fig:{tag.group(1)} is not followed by a number and its unit")
@@ -115,8 +119,8 @@ def test_a_figure_named_twice_with_two_values_fails():
 def test_the_same_value_twice_agrees_whatever_the_hedge():
     documents = {
         "a.md": "about <!--fig:x.size-->about 0.49 TB here",
-        "b.md": "and\n<!--fig:x.size-->**~0.49 TB** there, <!--fig:y.size-->1,024 GB",
-        "c.md": "<!--fig:y.size-->1024 GB",
+        "b.md": "and\nit is <!--fig:x.size-->**~0.49 TB** there, <!--fig:y.size-->1,024 GB",
+        "c.md": "| y | <!--fig:y.size-->1024 GB |",
     }
     assert disagreements(documents) == []
 
@@ -133,6 +137,11 @@ def test_the_same_value_twice_agrees_whatever_the_hedge():
 def test_an_unnamed_corpus_figure_fails(text):
     (problem,) = disagreements({"docs/a.md": f"Intro.\n{text}\n"})
     assert problem.startswith("docs/a.md:2: ") and "has no <!--fig:NAME-->" in problem
+
+
+def test_a_name_may_not_start_a_line():
+    (problem,) = disagreements({"a.md": "EgoDex is\n<!--fig:egodex.disk.jpeg-->~19 TB in all."})
+    assert problem == "a.md:2: fig:egodex.disk.jpeg starts its line; put a word before it"
 
 
 def test_figures_in_code_fences_are_left_out_and_a_name_needs_a_figure():
