@@ -9,7 +9,7 @@ and every occurrence of one name must give the same number and unit ("~", "about
 aside). Names cannot catch a restatement nobody named, so the figures that are derived from the
 same measurements in several documents, and so drift apart when one is updated (EgoDex's
 "~10 TB" beside "~19 TB" for the same store), must be named wherever they appear: every figure
-in TB, and every figure in MB per segment. Code fences are left out (commands and their output).
+in TB, and every figure in MB per segment. Code (fences and inline spans) is left out.
 """
 
 from __future__ import annotations
@@ -43,8 +43,10 @@ class Figure:
 
 
 def prose(text: str) -> str:
-    """The text with every fenced code block blanked, line numbers kept."""
-    return re.sub(r"```.*?```", lambda m: "\n" * m.group(0).count("\n"), text, flags=re.S)
+    """The text with every fenced code block and inline code span blanked (commands, their
+    output, an example of a name), line numbers kept."""
+    text = re.sub(r"```.*?```", lambda m: "\n" * m.group(0).count("\n"), text, flags=re.S)
+    return re.sub(r"`[^`\n]+`", lambda m: " " * len(m.group(0)), text)
 
 
 def _line(text: str, offset: int) -> int:
@@ -144,9 +146,9 @@ def test_a_name_may_not_start_a_line():
     assert problem == "a.md:2: fig:egodex.disk.jpeg starts its line; put a word before it"
 
 
-def test_figures_in_code_fences_are_left_out_and_a_name_needs_a_figure():
+def test_figures_in_code_are_left_out_and_a_name_needs_a_figure():
     fence = "```bash\npython -m x  # 5 TB\n```\n"
-    assert disagreements({"a.md": fence}) == []
+    assert disagreements({"a.md": fence + "e.g. `<!--fig:z.total-->~9 TB`, `6 TB`\n"}) == []
     (problem,) = disagreements({"a.md": fence + "the <!--fig:z.total--> store"})
     assert problem == "a.md:4: fig:z.total is not followed by a number and its unit"
 
