@@ -179,9 +179,14 @@ def read_input(path: Path, frames_fps: float = 30.0) -> VideoFrames:
 
 
 def project(points: np.ndarray, k: Intrinsics) -> np.ndarray:
-    """Pinhole projection [..., 3] -> [..., 2] pixels (OpenCV camera, no distortion)."""
-    z = points[..., 2]
-    return np.stack([k.fx * points[..., 0] / z + k.cx, k.fy * points[..., 1] / z + k.cy], axis=-1)
+    """infer's joints2d: camera-frame points [..., 3] -> original pixels [..., 2] (no distortion).
+
+    A joint nearer than 1 cm (at or behind the camera) has no pixel: NaN, never inf or a pixel
+    mirrored through the principal point (`project_points`' depth rule, near="nan").
+    """
+    from vidihand.hands.geometry import project_points
+
+    return project_points(points, (k.fx, k.fy, k.cx, k.cy), near="nan")
 
 
 def overlay_frame(frame: np.ndarray, hands: list[tuple[str, np.ndarray, np.ndarray]], faces: dict, k: Intrinsics):

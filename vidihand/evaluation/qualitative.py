@@ -35,6 +35,7 @@ import cv2
 import numpy as np
 
 from vidihand.hands.drawing import draw_hands
+from vidihand.hands.geometry import project_points
 from vidihand.hands.render import SIDE_COLORS, clip_to_near, draw_mesh_overlay
 
 # (side, vertices [778, 3], joints [21, 3]) in the camera frame, metres.
@@ -236,10 +237,9 @@ def draw_segments(image: np.ndarray, segments: np.ndarray, K, color, thickness: 
 
 def projected_box(vertices: np.ndarray, K) -> tuple[float, float, float, float]:
     """(u0, v0, u1, v1): the pixel box of a hand's projected vertices [V, 3] (depth floored at 1 cm)."""
-    fx, fy, cx, cy = K
-    z = np.maximum(vertices[:, 2], 0.01)
-    u, v = fx * vertices[:, 0] / z + cx, fy * vertices[:, 1] / z + cy
-    return float(u.min()), float(v.min()), float(u.max()), float(v.max())
+    uv = project_points(np.asarray(vertices, np.float64), K)
+    (u0, v0), (u1, v1) = uv.min(0), uv.max(0)
+    return float(u0), float(v0), float(u1), float(v1)
 
 
 # --------------------------------------------------------------------------- the scene of one panel

@@ -40,6 +40,7 @@ import numpy as np
 
 from vidihand.conventions import HAND_BONES, NUM_JOINTS, SIDES
 from vidihand.hands.drawing import SIDE_COLORS as SKELETON_COLORS
+from vidihand.hands.geometry import project_points
 from vidihand.hands.render import SIDE_COLORS, outward_faces, vertex_normals
 
 VIEWER_HINT = "pip install 'vidihand[viewer]'"
@@ -121,13 +122,6 @@ def require_rerun():
             "(or set the recording option to false)"
         ) from None
     return rerun
-
-
-def project(joints: np.ndarray, K) -> np.ndarray:
-    """[..., 3] camera-frame points → [..., 2] pixels (u = fx·x/z + cx, depth floored at 1 cm)."""
-    fx, fy, cx, cy = K
-    z = np.maximum(joints[..., 2], 0.01)
-    return np.stack([fx * joints[..., 0] / z + cx, fy * joints[..., 1] / z + cy], axis=-1)
 
 
 def source_color(side: str, ground_truth: bool, index: int) -> tuple[int, int, int, int]:
@@ -297,7 +291,7 @@ def _write_segment(rr, rec, seg: RecordingSegment, faces, threshold, first: int,
                 rec.log(
                     names["keypoints"],
                     rr.Points2D(
-                        project(joints, (fx, fy, cx, cy)), class_ids=CLASS_IDS[side], keypoint_ids=ids, radii=2.0
+                        project_points(joints, (fx, fy, cx, cy)), class_ids=CLASS_IDS[side], keypoint_ids=ids, radii=2.0
                     ),
                 )
                 now.update(names.values())

@@ -13,25 +13,9 @@ import cv2
 import numpy as np
 
 from vidihand.conventions import HAND_BONES
+from vidihand.hands.geometry import project_points
 
 SIDE_COLORS = {"left": (60, 120, 255), "right": (255, 80, 60)}  # RGB
-
-
-def project(points: np.ndarray, fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
-    """Pinhole projection u = fx·x/z + cx (no half-pixel shift), z clamped at 1 cm.
-
-    Args:
-        points: [N, 3] camera frame (m).
-        fx: focal length in x (px).
-        fy: focal length in y (px).
-        cx: principal point x (px).
-        cy: principal point y (px).
-
-    Returns:
-        [N, 2] pixels.
-    """
-    z = np.maximum(points[:, 2], 0.01)
-    return np.stack([fx * points[:, 0] / z + cx, fy * points[:, 1] / z + cy], axis=1)
 
 
 def draw_hands(frame: np.ndarray, hands, K) -> np.ndarray:
@@ -48,7 +32,8 @@ def draw_hands(frame: np.ndarray, hands, K) -> np.ndarray:
     out = np.ascontiguousarray(frame).copy()
     thickness = max(1, round(out.shape[0] / 400))
     for hand in hands:
-        uv = project(np.asarray(hand.joints3d, np.float64), *K)
+        # Floored at 1 cm, not NaN: a joint behind the camera stays finite and is skipped below.
+        uv = project_points(np.asarray(hand.joints3d, np.float64), K)
         color = SIDE_COLORS[hand.side]
         for a, b in HAND_BONES:
             pa, pb = uv[a], uv[b]

@@ -214,23 +214,35 @@ def _align_intrinsics(K: torch.Tensor, ndim: int) -> torch.Tensor:
 
 
 @_np_or_torch
-def project_points(points: torch.Tensor, K: torch.Tensor, z_floor: float = 0.01) -> torch.Tensor:
-    """Pinhole projection with a depth floor.
+def project_points(points: torch.Tensor, K, z_floor: float = 0.01, near: str = "floor") -> torch.Tensor:
+    """Pinhole projection, the project's only one: u = fx·x / z + cx, v = fy·y / z + cy.
 
-    The floor keeps points behind the camera finite, as the evaluation protocol requires for
-    boxes and EPE (docs/evaluation.md).
+    The depth rule (docs/conventions.md, "Projection"): a point at depth z ≥ `z_floor` projects
+    exactly by the formula. A point nearer than that — at the camera or behind it — has no
+    pixel, and dividing by its z would give inf or a pixel mirrored through the principal point,
+    so it never is: `near="floor"` projects it as if at depth `z_floor` (finite, on its own side
+    of the principal point: what boxes, EPE, the losses and drawing need, docs/evaluation.md),
+    `near="nan"` makes its (u, v) NaN (what a table of 2D joints records).
 
     Args:
         points: [*B, *N, 3] camera frame.
-        K: [*B, 4] (fx, fy, cx, cy), aligned on the leading dims of `points`.
-        z_floor: the smallest depth divided by.
+        K: [*B, 4] (fx, fy, cx, cy), aligned on the leading dims of `points`; a plain
+            (fx, fy, cx, cy) sequence or an array also serves.
+        z_floor: the smallest depth divided by (m).
+        near: "floor" or "nan", what a point nearer than `z_floor` becomes.
 
     Returns:
-        uv [*B, *N, 2] with u = fx·x / max(z, z_floor) + cx.
+        uv [*B, *N, 2] with u = fx·x / max(z, z_floor) + cx ("floor") or NaN where z < z_floor ("nan").
     """
-    K = _align_intrinsics(K.to(points.dtype), points.dim())
+    if near not in ("floor", "nan"):
+        raise ValueError(f"near must be 'floor' or 'nan', got {near!r}")
+    K = torch.as_tensor(K, dtype=points.dtype, device=points.device)
+    K = _align_intrinsics(K, points.dim())
     z = points[..., 2:3].clamp_min(z_floor)
-    return points[..., 0:2] / z * K[..., 0:2] + K[..., 2:4]
+    uv = points[..., 0:2] / z * K[..., 0:2] + K[..., 2:4]
+    if near == "nan":
+        uv = torch.where(points[..., 2:3] >= z_floor, uv, torch.full_like(uv, float("nan")))
+    return uv
 
 
 # --------------------------------------------------------------------------- alignment

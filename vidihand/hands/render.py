@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from vidihand.conventions import HAND_BONES, NUM_JOINTS
+from vidihand.hands.geometry import project_points
 
 LEFT_COLOR = (60, 140, 255)  # RGB, mesh overlay of the left hand
 RIGHT_COLOR = (255, 120, 50)  # and of the right hand
@@ -108,11 +109,10 @@ def rasterize(
     if len(faces) == 0:
         return _empty(H, W)
 
-    # 1. Project; shift by −0.5 so that integer coordinates are pixel centres.
+    # 1. Project (depth floored at `near`); shift by −0.5 so that integer coordinates are pixel centres.
     z = v[:, 2]
-    zs = np.maximum(z, near)
-    px = fx * v[:, 0] / zs + cx - 0.5
-    py = fy * v[:, 1] / zs + cy - 0.5
+    uv = project_points(v, (fx, fy, cx, cy), z_floor=near) - 0.5
+    px, py = uv[:, 0], uv[:, 1]
     tz, tx, ty = z[faces], px[faces], py[faces]  # [F, 3]
 
     # 2. Per face, barycentrics and 1/z as affine functions of the pixel: w_k = a_k x + b_k y + c_k

@@ -16,7 +16,8 @@ import logging
 
 import numpy as np
 
-from vidihand.hands.drawing import draw_hands, project, save_montage
+from vidihand.hands.drawing import draw_hands, save_montage
+from vidihand.hands.geometry import project_points
 from vidihand.sources.arctic import ArcticSource
 
 
@@ -44,7 +45,7 @@ def preview(root: str, hand_model_path: str, out: str, sequence: str | None = No
         mine = [h for h in hands if h.frame == t]
         drawn.append(draw_hands(frame, mine, (k.fx, k.fy, k.cx, k.cy)))
         for h in mine:
-            u, v = project(h.joints3d[:1], k.fx, k.fy, k.cx, k.cy)[0]
+            u, v = project_points(h.joints3d[0], (k.fx, k.fy, k.cx, k.cy))
             lines.append(
                 f"  frame {t:4d} (image {info.extra['first_image'] + t:05d}.jpg, row {info.frame_offset + t}) "
                 f"{h.side:5s} wrist "

@@ -19,7 +19,8 @@ import logging
 import numpy as np
 
 from vidihand.conventions import MANO_TO_OPENPOSE
-from vidihand.hands.drawing import draw_hands, project, save_montage
+from vidihand.hands.drawing import draw_hands, save_montage
+from vidihand.hands.geometry import project_points
 from vidihand.sources.files import load_pickle
 from vidihand.sources.hoi4d import HOI4DSource, pickle_frames
 
@@ -52,7 +53,7 @@ def preview(root: str, hand_model_path: str, out: str, sequence: str | None = No
         mine = [h for h in hands if h.frame == t]
         drawn.append(draw_hands(frame, mine, (k.fx, k.fy, k.cx, k.cy)))
         for h in mine:
-            uv = project(h.joints3d, k.fx, k.fy, k.cx, k.cy)
+            uv = project_points(h.joints3d, (k.fx, k.fy, k.cx, k.cy))
             stored = load_pickle(pickle_frames(source._pose_dir(h.side) / info.extra["name"])[t]).get("kps2D")
             line = (
                 f"  frame {t:4d} {h.side:5s} wrist ({uv[0, 0]:7.1f}, {uv[0, 1]:7.1f}) px, "

@@ -17,24 +17,20 @@ import cv2
 import numpy as np
 
 from vidihand.conventions import HAND_BONES
+from vidihand.hands.geometry import project_points
 
 from .base import Intrinsics, Source, SourceError
 
 COLORS = {"left": (60, 120, 255), "right": (255, 60, 60)}  # RGB: left hands blue, right hands red
 
 
-def project(joints: np.ndarray, k: Intrinsics) -> np.ndarray:
-    """[21, 3] camera frame → [21, 2] pixels (u = fx·x/z + cx); points behind the camera become NaN."""
-    z = np.where(joints[:, 2] > 1e-3, joints[:, 2], np.nan)
-    return np.stack([k.fx * joints[:, 0] / z + k.cx, k.fy * joints[:, 1] / z + k.cy], axis=1)
-
-
 def draw_hands(frame: np.ndarray, hands, k: Intrinsics) -> np.ndarray:
     """Copy of `frame` [H, W, 3] RGB with each annotation's skeleton drawn on it."""
     out = frame.copy()
     thickness = max(1, frame.shape[0] // 300)
+    K = (k.fx, k.fy, k.cx, k.cy)
     for hand in hands:
-        uv = project(hand.joints3d, k)
+        uv = project_points(hand.joints3d, K, near="nan")  # NaN behind the camera: those bones are skipped
         for a, b in HAND_BONES:
             if np.all(np.isfinite(uv[[a, b]])):
                 cv2.line(
@@ -72,7 +68,7 @@ def check_sequence(source: Source, sequence: str | None, frames: list[int], out_
         frame = next(iter(source.read_frames(info, t, t + 1)))
         here = [h for h in hands if h.frame == t]
         for hand in here:
-            u, v = project(hand.joints3d, k)[0]
+            u, v = project_points(hand.joints3d[0], (k.fx, k.fy, k.cx, k.cy), near="nan")
             print(
                 f"  frame {t} {hand.side:5s} wrist camera {(np.round(hand.joints3d[0], 3) + 0.0).tolist()} m "
                 f"-> pixel ({u:.1f}, {v:.1f})"
