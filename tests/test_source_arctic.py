@@ -25,7 +25,7 @@ from cache_schema.segments import SegmentStore
 from vidihand.hands.geometry import axis_angle_to_matrix
 from vidihand.hands.mano import load_hand_models, load_mano_pickle
 from vidihand.hands.synthetic import write_synthetic_mano
-from vidihand.sources.undistort import Undistorter, rational_distort, undistortion_maps
+from vidihand.sources.lenses import RationalUndistorter, rational_distort, rational_undistortion_maps
 
 W, H = 280, 200  # raw ego frames (ARCTIC's 2800x2000 aspect)
 OUT_H, OUT_W = 160, 224  # after decode's resize (scale 0.8)
@@ -393,13 +393,13 @@ def test_sequence_shorter_than_a_segment_is_reported(decoded):
 
 
 def test_undistortion_maps_match_opencv():
-    mx, my = undistortion_maps(K, DIST8, W, H)
+    mx, my = rational_undistortion_maps(K, DIST8, W, H)
     cx, cy = cv2.initUndistortRectifyMap(K, DIST8, None, K, (W, H), cv2.CV_32FC1)
     assert np.abs(mx - cx).max() < 2e-3 and np.abs(my - cy).max() < 2e-3
     # And the forward model is ARCTIC's: a distorted blob comes back to its pinhole projection.
     p = np.array([[0.12, -0.07, 0.6]])
     img = blob_image(distorted_pixels(p))
-    out = Undistorter(K, DIST8, W, H)(img)
+    out = RationalUndistorter(K, DIST8, W, H)(img)
     u, v = K[0, 0] * p[0, 0] / p[0, 2] + K[0, 2], K[1, 1] * p[0, 1] / p[0, 2] + K[1, 2]
     bu, bv = _blob_centroid(out, u, v)
     assert np.hypot(bu - u, bv - v) < 0.1

@@ -322,9 +322,8 @@ def test_check_script_agrees_with_the_stored_2d_keypoints(decoded):
 
 def test_seeded_train_test_split_option_for_the_in_domain_table(decoded):
     """HOI4D stays test-only by default; split=seeded holds out a seeded share of the sequences."""
-    from vidihand.sources.base import SourceError
+    from vidihand.sources.base import SourceError, seeded_test_split
     from vidihand.sources.hoi4d import HOI4DSource
-    from vidihand.sources.hot3d import seeded_test_split
 
     data, mano = str(decoded["data"]), str(decoded["mano_dir"])
     held_out = HOI4DSource(data, mano).sequences()

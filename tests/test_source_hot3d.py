@@ -25,9 +25,11 @@ from cache_schema import artifact as art
 from cache_schema import tables
 from cache_schema.segments import SegmentStore
 from vidihand.hands.mano import load_hand_models, load_mano_pickle
+from vidihand.hands.posing import pca_to_hand_pose
 from vidihand.hands.synthetic import write_synthetic_mano
-from vidihand.sources.base import SourceError
-from vidihand.sources.hot3d import Fisheye624, Hot3dClipsSource, pca_to_hand_pose, seeded_test_split
+from vidihand.sources.base import SourceError, seeded_test_split
+from vidihand.sources.hot3d import Hot3dClipsSource
+from vidihand.sources.lenses import Fisheye624
 
 T = 5  # frames per segment in these tests
 SIZE = 128  # fisheye image side (Aria RGB is 1408)

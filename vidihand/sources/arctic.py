@@ -42,10 +42,11 @@ import numpy as np
 
 from vidihand.conventions import SIDES
 from vidihand.hands.geometry import axis_angle_to_matrix
+from vidihand.hands.posing import world_to_camera
 from vidihand.sources.base import HandAnnotation, Intrinsics, SequenceInfo, Source, SourceError
 from vidihand.sources.files import load_npy
 from vidihand.sources.hand_models import DatasetHandModels
-from vidihand.sources.undistort import Undistorter
+from vidihand.sources.lenses import RationalUndistorter
 
 log = logging.getLogger(__name__)
 
@@ -385,7 +386,7 @@ class ArcticSource(Source):
         """The sequence's egocam file and its undistorter (the last sequence's are kept)."""
         if self._cache.get("camera_of") != info.sequence:
             cam = read_egocam(self._paths(info.extra["sid"], info.extra["seq"])["egocam"])
-            cam["undistort"] = Undistorter(cam["K"], cam["dist8"], info.width, info.height)
+            cam["undistort"] = RationalUndistorter(cam["K"], cam["dist8"], info.width, info.height)
             self._cache.update(camera_of=info.sequence, camera=cam)
         return self._cache["camera"]
 
@@ -412,10 +413,9 @@ class ArcticSource(Source):
         out: list[HandAnnotation] = []
         for side in SIDES:
             p = {k: v[vidx] for k, v in mano[side].items()}
-            orient = np.einsum("nij,njk->nik", R, axis_angle_to_matrix(p["rot"]))  # world → camera
             hand_pose = axis_angle_to_matrix((p["pose"] + hands.hands_mean[side]).reshape(n, 15, 3))
             wrist_world = hands.rest_wrist(side, p["shape"]) + p["trans"]  # smplx rotates about J0(β)
-            wrist = np.einsum("nij,nj->ni", R, wrist_world) + T
+            orient, wrist = world_to_camera(axis_angle_to_matrix(p["rot"]), wrist_world, R, T)
             joints, vertices = hands.pose(side, orient, hand_pose, p["shape"], wrist)
             for t in range(n):
                 out.append(

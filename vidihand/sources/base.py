@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import re
 from abc import ABC, abstractmethod
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -125,3 +125,11 @@ def sanitize_sequence_name(name: str) -> str:
     if not parts:
         raise ValueError(f"sequence name {name!r} is empty after sanitising")
     return "/".join(parts)
+
+
+def seeded_test_split(groups: Sequence[str], test_fraction: float, seed: int) -> set[str]:
+    """round(test_fraction·N) of the N distinct groups, chosen by a seeded permutation of their sorted names."""
+    unique = sorted(set(groups))
+    count = int(round(test_fraction * len(unique)))
+    order = np.random.default_rng(seed).permutation(len(unique))
+    return {unique[i] for i in order[:count]}

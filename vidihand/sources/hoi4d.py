@@ -37,10 +37,10 @@ from vidihand.sources.base import (
     Source,
     SourceError,
     sanitize_sequence_name,
+    seeded_test_split,
 )
 from vidihand.sources.files import load_npy, load_pickle
 from vidihand.sources.hand_models import DatasetHandModels
-from vidihand.sources.hot3d import seeded_test_split
 from vidihand.sources.video import probe_video, read_video_frames
 
 log = logging.getLogger(__name__)

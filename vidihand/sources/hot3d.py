@@ -7,13 +7,15 @@ Layout (as shipped on the Hugging Face repo `bop-benchmark/hot3d`)::
         __hand_shapes.json__    {"mano": [10 betas shared by both hands], "umetrack": …}
 
 Each clip is one sequence. Frames of the chosen stream (Aria RGB `214-1` by default) are FISHEYE624
-images; they are warped to a linear pinhole camera with the fisheye's focal length (×
-`focal_scale`), optionally turned upright (90° clockwise, as HOT3D's own viewer shows them), so the
-Source contract's "already undistorted" frames come with exact pinhole intrinsics. Hands: 15 MANO
-PCA coefficients (smplx `use_pca`, non-flat) and the smplx `global_orient`/`transl` of the wrist in
-the world frame, converted to flat-hand rotations and camera-frame wrist positions (the Source
-contract) with the per-frame `T_world_from_camera`. The left-hand shapedirs fix HOT3D applies is applied by
-`HandModel.from_mano` (same test, scale-free form).
+images (`vidihand.sources.lenses.Fisheye624`); they are warped to a linear pinhole camera with the
+fisheye's focal length (× `focal_scale`), optionally turned upright (90° clockwise, as HOT3D's own
+viewer shows them), so the Source contract's "already undistorted" frames come with exact pinhole
+intrinsics. Hands: 15 MANO PCA coefficients (smplx `use_pca`, non-flat) and the smplx
+`global_orient`/`transl` of the wrist in the world frame, converted to flat-hand rotations and
+camera-frame wrist positions (the Source contract) with the per-frame `T_world_from_camera`
+(`vidihand.hands.posing`), on the dataset hand models every MANO source shares
+(`DatasetHandModels`). The left-hand shapedirs fix HOT3D applies is applied by
+`HandModel.from_mano` (same test, scale-free form), to the poses and to the rest wrist J0(β).
 
 Split: HOT3D releases no ground truth for its official test clips, so (paper tex:203, tex:893: "5 %
 of the sequences") a seeded `test_fraction` of the labelled *recordings* is our `test` split and the
@@ -34,13 +36,22 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import torch
 
-from vidihand.conventions import MANO_FILES, SIDES
+from vidihand.conventions import SIDES
 from vidihand.hands.geometry import axis_angle_to_matrix
-from vidihand.hands.mano import HandModel, HandModelError, load_hand_models, load_mano_pickle
+from vidihand.hands.posing import pca_to_hand_pose, world_to_camera
 
-from .base import HandAnnotation, Intrinsics, SequenceInfo, Source, SourceError, sanitize_sequence_name
+from .base import (
+    HandAnnotation,
+    Intrinsics,
+    SequenceInfo,
+    Source,
+    SourceError,
+    sanitize_sequence_name,
+    seeded_test_split,
+)
+from .hand_models import DatasetHandModels
+from .lenses import Fisheye624, arctan_projection, fisheye624_undistortion_maps
 
 log = logging.getLogger(__name__)
 
@@ -52,69 +63,6 @@ UPRIGHT = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 
 
 # =========================================================================== cameras
-
-
-@dataclass(frozen=True)
-class Fisheye624:
-    """Meta's FISHEYE624 ("OVR624") model: arctan projection, 6 radial, 2 tangential, 4 thin-prism."""
-
-    width: int
-    height: int
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    coeffs: tuple  # k1…k6, p1, p2, s1…s4
-
-    @classmethod
-    def from_calibration(cls, calib: dict, where: str) -> Fisheye624:
-        try:
-            model = calib["projection_model_type"]
-            params = [float(p) for p in calib["projection_params"]]
-            width, height = int(calib["image_width"]), int(calib["image_height"])
-        except (KeyError, TypeError, ValueError) as exc:
-            raise SourceError(
-                f"{where}: calibration lacks projection_model_type / projection_params / "
-                f"image_width / image_height ({exc!r}); the clip is damaged — download it again"
-            ) from None
-        if model != "CameraModelType.FISHEYE624":
-            raise SourceError(f"{where}: projection model {model!r}, expected CameraModelType.FISHEYE624")
-        # Aria files store one focal length (15 values: f, cx, cy, 12 coefficients); Quest files two.
-        if len(params) == 15:
-            fx = fy = params[0]
-            cx, cy, coeffs = params[1], params[2], params[3:]
-        elif len(params) == 16:
-            fx, fy, cx, cy, coeffs = params[0], params[1], params[2], params[3], params[4:]
-        else:
-            raise SourceError(f"{where}: FISHEYE624 needs 15 or 16 projection_params, found {len(params)}")
-        if not (fx > 0 and fy > 0 and width > 0 and height > 0 and np.all(np.isfinite(params))):
-            raise SourceError(f"{where}: invalid calibration (f=({fx}, {fy}), size {width}x{height})")
-        return cls(width, height, fx, fy, cx, cy, tuple(coeffs))
-
-    def project(self, points: np.ndarray) -> np.ndarray:
-        """Camera-frame points or rays [..., 3] → pixels [..., 2] (integer pixel centres, like OpenCV)."""
-        return self.distort(arctan_projection(points))
-
-    def distort(self, uv: np.ndarray) -> np.ndarray:
-        """Arctan-projected points [..., 2] (radians) → pixels [..., 2]."""
-        u, v = uv[..., 0], uv[..., 1]
-        k, (p1, p2), (s1, s2, s3, s4) = self.coeffs[:6], self.coeffs[6:8], self.coeffs[8:12]
-        r2 = np.minimum(u * u + v * v, np.pi**2)  # the polynomial is only fitted up to θ = π
-        radial = 1.0 + r2 * (k[0] + r2 * (k[1] + r2 * (k[2] + r2 * (k[3] + r2 * (k[4] + r2 * k[5])))))
-        u, v = u * radial, v * radial
-        # Tangential and thin-prism terms, both evaluated at the radially distorted point.
-        r2 = u * u + v * v
-        du = 2 * p2 * u * v + p1 * (r2 + 2 * u * u) + s1 * r2 + s2 * r2 * r2
-        dv = 2 * p1 * u * v + p2 * (r2 + 2 * v * v) + s3 * r2 + s4 * r2 * r2
-        return np.stack([self.fx * (u + du) + self.cx, self.fy * (v + dv) + self.cy], axis=-1)
-
-
-def arctan_projection(points: np.ndarray) -> np.ndarray:
-    """[..., 3] → [..., 2]: the ray's direction in the image plane, scaled to its angle from +z (radians)."""
-    x, y, z = points[..., 0], points[..., 1], points[..., 2]
-    r = np.hypot(x, y)
-    scale = np.arctan2(r, z) / np.maximum(r, 1e-300)  # → 1/z on the axis, where r = 0
-    return np.stack([x * scale, y * scale], axis=-1)
 
 
 @dataclass(frozen=True)
@@ -152,12 +100,6 @@ def output_rays(out: OutputCamera) -> np.ndarray:
     return arctan_projection(rays_out @ out.rotation).astype(np.float32)  # row vectors: (Rᵀ r)ᵀ = rᵀ R
 
 
-def undistortion_maps(fisheye: Fisheye624, rays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """cv2.remap maps [H_out, W_out] float32: where every output pixel (`output_rays`) lies in the fisheye image."""
-    src = fisheye.distort(rays)
-    return src[..., 0].astype(np.float32), src[..., 1].astype(np.float32)
-
-
 def pose_matrix(pose: dict, where: str) -> np.ndarray:
     """HOT3D's {"quaternion_wxyz": [4], "translation_xyz": [3]} → 4×4 (maps the 'from' frame to the 'to' frame)."""
     try:
@@ -177,52 +119,6 @@ def pose_matrix(pose: dict, where: str) -> np.ndarray:
     ]
     T[:3, 3] = t
     return T
-
-
-# =========================================================================== MANO conversions
-
-
-def pca_to_hand_pose(thetas: np.ndarray, components: np.ndarray, mean: np.ndarray) -> np.ndarray:
-    """MANO PCA coefficients → joint rotations relative to the flat hand.
-
-    smplx (use_pca, flat_hand_mean=False) poses the hand with θ·C[:15] + hands_mean; our layer
-    takes rotations relative to the flat hand, which is that same sum.
-
-    Args:
-        thetas: [N, 15] PCA coefficients.
-        components: [45, 45] the model's `hands_components` (rows = components).
-        mean: [45] the model's `hands_mean`.
-
-    Returns:
-        hand_pose [N, 15, 3, 3].
-    """
-    aa = thetas @ components[: thetas.shape[1]] + mean  # [N, 45]
-    return axis_angle_to_matrix(aa.reshape(-1, 15, 3))
-
-
-def rest_wrist(model: HandModel, betas: np.ndarray) -> np.ndarray:
-    """J0(β) [3]: the shaped rest wrist smplx rotates the hand about (same model, incl. the left fix)."""
-    v = model.v_template.numpy() + np.einsum("vcs,s->vc", model.shapedirs.numpy(), betas)
-    return model.j_regressor.numpy()[0] @ v
-
-
-def wrist_to_camera(wrist_xform: np.ndarray, j0: np.ndarray, cam_from_world: np.ndarray):
-    """smplx (global_orient, transl) in the world → camera-frame orientation and wrist.
-
-    smplx rotates about J0 and then adds transl, so the world wrist is J0 + transl (not transl).
-
-    Args:
-        wrist_xform: [N, 6] world-frame (global_orient axis-angle, transl).
-        j0: [3] the shaped rest wrist (`rest_wrist`).
-        cam_from_world: [N, 4, 4] per frame.
-
-    Returns:
-        Orientation [N, 3, 3] and wrist [N, 3], camera frame.
-    """
-    R_w = axis_angle_to_matrix(wrist_xform[:, :3])
-    wrist_w = j0[None] + wrist_xform[:, 3:]
-    R_cw, t_cw = cam_from_world[:, :3, :3], cam_from_world[:, :3, 3]
-    return R_cw @ R_w, np.einsum("nij,nj->ni", R_cw, wrist_w) + t_cw
 
 
 # =========================================================================== the clip tar
@@ -283,14 +179,6 @@ class ClipTar:
 # =========================================================================== the source
 
 
-def seeded_test_split(groups: Sequence[str], test_fraction: float, seed: int) -> set[str]:
-    """round(test_fraction·N) of the N distinct groups, chosen by a seeded permutation of their sorted names."""
-    unique = sorted(set(groups))
-    count = int(round(test_fraction * len(unique)))
-    order = np.random.default_rng(seed).permutation(len(unique))
-    return {unique[i] for i in order[:count]}
-
-
 CLIP_DEFINITIONS = "clip_definitions.json"  # HOT3D-Clips: clip number -> {sequence_id, device, timestamps}
 
 
@@ -348,12 +236,12 @@ class Hot3dClipsSource(Source):
         self.clips = (
             None if clips is None else {Path(str(c)).stem for c in ([clips] if isinstance(clips, str) else clips)}
         )
-        self._models = self._pca = None
+        self._models: DatasetHandModels | None = None
         self._maps: dict = {}
         self._definitions: dict | None = None
 
     def __getstate__(self):  # models and maps are rebuilt where the source lands (a Ray worker)
-        return dict(self.__dict__, _models=None, _pca=None, _maps={})
+        return dict(self.__dict__, _models=None, _maps={})
 
     # ------------------------------------------------------------------ probing
 
@@ -538,39 +426,18 @@ class Hot3dClipsSource(Source):
         if self._maps.get("rays_key") != rays_key:
             self._maps = {"rays_key": rays_key, "rays": output_rays(out)}
         if self._maps.get("fisheye") != fisheye:
-            self._maps.update(fisheye=fisheye, maps=undistortion_maps(fisheye, self._maps["rays"]))
+            self._maps.update(fisheye=fisheye, maps=fisheye624_undistortion_maps(fisheye, self._maps["rays"]))
         return self._maps["maps"]
 
     # ------------------------------------------------------------------ hands
 
-    def models(self) -> dict[str, HandModel]:
+    def _hand_models(self) -> DatasetHandModels:
         if self._models is None:
-            try:
-                self._models = load_hand_models(self.hand_model_path)
-            except HandModelError as exc:
-                raise SourceError(str(exc)) from None
+            # HOT3D's layer applies the left-hand shapedirs fix, so its rest wrist J0(β) does too.
+            self._models = DatasetHandModels(
+                self.hand_model_path, wrist_without_left_fix=False, dataset="HOT3D", need_pca=True
+            )
         return self._models
-
-    def pca(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-        """{side: (hands_components [45, 45], hands_mean [45])} from the MANO files."""
-        if self._pca is None:
-            folder = Path(self.hand_model_path)
-            pca = {}
-            for side in SIDES:
-                file = folder / MANO_FILES[side] if folder.is_dir() else folder
-                try:
-                    data = load_mano_pickle(file)
-                except HandModelError as exc:
-                    raise SourceError(str(exc)) from None
-                comps, mean = np.asarray(data.get("hands_components")), np.asarray(data.get("hands_mean"))
-                if comps.shape != (45, 45) or mean.shape != (45,):
-                    raise SourceError(
-                        f"{file}: needs hands_components (45, 45) and hands_mean (45,) for HOT3D's "
-                        f"PCA poses, found {comps.shape} and {mean.shape}"
-                    )
-                pca[side] = (comps.astype(np.float64), mean.astype(np.float64))
-            self._pca = pca
-        return self._pca
 
     def read_hands(self, info: SequenceInfo) -> list[HandAnnotation]:
         if not info.extra.get("labelled"):
@@ -611,19 +478,16 @@ class Hot3dClipsSource(Source):
         return betas
 
     def _convert(self, side, frames, thetas, xforms, out_from_world, betas) -> list[HandAnnotation]:
-        model = self.models()[side]
-        components, mean = self.pca()[side]
-        hand_pose = pca_to_hand_pose(thetas, components, mean)
-        orient, wrist = wrist_to_camera(xforms, rest_wrist(model, betas), out_from_world)
+        hands = self._hand_models()
         n = len(frames)
-        with torch.no_grad():
-            res = model(
-                torch.from_numpy(orient),
-                torch.from_numpy(hand_pose),
-                torch.from_numpy(np.broadcast_to(betas, (n, 10)).copy()),
-            )
-        joints = res.joints.numpy() + wrist[:, None]
-        vertices = res.vertices.numpy() + wrist[:, None]
+        hand_pose = pca_to_hand_pose(thetas, hands.hands_components[side], hands.hands_mean[side])
+        # smplx (global_orient, transl) in the world: it rotates about J0(β) and then adds transl,
+        # so the world wrist is J0(β) + transl (not transl).
+        wrist_world = hands.rest_wrist(side, betas[None]) + xforms[:, 3:]
+        orient, wrist = world_to_camera(
+            axis_angle_to_matrix(xforms[:, :3]), wrist_world, out_from_world[:, :3, :3], out_from_world[:, :3, 3]
+        )
+        joints, vertices = hands.pose(side, orient, hand_pose, np.broadcast_to(betas, (n, 10)), wrist)
         return [
             HandAnnotation(
                 frame=int(frames[i]),
