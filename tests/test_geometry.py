@@ -95,6 +95,25 @@ def test_project_points_matches_formula_and_floors_depth():
     )
 
 
+def test_project_points_depth_rule_never_gives_inf_or_a_mirrored_pixel():
+    K = (100.0, 80.0, 50.0, 40.0)  # a plain (fx, fy, cx, cy) tuple serves too
+    x, y = 0.2, -0.1  # right of and above the principal point
+    pts = np.array([[x, y, 0.5], [x, y, 0.01], [x, y, 0.005], [x, y, 0.0], [x, y, -0.5]])
+    in_front = np.array([[100 * x / 0.5 + 50, 80 * y / 0.5 + 40], [100 * x / 0.01 + 50, 80 * y / 0.01 + 40]])
+    floor = project_points(pts, K)
+    np.testing.assert_allclose(floor[:2], in_front, rtol=1e-12)
+    # nearer than 1 cm, at the camera or behind it: as if at 1 cm, so finite and on its own side
+    np.testing.assert_array_equal(floor[2:], np.broadcast_to(floor[1], (3, 2)))
+    assert np.all(floor[:, 0] > 50) and np.all(floor[:, 1] < 40)
+    nan = project_points(pts, K, near="nan")
+    np.testing.assert_array_equal(nan[:2], floor[:2])  # the rule changes nothing in front
+    assert np.isnan(nan[2:]).all()
+    t = project_points(torch.from_numpy(pts), torch.tensor(K, dtype=torch.float64), 0.01, "nan")
+    assert torch.equal(t[:2], torch.from_numpy(floor[:2])) and t[2:].isnan().all()
+    with pytest.raises(ValueError, match="near must be"):
+        project_points(pts, K, near="clamp")
+
+
 def test_tensor_first_argument_keeps_tensor_output_and_gradient():
     pts = torch.tensor([[0.1, 0.2, 0.5]], dtype=torch.float64, requires_grad=True)
     uv = project_points(pts, np.array([100.0, 100.0, 10.0, 20.0]))

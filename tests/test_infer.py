@@ -374,6 +374,34 @@ def test_short_video_is_padded_and_sidecar_intrinsics_give_joints2d(inferred):
     assert summary["frames"] == 5 and summary["windows"] == 1 and summary["padded_frames"] == 4
 
 
+def test_joints2d_of_a_joint_at_or_behind_the_camera_is_nan():
+    """infer's joints2d rows: the pinhole formula in front of the camera, NaN at z <= 0 (it has no
+    pixel; dividing by z would give inf at z = 0 and a pixel mirrored through (cx, cy) behind)."""
+    from stages.infer import _assemble
+    from vidihand.sources.base import Intrinsics
+
+    joints = np.tile(np.array([0.1, -0.05, 0.4]), (2, 21, 1)) + np.linspace(0, 0.02, 21)[None, :, None]
+    joints[1, 3, 2], joints[1, 4, 2] = 0.0, -0.3  # the right hand's thumb tip at and behind the camera
+    rot = np.eye(3)
+    hands = tables.hands_table(
+        segment_id=["clip", "clip"],
+        frame=[0, 0],
+        side=["left", "right"],
+        joints3d=list(joints),
+        global_orient=[rot, rot],
+        hand_pose=[np.tile(rot, (15, 1, 1))] * 2,
+        betas=[np.zeros(10)] * 2,
+    )
+    out = _assemble(hands, np.array([0.0]), Intrinsics(70.0, 90.0, 30.0, 40.0))
+    uv = np.asarray(out.column("joints2d").combine_chunks().flatten()).reshape(2, 21, 2)
+    j = tables.hand_array(hands, "joints3d")  # the stored float32 joints
+    expected = np.stack([70.0 * j[..., 0] / j[..., 2] + 30.0, 90.0 * j[..., 1] / j[..., 2] + 40.0], -1)
+    behind = np.zeros((2, 21), bool)
+    behind[1, 3:5] = True
+    assert np.isnan(uv[behind]).all()
+    np.testing.assert_allclose(uv[~behind], expected[~behind].astype(np.float32), rtol=1e-6)
+
+
 def test_overlay_draws_the_hands_over_the_original_frames(inferred):
     clips, out, _ = inferred
     info, times, overlay = read_video(out / "long" / "overlay.mp4")

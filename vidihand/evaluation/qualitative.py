@@ -221,18 +221,21 @@ def camera_glyph(K, width: int, height: int, depth: float, floor_y: float) -> np
 
 def draw_segments(image: np.ndarray, segments: np.ndarray, K, color, thickness: int = 1, near: float = 0.01) -> None:
     """Draw view-frame 3D segments [N, 2, 3] on `image` in place (anti-aliased, clipped to z ≥ near)."""
-    fx, fy, cx, cy = K
     shift = 4  # cv2 sub-pixel precision: 1/16 px
-
-    def px(p):  # continuous image coordinates → cv2's integer-centred fixed point
-        u = np.clip(fx * p[0] / p[2] + cx - 0.5, -1e5, 1e5)
-        v = np.clip(fy * p[1] / p[2] + cy - 0.5, -1e5, 1e5)
-        return int(round(u * (1 << shift))), int(round(v * (1 << shift)))
-
-    for p, q in segments:
-        seg = clip_to_near(p, q, near)
-        if seg is not None:
-            cv2.line(image, px(seg[0]), px(seg[1]), color, thickness, cv2.LINE_AA, shift)
+    kept = [seg for seg in (clip_to_near(p, q, near) for p, q in segments) if seg is not None]
+    # Clipped to z ≥ near, so the floor is only a guard; −0.5 and the fixed point turn continuous
+    # coordinates into cv2's integer-centred ones.
+    uv = project_points(np.asarray(kept, np.float64).reshape(-1, 2, 3), K, z_floor=near) - 0.5
+    for a, b in np.clip(uv, -1e5, 1e5) * (1 << shift):
+        cv2.line(
+            image,
+            (int(round(a[0])), int(round(a[1]))),
+            (int(round(b[0])), int(round(b[1]))),
+            color,
+            thickness,
+            cv2.LINE_AA,
+            shift,
+        )
 
 
 def projected_box(vertices: np.ndarray, K) -> tuple[float, float, float, float]:

@@ -347,33 +347,33 @@ def draw_skeleton_overlay(
     layer = np.zeros_like(frame)
     mask = np.zeros((H, W), dtype=np.uint8)
 
-    def to_px(p):  # continuous image coordinates → cv2's integer-centred, fixed-point ones
-        u = np.clip(fx * p[0] / p[2] + cx - 0.5, -1e6, 1e6)
-        w = np.clip(fy * p[1] / p[2] + cy - 0.5, -1e6, 1e6)
-        return int(round(u * (1 << shift))), int(round(w * (1 << shift)))
-
-    items = []  # (depth, kind, data)
+    points, items = [], []  # camera-frame points to draw; (depth, kind, point indices, colour)
     for side, joints in skeletons:
         j = np.asarray(joints, dtype=np.float64).reshape(NUM_JOINTS, 3)
         for bone_idx, (a, b) in enumerate(HAND_BONES):  # finger by finger: bone i belongs to finger i // 4
             seg = clip_to_near(j[a], j[b], near)
             if seg is not None:
-                items.append((0.5 * (seg[0][2] + seg[1][2]), "bone", (seg, FINGER_COLORS[side][bone_idx // 4])))
+                depth = 0.5 * (seg[0][2] + seg[1][2])
+                items.append((depth, "bone", (len(points), len(points) + 1), FINGER_COLORS[side][bone_idx // 4]))
+                points += seg
         for k in range(NUM_JOINTS):
             if j[k, 2] >= near:
                 color = SIDE_COLORS[side] if k == 0 else FINGER_COLORS[side][(k - 1) // 4]
-                items.append((j[k, 2], "joint", (j[k], color)))
+                items.append((j[k, 2], "joint", (len(points),), color))
+                points.append(j[k])
+    # Every point is at depth ≥ near (bones clipped, nearer joints dropped), so the floor is only a
+    # guard; −0.5 and the fixed point turn continuous coordinates into cv2's integer-centred ones.
+    uv = project_points(np.asarray(points, np.float64).reshape(-1, 3), (fx, fy, cx, cy), z_floor=near) - 0.5
+    px = [(int(round(u)), int(round(v))) for u, v in np.clip(uv, -1e6, 1e6) * (1 << shift)]
     # Far first; at equal depth bones before joints so the joint dots stay visible.
     items.sort(key=lambda it: (-it[0], it[1] == "joint"))
-    for _, kind, data in items:
+    for _, kind, at, color in items:
         if kind == "bone":
-            (p, q), color = data
-            cv2.line(layer, to_px(p), to_px(q), color, thickness, cv2.LINE_8, shift)
-            cv2.line(mask, to_px(p), to_px(q), 255, thickness, cv2.LINE_8, shift)
+            cv2.line(layer, px[at[0]], px[at[1]], color, thickness, cv2.LINE_8, shift)
+            cv2.line(mask, px[at[0]], px[at[1]], 255, thickness, cv2.LINE_8, shift)
         else:
-            p, color = data
-            cv2.circle(layer, to_px(p), radius << shift, color, -1, cv2.LINE_8, shift)
-            cv2.circle(mask, to_px(p), radius << shift, 255, -1, cv2.LINE_8, shift)
+            cv2.circle(layer, px[at[0]], radius << shift, color, -1, cv2.LINE_8, shift)
+            cv2.circle(mask, px[at[0]], radius << shift, 255, -1, cv2.LINE_8, shift)
     pixels = np.flatnonzero(mask)
     return _blend(frame, layer.reshape(-1, 3)[pixels].astype(np.float32), pixels, alpha)
 
