@@ -6,7 +6,8 @@ frames, and — where the dataset has labels — the per-frame hand annotations 
 (in the project's conventions: meters, OpenCV camera axes, the 21 OpenPose-ordered joints of
 `vidihand.conventions`, rotation matrices, flat-hand pose). Resizing, padding and cutting into
 segments are the `decode` stage's job, not the source's: 3D annotations do not change under a
-resize, only the intrinsics do.
+resize, only the intrinsics do. The helpers every reader shares live here too: sequence names
+(`sanitize_sequence_name`) and the seeded train/test split (`seeded_test_split`).
 """
 
 from __future__ import annotations
@@ -125,6 +126,9 @@ def sanitize_sequence_name(name: str) -> str:
     if not parts:
         raise ValueError(f"sequence name {name!r} is empty after sanitising")
     return "/".join(parts)
+
+
+# --------------------------------------------------------------------------- split helpers
 
 
 def seeded_test_split(groups: Sequence[str], test_fraction: float, seed: int) -> set[str]:

@@ -156,6 +156,12 @@ def arctan_projection(points: np.ndarray) -> np.ndarray:
 
 
 def fisheye624_undistortion_maps(fisheye: Fisheye624, rays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """cv2.remap maps [H_out, W_out] float32: where every output pixel (`output_rays`) lies in the fisheye image."""
+    """cv2.remap maps [H_out, W_out] float32: where every output pixel lies in the fisheye image.
+
+    Args:
+        fisheye: the frame's calibration.
+        rays: [H_out, W_out, 2] arctan projections of the output pixels' rays in the fisheye
+            camera's frame (`vidihand.sources.hot3d.output_rays`).
+    """
     src = fisheye.distort(rays)
     return src[..., 0].astype(np.float32), src[..., 1].astype(np.float32)
