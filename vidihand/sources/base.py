@@ -6,14 +6,15 @@ frames, and — where the dataset has labels — the per-frame hand annotations 
 (in the project's conventions: meters, OpenCV camera axes, the 21 OpenPose-ordered joints of
 `vidihand.conventions`, rotation matrices, flat-hand pose). Resizing, padding and cutting into
 segments are the `decode` stage's job, not the source's: 3D annotations do not change under a
-resize, only the intrinsics do.
+resize, only the intrinsics do. The helpers every reader shares live here too: sequence names
+(`sanitize_sequence_name`) and the seeded train/test split (`seeded_test_split`).
 """
 
 from __future__ import annotations
 
 import re
 from abc import ABC, abstractmethod
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -125,3 +126,14 @@ def sanitize_sequence_name(name: str) -> str:
     if not parts:
         raise ValueError(f"sequence name {name!r} is empty after sanitising")
     return "/".join(parts)
+
+
+# --------------------------------------------------------------------------- split helpers
+
+
+def seeded_test_split(groups: Sequence[str], test_fraction: float, seed: int) -> set[str]:
+    """round(test_fraction·N) of the N distinct groups, chosen by a seeded permutation of their sorted names."""
+    unique = sorted(set(groups))
+    count = int(round(test_fraction * len(unique)))
+    order = np.random.default_rng(seed).permutation(len(unique))
+    return {unique[i] for i in order[:count]}
