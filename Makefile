@@ -73,16 +73,20 @@ XDIST := -n $(PYTEST_WORKERS) --dist loadfile --no-loadscope-reorder
 test: setup
 	$(PY) -m pytest -q $(XDIST) -m "not e2e"
 
-# The long end-to-end scenarios (marked e2e: a whole experiment on every dataset, concurrent sweeps,
-# the documented commands replayed). Not in the inner loop; CI runs them after make test.
+# The long end-to-end scenarios (tests/e2e/, every one marked e2e: a whole experiment on every
+# dataset, concurrent sweeps, the documented commands replayed, the object-store runs). Not in the
+# inner loop; CI runs them after make test. Only tests/e2e/ is collected (tests/conftest.py refuses
+# an e2e test outside it, or one inside it without the marker).
 test-e2e: setup
-	$(PY) -m pytest -q $(XDIST) -m e2e
+	$(PY) -m pytest -q $(XDIST) -m e2e tests/e2e
 
 # The real Wan2.1-VACE-1.3B architecture (random weights) through the CLI on the CPU: extract at
 # L15_s34 and a VACE layer, a bundle, infer (tests/real_size/check.py). The 4.6 GB model folder is
 # written once under .cache/real_size/ (ignored by git) and reused. Add REAL_SIZE_ARGS=--finetune
-# for one real-size fine-tune step (float32 on the CPU: about 17 GiB), or --finetune=auto (CI: the
-# step when the memory is there, else said and skipped).
+# for one real-size fine-tune step (float32 on the CPU: about 17 GiB), or --finetune=auto (the
+# step when the memory is there, else said and skipped). CI runs
+# REAL_SIZE_ARGS="--finetune=auto --step 2": the taps at step 2, 3 transformer calls in extract
+# instead of 35 to step 34, the same code path; the full check is the by-hand command.
 REAL_SIZE_ARGS ?=
 check-real-size: setup
 	$(PY) tests/real_size/check.py $(REAL_SIZE_ARGS)

@@ -1,17 +1,20 @@
-"""Session setup: the shared Ray head of CLI runs (tests/helpers.py), and the `slow` marker.
+"""Session setup: the shared Ray head of CLI runs (tests/helpers.py), the shared run trees
+(tests/trees.py), and the `slow` marker.
 
 `make test-fast` runs `-m "not slow"`. A test is slow when it, or a fixture it uses, runs the
-CLI in a subprocess or starts Ray (it calls one of SLOW_CALLS): found from the code itself, so a
-new CLI test is never mistaken for a unit test. A unit test that is slow for another reason
-carries `@pytest.mark.slow` itself.
+CLI in a subprocess, starts Ray or builds a shared run tree (tests/trees.py; it calls one of
+SLOW_CALLS): found from the code itself, so a new CLI test is never mistaken for a unit test. A
+unit test that is slow for another reason carries `@pytest.mark.slow` itself.
 """
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 from helpers import shutdown_forkserver, shutdown_shared_ray
 
-SLOW_CALLS = {"run_cli", "Cluster"}
+SLOW_CALLS = {"run_cli", "Cluster", "shared_tree"}  # shared_tree: a session tree built through the CLI
 
 
 def _calls_slow(func, module, seen: set) -> bool:
@@ -51,7 +54,17 @@ def _file_rank(item) -> int:
     return LONGEST_FIRST.index(name) if name in LONGEST_FIRST else len(LONGEST_FIRST)
 
 
+E2E_DIR = Path(__file__).resolve().parent / "e2e"
+
+
 def pytest_collection_modifyitems(config, items):
+    # The e2e tier is a folder and a marker, and they agree: `make test` selects by the marker,
+    # `make test-e2e` collects only tests/e2e/.
+    misplaced = [i.nodeid for i in items if (E2E_DIR in i.path.parents) != bool(i.get_closest_marker("e2e"))]
+    if misplaced:
+        raise pytest.UsageError(
+            "an e2e test belongs in tests/e2e/ and every test there is marked e2e: " + ", ".join(misplaced)
+        )
     items.sort(key=_file_rank)  # stable: a file's tests keep their order
     for item in items:
         if item.get_closest_marker("slow"):
@@ -68,6 +81,18 @@ def pytest_collection_modifyitems(config, items):
 def pytest_sessionfinish(session, exitstatus):
     shutdown_forkserver()
     shutdown_shared_ray()
+
+
+# --------------------------------------------------------------------------- shared run trees
+
+
+@pytest.fixture(scope="session")
+def extracted_tree(request, tmp_path_factory):
+    """decode→extract of tests/trees.py's TREE, built once per session (shared by the xdist
+    workers): read it, or take `trees.copy_tree(extracted_tree, tmp_path)` to write."""
+    from trees import build_extracted, session_folder, shared_tree
+
+    return shared_tree(session_folder(request.config, tmp_path_factory) / "trees", "extracted", build_extracted)
 
 
 # --------------------------------------------------------------------------- the loopback S3 server
@@ -90,3 +115,15 @@ def s3_bucket(s3_server, monkeypatch):
     for key, value in s3_server.env().items():
         monkeypatch.setenv(key, value)
     return s3_server.new_bucket()
+
+
+@pytest.fixture
+def faulty(s3_server, s3_bucket, monkeypatch):
+    """An `EndpointProxy` (tests/s3server.py) in front of the test's server, which denies or drops
+    the requests of chosen items; the environment points at the proxy."""
+    from s3server import EndpointProxy
+
+    proxy = EndpointProxy(s3_server.endpoint)
+    monkeypatch.setenv("AWS_ENDPOINT_URL", proxy.endpoint)
+    yield proxy
+    proxy.stop()

@@ -33,6 +33,48 @@ REDUCED_DEMO = [
 ]
 
 
+def reduced_demo(*changes: str) -> list[str]:
+    """REDUCED_DEMO with `changes` (Hydra `key=value` overrides) applied: a key REDUCED_DEMO sets
+    takes the new value in its place, a new key is appended. Every CLI test's data size is stated
+    this way, as what differs from the reduced demo, so each key appears once on a command line."""
+    return with_overrides(REDUCED_DEMO, *changes)
+
+
+def with_overrides(base: list[str], *changes: str) -> list[str]:
+    """`base` with `changes` applied, each key once (see reduced_demo)."""
+    merged = {o.split("=", 1)[0]: o for o in base}
+    merged.update({o.split("=", 1)[0]: o for o in changes})
+    return list(merged.values())
+
+
+# The CLI tests' usual size: the reduced demo at one 9-frame segment per sequence, 80x64 (a 3x4x5
+# latent grid), 3 sampler steps, fine-tuning off. tests/trees.py builds its decode→extract tree
+# once per session; the train_decoder, infer and sweep tests start from copies of it.
+SMALL_RUN = reduced_demo(
+    "dataset.kwargs.frames_per_sequence=9",
+    "dataset.kwargs.width=80",
+    "dataset.segment.num_frames=9",
+    "extract.sampler.num_steps=3",
+    "decoder.train.checkpoint_every=2",
+    "decoder.train.log_every=1",
+    "ray.num_cpus=2",
+    "finetune.enabled=false",
+)
+
+# Three sequences of one 5-frame segment at 48x32 (a 2x2x3 latent grid), one of them test: the
+# encode and finetune tests' size (render, encode and fine-tune steps cost per pixel).
+TINY_CLIPS = reduced_demo(
+    "dataset.kwargs.num_sequences=3",
+    "dataset.kwargs.frames_per_sequence=5",
+    "dataset.kwargs.width=48",
+    "dataset.kwargs.height=32",
+    "dataset.kwargs.test_fraction=0.34",
+    "dataset.segment.num_frames=5",
+    "dataset.preprocess.height=32",
+    "ray.num_cpus=2",
+)
+
+
 def shared_ray_address() -> str:
     """The session's local Ray head (2 CPUs), started on first use."""
     if _SHARED_RAY["cluster"] is None:
@@ -235,3 +277,45 @@ def write_tuned_vace(path: Path) -> Path:
                 param.add_(0.01)
     save_vace_checkpoint(tuned, path)
     return path
+
+
+def cameras(
+    segment_ids,
+    *,
+    width: int = 64,
+    height: int = 48,
+    fx: float = 50.0,
+    fy: float | None = None,
+    num_frames: int = 5,
+    fps: float = 30.0,
+    split: str = "test",
+    dataset: str | None = None,
+    sequence: str | None = None,
+    start_frame: int | None = None,
+):
+    """A cameras table (cache_schema.tables.cameras_table) of one pinhole camera per segment, its
+    principal point at the image centre. Each `dataset/sequence/start` id gives its row's dataset,
+    sequence and start frame unless `dataset`, `sequence` or `start_frame` names them."""
+    from cache_schema.tables import cameras_table
+
+    rows = []
+    for sid in segment_ids:
+        first, *middle, start = sid.split("/")
+        rows.append(
+            dict(
+                segment_id=sid,
+                dataset=dataset or first,
+                sequence=sequence or "/".join(middle),
+                start_frame=int(start) if start_frame is None else start_frame,
+                num_frames=num_frames,
+                fps=fps,
+                width=width,
+                height=height,
+                fx=fx,
+                fy=fx if fy is None else fy,
+                cx=width / 2,
+                cy=height / 2,
+                split=split,
+            )
+        )
+    return cameras_table(rows)

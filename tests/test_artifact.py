@@ -11,7 +11,7 @@ import sys
 import time
 
 import pytest
-from helpers import rot_bits
+from helpers import cameras, rot_bits
 
 from cache_schema import artifact as art
 from pipeline import stage as st
@@ -487,26 +487,7 @@ def test_merged_tables_are_checked_cheaply_on_open_and_fully_by_validate(tmp_pat
 
     root = tmp_path / "segments"
     art.open_or_create(root, "segment_store", 1, {"p": 1})
-    cams = tables.cameras_table(
-        [
-            dict(
-                segment_id=f"d/s/{i:06d}",
-                dataset="d",
-                sequence="s",
-                start_frame=i,
-                num_frames=5,
-                fps=30.0,
-                width=64,
-                height=48,
-                fx=50.0,
-                fy=50.0,
-                cx=32.0,
-                cy=24.0,
-                split="train",
-            )
-            for i in range(50)
-        ]
-    )
+    cams = cameras([f"d/s/{i:06d}" for i in range(50)], split="train")
     tables.write_table(cams, root / "cameras.parquet")
     tables.write_table(pa.table({"x": [1, 2, 3]}), root / "hands.parquet")
     recorded = integrity.record_tables(root, "python -m pipeline run stage=decode")

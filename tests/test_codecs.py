@@ -12,6 +12,7 @@ import pyarrow as pa
 import pytest
 import torch
 import zarr
+from helpers import reduced_demo
 
 from cache_schema import codecs, integrity
 from cache_schema import latents as lat
@@ -106,7 +107,9 @@ def test_codec_settings_are_checked_and_a_store_with_another_codec_is_refused(tm
         store.create_arrays({"5x64x96": 1}, {"name": "jpeg", "quality": 90})
 
 
-SMALL = ["dataset.kwargs.num_sequences=2", "dataset.kwargs.frames_per_sequence=5", "dataset.segment.num_frames=5"]
+SMALL = reduced_demo(
+    "dataset.kwargs.num_sequences=2", "dataset.kwargs.frames_per_sequence=5", "dataset.segment.num_frames=5"
+)
 
 
 def test_the_codec_is_part_of_the_provenance_of_frames_and_targets(tmp_path):

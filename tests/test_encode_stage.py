@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from helpers import last_run_record, run_cli
+from helpers import TINY_CLIPS, last_run_record, run_cli
 
 from cache_schema import artifact as art
 from cache_schema import latents as lat
@@ -15,16 +15,7 @@ from pipeline.config import load_config
 from pipeline.context import RunContext
 from vidihand.backbone import TINY_BACKBONE, build_backbone
 
-SMALL = [
-    "dataset.kwargs.num_sequences=3",
-    "dataset.kwargs.frames_per_sequence=5",
-    "dataset.kwargs.width=48",
-    "dataset.kwargs.height=32",
-    "dataset.kwargs.test_fraction=0.34",
-    "dataset.segment.num_frames=5",
-    "dataset.preprocess.height=32",
-    "ray.num_cpus=2",
-]
+SMALL = TINY_CLIPS  # three 5-frame segments at 48x32, one of them test
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from helpers import run_cli
+from helpers import cameras, run_cli
 
 from cache_schema import tables
 from vidihand.hands.mano import load_hand_models
@@ -18,26 +18,8 @@ def _write_case(folder, mano, segments):
     """cameras.parquet, gt.parquet (two flat hands per frame, 5 frames per segment) and pred.parquet
     (perfect but for the right hand of frame 4 in the first segment) for `segments`: (dataset, id)."""
     models = load_hand_models(mano)
-    cams = tables.cameras_table(
-        [
-            dict(
-                segment_id=sid,
-                dataset=dataset,
-                sequence="s",
-                start_frame=0,
-                num_frames=5,
-                fps=30,
-                width=160,
-                height=128,
-                fx=150,
-                fy=150,
-                cx=80,
-                cy=64,
-                split="test",
-            )
-            for dataset, sid in segments
-        ]
-    )
+    assert all(sid.startswith(f"{dataset}/") for dataset, sid in segments)  # the id names its dataset
+    cams = cameras([sid for _, sid in segments], width=160, height=128, fx=150, sequence="s")
     rows = {
         k: [] for k in ("segment_id", "frame", "side", "joints3d", "vertices", "global_orient", "hand_pose", "betas")
     }

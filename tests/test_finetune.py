@@ -12,7 +12,7 @@ import pyarrow as pa
 import pytest
 import torch
 from diffusers import WanVACETransformer3DModel
-from helpers import run_cli
+from helpers import TINY_CLIPS, run_cli, with_overrides
 from safetensors.torch import load_file
 
 from cache_schema import artifact as art
@@ -185,22 +185,15 @@ def test_phase_settings_are_checked():
 
 # --------------------------------------------------------------------------- through the CLI
 
-SMALL = [
-    "dataset.kwargs.num_sequences=3",
-    "dataset.kwargs.frames_per_sequence=5",
-    "dataset.kwargs.width=48",
-    "dataset.kwargs.height=32",
-    "dataset.kwargs.test_fraction=0.34",
-    "dataset.segment.num_frames=5",
-    "dataset.preprocess.height=32",
-    "ray.num_cpus=2",
+SMALL = with_overrides(
+    TINY_CLIPS,
     "extract.sampler.num_steps=3",
     "extract.taps=[L15_s2]",
     "finetune.phases.joint.steps=2",
     "finetune.phases.mesh.steps=2",
     "finetune.phases.joint.checkpoint_every=1",
     "finetune.phases.mesh.checkpoint_every=1",
-]
+)
 
 
 def test_finetune_stage_resumes_after_a_kill_and_extract_applies_its_checkpoint(tmp_path):

@@ -17,38 +17,23 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import torch
-from helpers import run_cli
+from helpers import run_cli, with_overrides
+from trees import TREE, copy_tree
 
 from cache_schema import artifact as art
 from cache_schema import tables
 from vidihand.hands.geometry import axis_angle_to_matrix
 from vidihand.sources.base import SourceError
 
-SMALL = [
-    "dataset.kwargs.num_sequences=4",
-    "dataset.kwargs.frames_per_sequence=9",
-    "dataset.kwargs.width=80",
-    "dataset.kwargs.height=64",
-    "dataset.kwargs.test_fraction=0.25",
-    "dataset.segment.num_frames=9",
-    "dataset.preprocess.height=64",
-    "extract.sampler.num_steps=3",
-    "extract.taps=[L15_s2]",
-    "decoder.tap=L15_s2",
-    "decoder.train.batch_size=2",
-    "decoder.train.steps=2",
-    "decoder.train.checkpoint_every=2",
-    "decoder.train.log_every=1",
-    "ray.num_cpus=2",
-    "finetune.enabled=false",
-]
+# The session's decode→extract tree (tests/trees.py), its L15_s2 decoder trained for 2 steps.
+SMALL = with_overrides(TREE, "decoder.train.steps=2")
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-    root = tmp_path_factory.mktemp("infer") / "run"
-    # decode, extract and train_decoder in one driver (finetune.enabled=false skips render and
-    # encode), then export alone: stage=all would predict and evaluate in between.
+def trained(extracted_tree, tmp_path_factory):
+    root = copy_tree(extracted_tree, tmp_path_factory.mktemp("infer"))
+    # train_decoder on the copy (stage=all finds decode and extract complete; finetune.enabled=false
+    # skips render and encode), then export alone: stage=all would predict and evaluate in between.
     for stages in (["stage=all", "stop_after=train_decoder"], ["stage=export"]):
         result = run_cli("run", *stages, f"paths.root={root}", *SMALL)
         assert result.returncode == 0, " ".join(stages) + result.stdout + result.stderr[-3000:]

@@ -12,8 +12,9 @@ import math
 
 import numpy as np
 import pytest
+from helpers import cameras as camera_table
 
-from cache_schema.tables import TableError, cameras_table, hands_table
+from cache_schema.tables import TableError, hands_table
 from vidihand.evaluation import metrics as M
 from vidihand.hands.mano import HandModel, load_mano_pickle
 from vidihand.hands.synthetic import write_synthetic_mano
@@ -26,26 +27,7 @@ JOINT_DZ = 0.01 * (np.arange(21) % 3)  # a little depth so the hand is not plana
 
 
 def cameras(num_frames=20, segments=(SEG,)):
-    return cameras_table(
-        [
-            dict(
-                segment_id=s,
-                dataset="synthetic",
-                sequence="seq",
-                start_frame=0,
-                num_frames=num_frames,
-                fps=30.0,
-                width=W,
-                height=H,
-                fx=FX,
-                fy=FX,
-                cx=CX,
-                cy=CY,
-                split="test",
-            )
-            for s in segments
-        ]
-    )
+    return camera_table(segments, width=W, height=H, fx=FX, num_frames=num_frames, start_frame=0)
 
 
 def back_project(u, v, z):

@@ -10,6 +10,7 @@ import numpy as np
 import pyarrow as pa
 import pytest
 import zarr
+from helpers import cameras
 
 from cache_schema import artifact as art
 from cache_schema import features as feat
@@ -42,26 +43,7 @@ def frames(seed: int) -> np.ndarray:
 
 
 def camera_rows(ids):
-    return tables.cameras_table(
-        [
-            dict(
-                segment_id=s,
-                dataset="d",
-                sequence="s",
-                start_frame=i,
-                num_frames=5,
-                fps=30.0,
-                width=24,
-                height=16,
-                fx=20.0,
-                fy=20.0,
-                cx=12.0,
-                cy=8.0,
-                split="train",
-            )
-            for i, s in enumerate(ids)
-        ]
-    )
+    return cameras(ids, width=24, height=16, fx=20.0, split="train")
 
 
 def build_segments(root) -> SegmentStore:

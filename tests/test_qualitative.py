@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from helpers import cameras
 
 from cache_schema import tables
 from vidihand.evaluation import qualitative as Q
@@ -122,13 +123,7 @@ def test_the_default_frames_are_the_rules(tmp_path, models):
     from vidihand.evaluation.metrics import evaluate_details
 
     segs = ["synthetic/s/000000", "synthetic/s/000005"]
-    cams = tables.cameras_table(
-        [
-            dict(segment_id=s, dataset="synthetic", sequence="s", start_frame=5 * i, num_frames=5, fps=30.0)
-            | dict(width=SIZE[0], height=SIZE[1], fx=K[0], fy=K[1], cx=K[2], cy=K[3], split="test")
-            for i, s in enumerate(segs)
-        ]
-    )
+    cams = cameras(segs, width=SIZE[0], height=SIZE[1], fx=K[0], fy=K[1])  # K's centre: (80, 64)
     gt = _gt(models)
     rows = [(s, f, side, j, v) for s in segs for f in range(5) for side, v, j in gt]
 

@@ -9,22 +9,22 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
-from helpers import last_run_record, run_cli
+from helpers import last_run_record, reduced_demo, run_cli
 
 from cache_schema import artifact as art
 from cache_schema import integrity, tables
 from cache_schema.segments import SegmentStore
 from vidihand.hands.geometry import project_points
 
-SMALL = [
+# Three sequences of one 9-frame segment at 88x64, preprocessed to 56 high (a resize, not only a pad).
+SMALL = reduced_demo(
     "dataset.kwargs.num_sequences=3",
     "dataset.kwargs.frames_per_sequence=9",
     "dataset.kwargs.width=88",
-    "dataset.kwargs.height=64",
     "dataset.segment.num_frames=9",
     "dataset.preprocess.height=56",
     "ray.num_cpus=2",
-]
+)
 
 
 def test_overlays_resume_and_joints_only_segments(tmp_path):

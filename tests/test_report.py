@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers import cameras
 from matplotlib.image import imread
 
-from cache_schema.tables import cameras_table, hands_table
+from cache_schema.tables import hands_table
 from vidihand.evaluation import metrics as M
 from vidihand.evaluation import published as P
 from vidihand.evaluation.report import (
@@ -35,25 +36,7 @@ def _hand(u, z=1.0):
 
 def _scene():
     """Frames 0–5: left always annotated; predicted in 0–3 (TP) and 5 (TP); a false right in frame 2."""
-    cams = cameras_table(
-        [
-            dict(
-                segment_id=SEG,
-                dataset="arctic",
-                sequence="s01_box",
-                start_frame=0,
-                num_frames=6,
-                fps=30.0,
-                width=100,
-                height=80,
-                fx=100.0,
-                fy=100.0,
-                cx=50.0,
-                cy=40.0,
-                split="test",
-            )
-        ]
-    )
+    cams = cameras([SEG], width=100, height=80, fx=100.0, num_frames=6)
     j, v = _hand(30.0)
     gt = hands_table([SEG] * 6, range(6), ["left"] * 6, [j] * 6, vertices=[v] * 6, global_orient=[np.eye(3)] * 6)
     jr, vr = _hand(75.0)

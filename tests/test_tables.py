@@ -6,31 +6,14 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from helpers import cameras
 
 from cache_schema import tables
 from cache_schema.tables import TableError
 
 
 def cams():
-    return tables.cameras_table(
-        [
-            dict(
-                segment_id="d/s/000000",
-                dataset="d",
-                sequence="s",
-                start_frame=0,
-                num_frames=3,
-                fps=30,
-                width=64,
-                height=48,
-                fx=50,
-                fy=50,
-                cx=32,
-                cy=24,
-                split="test",
-            )
-        ]
-    )
+    return cameras(["d/s/000000"], num_frames=3)
 
 
 def hands(n=2, **overrides):

@@ -4,57 +4,25 @@ through the CLI on a small synthetic cache."""
 from __future__ import annotations
 
 import json
-import shutil
 
-import pytest
 import torch
-from helpers import run_cli
+from helpers import run_cli, with_overrides
 from safetensors.torch import load_file
+from trees import TREE, TREE_TAPS, copy_tree
 
 from cache_schema import tables
 from vidihand.training.checkpoint import latest_checkpoint
 
-SMALL = [
-    "dataset.kwargs.num_sequences=4",
-    "dataset.kwargs.frames_per_sequence=9",
-    "dataset.kwargs.width=80",
-    "dataset.kwargs.height=64",
-    "dataset.kwargs.test_fraction=0.25",
-    "dataset.segment.num_frames=9",
-    "dataset.preprocess.height=64",
-    "extract.sampler.num_steps=3",
-    "extract.taps=[L15_s2,L8_s2]",
-    "decoder.tap=L15_s2",
-    "decoder.train.batch_size=2",
-    "decoder.train.steps=6",
-    "decoder.train.checkpoint_every=2",
-    "decoder.train.log_every=1",
-    "ray.num_cpus=2",
-    "finetune.enabled=false",
-]
-
-
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    root = tmp_path_factory.mktemp("train") / "base"
-    # decode and extract in one driver (render and encode are skipped: finetune.enabled=false).
-    result = run_cli("run", "stage=all", "stop_after=extract", f"paths.root={root}", *SMALL, timeout=1200)
-    assert result.returncode == 0, result.stdout + result.stderr
-    return root
-
-
-def copy_of(cache, tmp_path, name):
-    target = tmp_path / name
-    shutil.copytree(cache, target)
-    return target
+# The session's decode→extract tree (tests/trees.py), trained for 6 steps with a checkpoint every 2.
+SMALL = with_overrides(TREE, "decoder.train.steps=6")
 
 
 def weights(root):
     return load_file(str(latest_checkpoint(root / "decoders" / "L15_s2") / "model.safetensors"))
 
 
-def test_two_worker_ddp_run_then_predict_and_evaluate(cache, tmp_path):
-    root = copy_of(cache, tmp_path, "ddp")
+def test_two_worker_ddp_run_then_predict_and_evaluate(extracted_tree, tmp_path):
+    root = copy_tree(extracted_tree, tmp_path, "ddp")
     trained = run_cli(
         "run", "stage=train_decoder", "train_decoder.num_workers=2", f"paths.root={root}", *SMALL, timeout=1200
     )
@@ -82,34 +50,11 @@ def test_two_worker_ddp_run_then_predict_and_evaluate(cache, tmp_path):
     assert "train_decoder  complete" in status and "evaluate       complete" in status
 
 
-# The long scenario tier: tests/test_sweep.py (e2e too) runs the same kind of sweep through the
-# concurrent launcher, with stage=all per job; this one sweeps a single stage.
-@pytest.mark.e2e
-def test_multirun_sweep_over_taps_trains_one_decoder_each_and_tabulates(cache, tmp_path):
-    root = copy_of(cache, tmp_path, "sweep")
-    args = [a for a in SMALL if not a.startswith("decoder.tap=")]
-    swept = run_cli(
-        "run",
-        "-m",
-        "stage=train_decoder",
-        "decoder.tap=L15_s2,L8_s2",
-        "decoder.train.steps=2",
-        f"paths.root={root}",
-        *[a for a in args if not a.startswith("decoder.train.steps")],
-        timeout=1200,
-    )
-    assert swept.returncode == 0, swept.stdout[-2000:] + swept.stderr[-3000:]
-    for tap in ("L15_s2", "L8_s2"):
-        assert json.loads((root / "decoders" / tap / "result.json").read_text())["steps"] == 2
-    summary = (root / "decoders" / "summary.md").read_text()
-    assert "| L15_s2 | 2 |" in summary and "| L8_s2 | 2 |" in summary
-
-
-def test_killed_training_resumes_at_its_step_with_identical_parameters(cache, tmp_path):
-    straight = copy_of(cache, tmp_path, "straight")
+def test_killed_training_resumes_at_its_step_with_identical_parameters(extracted_tree, tmp_path):
+    straight = copy_tree(extracted_tree, tmp_path, "straight")
     assert run_cli("run", "stage=train_decoder", f"paths.root={straight}", *SMALL, timeout=1200).returncode == 0
 
-    killed = copy_of(cache, tmp_path, "killed")
+    killed = copy_tree(extracted_tree, tmp_path, "killed")
     died = run_cli(
         "run", "stage=train_decoder", f"paths.root={killed}", *SMALL, "+faults.crash_at_step=4", timeout=1200
     )
@@ -125,7 +70,7 @@ def test_killed_training_resumes_at_its_step_with_identical_parameters(cache, tm
         assert torch.equal(a[key], b[key]), key
 
 
-def test_datasets_filters_and_the_cast_report_of_each_extracted_item(cache):
+def test_datasets_filters_and_the_cast_report_of_each_extracted_item(extracted_tree, tmp_path):
     """extract/predict take `datasets` filters (a train-only dataset is never extracted), and every
     extracted (segment, tap) record carries its float16 cast report (issue 15, points 3 and 8)."""
     from cache_schema import artifact as art
@@ -134,15 +79,16 @@ def test_datasets_filters_and_the_cast_report_of_each_extracted_item(cache):
     from stages.extract import ExtractStage
     from stages.predict import PredictStage
 
-    base = [f"paths.root={cache}", *[a for a in SMALL if not a.startswith("ray.")]]
+    root = copy_tree(extracted_tree, tmp_path)  # a RunContext may write bookkeeping: never into the shared tree
+    base = [f"paths.root={root}", *[a for a in SMALL if not a.startswith("ray.")]]
 
     def plan(stage, *extra):
         return stage.plan(RunContext(load_config([*base, *extra])))
 
     everything = plan(ExtractStage())
-    assert len(everything.items) == 4 * 2  # 4 segments x 2 taps
+    assert len(everything.items) == 4 * len(TREE_TAPS)  # 4 segments x 3 taps
     assert plan(ExtractStage(), "extract.datasets=[egodex]").items == []
-    assert len(plan(ExtractStage(), "extract.datasets=[synthetic]").items) == 8
+    assert len(plan(ExtractStage(), "extract.datasets=[synthetic]").items) == 4 * len(TREE_TAPS)
     assert plan(PredictStage(), "predict.datasets=[egodex]").items == []
     assert len(plan(PredictStage(), "predict.datasets=[synthetic]").items) == len(plan(PredictStage()).items) > 0
     for item in everything.items:

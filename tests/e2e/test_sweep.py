@@ -1,62 +1,47 @@
-"""Concurrent sweeps (pipeline/sweep.py) through the CLI, on a local Ray of 3 CPUs, 1 CPU per job:
-overlapping training, the same results as one job at a time, a failing job failing alone, and a
-kill -9 of the sweep's driver resumed job by job from the checkpoints."""
+"""Sweeps through the CLI on the session's decode→extract tree (tests/trees.py). Concurrent sweeps
+(pipeline/sweep.py) on a local Ray of 3 CPUs, 1 CPU per job: overlapping training, the same
+results as one job at a time, a failing job failing alone, and a kill -9 of the sweep's driver
+resumed job by job from the checkpoints; and Hydra's own `-m` sweep of a single stage."""
 
 from __future__ import annotations
 
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
 import time
 
 import pytest
-from helpers import REPO, _cli_env, run_cli
+from helpers import REPO, _cli_env, run_cli, with_overrides
 from safetensors.torch import load_file
+from trees import TREE, TREE_TAPS, copy_tree
 
 from vidihand.training.checkpoint import checkpoint_step, latest_checkpoint
 
 pytestmark = pytest.mark.e2e
 
-TAPS = ("L15_s2", "L8_s2", "L22_s2")
+TAPS = TREE_TAPS
 STEPS = 24
-SMALL = [
-    "dataset.kwargs.num_sequences=4",
-    "dataset.kwargs.frames_per_sequence=9",
-    "dataset.kwargs.width=80",
-    "dataset.kwargs.height=64",
-    "dataset.kwargs.test_fraction=0.25",
-    "dataset.segment.num_frames=9",
-    "dataset.preprocess.height=64",
-    "extract.sampler.num_steps=3",
-    f"extract.taps=[{','.join(TAPS)}]",
-    "decoder.train.batch_size=2",
-    f"decoder.train.steps={STEPS}",
-    "decoder.train.checkpoint_every=2",
-    "decoder.train.log_every=1",
-    "finetune.enabled=false",
-]
+SMALL = with_overrides(TREE, f"decoder.train.steps={STEPS}")
 # Each sweep starts its own local Ray of 3 CPUs; every job holds 1 (one Ray Train worker, one
 # predict actor), so all three fit at once.
-SWEEP = ["-m", "ray.address=null", "ray.num_cpus=3", "sweep.poll_s=0.5", f"decoder.tap={','.join(TAPS)}", *SMALL]
+SWEEP = [
+    "-m",
+    "sweep.poll_s=0.5",
+    *with_overrides(SMALL, "ray.address=null", "ray.num_cpus=3", f"decoder.tap={','.join(TAPS)}"),
+]
 
 
 @pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    """Segments and the three taps' features, made once (the sweeps below find them complete)."""
-    root = tmp_path_factory.mktemp("sweep") / "base"
-    for stage in ("decode", "extract"):
-        result = run_cli("run", f"stage={stage}", f"paths.root={root}", *SMALL, timeout=1800)
-        assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-3000:]
-    return root
+def cache(extracted_tree):
+    """Segments and the three taps' features (tests/trees.py: the sweeps below find them complete)."""
+    return extracted_tree
 
 
 @pytest.fixture(scope="module")
-def concurrent(cache):
-    root = cache.parent / "concurrent"
-    shutil.copytree(cache, root)
+def concurrent(cache, tmp_path_factory):
+    root = copy_tree(cache, tmp_path_factory.mktemp("sweep"), "concurrent")
     result = run_cli("run", *SWEEP, f"paths.root={root}", timeout=1800)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     return root
@@ -98,8 +83,7 @@ def test_jobs_train_at_once_and_match_one_at_a_time(cache, concurrent, tmp_path)
     status = run_cli("status", f"paths.root={concurrent}", f"decoder.tap={TAPS[0]}", *SMALL).stdout
     assert "sweep (finished" in status and "3/3 done, 0 running, 0 queued, 0 failed" in status
 
-    serial = tmp_path / "serial"
-    shutil.copytree(cache, serial)
+    serial = copy_tree(cache, tmp_path, "serial")
     one_by_one = run_cli("run", *SWEEP, "sweep.max_concurrent=1", f"paths.root={serial}", timeout=2400)
     assert one_by_one.returncode == 0, one_by_one.stderr[-3000:]
     runs = sorted((j["started"], j["ended"]) for j in record(serial)["jobs"])
@@ -113,8 +97,7 @@ def test_jobs_train_at_once_and_match_one_at_a_time(cache, concurrent, tmp_path)
 
 
 def test_a_failing_job_fails_alone_and_a_rerun_runs_only_it(cache, tmp_path):
-    root = tmp_path / "faulty"
-    shutil.copytree(cache, root)
+    root = copy_tree(cache, tmp_path, "faulty")
     # Job #1's training process dies after its checkpoint of step 4, as a kill -9 would.
     failed = run_cli(
         "run", *SWEEP, f"paths.root={root}", "+faults.crash_at_step=4", "+faults.sweep_jobs=[1]", timeout=1800
@@ -143,8 +126,7 @@ def step_now(decoder):
 
 
 def test_killed_driver_resumes_every_job_from_its_checkpoint(cache, concurrent, tmp_path):
-    root = tmp_path / "killed"
-    shutil.copytree(cache, root)
+    root = copy_tree(cache, tmp_path, "killed")
     driver = subprocess.Popen(
         [sys.executable, "-m", "pipeline", "run", *SWEEP, f"paths.root={root}"],
         cwd=REPO,
@@ -183,3 +165,21 @@ def test_killed_driver_resumes_every_job_from_its_checkpoint(cache, concurrent, 
         if job["state"] == "done":
             assert job["start_step"] == step and step >= at_kill[jobs.index(job)] >= 2
     same_results(concurrent, root)  # resumed, every decoder is the one an uninterrupted sweep trains
+
+
+def test_multirun_sweep_over_taps_trains_one_decoder_each_and_tabulates(cache, tmp_path):
+    """A `-m` sweep of stage=train_decoder alone (the sweeps above run stage=all per job)."""
+    root = copy_tree(cache, tmp_path, "single_stage")
+    swept = run_cli(
+        "run",
+        "-m",
+        "stage=train_decoder",
+        f"paths.root={root}",
+        *with_overrides(TREE, "decoder.tap=L15_s2,L8_s2", "decoder.train.steps=2"),
+        timeout=1200,
+    )
+    assert swept.returncode == 0, swept.stdout[-2000:] + swept.stderr[-3000:]
+    for tap in ("L15_s2", "L8_s2"):
+        assert json.loads((root / "decoders" / tap / "result.json").read_text())["steps"] == 2
+    summary = (root / "decoders" / "summary.md").read_text()
+    assert "| L15_s2 | 2 |" in summary and "| L8_s2 | 2 |" in summary
