@@ -31,18 +31,27 @@ def _calls_slow(func, module, seen: set) -> bool:
 
 
 # The files that take longest (`make test-durations`), run first: `make test`'s two xdist workers
-# take whole files in collection order, so starting with the long ones leaves short files to
-# even out the end instead of one worker finishing a long file alone. Order only, never selection.
+# take whole files in collection order (two each to start with), so starting with the long ones
+# leaves short files to even out the end instead of one worker finishing a long file alone. Order
+# only, never selection. The e2e tier's files (tests/e2e/) first, then make test's; the tree's
+# users (tests/trees.py) are spread so the second worker rarely waits for its build.
 LONGEST_FIRST = [
+    "test_experiment_e2e.py",
+    "test_sweep.py",
+    "test_object_store_stages.py",
     "test_end_to_end.py",
+    "test_object_store_cluster.py",
+    "test_object_store_finetune.py",
+    "test_lost_node.py",
+    "test_object_store_mid_stage.py",
     "test_finetune.py",
     "test_train_decoder_stage.py",
     "test_infer.py",
-    "test_cluster.py",
     "test_extract_stage.py",
     "test_decode_stage.py",
     "test_encode_stage.py",
     "test_render_stage.py",
+    "test_cluster.py",
     "test_runtime.py",
     "test_evaluate_stage.py",
     "test_global_batch.py",

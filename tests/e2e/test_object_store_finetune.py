@@ -5,7 +5,7 @@ fine-tuned branch, of the same run on a local folder, and its `result.json` hold
 a finetune killed after a checkpoint resumes from the bucket to the uninterrupted run's bytes.
 
 Each CLI run starts a private Ray (`ray.address=null`), whose workers inherit the test's loopback
-endpoint and dummy credentials (as in tests/test_object_store_stages.py).
+endpoint and dummy credentials (as in tests/e2e/test_object_store_stages.py).
 """
 
 from __future__ import annotations
