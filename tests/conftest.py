@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from helpers import shutdown_forkserver, shutdown_shared_ray
 
-SLOW_CALLS = {"run_cli", "Cluster", "shared_tree"}  # shared_tree: a session tree built through the CLI
+SLOW_CALLS = {"run_cli", "Cluster", "build_extracted"}  # build_extracted: tests/trees.py, through the CLI
 
 
 def _calls_slow(func, module, seen: set) -> bool:
