@@ -22,9 +22,7 @@ import json
 import logging
 import os
 import secrets
-import shutil
 import socket
-import threading
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -32,17 +30,25 @@ from pathlib import Path
 from typing import Any
 
 from cache_schema import records
-from cache_schema.errors import ArtifactError, file_sha256, stable_hash  # noqa: F401 (re-exported)
+from cache_schema.errors import ArtifactError, stable_hash
 from cache_schema.layout import ARTIFACT_META, KNOWN_SCHEMAS
-from cache_schema.lease import Lease, LeaseHeld, LeaseLost
-from cache_schema.storage import MissingObject, is_object_url, storage_for
+from cache_schema.storage import (
+    CLEAR_TRASH_PREFIX,
+    LOCK_FILE,
+    LeaseHeld,
+    LeaseLost,
+    MissingObject,
+    file_sha256,  # noqa: F401 (re-exported for the stages)
+    location,
+    storage_for,
+    write_text,
+)
 
 log = logging.getLogger(__name__)
 
 DONE_DIR = records.DONE_DIR
 FAILURES_FILE = "failures.json"
 RUNS_DIR = "runs"
-LOCK_FILE = ".lock"
 
 
 class ProvenanceMismatch(ArtifactError):
@@ -61,7 +67,7 @@ class DamagedMeta(ArtifactError):
     """An artifact.json that cannot be read; `force=true` rebuilds the artifact."""
 
 
-atomic_write_text = records.atomic_write_text  # one durable small-file write, shared with records
+atomic_write_text = write_text  # the one durable small-file write (`storage.write_text`), for the stages
 
 
 item_filename = records.item_filename  # a work item id as one flat, reversible file name
@@ -89,24 +95,20 @@ _INDEXES: dict[str, tuple[int, records.CompletionIndex]] = {}
 
 
 def completion_index(root: Path) -> records.CompletionIndex:
-    """The artifact's completion index (reconciled with `done/`), cached while `done/` is unchanged.
-    On an object store (no folder mtime) each call reconciles: one listing and the new records."""
-    if is_object_url(root):
-        return records.CompletionIndex.load(str(root))
-    key = str(Path(root).resolve())
-    try:
-        mtime = (Path(root) / DONE_DIR).stat().st_mtime_ns
-    except FileNotFoundError:
-        _INDEXES.pop(key, None)
-        return records.CompletionIndex(Path(root), records.INDEX_SCHEMA.empty_table())
+    """The artifact's completion index (reconciled with `done/`), cached while `done/` is unchanged
+    (`Storage.folder_version`: its mtime on disk). Where a folder has no version (an object
+    store) each call reconciles: one listing and the new records."""
+    store = storage_for(root)
+    key = store.identity()
+    before = store.folder_version(DONE_DIR)
     cached = _INDEXES.get(key)
-    if cached is not None and cached[0] == mtime:
+    if before is not None and cached is not None and cached[0] == before:
         return cached[1]
     index = records.CompletionIndex.load(root)
-    after = (Path(root) / DONE_DIR).stat().st_mtime_ns
+    after = store.folder_version(DONE_DIR)
     # A folder changed less than a second ago may change again within its mtime's granularity:
     # trust the cache only for a folder that had been quiet.
-    if time.time_ns() - after > 1_000_000_000:
+    if after is not None and time.time_ns() - after > 1_000_000_000:
         _INDEXES[key] = (after, index)
     else:
         _INDEXES.pop(key, None)
@@ -114,8 +116,7 @@ def completion_index(root: Path) -> records.CompletionIndex:
 
 
 def forget_index(root: Path) -> None:
-    if not is_object_url(root):
-        _INDEXES.pop(str(Path(root).resolve()), None)
+    _INDEXES.pop(storage_for(root).identity(), None)
 
 
 def read_done(root: Path, item_id: str) -> dict | None:
@@ -225,10 +226,8 @@ def open_or_create(
     `artifact.json` that holds anything else than what this module leaves there is not ours:
     it is refused, never adopted (and so never deleted later).
     """
-    on_store = is_object_url(root)
-    root = root if on_store else Path(root)
-    if not on_store:
-        _finish_interrupted_clear(root)
+    root = location(root)
+    storage_for(root).finish_clear(_is_lock_file, ARTIFACT_META)  # a clear that was interrupted
     wanted = ArtifactMeta(schema, version, stable_hash(provenance_inputs), provenance_inputs, extra or {})
     try:
         existing = read_meta(root)
@@ -263,15 +262,14 @@ def open_or_create(
             )
         log.warning("force=true: deleting %s (provenance %s) to rebuild it", root, existing.provenance[:16])
         clear_artifact(root)
-    if not on_store:
-        root.mkdir(parents=True, exist_ok=True)
+    root.mkdir(parents=True, exist_ok=True)  # nothing to create on an object store
     write_meta(root, wanted)
     return wanted, True
 
 
 # Names an artifact folder may hold before its artifact.json exists: the lock, and what an
 # interrupted `write_meta` or `clear_artifact` left.
-_TRASH_PREFIX = ".deleting-"
+_TRASH_PREFIX = CLEAR_TRASH_PREFIX  # what `Storage.clear` moves the files into on disk
 
 
 def _ours_without_meta(name: str) -> bool:
@@ -285,6 +283,7 @@ def _is_lock_file(name: str) -> bool:
 
 def _looks_like_an_artifact(root: Path) -> bool:
     """A folder with a (damaged) artifact.json and the records only this module writes."""
+    root = location(root)
     return any((root / name).exists() for name in (DONE_DIR, RUNS_DIR, FINALIZED_FILE, FAILURES_FILE))
 
 
@@ -294,64 +293,29 @@ def _refuse_foreign(root) -> None:
     deleted later). One listing of its top level on either storage (`Storage.list_dir`: one scandir,
     or one delimited LIST request, never a walk of what may be a large foreign tree)."""
     store = storage_for(root)
-    local = store.local_path()
-    if local is not None and not local.is_dir():
-        if local.exists():
-            raise ArtifactError(f"{root}: exists and is not a folder; move it away or choose another paths.root")
-        return
+    if store.root_is_file():
+        raise ArtifactError(f"{root}: exists and is not a folder; move it away or choose another paths.root")
     files, folders = store.list_dir("")
     foreign = sorted(name for name in [*files, *folders] if not _ours_without_meta(name))
     if foreign:
         shown = ", ".join(foreign[:5]) + (", ..." if len(foreign) > 5 else "")
-        what = "files" if local is not None else "objects"
+        what = store.entries
         raise ArtifactError(
             f"{root}: exists, holds {what} ({shown}) and no {ARTIFACT_META}, so it is not an artifact of this "
             "project; it is left alone. Move it away or choose another paths.root."
         )
 
 
-def _clear_prefix(root: str) -> None:
-    """`clear_artifact` on an object store (no rename): the completion records go first, so an
-    interrupted clear leaves an artifact whose items are simply not done; `artifact.json` last."""
-    store = storage_for(root)
-    keys = [k for k in store.list() if not _is_lock_file(k)]
-    order = sorted(keys, key=lambda k: (not k.startswith(f"{DONE_DIR}/"), k == ARTIFACT_META, k))
-    for key in order:
-        store.delete(key)
-
-
 def clear_artifact(root: Path) -> None:
     """Delete everything in the artifact folder except the lock we hold; call with the lock held.
 
-    The delete cannot be left half done: `artifact.json` moves first (one atomic rename) into a
-    trash folder inside the artifact, which from then on is no artifact at all; everything else
-    follows by rename (a symbolic link moves as a link, never followed), then the trash goes.
-    A delete interrupted at any point is finished by the next `open_or_create`.
+    The delete cannot be left half done (`Storage.clear`): on disk `artifact.json` moves first,
+    in one rename, into a trash folder inside the artifact, which from then on is no artifact at
+    all, and a delete interrupted at any point is finished by the next `open_or_create`; on an
+    object store (no rename) the completion records go first, so an interrupted clear leaves an
+    artifact whose items are simply not done, and `artifact.json` last.
     """
-    if is_object_url(root):
-        return _clear_prefix(str(root))
-    root = Path(root)
-    trash = root / f"{_TRASH_PREFIX}{os.getpid()}-{time.time_ns()}"
-    trash.mkdir()
-    if (root / ARTIFACT_META).exists():
-        os.rename(root / ARTIFACT_META, trash / ARTIFACT_META)
-    _finish_interrupted_clear(root)
-
-
-def _finish_interrupted_clear(root: Path) -> None:
-    """Finish a `clear_artifact` that was interrupted: empty a committed trash, drop any trash."""
-    if not root.is_dir():
-        return
-    trashes = [c for c in root.iterdir() if c.name.startswith(_TRASH_PREFIX) and c.is_dir() and not c.is_symlink()]
-    if not trashes:
-        return
-    committed = [t for t in trashes if (t / ARTIFACT_META).exists()]
-    if committed:  # artifact.json was moved out: the rest of the folder goes after it
-        for child in root.iterdir():
-            if not _is_lock_file(child.name) and child not in trashes:
-                os.rename(child, committed[0] / child.name)
-    for trash in trashes:
-        shutil.rmtree(trash)  # never follows a symbolic link inside
+    storage_for(root).clear(_is_lock_file, commit=ARTIFACT_META, first=DONE_DIR)
 
 
 def describe_difference(old: dict, new: dict, prefix: str = "") -> str:
@@ -379,7 +343,7 @@ def _short(value: Any) -> str:
 def write_failures(root: Path, failures: Iterable[dict]) -> Path | str:
     store = storage_for(root)
     store.put(FAILURES_FILE, json.dumps(list(failures), indent=1).encode())
-    return store.local_path(FAILURES_FILE) or store.describe(FAILURES_FILE)
+    return store.where(FAILURES_FILE)
 
 
 def read_failures(root: Path) -> list[dict]:
@@ -401,7 +365,7 @@ def write_run_record(root: Path, record: dict) -> Path:
     store = storage_for(root)
     key = f"{RUNS_DIR}/{stamp}.json"
     store.create(key, json.dumps(record, indent=1, default=str).encode())  # the name never collides
-    return store.local_path(key) or store.describe(key)
+    return store.where(key)
 
 
 def read_run_records(root: Path) -> list[dict]:
@@ -413,37 +377,12 @@ def read_run_records(root: Path) -> list[dict]:
 # --------------------------------------------------------------------------- the writer lock
 
 
-def _pid_alive(pid: int) -> bool:
-    if pid <= 0:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except (PermissionError, OverflowError):
-        return pid > 0
-    return True
-
-
-def _process_start(pid: int) -> str | None:
-    """When process `pid` started (clock ticks since boot, /proc), to tell a reused pid apart."""
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[19]
-    except (OSError, IndexError):
-        return None
-
-
 class ArtifactLock:
-    """One writer per artifact: the `.lock` file names its holder (host, pid, start, a token).
-
-    Every decision on the lock — create it, judge it stale, take it over, release it — is made
-    under an exclusive `flock` of a guard file beside it (`.lock.guard`, never deleted), so two
-    runs can never both win; the lock file itself is always written whole (a temporary file
-    renamed over it), so no reader sees it empty. A holder on this host is stale only when its
-    process is gone (a stopped or slow process keeps its lock, whatever its heartbeat says); a
-    holder on another host, only when its heartbeat (touched every `heartbeat_s`) is older than
-    `stale_after_s`, which must be at least three heartbeats. Unreadable lock contents are
-    taken over with a warning.
+    """One writer per artifact: the storage's writer lock of its root (`Storage.lock`), whatever
+    holds it — a `.lock` file decided under `flock` on disk (storage/local.py `FileLock`), a lease
+    kept by create-if-absent and compare-and-swap on an object store (storage/lease.py). A holder
+    is stale once its heartbeat (every `heartbeat_s`) is older than `stale_after_s`, which must be
+    at least three heartbeats (on disk a holder on this host only once its process is gone).
     """
 
     def __init__(self, root: Path, heartbeat_s: float = 10.0, stale_after_s: float = 120.0):
@@ -452,122 +391,33 @@ class ArtifactLock:
                 f"lock_stale_after_s={stale_after_s:g} is below three heartbeats ({3 * heartbeat_s:g} s): a live "
                 f"writer on another host would lose its lock; use lock_stale_after_s={3 * heartbeat_s:g} or more"
             )
-        # On an object store: a lease (cache_schema/lease.py), the same contract without flock
-        self._lease = Lease(storage_for(root), "", heartbeat_s, stale_after_s) if is_object_url(root) else None
-        if self._lease is not None:
-            self.path = storage_for(root).describe(LOCK_FILE)
-            return
-        self.path = Path(root) / LOCK_FILE
-        self.guard_path = Path(root) / f"{LOCK_FILE}.guard"
-        self.heartbeat_s = heartbeat_s
-        self.stale_after_s = stale_after_s
-        self.token = f"{socket.gethostname()}-{os.getpid()}-{time.time_ns()}-{threading.get_ident()}"
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-
-    def _guard(self):
-        import fcntl  # local: POSIX only, like the rest of the pipeline
-
-        class _Guard:
-            def __enter__(guard):
-                self.path.parent.mkdir(parents=True, exist_ok=True)
-                guard.fd = os.open(self.guard_path, os.O_CREAT | os.O_RDWR, 0o644)
-                fcntl.flock(guard.fd, fcntl.LOCK_EX)
-                return guard
-
-            def __exit__(guard, *exc):
-                fcntl.flock(guard.fd, fcntl.LOCK_UN)
-                os.close(guard.fd)
-
-        return _Guard()
-
-    def holder(self) -> dict | None:
-        """The lock's holder as recorded, or None when there is no lock or its contents are unreadable."""
-        try:
-            body = json.loads(self.path.read_text())
-        except (OSError, ValueError):  # ValueError: bad JSON or bad UTF-8
-            return None
-        return body if isinstance(body, dict) else None
-
-    def _is_stale(self, holder: dict | None) -> bool:
-        if holder is None:  # unreadable: always written whole, so this is damage, not a writer at work
-            return True
-        pid = holder.get("pid")
-        if not isinstance(pid, int) or isinstance(pid, bool):
-            return True
-        if holder.get("host") == socket.gethostname():
-            if not _pid_alive(pid):
-                return True
-            started = holder.get("process_start")
-            return started is not None and _process_start(pid) not in (None, started)  # pid reused
-        try:
-            age = time.time() - self.path.stat().st_mtime
-        except FileNotFoundError:
-            return True
-        return age > self.stale_after_s
+        self._lock = storage_for(root).lock("", heartbeat_s, stale_after_s)
+        self.path = self._lock.path
 
     def acquire(self) -> ArtifactLock:
-        if self._lease is not None:
-            try:
-                self._lease.acquire()
-            except LeaseHeld as exc:
-                raise LockHeld(str(exc)) from None
-            return self
-        me = {
-            "host": socket.gethostname(),
-            "pid": os.getpid(),
-            "process_start": _process_start(os.getpid()),
-            "started": time.strftime("%Y-%m-%d %H:%M:%S"),
-            "started_unix": time.time(),
-            "token": self.token,
-        }
-        with self._guard():
-            if self.path.exists() or self.path.is_symlink():
-                holder = self.holder()
-                if not self._is_stale(holder):
-                    raise LockHeld(
-                        f"{self.path.parent}: another run is writing this artifact (host "
-                        f"{holder.get('host')}, pid {holder.get('pid')}, started {holder.get('started')}). "
-                        f"Wait for it, or if that run is gone, delete {self.path}."
-                    )
-                log.warning("taking over stale lock %s (holder %s)", self.path, holder)
-            atomic_write_text(self.path, json.dumps(me))
-        self._thread = threading.Thread(target=self._beat, daemon=True)
-        self._thread.start()
+        try:
+            self._lock.acquire()
+        except LeaseHeld as exc:
+            raise LockHeld(str(exc)) from None
         return self
 
-    def _mine(self) -> bool:
-        holder = self.holder()
-        return holder is not None and holder.get("token") == self.token
+    def holder(self) -> dict | None:
+        """The lock's holder as recorded (host, pid, started, token), None when there is none."""
+        return self._lock.holder()
 
-    def _beat(self) -> None:
-        while not self._stop.wait(self.heartbeat_s):
-            if not self._mine():
-                log.error("%s: this run no longer holds the lock (holder now %s)", self.path, self.holder())
-                return
-            try:
-                os.utime(self.path)
-            except FileNotFoundError:
-                return
+    def renew(self) -> bool:
+        """One heartbeat now (the lock renews itself every `heartbeat_s`); False once it was taken over."""
+        return self._lock.renew()
 
     def ensure_held(self) -> None:
-        """Raise `LockLost` when another run took this artifact over (a lease that lost its heartbeat)."""
-        if self._lease is not None:
-            try:
-                self._lease.ensure_held()
-            except LeaseLost as exc:
-                raise LockLost(str(exc)) from None
-        elif self._thread is not None and not self._mine():
-            raise LockLost(f"{self.path}: another run took this artifact's lock over; this run stopped writing")
+        """Raise `LockLost` when another run took this artifact over (a lock that lost its heartbeat)."""
+        try:
+            self._lock.ensure_held()
+        except LeaseLost as exc:
+            raise LockLost(str(exc)) from None
 
     def release(self) -> None:
-        if self._lease is not None:
-            self._lease.release()
-            return
-        self._stop.set()
-        with self._guard():
-            if self._mine():
-                self.path.unlink(missing_ok=True)
+        self._lock.release()
 
     def __enter__(self) -> ArtifactLock:
         return self.acquire()

@@ -24,17 +24,3 @@ def stable_hash(value: Any) -> str:
     """SHA-256 of a JSON-able value with sorted keys: the same on every machine and process."""
     blob = json.dumps(value, sort_keys=True, separators=(",", ":"), default=str).encode()
     return hashlib.sha256(blob).hexdigest()
-
-
-def file_sha256(path, chunk: int = 1 << 20) -> str:
-    """SHA-256 of a file's bytes: a local path, or an object-store location (`storage.ObjectPath`,
-    told by its `read_bytes` and missing `__fspath__`: this module sits below storage, so it cannot
-    import the class)."""
-    h = hashlib.sha256()
-    if not hasattr(path, "__fspath__") and not isinstance(path, str) and hasattr(path, "read_bytes"):
-        h.update(path.read_bytes())
-        return h.hexdigest()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(chunk), b""):
-            h.update(block)
-    return h.hexdigest()

@@ -105,7 +105,7 @@ def _compressors(codec: str):
 
 class FeatureCache:
     def __init__(self, root):
-        """`root`: a folder, or an object-store location (cache_schema/storage.py `location`)."""
+        """`root`: a folder, or an object-store location (cache_schema/storage `location`)."""
         self.root = location(root)
 
     # ----------------------------------------------------------------- driver side

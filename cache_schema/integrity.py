@@ -12,13 +12,12 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 from .artifact import ArtifactError, read_meta, write_meta
 from .errors import ChangedTable
 from .layout import REPAIR_KEY, TABLES_KEY
-from .storage import ObjectPath, fsync_dir, location, on_object_store
+from .storage import ObjectPath, locate, location, storage_for
 from .tables import check_table, current_stamp, file_checksum, version_field
 
 
@@ -28,7 +27,8 @@ class MissingShard(ArtifactError):
 
 def require_shard(path: str | Path, what: str, repair: str) -> None:
     """Raise `MissingShard` unless the shard file `path` exists (zarr would read it as zeros)."""
-    if not (location(path).is_file() if on_object_store(path) else os.path.exists(path)):
+    storage, key = locate(path)
+    if not storage.exists(key):
         raise MissingShard(
             f"{path}: the shard of {what} is missing (a store never reads it as zeros); rebuild it: {repair}"
         )
@@ -74,22 +74,9 @@ def remove_shard(path: str | Path) -> None:
 
 def fsync_path(path: str | Path, up_to: str | Path | None = None) -> None:
     """fsync a written file, then its folder and each parent up to `up_to` (new folders' entries).
-    Nothing to do on an object store: a completed PUT is durable."""
-    if on_object_store(path):
-        return
-    path = Path(path)
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-    stop = Path(up_to) if up_to is not None else path.parent
-    folder = path.parent
-    while True:
-        fsync_dir(folder)
-        if folder == stop or folder == folder.parent or stop not in folder.parents:
-            break
-        folder = folder.parent
+    Nothing to do on an object store: a completed PUT is durable (`Storage.fsync`)."""
+    storage, key = locate(path)
+    storage.fsync(key, up_to)
 
 
 # --------------------------------------------------------------------------- merged tables
@@ -110,27 +97,14 @@ def table_stamp(path, with_hash: bool = True) -> dict:
 def merged_tables(root) -> list[str]:
     """The artifact's merged Parquet tables, relative to it: at its top and one folder down
     (targets/{kind}/index.parquet), never the per-item parts or the completion index."""
-    if on_object_store(root):  # one listing of the artifact
-        found = []
-        for rel in location(root).rglob_files():
-            parts = rel.split("/")
-            if not parts[-1].endswith(".parquet") or parts[-1].startswith("."):
-                continue
-            if len(parts) == 1 or (
-                len(parts) == 2
-                and not parts[0].startswith(".")
-                and parts[0] not in ("items", "done", "runs")
-                and not parts[0].endswith(".zarr")
-            ):
-                found.append(rel)
-        return sorted(found)
-    root = Path(root)
-    found = [p for p in root.glob("*.parquet")]
-    for sub in root.iterdir() if root.is_dir() else []:
-        if sub.is_dir() and not sub.name.startswith(".") and sub.name not in ("items", "done", "runs"):
-            if not sub.name.endswith(".zarr"):
-                found += list(sub.glob("*.parquet"))
-    return sorted(str(p.relative_to(root)) for p in found if not p.name.startswith("."))
+    store = storage_for(root)
+    files, folders = store.list_dir("")  # one listing of the top, one of each folder worth a look
+    found = [name for name in [*files, *folders] if name.endswith(".parquet")]
+    for sub in folders:
+        if not sub.startswith(".") and sub not in ("items", "done", "runs") and not sub.endswith(".zarr"):
+            inner, inner_folders = store.list_dir(sub)
+            found += [f"{sub}/{name}" for name in [*inner, *inner_folders] if name.endswith(".parquet")]
+    return sorted(rel for rel in found if not rel.rpartition("/")[2].startswith("."))
 
 
 def record_tables(root, repair: str) -> dict:

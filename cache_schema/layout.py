@@ -128,7 +128,7 @@ def target_kind(targets_root: str | Path, kind: str) -> Path:
 class RunLayout:
     """Paths of one run tree (`paths.root`); pure path arithmetic, nothing is created.
 
-    `root` is a `Location` (cache_schema/storage.py): a `Path` for a local or mounted root, so
+    `root` is a `Location` (cache_schema/storage): a `Path` for a local or mounted root, so
     every stage's file calls there are those of before, or an `ObjectPath` for `s3://`, `gs://`,
     `az://` (never `Path("s3://…")`, which would be a folder named "s3:"). Both join with `/` and
     have `name`, `parent` and `str`, so the properties below serve either."""

@@ -44,7 +44,7 @@ import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
-from .storage import Stamp, Storage, scratch_root, storage_for
+from .storage import Stamp, Storage, flock, scratch_root, storage_for
 
 log = logging.getLogger(__name__)
 
@@ -90,21 +90,7 @@ class NodeCache:
         return self.folder / key
 
     def _flock(self, name: str):
-        import fcntl
-
-        path = self.folder / name
-        path.parent.mkdir(parents=True, exist_ok=True)
-
-        class _Flock:
-            def __enter__(lock):
-                lock.fd = os.open(path, os.O_CREAT | os.O_RDWR, 0o644)
-                fcntl.flock(lock.fd, fcntl.LOCK_EX)
-
-            def __exit__(lock, *exc):
-                fcntl.flock(lock.fd, fcntl.LOCK_UN)
-                os.close(lock.fd)
-
-        return _Flock()
+        return flock(self.folder / name)
 
     def _lock_name(self, key: str) -> str:
         head, _, name = key.rpartition("/")

@@ -27,7 +27,6 @@ import hashlib
 import json
 import logging
 import os
-import threading
 import time
 from collections.abc import Iterable, Sequence
 from pathlib import Path
@@ -38,18 +37,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from .errors import stable_hash
-from .storage import (
-    LocalStorage,
-    MissingObject,
-    Stamp,
-    Storage,
-    fsync_dir,
-    location,
-    on_object_store,
-    storage_for,
-    version_token,
-)
-from .tables import write_table
+from .storage import MissingObject, Storage, locate, location, relative_key, storage_for, version_token
 
 log = logging.getLogger(__name__)
 
@@ -94,37 +82,10 @@ def record_name(item_ids: Sequence[str]) -> str:
 
 def stamp(root, path) -> list:
     """[path relative to the artifact root, size, version] of a data file just written: the version
-    is `st_mtime_ns` on disk, a hash of the ETag on an object store (`storage.version_token`; one
-    HEAD request)."""
-    if on_object_store(path):
-        path = location(path)
-        return [path.relative_to(location(root)), *_object_stamp(path.stat())]
-    path = Path(path)
-    st = path.stat()
-    return [os.path.relpath(path, root), int(st.st_size), int(st.st_mtime_ns)]
-
-
-def _object_stamp(st: Stamp) -> list[int]:
-    return [int(st.size), version_token(st)]
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write a small file whole or not at all, durably: data fsynced, renamed in, folder fsynced.
-    On an object store: one PUT to its key."""
-    if on_object_store(path):
-        location(path).write_text(text)
-        return
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    # One temporary name per writer (pid, thread): a write interrupted before its rename leaves a
-    # file that the same writer's next write of this path replaces, never a growing litter.
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}.{threading.get_ident()}")
-    with open(tmp, "w") as fh:
-        fh.write(text)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-    fsync_dir(path.parent)
+    is `st_mtime_ns` on disk, a hash of the ETag on an object store (`Storage.stamp`; one HEAD
+    request)."""
+    storage, key = locate(path)
+    return [relative_key(path, root), *storage.stamp(key)]
 
 
 # --------------------------------------------------------------------------- record files
@@ -160,8 +121,7 @@ def write_record(root: str | Path, entries: Sequence[dict]) -> Path | str:
     name, text = record_body(entries)
     store = storage_for(root)
     store.put(f"{DONE_DIR}/{name}", text.encode())
-    path = store.local_path(f"{DONE_DIR}/{name}")
-    return path if path is not None else store.describe(f"{DONE_DIR}/{name}")
+    return store.where(f"{DONE_DIR}/{name}")
 
 
 def parse_record(path: str | Path, raw: str | None = None) -> list[dict] | None:
@@ -204,29 +164,14 @@ def list_record_files(root: str | Path) -> dict[str, tuple[int, int]]:
 
 
 def list_record_stamps(root: str | Path | Storage) -> dict[str, tuple[int, int, str]]:
-    """{record file name: (size, mtime_ns, version)}: one scandir on disk (version = mtime_ns), one
-    listing on an object store (a request per 1000 records; version = the ETag)."""
+    """{record file name: (size, mtime_ns, version)}: one listing of `done/` (on disk a walk of the
+    folder, version = mtime_ns; on an object store a request per 1000 records, version = the ETag)."""
     store = storage_for(root)
-    folder = store.local_path(DONE_DIR)
     out: dict[str, tuple[int, int, str]] = {}
-    if folder is None:
-        for key, st in store.list(DONE_DIR).items():
-            name = key.rpartition("/")[2]
-            if "/" not in key[len(DONE_DIR) + 1 :] and not name.startswith(".") and name.endswith(".json"):
-                out[name] = (int(st.size), int(st.mtime_ns), st.version)
-        return out
-    try:
-        with os.scandir(folder) as it:
-            for e in it:
-                if e.name.startswith(".") or not e.name.endswith(".json"):
-                    continue
-                try:
-                    st = e.stat()
-                except FileNotFoundError:
-                    continue
-                out[e.name] = (int(st.st_size), int(st.st_mtime_ns), str(int(st.st_mtime_ns)))
-    except FileNotFoundError:
-        pass
+    for key, st in store.list(DONE_DIR).items():
+        name = key.rpartition("/")[2]
+        if "/" not in key[len(DONE_DIR) + 1 :] and not name.startswith(".") and name.endswith(".json"):
+            out[name] = (int(st.size), int(st.mtime_ns), st.version)
     return out
 
 
@@ -348,20 +293,11 @@ class CompletionIndex:
         sizes = np.asarray(pc.list_flatten(sub.column("sizes").combine_chunks()), dtype=np.int64)
         mtimes = np.asarray(pc.list_flatten(sub.column("mtimes").combine_chunks()), dtype=np.int64)
         ok = np.zeros(len(flat_files), dtype=bool)
-        store = storage_for(self.root)
-        if store.local_path() is None:  # one listing of the artifact, not a request per file
-            listing = store.list()
-            for i, rel in enumerate(flat_files):
-                now = listing.get(rel)
-                ok[i] = now is not None and now.size == sizes[i] and version_token(now) == mtimes[i]
-            flat_files = []
-        root = str(self.root)
+        # one stat per file on disk, one listing of the artifact on an object store (`Storage.stamps`)
+        now = storage_for(self.root).stamps(flat_files)
         for i, rel in enumerate(flat_files):
-            try:
-                st = os.stat(os.path.join(root, rel))
-            except OSError:
-                continue
-            ok[i] = st.st_size == sizes[i] and st.st_mtime_ns == mtimes[i]
+            found = now[rel]
+            ok[i] = found is not None and found.size == sizes[i] and version_token(found) == mtimes[i]
         # per row: every one of its files held (rows without stamps stay False)
         ends = np.cumsum(counts)
         bad = np.concatenate([[0], np.cumsum(~ok)])
@@ -427,8 +363,7 @@ def remove_items(root: str | Path, item_ids: Iterable[str], index: CompletionInd
     # also a one-item record of the old layout that the index did not know (e.g. torn index)
     for item in wanted:
         store.delete(f"{DONE_DIR}/{item_filename(item)}")
-    if isinstance(store, LocalStorage):
-        fsync_dir(store.path(DONE_DIR))
+    store.flush(DONE_DIR)  # the deletions, durable
 
 
 def restamp_items(root: str | Path, settled: Iterable[dict]) -> None:
@@ -463,27 +398,18 @@ def damaged_record_files(root: str | Path) -> list[str]:
 
 def _read_record(store: Storage, name: str) -> list[dict] | None:
     key = f"{DONE_DIR}/{name}"
-    path = store.local_path(key)
-    if path is not None:
-        return parse_record(path)
     try:
         raw = store.read(key).decode()
-    except (MissingObject, UnicodeDecodeError):
+    except (OSError, UnicodeDecodeError):  # MissingObject too: gone since the listing
         return None
     return parse_record(name, raw)
 
 
 def _read_index(store: Storage, key: str) -> pa.Table | None:
     """The saved index, or None when absent or unreadable (a cache: rebuilt from the records)."""
-    path = store.local_path(key)
     try:
-        if path is not None:
-            if not path.exists():
-                return None
-            table = pq.read_table(path)
-        else:
-            table = pq.read_table(pa.BufferReader(store.read(key)))
-        if "record_version" not in table.column_names:  # an index saved before object stores
+        table = pq.read_table(store.open_input(key))
+        if "record_version" not in table.column_names:  # an index saved before object stores, or on disk
             table = table.append_column("record_version", pc.cast(table.column("record_mtime"), pa.string()))
         return table.select(INDEX_SCHEMA.names).cast(INDEX_SCHEMA)
     except MissingObject:
@@ -494,13 +420,10 @@ def _read_index(store: Storage, key: str) -> pa.Table | None:
 
 
 def _save_index(store: Storage, key: str, table: pa.Table) -> None:
-    path = store.local_path(key)
+    if store.version_field == "mtime_ns":  # the versions are the records' mtimes: not kept twice
+        table = table.drop_columns(["record_version"])
     try:
-        if path is not None:  # on disk the version is the mtime: the index keeps its v2 columns
-            write_table(table.drop_columns(["record_version"]), path)
-        else:
-            sink = pa.BufferOutputStream()
-            pq.write_table(table, sink)
-            store.put(key, sink.getvalue().to_pybytes())
+        with store.atomic_write(key) as fh:  # on disk a temporary file fsynced and renamed in; one PUT
+            pq.write_table(table, fh)
     except OSError as exc:  # a read-only store: the index is a cache, we live without it
         log.debug("cannot save the completion index %s: %s", store.describe(key), exc)

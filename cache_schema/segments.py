@@ -74,7 +74,7 @@ class SegmentStore:
     """Read/write access to one segment-store folder (frames, overlay targets share it)."""
 
     def __init__(self, root):
-        """`root`: a folder, or an object-store location (cache_schema/storage.py `location`)."""
+        """`root`: a folder, or an object-store location (cache_schema/storage `location`)."""
         self.root = location(root)
 
     # ----------------------------------------------------------------- creation (driver only)

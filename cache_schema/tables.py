@@ -19,9 +19,9 @@ import pyarrow.parquet as pq
 
 from vidihand.conventions import NUM_JOINTS, NUM_VERTICES, SIDES
 
-from .errors import ChangedTable, file_sha256
+from .errors import ChangedTable
 from .layout import ARTIFACT_META, REPAIR_KEY, TABLES_KEY
-from .storage import ObjectPath, fsync_dir, location, on_object_store, storage_for
+from .storage import ObjectPath, locate, location, storage_for
 
 CAMERAS_SCHEMA = pa.schema(
     [
@@ -152,34 +152,21 @@ def hand_array(table: pa.Table, name: str) -> np.ndarray:
 
 
 def write_table(table: pa.Table, path: str | os.PathLike | ObjectPath, row_group_size: int | None = None) -> None:
-    """Write atomically (temp file + rename) so a reader never sees half a table, and durably: the
-    bytes are fsynced before the rename and the folder after it, so a completion record written
-    next never vouches for a table a crash could still lose. On an object store: the same Parquet
-    bytes built in memory, then one PUT to the final key (visible whole or not at all)."""
-    if on_object_store(path):
-        sink = pa.BufferOutputStream()
-        pq.write_table(table, sink, row_group_size=row_group_size)
-        location(path).write_bytes(sink.getvalue().to_pybytes())
-        return
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    pq.write_table(table, tmp, row_group_size=row_group_size)
-    fd = os.open(tmp, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-    os.replace(tmp, path)
-    fsync_dir(path.parent)
+    """Write atomically so a reader never sees half a table, and durably (`Storage.atomic_write`:
+    on disk a temporary file fsynced before its rename and the folder after it, so a completion
+    record written next never vouches for a table a crash could still lose; on an object store the
+    Parquet bytes built in memory, then one PUT to the final key, visible whole or not at all)."""
+    storage, key = locate(path)
+    with storage.atomic_write(key) as fh:
+        pq.write_table(table, fh, row_group_size=row_group_size)
 
 
 def read_parquet(path: str | os.PathLike | ObjectPath, **kwargs) -> pa.Table:
-    """`pq.read_table` on either storage: in place on disk; on an object store one GET of the whole
-    file, then parsed from memory (`filters` still prune row groups, after the download)."""
-    if on_object_store(path):
-        return pq.read_table(pa.BufferReader(location(path).read_bytes()), **kwargs)
-    return pq.read_table(path, **kwargs)
+    """`pq.read_table` on either storage (`Storage.open_input`): in place on disk; on an object
+    store one GET of the whole file, then parsed from memory (`filters` still prune row groups,
+    after the download)."""
+    storage, key = locate(path)
+    return pq.read_table(storage.open_input(key), **kwargs)
 
 
 # A merged table's recorded stamp (cache_schema/integrity.py): checked here, where tables are read.
@@ -189,21 +176,15 @@ def read_parquet(path: str | os.PathLike | ObjectPath, **kwargs) -> pa.Table:
 
 
 def version_field(path) -> str:
-    """The key of a table stamp's version on the storage holding `path`."""
-    return "version" if on_object_store(path) else "mtime_ns"
+    """The key of a table stamp's version on the storage holding `path` (`Storage.version_field`)."""
+    return locate(path)[0].version_field
 
 
 def current_stamp(path) -> tuple[int, int | str] | None:
     """(size, version) of a table file now, in `version_field`'s terms; None when it is missing."""
-    if on_object_store(path):
-        loc = location(path)
-        found = loc.storage.stat(loc.key)
-        return None if found is None else (int(found.size), found.version)
-    try:
-        st = os.stat(path)
-    except FileNotFoundError:
-        return None
-    return int(st.st_size), int(st.st_mtime_ns)
+    storage, key = locate(path)
+    found = storage.stat(key)
+    return None if found is None else (int(found.size), storage.version_of(found))
 
 
 def _owner(path) -> tuple[Path | ObjectPath, str] | None:
@@ -246,11 +227,8 @@ def _restamp(root, key: str, size: int, field: str, version) -> None:
 
 def file_checksum(path) -> str:
     """SHA-256 of a file's bytes on either storage."""
-    if on_object_store(path):
-        import hashlib
-
-        return hashlib.sha256(location(path).read_bytes()).hexdigest()
-    return file_sha256(path)
+    storage, key = locate(path)
+    return storage.sha256(key)
 
 
 def check_table(path) -> None:

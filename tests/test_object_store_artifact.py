@@ -143,7 +143,7 @@ def test_a_run_whose_lease_was_taken_over_stops(root):
     lock = art.ArtifactLock(root, heartbeat_s=10, stale_after_s=30).acquire()
     try:
         storage_for(root).put(".lock", b'{"host": "elsewhere", "pid": 1, "token": "theirs"}')
-        assert not lock._lease.renew()  # the next heartbeat finds another ETag
+        assert not lock.renew()  # the next heartbeat finds another ETag
         with pytest.raises(art.LockLost, match="another run took this artifact's lease over"):
             lock.ensure_held()
     finally:

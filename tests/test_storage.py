@@ -1,4 +1,4 @@
-"""The storage layer (cache_schema/storage.py) and the lease (cache_schema/lease.py), on a local
+"""The storage layer (cache_schema/storage/) and the lease (cache_schema/storage/lease.py), on a local
 folder and on a real S3 API (moto's server on 127.0.0.1, tests/s3server.py)."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import obstore
 import pytest
 
 from cache_schema import storage as st
-from cache_schema.lease import Lease, LeaseHeld, LeaseLost
+from cache_schema.storage import Lease, LeaseHeld, LeaseLost
 
 
 @pytest.fixture(params=["local", "s3"])
@@ -251,7 +251,7 @@ def test_the_heartbeat_keeps_a_lease(store):
     try:
         time.sleep(1.0)  # five heartbeats
         assert lease.renewals >= 2 and not lease.lost.is_set()
-        body, _, age = lease.holder()
+        body, _, age = lease.read_holder()
         assert body["token"] == lease.token and age < 1.0
     finally:
         lease.release()

@@ -1,4 +1,4 @@
-"""The writer lock of an artifact on an object store: a lease, built on `cache_schema.storage`.
+"""The writer lock of an artifact on an object store (and in memory): a lease, built on `Storage`.
 
 An object store has no `flock` and no process ids of other machines, so one writer per artifact
 is kept by the store's two conditional writes alone:
@@ -28,19 +28,12 @@ import socket
 import threading
 import time
 
-from .storage import MissingObject, ObjectExists, Stamp, Storage, VersionMismatch, join_key
+from .base import Stamp, Storage, join_key
+from .errors import LeaseHeld, LeaseLost, MissingObject, ObjectExists, VersionMismatch
 
 log = logging.getLogger(__name__)
 
 LEASE_KEY = ".lock"
-
-
-class LeaseHeld(RuntimeError):
-    """Another run holds the lease; the message names it."""
-
-
-class LeaseLost(RuntimeError):
-    """This run's lease was taken over: it must stop writing."""
 
 
 def _pid_alive(pid: int) -> bool:
@@ -70,6 +63,7 @@ class Lease:
                 f"writer would lose its lease; use lock_stale_after_s={3 * heartbeat_s:g} or more"
             )
         self.storage, self.key = storage, join_key(prefix, LEASE_KEY)
+        self.path = storage.describe(self.key)  # for messages, as a file lock names its file
         self.heartbeat_s, self.stale_after_s = heartbeat_s, stale_after_s
         self.clock = clock
         self.token = f"{socket.gethostname()}-{os.getpid()}-{time.time_ns()}-{threading.get_ident()}"
@@ -95,7 +89,11 @@ class Lease:
             sort_keys=True,
         ).encode()
 
-    def holder(self) -> tuple[dict | None, Stamp | None, float | None]:
+    def holder(self) -> dict | None:
+        """The lease's holder as recorded ({} when unreadable), or None when there is no lease."""
+        return self.read_holder()[0]
+
+    def read_holder(self) -> tuple[dict | None, Stamp | None, float | None]:
         """(body, stamp, age in seconds) of the lease now in place; (None, None, None) when absent.
         An unreadable body is returned as {} (damage: a lease is always written whole)."""
         try:
@@ -131,7 +129,7 @@ class Lease:
         try:
             self.stamp = self.storage.create(self.key, self._body())
         except ObjectExists:
-            body, stamp, age = self.holder()
+            body, stamp, age = self.read_holder()
             if stamp is None:  # released between our create and our read: try once more
                 return self.acquire()
             if not self._is_stale(body, age):
@@ -140,7 +138,7 @@ class Lease:
             try:
                 self.stamp = self.storage.swap(self.key, self._body(), stamp)
             except (VersionMismatch, MissingObject):
-                now, _, age = self.holder()
+                now, _, age = self.read_holder()
                 raise LeaseHeld(self._held_message(now or {}, age or 0.0, took_over=True)) from None
         self._thread = threading.Thread(target=self._beat, daemon=True, name=f"lease {self.key}")
         self._thread.start()
@@ -166,7 +164,7 @@ class Lease:
                 return True
             except (VersionMismatch, MissingObject):
                 self.lost.set()
-                body, _, _ = self.holder()
+                body, _, _ = self.read_holder()
                 log.error(
                     "%s: this run lost its lease (holder now %s); it stops writing",
                     self.storage.describe(self.key),
@@ -194,7 +192,7 @@ class Lease:
         with self._write:
             if self.lost.is_set() or self.stamp is None:
                 return
-            body, stamp, _ = self.holder()
+            body, stamp, _ = self.read_holder()
             if body is not None and body.get("token") == self.token:
                 self.storage.delete(self.key)
             self.stamp = None
