@@ -147,7 +147,8 @@ class Storage:
 
     def swap(self, key: str, data: bytes, expected: Stamp) -> Stamp:
         """Compare-and-swap: replace `key` only while it is the version `expected` names
-        (`VersionMismatch` otherwise, `MissingObject` when it is gone)."""
+        (`VersionMismatch` otherwise; when it is gone, `MissingObject`, or `VersionMismatch` from
+        a store that answers a conditional write on a missing key with 412)."""
         raise NotImplementedError
 
     def list(self, prefix: str = "") -> dict[str, Stamp]:

@@ -1,0 +1,236 @@
+"""One contract for every `Storage`: a local folder, memory, and S3 (moto's server on 127.0.0.1,
+tests/s3server.py). Each test runs against all three, so code written against `Storage` (records,
+tables, the artifact, the writer lock) behaves the same whatever holds the bytes."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import socket
+import subprocess
+import sys
+import threading
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from cache_schema import storage as st
+
+
+@pytest.fixture(params=["local", "memory", "s3"])
+def store(request, tmp_path) -> st.Storage:
+    if request.param == "local":
+        return st.open_storage(tmp_path / "root")
+    if request.param == "memory":
+        return st.MemoryStorage()
+    bucket = request.getfixturevalue("s3_bucket")
+    return st.open_storage(f"s3://{bucket}/runs/arctic")
+
+
+# --------------------------------------------------------------------------- bytes
+
+
+def test_a_put_is_read_back_whole_and_stamped(store):
+    stamp = store.put("done/a.json", b'{"x": 1}')
+    assert stamp.size == 8 and store.stat("done/a.json") == stamp
+    assert store.read("done/a.json") == b'{"x": 1}'
+    assert store.read_stamped("done/a.json") == (b'{"x": 1}', stamp)
+    assert store.exists("done/a.json") and not store.exists("done/b.json")
+    assert store.stat("done/b.json") is None
+    with pytest.raises(st.MissingObject, match="not found"):
+        store.read("done/b.json")
+
+
+def test_a_ranged_read_returns_exactly_the_range(store):
+    store.put("shard", bytes(range(256)))
+    assert store.read_range("shard", 10, 5) == bytes([10, 11, 12, 13, 14])
+    assert store.read_range("shard", 250, 6) == bytes(range(250, 256))
+    assert store.read_range("shard", 0, 0) == b""
+    with pytest.raises(st.MissingObject):
+        store.read_range("absent", 0, 4)
+
+
+def test_a_second_put_replaces_the_object_whole_with_a_new_version(store):
+    first = store.put("k", b"one")
+    second = store.put("k", b"two!")
+    assert store.read("k") == b"two!" and second.size == 4
+    assert second != first and store.stat("k") == second
+    assert store.stamp("k")[0] == 4 and isinstance(store.stamp("k")[1], int)
+    assert store.stamp("k")[1] == st.version_token(second)
+
+
+def test_an_atomic_write_is_all_or_nothing(store):
+    store.put("table.parquet", b"old")
+    with pytest.raises(RuntimeError, match="writer failed"):
+        with store.atomic_write("table.parquet") as fh:
+            fh.write(b"half of the new")
+            raise RuntimeError("writer failed")
+    assert store.read("table.parquet") == b"old"
+    assert sorted(store.list()) == ["table.parquet"]  # no temporary file left in view
+    table = pa.table({"a": [1, 2, 3]})
+    with store.atomic_write("table.parquet") as fh:
+        pq.write_table(table, fh)
+    assert pq.read_table(store.open_input("table.parquet")).equals(table)
+    assert store.sha256("table.parquet") == hashlib.sha256(store.read("table.parquet")).hexdigest()
+
+
+def test_create_is_create_if_absent(store):
+    made = store.create("runs/r1.json", b"first")
+    with pytest.raises(st.ObjectExists, match="already exists"):
+        store.create("runs/r1.json", b"second")
+    assert store.read("runs/r1.json") == b"first" and store.stat("runs/r1.json") == made
+
+
+def test_of_several_creators_exactly_one_wins(store):
+    outcomes = []
+
+    def create(i: int) -> None:
+        try:
+            store.create("claim", str(i).encode())
+            outcomes.append(i)
+        except st.ObjectExists:
+            outcomes.append(None)
+
+    threads = [threading.Thread(target=create, args=(i,)) for i in range(6)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    winners = [o for o in outcomes if o is not None]
+    assert len(winners) == 1 and store.read("claim") == str(winners[0]).encode()
+
+
+def test_swap_replaces_only_the_version_that_was_read(store):
+    read = store.put("lease", b"v1")
+    now = store.swap("lease", b"v2", read)
+    assert store.read("lease") == b"v2" and now != read
+    with pytest.raises(st.VersionMismatch, match="changed since it was read"):
+        store.swap("lease", b"v3", read)  # the stamp of a version that is gone
+    assert store.read("lease") == b"v2"
+    store.delete("lease")
+    # gone: MissingObject on disk and in memory; S3 answers an If-Match on a missing key with 412
+    # (moto) or 404, so a caller treats both as "not the version I read" (as the lease does)
+    with pytest.raises((st.MissingObject, st.VersionMismatch)):
+        store.swap("lease", b"v4", now)
+    assert not store.exists("lease")
+
+
+def test_of_several_swappers_of_one_version_exactly_one_wins(store):
+    read = store.put("lease", b"v0")
+    outcomes = []
+
+    def swap(i: int) -> None:
+        try:
+            store.swap("lease", f"v{i + 1}".encode(), read)
+            outcomes.append(i)
+        except st.VersionMismatch:
+            outcomes.append(None)
+
+    threads = [threading.Thread(target=swap, args=(i,)) for i in range(5)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    winners = [o for o in outcomes if o is not None]
+    assert len(winners) == 1 and store.read("lease") == f"v{winners[0] + 1}".encode()
+
+
+def test_list_list_dir_and_delete(store):
+    for key in ("done/a.json", "done/b.json", "done/sub/c.json", "artifact.json"):
+        store.put(key, key.encode())
+    assert sorted(store.list("done")) == ["done/a.json", "done/b.json", "done/sub/c.json"]
+    assert sorted(store.list()) == ["artifact.json", "done/a.json", "done/b.json", "done/sub/c.json"]
+    assert store.list("done")["done/a.json"] == store.stat("done/a.json")
+    assert store.list("nothing") == {}
+    assert store.list_dir("") == (["artifact.json"], ["done"])
+    assert store.list_dir("done") == (["a.json", "b.json"], ["sub"])
+    assert store.any_under("done") and not store.any_under("nothing")
+    stamps = store.stamps(["done/a.json", "done/gone.json"])
+    assert stamps == {"done/a.json": store.stat("done/a.json"), "done/gone.json": None}
+    store.delete("done/a.json")
+    store.delete("done/a.json")  # a missing key is not an error
+    assert sorted(store.list("done")) == ["done/b.json", "done/sub/c.json"]
+
+
+def test_clear_deletes_all_but_what_it_keeps(store):
+    for key in ("artifact.json", "done/a.json", "items/x/y.bin", ".lock", "failures.json"):
+        store.put(key, b"x")
+    store.clear(lambda name: name == ".lock", commit="artifact.json", first="done")
+    store.finish_clear(lambda name: name == ".lock", "artifact.json")
+    assert sorted(store.list()) == [".lock"]
+
+
+# --------------------------------------------------------------------------- the writer lock
+
+
+def _dead_pid() -> int:
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    child.wait()
+    return child.pid
+
+
+def test_a_held_lock_refuses_a_second_writer_and_release_frees_it(store):
+    first = store.lock("", heartbeat_s=60, stale_after_s=180).acquire()
+    try:
+        with pytest.raises(st.LeaseHeld, match=r"another run is writing this artifact \(host .*, pid \d+"):
+            store.lock("", heartbeat_s=60, stale_after_s=180).acquire()
+        assert first.holder()["token"] == first.token and first.renew()
+        first.ensure_held()
+    finally:
+        first.release()
+    assert not store.exists(".lock")
+    store.lock("", heartbeat_s=60, stale_after_s=180).acquire().release()
+
+
+def test_the_lock_of_a_dead_holder_is_taken_over(store):
+    dead = {"host": socket.gethostname(), "pid": _dead_pid(), "token": "gone", "started": "earlier"}
+    store.put(".lock", json.dumps(dead).encode())
+    lock = store.lock("", heartbeat_s=60, stale_after_s=180).acquire()
+    try:
+        assert lock.holder()["token"] == lock.token and lock.renew()
+    finally:
+        lock.release()
+    assert not store.exists(".lock")
+
+
+def test_a_lock_taken_over_by_another_run_knows_it_lost(store):
+    lock = store.lock("", heartbeat_s=60, stale_after_s=180).acquire()
+    other = {"host": "elsewhere", "pid": 1, "token": "theirs", "started": "now"}
+    store.put(".lock", json.dumps(other).encode())  # what a taker that judged it stale writes
+    assert not lock.renew()
+    with pytest.raises(st.LeaseLost, match="stopped writing"):
+        lock.ensure_held()
+    lock.release()  # never deletes the other run's lock
+    assert json.loads(store.read(".lock"))["token"] == "theirs"
+
+
+# --------------------------------------------------------------------------- memory only
+
+
+def test_memory_versions_look_like_etags_and_count_requests():
+    store = st.MemoryStorage("memory://unit/")
+    stamp = store.put("a", b"1")
+    assert stamp.version.startswith('"') and store.url == "memory://unit"
+    assert store.describe("a") == "memory://unit/a" and store.where("a") == "memory://unit/a"
+    before = store.requests
+    store.read("a"), store.stat("a"), store.list()
+    assert store.requests - before == 3
+    assert store.version_field == "version" and store.version_of(stamp) == stamp.version
+
+
+def test_an_artifact_lock_and_records_run_on_memory():
+    from cache_schema import artifact as art
+
+    store = st.MemoryStorage()
+    with art.ArtifactLock(store, heartbeat_s=10, stale_after_s=30) as lock:
+        with pytest.raises(art.LockHeld, match="another run is writing this artifact"):
+            art.ArtifactLock(store, heartbeat_s=10, stale_after_s=30).acquire()
+        lock.ensure_held()
+        art.write_meta(store, art.ArtifactMeta("segments", 1, "p", {}, {}))
+        art.write_failures(store, [{"item": "a", "error": "boom"}])
+        assert art.read_meta(store).schema == "segments"
+        assert art.read_failures(store) == [{"item": "a", "error": "boom"}]
+        art.clear_artifact(store)
+        assert sorted(store.list()) == [".lock"]
+    assert store.list() == {}
