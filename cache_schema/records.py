@@ -408,7 +408,7 @@ def _read_record(store: Storage, name: str) -> list[dict] | None:
 def _read_index(store: Storage, key: str) -> pa.Table | None:
     """The saved index, or None when absent or unreadable (a cache: rebuilt from the records)."""
     try:
-        table = pq.read_table(store.open_input(key))
+        table = store.read_with(key, pq.read_table)
         if "record_version" not in table.column_names:  # an index saved before object stores, or on disk
             table = table.append_column("record_version", pc.cast(table.column("record_mtime"), pa.string()))
         return table.select(INDEX_SCHEMA.names).cast(INDEX_SCHEMA)

@@ -162,11 +162,11 @@ def write_table(table: pa.Table, path: str | os.PathLike | ObjectPath, row_group
 
 
 def read_parquet(path: str | os.PathLike | ObjectPath, **kwargs) -> pa.Table:
-    """`pq.read_table` on either storage (`Storage.open_input`): in place on disk; on an object
+    """`pq.read_table` on either storage (`Storage.read_with`): in place on disk; on an object
     store one GET of the whole file, then parsed from memory (`filters` still prune row groups,
     after the download)."""
     storage, key = locate(path)
-    return pq.read_table(storage.open_input(key), **kwargs)
+    return storage.read_with(key, lambda source: pq.read_table(source, **kwargs))
 
 
 # A merged table's recorded stamp (cache_schema/integrity.py): checked here, where tables are read.

@@ -71,7 +71,7 @@ def test_an_atomic_write_is_all_or_nothing(store):
     table = pa.table({"a": [1, 2, 3]})
     with store.atomic_write("table.parquet") as fh:
         pq.write_table(table, fh)
-    assert pq.read_table(store.open_input("table.parquet")).equals(table)
+    assert store.read_with("table.parquet", pq.read_table).equals(table)
     assert store.sha256("table.parquet") == hashlib.sha256(store.read("table.parquet")).hexdigest()
 
 

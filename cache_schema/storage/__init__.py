@@ -17,14 +17,15 @@ object.py   ObjectStorage (obstore: S3, GCS, Azure), its client options, one cli
 lease.py    the writer lock as a lease, on any storage with create-if-absent and compare-and-swap
 memory.py   MemoryStorage: in-process, an object store's semantics, for unit tests
 path.py     ObjectPath (pathlib's arithmetic for a URL), location(), locate() -> (storage, key)
-scratch.py  node-local scratch: staged outputs and inputs for libraries that want files
+scratch.py  node-local scratch: where it is, how much one staged input may take
+staging.py  staged outputs and inputs through scratch, for libraries that want files
 ```
 
 The primitives every implementation provides: `read`, `read_range`, `stat`, `list`, `delete`;
 `put` (visible whole or not at all), `create` (create-if-absent, `ObjectExists`), `swap`
 (compare-and-swap against the `Stamp` the caller read, `VersionMismatch`). On top of them, the
 operations that differ by medium are methods too — `lock` (a flock-decided file on disk, a lease
-elsewhere), `atomic_write`, `stamp`/`stamps`, `clear`, `flush`, `open_input`, `sha256` — so that
+elsewhere), `atomic_write`, `stamp`/`stamps`, `clear`, `flush`, `read_with`, `staged_folder`, `sha256` — so that
 no code outside this package asks whether a root is local (tests/test_storage_contract.py holds
 the three implementations to one behaviour).
 
@@ -64,16 +65,8 @@ from .path import (
     write_text,
     zarr_location,
 )
-from .scratch import (
-    SCRATCH_ENV,
-    STAGE_LIMIT_DEFAULT_GB,
-    STAGE_LIMIT_ENV,
-    scratch_root,
-    stage_input,
-    stage_limit_bytes,
-    staged_output,
-    upload_tree,
-)
+from .scratch import SCRATCH_ENV, STAGE_LIMIT_DEFAULT_GB, STAGE_LIMIT_ENV, scratch_root, stage_limit_bytes
+from .staging import stage_input, staged_output, upload_tree
 
 __all__ = [
     "OBJECT_SCHEMES",

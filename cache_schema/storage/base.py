@@ -13,12 +13,16 @@ from __future__ import annotations
 import hashlib
 import io
 import os
+import shutil
+import tempfile
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import IO
 
 from .errors import MissingObject, StorageError
+from .scratch import scratch_root, scratch_tag
 
 OBJECT_SCHEMES = ("s3", "gs", "az")  # the URL schemes `open_storage` takes to an object store
 _SCHEME_ALIASES = {"gcs": "gs", "abfs": "az", "azure": "az"}
@@ -188,10 +192,35 @@ class Storage:
         yield buffer
         self.put(key, buffer.getvalue())
 
-    def open_input(self, key: str):
-        """What a reader library (pyarrow) opens for `key`: the file's path where it is one
-        (read in place), else its bytes in memory. `MissingObject` when absent."""
-        return io.BytesIO(self.read(key))
+    def read_with(self, key: str, from_file: Callable, from_bytes: Callable | None = None):
+        """Read `key` with a library: `from_file(path)` on the file itself where the bytes are a
+        local file (read in place, memory-mapped), else `from_bytes(data)` on the bytes of one
+        read (by default `from_file` of a file object over them, for libraries that take either:
+        pyarrow, torch.load). `MissingObject` when absent."""
+        data = self.read(key)
+        return from_bytes(data) if from_bytes is not None else from_file(io.BytesIO(data))
+
+    @contextmanager
+    def staged_folder(self, key: str, last: tuple[str, ...] = ()) -> Iterator[Path]:
+        """`with storage.staged_folder(key) as folder:` fill the local `folder`; on a clean exit it
+        is the folder `key`. Here (no rename) it is fresh node-local scratch whose files are each
+        uploaded whole, the names in `last` after the others (a reader that checks for them sees
+        the rest complete), then removed; a folder written again is rewritten file by file. On
+        disk the folder is staged beside `key` and renamed in (`LocalStorage.staged_folder`). An
+        exception writes nothing."""
+        folder = Path(tempfile.mkdtemp(prefix=f"folder-{scratch_tag(self.describe(key))}-", dir=scratch_root()))
+        try:
+            yield folder
+            files = sorted(str(p.relative_to(folder)) for p in folder.rglob("*") if p.is_file())
+            for rel in sorted(files, key=lambda rel: (rel in last, last.index(rel) if rel in last else 0, rel)):
+                self.put_file(join_key(key, rel), folder / rel)
+        finally:
+            shutil.rmtree(folder, ignore_errors=True)
+
+    def restore_folder(self, key: str, marker: str) -> bool:
+        """Put back the folder `key` that a `staged_folder` moved aside and a kill stopped before
+        the new one was in (a copy holding `marker`); whether it did. Only a disk moves folders."""
+        return False
 
     def sha256(self, key: str) -> str:
         """SHA-256 of the object's bytes."""

@@ -62,6 +62,17 @@ def flock(path: str | os.PathLike) -> Iterator[None]:
         os.close(fd)
 
 
+_ASIDE = ".old"  # `.<name>.old<pid>`: a folder moved aside while `staged_folder` replaces it
+
+
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 def _temporary(path: Path) -> Path:
     # one temporary name per writer (pid, thread): a write interrupted before its rename leaves a
     # file that the same writer's next write of this key replaces, never a growing litter
@@ -245,11 +256,40 @@ class LocalStorage(Storage):
     def where(self, key: str = "") -> Path:
         return self.path(key)
 
-    def open_input(self, key: str) -> str:
+    def read_with(self, key: str, from_file: Callable, from_bytes: Callable | None = None):
         path = self.path(key)
         if not path.exists():
             raise MissingObject(f"{self.describe(key)}: not found")
-        return str(path)
+        return from_file(str(path))
+
+    @contextmanager
+    def staged_folder(self, key: str, last: tuple[str, ...] = ()) -> Iterator[Path]:
+        """The folder is written under a temporary name beside `key`, its files and itself
+        fsynced, then renamed in; a folder already at `key` is moved aside first and removed once
+        the new one is in (`restore_folder` puts it back after a kill in between)."""
+        final = self.path(key)
+        tmp = final.with_name(f".{final.name}.tmp{os.getpid()}")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        yield tmp
+        for path in sorted(tmp.rglob("*"), key=lambda p: p.is_dir()):  # files, then their folders
+            _fsync(path)
+        _fsync(tmp)
+        aside = final.with_name(f".{final.name}{_ASIDE}{os.getpid()}")
+        if final.exists():  # the same folder again: the old copy stays until the new one is in
+            shutil.rmtree(aside, ignore_errors=True)
+            os.rename(final, aside)
+        os.replace(tmp, final)
+        fsync_dir(final.parent)
+        shutil.rmtree(aside, ignore_errors=True)
+
+    def restore_folder(self, key: str, marker: str) -> bool:
+        final = self.path(key)
+        for aside in sorted(final.parent.glob(f".{final.name}{_ASIDE}*")):
+            if (aside / marker).exists() and not final.exists():
+                os.rename(aside, final)
+                return True
+        return False
 
     def sha256(self, key: str, chunk: int = 1 << 20) -> str:
         h = hashlib.sha256()

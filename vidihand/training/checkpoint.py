@@ -13,8 +13,6 @@ kill came before the new one was in.
 from __future__ import annotations
 
 import json
-import os
-import shutil
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -22,7 +20,7 @@ import torch
 from safetensors.torch import load, load_file, save_file
 
 from cache_schema.checkpoints import CHECKPOINTS, LATEST, OPTIM_FILE, STATE_FILE, step_folder_name
-from cache_schema.storage import location, on_object_store, scratch_root
+from cache_schema.storage import locate, location, storage_for
 
 
 def write_checkpoint(
@@ -43,64 +41,19 @@ def write_checkpoint(
         optimizer_payload: What `optimizer.pt` holds (`torch.save`; plain tensors and containers only).
         state: The body of `state.json`, written as given (key order included).
     """
-    if on_object_store(out_dir):
-        return _write_checkpoint_to_store(location(out_dir), step, weights_file, weights, optimizer_payload, state)
-    root = Path(out_dir) / CHECKPOINTS
+    store = storage_for(out_dir)
     name = step_folder_name(step)
-    tmp = root / f".{name}.tmp{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    save_file({k: v.detach().cpu().contiguous() for k, v in weights.items()}, str(tmp / weights_file))
-    torch.save(optimizer_payload, tmp / OPTIM_FILE)
-    (tmp / STATE_FILE).write_text(json.dumps(state, indent=1))
-    for path in (tmp / weights_file, tmp / OPTIM_FILE, tmp / STATE_FILE, tmp):
-        _fsync(path)
-    final = root / name
-    aside = root / f".{name}{_ASIDE}{os.getpid()}"
-    if final.exists():  # the same step again (a resumed run): the old copy stays until the new one is in
-        shutil.rmtree(aside, ignore_errors=True)
-        os.rename(final, aside)
-    os.replace(tmp, final)
-    pointer = root / f".{LATEST}.tmp{os.getpid()}"
-    pointer.write_text(name)
-    _fsync(pointer)
-    os.replace(pointer, root / LATEST)
-    _fsync(root)
-    shutil.rmtree(aside, ignore_errors=True)
-    return final
-
-
-def _write_checkpoint_to_store(out_dir, step, weights_file, weights, optimizer_payload, state):
-    """`write_checkpoint` on an object store (no rename): the step folder's files are written on
-    node-local scratch by the same calls, uploaded whole one by one with `state.json` last (a folder
-    without it is no checkpoint: `latest_checkpoint` requires it), then `latest` is replaced with one
-    PUT. A kill leaves `latest` naming the previous step, whose files are untouched. A step written
-    again (a resumed run reaching it once more) is rewritten file by file; resume is deterministic,
-    so it writes the same bytes."""
-    import tempfile
-
-    root = out_dir / CHECKPOINTS
-    name = step_folder_name(step)
-    with tempfile.TemporaryDirectory(prefix="ckpt-", dir=scratch_root()) as tmp:
-        tmp = Path(tmp)
+    # on disk the folder is written under a temporary name, fsynced and renamed in (an old copy of
+    # the step moved aside until then); on an object store (no rename) its files are written on
+    # node-local scratch by the same calls and uploaded whole, `state.json` last: a folder without
+    # it is no checkpoint (`latest_checkpoint` requires it). Resume is deterministic, so a step
+    # written again writes the same bytes.
+    with store.staged_folder(f"{CHECKPOINTS}/{name}", last=(STATE_FILE,)) as tmp:
         save_file({k: v.detach().cpu().contiguous() for k, v in weights.items()}, str(tmp / weights_file))
         torch.save(optimizer_payload, tmp / OPTIM_FILE)
         (tmp / STATE_FILE).write_text(json.dumps(state, indent=1))
-        for file in (weights_file, OPTIM_FILE, STATE_FILE):
-            (root / name / file).upload(tmp / file)
-    (root / LATEST).write_text(name)
-    return root / name
-
-
-_ASIDE = ".old"  # `.step_NNNNNNN.old<pid>`: a step folder moved aside while it is rewritten
-
-
-def _fsync(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+    store.put(f"{CHECKPOINTS}/{LATEST}", name.encode())  # whole or not at all: a kill leaves the previous
+    return location(out_dir) / CHECKPOINTS / name
 
 
 def latest_checkpoint(out_dir: str | Path) -> Path | None:
@@ -113,13 +66,9 @@ def latest_checkpoint(out_dir: str | Path) -> Path | None:
     folder = root / name
     if (folder / STATE_FILE).is_file():
         return folder
-    if not isinstance(folder, Path):  # nothing is moved aside on an object store
-        return None
-    # Killed while rewriting that step: its old copy was moved aside; put it back.
-    for aside in sorted(root.glob(f".{name}{_ASIDE}*")):
-        if (aside / STATE_FILE).exists() and not folder.exists():
-            os.rename(aside, folder)
-            return folder
+    # Killed while rewriting that step: its old copy was moved aside (on disk); put it back.
+    if storage_for(out_dir).restore_folder(f"{CHECKPOINTS}/{name}", marker=STATE_FILE):
+        return folder
     return None
 
 
@@ -132,20 +81,14 @@ def read_safetensors(path) -> dict[str, torch.Tensor]:
     """A safetensors file's tensors: a local file read in place; an object on a store (a checkpoint,
     a phase's `vace.safetensors`, the prompt embedding of an `s3://` root) with one GET, parsed
     from memory, so no copy is left on scratch."""
-    path = location(path)
-    if isinstance(path, Path):
-        return load_file(str(path))
-    return load(path.read_bytes())
+    store, key = locate(path)
+    return store.read_with(key, load_file, load)
 
 
 def read_optimizer_payload(folder: str | Path) -> dict:
     """The `optimizer.pt` of one step folder (tensors and plain containers only: `weights_only=True`)."""
-    path = location(folder) / OPTIM_FILE
-    if isinstance(path, Path):
-        return torch.load(path, weights_only=True)
-    import io
-
-    return torch.load(io.BytesIO(path.read_bytes()), weights_only=True)
+    store, key = locate(location(folder) / OPTIM_FILE)
+    return store.read_with(key, lambda source: torch.load(source, weights_only=True))
 
 
 def checkpoint_step(out_dir: str | Path) -> int:
