@@ -23,7 +23,6 @@ zarr reads every file written here bit for bit like the writer's input.
 
 from __future__ import annotations
 
-import os
 import sys
 import uuid
 from dataclasses import dataclass
@@ -32,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from . import integrity
-from .storage import MissingObject, ObjectPath, location, on_object_store, scratch_root
+from .storage import FileReader, MissingObject, ObjectPath, RangeReader, locate, location, storage_for
 
 EMPTY = 2**64 - 1  # an index entry of an inner chunk that was never written (reads as fill_value)
 INDEX_ENTRY_BYTES = 16  # (offset, nbytes), uint64 each
@@ -139,66 +138,27 @@ def shard_path(array_root, shard: int) -> Path | ObjectPath:
     return location(array_root) / "c" / str(int(shard)) / "0" / "0" / "0" / "0"
 
 
-# A shard is read through a "source": an open local file (one `pread` per range), or an object on
-# a store (one ranged GET per range, `Storage.read_range`). Both say their size and a `key` that
-# changes when the file is replaced (inode, size, mtime on disk; size, ETag on a store), which is
-# what a reader's cache of shard indices is keyed by.
+# A shard is read through a "source" (`Storage.open_reader`): an open local file (one `pread` per
+# range), or an object on a store (one ranged GET per range, `Storage.read_range`). Both say their
+# size and an `identity` that changes when the file is replaced (inode, size, mtime on disk; size,
+# ETag on a store), which is what a reader's cache of shard indices is keyed by.
 
 
-class FileSource:
-    """An open shard file (the caller owns the descriptor)."""
-
-    def __init__(self, fd: int):
-        self.fd = fd
-        st = os.fstat(fd)
-        self.size = int(st.st_size)
-        self.key = (st.st_ino, st.st_size, st.st_mtime_ns)
-
-    def pread(self, length: int, offset: int) -> bytes:
-        return os.pread(self.fd, length, offset)
-
-    def read_into(self, buffer: memoryview, offset: int, where: str) -> None:
-        pread_into(self.fd, buffer, offset, where)
-
-
-class ObjectSource:
-    """A shard object on a store: one HEAD for its size and ETag, then ranged GETs."""
-
-    def __init__(self, loc: ObjectPath):
-        self.loc = loc
-        st = loc.stat()  # MissingObject (a FileNotFoundError) when it is gone
-        self.size = int(st.size)
-        self.key = (st.size, st.version)
-
-    def pread(self, length: int, offset: int) -> bytes:
-        return self.loc.storage.read_range(self.loc.key, offset, length)
-
-    def read_into(self, buffer: memoryview, offset: int, where: str) -> None:
-        data = self.pread(len(buffer), offset)
-        if len(data) != len(buffer):
-            raise OSError(
-                f"{where}: object ends {len(buffer) - len(data)} bytes early; the shard is truncated, re-extract"
-            )
-        buffer[:] = data
-
-
-def open_source(path) -> FileSource | ObjectSource:
-    """A source for the shard at `path`; FileNotFoundError when it is missing. A local one holds a
-    descriptor: close it with `close_source`."""
-    if on_object_store(path):
-        return ObjectSource(location(path))
-    return FileSource(os.open(path, os.O_RDONLY))
+def open_source(path) -> FileReader | RangeReader:
+    """A source for the shard at `path`; FileNotFoundError (`MissingObject` too) when it is
+    missing. Close it with `close_source`: a local one holds a descriptor."""
+    storage, key = locate(path)
+    return storage.open_reader(key)
 
 
 def close_source(source) -> None:
-    if isinstance(source, FileSource):
-        os.close(source.fd)
+    source.close()
 
 
 def read_index(fd, layout: ShardLayout, where: str) -> np.ndarray:
     """The shard index `[k·F, 2]` (offset, nbytes) of an open shard file (a descriptor, or a source),
     its crc32c checked."""
-    source = FileSource(fd) if isinstance(fd, int) else fd
+    source = FileReader(fd) if isinstance(fd, int) else fd
     size = source.size
     if size < layout.index_nbytes:
         raise OSError(f"{where}: {size} bytes is too short for a shard of {layout.chunks_per_shard} chunks; re-extract")
@@ -217,16 +177,6 @@ def row_written(index: np.ndarray, layout: ShardLayout, row: int) -> bool:
     """Whether every inner chunk of `row` is in the shard (a row is written whole or not at all)."""
     entries = index[layout.entries_of(row)]
     return not bool(np.any((entries[:, 0] == EMPTY) & (entries[:, 1] == EMPTY)))
-
-
-def pread_into(fd: int, buffer: memoryview, offset: int, where: str) -> None:
-    """Fill `buffer` from file offset `offset`, looping over short reads."""
-    done = 0
-    while done < len(buffer):
-        n = os.preadv(fd, [buffer[done:]], offset + done)
-        if n == 0:
-            raise OSError(f"{where}: file ends {len(buffer) - done} bytes early; the shard is truncated, re-extract")
-        done += n
 
 
 class ShardWriter:
@@ -251,8 +201,8 @@ class ShardWriter:
         self.array_root, self.shard, self.layout = location(array_root), int(shard), layout
         self.path = shard_path(self.array_root, self.shard)
         self.rows = range(self.shard * layout.rows_per_shard, (self.shard + 1) * layout.rows_per_shard)
-        self.remote = isinstance(self.path, ObjectPath)
-        partial = scratch_dir(artifact_root) if self.remote else Path(artifact_root) / PARTIAL_DIR
+        self.storage, self.key = locate(self.path)
+        partial = scratch_dir(artifact_root)  # on disk `<artifact>/.partial`: the commit is a rename
         partial.mkdir(parents=True, exist_ok=True)
         prefix = tag.replace("/", "_") + "."
         for stale in partial.glob(prefix + "*"):  # an earlier writer of this shard that was killed
@@ -326,19 +276,12 @@ class ShardWriter:
         raw = self.index.tobytes()
         self.file.write(raw)
         self.file.write(_crc32c(raw).to_bytes(CRC_BYTES, "little"))
-        self.file.flush()
-        if self.remote:  # one upload of the whole file to its final key, then the scratch copy goes
-            self.file.close()
-            try:
-                self.path.upload(self.tmp)
-            finally:
-                self.tmp.unlink(missing_ok=True)
-            return
-        os.fsync(self.file.fileno())
         self.file.close()
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        os.replace(self.tmp, self.path)
-        integrity.fsync_path(self.path, up_to=self.array_root)
+        try:  # on disk fsynced and renamed in; on an object store one upload of the whole file
+            self.storage.put_file(self.key, self.tmp)
+        finally:
+            self.tmp.unlink(missing_ok=True)  # the scratch copy of an upload
+        integrity.fsync_path(self.path, up_to=self.array_root)  # the new folders' entries, on disk
 
     def abort(self) -> None:
         if not self.file.closed:
@@ -346,14 +289,11 @@ class ShardWriter:
         self.tmp.unlink(missing_ok=True)
 
 
-def scratch_dir(artifact_root=None) -> Path:
-    """Node-local scratch for shards staged before their upload to an object store
-    (`storage.scratch_root()`: `$VIDIHAND_SCRATCH`, a node's own disk, else the system's temporary
-    folder). One subfolder per artifact location, so two artifacts' writers never clear each
-    other's files. It holds at most the shards being written at once (one per extract actor and tap)."""
-    import hashlib
-
-    tag = hashlib.sha256(str(artifact_root).encode()).hexdigest()[:16] if artifact_root is not None else "any"
-    folder = scratch_root() / "shards" / tag
-    folder.mkdir(parents=True, exist_ok=True)
-    return folder
+def scratch_dir(artifact_root) -> Path:
+    """Where shards are staged before their commit (`Storage.work_folder`): `<artifact>/.partial`
+    on disk, so the commit is a rename; for an object store, node-local scratch
+    (`storage.scratch_root()`: `$VIDIHAND_SCRATCH`, a node's own disk, else the system's
+    temporary folder), one subfolder per artifact location, so two artifacts' writers never clear
+    each other's files. It holds at most the shards being written at once (one per extract actor
+    and tap)."""
+    return storage_for(artifact_root).work_folder(PARTIAL_DIR)

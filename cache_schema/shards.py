@@ -24,7 +24,7 @@ import zarr
 from . import integrity, sharding
 from .features import FEATURES, REPAIR, FeatureCache
 from .node_cache import NodeCache
-from .storage import ObjectPath, zarr_location
+from .storage import FileReader, relative_key, zarr_location
 
 INDEX_CACHE = 256  # shard indices kept per reader (a few KB each)
 
@@ -69,9 +69,7 @@ class ShardReader:
     def shard_key(self, row: int) -> str:
         """The shard file of `row`, relative to the feature cache's root (its node-cache key)."""
         path = sharding.shard_path(self.array_root, self.layout.shard_of(row))
-        if isinstance(path, ObjectPath):
-            return path.relative_to(self.cache.root)
-        return os.path.relpath(path, self.cache.root).replace(os.sep, "/")
+        return relative_key(path, self.cache.root).replace(os.sep, "/")
 
     def prefetch(self, rows) -> None:
         """Start fetching the shards of `rows` into the node cache (no-op without one)."""
@@ -92,7 +90,7 @@ class ShardReader:
             except FileNotFoundError:  # evicted by another reader's fill between fetch and open
                 continue
             try:
-                self._read_row(sharding.FileSource(fd), row, out, str(local))
+                self._read_row(FileReader(fd), row, out, str(local))
                 return
             except integrity.MissingShard:
                 raise
@@ -108,7 +106,7 @@ class ShardReader:
         )
 
     def _index(self, source, shard: int, where: str) -> np.ndarray:
-        key = source.key  # a shard rewritten since is another file (inode, mtime) or object (ETag)
+        key = source.identity  # a shard rewritten since is another file (inode, mtime) or object (ETag)
         cached = self._indices.get(shard)
         if cached is not None and cached[0] == key:
             self._indices.move_to_end(shard)

@@ -192,7 +192,7 @@ def test_kills_in_extract_and_train_decoder_on_the_bucket_lose_nothing_and_no_pa
                 try:
                     meta = json.loads(store.read(f"{array}/zarr.json"))
                     layout = sharding.ShardLayout.from_metadata(meta, key)
-                    sharding.read_index(sharding.ObjectSource(features / key), layout, key)
+                    sharding.read_index(sharding.open_source(features / key), layout, key)
                     seen[key] = True
                 except FileNotFoundError:
                     continue

@@ -234,3 +234,50 @@ def test_an_artifact_lock_and_records_run_on_memory():
         art.clear_artifact(store)
         assert sorted(store.list()) == [".lock"]
     assert store.list() == {}
+
+
+# --------------------------------------------------------------------------- files of libraries
+
+
+def test_a_staged_folder_appears_whole_with_its_last_file(store):
+    with store.staged_folder("checkpoints/step_1", last=("state.json",)) as folder:
+        (folder / "weights.bin").write_bytes(b"w")
+        (folder / "state.json").write_text("{}")
+    assert store.read("checkpoints/step_1/weights.bin") == b"w"
+    assert store.read("checkpoints/step_1/state.json") == b"{}"
+    with pytest.raises(RuntimeError):
+        with store.staged_folder("checkpoints/step_2") as folder:
+            (folder / "weights.bin").write_bytes(b"half")
+            raise RuntimeError("killed")
+    assert not store.exists("checkpoints/step_2/weights.bin")
+    with store.staged_folder("checkpoints/step_1", last=("state.json",)) as folder:  # written again
+        (folder / "weights.bin").write_bytes(b"w2")
+        (folder / "state.json").write_text('{"again": 1}')
+    assert store.read("checkpoints/step_1/weights.bin") == b"w2"
+    assert not store.restore_folder("checkpoints/step_1", marker="state.json")  # nothing was left aside
+
+
+def test_copy_in_leaves_the_source_and_a_reader_reads_ranges(store, tmp_path):
+    source = tmp_path / "source.bin"
+    source.write_bytes(bytes(range(100)))
+    store.copy_in("bundle/decoder.bin", source)
+    assert source.read_bytes() == bytes(range(100)) and store.read("bundle/decoder.bin") == bytes(range(100))
+    reader = store.open_reader("bundle/decoder.bin")
+    try:
+        assert reader.size == 100 and reader.pread(3, 10) == bytes([10, 11, 12])
+        buffer = bytearray(4)
+        reader.read_into(memoryview(buffer), 96, "decoder.bin")
+        assert bytes(buffer) == bytes([96, 97, 98, 99])
+        with pytest.raises(OSError, match="early"):
+            reader.read_into(memoryview(bytearray(8)), 96, "decoder.bin")
+        before = reader.identity
+    finally:
+        reader.close()
+    store.put("bundle/decoder.bin", b"replaced")
+    again = store.open_reader("bundle/decoder.bin")
+    assert again.identity != before
+    again.close()
+    with pytest.raises(FileNotFoundError):
+        store.open_reader("bundle/absent.bin")
+    folder = store.work_folder(".partial")
+    assert folder == store.work_folder(".partial") and not str(folder).startswith(("s3:", "memory:"))

@@ -35,7 +35,7 @@ cache_schema/records.py, one level up); it is where bytes live and how they are 
 locked and listed. `cache_schema.artifact` is the artifact. The names below are its public API.
 """
 
-from .base import OBJECT_SCHEMES, Stamp, Storage, is_object_url, join_key, scheme_of, version_token
+from .base import OBJECT_SCHEMES, RangeReader, Stamp, Storage, is_object_url, join_key, scheme_of, version_token
 from .errors import (
     AccessDenied,
     LeaseHeld,
@@ -51,7 +51,7 @@ from .errors import (
     named_error,
 )
 from .lease import Lease
-from .local import CLEAR_TRASH_PREFIX, LOCK_FILE, FileLock, LocalStorage, flock, fsync_dir
+from .local import CLEAR_TRASH_PREFIX, LOCK_FILE, FileLock, FileReader, LocalStorage, flock, fsync_dir
 from .memory import MemoryStorage
 from .object import OPTIONS_ENV, ObjectStorage, StorageOptions, configure, open_storage, storage_for
 from .path import (
@@ -78,6 +78,7 @@ __all__ = [
     "STAGE_LIMIT_ENV",
     "AccessDenied",
     "FileLock",
+    "FileReader",
     "Lease",
     "LeaseHeld",
     "LeaseLost",
@@ -89,6 +90,7 @@ __all__ = [
     "ObjectExists",
     "ObjectPath",
     "ObjectStorage",
+    "RangeReader",
     "Stamp",
     "Storage",
     "StorageError",

@@ -217,6 +217,23 @@ class Storage:
         finally:
             shutil.rmtree(folder, ignore_errors=True)
 
+    def copy_in(self, key: str, local) -> Stamp:
+        """Copy the local file `local` to `key`, whole; the file stays where it is (`put_file`
+        may move a file staged on the same disk instead)."""
+        return self.put_file(key, local)
+
+    def work_folder(self, key: str) -> Path:
+        """A local folder for files a library keeps beside the artifact (Ray Train's own storage,
+        shards being written before their commit): the folder `key` itself on disk; here a folder
+        on node-local scratch, one per root and key. Not created."""
+        return scratch_root() / key.strip("./") / scratch_tag(self.url)
+
+    def open_reader(self, key: str) -> RangeReader:
+        """`key` opened for reads by range (`pread`, `read_into`; `close` when done): here one
+        ranged read per call; on disk an open file (`FileReader`). `MissingObject` (a
+        `FileNotFoundError`) when absent."""
+        return RangeReader(self, key)
+
     def restore_folder(self, key: str, marker: str) -> bool:
         """Put back the folder `key` that a `staged_folder` moved aside and a kill stopped before
         the new one was in (a copy holding `marker`); whether it did. Only a disk moves folders."""
@@ -282,3 +299,31 @@ class Storage:
         taken over), `release` and a `path` naming it. On disk a file decided under `flock`
         (`LocalStorage.lock`); elsewhere a lease kept by `create` and `swap` alone (storage/lease.py)."""
         raise NotImplementedError
+
+
+class RangeReader:
+    """One object read by ranges: one HEAD for its size and version, then a ranged read per call.
+    `identity` (size, version) changes when the object is replaced: what a reader's cache of
+    shard indices is keyed by."""
+
+    def __init__(self, storage: Storage, key: str):
+        found = storage.stat(key)
+        if found is None:
+            raise MissingObject(f"{storage.describe(key)}: not found")
+        self.storage, self.name = storage, key
+        self.size = int(found.size)
+        self.identity = (found.size, found.version)
+
+    def pread(self, length: int, offset: int) -> bytes:
+        return self.storage.read_range(self.name, offset, length)
+
+    def read_into(self, buffer: memoryview, offset: int, where: str) -> None:
+        data = self.pread(len(buffer), offset)
+        if len(data) != len(buffer):
+            raise OSError(
+                f"{where}: object ends {len(buffer) - len(data)} bytes early; the shard is truncated, re-extract"
+            )
+        buffer[:] = data
+
+    def close(self) -> None:
+        """Nothing held between requests."""

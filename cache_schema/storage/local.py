@@ -174,6 +174,7 @@ class LocalStorage(Storage):
         target = self.path(key)
         if local.parent.resolve() == target.parent.resolve() or _same_device(local, target.parent):
             target.parent.mkdir(parents=True, exist_ok=True)
+            _fsync(local)  # durable before it is visible under its name
             os.replace(local, target)  # staged on the same file system: a rename, no copy
             fsync_dir(target.parent)
         else:
@@ -283,6 +284,22 @@ class LocalStorage(Storage):
         fsync_dir(final.parent)
         shutil.rmtree(aside, ignore_errors=True)
 
+    def copy_in(self, key: str, local) -> Stamp:
+        path = self.path(key)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = _temporary(path)
+        shutil.copyfile(local, tmp)
+        _fsync(tmp)
+        os.replace(tmp, path)
+        fsync_dir(path.parent)
+        return self._stamp(os.stat(path))
+
+    def work_folder(self, key: str) -> Path:
+        return self.path(key)
+
+    def open_reader(self, key: str) -> FileReader:
+        return FileReader(os.open(self.path(key), os.O_RDONLY))
+
     def restore_folder(self, key: str, marker: str) -> bool:
         final = self.path(key)
         for aside in sorted(final.parent.glob(f".{final.name}{_ASIDE}*")):
@@ -368,6 +385,36 @@ class LocalStorage(Storage):
 
     def lock(self, prefix: str = "", heartbeat_s: float = 10.0, stale_after_s: float = 120.0) -> FileLock:
         return FileLock(self.path(prefix) / LOCK_FILE, heartbeat_s, stale_after_s)
+
+
+def pread_into(fd: int, buffer: memoryview, offset: int, where: str) -> None:
+    """Fill `buffer` from file offset `offset`, looping over short reads."""
+    done = 0
+    while done < len(buffer):
+        n = os.preadv(fd, [buffer[done:]], offset + done)
+        if n == 0:
+            raise OSError(f"{where}: file ends {len(buffer) - done} bytes early; the shard is truncated, re-extract")
+        done += n
+
+
+class FileReader:
+    """An open file read by ranges (one `pread` each); `close` closes the descriptor. `identity`
+    (inode, size, mtime) changes when the file is replaced."""
+
+    def __init__(self, fd: int):
+        self.fd = fd
+        st = os.fstat(fd)
+        self.size = int(st.st_size)
+        self.identity = (st.st_ino, st.st_size, st.st_mtime_ns)
+
+    def pread(self, length: int, offset: int) -> bytes:
+        return os.pread(self.fd, length, offset)
+
+    def read_into(self, buffer: memoryview, offset: int, where: str) -> None:
+        pread_into(self.fd, buffer, offset, where)
+
+    def close(self) -> None:
+        os.close(self.fd)
 
 
 def _same_device(a: Path, folder: Path) -> bool:
