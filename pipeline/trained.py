@@ -18,7 +18,6 @@ is kept and the command that resumes, and the stage returns exit code 1.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import shlex
 import sys
@@ -31,7 +30,7 @@ from typing import Any
 from cache_schema import artifact as art
 from cache_schema.checkpoints import CHECKPOINTS, step_folder_name
 from cache_schema.layout import LOOP_RESULT, RAY_TRAIN_DIR, RESULT_FILE, ArtifactSchema
-from cache_schema.storage import location, on_object_store, scratch_root, staged_output, upload_tree
+from cache_schema.storage import location, scratch_root, staged_output, storage_for, upload_tree
 from pipeline import faults
 from pipeline.context import RunContext
 from pipeline.stage import PipelineError, Stage, StageStatus
@@ -289,9 +288,7 @@ def ray_train_storage(out) -> str:
     """Ray Train's own storage folder. Ray Train keeps nothing of ours (checkpoints, metrics and
     results live in the artifact), so for an artifact on an object store it is node-local scratch:
     Ray Train would otherwise need pyarrow's S3 client, which ignores AWS_ENDPOINT_URL."""
-    if on_object_store(out):
-        return str(scratch_root() / RAY_TRAIN_DIR / hashlib.sha256(str(out).encode()).hexdigest()[:16])
-    return str((Path(out) / RAY_TRAIN_DIR).resolve())
+    return str(storage_for(out).work_folder(RAY_TRAIN_DIR).resolve())  # on disk: the artifact's own folder
 
 
 # --------------------------------------------------------------------------- worker side

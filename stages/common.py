@@ -13,7 +13,7 @@ from pathlib import Path
 
 from cache_schema.checkpoints import VACE_FILE
 from cache_schema.layout import RunLayout
-from cache_schema.storage import location, on_object_store, stage_input, staged_output
+from cache_schema.storage import locate, location, on_object_store, stage_input, staged_output
 from pipeline.stage import PipelineError
 from vidihand.conventions import MANO_FILE_NAMES, WAN_NUM_LAYERS
 
@@ -103,7 +103,7 @@ def ensure_prompt_embedding(backbone_cfg: dict, path: Path) -> Path:
     path = location(path)
     if path.exists():
         return path
-    from safetensors.torch import save, save_file
+    from safetensors.torch import save
 
     from vidihand.backbone import build_backbone, encode_prompt, prompt_embeddings
 
@@ -112,13 +112,8 @@ def ensure_prompt_embedding(backbone_cfg: dict, path: Path) -> Path:
         embeds = prompt_embeddings(bb, build_backbone(bb))
     else:
         embeds = encode_prompt(bb["path"], bb.get("prompt", ""))
-    if not isinstance(path, Path):  # an object store: the same bytes `save_file` writes, one PUT
-        path.write_bytes(save({"prompt_embeds": embeds.float().contiguous()}))
-        return path
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    save_file({"prompt_embeds": embeds.float().contiguous()}, str(tmp))
-    os.replace(tmp, path)
+    storage, key = locate(path)  # the bytes `save_file` writes: a file renamed in, or one PUT
+    storage.put(key, save({"prompt_embeds": embeds.float().contiguous()}))
     return path
 
 

@@ -21,15 +21,12 @@ is read from the upstream artifacts' `artifact.json` and files (no other stage i
 from __future__ import annotations
 
 import json
-import os
-import shutil
-from pathlib import Path
 
 from cache_schema import artifact as art
 from cache_schema import features as feat
 from cache_schema import layout
 from cache_schema.checkpoints import MODEL_FILE
-from cache_schema.storage import location, stage_input
+from cache_schema.storage import locate, location, stage_input
 from pipeline.context import RunContext
 from pipeline.stage import PipelineError, Stage, StageStatus, register
 from stages.common import final_vace_checkpoint
@@ -213,20 +210,11 @@ def build_bundle(src: dict, files: dict[str, str]) -> dict:
 
 
 def _copy(source, target) -> None:
-    """One bundle file, visible whole or not at all: on disk a temporary copy renamed in; with either
-    end on an object store, the source's node-local copy (`stage_input`) uploaded with one put."""
-    if isinstance(target, Path) and isinstance(source, Path):
-        tmp = target.with_name(f".{target.name}.tmp{os.getpid()}")
-        shutil.copyfile(source, tmp)
-        os.replace(tmp, target)
-        return
-    local = stage_input(source)
-    if isinstance(target, Path):
-        tmp = target.with_name(f".{target.name}.tmp{os.getpid()}")
-        shutil.copyfile(local, tmp)
-        os.replace(tmp, target)
-    else:
-        target.upload(local)
+    """One bundle file, visible whole or not at all (`Storage.copy_in`: on disk a temporary copy
+    renamed in, on an object store one put); a source on an object store is read from its
+    node-local copy (`stage_input`)."""
+    storage, key = locate(target)
+    storage.copy_in(key, stage_input(source))
 
 
 register(ExportStage())

@@ -29,7 +29,7 @@ import pyarrow as pa
 from cache_schema import artifact as art
 from cache_schema import layout, tables
 from cache_schema import segments as seg
-from cache_schema.storage import location, on_object_store, stage_input, staged_output
+from cache_schema.storage import locate, location, on_object_store, stage_input, staged_output
 from pipeline.context import RunContext
 from pipeline.identity import backbone_identity, hand_model_hash
 from pipeline.stage import ItemizedStage, PipelineError, Plan, WorkItem, record_done, register
@@ -531,15 +531,9 @@ def _predict_window(context, frames, w, video, k_pad, geo, seconds, keep: Path |
     dtype = bundle.get("features_dtype") or "float32"
     array = to_cache_array(activations[bundle["tap"]], dtype)  # bfloat16: its uint16 bits, as cached
     if keep is not None:
-        if isinstance(keep, Path):
-            keep.parent.mkdir(parents=True, exist_ok=True)
-            np.save(keep, array)
-        else:  # the same .npy bytes, one PUT
-            import io
-
-            buffer = io.BytesIO()
-            np.save(buffer, array)
-            keep.write_bytes(buffer.getvalue())
+        storage, key = locate(keep)
+        with storage.atomic_write(key) as fh:  # the same .npy bytes: a file renamed in, or one PUT
+            np.save(fh, array)
     seconds["features_copy"] += time.perf_counter() - t0
     t0 = time.perf_counter()
     device = context["device"]
