@@ -159,7 +159,7 @@ def parse_record(path: str | Path, raw: str | None = None) -> list[dict] | None:
 
 
 def list_record_files(root: str | Path) -> dict[str, tuple[int, int]]:
-    """{record file name: (size, mtime_ns)} of `done/` (one scandir; temporary files skipped)."""
+    """{record file name: (size, mtime_ns)} of `done/` (one listing; temporary files skipped)."""
     return {name: (size, mtime) for name, (size, mtime, _) in list_record_stamps(root).items()}
 
 

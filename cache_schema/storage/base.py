@@ -172,11 +172,6 @@ class Storage:
         """(names of the objects, names of the 'folders') directly under `prefix`, one level."""
         raise NotImplementedError
 
-    def local_path(self, key: str = ""):
-        """The file behind `key` on a local root (zarr, pyarrow and preadv read it in place);
-        None where the bytes are not a local file."""
-        return None
-
     def zarr_store(self, key: str = "", read_only: bool = False):
         """A zarr v3 store rooted at `key`."""
         raise NotImplementedError

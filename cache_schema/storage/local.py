@@ -92,9 +92,6 @@ class LocalStorage(Storage):
     def path(self, key: str) -> Path:
         return self.root / key if key else self.root
 
-    def local_path(self, key: str = "") -> Path | None:
-        return self.path(key)
-
     @staticmethod
     def _stamp(st: os.stat_result) -> Stamp:
         return Stamp(int(st.st_size), str(int(st.st_mtime_ns)), int(st.st_mtime_ns))
