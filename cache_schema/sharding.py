@@ -357,3 +357,88 @@ def scratch_dir(artifact_root=None) -> Path:
     folder = scratch_root() / "shards" / tag
     folder.mkdir(parents=True, exist_ok=True)
     return folder
+
+
+# --------------------------------------------------------------------------- row allocation
+# Which rows of a grid's arrays each planned item writes. decode plans the segment store's rows
+# with it (stages/decode.py) and encode's latent shards follow them, so its rule is part of both
+# stores' bytes: tests/test_decode_plan.py pins it.
+
+
+@dataclass(frozen=True)
+class SegmentRun:
+    """Segments `first … first + len(rows) - 1` of one sequence (its position in the planned list),
+    written at `rows` of its grid."""
+
+    sequence: int
+    first: int
+    rows: tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class RowItem:
+    """One work item's rows: its runs, all on `grid` ("" for a sequence without a whole segment)."""
+
+    grid: str
+    runs: tuple[SegmentRun, ...]
+
+
+def allocate_rows(
+    sequences: list[tuple[str, int]], shard: int, per_item: int, next_row: dict[str, int]
+) -> tuple[list[RowItem], dict[str, int]]:
+    """Items and their rows for sequences of (grid, whole segments), continuing `next_row`'s counters.
+
+    With `shard` = k = 1, a sequence is cut into items of at most `per_item` segments, rows
+    consecutive per grid. With k > 1 an item is one shard of k rows: a long sequence is cut
+    into runs of k segments and consecutive short ones of one grid are grouped until the next
+    would overflow k. Each item's rows start at a multiple of k (the counter advances by k per
+    item), so no two items ever write one shard file; a shard of fewer than k segments leaves
+    rows nobody indexes (no bytes on disk). A sequence of no whole segment is an item of its own
+    with no rows, emitted where it comes (the worker reports its problem), so with k > 1 it
+    precedes the group still being filled.
+
+    Args:
+        sequences: per planned sequence, (its grid, its number of whole segments).
+        shard: k, segments per shard file.
+        per_item: most segments of one item when k = 1.
+        next_row: {grid: first free row} before these sequences (the parts of a composed
+            dataset share it); not modified.
+
+    Returns:
+        (the items in plan order, the counters after them).
+    """
+    counters = dict(next_row)
+    items: list[RowItem] = []
+    group: list[tuple[int, int, int]] = []  # (sequence, first segment, count) of the shard being filled
+
+    def flush() -> None:
+        if not group:
+            return
+        grid = sequences[group[0][0]][0]
+        at = counters.get(grid, 0)
+        counters[grid] = at + shard
+        runs = []
+        for index, first, count in group:
+            runs.append(SegmentRun(index, first, tuple(range(at, at + count))))
+            at += count
+        items.append(RowItem(grid, tuple(runs)))
+        group.clear()
+
+    for index, (grid, count) in enumerate(sequences):
+        if count <= 0:
+            items.append(RowItem("", (SegmentRun(index, 0, ()),)))
+            continue
+        if shard > 1:
+            for first in range(0, count, shard):
+                n = min(count, first + shard) - first
+                if group and (sequences[group[0][0]][0] != grid or sum(c for _, _, c in group) + n > shard):
+                    flush()
+                group.append((index, first, n))
+            continue
+        for first in range(0, count, per_item):
+            n = min(count, first + per_item) - first
+            at = counters.get(grid, 0)
+            counters[grid] = at + n
+            items.append(RowItem(grid, (SegmentRun(index, first, tuple(range(at, at + n))),)))
+    flush()
+    return items, counters

@@ -20,6 +20,7 @@ import pyarrow as pa
 from cache_schema import artifact as art
 from cache_schema import codecs, layout, tables
 from cache_schema import segments as seg
+from cache_schema.sharding import RowItem, allocate_rows
 from cache_schema.storage import on_object_store, stage_input
 from pipeline.context import RunContext
 from pipeline.identity import hand_model_hash
@@ -165,13 +166,11 @@ class DecodeStage(ItemizedStage):
         return Plan(root, layout.SEGMENTS, provenance, items, meta=meta)
 
     def _plan_part(self, ctx: RunContext, ds: dict, root: Path, grids: dict[str, int], per_item: int, shard: int):
-        """Work items of one dataset (rows continue the shared per-grid counters).
+        """Work items of one dataset; their rows continue the shared per-grid counters `grids` (updated).
 
-        With `shard` = k > 1 an item is one shard of k rows: a long sequence is cut into items of
-        k segments and consecutive short sequences of one grid are grouped into one item of at
-        most k segments (EgoDex's are 1-2 segments long). Each item's rows start at a multiple of
-        k, so no two items ever write the same shard; an item of fewer than k segments leaves
-        the rest of its shard unwritten (rows nobody indexes, no bytes on disk)."""
+        Which rows each item writes is `cache_schema.sharding.allocate_rows`: runs of at most
+        `per_item` segments (`shard` = 1), or one item per shard of `shard` rows with short
+        sequences of one grid grouped (EgoDex's are 1-2 segments long)."""
         num_frames = int(ds["segment"]["num_frames"])
         try:
             pre.check_segment_length(num_frames)
@@ -183,34 +182,8 @@ class DecodeStage(ItemizedStage):
             infos = build_source(ds).sequences()
         except SourceError as exc:
             raise PipelineError(str(exc)) from None
-        items: list[WorkItem] = []
-        group: list[dict] = []  # members of the shard being filled (shard > 1)
-
-        def flush() -> None:
-            if not group:
-                return
-            grid = group[0]["grid"]
-            start = grids.get(grid, 0)
-            grids[grid] = start + shard
-            first = group[0]
-            item_id = (
-                f"{first['info']['dataset']}/{first['info']['sequence']}:{first['first_segment'] * num_frames:06d}"
-            )
-            if len(group) > 1:
-                item_id += f"..{group[-1]['info']['sequence']}"
-            rows, at = [], start
-            for m in group:
-                m["rows"] = list(range(at, at + m["count"]))
-                at += m["count"]
-                rows += m["rows"]
-            common = {k: v for k, v in first.items() if k not in ("info", "input_identity", "first_segment", "count")}
-            keep = ("info", "input_identity", "first_segment", "rows")
-            payload = dict(common, rows=rows, members=[{k: m[k] for k in keep} for m in group])
-            payload["input_identity"] = [m["input_identity"] for m in group]
-            items.append(WorkItem(item_id, payload))
-            group.clear()
-
         full_hash = self.settings(ctx).get("input_hash", "sample") == "full"
+        bases, sequences = [], []  # per sequence: its payload's common part; (grid, whole segments)
         for info in infos:
             base = {
                 "dataset": ds,
@@ -228,32 +201,15 @@ class DecodeStage(ItemizedStage):
                     f"{info.extra.get('path', info.sequence)}: has {info.num_frames} frame(s), fewer than one "
                     f"segment of {num_frames}; lower dataset.segment.num_frames or drop this input"
                 )
-            if base["info"]["problem"]:
-                items.append(
-                    WorkItem(f"{info.dataset}/{info.sequence}:000000", dict(base, grid="", rows=[], first_segment=0))
-                )
-                continue
-            geo = pre.frame_geometry(info.width, info.height, height, pad)
-            grid = seg.grid_name(num_frames, geo.padded_height, geo.padded_width)
-            if shard > 1:
-                for first in range(0, count, shard):
-                    n = min(count, first + shard) - first
-                    if group and (group[0]["grid"] != grid or sum(m["count"] for m in group) + n > shard):
-                        flush()
-                    group.append(dict(base, grid=grid, first_segment=first, count=n))
-                continue
-            for first in range(0, count, per_item):
-                last = min(count, first + per_item)
-                rows = list(range(grids.get(grid, 0), grids.get(grid, 0) + last - first))
-                grids[grid] = grids.get(grid, 0) + len(rows)
-                items.append(
-                    WorkItem(
-                        f"{info.dataset}/{info.sequence}:{first * num_frames:06d}",
-                        dict(base, grid=grid, rows=rows, first_segment=first),
-                    )
-                )
-        flush()
-        return items, infos
+            grid = ""
+            if count:
+                geo = pre.frame_geometry(info.width, info.height, height, pad)
+                grid = seg.grid_name(num_frames, geo.padded_height, geo.padded_width)
+            bases.append(base)
+            sequences.append((grid, count))
+        allocated, counters = allocate_rows(sequences, shard, per_item, grids)
+        grids.update(counters)
+        return [_work_item(item, bases, shard, num_frames) for item in allocated], infos
 
     def prepare(self, ctx: RunContext, plan: Plan) -> None:
         seg.SegmentStore(plan.root).create_arrays(plan.meta["grids"], plan.meta["codec"], plan.meta["shard_segments"])
@@ -272,6 +228,34 @@ class DecodeStage(ItemizedStage):
 
     def finalize(self, ctx: RunContext, plan: Plan, complete: list[WorkItem]) -> None:
         seg.SegmentStore(plan.root).finalize([_stem(it.item_id) for it in complete])
+
+
+def _work_item(item: RowItem, bases: list[dict], shard: int, num_frames: int) -> WorkItem:
+    """The decode item of one allocation (cache_schema/sharding.py: allocate_rows): a sequence's
+    run of segments (k = 1), one shard's members (k > 1), or a sequence without a whole segment."""
+    first = item.runs[0]
+    base = bases[first.sequence]
+    info = base["info"]
+    item_id = f"{info['dataset']}/{info['sequence']}:{first.first * num_frames:06d}"
+    if not item.grid:
+        return WorkItem(item_id, dict(base, grid="", rows=[], first_segment=0))
+    if shard == 1:
+        return WorkItem(item_id, dict(base, grid=item.grid, rows=list(first.rows), first_segment=first.first))
+    if len(item.runs) > 1:
+        item_id += f"..{bases[item.runs[-1].sequence]['info']['sequence']}"
+    members = [
+        {
+            "info": bases[run.sequence]["info"],
+            "input_identity": bases[run.sequence]["input_identity"],
+            "first_segment": run.first,
+            "rows": list(run.rows),
+        }
+        for run in item.runs
+    ]
+    common = {k: v for k, v in base.items() if k not in ("info", "input_identity")}
+    payload = dict(common, grid=item.grid, rows=[r for run in item.runs for r in run.rows], members=members)
+    payload["input_identity"] = [m["input_identity"] for m in members]
+    return WorkItem(item_id, payload)
 
 
 def shard_segments(settings: dict, dataset_cfg: dict, per_item: int) -> int:

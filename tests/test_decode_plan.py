@@ -97,3 +97,17 @@ def test_the_parts_of_a_composed_dataset_continue_the_shared_row_counters(monkey
         assert rows == [[8, 9], [10]] and grids == {"5x32x64": 11}
     else:
         assert rows == [[8, 9, 10]] and grids == {"5x32x64": 12}
+
+
+def test_allocate_rows_is_pure_and_gives_rows_of_one_shard_per_item():
+    from cache_schema.sharding import RowItem, SegmentRun, allocate_rows
+
+    start = {"g": 4}
+    items, after = allocate_rows([("g", 2), ("", 0), ("g", 2), ("h", 1)], shard=4, per_item=1, next_row=start)
+    assert start == {"g": 4}  # the caller's counters are not touched
+    assert items == [
+        RowItem("", (SegmentRun(1, 0, ()),)),
+        RowItem("g", (SegmentRun(0, 0, (4, 5)), SegmentRun(2, 0, (6, 7)))),
+        RowItem("h", (SegmentRun(3, 0, (0,)),)),
+    ]
+    assert after == {"g": 8, "h": 4}
