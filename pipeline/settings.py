@@ -49,14 +49,22 @@ def _number(key: str, value: Any, low: float) -> str | None:
     return None
 
 
-def _dataset_parts(cfg: dict) -> list[tuple[str, dict]]:
+def dataset_parts(cfg: dict) -> list[tuple[str, str, dict]]:
+    """(config key prefix, part name, dataset config) of every dataset this run decodes, by name.
+
+    A composed dataset (`dataset.parts`, e.g. conf/dataset/mix.yaml) gives each of its parts,
+    keyed `dataset.parts.NAME`; each keeps its own source, segment length and preprocessing (and
+    so its own grid), and its segment ids start with its own dataset name, so they never collide.
+    A plain one gives itself, keyed `dataset`, named by its `name`. The order by name is the order
+    `decode` plans the parts in, and so decides their rows. Entries that are not mappings are left
+    out (this runs before validation has said what is wrong with them)."""
     ds = cfg.get("dataset")
     if not isinstance(ds, dict):
         return []
     parts = ds.get("parts")
     if isinstance(parts, dict) and parts:
-        return [(f"dataset.parts.{name}", part) for name, part in parts.items() if isinstance(part, dict)]
-    return [("dataset", ds)]
+        return [(f"dataset.parts.{name}", name, parts[name]) for name in sorted(parts) if isinstance(parts[name], dict)]
+    return [("dataset", ds.get("name", "dataset"), ds)]
 
 
 def _unset(prefix: str, node: Any) -> list[str]:
@@ -114,7 +122,7 @@ def problems(cfg: dict) -> list[str]:
         present, value = _get(cfg, key)
         if present:
             found.append(_int(key, value, 1))
-    for prefix, part in _dataset_parts(cfg):
+    for prefix, _, part in dataset_parts(cfg):
         for key in _unset(prefix, part):
             found.append(f"{key} is not set (???); give it on the command line, e.g. {key}=...")
         checks = (("segment.num_frames", 1, None), ("preprocess.height", 8, 4320), ("preprocess.pad_multiple", 1, 256))

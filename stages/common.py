@@ -14,6 +14,7 @@ from pathlib import Path
 from cache_schema.checkpoints import VACE_FILE
 from cache_schema.layout import RunLayout
 from cache_schema.storage import location, on_object_store, stage_input, staged_output
+from pipeline.settings import dataset_parts
 from pipeline.stage import PipelineError
 from vidihand.conventions import MANO_FILE_NAMES, WAN_NUM_LAYERS
 
@@ -143,10 +144,9 @@ def source_dataset_name(dataset_cfg: dict) -> str | None:
 def run_dataset_names(cfg: dict) -> set[str] | None:
     """The dataset names this run's segment store will hold (every part of a composed dataset), or
     None when one of them cannot be told from the config (checks against them are then skipped)."""
-    ds = cfg.get("dataset") or {}
-    parts = ds.get("parts") or {"": ds}
-    names = {source_dataset_name(part) for part in parts.values()}
-    return None if None in names else names
+    parts = dataset_parts(cfg)
+    names = {source_dataset_name(part) for _, _, part in parts}
+    return None if None in names or not parts else names
 
 
 def unknown_datasets(

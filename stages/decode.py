@@ -25,6 +25,7 @@ from cache_schema.storage import on_object_store, stage_input
 from pipeline.context import RunContext
 from pipeline.identity import hand_model_hash
 from pipeline.runtime import resolve
+from pipeline.settings import dataset_parts
 from pipeline.stage import ItemizedStage, PipelineError, Plan, WorkItem, record_done, register
 from stages.common import hand_model_folder
 from vidihand.sources import preprocess as pre
@@ -35,25 +36,6 @@ log = logging.getLogger("pipeline.decode")
 # Keys of a source's kwargs that name where data lives: left out of provenance so that an
 # artifact moved or copied elsewhere is still recognised (docs/architecture.md §2).
 PATH_KEYS = {"root", "inputs", "path", "paths", "hand_model_path"}
-
-
-def dataset_parts(dataset_cfg: dict) -> dict[str, dict]:
-    """{name: dataset config}: the datasets of a composed config (`parts`, e.g. conf/dataset/mix.yaml),
-    or the one dataset. Each keeps its own source, segment length and preprocessing (and so
-    its own grid); segment ids start with each part's own dataset name, so they never collide."""
-    parts = dataset_cfg.get("parts")
-    if not parts:
-        return {dataset_cfg.get("name", "dataset"): dataset_cfg}
-    return {name: parts[name] for name in sorted(parts)}
-
-
-def _parts_with_prefix(cfg: dict) -> list[tuple[str, str, dict]]:
-    """(config key prefix, part name, dataset config) of every dataset this run decodes."""
-    composed = bool((cfg.get("dataset") or {}).get("parts"))
-    return [
-        (f"dataset.parts.{name}" if composed else "dataset", name, ds)
-        for name, ds in dataset_parts(cfg["dataset"]).items()
-    ]
 
 
 def _root_key(cfg: dict, prefix: str, name: str, ds: dict) -> tuple[str, str]:
@@ -98,7 +80,7 @@ class DecodeStage(ItemizedStage):
         """Segment lengths the VAE cannot take and dataset roots nobody set (`paths.datasets.NAME`):
         known before any stage runs."""
         found = []
-        for prefix, name, ds in _parts_with_prefix(ctx.cfg):
+        for prefix, name, ds in dataset_parts(ctx.cfg):
             try:
                 pre.check_segment_length(int(ds["segment"]["num_frames"]))
             except (ValueError, TypeError, KeyError) as exc:
@@ -113,7 +95,7 @@ class DecodeStage(ItemizedStage):
         `layout_problems`: a few `stat`s), so that a wrong root is one line before any stage runs,
         not a failure hours into a run."""
         found = []
-        for prefix, name, ds in _parts_with_prefix(ctx.cfg):
+        for prefix, name, ds in dataset_parts(ctx.cfg):
             if not ds.get("root") or not ds.get("source"):
                 continue  # unset: config_problems says so; no root (synthetic, your footage): nothing to check
             key, dataset = _root_key(ctx.cfg, prefix, name, ds)
@@ -129,7 +111,7 @@ class DecodeStage(ItemizedStage):
     def plan(self, ctx: RunContext) -> Plan:
         per_item = int(self.settings(ctx).get("max_segments_per_item", 64))
         shard = shard_segments(self.settings(ctx), ctx.cfg["dataset"], per_item)
-        parts = dataset_parts(ctx.cfg["dataset"])
+        parts = {name: ds for _, name, ds in dataset_parts(ctx.cfg)}
         hand_model = None
         if any(part.get("needs_hand_model") for part in parts.values()):
             hand_model = hand_model_hash(hand_model_folder(ctx.cfg))
