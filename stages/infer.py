@@ -518,6 +518,8 @@ def _predict_window(context, frames, w, video, k_pad, geo, seconds, keep: Path |
     With `keep`, the features are also saved there (`infer.keep_features=true`)."""
     import torch
 
+    from vidihand import inference as inf
+
     bundle = context["bundle"]
     sampler = {k: v for k, v in bundle["sampler"].items() if k != "schedule"}
     sid = seg.segment_id("video", video, w.start)  # the id decode gives this window: the same noise seed
@@ -548,22 +550,9 @@ def _predict_window(context, frames, w, video, k_pad, geo, seconds, keep: Path |
     size = torch.tensor([[geo.width, geo.height]], dtype=torch.float32, device=device)
     with torch.no_grad():
         out = context["decoder"](x, k, w.length, image_size=size)
-    score = torch.sigmoid(out.vis_logit[0]).float().cpu().numpy()
-    arrays = {
-        name: getattr(out, name)[0].float().cpu().numpy()
-        for name in ("joints3d", "vertices", "global_orient", "hand_pose", "betas")
-    }
-    rows: dict[str, list] = {name: [] for name in ("segment_id", "frame", "side", "score", *arrays)}
-    for local in range(w.keep_from - w.start, w.keep_to - w.start):
-        for slot, side in enumerate(("left", "right")):
-            rows["segment_id"].append(video)
-            rows["frame"].append(w.start + local)
-            rows["side"].append(side)
-            rows["score"].append(float(score[local, slot]))
-            for name, values in arrays.items():
-                rows[name].append(values[local, slot])
+    table = inf.decoder_hands(out, video, range(w.keep_from - w.start, w.keep_to - w.start), first_frame=w.start)
     seconds["decoder"] += time.perf_counter() - t0
-    return tables.hands_table(**rows)
+    return table
 
 
 def _write_overlay(context, clip, hands: pa.Table, k, threshold: float, path: Path, seconds: dict) -> dict:

@@ -28,7 +28,7 @@ from cache_schema.storage import location, stage_input
 from pipeline.context import RunContext
 from pipeline.stage import ItemizedStage, PipelineError, Plan, WorkItem, record_done, register
 from stages.common import hand_model_source, node_cache_settings, split_problems, unknown_datasets
-from vidihand.conventions import SIDES
+from vidihand.inference import decoder_hands
 
 
 class PredictStage(ItemizedStage):
@@ -199,25 +199,7 @@ def predict_item(context: dict, payload: dict) -> dict:
     size = torch.tensor([[camera["width"], camera["height"]]], dtype=torch.float32, device=device)
     with torch.no_grad():
         out = context["model"](x, K, int(camera["num_frames"]), image_size=size)
-    t = out.vis_logit.shape[1]
-    score = torch.sigmoid(out.vis_logit[0]).cpu().numpy()  # [T, 2]
-    rows = {
-        k: []
-        for k in ("segment_id", "frame", "side", "score", "joints3d", "vertices", "global_orient", "hand_pose", "betas")
-    }
-    arrays = {
-        k: getattr(out, k)[0].float().cpu().numpy()
-        for k in ("joints3d", "vertices", "global_orient", "hand_pose", "betas")
-    }
-    for frame in range(t):
-        for slot, side in enumerate(SIDES):
-            rows["segment_id"].append(sid)
-            rows["frame"].append(frame)
-            rows["side"].append(side)
-            rows["score"].append(float(score[frame, slot]))
-            for k, v in arrays.items():
-                rows[k].append(v[frame, slot])
-    table = tables.hands_table(**rows)
+    table = decoder_hands(out, sid, range(out.vis_logit.shape[1]))
     path = preds.item_path(payload["root"], sid)
     tables.write_table(table, path)
     record_done(

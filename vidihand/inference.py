@@ -67,6 +67,45 @@ def window_frames(frames: np.ndarray, w: Window) -> np.ndarray:
     return clip
 
 
+# The decoder outputs a `hands` row carries, per frame and slot (cache_schema/tables.py: HAND_ARRAY_COLUMNS).
+ROW_OUTPUTS = ("joints3d", "vertices", "global_orient", "hand_pose", "betas")
+
+
+def decoder_hands(out, segment_id: str, frames: range, first_frame: int = 0):
+    """The `hands` rows of one segment's decoder output: both slots of every frame in `frames`.
+
+    Every frame and slot is a row, shown or not: score = sigmoid of the visibility logit, and
+    readers threshold it (the evaluator drops rows with score <= 0.5). `predict` keeps every frame
+    of a cached segment; `infer` keeps a window's own frames, numbered in the video.
+
+    Args:
+        out: the decoder's `DecoderOutput` for a batch of one segment (vis_logit [1, T, 2], ...).
+        segment_id: the rows' segment id (`infer`: the video's name).
+        frames: which of the T output frames become rows.
+        first_frame: added to an output frame's index to give its row's `frame`.
+
+    Returns:
+        A `hands` table (cache_schema/tables.py), by frame, then slot (left, right), camera frame, metres.
+    """
+    import torch
+
+    from cache_schema import tables
+    from vidihand.conventions import SIDES
+
+    score = torch.sigmoid(out.vis_logit[0]).float().cpu().numpy()  # [T, 2]
+    arrays = {name: getattr(out, name)[0].float().cpu().numpy() for name in ROW_OUTPUTS}  # [T, 2, ...]
+    rows: dict[str, list] = {name: [] for name in ("segment_id", "frame", "side", "score", *arrays)}
+    for frame in frames:
+        for slot, side in enumerate(SIDES):
+            rows["segment_id"].append(segment_id)
+            rows["frame"].append(first_frame + frame)
+            rows["side"].append(side)
+            rows["score"].append(float(score[frame, slot]))
+            for name, values in arrays.items():
+                rows[name].append(values[frame, slot])
+    return tables.hands_table(**rows)
+
+
 def hfov_intrinsics(width: int, height: int, hfov_deg: float) -> Intrinsics:
     if not 0 < hfov_deg < 180:
         raise ValueError(f"infer.hfov_deg={hfov_deg} must be in (0, 180) degrees")
