@@ -1,16 +1,8 @@
 """`export`: a finished run → the trained-model bundle `model/{tap}/` that `infer` loads.
 
 The bundle is everything inference needs to reproduce this run's features and predictions on
-new videos, and nothing that points back into the run tree:
-
-```
-model/{tap}/                     one bundle per trained tap (decoder.tap), as decoders/{tap}/
-  bundle.json                    what to rebuild and how (below), and the SHA-256 of every file
-  decoder.safetensors            the decoder's weights (train_decoder's latest checkpoint)
-  vace.safetensors               the fine-tuned VACE branch, when the features were extracted with one
-  prompt_embedding.safetensors   the fixed prompt embedding the features were extracted with
-  artifact.json                  the export's own provenance (cache_schema/artifact.py)
-```
+new videos, and nothing that points back into the run tree; its folder format (file names, how
+they are put in place, the checks a reader makes) is cache_schema/bundle.py's.
 
 `bundle.json` holds the backbone identity (content hashes of its weights, never a path), the
 tap, the sampler and its schedule, the preprocessing and segment length of the training data,
@@ -21,15 +13,13 @@ is read from the upstream artifacts' `artifact.json` and files (no other stage i
 from __future__ import annotations
 
 import json
-import os
-import shutil
-from pathlib import Path
 
 from cache_schema import artifact as art
 from cache_schema import features as feat
 from cache_schema import layout
+from cache_schema.bundle import write_bundle
 from cache_schema.checkpoints import MODEL_FILE
-from cache_schema.storage import location, stage_input
+from cache_schema.storage import location
 from pipeline.context import RunContext
 from pipeline.stage import PipelineError, Stage, StageStatus, register
 from stages.common import final_vace_checkpoint
@@ -168,13 +158,7 @@ class ExportStage(Stage):
         lock = art.ArtifactLock(out, stale_after_s=ctx.lock_stale_after_s).acquire()
         try:
             art.open_or_create(out, layout.MODEL.name, layout.MODEL.version, self.provenance(ctx), force=ctx.force)
-            files = {layout.BUNDLE_DECODER: src["checkpoint"], layout.BUNDLE_PROMPT: src["prompt"]}
-            if src["vace"] is not None:
-                files[layout.BUNDLE_VACE] = src["vace"]
-            for name, source in files.items():
-                _copy(source, out / name)
-            bundle = build_bundle(src, {name: art.file_sha256(out / name) for name in sorted(files)})
-            art.atomic_write_text(out / layout.BUNDLE_FILE, json.dumps(bundle, indent=1, sort_keys=True))
+            files = write_bundle(out, bundle_body(src), src["checkpoint"], src["prompt"], src["vace"])
         finally:
             lock.release()
             ctx.forget()
@@ -182,14 +166,12 @@ class ExportStage(Stage):
         return 0
 
 
-def build_bundle(src: dict, files: dict[str, str]) -> dict:
-    """The JSON body of `bundle.json` (plain values only)."""
+def bundle_body(src: dict) -> dict:
+    """What bundle.json says beside its schema, version and files (cache_schema/bundle.py): plain values."""
     features = src["features_inputs"]
     decoder = src["decoder_inputs"]
     result = src["result"]
     return {
-        "schema": layout.MODEL.name,
-        "version": layout.MODEL.version,
         "backbone": features["backbone"],  # identity: configs + weight hashes (+ the VACE file's hash)
         "tap": src["tap"],
         "sampler": features["sampler"],  # settings + the exact sigma schedule
@@ -208,25 +190,7 @@ def build_bundle(src: dict, files: dict[str, str]) -> dict:
             "features_provenance": src["features_provenance"],
             "segments_provenance": src["segments_provenance"],
         },
-        "files": files,
     }
-
-
-def _copy(source, target) -> None:
-    """One bundle file, visible whole or not at all: on disk a temporary copy renamed in; with either
-    end on an object store, the source's node-local copy (`stage_input`) uploaded with one put."""
-    if isinstance(target, Path) and isinstance(source, Path):
-        tmp = target.with_name(f".{target.name}.tmp{os.getpid()}")
-        shutil.copyfile(source, tmp)
-        os.replace(tmp, target)
-        return
-    local = stage_input(source)
-    if isinstance(target, Path):
-        tmp = target.with_name(f".{target.name}.tmp{os.getpid()}")
-        shutil.copyfile(local, tmp)
-        os.replace(tmp, target)
-    else:
-        target.upload(local)
 
 
 register(ExportStage())

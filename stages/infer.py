@@ -27,6 +27,7 @@ import numpy as np
 import pyarrow as pa
 
 from cache_schema import artifact as art
+from cache_schema import bundle as bundle_format
 from cache_schema import layout, tables
 from cache_schema import segments as seg
 from cache_schema.storage import location, on_object_store, stage_input, staged_output
@@ -48,31 +49,11 @@ def bundle_folder(ctx: RunContext) -> Path:
 
 
 def load_bundle(folder: Path) -> dict:
-    """bundle.json of a model bundle, every listed file present with its recorded SHA-256."""
-    path = folder / layout.BUNDLE_FILE
-    if not path.exists():
-        older = folder.parent / layout.BUNDLE_FILE  # a v1 export wrote model/ itself, not model/{tap}/
-        hint = f" ({older} is a bundle exported before bundles went per tap: infer.model={older.parent})"
-        raise PipelineError(
-            f"infer.model={folder}: no {layout.BUNDLE_FILE}; point infer.model at a folder written by "
-            "python -m pipeline run stage=export" + (hint if older.exists() else "")
-        )
+    """bundle.json of a model bundle, checked whole (cache_schema/bundle.py); a bad one is this stage's error."""
     try:
-        bundle = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise PipelineError(f"{path}: not valid JSON ({exc}); export the bundle again") from None
-    if bundle.get("schema") != layout.MODEL.name or bundle.get("version") not in layout.BUNDLE_VERSIONS_READ:
-        raise PipelineError(
-            f"{path}: a {bundle.get('schema')} v{bundle.get('version')} file, this code reads "
-            f"{layout.MODEL.name} v{'/v'.join(map(str, layout.BUNDLE_VERSIONS_READ))}; export the bundle again"
-        )
-    for name, sha in sorted((bundle.get("files") or {}).items()):
-        file = folder / name
-        if not file.exists():
-            raise PipelineError(f"model bundle {folder}: {name} is missing; copy the whole bundle folder")
-        if art.file_sha256(file) != sha:
-            raise PipelineError(f"model bundle {folder}: {name} does not match its SHA-256 in {layout.BUNDLE_FILE}")
-    return bundle
+        return bundle_format.read_bundle(folder)
+    except bundle_format.BundleError as exc:
+        raise PipelineError(str(exc)) from None
 
 
 class InferStage(ItemizedStage):
@@ -99,9 +80,9 @@ class InferStage(ItemizedStage):
 
     def _backbone_config(self, ctx: RunContext, folder: Path, bundle: dict) -> dict:
         bb = {k: v for k, v in ctx.cfg["backbone"].items() if k not in ("sampler", "default_taps")}
-        vace = folder / layout.BUNDLE_VACE
+        vace = bundle_format.bundle_files(folder, bundle).vace
         # the backbone reads the file: a bundle on an object store lends a node-local copy of it
-        bb["vace_checkpoint"] = str(stage_input(vace)) if layout.BUNDLE_VACE in bundle["files"] else None
+        bb["vace_checkpoint"] = str(stage_input(vace)) if vace is not None else None
         return bb
 
     def plan(self, ctx: RunContext) -> Plan:
@@ -129,7 +110,7 @@ class InferStage(ItemizedStage):
         provenance = {
             "schema": layout.INFER.name,
             "version": layout.INFER.version,
-            "bundle_sha256": art.file_sha256(folder / layout.BUNDLE_FILE),
+            "bundle_sha256": bundle_format.bundle_sha256(folder),
             "intrinsics": s.get("intrinsics"),
             "hfov_deg": s.get("hfov_deg"),
             "frames_fps": float(s.get("frames_fps", 30.0)),
@@ -328,19 +309,19 @@ def setup_actor(payload: dict) -> dict:
 
     torch.set_num_threads(max(1, payload["torch_threads"]))
     device = "cuda" if payload["num_gpus"] > 0 and torch.cuda.is_available() else "cpu"
-    folder = stage_input(payload["bundle_folder"])  # a bundle on an object store: this node's copy
     bundle = payload["bundle"]
+    files = bundle_format.bundle_files(stage_input(payload["bundle_folder"]), bundle)  # on a store: this node's copy
     if on_object_store(payload["bundle_folder"]) and payload["backbone"].get("vace_checkpoint"):
-        payload = {**payload, "backbone": {**payload["backbone"], "vace_checkpoint": str(folder / layout.BUNDLE_VACE)}}
+        payload = {**payload, "backbone": {**payload["backbone"], "vace_checkpoint": str(files.vace)}}
     hand_models = load_hand_models(stage_input(payload["hand_model"]))
     decoder = HandDecoder(DecoderConfig.from_dict(bundle["decoder"]), hand_models)
-    decoder.load_state_dict(load_file(str(folder / layout.BUNDLE_DECODER)))
+    decoder.load_state_dict(load_file(str(files.decoder)))
     return {
         "backbone": build_backbone(payload["backbone"], device=device),
         "decoder": decoder.to(device).eval(),
         "faces": {side: model.faces for side, model in hand_models.items()},
         "device": torch.device(device),
-        "prompt": load_file(str(folder / layout.BUNDLE_PROMPT))["prompt_embeds"],
+        "prompt": load_file(str(files.prompt))["prompt_embeds"],
         "bundle": bundle,
         "bundle_sha256": payload["bundle_sha256"],
     }

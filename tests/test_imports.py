@@ -182,6 +182,7 @@ CACHE_SCHEMA_ORDER = [
     "cache_schema.targets",
     "cache_schema.artifact",
     "cache_schema.predictions",
+    "cache_schema.bundle",
     "cache_schema.integrity",
     "cache_schema.sharding",
     "cache_schema.segments",
