@@ -328,3 +328,31 @@ def node_cache_settings(cfg) -> dict | None:
     if not isinstance(depth, int) or isinstance(depth, bool) or depth < 1:
         raise PipelineError(f"data.cache_prefetch={depth!r}: must be a whole number >= 1 (shards fetched at once)")
     return {"cache_dir": str(folder), "limit_bytes": int(limit_gb * 1e9), "depth": depth}
+
+
+def stage_group(cfg: dict, group: str, keys: tuple[str, ...]) -> dict:
+    """The config group `group` (conf/stages/GROUP.yaml, merged under GROUP), holding every key in `keys`.
+
+    The defaults live in conf/ only: a config the CLI or `pipeline.config.load_config` composed
+    has every key, so a missing one is a hand-made or outdated config, and it is named rather
+    than filled in with a second copy of the default (which would drift from conf/).
+    """
+    values = cfg.get(group)
+    values = values if isinstance(values, dict) else {}
+    missing = [f"{group}.{key}" for key in keys if key not in values]
+    if missing:
+        raise PipelineError(
+            f"the config has no {', '.join(missing)}: conf/stages/{group}.yaml sets "
+            f"{'them' if len(missing) > 1 else 'it'}; compose the config with python -m pipeline (or "
+            f"pipeline.config.load_config), or give it: {missing[0]}=..."
+        )
+    return values
+
+
+def group_values(cls, cfg: dict, group: str) -> dict:
+    """{field: value} of the frozen dataclass `cls` from config group `group`, as given (`stage_group`)."""
+    import dataclasses
+
+    names = tuple(f.name for f in dataclasses.fields(cls))
+    values = stage_group(cfg, group, names)
+    return {name: values[name] for name in names}

@@ -27,7 +27,7 @@ from pipeline.identity import hand_model_hash
 from pipeline.runtime import resolve
 from pipeline.settings import dataset_parts
 from pipeline.stage import ItemizedStage, PipelineError, Plan, WorkItem, record_done, register
-from stages.common import hand_model_folder
+from stages.common import group_values, hand_model_folder
 from vidihand.sources import preprocess as pre
 from vidihand.sources.base import SequenceInfo, Source, SourceError
 
@@ -67,6 +67,22 @@ def _staged_kwargs(kwargs: dict) -> dict:
 
 def _plain_kwargs(dataset_cfg: dict) -> dict:
     return {k: v for k, v in (dataset_cfg.get("kwargs") or {}).items() if k not in PATH_KEYS}
+
+
+@dataclasses.dataclass(frozen=True)
+class DecodeSettings:
+    """conf/stages/decode.yaml, read once per plan (`stage_group`: a missing key is named)."""
+
+    max_segments_per_item: int  # k = 1: most segments of one item
+    input_hash: str  # sample | full (input_identity)
+    num_cpus: float  # per task; the worker's OpenCV threads
+    codec: dict | str | None  # None: the dataset's storage.frames (frames_codec)
+    shard_segments: int | None  # None: the dataset's storage.shard_segments, else 1 (shard_segments)
+
+    @classmethod
+    def from_config(cls, cfg: dict) -> DecodeSettings:
+        v = group_values(cls, cfg, "decode")
+        return cls(**v | {"max_segments_per_item": int(v["max_segments_per_item"]), "input_hash": str(v["input_hash"])})
 
 
 class DecodeStage(ItemizedStage):
@@ -109,8 +125,8 @@ class DecodeStage(ItemizedStage):
         return found
 
     def plan(self, ctx: RunContext) -> Plan:
-        per_item = int(self.settings(ctx).get("max_segments_per_item", 64))
-        shard = shard_segments(self.settings(ctx), ctx.cfg["dataset"], per_item)
+        s = DecodeSettings.from_config(ctx.cfg)
+        shard = shard_segments(s.shard_segments, ctx.cfg["dataset"])
         parts = {name: ds for _, name, ds in dataset_parts(ctx.cfg)}
         hand_model = None
         if any(part.get("needs_hand_model") for part in parts.values()):
@@ -127,13 +143,13 @@ class DecodeStage(ItemizedStage):
             "video_reader": "pyav",
             "parts": {},
         }
-        codec = frames_codec(self.settings(ctx), ctx.cfg["dataset"])
+        codec = frames_codec(s.codec, ctx.cfg["dataset"])
         if not codecs.is_lossless(codec):  # absent when lossless: stores made before codecs stay valid
             provenance["codec"] = codec
         if shard > 1:  # the row layout (rows aligned to shards, holes after short items); absent for 1
             provenance["shard_segments"] = shard
         for name, ds in parts.items():
-            part_items, infos = self._plan_part(ctx, ds, root, grids, per_item, shard)
+            part_items, infos = self._plan_part(s, ds, root, grids, shard)
             items += part_items
             provenance["parts"][name] = {
                 "source": ds["source"],
@@ -147,11 +163,11 @@ class DecodeStage(ItemizedStage):
         meta = {"grids": grids, "codec": codec, "shard_segments": shard}
         return Plan(root, layout.SEGMENTS, provenance, items, meta=meta)
 
-    def _plan_part(self, ctx: RunContext, ds: dict, root: Path, grids: dict[str, int], per_item: int, shard: int):
+    def _plan_part(self, s: DecodeSettings, ds: dict, root: Path, grids: dict[str, int], shard: int):
         """Work items of one dataset; their rows continue the shared per-grid counters `grids` (updated).
 
         Which rows each item writes is `cache_schema.sharding.allocate_rows`: runs of at most
-        `per_item` segments (`shard` = 1), or one item per shard of `shard` rows with short
+        `decode.max_segments_per_item` segments (`shard` = 1), or one item per shard of `shard` rows with short
         sequences of one grid grouped (EgoDex's are 1-2 segments long)."""
         num_frames = int(ds["segment"]["num_frames"])
         try:
@@ -164,7 +180,7 @@ class DecodeStage(ItemizedStage):
             infos = build_source(ds).sequences()
         except SourceError as exc:
             raise PipelineError(str(exc)) from None
-        full_hash = self.settings(ctx).get("input_hash", "sample") == "full"
+        full_hash = s.input_hash == "full"
         bases, sequences = [], []  # per sequence: its payload's common part; (grid, whole segments)
         for info in infos:
             base = {
@@ -172,7 +188,7 @@ class DecodeStage(ItemizedStage):
                 "info": dataclasses.asdict(info),
                 "input_identity": input_identity(info.extra.get("path"), full=full_hash),
                 "root": str(root),
-                "num_cpus": self.settings(ctx).get("num_cpus", 1),
+                "num_cpus": s.num_cpus,
                 "num_frames": num_frames,
                 "height": height,
                 "pad_multiple": pad,
@@ -189,7 +205,7 @@ class DecodeStage(ItemizedStage):
                 grid = seg.grid_name(num_frames, geo.padded_height, geo.padded_width)
             bases.append(base)
             sequences.append((grid, count))
-        allocated, counters = allocate_rows(sequences, shard, per_item, grids)
+        allocated, counters = allocate_rows(sequences, shard, s.max_segments_per_item, grids)
         grids.update(counters)
         return [_work_item(item, bases, shard, num_frames) for item in allocated], infos
 
@@ -240,10 +256,9 @@ def _work_item(item: RowItem, bases: list[dict], shard: int, num_frames: int) ->
     return WorkItem(item_id, payload)
 
 
-def shard_segments(settings: dict, dataset_cfg: dict, per_item: int) -> int:
+def shard_segments(value: int | None, dataset_cfg: dict) -> int:
     """`decode.shard_segments` (k), else the dataset's `storage.shard_segments`, else 1: how many
     segments one shard file of frames.zarr holds (and one decode item at most)."""
-    value = settings.get("shard_segments")
     if value is None:
         value = ((dataset_cfg or {}).get("storage") or {}).get("shard_segments", 1)
     value = int(value)
@@ -252,10 +267,10 @@ def shard_segments(settings: dict, dataset_cfg: dict, per_item: int) -> int:
     return value
 
 
-def frames_codec(settings: dict, dataset_cfg: dict) -> dict:
+def frames_codec(value, dataset_cfg: dict) -> dict:
     """`decode.codec`, else the dataset's `storage.frames` default (cache_schema/codecs.py)."""
     try:
-        return codecs.resolve(settings.get("codec"), dataset_cfg, "frames", "decode.codec")
+        return codecs.resolve(value, dataset_cfg, "frames", "decode.codec")
     except codecs.CodecError as exc:
         raise PipelineError(str(exc)) from None
 

@@ -26,9 +26,10 @@ def _info(name: str, segments: int, size=WIDE, problem: str = "") -> SequenceInf
 
 def _plan(monkeypatch, infos, shard: int, per_item: int, grids: dict | None = None):
     monkeypatch.setattr(decode, "build_source", lambda ds: SimpleNamespace(sequences=lambda: list(infos)))
-    ctx = SimpleNamespace(cfg={"decode": {"input_hash": "sample", "num_cpus": 1}})
+    group = {"max_segments_per_item": per_item, "input_hash": "sample", "num_cpus": 1, "codec": None}
+    settings = decode.DecodeSettings.from_config({"decode": dict(group, shard_segments=shard)})
     grids = {} if grids is None else grids
-    items, _ = decode.DecodeStage()._plan_part(ctx, DS, "/nowhere", grids, per_item, shard)
+    items, _ = decode.DecodeStage()._plan_part(settings, DS, "/nowhere", grids, shard)
     return items, grids
 
 
@@ -111,3 +112,10 @@ def test_allocate_rows_is_pure_and_gives_rows_of_one_shard_per_item():
         RowItem("h", (SegmentRun(3, 0, (0,)),)),
     ]
     assert after == {"g": 8, "h": 4}
+
+
+def test_a_decode_group_without_a_key_is_refused_naming_it():
+    from pipeline.stage import PipelineError
+
+    with pytest.raises(PipelineError, match=r"no decode.input_hash, decode.codec: conf/stages/decode.yaml sets them"):
+        decode.DecodeSettings.from_config({"decode": {"max_segments_per_item": 4, "num_cpus": 1, "shard_segments": 1}})
