@@ -20,6 +20,7 @@ The provenance records which path made the bytes (`targets`: render settings, or
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 
 import pyarrow as pa
 
@@ -28,6 +29,7 @@ from cache_schema import latents as lat
 from cache_schema import layout
 from cache_schema import segments as seg
 from cache_schema.targets import drawn_kinds
+from pipeline.actor_setup import actor_resources, configure_actor
 from pipeline.context import RunContext
 from pipeline.identity import hand_model_hash, vae_identity
 from pipeline.stage import ItemizedStage, PipelineError, Plan, StageStatus, WorkItem, record_done, register
@@ -38,6 +40,7 @@ from stages.common import (
     hand_model_here,
     hand_model_source,
     segment_overlays,
+    stage_group,
 )
 from vidihand.conventions import PATCH_SIZE, latent_size
 
@@ -49,7 +52,7 @@ TARGET_SOURCES = ("render", "store")
 
 def targets_source(cfg: dict) -> str:
     """`encode.targets`: `render` (draw the overlay targets in memory) or `store` (read targets/)."""
-    value = str((cfg.get("encode") or {}).get("targets", "render"))
+    value = str(stage_group(cfg, "encode", ("targets",))["targets"])
     if value not in TARGET_SOURCES:
         raise PipelineError(f"encode.targets={value!r}: use one of {list(TARGET_SOURCES)}")
     return value
@@ -57,7 +60,8 @@ def targets_source(cfg: dict) -> str:
 
 def latent_dtype(cfg: dict) -> str:
     """`encode.dtype`, else the dataset's `storage.latents` default (conf/dataset/*.yaml), else float32."""
-    value = (cfg.get("encode") or {}).get("dtype") or ((cfg.get("dataset") or {}).get("storage") or {}).get("latents")
+    value = stage_group(cfg, "encode", ("dtype",))["dtype"]
+    value = value or ((cfg.get("dataset") or {}).get("storage") or {}).get("latents")
     value = str(value or "float32")
     if value not in lat.DTYPES:
         raise PipelineError(f"encode.dtype={value!r}: use one of {list(lat.DTYPES)}")
@@ -68,6 +72,27 @@ def latent_grid(segment_grid: str) -> str:
     """Segment grid `T×H_pad×W_pad` → latent grid `F_lat×H/8×W/8`."""
     t, h, w = seg.parse_grid(segment_grid)
     return lat.grid_name(*latent_size(t, h, w))
+
+
+@dataclass(frozen=True)
+class EncodeSettings:
+    """conf/stages/encode.yaml, read once per call (`stage_group`: a missing key is named), with
+    `render.alpha` (the in-memory targets are drawn as render draws them)."""
+
+    kinds: list[str]  # overlay target kinds to encode
+    splits: list[str] | None  # None: every split
+    targets: str  # render | store (targets_source)
+    dtype: str  # the latents' storage dtype, the dataset's default applied (latent_dtype)
+    num_cpus: float  # per actor: its torch threads
+    num_gpus: float  # per actor
+    alpha: float  # render.alpha: the overlay opacity
+
+    @classmethod
+    def from_config(cls, cfg: dict) -> EncodeSettings:
+        g = stage_group(cfg, "encode", ("kinds", "splits", "num_cpus", "num_gpus"))
+        alpha = float(stage_group(cfg, "render", ("alpha",))["alpha"])
+        kinds = list(g["kinds"])
+        return cls(kinds, g["splits"], targets_source(cfg), latent_dtype(cfg), g["num_cpus"], g["num_gpus"], alpha)
 
 
 class EncodeStage(ItemizedStage):
@@ -107,10 +132,8 @@ class EncodeStage(ItemizedStage):
         return super().run(ctx, runtime)
 
     def plan(self, ctx: RunContext) -> Plan:
-        s = self.settings(ctx)
-        kinds = [k for k in s.get("kinds", list(layout.TARGET_KINDS))]
-        splits = s.get("splits")
-        source = targets_source(ctx.cfg)
+        s = EncodeSettings.from_config(ctx.cfg)
+        kinds, splits, source = s.kinds, s.splits, s.targets
         in_memory = source == "render"
         seg_root, tgt_root = ctx.layout.segments, ctx.layout.targets
         seg_meta = art.read_meta(seg_root)
@@ -167,13 +190,12 @@ class EncodeStage(ItemizedStage):
                 )
         bb = dict(ctx.cfg["backbone"])
         if in_memory:
-            r = dict(ctx.cfg.get("render") or {})
             folder = hand_model_folder(ctx.cfg) if "mesh" in kinds else None
             targets = {  # what determines the in-memory targets' pixels, beside the segment store
                 "path": "render",
                 "schema": layout.TARGETS.name,
                 "version": layout.TARGETS.version,
-                "alpha": float(r.get("alpha", 0.6)),
+                "alpha": s.alpha,
                 "hand_model_sha256": hand_model_hash(folder) if folder else None,
             }
         else:
@@ -186,7 +208,7 @@ class EncodeStage(ItemizedStage):
             "targets": targets,
             "kinds": sorted(kinds),
             "splits": sorted(splits) if splits else None,
-            "dtype": latent_dtype(ctx.cfg),
+            "dtype": s.dtype,
         }
         index = pa.Table.from_pylist(rows, schema=lat.INDEX_SCHEMA)
         return Plan(
@@ -218,20 +240,15 @@ class EncodeStage(ItemizedStage):
             "targets_root": str(ctx.layout.targets),
             "targets": plan.meta["targets"],
             "hand_model": plan.data.get("hand_model"),
-            "alpha": float((ctx.cfg.get("render") or {}).get("alpha", 0.6)),
+            "alpha": EncodeSettings.from_config(ctx.cfg).alpha,
         }
         return [dict(it.payload, item_id=it.item_id, **common) for it in todo]
 
     def actor_payload(self, ctx: RunContext, plan: Plan) -> dict:
-        s = self.settings(ctx)
+        s = EncodeSettings.from_config(ctx.cfg)
         bb = dict(ctx.cfg["backbone"])
         patch = (bb.get("transformer") or {}).get("patch_size") or list(PATCH_SIZE)
-        return {
-            "backbone": bb,
-            "patch_size": list(patch),
-            "num_gpus": float(s.get("num_gpus", 0)),
-            "torch_threads": int(s.get("num_cpus", 1)),
-        }
+        return {"backbone": bb, "patch_size": list(patch), **actor_resources(s.num_cpus, s.num_gpus)}
 
     def verify(self, plan: Plan, item: WorkItem, record: dict) -> bool:
         try:
@@ -299,13 +316,9 @@ def _checksum(cache: lat.LatentCache, payload: dict) -> str:
 
 def setup_actor(payload: dict):
     """Load the VAE once per actor (GPU when this actor was given one)."""
-    import torch
-
     from vidihand.backbone.vae import LatentEncoder, load_vae
 
-    torch.set_num_threads(max(1, payload["torch_threads"]))
-    device = "cuda" if payload["num_gpus"] > 0 and torch.cuda.is_available() else "cpu"
-    return LatentEncoder(load_vae(payload["backbone"], device=device), payload["patch_size"])
+    return LatentEncoder(load_vae(payload["backbone"], device=configure_actor(payload)), payload["patch_size"])
 
 
 def encode_item(encoder, payload: dict) -> dict:

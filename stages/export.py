@@ -22,7 +22,7 @@ from cache_schema.checkpoints import MODEL_FILE
 from cache_schema.storage import location
 from pipeline.context import RunContext
 from pipeline.stage import PipelineError, Stage, StageStatus, register
-from stages.common import final_vace_checkpoint
+from stages.common import final_vace_checkpoint, stage_group
 from vidihand import conventions as conv
 
 
@@ -109,7 +109,8 @@ class ExportStage(Stage):
                     f"{vace_sha[:16]}, and no configured file (finetune result, extract.vace_checkpoint) has it; "
                     "point extract.vace_checkpoint at that file"
                 )
-        part_name, part = _training_part(smeta.provenance_inputs, self.settings(ctx).get("dataset_part"))
+        wanted = stage_group(cfg, "export", ("dataset_part",))["dataset_part"]  # conf/stages/export.yaml
+        part_name, part = _training_part(smeta.provenance_inputs, wanted)
         result_file = ddir / layout.RESULT_FILE
         result = json.loads(result_file.read_text()) if result_file.exists() else {}
         return {

@@ -15,6 +15,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import defaultdict
+from dataclasses import dataclass
 
 import pyarrow as pa
 import pyarrow.compute as pc
@@ -24,6 +25,7 @@ from cache_schema import features as feat
 from cache_schema import layout, records
 from cache_schema import segments as seg
 from cache_schema.storage import StorageError, location
+from pipeline.actor_setup import actor_resources, configure_actor
 from pipeline.context import RunContext
 from pipeline.identity import backbone_identity
 from pipeline.stage import ItemizedStage, PipelineError, Plan, WorkItem, record_done_many, register
@@ -31,6 +33,7 @@ from stages.common import (
     ensure_prompt_embedding,
     final_vace_checkpoint,
     finetune_enabled,
+    group_values,
     sampler_settings,
     schedule_problems,
     tap_names,
@@ -40,12 +43,30 @@ from vidihand.conventions import WAN_NUM_LAYERS, token_grid
 
 log = logging.getLogger("pipeline.extract")
 
-# Segments per feature shard file, and so per payload (one actor call, one completion record).
-# A kill loses at most this many segments per actor (on a GPU about a minute each at
-# 81x480x672); the files of a run shrink k-fold (1 M segments, one tap: 125 k shard files and
-# 125 k records instead of 1 M of each); a shard is k x 81 MB (650 MB), a size parallel file
-# systems serve well, and the loader still reads one segment with one request.
-SHARD_SEGMENTS = 8
+
+@dataclass(frozen=True)
+class ExtractSettings:
+    """conf/stages/extract.yaml's keys the stage itself reads, once per call (`stage_group`: a
+    missing key is named). `taps`, `sampler` and `vace_checkpoint` are read by stages/common.py,
+    as the stages downstream read them."""
+
+    dtype: str  # the cache's storage dtype (vidihand/backbone/cast.py)
+    codec: str  # none | zstd
+    splits: list[str] | None  # None: every split
+    datasets: list[str] | None  # None: every dataset
+    # Segments per feature shard file, and so per payload (one actor call, one completion record).
+    # A kill loses at most this many segments per actor (on a GPU about a minute each at
+    # 81x480x672); the files of a run shrink k-fold (1 M segments, one tap: 125 k shard files and
+    # 125 k records instead of 1 M of each); a shard is k x 81 MB (650 MB at k = 8), a size
+    # parallel file systems serve well, and the loader still reads one segment with one request.
+    shard_segments: int
+    num_cpus: float  # per actor: its torch threads
+    num_gpus: float  # per actor
+
+    @classmethod
+    def from_config(cls, cfg: dict) -> ExtractSettings:
+        v = group_values(cls, cfg, "extract")
+        return cls(**v | {"shard_segments": int(v["shard_segments"])})  # validated >= 1 by pipeline/settings.py
 
 
 def feature_grid(segment_grid: str) -> str:
@@ -93,7 +114,7 @@ class ExtractStage(ItemizedStage):
         cfg = ctx.cfg
         key = "extract.taps" if (cfg.get("extract") or {}).get("taps") else "backbone.default_taps"
         found = schedule_problems(cfg, f"{key}=[{','.join(tap_names(cfg))}]", tap_names(cfg))
-        problem = unknown_datasets("extract.datasets", (cfg.get("extract") or {}).get("datasets"), cfg)
+        problem = unknown_datasets("extract.datasets", ExtractSettings.from_config(cfg).datasets, cfg)
         return found + ([problem] if problem else [])
 
     def input_problems(self, ctx: RunContext, running: frozenset[str]) -> list[str]:
@@ -125,7 +146,7 @@ class ExtractStage(ItemizedStage):
         from vidihand.backbone import SamplerSettings, extraction_provenance, parse_taps, schedule_provenance
 
         cfg = ctx.cfg
-        s = self.settings(ctx)
+        s = ExtractSettings.from_config(cfg)
         seg_root = ctx.layout.segments
         seg_meta = art.read_meta(seg_root)
         if seg_meta is None or not (seg_root / seg.INDEX).exists():
@@ -142,10 +163,10 @@ class ExtractStage(ItemizedStage):
                     "python -m pipeline run stage=decode force=true"
                 )
             split = cameras.column("split").take(at)
-            keep = pc.is_in(split, value_set=pa.array(list(s["splits"]), pa.string())) if s.get("splits") else None
-            if s.get("datasets"):  # e.g. [arctic, hot3d]: a train-only EgoDex is never extracted
+            keep = pc.is_in(split, value_set=pa.array(list(s.splits), pa.string())) if s.splits else None
+            if s.datasets:  # e.g. [arctic, hot3d]: a train-only EgoDex is never extracted
                 of_dataset = pc.is_in(
-                    cameras.column("dataset").take(at), value_set=pa.array(list(s["datasets"]), pa.string())
+                    cameras.column("dataset").take(at), value_set=pa.array(list(s.datasets), pa.string())
                 )
                 keep = of_dataset if keep is None else pc.and_(keep, of_dataset)
             num_steps = SamplerSettings.from_dict(sampler_settings(cfg)).num_steps
@@ -185,7 +206,7 @@ class ExtractStage(ItemizedStage):
                 **SamplerSettings.from_dict(sampler_settings(cfg)).to_dict(),
                 "schedule": schedule_provenance(SamplerSettings.from_dict(sampler_settings(cfg))),
             },
-            "dtype": s.get("dtype", "float16"),
+            "dtype": s.dtype,
             "segments": seg_meta.provenance if seg_meta else None,
             **extraction_provenance(backbone_config(cfg)),  # the backbone-comparison rows only
         }
@@ -199,16 +220,14 @@ class ExtractStage(ItemizedStage):
         )
 
     def prepare(self, ctx: RunContext, plan: Plan) -> None:
-        s = self.settings(ctx)
+        s = ExtractSettings.from_config(ctx.cfg)
         cache = feat.FeatureCache(plan.root)
         had_taps = (plan.root / feat.FEATURES).exists() and cache.taps()
         ident = self._identity(ctx)
         config = ident.get("transformer_config") or ident["configs"]["transformer"]
         channels = int(config["num_attention_heads"]) * int(config["attention_head_dim"])
-        k = int(s.get("shard_segments", SHARD_SEGMENTS))  # validated >= 1 by pipeline/settings.py
-        new = cache.create_arrays(
-            plan.meta["grids"], plan.meta["taps"], channels, s.get("dtype", "float16"), s.get("codec", "none"), k
-        )
+        k = s.shard_segments
+        new = cache.create_arrays(plan.meta["grids"], plan.meta["taps"], channels, s.dtype, s.codec, k)
         if cache.attrs().get("shard_segments", 1) != k:
             log.info(
                 "extract: the cache at %s keeps its %s segment(s) per shard (extract.shard_segments=%s applies "
@@ -285,14 +304,13 @@ class ExtractStage(ItemizedStage):
         return out
 
     def actor_payload(self, ctx: RunContext, plan: Plan) -> dict:
-        s = self.settings(ctx)
+        s = ExtractSettings.from_config(ctx.cfg)
         return {
             "backbone": backbone_config(ctx.cfg),
             "root": str(plan.root),
             "sampler": sampler_settings(ctx.cfg),
-            "dtype": s.get("dtype", "float16"),
-            "num_gpus": float(s.get("num_gpus", 0)),
-            "torch_threads": int(s.get("num_cpus", 1)),
+            "dtype": s.dtype,
+            **actor_resources(s.num_cpus, s.num_gpus),
         }
 
     def verify(self, plan: Plan, item: WorkItem, record: dict) -> bool:
@@ -308,14 +326,10 @@ class ExtractStage(ItemizedStage):
 
 def setup_actor(payload: dict) -> dict:
     """Build the backbone once per actor (GPU when this actor was given one)."""
-    import torch
-
     from vidihand.backbone import build_backbone
     from vidihand.training.checkpoint import read_safetensors
 
-    torch.set_num_threads(max(1, payload["torch_threads"]))
-    device = "cuda" if payload["num_gpus"] > 0 and torch.cuda.is_available() else "cpu"
-    backbone = build_backbone(payload["backbone"], device=device)
+    backbone = build_backbone(payload["backbone"], device=configure_actor(payload))
     prompt = read_safetensors(location(payload["root"]) / feat.PROMPT)["prompt_embeds"]  # either storage
     return {"backbone": backbone, "prompt": prompt, "sampler": payload["sampler"], "dtype": payload["dtype"]}
 

@@ -21,6 +21,7 @@ import json
 import logging
 import os
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -31,10 +32,11 @@ from cache_schema import bundle as bundle_format
 from cache_schema import layout, tables
 from cache_schema import segments as seg
 from cache_schema.storage import location, on_object_store, stage_input, staged_output
+from pipeline.actor_setup import actor_resources, configure_actor
 from pipeline.context import RunContext
 from pipeline.identity import backbone_identity, hand_model_hash
 from pipeline.stage import ItemizedStage, PipelineError, Plan, WorkItem, record_done, register
-from stages.common import hand_model_folder, hand_model_source, looking_settings, viewer_problem
+from stages.common import group_values, hand_model_folder, hand_model_source, looking_settings, viewer_problem
 
 log = logging.getLogger("pipeline.infer")
 
@@ -42,9 +44,42 @@ log = logging.getLogger("pipeline.infer")
 EXTRA_COLUMNS = {"transl": 3, "joints2d": 42, "global_orient_aa": 3, "hand_pose_aa": 45}
 
 
+@dataclass(frozen=True)
+class InferSettings:
+    """conf/stages/infer.yaml, read once per call (`stage_group`: a missing key is named);
+    `qualitative` and `recording` are parsed by `_looking`, as evaluate's are."""
+
+    inputs: list[str]  # video files, frame folders, folders of either (a single string is one input)
+    model: str | None  # the bundle folder; None: this run's model/{decoder.tap}/
+    output: str | None  # None: ${paths.root}/infer
+    intrinsics: dict | None  # {fx, fy, cx, cy} in original pixels
+    hfov_deg: float | None  # else a horizontal field of view
+    frames_fps: float  # frame rate of folders of frames
+    score_threshold: float  # a hand counts as present above this score
+    keep_features: bool  # also save each window's features
+    overlay: bool  # write overlay.mp4
+    num_cpus: float  # per actor: its torch threads
+    num_gpus: float  # per actor
+
+    @classmethod
+    def from_config(cls, cfg: dict) -> InferSettings:
+        v = group_values(cls, cfg, "infer")
+        inputs = v["inputs"] or []
+        return cls(
+            **v
+            | {
+                "inputs": [inputs] if isinstance(inputs, str) else list(inputs),
+                "frames_fps": float(v["frames_fps"]),
+                "score_threshold": float(v["score_threshold"]),
+                "keep_features": bool(v["keep_features"]),
+                "overlay": bool(v["overlay"]),
+            }
+        )
+
+
 def bundle_folder(ctx: RunContext) -> Path:
     """`infer.model`, else this run's bundle of `decoder.tap` (`model/{tap}/`, as `export` writes it)."""
-    chosen = (ctx.cfg.get("infer") or {}).get("model")
+    chosen = InferSettings.from_config(ctx.cfg).model
     return location(chosen) if chosen else ctx.layout.model(ctx.cfg["decoder"]["tap"])
 
 
@@ -89,11 +124,9 @@ class InferStage(ItemizedStage):
         from vidihand.inference import find_inputs
         from vidihand.sources.base import sanitize_sequence_name
 
-        s = self.settings(ctx)
+        s = InferSettings.from_config(ctx.cfg)
         folder, bundle = self._bundle(ctx)
-        inputs = s.get("inputs") or []
-        if isinstance(inputs, str):
-            inputs = [inputs]
+        inputs = s.inputs
         if not inputs:
             raise PipelineError("infer.inputs is empty: name video files or folders, e.g. infer.inputs=[clips/]")
         items, names = [], {}
@@ -106,16 +139,16 @@ class InferStage(ItemizedStage):
             source = _source_of(staged, path)  # the object-store URL a worker stages on its own node
             names[name] = source or path
             items.append(WorkItem(name, {"video": name, "path": str(path), "source": source}))
-        output = location(s["output"]) if s.get("output") else ctx.layout.infer
+        output = location(s.output) if s.output else ctx.layout.infer
         provenance = {
             "schema": layout.INFER.name,
             "version": layout.INFER.version,
             "bundle_sha256": bundle_format.bundle_sha256(folder),
-            "intrinsics": s.get("intrinsics"),
-            "hfov_deg": s.get("hfov_deg"),
-            "frames_fps": float(s.get("frames_fps", 30.0)),
+            "intrinsics": s.intrinsics,
+            "hfov_deg": s.hfov_deg,
+            "frames_fps": s.frames_fps,
         }
-        data = {"bundle": bundle, "folder": folder, "looking": _looking(s)}
+        data = {"bundle": bundle, "folder": folder, "looking": _looking(self.settings(ctx))}
         return Plan(output, layout.INFER, provenance, items, data=data)
 
     def fresh(self, plan: Plan, item: WorkItem, record: dict) -> bool:
@@ -145,7 +178,7 @@ class InferStage(ItemizedStage):
             )
 
     def actor_payload(self, ctx: RunContext, plan: Plan) -> dict:
-        s = self.settings(ctx)
+        s = InferSettings.from_config(ctx.cfg)
         folder, bundle = plan.data["folder"], plan.data["bundle"]
         return {
             "backbone": self._backbone_config(ctx, folder, bundle),
@@ -153,21 +186,20 @@ class InferStage(ItemizedStage):
             "bundle_folder": str(folder),
             "bundle_sha256": plan.provenance_inputs["bundle_sha256"],
             "hand_model": hand_model_source(ctx.cfg),
-            "num_gpus": float(s.get("num_gpus", 0)),
-            "torch_threads": int(s.get("num_cpus", 1)),
+            **actor_resources(s.num_cpus, s.num_gpus),
         }
 
     def payloads(self, ctx: RunContext, plan: Plan, todo: list[WorkItem]) -> list[dict]:
-        s = self.settings(ctx)
+        s = InferSettings.from_config(ctx.cfg)
         common = {
             "root": str(plan.root),
-            "intrinsics": s.get("intrinsics"),
-            "hfov_deg": s.get("hfov_deg"),
-            "frames_fps": float(s.get("frames_fps", 30.0)),
-            "score_threshold": float(s.get("score_threshold", 0.5)),
-            "overlay": bool(s.get("overlay", True)),
-            "keep_features": bool(s.get("keep_features", False)),
-            "looking": _looking(s),
+            "intrinsics": s.intrinsics,
+            "hfov_deg": s.hfov_deg,
+            "frames_fps": s.frames_fps,
+            "score_threshold": s.score_threshold,
+            "overlay": s.overlay,
+            "keep_features": s.keep_features,
+            "looking": _looking(self.settings(ctx)),
         }
         return [dict(it.payload, item_id=it.item_id, **common) for it in todo]
 
@@ -307,8 +339,7 @@ def setup_actor(payload: dict) -> dict:
     from vidihand.decoder import DecoderConfig, HandDecoder
     from vidihand.hands.mano import load_hand_models
 
-    torch.set_num_threads(max(1, payload["torch_threads"]))
-    device = "cuda" if payload["num_gpus"] > 0 and torch.cuda.is_available() else "cpu"
+    device = configure_actor(payload)
     bundle = payload["bundle"]
     files = bundle_format.bundle_files(stage_input(payload["bundle_folder"]), bundle)  # on a store: this node's copy
     if on_object_store(payload["bundle_folder"]) and payload["backbone"].get("vace_checkpoint"):

@@ -14,6 +14,7 @@ bytes.
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 
 import pyarrow as pa
 import pyarrow.compute as pc
@@ -25,10 +26,25 @@ from cache_schema import predictions as preds
 from cache_schema import segments as seg
 from cache_schema.checkpoints import MODEL_FILE
 from cache_schema.storage import location, stage_input
+from pipeline.actor_setup import actor_resources, configure_actor
 from pipeline.context import RunContext
 from pipeline.stage import ItemizedStage, PipelineError, Plan, WorkItem, record_done, register
-from stages.common import hand_model_source, node_cache_settings, split_problems, unknown_datasets
+from stages.common import group_values, hand_model_source, node_cache_settings, split_problems, unknown_datasets
 from vidihand.inference import decoder_hands
+
+
+@dataclass(frozen=True)
+class PredictSettings:
+    """conf/stages/predict.yaml, read once per call (`stage_group`: a missing key is named)."""
+
+    split: str  # which split's features to decode
+    datasets: list[str] | None  # None: every dataset in the cache
+    num_cpus: float  # per actor: its torch threads
+    num_gpus: float  # per actor
+
+    @classmethod
+    def from_config(cls, cfg: dict) -> PredictSettings:
+        return cls(**group_values(cls, cfg, "predict"))
 
 
 class PredictStage(ItemizedStage):
@@ -42,17 +58,18 @@ class PredictStage(ItemizedStage):
     def config_problems(self, ctx: RunContext, running: frozenset[str]) -> list[str]:
         """`predict.datasets` naming a dataset whose features this run will not hold, or one with no
         segment of `predict.split` (EgoDex is train-only: it is never a test set)."""
-        cfg = ctx.cfg
-        wanted = self.settings(ctx).get("datasets")
-        problem = unknown_datasets("predict.datasets", wanted, cfg, within=(cfg.get("extract") or {}).get("datasets"))
+        cfg, s = ctx.cfg, PredictSettings.from_config(ctx.cfg)
+        problem = unknown_datasets(
+            "predict.datasets", s.datasets, cfg, within=(cfg.get("extract") or {}).get("datasets")
+        )
         if problem:
             return [problem]
-        return split_problems("predict.datasets", wanted, str(self.settings(ctx).get("split", "test")), cfg)
+        return split_problems("predict.datasets", s.datasets, str(s.split), cfg)
 
     def plan(self, ctx: RunContext) -> Plan:
         from vidihand.training import latest_checkpoint
 
-        s = self.settings(ctx)
+        s = PredictSettings.from_config(ctx.cfg)
         tap = ctx.cfg["decoder"]["tap"]
         froot = ctx.layout.features
         ddir = ctx.layout.decoder(tap)
@@ -60,8 +77,8 @@ class PredictStage(ItemizedStage):
         items = []
         if (froot / feat.INDEX).exists():
             index = feat.FeatureCache(froot).index()
-            index = index.filter(pc.equal(index.column("split"), s.get("split", "test")))
-            datasets = s.get("datasets")
+            index = index.filter(pc.equal(index.column("split"), s.split))
+            datasets = s.datasets
             if datasets:  # predict.datasets: only these datasets' segments (the cameras table names them)
                 cams = seg.SegmentStore(ctx.layout.segments).cameras()
                 keep = cams.filter(pc.is_in(cams.column("dataset"), value_set=pa.array(list(datasets))))
@@ -78,12 +95,12 @@ class PredictStage(ItemizedStage):
             "schema": layout.PREDICTIONS.name,
             "version": layout.PREDICTIONS.version,
             "tap": tap,
-            "split": s.get("split", "test"),
+            "split": s.split,
             "decoder": result.get("provenance"),
             "checkpoint_sha256": art.file_sha256(checkpoint / MODEL_FILE) if checkpoint else None,
         }
-        if s.get("datasets"):  # only then, so that an unfiltered run keeps its provenance
-            provenance["datasets"] = sorted(s["datasets"])
+        if s.datasets:  # only then, so that an unfiltered run keeps its provenance
+            provenance["datasets"] = sorted(s.datasets)
         return Plan(
             ctx.layout.predictions(tap),
             layout.PREDICTIONS,
@@ -98,12 +115,12 @@ class PredictStage(ItemizedStage):
                 f"no trained decoder in {plan.data['decoder_dir']}; run python -m pipeline run stage=train_decoder"
             )
         artifact = art.read_meta(plan.data["decoder_dir"])
+        s = PredictSettings.from_config(ctx.cfg)
         return {
             "checkpoint": plan.data["checkpoint"],
             "decoder": artifact.provenance_inputs["decoder"],
             "hand_model": hand_model_source(ctx.cfg),
-            "num_gpus": float(self.settings(ctx).get("num_gpus", 0)),
-            "torch_threads": int(self.settings(ctx).get("num_cpus", 1)),
+            **actor_resources(s.num_cpus, s.num_gpus),
             "features_root": str(ctx.layout.features),
             "node_cache": node_cache_settings(ctx.cfg),  # not provenance: the features are the same bytes
         }
@@ -141,8 +158,7 @@ def setup_actor(payload: dict) -> dict:
     from vidihand.decoder.training import load_decoder_weights
     from vidihand.hands.mano import load_hand_models
 
-    torch.set_num_threads(max(1, payload["torch_threads"]))
-    device = torch.device("cuda" if payload["num_gpus"] > 0 and torch.cuda.is_available() else "cpu")
+    device = torch.device(configure_actor(payload))
     model = HandDecoder(
         DecoderConfig.from_dict(payload["decoder"]), load_hand_models(stage_input(payload["hand_model"]))
     )
