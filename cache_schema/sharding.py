@@ -19,6 +19,9 @@ activations per tap (zarr would need all k rows in memory for one shard write, k
 a kill leaves no half shard where a reader looks, and the shard is one file. The reader fetches
 one segment with one `preadv` into the caller's buffer (benchmarks/cache_read.py). Tests check
 zarr reads every file written here bit for bit like the writer's input.
+
+Rows. `allocate_rows` says which rows of a grid each planned item writes, so that no two items
+ever share a shard file (decode plans the segment store with it; encode's latent shards follow).
 """
 
 from __future__ import annotations
