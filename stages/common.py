@@ -14,6 +14,7 @@ from pathlib import Path
 from cache_schema.checkpoints import VACE_FILE
 from cache_schema.layout import RunLayout
 from cache_schema.storage import locate, location, on_object_store, stage_input, staged_output
+from pipeline.settings import dataset_parts
 from pipeline.stage import PipelineError
 from vidihand.conventions import MANO_FILE_NAMES, WAN_NUM_LAYERS
 
@@ -138,10 +139,9 @@ def source_dataset_name(dataset_cfg: dict) -> str | None:
 def run_dataset_names(cfg: dict) -> set[str] | None:
     """The dataset names this run's segment store will hold (every part of a composed dataset), or
     None when one of them cannot be told from the config (checks against them are then skipped)."""
-    ds = cfg.get("dataset") or {}
-    parts = ds.get("parts") or {"": ds}
-    names = {source_dataset_name(part) for part in parts.values()}
-    return None if None in names else names
+    parts = dataset_parts(cfg)
+    names = {source_dataset_name(part) for _, _, part in parts}
+    return None if None in names or not parts else names
 
 
 def unknown_datasets(
@@ -323,3 +323,31 @@ def node_cache_settings(cfg) -> dict | None:
     if not isinstance(depth, int) or isinstance(depth, bool) or depth < 1:
         raise PipelineError(f"data.cache_prefetch={depth!r}: must be a whole number >= 1 (shards fetched at once)")
     return {"cache_dir": str(folder), "limit_bytes": int(limit_gb * 1e9), "depth": depth}
+
+
+def stage_group(cfg: dict, group: str, keys: tuple[str, ...]) -> dict:
+    """The config group `group` (conf/stages/GROUP.yaml, merged under GROUP), holding every key in `keys`.
+
+    The defaults live in conf/ only: a config the CLI or `pipeline.config.load_config` composed
+    has every key, so a missing one is a hand-made or outdated config, and it is named rather
+    than filled in with a second copy of the default (which would drift from conf/).
+    """
+    values = cfg.get(group)
+    values = values if isinstance(values, dict) else {}
+    missing = [f"{group}.{key}" for key in keys if key not in values]
+    if missing:
+        raise PipelineError(
+            f"the config has no {', '.join(missing)}: conf/stages/{group}.yaml sets "
+            f"{'them' if len(missing) > 1 else 'it'}; compose the config with python -m pipeline (or "
+            f"pipeline.config.load_config), or give it: {missing[0]}=..."
+        )
+    return values
+
+
+def group_values(cls, cfg: dict, group: str) -> dict:
+    """{field: value} of the frozen dataclass `cls` from config group `group`, as given (`stage_group`)."""
+    import dataclasses
+
+    names = tuple(f.name for f in dataclasses.fields(cls))
+    values = stage_group(cfg, group, names)
+    return {name: values[name] for name in names}

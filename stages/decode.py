@@ -20,12 +20,14 @@ import pyarrow as pa
 from cache_schema import artifact as art
 from cache_schema import codecs, layout, tables
 from cache_schema import segments as seg
+from cache_schema.sharding import RowItem, allocate_rows
 from cache_schema.storage import on_object_store, stage_input
 from pipeline.context import RunContext
 from pipeline.identity import hand_model_hash
 from pipeline.runtime import resolve
+from pipeline.settings import dataset_parts
 from pipeline.stage import ItemizedStage, PipelineError, Plan, WorkItem, record_done, register
-from stages.common import hand_model_folder
+from stages.common import group_values, hand_model_folder
 from vidihand.sources import preprocess as pre
 from vidihand.sources.base import SequenceInfo, Source, SourceError
 
@@ -34,25 +36,6 @@ log = logging.getLogger("pipeline.decode")
 # Keys of a source's kwargs that name where data lives: left out of provenance so that an
 # artifact moved or copied elsewhere is still recognised (docs/architecture.md §2).
 PATH_KEYS = {"root", "inputs", "path", "paths", "hand_model_path"}
-
-
-def dataset_parts(dataset_cfg: dict) -> dict[str, dict]:
-    """{name: dataset config}: the datasets of a composed config (`parts`, e.g. conf/dataset/mix.yaml),
-    or the one dataset. Each keeps its own source, segment length and preprocessing (and so
-    its own grid); segment ids start with each part's own dataset name, so they never collide."""
-    parts = dataset_cfg.get("parts")
-    if not parts:
-        return {dataset_cfg.get("name", "dataset"): dataset_cfg}
-    return {name: parts[name] for name in sorted(parts)}
-
-
-def _parts_with_prefix(cfg: dict) -> list[tuple[str, str, dict]]:
-    """(config key prefix, part name, dataset config) of every dataset this run decodes."""
-    composed = bool((cfg.get("dataset") or {}).get("parts"))
-    return [
-        (f"dataset.parts.{name}" if composed else "dataset", name, ds)
-        for name, ds in dataset_parts(cfg["dataset"]).items()
-    ]
 
 
 def _root_key(cfg: dict, prefix: str, name: str, ds: dict) -> tuple[str, str]:
@@ -86,6 +69,22 @@ def _plain_kwargs(dataset_cfg: dict) -> dict:
     return {k: v for k, v in (dataset_cfg.get("kwargs") or {}).items() if k not in PATH_KEYS}
 
 
+@dataclasses.dataclass(frozen=True)
+class DecodeSettings:
+    """conf/stages/decode.yaml, read once per plan (`stage_group`: a missing key is named)."""
+
+    max_segments_per_item: int  # k = 1: most segments of one item
+    input_hash: str  # sample | full (input_identity)
+    num_cpus: float  # per task; the worker's OpenCV threads
+    codec: dict | str | None  # None: the dataset's storage.frames (frames_codec)
+    shard_segments: int | None  # None: the dataset's storage.shard_segments, else 1 (shard_segments)
+
+    @classmethod
+    def from_config(cls, cfg: dict) -> DecodeSettings:
+        v = group_values(cls, cfg, "decode")
+        return cls(**v | {"max_segments_per_item": int(v["max_segments_per_item"]), "input_hash": str(v["input_hash"])})
+
+
 class DecodeStage(ItemizedStage):
     object_store = True  # its data files go through cache_schema/storage.py (docs/object_storage.md)
     name = "decode"
@@ -97,7 +96,7 @@ class DecodeStage(ItemizedStage):
         """Segment lengths the VAE cannot take and dataset roots nobody set (`paths.datasets.NAME`):
         known before any stage runs."""
         found = []
-        for prefix, name, ds in _parts_with_prefix(ctx.cfg):
+        for prefix, name, ds in dataset_parts(ctx.cfg):
             try:
                 pre.check_segment_length(int(ds["segment"]["num_frames"]))
             except (ValueError, TypeError, KeyError) as exc:
@@ -112,7 +111,7 @@ class DecodeStage(ItemizedStage):
         `layout_problems`: a few `stat`s), so that a wrong root is one line before any stage runs,
         not a failure hours into a run."""
         found = []
-        for prefix, name, ds in _parts_with_prefix(ctx.cfg):
+        for prefix, name, ds in dataset_parts(ctx.cfg):
             if not ds.get("root") or not ds.get("source"):
                 continue  # unset: config_problems says so; no root (synthetic, your footage): nothing to check
             key, dataset = _root_key(ctx.cfg, prefix, name, ds)
@@ -126,9 +125,9 @@ class DecodeStage(ItemizedStage):
         return found
 
     def plan(self, ctx: RunContext) -> Plan:
-        per_item = int(self.settings(ctx).get("max_segments_per_item", 64))
-        shard = shard_segments(self.settings(ctx), ctx.cfg["dataset"], per_item)
-        parts = dataset_parts(ctx.cfg["dataset"])
+        s = DecodeSettings.from_config(ctx.cfg)
+        shard = shard_segments(s.shard_segments, ctx.cfg["dataset"])
+        parts = {name: ds for _, name, ds in dataset_parts(ctx.cfg)}
         hand_model = None
         if any(part.get("needs_hand_model") for part in parts.values()):
             hand_model = hand_model_hash(hand_model_folder(ctx.cfg))
@@ -144,13 +143,13 @@ class DecodeStage(ItemizedStage):
             "video_reader": "pyav",
             "parts": {},
         }
-        codec = frames_codec(self.settings(ctx), ctx.cfg["dataset"])
+        codec = frames_codec(s.codec, ctx.cfg["dataset"])
         if not codecs.is_lossless(codec):  # absent when lossless: stores made before codecs stay valid
             provenance["codec"] = codec
         if shard > 1:  # the row layout (rows aligned to shards, holes after short items); absent for 1
             provenance["shard_segments"] = shard
         for name, ds in parts.items():
-            part_items, infos = self._plan_part(ctx, ds, root, grids, per_item, shard)
+            part_items, infos = self._plan_part(s, ds, root, grids, shard)
             items += part_items
             provenance["parts"][name] = {
                 "source": ds["source"],
@@ -164,14 +163,12 @@ class DecodeStage(ItemizedStage):
         meta = {"grids": grids, "codec": codec, "shard_segments": shard}
         return Plan(root, layout.SEGMENTS, provenance, items, meta=meta)
 
-    def _plan_part(self, ctx: RunContext, ds: dict, root: Path, grids: dict[str, int], per_item: int, shard: int):
-        """Work items of one dataset (rows continue the shared per-grid counters).
+    def _plan_part(self, s: DecodeSettings, ds: dict, root: Path, grids: dict[str, int], shard: int):
+        """Work items of one dataset; their rows continue the shared per-grid counters `grids` (updated).
 
-        With `shard` = k > 1 an item is one shard of k rows: a long sequence is cut into items of
-        k segments and consecutive short sequences of one grid are grouped into one item of at
-        most k segments (EgoDex's are 1-2 segments long). Each item's rows start at a multiple of
-        k, so no two items ever write the same shard; an item of fewer than k segments leaves
-        the rest of its shard unwritten (rows nobody indexes, no bytes on disk)."""
+        Which rows each item writes is `cache_schema.sharding.allocate_rows`: runs of at most
+        `decode.max_segments_per_item` segments (`shard` = 1), or one item per shard of `shard` rows with short
+        sequences of one grid grouped (EgoDex's are 1-2 segments long)."""
         num_frames = int(ds["segment"]["num_frames"])
         try:
             pre.check_segment_length(num_frames)
@@ -183,41 +180,15 @@ class DecodeStage(ItemizedStage):
             infos = build_source(ds).sequences()
         except SourceError as exc:
             raise PipelineError(str(exc)) from None
-        items: list[WorkItem] = []
-        group: list[dict] = []  # members of the shard being filled (shard > 1)
-
-        def flush() -> None:
-            if not group:
-                return
-            grid = group[0]["grid"]
-            start = grids.get(grid, 0)
-            grids[grid] = start + shard
-            first = group[0]
-            item_id = (
-                f"{first['info']['dataset']}/{first['info']['sequence']}:{first['first_segment'] * num_frames:06d}"
-            )
-            if len(group) > 1:
-                item_id += f"..{group[-1]['info']['sequence']}"
-            rows, at = [], start
-            for m in group:
-                m["rows"] = list(range(at, at + m["count"]))
-                at += m["count"]
-                rows += m["rows"]
-            common = {k: v for k, v in first.items() if k not in ("info", "input_identity", "first_segment", "count")}
-            keep = ("info", "input_identity", "first_segment", "rows")
-            payload = dict(common, rows=rows, members=[{k: m[k] for k in keep} for m in group])
-            payload["input_identity"] = [m["input_identity"] for m in group]
-            items.append(WorkItem(item_id, payload))
-            group.clear()
-
-        full_hash = self.settings(ctx).get("input_hash", "sample") == "full"
+        full_hash = s.input_hash == "full"
+        bases, sequences = [], []  # per sequence: its payload's common part; (grid, whole segments)
         for info in infos:
             base = {
                 "dataset": ds,
                 "info": dataclasses.asdict(info),
                 "input_identity": input_identity(info.extra.get("path"), full=full_hash),
                 "root": str(root),
-                "num_cpus": self.settings(ctx).get("num_cpus", 1),
+                "num_cpus": s.num_cpus,
                 "num_frames": num_frames,
                 "height": height,
                 "pad_multiple": pad,
@@ -228,32 +199,15 @@ class DecodeStage(ItemizedStage):
                     f"{info.extra.get('path', info.sequence)}: has {info.num_frames} frame(s), fewer than one "
                     f"segment of {num_frames}; lower dataset.segment.num_frames or drop this input"
                 )
-            if base["info"]["problem"]:
-                items.append(
-                    WorkItem(f"{info.dataset}/{info.sequence}:000000", dict(base, grid="", rows=[], first_segment=0))
-                )
-                continue
-            geo = pre.frame_geometry(info.width, info.height, height, pad)
-            grid = seg.grid_name(num_frames, geo.padded_height, geo.padded_width)
-            if shard > 1:
-                for first in range(0, count, shard):
-                    n = min(count, first + shard) - first
-                    if group and (group[0]["grid"] != grid or sum(m["count"] for m in group) + n > shard):
-                        flush()
-                    group.append(dict(base, grid=grid, first_segment=first, count=n))
-                continue
-            for first in range(0, count, per_item):
-                last = min(count, first + per_item)
-                rows = list(range(grids.get(grid, 0), grids.get(grid, 0) + last - first))
-                grids[grid] = grids.get(grid, 0) + len(rows)
-                items.append(
-                    WorkItem(
-                        f"{info.dataset}/{info.sequence}:{first * num_frames:06d}",
-                        dict(base, grid=grid, rows=rows, first_segment=first),
-                    )
-                )
-        flush()
-        return items, infos
+            grid = ""
+            if count:
+                geo = pre.frame_geometry(info.width, info.height, height, pad)
+                grid = seg.grid_name(num_frames, geo.padded_height, geo.padded_width)
+            bases.append(base)
+            sequences.append((grid, count))
+        allocated, counters = allocate_rows(sequences, shard, s.max_segments_per_item, grids)
+        grids.update(counters)
+        return [_work_item(item, bases, shard, num_frames) for item in allocated], infos
 
     def prepare(self, ctx: RunContext, plan: Plan) -> None:
         seg.SegmentStore(plan.root).create_arrays(plan.meta["grids"], plan.meta["codec"], plan.meta["shard_segments"])
@@ -274,10 +228,37 @@ class DecodeStage(ItemizedStage):
         seg.SegmentStore(plan.root).finalize([_stem(it.item_id) for it in complete])
 
 
-def shard_segments(settings: dict, dataset_cfg: dict, per_item: int) -> int:
+def _work_item(item: RowItem, bases: list[dict], shard: int, num_frames: int) -> WorkItem:
+    """The decode item of one allocation (cache_schema/sharding.py: allocate_rows): a sequence's
+    run of segments (k = 1), one shard's members (k > 1), or a sequence without a whole segment."""
+    first = item.runs[0]
+    base = bases[first.sequence]
+    info = base["info"]
+    item_id = f"{info['dataset']}/{info['sequence']}:{first.first * num_frames:06d}"
+    if not item.grid:
+        return WorkItem(item_id, dict(base, grid="", rows=[], first_segment=0))
+    if shard == 1:
+        return WorkItem(item_id, dict(base, grid=item.grid, rows=list(first.rows), first_segment=first.first))
+    if len(item.runs) > 1:
+        item_id += f"..{bases[item.runs[-1].sequence]['info']['sequence']}"
+    members = [
+        {
+            "info": bases[run.sequence]["info"],
+            "input_identity": bases[run.sequence]["input_identity"],
+            "first_segment": run.first,
+            "rows": list(run.rows),
+        }
+        for run in item.runs
+    ]
+    common = {k: v for k, v in base.items() if k not in ("info", "input_identity")}
+    payload = dict(common, grid=item.grid, rows=[r for run in item.runs for r in run.rows], members=members)
+    payload["input_identity"] = [m["input_identity"] for m in members]
+    return WorkItem(item_id, payload)
+
+
+def shard_segments(value: int | None, dataset_cfg: dict) -> int:
     """`decode.shard_segments` (k), else the dataset's `storage.shard_segments`, else 1: how many
     segments one shard file of frames.zarr holds (and one decode item at most)."""
-    value = settings.get("shard_segments")
     if value is None:
         value = ((dataset_cfg or {}).get("storage") or {}).get("shard_segments", 1)
     value = int(value)
@@ -286,10 +267,10 @@ def shard_segments(settings: dict, dataset_cfg: dict, per_item: int) -> int:
     return value
 
 
-def frames_codec(settings: dict, dataset_cfg: dict) -> dict:
+def frames_codec(value, dataset_cfg: dict) -> dict:
     """`decode.codec`, else the dataset's `storage.frames` default (cache_schema/codecs.py)."""
     try:
-        return codecs.resolve(settings.get("codec"), dataset_cfg, "frames", "decode.codec")
+        return codecs.resolve(value, dataset_cfg, "frames", "decode.codec")
     except codecs.CodecError as exc:
         raise PipelineError(str(exc)) from None
 

@@ -21,19 +21,22 @@ import json
 import logging
 import os
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 
 from cache_schema import artifact as art
+from cache_schema import bundle as bundle_format
 from cache_schema import layout, tables
 from cache_schema import segments as seg
 from cache_schema.storage import locate, location, on_object_store, stage_input, staged_output
+from pipeline.actor_setup import actor_resources, configure_actor
 from pipeline.context import RunContext
 from pipeline.identity import backbone_identity, hand_model_hash
 from pipeline.stage import ItemizedStage, PipelineError, Plan, WorkItem, record_done, register
-from stages.common import hand_model_folder, hand_model_source, looking_settings, viewer_problem
+from stages.common import group_values, hand_model_folder, hand_model_source, looking_settings, viewer_problem
 
 log = logging.getLogger("pipeline.infer")
 
@@ -41,38 +44,51 @@ log = logging.getLogger("pipeline.infer")
 EXTRA_COLUMNS = {"transl": 3, "joints2d": 42, "global_orient_aa": 3, "hand_pose_aa": 45}
 
 
+@dataclass(frozen=True)
+class InferSettings:
+    """conf/stages/infer.yaml, read once per call (`stage_group`: a missing key is named);
+    `qualitative` and `recording` are parsed by `_looking`, as evaluate's are."""
+
+    inputs: list[str]  # video files, frame folders, folders of either (a single string is one input)
+    model: str | None  # the bundle folder; None: this run's model/{decoder.tap}/
+    output: str | None  # None: ${paths.root}/infer
+    intrinsics: dict | None  # {fx, fy, cx, cy} in original pixels
+    hfov_deg: float | None  # else a horizontal field of view
+    frames_fps: float  # frame rate of folders of frames
+    score_threshold: float  # a hand counts as present above this score
+    keep_features: bool  # also save each window's features
+    overlay: bool  # write overlay.mp4
+    num_cpus: float  # per actor: its torch threads
+    num_gpus: float  # per actor
+
+    @classmethod
+    def from_config(cls, cfg: dict) -> InferSettings:
+        v = group_values(cls, cfg, "infer")
+        inputs = v["inputs"] or []
+        return cls(
+            **v
+            | {
+                "inputs": [inputs] if isinstance(inputs, str) else list(inputs),
+                "frames_fps": float(v["frames_fps"]),
+                "score_threshold": float(v["score_threshold"]),
+                "keep_features": bool(v["keep_features"]),
+                "overlay": bool(v["overlay"]),
+            }
+        )
+
+
 def bundle_folder(ctx: RunContext) -> Path:
     """`infer.model`, else this run's bundle of `decoder.tap` (`model/{tap}/`, as `export` writes it)."""
-    chosen = (ctx.cfg.get("infer") or {}).get("model")
+    chosen = InferSettings.from_config(ctx.cfg).model
     return location(chosen) if chosen else ctx.layout.model(ctx.cfg["decoder"]["tap"])
 
 
 def load_bundle(folder: Path) -> dict:
-    """bundle.json of a model bundle, every listed file present with its recorded SHA-256."""
-    path = folder / layout.BUNDLE_FILE
-    if not path.exists():
-        older = folder.parent / layout.BUNDLE_FILE  # a v1 export wrote model/ itself, not model/{tap}/
-        hint = f" ({older} is a bundle exported before bundles went per tap: infer.model={older.parent})"
-        raise PipelineError(
-            f"infer.model={folder}: no {layout.BUNDLE_FILE}; point infer.model at a folder written by "
-            "python -m pipeline run stage=export" + (hint if older.exists() else "")
-        )
+    """bundle.json of a model bundle, checked whole (cache_schema/bundle.py); a bad one is this stage's error."""
     try:
-        bundle = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise PipelineError(f"{path}: not valid JSON ({exc}); export the bundle again") from None
-    if bundle.get("schema") != layout.MODEL.name or bundle.get("version") not in layout.BUNDLE_VERSIONS_READ:
-        raise PipelineError(
-            f"{path}: a {bundle.get('schema')} v{bundle.get('version')} file, this code reads "
-            f"{layout.MODEL.name} v{'/v'.join(map(str, layout.BUNDLE_VERSIONS_READ))}; export the bundle again"
-        )
-    for name, sha in sorted((bundle.get("files") or {}).items()):
-        file = folder / name
-        if not file.exists():
-            raise PipelineError(f"model bundle {folder}: {name} is missing; copy the whole bundle folder")
-        if art.file_sha256(file) != sha:
-            raise PipelineError(f"model bundle {folder}: {name} does not match its SHA-256 in {layout.BUNDLE_FILE}")
-    return bundle
+        return bundle_format.read_bundle(folder)
+    except bundle_format.BundleError as exc:
+        raise PipelineError(str(exc)) from None
 
 
 class InferStage(ItemizedStage):
@@ -99,20 +115,18 @@ class InferStage(ItemizedStage):
 
     def _backbone_config(self, ctx: RunContext, folder: Path, bundle: dict) -> dict:
         bb = {k: v for k, v in ctx.cfg["backbone"].items() if k not in ("sampler", "default_taps")}
-        vace = folder / layout.BUNDLE_VACE
+        vace = bundle_format.bundle_files(folder, bundle).vace
         # the backbone reads the file: a bundle on an object store lends a node-local copy of it
-        bb["vace_checkpoint"] = str(stage_input(vace)) if layout.BUNDLE_VACE in bundle["files"] else None
+        bb["vace_checkpoint"] = str(stage_input(vace)) if vace is not None else None
         return bb
 
     def plan(self, ctx: RunContext) -> Plan:
         from vidihand.inference import find_inputs
         from vidihand.sources.base import sanitize_sequence_name
 
-        s = self.settings(ctx)
+        s = InferSettings.from_config(ctx.cfg)
         folder, bundle = self._bundle(ctx)
-        inputs = s.get("inputs") or []
-        if isinstance(inputs, str):
-            inputs = [inputs]
+        inputs = s.inputs
         if not inputs:
             raise PipelineError("infer.inputs is empty: name video files or folders, e.g. infer.inputs=[clips/]")
         items, names = [], {}
@@ -125,16 +139,16 @@ class InferStage(ItemizedStage):
             source = _source_of(staged, path)  # the object-store URL a worker stages on its own node
             names[name] = source or path
             items.append(WorkItem(name, {"video": name, "path": str(path), "source": source}))
-        output = location(s["output"]) if s.get("output") else ctx.layout.infer
+        output = location(s.output) if s.output else ctx.layout.infer
         provenance = {
             "schema": layout.INFER.name,
             "version": layout.INFER.version,
-            "bundle_sha256": art.file_sha256(folder / layout.BUNDLE_FILE),
-            "intrinsics": s.get("intrinsics"),
-            "hfov_deg": s.get("hfov_deg"),
-            "frames_fps": float(s.get("frames_fps", 30.0)),
+            "bundle_sha256": bundle_format.bundle_sha256(folder),
+            "intrinsics": s.intrinsics,
+            "hfov_deg": s.hfov_deg,
+            "frames_fps": s.frames_fps,
         }
-        data = {"bundle": bundle, "folder": folder, "looking": _looking(s)}
+        data = {"bundle": bundle, "folder": folder, "looking": _looking(self.settings(ctx))}
         return Plan(output, layout.INFER, provenance, items, data=data)
 
     def fresh(self, plan: Plan, item: WorkItem, record: dict) -> bool:
@@ -164,7 +178,7 @@ class InferStage(ItemizedStage):
             )
 
     def actor_payload(self, ctx: RunContext, plan: Plan) -> dict:
-        s = self.settings(ctx)
+        s = InferSettings.from_config(ctx.cfg)
         folder, bundle = plan.data["folder"], plan.data["bundle"]
         return {
             "backbone": self._backbone_config(ctx, folder, bundle),
@@ -172,21 +186,20 @@ class InferStage(ItemizedStage):
             "bundle_folder": str(folder),
             "bundle_sha256": plan.provenance_inputs["bundle_sha256"],
             "hand_model": hand_model_source(ctx.cfg),
-            "num_gpus": float(s.get("num_gpus", 0)),
-            "torch_threads": int(s.get("num_cpus", 1)),
+            **actor_resources(s.num_cpus, s.num_gpus),
         }
 
     def payloads(self, ctx: RunContext, plan: Plan, todo: list[WorkItem]) -> list[dict]:
-        s = self.settings(ctx)
+        s = InferSettings.from_config(ctx.cfg)
         common = {
             "root": str(plan.root),
-            "intrinsics": s.get("intrinsics"),
-            "hfov_deg": s.get("hfov_deg"),
-            "frames_fps": float(s.get("frames_fps", 30.0)),
-            "score_threshold": float(s.get("score_threshold", 0.5)),
-            "overlay": bool(s.get("overlay", True)),
-            "keep_features": bool(s.get("keep_features", False)),
-            "looking": _looking(s),
+            "intrinsics": s.intrinsics,
+            "hfov_deg": s.hfov_deg,
+            "frames_fps": s.frames_fps,
+            "score_threshold": s.score_threshold,
+            "overlay": s.overlay,
+            "keep_features": s.keep_features,
+            "looking": _looking(self.settings(ctx)),
         }
         return [dict(it.payload, item_id=it.item_id, **common) for it in todo]
 
@@ -326,21 +339,20 @@ def setup_actor(payload: dict) -> dict:
     from vidihand.decoder import DecoderConfig, HandDecoder
     from vidihand.hands.mano import load_hand_models
 
-    torch.set_num_threads(max(1, payload["torch_threads"]))
-    device = "cuda" if payload["num_gpus"] > 0 and torch.cuda.is_available() else "cpu"
-    folder = stage_input(payload["bundle_folder"])  # a bundle on an object store: this node's copy
+    device = configure_actor(payload)
     bundle = payload["bundle"]
+    files = bundle_format.bundle_files(stage_input(payload["bundle_folder"]), bundle)  # on a store: this node's copy
     if on_object_store(payload["bundle_folder"]) and payload["backbone"].get("vace_checkpoint"):
-        payload = {**payload, "backbone": {**payload["backbone"], "vace_checkpoint": str(folder / layout.BUNDLE_VACE)}}
+        payload = {**payload, "backbone": {**payload["backbone"], "vace_checkpoint": str(files.vace)}}
     hand_models = load_hand_models(stage_input(payload["hand_model"]))
     decoder = HandDecoder(DecoderConfig.from_dict(bundle["decoder"]), hand_models)
-    decoder.load_state_dict(load_file(str(folder / layout.BUNDLE_DECODER)))
+    decoder.load_state_dict(load_file(str(files.decoder)))
     return {
         "backbone": build_backbone(payload["backbone"], device=device),
         "decoder": decoder.to(device).eval(),
         "faces": {side: model.faces for side, model in hand_models.items()},
         "device": torch.device(device),
-        "prompt": load_file(str(folder / layout.BUNDLE_PROMPT))["prompt_embeds"],
+        "prompt": load_file(str(files.prompt))["prompt_embeds"],
         "bundle": bundle,
         "bundle_sha256": payload["bundle_sha256"],
     }
@@ -518,6 +530,8 @@ def _predict_window(context, frames, w, video, k_pad, geo, seconds, keep: Path |
     With `keep`, the features are also saved there (`infer.keep_features=true`)."""
     import torch
 
+    from vidihand import inference as inf
+
     bundle = context["bundle"]
     sampler = {k: v for k, v in bundle["sampler"].items() if k != "schedule"}
     sid = seg.segment_id("video", video, w.start)  # the id decode gives this window: the same noise seed
@@ -542,22 +556,9 @@ def _predict_window(context, frames, w, video, k_pad, geo, seconds, keep: Path |
     size = torch.tensor([[geo.width, geo.height]], dtype=torch.float32, device=device)
     with torch.no_grad():
         out = context["decoder"](x, k, w.length, image_size=size)
-    score = torch.sigmoid(out.vis_logit[0]).float().cpu().numpy()
-    arrays = {
-        name: getattr(out, name)[0].float().cpu().numpy()
-        for name in ("joints3d", "vertices", "global_orient", "hand_pose", "betas")
-    }
-    rows: dict[str, list] = {name: [] for name in ("segment_id", "frame", "side", "score", *arrays)}
-    for local in range(w.keep_from - w.start, w.keep_to - w.start):
-        for slot, side in enumerate(("left", "right")):
-            rows["segment_id"].append(video)
-            rows["frame"].append(w.start + local)
-            rows["side"].append(side)
-            rows["score"].append(float(score[local, slot]))
-            for name, values in arrays.items():
-                rows[name].append(values[local, slot])
+    table = inf.decoder_hands(out, video, range(w.keep_from - w.start, w.keep_to - w.start), first_frame=w.start)
     seconds["decoder"] += time.perf_counter() - t0
-    return tables.hands_table(**rows)
+    return table
 
 
 def _write_overlay(context, clip, hands: pa.Table, k, threshold: float, path: Path, seconds: dict) -> dict:
