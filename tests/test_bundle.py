@@ -7,7 +7,7 @@ import json
 import pytest
 
 from cache_schema import bundle as bf
-from cache_schema.errors import file_sha256
+from cache_schema.storage import file_sha256
 
 
 def _sources(tmp_path, vace: bool):
