@@ -12,7 +12,7 @@ apart:
   checkpoint → "Pretrained VACE", fine-tuned with a `joint` phase → "Joint+Mesh overlay", with the
   mesh phase only → "Mesh overlay";
 - the decoder components and loss terms switched off from the decoder's provenance (its switches
-  at their defaults are left out of it, stages/train_decoder.py: present means changed).
+  at their defaults are left out of it, vidihand/decoder/switches.py: present means changed).
 
 The tables themselves are vidihand/evaluation/ablation_tables.py's.
 """
@@ -49,7 +49,7 @@ def backbone_variant(layout: RunLayout, features_inputs: dict) -> str:
 
 
 def _switched_off(decoder_inputs: dict) -> tuple[tuple[str, ...], tuple[str, ...]]:
-    from stages.train_decoder import LOSS_SWITCHES, MODEL_SWITCHES
+    from vidihand.decoder.switches import LOSS_SWITCHES, MODEL_SWITCHES
 
     model = decoder_inputs.get("decoder") or {}
     decoder_off = []

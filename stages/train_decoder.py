@@ -14,9 +14,10 @@ from pathlib import Path
 
 from cache_schema import artifact as art
 from cache_schema import features as feat
-from cache_schema.layout import DECODER, METRICS_FILE, RESULT_FILE, SWEEP_SUMMARY, TENSORBOARD_DIR, RunLayout
+from cache_schema.layout import DECODER, RESULT_FILE, TENSORBOARD_DIR, RunLayout
 from cache_schema.storage import stage_input
 from pipeline.context import RunContext
+from pipeline.decoder_summary import write_sweep_summary
 from pipeline.identity import hand_model_hash
 from pipeline.stage import PipelineError, StageStatus, register
 from pipeline.trained import TensorBoardLog, TrainedStage, TrainingJob, TrainWorker
@@ -30,20 +31,15 @@ from stages.common import (
     unknown_datasets,
 )
 
-# Switches conf/decoder/*.yaml spells out at their defaults, so that an ablation is a plain
-# `decoder.model.ray_pe=false` or `decoder.train.losses.disable=[acc]` (no Hydra `+`). At their
-# defaults they are left out of the provenance: a decoder trained before the YAML named them is
-# the same model and keeps its identity.
-MODEL_SWITCHES = ("ray_pe", "heatmap_branch", "fusion", "mixed_projection", "anchor_offset_rate")
-LOSS_SWITCHES = ("disable", "rotation_loss")
-
 
 def _switch_defaults() -> tuple[dict, dict]:
-    """The library's defaults of MODEL_SWITCHES (DecoderConfig) and LOSS_SWITCHES (LossConfig)."""
+    """The library's defaults of MODEL_SWITCHES (DecoderConfig) and LOSS_SWITCHES (LossConfig): at
+    these the switches are left out of the provenance (vidihand/decoder/switches.py says why)."""
     import dataclasses
 
     from vidihand.decoder.config import DecoderConfig
     from vidihand.decoder.losses import LossConfig
+    from vidihand.decoder.switches import LOSS_SWITCHES, MODEL_SWITCHES
 
     model = {f.name: f.default for f in dataclasses.fields(DecoderConfig) if f.name in MODEL_SWITCHES}
     losses = {f.name: f.default for f in dataclasses.fields(LossConfig) if f.name in LOSS_SWITCHES}
@@ -229,34 +225,6 @@ class TrainDecoderStage(TrainedStage):
             f"train_decoder: {body['steps']} steps on tap {body['tap']} in {body['seconds']:.0f} s, "
             f"final loss {body['final_losses'].get('loss/total', float('nan')):.4f} -> {job.out}"
         )
-
-
-def write_sweep_summary(layout: RunLayout) -> Path:
-    """`decoders/summary.md`: one row per trained tap (and its test metrics when evaluated)."""
-    rows = []
-    for result_path in sorted(layout.decoders.glob(f"*/{RESULT_FILE}")):
-        body = json.loads(result_path.read_text())
-        metrics_path = layout.evaluation(body["tap"]) / METRICS_FILE
-        metrics = json.loads(metrics_path.read_text()) if metrics_path.exists() else {}
-        rows.append((body, metrics))
-    lines = [
-        "# Decoder sweep",
-        "",
-        "| tap | steps | final loss | F1 | MPJPE-p (mm) | PA-MPJPE-p (mm) | EPE-p (px) |",
-        "|---|---|---|---|---|---|---|",
-    ]
-
-    def fmt(v, spec=".4g"):
-        return "—" if v is None else format(v, spec)
-
-    for body, m in rows:
-        lines.append(
-            f"| {body['tap']} | {body['steps']} | {fmt(body['final_losses'].get('loss/total'))} | "
-            f"{fmt(m.get('f1'))} | {fmt(m.get('mpjpe_p'))} | {fmt(m.get('pa_mpjpe_p'))} | {fmt(m.get('epe_p'))} |"
-        )
-    path = layout.decoders / SWEEP_SUMMARY
-    art.atomic_write_text(path, "\n".join(lines) + "\n")
-    return path
 
 
 register(TrainDecoderStage())

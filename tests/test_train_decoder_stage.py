@@ -155,7 +155,8 @@ def test_ablation_switches_are_plain_overrides_and_their_defaults_keep_the_prove
     defaults; at those defaults they stay out of the decoder's provenance, so decoders trained
     before keep their identity, and a switch that is flipped enters it."""
     from pipeline.config import load_config
-    from stages.train_decoder import LOSS_SWITCHES, MODEL_SWITCHES, _switch_defaults, decoder_config, train_settings
+    from stages.train_decoder import _switch_defaults, decoder_config, train_settings
+    from vidihand.decoder.switches import LOSS_SWITCHES, MODEL_SWITCHES
 
     model_defaults, loss_defaults = _switch_defaults()
     for preset in ("tiny", "paper"):
