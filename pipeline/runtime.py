@@ -3,12 +3,8 @@
 Work functions are named by dotted path (`"stages.decode:decode_item"`) and imported inside
 the worker, so nothing but small plain payloads travels through Ray. Each returns a small
 manifest dict; the wrapper adds where and how long it ran. A deterministic failure is caught
-in the worker and comes back as a manifest with `ok: False`. A worker that dies is judged by
-why (`failure_kind`): an item whose node was lost is resubmitted (up to `ray.max_retries`
-times: that is transient), one killed by Ray's memory monitor once (`ray.oom_retries`), and
-one whose process crashed on a node that stayed up (a segfault in native code: deterministic
-for that input) is not retried unless `ray.crash_retries` asks; each is reported for what it
-was. The driver resubmits, not Ray, so that the reason is known before a retry is spent.
+in the worker and comes back as a manifest with `ok: False`; a worker that dies is judged by
+why it died (pipeline/manifests.py). Runs and sweeps start or join Ray here, the same way.
 """
 
 from __future__ import annotations
@@ -23,9 +19,10 @@ import threading
 import time
 import traceback
 from collections.abc import Callable, Sequence
-from typing import Any, Protocol
+from dataclasses import dataclass
+from typing import Any
 
-from tqdm import tqdm
+from pipeline.manifests import Progress, Retries, collect
 
 log = logging.getLogger(__name__)
 
@@ -45,51 +42,6 @@ def _describe(exc: BaseException) -> str:
     if type(exc).__name__ not in expected and not isinstance(exc, StorageError):
         text += "\n" + "".join(traceback.format_exception(exc)[-3:])
     return text
-
-
-def failure_kind(exc: BaseException) -> str:
-    """Why a worker died while running an item: "node" (its node was lost: transient), "oom"
-    (killed by Ray's memory monitor), "setup" (an actor's model could not be built) or "crash"
-    (its process died on a live node)."""
-    from ray import exceptions as rx
-
-    if isinstance(exc, (rx.NodeDiedError, rx.LocalRayletDiedError)):
-        return "node"
-    if isinstance(exc, rx.OutOfMemoryError):
-        return "oom"
-    if isinstance(exc, rx.ActorUnavailableError):
-        return "node"
-    if isinstance(exc, rx.RayActorError):
-        if exc.actor_init_failed:
-            return "setup"
-        # Ray says which in words: "... because its worker process has died" (a crash) or
-        # "... because its node has died" (ActorUnavailableError, above, while it is unreachable).
-        text = str(exc).lower()
-        if exc.preempted or "its node has died" in text or "node died" in text:
-            return "node"
-        return "crash"
-    return "crash"
-
-
-def _death_message(kind: str, exc: BaseException, attempts: int) -> str:
-    first = str(exc).splitlines()[0] if str(exc) else ""
-    cause = f"{type(exc).__name__}: {first}"
-    tries = f"{attempts} attempt{'s' if attempts != 1 else ''}"
-    if kind == "node":
-        return f"worker died: its node was lost on each of {tries} ({cause}); transient, rerun to retry"
-    if kind == "setup":
-        return f"the worker could not be set up ({cause}); fix the cause and rerun"
-    if kind == "oom":
-        return (
-            f"worker died: killed for memory on {tries} ({cause}); give the stage more memory per worker "
-            "(fewer actors/tasks per node, or num_cpus per task) and rerun"
-        )
-    return (
-        f"worker died: its process crashed on a node that stayed up, {tries} ({cause}). Not retried: a crash "
-        "in native code is deterministic for this input, so rerunning fails the same way until the input or "
-        "the code changes; the worker's log (python-core-worker-*.log in the Ray session folder) has the "
-        "native trace. Rerun to retry (ray.crash_retries=N retries such crashes)"
-    )
 
 
 STORAGE_ENDPOINT_ENV = ("AWS_ENDPOINT_URL", "AWS_ENDPOINT_URL_S3", "AWS_ALLOW_HTTP", "AWS_REGION", "AWS_DEFAULT_REGION")
@@ -186,31 +138,6 @@ def _deferred_sigint():
     flag.check()
 
 
-class _Retries:
-    """How many resubmissions each kind of worker death gets (`ray.max_retries` for lost nodes)."""
-
-    def __init__(self, cfg: dict, max_retries: int | None = None):
-        self.limits = {
-            "node": int(cfg.get("max_retries", 3) if max_retries is None else max_retries),
-            "oom": int(cfg.get("oom_retries", 1)),
-            "crash": int(cfg.get("crash_retries", 0)),
-            "setup": 0,
-        }
-        self.used: dict[tuple[str, str], int] = {}
-        self.history: dict[str, list[dict]] = {}  # item -> its deaths (kind, error), for the run record
-
-    def allow(self, item_id: str, kind: str, exc: BaseException) -> bool:
-        """Count one death of `item_id`; True when it may be resubmitted."""
-        first = str(exc).splitlines()[0] if str(exc) else ""
-        self.history.setdefault(item_id, []).append({"kind": kind, "error": f"{type(exc).__name__}: {first}"})
-        key = (item_id, kind)
-        self.used[key] = self.used.get(key, 0) + 1
-        return self.used[key] <= self.limits[kind]
-
-    def deaths(self, item_id: str) -> int:
-        return sum(n for (item, _), n in self.used.items() if item == item_id)
-
-
 def run_item(fn_path: str, payload: dict, context: Any = None) -> dict:
     """Run one work item here; never raises for the item's own (deterministic) errors."""
     import ray  # local: this module is also imported where Ray is not initialised
@@ -239,6 +166,136 @@ class _Worker:
 
     def run(self, fn_path: str, payload: dict) -> dict:
         return run_item(fn_path, payload, self.context)
+
+
+@dataclass
+class ClusterInfo:
+    """Where the Ray cluster is and what it holds; empty until a runtime has started or joined one."""
+
+    address: str = ""
+    cpus: float = 0.0
+    gpus: float = 0.0
+
+
+class ActorPool:
+    """`num_actors` actors (`_Worker`), each built once, fed one item at a time as they free up.
+
+    Ray restarts nothing itself: an actor that dies is dropped, its item resubmitted or reported
+    by `collect` according to why it died, and a replacement started; the replacement takes work
+    only once it is up (a probe), so that no item waits on an actor the cluster has no room for
+    while the survivors drain the queue.
+    """
+
+    def __init__(
+        self,
+        desc: str,
+        setup_path: str,
+        setup_payload: dict,
+        fn_path: str,
+        payloads: Sequence[dict],
+        num_actors: int,
+        num_cpus: float = 1,
+        num_gpus: float = 0,
+    ):
+        import ray
+
+        self.desc = desc
+        self.setup = (setup_path, setup_payload)
+        self.fn_path = fn_path
+        self.total = len(payloads)
+        self.actor_cls = ray.remote(_Worker).options(num_cpus=num_cpus, num_gpus=num_gpus, max_restarts=0)
+        count = max(1, min(num_actors, len(payloads)))
+        self.actors = [self.actor_cls.remote(*self.setup) for _ in range(count)]
+        self.by_id = {p["item_id"]: p for p in payloads}
+        self.queue = list(payloads)
+        self.pending: dict = {}  # item ref -> item id
+        self.owner: dict = {}  # item ref -> the actor running it
+        self.probes: dict = {}  # readiness ref -> a replacement actor coming up
+        self.idle: list = []  # live actors with nothing to do (the queue was empty when they finished)
+        self.last_death = "no worker could be started"
+
+    def submit(self, actor) -> None:
+        """Give `actor` the next queued item, or keep it idle when the queue is empty."""
+        if not self.queue:
+            self.idle.append(actor)
+            return
+        payload = self.queue.pop(0)
+        ref = actor.run.remote(self.fn_path, payload)
+        self.pending[ref] = payload["item_id"]
+        self.owner[ref] = actor
+
+    def replace(self, actor, manifest: dict | None) -> None:
+        """Drop a dead actor and start a replacement, unless it died building its model (a setup
+        failure would only repeat)."""
+        self.actors.remove(actor)
+        if manifest is not None:
+            self.last_death = manifest.get("error", "")
+        if manifest is None or manifest.get("death") != "setup":
+            fresh = self.actor_cls.remote(*self.setup)
+            self.probes[fresh.__ray_ready__.remote()] = fresh
+
+    def abandoned(self) -> list[dict]:
+        """Fail the queue when no actor is left or coming: nothing would ever run it."""
+        if self.actors or self.probes or not self.queue:
+            return []
+        failed = [
+            {"item": p["item_id"], "ok": False, "error": f"not run: every worker died ({self.last_death})"}
+            for p in self.queue
+        ]
+        self.queue.clear()
+        return failed
+
+    def admit(self, probe) -> list[dict]:
+        """A replacement answered its probe: it joins the pool and takes an item (or could not start)."""
+        import ray
+
+        actor = self.probes.pop(probe)
+        try:
+            ray.get(probe)
+        except Exception as exc:  # noqa: BLE001 — the replacement could not start either
+            log.warning("%s: a replacement worker could not start (%s)", self.desc, type(exc).__name__)
+            return self.abandoned()
+        self.actors.append(actor)
+        self.submit(actor)
+        return []
+
+    def finished(self, ref, died: bool, manifest: dict | None = None) -> list[dict]:
+        """An item's ref settled: its actor takes the next item, or (dead) is replaced."""
+        actor = self.owner.pop(ref)
+        if not died:
+            self.submit(actor)
+            return []
+        self.replace(actor, manifest)
+        return self.abandoned()
+
+    def resubmit(self, ref, item_id: str) -> None:
+        """The item's actor died in a way that earns a retry: the item goes first in line."""
+        self.queue.insert(0, self.by_id[item_id])  # first in line for the next free actor
+        self.finished(ref, True)
+        if self.idle and self.queue:  # a survivor that already ran out of work takes it now: the
+            self.submit(self.idle.pop(0))  # replacement may never find room while the survivors live
+
+    def drain(self, retries: Retries, progress: Progress | None = None) -> list[dict]:
+        """Run every item; returns their manifests in completion order. Every actor is killed after."""
+        import ray
+
+        for actor in self.actors:
+            self.submit(actor)
+        try:
+            return collect(
+                self.desc,
+                self.pending,
+                self.total,
+                retries,
+                self.resubmit,
+                self.finished,
+                self.probes,
+                self.admit,
+                progress,
+            )
+        finally:
+            for actor in self.actors + list(self.probes.values()):
+                ray.kill(actor)
 
 
 class Runtime:
@@ -303,6 +360,17 @@ class Runtime:
             ray.shutdown()
         self._started = False
 
+    def cluster(self) -> ClusterInfo:
+        """The cluster this runtime started or joined: its address (what another driver joins) and
+        its CPUs and GPUs in all."""
+        import ray
+
+        self.start()
+        total = ray.cluster_resources()
+        return ClusterInfo(
+            ray.get_runtime_context().gcs_address, float(total.get("CPU", 0)), float(total.get("GPU", 0))
+        )
+
     # ----------------------------------------------------------------- tasks
 
     def map_tasks(
@@ -315,11 +383,11 @@ class Runtime:
         max_retries: int | None = None,
         progress: Progress | None = None,
     ) -> list[dict]:
-        """One Ray task per payload; returns manifests in completion order. `progress`: see `_drain`."""
+        """One Ray task per payload; returns manifests in completion order. `progress`: see `collect`."""
         import ray
 
         self.start()
-        # Ray retries nothing itself: _drain resubmits by the reason a worker died.
+        # Ray retries nothing itself: collect resubmits by the reason a worker died.
         remote = ray.remote(run_item).options(num_cpus=num_cpus, num_gpus=num_gpus, max_retries=0)
         by_id = {p["item_id"]: p for p in payloads}
         pending = {remote.remote(fn_path, p): p["item_id"] for p in payloads}
@@ -327,7 +395,7 @@ class Runtime:
         def resubmit(ref, item_id: str) -> None:
             pending[remote.remote(fn_path, by_id[item_id])] = item_id
 
-        return self._drain(desc, pending, len(payloads), _Retries(self.cfg, max_retries), resubmit, progress=progress)
+        return collect(desc, pending, len(payloads), Retries(self.cfg, max_retries), resubmit, progress=progress)
 
     # ----------------------------------------------------------------- actors
 
@@ -343,84 +411,11 @@ class Runtime:
         num_gpus: float = 0,
         progress: Progress | None = None,
     ) -> list[dict]:
-        """A pool of `num_actors` actors, each built once, fed items as they free up. `progress`: see `_drain`."""
-        import ray
-
+        """A pool of `num_actors` actors, each built once, fed items as they free up (`ActorPool`).
+        `progress`: see `collect`."""
         self.start()
-        # Ray restarts nothing itself: an actor that dies is dropped, its item resubmitted or
-        # reported by _drain according to why it died, and a replacement started; the
-        # replacement takes work only once it is up (a probe), so that no item waits on an actor
-        # the cluster has no room for while the survivors drain the queue.
-        actor_cls = ray.remote(_Worker).options(num_cpus=num_cpus, num_gpus=num_gpus, max_restarts=0)
-        count = max(1, min(num_actors, len(payloads)))
-        actors = [actor_cls.remote(setup_path, setup_payload) for _ in range(count)]
-        by_id = {p["item_id"]: p for p in payloads}
-        queue = list(payloads)
-        pending: dict = {}
-        owner: dict = {}
-        probes: dict = {}
-        idle: list = []  # live actors with nothing to do (the queue was empty when they finished)
-        last_death = {"error": "no worker could be started"}
-
-        def feed(actor) -> None:
-            if not queue:
-                idle.append(actor)
-                return
-            payload = queue.pop(0)
-            ref = actor.run.remote(fn_path, payload)
-            pending[ref] = payload["item_id"]
-            owner[ref] = actor
-
-        def abandoned() -> list[dict]:
-            """Fail the queue when no actor is left or coming: nothing would ever run it."""
-            if actors or probes or not queue:
-                return []
-            failed = [
-                {"item": p["item_id"], "ok": False, "error": f"not run: every worker died ({last_death['error']})"}
-                for p in queue
-            ]
-            queue.clear()
-            return failed
-
-        def on_probe(ref) -> list[dict]:
-            actor = probes.pop(ref)
-            try:
-                ray.get(ref)
-            except Exception as exc:  # noqa: BLE001 — the replacement could not start either
-                log.warning("%s: a replacement worker could not start (%s)", desc, type(exc).__name__)
-                return abandoned()
-            actors.append(actor)
-            feed(actor)
-            return []
-
-        def on_done(ref, died: bool, manifest: dict | None = None) -> list[dict]:
-            actor = owner.pop(ref)
-            if not died:
-                feed(actor)
-                return []
-            actors.remove(actor)
-            if manifest is not None:
-                last_death["error"] = manifest.get("error", "")
-            if manifest is None or manifest.get("death") != "setup":  # a setup failure would only repeat
-                fresh = actor_cls.remote(setup_path, setup_payload)
-                probes[fresh.__ray_ready__.remote()] = fresh
-            return abandoned()
-
-        def resubmit(ref, item_id: str) -> None:
-            queue.insert(0, by_id[item_id])  # first in line for the next free actor
-            on_done(ref, True)
-            if idle and queue:  # a survivor that already ran out of work takes it now: the
-                feed(idle.pop(0))  # replacement may never find room while the survivors live
-
-        for actor in actors:
-            feed(actor)
-        try:
-            return self._drain(
-                desc, pending, len(payloads), _Retries(self.cfg), resubmit, on_done, probes, on_probe, progress
-            )
-        finally:
-            for actor in actors + list(probes.values()):
-                ray.kill(actor)
+        pool = ActorPool(desc, setup_path, setup_payload, fn_path, payloads, num_actors, num_cpus, num_gpus)
+        return pool.drain(Retries(self.cfg), progress)
 
     # ----------------------------------------------------------------- Ray Train
 
@@ -478,91 +473,3 @@ class Runtime:
         if "error" in outcome:
             raise outcome["error"]
         return outcome["result"]
-
-    # ----------------------------------------------------------------- progress
-
-    def _drain(
-        self,
-        desc: str,
-        pending: dict,
-        total: int,
-        retries: _Retries,
-        resubmit: Callable[[Any, str], None],
-        on_done: Callable[..., list[dict]] | None = None,
-        probes: dict | None = None,
-        on_probe: Callable[[Any], list[dict]] | None = None,
-        progress: Progress | None = None,
-    ) -> list[dict]:
-        """Wait until every item has its manifest, with one progress bar (done/total, rate, ETA).
-
-        A ref whose worker died is resubmitted when `retries` allows its kind of death, else
-        reported as a failed manifest that says what happened (`_death_message`). `probes` are
-        refs the caller waits on besides the items (actors coming up); `on_done` and `on_probe`
-        return the manifests of items they had to give up.
-
-        The bar counts items, or, with `progress`, the units it counts (e.g. video frames): polled
-        here on the driver about once a second and after each finished item, so a stage whose
-        items are long shows work finished inside them without any message from the workers.
-        """
-        import ray
-
-        probes = probes if probes is not None else {}
-        manifests: list[dict] = []
-        if progress is None:
-            bar = tqdm(total=total, desc=desc, unit="item", dynamic_ncols=True, mininterval=0.5)
-        else:
-            done = progress.poll()  # a resumed run's finished work: not part of the rate
-            bar = tqdm(total=progress.total, initial=done, desc=desc, unit=progress.unit, dynamic_ncols=True)
-            bar.set_postfix_str(f"0/{total} items", refresh=False)
-
-        def add(found: list[dict]) -> None:
-            manifests.extend(found)
-            if progress is None:
-                bar.update(len(found))
-            elif found:
-                bar.set_postfix_str(f"{len(manifests)}/{total} items", refresh=False)
-
-        try:
-            while len(manifests) < total and (pending or probes):
-                ready, _ = ray.wait(list(pending) + list(probes), num_returns=1, timeout=1.0)
-                for ref in ready:
-                    if ref in probes:
-                        add(on_probe(ref))
-                        continue
-                    item_id = pending.pop(ref)
-                    died = False
-                    try:
-                        manifest = ray.get(ref)
-                    except Exception as exc:  # noqa: BLE001 — the worker died; why decides what next
-                        kind = failure_kind(exc)
-                        if retries.allow(item_id, kind, exc):
-                            log.warning("%s: %s: worker died (%s); resubmitting", desc, item_id, kind)
-                            resubmit(ref, item_id)
-                            continue
-                        died = True
-                        manifest = {
-                            "item": item_id,
-                            "ok": False,
-                            "death": kind,
-                            "error": _death_message(kind, exc, retries.deaths(item_id)),
-                        }
-                    attempts = retries.deaths(item_id) + (not died)  # every death was an attempt
-                    if attempts > 1:
-                        manifest.update(attempts=attempts, deaths=retries.history[item_id])
-                    add([manifest])
-                    if on_done is not None:
-                        add(on_done(ref, died, manifest))
-                if progress is not None:
-                    bar.update(progress.poll() - bar.n)
-        finally:
-            bar.close()
-        return manifests
-
-
-class Progress(Protocol):
-    """What `Runtime._drain` counts instead of items: `total` units, `poll()` → units finished so far."""
-
-    total: int
-    unit: str
-
-    def poll(self) -> int: ...
