@@ -12,9 +12,10 @@ import sys
 from pathlib import Path
 
 import hydra
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
-CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
+from pipeline.config import CONF_DIR, plain_config
+
 USAGE = """usage: python -m pipeline {run,status,report} [stage=NAME] [group=option] [key=value ...]
 
   run      run one stage (stage=NAME) or every stage in DAG order (stage=all, the default),
@@ -26,38 +27,6 @@ USAGE = """usage: python -m pipeline {run,status,report} [stage=NAME] [group=opt
 """
 
 log = logging.getLogger("pipeline")
-
-
-def _plain(cfg: DictConfig) -> dict:
-    """The job's config as plain values, every path option absolute (pipeline/paths.py: workers on
-    other nodes must not resolve a relative path against their own working directory).
-
-    A mandatory value nobody set (`???`) that another value refers to (e.g. `hand_model.path`, which
-    each MANO dataset passes its source) cannot be resolved: that is a PipelineError naming every
-    unset key, not OmegaConf's traceback."""
-    from omegaconf.errors import InterpolationToMissingValueError, MissingMandatoryValue
-
-    from pipeline.errors import PipelineError
-    from pipeline.paths import absolute_paths
-
-    try:
-        plain = OmegaConf.to_container(cfg, resolve=True)
-    except (MissingMandatoryValue, InterpolationToMissingValueError):
-        unset = [k for k in _unset_keys(OmegaConf.to_container(cfg, resolve=False)) if not k.startswith("hydra.")]
-        raise PipelineError(
-            "invalid config:\n  "
-            + "\n  ".join(f"{key} is not set (???); give it on the command line, e.g. {key}=..." for key in unset)
-        ) from None
-    return absolute_paths(plain)
-
-
-def _unset_keys(node, prefix: str = "") -> list[str]:
-    """Every dotted key of an unresolved plain config that still holds Hydra's `???`."""
-    if node == "???":
-        return [prefix]
-    if isinstance(node, dict):
-        return [k for name, v in node.items() for k in _unset_keys(v, f"{prefix}.{name}" if prefix else str(name))]
-    return []
 
 
 def _setup_logging(cfg: dict) -> None:
@@ -106,18 +75,17 @@ def _redact_logged_credentials(cfg: dict) -> None:
 
 
 def run_job(cfg: dict) -> int:
-    """Run the configured stage(s). Returns the process exit code."""
-    import stages  # noqa: F401 — registers the stages
+    """Run the configured stage(s) (pipeline/dag.py). Returns the process exit code."""
     from cache_schema.artifact import ArtifactError
     from cache_schema.storage import StorageError
     from cache_schema.tables import TableError
+    from pipeline import dag
     from pipeline.context import RunContext
     from pipeline.runtime import Runtime
     from pipeline.settings import validate
-    from pipeline.stage import REGISTRY, PipelineError, check_config, check_upstream, dag_order, get_stage
+    from pipeline.stage import PipelineError
 
     _setup_logging(cfg)
-    name = str(cfg.get("stage", "all"))
     ctx = RunContext(cfg)
     runtime = Runtime(cfg.get("ray") or {})
     _redact_logged_credentials(cfg)
@@ -125,35 +93,7 @@ def run_job(cfg: dict) -> int:
         validate(cfg)  # a malformed value is refused (exit 2) before any work
         runtime.worker_env.update(_use_storage_settings(cfg))
         check_storage(cfg)
-        if name == "all":
-            # Every stage this job may run checks its config before the first one runs: a refusal
-            # the config alone decides must not wait for hours of upstream work.
-            stop_after = cfg.get("stop_after")
-            order = dag_order([str(stop_after)] if stop_after else None)
-            if stop_after and not get_stage(str(stop_after)).in_all:
-                raise PipelineError(f"stop_after={stop_after} is not a stage of stage=all")
-            check_config([s for s in order if all(u in REGISTRY for u in s.upstream_for(ctx))], ctx)
-            for stage in order:
-                absent = [u for u in stage.upstream_for(ctx) if u not in REGISTRY]
-                if absent:
-                    print(f"{stage.name}: skipped (needs stage(s) {absent}, not in this checkout)")
-                    continue
-                if not ctx.force and stage.status(ctx).state == "complete":  # force: even a damaged one reruns
-                    print(f"{stage.name}: complete, skipped")
-                    continue
-                code = stage.run(ctx, runtime)
-                if code != 0:
-                    print(
-                        f"stage=all stopped after {stage.name!r} failed; fix the inputs above and rerun "
-                        "(complete work is kept)",
-                        file=sys.stderr,
-                    )
-                    return code
-            return 0
-        stage = get_stage(name)
-        check_config([stage], ctx)
-        check_upstream(stage, ctx)
-        return stage.run(ctx, runtime)
+        return dag.run(ctx, runtime)
     except (PipelineError, ArtifactError, TableError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -210,15 +150,13 @@ def check_storage(cfg: dict) -> None:
 
 
 def status_job(cfg: dict) -> int:
-    """Print every stage's state. Never requires upstream outputs: a stage that cannot be planned
-    because an upstream stage is not complete is reported as missing, waiting for it. Exit 2 only
-    when a stage whose upstream is complete cannot report (a config error, a damaged artifact)."""
-    import stages  # noqa: F401 — registers the stages
-    from cache_schema.artifact import ArtifactError, DamagedMeta
-    from cache_schema.tables import TableError
+    """Print every stage's state (pipeline/dag.py), then the last sweep's jobs. Exit 2 only when a
+    stage whose upstream is complete cannot report (a config error, a damaged artifact)."""
+    from pipeline import dag
     from pipeline.context import RunContext
     from pipeline.settings import validate
-    from pipeline.stage import REGISTRY, PipelineError, StageStatus, dag_order
+    from pipeline.stage import PipelineError
+    from pipeline.sweep import status_lines
 
     _setup_logging(cfg)
     _redact_logged_credentials(cfg)
@@ -226,41 +164,13 @@ def status_job(cfg: dict) -> int:
         validate(cfg)
         _use_storage_settings(cfg)
         check_storage(cfg)
+        dag.require_stages()
     except PipelineError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     ctx = RunContext(cfg)
-    width = max(len(s.name) for s in dag_order())
-    states: dict[str, str] = {}
-    errors = []
-    from pipeline.stage import object_store_problems
-
-    for stage in dag_order():
-        if object_store_problems(stage, ctx):  # a stage that cannot read a run tree on a store yet
-            states[stage.name] = "unavailable"
-            print(f"{stage.name:<{width}}  not on an object store yet (docs/object_storage.md)")
-            continue
-        try:
-            status = stage.status(ctx)
-        except DamagedMeta as exc:  # reported, and repaired by a run with force=true
-            status = StageStatus("damaged", detail=str(exc))
-        except (PipelineError, ArtifactError, TableError) as exc:
-            waiting = [
-                f"{u} ({states.get(u, 'not in this checkout' if u not in REGISTRY else 'unknown')})"
-                for u in stage.upstream_for(ctx)
-                if states.get(u) != "complete"
-            ]
-            if not waiting:
-                errors.append(f"{stage.name}: {exc}")
-                states[stage.name] = "error"
-                print(f"{stage.name:<{width}}  error — {exc}")
-                continue
-            status = StageStatus("missing", detail=f"waits for {', '.join(waiting)}")
-        states[stage.name] = status.state
-        print(f"{stage.name:<{width}}  {status}")
+    errors = dag.print_status(ctx)
     try:
-        from pipeline.sweep import status_lines
-
         for line in status_lines(ctx.layout.root):
             print(line)
     except PipelineError as exc:
@@ -292,7 +202,7 @@ def _hydra_entry(job):
         from pipeline.errors import PipelineError
 
         try:
-            plain = _plain(cfg)
+            plain = plain_config(cfg)
         except PipelineError as exc:  # nothing ran: exit 2, as for any other config error
             print(f"error: {exc}", file=sys.stderr)
             _EXIT["code"] = max(_EXIT["code"], 2)

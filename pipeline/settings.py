@@ -32,7 +32,9 @@ def _get(cfg: dict, dotted: str) -> tuple[bool, Any]:
     return True, node
 
 
-def _int(key: str, value: Any, low: int, high: int | None = None) -> str | None:
+def int_problem(key: str, value: Any, low: int, high: int | None = None) -> str | None:
+    """What is wrong with `key=value` as an integer in [low, high] (no upper bound when `high` is
+    None), in the words of a config refusal; None when nothing is."""
     allowed = f"an integer from {low}" + (f" to {high}" if high is not None else " up")
     if isinstance(value, bool) or not isinstance(value, int):
         return f"{key}={_show(value)} is not an integer; allowed: {allowed}"
@@ -103,7 +105,7 @@ def problems(cfg: dict) -> list[str]:
     for key in ("ray.max_retries", "ray.oom_retries", "ray.crash_retries"):
         present, value = _get(cfg, key)
         if present:
-            found.append(_int(key, value, 0, 100))
+            found.append(int_problem(key, value, 0, 100))
     present, value = _get(cfg, "extract.dtype")
     if present and value not in ("float16", "bfloat16", "float32"):  # vidihand/backbone/cast.py: CACHE_DTYPES
         found.append(f"extract.dtype={_show(value)} is not allowed; allowed: float16, bfloat16, float32")
@@ -113,7 +115,7 @@ def problems(cfg: dict) -> list[str]:
     for key in ("decode.max_segments_per_item", "extract.shard_segments"):
         present, value = _get(cfg, key)
         if present:
-            found.append(_int(key, value, 1))
+            found.append(int_problem(key, value, 1))
     for prefix, part in _dataset_parts(cfg):
         for key in _unset(prefix, part):
             found.append(f"{key} is not set (???); give it on the command line, e.g. {key}=...")
@@ -121,7 +123,7 @@ def problems(cfg: dict) -> list[str]:
         for sub, low, high in checks:
             present, value = _get(part, sub)
             if present:
-                found.append(_int(f"{prefix}.{sub}", value, low, high))
+                found.append(int_problem(f"{prefix}.{sub}", value, low, high))
         present, inputs = _get(part, "kwargs.inputs")
         if present and inputs != MISSING:
             if isinstance(inputs, str):
@@ -192,7 +194,7 @@ def _batch_problems(cfg: dict) -> list[str]:
     def check(key: str, train: Any, workers: Any, workers_key: str) -> str | None:
         if not isinstance(train, dict) or "batch_size" not in train:
             return None
-        bad = _int(workers_key, workers, 1)
+        bad = int_problem(workers_key, workers, 1)
         if bad:
             return bad
         try:

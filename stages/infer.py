@@ -255,10 +255,10 @@ def _source_of(staged: dict, path: Path) -> str | None:
 def count_frames(path: Path) -> int:
     """Frames of an input as its header says (0 where it cannot be read: the worker names the problem)."""
     from vidihand.sources.base import SourceError
-    from vidihand.sources.video import _images_in, probe_header
+    from vidihand.sources.video import images_in, probe_header
 
     try:
-        return len(_images_in(path)) if path.is_dir() else probe_header(path, "re-encode it").count
+        return len(images_in(path)) if path.is_dir() else probe_header(path, "re-encode it").count
     except (SourceError, OSError):
         return 0
 

@@ -127,7 +127,7 @@ def compose():
     from hydra import initialize_config_dir
     from omegaconf import OmegaConf
 
-    from pipeline.cli import CONF_DIR
+    from pipeline.config import CONF_DIR
     from pipeline.paths import absolute_paths
 
     composed: dict[tuple, object] = {}

@@ -9,6 +9,7 @@ import pytest
 import torch
 from helpers import run_cli
 
+import stages  # noqa: F401 — registers the stages (run_job runs them in this process)
 from cache_schema import tables
 from vidihand.hands.mano import load_hand_models
 from vidihand.hands.synthetic import write_synthetic_mano

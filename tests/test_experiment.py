@@ -10,8 +10,9 @@ from pathlib import Path
 import pytest
 from test_preflight import problems_of
 
-from pipeline.cli import CONF_DIR, run_job
-from pipeline.config import load_config
+import stages  # noqa: F401 — registers the stages (run_job runs them in this process)
+from pipeline.cli import run_job
+from pipeline.config import CONF_DIR, load_config
 from pipeline.context import RunContext
 from pipeline.stage import PipelineError, check_config, dag_order
 
@@ -37,8 +38,6 @@ def sweep_jobs(preset: str) -> list[list[str]]:
 def checked(overrides: list[str]) -> tuple[dict, str]:
     """The composed config and check_config's message for stage=all without the inputs ('' when
     it passes): one composition for both."""
-    import stages  # noqa: F401 — registers the stages
-
     cfg = load_config(overrides)
     try:
         check_config(dag_order(), RunContext(cfg), inputs=False)
@@ -127,8 +126,6 @@ def test_the_mesh_overlay_control_trains_stage_1b_from_scratch_for_25k_steps():
 
 def refusal(overrides: list[str]) -> str:
     """check_config's message for stage=all, the inputs (roots, files) included ('' when it passes)."""
-    import stages  # noqa: F401 — registers the stages
-
     try:
         check_config(dag_order(), RunContext(load_config(overrides)))
     except PipelineError as exc:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import pytest
 
+import stages  # noqa: F401 — registers the stages (run_job runs them in this process)
 from pipeline.cli import run_job
 from pipeline.config import load_config
 from pipeline.context import RunContext
@@ -25,8 +26,6 @@ MESH_ONLY = [
 
 def problems_of(overrides: list[str]) -> str:
     """The message check_config gives for `stage=all` with these overrides ('' when it passes)."""
-    import stages  # noqa: F401 — registers the stages
-
     ctx = RunContext(load_config(overrides))
     try:
         check_config(dag_order(), ctx, inputs=False)

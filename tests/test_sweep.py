@@ -1,4 +1,4 @@
-"""Concurrent sweeps (pipeline/sweep.py) through the CLI, on a local Ray of 3 CPUs, 1 CPU per job:
+"""Concurrent sweeps (pipeline/sweep/) through the CLI, on a local Ray of 3 CPUs, 1 CPU per job:
 overlapping training, the same results as one job at a time, a failing job failing alone, and a
 kill -9 of the sweep's driver resumed job by job from the checkpoints."""
 

@@ -1,4 +1,4 @@
-"""The sweep's planning, records and display (pipeline/sweep.py), without Ray: which sweeps are
+"""The sweep's planning, records and display (pipeline/sweep/), without Ray: which sweeps are
 refused, how each job is labelled, sized and launched, what `status` prints from sweep.json."""
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ from helpers import run_cli
 
 from pipeline import sweep
 from pipeline.errors import PipelineError
+from pipeline.runtime import ClusterInfo
 
 
 def cfg_of(root, tap="L15_s7", **over):
@@ -82,8 +83,8 @@ def test_a_job_process_gets_the_sweeps_cluster_and_only_its_own_faults(tmp_path)
     overrides = ["decoder.tap=L8_s7", "+faults.crash_at_step=4", "+faults.sweep_jobs=[1]"]
     entries = [(overrides, cfg_of(tmp_path, faults={"crash_at_step": 4, "sweep_jobs": [1]})) for _ in range(2)]
     jobs = jobs_for(tmp_path, entries)
-    assert sweep._job_overrides(jobs[0]) == ["decoder.tap=L8_s7"]
-    assert sweep._job_overrides(jobs[1]) == ["decoder.tap=L8_s7", "+faults.crash_at_step=4"]
+    assert sweep.job_overrides(jobs[0]) == ["decoder.tap=L8_s7"]
+    assert sweep.job_overrides(jobs[1]) == ["decoder.tap=L8_s7", "+faults.crash_at_step=4"]
 
 
 def test_trees_with_one_upstream_share_it_by_links(tmp_path):
@@ -112,7 +113,7 @@ def test_progress_and_status_lines(tmp_path):
     assert lines[0] == "sweep: 1/3 done, 1 running, 1 queued, 0 failed"
     assert lines[1] == "  #1 decoder.tap=L15_s7: step 20/30 ETA 0:00:10"
 
-    cluster = sweep.SweepCluster({})
+    cluster = ClusterInfo()
     sweep.write_records(jobs, tmp_path / "multirun", time.time(), "running", cluster)
     body = json.loads((tmp_path / "sweep.json").read_text())
     assert body["counts"] == {"done": 1, "skipped": 0, "running": 1, "queued": 1, "failed": 0}

@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 
 from vidihand.sources.base import Intrinsics, SourceError
-from vidihand.sources.video import FOLDER_SIDECAR, IMAGE_EXTENSIONS, VIDEO_EXTENSIONS, _images_in, _read_sidecar
+from vidihand.sources.video import FOLDER_SIDECAR, IMAGE_EXTENSIONS, VIDEO_EXTENSIONS, images_in, read_sidecar
 
 # A pinhole of 70 degrees horizontal field of view: between a phone's main camera in landscape
 # (about 65-70 degrees) and the undistorted head cameras of egocentric datasets (70-90 degrees).
@@ -84,7 +84,7 @@ def resolve_intrinsics(
     """(intrinsics of the original frames, where they came from: sidecar | explicit | hfov | default)."""
     sidecar = sidecar_path(path)
     if sidecar.exists():
-        return _read_sidecar(sidecar, width, height), "sidecar"
+        return read_sidecar(sidecar, width, height), "sidecar"
     if explicit:
         missing = [k for k in ("fx", "fy", "cx", "cy") if explicit.get(k) is None]
         if missing:
@@ -112,11 +112,11 @@ def find_inputs(inputs: list[str]) -> list[Path]:
     found: list[Path] = []
     for raw in inputs:
         path = Path(raw)
-        if path.is_dir() and not _images_in(path):
+        if path.is_dir() and not images_in(path):
             for child in sorted(path.iterdir()):
                 if child.name.startswith(".") or child.suffix.lower() == ".json":
                     continue
-                if child.is_dir() and not _images_in(child):
+                if child.is_dir() and not images_in(child):
                     continue
                 found.append(child)
         else:
@@ -135,7 +135,7 @@ def read_input(path: Path, frames_fps: float = 30.0) -> VideoFrames:
     if not path.exists():
         raise SourceError(f"{path}: no such file or folder")
     if path.is_dir():
-        images = _images_in(path)
+        images = images_in(path)
         if not images:
             raise SourceError(f"{path}: a folder without .jpg/.png frames; point infer.inputs at videos or frames")
         frames = []

@@ -32,7 +32,7 @@ ConfigStore.instance().store(group="hydra/launcher", name="vidihand", node=Vidih
 class VidihandLauncher(BasicLauncher):
     def launch(self, job_overrides: Sequence[Sequence[str]], initial_job_idx: int) -> Sequence[JobReturn]:
         from pipeline import sweep
-        from pipeline.cli import _plain
+        from pipeline.config import plain_config
 
         if sweep.COMMAND["name"] != "run":
             return super().launch(job_overrides, initial_job_idx)
@@ -46,7 +46,7 @@ class VidihandLauncher(BasicLauncher):
                 job_config.hydra.job.num = initial_job_idx + idx
             HydraConfig.instance().set_config(job_config)
             task = OmegaConf.masked_copy(job_config, [k for k in job_config if k != "hydra"])
-            entries.append((list(filter_overrides(overrides)), _plain(task)))
+            entries.append((list(filter_overrides(overrides)), plain_config(task)))
             ret = JobReturn(overrides=list(overrides), cfg=task, hydra_cfg=job_config, working_dir=str(sweep_dir))
             returns.append(ret)
         code = sweep.run_sweep(entries, sweep_dir)

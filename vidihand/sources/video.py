@@ -31,7 +31,8 @@ def _natural_key(path: Path):
     return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", path.name)]
 
 
-def _images_in(folder: Path) -> list[Path]:
+def images_in(folder: Path) -> list[Path]:
+    """The image files of a frame folder, in natural order (`frame2` before `frame10`)."""
     return sorted(
         (p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS), key=_natural_key
     )
@@ -60,14 +61,14 @@ class VideoSource(Source):
         for raw in self.inputs:
             path = Path(raw)
             if path.is_dir():
-                if _images_in(path):
+                if images_in(path):
                     found.append((path, path.parent))
                     continue
                 for child in sorted(path.iterdir(), key=_natural_key):
                     if child.name.startswith(".") or child.suffix.lower() == ".json":
                         continue  # hidden files and intrinsics sidecars
                     if child.is_dir():
-                        if _images_in(child):
+                        if images_in(child):
                             found.append((child, path))
                         continue
                     found.append((child, path))
@@ -113,7 +114,7 @@ class VideoSource(Source):
         if not path.exists():
             return bad(f"{path}: no such file or folder")
         if path.is_dir():
-            images = _images_in(path)
+            images = images_in(path)
             first = cv2.imread(str(images[0]), cv2.IMREAD_COLOR)
             if first is None:
                 return bad(f"{images[0]}: unreadable image; replace or remove it")
@@ -147,7 +148,7 @@ class VideoSource(Source):
         path = Path(info.extra["path"])
         sidecar = path / FOLDER_SIDECAR if path.is_dir() else path.with_suffix(".json")
         if sidecar.exists():
-            return _read_sidecar(sidecar, info.width, info.height)
+            return read_sidecar(sidecar, info.width, info.height)
         if self.hfov_deg is None:
             raise SourceError(
                 f"{path}: no intrinsics — write {sidecar.name} with fx, fy, cx, cy (pixels, original resolution) "
@@ -169,7 +170,7 @@ class VideoSource(Source):
         yield from read_video_frames(path, info.width, info.height, start, stop, fix="re-encode it")
 
     def _read_image_folder(self, path: Path, info: SequenceInfo, start: int, stop: int | None) -> Iterator[np.ndarray]:
-        images = _images_in(path)[start:stop]
+        images = images_in(path)[start:stop]
         for image_path in images:
             frame = cv2.imread(str(image_path), cv2.IMREAD_COLOR)
             if frame is None:
@@ -346,7 +347,9 @@ def read_video_frames(
         yield frame
 
 
-def _read_sidecar(path: Path, width: int, height: int) -> Intrinsics:
+def read_sidecar(path: Path, width: int, height: int) -> Intrinsics:
+    """Pinhole intrinsics from a sidecar JSON (fx, fy, cx, cy in pixels of the `width` x `height`
+    original); a malformed file is a SourceError naming it."""
     try:
         body = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as exc:
