@@ -5,6 +5,11 @@
   registry that imports every stage so that they register, and is not a stage either.
 - No import cycle among the modules of `vidihand/finetune/`: they read top-down (settings, then
   data and objective, then loop).
+- The layers run one way: `vidihand/` imports neither Ray, Hydra, `pipeline` nor `stages`; no
+  `pipeline` module imports `stages` but the composition root `pipeline/__main__.py`, which
+  registers them (the pipeline reads `pipeline.stage.REGISTRY`); `pipeline/` reads top-down.
+- No module imports another module's private (`_name`) name, nor reads one as `module._name`:
+  what a second module needs is public, with a docstring, in the module that owns it.
 
 Every import statement counts: top level, inside a function, under `if TYPE_CHECKING:` (a cycle
 through a type-only import is still two modules that each need the other to be read). The import
@@ -208,3 +213,182 @@ def test_the_order_check_sees_an_upward_import():
     graph = {"p.low": {"p.high"}, "p.high": set()}
     assert upward_imports(graph, ["p.low", "p.high"]) == ["p.low imports p.high"]
     assert upward_imports(graph, ["p.high", "p.low"]) == []
+
+
+# --------------------------------------------------------------------------- the layers
+
+PACKAGES = ("cache_schema", "vidihand", "pipeline", "stages", "hydra_plugins")
+# The composition root: `python -m pipeline` imports the stages here, and nowhere else in pipeline/.
+COMPOSITION_ROOT = "pipeline.__main__"
+
+
+def external_imports(folder: str, prefixes: tuple[str, ...], root: Path = REPO) -> list[str]:
+    """`file:line imports module` for every import in `folder` of a module named by one of
+    `prefixes` (a package and its submodules: `ray` matches `ray.train`, not `rayon`)."""
+    found = []
+    for path in sorted((root / folder).rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+            if isinstance(node, ast.Import):
+                names = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom) and not node.level:
+                names = [node.module or ""]
+            else:
+                continue
+            found += [
+                f"{path.relative_to(root)}:{node.lineno} imports {name}"
+                for name in names
+                if any(name == p or name.startswith(p + ".") for p in prefixes)
+            ]
+    return found
+
+
+def pipeline_imports_of_stages(root: Path = REPO) -> list[str]:
+    """`file:line imports module` for every import of a `stages` module by a `pipeline` module other
+    than the composition root."""
+    stage_modules = set(modules_under("stages", root))
+    return [
+        f"{path.relative_to(root)}:{line} imports {target}"
+        for name, path in modules_under("pipeline", root).items()
+        if name != COMPOSITION_ROOT
+        for target, line in imported_modules(path, stage_modules, root).items()
+    ]
+
+
+def test_vidihand_imports_neither_ray_hydra_pipeline_nor_stages():
+    bad = external_imports("vidihand", ("ray", "hydra", "omegaconf", "pipeline", "stages"))
+    assert not bad, "vidihand/ is a plain library (docs/contributing.md): " + "; ".join(bad)
+
+
+def test_pipeline_imports_no_stage_but_in_its_composition_root():
+    bad = pipeline_imports_of_stages()
+    assert not bad, (
+        "pipeline/ reads the stages from pipeline.stage.REGISTRY; only pipeline/__main__.py imports them: "
+        + "; ".join(bad)
+    )
+    assert "stages" in imported_modules(REPO / "pipeline" / "__main__.py", set(modules_under("stages")))
+
+
+# `pipeline/` reads top-down, the bottom first: the run's plumbing, the stage contracts, the Ray
+# runtime, what runs the DAG, the sweep, then the front ends (config, the CLI, the composition root).
+PIPELINE_ORDER = [
+    "pipeline",
+    "pipeline.errors",
+    "pipeline.faults",
+    "pipeline.paths",
+    "pipeline.context",
+    "pipeline.stage",
+    "pipeline.identity",
+    "pipeline.settings",
+    "pipeline.trained",
+    "pipeline.manifests",
+    "pipeline.runtime",
+    "pipeline.decoder_summary",
+    "pipeline.report",
+    "pipeline.dag",
+    "pipeline.sweep.plan",
+    "pipeline.sweep.record",
+    "pipeline.sweep.display",
+    "pipeline.sweep.launch",
+    "pipeline.sweep.upstream",
+    "pipeline.sweep",
+    "pipeline.config",
+    "pipeline.cli",
+    "pipeline.__main__",
+]
+
+
+def test_pipeline_reads_top_down():
+    graph = import_graph("pipeline")
+    assert find_cycle(graph) is None, "import cycle in pipeline/: " + " -> ".join(find_cycle(graph))
+    placed = {a: {b for b in targets if b in PIPELINE_ORDER} for a, targets in graph.items() if a in PIPELINE_ORDER}
+    assert set(PIPELINE_ORDER) <= set(graph), "a module of PIPELINE_ORDER is gone: update the order"
+    assert upward_imports(placed, PIPELINE_ORDER) == []
+
+
+# --------------------------------------------------------------------------- private names
+
+
+def is_private(name: str) -> bool:
+    return name.startswith("_") and not name.startswith("__")
+
+
+def private_uses(folders: tuple[str, ...] = PACKAGES, root: Path = REPO) -> list[str]:
+    """`file:line uses module._name` for every private name of one of the repo's modules that another
+    module imports (`from m import _name`) or reads through an imported module (`m._name`)."""
+    modules: dict[str, Path] = {}
+    for folder in folders:
+        modules.update(modules_under(folder, root))
+    ours = {name.split(".")[0] for name in modules}
+    found = []
+    for name, path in modules.items():
+        package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        bound: dict[str, str] = {}  # local name -> the module of ours it is bound to
+        tree = ast.parse(path.read_text(), filename=str(path))
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                for alias in node.names:
+                    if alias.asname and alias.name in modules:
+                        bound[alias.asname] = alias.name
+            elif isinstance(node, ast.ImportFrom):
+                source = node.module or ""
+                if node.level:
+                    base = package.split(".")[: len(package.split(".")) - (node.level - 1)]
+                    source = ".".join(base + ([node.module] if node.module else []))
+                if source.split(".")[0] not in ours:
+                    continue
+                for alias in node.names:
+                    if is_private(alias.name) and source != name:
+                        found.append(f"{path.relative_to(root)}:{node.lineno} uses {source}.{alias.name}")
+                    if f"{source}.{alias.name}" in modules:
+                        bound[alias.asname or alias.name] = f"{source}.{alias.name}"
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and is_private(node.attr):
+                module = bound.get(node.value.id)
+                if module and module != name:
+                    found.append(f"{path.relative_to(root)}:{node.lineno} uses {module}.{node.attr}")
+    return sorted(set(found))
+
+
+def test_no_module_uses_a_private_name_of_another():
+    bad = private_uses()
+    assert not bad, "a private name is used across modules; make it public where it is defined: " + "; ".join(bad)
+
+
+def test_the_layer_checks_see_local_imports_and_roots(tmp_path):
+    write(
+        tmp_path,
+        {
+            "vidihand/__init__.py": "",
+            "vidihand/a.py": "import os\nimport rayon\n\n\ndef f():\n    import ray.train\n",
+            "vidihand/b.py": "from pipeline.stage import Stage\n",
+            "pipeline/__init__.py": "",
+            "pipeline/__main__.py": "import stages\n",
+            "pipeline/cli.py": "def run():\n    from stages.decode import x\n",
+            "pipeline/stage.py": "REGISTRY = {}\n",
+            "stages/__init__.py": "from . import decode\n",
+            "stages/decode.py": "from pipeline.stage import REGISTRY\n",
+        },
+    )
+    assert external_imports("vidihand", ("ray", "pipeline"), tmp_path) == [
+        "vidihand/a.py:6 imports ray.train",
+        "vidihand/b.py:1 imports pipeline.stage",
+    ]
+    assert pipeline_imports_of_stages(tmp_path) == ["pipeline/cli.py:2 imports stages.decode"]
+
+
+def test_the_private_check_sees_imports_and_attributes(tmp_path):
+    write(
+        tmp_path,
+        {
+            "pkg/__init__.py": "",
+            "pkg/a.py": "_hidden = 1\n__version__ = '1'\n\n\ndef _own():\n    return _hidden\n",
+            "pkg/b.py": "from pkg.a import __version__, _hidden\nfrom os import _exit\n",
+            "pkg/c.py": "from pkg import a\nimport pkg.a as alias\n\nx = a._hidden + alias._own() + a.__name__\n",
+            "pkg/d.py": "from . import a\n\n\nclass D:\n    def f(self):\n        return self._x, a.public\n",
+        },
+    )
+    assert private_uses(("pkg",), tmp_path) == [
+        "pkg/b.py:1 uses pkg.a._hidden",
+        "pkg/c.py:4 uses pkg.a._hidden",
+        "pkg/c.py:4 uses pkg.a._own",
+    ]

@@ -14,17 +14,17 @@ import numpy as np
 import pyarrow as pa
 
 from vidihand.evaluation.metrics import (
-    _Cameras,
-    _detect,
-    _detection_scores,
-    _Hands,
-    _kept_prediction_rows,
-    _mean_or_none,
-    _pair_errors,
-    _per_side,
-    _resolve_hands,
-    _validated_cameras_and_gt,
+    ResolvedCameras,
+    ResolvedHands,
+    detect,
+    detection_scores,
     evaluate,
+    kept_prediction_rows,
+    mean_or_none,
+    pair_errors,
+    per_side_scores,
+    resolve_hands,
+    validated_cameras_and_gt,
 )
 
 PAIRWISE_KEYS = ("mpjpe", "pa_mpjpe", "epe", "go", "ct")  # the errors of each side of a co-predicted pair
@@ -41,17 +41,17 @@ def per_side_f1_table(ground_truth: pa.Table, predictions: Mapping[str, pa.Table
     Returns:
         {method: {"left": f1, "right": f1, "total": f1}} under the protocol's matching.
     """
-    cams, gt = _validated_cameras_and_gt(ground_truth, cameras)
+    cams, gt = validated_cameras_and_gt(ground_truth, cameras)
     out = {}
     for name, table in predictions.items():
-        det = _detect(cams, gt, table, cameras, f"predictions of {name}")
-        sides = _per_side(det)
-        total = _detection_scores(int(det.tp.sum()), int(det.fn.sum()), int(det.fp.sum()))
+        det = detect(cams, gt, table, cameras, f"predictions of {name}")
+        sides = per_side_scores(det)
+        total = detection_scores(int(det.tp.sum()), int(det.fn.sum()), int(det.fp.sum()))
         out[name] = {"left": sides["left"]["f1"], "right": sides["right"]["f1"], "total": total["f1"]}
     return out
 
 
-def _identity_errors(cams: _Cameras, gt: _Hands, table: pa.Table, cameras: pa.Table, where: str) -> dict:
+def _identity_errors(cams: ResolvedCameras, gt: ResolvedHands, table: pa.Table, cameras: pa.Table, where: str) -> dict:
     """Each on-screen GT hand against the method's same-side prediction of its frame, if any.
 
     Identity pairing, no spatial gate (supplementary "Pairwise Comparison on Co-Predicted Hands").
@@ -61,7 +61,7 @@ def _identity_errors(cams: _Cameras, gt: _Hands, table: pa.Table, cameras: pa.Ta
     Returns:
         {"has": [G] bool, error name: [G] (NaN where not paired)}.
     """
-    pred = _resolve_hands(table, cams, _kept_prediction_rows(table, cameras, where), where, None)
+    pred = resolve_hands(table, cams, kept_prediction_rows(table, cameras, where), where, None)
     o = np.lexsort((pred.row, -pred.score, pred.key))
     first = np.ones(len(o), bool)
     first[1:] = pred.key[o][1:] != pred.key[o][:-1]
@@ -73,7 +73,7 @@ def _identity_errors(cams: _Cameras, gt: _Hands, table: pa.Table, cameras: pa.Ta
         has = gt.on_screen & (pred.key[best][pos] == gt.key)
     gi = np.flatnonzero(has)
     pi = best[pos[gi]]
-    errs = _pair_errors(
+    errs = pair_errors(
         pred.joints[pi],
         pred.orient(pi, "GO needs the predicted wrist rotation"),
         gt.joints[gi],
@@ -90,8 +90,8 @@ def _identity_errors(cams: _Cameras, gt: _Hands, table: pa.Table, cameras: pa.Ta
 
 def _pair_summary(errs: dict, mask: np.ndarray) -> dict:
     n = int(mask.sum())
-    out = {name: _mean_or_none(errs[name][mask].sum(), n) for name in ("mpjpe", "pa_mpjpe", "go", "ct")}
-    out["epe"] = _mean_or_none(errs["epe_sum"][mask].sum(), int(errs["epe_count"][mask].sum()))
+    out = {name: mean_or_none(errs[name][mask].sum(), n) for name in ("mpjpe", "pa_mpjpe", "go", "ct")}
+    out["epe"] = mean_or_none(errs["epe_sum"][mask].sum(), int(errs["epe_count"][mask].sum()))
     return out
 
 
@@ -115,7 +115,7 @@ def co_predicted_comparison(
     Returns:
         [{"a", "b", "samples", "a_metrics": {...}, "b_metrics": {...}}] (metrics None where no sample).
     """
-    cams, gt = _validated_cameras_and_gt(ground_truth, cameras)
+    cams, gt = validated_cameras_and_gt(ground_truth, cameras)
     names = list(predictions)
     if reference is not None and reference not in predictions:
         raise ValueError(f"reference method {reference!r} is not among the predictions {names}")

@@ -130,7 +130,9 @@ def joint_pixel_errors(pred_joints, gt_joints, K, size) -> tuple[np.ndarray, np.
 
 
 @dataclass(frozen=True)
-class _Cameras:
+class ResolvedCameras:
+    """The `cameras` table resolved once: per segment its intrinsics, unpadded size and first frame."""
+
     segment_ids: pa.Array  # [S] string
     K: np.ndarray  # [S, 4] fx, fy, cx, cy
     size: np.ndarray  # [S, 2] unpadded width, height
@@ -138,7 +140,7 @@ class _Cameras:
     total_frames: int
 
 
-def _resolve_cameras(cameras: pa.Table) -> _Cameras:
+def _resolve_cameras(cameras: pa.Table) -> ResolvedCameras:
     validate_cameras(cameras)
 
     def col(name):
@@ -146,7 +148,7 @@ def _resolve_cameras(cameras: pa.Table) -> _Cameras:
 
     num_frames = np.asarray(cameras.column("num_frames").to_numpy(zero_copy_only=False), dtype=np.int64)
     first = np.concatenate([[0], np.cumsum(num_frames)])[:-1].astype(np.int64)  # [S]
-    return _Cameras(
+    return ResolvedCameras(
         segment_ids=cameras.column("segment_id").combine_chunks(),
         K=np.stack([col("fx"), col("fy"), col("cx"), col("cy")], axis=1),
         size=np.stack([col("width"), col("height")], axis=1),
@@ -156,7 +158,7 @@ def _resolve_cameras(cameras: pa.Table) -> _Cameras:
 
 
 @dataclass
-class _Hands:
+class ResolvedHands:
     """The rows of one `hands` table that take part, resolved against the cameras ([N] each)."""
 
     table: pa.Table
@@ -189,7 +191,11 @@ class _Hands:
         return f"{self.where}: row {r} (segment {segment}, frame {int(self.frame[i])}, side {SIDES[self.side[i]]})"
 
 
-def _resolve_hands(table: pa.Table, cams: _Cameras, rows: np.ndarray, where: str, box_scale: float | None) -> _Hands:
+def resolve_hands(
+    table: pa.Table, cams: ResolvedCameras, rows: np.ndarray, where: str, box_scale: float | None
+) -> ResolvedHands:
+    """The rows `rows` of a `hands` table resolved against the cameras: segment, frame, side, boxes
+    scaled by `box_scale` (None: no box), on-screen flags; `where` names the table in errors."""
     whole = len(rows) == table.num_rows and (len(rows) == 0 or rows[-1] == len(rows) - 1)  # rows ascending
     sub = table if whole else table.take(pa.array(rows, pa.int64()))  # skip copying a whole mesh column
     segment = np.asarray(
@@ -201,7 +207,7 @@ def _resolve_hands(table: pa.Table, cams: _Cameras, rows: np.ndarray, where: str
     joints = hand_array(sub, "joints3d")
     K, size = cams.K[segment], cams.size[segment]
     on = joints_on_screen(joints, K, size)
-    hands = _Hands(
+    hands = ResolvedHands(
         table=table,
         where=where,
         row=rows,
@@ -222,7 +228,7 @@ def _resolve_hands(table: pa.Table, cams: _Cameras, rows: np.ndarray, where: str
     return hands
 
 
-def _boxes(hands: _Hands, sub: pa.Table, scale: float) -> np.ndarray:
+def _boxes(hands: ResolvedHands, sub: pa.Table, scale: float) -> np.ndarray:
     """Matching boxes from the vertices column, converted to float64 a chunk at a time."""
     col = sub.column("vertices").combine_chunks()
     valid = np.asarray(col.is_valid(), dtype=bool)
@@ -278,9 +284,9 @@ def match_hands(gt_key: np.ndarray, gt_box: np.ndarray, pred_key: np.ndarray, pr
 
 @dataclass
 class _Detection:
-    cams: _Cameras
-    gt: _Hands
-    pred: _Hands
+    cams: ResolvedCameras
+    gt: ResolvedHands
+    pred: ResolvedHands
     gt_match: np.ndarray  # [G] prediction index or -1
     gt_iou: np.ndarray  # [G]
     tp: np.ndarray  # [G] bool
@@ -288,21 +294,26 @@ class _Detection:
     fp: np.ndarray  # [P] bool
 
 
-def _validated_cameras_and_gt(ground_truth: pa.Table, cameras: pa.Table) -> tuple[_Cameras, _Hands]:
+def validated_cameras_and_gt(ground_truth: pa.Table, cameras: pa.Table) -> tuple[ResolvedCameras, ResolvedHands]:
+    """The cameras and the ground-truth hands, validated and resolved against each other."""
     cams = _resolve_cameras(cameras)
     validate_hands(ground_truth, "ground truth", cameras=cameras, ground_truth=True)
     rows = np.arange(ground_truth.num_rows, dtype=np.int64)
-    return cams, _resolve_hands(ground_truth, cams, rows, "ground truth", GT_BOX_SCALE)
+    return cams, resolve_hands(ground_truth, cams, rows, "ground truth", GT_BOX_SCALE)
 
 
-def _kept_prediction_rows(predictions: pa.Table, cameras: pa.Table, where: str) -> np.ndarray:
+def kept_prediction_rows(predictions: pa.Table, cameras: pa.Table, where: str) -> np.ndarray:
+    """Rows of a validated predictions table whose score passes SCORE_THRESHOLD (a NaN score does not)."""
     validate_hands(predictions, where, cameras=cameras)
     score = np.asarray(predictions.column("score").to_numpy(zero_copy_only=False), dtype=np.float64)
     return np.flatnonzero(score > SCORE_THRESHOLD)  # a NaN score compares False: dropped
 
 
-def _detect(cams: _Cameras, gt: _Hands, predictions: pa.Table, cameras: pa.Table, where: str) -> _Detection:
-    pred = _resolve_hands(predictions, cams, _kept_prediction_rows(predictions, cameras, where), where, 1.0)
+def detect(
+    cams: ResolvedCameras, gt: ResolvedHands, predictions: pa.Table, cameras: pa.Table, where: str
+) -> _Detection:
+    """Match the kept predictions to the ground truth: true positives, misses and false positives."""
+    pred = resolve_hands(predictions, cams, kept_prediction_rows(predictions, cameras, where), where, 1.0)
     gt_match, gt_iou = match_hands(gt.key, gt.box, pred.key, pred.box)
     matched = np.zeros(len(pred.key), bool)
     matched[gt_match[gt_match >= 0]] = True  # includes predictions consumed by off-screen GT
@@ -318,17 +329,19 @@ def _detect(cams: _Cameras, gt: _Hands, predictions: pa.Table, cameras: pa.Table
     )
 
 
-def _detection_scores(tp: int, fn: int, fp: int) -> dict:
+def detection_scores(tp: int, fn: int, fp: int) -> dict:
+    """Recall, precision and F1 (0 where undefined) from the detection counts, with the counts."""
     recall = tp / (tp + fn) if tp + fn else 0.0
     precision = tp / (tp + fp) if tp + fp else 0.0
     f1 = 2 * precision * recall / (precision + recall) if precision + recall else 0.0
     return {"recall": recall, "precision": precision, "f1": f1, "tp": tp, "fn": fn, "fp": fp}
 
 
-def _per_side(det: _Detection) -> dict:
+def per_side_scores(det: _Detection) -> dict:
+    """`detection_scores` of each side ({"left": ..., "right": ...})."""
     out = {}
     for code, side in enumerate(SIDES):
-        out[side] = _detection_scores(
+        out[side] = detection_scores(
             int((det.tp & (det.gt.side == code)).sum()),
             int((det.fn & (det.gt.side == code)).sum()),
             int((det.fp & (det.pred.side == code)).sum()),
@@ -339,7 +352,7 @@ def _per_side(det: _Detection) -> dict:
 # --------------------------------------------------------------------------- per-sample errors
 
 
-def _pair_errors(pred_joints, pred_orient, gt_joints, gt_orient, K, size) -> dict:
+def pair_errors(pred_joints, pred_orient, gt_joints, gt_orient, K, size) -> dict:
     """Errors of predicted hands against their ground truth, per sample.
 
     Args:
@@ -375,7 +388,7 @@ def _canonical_joints(hand_models: Mapping, side: str) -> np.ndarray:
     return c - c[:1]  # root-relative by contract; re-anchoring is a no-op then and safe otherwise
 
 
-def _placeholder_errors(gt: _Hands, idx: np.ndarray, gt_orient: np.ndarray, hand_models: Mapping) -> dict:
+def _placeholder_errors(gt: ResolvedHands, idx: np.ndarray, gt_orient: np.ndarray, hand_models: Mapping) -> dict:
     """Errors charged to missed hands: the flat, mean-shape hand of their side at the camera origin.
 
     MPJPE and PA-MPJPE both charge the raw canonical MPJPE (no Procrustes, which would make a
@@ -442,7 +455,8 @@ class EvaluationDetails:
     frames: pa.Table
 
 
-def _mean_or_none(total: float, count: int) -> float | None:
+def mean_or_none(total: float, count: int) -> float | None:
+    """`total / count`, or None when nothing was counted."""
     return float(total / count) if count else None
 
 
@@ -462,14 +476,14 @@ def evaluate_details(ground_truth: pa.Table, predictions: pa.Table, cameras: pa.
         cache_schema.tables.TableError: a table breaks its contract.
     """
     # 1-3. resolve, on-screen flags, boxes, matching
-    cams, gt = _validated_cameras_and_gt(ground_truth, cameras)
-    det = _detect(cams, gt, predictions, cameras, "predictions")
+    cams, gt = validated_cameras_and_gt(ground_truth, cameras)
+    det = detect(cams, gt, predictions, cameras, "predictions")
     pred = det.pred
     tp_idx, fn_idx = np.flatnonzero(det.tp), np.flatnonzero(det.fn)
     tp_pred = det.gt_match[tp_idx]
 
     # 4. per-sample errors: TPs against their match, FNs against the canonical placeholder
-    errs_tp = _pair_errors(
+    errs_tp = pair_errors(
         pred.joints[tp_pred],
         pred.orient(tp_pred, "GO-p needs the predicted wrist rotation of every TP"),
         gt.joints[tp_idx],
@@ -484,7 +498,7 @@ def evaluate_details(ground_truth: pa.Table, predictions: pa.Table, cameras: pa.
     # 5. aggregation
     n_tp, n_fn, n_fp = len(tp_idx), len(fn_idx), int(det.fp.sum())
     n = n_tp + n_fn
-    metrics = _detection_scores(n_tp, n_fn, n_fp)
+    metrics = detection_scores(n_tp, n_fn, n_fp)
     frame_of_gt, frame_of_pred = gt.key // 2, pred.key // 2
     has_gt = np.bincount(frame_of_gt[gt.on_screen], minlength=cams.total_frames) > 0
     errors = np.bincount(frame_of_gt[det.fn], minlength=cams.total_frames) + np.bincount(
@@ -492,16 +506,16 @@ def evaluate_details(ground_truth: pa.Table, predictions: pa.Table, cameras: pa.
     )
     frames = int(has_gt.sum())
     metrics["frames"] = frames
-    metrics["facc"] = _mean_or_none(int((has_gt & (errors == 0)).sum()), frames)
+    metrics["facc"] = mean_or_none(int((has_gt & (errors == 0)).sum()), frames)
     for name in ("mpjpe", "pa_mpjpe", "go", "ct"):
-        metrics[f"{name}_p"] = _mean_or_none(errs_tp[name].sum() + errs_fn[name].sum(), n)
-    metrics["epe_p"] = _mean_or_none(
+        metrics[f"{name}_p"] = mean_or_none(errs_tp[name].sum() + errs_fn[name].sum(), n)
+    metrics["epe_p"] = mean_or_none(
         errs_tp["epe_sum"].sum() + errs_fn["epe_sum"].sum(),
         int(errs_tp["epe_count"].sum() + errs_fn["epe_count"].sum()),
     )
     jit = jitter_samples(gt.segment[tp_idx], gt.side[tp_idx], gt.frame[tp_idx], pred.joints[tp_pred])
-    metrics["jitter"] = _mean_or_none(jit.sum() * 1000.0, len(jit))
-    metrics["per_side"] = _per_side(det)
+    metrics["jitter"] = mean_or_none(jit.sum() * 1000.0, len(jit))
+    metrics["per_side"] = per_side_scores(det)
     return metrics, _details(det, tp_idx, fn_idx, errs_tp, errs_fn)
 
 
