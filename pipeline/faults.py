@@ -7,7 +7,7 @@ dies between its data and its completion record, pipeline/stage.py: record_done)
 `+faults.stall_on_node=NODE_ID` (every item on that Ray node stops there, as if hung, until the
 node is taken away: a lost-node test's way to have items in flight on the node it removes).
 In a sweep, `+faults.sweep_jobs=[N,...]` gives the fault switches to those jobs only (by job
-number; pipeline/sweep.py strips them from the others). `crash_item` is a work function that
+number; pipeline/sweep/launch.py strips them from the others). `crash_item` is a work function that
 dies like a segfault. The library only ever sees the
 callback it is handed, never a variable it reads itself.
 """

@@ -1,1 +1,1 @@
-"""Hydra launcher for `python -m pipeline run -m ...`: the jobs run concurrently (pipeline/sweep.py)."""
+"""Hydra launcher for `python -m pipeline run -m ...`: the jobs run concurrently (pipeline/sweep/)."""
