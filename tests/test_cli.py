@@ -27,3 +27,18 @@ def test_ctrl_c_exits_130_saying_how_to_resume(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(sys, "argv", ["python -m pipeline"])
     assert cli.main(["run", "stage=decode", f"paths.root={tmp_path}"]) == 130
     assert "interrupted; rerun the same command to resume" in capsys.readouterr().err
+
+
+def test_a_job_run_without_its_stages_registered_is_refused_naming_the_import(tmp_path, monkeypatch, capsys):
+    """pipeline/ never imports the stages (pipeline/__main__.py does): a caller that drives the CLI
+    from Python without importing them gets exit 2 saying so, not "unknown stage" or a silent no-op."""
+    from pipeline import dag
+    from pipeline.cli import run_job, status_job
+    from pipeline.config import load_config
+
+    monkeypatch.setattr(dag, "REGISTRY", {})
+    cfg = load_config([f"paths.root={tmp_path / 'run'}"])
+    for job in (run_job, status_job):
+        assert job(cfg) == 2
+        assert "no stage is registered: import the `stages` package" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
