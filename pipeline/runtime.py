@@ -299,11 +299,16 @@ class ActorPool:
 
 
 class Runtime:
-    """Owns the Ray connection for one CLI invocation."""
+    """Owns the Ray connection for one CLI invocation: a run's, or a sweep's whose jobs join it.
 
-    def __init__(self, ray_cfg: dict, worker_env: dict | None = None):
+    A sweep's driver (`runs_work=False`) starts or joins the cluster the same way but runs no work
+    of its own, so its job gets no runtime env: each job process joins with its own.
+    """
+
+    def __init__(self, ray_cfg: dict, worker_env: dict | None = None, runs_work: bool = True):
         self.cfg = dict(ray_cfg)
         self.worker_env = dict(worker_env or {})  # set for every worker of the job (`worker_env_vars`)
+        self.runs_work = runs_work
         self._started = False
 
     def start(self) -> None:
@@ -321,12 +326,13 @@ class Runtime:
             configure_logging=True,
             logging_level=logging.WARNING,
         )
-        configured = dict(self.cfg.get("runtime_env") or {})
-        # Fault-injection switches, the endpoint and the run's storage settings travel to workers
-        # even on a cluster that was started before this driver (whose workers do not inherit the
-        # driver's environment); credentials do not: each node reads its own, from the standard places.
-        forwarded = worker_env_vars(os.environ, self.worker_env, configured.get("env_vars"))
-        kwargs["runtime_env"] = job_runtime_env(configured, forwarded)
+        if self.runs_work:
+            configured = dict(self.cfg.get("runtime_env") or {})
+            # Fault-injection switches, the endpoint and the run's storage settings travel to workers
+            # even on a cluster that was started before this driver (whose workers do not inherit the
+            # driver's environment); credentials do not: each node reads its own, from the standard places.
+            forwarded = worker_env_vars(os.environ, self.worker_env, configured.get("env_vars"))
+            kwargs["runtime_env"] = job_runtime_env(configured, forwarded)
         if address:
             ray.init(address=address, **kwargs)
         else:

@@ -95,8 +95,8 @@ def run_sweep(entries: list[tuple[list[str], dict]], sweep_dir: Path) -> int:
         print(f"sweep: {len(skipped)} job(s) complete already, skipped: {', '.join(f'#{j.num}' for j in skipped)}")
     todo = [j for j in jobs if j.state == "queued"]
     started = time.time()
-    # The sweep's own driver runs no work: its Ray logs would only interleave with the display.
-    runtime = Runtime({**(jobs[0].cfg.get("ray") or {}), "log_to_driver": False})
+    # The sweep's own driver runs no work: no runtime env, and no Ray logs to interleave with the display.
+    runtime = Runtime({**(jobs[0].cfg.get("ray") or {}), "log_to_driver": False}, runs_work=False)
     cluster = ClusterInfo()
     state = "interrupted"
     try:
