@@ -1,5 +1,5 @@
 """Sweeps through the CLI on the session's decode→extract tree (tests/trees.py). Concurrent sweeps
-(pipeline/sweep.py) on a local Ray of 3 CPUs, 1 CPU per job: overlapping training, the same
+(pipeline/sweep/) on a local Ray of 3 CPUs, 1 CPU per job: overlapping training, the same
 results as one job at a time, a failing job failing alone, and a kill -9 of the sweep's driver
 resumed job by job from the checkpoints; and Hydra's own `-m` sweep of a single stage."""
 
