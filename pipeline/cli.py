@@ -120,6 +120,7 @@ def run_job(cfg: dict) -> int:
     name = str(cfg.get("stage", "all"))
     ctx = RunContext(cfg)
     runtime = Runtime(cfg.get("ray") or {})
+    ctx.runtime = runtime  # check_config's cluster checks join it (pipeline/preflight.py)
     _redact_logged_credentials(cfg)
     try:
         validate(cfg)  # a malformed value is refused (exit 2) before any work

@@ -400,6 +400,11 @@ def check_config(stages: list[Stage], ctx: RunContext, inputs: bool = True) -> N
         raise PipelineError(
             "this config cannot run (nothing was run; change what is named and rerun):\n  " + "\n  ".join(found)
         )
+    runtime = getattr(ctx, "runtime", None)  # the job's Ray runtime (pipeline/cli.py run_job sets it)
+    if inputs and runtime is not None:  # what the stages ask of the cluster, files every node must see
+        from pipeline.preflight import check_cluster
+
+        check_cluster(stages, ctx, runtime)
 
 
 def object_store_problems(stage: Stage, ctx: RunContext) -> list[str]:
