@@ -192,7 +192,7 @@ def problems(cfg: dict, stage_names, nodes: list[dict], reader: NodeReader) -> l
             found.append(f"{_name(node)} could not be checked: {got['error']}")
             continue
         if nonce_file is not None and got.get("nonce") != nonce:
-            why = "cannot see" if got.get("nonce") is None else "sees another file at"
+            why = "cannot see" if got.get("nonce") is None else "reads another nonce from"
             found.append(
                 f"paths.root={raw_root}: {_name(node)} {why} the file the driver wrote there "
                 f"({nonce_file.name}): that node does not share this run tree"
