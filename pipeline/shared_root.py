@@ -103,10 +103,10 @@ def ray_reader(timeout_s: float = 120.0) -> NodeReader:
         import ray
         from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
-        task = ray.remote(look).options(num_cpus=0, max_retries=0)
+        task = ray.remote(look)
         refs = {
             n["node_id"]: task.options(
-                scheduling_strategy=NodeAffinitySchedulingStrategy(n["node_id"], soft=False)
+                num_cpus=0, max_retries=0, scheduling_strategy=NodeAffinitySchedulingStrategy(n["node_id"], soft=False)
             ).remote(nonce_file, folders)
             for n in nodes
         }

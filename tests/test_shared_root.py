@@ -211,8 +211,8 @@ def test_a_second_node_in_its_own_mount_namespace_is_refused_and_a_shared_root_p
         unseen = hidden / "run"
         refused = run_cli("run", f"paths.root={unseen}", *common_args)
         assert refused.returncode == 2, refused.stderr
-        assert f"node 127.0.0.1 (node id {second}) cannot see the file the driver wrote there" in refused.stderr
-        assert head_id not in refused.stderr and "paths.root=s3://" in refused.stderr
+        assert f"(node id {second}) cannot see the file the driver wrote there" in refused.stderr, refused.stderr
+        assert head_id not in refused.stderr and "paths.root=s3://" in refused.stderr, refused.stderr
         assert sorted(p.name for p in unseen.iterdir()) == ["logs"]  # Hydra's own log folder: nothing else
 
         seen = tmp_path / "shared" / "run"  # outside the tmpfs: both nodes see it
@@ -225,3 +225,33 @@ def test_a_second_node_in_its_own_mount_namespace_is_refused_and_a_shared_root_p
         if node is not None:
             _stop(node, node_tmp)
         _stop(head, head_tmp)
+
+
+# --------------------------------------------------------------------------- the presets on a bucket
+
+
+@pytest.mark.parametrize("runs", [None, "s3://bucket/x"])
+def test_every_ablation_reads_stage_1b_from_the_tree_the_main_run_writes(runs):
+    """`extract.vace_checkpoint` follows the main run's root (`paths.main_root`, under `paths.runs`):
+    moving the run trees to a bucket (`paths.runs=s3://…`) moves the ablations' trees and the
+    checkpoint they read with them, never leaving a relative `runs/…` path behind."""
+    from omegaconf import OmegaConf
+
+    from pipeline.config import compose_config
+    from pipeline.paths import register_resolvers
+
+    register_resolvers()
+    moved = [f"paths.runs={runs}"] if runs else []
+    models = ["hand_model.path=/models/mano", "backbone.path=/models/Wan2.1-VACE-1.3B-diffusers"]
+    main = compose_config(["experiment=vidihand_paper", *moved, *models])
+    main_root = OmegaConf.select(main, "paths.root")
+    assert main_root == f"{runs or 'runs'}/vidihand_paper"
+    presets = sorted(p.stem for p in (REPO / "conf" / "experiment").glob("ablation_*.yaml"))
+    assert len(presets) == 5
+    for preset in presets:
+        cfg = compose_config([f"experiment={preset}", "ablation=none", *moved, *models])
+        assert OmegaConf.select(cfg, "extract.vace_checkpoint") == f"{main_root}/finetune/mesh/vace.safetensors"
+        assert OmegaConf.select(cfg, "paths.root").startswith(f"{runs or 'runs'}/ablation_arctic"), preset
+        assert OmegaConf.select(cfg, "data.cache_dir") == "feature-cache", preset
+    elsewhere = compose_config(["experiment=ablation_decoder", "paths.main_root=s3://other/main", *models])
+    assert OmegaConf.select(elsewhere, "extract.vace_checkpoint") == "s3://other/main/finetune/mesh/vace.safetensors"

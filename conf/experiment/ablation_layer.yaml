@@ -16,12 +16,14 @@ defaults:
   - override /ray: cluster
 
 paths:
-  root: runs/ablation_arctic
+  runs: runs                          # the folder of the run trees: paths.runs=s3://lab/vidihand moves all of them
+  root: ${paths.runs}/ablation_arctic
+  main_root: ${paths.runs}/vidihand_paper   # the main run's tree (experiment=vidihand_paper): its Stage 1b is read here
 finetune:
   enabled: false                      # the backbone is the main run's Stage 1b, not trained again here
 extract:
-  # The main run's final Stage-1b VACE branch (experiment=vidihand_paper, paths.root=runs/vidihand_paper).
-  vace_checkpoint: runs/vidihand_paper/finetune/mesh/vace.safetensors
+  # The main run's final Stage-1b VACE branch, in its tree wherever that is (paths.main_root).
+  vace_checkpoint: ${paths.main_root}/finetune/mesh/vace.safetensors
   taps: [L8_s34, L15_s34, L22_s34, L29_s34]
   num_actors: 8
   num_gpus: 1
@@ -38,6 +40,10 @@ predict:
   num_gpus: 1
 evaluate:
   datasets: [arctic]                  # the ARCTIC test set
+
+data:                                 # the node-local feature cache of train_decoder and predict (docs/cluster.md)
+  cache_dir: feature-cache            # relative: under each node's own scratch (storage.scratch_dir / VIDIHAND_SCRATCH)
+  cache_limit_gb: 250                 # one tap of ARCTIC's features, train + test (~198 GB, docs/reproducing.md "Disk")
 
 hydra:
   sweeper:

@@ -16,7 +16,12 @@ defaults:
   - override /ray: cluster            # join the running cluster (docs/cluster.md)
 
 paths:
-  root: runs/vidihand_paper
+  runs: runs                          # the folder of the run trees (the ablations find this one there too)
+  root: ${paths.runs}/vidihand_paper  # a folder on the driver: on a cluster of several nodes without a shared
+                                      # file system give paths.root=s3://… (refused otherwise, docs/cluster.md)
+data:                                 # the node-local feature cache of train_decoder and predict (docs/cluster.md)
+  cache_dir: feature-cache            # relative: under each node's own scratch (storage.scratch_dir / VIDIHAND_SCRATCH)
+  cache_limit_gb: 600                 # one tap of ARCTIC + HOT3D's train features (~0.49 TB, docs/reproducing.md "Disk")
 
 # Datasets and their roles: which stage reads which dataset (conf/dataset/paper.yaml).
 encode:
