@@ -43,7 +43,8 @@ def refusal(asks, live, max_resources=None) -> str:
 def test_stage_1a_s_32_workers_on_24_gpus_are_refused_with_16_and_grad_accum_2(paper):
     asks = resources.stage_asks(paper, PAPER_STAGES)
     joint = next(a for a in asks if a.stage == "finetune phase joint")
-    assert (joint.count, joint.per_unit, joint.count_key) == (32, {"CPU": 1.0, "GPU": 1.0}, "finetune.phase_workers.joint")
+    assert (joint.count, joint.per_unit) == (32, {"CPU": 1.0, "GPU": 1.0})
+    assert joint.count_key == "finetune.phase_workers.joint"
     found = resources.problems(asks, {"GPU": 24.0, "CPU": 192.0})
     assert len(found) == 1, found  # Stage 1b's 8, the decoder's 8 and the actors' 8 fit on 24 GPUs
     assert found[0] == (

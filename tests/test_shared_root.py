@@ -72,7 +72,8 @@ def test_every_node_seeing_the_root_passes_and_the_nonce_is_removed(tmp_path):
     root.mkdir()
     (root / "kept").write_text("x")
     calls = []
-    assert refusal({"paths": {"root": str(root)}}, ["decode"], NODES, reader({"aaa": "driver", "bbb": "driver"}, calls)) == ""
+    both = reader({"aaa": "driver", "bbb": "driver"}, calls)
+    assert refusal({"paths": {"root": str(root)}}, ["decode"], NODES, both) == ""
     assert len(calls) == 1 and sorted(p.name for p in root.iterdir()) == ["kept"]
 
 
@@ -105,7 +106,8 @@ def test_dataset_roots_and_the_backbone_must_list_alike_on_every_node_and_are_ne
     before = sorted(str(p) for p in tmp_path.rglob("*"))
     other = {"folders": {str(arctic): ["images", "raw_seqs"], str(backbone): None}}
     message = refusal(cfg, ["decode", "extract"], NODES, reader({"aaa": "driver", "bbb": other}))
-    assert f"paths.datasets.arctic={arctic}: node 10.0.0.2 (node id bbb) lists other entries than the driver (lacks meta)" in message
+    lacks = "node 10.0.0.2 (node id bbb) lists other entries than the driver (lacks meta)"
+    assert f"paths.datasets.arctic={arctic}: {lacks}" in message
     assert f"backbone.path={backbone}: node 10.0.0.2 (node id bbb) has no such folder" in message
     assert "node id aaa" not in message
     # Only the stages that read them: no decode, no dataset check; no backbone stage, no backbone check.
