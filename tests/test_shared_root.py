@@ -6,6 +6,7 @@ root's parent, so that it cannot see the root the driver writes."""
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -227,6 +228,8 @@ def test_a_second_node_in_its_own_mount_namespace_is_refused_and_a_shared_root_p
         if node is not None:
             _stop(node, node_tmp)
         _stop(head, head_tmp)
+        shutil.rmtree(node_tmp, ignore_errors=True)
+        shutil.rmtree(head_tmp, ignore_errors=True)
 
 
 # --------------------------------------------------------------------------- the presets on a bucket
