@@ -178,7 +178,10 @@ def problems(cfg: dict, stage_names, nodes: list[dict], reader: NodeReader) -> l
     if root is None and not folders:
         return []
     expected = {folder: sorted(os.listdir(folder)) for _, folder in folders}
-    nonce_file, created = _write_nonce(Path(root)) if root is not None else (None, [])
+    try:
+        nonce_file, created = _write_nonce(Path(root)) if root is not None else (None, [])
+    except OSError as exc:  # a root the driver cannot write: no stage could either
+        raise PipelineError(f"paths.root={raw_root}: cannot write there ({exc}); nothing was run") from None
     try:
         nonce = nonce_file.read_text() if nonce_file is not None else None
         seen = reader(nodes, str(nonce_file) if nonce_file is not None else None, list(expected))

@@ -86,6 +86,14 @@ def test_a_node_reading_another_nonce_or_not_answering_is_refused(tmp_path):
     assert "node 10.0.0.1 (node id aaa) could not be checked: did not answer within 120 s" in message
 
 
+def test_a_root_the_driver_cannot_write_is_refused_by_name(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    both = reader({"aaa": "driver", "bbb": "driver"})
+    with pytest.raises(PipelineError, match=r"paths.root=.*/file/run: cannot write there"):
+        shared_root.check({"paths": {"root": str(blocker / "run")}}, [], NODES, both)
+
+
 def test_one_node_or_an_object_store_root_asks_no_node(tmp_path):
     calls = []
     read = reader({"aaa": "blind", "bbb": "blind"}, calls)
