@@ -70,8 +70,13 @@ demo-picture: demo
 # file, the longest, for last).
 PYTEST_WORKERS ?= 2
 XDIST := -n $(PYTEST_WORKERS) --dist loadfile --no-loadscope-reorder
-test: setup
+test: setup node_modules/.package-lock.json
 	$(PY) -m pytest -q $(XDIST) -m "not e2e"
+
+# The Node tools of the tests (package.json: the Khronos glTF validator), exactly as package-lock.json
+# pins them; without npm the glTF validator test is skipped and says so.
+node_modules/.package-lock.json: package.json package-lock.json
+	if command -v npm >/dev/null; then npm ci --no-audit --no-fund; else echo "npm not found: tests/test_motion_gltf.py will skip the glTF validator"; fi
 
 # The long end-to-end scenarios (marked e2e: a whole experiment on every dataset, concurrent sweeps,
 # the documented commands replayed). Not in the inner loop; CI runs them after make test.

@@ -1,0 +1,5 @@
+"""Hand motion out to the tools people animate and analyse with: glTF (.glb), BVH, smplx-style npz, FBX.
+
+`write_motion_files(table, camera, out_dir, formats, hand_models)` writes one video's hands in
+each asked format; the per-format modules say what their files hold (docs/infer.md, "Motion files").
+"""
