@@ -187,6 +187,7 @@ class InferStage(ItemizedStage):
             "overlay": bool(s.get("overlay", True)),
             "keep_features": bool(s.get("keep_features", False)),
             "looking": _looking(s),
+            "formats": list(s.get("formats") or ["parquet"]),
         }
         return [dict(it.payload, item_id=it.item_id, **common) for it in todo]
 
@@ -339,6 +340,7 @@ def setup_actor(payload: dict) -> dict:
         "backbone": build_backbone(payload["backbone"], device=device),
         "decoder": decoder.to(device).eval(),
         "faces": {side: model.faces for side, model in hand_models.items()},
+        "hand_models": hand_models,
         "device": torch.device(device),
         "prompt": load_file(str(folder / layout.BUNDLE_PROMPT))["prompt_embeds"],
         "bundle": bundle,
@@ -425,6 +427,10 @@ def infer_item(context: dict, payload: dict) -> dict:
                 context, clip, hands, k, payload["score_threshold"], drawn / layout.INFER_OVERLAY, seconds
             )
         looked = _look(context, payload, video, clip, hands, k, drawn, seconds)
+        from vidihand.motion import write_motion_files  # infer.formats: glb, bvh, npz, fbx beside hands.parquet
+
+        camera = {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "width": width, "height": height}
+        write_motion_files(hands, camera, drawn, payload["formats"], context["hand_models"], payload["score_threshold"])
     score = np.asarray(hands.column("score"), dtype=np.float64)
     sides = hands.column("side").to_pylist()
     summary = {

@@ -1,10 +1,5 @@
-"""The .glb export (vidihand/motion/gltf.py): valid glTF 2.0, and exact MANO when evaluated from the file alone.
-
-The evaluator below reads nothing but the file (pygltflib): node TRS at a keyframe from the
-animation's samplers, world matrices down the node tree, skin matrices = world · inverse bind,
-morphed positions = base + Σ weight · target, then linear blend skinning over every
-JOINTS_n / WEIGHTS_n set. What it gives must be the project's MANO vertices (the table's).
-"""
+"""The .glb export (vidihand/motion/gltf.py): valid glTF 2.0, and exact MANO when evaluated from the file alone
+(`motion_fixtures.evaluate_mesh`: nothing but the file's own data, read with pygltflib)."""
 
 from __future__ import annotations
 
@@ -16,11 +11,20 @@ from pathlib import Path
 import numpy as np
 import pygltflib as gl
 import pytest
-from motion_fixtures import ABSENT, CAMERA, MISSING, posed_table, synthetic_models, table_rows
+from motion_fixtures import (
+    ABSENT,
+    CAMERA,
+    MISSING,
+    accessor_array,
+    evaluate_mesh,
+    node_named,
+    posed_table,
+    synthetic_models,
+    table_rows,
+)
 
 from cache_schema import tables
 from vidihand.motion.gltf import intrinsics_to_perspective, morph_target_names, write_glb
-from vidihand.motion.rotations import quaternion_xyzw_to_matrix
 from vidihand.motion.skeleton import OPENCV_TO_YUP
 from vidihand.motion.tracks import hand_tracks
 
@@ -35,91 +39,6 @@ VALIDATE_JS = (
 @pytest.fixture(scope="module")
 def models(tmp_path_factory):
     return synthetic_models(tmp_path_factory.mktemp("mano"))
-
-
-# --------------------------------------------------------------------------- the file's own evaluator
-
-
-def accessor_array(doc: gl.GLTF2, index: int) -> np.ndarray:
-    """Accessor `index` as a numpy array [count, components] (or [count] for SCALAR)."""
-    acc = doc.accessors[index]
-    view = doc.bufferViews[acc.bufferView]
-    dtype = {gl.FLOAT: np.float32, gl.UNSIGNED_SHORT: np.uint16, gl.UNSIGNED_BYTE: np.uint8}[acc.componentType]
-    width = {"SCALAR": 1, "VEC3": 3, "VEC4": 4, "MAT4": 16}[acc.type]
-    start = (view.byteOffset or 0) + (acc.byteOffset or 0)
-    data = np.frombuffer(doc.binary_blob(), dtype=dtype, count=acc.count * width, offset=start)
-    return data.reshape(acc.count, width) if width > 1 else data
-
-
-def trs_matrix(node: gl.Node) -> np.ndarray:
-    M = np.eye(4)
-    R = quaternion_xyzw_to_matrix(np.asarray(node.rotation or [0, 0, 0, 1]))
-    S = np.asarray(node.scale or [1, 1, 1], dtype=np.float64)
-    M[:3, :3] = R * S[None, :]
-    M[:3, 3] = node.translation or [0, 0, 0]
-    return M
-
-
-def pose_at_keyframe(doc: gl.GLTF2, k: int) -> tuple[list[gl.Node], dict[int, np.ndarray]]:
-    """Every node's TRS and every mesh node's morph weights at keyframe k (copies; the file is unchanged)."""
-    nodes = [gl.Node(rotation=n.rotation, translation=n.translation, scale=n.scale) for n in doc.nodes]
-    weights = {}
-    (animation,) = doc.animations
-    for ch in animation.channels:
-        sampler = animation.samplers[ch.sampler]
-        out = accessor_array(doc, sampler.output).astype(np.float64)
-        node = ch.target.node
-        if ch.target.path == "weights":
-            n = len(doc.meshes[doc.nodes[node].mesh].weights)
-            weights[node] = out.reshape(-1, n)[k]
-        else:
-            setattr(nodes[node], ch.target.path, list(out[k]))
-    return nodes, weights
-
-
-def world_matrices(doc: gl.GLTF2, nodes: list[gl.Node]) -> dict[int, np.ndarray]:
-    parent = {c: i for i, n in enumerate(doc.nodes) for c in (n.children or [])}
-    world: dict[int, np.ndarray] = {}
-
-    def of(i):
-        if i not in world:
-            local = trs_matrix(nodes[i])
-            world[i] = of(parent[i]) @ local if i in parent else local
-        return world[i]
-
-    for i in range(len(nodes)):
-        of(i)
-    return world
-
-
-def evaluate_mesh(doc: gl.GLTF2, node_index: int, k: int) -> np.ndarray:
-    """[V, 3] glTF-world positions of the skinned, morphed mesh of node `node_index` at keyframe k."""
-    nodes, weights = pose_at_keyframe(doc, k)
-    world = world_matrices(doc, nodes)
-    node = doc.nodes[node_index]
-    skin = doc.skins[node.skin]
-    (prim,) = doc.meshes[node.mesh].primitives
-    ibm = accessor_array(doc, skin.inverseBindMatrices).astype(np.float64).reshape(-1, 4, 4).transpose(0, 2, 1)
-    joint_matrices = np.stack([world[j] for j in skin.joints]) @ ibm  # [J, 4, 4]
-    position = accessor_array(doc, prim.attributes.POSITION).astype(np.float64)
-    for w, target in zip(weights[node_index], prim.targets):
-        index = target["POSITION"] if isinstance(target, dict) else target.POSITION  # how pygltflib reads targets
-        position = position + w * accessor_array(doc, index).astype(np.float64)
-    homogeneous = np.concatenate([position, np.ones((len(position), 1))], axis=1)
-    out = np.zeros_like(position)
-    s = 0
-    while getattr(prim.attributes, f"JOINTS_{s}", None) is not None:
-        joints = accessor_array(doc, getattr(prim.attributes, f"JOINTS_{s}")).astype(np.int64)
-        wts = accessor_array(doc, getattr(prim.attributes, f"WEIGHTS_{s}")).astype(np.float64)
-        for c in range(4):
-            moved = np.einsum("vrc,vc->vr", joint_matrices[joints[:, c]], homogeneous)[:, :3]
-            out += wts[:, c : c + 1] * moved
-        s += 1
-    return out
-
-
-def node_named(doc: gl.GLTF2, name: str) -> int:
-    return next(i for i, n in enumerate(doc.nodes) if n.name == name)
 
 
 # --------------------------------------------------------------------------- tests

@@ -9,6 +9,7 @@ frames_fps: 30.0      # frame rate of folders of frames
 score_threshold: 0.5  # a hand counts as present above this score (summary.json, overlay.mp4)
 keep_features: false  # true: also save each window's features (windows/*.features.npy, as the cache stores them)
 overlay: true         # overlay.mp4: the original frames with both predicted hands drawn
+formats: [parquet]    # motion files beside hands.parquet (always written): glb, bvh, npz, fbx (docs/infer.md, "Motion files")
 num_actors: 1         # each holds the backbone and the decoder
 num_cpus: 1
 num_gpus: 0

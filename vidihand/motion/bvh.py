@@ -26,7 +26,7 @@ import numpy as np
 from vidihand.conventions import MANO_PARENTS
 from vidihand.hands.mano import HandModel
 from vidihand.motion.rotations import euler_to_matrix, matrix_to_euler, nearest_rotation
-from vidihand.motion.skeleton import JOINT_NAMES, OPENCV_TO_YUP, TIP_OF_JOINT, rest_joints
+from vidihand.motion.skeleton import JOINT_NAMES, OPENCV_TO_YUP, TIP_OF_JOINT, rest_joints, shaped_vertices
 from vidihand.motion.tracks import HandTrack
 
 ROTATION_ORDER = "ZXY"
@@ -41,7 +41,7 @@ def write_bvh(path: str | Path, track: HandTrack, model: HandModel) -> Path:
     """Write one hand's BVH (module docstring); returns the path."""
     path = Path(path)
     bind = rest_joints(model, track.reference_betas())  # [16, 3]
-    verts = model.v_template.numpy() + np.einsum("s,vcs->vc", track.reference_betas(), model.shapedirs.numpy())
+    verts = shaped_vertices(model, track.reference_betas())
     rotations = nearest_rotation(track.rotations)  # [T, 16, 3, 3]
     rotations[:, 0] = OPENCV_TO_YUP @ rotations[:, 0]
     root = track.wrist @ OPENCV_TO_YUP.T  # [T, 3]

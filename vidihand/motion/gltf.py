@@ -37,7 +37,14 @@ import pygltflib as gl
 from vidihand.conventions import MANO_PARENTS, SIDES
 from vidihand.hands.mano import HandModel, pose_feature
 from vidihand.motion.rotations import matrix_to_quaternion_xyzw, nearest_rotation
-from vidihand.motion.skeleton import JOINT_NAMES, OPENCV_TO_YUP, joint_node_transforms, rest_joints, skin_transforms
+from vidihand.motion.skeleton import (
+    JOINT_NAMES,
+    OPENCV_TO_YUP,
+    joint_node_transforms,
+    model_array,
+    rest_joints,
+    skin_transforms,
+)
 from vidihand.motion.tracks import HandTrack
 
 SIDE_COLOURS = {"left": [0.35, 0.55, 0.95, 1.0], "right": [0.95, 0.45, 0.35, 1.0]}
@@ -150,14 +157,13 @@ def _add_hand(doc: gl.GLTF2, buf: _Buffer, model: HandModel, track: HandTrack, t
 
     # 2. The mesh: template, skinning weights, faces, 145 morph targets
     attributes = gl.Attributes(
-        POSITION=buf.add(model.v_template.numpy().astype(np.float32), gl.VEC3, gl.ARRAY_BUFFER, bounds=True)
+        POSITION=buf.add(model_array(model, "v_template").astype(np.float32), gl.VEC3, gl.ARRAY_BUFFER, bounds=True)
     )
-    for s, (j, w) in enumerate(zip(*_skinning_sets(model.weights.numpy()))):
+    for s, (j, w) in enumerate(zip(*_skinning_sets(model_array(model, "weights")))):
         setattr(attributes, f"JOINTS_{s}", buf.add(j, gl.VEC4, gl.ARRAY_BUFFER))
         setattr(attributes, f"WEIGHTS_{s}", buf.add(w, gl.VEC4, gl.ARRAY_BUFFER))
     indices = buf.add(model.faces.reshape(-1).astype(np.uint16), gl.SCALAR, gl.ELEMENT_ARRAY_BUFFER)
-    posedirs = model.posedirs.numpy().T.reshape(-1, 3, NUM_POSE_TARGETS)  # back to [V, 3, 135]
-    blend = np.concatenate([model.shapedirs.numpy(), posedirs], axis=2)  # [V, 3, 145]
+    blend = np.concatenate([model_array(model, "shapedirs"), model_array(model, "posedirs")], axis=2)  # [V, 3, 145]
     targets = [
         gl.Attributes(POSITION=buf.add(blend[:, :, k].astype(np.float32), gl.VEC3, gl.ARRAY_BUFFER, bounds=True))
         for k in range(blend.shape[2])

@@ -28,10 +28,20 @@ TIP_OF_JOINT = {3: 317, 6: 444, 9: 673, 12: 556, 15: 745}
 OPENCV_TO_YUP = np.diag([1.0, -1.0, -1.0])
 
 
+def model_array(model: HandModel, name: str) -> np.ndarray:
+    """A buffer of the MANO layer as float64 numpy, wherever the layer lives (the decoder moves it to its device)."""
+    value = getattr(model, name).detach().cpu().numpy().astype(np.float64)
+    return value.T.reshape(-1, 3, value.shape[0]) if name == "posedirs" else value  # posedirs: back to [V, 3, 135]
+
+
+def shaped_vertices(model: HandModel, betas: np.ndarray) -> np.ndarray:
+    """[..., V, 3] MANO's template plus the shape blend shapes of `betas` [..., 10]."""
+    return model_array(model, "v_template") + np.einsum("...s,vcs->...vc", betas, model_array(model, "shapedirs"))
+
+
 def rest_joints(model: HandModel, betas: np.ndarray) -> np.ndarray:
     """[..., 16, 3] MANO's rest joints J_reg·(T + S·β) of shapes `betas` [..., 10]."""
-    v = model.v_template.numpy() + np.einsum("...s,vcs->...vc", betas, model.shapedirs.numpy())
-    return np.einsum("jv,...vc->...jc", model.j_regressor.numpy(), v)
+    return np.einsum("jv,...vc->...jc", model_array(model, "j_regressor"), shaped_vertices(model, betas))
 
 
 def skin_transforms(model: HandModel, rotations: np.ndarray, betas: np.ndarray, wrist: np.ndarray) -> np.ndarray:
