@@ -8,8 +8,14 @@ target, then linear blend skinning over every JOINTS_n / WEIGHTS_n set.
 
 from __future__ import annotations
 
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
 import numpy as np
 import pygltflib as gl
+import pytest
 import torch
 
 from cache_schema import tables
@@ -19,6 +25,12 @@ from vidihand.hands.mano import load_hand_models
 from vidihand.hands.synthetic import write_synthetic_mano
 from vidihand.motion.rotations import quaternion_xyzw_to_matrix
 
+REPO = Path(__file__).resolve().parents[1]
+VALIDATE_JS = (
+    "const v = require('gltf-validator'); const fs = require('fs');"
+    "v.validateBytes(new Uint8Array(fs.readFileSync(process.argv[1])), {maxIssues: 1000})"
+    ".then(r => console.log(JSON.stringify(r))).catch(e => { console.error(String(e)); process.exit(3); });"
+)
 CAMERA = {"fx": 520.0, "fy": 500.0, "cx": 300.0, "cy": 250.0, "width": 640, "height": 480}
 ABSENT = {"left": (3,), "right": (0, 7)}  # frames whose row scores below the threshold
 MISSING = {"left": (5,), "right": ()}  # frames with no row at all
@@ -153,3 +165,14 @@ def evaluate_mesh(doc: gl.GLTF2, node_index: int, k: int) -> np.ndarray:
 
 def node_named(doc: gl.GLTF2, name: str) -> int:
     return next(i for i, n in enumerate(doc.nodes) if n.name == name)
+
+
+def validate(path: Path) -> dict:
+    """The Khronos validator's report of `path` (node + the npm package of package.json)."""
+    if shutil.which("node") is None or shutil.which("npm") is None:
+        pytest.skip("node/npm not installed: the Khronos glTF validator (npm package gltf-validator) cannot run")
+    if not (REPO / "node_modules" / "gltf-validator").is_dir():
+        pytest.fail("the npm package gltf-validator is not installed: run `npm ci` at the repo root (make test does)")
+    result = subprocess.run(["node", "-e", VALIDATE_JS, str(path)], capture_output=True, text=True, cwd=REPO)
+    assert result.returncode == 0, result.stderr
+    return json.loads(result.stdout)

@@ -4,9 +4,6 @@
 from __future__ import annotations
 
 import json
-import shutil
-import subprocess
-from pathlib import Path
 
 import numpy as np
 import pygltflib as gl
@@ -21,19 +18,13 @@ from motion_fixtures import (
     posed_table,
     synthetic_models,
     table_rows,
+    validate,
 )
 
 from cache_schema import tables
 from vidihand.motion.gltf import intrinsics_to_perspective, morph_target_names, write_glb
 from vidihand.motion.skeleton import OPENCV_TO_YUP
 from vidihand.motion.tracks import hand_tracks
-
-REPO = Path(__file__).resolve().parents[1]
-VALIDATE_JS = (
-    "const v = require('gltf-validator'); const fs = require('fs');"
-    "v.validateBytes(new Uint8Array(fs.readFileSync(process.argv[1])), {maxIssues: 1000})"
-    ".then(r => console.log(JSON.stringify(r))).catch(e => { console.error(String(e)); process.exit(3); });"
-)
 
 
 @pytest.fixture(scope="module")
@@ -42,17 +33,6 @@ def models(tmp_path_factory):
 
 
 # --------------------------------------------------------------------------- tests
-
-
-def validate(path: Path) -> dict:
-    """The Khronos validator's report of `path` (node + the npm package of package.json)."""
-    if shutil.which("node") is None or shutil.which("npm") is None:
-        pytest.skip("node/npm not installed: the Khronos glTF validator (npm package gltf-validator) cannot run")
-    if not (REPO / "node_modules" / "gltf-validator").is_dir():
-        pytest.fail("the npm package gltf-validator is not installed: run `npm ci` at the repo root (make test does)")
-    result = subprocess.run(["node", "-e", VALIDATE_JS, str(path)], capture_output=True, text=True, cwd=REPO)
-    assert result.returncode == 0, result.stderr
-    return json.loads(result.stdout)
 
 
 @pytest.mark.parametrize("constant_betas", [False, True], ids=["betas_per_frame", "betas_constant"])

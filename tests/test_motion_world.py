@@ -7,11 +7,14 @@ import numpy as np
 import pyarrow as pa
 import pytest
 import torch
-from motion_fixtures import synthetic_models
+from motion_fixtures import accessor_array, evaluate_mesh, node_named, synthetic_models, validate
 
 from cache_schema import tables
 from vidihand.hands.geometry import axis_angle_to_matrix
-from vidihand.motion.rotations import matrix_to_quaternion_xyzw
+from vidihand.motion import write_motion_files
+from vidihand.motion.bvh import read_bvh
+from vidihand.motion.rotations import matrix_to_quaternion_xyzw, quaternion_xyzw_to_matrix
+from vidihand.motion.skeleton import OPENCV_TO_YUP
 from vidihand.motion.world import (
     WORLD_VALID,
     Trajectory,
@@ -62,12 +65,9 @@ def still_hand_table(models, frame_times):
             torch.from_numpy(np.tile(hp, (T, 1, 1, 1))),
             torch.from_numpy(np.tile(betas, (T, 1))),
         )
-        truth[side] = (
-            models[side](torch.from_numpy(go_w[None]), torch.from_numpy(hp[None]), torch.from_numpy(betas[None]))
-            .joints[0]
-            .numpy()
-            + wrist_w
-        )
+        still = models[side](torch.from_numpy(go_w[None]), torch.from_numpy(hp[None]), torch.from_numpy(betas[None]))
+        truth[side] = still.joints[0].numpy() + wrist_w
+        truth[f"{side}_vertices"] = still.vertices[0].numpy() + wrist_w
         for k in range(T):
             rows["segment_id"].append("orbit")
             rows["frame"].append(k)
@@ -159,3 +159,43 @@ def test_tum_problems_are_named(tmp_path):
     with pytest.raises(ValueError, match="two poses at time 0.0"):
         read_tum(tmp_path / "twice.txt")
     assert isinstance(read_tum(write_tum(tmp_path / "one.txt", [0.0], np.eye(3)[None], np.zeros((1, 3)))), Trajectory)
+
+
+def test_world_frame_files_show_the_still_hand_and_the_moving_camera(tmp_path):
+    import pygltflib as gl
+
+    models = synthetic_models(tmp_path / "mano")
+    frame_times = np.arange(30) / 30.0 + 0.004
+    table, truth = still_hand_table(models, frame_times)
+    samples = np.arange(-6, 55) / 60.0  # ends at 0.9 s: the last frames have no pose
+    trajectory = read_tum(write_tum(tmp_path / "traj.txt", samples, *orbit(samples)))
+    camera = {"fx": 500.0, "fy": 500.0, "cx": 320.0, "cy": 240.0, "width": 640, "height": 480}
+    out = tmp_path / "out"
+    written = write_motion_files(table, camera, out, ["glb", "bvh", "npz"], models, trajectory=trajectory)
+    assert written[-4:] == ["hands_world.glb", "hands_world_left.bvh", "hands_world_right.bvh", "hands_world.npz"]
+    path = out / "hands_world.glb"
+    report = validate(path)
+    assert report["issues"]["numErrors"] == 0 and report["issues"]["numWarnings"] == 0, report["issues"]
+    doc = gl.GLTF2().load(str(path))
+    posed = frame_times <= samples[-1]
+    for side in ("left", "right"):
+        expected = truth[f"{side}_vertices"] @ OPENCV_TO_YUP.T
+        for k in (0, 13, 26):  # the hand does not move in the world
+            assert np.abs(evaluate_mesh(doc, node_named(doc, f"{side}_hand"), k) - expected).max() < 1e-3
+        scale = [c for c in doc.animations[0].channels if c.target.path == "scale"]
+        assert len(scale) == 2  # one per wrist; frames without a pose are hidden
+    (animation,) = doc.animations
+    cam = node_named(doc, "video_camera")
+    channels = {c.target.path: c for c in animation.channels if c.target.node == cam}
+    q = accessor_array(doc, animation.samplers[channels["rotation"].sampler].output)
+    t = accessor_array(doc, animation.samplers[channels["translation"].sampler].output)
+    R_true, t_true = orbit(frame_times[posed])
+    np.testing.assert_allclose(quaternion_xyzw_to_matrix(q[posed]), OPENCV_TO_YUP @ R_true @ OPENCV_TO_YUP, atol=1e-4)
+    np.testing.assert_allclose(t[posed], t_true @ OPENCV_TO_YUP.T, atol=1e-4)
+    npz = np.load(out / "hands_world.npz")
+    np.testing.assert_array_equal(npz["camera_valid"], posed)
+    np.testing.assert_array_equal(npz["right_present"], posed)
+    wrist = npz["left_wrist"][posed]
+    assert np.abs(wrist - wrist[0]).max() < 1e-3  # still
+    bvh = read_bvh(out / "hands_world_left.bvh")
+    assert np.abs(bvh.positions(0)[posed] - truth["left"][0] @ OPENCV_TO_YUP.T).max() < 1e-3

@@ -24,6 +24,11 @@ def bvh_file(side: str) -> str:
     return f"hands_{side}.bvh"
 
 
+def world_name(name: str) -> str:
+    """The world-frame variant's file name: hands.glb → hands_world.glb, hands_left.bvh → hands_world_left.bvh."""
+    return name.replace("hands", "hands_world", 1)
+
+
 def format_problem(formats) -> str | None:
     """Why `formats` cannot be written (unknown names), or None."""
     unknown = [f for f in formats if f not in FORMATS]
@@ -40,6 +45,9 @@ def write_motion_files(
     hand_models: dict[str, HandModel],
     score_threshold: float = 0.5,
     fps: float | None = None,
+    trajectory=None,
+    offset_s: float = 0.0,
+    max_gap_s: float | None = None,
 ) -> list[str]:
     """Write the hands of one video in `formats` (besides parquet, which is the table) into `out_dir`.
 
@@ -51,6 +59,10 @@ def write_motion_files(
         hand_models: {side: HandModel} the table was predicted with.
         score_threshold: a hand scoring at or below it is absent in that frame.
         fps: frame rate, only for a table without `time_s`.
+        trajectory: the camera's poses (`world.read_tum`, `world.read_aria_trajectory`): the glb,
+            bvh and npz are also written in its world frame (`hands_world*`), the camera node
+            moving with the poses; frames without a pose are absent there.
+        offset_s, max_gap_s: how frames meet the trajectory (`world.poses_at`).
 
     Returns:
         The names of the files written, in `out_dir`.
@@ -92,4 +104,25 @@ def write_motion_files(
     if "npz" in wanted:
         write_npz(out / NPZ_FILE, tracks, hand_models, camera)
         written.append(NPZ_FILE)
+    if trajectory is not None:
+        written += _write_world(out, wanted, tracks, hand_models, camera, trajectory, offset_s, max_gap_s)
+    return written
+
+
+def _write_world(out: Path, wanted, tracks, hand_models, camera, trajectory, offset_s, max_gap_s) -> list[str]:
+    """The world-frame glb, bvh and npz of the asked formats (FBX stays camera-frame)."""
+    from vidihand.motion.world import world_tracks
+
+    world, (R, t, valid) = world_tracks(tracks, trajectory, offset_s, max_gap_s)
+    written = []
+    if "glb" in wanted:
+        write_glb(out / world_name(GLB_FILE), world, hand_models, camera, camera_poses=(R, t))
+        written.append(world_name(GLB_FILE))
+    if "bvh" in wanted:
+        for side, track in world.items():
+            write_bvh(out / world_name(bvh_file(side)), track, hand_models[side])
+            written.append(world_name(bvh_file(side)))
+    if "npz" in wanted:
+        write_npz(out / world_name(NPZ_FILE), world, hand_models, camera, camera_poses=(R, t, valid))
+        written.append(world_name(NPZ_FILE))
     return written

@@ -225,14 +225,40 @@ def _add_hand(doc: gl.GLTF2, buf: _Buffer, model: HandModel, track: HandTrack, t
     return [joint_ids[0], mesh_node]
 
 
-def write_glb(path: str | Path, tracks: dict[str, HandTrack], hand_models: dict[str, HandModel], camera: dict) -> Path:
+def _animate_camera(doc, buf: _Buffer, node: int, poses, times_acc: int, animation) -> None:
+    """The camera node follows camera-to-world poses: glTF rotation C·R_wc·C (C = diag(1, −1, −1) turns
+    both the world and OpenCV's camera axes into glTF's), translation C·t_wc."""
+    R, t = poses
+    rotation = OPENCV_TO_YUP @ R @ OPENCV_TO_YUP
+    translation = t @ OPENCV_TO_YUP.T
+    quats = matrix_to_quaternion_xyzw(rotation)
+    doc.nodes[node].rotation = [float(x) for x in quats[0]]
+    doc.nodes[node].translation = [float(x) for x in translation[0]]
+    for path, values, kind in (("rotation", quats, gl.VEC4), ("translation", translation, gl.VEC3)):
+        output = buf.add(values.astype(np.float32), kind)
+        animation.samplers.append(gl.AnimationSampler(input=times_acc, output=output, interpolation=gl.ANIM_LINEAR))
+        target = gl.AnimationChannelTarget(node=node, path=path)
+        animation.channels.append(gl.AnimationChannel(sampler=len(animation.samplers) - 1, target=target))
+
+
+def write_glb(
+    path: str | Path,
+    tracks: dict[str, HandTrack],
+    hand_models: dict[str, HandModel],
+    camera: dict,
+    camera_poses: tuple[np.ndarray, np.ndarray] | None = None,
+) -> Path:
     """Write both hands' motion as one .glb (module docstring: the morph targets, axes and time).
 
     Args:
         path: the .glb to write.
-        tracks: {side: HandTrack} over the same frames (`tracks.hand_tracks`).
+        tracks: {side: HandTrack} over the same frames (`tracks.hand_tracks`), in the camera
+            frame, or in a world frame when `camera_poses` are given (`world.world_tracks`).
         hand_models: {side: HandModel} the tracks were predicted with.
         camera: {fx, fy, cx, cy, width, height} of the video, pixels.
+        camera_poses: camera-to-world (R [T, 3, 3], t [T, 3]) per frame: the camera node moves
+            with them (the same half turn about x takes that world to glTF's); None: it stays
+            at the origin.
 
     Returns:
         The path written.
@@ -255,15 +281,18 @@ def write_glb(path: str | Path, tracks: dict[str, HandTrack], hand_models: dict[
     times = next(iter(tracks.values())).times
     times_acc = buf.add(times.astype(np.float32), gl.SCALAR, bounds=True)
     animation = gl.Animation(name="hands")
+    if camera_poses is not None:
+        _animate_camera(doc, buf, roots[0], camera_poses, times_acc, animation)
     for side in SIDES:
         if side in tracks:
             roots += _add_hand(doc, buf, hand_models[side], tracks[side], times_acc, animation)
     doc.animations.append(animation)
     doc.scenes.append(gl.Scene(name="hands", nodes=roots))
+    frame = "OpenCV camera" if camera_poses is None else "trajectory's world"
     doc.extras = {
         "vidihand": {
             "frames": [int(f) for f in next(iter(tracks.values())).frames],
-            "axes": "glTF world = diag(1, -1, -1) * OpenCV camera frame (metres)",
+            "axes": f"glTF world = diag(1, -1, -1) * the {frame} frame (metres)",
             "morph_targets": "beta_0..9 (weight = MANO beta), then pose_{joint}_{rc} (weight = (R_joint - I)[r, c])",
         }
     }

@@ -44,8 +44,18 @@ def smplx_parameters(track: HandTrack, model: HandModel) -> dict[str, np.ndarray
     }
 
 
-def write_npz(path: str | Path, tracks: dict[str, HandTrack], hand_models: dict[str, HandModel], camera: dict) -> Path:
-    """Write the smplx-convention npz of both hands (module docstring); returns the path."""
+def write_npz(
+    path: str | Path,
+    tracks: dict[str, HandTrack],
+    hand_models: dict[str, HandModel],
+    camera: dict,
+    camera_poses: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+) -> Path:
+    """Write the smplx-convention npz of both hands (module docstring); returns the path.
+
+    With `camera_poses` (R_wc, t_wc, valid per frame: the tracks are then world-frame ones), the
+    file also holds them as `camera_R_wc` [T, 3, 3], `camera_t_wc` [T, 3] and `camera_valid` [T].
+    """
     path = Path(path)
     first = next(iter(tracks.values()))
     arrays: dict[str, np.ndarray] = {
@@ -55,6 +65,8 @@ def write_npz(path: str | Path, tracks: dict[str, HandTrack], hand_models: dict[
         "image_size": np.array([int(camera["width"]), int(camera["height"])]),
         "flat_hand_mean": np.array(True),
     }
+    if camera_poses is not None:
+        arrays.update(camera_R_wc=camera_poses[0], camera_t_wc=camera_poses[1], camera_valid=camera_poses[2])
     for side, track in tracks.items():
         for name, value in smplx_parameters(track, hand_models[side]).items():
             arrays[f"{side}_{name}"] = value if value.dtype == bool else value.astype(np.float32)

@@ -92,12 +92,12 @@ def hand_tracks(table: pa.Table, score_threshold: float = 0.5, fps: float | None
             wrist[t] = arrays["joints3d"][row, 0]
             have[t] = True
             present[t] = bool(score[row] > score_threshold) and np.isfinite(wrist[t]).all()
-        _hold_nearest(have, go, hp, betas, wrist)
+        hold_nearest(have, go, hp, betas, wrist)
         tracks[side] = HandTrack(side, frames, times, present, go, hp, betas, wrist)
     return tracks
 
 
-def _hold_nearest(have: np.ndarray, *arrays: np.ndarray) -> None:
+def hold_nearest(have: np.ndarray, *arrays: np.ndarray) -> None:
     """Fill the frames without parameters from the nearest frame that has them, in place."""
     if have.all() or not have.any():
         return

@@ -26,6 +26,7 @@ import pyarrow as pa
 
 from cache_schema import tables
 from vidihand.motion.rotations import matrix_to_quaternion_xyzw, quaternion_xyzw_to_matrix
+from vidihand.motion.tracks import HandTrack, hold_nearest
 
 # Columns `with_world_columns` appends to a hands table.
 WORLD_COLUMNS = {"joints3d_world": 21 * 3, "vertices_world": 778 * 3, "global_orient_world": 9}
@@ -182,3 +183,30 @@ def with_world_columns(
         column = pa.FixedSizeListArray.from_arrays(flat, length, mask=pa.array(~keep))
         table = table.append_column(pa.field(name, pa.list_(pa.float32(), length)), column)
     return table.append_column(pa.field(WORLD_VALID, pa.bool_(), nullable=False), pa.array(valid))
+
+
+def world_tracks(
+    tracks: dict[str, HandTrack], trajectory: Trajectory, offset_s: float = 0.0, max_gap_s: float | None = None
+) -> tuple[dict[str, HandTrack], tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """The tracks moved into the trajectory's world, and the camera's poses at their frames.
+
+    MANO turns with its root, so the world-frame hand is the camera-frame one with R_wc·R_wrist
+    and R_wc·wrist + t_wc. A frame without a camera pose is absent in the world tracks (its
+    values held from the nearest frame that has one, as for any absent frame).
+
+    Returns:
+        ({side: world-frame HandTrack}, (R_wc [T, 3, 3], t_wc [T, 3], valid [T])), the poses of
+        invalid frames held from the nearest valid one (what a camera node shows there).
+    """
+    first = next(iter(tracks.values()))
+    R, t, valid = poses_at(trajectory, first.times, offset_s, max_gap_s)
+    R_held, t_held = R.copy(), t.copy()
+    hold_nearest(valid, R_held, t_held)
+    moved = {}
+    for side, track in tracks.items():
+        go = R_held @ track.global_orient
+        wrist = np.einsum("trc,tc->tr", R_held, track.wrist) + t_held
+        moved[side] = HandTrack(
+            side, track.frames, track.times, track.present & valid, go, track.hand_pose, track.betas, wrist
+        )
+    return moved, (R_held, t_held, valid)
