@@ -70,8 +70,13 @@ demo-picture: demo
 # file, the longest, for last).
 PYTEST_WORKERS ?= 2
 XDIST := -n $(PYTEST_WORKERS) --dist loadfile --no-loadscope-reorder
-test: setup
+test: setup node_modules/.package-lock.json
 	$(PY) -m pytest -q $(XDIST) -m "not e2e"
+
+# The Node tools of the tests (package.json: the Khronos glTF validator), exactly as package-lock.json
+# pins them; without npm the glTF validator test is skipped and says so.
+node_modules/.package-lock.json: package.json package-lock.json
+	if command -v npm >/dev/null; then npm ci --no-audit --no-fund; else echo "npm not found: tests/test_motion_gltf.py will skip the glTF validator"; fi
 
 # The long end-to-end scenarios (tests/e2e/, every one marked e2e: a whole experiment on every
 # dataset, concurrent sweeps, the documented commands replayed, the object-store runs). Not in the
@@ -93,7 +98,7 @@ check-real-size: setup
 
 # The edit-test loop: unit tests only (no CLI subprocess, no Ray, no training loop), on the same
 # two xdist workers: 488 tests in 2 min 57 s (3 min 51 s in one process, over its 3-minute budget).
-test-fast: setup
+test-fast: setup node_modules/.package-lock.json
 	$(PY) -m pytest -q $(XDIST) -m "not slow and not e2e"
 
 # The whole suite, then its 15 slowest tests (setup and call timed apart): where the time goes.

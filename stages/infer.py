@@ -58,6 +58,7 @@ class InferSettings:
     score_threshold: float  # a hand counts as present above this score
     keep_features: bool  # also save each window's features
     overlay: bool  # write overlay.mp4
+    formats: list[str]  # the motion files beside hands.parquet (vidihand/motion: glb, bvh, npz, fbx)
     num_cpus: float  # per actor: its torch threads
     num_gpus: float  # per actor
 
@@ -73,6 +74,7 @@ class InferSettings:
                 "score_threshold": float(v["score_threshold"]),
                 "keep_features": bool(v["keep_features"]),
                 "overlay": bool(v["overlay"]),
+                "formats": list(v["formats"] or ["parquet"]),
             }
         )
 
@@ -200,6 +202,7 @@ class InferStage(ItemizedStage):
             "overlay": s.overlay,
             "keep_features": s.keep_features,
             "looking": _looking(self.settings(ctx)),
+            "formats": s.formats,
         }
         return [dict(it.payload, item_id=it.item_id, **common) for it in todo]
 
@@ -351,6 +354,7 @@ def setup_actor(payload: dict) -> dict:
         "backbone": build_backbone(payload["backbone"], device=device),
         "decoder": decoder.to(device).eval(),
         "faces": {side: model.faces for side, model in hand_models.items()},
+        "hand_models": hand_models,
         "device": torch.device(device),
         "prompt": load_file(str(files.prompt))["prompt_embeds"],
         "bundle": bundle,
@@ -437,6 +441,10 @@ def infer_item(context: dict, payload: dict) -> dict:
                 context, clip, hands, k, payload["score_threshold"], drawn / layout.INFER_OVERLAY, seconds
             )
         looked = _look(context, payload, video, clip, hands, k, drawn, seconds)
+        from vidihand.motion import write_motion_files  # infer.formats: glb, bvh, npz, fbx beside hands.parquet
+
+        camera = {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "width": width, "height": height}
+        write_motion_files(hands, camera, drawn, payload["formats"], context["hand_models"], payload["score_threshold"])
     score = np.asarray(hands.column("score"), dtype=np.float64)
     sides = hands.column("side").to_pylist()
     summary = {
