@@ -27,6 +27,8 @@ from typing import Any, Protocol
 
 from tqdm import tqdm
 
+from pipeline import ray_job
+
 log = logging.getLogger(__name__)
 
 
@@ -49,10 +51,13 @@ def _describe(exc: BaseException) -> str:
 
 def failure_kind(exc: BaseException) -> str:
     """Why a worker died while running an item: "node" (its node was lost: transient), "oom"
-    (killed by Ray's memory monitor), "setup" (an actor's model could not be built) or "crash"
-    (its process died on a live node)."""
+    (killed by Ray's memory monitor), "runtime_env" (Ray could not set up the job's runtime env
+    for it), "setup" (an actor's model could not be built) or "crash" (its process died on a live
+    node)."""
     from ray import exceptions as rx
 
+    if isinstance(exc, rx.RuntimeEnvSetupError):
+        return "runtime_env"
     if isinstance(exc, (rx.NodeDiedError, rx.LocalRayletDiedError)):
         return "node"
     if isinstance(exc, rx.OutOfMemoryError):
@@ -79,6 +84,14 @@ def _death_message(kind: str, exc: BaseException, attempts: int) -> str:
         return f"worker died: its node was lost on each of {tries} ({cause}); transient, rerun to retry"
     if kind == "setup":
         return f"the worker could not be set up ({cause}); fix the cause and rerun"
+    if kind == "runtime_env":
+        # Ray's first line only says that it failed; its reason follows (a pip error, a missing
+        # working_dir package, a setup hook that raised).
+        reason = (getattr(exc, "error_message", None) or str(exc)).strip()
+        return (
+            f"Ray could not set up the runtime env of the worker ({type(exc).__name__}: {reason}); "
+            "not retried: fix ray.runtime_env (or the job's runtime env) and rerun"
+        )
     if kind == "oom":
         return (
             f"worker died: killed for memory on {tries} ({cause}); give the stage more memory per worker "
@@ -195,6 +208,7 @@ class _Retries:
             "oom": int(cfg.get("oom_retries", 1)),
             "crash": int(cfg.get("crash_retries", 0)),
             "setup": 0,
+            "runtime_env": 0,
         }
         self.used: dict[tuple[str, str], int] = {}
         self.history: dict[str, list[dict]] = {}  # item -> its deaths (kind, error), for the run record
@@ -250,8 +264,9 @@ class Runtime:
         self._started = False
 
     def start(self) -> None:
-        """Join the cluster `address` names (`ray=cluster`, `ray.address=...`), or else start a
-        private local instance; never join a Ray that happens to run on this machine."""
+        """Join the cluster `address` names (`ray=cluster`, `ray.address=...`), or the Ray job's
+        this driver is the entrypoint of, or else start a private local instance; never join a Ray
+        that happens to run on this machine."""
         import ray
 
         if self._started or ray.is_initialized():
@@ -269,7 +284,9 @@ class Runtime:
         # even on a cluster that was started before this driver (whose workers do not inherit the
         # driver's environment); credentials do not: each node reads its own, from the standard places.
         forwarded = worker_env_vars(os.environ, self.worker_env, configured.get("env_vars"))
-        kwargs["runtime_env"] = job_runtime_env(configured, forwarded)
+        # Inside a Ray job (`ray job submit`, a RayJob) no address means the job's cluster, and the
+        # job's own runtime env holds: only what it does not set is added (pipeline/ray_job.py).
+        address, kwargs["runtime_env"] = ray_job.connection(address, job_runtime_env(configured, forwarded))
         if address:
             ray.init(address=address, **kwargs)
         else:
