@@ -449,17 +449,20 @@ class Runtime:
         use_gpu: bool,
         resources_per_worker: dict[str, float],
         storage_path: str,
+        max_failures: int = 0,
     ) -> Any:
         """Run `loop_fn(loop_config)` on `num_workers` Ray Train workers (TorchTrainer: one torch
         process group, gloo on CPUs, NCCL on GPUs); Ray Train keeps its own records under
-        `storage_path/train`. Raises when a worker dies or raises; returns Ray Train's result.
+        `storage_path/train`. A worker that dies or raises restarts the worker group, `loop_fn`
+        again, up to `max_failures` times (pipeline/restarts.py); after that it raises. Returns
+        Ray Train's result.
         """
         # Ctrl-C only sets a flag while this runs, and KeyboardInterrupt is raised here, between
         # Python statements. A KeyboardInterrupt raised by the default handler inside a C++
         # extension's initialiser (importing ray.train.torch initialises torch.distributed's
         # pybind module) escapes as a C++ exception and aborts the process (SIGABRT, seen in CI).
         with _deferred_sigint() as interrupted:
-            from ray.train import RunConfig, ScalingConfig
+            from ray.train import FailureConfig, RunConfig, ScalingConfig
             from ray.train.torch import TorchTrainer
 
             interrupted.check()
@@ -471,7 +474,11 @@ class Runtime:
                 scaling_config=ScalingConfig(
                     num_workers=num_workers, use_gpu=use_gpu, resources_per_worker=dict(resources_per_worker)
                 ),
-                run_config=RunConfig(storage_path=str(storage_path), name="train"),
+                run_config=RunConfig(
+                    storage_path=str(storage_path),
+                    name="train",
+                    failure_config=FailureConfig(max_failures=int(max_failures)),
+                ),
             )
             # fit() runs in a thread of its own: on the main thread Ray Train replaces the SIGINT
             # handler with a "graceful abort" that ignores Ctrl-C while its workers start (and then

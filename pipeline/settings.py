@@ -14,6 +14,7 @@ from pipeline.context import parse_bool
 from pipeline.stage import PipelineError
 
 MISSING = "???"  # Hydra's mark of a mandatory value nobody set
+MAX_FAILURES = ("finetune.max_failures", "train_decoder.max_failures")  # Ray Train restarts (pipeline/restarts.py)
 
 
 def _show(value: Any) -> str:
@@ -100,7 +101,7 @@ def problems(cfg: dict) -> list[str]:
     if present and isinstance(value, str) and "://" in value:
         found.append(f"data.cache_dir={value}: must be a folder on each node's local disk, not a URL")
     found += _scratch_problems(cfg)
-    for key in ("ray.max_retries", "ray.oom_retries", "ray.crash_retries"):
+    for key in ("ray.max_retries", "ray.oom_retries", "ray.crash_retries", *MAX_FAILURES):
         present, value = _get(cfg, key)
         if present:
             found.append(_int(key, value, 0, 100))

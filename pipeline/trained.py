@@ -32,7 +32,7 @@ from cache_schema import artifact as art
 from cache_schema.checkpoints import CHECKPOINTS, step_folder_name
 from cache_schema.layout import LOOP_RESULT, RAY_TRAIN_DIR, RESULT_FILE, ArtifactSchema
 from cache_schema.storage import location, on_object_store, scratch_root, staged_output, upload_tree
-from pipeline import faults
+from pipeline import faults, restarts
 from pipeline.context import RunContext
 from pipeline.stage import PipelineError, Stage, StageStatus
 
@@ -229,6 +229,7 @@ class TrainedStage(Stage):
                 "torch_threads": job.torch_threads,
                 "label": job.label,
             }
+            attempts = config["attempt_log"] = restarts.start_attempt_log()
             started = time.time()
             try:
                 runtime.fit(
@@ -238,10 +239,13 @@ class TrainedStage(Stage):
                     job.use_gpu,
                     job.resources_per_worker,
                     ray_train_storage(job.out),
+                    self.max_failures(ctx),
                 )
             except Exception as exc:  # a worker died or raised: the checkpoints up to then are kept
+                restarts.record(self.name, job.out, attempts, started, runtime, failed=True)
                 print(self.failure_message(ctx, job, exc), file=sys.stderr)
                 return 1
+            restarts.record(self.name, job.out, attempts, started, runtime, failed=False)
             # Rank 0 left its final numbers beside the checkpoints (Ray Train keeps metrics only
             # with checkpoints, and ours live in the artifact, not in Ray's storage).
             loop = json.loads((job.out / LOOP_RESULT).read_text())
@@ -250,6 +254,13 @@ class TrainedStage(Stage):
         finally:
             lock.release()
             ctx.forget()  # this artifact changed: downstream plans must read it again
+
+    def max_failures(self, ctx: RunContext) -> int:
+        """Ray Train restarts of a fit (`NAME.max_failures`); none under a test's `faults.crash_at_step`,
+        which stands for the whole run being killed (its rerun is what such a test checks)."""
+        if (ctx.cfg.get("faults") or {}).get("crash_at_step") is not None:
+            return 0
+        return int(self.settings(ctx).get("max_failures", 0))
 
     def after_checkpoint(self, ctx: RunContext) -> Callable[[int], None]:
         """What every rank calls after each checkpoint: a test's crash (`faults.crash_at_step`), else nothing."""
@@ -326,7 +337,13 @@ def _run_worker(stage: TrainedStage, after_checkpoint: Callable[[int], None], co
         sink = stage.scalar_log(out)
         bar = tqdm(total=settings.steps, desc=config["label"], unit="step", file=sys.stderr, mininterval=1.0)
 
+    from vidihand.training.checkpoint import checkpoint_step
+
+    # This attempt, for the run record of a fit Ray Train restarts: the loop resumes from `latest`.
+    restarts.report_attempt(config["attempt_log"], rank, world, checkpoint_step(out) if rank == 0 else 0)
+
     def log(step: int, scalars: dict) -> None:
+        config["attempt_log"].reached.remote(step)
         sink.write(step, scalars)
         bar.n = step
         bar.set_postfix(loss=f"{scalars[stage.progress_key]:.4f}")

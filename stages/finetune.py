@@ -28,6 +28,7 @@ from pipeline.identity import backbone_identity
 from pipeline.stage import PipelineError, StageStatus, register
 from pipeline.trained import JsonLinesLog, TrainedStage, TrainingJob, TrainWorker
 from stages.common import finetune_enabled, finetune_phases, split_problems, unknown_datasets
+from vidihand.training.settings import CADENCE_ONLY
 
 STRATEGIES = ("ddp", "fsdp")
 RESOURCE_SETTINGS = ("grad_accum", "micro_batch")  # how the global batch is spread: not provenance
@@ -172,7 +173,7 @@ class FinetuneStage(TrainedStage):
         lmeta = art.read_meta(RunLayout.of(cfg).latents)
         runtime = resolved_runtime(cfg)
         settings = self.phase_settings(ctx, name).to_dict()
-        for key in RESOURCE_SETTINGS:
+        for key in (*RESOURCE_SETTINGS, *CADENCE_ONLY):
             settings.pop(key, None)
         if settings["init_from"] is not None and init is not None and _is_path(settings["init_from"]):
             settings["init_from"] = "file"  # the file is identified by its hash below, not by where it lies

@@ -29,6 +29,7 @@ from stages.common import (
     tap_names,
     unknown_datasets,
 )
+from vidihand.training.settings import CADENCE_ONLY
 
 # Switches conf/decoder/*.yaml spells out at their defaults, so that an ablation is a plain
 # `decoder.model.ray_pe=false` or `decoder.train.losses.disable=[acc]` (no Hydra `+`). At their
@@ -132,7 +133,7 @@ class TrainDecoderStage(TrainedStage):
             "features": fmeta.provenance if fmeta else None,
             "tap": tap,
             "decoder": decoder_config(cfg, feature_channels(froot)) if fmeta else None,
-            "train": train_settings(cfg),
+            "train": {k: v for k, v in train_settings(cfg).items() if k not in CADENCE_ONLY},
             "hand_model_sha256": hand_model_hash(hand_model_folder(cfg)),
             "world_size": int(self.settings(ctx).get("num_workers", 1)),
         }

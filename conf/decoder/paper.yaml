@@ -21,6 +21,7 @@ train:
   warmup_steps: 200
   grad_clip: 1.0
   checkpoint_every: 1000
+  checkpoint_every_s: null   # also checkpoint once this many seconds passed (not provenance)
   log_every: 50
   seed: 0
   split: train

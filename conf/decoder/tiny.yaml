@@ -22,6 +22,7 @@ train:
   warmup_steps: 20
   grad_clip: 1.0
   checkpoint_every: 100
+  checkpoint_every_s: null   # also checkpoint once this many seconds passed (not provenance)
   log_every: 10
   seed: 0
   split: train

@@ -24,6 +24,7 @@ phases:
     warmup_steps: 500
     grad_clip: 1.0
     checkpoint_every: 500
+    checkpoint_every_s: null   # also checkpoint once this many seconds passed (not provenance)
     log_every: 10
     seed: 0
     split: train
@@ -44,6 +45,7 @@ phases:
     warmup_steps: 500
     grad_clip: 1.0
     checkpoint_every: 500
+    checkpoint_every_s: null   # also checkpoint once this many seconds passed (not provenance)
     log_every: 10
     seed: 1
     split: train

@@ -13,6 +13,7 @@ phases:
     warmup_steps: 1
     grad_clip: 1.0
     checkpoint_every: 3
+    checkpoint_every_s: null   # also checkpoint once this many seconds passed (not provenance)
     log_every: 1
     seed: 0
     split: train
@@ -33,6 +34,7 @@ phases:
     warmup_steps: 1
     grad_clip: 1.0
     checkpoint_every: 3
+    checkpoint_every_s: null   # also checkpoint once this many seconds passed (not provenance)
     log_every: 1
     seed: 1
     split: train

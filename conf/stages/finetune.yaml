@@ -13,3 +13,4 @@ torch_threads: 1         # intra-op threads per rank on CPU
 strategy: ddp            # ddp | fsdp (GPUs only: shards base + VACE weights, grads and AdamW state per block)
 precision: auto          # auto = bf16 autocast on GPUs, fp32 on CPU | bf16 | fp32 (master weights stay fp32)
 gradient_checkpointing: auto  # auto = on with GPUs | true | false
+max_failures: 2           # Ray Train restarts of a phase whose worker or node died, from its last checkpoint (0: none)

@@ -3,3 +3,4 @@ num_workers: 1            # DDP ranks
 use_gpu: false
 cpus_per_worker: 1
 torch_threads: 1          # intra-op threads per rank on CPU
+max_failures: 2           # Ray Train restarts of a fit whose worker or node died, from its last checkpoint (0: none)

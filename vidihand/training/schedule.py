@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, field
 
 import torch
 
@@ -30,20 +31,47 @@ def lr_scheduler(optimizer: torch.optim.Optimizer, settings: LoopSettings) -> to
 
 @dataclass(frozen=True)
 class Cadence:
-    """Which finished steps a loop logs and checkpoints: every N steps, and always the last one."""
+    """Which finished steps a loop logs and checkpoints: every N steps, and always the last one;
+    with `checkpoint_every_s`, also the first step that ends that many seconds after the last
+    checkpoint (or the loop's start)."""
 
     total: int
     log_every: int
     checkpoint_every: int
     log_first: bool = False  # also log step 1 (a first number before the first `log_every`)
+    checkpoint_every_s: float | None = None
+    _last: list[float] = field(default_factory=lambda: [time.monotonic()], compare=False, repr=False)
 
     @classmethod
     def of(cls, settings: LoopSettings, log_first: bool = False) -> Cadence:
-        return cls(settings.steps, settings.log_every, settings.checkpoint_every, log_first)
+        every_s = settings.checkpoint_every_s
+        return cls(settings.steps, settings.log_every, settings.checkpoint_every, log_first, every_s)
 
     def log(self, step: int) -> bool:
         return step % self.log_every == 0 or step == self.total or (self.log_first and step == 1)
 
     def checkpoint(self, step: int, stop_at: int | None = None) -> bool:
-        """Whether to checkpoint after `step`; `stop_at`, a step the loop ends after, is checkpointed too."""
-        return step % self.checkpoint_every == 0 or step == self.total or step == stop_at
+        """Whether to checkpoint after `step`; `stop_at`, a step the loop ends after, is checkpointed too.
+
+        Every rank calls it after every step. The wall clock differs between ranks, so with
+        `checkpoint_every_s` the ranks agree (one all-reduce of a flag per step): a checkpoint is
+        a collective (the barrier after it, FSDP's gathering)."""
+        due = step % self.checkpoint_every == 0 or step == self.total or step == stop_at
+        if self.checkpoint_every_s is None:
+            return due
+        due = _any_rank(due or time.monotonic() - self._last[0] >= self.checkpoint_every_s)
+        if due:
+            self._last[0] = time.monotonic()
+        return due
+
+
+def _any_rank(flag: bool) -> bool:
+    """True on every rank when it is true on any (one process: `flag`)."""
+    import torch.distributed as dist
+
+    if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
+        return flag
+    on = torch.device("cuda", torch.cuda.current_device()) if dist.get_backend() == "nccl" else torch.device("cpu")
+    value = torch.tensor([int(flag)], device=on)
+    dist.all_reduce(value, op=dist.ReduceOp.MAX)
+    return bool(value.item())

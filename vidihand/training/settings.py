@@ -1,5 +1,9 @@
 """The settings every training loop shares: schedule, cadence, seed and the data it reads.
 
+`CADENCE_ONLY` settings decide when a checkpoint is written, never what is trained (a checkpoint
+holds all a resumed loop needs, so an uninterrupted run trains the same weights whatever they
+say): they are not part of a trained artifact's provenance.
+
 Each loop subclasses `LoopSettings` with its own defaults and fields (the decoder's
 `TrainSettings`, the fine-tune's `PhaseSettings`). `from_dict` is strict: a key that is not a
 field is an error naming it, so a typo in a config never trains with a silent default.
@@ -7,9 +11,12 @@ field is an error naming it, so a typo in a config never trains with a silent de
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
 from typing import Any, ClassVar, Self
+
+CADENCE_ONLY = ("checkpoint_every_s",)
 
 
 @dataclass(kw_only=True)
@@ -28,6 +35,7 @@ class LoopSettings:
     min_lr_ratio: float = 0.0
     grad_clip: float = 1.0  # 0: no clipping
     checkpoint_every: int
+    checkpoint_every_s: float | None = None  # also after a step ending this long after the last checkpoint
     log_every: int
     seed: int = 0
     split: str = "train"
@@ -42,11 +50,18 @@ class LoopSettings:
         if unknown:
             raise ValueError(f"unknown {cls.label} {sorted(unknown)}; known: {known}")
         settings = cls(**values)
+        settings.check_cadence()
         settings.check()
         return settings
 
     def check(self) -> None:
         """Raise ValueError for a value out of its range (subclasses check their own fields)."""
+
+    def check_cadence(self) -> None:
+        """`checkpoint_every_s`: null or a positive number of seconds (`from_dict` checks it)."""
+        s = self.checkpoint_every_s
+        if s is not None and (isinstance(s, bool) or not isinstance(s, (int, float)) or not math.isfinite(s) or s <= 0):
+            raise ValueError(f"checkpoint_every_s={s!r}: allowed: null or a positive number of seconds")
 
     def plan(self, world_size: int = 1, key: str = "batch_size"):
         """The BatchPlan of these settings on `world_size` ranks (BatchPlanError when it does not divide)."""
