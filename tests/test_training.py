@@ -72,6 +72,7 @@ def test_settings_defaults_are_pinned_and_unknown_keys_are_named():
         "min_lr_ratio": 0.0,
         "grad_clip": 1.0,
         "checkpoint_every": 500,
+        "checkpoint_every_s": None,  # CADENCE_ONLY: left out of the provenance (stages/finetune.py)
         "log_every": 10,
         "seed": 0,
         "split": "train",
@@ -93,6 +94,7 @@ def test_settings_defaults_are_pinned_and_unknown_keys_are_named():
         "min_lr_ratio": 0.0,
         "grad_clip": 1.0,
         "checkpoint_every": 1000,
+        "checkpoint_every_s": None,
         "log_every": 50,
         "seed": 0,
         "split": "train",
