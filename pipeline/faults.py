@@ -1,7 +1,8 @@
 """Fault injection for tests: callbacks that make a process die as kill -9 would, at a chosen point.
 
 Tests switch a fault on with a hidden config key passed as a Hydra override:
-`+faults.crash_at_step=3` (read by pipeline/trained.py: the training loops get the callback) or
+`+faults.crash_at_step=3` (read by pipeline/trained.py: the training loops get the callback;
+`+faults.stall_at_step=3` stalls there instead, for a lost-node test) or
 `+faults.crash_after_data=ITEM` (carried in every work payload: the item whose id contains ITEM
 dies between its data and its completion record, pipeline/stage.py: record_done), or
 `+faults.stall_on_node=NODE_ID` (every item on that Ray node stops there, as if hung, until the
@@ -30,6 +31,23 @@ def crash_at_step(step: int) -> Callable[[int], None]:
     def after_checkpoint(done: int) -> None:
         if done == step:
             os._exit(KILLED)
+
+    return after_checkpoint
+
+
+def stall_at_step(step: int, marker: str | None = None) -> Callable[[int], None]:
+    """An `after_checkpoint` callback that stops every rank right after the checkpoint of `step`,
+    as if hung, until its worker is taken away (`faults.stall_at_step`, with `faults.stall_marker`
+    written first): a lost-node test's moment to remove a node with training in flight. A Ray
+    Train restart resumes after that checkpoint, so it never stalls again."""
+    step = int(step)
+
+    def after_checkpoint(done: int) -> None:
+        if done == step:
+            if marker:
+                Path(marker).parent.mkdir(parents=True, exist_ok=True)
+                Path(marker).write_text(str(done))
+            time.sleep(3600)
 
     return after_checkpoint
 

@@ -266,6 +266,9 @@ class TrainedStage(Stage):
         """What every rank calls after each checkpoint: a test's crash (`faults.crash_at_step`), else nothing."""
         cfg = ctx.cfg
         step = (cfg.get("faults") or {}).get("crash_at_step")
+        stall = (cfg.get("faults") or {}).get("stall_at_step")
+        if stall is not None:
+            return faults.stall_at_step(stall, (cfg.get("faults") or {}).get("stall_marker"))
         return faults.crash_at_step(step) if step is not None else _carry_on
 
     def failure_message(self, ctx: RunContext, job: TrainingJob, exc: Exception) -> str:

@@ -1,0 +1,106 @@
+"""A lost node in the middle of training (issue 34): `train_decoder` on two Ray Train workers, one on
+each node of a two-node cluster on this machine; the second node's raylet is killed after the first
+checkpoint and a replacement node joins (a preempted spot node coming back). Ray Train restarts the
+worker group (`train_decoder.max_failures`), the loop resumes from its last checkpoint in the same
+driver, the stage finishes without a rerun, and its weights equal an uninterrupted run's up to
+float summation order (as tests/test_global_batch.py compares)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from helpers import REPO, run_cli
+from ray.cluster_utils import Cluster
+from safetensors.torch import load_file
+
+from vidihand.training.checkpoint import latest_checkpoint
+
+pytestmark = pytest.mark.e2e
+
+SMALL = [
+    "dataset.kwargs.num_sequences=4",
+    "dataset.kwargs.frames_per_sequence=9",
+    "dataset.kwargs.width=80",
+    "dataset.kwargs.height=64",
+    "dataset.kwargs.test_fraction=0.25",
+    "dataset.segment.num_frames=9",
+    "dataset.preprocess.height=64",
+    "extract.sampler.num_steps=3",
+    "extract.taps=[L15_s2]",
+    "decoder.tap=L15_s2",
+    "decoder.train.batch_size=2",
+    "decoder.train.steps=6",
+    "decoder.train.checkpoint_every=2",
+    "decoder.train.log_every=1",
+    "finetune.enabled=false",
+]
+TRAIN = ["stage=train_decoder", "train_decoder.num_workers=2"]
+KILL_AFTER = 2  # the first checkpoint
+
+
+def decoder(root: Path) -> Path:
+    return root / "decoders" / "L15_s2"
+
+
+def test_a_lost_node_mid_training_restarts_from_the_last_checkpoint_without_a_rerun(tmp_path):
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1})  # one worker's room per node
+    try:
+        second = cluster.add_node(num_cpus=1)
+        cluster.wait_for_nodes()
+        on = [f"ray.address={cluster.address}"]
+        base = tmp_path / "base"
+        built = run_cli("run", "stage=all", "stop_after=extract", f"paths.root={base}", *SMALL, *on, timeout=1800)
+        assert built.returncode == 0, built.stderr[-3000:]
+        straight, lost = tmp_path / "straight", tmp_path / "lost"
+        shutil.copytree(base, straight)
+        shutil.copytree(base, lost)
+        done = run_cli("run", *TRAIN, f"paths.root={straight}", *SMALL, *on, timeout=1800)
+        assert done.returncode == 0, done.stderr[-3000:]
+
+        marker = tmp_path / "stalled"
+        env = dict(os.environ, PYTHONPATH=str(REPO), RAY_DISABLE_DOCKER_CPU_WARNING="1")
+        args = [*TRAIN, f"paths.root={lost}", *SMALL, *on, f"+faults.stall_at_step={KILL_AFTER}"]
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "pipeline", "run", *args, f"+faults.stall_marker={marker}"],
+            cwd=REPO,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+        )
+        deadline = time.time() + 1200  # a hang guard only
+        while not marker.exists():
+            assert proc.poll() is None, proc.communicate()
+            assert time.time() < deadline, "training never reached its first checkpoint"
+            time.sleep(0.2)
+        killed_at = time.time()
+        cluster.remove_node(second, allow_graceful=False)  # its raylet and workers, as a lost node
+        replacement = cluster.add_node(num_cpus=1)
+        out, err = proc.communicate(timeout=1800)
+        recovered_s = time.time() - killed_at
+        assert proc.returncode == 0, err.decode()[-4000:]
+
+        [record] = [json.loads(p.read_text()) for p in (decoder(lost) / "runs").glob("*.json")]
+        [restart] = record["restarts"]
+        assert restart["step"] == KILL_AFTER and restart["world_size"] == 2
+        assert restart["lost_nodes"] == [second.node_id] and replacement.node_id in restart["nodes"]
+        assert not (decoder(straight) / "runs").exists()  # an uninterrupted fit writes no record
+        assert json.loads((decoder(lost) / "result.json").read_text())["steps"] == 6
+
+        a = load_file(str(latest_checkpoint(decoder(straight)) / "model.safetensors"))
+        b = load_file(str(latest_checkpoint(decoder(lost)) / "model.safetensors"))
+        assert a.keys() == b.keys()
+        largest = max(float((a[k] - b[k]).abs().max()) for k in a)
+        print(
+            f"lost node after step {KILL_AFTER}: restart {restart}, finished {recovered_s:.0f} s after the kill, "
+            f"largest weight difference to the uninterrupted run {largest:.3e}"
+        )
+        assert largest < 5e-5, largest
+    finally:
+        cluster.shutdown()
