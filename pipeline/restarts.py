@@ -13,6 +13,7 @@ and the new world size.
 
 from __future__ import annotations
 
+import logging
 from typing import Any
 
 
@@ -88,9 +89,11 @@ def record(stage: str, out, log: Any, started: float, runtime, failed: bool) -> 
     from cache_schema import artifact as art
 
     try:
-        attempts = ray.get(log.all.remote())
-    finally:
+        attempts = ray.get(log.all.remote(), timeout=60)
         ray.kill(log)
+    except Exception as exc:  # noqa: BLE001 — the record must not hide how the fit ended
+        logging.getLogger(__name__).warning("%s: no record of its Ray Train attempts (%s)", stage, exc)
+        return
     if len(attempts) < 2:
         return
     art.write_run_record(
