@@ -49,11 +49,23 @@ def decoder(root: Path) -> Path:
     return root / "decoders" / "L15_s2"
 
 
+def add_node(cluster: Cluster, tries: int = 3):
+    """A node of one CPU; started again when it did not register in time (a loaded machine)."""
+    for attempt in range(tries):
+        try:
+            node = cluster.add_node(num_cpus=1)
+            cluster.wait_for_nodes()
+            return node
+        except Exception:  # noqa: BLE001 — "The current node timed out during startup"
+            if attempt == tries - 1:
+                raise
+
+
 def test_a_lost_node_mid_training_restarts_from_the_last_checkpoint_without_a_rerun(tmp_path):
-    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1})  # one worker's room per node
+    # One worker's room per node; no dashboard (its fixed port may be taken by another Ray here).
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
     try:
-        second = cluster.add_node(num_cpus=1)
-        cluster.wait_for_nodes()
+        second = add_node(cluster)
         on = [f"ray.address={cluster.address}"]
         base = tmp_path / "base"
         built = run_cli("run", "stage=all", "stop_after=extract", f"paths.root={base}", *SMALL, *on, timeout=1800)
@@ -79,9 +91,11 @@ def test_a_lost_node_mid_training_restarts_from_the_last_checkpoint_without_a_re
             assert proc.poll() is None, proc.communicate()
             assert time.time() < deadline, "training never reached its first checkpoint"
             time.sleep(0.2)
+        # The replacement joins first (as a warm spare would): both workers are placed by now, and
+        # a busy machine may take long to start a node, which Ray gives 30 s to register.
+        replacement = add_node(cluster)
         killed_at = time.time()
         cluster.remove_node(second, allow_graceful=False)  # its raylet and workers, as a lost node
-        replacement = cluster.add_node(num_cpus=1)
         out, err = proc.communicate(timeout=1800)
         recovered_s = time.time() - killed_at
         assert proc.returncode == 0, err.decode()[-4000:]
