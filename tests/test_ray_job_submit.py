@@ -116,7 +116,11 @@ def test_the_reduced_demo_runs_as_a_ray_job_on_the_jobs_cluster(tmp_path):
                 RAY, "job", "submit", f"--address={url}", f"--submission-id=vidihand-{attempt}",
                 f"--working-dir={work}", f"--runtime-env-json={json.dumps(runtime_env)}", "--no-wait", "--", *demo,
             ]  # fmt: skip
-            done = subprocess.run(submit, env=ray_env(), capture_output=True, text=True, timeout=600)
+            for _ in range(60):  # the head's job agent takes a while to come up after the job server
+                done = subprocess.run(submit, env=ray_env(), capture_output=True, text=True, timeout=600)
+                if done.returncode == 0 or "try again later" not in done.stderr:
+                    break
+                time.sleep(5)
             assert done.returncode == 0, done.stderr
             status = wait_for_job(client, f"vidihand-{attempt}")
             logs = client.get_job_logs(f"vidihand-{attempt}")
