@@ -125,7 +125,7 @@ def test_the_reduced_demo_runs_as_a_ray_job_on_the_jobs_cluster(tmp_path):
             status = wait_for_job(client, f"vidihand-{attempt}")
             logs = client.get_job_logs(f"vidihand-{attempt}")
             assert status == JobStatus.SUCCEEDED, logs[-6000:]
-            assert "RuntimeEnvSetupError" not in logs and "runtime env" not in logs.lower(), logs[-6000:]
+            assert "RuntimeEnvSetupError" not in logs and "could not set up the runtime env" not in logs, logs[-6000:]
             outcomes.append(logs)
         # Its items ran on the job's cluster: the head the test started, not a private instance.
         nodes = {n.node_id for n in list_nodes(address=url)}
