@@ -21,10 +21,13 @@ log = logging.getLogger("pipeline.runtime")  # the runtime's warnings keep one l
 
 def failure_kind(exc: BaseException) -> str:
     """Why a worker died while running an item: "node" (its node was lost: transient), "oom"
-    (killed by Ray's memory monitor), "setup" (an actor's model could not be built) or "crash"
-    (its process died on a live node)."""
+    (killed by Ray's memory monitor), "runtime_env" (Ray could not set up the job's runtime env
+    for it), "setup" (an actor's model could not be built) or "crash" (its process died on a live
+    node)."""
     from ray import exceptions as rx
 
+    if isinstance(exc, rx.RuntimeEnvSetupError):
+        return "runtime_env"
     if isinstance(exc, (rx.NodeDiedError, rx.LocalRayletDiedError)):
         return "node"
     if isinstance(exc, rx.OutOfMemoryError):
@@ -52,6 +55,14 @@ def death_message(kind: str, exc: BaseException, attempts: int) -> str:
         return f"worker died: its node was lost on each of {tries} ({cause}); transient, rerun to retry"
     if kind == "setup":
         return f"the worker could not be set up ({cause}); fix the cause and rerun"
+    if kind == "runtime_env":
+        # Ray's first line only says that it failed; its reason follows (a pip error, a missing
+        # working_dir package, a setup hook that raised).
+        reason = (getattr(exc, "error_message", None) or str(exc)).strip()
+        return (
+            f"Ray could not set up the runtime env of the worker ({type(exc).__name__}: {reason}); "
+            "not retried: fix ray.runtime_env (or the job's runtime env) and rerun"
+        )
     if kind == "oom":
         return (
             f"worker died: killed for memory on {tries} ({cause}); give the stage more memory per worker "
@@ -74,6 +85,7 @@ class Retries:
             "oom": int(cfg.get("oom_retries", 1)),
             "crash": int(cfg.get("crash_retries", 0)),
             "setup": 0,
+            "runtime_env": 0,
         }
         self.used: dict[tuple[str, str], int] = {}
         self.history: dict[str, list[dict]] = {}  # item -> its deaths (kind, error), for the run record

@@ -22,6 +22,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from pipeline import ray_job
 from pipeline.manifests import Progress, Retries, collect
 
 log = logging.getLogger(__name__)
@@ -312,8 +313,9 @@ class Runtime:
         self._started = False
 
     def start(self) -> None:
-        """Join the cluster `address` names (`ray=cluster`, `ray.address=...`), or else start a
-        private local instance; never join a Ray that happens to run on this machine."""
+        """Join the cluster `address` names (`ray=cluster`, `ray.address=...`), or the Ray job's
+        this driver is the entrypoint of, or else start a private local instance; never join a Ray
+        that happens to run on this machine."""
         import ray
 
         if self._started or ray.is_initialized():
@@ -332,7 +334,12 @@ class Runtime:
             # even on a cluster that was started before this driver (whose workers do not inherit the
             # driver's environment); credentials do not: each node reads its own, from the standard places.
             forwarded = worker_env_vars(os.environ, self.worker_env, configured.get("env_vars"))
-            kwargs["runtime_env"] = job_runtime_env(configured, forwarded)
+            # Inside a Ray job (`ray job submit`, a RayJob) no address means the job's cluster, and the
+            # job's own runtime env holds: only what it does not set is added (pipeline/ray_job.py).
+            address, kwargs["runtime_env"] = ray_job.connection(address, job_runtime_env(configured, forwarded))
+        else:
+            # A sweep's driver passes no runtime env of its own, but inside a job it joins the job's cluster too.
+            address, _ = ray_job.connection(address, {})
         if address:
             ray.init(address=address, **kwargs)
         else:
@@ -433,17 +440,20 @@ class Runtime:
         use_gpu: bool,
         resources_per_worker: dict[str, float],
         storage_path: str,
+        max_failures: int = 0,
     ) -> Any:
         """Run `loop_fn(loop_config)` on `num_workers` Ray Train workers (TorchTrainer: one torch
         process group, gloo on CPUs, NCCL on GPUs); Ray Train keeps its own records under
-        `storage_path/train`. Raises when a worker dies or raises; returns Ray Train's result.
+        `storage_path/train`. A worker that dies or raises restarts the worker group, `loop_fn`
+        again, up to `max_failures` times (pipeline/restarts.py); after that it raises. Returns
+        Ray Train's result.
         """
         # Ctrl-C only sets a flag while this runs, and KeyboardInterrupt is raised here, between
         # Python statements. A KeyboardInterrupt raised by the default handler inside a C++
         # extension's initialiser (importing ray.train.torch initialises torch.distributed's
         # pybind module) escapes as a C++ exception and aborts the process (SIGABRT, seen in CI).
         with _deferred_sigint() as interrupted:
-            from ray.train import RunConfig, ScalingConfig
+            from ray.train import FailureConfig, RunConfig, ScalingConfig
             from ray.train.torch import TorchTrainer
 
             interrupted.check()
@@ -455,7 +465,11 @@ class Runtime:
                 scaling_config=ScalingConfig(
                     num_workers=num_workers, use_gpu=use_gpu, resources_per_worker=dict(resources_per_worker)
                 ),
-                run_config=RunConfig(storage_path=str(storage_path), name="train"),
+                run_config=RunConfig(
+                    storage_path=str(storage_path),
+                    name="train",
+                    failure_config=FailureConfig(max_failures=int(max_failures)),
+                ),
             )
             # fit() runs in a thread of its own: on the main thread Ray Train replaces the SIGINT
             # handler with a "graceful abort" that ignores Ctrl-C while its workers start (and then

@@ -30,6 +30,7 @@ from stages.common import (
     tap_names,
     unknown_datasets,
 )
+from vidihand.training.settings import CADENCE_ONLY
 
 
 def _switch_defaults() -> tuple[dict, dict]:
@@ -128,7 +129,7 @@ class TrainDecoderStage(TrainedStage):
             "features": fmeta.provenance if fmeta else None,
             "tap": tap,
             "decoder": decoder_config(cfg, feature_channels(froot)) if fmeta else None,
-            "train": train_settings(cfg),
+            "train": {k: v for k, v in train_settings(cfg).items() if k not in CADENCE_ONLY},
             "hand_model_sha256": hand_model_hash(hand_model_folder(cfg)),
             "world_size": int(self.settings(ctx).get("num_workers", 1)),
         }

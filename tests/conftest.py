@@ -43,6 +43,8 @@ LONGEST_FIRST = [
     "test_object_store_cluster.py",
     "test_object_store_finetune.py",
     "test_lost_node.py",
+    "test_lost_node_training.py",
+    "test_ray_job_submit.py",
     "test_object_store_mid_stage.py",
     "test_finetune.py",
     "test_train_decoder_stage.py",

@@ -283,6 +283,8 @@ PIPELINE_ORDER = [
     "pipeline",
     "pipeline.errors",
     "pipeline.actor_setup",
+    "pipeline.ray_job",
+    "pipeline.restarts",
     "pipeline.faults",
     "pipeline.paths",
     "pipeline.context",
