@@ -96,7 +96,7 @@ def problems(cfg: dict) -> list[str]:
         found.append(_number("lock_stale_after_s", value, 30))  # three 10 s heartbeats: see ArtifactLock
     present, value = _get(cfg, "paths.root")
     if present and isinstance(value, str) and "://" in value and not value.startswith("file://"):
-        # an object store (cache_schema/storage.py); a stage that cannot run there yet refuses by name
+        # an object store (cache_schema/storage/); a stage that cannot run there yet refuses by name
         # (pipeline/stage.py object_store_problems). Here only the URL itself is checked.
         from cache_schema.storage import ObjectPath, StorageError
 

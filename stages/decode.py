@@ -86,7 +86,7 @@ class DecodeSettings:
 
 
 class DecodeStage(ItemizedStage):
-    object_store = True  # its data files go through cache_schema/storage.py (docs/object_storage.md)
+    object_store = True  # its data files go through cache_schema/storage/ (docs/object_storage.md)
     name = "decode"
     upstream = ()
     description = "decode videos/datasets into the segment store"

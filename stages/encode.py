@@ -96,7 +96,7 @@ class EncodeSettings:
 
 
 class EncodeStage(ItemizedStage):
-    object_store = True  # its data files go through cache_schema/storage.py (docs/object_storage.md)
+    object_store = True  # its data files go through cache_schema/storage/ (docs/object_storage.md)
     name = "encode"
     upstream = ("decode", "render")
     description = "VAE latents of the input clips and overlay targets, for fine-tuning"

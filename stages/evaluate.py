@@ -93,7 +93,7 @@ def _datasets_setting(settings: dict) -> list[str] | None:
 
 
 class EvaluateStage(Stage):
-    object_store = True  # its data files go through cache_schema/storage.py (docs/object_storage.md)
+    object_store = True  # its data files go through cache_schema/storage/ (docs/object_storage.md)
     name = "evaluate"
     upstream = ("predict",)
     description = "score predictions with the coverage-aware protocol; write metrics.json and report.md"

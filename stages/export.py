@@ -65,7 +65,7 @@ def _training_part(segments_inputs: dict, wanted: str | None) -> tuple[str, dict
 
 
 class ExportStage(Stage):
-    object_store = True  # its files go through cache_schema/storage.py (docs/object_storage.md)
+    object_store = True  # its files go through cache_schema/storage/ (docs/object_storage.md)
     name = "export"
     upstream = ("train_decoder", "extract")
     description = "write the trained-model bundle model/{tap}/ (decoder, VACE branch, bundle.json) that infer loads"

@@ -98,7 +98,7 @@ def backbone_config(cfg: dict) -> dict:
 
 
 class ExtractStage(ItemizedStage):
-    object_store = True  # its data files go through cache_schema/storage.py (docs/object_storage.md)
+    object_store = True  # its data files go through cache_schema/storage/ (docs/object_storage.md)
     name = "extract"
     upstream = ("decode", "finetune")  # every possible input (for the DAG order); upstream_for: this config's
     description = "backbone activations at the configured taps → feature cache"

@@ -58,7 +58,7 @@ def resolved_runtime(cfg: dict) -> dict:
 
 
 class FinetuneStage(TrainedStage):
-    object_store = True  # latents, checkpoints, log and results through cache_schema/storage.py
+    object_store = True  # latents, checkpoints, log and results through cache_schema/storage/
     name = "finetune"
     upstream = ("encode",)
     description = "fine-tune the VACE branch on hand overlays (joint, then mesh)"

@@ -48,7 +48,7 @@ class PredictSettings:
 
 
 class PredictStage(ItemizedStage):
-    object_store = True  # its data files go through cache_schema/storage.py (docs/object_storage.md)
+    object_store = True  # its data files go through cache_schema/storage/ (docs/object_storage.md)
     name = "predict"
     upstream = ("train_decoder",)
     description = "run the trained decoder on a split and write a predictions hands table"

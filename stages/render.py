@@ -48,7 +48,7 @@ def segments_shard(meta) -> int:
 
 
 class RenderStage(ItemizedStage):
-    object_store = True  # its data files go through cache_schema/storage.py (docs/object_storage.md)
+    object_store = True  # its data files go through cache_schema/storage/ (docs/object_storage.md)
     name = "render"
     upstream = ("decode",)
     description = "draw skeleton and mesh hand overlays onto every labelled segment"

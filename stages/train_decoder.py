@@ -82,7 +82,7 @@ def feature_channels(features_root: Path) -> int:
 
 
 class TrainDecoderStage(TrainedStage):
-    object_store = True  # its data files go through cache_schema/storage.py (docs/object_storage.md)
+    object_store = True  # its data files go through cache_schema/storage/ (docs/object_storage.md)
     name = "train_decoder"
     upstream = ("extract",)
     description = "train the dual-branch hand decoder on one cached tap"

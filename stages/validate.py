@@ -20,7 +20,7 @@ from pipeline.stage import REGISTRY, ItemizedStage, PipelineError, Stage, StageS
 
 
 class ValidateStage(Stage):
-    object_store = True  # its data files go through cache_schema/storage.py (docs/object_storage.md)
+    object_store = True  # its data files go through cache_schema/storage/ (docs/object_storage.md)
     name = "validate"
     upstream = ()
     in_all = False  # a check, not a producer: `stage=all` does not run it
