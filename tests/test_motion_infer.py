@@ -8,32 +8,17 @@ import json
 import numpy as np
 import pygltflib as gl
 import pytest
-from helpers import run_cli
+from helpers import run_cli, with_overrides
 from motion_fixtures import CAMERA, evaluate_mesh, node_named, posed_table, synthetic_models, table_rows
+from trees import TREE, copy_tree
 
 from cache_schema import tables
 from vidihand.motion import write_motion_files
 from vidihand.motion.bvh import read_bvh
 from vidihand.motion.skeleton import OPENCV_TO_YUP
 
-SMALL = [
-    "dataset.kwargs.num_sequences=4",
-    "dataset.kwargs.frames_per_sequence=9",
-    "dataset.kwargs.width=80",
-    "dataset.kwargs.height=64",
-    "dataset.kwargs.test_fraction=0.25",
-    "dataset.segment.num_frames=9",
-    "dataset.preprocess.height=64",
-    "extract.sampler.num_steps=3",
-    "extract.taps=[L15_s2]",
-    "decoder.tap=L15_s2",
-    "decoder.train.batch_size=2",
-    "decoder.train.steps=2",
-    "decoder.train.checkpoint_every=2",
-    "decoder.train.log_every=1",
-    "ray.num_cpus=2",
-    "finetune.enabled=false",
-]
+# The session tree (tests/trees.py) with a two-step decoder on L15_s2.
+SMALL = with_overrides(TREE, "decoder.train.steps=2")
 
 
 def test_write_motion_files_writes_what_is_asked_and_refuses_unknown_formats(tmp_path):
@@ -51,11 +36,11 @@ def test_write_motion_files_writes_what_is_asked_and_refuses_unknown_formats(tmp
 
 
 @pytest.mark.slow
-def test_infer_formats_write_motion_files_that_match_hands_parquet(tmp_path_factory):
+def test_infer_formats_write_motion_files_that_match_hands_parquet(extracted_tree, tmp_path_factory):
     import cv2
 
-    root = tmp_path_factory.mktemp("motion") / "run"
-    for stages in (["stage=all", "stop_after=train_decoder"], ["stage=export"]):
+    root = copy_tree(extracted_tree, tmp_path_factory.mktemp("motion"))
+    for stages in (["stage=train_decoder"], ["stage=export"]):
         result = run_cli("run", *stages, f"paths.root={root}", *SMALL)
         assert result.returncode == 0, " ".join(stages) + result.stdout + result.stderr[-3000:]
     clips = tmp_path_factory.mktemp("clips")

@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 import pytest
-from helpers import REPO, run_cli
+from helpers import REPO, SMALL_RUN, run_cli, with_overrides
 from ray.cluster_utils import Cluster
 from safetensors.torch import load_file
 
@@ -24,23 +24,13 @@ from vidihand.training.checkpoint import latest_checkpoint
 
 pytestmark = pytest.mark.e2e
 
-SMALL = [
-    "dataset.kwargs.num_sequences=4",
-    "dataset.kwargs.frames_per_sequence=9",
-    "dataset.kwargs.width=80",
-    "dataset.kwargs.height=64",
-    "dataset.kwargs.test_fraction=0.25",
-    "dataset.segment.num_frames=9",
-    "dataset.preprocess.height=64",
-    "extract.sampler.num_steps=3",
+SMALL = with_overrides(
+    SMALL_RUN,
     "extract.taps=[L15_s2]",
     "decoder.tap=L15_s2",
-    "decoder.train.batch_size=2",
     "decoder.train.steps=6",
     "decoder.train.checkpoint_every=2",
-    "decoder.train.log_every=1",
-    "finetune.enabled=false",
-]
+)
 TRAIN = ["stage=train_decoder", "train_decoder.num_workers=2"]
 KILL_AFTER = 2  # the first checkpoint
 
