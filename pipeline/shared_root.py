@@ -121,9 +121,31 @@ def ray_reader(timeout_s: float = 120.0) -> NodeReader:
                 seen[node] = ray.get(ref)
             except Exception as exc:  # noqa: BLE001 — the node could not run the check: named below
                 seen[node] = {"error": f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"}
+        failed = {node for node, got in seen.items() if "error" in got}
+        for node in _lost_since(failed, patience_s=30.0):
+            seen[node] = {"lost": True}
         return seen
 
     return read
+
+
+def _lost_since(nodes: set[str], patience_s: float) -> set[str]:
+    """Those of `nodes` that Ray marks dead within `patience_s`. A node lost just before the
+    check (a preempted worker) is still listed alive until Ray's health check gives up on it
+    (~15 s): its task fails, and it is no member of the cluster the run will use, not a node that
+    sees other files."""
+    import time
+
+    import ray
+
+    deadline = time.monotonic() + patience_s
+    while nodes:
+        alive = {n["NodeID"] for n in ray.nodes() if n.get("Alive")}
+        lost = nodes - alive
+        if lost or time.monotonic() >= deadline:
+            return lost
+        time.sleep(1.0)
+    return set()
 
 
 def alive_nodes() -> list[dict]:
@@ -191,6 +213,8 @@ def problems(cfg: dict, stage_names, nodes: list[dict], reader: NodeReader) -> l
     found = []
     for node in nodes:
         got = seen.get(node["node_id"]) or {"error": "gave no answer"}
+        if got.get("lost"):  # died during the check: the run goes on without it, as with any lost node
+            continue
         if "error" in got:
             found.append(f"{_name(node)} could not be checked: {got['error']}")
             continue

@@ -40,6 +40,8 @@ def reader(views: dict, calls: list | None = None):
                 seen[node["node_id"]] = {"nonce": None, "folders": {f: None for f in folders}}
             elif view == "error":
                 seen[node["node_id"]] = {"error": "did not answer within 120 s"}
+            elif view == "lost":
+                seen[node["node_id"]] = {"lost": True}
             else:
                 seen[node["node_id"]] = {"nonce": view.get("nonce"), "folders": view.get("folders", {})}
         return seen
@@ -84,6 +86,15 @@ def test_a_node_reading_another_nonce_or_not_answering_is_refused(tmp_path):
     assert "node 10.0.0.2 (node id bbb) reads another nonce from the file the driver wrote there" in message
     message = refusal(cfg, [], NODES, reader({"aaa": "error", "bbb": "driver"}))
     assert "node 10.0.0.1 (node id aaa) could not be checked: did not answer within 120 s" in message
+
+
+def test_a_node_lost_during_the_check_is_left_out_not_refused(tmp_path):
+    # A preempted node is still listed alive for ~15 s: its check task fails, Ray then marks it
+    # dead (ray_reader reports it "lost"), and the run goes on on the others, as after any lost node.
+    cfg = {"paths": {"root": str(tmp_path / "run")}}
+    assert refusal(cfg, [], NODES, reader({"aaa": "driver", "bbb": "lost"})) == ""
+    message = refusal(cfg, [], NODES, reader({"aaa": "blind", "bbb": "lost"}))
+    assert "node 10.0.0.1 (node id aaa) cannot see the file the driver wrote there" in message
 
 
 def test_a_root_the_driver_cannot_write_is_refused_by_name(tmp_path):
