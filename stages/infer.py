@@ -79,6 +79,22 @@ class InferSettings:
         )
 
 
+def motion_formats_problem(formats: list[str]) -> str | None:
+    """Why `infer.formats` cannot be written here, decided before any video is read: an unknown
+    name, or fbx without Blender's bpy (the `blender` extra); else None."""
+    import importlib.util
+
+    from vidihand.motion.fbx import BLENDER_MISSING
+    from vidihand.motion.files import format_problem
+
+    problem = format_problem(formats)
+    if problem:
+        return f"infer.{problem}"
+    if "fbx" in formats and importlib.util.find_spec("bpy") is None:
+        return f"infer.formats={formats} asks for fbx: {BLENDER_MISSING}"
+    return None
+
+
 def bundle_folder(ctx: RunContext) -> Path:
     """`infer.model`, else this run's bundle of `decoder.tap` (`model/{tap}/`, as `export` writes it)."""
     chosen = InferSettings.from_config(ctx.cfg).model
@@ -103,13 +119,16 @@ class InferStage(ItemizedStage):
     actor_setup = "stages.infer:setup_actor"
 
     def config_problems(self, ctx: RunContext, running: frozenset[str]) -> list[str]:
-        """A malformed `infer.qualitative`, its frames not frame numbers, or a recording without rerun."""
+        """A malformed `infer.qualitative`, its frames not frame numbers, a recording without rerun, or
+        motion files this installation cannot write (an unknown format, fbx without Blender's bpy)."""
         try:
             looking = _looking(self.settings(ctx))
+            formats = InferSettings.from_config(ctx.cfg).formats
         except PipelineError as exc:
             return [str(exc)]
-        problem = viewer_problem("infer") if looking["recording"] else None
-        return [problem] if problem else []
+        found = [viewer_problem("infer")] if looking["recording"] else []
+        found.append(motion_formats_problem(formats))
+        return [p for p in found if p]
 
     def _bundle(self, ctx: RunContext) -> tuple[Path, dict]:
         folder = bundle_folder(ctx)

@@ -82,3 +82,30 @@ def test_infer_formats_write_motion_files_that_match_hands_parquet(extracted_tre
         np.testing.assert_allclose(wrist, tables.hand_array(table, "joints3d")[list(rows.values()), 0], atol=1e-6)
         assert npz[f"{side}_present"].all()  # score_threshold=0: every predicted hand counts
     assert worst < 1e-4, f"glb vs hands.parquet: {worst * 1000:.4f} mm"
+
+
+def test_infer_refuses_formats_it_cannot_write_before_any_video(monkeypatch):
+    import importlib.util
+
+    import stages  # noqa: F401 — registers the stages (pipeline/__main__.py does it for the CLI)
+    from pipeline.config import load_config
+    from pipeline.context import RunContext
+    from pipeline.stage import PipelineError, check_config, get_stage
+
+    def problems(*overrides):
+        try:
+            check_config([get_stage("infer")], RunContext(load_config(["stage=infer", *overrides])), inputs=False)
+        except PipelineError as exc:
+            return str(exc)
+        return ""
+
+    assert problems() == ""  # the default, [parquet]
+    assert "infer.formats ['obj'] unknown; allowed: ['parquet', 'glb', 'bvh', 'npz', 'fbx']" in problems(
+        "infer.formats=[parquet,obj]"
+    )
+    real_find_spec = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *a: None if name == "bpy" else real_find_spec(name, *a)
+    )
+    message = problems("infer.formats=[parquet,glb,fbx]")
+    assert "asks for fbx" in message and "pip install 'vidihand[blender]'" in message
