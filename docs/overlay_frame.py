@@ -34,7 +34,7 @@ def main() -> None:
     parser.add_argument("--root", type=Path, default=REPO / "runs" / "synthetic", help="the demo's paths.root")
     parser.add_argument("--out", type=Path, default=REPO / "docs" / "overlay_frame.png")
     parser.add_argument("--cell-height", type=int, default=200, help="pixels of one panel cell")
-    parser.add_argument("--max-kb", type=int, default=290, help="the most the PNG may weigh, kB (it is committed)")
+    parser.add_argument("--max-kb", type=int, default=290, help="the most the PNG may weigh, kB")
     args = parser.parse_args()
     root = args.root.resolve()
     sys.path.insert(0, str(REPO))
