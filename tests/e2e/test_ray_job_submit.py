@@ -76,6 +76,12 @@ def stop(proc: subprocess.Popen) -> None:
         time.sleep(2)  # its children end with it; a second signal reaches any that did not
 
 
+def agent_log(temp: Path) -> str:
+    """The tail of the head's dashboard agent log: why it has no HTTP server, when it has none."""
+    logs = sorted(temp.glob("session_*/logs/dashboard_agent.log"))
+    return "\n--- dashboard_agent.log ---\n" + logs[-1].read_text(errors="replace")[-3000:] if logs else ""
+
+
 def wait_for_job(client, job_id: str, limit_s: float = 2400) -> str:
     from ray.job_submission import JobStatus
 
@@ -97,8 +103,12 @@ def test_the_reduced_demo_runs_as_a_ray_job_on_the_jobs_cluster(tmp_path):
     head = [
         RAY, "start", "--head", "--block", f"--port={port}", "--node-ip-address=127.0.0.1",
         "--dashboard-host=127.0.0.1", f"--dashboard-port={dashboard}", "--include-dashboard=true", "--num-cpus=2",
-        f"--temp-dir={temp}",
+        f"--temp-dir={temp}", "--dashboard-agent-listen-port=0",
     ]  # fmt: skip
+    # The agent's HTTP port is fixed (52365) unless told: any other Ray on the machine (a test on the
+    # other xdist worker) may hold it, and then this head's agent runs without its HTTP server (Ray
+    # logs the bind failure and carries on) and every submission answers "No available agent" (CI,
+    # 2026-12-25). 0: the agent binds a free port and reports it to the job server.
     # A session of its own: stopping it ends this head's processes only (never `ray stop`, which
     # ends every Ray on the machine).
     log = open(temp / "ray-start.log", "wb")
@@ -116,12 +126,12 @@ def test_the_reduced_demo_runs_as_a_ray_job_on_the_jobs_cluster(tmp_path):
                 RAY, "job", "submit", f"--address={url}", f"--submission-id=vidihand-{attempt}",
                 f"--working-dir={work}", f"--runtime-env-json={json.dumps(runtime_env)}", "--no-wait", "--", *demo,
             ]  # fmt: skip
-            for _ in range(60):  # the head's job agent takes a while to come up after the job server
+            for _ in range(24):  # the head's job agent takes a while to come up after the job server
                 done = subprocess.run(submit, env=ray_env(), capture_output=True, text=True, timeout=600)
                 if done.returncode == 0 or "try again later" not in done.stderr:
                     break
                 time.sleep(5)
-            assert done.returncode == 0, done.stderr
+            assert done.returncode == 0, done.stderr[-3000:] + agent_log(temp)
             status = wait_for_job(client, f"vidihand-{attempt}")
             logs = client.get_job_logs(f"vidihand-{attempt}")
             assert status == JobStatus.SUCCEEDED, logs[-6000:]
