@@ -33,12 +33,12 @@ pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 
 TAP = "L15_s7"  # the demo's tap (conf/backbone/tiny.yaml)
 SIZE = REDUCED_DEMO
-EVERY_5 = ["decoder.train.checkpoint_every=5"]
 DEMO = [
     "experiment=demo",
     "finetune.enabled=false",
     "ray.address=null",
     "extract.shard_segments=1",  # one shard object per segment: one to delete, another to replace
+    "decoder.train.checkpoint_every=5",  # a checkpoint to kill train_decoder after (the second test)
     *SIZE,
 ]
 
@@ -48,14 +48,22 @@ def cli(*args, cwd, timeout=1800):
     return result
 
 
-def test_the_demo_on_a_bucket_writes_the_bytes_of_a_local_run(s3_bucket, tmp_path):
-    local = tmp_path / "local"
+@pytest.fixture(scope="module")
+def local(tmp_path_factory):
+    """The demo on a local folder, every stage and the overlay targets: the bytes both tests below
+    compare the bucket's with (run once; neither test writes into it)."""
+    base = tmp_path_factory.mktemp("local-demo")
+    root = base / "local"
+    ok(cli("run", *DEMO, f"paths.root={root}", cwd=base))
+    ok(cli("run", "stage=render", *DEMO, f"paths.root={root}", cwd=base))  # stage=all skips it without fine-tuning
+    return root
+
+
+def test_the_demo_on_a_bucket_writes_the_bytes_of_a_local_run(s3_bucket, local, tmp_path):
     remote = location(f"s3://{s3_bucket}/runs/demo")
-    ok(cli("run", *DEMO, f"paths.root={local}", cwd=tmp_path))
     out = ok(cli("run", *DEMO, f"paths.root={remote}", cwd=tmp_path))
     assert "evaluate:" in out and "export: model bundle" in out
-    for root in (local, remote):  # the overlay targets, which stage=all skips without fine-tuning
-        ok(cli("run", "stage=render", *DEMO, f"paths.root={root}", cwd=tmp_path))
+    ok(cli("run", "stage=render", *DEMO, f"paths.root={remote}", cwd=tmp_path))
 
     here, there = files(local), files(remote)
     assert sorted(there) == sorted(here)
@@ -167,10 +175,10 @@ def test_the_demo_on_a_bucket_writes_the_bytes_of_a_local_run(s3_bucket, tmp_pat
     assert again[f"features/{replaced}"] == here[f"features/{replaced}"]
 
 
-def test_kills_in_extract_and_train_decoder_on_the_bucket_lose_nothing_and_no_partial_shard_shows(s3_bucket, tmp_path):
-    local = tmp_path / "local"
-    remote = location(f"s3://{s3_bucket}/runs/demo")
-    ok(cli("run", *DEMO, *EVERY_5, "stop_after=train_decoder", f"paths.root={local}", cwd=tmp_path))
+def test_kills_in_extract_and_train_decoder_on_the_bucket_lose_nothing_and_no_partial_shard_shows(
+    s3_bucket, local, tmp_path
+):
+    remote = location(f"s3://{s3_bucket}/runs/demo-killed")
 
     # Every shard object that ever appears under its final key is whole: its index reads back with
     # a good crc32c and points inside the object (a watcher polls the bucket while extract runs).
@@ -219,11 +227,9 @@ def test_kills_in_extract_and_train_decoder_on_the_bucket_lose_nothing_and_no_pa
 
     # train_decoder killed after its step-5 checkpoint went to the bucket: the rerun resumes from it
     # and ends with the weights of the uninterrupted local run
-    killed = cli(
-        "run", "stage=train_decoder", *DEMO, *EVERY_5, "+faults.crash_at_step=5", f"paths.root={remote}", cwd=tmp_path
-    )
+    killed = cli("run", "stage=train_decoder", *DEMO, "+faults.crash_at_step=5", f"paths.root={remote}", cwd=tmp_path)
     assert killed.returncode == 1 and "step 5" in killed.stderr, killed.stdout[-2000:] + killed.stderr[-2000:]
     assert storage_for(remote).read(f"decoders/{TAP}/checkpoints/latest") == b"step_0000005"
-    ok(cli("run", "stage=train_decoder", *DEMO, *EVERY_5, f"paths.root={remote}", cwd=tmp_path))
+    ok(cli("run", "stage=train_decoder", *DEMO, f"paths.root={remote}", cwd=tmp_path))
     weights = f"decoders/{TAP}/checkpoints/step_0000010/model.safetensors"
     assert files(remote)[weights] == here[weights]

@@ -83,12 +83,8 @@ def test_jobs_train_at_once_and_match_one_at_a_time(cache, concurrent, tmp_path)
     status = run_cli("status", f"paths.root={concurrent}", f"decoder.tap={TAPS[0]}", *SMALL).stdout
     assert "sweep (finished" in status and "3/3 done, 0 running, 0 queued, 0 failed" in status
 
-    serial = copy_tree(cache, tmp_path, "serial")
-    one_by_one = run_cli("run", *SWEEP, "sweep.max_concurrent=1", f"paths.root={serial}", timeout=2400)
-    assert one_by_one.returncode == 0, one_by_one.stderr[-3000:]
-    runs = sorted((j["started"], j["ended"]) for j in record(serial)["jobs"])
-    assert all(a[1] <= b[0] for a, b in zip(runs, runs[1:])), runs  # one at a time
-    same_results(concurrent, serial)
+    # One at a time, the same results: the failing-job test below runs its sweep with
+    # sweep.max_concurrent=1 and compares its decoders with these (one sweep of three jobs fewer).
 
     rerun = run_cli("run", *SWEEP, f"paths.root={concurrent}", timeout=1200)
     assert rerun.returncode == 0, rerun.stderr[-3000:]
@@ -96,11 +92,12 @@ def test_jobs_train_at_once_and_match_one_at_a_time(cache, concurrent, tmp_path)
     assert [j["state"] for j in record(concurrent)["jobs"]] == ["skipped"] * 3
 
 
-def test_a_failing_job_fails_alone_and_a_rerun_runs_only_it(cache, tmp_path):
+def test_a_failing_job_fails_alone_one_at_a_time_and_a_rerun_runs_only_it(cache, concurrent, tmp_path):
     root = copy_tree(cache, tmp_path, "faulty")
-    # Job #1's training process dies after its checkpoint of step 4, as a kill -9 would.
+    # One job at a time; job #1's training process dies after its checkpoint of step 4, as a kill -9 would.
+    serial = [*SWEEP, "sweep.max_concurrent=1"]
     failed = run_cli(
-        "run", *SWEEP, f"paths.root={root}", "+faults.crash_at_step=4", "+faults.sweep_jobs=[1]", timeout=1800
+        "run", *serial, f"paths.root={root}", "+faults.crash_at_step=4", "+faults.sweep_jobs=[1]", timeout=1800
     )
     assert failed.returncode == 1, failed.stdout[-2000:] + failed.stderr[-3000:]
     assert f"job #1 (decoder.tap={TAPS[1]}) failed" in failed.stderr
@@ -108,13 +105,17 @@ def test_a_failing_job_fails_alone_and_a_rerun_runs_only_it(cache, tmp_path):
     assert states == {TAPS[0]: "done", TAPS[1]: "failed", TAPS[2]: "done"}
     assert checkpoint_step(root / "decoders" / TAPS[1]) == 4
     assert not (root / "decoders" / TAPS[1] / "result.json").exists()
+    runs = sorted((j["started"], j["ended"]) for j in record(root)["jobs"])
+    assert all(a[1] <= b[0] for a, b in zip(runs, runs[1:])), runs  # one at a time
 
-    rerun = run_cli("run", *SWEEP, f"paths.root={root}", timeout=1800)
+    rerun = run_cli("run", *serial, f"paths.root={root}", timeout=1800)
     assert rerun.returncode == 0, rerun.stderr[-3000:]
     jobs = record(root)["jobs"]
     assert [j["state"] for j in jobs] == ["skipped", "done", "skipped"]
     assert jobs[1]["start_step"] == 4  # resumed from its own checkpoint
     assert json.loads((root / "decoders" / TAPS[1] / "result.json").read_text())["steps"] == STEPS
+    # Trained one at a time (and one of them resumed), every decoder is the concurrent sweep's.
+    same_results(concurrent, root)
 
 
 def step_now(decoder):
