@@ -30,7 +30,7 @@ from typing import Any
 from cache_schema import artifact as art
 from cache_schema.checkpoints import CHECKPOINTS, step_folder_name
 from cache_schema.layout import LOOP_RESULT, RAY_TRAIN_DIR, RESULT_FILE, ArtifactSchema
-from cache_schema.storage import location, scratch_root, staged_output, storage_for, upload_tree
+from cache_schema.storage import location, staged_output, storage_for, upload_tree
 from pipeline import faults, restarts
 from pipeline.context import RunContext
 from pipeline.stage import PipelineError, Stage, StageStatus
@@ -86,46 +86,28 @@ class ScalarLog:
 class JsonLinesLog(ScalarLog):
     """One JSON line per logged step, appended (a resumed run appends to the same file).
 
-    On an object store, where nothing can be appended to, the file is kept on node-local scratch:
-    filled at open with the object's earlier lines (a resumed run keeps them), appended to there,
-    and uploaded whole (one PUT) after each checkpoint and at close. Uploading at checkpoints, not
-    at every step, costs one PUT per checkpoint and keeps the object in step with the checkpoint a
-    resumed run starts from: the steps logged after it are lost with a kill, as they are trained
-    again and logged again by the resumed run. A kill between a checkpoint and its upload loses
-    those lines for good (the resumed run starts after them); `_read_losses` takes the log as
-    it finds it."""
+    Through `Storage.appendable`: on an object store, where nothing can be appended to, the lines
+    go to a copy on node-local scratch that is uploaded whole (one PUT) after each checkpoint and
+    at close. Uploading at checkpoints, not at every step, keeps the object in step with the
+    checkpoint a resumed run starts from: the steps logged after it are lost with a kill, as they
+    are trained again and logged again by the resumed run. A kill between a checkpoint and its
+    upload loses those lines for good (the resumed run starts after them); `_read_losses` takes
+    the log as it finds it."""
 
     def __init__(self, path):
-        self.path = location(path)
-        self._staged: Path | None = None
-        self._pending = False
-        if not isinstance(self.path, Path):
-            import tempfile
-
-            self._folder = Path(tempfile.mkdtemp(prefix="log-", dir=scratch_root()))
-            self._staged = self._folder / self.path.name
-            self._staged.write_bytes(self.path.read_bytes() if self.path.is_file() else b"")
+        where = location(path)
+        self.path = where
+        self._file = storage_for(where.parent).appendable(where.name)
 
     def write(self, step: int, scalars: dict) -> None:
-        with open(self._staged or self.path, "a") as fh:
+        with open(self._file.path, "a") as fh:
             fh.write(json.dumps({"step": step, **scalars}) + "\n")
-        self._pending = True
 
     def checkpointed(self, step: int) -> None:
-        self._upload()
+        self._file.sync()
 
     def close(self) -> None:
-        self._upload()
-        if self._staged is not None:
-            import shutil
-
-            shutil.rmtree(self._folder, ignore_errors=True)
-            self._staged = None
-
-    def _upload(self) -> None:
-        if self._staged is not None and self._pending:
-            self.path.upload(self._staged)
-            self._pending = False
+        self._file.close()
 
 
 class TensorBoardLog(ScalarLog):

@@ -52,7 +52,7 @@ def test_the_loss_log_on_a_bucket_is_uploaded_at_each_checkpoint_and_at_close_an
     resumed.close()
     assert lines(target) == [1, 2, 3]
     assert target.read_text().splitlines()[0] == json.dumps({"step": 1, "loss": 0.5})
-    staged = [p for p in scratch_root().iterdir() if p.name.startswith("log-")]
+    staged = [p for p in scratch_root().iterdir() if p.name.startswith("append-")]
     assert len(staged) == 1  # the killed log's copy stays (as a killed process leaves it); the closed one's went
 
     local = tmp_path / "losses.jsonl"  # a local root: appended in place, as before

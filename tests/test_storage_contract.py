@@ -281,3 +281,20 @@ def test_copy_in_leaves_the_source_and_a_reader_reads_ranges(store, tmp_path):
         store.open_reader("bundle/absent.bin")
     folder = store.work_folder(".partial")
     assert folder == store.work_folder(".partial") and not str(folder).startswith(("s3:", "memory:"))
+
+
+def test_an_appendable_file_keeps_earlier_bytes_and_shows_what_was_synced(store, tmp_path, monkeypatch):
+    monkeypatch.setenv("VIDIHAND_SCRATCH", str(tmp_path / "scratch"))
+    store.put("log/losses.jsonl", b"one\n")
+    log = store.appendable("log/losses.jsonl")
+    with open(log.path, "a") as fh:
+        fh.write("two\n")
+    log.sync()
+    assert store.read("log/losses.jsonl") == b"one\ntwo\n"
+    with open(log.path, "a") as fh:
+        fh.write("three\n")
+    log.close()
+    assert store.read("log/losses.jsonl") == b"one\ntwo\nthree\n"
+    fresh = store.appendable("log/new.jsonl")  # absent: starts empty, nothing written until a line is
+    fresh.close()
+    assert not store.exists("log/new.jsonl")

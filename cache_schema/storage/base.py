@@ -223,6 +223,14 @@ class Storage:
         on node-local scratch, one per root and key. Not created."""
         return scratch_root() / key.strip("./") / scratch_tag(self.url)
 
+    def appendable(self, key: str) -> AppendedFile:
+        """A local file to append to, whose bytes `key` holds after each `sync()`: here a copy on
+        node-local scratch, filled at open with the object's bytes (a resumed writer keeps them)
+        and uploaded whole at each `sync()`, as nothing can be appended to an object (one PUT per
+        sync: a writer syncs at its checkpoints, not at every line); on disk the file itself
+        (`LocalStorage.appendable`). `close()` syncs and removes the copy."""
+        return StagedAppend(self, key)
+
     def open_reader(self, key: str) -> RangeReader:
         """`key` opened for reads by range (`pread`, `read_into`; `close` when done): here one
         ranged read per call; on disk an open file (`FileReader`). `MissingObject` (a
@@ -294,6 +302,45 @@ class Storage:
         taken over), `release` and a `path` naming it. On disk a file decided under `flock`
         (`LocalStorage.lock`); elsewhere a lease kept by `create` and `swap` alone (storage/lease.py)."""
         raise NotImplementedError
+
+
+class AppendedFile:
+    """A file on disk appended to in place: `path` is the file, `sync` and `close` have nothing
+    to upload (the writer's own flush puts its lines in the file)."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        path.parent.mkdir(parents=True, exist_ok=True)
+
+    def sync(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+class StagedAppend(AppendedFile):
+    """`key` of a storage that cannot append (an object store), appended to through a copy on
+    node-local scratch (`Storage.appendable`)."""
+
+    def __init__(self, storage: Storage, key: str):
+        self.storage, self.key = storage, key
+        tag = scratch_tag(storage.describe(key))
+        self._folder = Path(tempfile.mkdtemp(prefix=f"append-{tag}-", dir=scratch_root()))
+        super().__init__(self._folder / Path(key).name)
+        self.path.write_bytes(storage.read(key) if storage.exists(key) else b"")
+        self._synced = self.path.stat().st_size
+
+    def sync(self) -> None:
+        size = self.path.stat().st_size
+        if size != self._synced:  # nothing written since the last upload: no request
+            self.storage.copy_in(self.key, self.path)
+            self._synced = size
+
+    def close(self) -> None:
+        if self.path.exists():
+            self.sync()
+        shutil.rmtree(self._folder, ignore_errors=True)
 
 
 class RangeReader:

@@ -24,7 +24,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import IO
 
-from .base import Stamp, Storage
+from .base import AppendedFile, Stamp, Storage
 from .errors import LeaseHeld, LeaseLost, MissingObject, ObjectExists, VersionMismatch
 
 log = logging.getLogger(__name__)
@@ -293,6 +293,9 @@ class LocalStorage(Storage):
 
     def work_folder(self, key: str) -> Path:
         return self.path(key)
+
+    def appendable(self, key: str) -> AppendedFile:
+        return AppendedFile(self.path(key))
 
     def open_reader(self, key: str) -> FileReader:
         return FileReader(os.open(self.path(key), os.O_RDONLY))
