@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 from collections import defaultdict
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +31,14 @@ from cache_schema.targets import drawn_kinds
 from pipeline.context import RunContext
 from pipeline.identity import hand_model_hash
 from pipeline.stage import ItemizedStage, PipelineError, Plan, StageStatus, WorkItem, record_done_many, register
-from stages.common import finetune_enabled, hand_model_folder, hand_model_here, hand_model_source, segment_overlays
+from stages.common import (
+    finetune_enabled,
+    group_values,
+    hand_model_folder,
+    hand_model_here,
+    hand_model_source,
+    segment_overlays,
+)
 
 log = logging.getLogger("pipeline.render")
 
@@ -45,6 +53,22 @@ def kind_store(targets_root: str | Path, kind: str) -> seg.SegmentStore:
 def segments_shard(meta) -> int:
     """k: segments per shard file of the segment store (1 for stores made before shards were batched)."""
     return int((meta.extra if meta else {}).get("shard_segments", 1) or 1)
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    """conf/stages/render.yaml's keys the stage reads, once per call (a missing key is named, never
+    filled in with a second copy of the default). `num_cpus`/`num_gpus` are the actors'
+    (pipeline/actor_setup.py)."""
+
+    kinds: list[str]  # the overlay targets to draw (TARGET_KINDS or a subset)
+    alpha: float  # overlay opacity
+    codec: object  # None: the dataset's storage.targets default (cache_schema/codecs.py)
+
+    @classmethod
+    def from_config(cls, cfg: dict) -> RenderSettings:
+        v = group_values(cls, cfg, "render")
+        return cls(kinds=list(v["kinds"]), alpha=float(v["alpha"]), codec=v["codec"])
 
 
 class RenderStage(ItemizedStage):
@@ -83,7 +107,7 @@ class RenderStage(ItemizedStage):
         return super().run(ctx, runtime)
 
     def plan(self, ctx: RunContext) -> Plan:
-        s = self.settings(ctx)
+        s = RenderSettings.from_config(ctx.cfg)
         seg_root = ctx.layout.segments
         meta = art.read_meta(seg_root)
         items = []
@@ -95,11 +119,11 @@ class RenderStage(ItemizedStage):
             "schema": layout.TARGETS.name,
             "version": layout.TARGETS.version,
             "segments": meta.provenance if meta else None,
-            "alpha": float(s.get("alpha", 0.6)),
-            "kinds": list(s.get("kinds", TARGET_KINDS)),
+            "alpha": s.alpha,
+            "kinds": s.kinds,
             "hand_model_sha256": hand_model_hash(folder),
         }
-        codec = targets_codec(s, ctx.cfg["dataset"])
+        codec = targets_codec(s.codec, ctx.cfg["dataset"])
         if not codecs.is_lossless(codec):  # absent when lossless: targets made before codecs stay valid
             provenance["codec"] = codec
         shard = segments_shard(meta)
@@ -142,7 +166,7 @@ class RenderStage(ItemizedStage):
                     )
 
     def prepare(self, ctx: RunContext, plan: Plan) -> None:
-        for kind in self.settings(ctx).get("kinds", TARGET_KINDS):
+        for kind in RenderSettings.from_config(ctx.cfg).kinds:
             try:
                 kind_store(plan.root, kind).create_arrays(
                     plan.meta["grids"], plan.meta["codec"], plan.meta["shard_segments"]
@@ -174,14 +198,14 @@ class RenderStage(ItemizedStage):
 
     def payloads(self, ctx: RunContext, plan: Plan, todo: list[WorkItem]) -> list[dict]:
         """One payload per target shard: the todo segments of rows [s*k, (s+1)*k) of one grid."""
-        s = self.settings(ctx)
+        s = RenderSettings.from_config(ctx.cfg)
         k = plan.meta["shard_segments"]
         common = {
             "root": str(plan.root),
             "segments_root": plan.data["segments_root"],
             "hand_model": plan.data["hand_model"],
-            "alpha": float(s.get("alpha", 0.6)),
-            "kinds": list(s.get("kinds", TARGET_KINDS)),
+            "alpha": s.alpha,
+            "kinds": s.kinds,
         }
         groups: dict[tuple[str, int], list[WorkItem]] = defaultdict(list)
         for it in todo:
@@ -208,7 +232,7 @@ class RenderStage(ItemizedStage):
         seg_root = location(plan.data["segments_root"])
         drawn = drawn_kinds(art.completion_index(plan.root), [it.item_id for it in complete])
         index = seg.SegmentStore(seg_root).index_table()
-        for kind in self.settings(ctx).get("kinds", TARGET_KINDS):
+        for kind in RenderSettings.from_config(ctx.cfg).kinds:
             folder = layout.target_kind(plan.root, kind)
             folder.mkdir(parents=True, exist_ok=True)
             # The kind's index lists the segments that have a target of that kind.
@@ -216,10 +240,10 @@ class RenderStage(ItemizedStage):
             tables.write_table(index.filter(pc.is_in(index.column("segment_id"), value_set=have)), folder / seg.INDEX)
 
 
-def targets_codec(settings: dict, dataset_cfg: dict) -> dict:
+def targets_codec(codec, dataset_cfg: dict) -> dict:
     """`render.codec`, else the dataset's `storage.targets` default (cache_schema/codecs.py)."""
     try:
-        return codecs.resolve(settings.get("codec"), dataset_cfg, "targets", "render.codec")
+        return codecs.resolve(codec, dataset_cfg, "targets", "render.codec")
     except codecs.CodecError as exc:
         raise PipelineError(str(exc)) from None
 
