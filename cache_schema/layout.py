@@ -102,6 +102,7 @@ INFER_HANDS = "hands.parquet"
 INFER_SUMMARY = "summary.json"
 INFER_OVERLAY = "overlay.mp4"
 INFER_WINDOWS = "windows"  # per-window partial results (resume), merged into hands.parquet
+INFER_SKIPPED = "skipped.json"  # in the output folder: the input folders' entries that are not videos
 
 
 def infer_video(output: str | Path, video: str) -> Path:

@@ -142,8 +142,8 @@ class InferStage(ItemizedStage):
         return bb
 
     def plan(self, ctx: RunContext) -> Plan:
-        from vidihand.inference import find_inputs
         from vidihand.sources.base import sanitize_sequence_name
+        from vidihand.sources.listing import list_inputs
 
         s = InferSettings.from_config(ctx.cfg)
         folder, bundle = self._bundle(ctx)
@@ -153,7 +153,8 @@ class InferStage(ItemizedStage):
         items, names = [], {}
         staged = {str(stage_video(i)): str(i) for i in inputs if on_object_store(i)}  # local copy -> URL
         local = [k for i in inputs for k in _key_of(staged, i)]
-        for path in find_inputs(local):
+        found, skipped = list_inputs(local)  # thumbnails, proxies, notes: listed, not failed
+        for path in found:
             name = sanitize_sequence_name(path.name if path.is_dir() else path.stem)
             if name in names:
                 raise PipelineError(f"inputs {names[name]} and {path} both give the video name {name!r}; rename one")
@@ -170,7 +171,16 @@ class InferStage(ItemizedStage):
             "frames_fps": s.frames_fps,
         }
         data = {"bundle": bundle, "folder": folder, "looking": _looking(self.settings(ctx))}
+        data["skipped"] = [{"path": _source_of(staged, e.path) or str(e.path), "reason": e.reason} for e in skipped]
         return Plan(output, layout.INFER, provenance, items, data=data)
+
+    def run(self, ctx: RunContext, runtime) -> int:
+        """As every itemized stage; then what the input folders held besides videos and frame folders
+        is listed (printed, and `skipped.json` in the output folder), not failed."""
+        plan = self.planned(ctx)
+        code = super().run(ctx, runtime)
+        report_skipped(plan.root, plan.data["skipped"])
+        return code
 
     def fresh(self, plan: Plan, item: WorkItem, record: dict) -> bool:
         """A finished video has the panels this run asks for, and its recording when one is asked for
@@ -251,6 +261,16 @@ def _looked(looking: dict) -> dict:
         "qualitative": [looking["count"], looking["frames"], looking["cell_height"]],
         "recording": looking["recording"],
     }
+
+
+def report_skipped(root: Path, skipped: list[dict]) -> None:
+    """`skipped.json` (a list of {path, reason}, empty when nothing was skipped) and a line per entry."""
+    art.atomic_write_text(location(root) / layout.INFER_SKIPPED, json.dumps(skipped, indent=1))
+    if skipped:
+        entries = "entry" if len(skipped) == 1 else "entries"
+        print(f"infer: skipped {len(skipped)} {entries} that are not videos or frame folders:")
+        for entry in skipped:
+            print(f"  - {entry['path']}: {entry['reason']}")
 
 
 def stage_video(url) -> Path:

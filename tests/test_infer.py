@@ -12,6 +12,7 @@ import subprocess
 import sys
 import time
 from fractions import Fraction
+from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -202,6 +203,43 @@ def read_video(path):
     return info, np.asarray(times) - times[0], np.stack(frames)
 
 
+def test_a_camera_card_folder_lists_its_videos_and_skips_the_rest(tmp_path):
+    """A GoPro card: each MP4 an input; thumbnails, proxies of videos that are there, notes, stray
+    JSON and hidden files skipped with their reason; a sidecar is neither; a named file is an input."""
+    import cv2
+
+    from vidihand.sources.listing import list_inputs
+
+    card = tmp_path / "100GOPRO"
+    card.mkdir()
+    for name in ("GX010001.MP4", "GH010002.MP4", "GOPR0003.MP4", "broken.mp4"):
+        (card / name).write_bytes(b"unread here")
+    for name in ("GX010001.THM", "GL010001.LRV", "GL010002.LRV", "GOPR0003.LRV", "GL010004.LRV", "notes.txt"):
+        (card / name).write_bytes(b"x")
+    (card / "GX010001.json").write_text("{}")  # the sidecar of GX010001.MP4
+    (card / "settings.json").write_text("{}")
+    (card / ".DS_Store").write_bytes(b"x")
+    (card / "MISC").mkdir()
+    (card / "frames").mkdir()
+    cv2.imwrite(str(card / "frames" / "000.png"), np.zeros((4, 4, 3), np.uint8))
+    (card / "frames.json").write_text("{}")  # a frame folder's sidecar by stem: not listed either
+    found, skipped = list_inputs([str(card), str(tmp_path / "named.txt")])
+    names = ["GH010002.MP4", "GOPR0003.MP4", "GX010001.MP4", "broken.mp4", "frames", "named.txt"]
+    assert [p.name for p in found] == names
+    reasons = {e.path.name: e.reason for e in skipped}
+    assert reasons == {
+        ".DS_Store": "hidden",
+        "GL010001.LRV": "the low-resolution proxy of GX010001.MP4",
+        "GL010002.LRV": "the low-resolution proxy of GH010002.MP4",
+        "GOPR0003.LRV": "the low-resolution proxy of GOPR0003.MP4",
+        "GL010004.LRV": "a low-resolution proxy without its full video here; rename it to .mp4 to use it",
+        "GX010001.THM": "a camera's thumbnail",
+        "MISC": "a folder without .jpeg/.jpg/.png frames",
+        "notes.txt": "not a video (.txt)",
+        "settings.json": "a .json that is no video's intrinsics sidecar",
+    }
+
+
 def test_bad_inputs_are_named(tmp_path):
     from vidihand.inference import read_input
 
@@ -285,6 +323,11 @@ def inferred(trained, tmp_path_factory):
     blob = (clips / "whole.mp4").read_bytes()
     (clips / "cut.mp4").write_bytes(blob[: len(blob) // 2])
     (clips / "whole.mp4").unlink()
+    # what a camera's card holds besides its videos: listed in skipped.json, never failed
+    (clips / "long.THM").write_bytes(b"\xff\xd8\xff\xe0 a thumbnail")
+    (clips / "GL010009.LRV").write_bytes(b"a proxy whose GX010009.MP4 is not here")
+    (clips / "notes.txt").write_text("take 3: both hands")
+    (clips / "._long.mp4").write_bytes(b"macOS resource fork")
     mixed = clips / "mixed"
     mixed.mkdir()
     cv2.imwrite(str(mixed / "000.png"), moving_frames(1, 48, 80)[0])
@@ -305,6 +348,11 @@ def test_infer_predicts_every_frame_of_every_video(inferred):
     assert "cut: " in result.stderr and "cut.mp4: cannot be opened as a video" in result.stderr
     done = set(art.list_done(out))
     assert done == {"long", "short", "portrait", "vfr", "phone"}
+    skipped = {Path(e["path"]).name: e["reason"] for e in json.loads((out / "skipped.json").read_text())}
+    assert set(skipped) == {"long.THM", "GL010009.LRV", "notes.txt", "._long.mp4"}, skipped  # not short.json
+    assert "without its full video" in skipped["GL010009.LRV"] and skipped["._long.mp4"] == "hidden"
+    assert "skipped 4 entries" in result.stdout and f"{clips / 'notes.txt'}: not a video (.txt)" in result.stdout
+    assert not any(name in result.stderr for name in ("THM", "LRV", "notes"))
     # One bar over the frames of every input (headers: 40 + 5 + 9 + 11 + 9 + the 2 of `mixed`), with
     # an ETA; the frames of the videos that completed are counted.
     rate = r"[\d.?]+ *(?:frame/s|s/frame)"
@@ -503,15 +551,27 @@ def test_infer_records_a_finished_video_in_3d(trained, inferred, tmp_path):
 def test_infer_rerun_skips_and_another_bundle_is_refused(trained, inferred, tmp_path):
     clips, out, _ = inferred
     before = (out / "long" / "hands.parquet").read_bytes()
+    # A camera card's folder: the video, its thumbnail, its proxy and notes -> exit 0, the rest listed
+    card = tmp_path / "card"
+    card.mkdir()
+    os.link(clips / "long.mp4", card / "long.mp4")
+    (card / "long.THM").write_bytes(b"\xff\xd8\xff\xe0 a thumbnail")
+    (card / "long.LRV").write_bytes(b"a proxy")
+    (card / "notes.txt").write_text("take 1")
     again = run_cli(
         "run",
         "stage=infer",
-        f"infer.inputs=[{clips / 'long.mp4'}]",
+        f"infer.inputs=[{card}]",
         f"infer.output={out}",
         f"paths.root={trained}",
         *SMALL,
     )
     assert again.returncode == 0 and "1 already done" in again.stdout, again.stderr[-2000:]
+    assert "skipped 3 entries" in again.stdout
+    assert f"{card / 'long.LRV'}: the low-resolution proxy of long.mp4" in again.stdout
+    assert [e["path"] for e in json.loads((out / "skipped.json").read_text())] == [
+        str(card / n) for n in ("long.LRV", "long.THM", "notes.txt")
+    ]
     assert (out / "long" / "hands.parquet").read_bytes() == before
     # Killed after its windows, before the table: the rerun reuses the windows, same bytes
     (out / "long" / "hands.parquet").unlink()

@@ -147,20 +147,11 @@ class VideoFrames:
 
 
 def find_inputs(inputs: list[str]) -> list[Path]:
-    """Every video file and frame folder named by `inputs` (files, frame folders, folders of either)."""
-    found: list[Path] = []
-    for raw in inputs:
-        path = Path(raw)
-        if path.is_dir() and not images_in(path):
-            for child in sorted(path.iterdir()):
-                if child.name.startswith(".") or child.suffix.lower() == ".json":
-                    continue
-                if child.is_dir() and not images_in(child):
-                    continue
-                found.append(child)
-        else:
-            found.append(path)
-    return found
+    """Every video file and frame folder named by `inputs` (files, frame folders, folders of either);
+    what else those folders hold (thumbnails, proxies, notes) is left out: `vidihand.sources.listing`."""
+    from vidihand.sources.listing import list_inputs
+
+    return list_inputs(inputs)[0]
 
 
 def read_input(path: Path, frames_fps: float = 30.0) -> VideoFrames:
