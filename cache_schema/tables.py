@@ -258,7 +258,7 @@ def check_table(path) -> None:
         )
 
 
-def _read(path, schema: pa.Schema, what: str) -> pa.Table:
+def _read(path, schema: pa.Schema, what: str, fill: tuple[str, ...] = ()) -> pa.Table:
     path = location(path)
     if not path.exists():
         raise TableError(f"{path}: {what} table not found")
@@ -267,6 +267,9 @@ def _read(path, schema: pa.Schema, what: str) -> pa.Table:
         table = read_parquet(path)
     except Exception as exc:  # pyarrow raises several types for a damaged file
         raise TableError(f"{path}: not a readable Parquet file ({exc}); regenerate it") from exc
+    for name in fill:  # absent nullable columns: all null
+        if name not in table.column_names:
+            table = table.append_column(schema.field(name), pa.nulls(table.num_rows, schema.field(name).type))
     return conform(table, schema, str(path), what)
 
 
@@ -336,8 +339,16 @@ def read_cameras(path: str | os.PathLike) -> pa.Table:
     return table
 
 
-def read_hands(path: str | os.PathLike, cameras: pa.Table | None = None, ground_truth: bool = False) -> pa.Table:
-    table = _read(path, HANDS_SCHEMA, "hands")
+# A method that predicts joints only may leave these out of its table (read as nulls, joints_only_ok).
+MANO_COLUMNS = tuple(name for name, (_, nullable) in HAND_ARRAY_COLUMNS.items() if nullable)
+
+
+def read_hands(
+    path: str | os.PathLike, cameras: pa.Table | None = None, ground_truth: bool = False, joints_only_ok: bool = False
+) -> pa.Table:
+    """A `hands` table, validated; `joints_only_ok`: the MANO columns (vertices, rotations, shape)
+    may be absent, and read as nulls (the predictions of a method that gives joints only)."""
+    table = _read(path, HANDS_SCHEMA, "hands", MANO_COLUMNS if joints_only_ok else ())
     validate_hands(table, str(path), cameras=cameras, ground_truth=ground_truth)
     return table
 

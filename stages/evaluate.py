@@ -206,7 +206,7 @@ class EvaluateStage(Stage):
         inputs = self._inputs(ctx)
         cameras = tables.read_cameras(inputs["cameras"])
         ground_truth = tables.read_hands(inputs["ground_truth"], cameras=cameras, ground_truth=True)
-        predictions = tables.read_hands(inputs["predictions"], cameras=cameras)
+        predictions = tables.read_hands(inputs["predictions"], cameras=cameras, joints_only_ok=True)
         _check_scores(predictions, inputs["predictions"])
         if inputs["datasets"]:
             cameras = _dataset_filter(cameras, inputs["datasets"], inputs["cameras"])
@@ -278,7 +278,7 @@ class EvaluateStage(Stage):
         for name, path in inputs["compare"].items():
             if name == ours:
                 raise PipelineError(f"evaluate.compare.{name}: the name is taken by evaluate.method_name")
-            table = tables.read_hands(path, cameras=cameras)
+            table = tables.read_hands(path, cameras=cameras, joints_only_ok=True)
             _check_scores(table, path)
             methods[name] = _segments_of(cameras, table)
         return methods
@@ -459,6 +459,9 @@ def _summary(metrics: dict) -> str:
     cells = []
     for k in ("facc", "f1", "mpjpe_p", "pa_mpjpe_p", "epe_p", "go_p", "ct_p", "jitter"):
         v = metrics.get(k)
+        if k in (metrics.get("unavailable") or {}):
+            cells.append(f"{k}=not-available")
+            continue
         cells.append(f"{k}={'n/a' if v is None or (isinstance(v, float) and not np.isfinite(v)) else f'{v:.4g}'}")
     return " ".join(cells)
 

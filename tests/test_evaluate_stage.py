@@ -274,3 +274,31 @@ def test_panels_and_a_recording_of_the_split_beside_a_compared_method(tmp_path, 
     assert len(pinholes) == len(cams)  # one per segment, at its first frame; column-major 3x3, float32
     for (pinhole,), c in zip(pinholes, cams):
         assert pinhole == pytest.approx([c["fx"], 0.0, 0.0, 0.0, c["fy"], 0.0, c["cx"], c["cy"], 1.0], rel=1e-6)
+
+
+def test_a_joints_only_table_is_scored_on_the_metrics_its_joints_give(tmp_path, capsys):
+    """In process: a predictions file with joints only (no vertices, rotations or shape columns) is
+    scored; metrics.json and report.md say GO-p is not available for this method, and every other
+    metric equals the full table's (its joints are the full table's)."""
+    from pipeline.cli import run_job
+    from pipeline.config import load_config
+    from vidihand.evaluation.metrics import evaluate
+
+    folder, mano = _write_case(
+        tmp_path, write_synthetic_mano(tmp_path / "mano", seed=0), [("synthetic", "synthetic/s/000000")]
+    )
+    full = tables.read_hands(folder / "pred.parquet")
+    tables.write_table(full.select(["segment_id", "frame", "side", "score", "joints3d"]), folder / "joints.parquet")
+    cams = tables.read_cameras(folder / "cameras.parquet")
+    a = evaluate(tables.read_hands(folder / "gt.parquet"), full, cams, load_hand_models(mano))
+    assert run_job(load_config(_args(folder, mano, "joints.parquet")[1:])) == 0, capsys.readouterr().err
+    b = json.loads((folder / "out" / "metrics.json").read_text())
+    assert b["go_p"] == "not available for this method" and a["go_p"] is not None
+    assert b["matching_box"] == "joints" and b["unavailable"] == {
+        "go_p": "the predicted wrist rotation (global_orient)"
+    }
+    for key in ("facc", "recall", "f1", "mpjpe_p", "pa_mpjpe_p", "epe_p", "ct_p", "jitter", "tp", "fn", "fp"):
+        assert b[key] == pytest.approx(a[key], rel=1e-9), key
+    report = (folder / "out" / "report.md").read_text()
+    assert "not available for this method" in report and "matched by the box of its 21 projected joints" in report
+    assert "go_p=not-available" in capsys.readouterr().out

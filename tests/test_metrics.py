@@ -427,8 +427,8 @@ def test_bad_tables_raise_table_error():
         "vertices",
         hands_table([SEG], [0], ["left"], [hand_at(50, 40)[0]]).column("vertices"),
     )
-    with pytest.raises(TableError, match="'vertices' is null"):
-        M.evaluate(table(ok), no_verts, cameras(), CANON)
+    with pytest.raises(TableError, match="'vertices' is null; matching needs the 778 mesh vertices of every row$"):
+        M.evaluate(no_verts, table(ok), cameras(), CANON)  # the ground truth's mesh (a method's: joints-only test)
     low = no_verts.set_column(
         no_verts.schema.get_field_index("score"), "score", table([row(0, "left", score=0.3)]).column("score")
     )
@@ -445,3 +445,50 @@ def test_metrics_serialise_to_plain_json():
     back = json.loads(text)
     assert back["jitter"] is None and back["fn"] == 1 and back["per_side"]["left"]["fn"] == 1
     assert set(M.METRIC_KEYS) <= set(back)
+
+
+def test_a_joints_only_method_gets_every_metric_but_go_from_its_joints():
+    """A prediction table without vertices or rotations (a joints-only method): the eight metrics
+    that read joints equal those of the full table (same rows, same joints, a TP/FN/FP mix with
+    runs for jitter), GO-p is "not available for this method" (never a number), matched by joints."""
+    import pyarrow as pa
+
+    rng = np.random.default_rng(3)
+    wide = JOINT_PX * 2  # ±8 px: the joints' box overlaps the 22 px ground-truth box well (IoU 0.5)
+
+    def hand(u, v, frame, side, noise=0.0, orient=None):
+        joints = back_project(u + wide[:, 0], v + wide[:, 1], 1.0 + JOINT_DZ) + rng.normal(0, noise, (21, 3))
+        return row(frame, side, u, v, joints=joints, orient=orient)
+
+    gt, pred = [], []
+    for f in range(12):
+        gt += [hand(30, 40, f, "left"), hand(70, 40, f, "right")]
+        if f != 5:  # a miss breaks the left run
+            pred.append(hand(30 + 0.5 * f, 40, f, "left", noise=0.004, orient=rot_z(3 * f)))
+        pred.append(hand(70, 41, f, "right", noise=0.002, orient=rot_z(-f)))
+    pred.append(hand(50, 20, 3, "left", orient=rot_z(10)))  # a false positive
+    full = table(pred)
+    nulls = {name: pa.nulls(full.num_rows, full.schema.field(name).type) for name in ("vertices", "global_orient")}
+    joints_only = full
+    for name, column in nulls.items():
+        joints_only = joints_only.set_column(full.schema.get_field_index(name), full.schema.field(name), column)
+    a = M.evaluate(table(gt), full, cameras(12), CANON)
+    b = M.evaluate(table(gt), joints_only, cameras(12), CANON)
+    assert (
+        (a["tp"], a["fn"], a["fp"]) == (23, 1, 1) and a["matching_box"] == "vertices" and b["matching_box"] == "joints"
+    )
+    for key in M.METRIC_KEYS:
+        if key in M.NEEDS_BEYOND_JOINTS:
+            assert b[key] is None and key in b["unavailable"] and a[key] > 0
+        else:
+            assert b[key] == pytest.approx(a[key], rel=1e-12), key
+    assert set(b["unavailable"]) == {"go_p"} and a["unavailable"] == {}
+    assert b["per_side"] == a["per_side"] and a["jitter"] > 0 and a["mpjpe_p"] > 0
+    body = M.metrics_to_jsonable(b)
+    assert body["go_p"] == "not available for this method" and body["mpjpe_p"] == pytest.approx(a["mpjpe_p"])
+    # Some rows with a mesh and some without: an error naming the first bare row
+    mixed = full.set_column(
+        full.schema.get_field_index("vertices"), "vertices", [[None] + full["vertices"].to_pylist()[1:]]
+    )
+    with pytest.raises(TableError, match=r"row 0 .*'vertices' is null.*or none of the rows"):
+        M.evaluate(table(gt), mixed, cameras(12), CANON)

@@ -75,7 +75,7 @@ def _identity_errors(cams: ResolvedCameras, gt: ResolvedHands, table: pa.Table, 
     pi = best[pos[gi]]
     errs = pair_errors(
         pred.joints[pi],
-        pred.orient(pi, "GO needs the predicted wrist rotation"),
+        pred.orient(pi, "GO needs the predicted wrist rotation") if pred.predicts_orientation() else None,
         gt.joints[gi],
         gt.orient(gi, "GO needs the ground-truth wrist rotation"),
         gt.K[gi],

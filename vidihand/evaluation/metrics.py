@@ -12,6 +12,16 @@ several methods is `vidihand.evaluation.comparison`). Every step is vectorised o
   5. corpus-level aggregation; jitter over runs of consecutive TPs
 
 Units inside: meters, pixels, radians. Reported: mm, px, degrees, m, mm/frame².
+
+Methods that predict joints only (21 camera-frame joints, no MANO parameters, no mesh): of the
+nine metrics only GO-p reads something else than joints, the predicted wrist rotation
+(`global_orient`); it is "not available for this method" (`NEEDS_BEYOND_JOINTS`), never a number.
+No metric reads the predicted vertices, but step 3's matching box does: a table whose rows carry
+no vertices is matched with the box of its 21 projected joints instead (recorded as
+`matching_box: joints`). The joints lie inside the mesh, so that box is smaller by about the
+fingers' thickness; at the IoU threshold 0.1 this changes a match only for a hand whose boxes
+barely overlap the ground truth's, and the other eight metrics are computed exactly as for a
+full table (same formulas, same joints). The ground truth still needs its vertices.
 """
 
 from __future__ import annotations
@@ -32,6 +42,9 @@ Z_MIN = 0.01  # m: a joint must be farther than this to be on screen; depths are
 IOU_THRESHOLD = 0.1  # a candidate pair needs box IoU strictly above this
 GT_BOX_SCALE = 1.1  # ground-truth boxes grow by 10% in width and height about their centre
 METRIC_KEYS = ("facc", "recall", "f1", "mpjpe_p", "pa_mpjpe_p", "epe_p", "go_p", "ct_p", "jitter")
+# What a metric needs beyond the predicted joints (a method without it: "not available for this method").
+NEEDS_BEYOND_JOINTS = {"go_p": "the predicted wrist rotation (global_orient)"}
+NOT_AVAILABLE = "not available for this method"
 _BOX_CHUNK = 4096  # rows of vertices converted to float64 at a time (≈75 MB), bounds memory
 
 
@@ -176,6 +189,11 @@ class ResolvedHands:
     joint_on_screen: np.ndarray  # [N, 21] bool
     rotations: np.ndarray  # [N, 3, 3] global_orient, NaN where null
     box: np.ndarray | None = None  # [N, 4]
+    box_source: str = "vertices"  # vertices | joints (a joints-only prediction table)
+
+    def predicts_orientation(self) -> bool:
+        """False for a table none of whose rows gives a wrist rotation (a joints-only method)."""
+        return not len(self.row) or not np.isnan(self.rotations).reshape(len(self.row), 9).any(axis=1).all()
 
     def orient(self, idx: np.ndarray, why: str) -> np.ndarray:
         """[len(idx), 3, 3] wrist rotations of rows `idx`; a null one is an error naming the row."""
@@ -192,10 +210,16 @@ class ResolvedHands:
 
 
 def resolve_hands(
-    table: pa.Table, cams: ResolvedCameras, rows: np.ndarray, where: str, box_scale: float | None
+    table: pa.Table,
+    cams: ResolvedCameras,
+    rows: np.ndarray,
+    where: str,
+    box_scale: float | None,
+    joints_box: bool = False,
 ) -> ResolvedHands:
     """The rows `rows` of a `hands` table resolved against the cameras: segment, frame, side, boxes
-    scaled by `box_scale` (None: no box), on-screen flags; `where` names the table in errors."""
+    scaled by `box_scale` (None: no box), on-screen flags; `where` names the table in errors.
+    `joints_box`: rows without vertices (all of them: a joints-only method) are boxed by their joints."""
     whole = len(rows) == table.num_rows and (len(rows) == 0 or rows[-1] == len(rows) - 1)  # rows ascending
     sub = table if whole else table.take(pa.array(rows, pa.int64()))  # skip copying a whole mesh column
     segment = np.asarray(
@@ -224,17 +248,24 @@ def resolve_hands(
         rotations=hand_array(sub, "global_orient"),
     )
     if box_scale is not None:
-        hands.box = _boxes(hands, sub, box_scale)
+        hands.box = _boxes(hands, sub, box_scale, joints_box)
     return hands
 
 
-def _boxes(hands: ResolvedHands, sub: pa.Table, scale: float) -> np.ndarray:
-    """Matching boxes from the vertices column, converted to float64 a chunk at a time."""
+def _boxes(hands: ResolvedHands, sub: pa.Table, scale: float, joints_box: bool) -> np.ndarray:
+    """Matching boxes from the vertices column, converted to float64 a chunk at a time; with
+    `joints_box`, a table none of whose rows has vertices is boxed by its projected joints."""
     col = sub.column("vertices").combine_chunks()
     valid = np.asarray(col.is_valid(), dtype=bool)
+    if joints_box and len(valid) and not valid.any():
+        hands.box_source = "joints"
+        return projected_boxes(hands.joints, hands.K, scale)
     if not valid.all():
         i = int(np.flatnonzero(~valid)[0])
-        raise TableError(f"{hands.label(i)}: column 'vertices' is null; matching needs the 778 mesh vertices")
+        also = " (or none of the rows: a joints-only method is matched by its joints)" if joints_box else ""
+        raise TableError(
+            f"{hands.label(i)}: column 'vertices' is null; matching needs the 778 mesh vertices of every row{also}"
+        )
     flat = np.asarray(col.flatten().to_numpy(zero_copy_only=False)).reshape(-1, NUM_VERTICES, 3)
     boxes = np.empty((len(flat), 4))
     for start in range(0, len(flat), _BOX_CHUNK):
@@ -313,7 +344,7 @@ def detect(
     cams: ResolvedCameras, gt: ResolvedHands, predictions: pa.Table, cameras: pa.Table, where: str
 ) -> _Detection:
     """Match the kept predictions to the ground truth: true positives, misses and false positives."""
-    pred = resolve_hands(predictions, cams, kept_prediction_rows(predictions, cameras, where), where, 1.0)
+    pred = resolve_hands(predictions, cams, kept_prediction_rows(predictions, cameras, where), where, 1.0, True)
     gt_match, gt_iou = match_hands(gt.key, gt.box, pred.key, pred.box)
     matched = np.zeros(len(pred.key), bool)
     matched[gt_match[gt_match >= 0]] = True  # includes predictions consumed by off-screen GT
@@ -357,7 +388,7 @@ def pair_errors(pred_joints, pred_orient, gt_joints, gt_orient, K, size) -> dict
 
     Args:
         pred_joints: [N, 21, 3] predicted, camera frame (m).
-        pred_orient: [N, 3, 3] predicted wrist rotations.
+        pred_orient: [N, 3, 3] predicted wrist rotations; None (a joints-only method): "go" is NaN.
         gt_joints: [N, 21, 3] ground truth, camera frame (m).
         gt_orient: [N, 3, 3] ground-truth wrist rotations.
         K: [N, 4] (fx, fy, cx, cy).
@@ -371,7 +402,9 @@ def pair_errors(pred_joints, pred_orient, gt_joints, gt_orient, K, size) -> dict
     return {
         "mpjpe": mean_joint_distance(p_hat, p_star) * 1000.0,
         "pa_mpjpe": mean_joint_distance(procrustes_align(p_hat, p_star), p_star) * 1000.0,
-        "go": np.degrees(geodesic_distance(pred_orient, gt_orient)),
+        "go": np.degrees(geodesic_distance(pred_orient, gt_orient))
+        if pred_orient is not None
+        else np.full(len(p_hat), np.nan),
         "ct": np.linalg.norm(pred_joints[:, 0] - gt_joints[:, 0], axis=-1),
         "epe_sum": (pix * mask).sum(axis=1),
         "epe_count": mask.sum(axis=1),
@@ -483,9 +516,10 @@ def evaluate_details(ground_truth: pa.Table, predictions: pa.Table, cameras: pa.
     tp_pred = det.gt_match[tp_idx]
 
     # 4. per-sample errors: TPs against their match, FNs against the canonical placeholder
+    oriented = pred.predicts_orientation()  # else a joints-only method: GO-p not available
     errs_tp = pair_errors(
         pred.joints[tp_pred],
-        pred.orient(tp_pred, "GO-p needs the predicted wrist rotation of every TP"),
+        pred.orient(tp_pred, "GO-p needs the predicted wrist rotation of every TP") if oriented else None,
         gt.joints[tp_idx],
         gt.orient(tp_idx, "GO-p needs the wrist rotation of every on-screen ground-truth hand"),
         gt.K[tp_idx],
@@ -509,6 +543,10 @@ def evaluate_details(ground_truth: pa.Table, predictions: pa.Table, cameras: pa.
     metrics["facc"] = mean_or_none(int((has_gt & (errors == 0)).sum()), frames)
     for name in ("mpjpe", "pa_mpjpe", "go", "ct"):
         metrics[f"{name}_p"] = mean_or_none(errs_tp[name].sum() + errs_fn[name].sum(), n)
+    metrics["unavailable"] = {} if oriented else {"go_p": NEEDS_BEYOND_JOINTS["go_p"]}
+    for name in metrics["unavailable"]:
+        metrics[name] = None
+    metrics["matching_box"] = pred.box_source
     metrics["epe_p"] = mean_or_none(
         errs_tp["epe_sum"].sum() + errs_fn["epe_sum"].sum(),
         int(errs_tp["epe_count"].sum() + errs_fn["epe_count"].sum()),
@@ -572,9 +610,13 @@ def _details(det: _Detection, tp_idx, fn_idx, errs_tp, errs_fn) -> EvaluationDet
 
 
 def metrics_to_jsonable(value):
-    """Plain Python types (numpy scalars → int/float, NaN → None) for json.dump."""
+    """Plain Python types (numpy scalars → int/float, NaN → None) for json.dump; a metric a
+    method cannot be scored on (its dict's `unavailable`) becomes the words NOT_AVAILABLE."""
     if isinstance(value, Mapping):
-        return {str(k): metrics_to_jsonable(v) for k, v in value.items()}
+        out = {str(k): metrics_to_jsonable(v) for k, v in value.items()}
+        for name in value.get("unavailable") or {}:
+            out[str(name)] = NOT_AVAILABLE
+        return out
     if isinstance(value, (list, tuple)):
         return [metrics_to_jsonable(v) for v in value]
     if isinstance(value, (bool, np.bool_)):

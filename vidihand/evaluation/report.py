@@ -18,7 +18,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
 from vidihand.conventions import SIDES
-from vidihand.evaluation.metrics import EvaluationDetails
+from vidihand.evaluation.metrics import NOT_AVAILABLE, EvaluationDetails
 from vidihand.evaluation.published import (
     COLUMN_TITLES,
     COLUMNS,
@@ -40,7 +40,13 @@ _TIMELINE_COLOURS = ("#f0f0f0", "#2ca02c", "#d62728", "#ff7f0e", "#bcbd22", "#8c
 
 
 def _fmt(value) -> str:
-    return "—" if value is None else f"{value:.3f}"
+    return "—" if value is None else ("n/a" if not np.isfinite(value) else f"{value:.3f}")
+
+
+def metric_cell(metrics: Mapping, column: str) -> str:
+    """One metric of a method's row: its value, "—" for an empty denominator, or the words saying the
+    method cannot be scored on it (a joints-only method's GO-p: `metrics.NEEDS_BEYOND_JOINTS`)."""
+    return NOT_AVAILABLE if column in (metrics.get("unavailable") or {}) else _fmt(metrics.get(column))
 
 
 def _row(cells: Sequence[str]) -> str:
@@ -51,7 +57,7 @@ def metrics_table(metrics: Mapping, method_name: str, dataset_name: str, floor: 
     """Markdown lines: our row, the all-miss floor (when given), then the paper's published rows for
     this dataset (if any)."""
     lines = [_row(["Method", "Source"] + [COLUMN_TITLES[c] for c in COLUMNS]), _row(["---"] * (len(COLUMNS) + 2))]
-    lines.append(_row([f"**{method_name}**", "this run"] + [_fmt(metrics.get(c)) for c in COLUMNS]))
+    lines.append(_row([f"**{method_name}**", "this run"] + [metric_cell(metrics, c) for c in COLUMNS]))
     if floor is not None:
         lines.append(_row([FLOOR_NAME, "this run (no prediction)"] + [_fmt(floor.get(c)) for c in COLUMNS]))
     for method, values in published_rows(dataset_name).items():
@@ -107,6 +113,19 @@ def per_side_table(metrics: Mapping, method_name: str, dataset_name: str) -> lis
     return lines
 
 
+def joints_only_note(metrics: Mapping, method_name: str) -> list[str]:
+    """A paragraph for a method scored without mesh or rotations (else nothing)."""
+    lines = []
+    if metrics.get("matching_box") == "joints":
+        lines.append(
+            f"{method_name} gives no mesh vertices: it is matched by the box of its 21 projected joints "
+            "(docs/scoring.md, joints-only methods)."
+        )
+    for name, needs in (metrics.get("unavailable") or {}).items():
+        lines.append(f"{COLUMN_TITLES.get(name, name)}: {NOT_AVAILABLE} (it needs {needs}).")
+    return [" ".join(lines), ""] if lines else []
+
+
 def write_report(
     out_dir,
     metrics: Mapping,
@@ -140,6 +159,7 @@ def write_report(
         f"Counts: {metrics['tp']} TP, {metrics['fn']} FN, {metrics['fp']} FP over {metrics['frames']} frames "
         "with an on-screen ground-truth hand.",
         "",
+        *joints_only_note(metrics, method_name),
         "## Main metrics" + (" (pooled over every dataset)" if per_dataset else ""),
         "",
         *metrics_table(metrics, method_name, dataset_name, floor),
@@ -264,7 +284,7 @@ def write_comparison_report(out_dir, comparison: Mapping, dataset_name: str) -> 
         _row(["---"] * (len(COLUMNS) + 2)),
     ]
     for method, m in comparison["metrics"].items():
-        lines.append(_row([f"**{method}**", "this run"] + [_fmt(m.get(c)) for c in COLUMNS]))
+        lines.append(_row([f"**{method}**", "this run"] + [metric_cell(m, c) for c in COLUMNS]))
     for method, values in published_rows(dataset_name).items():
         lines.append(_row([method, "published (paper)"] + [_fmt(values[c]) for c in COLUMNS]))
     if published_rows(dataset_name):
@@ -320,7 +340,9 @@ def plot_metric_bars(path, metrics: Mapping, method_name: str, dataset_name: str
         ax.set_yticks(np.arange(len(names)), names, fontsize=7)
         better = "higher" if column in HIGHER_IS_BETTER else "lower"
         ax.set_title(f"{COLUMN_TITLES[column]} ({better} is better)", fontsize=9)
-        if metrics.get(column) is None:
+        if column in (metrics.get("unavailable") or {}):
+            ax.text(0.5, 0.02, f"this run: {NOT_AVAILABLE}", transform=ax.transAxes, ha="center", fontsize=7)
+        elif metrics.get(column) is None:
             ax.text(0.5, 0.02, "this run: n/a (empty denominator)", transform=ax.transAxes, ha="center", fontsize=7)
     against = [
         t for t, on in (("the all-miss floor (grey)", floors), ("published paper figures (blue)", published)) if on
