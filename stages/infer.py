@@ -59,6 +59,7 @@ class InferSettings:
     keep_features: bool  # also save each window's features
     overlay: bool  # write overlay.mp4
     formats: list[str]  # the motion files beside hands.parquet (vidihand/motion: glb, bvh, npz, fbx)
+    camera_poses: dict | str | None  # trajectories for the world frame (vidihand/motion/camera_poses.py)
     num_cpus: float  # per actor: its torch threads
     num_gpus: float  # per actor
 
@@ -142,6 +143,7 @@ class InferStage(ItemizedStage):
         return bb
 
     def plan(self, ctx: RunContext) -> Plan:
+        from vidihand.motion.camera_poses import camera_poses_for
         from vidihand.sources.base import sanitize_sequence_name
         from vidihand.sources.listing import list_inputs
 
@@ -160,7 +162,12 @@ class InferStage(ItemizedStage):
                 raise PipelineError(f"inputs {names[name]} and {path} both give the video name {name!r}; rename one")
             source = _source_of(staged, path)  # the object-store URL a worker stages on its own node
             names[name] = source or path
-            items.append(WorkItem(name, {"video": name, "path": str(path), "source": source}))
+            try:  # the world frame: this video's camera trajectory, if it has one
+                poses = camera_poses_for(s.camera_poses, name, path)
+            except ValueError as exc:
+                raise PipelineError(str(exc)) from None
+            payload = {"video": name, "path": str(path), "source": source, "camera_poses": poses and poses.as_dict()}
+            items.append(WorkItem(name, payload))
         output = location(s.output) if s.output else ctx.layout.infer
         provenance = {
             "schema": layout.INFER.name,
@@ -170,6 +177,8 @@ class InferStage(ItemizedStage):
             "hfov_deg": s.hfov_deg,
             "frames_fps": s.frames_fps,
         }
+        if s.camera_poses is not None:  # only when set: outputs made before the setting keep their provenance
+            provenance["camera_poses"] = s.camera_poses
         data = {"bundle": bundle, "folder": folder, "looking": _looking(self.settings(ctx))}
         data["skipped"] = [{"path": _source_of(staged, e.path) or str(e.path), "reason": e.reason} for e in skipped]
         return Plan(output, layout.INFER, provenance, items, data=data)
@@ -451,6 +460,11 @@ def infer_item(context: dict, payload: dict) -> dict:
 
     t0 = time.perf_counter()
     hands = _assemble(pa.concat_tables(parts), clip.times, k)
+    world_files, world = {}, None  # infer.camera_poses: world-frame columns and files (vidihand/motion/camera_poses.py)
+    if payload.get("camera_poses"):
+        from vidihand.motion.camera_poses import world_frame
+
+        hands, world_files, world = world_frame(hands, payload["camera_poses"])
     meta = {
         "video": video,
         "path": shown,
@@ -466,6 +480,7 @@ def infer_item(context: dict, payload: dict) -> dict:
         "bundle_sha256": context["bundle_sha256"],
         "conventions": bundle["conventions"],
         "windows": [[w.start, w.keep_from, w.keep_to] for w in windows],
+        **({"world": world} if world else {}),
     }
     hands = hands.replace_schema_metadata({b"vidihand": json.dumps(meta, sort_keys=True).encode()})
     out = layout.infer_video(root, video)
@@ -483,7 +498,9 @@ def infer_item(context: dict, payload: dict) -> dict:
         from vidihand.motion import write_motion_files  # infer.formats: glb, bvh, npz, fbx beside hands.parquet
 
         camera = {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "width": width, "height": height}
-        write_motion_files(hands, camera, drawn, payload["formats"], context["hand_models"], payload["score_threshold"])
+        write_motion_files(
+            hands, camera, drawn, payload["formats"], context["hand_models"], payload["score_threshold"], **world_files
+        )
     score = np.asarray(hands.column("score"), dtype=np.float64)
     sides = hands.column("side").to_pylist()
     summary = {
@@ -505,6 +522,7 @@ def infer_item(context: dict, payload: dict) -> dict:
         "overlay_codec": overlay and overlay["codec"],
         "overlay_size": overlay and overlay["size"],
         "bundle_sha256": context["bundle_sha256"],
+        **({"world": world} if world else {}),
         **looked,
     }
     art.atomic_write_text(out / layout.INFER_SUMMARY, json.dumps(summary, indent=1, sort_keys=True))

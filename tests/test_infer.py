@@ -302,6 +302,9 @@ def moving_frames(n, w, h, seed=0):
     return out
 
 
+SHORT_Q = (0.0, np.sin(0.3), 0.0, np.cos(0.3))  # camera-to-world: 0.6 rad about y (x y z w)
+
+
 @pytest.fixture(scope="module")
 def inferred(trained, tmp_path_factory):
     import cv2
@@ -310,6 +313,13 @@ def inferred(trained, tmp_path_factory):
     write_clip(clips / "long.mp4", moving_frames(40, 96, 64))  # 40 = 4 windows of 9 + a tail
     write_clip(clips / "short.mp4", moving_frames(5, 80, 64, seed=1))  # shorter than one window
     (clips / "short.json").write_text(json.dumps({"fx": 70.0, "fy": 90.0, "cx": 30.0, "cy": 40.0}))
+    # short's camera trajectory (TUM), poses for its first 3 frames (0, 0.05, 0.1 s) only
+    (clips / "short.tum").write_text(
+        "".join(
+            f"{t} {0.1 + t} -0.2 {3 * t} {SHORT_Q[0]} {SHORT_Q[1]} {SHORT_Q[2]} {SHORT_Q[3]}\n"
+            for t in (0.0, 0.05, 0.1)
+        )
+    )
     portrait = clips / "portrait"
     portrait.mkdir()
     for i, f in enumerate(moving_frames(9, 48, 80, seed=2)):
@@ -405,6 +415,17 @@ def test_short_video_is_padded_and_sidecar_intrinsics_give_joints2d(inferred):
     assert torch.allclose(axis_angle_to_matrix(aa.double()), go, atol=1e-4)
     summary = json.loads((out / "short" / "summary.json").read_text())
     assert summary["frames"] == 5 and summary["windows"] == 1 and summary["padded_frames"] == 4
+    # short.tum beside it: the world frame, poses for frames 0-2; frames 3-4 (after the last pose) flagged
+    world = summary["world"]
+    assert world["path"].endswith("short.tum") and world["format"] == "tum" and world["frames_with_pose"] == 3
+    assert world["frames_without_pose"] == [[3, 4]] and meta["world"] == world
+    assert hands.column("world_valid").to_pylist() == [True] * 6 + [False] * 4
+    R = np.array([[np.cos(0.6), 0, np.sin(0.6)], [0, 1, 0], [-np.sin(0.6), 0, np.cos(0.6)]])
+    t = np.array([[0.1 + s, -0.2, 3 * s] for s in (0.0, 0.05, 0.1)]).repeat(2, axis=0)
+    world_joints = np.array(hands.column("joints3d_world").to_pylist()[:6]).reshape(6, 21, 3)
+    np.testing.assert_allclose(world_joints, joints[:6] @ R.T + t[:, None], atol=1e-5)
+    assert hands.column("joints3d_world").to_pylist()[6:] == [None] * 4
+    assert "world" not in json.loads((out / "long" / "summary.json").read_text())  # no trajectory: camera frame only
 
 
 def test_joints2d_of_a_joint_at_or_behind_the_camera_is_nan():

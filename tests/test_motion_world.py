@@ -199,3 +199,76 @@ def test_world_frame_files_show_the_still_hand_and_the_moving_camera(tmp_path):
     assert np.abs(wrist - wrist[0]).max() < 1e-3  # still
     bvh = read_bvh(out / "hands_world_left.bvh")
     assert np.abs(bvh.positions(0)[posed] - truth["left"][0] @ OPENCV_TO_YUP.T).max() < 1e-3
+
+
+def test_infer_finds_each_videos_trajectory_by_its_rule(tmp_path):
+    """`infer.camera_poses`: null = sidecars (beside a video, inside a frame folder), a folder of
+    {video}.tum/.txt/.csv, or a mapping {video: file or spec}; a named file that is absent is an error."""
+    from vidihand.motion.camera_poses import CameraPoses, camera_poses_for, read_camera_poses
+
+    clips = tmp_path / "clips"
+    (clips / "frames").mkdir(parents=True)
+    for name in ("a.mp4", "b.mp4", "c.mp4"):
+        (clips / name).write_bytes(b"")
+    write_tum(clips / "a.tum", [0.0, 1.0], np.tile(np.eye(3), (2, 1, 1)), np.zeros((2, 3)))
+    (clips / "b.trajectory.csv").write_text("x")
+    (clips / "frames" / "closed_loop_trajectory.csv").write_text("x")
+    assert camera_poses_for(None, "a", clips / "a.mp4") == CameraPoses(str(clips / "a.tum"))
+    assert camera_poses_for(None, "b", clips / "b.mp4").path == str(clips / "b.trajectory.csv")
+    assert camera_poses_for(None, "frames", clips / "frames").path.endswith("frames/closed_loop_trajectory.csv")
+    assert camera_poses_for(None, "c", clips / "c.mp4") is None
+    poses = tmp_path / "poses"
+    poses.mkdir()
+    (poses / "c.txt").write_text("0 0 0 0 0 0 0 1\n")
+    assert camera_poses_for(str(poses), "c", clips / "c.mp4").path == str(poses / "c.txt")
+    assert camera_poses_for(str(poses), "a", clips / "a.mp4") is None  # the folder rules: no sidecar fallback
+    spec = {"path": str(poses / "c.txt"), "offset_s": 2.5, "device_to_camera": np.eye(4).tolist()}
+    got = camera_poses_for({"c": spec}, "c", clips / "c.mp4")
+    assert got.offset_s == 2.5 and got.device_to_camera == tuple(map(tuple, np.eye(4))) and got.max_gap_s is None
+    assert camera_poses_for({"c": spec}, "a", clips / "a.mp4") is None
+    with pytest.raises(ValueError, match=r"infer.camera_poses.c: .*gone.tum is not a file"):
+        camera_poses_for({"c": str(tmp_path / "gone.tum")}, "c", clips / "c.mp4")
+    with pytest.raises(ValueError, match=r"infer.camera_poses.c.device_to_camera must be a 4 x 4"):
+        camera_poses_for({"c": {"path": spec["path"], "device_to_camera": [[1, 0], [0, 1]]}}, "c", clips / "c.mp4")
+    with pytest.raises(ValueError, match=r"infer.camera_poses=.*: not a folder"):
+        camera_poses_for(str(clips / "a.tum"), "a", clips / "a.mp4")
+    assert isinstance(read_camera_poses(CameraPoses(str(clips / "a.tum"))), Trajectory)
+
+
+def test_infers_world_frame_still_hand_moving_camera_and_a_gap_flagged(tmp_path):
+    """What infer does with a video's trajectory (`camera_poses.world_frame`): a camera circling a
+    hand that is still in the world, its TUM file with a gap: the world joints are still (< 1 mm),
+    the camera-frame ones move, the frames in the gap are flagged (null world columns, listed as
+    frame ranges for summary.json), and the world-frame files are written beside the camera ones."""
+    from vidihand.motion.camera_poses import CameraPoses, world_frame
+
+    models = synthetic_models(tmp_path / "mano")
+    frame_times = np.arange(45) / 30.0 + 0.004
+    table, truth = still_hand_table(models, frame_times)
+    samples = np.arange(0, 91) / 60.0
+    samples = samples[(samples < 0.5) | (samples > 0.9)]  # no pose between 0.5 and 0.9 s
+    path = write_tum(tmp_path / "orbit.tum", samples, *orbit(samples))
+    world, motion, summary = world_frame(table, CameraPoses(str(path)).as_dict())
+    frame = np.asarray(table.column("frame"), dtype=np.int64)
+    in_gap = (frame_times > samples[samples < 0.5].max()) & (frame_times < samples[samples > 0.9].min())
+    assert in_gap.sum() >= 10 and frame_times[-1] < samples[-1]
+    np.testing.assert_array_equal(world.column(WORLD_VALID).to_numpy(), ~in_gap[frame])
+    gap = np.flatnonzero(in_gap)
+    assert summary["frames_without_pose"] == [[int(gap[0]), int(gap[-1])]] and summary["format"] == "tum"
+    assert summary["frames_with_pose"] == len(frame_times) - len(gap)
+    joints_w = world.column("joints3d_world").to_pylist()
+    sides = np.asarray(table.column("side").to_pylist())
+    joints_c = tables.hand_array(table, "joints3d")
+    for side in ("left", "right"):
+        rows = np.flatnonzero(sides == side)
+        posed = [r for r in rows if not in_gap[frame[r]]]
+        still = np.array([joints_w[r] for r in posed]).reshape(-1, 21, 3)
+        assert np.abs(still - truth[side]).max() < 1e-3  # still in the world, within 1 mm
+        assert np.ptp(joints_c[rows], axis=0).max() > 0.04  # moving in the camera's
+        assert all(joints_w[r] is None for r in rows if in_gap[frame[r]])
+    assert world.select(table.column_names).equals(table)  # the camera-frame columns unchanged
+    camera = {"fx": 500.0, "fy": 500.0, "cx": 320.0, "cy": 240.0, "width": 640, "height": 480}
+    written = write_motion_files(world, camera, tmp_path / "out", ["npz"], models, **motion)
+    assert written == ["hands.npz", "hands_world.npz"]
+    npz = np.load(tmp_path / "out" / "hands_world.npz")
+    np.testing.assert_array_equal(npz["camera_valid"], ~in_gap)

@@ -9,6 +9,8 @@ frames_fps: 30.0      # frame rate of folders of frames
 score_threshold: 0.5  # a hand counts as present above this score (summary.json, overlay.mp4)
 keep_features: false  # true: also save each window's features (windows/*.features.npy, as the cache stores them)
 overlay: true         # overlay.mp4: the original frames with both predicted hands drawn
+camera_poses: null    # the world frame: null = each input's trajectory sidecar (clip.tum, clip.trajectory.csv) if any;
+                      # a folder of {video}.tum/.txt/.csv; or {video: file or {path, offset_s, device_to_camera, max_gap_s}}
 formats: [parquet]    # motion files beside hands.parquet (always written): glb, bvh, npz, fbx (docs/infer.md, "Motion files")
 num_actors: 1         # each holds the backbone and the decoder
 num_cpus: 1

@@ -8,7 +8,8 @@ from macOS, `.Trashes`). None of them is a video to infer on, so they are skippe
 
 - hidden entries (a name starting with "."): skipped;
 - a `.json` that is the sidecar of a video or frame folder beside it (`<stem>.json`): neither an
-  input nor listed (it is read as that input's intrinsics); any other `.json`: skipped;
+  input nor listed (it is read as that input's intrinsics); any other `.json`: skipped; likewise a
+  video's camera trajectory (`<stem>.tum`, `<stem>.trajectory.csv`: vidihand/motion/camera_poses.py);
 - a proxy (`.LRV`, `.LRF`) whose full-resolution video is beside it: skipped. GoPro names the
   proxy of `GX010001.MP4` (HERO6 and later, HEVC) or `GH010001.MP4` (H.264) `GL010001.LRV`; older
   cameras and DJI keep the stem (`GOPR0001.LRV`, `DJI_0001.LRF`). A proxy without its video is
@@ -28,6 +29,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from vidihand.motion.camera_poses import SIDECARS_BESIDE
 from vidihand.sources.video import IMAGE_EXTENSIONS, VIDEO_EXTENSIONS, images_in
 
 PROXY_EXTENSIONS = {".lrv", ".lrf"}  # GoPro, Insta360 / DJI low-resolution proxies
@@ -66,6 +68,7 @@ def folder_entries(folder: Path) -> tuple[list[Path], list[Skipped]]:
         if c.is_file() and not c.name.startswith(".") and c.suffix.lower() in VIDEO_EXTENSIONS
     }
     stems = set(videos) | {c.name.lower() for c in frame_folders}
+    trajectories = {stem + suffix for stem in videos for suffix in SIDECARS_BESIDE}
     found: list[Path] = []
     skipped: list[Skipped] = []
     for child in children:
@@ -80,6 +83,8 @@ def folder_entries(folder: Path) -> tuple[list[Path], list[Skipped]]:
         elif ext == ".json":
             if child.stem.lower() not in stems:
                 skipped.append(Skipped(child, "a .json that is no video's intrinsics sidecar"))
+        elif child.name.lower() in trajectories:
+            continue  # a video's camera trajectory, read with it
         elif ext in VIDEO_EXTENSIONS:
             found.append(child)
         elif ext in PROXY_EXTENSIONS:
