@@ -120,16 +120,18 @@ def frame_ranges(flags: np.ndarray) -> list[list[int]]:
     return [[int(a), int(b) - 1] for a, b in zip(edges[::2], edges[1::2])]
 
 
-def coverage(poses: CameraPoses, trajectory: Trajectory, times: np.ndarray) -> dict:
+def coverage(poses: CameraPoses, trajectory: Trajectory, frames: np.ndarray, times: np.ndarray) -> dict:
     """What summary.json says of a video's world frame: the file, its format, and which of the
-    frames (at `times`, seconds) had a pose and which were flagged (outside the trajectory or in a gap)."""
+    `frames` (at `times`, seconds) had a pose and which were flagged (outside the trajectory or in a gap)."""
     _, _, valid = poses_at(trajectory, times, poses.offset_s, poses.max_gap_s)
+    flagged = np.zeros(int(frames.max()) + 1 if len(frames) else 0, bool)
+    flagged[frames[~valid]] = True
     aria = is_aria(Path(poses.path))
     return {
         **poses.as_dict(),
         "format": "aria_mps" if aria else "tum",
         "frames_with_pose": int(valid.sum()),
-        "frames_without_pose": frame_ranges(~valid),
+        "frames_without_pose": frame_ranges(flagged),
         "device_frame_as_camera": aria and poses.device_to_camera is None,
     }
 
@@ -147,8 +149,7 @@ def world_frame(hands, spec: dict):
     poses = CameraPoses(**spec)
     trajectory = read_camera_poses(poses)
     table = with_world_columns(hands, trajectory, poses.offset_s, poses.max_gap_s)
-    frame = np.asarray(hands.column("frame"), dtype=np.int64)
-    times = np.zeros(int(frame.max()) + 1 if len(frame) else 0)
-    times[frame] = np.asarray(hands.column("time_s"), dtype=np.float64)
+    frames, first = np.unique(np.asarray(hands.column("frame"), dtype=np.int64), return_index=True)
+    times = np.asarray(hands.column("time_s"), dtype=np.float64)[first]  # [F] one per frame (both sides share it)
     motion = {"trajectory": trajectory, "offset_s": poses.offset_s, "max_gap_s": poses.max_gap_s}
-    return table, motion, coverage(poses, trajectory, times)
+    return table, motion, coverage(poses, trajectory, frames, times)
