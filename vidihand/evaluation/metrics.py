@@ -19,9 +19,10 @@ nine metrics only GO-p reads something else than joints, the predicted wrist rot
 No metric reads the predicted vertices, but step 3's matching box does: a table whose rows carry
 no vertices is matched with the box of its 21 projected joints instead (recorded as
 `matching_box: joints`). The joints lie inside the mesh, so that box is smaller by about the
-fingers' thickness; at the IoU threshold 0.1 this changes a match only for a hand whose boxes
-barely overlap the ground truth's, and the other eight metrics are computed exactly as for a
-full table (same formulas, same joints). The ground truth still needs its vertices.
+fingers' thickness (a perfect prediction's IoU with the ground-truth box: 0.43-0.67 against the
+mesh box's 0.83, 500 random poses of the synthetic MANO hand); at the IoU threshold 0.1 this
+changes a match only for a prediction already far off, and the other eight metrics are computed
+exactly as for a full table (same formulas, same joints). The ground truth still needs its vertices.
 """
 
 from __future__ import annotations
