@@ -59,6 +59,7 @@ class InferSettings:
     keep_features: bool  # also save each window's features
     overlay: bool  # write overlay.mp4
     formats: list[str]  # the motion files beside hands.parquet (vidihand/motion: glb, bvh, npz, fbx)
+    camera_poses: dict | str | None  # trajectories for the world frame (vidihand/motion/camera_poses.py)
     num_cpus: float  # per actor: its torch threads
     num_gpus: float  # per actor
 
@@ -142,8 +143,9 @@ class InferStage(ItemizedStage):
         return bb
 
     def plan(self, ctx: RunContext) -> Plan:
-        from vidihand.inference import find_inputs
+        from vidihand.motion.camera_poses import camera_poses_for
         from vidihand.sources.base import sanitize_sequence_name
+        from vidihand.sources.listing import list_inputs
 
         s = InferSettings.from_config(ctx.cfg)
         folder, bundle = self._bundle(ctx)
@@ -153,13 +155,19 @@ class InferStage(ItemizedStage):
         items, names = [], {}
         staged = {str(stage_video(i)): str(i) for i in inputs if on_object_store(i)}  # local copy -> URL
         local = [k for i in inputs for k in _key_of(staged, i)]
-        for path in find_inputs(local):
+        found, skipped = list_inputs(local)  # thumbnails, proxies, notes: listed, not failed
+        for path in found:
             name = sanitize_sequence_name(path.name if path.is_dir() else path.stem)
             if name in names:
                 raise PipelineError(f"inputs {names[name]} and {path} both give the video name {name!r}; rename one")
             source = _source_of(staged, path)  # the object-store URL a worker stages on its own node
             names[name] = source or path
-            items.append(WorkItem(name, {"video": name, "path": str(path), "source": source}))
+            try:  # the world frame: this video's camera trajectory, if it has one
+                poses = camera_poses_for(s.camera_poses, name, path)
+            except ValueError as exc:
+                raise PipelineError(str(exc)) from None
+            payload = {"video": name, "path": str(path), "source": source, "camera_poses": poses and poses.as_dict()}
+            items.append(WorkItem(name, payload))
         output = location(s.output) if s.output else ctx.layout.infer
         provenance = {
             "schema": layout.INFER.name,
@@ -169,8 +177,19 @@ class InferStage(ItemizedStage):
             "hfov_deg": s.hfov_deg,
             "frames_fps": s.frames_fps,
         }
+        if s.camera_poses is not None:  # only when set: outputs made before the setting keep their provenance
+            provenance["camera_poses"] = s.camera_poses
         data = {"bundle": bundle, "folder": folder, "looking": _looking(self.settings(ctx))}
+        data["skipped"] = [{"path": _source_of(staged, e.path) or str(e.path), "reason": e.reason} for e in skipped]
         return Plan(output, layout.INFER, provenance, items, data=data)
+
+    def run(self, ctx: RunContext, runtime) -> int:
+        """As every itemized stage; then what the input folders held besides videos and frame folders
+        is listed (printed, and `skipped.json` in the output folder), not failed."""
+        plan = self.planned(ctx)
+        code = super().run(ctx, runtime)
+        report_skipped(plan.root, plan.data["skipped"])
+        return code
 
     def fresh(self, plan: Plan, item: WorkItem, record: dict) -> bool:
         """A finished video has the panels this run asks for, and its recording when one is asked for
@@ -251,6 +270,16 @@ def _looked(looking: dict) -> dict:
         "qualitative": [looking["count"], looking["frames"], looking["cell_height"]],
         "recording": looking["recording"],
     }
+
+
+def report_skipped(root: Path, skipped: list[dict]) -> None:
+    """`skipped.json` (a list of {path, reason}, empty when nothing was skipped) and a line per entry."""
+    art.atomic_write_text(location(root) / layout.INFER_SKIPPED, json.dumps(skipped, indent=1))
+    if skipped:
+        entries = "entry" if len(skipped) == 1 else "entries"
+        print(f"infer: skipped {len(skipped)} {entries} that are not videos or frame folders:")
+        for entry in skipped:
+            print(f"  - {entry['path']}: {entry['reason']}")
 
 
 def stage_video(url) -> Path:
@@ -431,6 +460,11 @@ def infer_item(context: dict, payload: dict) -> dict:
 
     t0 = time.perf_counter()
     hands = _assemble(pa.concat_tables(parts), clip.times, k)
+    world_files, world = {}, None  # infer.camera_poses: world-frame columns and files (vidihand/motion/camera_poses.py)
+    if payload.get("camera_poses"):
+        from vidihand.motion.camera_poses import world_frame
+
+        hands, world_files, world = world_frame(hands, payload["camera_poses"])
     meta = {
         "video": video,
         "path": shown,
@@ -446,6 +480,7 @@ def infer_item(context: dict, payload: dict) -> dict:
         "bundle_sha256": context["bundle_sha256"],
         "conventions": bundle["conventions"],
         "windows": [[w.start, w.keep_from, w.keep_to] for w in windows],
+        **({"world": world} if world else {}),
     }
     hands = hands.replace_schema_metadata({b"vidihand": json.dumps(meta, sort_keys=True).encode()})
     out = layout.infer_video(root, video)
@@ -463,7 +498,9 @@ def infer_item(context: dict, payload: dict) -> dict:
         from vidihand.motion import write_motion_files  # infer.formats: glb, bvh, npz, fbx beside hands.parquet
 
         camera = {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "width": width, "height": height}
-        write_motion_files(hands, camera, drawn, payload["formats"], context["hand_models"], payload["score_threshold"])
+        write_motion_files(
+            hands, camera, drawn, payload["formats"], context["hand_models"], payload["score_threshold"], **world_files
+        )
     score = np.asarray(hands.column("score"), dtype=np.float64)
     sides = hands.column("side").to_pylist()
     summary = {
@@ -485,6 +522,7 @@ def infer_item(context: dict, payload: dict) -> dict:
         "overlay_codec": overlay and overlay["codec"],
         "overlay_size": overlay and overlay["size"],
         "bundle_sha256": context["bundle_sha256"],
+        **({"world": world} if world else {}),
         **looked,
     }
     art.atomic_write_text(out / layout.INFER_SUMMARY, json.dumps(summary, indent=1, sort_keys=True))
