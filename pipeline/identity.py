@@ -14,7 +14,7 @@ import os
 from pathlib import Path
 
 from cache_schema import artifact as art
-from cache_schema.storage import location
+from cache_schema.storage import location, object_sha256
 from pipeline.stage import PipelineError
 from vidihand.conventions import MANO_FILE_NAMES
 
@@ -31,11 +31,28 @@ def cached_file_hash(path: Path) -> str:
     return known[key]
 
 
+def cached_input_hash(loc) -> str:
+    """`cached_file_hash` for a file or an object: an object's SHA-256 is computed by ranged reads
+    (no copy; `storage.object_sha256`) once per (URL, size, ETag) and remembered in the same cache."""
+    loc = location(loc)
+    if isinstance(loc, Path):
+        return cached_file_hash(loc)
+    cache = Path(os.environ.get("VIDIHAND_CACHE", Path.home() / ".cache" / "vidihand")) / "file_hashes.json"
+    stamp = loc.stat()
+    key = f"{loc}:{stamp.size}:{stamp.version}"
+    known = json.loads(cache.read_text()) if cache.exists() else {}
+    if key not in known:
+        known[key] = object_sha256(loc)
+        art.atomic_write_text(cache, json.dumps(known))
+    return known[key]
+
+
 def backbone_identity(bb: dict) -> dict:
     """What determines the backbone's weights, without loading a real model: for `tiny`, the
     seeded configs and the hash of the weights they build; for a folder, the content hashes
-    of its weight files (cached by size and mtime). Never the folder's path."""
-    from vidihand.backbone import build_backbone, check_local_folder
+    of its weight files (cached by size and mtime, or by size and ETag on an object store, where
+    they are read from the objects: the driver needs no copy). Never the folder's path."""
+    from vidihand.backbone import build_backbone, check_folder
 
     if bb.get("source") == "tiny":
         backbone = build_backbone(bb | {"vace_checkpoint": None})
@@ -44,7 +61,7 @@ def backbone_identity(bb: dict) -> dict:
         if not bb.get("path"):
             raise PipelineError("backbone.path is not set: point it at a local diffusers-format Wan2.1-VACE folder")
         try:
-            folder = check_local_folder(bb["path"])
+            folder = check_folder(bb["path"])
         except FileNotFoundError as exc:
             raise PipelineError(str(exc)) from None
         weights = sorted(p for sub in ("transformer", "vae") for p in (folder / sub).glob("*.safetensors"))
@@ -52,7 +69,7 @@ def backbone_identity(bb: dict) -> dict:
             "source": "folder",
             "precision": bb.get("precision"),
             "prompt": bb.get("prompt", ""),
-            "weights": {f"{p.parent.name}/{p.name}": cached_file_hash(p) for p in weights},
+            "weights": {f"{p.parent.name}/{p.name}": cached_input_hash(p) for p in weights},
             "configs": {sub: json.loads((folder / sub / "config.json").read_text()) for sub in ("transformer", "vae")},
         }
     ckpt = location(bb["vace_checkpoint"]) if bb.get("vace_checkpoint") else None  # a file, or an object on a store
@@ -78,19 +95,19 @@ def vae_identity(bb: dict) -> dict:
             "text": bb.get("text"),
             "text_dim": int((bb.get("transformer") or TINY_TRANSFORMER)["text_dim"]),
         }
-    from vidihand.backbone import check_local_folder
+    from vidihand.backbone import check_folder
 
     if not bb.get("path"):
         raise PipelineError("backbone.path is not set: point it at a local diffusers-format Wan2.1-VACE folder")
     try:
-        folder = check_local_folder(bb["path"], components=("vae",))
+        folder = check_folder(bb["path"], components=("vae",))
     except FileNotFoundError as exc:
         raise PipelineError(str(exc)) from None
     weights = sorted((folder / "vae").glob("*.safetensors"))
     return {
         "source": "folder",
         "prompt": bb.get("prompt", ""),
-        "vae_weights": {p.name: cached_file_hash(p) for p in weights},
+        "vae_weights": {p.name: cached_input_hash(p) for p in weights},
         "vae_config": (folder / "vae" / "config.json").read_text(),
     }
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from cache_schema.checkpoints import VACE_FILE
 from cache_schema.layout import RunLayout
-from cache_schema.storage import locate, location, on_object_store, stage_input, staged_output
+from cache_schema.storage import locate, location, on_object_store, stage_tree, staged_output
 from pipeline.settings import dataset_parts
 from pipeline.stage import PipelineError
 from vidihand.conventions import MANO_FILE_NAMES, WAN_NUM_LAYERS
@@ -56,7 +56,7 @@ def hand_model_folder(cfg: dict) -> Path:
 def hand_model_source(cfg: dict) -> str:
     """What a worker is sent to find the MANO pair (`hand_model_folder` checks it, and writes the
     synthetic pair, on the driver): the folder on a local root, the object-store URL otherwise, which
-    each worker stages on its own node (`storage.stage_input`): the driver's scratch is not theirs."""
+    each worker stages on its own node (`storage.stage_tree`): the driver's scratch is not theirs."""
     folder = hand_model_folder(cfg)
     hm = cfg["hand_model"]
     return str(location(hm["path"])) if on_object_store(hm["path"]) else str(folder.resolve())
@@ -68,19 +68,21 @@ _STAGED_HAND_MODELS: dict[str, str] = {}
 def hand_model_here(source: str | None) -> str | None:
     """Worker side: the MANO pair's folder on this node, from what `hand_model_source` sent: the
     folder itself on a local root; on an object store the URL's node-local copy
-    (`storage.stage_input`: the driver's scratch is not this node's), looked up once per process
-    rather than once per segment."""
+    (`storage.stage_tree`: staged once per node, reused by later runs while both objects keep their
+    ETags, one replaced since fetched again; the driver's scratch is not this node's), looked up once
+    per process rather than once per segment."""
     if source is None or not on_object_store(source):
         return source
     if source not in _STAGED_HAND_MODELS:
-        _STAGED_HAND_MODELS[source] = str(stage_input(source))
+        _STAGED_HAND_MODELS[source] = str(stage_tree(source))
     return _STAGED_HAND_MODELS[source]
 
 
 def _staged_hand_model(hm: dict) -> Path:
     """`hand_model.path` on an object store (`hand_model=synthetic` under an `s3://` root): the MANO
     pair is read (and, for the synthetic pair, written once) there, and used from a node-local copy
-    (`storage.stage_input`), since the MANO loader reads files. The synthetic pair is a pure function
+    (`storage.stage_tree`, checked against the objects' ETags), since the MANO loader reads files.
+    The synthetic pair is a pure function
     of its seed, so two runs that write it at once write the same bytes."""
     remote = location(hm["path"])
     if hm.get("kind") == "synthetic" and not all((remote / f).is_file() for f in MANO_FILE_NAMES):
@@ -94,7 +96,7 @@ def _staged_hand_model(hm: dict) -> Path:
             f"hand_model.path={remote}: missing {missing}. Upload the MANO model files (mano.is.tue.mpg.de) "
             "there, or point hand_model.path at a folder holding MANO_RIGHT.pkl and MANO_LEFT.pkl"
         )
-    return stage_input(remote)
+    return stage_tree(remote)
 
 
 def ensure_prompt_embedding(backbone_cfg: dict, path: Path) -> Path:

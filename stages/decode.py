@@ -21,7 +21,7 @@ from cache_schema import artifact as art
 from cache_schema import codecs, layout, tables
 from cache_schema import segments as seg
 from cache_schema.sharding import RowItem, allocate_rows
-from cache_schema.storage import on_object_store, stage_input
+from cache_schema.storage import ObjectPath, location, object_sha256, on_object_store, stage_input, stage_tree
 from pipeline.context import RunContext
 from pipeline.identity import hand_model_hash
 from pipeline.runtime import resolve
@@ -52,14 +52,17 @@ def build_source(dataset_cfg: dict) -> Source:
 
 
 def _staged_kwargs(kwargs: dict) -> dict:
-    """A source reads files: each path option (PATH_KEYS) that names an object-store location is
-    replaced by a node-local copy of it (`storage.stage_input`: fetched once per node and input
-    version, bounded by VIDIHAND_STAGE_LIMIT_GB). Local paths are passed as they are."""
+    """A dataset's `root` is passed as it is, a URL included: the source lists it with list requests
+    and reads each sequence's objects item by item (cache_schema/storage/inputs.py). The MANO pair
+    (`hand_model_path`) on a store is this node's copy (`storage.stage_tree`: staged once per node,
+    reused while its objects keep their ETags). The other path options that name an object-store
+    location are replaced by a node-local copy (`storage.stage_input`, bounded by
+    VIDIHAND_STAGE_LIMIT_GB). Local paths are passed as they are."""
     out = dict(kwargs)
-    for key in PATH_KEYS & set(kwargs):
+    for key in PATH_KEYS & set(kwargs) - {"root"}:
         value = kwargs[key]
         if isinstance(value, str) and on_object_store(value):
-            out[key] = str(stage_input(value))
+            out[key] = str(stage_tree(value) if key == "hand_model_path" else stage_input(value))
         elif isinstance(value, list):
             out[key] = [str(stage_input(v)) if isinstance(v, str) and on_object_store(v) else v for v in value]
     return out
@@ -287,6 +290,8 @@ def input_identity(path: str | None, full: bool = False) -> str | None:
     `decode.input_hash` redoes each item once."""
     if not path:
         return None
+    if on_object_store(path):
+        return _object_identity(location(path), full)
     root = Path(path)
     try:
         files = sorted(p for p in root.iterdir() if p.is_file()) if root.is_dir() else [root]
@@ -325,6 +330,25 @@ def item_checksum(store: seg.SegmentStore, item_id: str, info: dict) -> str:
 
 
 # --------------------------------------------------------------------------- worker side
+
+
+def _object_identity(loc: ObjectPath, full: bool) -> str | None:
+    """`input_identity` of an input on an object store: each object's name, size and ETag (one HEAD,
+    or one listing for a folder of frames; the ETag changes with the bytes, so no sample is read),
+    and with `full` the SHA-256 of every object, by ranged reads."""
+    try:
+        single = loc.storage.stat(loc.key)
+        listing = {loc.name: single} if single is not None else {rel: st for rel, st in loc.rglob_files().items()}
+        if not listing:
+            return None
+        h = hashlib.sha256(b"full\0object\0" if full else b"object\0")
+        for rel, st in sorted(listing.items()):
+            h.update(f"{rel}\0{st.size}\0{st.version}\0".encode())
+            if full:
+                h.update(object_sha256(loc if single is not None else loc / rel).encode())
+        return h.hexdigest()
+    except OSError:  # unreadable: the item fails on its own when it runs
+        return None
 
 
 def decode_item(payload: dict) -> dict:

@@ -25,7 +25,7 @@ from cache_schema import layout, records, tables
 from cache_schema import predictions as preds
 from cache_schema import segments as seg
 from cache_schema.checkpoints import MODEL_FILE
-from cache_schema.storage import location, stage_input
+from cache_schema.storage import location, stage_tree
 from pipeline.actor_setup import actor_resources, configure_actor
 from pipeline.context import RunContext
 from pipeline.stage import ItemizedStage, PipelineError, Plan, WorkItem, record_done, register
@@ -160,7 +160,7 @@ def setup_actor(payload: dict) -> dict:
 
     device = torch.device(configure_actor(payload))
     model = HandDecoder(
-        DecoderConfig.from_dict(payload["decoder"]), load_hand_models(stage_input(payload["hand_model"]))
+        DecoderConfig.from_dict(payload["decoder"]), load_hand_models(stage_tree(payload["hand_model"]))
     )
     load_decoder_weights(model, location(payload["checkpoint"]))  # a folder, or a bucket's step folder
     return {"model": model.to(device).eval(), "device": device, "node_cache": open_node_cache(payload), "readers": {}}

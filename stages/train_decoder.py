@@ -15,7 +15,7 @@ from pathlib import Path
 from cache_schema import artifact as art
 from cache_schema import features as feat
 from cache_schema.layout import DECODER, RESULT_FILE, TENSORBOARD_DIR, RunLayout
-from cache_schema.storage import stage_input
+from cache_schema.storage import stage_tree
 from pipeline.context import RunContext
 from pipeline.decoder_summary import write_sweep_summary
 from pipeline.identity import hand_model_hash
@@ -191,7 +191,7 @@ class TrainDecoderStage(TrainedStage):
             worker.out_dir,
             config["features_root"],
             config["segments_root"],
-            stage_input(config["hand_model_path"]),  # a bucket's MANO pair: staged on this worker's node
+            stage_tree(config["hand_model_path"]),  # a bucket's MANO pair: this node's copy, checked by ETag
             config["tap"],
             config["decoder"],
             settings,

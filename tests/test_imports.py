@@ -184,6 +184,7 @@ CACHE_SCHEMA_ORDER = [
     "cache_schema.storage.object",
     "cache_schema.storage.path",
     "cache_schema.storage.staging",
+    "cache_schema.storage.inputs",
     "cache_schema.storage",
     "cache_schema.node_cache",
     "cache_schema.layout",

@@ -19,6 +19,7 @@ memory.py   MemoryStorage: in-process, an object store's semantics, for unit tes
 path.py     ObjectPath (pathlib's arithmetic for a URL), location(), locate() -> (storage, key)
 scratch.py  node-local scratch: where it is, how much one staged input may take
 staging.py  staged outputs and inputs through scratch, for libraries that want files
+inputs.py   inputs read item by item: one file fetched for one read, a folder kept per node by ETag
 ```
 
 The primitives every implementation provides: `read`, `read_range`, `stat`, `list`, `delete`;
@@ -50,6 +51,7 @@ from .errors import (
     is_disk_full,
     named_error,
 )
+from .inputs import RangeFile, fetched, object_sha256, open_input, read_input, stage_tree, tree_sha256
 from .lease import Lease
 from .local import CLEAR_TRASH_PREFIX, LOCK_FILE, FileLock, FileReader, LocalStorage, flock, fsync_dir
 from .memory import MemoryStorage
@@ -71,6 +73,7 @@ from .staging import stage_input, staged_output, upload_tree
 __all__ = [
     "OBJECT_SCHEMES",
     "OPTIONS_ENV",
+    "RangeFile",
     "CLEAR_TRASH_PREFIX",
     "LOCK_FILE",
     "SCRATCH_ENV",
@@ -100,6 +103,7 @@ __all__ = [
     "classify_error",
     "configure",
     "file_sha256",
+    "fetched",
     "flock",
     "fsync_dir",
     "is_disk_full",
@@ -109,14 +113,19 @@ __all__ = [
     "location",
     "named_error",
     "on_object_store",
+    "object_sha256",
+    "open_input",
     "open_storage",
+    "read_input",
     "relative_key",
     "scheme_of",
     "scratch_root",
     "stage_input",
     "stage_limit_bytes",
+    "stage_tree",
     "staged_output",
     "storage_for",
+    "tree_sha256",
     "upload_tree",
     "version_token",
     "write_text",

@@ -25,7 +25,7 @@ from .configs import (
     config_copy,
 )
 from .extractor import PRECISIONS, Backbone, taps_by_step
-from .folder import check_local_folder, missing_folder_parts
+from .folder import check_folder, check_local_folder, missing_folder_parts
 from .forward import ForwardResult, blocks_per_call, vace_forward
 from .models import (
     VACE_BRANCH_PREFIXES,
@@ -130,6 +130,7 @@ __all__ = [
     "blocks_per_call",
     "build_backbone",
     "cast_transformer",
+    "check_folder",
     "check_local_folder",
     "encode_prompt",
     "extract_features",

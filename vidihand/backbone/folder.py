@@ -14,6 +14,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from cache_schema.storage import Location, location, on_object_store, stage_tree
+
 _WEIGHTS = {
     "transformer": "diffusion_pytorch_model.safetensors",
     "vae": "diffusion_pytorch_model.safetensors",
@@ -22,7 +24,7 @@ _WEIGHTS = {
 _EXPECTED_CLASSES = {"transformer": "WanVACETransformer3DModel", "vae": "AutoencoderKLWan"}
 
 
-def _missing_weights(component_dir: Path, weights_name: str) -> list[str]:
+def _missing_weights(component_dir: Location, weights_name: str) -> list[str]:
     """What is missing for one component's weights: the single file, or the index and any shard it names."""
     if (component_dir / weights_name).is_file():
         return []
@@ -37,8 +39,9 @@ def _missing_weights(component_dir: Path, weights_name: str) -> list[str]:
 
 
 def missing_folder_parts(folder: str | Path, components: tuple[str, ...]) -> list[str]:
-    """Paths (relative to ``folder``) that ``components`` need and that are absent; empty when complete."""
-    folder = Path(folder)
+    """Paths (relative to ``folder``) that ``components`` need and that are absent; empty when complete.
+    ``folder`` may be an object-store URL: the same checks, as HEAD and list requests."""
+    folder = location(folder)
     if not folder.is_dir():
         return [f"{folder} (the folder itself)"]
     missing = [] if (folder / "model_index.json").is_file() else ["model_index.json"]
@@ -59,15 +62,20 @@ def missing_folder_parts(folder: str | Path, components: tuple[str, ...]) -> lis
     return missing
 
 
-def check_local_folder(folder: str | Path, components: tuple[str, ...] = ("transformer", "vae")) -> Path:
-    """Raise ``FileNotFoundError`` listing every missing part, or ``ValueError`` for a non-VACE folder."""
-    folder = Path(folder).expanduser()
+def check_folder(folder: str | Path, components: tuple[str, ...] = ("transformer", "vae")) -> Location:
+    """The folder, where it lives (a local path or an object-store location), once its layout
+    holds: raise ``FileNotFoundError`` listing every missing part, or ``ValueError`` for a non-VACE
+    folder. Nothing is downloaded: on a store it is a few HEAD, list and small GET requests."""
+    folder = location(folder)
+    if isinstance(folder, Path):
+        folder = folder.expanduser()
     missing = missing_folder_parts(folder, components)
     if missing:
         listing = "\n".join(f"  - {item}" for item in missing)
         raise FileNotFoundError(
             f"the Wan2.1-VACE folder {folder} is incomplete; missing:\n{listing}\n"
-            "Point backbone.path at a complete local diffusers-format copy (nothing is downloaded)."
+            "Point backbone.path at a complete diffusers-format copy, a local folder or a bucket prefix "
+            "(nothing is downloaded from a hub)."
         )
     index = json.loads((folder / "model_index.json").read_text())
     for component in components:
@@ -79,3 +87,11 @@ def check_local_folder(folder: str | Path, components: tuple[str, ...] = ("trans
                 "this is not a Wan2.1-VACE folder"
             )
     return folder
+
+
+def check_local_folder(folder: str | Path, components: tuple[str, ...] = ("transformer", "vae")) -> Path:
+    """The folder as a local path the loaders can open, once `check_folder` passes. On an object
+    store: this node's copy (`storage.stage_tree`: staged once per node into scratch, reused while
+    the objects keep their ETags, an object replaced since fetched again)."""
+    found = check_folder(folder, components)
+    return stage_tree(found) if on_object_store(found) else found

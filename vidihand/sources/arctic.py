@@ -40,6 +40,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from cache_schema.storage import Location, fetched, location
 from vidihand.conventions import SIDES
 from vidihand.hands.geometry import axis_angle_to_matrix
 from vidihand.hands.posing import world_to_camera
@@ -54,9 +55,10 @@ _SEQ_FILE = re.compile(r"^(?P<seq>[A-Za-z0-9_\-]+)\.mano\.npy$")
 _IMAGE = re.compile(r"^(\d+)\.jpg$")
 
 
-def find_data_dir(root: str | Path) -> Path:
-    """The folder holding `raw_seqs/`: `root` itself or where ARCTIC's unpack scripts put it."""
-    root = Path(root)
+def find_data_dir(root: str | Path) -> Location:
+    """The folder holding `raw_seqs/`: `root` itself or where ARCTIC's unpack scripts put it (a
+    local folder, or a prefix on an object store: list requests only)."""
+    root = location(root)
     for candidate in (root, root / "data", root / "arctic_data" / "data", root / "data" / "arctic_data" / "data"):
         if (candidate / "raw_seqs").is_dir():
             return candidate
@@ -186,7 +188,7 @@ class ArcticSource(Source):
         root = kwargs.get("root")
         if not root:
             return ["no data folder given (the unpacked data folder holding raw_seqs/, images/, meta/, splits_json/)"]
-        if not Path(root).is_dir():
+        if not location(root).is_dir():
             return [f"{root}: no such folder"]
         try:
             data = find_data_dir(root)
@@ -236,8 +238,10 @@ class ArcticSource(Source):
     # ----------------------------------------------------------------- discovery
 
     @property
-    def data_dir(self) -> Path:
-        return find_data_dir(self.root)
+    def data_dir(self) -> Location:
+        if "data_dir" not in self._cache:  # up to four listings on a bucket: found once per process
+            self._cache["data_dir"] = find_data_dir(self.root)
+        return self._cache["data_dir"]
 
     def _misc(self) -> dict:
         path = self.data_dir / "meta" / "misc.json"
@@ -374,7 +378,7 @@ class ArcticSource(Source):
         try:
             from PIL import Image  # reads only the header
 
-            with Image.open(paths["images"] / f"{first:05d}.jpg") as im:
+            with fetched(paths["images"] / f"{first:05d}.jpg") as local, Image.open(local) as im:
                 width, height = im.size
         except Exception as exc:
             return bad(f"{paths['images'] / f'{first:05d}.jpg'}: unreadable image ({exc}); re-extract the image zip")

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cache_schema.storage import Location, ObjectPath, fetched, location, open_input
 from vidihand.conventions import SIDES
 
 from .base import HandAnnotation, Intrinsics, SequenceInfo, Source, SourceError, sanitize_sequence_name
@@ -124,7 +125,7 @@ class EgoDexSource(Source):
         root = kwargs.get("root")
         if not root:
             return ["no data folder given (the folder holding part1/ … part5/, test/, extra/)"]
-        root = Path(root)
+        root = location(root)  # a folder, or a prefix on an object store (list requests)
         if not root.is_dir():
             return [f"{root}: no such folder"]
         parts = kwargs.get("parts")
@@ -135,7 +136,7 @@ class EgoDexSource(Source):
                 return [f"{missing}: no such EgoDex part folder(s) (dataset.kwargs.parts lists {list(parts)})"]
         else:
             folders = [p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")]
-        if not any(next(f.glob("*/*.hdf5"), None) is not None for f in folders):
+        if not any(next(iter(f.glob("*/*.hdf5")), None) is not None for f in folders):
             return [f"{root}: no <part>/<task>/N.hdf5 episode (the archives hold part1/<task>/0.hdf5 + 0.mp4 …)"]
         return []
 
@@ -156,7 +157,7 @@ class EgoDexSource(Source):
             raise ValueError(f"min_confident_joints must lie in 1…21, got {min_confident_joints}")
         if not root:
             raise SourceError("EgoDex: no data folder given; set paths.datasets.egodex=/path/to/egodex")
-        self.root = Path(root)
+        self.root = location(root)
         self.parts = None if parts is None else ([parts] if isinstance(parts, str) else list(parts))
         self.tasks = None if tasks is None else set([tasks] if isinstance(tasks, str) else tasks)  # task-name filter
         self.split, self.dataset, self.camera_axes = split, dataset, camera_axes
@@ -284,7 +285,8 @@ class EgoDexSource(Source):
             )
         h5py = _h5py()
         try:
-            with h5py.File(labels, "r") as f:
+            # an object: h5py reads the datasets it needs by ranged requests, not the whole file
+            with open_input(labels) as raw, h5py.File(raw, "r") as f:
                 needed = [CAMERA] + [n for side in SIDES for n in joint_names(side)]
                 absent = [n for n in needed if f"transforms/{n}" not in f]
                 if absent:
@@ -322,14 +324,14 @@ class EgoDexSource(Source):
 
     def read_frames(self, info: SequenceInfo, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
         yield from read_video_frames(
-            Path(info.extra["path"]), info.width, info.height, start, stop, fix="re-download it"
+            location(info.extra["path"]), info.width, info.height, start, stop, fix="re-download it"
         )
 
     def read_hands(self, info: SequenceInfo) -> list[HandAnnotation]:
-        labels = Path(info.extra["labels"])
+        labels = location(info.extra["labels"])
         h5py = _h5py()
-        try:
-            with h5py.File(labels, "r") as f:
+        try:  # an object: the episode's file whole on scratch for this read, removed after
+            with fetched(labels) as local, h5py.File(local, "r") as f:
                 camera_to_world = np.asarray(f[f"transforms/{CAMERA}"], dtype=np.float64)
                 sides = {}
                 for side in SIDES:
@@ -386,11 +388,14 @@ def _intrinsics(dataset, labels: Path) -> tuple | None:
     return float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
 
 
-def _stamp(path: Path) -> list:
+def _stamp(path: Location) -> list:
+    """[size, mtime] of a file, [size, ETag] of an object (one HEAD); [None, None] when missing."""
     try:
         st = path.stat()
     except OSError:
         return [None, None]
+    if isinstance(path, ObjectPath):
+        return [int(st.size), str(st.version)]
     return [int(st.st_size), int(st.st_mtime_ns)]
 
 
@@ -408,7 +413,7 @@ class _ProbeCache:
         import os
 
         folder = Path(os.environ.get("VIDIHAND_CACHE", Path.home() / ".cache" / "vidihand"))
-        digest = hashlib.sha256(str(Path(root).resolve()).encode()).hexdigest()[:16]
+        digest = hashlib.sha256(str(location(root).resolve()).encode()).hexdigest()[:16]
         self.path = folder / f"egodex-probes-{digest}.json"
         self.entries: dict = {}
         self.changed = False

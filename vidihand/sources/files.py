@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cache_schema.storage import fetched, location
 from vidihand.hands.unpickle import NUMPY_PICKLES, restricted_loads
 
 from .base import SourceError
@@ -34,7 +35,7 @@ def load_pickle(path: str | Path, what: str = "a pickle of numpy arrays"):
         path: the pickle.
         what: what the file should be, for the error message.
     """
-    path = Path(path)
+    path = location(path)  # a local file, or an object (one GET)
     try:
         raw = path.read_bytes()
     except OSError as exc:
@@ -51,9 +52,9 @@ def load_npy(path: str | Path, what: str = "a NumPy .npy file"):
         path: the .npy file.
         what: what the file should be, for the error message.
     """
-    path = Path(path)
+    path = location(path)  # messages name it; an object is read from a copy on scratch, removed after
     try:
-        with open(path, "rb") as f:
+        with fetched(path) as local, open(local, "rb") as f:
             version = np.lib.format.read_magic(f)
             shape, fortran, dtype = (
                 np.lib.format.read_array_header_1_0(f) if version == (1, 0) else np.lib.format.read_array_header_2_0(f)

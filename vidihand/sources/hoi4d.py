@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cache_schema.storage import Location, ObjectPath, location
 from vidihand.conventions import SIDES
 from vidihand.hands.geometry import axis_angle_to_matrix
 from vidihand.sources.base import (
@@ -65,6 +66,14 @@ POSE_DIRS = {
 }
 VIDEO_DIRS = ("HOI4D_release", ".")
 VIDEO_FILE = "align_rgb/image.mp4"
+
+
+def sequence_folders(folder: Location) -> set[str]:
+    """The sequence folders `<camera>/H*/C*/N*/S*/s*/T*` of a hand pose tree, relative to it: a
+    glob on disk; on an object store the 7-part prefixes of the objects under it (one listing)."""
+    if isinstance(folder, ObjectPath):
+        return {"/".join(k.split("/")[:7]) for k in folder.rglob_files() if k.count("/") >= 7}
+    return {str(p.relative_to(folder)) for p in folder.glob("*/*/*/*/*/*/*") if p.is_dir()}
 
 
 def pickle_frames(folder: Path) -> dict[int, Path]:
@@ -122,7 +131,7 @@ class HOI4DSource(Source):
         root = kwargs.get("root")
         if not root:
             return ["no data folder given (the folder holding HOI4D_release/, handpose/ and camera_params/)"]
-        root = Path(root)
+        root = location(root)  # a folder, or a prefix on an object store (list requests)
         if not root.is_dir():
             return [f"{root}: no such folder"]
         found = []
@@ -171,18 +180,19 @@ class HOI4DSource(Source):
 
     # ----------------------------------------------------------------- discovery
 
-    def _pose_dir(self, side: str) -> Path | None:
-        for rel in POSE_DIRS[side]:
-            if (Path(self.root) / rel).is_dir():
-                return Path(self.root) / rel
-        return None
+    def _pose_dir(self, side: str) -> Location | None:
+        key = f"pose_dir_{side}"
+        if key not in self._cache:  # a listing per candidate on a bucket: looked up once per process
+            root = location(self.root)
+            self._cache[key] = next((root / rel for rel in POSE_DIRS[side] if (root / rel).is_dir()), None)
+        return self._cache[key]
 
     def _listed(self) -> list[str]:
         """Sequence names: from `sequences_file` (one per line, like the release's release.txt), or
         every sequence folder of the hand pose trees."""
         if self.sequences_file:
             try:
-                lines = Path(self.sequences_file).read_text().splitlines()
+                lines = location(self.sequences_file).read_text().splitlines()
             except OSError as exc:
                 raise SourceError(f"{self.sequences_file}: cannot read the sequence list ({exc})") from None
             return sorted({ln.strip().strip("/") for ln in lines if ln.strip() and not ln.startswith("#")})
@@ -190,7 +200,7 @@ class HOI4DSource(Source):
         for side in SIDES:
             folder = self._pose_dir(side)
             if folder is not None:
-                names |= {str(p.relative_to(folder)) for p in folder.glob("*/*/*/*/*/*/*") if p.is_dir()}
+                names |= sequence_folders(folder)
         if not names:
             raise SourceError(
                 f"{self.root}: no hand pose folders ({', '.join(POSE_DIRS['right'])}) with sequences "
@@ -224,7 +234,7 @@ class HOI4DSource(Source):
         return out
 
     def _probe(self, name: str) -> SequenceInfo:
-        root = Path(self.root)
+        root = location(self.root)
         video = next(
             (root / d / name / VIDEO_FILE for d in VIDEO_DIRS if (root / d / name / VIDEO_FILE).is_file()),
             root / VIDEO_DIRS[0] / name / VIDEO_FILE,
@@ -279,12 +289,12 @@ class HOI4DSource(Source):
     # ----------------------------------------------------------------- reading
 
     def intrinsics(self, info: SequenceInfo) -> Intrinsics:
-        K = read_intrinsics(Path(self.root) / "camera_params" / info.extra["camera"] / "intrin.npy")
+        K = read_intrinsics(location(self.root) / "camera_params" / info.extra["camera"] / "intrin.npy")
         return Intrinsics(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
 
     def read_frames(self, info: SequenceInfo, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
         yield from read_video_frames(
-            Path(info.extra["path"]),
+            location(info.extra["path"]),
             info.width,
             info.height,
             start,

@@ -37,6 +37,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from cache_schema.storage import location, on_object_store, open_input
 from vidihand.conventions import SIDES
 from vidihand.hands.geometry import axis_angle_to_matrix
 from vidihand.hands.posing import pca_to_hand_pose, world_to_camera
@@ -130,7 +131,8 @@ class ClipTar:
     def __init__(self, path: Path):
         self.path = path
         try:
-            self.tar = tarfile.open(path, mode="r")
+            # an object: the tar read by ranged requests (headers, then the members asked for)
+            self.tar = tarfile.open(fileobj=open_input(path), mode="r") if on_object_store(path) else tarfile.open(path)
             self.members = {m.name.removeprefix("./"): m for m in self.tar.getmembers() if m.isfile()}
         except (tarfile.TarError, OSError, EOFError) as exc:
             raise SourceError(
@@ -190,7 +192,7 @@ class Hot3dClipsSource(Source):
         root = kwargs.get("root")
         if not root:
             return ["no data folder given (the HOT3D-Clips download holding train_aria/clip-*.tar)"]
-        root = Path(root)
+        root = location(root)  # a folder, or a prefix on an object store (list requests)
         if not root.is_dir():
             return [f"{root}: no such folder"]
         subsets = kwargs.get("subsets") or ["train_aria"]
@@ -199,7 +201,7 @@ class Hot3dClipsSource(Source):
             folder = root / subset
             if not folder.is_dir():
                 found.append(f"{folder}: no such subset folder (dataset.kwargs.subsets lists {list(subsets)})")
-            elif next(folder.glob("clip-*.tar"), None) is None:
+            elif next(iter(folder.glob("clip-*.tar")), None) is None:
                 found.append(f"{folder}: no clip-*.tar (the Hugging Face download's clips)")
         return found
 
@@ -227,7 +229,7 @@ class Hot3dClipsSource(Source):
             raise ValueError(f"principal_point must be 'image_center' or 'calibration', got {principal_point!r}")
         if not root:
             raise SourceError("HOT3D-Clips: no data folder given; set paths.datasets.hot3d=/path/to/hot3d")
-        self.root, self.hand_model_path = Path(root), str(hand_model_path)
+        self.root, self.hand_model_path = location(root), str(hand_model_path)
         self.subsets = [subsets] if isinstance(subsets, str) else list(subsets)
         self.stream, self.test_fraction, self.split_seed = str(stream), float(test_fraction), int(split_seed)
         self.split_by, self.focal_scale, self.principal_point = split_by, float(focal_scale), principal_point
@@ -398,7 +400,7 @@ class Hot3dClipsSource(Source):
         # clip) into the one pinhole camera of frame 0 that `intrinsics` reports.
         _, out = self._output(info.extra["calibration"], info.extra["path"])
         stop = info.num_frames if stop is None else min(stop, info.num_frames)
-        with ClipTar(Path(info.extra["path"])) as clip:
+        with ClipTar(location(info.extra["path"])) as clip:
             for t in range(start, stop):
                 member = f"{t:06d}.image_{self.stream}.jpg"
                 image = cv2.imdecode(np.frombuffer(clip.read(member), np.uint8), cv2.IMREAD_COLOR)
@@ -442,7 +444,7 @@ class Hot3dClipsSource(Source):
     def read_hands(self, info: SequenceInfo) -> list[HandAnnotation]:
         if not info.extra.get("labelled"):
             return []
-        path = Path(info.extra["path"])
+        path = location(info.extra["path"])
         rotation = self._output(info.extra["calibration"], str(path))[1].rotation
         with ClipTar(path) as clip:
             betas = self._betas(clip)

@@ -20,6 +20,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from cache_schema.storage import on_object_store, open_input
+
 from .base import Intrinsics, SequenceInfo, Source, SourceError, sanitize_sequence_name
 
 VIDEO_EXTENSIONS = {".mp4", ".avi", ".mov", ".mkv"}
@@ -200,7 +202,9 @@ def _open_video(path: Path, fix: str):
     import av
 
     try:
-        container = av.open(str(path))
+        # an object is read by ranged requests through a file object: the header, then the
+        # packets asked for, never a copy of the whole video (cache_schema/storage/inputs.py)
+        container = av.open(open_input(path) if on_object_store(path) else str(path))
     except (av.error.FFmpegError, OSError, UnicodeDecodeError) as exc:
         raise SourceError(
             f"{path}: cannot be opened as a video (corrupt, truncated or not a video: {exc}); {fix}"
