@@ -15,7 +15,13 @@ shard files of `--shard-mb` MB to a bucket and to a local folder, and prints:
   dataset, `--sequences` and twice as many sequences of `--frames` frames, a private Ray),
   counted by kind at the endpoint by a forwarding proxy (tests/s3server.py `EndpointProxy`):
   every request of the driver and of its workers, zarr's included; the difference between the
-  two sizes is the cost per added segment. `--no-stages` leaves this part out.
+  two sizes is the cost per added segment. `--no-stages` leaves this part out;
+- the input side (`--no-inputs` leaves it out): requests and bytes per decoded segment when a
+  source reads its sequences from the bucket (cache_schema/storage/inputs.py) against the same
+  source on a local folder (read syscalls and bytes from /proc/self/io), for EgoDex (MP4 + HDF5)
+  and HOT3D-Clips (one tar per clip), with the tests' own fixture writers; and the one-time
+  staging of a backbone-sized folder onto node scratch (`storage.stage_tree`, GB/s through the
+  loopback server) as a ratio to a local copy of the same folder, then its reuse by a later run.
 
 Loopback numbers say nothing about a cloud's bandwidth or latency: read the ratios and the
 request counts, not the GB/s. The local folder is read from the page cache after the write.
@@ -50,6 +56,9 @@ def main() -> None:
     parser.add_argument("--sequences", type=int, default=4, help="synthetic sequences of the smaller run (and 2x)")
     parser.add_argument("--frames", type=int, default=51, help="frames per sequence (3 segments of 17)")
     parser.add_argument("--no-stages", action="store_true", help="skip the decode and extract runs")
+    parser.add_argument("--no-inputs", action="store_true", help="skip the dataset and backbone input side")
+    parser.add_argument("--episodes", type=int, default=4, help="episodes (clips) per source on the input side")
+    parser.add_argument("--backbone-mb", type=float, default=512.0, help="size of the staged weights folder")
     args = parser.parse_args()
 
     from s3server import start_server
@@ -120,6 +129,9 @@ def main() -> None:
             print(f"| loader, node cache warm | {warm_requests / segments:.3f} | {warm_requests} |")
             print(f"| status, index built ({args.items} items) | {build / args.items:.4f} | {build} |")
             print(f"| status, index saved | {again / args.items:.5f} | {again} |")
+            if not args.no_inputs:
+                input_requests(server, args.episodes, Path(tmp))
+                backbone_staging(server, args.backbone_mb, Path(tmp))
             if not args.no_stages:
                 stage_requests(server, f"s3://{bucket}/runs/demo", args.sequences, args.frames, Path(tmp))
     finally:
@@ -183,6 +195,165 @@ def stage_requests(server, root: str, sequences: int, frames: int, tmp: Path) ->
         extra = {k: counted[(stage, large)].get(k, 0) - counted[(stage, small)].get(k, 0) for k in KINDS}
         cells = [f"{extra[k] / more:.2f}" for k in KINDS]
         print(f"| {stage}, per added segment | 1 | " + " | ".join(cells) + f" | {sum(extra.values()) / more:.2f} |")
+
+
+def disk_io() -> tuple[int, int]:
+    """(read syscalls, bytes read) of this process so far (/proc/self/io: page-cache reads too)."""
+    fields = dict(line.split(": ") for line in Path("/proc/self/io").read_text().splitlines())
+    return int(fields["syscr"]), int(fields["rchar"])
+
+
+def input_requests(server, episodes: int, tmp: Path) -> None:
+    """Each sequence read as decode_item reads it (frames, hands, intrinsics), from a local folder
+    and from its upload (a bucket of its own, whose client goes through the counting proxy);
+    requests and bytes per segment of `SEGMENT` frames."""
+    from s3server import EndpointProxy
+
+    from cache_schema.storage import upload_tree
+
+    SEGMENT = 17  # the paper's segment length (conf/dataset: segment.num_frames)
+    frames = 3 * SEGMENT
+    proxy = EndpointProxy(server.endpoint)
+    old = os.environ["AWS_ENDPOINT_URL"]
+    os.environ["AWS_ENDPOINT_URL"] = proxy.endpoint
+    bucket = server.new_bucket()
+    os.environ["VIDIHAND_CACHE"] = str(tmp / "probe-cache")
+    rows = []
+    try:
+        for name, make, write in (
+            ("EgoDex (MP4 + HDF5)", *_egodex(frames, episodes)),
+            ("HOT3D-Clips (tar)", *_hot3d(frames, episodes, tmp)),
+        ):
+            data = tmp / f"in-{len(rows)}"
+            write(data)
+            url = f"s3://{bucket}/inputs-{len(rows)}"
+            upload_tree(data, url)
+            local, remote = make(str(data)), make(url)
+            mark = len(proxy.log)
+            infos = remote.sequences()
+            plan = proxy.log[mark:]
+            local_infos = local.sequences()
+            segs = sum(i.num_frames // SEGMENT for i in infos)
+            disk_before, mark = disk_io(), len(proxy.log)
+            for info in local_infos:
+                _read_item(local, info)
+            disk_after = disk_io()
+            for info in infos:
+                _read_item(remote, info)
+            item = proxy.log[mark:]
+            gets = [e for e in item if e[0] in ("GET", "ranged GET")]
+            dataset_bytes = sum(p.stat().st_size for p in data.rglob("*") if p.is_file())
+            rows.append(
+                (
+                    name,
+                    segs,
+                    dataset_bytes,
+                    plan,
+                    item,
+                    gets,
+                    disk_after[0] - disk_before[0],
+                    disk_after[1] - disk_before[1],
+                )
+            )
+    finally:
+        os.environ["AWS_ENDPOINT_URL"] = old
+        proxy.stop()
+    print(f"\ninputs read item by item ({episodes} sequences of {frames} frames per source, segments of {SEGMENT})\n")
+    print(
+        "| source | segments | plan: requests (MB) | bucket: requests / segment | bucket: MB / segment "
+        "| disk: read calls / segment | disk: MB / segment | dataset MB / segment |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
+    for name, segs, size, plan, item, gets, calls, read in rows:
+        plan_bytes = sum(e[2] for e in plan if e[0] in ("GET", "ranged GET"))
+        print(
+            f"| {name} | {segs} | {len(plan)} ({plan_bytes / 1e6:.2f} MB) | {len(item) / segs:.1f} | "
+            f"{sum(e[2] for e in gets) / segs / 1e6:.3f} | {calls / segs:.1f} | {read / segs / 1e6:.3f} "
+            f"| {size / segs / 1e6:.3f} |"
+        )
+
+
+def _read_item(source, info) -> None:
+    for _ in source.read_frames(info):
+        pass
+    source.read_hands(info)
+    source.intrinsics(info)
+
+
+def _egodex(frames: int, episodes: int):
+    from test_source_egodex import write_episode
+
+    from vidihand.sources.egodex import EgoDexSource
+
+    def write(data: Path) -> None:
+        for i in range(episodes):
+            write_episode(data / "part1" / "stack_cups", i, frames, i + 1, None)
+
+    return EgoDexSource, write
+
+
+def _hot3d(frames: int, episodes: int, tmp: Path):
+    from test_source_hot3d import make_scene, write_clip
+
+    from vidihand.hands.synthetic import write_synthetic_mano
+    from vidihand.sources.hot3d import Hot3dClipsSource
+
+    mano = write_synthetic_mano(tmp / "mano")
+
+    def write(data: Path) -> None:
+        for i in range(episodes):
+            write_clip(data / "train_aria" / f"clip-{i:06d}.tar", make_scene(i, frames, mano))
+
+    return (lambda root: Hot3dClipsSource(root, str(mano))), write
+
+
+def backbone_staging(server, megabytes: float, tmp: Path) -> None:
+    """A weights folder shaped like Wan2.1-VACE's (a few large files and small configs), staged
+    onto scratch from the bucket (`stage_tree`: ranged GETs, SHA-256 as the bytes arrive) against
+    `shutil.copytree` of the same folder on disk (page cache), then staged again (reused)."""
+    import shutil
+
+    from cache_schema.storage import stage_tree, storage_for, upload_tree
+
+    folder = tmp / "weights"
+    sizes = {
+        "transformer/diffusion_pytorch_model.safetensors": 0.6,
+        "vae/diffusion_pytorch_model.safetensors": 0.1,
+        "text_encoder/model.safetensors": 0.3,
+    }
+    for rel, share in sizes.items():
+        (folder / rel).parent.mkdir(parents=True, exist_ok=True)
+        with open(folder / rel, "wb") as out:
+            for _ in range(max(1, int(megabytes * share / 16))):
+                out.write(os.urandom(16 << 20))
+        (folder / rel).with_name("config.json").write_text("{}")
+    (folder / "model_index.json").write_text("{}")
+    total = sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
+    bucket = server.new_bucket()
+    url = f"s3://{bucket}/weights"
+    upload_tree(folder, url)
+    start = time.perf_counter()
+    shutil.copytree(folder, tmp / "weights-copy")
+    local_rate = total / (time.perf_counter() - start) / 1e9
+    os.environ["VIDIHAND_SCRATCH"] = str(tmp / "scratch")
+    store = storage_for(f"s3://{bucket}")
+    before = store.requests
+    start = time.perf_counter()
+    stage_tree(url)
+    cold = time.perf_counter() - start
+    cold_requests = store.requests - before
+    before = store.requests
+    start = time.perf_counter()
+    stage_tree(url)
+    warm = time.perf_counter() - start
+    print(f"\nbackbone-shaped folder, {total / 1e9:.2f} GB in {len(list(folder.rglob('*.*')))} files\n")
+    print("| copy onto this node | GB/s | ratio to a local copy | requests | seconds |\n|---|---|---|---|---|")
+    print(f"| local copy (copytree, page cache) | {local_rate:.2f} | 1.00 | 0 | {total / local_rate / 1e9:.2f} |")
+    print(
+        f"| bucket -> scratch, first run (stage_tree) | {total / cold / 1e9:.2f} "
+        f"| {total / cold / 1e9 / local_rate:.2f} | {cold_requests} | {cold:.2f} |"
+    )
+    print(f"| bucket -> scratch, later run (reused by ETag) | - | - | {store.requests - before} | {warm:.3f} |")
 
 
 if __name__ == "__main__":

@@ -82,8 +82,8 @@ def _staged_hand_model(hm: dict) -> Path:
     """`hand_model.path` on an object store (`hand_model=synthetic` under an `s3://` root): the MANO
     pair is read (and, for the synthetic pair, written once) there, and used from a node-local copy
     (`storage.stage_tree`, checked against the objects' ETags), since the MANO loader reads files.
-    The synthetic pair is a pure function
-    of its seed, so two runs that write it at once write the same bytes."""
+    The synthetic pair is a pure function of its seed, so two runs that write it at once write the
+    same bytes."""
     remote = location(hm["path"])
     if hm.get("kind") == "synthetic" and not all((remote / f).is_file() for f in MANO_FILE_NAMES):
         from vidihand.hands.synthetic import write_synthetic_mano

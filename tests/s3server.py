@@ -87,7 +87,9 @@ class EndpointProxy:
 
     Everything else is forwarded unchanged. The rules are attributes a test may change while a
     CLI run in another process goes through the proxy (`AWS_ENDPOINT_URL=proxy.endpoint`).
-    `failed` counts the requests each rule failed. Started and stopped by the test itself.
+    `failed` counts the requests each rule failed. `log` holds (kind, /bucket/key, body bytes) of
+    every forwarded request, for tests that say which objects an item read and how much of them.
+    Started and stopped by the test itself.
     """
 
     def __init__(self, upstream: str):
@@ -101,6 +103,7 @@ class EndpointProxy:
         self.drop: list[str] = []
         self.failed = {"deny": 0, "drop": 0}
         self.counts: collections.Counter = collections.Counter()
+        self.log: list[tuple[str, str, int]] = []
         self._lock = threading.Lock()
         target = urlsplit(upstream)
         proxy = self
@@ -152,6 +155,8 @@ class EndpointProxy:
                     data = reply.read()
                 finally:
                     conn.close()
+                with proxy._lock:
+                    proxy.log.append((self._kind(), self.path.partition("?")[0], len(data)))
                 self.send_response(reply.status, reply.reason)
                 for key, value in reply.getheaders():
                     if key.lower() not in ("content-length", "transfer-encoding", "connection", "server", "date"):
