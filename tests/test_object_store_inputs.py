@@ -126,8 +126,8 @@ def test_arctic_from_a_bucket(tmp_path, s3_bucket, faulty, scratch):
     raw = {s: load_mano_pickle(mano / f"MANO_{s.upper()}.pkl") for s in ("left", "right")}
     data = tmp_path / "arctic"
     write_meta(data, {"s01": IOI, "s05": IOI})
-    write_sequence(data, raw, "s01", "box_grab_01", 24, seed=1)
-    write_sequence(data, raw, "s05", "box_use_01", 24, seed=2)
+    write_sequence(data, raw, "s01", "box_grab_01", 8, seed=1)  # trim_frames=0: every labelled frame
+    write_sequence(data, raw, "s05", "box_use_01", 8, seed=2)
 
     def owns(info, key):
         sid, seq = info.sequence.split("/")
@@ -136,12 +136,18 @@ def test_arctic_from_a_bucket(tmp_path, s3_bucket, faulty, scratch):
         )
 
     check_bucket_source(
-        lambda root: ArcticSource(root, str(mano)), data, s3_bucket, faulty, scratch, owns, whole_ok=(".npy", ".json")
+        lambda root: ArcticSource(root, str(mano), trim_frames=0),
+        data,
+        s3_bucket,
+        faulty,
+        scratch,
+        owns,
+        whole_ok=(".npy", ".json"),
     )
     # the driver reads one image per sequence (its size), never the frames
     url = f"s3://{s3_bucket}/release"
     mark = len(faulty.log)
-    ArcticSource(url, str(mano)).sequences()
+    ArcticSource(url, str(mano), trim_frames=0).sequences()
     jpegs = [k for kind, k, _ in requests_since(faulty, mark, s3_bucket) if kind in GETS and k.endswith(".jpg")]
     assert len(jpegs) == 2
     # a missing part on the bucket: the disk's message, the URL whole

@@ -286,7 +286,7 @@ class EgoDexSource(Source):
         h5py = _h5py()
         try:
             # an object: h5py reads the datasets it needs by ranged requests, not the whole file
-            with open_input(labels) as raw, h5py.File(raw, "r") as f:
+            with h5py.File(open_input(labels) if isinstance(labels, ObjectPath) else labels, "r") as f:
                 needed = [CAMERA] + [n for side in SIDES for n in joint_names(side)]
                 absent = [n for n in needed if f"transforms/{n}" not in f]
                 if absent:
