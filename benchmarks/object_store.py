@@ -209,7 +209,7 @@ def input_requests(server, episodes: int, tmp: Path) -> None:
     requests and bytes per segment of `SEGMENT` frames."""
     from s3server import EndpointProxy
 
-    from cache_schema.storage import upload_tree
+    from cache_schema.storage import forget_blocks, upload_tree
 
     SEGMENT = 17  # the paper's segment length (conf/dataset: segment.num_frames)
     frames = 3 * SEGMENT
@@ -239,6 +239,7 @@ def input_requests(server, episodes: int, tmp: Path) -> None:
                 _read_item(local, info)
             disk_after = disk_io()
             for info in infos:
+                forget_blocks()  # each item as a fresh worker reads it
                 _read_item(remote, info)
             item = proxy.log[mark:]
             gets = [e for e in item if e[0] in ("GET", "ranged GET")]

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cache_schema.storage import ObjectPath, stage_tree, upload_tree
+from cache_schema.storage import ObjectPath, forget_blocks, stage_tree, upload_tree
 
 GETS = ("GET", "ranged GET")
 
@@ -84,13 +84,14 @@ def check_bucket_source(make, data: Path, bucket: str, proxy, scratch: Path, own
         if info_l.problem:
             continue
         own_bytes = sum(size for key, size in sizes.items() if owns(info_r, key))
+        forget_blocks()  # the item as a fresh worker reads it: nothing kept from the driver's plan
         got, item = [], []
         for part in (remote.read_frames, remote.read_hands, remote.intrinsics):  # as decode_item calls them
             mark = len(proxy.log)
             got.append(read_sequence(remote, info_r, part))
             step = requests_since(proxy, mark, bucket)
             read = sum(size for kind, _, size in step if kind in GETS)
-            assert read <= own_bytes, (info_r.sequence, part.__name__, read, own_bytes)  # each pass: its own objects
+            assert read <= own_bytes, (info_r.sequence, part.__name__, read, own_bytes)  # its own objects, at most once
             item += step
         assert_same(
             tuple(read_sequence(local, info_l, p) for p in (local.read_frames, local.read_hands, local.intrinsics)),
@@ -100,7 +101,7 @@ def check_bucket_source(make, data: Path, bucket: str, proxy, scratch: Path, own
         foreign = sorted(k for k in keys if not owns(info_r, k))
         assert not foreign, f"{info_r.sequence} read other sequences' objects: {foreign}"
         costs[info_r.sequence] = {"requests": len(item), "bytes": sum(size for kind, _, size in item if kind in GETS)}
-        assert costs[info_r.sequence]["bytes"] > 0
+        assert 0 < costs[info_r.sequence]["bytes"] <= own_bytes  # the whole item: each own object once at most
         assert not any((scratch / "items").glob("*")), "an item left its fetched files on scratch"
     assert costs
     return costs

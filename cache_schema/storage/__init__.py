@@ -51,7 +51,7 @@ from .errors import (
     is_disk_full,
     named_error,
 )
-from .inputs import RangeFile, fetched, object_sha256, open_input, read_input, stage_tree, tree_sha256
+from .inputs import RangeFile, fetched, forget_blocks, object_sha256, open_input, read_input, stage_tree, tree_sha256
 from .lease import Lease
 from .local import CLEAR_TRASH_PREFIX, LOCK_FILE, FileLock, FileReader, LocalStorage, flock, fsync_dir
 from .memory import MemoryStorage
@@ -105,6 +105,7 @@ __all__ = [
     "file_sha256",
     "fetched",
     "flock",
+    "forget_blocks",
     "fsync_dir",
     "is_disk_full",
     "is_object_url",

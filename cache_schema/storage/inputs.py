@@ -17,8 +17,9 @@ numpy, diffusers) open files:
   other weights than the ones the run's identity names.
 
 A reader that seeks (PyAV on an MP4, `tarfile` on a clip, h5py on an episode's labels) can
-instead take `open_input(loc)`: a buffered file object over ranged reads, so a probe reads a
-container's header and index and a decode reads only the members it asks for.
+instead take `open_input(loc)`: a file object over ranged reads of aligned 256 kB blocks, each
+block fetched once while this process keeps it, so a probe reads a container's header and index
+and a decode reads only the members it asks for.
 
 Downloads go by ranged reads of `CHUNK` bytes (any `Storage` has `read_range`), hashed as they
 arrive: a multi-GB weights file never sits in memory whole.
@@ -52,13 +53,49 @@ def read_input(loc: str | os.PathLike | ObjectPath) -> bytes:
     return loc.storage.read(loc.key)
 
 
-READ_BUFFER = 256 << 10  # bytes a file object over ranged reads fetches at least per request
+BLOCK = 256 << 10  # a file object over ranged reads fetches aligned blocks of this size
+BLOCKS_KEPT = 256  # blocks (64 MB) this process keeps, by (URL, ETag, block): reread without a request
+
+
+class _Blocks:
+    """The blocks last read by this process's `RangeFile`s, least recently used dropped first.
+    Keyed by the object's ETag as well, so a replaced object is never served from old blocks.
+    A reader that seeks back (tarfile's member headers, h5py's B-tree, PyAV's index at the end of
+    an MP4) or opens one object twice in an item (frames, then labels) costs each block once."""
+
+    def __init__(self, limit: int):
+        import collections
+        import threading
+
+        self.limit, self.kept, self.lock = limit, collections.OrderedDict(), threading.Lock()
+
+    def get(self, key):
+        with self.lock:
+            found = self.kept.get(key)
+            if found is not None:
+                self.kept.move_to_end(key)
+            return found
+
+    def put(self, key, data: bytes) -> None:
+        with self.lock:
+            self.kept[key] = data
+            while len(self.kept) > self.limit:
+                self.kept.popitem(last=False)
+
+
+_BLOCKS = _Blocks(BLOCKS_KEPT)
+
+
+def forget_blocks() -> None:
+    """Empty this process's block cache (a test or benchmark measuring an item as a fresh worker)."""
+    with _BLOCKS.lock:
+        _BLOCKS.kept.clear()
 
 
 class RangeFile(io.RawIOBase):
-    """One object as a seekable, read-only raw file: every `readinto` is one ranged GET (wrap it
-    in `io.BufferedReader`, as `open_input` does, so small reads share a request). Its size and
-    ETag are taken once (one HEAD); `requests` and `bytes_read` count what it cost."""
+    """One object as a seekable, read-only raw file over ranged GETs of aligned `BLOCK`s (one
+    per block not yet in this process's block cache). Its size and ETag are taken once (one
+    HEAD); `requests` and `bytes_read` count what it cost."""
 
     def __init__(self, loc: ObjectPath):
         found = loc.storage.stat(loc.key)
@@ -82,25 +119,38 @@ class RangeFile(io.RawIOBase):
     def tell(self) -> int:
         return self.position
 
+    def _block(self, index: int) -> bytes:
+        key = (self.loc.url, self.version, index)
+        data = _BLOCKS.get(key)
+        if data is None:
+            start = index * BLOCK
+            data = self.loc.storage.read_range(self.loc.key, start, min(BLOCK, self.size - start))
+            self.requests += 1
+            self.bytes_read += len(data)
+            _BLOCKS.put(key, data)
+        return data
+
     def readinto(self, buffer) -> int:
-        length = min(len(buffer), self.size - self.position)
-        if length <= 0:
-            return 0
-        data = self.loc.storage.read_range(self.loc.key, self.position, length)
-        self.requests += 1
-        self.bytes_read += len(data)
-        buffer[: len(data)] = data
-        self.position += len(data)
-        return len(data)
+        view, done = memoryview(buffer).cast("B"), 0
+        while done < len(view) and self.position < self.size:
+            index, within = divmod(self.position, BLOCK)
+            data = self._block(index)[within:]
+            if not data:
+                break  # the object is shorter than its HEAD said (replaced meanwhile)
+            n = min(len(data), len(view) - done)
+            view[done : done + n] = data[:n]
+            done += n
+            self.position += n
+        return done
 
 
-def open_input(loc: str | os.PathLike | ObjectPath, buffer_size: int = READ_BUFFER):
+def open_input(loc: str | os.PathLike | ObjectPath):
     """A seekable binary file object for an input: `open(path, "rb")` on disk, a buffered
-    `RangeFile` (ranged GETs of at least `buffer_size` bytes) on an object store."""
+    `RangeFile` (ranged GETs of aligned blocks, each fetched once while cached) on a store."""
     loc = location(loc)
     if isinstance(loc, Path):
         return open(loc, "rb")
-    return io.BufferedReader(RangeFile(loc), buffer_size=buffer_size)
+    return io.BufferedReader(RangeFile(loc), buffer_size=64 << 10)
 
 
 def _too_large(loc, size: int, limit: int) -> StorageError:
