@@ -311,3 +311,49 @@ def test_mano_pair_from_a_bucket_restaged_when_replaced(tmp_path, s3_bucket, fau
     assert {k for kind, k, _ in requests_since(faulty, mark, s3_bucket) if kind in GETS} == {"mano/MANO_LEFT.pkl"}
     assert (copy / "MANO_LEFT.pkl").read_bytes() == (other / "MANO_LEFT.pkl").read_bytes()
     assert (copy / "MANO_RIGHT.pkl").read_bytes() == (pair / "MANO_RIGHT.pkl").read_bytes()
+
+
+def test_decode_items_from_a_bucket_write_the_bytes_of_a_disk(tmp_path, s3_bucket, scratch):
+    """decode's own plan and work function (no CLI, no Ray) on an EgoDex root on disk and on its
+    upload: the same segment shard and tables, byte for byte; the completion records differ only
+    in the input identity (size + ETag of an object, size + mtime of a file) and the stamps."""
+    import json
+
+    from test_source_egodex import T, write_episode
+
+    import stages  # noqa: F401 — registers the stages
+    from cache_schema import artifact as art
+    from pipeline.config import load_config
+    from pipeline.context import RunContext
+    from pipeline.stage import REGISTRY
+    from stages.decode import decode_item
+
+    data = tmp_path / "egodex"
+    write_episode(data / "part1" / "stack_cups", 0, 2 * T, 1, None)
+    write_episode(data / "part1" / "stack_cups", 1, 2 * T, 2, None)
+    url = upload(data, s3_bucket, "egodex")
+    trees = {}
+    for name, root in (("disk", str(data)), ("bucket", url)):
+        overrides = ["dataset=egodex", f"paths.datasets.egodex={root}", f"paths.root={tmp_path / name}"]
+        ctx = RunContext(load_config([*overrides, f"dataset.segment.num_frames={T}", "dataset.preprocess.height=54"]))
+        stage = REGISTRY["decode"]
+        plan = stage.planned(ctx)
+        assert stage.input_problems(ctx, frozenset()) == []  # the layout check, on either
+        art.open_or_create(plan.root, plan.schema.name, plan.schema.version, plan.provenance_inputs, plan.meta)
+        stage.prepare(ctx, plan)
+        for payload in stage.payloads(ctx, plan, plan.items):
+            assert decode_item(payload)["segments"]
+        trees[name] = plan.root
+    files = {n: sorted(str(p.relative_to(t)) for p in t.rglob("*") if p.is_file()) for n, t in trees.items()}
+    assert files["disk"] == files["bucket"] and any(f.startswith("frames.zarr/") for f in files["disk"])
+    for rel in files["disk"]:
+        disk, bucket = (trees["disk"] / rel).read_bytes(), (trees["bucket"] / rel).read_bytes()
+        if not rel.startswith("done/"):
+            assert disk == bucket, rel
+            continue
+        a, b = json.loads(disk)["items"], json.loads(bucket)["items"]
+        for x, y in zip(a, b):
+            assert x["checksum"] == y["checksum"] and x["info"]["segments"] == y["info"]["segments"]
+            assert [f[:2] for f in x["files"]] == [f[:2] for f in y["files"]]
+            assert x["info"]["input_identity"] != y["info"]["input_identity"]
+    assert not any((scratch / "items").glob("*"))
