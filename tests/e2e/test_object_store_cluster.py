@@ -162,8 +162,11 @@ def test_two_nodes_with_a_bucket_as_the_only_shared_place_keep_their_caches_and_
     # probe), each node staged its own copy of the MANO pair there and filled its own cache, and each
     # test segment's shard is cached only on the node whose predict actor read it.
     for node, folder in folder_of.items():
-        assert {p.name for p in folder.iterdir()} <= {CACHE, "inputs", "partial"}, sorted(folder.iterdir())
-        assert len(list(folder.glob("inputs/*/hand_model/MANO_RIGHT.pkl"))) == 1, node
+        assert {p.name for p in folder.iterdir()} <= {CACHE, "inputs", "trees", "items", "partial"}, sorted(
+            folder.iterdir()
+        )
+        assert len(list(folder.glob("trees/*/hand_model/MANO_RIGHT.pkl"))) == 1, node  # storage.stage_tree
+        assert not any(folder.glob("items/*")), node  # each item's fetched files removed after use
     index = {r["segment_id"]: r for r in feat.FeatureCache(remote / "features").index().to_pylist()}
     predicted = [(m["node_id"], m["item"]) for r in run_records(remote, f"predictions/{TAP}") for m in r["manifests"]]
     assert len(predicted) == 2
