@@ -59,7 +59,9 @@ def backbone_identity(bb: dict) -> dict:
         ident = {k: v for k, v in backbone.identity().items() if k != "vace_checkpoint_hash"}
     else:
         if not bb.get("path"):
-            raise PipelineError("backbone.path is not set: point it at a local diffusers-format Wan2.1-VACE folder")
+            raise PipelineError(
+                "backbone.path is not set: point it at a diffusers-format Wan2.1-VACE folder (a local path or a bucket prefix)"
+            )
         try:
             folder = check_folder(bb["path"])
         except FileNotFoundError as exc:
@@ -98,7 +100,9 @@ def vae_identity(bb: dict) -> dict:
     from vidihand.backbone import check_folder
 
     if not bb.get("path"):
-        raise PipelineError("backbone.path is not set: point it at a local diffusers-format Wan2.1-VACE folder")
+        raise PipelineError(
+            "backbone.path is not set: point it at a diffusers-format Wan2.1-VACE folder (a local path or a bucket prefix)"
+        )
     try:
         folder = check_folder(bb["path"], components=("vae",))
     except FileNotFoundError as exc:
