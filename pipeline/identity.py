@@ -60,7 +60,7 @@ def backbone_identity(bb: dict) -> dict:
     else:
         if not bb.get("path"):
             raise PipelineError(
-                "backbone.path is not set: point it at a diffusers-format Wan2.1-VACE folder (a local path or a bucket prefix)"
+                "backbone.path is not set: point it at a diffusers-format Wan2.1-VACE folder (a path or bucket prefix)"
             )
         try:
             folder = check_folder(bb["path"])
@@ -101,7 +101,7 @@ def vae_identity(bb: dict) -> dict:
 
     if not bb.get("path"):
         raise PipelineError(
-            "backbone.path is not set: point it at a diffusers-format Wan2.1-VACE folder (a local path or a bucket prefix)"
+            "backbone.path is not set: point it at a diffusers-format Wan2.1-VACE folder (a path or bucket prefix)"
         )
     try:
         folder = check_folder(bb["path"], components=("vae",))
