@@ -82,7 +82,7 @@ node_modules/.package-lock.json: package.json package-lock.json
 # dataset, concurrent sweeps, the documented commands replayed, the object-store runs). Not in the
 # inner loop; CI runs them after make test. Only tests/e2e/ is collected (tests/conftest.py refuses
 # an e2e test outside it, or one inside it without the marker).
-test-e2e: setup
+test-e2e: setup node_modules/.package-lock.json
 	$(PY) -m pytest -q $(XDIST) -m e2e tests/e2e
 
 # The real Wan2.1-VACE-1.3B architecture (random weights) through the CLI on the CPU: extract at

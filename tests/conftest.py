@@ -138,3 +138,44 @@ def faulty(s3_server, s3_bucket, monkeypatch):
     monkeypatch.setenv("AWS_ENDPOINT_URL", proxy.endpoint)
     yield proxy
     proxy.stop()
+
+
+# --------------------------------------------------------------------------- the GCS and Azure emulators
+
+
+@pytest.fixture(scope="session")
+def gcs_server(tmp_path_factory):
+    """fake-gcs-server on 127.0.0.1 (tests/emulators.py), started once per session (per xdist worker)."""
+    from emulators import start_gcs
+
+    server = start_gcs(tmp_path_factory.mktemp("fake-gcs-server"))
+    yield server
+    server.stop()
+
+
+@pytest.fixture(scope="session")
+def azurite_server(tmp_path_factory):
+    """Azurite's Blob service on 127.0.0.1 (tests/emulators.py); skipped, and says so, without `npm ci`."""
+    from emulators import AZURITE, start_azurite
+
+    if not AZURITE.exists():
+        pytest.skip(f"{AZURITE} is missing: run `npm ci` (make test does) to test az:// against Azurite")
+    server = start_azurite(tmp_path_factory.mktemp("azurite"))
+    yield server
+    server.stop()
+
+
+@pytest.fixture
+def gcs_bucket(gcs_server, monkeypatch):
+    """A fresh bucket on fake-gcs-server, the GCS client's environment pointing at it."""
+    for key, value in gcs_server.env().items():
+        monkeypatch.setenv(key, value)
+    return gcs_server.new_bucket()
+
+
+@pytest.fixture
+def az_container(azurite_server, monkeypatch):
+    """A fresh container on Azurite, the Azure client's environment pointing at it."""
+    for key, value in azurite_server.env().items():
+        monkeypatch.setenv(key, value)
+    return azurite_server.new_bucket()

@@ -1,6 +1,8 @@
-"""One contract for every `Storage`: a local folder, memory, and S3 (moto's server on 127.0.0.1,
-tests/s3server.py). Each test runs against all three, so code written against `Storage` (records,
-tables, the artifact, the writer lock) behaves the same whatever holds the bytes."""
+"""One contract for every `Storage`: a local folder, memory, S3 (moto's server on 127.0.0.1,
+tests/s3server.py), Azure Blob (Azurite) and GCS (fake-gcs-server; tests/emulators.py). Each test
+runs against all of them (GCS: the read side only, see `GCS_LACKS` in tests/emulators.py), so
+code written against `Storage` (records, tables, the artifact, the writer lock) behaves the same
+whatever holds the bytes."""
 
 from __future__ import annotations
 
@@ -14,16 +16,22 @@ import threading
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from emulators import GCS_LACKS
 
 from cache_schema import storage as st
 
 
-@pytest.fixture(params=["local", "memory", "s3"])
+@pytest.fixture(params=["local", "memory", "s3", "gcs", "azure"])
 def store(request, tmp_path) -> st.Storage:
     if request.param == "local":
         return st.open_storage(tmp_path / "root")
     if request.param == "memory":
         return st.MemoryStorage()
+    if request.param == "gcs":
+        pytest.skip(GCS_LACKS)
+    if request.param == "azure":
+        container = request.getfixturevalue("az_container")
+        return st.open_storage(f"az://{container}/runs/arctic")  # http: the emulator mode allows it
     bucket = request.getfixturevalue("s3_bucket")
     return st.open_storage(f"s3://{bucket}/runs/arctic")
 
@@ -281,3 +289,53 @@ def test_copy_in_leaves_the_source_and_a_reader_reads_ranges(store, tmp_path):
         store.open_reader("bundle/absent.bin")
     folder = store.work_folder(".partial")
     assert folder == store.work_folder(".partial") and not str(folder).startswith(("s3:", "memory:"))
+
+
+# --------------------------------------------------------------------------- GCS: what fake-gcs-server can hold
+
+
+@pytest.fixture
+def gcs(gcs_server, gcs_bucket):
+    """A gs:// store whose objects the test seeds through the emulator's JSON upload (GCS_LACKS)."""
+
+    def seed(key: str, data: bytes) -> None:
+        gcs_server.upload(gcs_bucket, f"runs/arctic/{key}", data)
+
+    return st.open_storage(f"gs://{gcs_bucket}/runs/arctic", {"allow_http": True}), seed
+
+
+def test_gcs_reads_ranges_stats_lists_and_deletes(gcs):
+    store, seed = gcs
+    for key in ("done/a.json", "done/sub/c.json", "shard"):
+        seed(key, key.encode() if key != "shard" else bytes(range(256)))
+    data, stamp = store.read_stamped("done/a.json")
+    assert data == b"done/a.json" and store.stat("done/a.json") == stamp and stamp.size == 11
+    assert stamp.version.isdigit()  # the generation: what a GCS compare-and-swap matches on
+    assert store.read_range("shard", 250, 6) == bytes(range(250, 256))
+    assert store.read_range("shard", 10, 3) == bytes([10, 11, 12])
+    assert sorted(store.list("done")) == ["done/a.json", "done/sub/c.json"]
+    assert store.list_dir("") == (["shard"], ["done"]) and store.list_dir("done") == (["a.json"], ["sub"])
+    assert store.any_under("done") and not store.any_under("nothing") and store.stat("absent") is None
+    with pytest.raises(st.MissingObject):
+        store.read_range("absent", 0, 4)
+    store.delete("done/a.json")
+    store.delete("done/a.json")  # a missing key is not an error
+    assert sorted(store.list("done")) == ["done/sub/c.json"]
+    seed("done/sub/c.json", b"replaced")
+    assert store.stat("done/sub/c.json").version != store.stat("shard").version
+    reader = store.open_reader("shard")
+    try:
+        assert reader.size == 256 and reader.pread(3, 100) == bytes([100, 101, 102])
+    finally:
+        reader.close()
+
+
+def test_gcs_writes_the_emulator_refuses_fail_loudly_and_the_lock_is_not_taken(gcs):
+    """The safe side of GCS_LACKS: a write that the server refuses is an error naming the key,
+    never a silent success, so the writer lock is never believed held."""
+    store, _ = gcs
+    with pytest.raises(st.StorageError, match=r"gs://.*/runs/arctic/k: write failed"):
+        store.put("k", b"v")
+    with pytest.raises(st.StorageError, match=r"runs/arctic/\.lock"):
+        store.lock("", heartbeat_s=60, stale_after_s=180).acquire()
+    assert not store.exists("k") and not store.exists(".lock")

@@ -139,6 +139,9 @@ class ObjectStorage(Storage):
             # obstore reads AWS_ALLOW_HTTP itself; an endpoint given only in the explicit options
             # inherits it the same way
             allow_http = os.environ.get("AWS_ALLOW_HTTP", "").lower() in ("1", "true", "yes")
+        if allow_http is None and scheme == "az":
+            # Azure's emulator mode (Azurite, AZURE_STORAGE_USE_EMULATOR) listens on plain http
+            allow_http = os.environ.get("AZURE_STORAGE_USE_EMULATOR", "").lower() in ("1", "true", "yes")
         if allow_http:
             client["allow_http"] = True
         retry = {
@@ -188,7 +191,14 @@ class ObjectStorage(Storage):
     def _meta_stamp(meta) -> Stamp:
         modified = meta.get("last_modified")
         mtime_ns = int(modified.timestamp() * 1e9) if modified is not None else 0
-        return Stamp(int(meta["size"]), str(meta.get("version") or meta.get("e_tag") or ""), mtime_ns)
+        version = meta.get("version")
+        if not version:
+            # an ETag as the HTTP header gives it, quoted: Azure's listing (and GCS's JSON listing)
+            # gives the bare value, its HEAD and PUT the quoted one, and a listed stamp must equal
+            # the stat of the same version (records compare them; a swap sends it as If-Match)
+            etag = str(meta.get("e_tag") or "")
+            version = etag if not etag or etag.startswith(('"', 'W/"')) else f'"{etag}"'
+        return Stamp(int(meta["size"]), str(version), mtime_ns)
 
     # ----------------------------------------------------------------- operations
 
