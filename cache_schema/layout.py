@@ -17,6 +17,12 @@ Stages never join `paths.root` by hand; they ask a `RunLayout`:
                              qualitative/ panels, recording.rrd
 ```
 
+A run tree of a sweep may use the upstream folders (segments, targets, latents, finetune,
+features) of another tree with the same upstream config: its `upstream.json` names that owner
+tree (`UPSTREAM_REF`, written by pipeline/sweep/upstream.py), and `RunLayout.of` then places those
+five folders in the owner's tree. A reference object, not a symbolic link, so it works the same
+on a disk and on a bucket (docs/sweeps.md).
+
 Each artifact folder also holds the files of `cache_schema/artifact.py` (artifact.json, done/,
 runs/, failures.json, .lock, .lock.guard). The folder names and schema versions below are part of the
 on-disk contract: changing one is a schema change.
@@ -24,6 +30,7 @@ on-disk contract: changing one is a schema change.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -124,6 +131,56 @@ def target_kind(targets_root: str | Path, kind: str) -> Path:
     return location(targets_root) / kind
 
 
+UPSTREAM_REF = "upstream.json"  # {"owner": the tree whose upstream folders this tree uses}
+UPSTREAM_FOLDERS = ("segments", "targets", "latents", "finetune", "features")
+
+_OWNERS: dict[str, Location | None] = {}  # object-store roots: their reference, read once per process
+
+
+def _owner_text(root: Location, owner: Location) -> str:
+    """The owner as the reference names it: its folder name when it is the tree's sibling (the
+    sweeps' trees all lie under `paths.runs`, so moving that folder or prefix keeps the reference
+    true), else its full location."""
+    if owner.parent == root.parent:
+        return owner.name
+    return str(owner.resolve())
+
+
+def upstream_owner(root: Location) -> Location | None:
+    """The tree whose upstream folders `root` uses (its `upstream.json`), or None: its own.
+
+    On an object store the answer is kept for the process (one GET per root, not one per
+    `RunLayout.of`); a sweep writes the reference before any job of the tree starts, through
+    `write_upstream_owner`, which updates it. On a disk it is read each time (a stat)."""
+    root = location(root)
+    remote = not isinstance(root, Path)
+    if remote and str(root) in _OWNERS:
+        return _OWNERS[str(root)]
+    ref = root / UPSTREAM_REF
+    owner = None
+    if ref.is_file():
+        try:
+            text = str(json.loads(ref.read_text())["owner"])
+        except (ValueError, KeyError, TypeError) as exc:
+            raise ValueError(
+                f"{ref}: not an upstream reference ({type(exc).__name__}); it must be "
+                '{"owner": "<run tree>"}, as a sweep writes it; delete it to give the tree its own upstream'
+            ) from None
+        owner = location(text) if ("/" in text or "://" in text) else root.parent / text
+    if remote:
+        _OWNERS[str(root)] = owner
+    return owner
+
+
+def write_upstream_owner(root: Location, owner: Location) -> None:
+    """Make `root` use the upstream folders of `owner` (its `upstream.json`)."""
+    root, owner = location(root), location(owner)
+    root.mkdir(parents=True, exist_ok=True)
+    (root / UPSTREAM_REF).write_text(json.dumps({"owner": _owner_text(root, owner)}, sort_keys=True) + "\n")
+    if not isinstance(root, Path):
+        _OWNERS[str(root)] = owner
+
+
 @dataclass(frozen=True)
 class RunLayout:
     """Paths of one run tree (`paths.root`); pure path arithmetic, nothing is created.
@@ -134,35 +191,42 @@ class RunLayout:
     have `name`, `parent` and `str`, so the properties below serve either."""
 
     root: Location
+    owner: Location | None = None  # the tree whose upstream folders this one uses (UPSTREAM_REF)
 
     @classmethod
     def of(cls, cfg: dict[str, Any]) -> RunLayout:
-        return cls(location(str(cfg["paths"]["root"])))
+        root = location(str(cfg["paths"]["root"]))
+        return cls(root, upstream_owner(root))
+
+    @property
+    def upstream_root(self) -> Location:
+        """Where the upstream folders (UPSTREAM_FOLDERS) lie: the owner's tree, or this one."""
+        return self.owner if self.owner is not None else self.root
 
     # -- data artifacts --------------------------------------------------------------
     @property
     def segments(self) -> Path:
-        return self.root / "segments"
+        return self.upstream_root / "segments"
 
     @property
     def targets(self) -> Path:
-        return self.root / "targets"
+        return self.upstream_root / "targets"
 
     def target_kind(self, kind: str) -> Path:
         return target_kind(self.targets, kind)
 
     @property
     def latents(self) -> Path:
-        return self.root / "latents"
+        return self.upstream_root / "latents"
 
     @property
     def features(self) -> Path:
-        return self.root / "features"
+        return self.upstream_root / "features"
 
     # -- training artifacts ----------------------------------------------------------
     @property
     def finetune(self) -> Path:
-        return self.root / "finetune"
+        return self.upstream_root / "finetune"
 
     def finetune_phase(self, phase: str) -> Path:
         return self.finetune / phase

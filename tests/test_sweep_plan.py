@@ -4,13 +4,14 @@ refused, how each job is labelled, sized and launched, what `status` prints from
 from __future__ import annotations
 
 import json
-import os
 import socket
 import time
 
 import pytest
 from helpers import run_cli
 
+from cache_schema.layout import UPSTREAM_REF, RunLayout, write_upstream_owner
+from cache_schema.storage import location
 from pipeline import sweep
 from pipeline.errors import PipelineError
 from pipeline.runtime import ClusterInfo
@@ -87,8 +88,16 @@ def test_a_job_process_gets_the_sweeps_cluster_and_only_its_own_faults(tmp_path)
     assert sweep.job_overrides(jobs[1]) == ["decoder.tap=L8_s7", "+faults.crash_at_step=4"]
 
 
-def test_trees_with_one_upstream_share_it_by_links(tmp_path):
-    a, b = tmp_path / "ablate_none", tmp_path / "ablate_no_fusion"
+@pytest.fixture(params=["local", "s3"])
+def runs(request, tmp_path):
+    """The folder of a sweep's run trees: on a disk, or a prefix of a bucket on moto's server."""
+    if request.param == "local":
+        return tmp_path / "runs"
+    return location(f"s3://{request.getfixturevalue('s3_bucket')}/lab/runs")
+
+
+def test_trees_with_one_upstream_share_it_by_a_reference_object(runs, tmp_path):
+    a, b = runs / "ablate_none", runs / "ablate_no_fusion"
     entries = [
         (["ablation=none"], cfg_of(a, ablation_name="none")),
         (["ablation=no_fusion"], cfg_of(b, ablation_name="no_fusion", decoder__model__fusion=False)),
@@ -96,13 +105,35 @@ def test_trees_with_one_upstream_share_it_by_links(tmp_path):
     jobs = jobs_for(tmp_path, entries)
     sweep.check_jobs(jobs)
     assert sweep.share_upstream(jobs) == {a: a, b: a}
-    for name in ("segments", "features", "finetune", "hand_model"):
-        assert (b / name).is_symlink() and os.readlink(b / name) == str(a / name)
-    # A tree holding an upstream folder of its own keeps its own.
-    c = tmp_path / "own"
-    (c / "segments").mkdir(parents=True)
+    # one object in b, naming a as its sibling: no links, and the whole runs folder may move
+    assert sorted(p.name for p in b.iterdir()) == [UPSTREAM_REF]
+    assert json.loads((b / UPSTREAM_REF).read_text()) == {"owner": "ablate_none"}
+    assert not (a / UPSTREAM_REF).exists()
+    layout = RunLayout.of(entries[1][1])
+    for name in ("segments", "targets", "latents", "finetune", "features"):
+        assert getattr(layout, name) == a / name, name
+    assert layout.decoder("L15_s7") == b / "decoders" / "L15_s7" and layout.evaluation("L15_s7").parent.parent == b
+    assert RunLayout.of(entries[0][1]).features == a / "features"
+    # a second sweep over the same trees keeps the reference (and b builds no upstream of its own)
+    assert sweep.share_upstream(jobs_for(tmp_path, entries)) == {a: a, b: a}
+    assert json.loads((b / UPSTREAM_REF).read_text()) == {"owner": "ablate_none"}
+    # A tree holding an upstream folder of its own keeps its own, and gets no reference.
+    c = runs / "own"
+    (c / "segments").mkdir(parents=True, exist_ok=True)
+    (c / "segments" / "artifact.json").write_text("{}")
     own = jobs_for(tmp_path, [entries[0], (["x"], cfg_of(c))])
-    assert sweep.share_upstream(own)[c] == c and not (c / "features").exists()
+    assert sweep.share_upstream(own)[c] == c and not (c / UPSTREAM_REF).exists()
+    assert RunLayout.of(cfg_of(c)).features == c / "features"
+
+
+def test_a_reference_to_a_tree_elsewhere_is_absolute_and_a_damaged_one_is_named(tmp_path):
+    mine, theirs = tmp_path / "a" / "tree", tmp_path / "b" / "owner"
+    write_upstream_owner(mine, theirs)
+    assert json.loads((mine / UPSTREAM_REF).read_text()) == {"owner": str(theirs.resolve())}
+    assert RunLayout.of({"paths": {"root": str(mine)}}).segments == theirs.resolve() / "segments"
+    (mine / UPSTREAM_REF).write_text("[1, 2]")
+    with pytest.raises(ValueError, match=r"upstream\.json: not an upstream reference .*delete it"):
+        RunLayout.of({"paths": {"root": str(mine)}})
 
 
 def test_progress_and_status_lines(tmp_path):

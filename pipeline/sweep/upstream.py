@@ -1,6 +1,6 @@
 """The upstream work a sweep's jobs share (every stage before the decoder: segments ... features),
 built once per run tree before any job starts, with every tap of its jobs; run trees whose upstream
-config is the same share one upstream by links."""
+config is the same share one upstream through a reference object (`upstream.json`)."""
 
 from __future__ import annotations
 
@@ -10,20 +10,19 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from cache_schema.layout import RunLayout
+from cache_schema.layout import UPSTREAM_FOLDERS, UPSTREAM_REF, RunLayout, upstream_owner, write_upstream_owner
+from cache_schema.storage import Location
 from pipeline.runtime import ClusterInfo
 from pipeline.sweep.launch import job_command, start_process, tail
 from pipeline.sweep.plan import SweepJob, override_key, sweep_taps, upstream_view
 
 
-def upstream_folders(cfg: dict) -> list[Path]:
-    """The shared artifacts of a run tree: every folder a stage before the decoder writes."""
-    layout = RunLayout.of(cfg)
-    folders = [layout.segments, layout.targets, layout.latents, layout.finetune, layout.features]
-    hand_model = Path(str((cfg.get("hand_model") or {}).get("path", "")))
-    if hand_model.is_relative_to(layout.root):  # the synthetic MANO pair, made inside the run tree
-        folders.append(hand_model)
-    return folders
+def upstream_folders(cfg: dict) -> list[Location]:
+    """The shared artifacts of a run tree: every folder a stage before the decoder writes, in the
+    tree itself (not where a reference of the tree points). The synthetic MANO pair is not among
+    them: a pure function of its seed, each tree writes its own on first use (stages/common.py)."""
+    root = RunLayout.of(cfg).root
+    return [root / name for name in UPSTREAM_FOLDERS]
 
 
 def _under_root(value: Any, root: str) -> Any:
@@ -38,13 +37,16 @@ def _under_root(value: Any, root: str) -> Any:
     return value
 
 
-def share_upstream(todo: list[SweepJob]) -> dict[Path, Path]:
+def share_upstream(todo: list[SweepJob]) -> dict[Location, Location]:
     """{run tree: the run tree whose upstream it uses}: jobs in run trees of their own (an ablation
     each, `paths.root='runs/x_${decoder.model.fusion}'`) whose upstream config is the same share one
-    upstream: the first tree builds it, the others link its folders (symbolic links; provenance holds
-    no paths). A tree that already holds an upstream folder of its own keeps all of its own."""
-    by_upstream: dict[str, Path] = {}
-    shared: dict[Path, Path] = {}
+    upstream: the first tree builds it, each other tree gets a reference object naming it
+    (`upstream.json`, cache_schema/layout.py), which `RunLayout` follows for the upstream folders;
+    no symbolic links, so a bucket shares as a disk does (provenance holds no paths). A tree that
+    already holds an upstream folder of its own keeps all of its own; one that already names an
+    owner keeps that owner."""
+    by_upstream: dict[str, Location] = {}
+    shared: dict[Location, Location] = {}
     for job in todo:
         if job.root in shared or job.stage != "all":
             continue
@@ -53,16 +55,15 @@ def share_upstream(todo: list[SweepJob]) -> dict[Path, Path]:
         shared[job.root] = owner
         if owner == job.root:
             continue
-        mine = upstream_folders(job.cfg)
-        theirs = [owner / f.relative_to(job.root) for f in mine]
-        if any(f.exists() or f.is_symlink() for f in mine):
+        named = upstream_owner(job.root)
+        if named is not None:
+            shared[job.root] = named  # shared by an earlier sweep: kept, whichever tree it names
+            continue
+        if any(f.exists() or f.is_symlink() for f in upstream_folders(job.cfg)):
             shared[job.root] = job.root  # its own upstream (complete or not): built in place
             continue
-        job.root.mkdir(parents=True, exist_ok=True)
-        for link, target in zip(mine, theirs):
-            link.parent.mkdir(parents=True, exist_ok=True)
-            link.symlink_to(target, target_is_directory=True)
-        print(f"sweep: {job.root} uses the upstream of {owner} (linked: {', '.join(f.name for f in mine)})")
+        write_upstream_owner(job.root, owner)
+        print(f"sweep: {job.root} uses the upstream of {owner} ({', '.join(UPSTREAM_FOLDERS)}: {UPSTREAM_REF})")
     return shared
 
 
@@ -76,7 +77,7 @@ def run_upstream(todo: list[SweepJob], sweep_dir: Path, cluster: ClusterInfo) ->
     taps = sweep_taps(todo)
     for root, owner in shared.items():
         if owner != root:
-            taps[owner] = list(dict.fromkeys([*taps[owner], *taps[root]]))
+            taps[owner] = list(dict.fromkeys([*taps.get(owner, []), *taps[root]]))
     code = 0
     for i, root in enumerate(dict.fromkeys(j.root for j in todo)):
         first = next(j for j in todo if j.root == root)
