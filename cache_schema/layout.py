@@ -195,7 +195,12 @@ class RunLayout:
 
     @classmethod
     def of(cls, cfg: dict[str, Any]) -> RunLayout:
-        root = location(str(cfg["paths"]["root"]))
+        return cls.at(str(cfg["paths"]["root"]))
+
+    @classmethod
+    def at(cls, root: str | Location) -> RunLayout:
+        """The layout of the run tree at `root`, following its upstream reference if it has one."""
+        root = location(root)
         return cls(root, upstream_owner(root))
 
     @property

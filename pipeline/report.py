@@ -25,6 +25,7 @@ from pathlib import Path
 
 from cache_schema import artifact as art
 from cache_schema.layout import METRICS_FILE, RESULT_FILE, RunLayout
+from cache_schema.storage import location
 from pipeline.errors import PipelineError
 
 OUTPUT_DIR = "ablation"  # under paths.root unless report.output names a folder
@@ -72,7 +73,7 @@ def collect_entries(roots: list[Path]) -> tuple[list, list[str]]:
 
     entries, notes = [], []
     for root in roots:
-        layout = RunLayout(Path(root))
+        layout = RunLayout.at(root)  # a sweep's tree may read its upstream in another (upstream.json)
         if not layout.root.exists():
             raise PipelineError(f"report.roots: {layout.root} does not exist; name run trees (paths.root of a run)")
         fmeta = art.read_meta(layout.features)
@@ -126,7 +127,7 @@ def write_ablation_report(cfg: dict) -> int:
     from vidihand.evaluation import ablation_tables as tables
 
     s = cfg.get("report") or {}
-    roots = [Path(r) for r in (s.get("roots") or [cfg["paths"]["root"]])]
+    roots = [location(r) for r in (s.get("roots") or [cfg["paths"]["root"]])]
     layer, step, tap = _reference_tap(cfg)
     entries, notes = collect_entries(roots)
     if not entries:

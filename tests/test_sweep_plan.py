@@ -114,6 +114,8 @@ def test_trees_with_one_upstream_share_it_by_a_reference_object(runs, tmp_path):
         assert getattr(layout, name) == a / name, name
     assert layout.decoder("L15_s7") == b / "decoders" / "L15_s7" and layout.evaluation("L15_s7").parent.parent == b
     assert RunLayout.of(entries[0][1]).features == a / "features"
+    sweep.write_records(jobs, tmp_path / "multirun", time.time(), "running", ClusterInfo())  # sweep.json per tree
+    assert sweep.status_lines(b)[0].startswith("sweep (running, multirun): 0/2 done, 0 running, 2 queued")
     # a second sweep over the same trees keeps the reference (and b builds no upstream of its own)
     assert sweep.share_upstream(jobs_for(tmp_path, entries)) == {a: a, b: a}
     assert json.loads((b / UPSTREAM_REF).read_text()) == {"owner": "ablate_none"}

@@ -3,7 +3,7 @@
 # the full decoder, same features (L15_s34 of the main run's Stage-1b backbone), same protocol as the
 # other ablations: decoder trained on ARCTIC alone, scored on the ARCTIC test split. One sweep, one
 # job per row (conf/ablation/*.yaml, `none` the full design); a decoder folder holds one configuration, so each row
-# has its own run tree (the sweep builds their shared upstream once and links it into the others):
+# has its own run tree (the sweep builds their shared upstream once and points the others at it):
 #   python -m pipeline run -m experiment=ablation_decoder paths.datasets.arctic=/data/arctic \
 #       hand_model.path=/models/mano backbone.path=/models/Wan2.1-VACE-1.3B-diffusers
 defaults:
@@ -15,7 +15,7 @@ defaults:
 
 paths:
   runs: runs                          # the folder of the run trees: paths.runs=s3://lab/vidihand moves all of them
-  root: ${paths.runs}/ablation_arctic_${ablation_name}   # a run tree per row (a decoder folder holds one configuration); the sweep links their shared upstream
+  root: ${paths.runs}/ablation_arctic_${ablation_name}   # a run tree per row (a decoder folder holds one configuration); the sweep shares their upstream (upstream.json)
   main_root: ${paths.runs}/vidihand_paper   # the main run's tree (experiment=vidihand_paper): its Stage 1b is read here
 finetune:
   enabled: false                      # the backbone is the main run's Stage 1b, not trained again here

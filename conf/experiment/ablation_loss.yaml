@@ -3,7 +3,7 @@
 # one loss term of the full objective (term names: docs/paper_map.md §3), same features and protocol
 # as the other ablations: decoder trained on ARCTIC alone, scored on the ARCTIC test split. One
 # sweep, one job per row (conf/ablation/*.yaml, `none` the full design), each row in its own run tree
-# (the sweep builds their shared upstream once and links it into the others):
+# (the sweep builds their shared upstream once and points the others at it):
 #   python -m pipeline run -m experiment=ablation_loss paths.datasets.arctic=/data/arctic \
 #       hand_model.path=/models/mano backbone.path=/models/Wan2.1-VACE-1.3B-diffusers
 defaults:
@@ -15,7 +15,7 @@ defaults:
 
 paths:
   runs: runs                          # the folder of the run trees: paths.runs=s3://lab/vidihand moves all of them
-  root: ${paths.runs}/ablation_arctic_${ablation_name}   # a run tree per row (a decoder folder holds one configuration); the sweep links their shared upstream
+  root: ${paths.runs}/ablation_arctic_${ablation_name}   # a run tree per row (a decoder folder holds one configuration); the sweep shares their upstream (upstream.json)
   main_root: ${paths.runs}/vidihand_paper   # the main run's tree (experiment=vidihand_paper): its Stage 1b is read here
 finetune:
   enabled: false                      # the backbone is the main run's Stage 1b, not trained again here

@@ -156,7 +156,7 @@ def _write_summaries(jobs: list[SweepJob]) -> None:
     from pipeline.decoder_summary import write_sweep_summary
 
     for root in {j.root for j in jobs}:
-        layout = RunLayout(root)
+        layout = RunLayout.at(root)
         if layout.decoders.exists():
             try:
                 write_sweep_summary(layout)
