@@ -265,6 +265,21 @@ def test_a_staged_folder_appears_whole_with_its_last_file(store):
     assert not store.restore_folder("checkpoints/step_1", marker="state.json")  # nothing was left aside
 
 
+def test_a_zarr_group_opened_for_append_on_an_empty_prefix_is_created(store):
+    """What the segment store does first (zarr formats the store's name into the message of the
+    group it did not find, so a store that cannot name itself fails here)."""
+    import numpy as np
+    import zarr
+
+    if isinstance(store, st.MemoryStorage):
+        pytest.skip("the memory store holds no zarr arrays")
+    group = zarr.open_group(store.zarr_store("frames"), mode="a")
+    group.create_array("x", shape=(4,), dtype="uint8")[:] = np.arange(4, dtype="uint8")
+    assert str(store.zarr_store("frames"))  # the store names itself (obstore's Azure store could not)
+    assert zarr.open_group(store.zarr_store("frames"), mode="r")["x"][:].tolist() == [0, 1, 2, 3]
+    assert store.exists("frames/zarr.json")
+
+
 def test_copy_in_leaves_the_source_and_a_reader_reads_ranges(store, tmp_path):
     source = tmp_path / "source.bin"
     source.write_bytes(bytes(range(100)))

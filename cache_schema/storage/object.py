@@ -140,8 +140,7 @@ class ObjectStorage(Storage):
             # inherits it the same way
             allow_http = os.environ.get("AWS_ALLOW_HTTP", "").lower() in ("1", "true", "yes")
         if allow_http is None and scheme == "az":
-            # Azure's emulator mode (Azurite, AZURE_STORAGE_USE_EMULATOR) listens on plain http
-            allow_http = os.environ.get("AZURE_STORAGE_USE_EMULATOR", "").lower() in ("1", "true", "yes")
+            allow_http = _azure_emulator()  # Azurite listens on plain http
         if allow_http:
             client["allow_http"] = True
         retry = {
@@ -155,6 +154,11 @@ class ObjectStorage(Storage):
             endpoint = os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL")
             if endpoint:
                 config["endpoint"] = endpoint
+        if scheme == "az" and _azure_emulator() and not os.environ.get("AZURE_STORAGE_ACCOUNT_NAME"):
+            if not {"account_name", "azure_storage_account_name"} & set(config):
+                # the emulator's one account, named: obstore's AzureStore cannot name itself
+                # without it (its repr panics, and zarr puts that repr in its messages)
+                config["account_name"] = "devstoreaccount1"
         kind = {"s3": obstore.store.S3Store, "gs": obstore.store.GCSStore, "az": obstore.store.AzureStore}[scheme]
 
         def make(prefix: str):
@@ -320,6 +324,11 @@ class ObjectStorage(Storage):
 
         store = self._make(join_key(self.prefix, key)) if key else self._store
         return zarr.storage.ObjectStore(store, read_only=read_only)
+
+
+def _azure_emulator() -> bool:
+    """Whether obstore's Azure client is in emulator mode (Azurite: `AZURE_STORAGE_USE_EMULATOR`)."""
+    return os.environ.get("AZURE_STORAGE_USE_EMULATOR", "").lower() in ("1", "true", "yes")
 
 
 def _guarded(stream, storage: ObjectStorage, prefix: str) -> Iterator:
