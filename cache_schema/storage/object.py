@@ -139,6 +139,8 @@ class ObjectStorage(Storage):
             # obstore reads AWS_ALLOW_HTTP itself; an endpoint given only in the explicit options
             # inherits it the same way
             allow_http = os.environ.get("AWS_ALLOW_HTTP", "").lower() in ("1", "true", "yes")
+        if allow_http is None and scheme == "az":
+            allow_http = _azure_emulator()  # Azurite listens on plain http
         if allow_http:
             client["allow_http"] = True
         retry = {
@@ -152,6 +154,11 @@ class ObjectStorage(Storage):
             endpoint = os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL")
             if endpoint:
                 config["endpoint"] = endpoint
+        if scheme == "az" and _azure_emulator() and not os.environ.get("AZURE_STORAGE_ACCOUNT_NAME"):
+            if not {"account_name", "azure_storage_account_name"} & set(config):
+                # the emulator's one account, named: obstore's AzureStore cannot name itself
+                # without it (its repr panics, and zarr puts that repr in its messages)
+                config["account_name"] = "devstoreaccount1"
         kind = {"s3": obstore.store.S3Store, "gs": obstore.store.GCSStore, "az": obstore.store.AzureStore}[scheme]
 
         def make(prefix: str):
@@ -188,7 +195,14 @@ class ObjectStorage(Storage):
     def _meta_stamp(meta) -> Stamp:
         modified = meta.get("last_modified")
         mtime_ns = int(modified.timestamp() * 1e9) if modified is not None else 0
-        return Stamp(int(meta["size"]), str(meta.get("version") or meta.get("e_tag") or ""), mtime_ns)
+        version = meta.get("version")
+        if not version:
+            # an ETag as the HTTP header gives it, quoted: Azure's listing (and GCS's JSON listing)
+            # gives the bare value, its HEAD and PUT the quoted one, and a listed stamp must equal
+            # the stat of the same version (records compare them; a swap sends it as If-Match)
+            etag = str(meta.get("e_tag") or "")
+            version = etag if not etag or etag.startswith(('"', 'W/"')) else f'"{etag}"'
+        return Stamp(int(meta["size"]), str(version), mtime_ns)
 
     # ----------------------------------------------------------------- operations
 
@@ -310,6 +324,11 @@ class ObjectStorage(Storage):
 
         store = self._make(join_key(self.prefix, key)) if key else self._store
         return zarr.storage.ObjectStore(store, read_only=read_only)
+
+
+def _azure_emulator() -> bool:
+    """Whether obstore's Azure client is in emulator mode (Azurite: `AZURE_STORAGE_USE_EMULATOR`)."""
+    return os.environ.get("AZURE_STORAGE_USE_EMULATOR", "").lower() in ("1", "true", "yes")
 
 
 def _guarded(stream, storage: ObjectStorage, prefix: str) -> Iterator:
