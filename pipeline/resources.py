@@ -27,6 +27,21 @@ from pipeline.errors import PipelineError
 TRAIN_STAGES = ("finetune", "train_decoder")
 
 
+def worker_range(value: Any) -> tuple[int, int]:
+    """A Ray Train stage's worker setting as (min, max): `N` is (N, N), `[min, max]` an elastic
+    range (Ray Train's `(min_workers, max_workers)`). pipeline/settings.py has validated it."""
+    if isinstance(value, (list, tuple)):
+        low, high = value
+        return int(low), int(high)
+    return int(value), int(value)
+
+
+def fit_workers(value: Any) -> int | tuple[int, int]:
+    """A worker setting as `Runtime.fit` takes it: N, or Ray Train's elastic `(min, max)`."""
+    low, high = worker_range(value)
+    return low if low == high else (low, high)
+
+
 @dataclass(frozen=True)
 class Batch:
     """A Ray Train loop's global batch as the config gives it (`batch_size`, `grad_accum`, `micro_batch`)."""
@@ -76,7 +91,8 @@ def train_asks(cfg: dict, name: str) -> list[Ask]:
         s = cfg.get("train_decoder") or {}
         train = (cfg.get("decoder") or {}).get("train") or {}
         per = {"CPU": _number(s.get("cpus_per_worker"), 1), "GPU": 1.0 if s.get("use_gpu") else 0.0}
-        workers = int(s.get("num_workers", 1))
+        # An elastic range starts once its minimum is placed: that is what must fit.
+        workers = worker_range(s.get("num_workers", 1))[0]
         batch = None
         if "batch_size" in train:
             batch = Batch(
@@ -95,9 +111,9 @@ def train_asks(cfg: dict, name: str) -> list[Ask]:
         if not isinstance(settings, dict):
             continue  # the stage's own config check names it
         if per_phase.get(phase) is not None:
-            workers, key = int(per_phase[phase]), f"finetune.phase_workers.{phase}"
+            workers, key = worker_range(per_phase[phase])[0], f"finetune.phase_workers.{phase}"
         else:
-            workers, key = int(ft.get("num_workers", 1)), "finetune.num_workers"
+            workers, key = worker_range(ft.get("num_workers", 1))[0], "finetune.num_workers"
         batch = None
         if "batch_size" in settings:
             batch = Batch(

@@ -4,11 +4,13 @@ With `…max_failures` > 0 (`FailureConfig`), Ray Train answers a dead worker (i
 node) by starting a new worker group and running the train function again in the same driver;
 the library loop then resumes from its own last checkpoint (`checkpoints/latest`), as a rerun
 would. Each run of the train function is an *attempt*: rank 0 tells an `AttemptLog` actor (on the
-driver's node, which lives as long as the driver) the step it resumed from, the world size and
-the node of every rank, and the last step it logged. A phase with more than one attempt gets a
-run record (`runs/*.json` in its artifact) with one entry per restart: the step it resumed from,
-the steps redone (at least: counted from the attempt before's last logged step), the node(s) lost
-and the new world size.
+driver's node, which lives as long as the driver) the step it resumed from, the world size, how
+its global batch is spread (grad_accum, micro_batch), the node of every rank, and the last step it
+logged. A phase with more than one attempt gets a run record (`runs/*.json` in its artifact) with
+one entry per restart: the step it resumed from, the steps redone (at least: counted from the
+attempt before's last logged step), the node(s) lost and the new world size. With an elastic range
+(pipeline/elastic.py) the new size may differ: a shrink after a lost node that did not come back,
+a grow once room returned; the entry says which, with the new accumulation and micro-batch.
 """
 
 from __future__ import annotations
@@ -23,8 +25,9 @@ class AttemptLog:
     def __init__(self) -> None:
         self.attempts: list[dict] = []
 
-    def started(self, resumed_from: int, world_size: int, nodes: list[str]) -> None:
-        self.attempts.append({"resumed_from": resumed_from, "world_size": world_size, "nodes": nodes, "reached": None})
+    def started(self, resumed_from: int, world_size: int, nodes: list[str], plan: dict | None = None) -> None:
+        entry = {"resumed_from": resumed_from, "world_size": world_size, "nodes": nodes, "reached": None}
+        self.attempts.append({**entry, **{k: v for k, v in (plan or {}).items() if k != "world_size"}})
 
     def reached(self, step: int) -> None:
         if self.attempts:
@@ -47,9 +50,10 @@ def start_attempt_log() -> Any:
     )
 
 
-def report_attempt(log: Any, rank: int, world_size: int, resumed_from: int) -> None:
+def report_attempt(log: Any, rank: int, world_size: int, resumed_from: int, plan: dict | None = None) -> None:
     """On every rank at the start of an attempt: rank 0 reports it with every rank's node (one
-    all-gather; the process group is up before the train function runs)."""
+    all-gather; the process group is up before the train function runs) and how the global batch
+    is spread this attempt (`plan`: grad_accum, micro_batch)."""
     import ray
 
     node = ray.get_runtime_context().get_node_id()
@@ -60,23 +64,27 @@ def report_attempt(log: Any, rank: int, world_size: int, resumed_from: int) -> N
         nodes = [None] * world_size
         dist.all_gather_object(nodes, node)
     if rank == 0:
-        ray.get(log.started.remote(resumed_from, world_size, nodes))
+        ray.get(log.started.remote(resumed_from, world_size, nodes, plan))
 
 
 def restarts(attempts: list[dict]) -> list[dict]:
-    """One entry per restart: step resumed from, steps redone (at least), lost nodes, new world size."""
+    """One entry per restart or resize: step resumed from, steps redone (at least), lost nodes,
+    the world size before and after (`change`: restart at the same size, shrink or grow of an
+    elastic range) and, where the attempt reported it, its grad_accum and micro_batch."""
     found = []
     for before, after in zip(attempts, attempts[1:]):
         reached = before["reached"] if before["reached"] is not None else after["resumed_from"]
-        found.append(
-            {
-                "step": after["resumed_from"],
-                "steps_redone_at_least": max(0, reached - after["resumed_from"]),
-                "lost_nodes": sorted(set(before["nodes"]) - set(after["nodes"])),
-                "world_size": after["world_size"],
-                "nodes": after["nodes"],
-            }
-        )
+        size, was = after["world_size"], before["world_size"]
+        entry = {
+            "step": after["resumed_from"],
+            "steps_redone_at_least": max(0, reached - after["resumed_from"]),
+            "lost_nodes": sorted(set(before["nodes"]) - set(after["nodes"])),
+            "world_size": size,
+            "world_size_before": was,
+            "change": "restart" if size == was else "shrink" if size < was else "grow",
+            "nodes": after["nodes"],
+        }
+        found.append(entry | {k: after[k] for k in ("grad_accum", "micro_batch") if k in after})
     return found
 
 

@@ -436,17 +436,23 @@ class Runtime:
         self,
         loop_fn: Callable[[dict], None],
         loop_config: dict,
-        num_workers: int,
+        num_workers: int | tuple[int, int],
         use_gpu: bool,
         resources_per_worker: dict[str, float],
         storage_path: str,
         max_failures: int = 0,
+        world_sizes: Sequence[int] | None = None,
     ) -> Any:
         """Run `loop_fn(loop_config)` on `num_workers` Ray Train workers (TorchTrainer: one torch
         process group, gloo on CPUs, NCCL on GPUs); Ray Train keeps its own records under
         `storage_path/train`. A worker that dies or raises restarts the worker group, `loop_fn`
         again, up to `max_failures` times (pipeline/restarts.py); after that it raises. Returns
         Ray Train's result.
+
+        `num_workers` as `(min, max)` is an elastic range: Ray Train places as many workers as
+        there is room for, restarting on fewer after a lost node and growing back when room
+        returns, but only ever one of `world_sizes` (the sizes that divide the global batch,
+        pipeline/elastic.py).
         """
         # Ctrl-C only sets a flag while this runs, and KeyboardInterrupt is raised here, between
         # Python statements. A KeyboardInterrupt raised by the default handler inside a C++
@@ -456,14 +462,23 @@ class Runtime:
             from ray.train import FailureConfig, RunConfig, ScalingConfig
             from ray.train.torch import TorchTrainer
 
+            trainer_cls = TorchTrainer
+            low, high = (num_workers, num_workers) if isinstance(num_workers, int) else map(int, num_workers)
+            if low != high:
+                from pipeline import elastic
+
+                elastic.check_ray_supports_it()
+                trainer_cls = elastic.trainer_class(TorchTrainer, list(world_sizes or range(low, high + 1)))
             interrupted.check()
             self.start()
             interrupted.check()
-            trainer = TorchTrainer(
+            trainer = trainer_cls(
                 loop_fn,
                 train_loop_config=loop_config,
                 scaling_config=ScalingConfig(
-                    num_workers=num_workers, use_gpu=use_gpu, resources_per_worker=dict(resources_per_worker)
+                    num_workers=low if low == high else (low, high),
+                    use_gpu=use_gpu,
+                    resources_per_worker=dict(resources_per_worker),
                 ),
                 run_config=RunConfig(
                     storage_path=str(storage_path),

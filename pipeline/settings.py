@@ -11,6 +11,7 @@ import math
 from typing import Any
 
 from pipeline.context import parse_bool
+from pipeline.resources import worker_range
 from pipeline.stage import PipelineError
 
 MISSING = "???"  # Hydra's mark of a mandatory value nobody set
@@ -41,6 +42,18 @@ def int_problem(key: str, value: Any, low: int, high: int | None = None) -> str 
         return f"{key}={_show(value)} is not an integer; allowed: {allowed}"
     if value < low or (high is not None and value > high):
         return f"{key}={value} is out of range; allowed: {allowed}"
+    return None
+
+
+def workers_problem(key: str, value: Any) -> str | None:
+    """A Ray Train stage's worker count: an integer from 1, or an elastic range `[min, max]` of two
+    (Ray Train's `(min_workers, max_workers)`: the phase runs on as many as the cluster has room for)."""
+    if not isinstance(value, (list, tuple)):
+        return int_problem(key, value, 1)
+    allowed = "an integer from 1 up, or an elastic range [min, max] of two such integers with min <= max"
+    ints = all(isinstance(v, int) and not isinstance(v, bool) for v in value)
+    if len(value) != 2 or not ints or min(value) < 1 or value[0] > value[1]:
+        return f"{key}={_show(list(value))} is not allowed; allowed: {allowed}"
     return None
 
 
@@ -198,18 +211,30 @@ def _backbone_problems(cfg: dict) -> list[str]:
 
 def _batch_problems(cfg: dict) -> list[str]:
     """Global batches the workers x accumulation steps do not divide (vidihand/training/batching.py)."""
-    from vidihand.training.batching import BatchPlanError, batch_plan
+    from vidihand.training.batching import BatchPlanError, batch_plan, usable_world_sizes
 
     def check(key: str, train: Any, workers: Any, workers_key: str) -> str | None:
         if not isinstance(train, dict) or "batch_size" not in train:
             return None
-        bad = int_problem(workers_key, workers, 1)
+        bad = workers_problem(workers_key, workers)
         if bad:
             return bad
-        try:
-            batch_plan(train["batch_size"], workers, train.get("grad_accum"), train.get("micro_batch"), key=key)
-        except BatchPlanError as exc:
-            return f"{exc} ({workers_key}={workers})"
+        low, high = worker_range(workers)
+        accum, micro = train.get("grad_accum"), train.get("micro_batch")
+        for world in sorted({low, high}):
+            try:
+                batch_plan(train["batch_size"], world, accum, micro, key=key)
+            except BatchPlanError as exc:
+                if low == high:
+                    return f"{exc} ({workers_key}={workers})"
+                # An elastic range: both ends must keep the global batch; a size in between that
+                # does not runs on the next smaller one that does (pipeline/elastic.py).
+                sizes = usable_world_sizes(train["batch_size"], low, high, accum, micro)
+                return (
+                    f"{workers_key}={_show(workers)}: {exc}; the sizes of this range that keep the global batch "
+                    f"are {sizes}: give a range whose ends are among them"
+                    + (f", e.g. {workers_key}=[{sizes[0]},{sizes[-1]}]" if len(sizes) > 1 else "")
+                )
         return None
 
     found = []

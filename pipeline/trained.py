@@ -33,6 +33,7 @@ from cache_schema.layout import LOOP_RESULT, RAY_TRAIN_DIR, RESULT_FILE, Artifac
 from cache_schema.storage import location, scratch_root, staged_output, storage_for, upload_tree
 from pipeline import faults, restarts
 from pipeline.context import RunContext
+from pipeline.resources import worker_range
 from pipeline.stage import PipelineError, Stage, StageStatus
 
 
@@ -44,7 +45,7 @@ class TrainingJob:
     schema: ArtifactSchema
     provenance: dict
     loop_config: dict  # plain values the stage's worker_loop reads (never Hydra objects)
-    num_workers: int
+    num_workers: int | tuple[int, int]  # (min, max): an elastic range (pipeline/elastic.py)
     use_gpu: bool
     resources_per_worker: dict[str, float]
     torch_threads: int  # intra-op threads per worker
@@ -239,6 +240,7 @@ class TrainedStage(Stage):
                     job.resources_per_worker,
                     ray_train_storage(job.out),
                     self.max_failures(ctx),
+                    self.world_sizes(job),
                 )
             except Exception as exc:  # a worker died or raised: the checkpoints up to then are kept
                 restarts.record(self.name, job.out, attempts, started, runtime, failed=True)
@@ -253,6 +255,16 @@ class TrainedStage(Stage):
         finally:
             lock.release()
             ctx.forget()  # this artifact changed: downstream plans must read it again
+
+    def world_sizes(self, job: TrainingJob) -> list[int]:
+        """The world sizes of the job's worker range that keep its global batch (one for a fixed
+        count): an elastic fit runs only on these, each rank recomputing its micro-batch and
+        accumulation from the same global batch (vidihand/training/batching.py)."""
+        from vidihand.training.batching import usable_world_sizes
+
+        low, high = worker_range(job.num_workers)
+        s = self.loop_settings(job.loop_config)
+        return usable_world_sizes(s.batch_size, low, high, s.grad_accum, s.micro_batch)
 
     def max_failures(self, ctx: RunContext) -> int:
         """Ray Train restarts of a fit (`NAME.max_failures`); none under a test's `faults.crash_at_step`,
@@ -339,8 +351,11 @@ def _run_worker(stage: TrainedStage, after_checkpoint: Callable[[int], None], co
 
     from vidihand.training.checkpoint import checkpoint_step
 
-    # This attempt, for the run record of a fit Ray Train restarts: the loop resumes from `latest`.
-    restarts.report_attempt(config["attempt_log"], rank, world, checkpoint_step(out) if rank == 0 else 0)
+    # This attempt, for the run record of a fit Ray Train restarts or resizes: the loop resumes from
+    # `latest`, its global batch spread over this attempt's world size (the loop derives the same plan).
+    plan = settings.plan(world)
+    shape = {"world_size": world, "grad_accum": plan.grad_accum, "micro_batch": plan.micro_batch}
+    restarts.report_attempt(config["attempt_log"], rank, world, checkpoint_step(out) if rank == 0 else 0, shape)
 
     def log(step: int, scalars: dict) -> None:
         config["attempt_log"].reached.remote(step)
@@ -371,7 +386,7 @@ def _run_worker(stage: TrainedStage, after_checkpoint: Callable[[int], None], co
     if rank == 0:
         sink.close()
         bar.close()
-        art.atomic_write_text(out / LOOP_RESULT, json.dumps(result))
+        art.atomic_write_text(out / LOOP_RESULT, json.dumps({**result, **shape}))  # the last attempt's shape
 
 
 # --------------------------------------------------------------------------- the resume command

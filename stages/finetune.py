@@ -25,6 +25,7 @@ from cache_schema.layout import FINETUNE, LOSS_LOG, RESULT_FILE, RunLayout
 from cache_schema.storage import Location, StorageError, location, on_object_store
 from pipeline.context import RunContext
 from pipeline.identity import backbone_identity
+from pipeline.resources import fit_workers, worker_range
 from pipeline.stage import PipelineError, StageStatus, register
 from pipeline.trained import JsonLinesLog, TrainedStage, TrainingJob, TrainWorker
 from stages.common import finetune_enabled, finetune_phases, split_problems, unknown_datasets
@@ -158,11 +159,12 @@ class FinetuneStage(TrainedStage):
             f"{order} or a VACE-branch .safetensors file"
         )
 
-    def num_workers(self, ctx: RunContext, name: str) -> int:
-        """The phase's worker count: finetune.phase_workers.NAME, else finetune.num_workers."""
+    def num_workers(self, ctx: RunContext, name: str) -> int | tuple[int, int]:
+        """The phase's workers: finetune.phase_workers.NAME, else finetune.num_workers; N, or an
+        elastic `(min, max)` (pipeline/elastic.py)."""
         s = ctx.cfg["finetune"]
         per_phase = (s.get("phase_workers") or {}).get(name)
-        return int(per_phase if per_phase is not None else s.get("num_workers", 1))
+        return fit_workers(per_phase if per_phase is not None else s.get("num_workers", 1))
 
     def provenance(self, ctx: RunContext, name: str) -> dict:
         """What a phase's bytes depend on. Not its resources (workers, GPUs, strategy, accumulation):
@@ -241,8 +243,9 @@ class FinetuneStage(TrainedStage):
             )
         self._check_data(ctx, name)
         workers = self.num_workers(ctx, name)
-        try:
-            plan = self.phase_settings(ctx, name).plan(workers, key=f"finetune.phases.{name}.batch_size")
+        try:  # both ends of an elastic range (pipeline/settings.py refuses the rest before any stage runs)
+            for world in sorted(set(worker_range(workers))):
+                self.phase_settings(ctx, name).plan(world, key=f"finetune.phases.{name}.batch_size")
         except ValueError as exc:
             raise PipelineError(f"{exc} (finetune.phase_workers.{name} / finetune.num_workers={workers})") from None
         provenance = self.provenance(ctx, name)
@@ -259,7 +262,6 @@ class FinetuneStage(TrainedStage):
                 "backbone": _plain_backbone(cfg),
                 "settings": self.phase_settings(ctx, name).to_dict(),
                 "init": str(init.resolve()) if init is not None else None,
-                "plan": {"world_size": workers, "grad_accum": plan.grad_accum, "micro_batch": plan.micro_batch},
                 **rt,
             },
             num_workers=workers,
@@ -363,9 +365,10 @@ class FinetuneStage(TrainedStage):
         body = {
             "phase": provenance["phase"],
             "steps": loop["step"],
-            "world_size": job.num_workers,
-            "grad_accum": job.loop_config["plan"]["grad_accum"],
-            "micro_batch": job.loop_config["plan"]["micro_batch"],
+            # How the last attempt spread the global batch (an elastic phase may end on fewer workers).
+            "world_size": loop["world_size"],
+            "grad_accum": loop["grad_accum"],
+            "micro_batch": loop["micro_batch"],
             "init_from": job.loop_config["init"],
             "init_sha256": provenance["init_sha256"],
             "seconds": seconds,

@@ -19,6 +19,7 @@ from cache_schema.storage import stage_input
 from pipeline.context import RunContext
 from pipeline.decoder_summary import write_sweep_summary
 from pipeline.identity import hand_model_hash
+from pipeline.resources import fit_workers, worker_range
 from pipeline.stage import PipelineError, StageStatus, register
 from pipeline.trained import TensorBoardLog, TrainedStage, TrainingJob, TrainWorker
 from stages.common import (
@@ -131,7 +132,8 @@ class TrainDecoderStage(TrainedStage):
             "decoder": decoder_config(cfg, feature_channels(froot)) if fmeta else None,
             "train": {k: v for k, v in train_settings(cfg).items() if k not in CADENCE_ONLY},
             "hand_model_sha256": hand_model_hash(hand_model_folder(cfg)),
-            "world_size": int(self.settings(ctx).get("num_workers", 1)),
+            # An elastic range by its maximum, the size it is planned for (a fixed count as it always was).
+            "world_size": worker_range(self.settings(ctx).get("num_workers", 1))[1],
         }
 
     def status(self, ctx: RunContext) -> StageStatus:
@@ -157,7 +159,7 @@ class TrainDecoderStage(TrainedStage):
                 "train": train_settings(cfg),
                 "node_cache": node_cache_settings(cfg),  # not provenance: the batches are the same
             },
-            num_workers=int(s.get("num_workers", 1)),
+            num_workers=fit_workers(s.get("num_workers", 1)),
             use_gpu=bool(s.get("use_gpu", False)),
             resources_per_worker={"CPU": float(s.get("cpus_per_worker", 1))},
             torch_threads=int(s.get("torch_threads", 1)),
@@ -214,7 +216,7 @@ class TrainDecoderStage(TrainedStage):
             "tap": cfg["decoder"]["tap"],
             "steps": loop["step"],
             "seconds": seconds,
-            "world_size": job.num_workers,
+            "world_size": loop["world_size"],  # the last attempt's (an elastic fit may end on fewer)
             "final_losses": loop["losses"],
             "parameters": loop["parameters"],
             "datasets_drawn": loop.get("drawn"),  # {dataset: segments} the decoder trained on

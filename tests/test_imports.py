@@ -285,6 +285,7 @@ PIPELINE_ORDER = [
     "pipeline.actor_setup",
     "pipeline.ray_job",
     "pipeline.restarts",
+    "pipeline.elastic",
     "pipeline.faults",
     "pipeline.paths",
     "pipeline.context",

@@ -9,6 +9,7 @@ from typing import Any
 
 from cache_schema.layout import RunLayout
 from pipeline.errors import PipelineError
+from pipeline.resources import worker_range
 
 # The stages whose artifacts are keyed by the job's decoder tap: each job writes its own. Every other
 # stage of `stage=all` builds an artifact the jobs of one run tree share (segments ... features).
@@ -103,7 +104,7 @@ def dotted(cfg: dict, key: str) -> Any:
 def job_resources(cfg: dict) -> tuple[float, float]:
     """(CPUs, GPUs) a job holds at its peak: its decoder's Ray Train workers or its predict actors."""
     train = cfg.get("train_decoder") or {}
-    workers = int(train.get("num_workers", 1))
+    workers = worker_range(train.get("num_workers", 1))[1]  # an elastic range at its peak
     train_cpus = workers * float(train.get("cpus_per_worker", 1))
     train_gpus = float(workers) if train.get("use_gpu") else 0.0
     predict = cfg.get("predict") or {}

@@ -107,6 +107,31 @@ def batch_plan(
     return BatchPlan(global_batch, world_size, grad_accum)
 
 
+def usable_world_sizes(
+    global_batch: int, low: int, high: int, grad_accum: int | None = None, micro_batch: int | None = None
+) -> list[int]:
+    """The world sizes in [low, high] on which `batch_plan` divides the global batch.
+
+    An elastic phase (Ray Train's `(min_workers, max_workers)`) may find room for any size in its
+    range; on a resize each rank recomputes its plan from the same global batch, accumulation and
+    micro-batch settings, so only these sizes keep every optimizer step's segments unchanged.
+    """
+    sizes = []
+    for world in range(max(1, low), high + 1):
+        try:
+            batch_plan(global_batch, world, grad_accum, micro_batch)
+        except BatchPlanError:
+            continue
+        sizes.append(world)
+    return sizes
+
+
+def largest_usable(sizes: list[int], room: int) -> int:
+    """The largest of `sizes` not above `room` workers (0 when even the smallest does not fit):
+    an elastic phase placed on room for a size that does not divide its global batch runs on fewer."""
+    return max((s for s in sizes if s <= room), default=0)
+
+
 class MicroBatchSampler:
     """This rank's micro-batches of a global-batch sampler (see the module docstring).
 
