@@ -68,6 +68,7 @@ class TrainWorker:
     log: Callable[[int, dict], None]  # rank 0: the scalar log and the progress bar
     barrier: Callable[[], None]
     after_checkpoint: Callable[[int], None]
+    elastic_sizes: list[int] | None = None  # an elastic range's world sizes (the loop cuts short batches alike)
 
 
 class ScalarLog:
@@ -229,6 +230,7 @@ class TrainedStage(Stage):
                 "torch_threads": job.torch_threads,
                 "label": job.label,
             }
+            sizes = config["world_sizes"] = self.world_sizes(job)
             attempts = config["attempt_log"] = restarts.start_attempt_log()
             started = time.time()
             try:
@@ -240,7 +242,7 @@ class TrainedStage(Stage):
                     job.resources_per_worker,
                     ray_train_storage(job.out),
                     self.max_failures(ctx),
-                    self.world_sizes(job),
+                    sizes,
                 )
             except Exception as exc:  # a worker died or raised: the checkpoints up to then are kept
                 restarts.record(self.name, job.out, attempts, started, runtime, failed=True)
@@ -381,6 +383,7 @@ def _run_worker(stage: TrainedStage, after_checkpoint: Callable[[int], None], co
         log=log,
         barrier=dist.barrier if world > 1 else no_barrier,
         after_checkpoint=checkpointed,
+        elastic_sizes=config["world_sizes"] if len(config["world_sizes"]) > 1 else None,
     )
     result = stage.worker_loop(config["loop"], settings, worker)
     if rank == 0:

@@ -206,6 +206,7 @@ class TrainDecoderStage(TrainedStage):
             log=worker.log,
             after_checkpoint=worker.after_checkpoint,
             node_cache=config.get("node_cache"),
+            elastic_sizes=worker.elastic_sizes,
         )
 
     # ----------------------------------------------------------------- on the driver

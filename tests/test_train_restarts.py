@@ -162,6 +162,22 @@ def test_a_resize_keeps_the_global_batch_and_only_sizes_that_divide_it_are_used(
     assert [largest_usable([16, 32], 31), largest_usable([1, 2, 4], 3), largest_usable([2, 4], 1)] == [16, 2, 0]
 
 
+def test_an_elastic_range_cuts_short_batches_alike_on_every_size_it_may_run_on():
+    from vidihand.data.sampler import GridBatchSampler
+    from vidihand.training.batching import MicroBatchSampler, batch_plan, usable_world_sizes
+
+    inner = GridBatchSampler(["a"] * 7 + ["b"] * 5, ["g"] * 12, 4, seed=3, rank=0, world_size=1, drop_last=False)
+    sizes = usable_world_sizes(4, 1, 4)
+    steps = {}
+    for world in sizes:  # every rank's micro-batches of each step, joined: the step's segments
+        plan = batch_plan(4, world, elastic_sizes=sizes)
+        ranks = [MicroBatchSampler(inner, plan, r).step_batches(0) for r in range(world)]
+        steps[world] = [[p for r in ranks for p in sum(r[s], [])] for s in range(len(ranks[0]))]
+    assert sizes == [1, 2, 4] and steps[1] == steps[2] == steps[4]
+    # A fixed single worker keeps the tails (3 of a, 1 of b) that 4 workers cannot split: two steps more.
+    assert len(MicroBatchSampler(inner, batch_plan(4, 1), 0).step_batches(0)) == len(steps[1]) + 2
+
+
 def test_ray_trains_elastic_policy_is_rounded_down_to_a_dividing_size():
     from ray.train import ScalingConfig
 

@@ -154,11 +154,14 @@ def train_decoder(
     log: Callable[[int, dict], None] = no_log,
     after_checkpoint: Callable[[int], None] = no_after_checkpoint,
     node_cache: dict | None = None,
+    elastic_sizes: list[int] | None = None,
 ) -> dict:
     """Train (or resume training) one decoder on one tap; returns the final step and losses.
 
     The callbacks are described in vidihand/training/callbacks.py. `node_cache`: read the feature
     shards through a node-local cache (vidihand.data.loader.build_loader); the batches are the same.
+    `elastic_sizes`: every world size this training may resume on (an elastic range): the epoch's
+    short batches are cut alike on each (vidihand/training/batching.py).
     """
     out_dir = location(out_dir)  # a folder, or an object-store location (checkpoints go there)
     device = torch.device(device)
@@ -168,7 +171,7 @@ def train_decoder(
     model = HandDecoder(DecoderConfig.from_dict(decoder_config), load_hand_models(hand_model_path)).to(device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
     scheduler = lr_scheduler(optimizer, settings)
-    plan = settings.plan(world_size, key="decoder.train.batch_size")
+    plan = settings.plan(world_size, key="decoder.train.batch_size", elastic_sizes=elastic_sizes)
     loader = global_batch_loader(
         features_root,
         segments_root,

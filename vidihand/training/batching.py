@@ -17,11 +17,15 @@ Which segments form a global batch does not depend on the resources: the sampler
 2 x 2 and 4 x 1 see the same parts and train the same parameters up to float summation order.
 A short last batch of a group (`drop_last=False`) of n < batch_size segments uses its first
 floor(n / parts) * parts segments (none when n < parts) so every part of a step has the same
-size: only there can the resources change which segments are trained on.
+size: only there can the resources change which segments are trained on. An elastic phase, whose
+world size may change between attempts, cuts every tail to a multiple of `tail_parts`, the least
+common multiple of the parts of every size it may run on (`batch_plan(..., elastic_sizes=)`), so
+that its steps, and where a resumed attempt continues in the epoch, are the same on each of them.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 
@@ -36,11 +40,17 @@ class BatchPlan:
     global_batch: int
     world_size: int = 1
     grad_accum: int = 1
+    tail_multiple: int = 0  # an elastic phase's: the lcm of its sizes' parts (0: this plan's parts)
 
     @property
     def parts(self) -> int:
         """Micro-batches per optimizer step over all ranks."""
         return self.world_size * self.grad_accum
+
+    @property
+    def tail_parts(self) -> int:
+        """A short global batch is cut to a multiple of this (a multiple of `parts`)."""
+        return self.tail_multiple or self.parts
 
     @property
     def micro_batch(self) -> int:
@@ -54,6 +64,7 @@ def batch_plan(
     grad_accum: int | None = None,
     micro_batch: int | None = None,
     key: str = "batch_size",
+    elastic_sizes: list[int] | None = None,
 ) -> BatchPlan:
     """The plan for a global batch on `world_size` ranks; accumulation given or derived from `micro_batch`.
 
@@ -63,6 +74,8 @@ def batch_plan(
         grad_accum: Micro-batches per rank and step; None derives it from `micro_batch` (or 1).
         micro_batch: Segments per rank and forward pass; None derives it from `grad_accum`.
         key: How the error names the global batch setting (e.g. `decoder.train.batch_size`).
+        elastic_sizes: Every world size an elastic phase may run on (`usable_world_sizes`): short
+            batches are then cut alike on each (see the module docstring).
 
     Raises:
         BatchPlanError: A value below 1, both given and inconsistent, or a global batch that
@@ -75,6 +88,7 @@ def batch_plan(
     for name, value in (("grad_accum", grad_accum), ("micro_batch", micro_batch)):
         if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
             raise BatchPlanError(f"{key}: {name}={value!r} must be an integer >= 1 or null")
+    given_accum = grad_accum
     if micro_batch is not None:
         if global_batch % (world_size * micro_batch):
             raise BatchPlanError(
@@ -104,7 +118,10 @@ def batch_plan(
             f"{key}={global_batch} (the global batch) does not divide into {world_size} rank(s) x grad_accum "
             f"{grad_accum} = {parts} equal micro-batches; use {hint}, or another batch size"
         )
-    return BatchPlan(global_batch, world_size, grad_accum)
+    tail = 0
+    if elastic_sizes and len(elastic_sizes) > 1:
+        tail = math.lcm(*(batch_plan(global_batch, w, given_accum, micro_batch).parts for w in elastic_sizes))
+    return BatchPlan(global_batch, world_size, grad_accum, tail)
 
 
 def usable_world_sizes(
@@ -152,7 +169,7 @@ class MicroBatchSampler:
         """The epoch's global batches that yield a step (a short tail is cut to a multiple of the parts)."""
         out = []
         for batch in self.inner.epoch_batches(epoch):
-            keep = len(batch) - len(batch) % self.plan.parts
+            keep = len(batch) - len(batch) % self.plan.tail_parts
             if keep:
                 out.append(batch[:keep])
         return out

@@ -63,11 +63,14 @@ class LoopSettings:
         if s is not None and (isinstance(s, bool) or not isinstance(s, (int, float)) or not math.isfinite(s) or s <= 0):
             raise ValueError(f"checkpoint_every_s={s!r}: allowed: null or a positive number of seconds")
 
-    def plan(self, world_size: int = 1, key: str = "batch_size"):
-        """The BatchPlan of these settings on `world_size` ranks (BatchPlanError when it does not divide)."""
+    def plan(self, world_size: int = 1, key: str = "batch_size", elastic_sizes: list[int] | None = None):
+        """The BatchPlan of these settings on `world_size` ranks (BatchPlanError when it does not divide);
+        `elastic_sizes`: every size an elastic phase may run on (vidihand/training/batching.py)."""
         from vidihand.training.batching import batch_plan
 
-        return batch_plan(self.batch_size, world_size, self.grad_accum, self.micro_batch, key=key)
+        return batch_plan(
+            self.batch_size, world_size, self.grad_accum, self.micro_batch, key=key, elastic_sizes=elastic_sizes
+        )
 
     def to_dict(self) -> dict:
         return asdict(self)
