@@ -3,8 +3,9 @@
 # finetune=paper (EgoDex joint overlays 25k steps, then ARCTIC+HOT3D mesh overlays 10k steps).
 enabled: true            # false: no encode/finetune; extract uses backbone.vace_checkpoint (or none) as is
 order: [joint, mesh]     # curriculum order; a phase's init_from names the phase it continues
-num_workers: 1           # DDP ranks (paper: 32 GPUs for 1a, 8 for 1b, batch 1 per GPU); not provenance
-phase_workers:           # per-phase worker counts (paper: joint 32, mesh 8); null: num_workers
+num_workers: 1           # DDP ranks (paper: 32 GPUs for 1a, 8 for 1b, batch 1 per GPU), or [min, max]
+                         # (elastic, docs/cluster.md); not provenance
+phase_workers:           # per-phase worker counts or [min, max] (paper: joint 32, mesh 8); null: num_workers
   joint: null
   mesh: null
 use_gpu: false

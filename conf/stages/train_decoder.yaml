@@ -1,5 +1,5 @@
 # Ray Train (TorchTrainer, DDP: gloo on CPU, NCCL on GPUs).
-num_workers: 1            # DDP ranks
+num_workers: 1            # DDP ranks, or [min, max]: an elastic range (docs/cluster.md)
 use_gpu: false
 cpus_per_worker: 1
 torch_threads: 1          # intra-op threads per rank on CPU

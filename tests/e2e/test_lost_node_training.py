@@ -3,7 +3,12 @@ each node of a two-node cluster on this machine; the second node's raylet is kil
 checkpoint and a replacement node joins (a preempted spot node coming back). Ray Train restarts the
 worker group (`train_decoder.max_failures`), the loop resumes from its last checkpoint in the same
 driver, the stage finishes without a rerun, and its weights equal an uninterrupted run's up to
-float summation order (as tests/test_global_batch.py compares)."""
+float summation order (as tests/test_global_batch.py compares).
+
+Then, on the same cluster, the elastic case (`train_decoder.num_workers=[1,2]`): the replacement is
+killed the same way and nothing comes back; the phase goes on on the head's one worker with the
+same global batch (accumulation and micro-batch recomputed) and still trains the uninterrupted
+two-worker run's weights."""
 
 from __future__ import annotations
 
@@ -51,6 +56,46 @@ def add_node(cluster: Cluster, tries: int = 3):
                 raise
 
 
+def train_losing(cluster: Cluster, lost: Path, node, args: list[str], replace: bool) -> tuple[dict, float, object]:
+    """Train `lost` with `args`, stalled after the first checkpoint; then remove `node` (a
+    replacement joining first when `replace`); returns its run record's one restart, the seconds
+    from the kill to the end, and the replacement (None)."""
+    marker = lost / "stalled"
+    env = dict(os.environ, PYTHONPATH=str(REPO), RAY_DISABLE_DOCKER_CPU_WARNING="1")
+    args = [*args, f"paths.root={lost}", f"+faults.stall_at_step={KILL_AFTER}", f"+faults.stall_marker={marker}"]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pipeline", "run", *args],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    deadline = time.time() + 1200  # a hang guard only
+    while not marker.exists():
+        assert proc.poll() is None, proc.communicate()
+        assert time.time() < deadline, "training never reached its first checkpoint"
+        time.sleep(0.2)
+    # The replacement joins first (as a warm spare would): both workers are placed by now, and
+    # a busy machine may take long to start a node, which Ray gives 30 s to register.
+    replacement = add_node(cluster) if replace else None
+    killed_at = time.time()
+    cluster.remove_node(node, allow_graceful=False)  # its raylet and workers, as a lost node
+    out, err = proc.communicate(timeout=1800)
+    recovered_s = time.time() - killed_at
+    assert proc.returncode == 0, err.decode()[-4000:]
+    [record] = [json.loads(p.read_text()) for p in (decoder(lost) / "runs").glob("*.json")]
+    [restart] = record["restarts"]
+    assert json.loads((decoder(lost) / "result.json").read_text())["steps"] == 6
+    return restart, recovered_s, replacement
+
+
+def largest_difference(straight: Path, lost: Path) -> float:
+    a = load_file(str(latest_checkpoint(decoder(straight)) / "model.safetensors"))
+    b = load_file(str(latest_checkpoint(decoder(lost)) / "model.safetensors"))
+    assert a.keys() == b.keys()
+    return max(float((a[k] - b[k]).abs().max()) for k in a)
+
+
 def test_a_lost_node_mid_training_restarts_from_the_last_checkpoint_without_a_rerun(tmp_path):
     # One worker's room per node; no dashboard (its fixed port may be taken by another Ray here).
     cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
@@ -60,50 +105,37 @@ def test_a_lost_node_mid_training_restarts_from_the_last_checkpoint_without_a_re
         base = tmp_path / "base"
         built = run_cli("run", "stage=all", "stop_after=extract", f"paths.root={base}", *SMALL, *on, timeout=1800)
         assert built.returncode == 0, built.stderr[-3000:]
-        straight, lost = tmp_path / "straight", tmp_path / "lost"
-        shutil.copytree(base, straight)
-        shutil.copytree(base, lost)
+        straight, lost, shrunk = tmp_path / "straight", tmp_path / "lost", tmp_path / "shrunk"
+        for copy in (straight, lost, shrunk):
+            shutil.copytree(base, copy)
         done = run_cli("run", *TRAIN, f"paths.root={straight}", *SMALL, *on, timeout=1800)
         assert done.returncode == 0, done.stderr[-3000:]
-
-        marker = tmp_path / "stalled"
-        env = dict(os.environ, PYTHONPATH=str(REPO), RAY_DISABLE_DOCKER_CPU_WARNING="1")
-        args = [*TRAIN, f"paths.root={lost}", *SMALL, *on, f"+faults.stall_at_step={KILL_AFTER}"]
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "pipeline", "run", *args, f"+faults.stall_marker={marker}"],
-            cwd=REPO,
-            env=env,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-        )
-        deadline = time.time() + 1200  # a hang guard only
-        while not marker.exists():
-            assert proc.poll() is None, proc.communicate()
-            assert time.time() < deadline, "training never reached its first checkpoint"
-            time.sleep(0.2)
-        # The replacement joins first (as a warm spare would): both workers are placed by now, and
-        # a busy machine may take long to start a node, which Ray gives 30 s to register.
-        replacement = add_node(cluster)
-        killed_at = time.time()
-        cluster.remove_node(second, allow_graceful=False)  # its raylet and workers, as a lost node
-        out, err = proc.communicate(timeout=1800)
-        recovered_s = time.time() - killed_at
-        assert proc.returncode == 0, err.decode()[-4000:]
-
-        [record] = [json.loads(p.read_text()) for p in (decoder(lost) / "runs").glob("*.json")]
-        [restart] = record["restarts"]
-        assert restart["step"] == KILL_AFTER and restart["world_size"] == 2
-        assert restart["lost_nodes"] == [second.node_id] and replacement.node_id in restart["nodes"]
         assert not (decoder(straight) / "runs").exists()  # an uninterrupted fit writes no record
-        assert json.loads((decoder(lost) / "result.json").read_text())["steps"] == 6
 
-        a = load_file(str(latest_checkpoint(decoder(straight)) / "model.safetensors"))
-        b = load_file(str(latest_checkpoint(decoder(lost)) / "model.safetensors"))
-        assert a.keys() == b.keys()
-        largest = max(float((a[k] - b[k]).abs().max()) for k in a)
+        restart, recovered_s, replacement = train_losing(cluster, lost, second, [*TRAIN, *SMALL, *on], True)
+        assert restart["step"] == KILL_AFTER and restart["world_size"] == 2 and restart["change"] == "restart"
+        assert restart["lost_nodes"] == [second.node_id] and replacement.node_id in restart["nodes"]
+        largest = largest_difference(straight, lost)
         print(
             f"lost node after step {KILL_AFTER}: restart {restart}, finished {recovered_s:.0f} s after the kill, "
             f"largest weight difference to the uninterrupted run {largest:.3e}"
+        )
+        assert largest < 5e-5, largest
+
+        # Elastic: the replacement is lost too and nothing comes back; one worker finishes the phase.
+        elastic = [*with_overrides(TRAIN, "train_decoder.num_workers=[1,2]"), *SMALL, *on]
+        shrink, recovered_s, _ = train_losing(cluster, shrunk, replacement, elastic, False)
+        assert (shrink["step"], shrink["change"], shrink["world_size_before"], shrink["world_size"]) == (
+            KILL_AFTER, "shrink", 2, 1,
+        )  # fmt: skip
+        assert shrink["lost_nodes"] == [replacement.node_id] and shrink["nodes"] == [cluster.head_node.node_id]
+        # The same global batch of 2: one worker's micro-batch of 2 where each of two took 1.
+        assert (shrink["grad_accum"], shrink["micro_batch"]) == (1, 2)
+        assert json.loads((decoder(shrunk) / "result.json").read_text())["world_size"] == 1
+        largest = largest_difference(straight, shrunk)
+        print(
+            f"elastic, node lost after step {KILL_AFTER} and not back: {shrink}, finished {recovered_s:.0f} s after "
+            f"the kill, largest weight difference to the uninterrupted two-worker run {largest:.3e}"
         )
         assert largest < 5e-5, largest
     finally:
