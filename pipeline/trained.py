@@ -33,6 +33,7 @@ from cache_schema.layout import LOOP_RESULT, RAY_TRAIN_DIR, RESULT_FILE, Artifac
 from cache_schema.storage import location, staged_output, storage_for, upload_tree
 from pipeline import faults, restarts
 from pipeline.context import RunContext
+from pipeline.resources import worker_range
 from pipeline.stage import PipelineError, Stage, StageStatus
 
 
@@ -44,7 +45,7 @@ class TrainingJob:
     schema: ArtifactSchema
     provenance: dict
     loop_config: dict  # plain values the stage's worker_loop reads (never Hydra objects)
-    num_workers: int
+    num_workers: int | tuple[int, int]  # (min, max): an elastic range (pipeline/elastic.py)
     use_gpu: bool
     resources_per_worker: dict[str, float]
     torch_threads: int  # intra-op threads per worker
@@ -67,6 +68,7 @@ class TrainWorker:
     log: Callable[[int, dict], None]  # rank 0: the scalar log and the progress bar
     barrier: Callable[[], None]
     after_checkpoint: Callable[[int], None]
+    elastic_sizes: list[int] | None = None  # an elastic range's world sizes (the loop cuts short batches alike)
 
 
 class ScalarLog:
@@ -210,6 +212,7 @@ class TrainedStage(Stage):
                 "torch_threads": job.torch_threads,
                 "label": job.label,
             }
+            sizes = config["world_sizes"] = self.world_sizes(job)
             attempts = config["attempt_log"] = restarts.start_attempt_log()
             started = time.time()
             try:
@@ -221,6 +224,7 @@ class TrainedStage(Stage):
                     job.resources_per_worker,
                     ray_train_storage(job.out),
                     self.max_failures(ctx),
+                    sizes,
                 )
             except Exception as exc:  # a worker died or raised: the checkpoints up to then are kept
                 restarts.record(self.name, job.out, attempts, started, runtime, failed=True)
@@ -235,6 +239,16 @@ class TrainedStage(Stage):
         finally:
             lock.release()
             ctx.forget()  # this artifact changed: downstream plans must read it again
+
+    def world_sizes(self, job: TrainingJob) -> list[int]:
+        """The world sizes of the job's worker range that keep its global batch (one for a fixed
+        count): an elastic fit runs only on these, each rank recomputing its micro-batch and
+        accumulation from the same global batch (vidihand/training/batching.py)."""
+        from vidihand.training.batching import usable_world_sizes
+
+        low, high = worker_range(job.num_workers)
+        s = self.loop_settings(job.loop_config)
+        return usable_world_sizes(s.batch_size, low, high, s.grad_accum, s.micro_batch)
 
     def max_failures(self, ctx: RunContext) -> int:
         """Ray Train restarts of a fit (`NAME.max_failures`); none under a test's `faults.crash_at_step`,
@@ -321,8 +335,11 @@ def _run_worker(stage: TrainedStage, after_checkpoint: Callable[[int], None], co
 
     from vidihand.training.checkpoint import checkpoint_step
 
-    # This attempt, for the run record of a fit Ray Train restarts: the loop resumes from `latest`.
-    restarts.report_attempt(config["attempt_log"], rank, world, checkpoint_step(out) if rank == 0 else 0)
+    # This attempt, for the run record of a fit Ray Train restarts or resizes: the loop resumes from
+    # `latest`, its global batch spread over this attempt's world size (the loop derives the same plan).
+    plan = settings.plan(world)
+    shape = {"world_size": world, "grad_accum": plan.grad_accum, "micro_batch": plan.micro_batch}
+    restarts.report_attempt(config["attempt_log"], rank, world, checkpoint_step(out) if rank == 0 else 0, shape)
 
     def log(step: int, scalars: dict) -> None:
         config["attempt_log"].reached.remote(step)
@@ -348,12 +365,13 @@ def _run_worker(stage: TrainedStage, after_checkpoint: Callable[[int], None], co
         log=log,
         barrier=dist.barrier if world > 1 else no_barrier,
         after_checkpoint=checkpointed,
+        elastic_sizes=config["world_sizes"] if len(config["world_sizes"]) > 1 else None,
     )
     result = stage.worker_loop(config["loop"], settings, worker)
     if rank == 0:
         sink.close()
         bar.close()
-        art.atomic_write_text(out / LOOP_RESULT, json.dumps(result))
+        art.atomic_write_text(out / LOOP_RESULT, json.dumps({**result, **shape}))  # the last attempt's shape
 
 
 # --------------------------------------------------------------------------- the resume command
