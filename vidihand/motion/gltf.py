@@ -289,9 +289,12 @@ def write_glb(
     doc.animations.append(animation)
     doc.scenes.append(gl.Scene(name="hands", nodes=roots))
     frame = "OpenCV camera" if camera_poses is None else "trajectory's world"
+    steps = np.diff(times)
     doc.extras = {
         "vidihand": {
             "frames": [int(f) for f in next(iter(tracks.values())).frames],
+            # in float64: float32 keyframe times at minutes into a video no longer give the rate (fbx.py)
+            "frame_rate": float(1.0 / np.median(steps)) if len(steps) and np.median(steps) > 0 else None,
             "axes": f"glTF world = diag(1, -1, -1) * the {frame} frame (metres)",
             "morph_targets": "beta_0..9 (weight = MANO beta), then pose_{joint}_{rc} (weight = (R_joint - I)[r, c])",
         }
