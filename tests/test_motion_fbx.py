@@ -87,3 +87,35 @@ def test_blender_exports_fbx_that_reimports_as_mano(tmp_path):
     assert len(meshes) == 2 and all(len(o.data.vertices) == 778 for o in meshes)
     assert all(len(o.data.shape_keys.key_blocks) == 146 for o in meshes)  # the basis + 145 morph targets
     assert _worst_difference(bpy, table, 0) < 1e-4
+
+
+@pytest.mark.skipif(not HAVE_BPY, reason="bpy (pip install 'vidihand[blender]', ~370 MB) is not installed")
+@pytest.mark.parametrize("camera", [CAMERA, {**CAMERA, "fx": 480.0, "fy": 530.0, "cx": 345.0, "cy": 228.0}])
+def test_blender_looks_through_the_video_camera(tmp_path, camera):
+    """The imported scene's camera projects the hands where our overlay draws them: fx ≠ fy and an
+    off-centre principal point included (glTF holds neither; `import_glb` sets them from the extras)."""
+    from vidihand.hands.geometry import project_points
+    from vidihand.motion.fbx import import_glb
+
+    models = synthetic_models(tmp_path / "mano")
+    table = posed_table(models, 3, seed=9, times=np.arange(3) / 30)
+    write_motion_files(table, camera, tmp_path, ["glb"], models)
+    bpy = import_glb(tmp_path / "hands.glb")
+    from bpy_extras.object_utils import world_to_camera_view  # importable once bpy is
+
+    scene = bpy.context.scene
+    assert (scene.render.resolution_x, scene.render.resolution_y) == (camera["width"], camera["height"])
+    scene.frame_set(1)
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    K = tuple(camera[k] for k in ("fx", "fy", "cx", "cy"))
+    for side in ("left", "right"):
+        obj = next(o for o in scene.objects if o.type == "MESH" and o.name.startswith(f"{side}_hand"))
+        evaluated = obj.evaluated_get(depsgraph)
+        mesh = evaluated.to_mesh()
+        ndc = np.array(
+            [list(world_to_camera_view(scene, scene.camera, evaluated.matrix_world @ v.co)) for v in mesh.vertices]
+        )
+        evaluated.to_mesh_clear()
+        pixels = np.stack([ndc[:, 0] * camera["width"], (1 - ndc[:, 1]) * camera["height"]], axis=1)
+        expected = project_points(tables.hand_array(table, "vertices")[table_rows(table, side)[1]], K)
+        assert np.abs(pixels - expected).max() < 0.01, side  # pixels

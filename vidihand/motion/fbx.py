@@ -5,8 +5,8 @@ exporter are what DCC users would run by hand, so the FBX holds what Blender mak
 one armature holding both hands' bones, the meshes with their 145 shape keys (the morph targets)
 and the baked action.
 
-Two things of Blender 5.0's glTF importer are put right after the import (`import_glb`), or the
-imported hands are not MANO:
+Three things of Blender 5.0's glTF importer are put right after the import (`import_glb`), or the
+imported hands are not MANO or not where the video saw them:
 
 - A shape key's value is clamped to its slider range, [0, 1] by default. The importer widens
   that range to take in the first keyframe's weight only, so every later β or pose-corrective
@@ -16,14 +16,15 @@ imported hands are not MANO:
   second. For an integer rate (fps_base 1) they agree; for 29.97 (30 / 1.001) they do not. We
   import with fps_base = rate / fps, so frame k of the video lands on Blender frame k, then set
   fps_base = fps / rate, so Blender (and the FBX) plays at the video's rate.
+- The camera keeps the vertical field of view only (glTF has no principal point, and the
+  importer leaves the aspect ratio to the render size): we set the video's size, pixel aspect
+  and principal point from the intrinsics in the camera's extras (`match_video_camera`).
 
-Keyframe times are float32 in glTF, so at a constant rate a key lands a hair off its whole frame
-(0.002 frames 10 minutes in, 0.015 after two hours): a STEP key (a hand appearing) then shows one frame late at
-that frame. Keys within `SNAP_FRAMES` of a whole frame are moved onto it.
-
-The scene's frame range is set to the video's frames, since the FBX exporter bakes the
-animation at every frame of that range (the factory range, 1…250, would drop frame 0 and run on
-past the video's end).
+Keyframe times are float32 in glTF, so at a constant rate a key lands a hair off its whole
+frame (0.002 frames 10 minutes in, 0.015 after two hours), and a STEP key (a hand appearing)
+then shows one frame late: keys within `SNAP_FRAMES` of a whole frame are moved onto it. The
+scene's frame range is the video's, since the FBX exporter bakes the animation at every frame of
+that range (the factory range, 1…250, would drop frame 0 and run on past the video's end).
 """
 
 from __future__ import annotations
@@ -54,11 +55,12 @@ def import_bpy():
     return bpy
 
 
-def glb_timing(glb: str | Path) -> tuple[np.ndarray, float]:
-    """The glb's keyframe times [T] (seconds, from its animation) and the video's frame rate.
+def read_glb_video(glb: str | Path) -> tuple[np.ndarray, float, dict | None]:
+    """The glb's keyframe times [T] (seconds, its animation's), the video's frame rate and its camera.
 
     The rate is the one `write_glb` keeps in the file's extras (float64); a glb without it gets
-    one over the median interval of its (float32) times.
+    one over the median interval of its (float32) times. The camera is the intrinsics
+    {fx, fy, cx, cy, width, height} of the camera's extras, or None.
     """
     import pygltflib as gl
 
@@ -73,17 +75,22 @@ def glb_timing(glb: str | Path) -> tuple[np.ndarray, float]:
     if not rate:
         steps = np.diff(times)
         rate = 1.0 / np.median(steps) if len(steps) and np.median(steps) > 0 else SINGLE_FRAME_RATE
-    return times, float(rate)
+    extras = doc.cameras[0].extras if doc.cameras else None
+    keys = ("fx", "fy", "cx", "cy", "width", "height")
+    camera = {k: float(extras[k]) for k in keys} if extras and all(k in extras for k in keys) else None
+    return times, float(rate), camera
 
 
 def import_glb(glb: str | Path):
-    """Import `glb` into an empty Blender scene, as MANO (see the module's notes); returns `bpy`.
+    """Import `glb` into an empty Blender scene, as MANO and seen as the video saw it; returns `bpy`.
 
     The scene plays at the video's frame rate, frame k of the video is Blender frame
-    round(t_k · rate) (frame 0 at time 0), and the frame range is the video's.
+    round(t_k · rate) (frame 0 at time 0), the frame range is the video's, and the scene camera
+    is `video_camera` with the video's size, focal lengths and principal point
+    (`match_video_camera`), so that a render is the overlay's view.
     """
     bpy = import_bpy()
-    times, rate = glb_timing(glb)
+    times, rate, camera = read_glb_video(glb)
     bpy.ops.wm.read_factory_settings(use_empty=True)
     scene = bpy.context.scene
     whole = max(1, round(rate))
@@ -93,7 +100,32 @@ def import_glb(glb: str | Path):
     scene.frame_start, scene.frame_end = round(times[0] * rate), round(times[-1] * rate)
     _snap_keys_to_frames(bpy)
     _widen_shape_key_ranges(bpy)
+    cameras = [o for o in scene.objects if o.type == "CAMERA"]
+    if camera is not None and cameras:
+        match_video_camera(scene, cameras[0], camera)
     return bpy
+
+
+def match_video_camera(scene, obj, camera: dict) -> None:
+    """Make `obj` (the imported `video_camera`) the scene's camera with the video's pinhole.
+
+    glTF's camera has a vertical field of view and nothing else, which Blender imports as
+    angle_y; the rest comes from the intrinsics in its extras. The render size is the video's;
+    fx ≠ fy is a pixel aspect (pixel width : height = fy : fx, Blender keeping both ≥ 1); the
+    principal point is the lens shift, which with the vertical sensor fit is in units of the
+    frame's height (pixel-aspect corrected, Blender's camera view plane), positive x to the
+    right and y up, against the image's y down.
+    """
+    fx, fy, cx, cy, width, height = (camera[k] for k in ("fx", "fy", "cx", "cy", "width", "height"))
+    scene.camera = obj
+    render = scene.render
+    render.resolution_x, render.resolution_y, render.resolution_percentage = int(width), int(height), 100
+    render.pixel_aspect_x, render.pixel_aspect_y = max(fy / fx, 1.0), max(fx / fy, 1.0)
+    span = height * render.pixel_aspect_y / render.pixel_aspect_x  # the frame's height in x pixels
+    obj.data.sensor_fit = "VERTICAL"
+    obj.data.angle_y = 2 * np.arctan(height / (2 * fy))
+    obj.data.shift_x = (width / 2 - cx) / span
+    obj.data.shift_y = (cy - height / 2) / height
 
 
 def _snap_keys_to_frames(bpy) -> None:
