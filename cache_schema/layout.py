@@ -102,6 +102,7 @@ INFER_HANDS = "hands.parquet"
 INFER_SUMMARY = "summary.json"
 INFER_OVERLAY = "overlay.mp4"
 INFER_WINDOWS = "windows"  # per-window partial results (resume), merged into hands.parquet
+INFER_CHUNKS = "chunks"  # one record per finished chunk of windows (resume per chunk)
 
 
 def infer_video(output: str | Path, video: str) -> Path:
@@ -112,6 +113,11 @@ def infer_video(output: str | Path, video: str) -> Path:
 def infer_window(output: str | Path, video: str, start: int) -> Path:
     """One window's partial rows (frames start .. start + T - 1 of the original video)."""
     return infer_video(output, video) / INFER_WINDOWS / f"{start:07d}.parquet"
+
+
+def infer_chunk(output: str | Path, video: str, start: int) -> Path:
+    """The record of one finished chunk (windows from model frame `start` on): its windows and frame times."""
+    return infer_video(output, video) / INFER_CHUNKS / f"{start:07d}.json"
 
 
 def infer_window_features(output: str | Path, video: str, start: int) -> Path:

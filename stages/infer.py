@@ -30,7 +30,6 @@ import pyarrow as pa
 from cache_schema import artifact as art
 from cache_schema import bundle as bundle_format
 from cache_schema import layout, tables
-from cache_schema import segments as seg
 from cache_schema.storage import locate, location, on_object_store, stage_input, staged_output
 from pipeline.actor_setup import actor_resources, configure_actor
 from pipeline.context import RunContext
@@ -39,9 +38,6 @@ from pipeline.stage import ItemizedStage, PipelineError, Plan, WorkItem, record_
 from stages.common import group_values, hand_model_folder, hand_model_source, looking_settings, viewer_problem
 
 log = logging.getLogger("pipeline.infer")
-
-# Columns `infer` adds to the `hands` schema (cache_schema/tables.py) in its hands.parquet.
-EXTRA_COLUMNS = {"transl": 3, "joints2d": 42, "global_orient_aa": 3, "hand_pose_aa": 45}
 
 
 @dataclass(frozen=True)
@@ -55,6 +51,8 @@ class InferSettings:
     intrinsics: dict | None  # {fx, fy, cx, cy} in original pixels
     hfov_deg: float | None  # else a horizontal field of view
     frames_fps: float  # frame rate of folders of frames
+    fps: float | None  # the model's frame rate; None: the bundle's training rate (30 where it records none)
+    chunk_windows: int  # windows per chunk: the unit of parallel work and of resume within a video
     score_threshold: float  # a hand counts as present above this score
     keep_features: bool  # also save each window's features
     overlay: bool  # write overlay.mp4
@@ -71,6 +69,8 @@ class InferSettings:
             | {
                 "inputs": [inputs] if isinstance(inputs, str) else list(inputs),
                 "frames_fps": float(v["frames_fps"]),
+                "fps": None if v["fps"] is None else float(v["fps"]),
+                "chunk_windows": int(v["chunk_windows"]),
                 "score_threshold": float(v["score_threshold"]),
                 "keep_features": bool(v["keep_features"]),
                 "overlay": bool(v["overlay"]),
@@ -168,6 +168,7 @@ class InferStage(ItemizedStage):
             "intrinsics": s.intrinsics,
             "hfov_deg": s.hfov_deg,
             "frames_fps": s.frames_fps,
+            "fps": s.fps,
         }
         data = {"bundle": bundle, "folder": folder, "looking": _looking(self.settings(ctx))}
         return Plan(output, layout.INFER, provenance, items, data=data)
@@ -217,6 +218,7 @@ class InferStage(ItemizedStage):
             "intrinsics": s.intrinsics,
             "hfov_deg": s.hfov_deg,
             "frames_fps": s.frames_fps,
+            "fps": s.fps,
             "score_threshold": s.score_threshold,
             "overlay": s.overlay,
             "keep_features": s.keep_features,
@@ -230,10 +232,50 @@ class InferStage(ItemizedStage):
         return path.exists() and art.file_sha256(path) == record["checksum"]
 
     def _execute(self, ctx: RunContext, plan: Plan, todo: list[WorkItem], runtime) -> list[dict]:
-        """As every itemized stage, but the bar counts frames (all videos'), advanced per finished window."""
+        """Two passes over the videos to run. First their chunks (`infer_chunk`: the windows of
+        `infer.chunk_windows` windows each, cut from the header's frame count) on the pool of
+        model-holding actors, all videos' chunks in one queue, so that one long video keeps every
+        actor busy; a chunk whose record is on disk is not run again. Then each video whose chunks
+        all finished is assembled (`infer_item`) on actors holding only the MANO pair. The bar
+        counts frames (all videos'), advanced per finished window; a video with a failed chunk
+        fails with that chunk's error."""
+        from vidihand.inference import plan_chunks
+
+        s, actors = InferSettings.from_config(ctx.cfg), int(self.settings(ctx).get("num_actors", 1))
         window = int(plan.data["bundle"]["segment"]["num_frames"])
-        progress = FrameProgress(plan.root, {it.item_id: count_frames(Path(it.payload["path"])) for it in todo}, window)
-        return super()._execute(ctx, plan, todo, _WithProgress(runtime, progress))
+        counts = {it.item_id: count_frames(Path(it.payload["path"])) for it in todo}
+        progress = FrameProgress(plan.root, counts, window)
+        payloads = {p["item_id"]: p for p in self.payloads(ctx, plan, todo)}
+        injected = dict(ctx.cfg.get("faults") or {})  # test-only fault injection (pipeline/faults.py)
+        chunks, starts = [], {}
+        for video, payload in payloads.items():
+            planned = plan_chunks(counts[video], window, s.chunk_windows)
+            starts[video] = [start for start, _ in planned]
+            for start, stop in planned:
+                if not layout.infer_chunk(plan.root, video, start).exists():
+                    chunks.append(dict(payload, item_id=f"{video}#{start}", start=start, stop=stop))
+        failed: dict[str, str] = {}
+        if chunks:
+            setup = self.actor_payload(ctx, plan)
+            done = _WithProgress(runtime, progress).map_actors(
+                self.name, self.actor_setup, setup, "stages.infer:infer_chunk", chunks, actors, s.num_cpus, s.num_gpus
+            )
+            for m in done:
+                video, start = m["item"].rsplit("#", 1)
+                if not m.get("ok") and video not in failed:
+                    failed[video] = m["error"] if start == "0" else f"chunk from model frame {start}: {m['error']}"
+        manifests = [{"item": video, "ok": False, "error": error} for video, error in failed.items()]
+        assemble = [
+            dict(p, chunks=starts[video], **({"faults": injected} if injected else {}))
+            for video, p in payloads.items()
+            if video not in failed
+        ]
+        if assemble:
+            setup = {k: v for k, v in self.actor_payload(ctx, plan).items() if k != "backbone"}
+            manifests += runtime.map_actors(
+                self.name, "stages.infer:setup_assembler", setup, self.work_fn, assemble, actors, s.num_cpus, 0
+            )
+        return manifests
 
 
 def _looking(settings: dict) -> dict:
@@ -354,52 +396,118 @@ class _WithProgress:
 
 
 def setup_actor(payload: dict) -> dict:
-    import torch
-    from safetensors.torch import load_file
-
-    from vidihand.backbone import build_backbone
-    from vidihand.decoder import DecoderConfig, HandDecoder
-    from vidihand.hands.mano import load_hand_models
+    """A chunk worker: the bundle's model (`vidihand.api.HandModel`, what `vidihand.load_model` builds)."""
+    from vidihand.api import HandModel
 
     device = configure_actor(payload)
     bundle = payload["bundle"]
-    files = bundle_format.bundle_files(stage_input(payload["bundle_folder"]), bundle)  # on a store: this node's copy
-    if on_object_store(payload["bundle_folder"]) and payload["backbone"].get("vace_checkpoint"):
-        payload = {**payload, "backbone": {**payload["backbone"], "vace_checkpoint": str(files.vace)}}
+    folder = stage_input(payload["bundle_folder"])  # on a store: this node's copy
+    files = bundle_format.bundle_files(folder, bundle)
+    backbone = payload["backbone"]
+    if on_object_store(payload["bundle_folder"]) and backbone.get("vace_checkpoint"):
+        backbone = {**backbone, "vace_checkpoint": str(files.vace)}
+    model = HandModel.from_bundle(folder, bundle, backbone, stage_input(payload["hand_model"]), device)
+    return {"model": model, "bundle": bundle, "bundle_sha256": payload["bundle_sha256"]}
+
+
+def setup_assembler(payload: dict) -> dict:
+    """An assembly worker: only the MANO pair (interpolation, drawing, motion files), no backbone."""
+    from vidihand.hands.mano import load_hand_models
+
+    configure_actor(payload)
     hand_models = load_hand_models(stage_input(payload["hand_model"]))
-    decoder = HandDecoder(DecoderConfig.from_dict(bundle["decoder"]), hand_models)
-    decoder.load_state_dict(load_file(str(files.decoder)))
     return {
-        "backbone": build_backbone(payload["backbone"], device=device),
-        "decoder": decoder.to(device).eval(),
-        "faces": {side: model.faces for side, model in hand_models.items()},
         "hand_models": hand_models,
-        "device": torch.device(device),
-        "prompt": load_file(str(files.prompt))["prompt_embeds"],
-        "bundle": bundle,
+        "faces": {side: model.faces for side, model in hand_models.items()},
+        "bundle": payload["bundle"],
         "bundle_sha256": payload["bundle_sha256"],
     }
 
 
-def infer_item(context: dict, payload: dict) -> dict:
-    """One video: read, window, extract → decode per window (resumable), assemble, summarise."""
+def _input_of(payload: dict):
+    """(local path, what summaries name, InputInfo, intrinsics, their source) of a payload's video."""
     from vidihand import inference as inf
-    from vidihand.sources import preprocess as pre
 
-    bundle = context["bundle"]
-    # Phases (s): the VACE context (VAE-encoding each window's control video) and the sampling to the
-    # tap are timed inside the backbone; features_copy is the fp16 cast (and the keep_features write).
-    seconds = dict.fromkeys(
-        ("read", "preprocess", "vace_context", "sampling", "features_copy", "decoder", "assembly"), 0.0
-    )
-    t0 = time.perf_counter()
-    video, root = payload["video"], location(payload["root"])
     # an input on an object store is staged on this worker's node (the driver's copy is not here)
     path = stage_video(payload["source"]) if payload.get("source") else Path(payload["path"])
-    shown = payload.get("source") or str(path)  # what summary.json and the table's metadata name
-    clip = inf.read_input(path, payload["frames_fps"])
-    n, height, width = clip.frames.shape[:3]
-    k, k_source = inf.resolve_intrinsics(path, width, height, payload["intrinsics"], payload["hfov_deg"])
+    info = inf.probe_input(path, payload["frames_fps"])
+    k, k_source = inf.resolve_intrinsics(path, info.width, info.height, payload["intrinsics"], payload["hfov_deg"])
+    return path, payload.get("source") or str(path), info, k, k_source
+
+
+def model_rate(bundle: dict, chosen) -> tuple[float, str]:
+    """(the model's frame rate, where it came from: infer.fps | bundle | default)."""
+    from vidihand.api import bundle_fps
+
+    return (float(chosen), "infer.fps") if chosen else bundle_fps(bundle)
+
+
+def infer_chunk(context: dict, payload: dict) -> dict:
+    """One chunk of a video: stream its frames, run the model per window (a finished window's rows on
+    disk are reused), and record the chunk (its windows, the source frames it owns and their times)."""
+    from vidihand import inference as inf
+
+    model, video, root = context["model"], payload["video"], location(payload["root"])
+    path, _, info, k, _ = _input_of(payload)
+    seconds = dict.fromkeys(("read", "preprocess", "vace_context", "sampling", "features_copy", "decoder"), 0.0)
+    rate = model_rate(context["bundle"], payload["fps"])[0]
+    seen = inf.ChunkFrames([], [], [])
+
+    def stored(w):
+        part = layout.infer_window(root, video, w.start)
+        keep = layout.infer_window_features(root, video, w.start) if payload["keep_features"] else None
+        return (tables.read_parquet(part) if part.exists() else None), keep  # resumed: finished before a kill
+
+    t0 = time.perf_counter()
+    windows = []
+    frames = lambda wanted: inf.iter_input(path, info, wanted)  # noqa: E731
+    for w, rows in model.chunk_rows(
+        frames, info, k, video, payload["start"], payload["stop"], rate, seen, seconds, stored
+    ):
+        part = layout.infer_window(root, video, w.start)
+        if not part.exists():
+            tables.write_table(rows, part)
+        windows.append([w.start, w.keep_from, w.keep_to])
+    spent = sum(v for key, v in seconds.items() if key != "read")
+    seconds["read"] = time.perf_counter() - t0 - spent  # decoding and waiting on the stream
+    record = {
+        "start": payload["start"],
+        "stop": payload["stop"],
+        "windows": windows,
+        "source": seen.source,
+        "times": seen.times,
+        "model": seen.model,
+        "ended": seen.ended,
+        "seconds": {key: round(v, 4) for key, v in seconds.items()},
+    }
+    art.atomic_write_text(layout.infer_chunk(root, video, payload["start"]), json.dumps(record))
+    return {"frames": len(seen.source), "windows": len(windows)}
+
+
+def chunk_records(root, video: str, starts: list[int]) -> list[dict]:
+    """The finished chunks' records of a video, in order (a missing one is this stage's error)."""
+    records = []
+    for start in starts:
+        path = layout.infer_chunk(root, video, start)
+        if not path.exists():
+            raise PipelineError(f"{video}: chunk from model frame {start} has no record {path}; rerun to redo it")
+        records.append(json.loads(path.read_text()))
+    return records
+
+
+def infer_item(context: dict, payload: dict) -> dict:
+    """One video, once its chunks are done: every source frame's rows (streamed, window by window),
+    the overlay (the source decoded again, frame by frame), panels, motion files, summary."""
+    import pyarrow.parquet as pq
+
+    from vidihand import inference as inf
+    from vidihand.api import iter_video_rows
+
+    bundle = context["bundle"]
+    seconds: dict = {}
+    t0 = time.perf_counter()
+    video, root = payload["video"], location(payload["root"])
+    path, shown, info, k, k_source = _input_of(payload)
     if k_source == "default":
         log.warning(
             "%s: no intrinsics (no sidecar %s, infer.intrinsics or infer.hfov_deg); assuming a %.0f-degree "
@@ -408,74 +516,92 @@ def infer_item(context: dict, payload: dict) -> dict:
             inf.sidecar_path(path).name,
             inf.DEFAULT_HFOV_DEG,
         )
-    seconds["read"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    prep = bundle["preprocess"]
-    geo = pre.frame_geometry(width, height, int(prep["height"]), int(prep.get("pad_multiple", 16)))
-    k_pad = pre.preprocess_intrinsics(k, geo)
-    frames = np.stack([pre.preprocess_frame(f, geo) for f in clip.frames])
-    seconds["preprocess"] = time.perf_counter() - t0
-
-    windows = inf.plan_windows(n, int(bundle["segment"]["num_frames"]))
-    parts = []
-    for w in windows:
-        part_path = layout.infer_window(root, video, w.start)
-        if part_path.exists():  # resumed: this window finished before a kill
-            parts.append(tables.read_parquet(part_path))
-            continue
-        keep = layout.infer_window_features(root, video, w.start) if payload["keep_features"] else None
-        table = _predict_window(context, inf.window_frames(frames, w), w, video, k_pad, geo, seconds, keep)
-        tables.write_table(table, part_path)
-        parts.append(table)
-
-    t0 = time.perf_counter()
-    hands = _assemble(pa.concat_tables(parts), clip.times, k)
+    chunks = chunk_records(root, video, payload["chunks"])
+    for key in ("read", "preprocess", "vace_context", "sampling", "features_copy", "decoder"):
+        seconds[key] = sum(c["seconds"].get(key, 0.0) for c in chunks)
+    windows = [w for c in chunks for w in c["windows"]]
+    source = np.asarray([f for c in chunks for f in c["source"]], np.int64)
+    times = np.asarray([t for c in chunks for t in c["times"]], np.float64)
+    model = np.asarray([m for c in chunks for m in c["model"]], np.int64)
+    n = len(source)
+    if not np.array_equal(source, np.arange(n)):
+        raise PipelineError(f"{video}: its chunk records do not cover frames 0…{n - 1} once; rerun with force=true")
+    rate, rate_source = model_rate(bundle, payload["fps"])
+    model_frames = int((model >= 0).sum())
+    variable = info.kind == "video" and inf.is_variable_rate(times, info.fps)
     meta = {
         "video": video,
         "path": shown,
-        "kind": clip.kind,
-        "fps": clip.fps,
-        "variable_frame_rate": clip.variable_rate,
-        "rotation_deg": 90 * clip.rotation,
-        "width": width,
-        "height": height,
+        "kind": info.kind,
+        "fps": info.fps,
+        "variable_frame_rate": variable,
+        "rotation_deg": 90 * info.rotation,
+        "width": info.width,
+        "height": info.height,
         "num_frames": n,
+        "model_fps": rate,
+        "model_fps_source": rate_source,
+        "model_frames": model_frames,
         "intrinsics": {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy},
         "intrinsics_source": k_source,
         "bundle_sha256": context["bundle_sha256"],
         "conventions": bundle["conventions"],
-        "windows": [[w.start, w.keep_from, w.keep_to] for w in windows],
+        "windows": windows,
     }
-    hands = hands.replace_schema_metadata({b"vidihand": json.dumps(meta, sort_keys=True).encode()})
     out = layout.infer_video(root, video)
-    tables.write_table(hands, out / layout.INFER_HANDS)
-    seconds["assembly"] = time.perf_counter() - t0
+    parts = (tables.read_parquet(layout.infer_window(root, video, w[0])) for w in windows)  # one at a time
+    storage, key = locate(out / layout.INFER_HANDS)
+    with storage.atomic_write(key) as fh:
+        writer = None
+        for rows in iter_video_rows(parts, times, model, k, context["hand_models"]):
+            if writer is None:
+                schema = rows.schema.with_metadata({b"vidihand": json.dumps(meta, sort_keys=True).encode()})
+                writer = pq.ParquetWriter(fh, schema)
+            writer.write_table(rows.replace_schema_metadata(schema.metadata))
+        writer.close()
+    seconds["assembly"] = time.perf_counter() - t0 - 0.0
     overlay = None
     # The overlay video and the panels are written as files (PyAV, PNG, rerun): into the output folder
     # on a disk, into node-local scratch uploaded whole on an object store; summary.json comes after.
+    source_frames = inf.SourceFrames(path, info, n)
     with staged_output(out, replace=(layout.QUALITATIVE_DIR,)) as drawn:
         if payload["overlay"]:
             overlay = _write_overlay(
-                context, clip, hands, k, payload["score_threshold"], drawn / layout.INFER_OVERLAY, seconds
+                context,
+                (path, info, times),
+                out / layout.INFER_HANDS,
+                k,
+                payload["score_threshold"],
+                drawn / layout.INFER_OVERLAY,
+                seconds,
             )
+        hands = tables.read_parquet(out / layout.INFER_HANDS)  # ~19 KB a frame: the parameters, not the pixels
+        clip = inf.VideoFrames(source_frames, times, info.fps, info.kind, info.rotation, variable)
         looked = _look(context, payload, video, clip, hands, k, drawn, seconds)
         from vidihand.motion import write_motion_files  # infer.formats: glb, bvh, npz, fbx beside hands.parquet
 
-        camera = {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "width": width, "height": height}
+        camera = {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "width": info.width, "height": info.height}
         write_motion_files(hands, camera, drawn, payload["formats"], context["hand_models"], payload["score_threshold"])
     score = np.asarray(hands.column("score"), dtype=np.float64)
     sides = hands.column("side").to_pylist()
+    window = int(bundle["segment"]["num_frames"])
+    notes = []
+    if rate_source == "default":
+        notes.append(f"the bundle records no training frame rate; {rate:g} fps assumed (the paper decoder's)")
+    if model_frames == n and n > 1 and info.fps < rate * 0.99:
+        notes.append(f"the source ({info.fps:g} fps) is slower than the model's {rate:g} fps: every frame used as is")
     summary = {
         **{
             k2: meta[k2]
             for k2 in ("video", "path", "fps", "variable_frame_rate", "rotation_deg", "width", "height")
-            + ("intrinsics", "intrinsics_source")
+            + ("intrinsics", "intrinsics_source", "model_fps", "model_fps_source", "model_frames")
         },
         "frames": n,
         "windows": len(windows),
-        "window_length": int(bundle["segment"]["num_frames"]),
-        "padded_frames": max(0, int(bundle["segment"]["num_frames"]) - n),
+        "chunks": len(chunks),
+        "window_length": window,
+        "padded_frames": max(0, window - model_frames),
+        "notes": notes,
         "score_threshold": payload["score_threshold"],
         "hand_fraction": {
             side: float(np.mean([s > payload["score_threshold"] for s, sd in zip(score, sides) if sd == side]))
@@ -488,14 +614,14 @@ def infer_item(context: dict, payload: dict) -> dict:
         **looked,
     }
     art.atomic_write_text(out / layout.INFER_SUMMARY, json.dumps(summary, indent=1, sort_keys=True))
-    info = {"frames": n, "looked": _looked(payload["looking"])}
-    record_done(payload, root, payload["item_id"], art.file_sha256(out / layout.INFER_HANDS), info)
+    info_done = {"frames": n, "looked": _looked(payload["looking"])}
+    record_done(payload, root, payload["item_id"], art.file_sha256(out / layout.INFER_HANDS), info_done)
     warnings = []
     if k_source == "default":
         warnings.append(f"no intrinsics given; assumed a {inf.DEFAULT_HFOV_DEG:.0f}-degree horizontal field of view")
     if overlay and overlay["codec"] != "h264":
         warnings.append(f"no libx264 in this PyAV build: {layout.INFER_OVERLAY} is {overlay['codec']}, not H.264")
-    warning = "; ".join(warnings) or None
+    warning = "; ".join(warnings + notes) or None
     return {"frames": n, "windows": len(windows), "warning": warning}
 
 
@@ -552,64 +678,43 @@ def _look(context, payload, video, clip, hands: pa.Table, k, out: Path, seconds:
     return body
 
 
-def _predict_window(context, frames, w, video, k_pad, geo, seconds, keep: Path | None = None) -> pa.Table:
-    """Features of one window in memory → decoder → the kept frames' rows (frame = original index).
-    With `keep`, the features are also saved there (`infer.keep_features=true`)."""
-    import torch
+def _write_overlay(context, source, hands_path: Path, k, threshold: float, out: Path, seconds: dict) -> dict:
+    """overlay.mp4: the original frames (decoded again, one at a time) at their original times and
+    size, with the hands scoring above the threshold drawn (mesh and skeleton, one colour per side);
+    hands.parquet is read a row group at a time beside them. Returns the codec and the written
+    size (odd sizes gain a pixel: `OverlayWriter`)."""
+    import pyarrow.parquet as pq
 
     from vidihand import inference as inf
 
-    bundle = context["bundle"]
-    sampler = {k: v for k, v in bundle["sampler"].items() if k != "schedule"}
-    sid = seg.segment_id("video", video, w.start)  # the id decode gives this window: the same noise seed
-    activations = context["backbone"].extract_segment(
-        frames, sid, context["prompt"], [bundle["tap"]], sampler=sampler, timings=seconds
-    )
-    t0 = time.perf_counter()
-    # As the cache stores them (then read back as float32): streamed and cached features decode alike.
-    from vidihand.backbone.cast import from_cache_array, to_cache_array
+    def shown_by_frame():  # (frame, [(side, vertices, joints3d) above the threshold]) in frame order
+        columns = ["frame", "side", "score", "vertices", "joints3d"]
+        current, hands = 0, []
+        storage, key = locate(hands_path)
+        for batch in storage.read_with(key, pq.ParquetFile).iter_batches(columns=columns):
+            table = pa.Table.from_batches([batch])
+            frame, score = np.asarray(table.column("frame"), np.int64), np.asarray(table.column("score"), np.float64)
+            sides = table.column("side").to_pylist()
+            vertices, joints = tables.hand_array(table, "vertices"), tables.hand_array(table, "joints3d")
+            for i in range(len(frame)):
+                while frame[i] > current:
+                    yield current, hands
+                    current, hands = current + 1, []
+                if score[i] > threshold:
+                    hands.append((sides[i], vertices[i], joints[i]))
+        yield current, hands
 
-    dtype = bundle.get("features_dtype") or "float32"
-    array = to_cache_array(activations[bundle["tap"]], dtype)  # bfloat16: its uint16 bits, as cached
-    if keep is not None:
-        storage, key = locate(keep)
-        with storage.atomic_write(key) as fh:  # the same .npy bytes: a file renamed in, or one PUT
-            np.save(fh, array)
-    seconds["features_copy"] += time.perf_counter() - t0
-    t0 = time.perf_counter()
-    device = context["device"]
-    x = from_cache_array(array, dtype).float()[None].to(device)
-    k = torch.tensor([[k_pad.fx, k_pad.fy, k_pad.cx, k_pad.cy]], dtype=torch.float32, device=device)
-    size = torch.tensor([[geo.width, geo.height]], dtype=torch.float32, device=device)
-    with torch.no_grad():
-        out = context["decoder"](x, k, w.length, image_size=size)
-    table = inf.decoder_hands(out, video, range(w.keep_from - w.start, w.keep_to - w.start), first_frame=w.start)
-    seconds["decoder"] += time.perf_counter() - t0
-    return table
-
-
-def _write_overlay(context, clip, hands: pa.Table, k, threshold: float, path: Path, seconds: dict) -> dict:
-    """overlay.mp4: the original frames at their original times and size, with the hands scoring
-    above the threshold drawn (mesh and skeleton, one colour per side). Returns the codec and the
-    written size (odd sizes gain a pixel: `OverlayWriter`)."""
-    from vidihand import inference as inf
-
-    frame_idx = np.asarray(hands.column("frame"), dtype=np.int64)
-    score = np.asarray(hands.column("score"), dtype=np.float64)
-    sides = hands.column("side").to_pylist()
-    vertices, joints = tables.hand_array(hands, "vertices"), tables.hand_array(hands, "joints3d")
-    shown: dict[int, list] = {}
-    for i in np.flatnonzero(score > threshold):
-        shown.setdefault(int(frame_idx[i]), []).append((sides[i], vertices[i], joints[i]))
-    n, height, width = clip.frames.shape[:3]
+    path, info, times = source  # the input, its InputInfo, every frame's time
     render = encode = 0.0
-    writer = inf.OverlayWriter(path, clip.fps, width, height)
+    writer = inf.OverlayWriter(out, info.fps, info.width, info.height)
     try:
-        for i in range(n):
+        drawn_hands = shown_by_frame()
+        for (i, frame, _), (f, hands) in zip(inf.iter_input(path, info), drawn_hands):
+            assert i == f, (i, f)
             t0 = time.perf_counter()
-            drawn = inf.overlay_frame(clip.frames[i], shown.get(i, []), context["faces"], k)
+            drawn = inf.overlay_frame(frame, hands, context["faces"], k)
             t1 = time.perf_counter()
-            writer.write(drawn, float(clip.times[i]))
+            writer.write(drawn, float(times[i]))
             render, encode = render + t1 - t0, encode + time.perf_counter() - t1
     except BaseException:
         writer.close(keep=False)
@@ -621,34 +726,11 @@ def _write_overlay(context, clip, hands: pa.Table, k, threshold: float, path: Pa
     return {"codec": writer.name, "size": list(writer.size)}
 
 
-def _fixed(values: np.ndarray, length: int) -> pa.Array:
-    flat = pa.array(np.ascontiguousarray(values, dtype=np.float32).reshape(-1), pa.float32())
-    return pa.FixedSizeListArray.from_arrays(flat, length)
-
-
 def _assemble(hands: pa.Table, times: np.ndarray, k) -> pa.Table:
-    """The `hands` columns, then time_s, transl (camera-frame wrist, m), joints2d (original pixels)
-    and the rotations as axis-angle (MANO's own parameterisation)."""
-    import torch
-
+    """`vidihand.inference.assemble_rows`: infer's columns on `hands` rows (every row a model frame)."""
     from vidihand import inference as inf
-    from vidihand.hands.geometry import matrix_to_axis_angle
 
-    hands = tables.conform(hands, tables.HANDS_SCHEMA, "infer", "hands")
-    frame = np.asarray(hands.column("frame"), dtype=np.int64)
-    joints = tables.hand_array(hands, "joints3d")  # [N, 21, 3]
-    go = torch.from_numpy(tables.hand_array(hands, "global_orient"))
-    hp = torch.from_numpy(tables.hand_array(hands, "hand_pose"))
-    hands = hands.append_column(pa.field("time_s", pa.float64(), nullable=False), pa.array(times[frame], pa.float64()))
-    extra = {
-        "transl": joints[:, 0],
-        "joints2d": inf.project(joints, k),
-        "global_orient_aa": matrix_to_axis_angle(go).numpy(),
-        "hand_pose_aa": matrix_to_axis_angle(hp).numpy(),
-    }
-    for name, length in EXTRA_COLUMNS.items():
-        hands = hands.append_column(pa.field(name, pa.list_(pa.float32(), length)), _fixed(extra[name], length))
-    return hands
+    return inf.assemble_rows(hands, times, k)
 
 
 register(InferStage())

@@ -136,7 +136,8 @@ def resolve_intrinsics(
 
 @dataclass
 class VideoFrames:
-    """A whole input, read once: frames (RGB uint8, upright) and their times in seconds."""
+    """A whole input held in memory (small clips, tests, notebooks): frames (RGB uint8, upright)
+    and their times in seconds. `infer` and `HandModel.predict` never build one: they stream."""
 
     frames: np.ndarray  # [N, H, W, 3]
     times: np.ndarray  # [N] seconds from the first frame, from the container's timestamps (frame folders: i / fps)
@@ -144,6 +145,18 @@ class VideoFrames:
     kind: str  # video | frames
     rotation: int = 0  # counter-clockwise quarter turns the container's display matrix asked for (applied)
     variable_rate: bool = False  # the frame intervals differ by more than 1 % of the nominal one
+
+
+@dataclass(frozen=True)
+class InputInfo:
+    """What an input says of itself before a frame is streamed (sizes upright)."""
+
+    kind: str  # video | frames
+    fps: float  # nominal rate (the container's average rate, 30 where it has none; frame folders: the configured one)
+    width: int
+    height: int
+    rotation: int  # counter-clockwise quarter turns applied to every frame (the display matrix)
+    count: int  # frames as the header says; the stream itself decides where the video ends
 
 
 def find_inputs(inputs: list[str]) -> list[Path]:
@@ -163,58 +176,263 @@ def find_inputs(inputs: list[str]) -> list[Path]:
     return found
 
 
-def read_input(path: Path, frames_fps: float = 30.0) -> VideoFrames:
-    """Read a video file or a frame folder whole; every problem is a `SourceError` naming the file.
-
-    Videos are decoded with PyAV (`vidihand.sources.video.decode_video`, as `dataset=video`
-    decodes them): frames are turned upright by the container's display matrix (phone videos),
-    and each frame's time is its presentation timestamp, so a variable-frame-rate file keeps its
-    real times (the first frame is time 0). Intrinsics refer to the upright frames.
-    """
+def probe_input(path: Path, frames_fps: float = 30.0) -> InputInfo:
+    """An input's kind, rate and upright size; every problem is a `SourceError` naming the file."""
     if not path.exists():
         raise SourceError(f"{path}: no such file or folder")
     if path.is_dir():
         images = images_in(path)
         if not images:
             raise SourceError(f"{path}: a folder without .jpg/.png frames; point infer.inputs at videos or frames")
-        frames = []
-        for image in images:
-            frame = cv2.imread(str(image), cv2.IMREAD_COLOR)
-            if frame is None:
-                raise SourceError(f"{image}: unreadable image; replace or remove it")
-            if frames and frame.shape != frames[0].shape:
-                raise SourceError(
-                    f"{image}: is {frame.shape[1]}x{frame.shape[0]}, the folder's first frame is "
-                    f"{frames[0].shape[1]}x{frames[0].shape[0]}; all frames of a folder must share one size"
-                )
-            frames.append(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB))
-        return VideoFrames(np.stack(frames), np.arange(len(frames)) / float(frames_fps), float(frames_fps), "frames")
+        first = cv2.imread(str(images[0]), cv2.IMREAD_COLOR)
+        if first is None:
+            raise SourceError(f"{images[0]}: unreadable image; replace or remove it")
+        return InputInfo("frames", float(frames_fps), first.shape[1], first.shape[0], 0, len(images))
     if path.suffix.lower() not in VIDEO_EXTENSIONS:
         raise SourceError(
             f"{path}: unsupported extension {path.suffix!r}; use a video ({', '.join(sorted(VIDEO_EXTENSIONS))}) "
             f"or a folder of {'/'.join(sorted(IMAGE_EXTENSIONS))} frames"
         )
-    from vidihand.sources.video import decode_video, probe_header
+    from vidihand.sources.video import probe_header
 
     header = probe_header(path, fix="re-encode it")
-    frames, times = [], []
-    for frame, time_s in decode_video(path, fix="re-encode it"):
-        if frames and frame.shape != frames[0].shape:
-            raise SourceError(f"{path}: frame {len(frames)} changes size; re-encode it at one size")
-        frames.append(frame)
-        times.append(time_s)
-    if not frames:
+    return InputInfo("video", header.fps or 30.0, header.width, header.height, header.rotation, header.count)
+
+
+def iter_input(path: Path, info: InputInfo, wanted=None):
+    """The input's frames one at a time: (index, [H, W, 3] RGB uint8 upright, seconds from the first
+    frame). A frame for which `wanted(index, seconds)` is false comes as None (decoded, not
+    converted). Videos: PyAV (`vidihand.sources.video.decode_frames`, the decoder `dataset=video`
+    uses), frames turned upright by the container's display matrix, each frame's time its
+    presentation timestamp (a variable-frame-rate file keeps its real times). Frame folders: i / fps.
+    Every problem is a `SourceError` naming the file."""
+    if info.kind == "frames":
+        for i, image in enumerate(images_in(path)):
+            if wanted is not None and not wanted(i, i / info.fps):
+                yield i, None, i / info.fps
+                continue
+            frame = cv2.imread(str(image), cv2.IMREAD_COLOR)
+            if frame is None:
+                raise SourceError(f"{image}: unreadable image; replace or remove it")
+            if frame.shape[:2] != (info.height, info.width):
+                raise SourceError(
+                    f"{image}: is {frame.shape[1]}x{frame.shape[0]}, the folder's first frame is "
+                    f"{info.width}x{info.height}; all frames of a folder must share one size"
+                )
+            yield i, cv2.cvtColor(frame, cv2.COLOR_BGR2RGB), i / info.fps
+        return
+    from vidihand.sources.video import decode_frames
+
+    first, previous = None, None
+
+    def relative(index: int, time_s: float) -> bool:
+        return wanted(index, time_s - (time_s if first is None else first))
+
+    for i, frame, time_s in decode_frames(path, "re-encode it", None if wanted is None else relative):
+        first = time_s if first is None else first
+        t = time_s - first  # time 0 = the first frame shown
+        if frame is not None and frame.shape[:2] != (info.height, info.width):
+            raise SourceError(f"{path}: frame {i} changes size; re-encode it at one size")
+        if previous is not None and not t > previous:
+            raise SourceError(
+                f"{path}: frame timestamps do not increase (frame {i}); the container is damaged — re-encode it"
+            )
+        previous = t
+        yield i, frame, t
+    if first is None:
         raise SourceError(f"{path}: has no decodable video frames (empty, corrupt or truncated); re-encode it")
-    fps = header.fps or 30.0
-    times = np.asarray(times, dtype=np.float64) - times[0]  # time 0 = the first frame shown
-    if len(times) > 1 and not np.all(np.diff(times) > 0):
-        raise SourceError(
-            f"{path}: frame timestamps do not increase (frame {int(np.argmin(np.diff(times) > 0)) + 1}); "
-            "the container is damaged — re-encode it"
-        )
+
+
+def is_variable_rate(times: np.ndarray, fps: float) -> bool:
+    """The frame intervals differ from the nominal one by more than 1 % of it."""
     gaps = np.diff(times)
-    variable = bool(len(gaps) and np.abs(gaps - 1.0 / fps).max() > 0.01 / fps)
-    return VideoFrames(np.stack(frames), times, fps, "video", header.rotation, variable)
+    return bool(len(gaps) and np.abs(gaps - 1.0 / fps).max() > 0.01 / fps)
+
+
+def read_input(path: Path, frames_fps: float = 30.0) -> VideoFrames:
+    """Read a video file or a frame folder whole (`iter_input`'s frames stacked): for small clips."""
+    info = probe_input(path, frames_fps)
+    frames, times = [], []
+    for _, frame, t in iter_input(path, info):
+        frames.append(frame)
+        times.append(t)
+    times = np.asarray(times, dtype=np.float64)
+    variable = info.kind == "video" and is_variable_rate(times, info.fps)
+    return VideoFrames(np.stack(frames), times, info.fps, info.kind, info.rotation, variable)
+
+
+class SourceFrames:
+    """An input's frames as a read-only sequence, decoded on demand: `frames[i]` in increasing
+    order streams (going back starts the decoder again), so code written for an array of frames
+    (the panels, the recording) draws from a video without holding it."""
+
+    def __init__(self, path: Path, info: InputInfo, count: int):
+        self.path, self.info = path, info
+        self.shape = (count, info.height, info.width, 3)
+        self.stream, self.at, self.frame = None, -1, None
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, index: int) -> np.ndarray:
+        index = int(index)
+        if not 0 <= index < len(self):
+            raise IndexError(f"frame {index} of {len(self)}")
+        if self.stream is None or index < self.at:
+            self.stream, self.at = iter_input(self.path, self.info, lambda i, _: i >= index), -1
+        while self.at < index:
+            self.at, self.frame, _ = next(self.stream)
+        return self.frame
+
+    def __iter__(self):
+        for _, frame, _ in iter_input(self.path, self.info):
+            yield frame
+
+
+class FrameSampler:
+    """Which source frames the model sees at `rate` frames/s (`infer.fps`), decided frame by frame.
+
+    The model sees the first frame of every tick j / rate, where a frame's tick is
+    floor((t + half a source interval) * rate): a 60 fps source gives frames 0, 2, 4, …, a 120 fps
+    one 0, 4, 8, … (the half interval absorbs timestamps rounded onto a coarse clock, e.g. 2/60 s
+    written as 0.033 s), and a source at or below the rate gives every frame (it is used as is).
+    `rate=None`: every frame."""
+
+    def __init__(self, rate: float | None, source_fps: float):
+        self.rate, self.half = rate, 0.5 / source_fps
+        self.tick: int | None = None
+
+    def __call__(self, t: float) -> bool:
+        if self.rate is None:
+            return True
+        tick = math.floor((t + self.half) * self.rate)
+        if self.tick is not None and tick <= self.tick:
+            return False
+        self.tick = tick
+        return True
+
+
+@dataclass
+class ChunkFrames:
+    """What one chunk saw of the source: the source frames it owns (those whose latest model frame
+    is one of the chunk's) and whether the video ended inside it."""
+
+    source: list  # source frame indices
+    times: list  # their times (s)
+    model: list  # their model-frame index, -1 for a frame the model did not see
+    ended: bool = False
+    model_frames: int = 0  # model frames counted up to where the chunk stopped reading
+
+
+def stream_chunk(
+    frames, source_fps: float, prepare, window: int, start: int, stop: int | None, rate, seen: ChunkFrames
+):
+    """The windows of model frames `start … stop - 1` (a chunk), streamed: (Window, [T, h, w, 3]).
+
+    Windows start at start, start + T, … (`plan_windows`' grid, so that chunks cut at window
+    boundaries give the windows of the whole video); the chunk in which the video ends also gives
+    the last window, moved back to end on the last model frame (with the T - 1 model frames before
+    `start` it keeps for that), or the padded window of a video shorter than T. At most T frames
+    at model resolution are held (`prepare` resizes each as it arrives), plus the window handed out.
+
+    Args:
+        frames: `wanted -> iterator of (index, RGB or None, seconds)`, e.g. `iter_input` bound to a file.
+        source_fps: the source's nominal rate (`FrameSampler`).
+        prepare: [H, W, 3] source frame -> [h, w, 3] model frame.
+        window: T.
+        start, stop: the chunk's model frames (stop None: to the end of the video).
+        rate: `infer.fps` (None: every frame is a model frame).
+        seen: filled with the chunk's source frames.
+    """
+    from collections import deque
+
+    sampler, lo = FrameSampler(rate, source_fps), max(0, start - window + 1)
+    state = {"model": -1, "is_model": False}
+
+    def wanted(index: int, t: float) -> bool:
+        state["is_model"] = sampler(t)
+        state["model"] += state["is_model"]
+        m = state["model"]
+        return state["is_model"] and lo <= m and (stop is None or m < stop)
+
+    buffer: deque = deque(maxlen=window)  # the latest T model frames, model resolution
+    next_start = covered = start
+    for i, frame, t in frames(wanted):
+        m = state["model"]
+        if stop is not None and m >= stop:
+            seen.model_frames = stop
+            return
+        if m >= start:
+            seen.source.append(i)
+            seen.times.append(t)
+            seen.model.append(m if state["is_model"] else -1)
+        if frame is None:
+            continue
+        buffer.append(prepare(frame))
+        if m == next_start + window - 1:
+            yield Window(next_start, window, next_start, next_start + window), np.stack(buffer)
+            covered = next_start = next_start + window
+    n = state["model"] + 1
+    seen.ended, seen.model_frames = n > start or start == 0, n
+    if covered < n:
+        clip = np.stack(buffer)
+        if n <= window:  # shorter than one window: padded with its last frame
+            yield Window(0, window, 0, n), window_frames(clip, Window(0, window, 0, n))
+        else:
+            yield Window(n - window, window, covered, n), clip
+
+
+def plan_chunks(count: int, window: int, chunk_windows: int) -> list[tuple[int, int | None]]:
+    """Chunks of `chunk_windows` windows each, as (first model frame, end or None for the last):
+    cut at window boundaries, from the header's frame count. The last chunk reads to the end of
+    the stream, so a header that understates the length still covers every frame; one that
+    overstates it leaves trailing chunks with nothing to do."""
+    span = window * max(1, int(chunk_windows))
+    count = max(1, int(count))
+    starts = list(range(0, count, span)) or [0]
+    return [(s, s + span if j < len(starts) - 1 else None) for j, s in enumerate(starts)]
+
+
+def assemble_rows(hands, times: np.ndarray, k: Intrinsics, model_frame: np.ndarray | None = None):
+    """`hands` rows (cache_schema/tables.py) made `infer`'s: then time_s, transl (camera-frame wrist, m),
+    joints2d (original pixels), the rotations as axis-angle (MANO's own parameterisation), and
+    model_frame (the model saw this frame; False: interpolated between the model frames around it).
+
+    Args:
+        hands: rows whose `frame` is a source frame index.
+        times: [N] seconds of every source frame (indexed by `frame`).
+        k: intrinsics of the original frames.
+        model_frame: [rows] bool (None: all True).
+    """
+    import pyarrow as pa
+    import torch
+
+    from cache_schema import tables
+    from vidihand.hands.geometry import matrix_to_axis_angle
+
+    hands = tables.conform(hands, tables.HANDS_SCHEMA, "infer", "hands")
+    frame = np.asarray(hands.column("frame"), dtype=np.int64)
+    joints = tables.hand_array(hands, "joints3d")  # [N, 21, 3]
+    go = torch.from_numpy(tables.hand_array(hands, "global_orient"))
+    hp = torch.from_numpy(tables.hand_array(hands, "hand_pose"))
+    hands = hands.append_column(pa.field("time_s", pa.float64(), nullable=False), pa.array(times[frame], pa.float64()))
+    extra = {
+        "transl": joints[:, 0],
+        "joints2d": project(joints, k),
+        "global_orient_aa": matrix_to_axis_angle(go).numpy(),
+        "hand_pose_aa": matrix_to_axis_angle(hp).numpy(),
+    }
+    for name, length in EXTRA_COLUMNS.items():
+        flat = pa.array(np.ascontiguousarray(extra[name], dtype=np.float32).reshape(-1), pa.float32())
+        hands = hands.append_column(
+            pa.field(name, pa.list_(pa.float32(), length)), pa.FixedSizeListArray.from_arrays(flat, length)
+        )
+    flags = np.ones(len(frame), bool) if model_frame is None else np.asarray(model_frame, bool)
+    return hands.append_column(pa.field("model_frame", pa.bool_(), nullable=False), pa.array(flags, pa.bool_()))
+
+
+# Columns `infer` adds to the `hands` schema (cache_schema/tables.py), after time_s.
+EXTRA_COLUMNS = {"transl": 3, "joints2d": 42, "global_orient_aa": 3, "hand_pose_aa": 45}
 
 
 def project(points: np.ndarray, k: Intrinsics) -> np.ndarray:

@@ -6,6 +6,9 @@ output: null          # null: ${paths.root}/infer; one folder per video inside
 intrinsics: null      # {fx, fy, cx, cy} in original pixels, for inputs without a sidecar JSON
 hfov_deg: null        # else a horizontal field of view (centred principal point); else 70 degrees, with a warning
 frames_fps: 30.0      # frame rate of folders of frames
+fps: null             # the model's frame rate (frames picked by timestamp; every source frame still gets rows);
+                      # null: the bundle's training rate (30 where the bundle records none)
+chunk_windows: 32     # windows per chunk: chunks of one video run on several actors at once, and resume alone
 score_threshold: 0.5  # a hand counts as present above this score (summary.json, overlay.mp4)
 keep_features: false  # true: also save each window's features (windows/*.features.npy, as the cache stores them)
 overlay: true         # overlay.mp4: the original frames with both predicted hands drawn

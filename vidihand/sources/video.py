@@ -246,6 +246,17 @@ def decode_video(path: Path, fix: str = "re-encode it", stride: int = 1) -> Iter
     Yields:
         ([H, W, 3] RGB uint8, time in seconds).
     """
+    for _, frame, time_s in decode_frames(path, fix, lambda index, _: index % stride == 0):
+        if frame is not None:
+            yield frame, time_s
+
+
+def decode_frames(path: Path, fix: str = "re-encode it", wanted=None) -> Iterator[tuple[int, np.ndarray | None, float]]:
+    """Every frame of a video file as (index, upright RGB, time in seconds), as `decode_video`
+    decodes them; a frame for which `wanted(index)` is false is decoded (its successors need it)
+    but not converted to RGB, and comes as (index, None, time): the cheap way past frames a
+    caller does not need (a chunk of a long video skipping to its start). `wanted(index, time)`
+    is called once per frame, in order, before that frame is yielded."""
     import av
 
     container, stream = _open_video(path, fix)
@@ -264,8 +275,8 @@ def decode_video(path: Path, fix: str = "re-encode it", stride: int = 1) -> Iter
                 ) from None
             time_s = frame.time if frame.time is not None else (0.0 if last is None else last + step)
             last = time_s
-            if index % stride == 0:
-                yield _upright(frame, quarter_turns(frame.rotation)), float(time_s)
+            keep = wanted is None or wanted(index, float(time_s))
+            yield index, (_upright(frame, quarter_turns(frame.rotation)) if keep else None), float(time_s)
             index += 1
     finally:
         container.close()
