@@ -67,10 +67,9 @@ def payload(clip: Path, out: Path, **changes) -> dict:
 def run_video(model, clip: Path, out: Path, chunk_windows: int = 32, only=None, **changes) -> list[int]:
     """Every chunk of `clip` (or those starting at `only`), then the assembly, as the stage's two
     passes run them on its actors; returns the chunks' first model frames."""
+    from cache_schema import layout
     from stages.infer import count_frames, infer_chunk, infer_item
     from vidihand.inference import plan_chunks
-
-    from cache_schema import layout
 
     job = payload(clip, out, **changes)
     planned = plan_chunks(count_frames(clip), WINDOW, chunk_windows)
@@ -78,7 +77,8 @@ def run_video(model, clip: Path, out: Path, chunk_windows: int = 32, only=None, 
     for start, stop in planned:
         if (only is None or start in only) and not layout.infer_chunk(out, clip.stem, start).exists():
             infer_chunk(worker, dict(job, start=start, stop=stop))
-    assembler = {"hand_models": model.hand_models, "faces": model.faces, "bundle": model.bundle, "bundle_sha256": "tiny"}
+    assembler = {"hand_models": model.hand_models, "faces": model.faces}
+    assembler |= {"bundle": model.bundle, "bundle_sha256": "tiny"}
     infer_item(assembler, dict(job, chunks=[start for start, _ in planned]))
     return [start for start, _ in planned]
 
@@ -88,7 +88,7 @@ def write_clip(path: Path, frames: int, width: int, height: int, fps: float = 30
     import av
 
     y, x = np.mgrid[0:height, 0:width]
-    base = (127 + 100 * np.sin(2 * np.pi * x / width)[..., None] * np.cos(2 * np.pi * y / height)[..., None])
+    base = 127 + 100 * np.sin(2 * np.pi * x / width)[..., None] * np.cos(2 * np.pi * y / height)[..., None]
     base = np.repeat(base.astype(np.uint8), 3, axis=-1)
     tb = Fraction(1, 90000)
     times = np.arange(frames) / fps if times is None else np.asarray(times)

@@ -304,7 +304,9 @@ def _expand(rows, following, times: np.ndarray, source_of: np.ndarray, k, hand_m
                 w = float((times[s] - times[src]) / (times[end] - times[src]))
                 there = {n: v[2 * j + 2 : 2 * j + 4] for n, v in values.items()}
                 got = interpolate(here, there, w, [hand_models[side] for side in sides])
-                sc = sc if w <= 0.5 else score[2 * j + 2 : 2 * j + 4]  # presence: the nearest model frame
+                # presence: the nearest model frame's (a tie, within a microsecond of clock round-off: the earlier)
+                nearer_next = times[end] - times[s] < times[s] - times[src] - 1e-6
+                sc = score[2 * j + 2 : 2 * j + 4] if nearer_next else sc
             for slot in range(2):
                 out["segment_id"].append(segment)
                 out["frame"].append(s)
@@ -340,7 +342,7 @@ def interpolate(a: dict, b: dict, w: float, layers: list) -> dict:
         wrist = (1 - w) * a["joints3d"][slot][0].astype(np.float64) + w * b["joints3d"][slot][0].astype(np.float64)
         with torch.no_grad():
             mano = layer(
-                torch.from_numpy(go[None]).float(),
+                torch.from_numpy(go).float(),
                 torch.from_numpy(hp[None]).float(),
                 torch.from_numpy(betas[None]).float(),
             )
