@@ -244,16 +244,17 @@ class InferStage(ItemizedStage):
         s, actors = InferSettings.from_config(ctx.cfg), int(self.settings(ctx).get("num_actors", 1))
         window = int(plan.data["bundle"]["segment"]["num_frames"])
         counts = {it.item_id: count_frames(Path(it.payload["path"])) for it in todo}
-        progress = FrameProgress(plan.root, counts, window)
         payloads = {p["item_id"]: p for p in self.payloads(ctx, plan, todo)}
         injected = dict(ctx.cfg.get("faults") or {})  # test-only fault injection (pipeline/faults.py)
-        chunks, starts = [], {}
-        for video, payload in payloads.items():
-            planned = plan_chunks(counts[video], window, s.chunk_windows)
-            starts[video] = [start for start, _ in planned]
-            for start, stop in planned:
-                if not layout.infer_chunk(plan.root, video, start).exists():
-                    chunks.append(dict(payload, item_id=f"{video}#{start}", start=start, stop=stop))
+        planned = {video: plan_chunks(counts[video], window, s.chunk_windows) for video in payloads}
+        starts = {video: [start for start, _ in chunks] for video, chunks in planned.items()}
+        progress = FrameProgress(plan.root, counts, window, starts)
+        chunks = [
+            dict(payload, item_id=f"{video}#{start}", start=start, stop=stop)
+            for video, payload in payloads.items()
+            for start, stop in planned[video]
+            if not layout.infer_chunk(plan.root, video, start).exists()
+        ]
         failed: dict[str, str] = {}
         if chunks:
             setup = self.actor_payload(ctx, plan)
@@ -343,14 +344,18 @@ def count_frames(path: Path) -> int:
 class FrameProgress:
     """Frames of the videos whose windows are on disk (`windows/*.parquet`, each worth the frames it
     keeps), polled on the driver: the workers send nothing, and a resumed run starts at what is done.
-    The totals come from the headers, so a file whose header overstates its length ends short of 100 %."""
+    The totals come from the headers, so a file whose header overstates its length ends short of 100 %.
+    With `chunks` ({video: its chunks' first model frames}), a video whose chunk records are all on
+    disk counts the source frames they own: exact where `infer.fps` leaves frames to interpolate
+    (the windows then count model frames)."""
 
     unit = "frame"
 
-    def __init__(self, root: Path, frames: dict[str, int], window: int):
+    def __init__(self, root: Path, frames: dict[str, int], window: int, chunks: dict[str, list[int]] | None = None):
         from vidihand.inference import plan_windows
 
         self.root, self.total = location(root), sum(frames.values())
+        self.frames, self.chunks = frames, chunks or {}
         self.kept = {  # video -> {window file name: frames it keeps}
             video: {
                 layout.infer_window(root, video, w.start).name: w.keep_to - w.keep_from for w in plan_windows(n, window)
@@ -361,20 +366,31 @@ class FrameProgress:
         self.done: dict[str, int] = {}  # video -> frames of its windows found so far
         self.complete: set[str] = set()
 
+    def _listing(self, folder) -> set[str] | None:
+        try:  # one scandir, or one listing on an object store
+            if isinstance(folder, Path):
+                return {e.name for e in os.scandir(folder)}
+            return {p.name for p in folder.iterdir()}
+        except FileNotFoundError:
+            return None
+
     def poll(self) -> int:
         for video, kept in self.kept.items():
             if video in self.complete:
                 continue
-            folder = layout.infer_window(self.root, video, 0).parent
-            try:  # one scandir, or one listing on an object store
-                if isinstance(folder, Path):
-                    names = {e.name for e in os.scandir(folder)}
-                else:
-                    names = {p.name for p in folder.iterdir()}
-            except FileNotFoundError:
+            starts = self.chunks.get(video)
+            if starts:
+                records = [layout.infer_chunk(self.root, video, s) for s in starts]
+                if {r.name for r in records} <= (self._listing(records[0].parent) or set()):
+                    self.done[video] = sum(len(json.loads(r.read_text())["source"]) for r in records)
+                    self.complete.add(video)
+                    continue
+            names = self._listing(layout.infer_window(self.root, video, 0).parent)
+            if names is None:
                 continue
-            self.done[video] = sum(frames for name, frames in kept.items() if name in names)
-            if all(name in names for name in kept):
+            found = sum(frames for name, frames in kept.items() if name in names)
+            self.done[video] = min(found, self.frames[video])
+            if not starts and all(name in names for name in kept):
                 self.complete.add(video)
         return sum(self.done.values())
 

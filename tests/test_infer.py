@@ -124,6 +124,15 @@ def test_frame_progress_counts_the_frames_of_finished_windows(tmp_path):
     (tmp_path / "b" / "windows").mkdir(parents=True)
     (tmp_path / "b" / "windows" / "0000000.parquet").write_bytes(b"")
     assert progress.poll() == 45 and progress.complete == {"a", "b"}
+    # With chunk records, a finished video counts the source frames its chunks own (here 7 of a
+    # header's 8: the rest were interpolated, the windows count model frames).
+    progress = FrameProgress(tmp_path, {"c": 8}, 9, {"c": [0]})
+    (tmp_path / "c" / "windows").mkdir(parents=True)
+    (tmp_path / "c" / "windows" / "0000000.parquet").write_bytes(b"")
+    assert progress.poll() == 8 and not progress.complete  # a window: its planned frames, the chunk not done
+    (tmp_path / "c" / "chunks").mkdir()
+    (tmp_path / "c" / "chunks" / "0000000.json").write_text(json.dumps({"source": list(range(7))}))
+    assert progress.poll() == 7 and progress.complete == {"c"}
 
 
 def test_intrinsics_are_resolved_in_order(tmp_path):
@@ -700,3 +709,44 @@ def test_kill_9_mid_video_then_rerun_gives_the_same_files(trained, inferred, tmp
     assert [{k: v for k, v in s.items() if k != "seconds"} for s in summaries] == [
         {k: v for k, v in summaries[1].items() if k != "seconds"}
     ] * 2
+
+
+def test_chunks_on_two_actors_equal_one_actor(trained, inferred, tmp_path):
+    """`long` (40 frames, 5 windows of 9) cut into 5 chunks of one window on 2 actors at once writes
+    the bytes the fixture's run (1 chunk, 1 actor) wrote: hands.parquet, overlay.mp4, every window."""
+    clips, out, _ = inferred
+    two = tmp_path / "two"
+    result = run_cli(
+        "run",
+        "stage=infer",
+        f"infer.inputs=[{clips / 'long.mp4'}]",
+        f"infer.output={two}",
+        "infer.chunk_windows=1",
+        "infer.num_actors=2",
+        f"paths.root={trained}",
+        *SMALL,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert sorted(p.name for p in (two / "long" / "chunks").iterdir()) == [f"{s:07d}.json" for s in (0, 9, 18, 27, 36)]
+    for name in ("hands.parquet", "overlay.mp4", *(f"windows/{w.name}" for w in (out / "long" / "windows").iterdir())):
+        assert (two / "long" / name).read_bytes() == (out / "long" / name).read_bytes(), name
+    summary = json.loads((two / "long" / "summary.json").read_text())
+    assert summary["chunks"] == 5 and summary["frames"] == 40
+
+
+def test_the_python_api_equals_the_stage(trained, inferred):
+    """`vidihand.load_model(bundle, backbone, hand_model).predict(video)` on the trained bundle gives
+    the rows `stage=infer` wrote for the same video (its hands.parquet without the file metadata)."""
+    import vidihand
+
+    clips, out, _ = inferred
+    model = vidihand.load_model(trained / "model" / "L15_s2", backbone="tiny", hand_model=trained / "hand_model")
+    hands = model.predict(clips / "long.mp4")
+    written = pq.read_table(out / "long" / "hands.parquet")
+    assert hands.equals(written.replace_schema_metadata(None))
+    assert hands.num_rows == 80 and np.asarray(hands.column("model_frame")).all()
+    frames = np.stack(moving_frames(9, 80, 64, seed=1))
+    times = np.arange(9) / 20.0
+    short = model.predict(frames, times=times, intrinsics={"fx": 70.0, "fy": 90.0, "cx": 30.0, "cy": 40.0})
+    assert short.column("frame").to_pylist() == [f for f in range(9) for _ in range(2)]
+    assert np.allclose(np.asarray(short.column("time_s"))[::2], times)
