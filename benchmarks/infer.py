@@ -1,207 +1,153 @@
-"""Inference speed on the tiny backbone (CPU): seconds per video frame by phase, and streaming vs the cache.
+"""`infer` in bounded memory: frames/s and peak resident memory against video length and resolution.
 
-    python benchmarks/infer.py [--frames 100 --window 17 --height 128 --width 224 --steps 10 --json out.json]
+    python benchmarks/infer.py [--seconds 1 --lengths 1,2,4 --resolutions 480p,1080p,4K --json out.json]
 
-Runs `stages.infer:infer_item` — the worker of `stage=infer`, so the same code path — on a
-generated clip with a random-init tiny Wan2.1-VACE (seeded) and a random-init tiny decoder, and
-reports its phases per frame: read (PyAV decode), preprocess, VACE context (VAE-encoding each
-window's control video, timed inside the backbone), sampling to the tap (noise + denoising steps
-with early exit), features_copy (the fp16 cast), decoder, assembly, overlay render (mesh + skeleton
-drawing) and overlay encode (H.264 with PyAV). Then, on the same windows, the extract-then-predict
-path: features written to a `FeatureCache` (float16, as `extract` writes them), read back and
-decoded; the ratio is streaming / cached (everything from the preprocessed frames to the decoder's
-outputs on both sides). `--repeats N` alternates the two paths N times and keeps each one's fastest
-run (the machine is shared: the minimum is the least disturbed).
+For every resolution and length (multiples of `--seconds`, 30 fps H.264 made here with PyAV) one
+fresh process runs the infer stage's two worker passes (`stages.infer:infer_chunk` for every chunk,
+then `infer_item`: rows, overlay.mp4, summary; the code `stage=infer` runs on its actors) on the
+demo's tiny backbone (seeded) with a random-init tiny decoder, and reports its peak resident
+memory (VmHWM from /proc), the resident memory once the model is built (before any frame), frames
+per second over both passes, and the decode share: the seconds spent decoding the source (the
+chunk pass and the overlay's second decode) over the total. Memory should be flat in both length
+and resolution, up to the frame buffers of one source frame and the overlay encoder.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import shutil
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
-from cache_schema import features as feat
-from stages.infer import infer_item
-from vidihand import inference as inf
-from vidihand.backbone import build_backbone, prompt_embeddings
-from vidihand.decoder import DecoderConfig, HandDecoder
-from vidihand.hands.mano import load_hand_models
-from vidihand.hands.synthetic import write_synthetic_mano
-from vidihand.sources import preprocess as pre
-
-TAP = "L15_s7"
-PHASES = (
-    "read",
-    "preprocess",
-    "vace_context",
-    "sampling",
-    "features_copy",
-    "decoder",
-    "assembly",
-    "overlay_render",
-    "overlay_encode",
-)
-STREAMED = ("vace_context", "sampling", "features_copy", "decoder")  # what the cached path also does
+REPO = Path(__file__).resolve().parent.parent
+RESOLUTIONS = {"480p": (854, 480), "1080p": (1920, 1080), "4K": (3840, 2160)}
+WINDOW, HEIGHT = 9, 64  # the model's segment length and frame height
 
 
-def write_clip(path: Path, frames: int, width: int, height: int, fps: float = 30.0) -> None:
-    """A drifting smooth pattern as H.264 (what a phone writes), with PyAV."""
+def write_clip(path: Path, frames: int, width: int, height: int, fps: int = 30) -> None:
+    """A smooth pattern drifting right as H.264 (x264 ultrafast: making the clip is not what is measured)."""
     import av
 
-    y, x = np.mgrid[0:height, 0:width].astype(np.float64)
+    y, x = np.mgrid[0:height, 0:width]
+    base = 127 + 100 * np.sin(2 * np.pi * x / width)[..., None] * np.cos(2 * np.pi * y / height)[..., None]
+    base = np.repeat(base.astype(np.uint8), 3, axis=-1)
     with av.open(str(path), "w") as container:
-        stream = container.add_stream("libx264", rate=int(fps))
+        stream = container.add_stream("libx264", rate=fps)
         stream.width, stream.height, stream.pix_fmt = width, height, "yuv420p"
+        stream.codec_context.options = {"preset": "ultrafast"}
         for i in range(frames):
-            phase = 2 * np.pi * (x + 3 * i) / width
-            img = 127 + 100 * np.stack([np.sin(phase + c) * np.cos(2 * np.pi * y / height) for c in (0, 2, 4)], -1)
-            for packet in stream.encode(av.VideoFrame.from_ndarray(img.astype(np.uint8), format="rgb24")):
+            frame = av.VideoFrame.from_ndarray(np.roll(base, 6 * i * width // 854, axis=1), format="rgb24")
+            for packet in stream.encode(frame):
                 container.mux(packet)
         for packet in stream.encode():
             container.mux(packet)
 
 
-def extract_then_predict(backbone, decoder, prompt, clip: Path, args, bundle: dict, sampler: dict, cache_dir: Path):
-    """The cached path on the same windows: extract -> FeatureCache (fp16) -> read -> decoder. (extract s, predict s)"""
-    shutil.rmtree(cache_dir, ignore_errors=True)
-    clip_frames = inf.read_input(clip).frames
-    geo = pre.frame_geometry(args.width, args.height, args.height)
-    frames = np.stack([pre.preprocess_frame(f, geo) for f in clip_frames])
-    windows = inf.plan_windows(len(frames), args.window)
-    k = pre.preprocess_intrinsics(inf.hfov_intrinsics(args.width, args.height, 70.0), geo)
+def vm(field: str) -> int:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1]) * 1024
+    raise RuntimeError(f"no {field} in /proc/self/status")
+
+
+def one(clip: Path, out: Path, chunk_windows: int, steps: int) -> dict:
+    """Both passes on `clip` in this process; what it measured."""
+    import torch
+
+    from cache_schema import layout
+    from stages.infer import count_frames, infer_chunk, infer_item
+    from vidihand.api import HandModel
+    from vidihand.backbone import build_backbone, prompt_embeddings
+    from vidihand.backbone.configs import TINY_BACKBONE, config_copy
+    from vidihand.decoder import DecoderConfig, HandDecoder
+    from vidihand.hands.mano import load_hand_models
+    from vidihand.hands.synthetic import write_synthetic_mano
+    from vidihand.inference import plan_chunks
+
+    torch.set_num_threads(1)
+    config = config_copy(TINY_BACKBONE)
+    backbone = build_backbone(config)
+    write_synthetic_mano(out / "mano", seed=0)
+    models = load_hand_models(out / "mano")
     channels = backbone.transformer.config.num_attention_heads * backbone.transformer.config.attention_head_dim
-    cache = feat.FeatureCache(cache_dir)
-    grid = None
+    torch.manual_seed(0)
+    decoder = HandDecoder(DecoderConfig.tiny(in_channels=channels), models).eval()
+    sampler = {"num_steps": steps, "shift": 5.0, "guidance_scale": 1.0, "base_seed": 0, "conditioning_scale": 1.0}
+    bundle = {
+        "tap": f"L15_s{max(1, int(0.7 * steps))}",
+        "sampler": sampler,
+        "features_dtype": "float16",
+        "segment": {"num_frames": WINDOW},
+        "preprocess": {"height": HEIGHT, "pad_multiple": 16},
+        "conventions": {},
+    }
+    model = HandModel(backbone, decoder, prompt_embeddings(config, backbone), bundle, models, torch.device("cpu"))
+    model_rss = vm("VmRSS")
+    looking = {"count": 0, "frames": [], "cell_height": 240, "recording": False}
+    job = {"video": clip.stem, "path": str(clip), "source": None, "item_id": clip.stem, "root": str(out / "infer")}
+    job |= {"intrinsics": None, "hfov_deg": None, "frames_fps": 30.0, "fps": None, "score_threshold": 0.5}
+    job |= {"overlay": True, "keep_features": False, "looking": looking, "formats": ["parquet"]}
+    planned = plan_chunks(count_frames(clip), WINDOW, chunk_windows)
     t0 = time.perf_counter()
-    for row, w in enumerate(windows):
-        acts = backbone.extract_segment(
-            inf.window_frames(frames, w), f"video/clip/{w.start:06d}", prompt, [bundle["tap"]], sampler=sampler
-        )
-        array = acts[bundle["tap"]].float().numpy().astype(np.float16)
-        if grid is None:
-            grid = feat.grid_name(*array.shape[1:])
-            cache.create_arrays({grid: len(windows)}, [bundle["tap"]], channels, "float16", "none")
-        cache.write(grid, bundle["tap"], row, array)
-    extract_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    kt = torch.tensor([[k.fx, k.fy, k.cx, k.cy]], dtype=torch.float32)
-    size = torch.tensor([[geo.width, geo.height]], dtype=torch.float32)
-    for row, _ in enumerate(windows):
-        x = torch.from_numpy(cache.read(grid, bundle["tap"], row).astype(np.float32))[None]
-        with torch.no_grad():
-            decoder(x, kt, args.window, image_size=size)
-    return extract_s, time.perf_counter() - t0, len(windows)
+    worker = {"model": model, "bundle": bundle, "bundle_sha256": "benchmark"}
+    for start, stop in planned:
+        infer_chunk(worker, dict(job, start=start, stop=stop))
+    assembler = {"hand_models": models, "faces": model.faces, "bundle": bundle, "bundle_sha256": "benchmark"}
+    infer_item(assembler, dict(job, chunks=[s for s, _ in planned]))
+    wall = time.perf_counter() - t0
+    summary = json.loads((layout.infer_video(out / "infer", clip.stem) / layout.INFER_SUMMARY).read_text())
+    decode = summary["seconds"]["read"] + summary["seconds"]["overlay_decode"]
+    return {
+        "frames": summary["frames"],
+        "chunks": summary["chunks"],
+        "seconds": round(wall, 3),
+        "frames_per_s": round(summary["frames"] / wall, 3),
+        "decode_share": round(decode / wall, 3),
+        "peak_rss_mib": round(vm("VmHWM") / 2**20, 1),
+        "model_rss_mib": round(model_rss / 2**20, 1),
+        "phases": summary["seconds"],
+    }
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--frames", type=int, default=100)
-    parser.add_argument("--window", type=int, default=17)
-    parser.add_argument("--height", type=int, default=128)
-    parser.add_argument("--width", type=int, default=224)
-    parser.add_argument("--steps", type=int, default=10)
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--seconds", type=float, default=1.0, help="the 1x length")
+    parser.add_argument("--lengths", default="1,2,4")
+    parser.add_argument("--resolutions", default="480p,1080p,4K")
+    parser.add_argument("--chunk-windows", type=int, default=32)
+    parser.add_argument("--steps", type=int, default=3)
     parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument("--one", nargs=2, type=Path, help=argparse.SUPPRESS)  # CLIP OUT: one run, in this process
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
-
+    if args.one:
+        print(json.dumps(one(*args.one, args.chunk_windows, args.steps)))
+        return
     work = Path(tempfile.mkdtemp(prefix="bench-infer-"))
-    clip = work / "clip.mp4"
-    write_clip(clip, args.frames, args.width, args.height)
-    bb = {"source": "tiny", "seed": 0, "transformer": None, "vae": None, "precision": "fp32", "vace_checkpoint": None}
-    bb["text"] = {"seed": 0, "num_tokens": 8}
-    backbone = build_backbone(bb)
-    prompt = prompt_embeddings(bb, backbone)
-    write_synthetic_mano(work / "mano", seed=0)
-    models = load_hand_models(work / "mano")
-    channels = backbone.transformer.config.num_attention_heads * backbone.transformer.config.attention_head_dim
-    torch.manual_seed(0)
-    decoder = HandDecoder(DecoderConfig.tiny(in_channels=channels), models).eval()
-    sampler = {"num_steps": args.steps, "shift": 5.0, "guidance_scale": 1.0, "base_seed": 0, "conditioning_scale": 1.0}
-    bundle = {
-        "tap": TAP if args.steps == 10 else f"L15_s{int(0.7 * args.steps)}",
-        "sampler": sampler,
-        "features_dtype": "float16",
-        "segment": {"num_frames": args.window},
-        "preprocess": {"height": args.height, "pad_multiple": 16},
-        "conventions": {},
-    }
-    context = {
-        "backbone": backbone,
-        "decoder": decoder,
-        "device": torch.device("cpu"),
-        "prompt": prompt,
-        "bundle": bundle,
-        "bundle_sha256": "benchmark",
-        "faces": {side: m.faces for side, m in models.items()},
-    }
-    payload = {
-        "path": str(clip),
-        "video": "clip",
-        "root": str(work / "out"),
-        "item_id": "clip",
-        "intrinsics": None,
-        "hfov_deg": 70.0,
-        "frames_fps": 30.0,
-        "score_threshold": 0.5,
-        "overlay": True,
-        "keep_features": False,
-        "looking": {"count": 0, "frames": [], "cell_height": 240, "recording": False},  # panels are not timed here
-    }
-    streamed, cached_runs, extracts = [], [], []
-    for _ in range(args.repeats):
-        shutil.rmtree(work / "out", ignore_errors=True)
-        started = time.perf_counter()
-        infer_item(context, payload)
-        total_s = time.perf_counter() - started
-        phases_s = json.loads((work / "out" / "clip" / "summary.json").read_text())["seconds"]
-        streamed.append((sum(phases_s[k] for k in STREAMED), total_s, phases_s))
-        extract_s, predict_s, num_windows = extract_then_predict(
-            backbone, decoder, prompt, clip, args, bundle, sampler, work / "cache"
-        )
-        cached_runs.append(extract_s + predict_s)
-        extracts.append((extract_s, predict_s))
-    streaming, total, phases = min(streamed, key=lambda r: r[0])
-    cached = min(cached_runs)
-
-    n = args.frames
-    print(
-        f"tiny backbone, CPU ({args.threads} thread(s)): {n} frames {args.width}x{args.height}, windows of "
-        f"{args.window} ({num_windows} windows), {args.steps} steps, tap {bundle['tap']}, best of {args.repeats}"
-    )
-    print(f"| {'phase':<15} | {'s/frame':>10} | {'share':>7} |")
-    print(f"|{'-' * 17}|{'-' * 12}|{'-' * 9}|")
-    for name in PHASES:
-        print(f"| {name:<15} | {phases[name] / n:>10.5f} | {phases[name] / total:>7.1%} |")
-    print(f"| {'total':<15} | {total / n:>10.5f} | {n / total:>5.2f} frames/s |")
-    print(
-        f"streaming (context+sampling+copy+decoder) {streaming:.3f} s; extract->cache->predict {cached:.3f} s; "
-        f"ratio streaming/cached = {streaming / cached:.3f} (each run: streaming "
-        f"{[round(r[0], 3) for r in streamed]}, cached {[round(c, 3) for c in cached_runs]})"
-    )
-    if args.json:
-        args.json.write_text(
-            json.dumps(
-                {
-                    "phases_s": phases,
-                    "total_s": total,
-                    "frames": n,
-                    "windows": num_windows,
-                    "streaming_s": streaming,
-                    "cached_s": cached,
-                    "runs": {"streaming_s": [r[0] for r in streamed], "extract_predict_s": extracts},
-                },
-                indent=1,
+    rows = []
+    for name in args.resolutions.split(","):
+        width, height = RESOLUTIONS[name]
+        for times in (int(x) for x in args.lengths.split(",")):
+            clip = work / f"{name}_{times}x.mp4"
+            write_clip(clip, int(round(30 * args.seconds * times)), width, height)
+            cmd = [sys.executable, __file__, "--one", str(clip), str(work / clip.stem)]
+            cmd += ["--chunk-windows", str(args.chunk_windows), "--steps", str(args.steps)]
+            done = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, check=True)
+            row = {"resolution": name, "length": f"{times}x", **json.loads(done.stdout.strip().splitlines()[-1])}
+            rows.append(row)
+            print(
+                f"{name:>5} {row['length']:>3} {row['frames']:4d} frames  {row['frames_per_s']:7.2f} frames/s  "
+                f"peak {row['peak_rss_mib']:7.1f} MiB (model {row['model_rss_mib']:.1f})  decode {row['decode_share']:.0%}",
+                flush=True,
             )
-        )
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
 
 
 if __name__ == "__main__":
+    sys.path.insert(0, str(REPO))
     main()

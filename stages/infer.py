@@ -721,24 +721,25 @@ def _write_overlay(context, source, hands_path: Path, k, threshold: float, out: 
         yield current, hands
 
     path, info, times = source  # the input, its InputInfo, every frame's time
-    render = encode = 0.0
+    render = encode = decode = 0.0
     writer = inf.OverlayWriter(out, info.fps, info.width, info.height)
     try:
-        drawn_hands = shown_by_frame()
-        for (i, frame, _), (f, hands) in zip(inf.iter_input(path, info), drawn_hands):
-            assert i == f, (i, f)
+        frames, t0 = zip(inf.iter_input(path, info), shown_by_frame()), time.perf_counter()
+        for (i, frame, _), (_, hands) in frames:
+            decode += time.perf_counter() - t0  # the second decode of the source (and reading the rows)
             t0 = time.perf_counter()
             drawn = inf.overlay_frame(frame, hands, context["faces"], k)
             t1 = time.perf_counter()
             writer.write(drawn, float(times[i]))
             render, encode = render + t1 - t0, encode + time.perf_counter() - t1
+            t0 = time.perf_counter()
     except BaseException:
         writer.close(keep=False)
         raise
     t1 = time.perf_counter()
     writer.close()
     encode += time.perf_counter() - t1
-    seconds["overlay_render"], seconds["overlay_encode"] = render, encode
+    seconds["overlay_decode"], seconds["overlay_render"], seconds["overlay_encode"] = decode, render, encode
     return {"codec": writer.name, "size": list(writer.size)}
 
 
