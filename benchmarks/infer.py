@@ -141,7 +141,8 @@ def main() -> None:
             rows.append(row)
             print(
                 f"{name:>5} {row['length']:>3} {row['frames']:4d} frames  {row['frames_per_s']:7.2f} frames/s  "
-                f"peak {row['peak_rss_mib']:7.1f} MiB (model {row['model_rss_mib']:.1f})  decode {row['decode_share']:.0%}",
+                f"peak {row['peak_rss_mib']:7.1f} MiB (model {row['model_rss_mib']:.1f})  "
+                f"decode {row['decode_share']:.0%}",
                 flush=True,
             )
     if args.json:
