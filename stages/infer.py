@@ -441,14 +441,16 @@ def setup_assembler(payload: dict) -> dict:
 
 
 def _input_of(payload: dict):
-    """(local path, what summaries name, InputInfo, intrinsics, their source) of a payload's video."""
+    """(local path, what summaries name, InputInfo, intrinsics, their source, undistortion or None)
+    of a payload's video."""
     from vidihand import inference as inf
 
     # an input on an object store is staged on this worker's node (the driver's copy is not here)
     path = stage_video(payload["source"]) if payload.get("source") else Path(payload["path"])
     info = inf.probe_input(path, payload["frames_fps"])
     k, k_source = inf.resolve_intrinsics(path, info.width, info.height, payload["intrinsics"], payload["hfov_deg"])
-    return path, payload.get("source") or str(path), info, k, k_source
+    undistort = inf.input_lens(path, k, info.width, info.height) if k_source == "sidecar" else None
+    return path, payload.get("source") or str(path), info, k, k_source, undistort
 
 
 def model_rate(bundle: dict, chosen) -> tuple[float, str]:
@@ -464,7 +466,7 @@ def infer_chunk(context: dict, payload: dict) -> dict:
     from vidihand import inference as inf
 
     model, video, root = context["model"], payload["video"], location(payload["root"])
-    path, _, info, k, _ = _input_of(payload)
+    path, _, info, k, _, undistort = _input_of(payload)
     seconds = dict.fromkeys(("read", "preprocess", "vace_context", "sampling", "features_copy", "decoder"), 0.0)
     rate = model_rate(context["bundle"], payload["fps"])[0]
     seen = inf.ChunkFrames([], [], [])
@@ -476,7 +478,7 @@ def infer_chunk(context: dict, payload: dict) -> dict:
 
     t0 = time.perf_counter()
     windows = []
-    frames = lambda wanted: inf.iter_input(path, info, wanted)  # noqa: E731
+    frames = lambda wanted: inf.iter_input(path, info, wanted, undistort)  # noqa: E731
     for w, rows in model.chunk_rows(
         frames, info, k, video, payload["start"], payload["stop"], rate, seen, seconds, stored
     ):
@@ -523,7 +525,7 @@ def infer_item(context: dict, payload: dict) -> dict:
     seconds: dict = {}
     t0 = time.perf_counter()
     video, root = payload["video"], location(payload["root"])
-    path, shown, info, k, k_source = _input_of(payload)
+    path, shown, info, k, k_source, undistort = _input_of(payload)
     if k_source == "default":
         log.warning(
             "%s: no intrinsics (no sidecar %s, infer.intrinsics or infer.hfov_deg); assuming a %.0f-degree "
@@ -560,6 +562,9 @@ def infer_item(context: dict, payload: dict) -> dict:
         "model_frames": model_frames,
         "intrinsics": {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy},
         "intrinsics_source": k_source,
+        # the camera every output refers to: the pinhole of `intrinsics`, the frames undistorted to it
+        # from the sidecar's lens (its model and coefficients here), or the input's own pinhole
+        "camera": {"model": "pinhole", "undistorted_from": undistort.lens.describe() if undistort else None},
         "bundle_sha256": context["bundle_sha256"],
         "conventions": bundle["conventions"],
         "windows": windows,
@@ -579,7 +584,7 @@ def infer_item(context: dict, payload: dict) -> dict:
     overlay = None
     # The overlay video and the panels are written as files (PyAV, PNG, rerun): into the output folder
     # on a disk, into node-local scratch uploaded whole on an object store; summary.json comes after.
-    source_frames = inf.SourceFrames(path, info, n)
+    source_frames = inf.SourceFrames(path, info, n, undistort)
     with staged_output(out, replace=(layout.QUALITATIVE_DIR,)) as drawn:
         if payload["overlay"]:
             overlay = _write_overlay(
@@ -610,7 +615,7 @@ def infer_item(context: dict, payload: dict) -> dict:
         **{
             k2: meta[k2]
             for k2 in ("video", "path", "fps", "variable_frame_rate", "rotation_deg", "width", "height")
-            + ("intrinsics", "intrinsics_source", "model_fps", "model_fps_source", "model_frames")
+            + ("intrinsics", "intrinsics_source", "camera", "model_fps", "model_fps_source", "model_frames")
         },
         "frames": n,
         "windows": len(windows),
@@ -720,11 +725,11 @@ def _write_overlay(context, source, hands_path: Path, k, threshold: float, out: 
                     hands.append((sides[i], vertices[i], joints[i]))
         yield current, hands
 
-    path, info, times = source  # the input, its InputInfo, every frame's time
+    path, info, times, undistort = source  # the input, its InputInfo, every frame's time, its undistortion
     render = encode = decode = 0.0
     writer = inf.OverlayWriter(out, info.fps, info.width, info.height)
     try:
-        frames, t0 = zip(inf.iter_input(path, info), shown_by_frame()), time.perf_counter()
+        frames, t0 = zip(inf.iter_input(path, info, None, undistort), shown_by_frame()), time.perf_counter()
         for (i, frame, _), (_, hands) in frames:
             decode += time.perf_counter() - t0  # the second decode of the source (and reading the rows)
             t0 = time.perf_counter()

@@ -194,3 +194,66 @@ def test_60_and_120_fps_give_the_30_fps_hands_at_shared_timestamps(model, tmp_pa
                 assert score[f, slot] == (score[a, slot] if w <= 0.5 else score[b, slot])
     summary = json.loads((tmp_path / "o120" / "clip" / "summary.json").read_text())
     assert summary["model_frames"] == 18 and summary["frames"] == 72 and summary["model_fps"] == 30.0
+
+
+def test_a_fisheye_sidecar_undistorts_frames_to_its_pinhole(model, tmp_path):
+    """Dots rendered through a known Kannala–Brandt camera (OpenCV's own `cv2.fisheye.projectPoints`
+    places them) land, after `infer`'s undistortion, on the pinhole projections with the sidecar's
+    K within 0.5 px; a clip with that sidecar records the camera its outputs refer to, and its
+    joints2d are the pinhole projections of its joints3d."""
+    import cv2
+
+    from vidihand.inference import Undistortion, read_lens
+    from vidihand.sources.base import Intrinsics, SourceError
+
+    width, height = 640, 480
+    k = Intrinsics(300.0, 300.0, 320.0, 240.0)
+    coefficients = (-0.03, 0.01, -0.004, 0.0005)
+    sidecar = tmp_path / "clip.json"
+    sidecar.write_text(
+        json.dumps(
+            {"fx": 300, "fy": 300, "cx": 320, "cy": 240, "model": "fisheye", "k1": -0.03}
+            | dict(zip(("k2", "k3", "k4"), coefficients[1:]))
+        )
+    )
+    lens = read_lens(sidecar)
+    assert lens.model == "fisheye" and lens.coefficients == coefficients
+    # a grid of rays up to ~40 degrees off the axis
+    gx, gy = np.meshgrid(np.linspace(-0.75, 0.75, 7), np.linspace(-0.55, 0.55, 5))
+    rays = np.stack([gx.ravel(), gy.ravel(), np.ones(gx.size)], -1)
+    K = np.array([[k.fx, 0, k.cx], [0, k.fy, k.cy], [0, 0, 1]])
+    raw, _ = cv2.fisheye.projectPoints(rays[:, None], np.zeros(3), np.zeros(3), K, np.array(coefficients))
+    raw = raw.reshape(-1, 2)
+    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
+    image = np.zeros((height, width), np.float64)
+    for x, y in raw:
+        image += np.exp(-((u - x) ** 2 + (v - y) ** 2) / (2 * 1.5**2))
+    frame = np.repeat(np.clip(255 * image, 0, 255).astype(np.uint8)[..., None], 3, axis=-1)
+    pinhole = Undistortion(lens, k, width, height)(frame)[..., 0].astype(np.float64)
+    expected = rays[:, :2] * [k.fx, k.fy] + [k.cx, k.cy]
+    errors = []
+    for x, y in expected:
+        x0, y0 = int(round(x)), int(round(y))
+        patch = pinhole[y0 - 6 : y0 + 7, x0 - 6 : x0 + 7]
+        pv, pu = np.mgrid[y0 - 6 : y0 + 7, x0 - 6 : x0 + 7]
+        errors.append(np.hypot((patch * pu).sum() / patch.sum() - x, (patch * pv).sum() / patch.sum() - y))
+    assert max(errors) <= 0.5, max(errors)
+    assert np.hypot(*(raw - expected).T).max() > 10  # the lens moves them: the test could fail
+    (tmp_path / "bad.json").write_text(json.dumps({"fx": 1, "fy": 1, "cx": 0, "cy": 0, "model": "fisheye", "p1": 0.1}))
+    with pytest.raises(SourceError, match=r"bad.json: \['p1'\] are not coefficients of the fisheye model"):
+        read_lens(tmp_path / "bad.json")
+
+    ti.write_clip(tmp_path / "clip.mp4", 5, width, height)
+    ti.run_video(model, tmp_path / "clip.mp4", tmp_path / "out", overlay=False)
+    hands = pq.read_table(tmp_path / "out" / "clip" / "hands.parquet")
+    meta = json.loads(hands.schema.metadata[b"vidihand"])
+    assert meta["camera"] == {
+        "model": "pinhole",
+        "undistorted_from": {"model": "fisheye", **dict(zip(("k1", "k2", "k3", "k4"), coefficients))},
+    }
+    assert meta["intrinsics"] == {"fx": 300.0, "fy": 300.0, "cx": 320.0, "cy": 240.0}
+    joints = tables.hand_array(hands, "joints3d")
+    uv = np.asarray(hands.column("joints2d").combine_chunks().flatten()).reshape(-1, 21, 2)
+    front = joints[..., 2] > 0.01
+    projected = joints[..., :2] / joints[..., 2:] * [k.fx, k.fy] + [k.cx, k.cy]
+    assert np.abs(uv[front] - projected[front]).max() <= 0.5

@@ -179,9 +179,10 @@ class HandModel:
         if isinstance(video, (str, Path)):
             path = Path(video)
             info = inf.probe_input(path, frames_fps)
-            k, _ = inf.resolve_intrinsics(path, info.width, info.height, intrinsics, hfov_deg)
+            k, source = inf.resolve_intrinsics(path, info.width, info.height, intrinsics, hfov_deg)
+            undistort = inf.input_lens(path, k, info.width, info.height) if source == "sidecar" else None
             name = name or sanitize_sequence_name(path.name if path.is_dir() else path.stem)
-            return (lambda wanted: inf.iter_input(path, info, wanted)), info, k, name
+            return (lambda wanted: inf.iter_input(path, info, wanted, undistort)), info, k, name
         array = np.asarray(video)
         if array.ndim != 4 or array.shape[-1] != 3 or array.dtype != np.uint8:
             raise ValueError(f"frames must be [N, H, W, 3] RGB uint8, got {array.shape} {array.dtype}")

@@ -106,6 +106,74 @@ def decoder_hands(out, segment_id: str, frames: range, first_frame: int = 0):
     return tables.hands_table(**rows)
 
 
+# Lens models a sidecar may name ("model"), with their coefficients in the sidecar's keys; a sidecar
+# without "model" and without coefficients is a pinhole. OpenCV's names and orders: `opencv` is
+# cv2.undistort's pinhole + rational distortion (dist8 = k1 k2 p1 p2 k3 k4 k5 k6), `fisheye`
+# cv2.fisheye's Kannala–Brandt (k1..k4).
+LENS_COEFFICIENTS = {"opencv": ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6"), "fisheye": ("k1", "k2", "k3", "k4")}
+
+
+@dataclass(frozen=True)
+class Lens:
+    """A sidecar's distortion: the model and its coefficients (LENS_COEFFICIENTS' order)."""
+
+    model: str  # opencv | fisheye
+    coefficients: tuple
+
+    def describe(self) -> dict:
+        return {"model": self.model, **dict(zip(LENS_COEFFICIENTS[self.model], self.coefficients))}
+
+
+def read_lens(path: Path) -> Lens | None:
+    """The lens model of a sidecar (None: a pinhole); a bad one is a SourceError naming the file."""
+    import json
+
+    body = json.loads(path.read_text())  # read_sidecar has already refused what is not a JSON object
+    model = body.get("model")
+    every = {k for keys in LENS_COEFFICIENTS.values() for k in keys}
+    if model is None:
+        model = "opencv" if every & set(body) else "pinhole"
+    if model == "pinhole":
+        return None
+    if model not in LENS_COEFFICIENTS:
+        raise SourceError(
+            f"{path}: lens model {model!r} unknown; allowed: pinhole, opencv (k1..k6, p1, p2), fisheye (k1..k4)"
+        )
+    stray = sorted((every - set(LENS_COEFFICIENTS[model])) & set(body))
+    if stray:
+        raise SourceError(f"{path}: {stray} are not coefficients of the {model} model {LENS_COEFFICIENTS[model]}")
+    try:
+        values = tuple(float(body.get(k, 0.0)) for k in LENS_COEFFICIENTS[model])
+    except (TypeError, ValueError):
+        raise SourceError(f"{path}: the {model} coefficients must be numbers") from None
+    if not all(math.isfinite(v) for v in values):
+        raise SourceError(f"{path}: the {model} coefficients must be finite, got {values}")
+    return Lens(model, values)
+
+
+class Undistortion:
+    """Frames of a distorted camera warped to the pinhole with the same K and size (the camera every
+    output then refers to): each output pixel samples the raw frame where the lens put its ray
+    (vidihand/sources/lenses.py builds the maps once; `cv2.remap`, bilinear, black outside)."""
+
+    def __init__(self, lens: Lens, k: Intrinsics, width: int, height: int):
+        from vidihand.sources.lenses import kannala_brandt_undistortion_maps, rational_undistortion_maps
+
+        K = np.array([[k.fx, 0, k.cx], [0, k.fy, k.cy], [0, 0, 1]], dtype=np.float64)
+        maps = kannala_brandt_undistortion_maps if lens.model == "fisheye" else rational_undistortion_maps
+        self.lens, self.map_x, self.map_y = lens, *maps(K, np.asarray(lens.coefficients), width, height)
+
+    def __call__(self, frame: np.ndarray) -> np.ndarray:
+        return cv2.remap(frame, self.map_x, self.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+
+
+def input_lens(path: Path, k: Intrinsics, width: int, height: int) -> Undistortion | None:
+    """The undistortion of an input whose sidecar names a lens model, else None (a pinhole)."""
+    sidecar = sidecar_path(path)
+    lens = read_lens(sidecar) if sidecar.exists() else None
+    return Undistortion(lens, k, width, height) if lens else None
+
+
 def hfov_intrinsics(width: int, height: int, hfov_deg: float) -> Intrinsics:
     if not 0 < hfov_deg < 180:
         raise ValueError(f"infer.hfov_deg={hfov_deg} must be in (0, 180) degrees")
@@ -199,13 +267,18 @@ def probe_input(path: Path, frames_fps: float = 30.0) -> InputInfo:
     return InputInfo("video", header.fps or 30.0, header.width, header.height, header.rotation, header.count)
 
 
-def iter_input(path: Path, info: InputInfo, wanted=None):
+def iter_input(path: Path, info: InputInfo, wanted=None, undistort=None):
     """The input's frames one at a time: (index, [H, W, 3] RGB uint8 upright, seconds from the first
     frame). A frame for which `wanted(index, seconds)` is false comes as None (decoded, not
     converted). Videos: PyAV (`vidihand.sources.video.decode_frames`, the decoder `dataset=video`
     uses), frames turned upright by the container's display matrix, each frame's time its
     presentation timestamp (a variable-frame-rate file keeps its real times). Frame folders: i / fps.
-    Every problem is a `SourceError` naming the file."""
+    Every problem is a `SourceError` naming the file. `undistort` (an `Undistortion`) warps each
+    converted frame to the pinhole camera."""
+    if undistort is not None:
+        for i, frame, t in iter_input(path, info, wanted):
+            yield i, None if frame is None else undistort(frame), t
+        return
     if info.kind == "frames":
         for i, image in enumerate(images_in(path)):
             if wanted is not None and not wanted(i, i / info.fps):
@@ -266,8 +339,8 @@ class SourceFrames:
     order streams (going back starts the decoder again), so code written for an array of frames
     (the panels, the recording) draws from a video without holding it."""
 
-    def __init__(self, path: Path, info: InputInfo, count: int):
-        self.path, self.info = path, info
+    def __init__(self, path: Path, info: InputInfo, count: int, undistort=None):
+        self.path, self.info, self.undistort = path, info, undistort
         self.shape = (count, info.height, info.width, 3)
         self.stream, self.at, self.frame = None, -1, None
 
@@ -279,13 +352,13 @@ class SourceFrames:
         if not 0 <= index < len(self):
             raise IndexError(f"frame {index} of {len(self)}")
         if self.stream is None or index < self.at:
-            self.stream, self.at = iter_input(self.path, self.info, lambda i, _: i >= index), -1
+            self.stream, self.at = iter_input(self.path, self.info, lambda i, _: i >= index, self.undistort), -1
         while self.at < index:
             self.at, self.frame, _ = next(self.stream)
         return self.frame
 
     def __iter__(self):
-        for _, frame, _ in iter_input(self.path, self.info):
+        for _, frame, _ in iter_input(self.path, self.info, None, self.undistort):
             yield frame
 
 

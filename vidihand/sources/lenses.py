@@ -165,3 +165,35 @@ def fisheye624_undistortion_maps(fisheye: Fisheye624, rays: np.ndarray) -> tuple
     """
     src = fisheye.distort(rays)
     return src[..., 0].astype(np.float32), src[..., 1].astype(np.float32)
+
+
+# =========================================================================== OpenCV fisheye (Kannala–Brandt)
+
+
+def kannala_brandt_undistortion_maps(
+    K: np.ndarray, k4: np.ndarray, width: int, height: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """For each pixel of the pinhole output (camera matrix K), where to sample the raw fisheye image
+    of OpenCV's fisheye model (`cv2.fisheye`, Kannala–Brandt) with the same K: a ray at angle
+    θ = atan(r) from the axis (r² = x² + y²) lands at θd = θ (1 + k1 θ² + k2 θ⁴ + k3 θ⁶ + k4 θ⁸),
+    i.e. at (θd / r) · (x, y) before K.
+
+    Args:
+        K: [3, 3] camera matrix, shared by the raw and the pinhole image.
+        k4: [4] coefficients k1..k4.
+        width, height: output size (px).
+
+    Returns:
+        (map_x, map_y), each [height, width] float32, for `cv2.remap`.
+    """
+    K = np.asarray(K, dtype=np.float64)
+    k1, k2, k3, k4_ = (float(c) for c in np.asarray(k4, dtype=np.float64).reshape(4))
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
+    x, y = (u - cx) / fx, (v - cy) / fy
+    r = np.hypot(x, y)
+    theta = np.arctan(r)
+    t2 = theta * theta
+    theta_d = theta * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4_))))
+    scale = np.where(r > 1e-12, theta_d / np.maximum(r, 1e-12), 1.0)  # the axis maps to itself
+    return (fx * x * scale + cx).astype(np.float32), (fy * y * scale + cy).astype(np.float32)
