@@ -589,7 +589,7 @@ def infer_item(context: dict, payload: dict) -> dict:
         if payload["overlay"]:
             overlay = _write_overlay(
                 context,
-                (path, info, times),
+                (path, info, times, undistort),
                 out / layout.INFER_HANDS,
                 k,
                 payload["score_threshold"],
