@@ -136,6 +136,29 @@ def coverage(poses: CameraPoses, trajectory: Trajectory, frames: np.ndarray, tim
     }
 
 
+class WorldFrame:
+    """One video's trajectory, read once, applied to its hands table stretch by stretch (infer
+    streams its rows): the world-frame columns of each stretch, the `write_motion_files` arguments
+    of the world-frame files, and what summary.json says of the whole video."""
+
+    def __init__(self, spec: dict):
+        self.poses = CameraPoses(**spec)
+        self.trajectory = read_camera_poses(self.poses)
+
+    def columns(self, rows):
+        """`rows` (camera frame, with `time_s`) with the world-frame columns added."""
+        from vidihand.motion.world import with_world_columns
+
+        return with_world_columns(rows, self.trajectory, self.poses.offset_s, self.poses.max_gap_s)
+
+    def motion_files(self) -> dict:
+        return {"trajectory": self.trajectory, "offset_s": self.poses.offset_s, "max_gap_s": self.poses.max_gap_s}
+
+    def coverage(self, frames: np.ndarray, times: np.ndarray) -> dict:
+        """Of the video's `frames` [F] at `times` [F] (seconds): see `coverage`."""
+        return coverage(self.poses, self.trajectory, frames, times)
+
+
 def world_frame(hands, spec: dict):
     """infer's table of one video in its trajectory's world as well: (the table with the world-frame
     columns, the `write_motion_files` arguments of the world-frame files, what summary.json says).
@@ -144,12 +167,7 @@ def world_frame(hands, spec: dict):
         hands: the video's hands table (camera frame, with `time_s`).
         spec: `CameraPoses.as_dict()` of the video.
     """
-    from vidihand.motion.world import with_world_columns
-
-    poses = CameraPoses(**spec)
-    trajectory = read_camera_poses(poses)
-    table = with_world_columns(hands, trajectory, poses.offset_s, poses.max_gap_s)
+    world = WorldFrame(spec)
     frames, first = np.unique(np.asarray(hands.column("frame"), dtype=np.int64), return_index=True)
     times = np.asarray(hands.column("time_s"), dtype=np.float64)[first]  # [F] one per frame (both sides share it)
-    motion = {"trajectory": trajectory, "offset_s": poses.offset_s, "max_gap_s": poses.max_gap_s}
-    return table, motion, coverage(poses, trajectory, frames, times)
+    return world.columns(hands), world.motion_files(), world.coverage(frames, times)
