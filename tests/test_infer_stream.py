@@ -84,11 +84,15 @@ def remux_head(source: Path, target: Path, frames: int) -> None:
             dst.mux(packet)
 
 
-def test_a_4k_clip_runs_in_memory_that_does_not_grow_with_its_length(model, tmp_path):
-    """3840x2160 H.264 of L and 2L frames through both passes (overlay included): every frame has
-    its rows and its overlay frame, and the worker's peak resident memory (VmHWM, reset between the
-    runs through /proc/self/clear_refs) differs by less than 10 %. The whole clip at 4K would be
-    25 MB a frame (the earlier reader held all of them, then a stacked copy)."""
+def test_a_4k_clip_runs_in_memory_that_does_not_grow_with_its_length(tmp_path):
+    """3840x2160 H.264 of L and 2L frames through both passes (overlay included), each in a fresh
+    process as a worker runs it (tests/tiny_infer.py's main): every frame has its rows and its
+    overlay frame, and the peak resident memory (VmHWM) of the two differs by less than 10 %. The
+    whole clip at 4K would be 25 MB a frame (the earlier reader held all of them, then a stacked
+    copy). Fresh processes: a test process's resident size carries what earlier tests left."""
+    import subprocess
+    import sys
+
     import av
 
     L = 8
@@ -96,12 +100,21 @@ def test_a_4k_clip_runs_in_memory_that_does_not_grow_with_its_length(model, tmp_
     remux_head(tmp_path / "long.mp4", tmp_path / "short.mp4", L)
     peaks = {}
     for name, frames in (("short", L), ("long", 2 * L)):
-        Path("/proc/self/clear_refs").write_text("5")  # VmHWM := the current resident size
-        ti.run_video(model, tmp_path / f"{name}.mp4", tmp_path / "out", 1)
-        peaks[name] = ti.peak_rss_bytes()
-        hands = pq.read_table(tmp_path / "out" / name / "hands.parquet")
+        out = tmp_path / name / "out"
+        out.parent.mkdir()
+        run = subprocess.run(
+            [sys.executable, ti.__file__, str(tmp_path / f"{name}.mp4"), str(out)],
+            capture_output=True,
+            text=True,
+            timeout=900,
+        )
+        assert run.returncode == 0, run.stderr[-3000:]
+        measured = json.loads(run.stdout.strip().splitlines()[-1])
+        assert measured["frames"] == frames
+        peaks[name] = measured["peak_rss"]
+        hands = pq.read_table(out / name / "hands.parquet")
         assert hands.column("frame").to_pylist() == [f for f in range(frames) for _ in range(2)]
-        with av.open(str(tmp_path / "out" / name / "overlay.mp4")) as overlay:
+        with av.open(str(out / name / "overlay.mp4")) as overlay:
             assert sum(1 for _ in overlay.decode(video=0)) == frames
     growth = peaks["long"] / peaks["short"] - 1
     assert abs(growth) < 0.10, {k: f"{v / 2**20:.0f} MiB" for k, v in peaks.items()}

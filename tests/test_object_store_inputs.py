@@ -313,13 +313,21 @@ def test_mano_pair_from_a_bucket_restaged_when_replaced(tmp_path, s3_bucket, fau
     assert (copy / "MANO_RIGHT.pkl").read_bytes() == (pair / "MANO_RIGHT.pkl").read_bytes()
 
 
-def test_decode_items_from_a_bucket_write_the_bytes_of_a_disk(tmp_path, s3_bucket, scratch):
+def egodex_release(folder: Path) -> Path:
+    from test_source_egodex import T, write_episode
+
+    write_episode(folder / "part1" / "stack_cups", 0, 2 * T, 1, None)
+    write_episode(folder / "part1" / "stack_cups", 1, 2 * T, 2, None)
+    return folder
+
+
+def decode_disk_and_bucket(tmp_path: Path, data: Path, url: str, scratch: Path) -> None:
     """decode's own plan and work function (no CLI, no Ray) on an EgoDex root on disk and on its
-    upload: the same segment shard and tables, byte for byte; the completion records differ only
-    in the input identity (size + ETag of an object, size + mtime of a file) and the stamps."""
+    upload `url`: the same segment shard and tables, byte for byte; the completion records differ
+    only in the input identity (size + ETag of an object, size + mtime of a file) and the stamps."""
     import json
 
-    from test_source_egodex import T, write_episode
+    from test_source_egodex import T
 
     import stages  # noqa: F401 — registers the stages
     from cache_schema import artifact as art
@@ -328,10 +336,6 @@ def test_decode_items_from_a_bucket_write_the_bytes_of_a_disk(tmp_path, s3_bucke
     from pipeline.stage import REGISTRY
     from stages.decode import decode_item
 
-    data = tmp_path / "egodex"
-    write_episode(data / "part1" / "stack_cups", 0, 2 * T, 1, None)
-    write_episode(data / "part1" / "stack_cups", 1, 2 * T, 2, None)
-    url = upload(data, s3_bucket, "egodex")
     trees = {}
     for name, root in (("disk", str(data)), ("bucket", url)):
         overrides = ["dataset=egodex", f"paths.datasets.egodex={root}", f"paths.root={tmp_path / name}"]
@@ -357,3 +361,24 @@ def test_decode_items_from_a_bucket_write_the_bytes_of_a_disk(tmp_path, s3_bucke
             assert [f[:2] for f in x["files"]] == [f[:2] for f in y["files"]]
             assert x["info"]["input_identity"] != y["info"]["input_identity"]
     assert not any((scratch / "items").glob("*"))
+
+
+def test_decode_items_from_a_bucket_write_the_bytes_of_a_disk(tmp_path, s3_bucket, scratch):
+    data = egodex_release(tmp_path / "egodex")
+    decode_disk_and_bucket(tmp_path, data, upload(data, s3_bucket, "egodex"), scratch)
+
+
+def test_decode_items_from_gcs_write_the_bytes_of_a_disk(tmp_path, gcs_server, gcs_bucket, scratch):
+    """The same on gs:// (fake-gcs-server, tests/emulators.py): the release seeded through the
+    emulator's JSON upload (it has no XML PUT, obstore's only write: GCS_LACKS), read back through
+    the storage layer's GCS client, the output root on disk."""
+    from cache_schema.storage import configure
+
+    data = egodex_release(tmp_path / "egodex")
+    for path in sorted(p for p in data.rglob("*") if p.is_file()):
+        gcs_server.upload(gcs_bucket, f"egodex/{path.relative_to(data)}", path.read_bytes())
+    configure({"allow_http": True})  # the emulator listens on plain http (storage.client.allow_http)
+    try:
+        decode_disk_and_bucket(tmp_path, data, f"gs://{gcs_bucket}/egodex", scratch)
+    finally:
+        configure(None)

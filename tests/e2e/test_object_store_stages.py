@@ -1,7 +1,7 @@
 """The stages on an object-store root (moto's S3 server on 127.0.0.1, tests/s3server.py): the demo's
 `stage=all` (fine-tuning off, up to evaluate) with `paths.root=s3://…` writes, byte for byte, the
 segments, features, tables, decoder weights, predictions and metrics of the same run on a local
-folder; a worker killed in extract between a shard's upload and its record loses nothing and never
+folder (and on Azurite's az://); a worker killed in extract between a shard's upload and its record loses nothing and never
 shows a partial shard under its final key, and train_decoder killed after a checkpoint resumes from
 the bucket to the uninterrupted run's weights; status and validate on the store name a deleted shard
 object and a replaced one (same size, other bytes).
@@ -22,6 +22,7 @@ import threading
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from emulators import GCS_LACKS
 from helpers import REDUCED_DEMO, REPO, ok, run_cli
 from helpers import run_tree_files as files
 
@@ -173,6 +174,31 @@ def test_the_demo_on_a_bucket_writes_the_bytes_of_a_local_run(s3_bucket, local, 
     again = files(remote)
     assert again[f"features/{lost}"] == here[f"features/{lost}"]
     assert again[f"features/{replaced}"] == here[f"features/{replaced}"]
+
+
+@pytest.mark.parametrize("scheme", ["gs", "az"])
+def test_the_demo_on_the_other_stores_writes_the_bytes_of_a_local_run(scheme, local, request, tmp_path):
+    """The same run on the other two stores' own servers (tests/emulators.py), against the same
+    local tree: `az://` on Azurite; `gs://` skipped with its reason (fake-gcs-server cannot take
+    obstore's writes; its read side is tested in tests/test_storage_contract.py and
+    tests/test_object_store_inputs.py). The CLI's private Ray workers inherit the emulator's
+    environment."""
+    if scheme == "gs":
+        pytest.skip(GCS_LACKS)
+    container = request.getfixturevalue("az_container")
+    remote = f"az://{container}/runs/demo"
+    out = ok(cli("run", *DEMO, f"paths.root={remote}", cwd=tmp_path))
+    assert "evaluate:" in out and "export: model bundle" in out
+    ok(cli("run", "stage=render", *DEMO, f"paths.root={remote}", cwd=tmp_path))
+    here, there = files(local), files(remote)
+    assert sorted(there) == sorted(here)
+    differ = sorted(k for k in here if here[k] != there[k])
+    # the stamps of tables (artifact.json) and a checkpoint's save time (state.json), as above
+    assert [k for k in differ if not k.endswith(("artifact.json", "state.json"))] == []
+    for key in (k for k in differ if k.endswith("state.json")):
+        assert {**json.loads(here[key]), "saved_at": 0} == {**json.loads(there[key]), "saved_at": 0}, key
+    assert any(k.startswith("features/features.zarr/") and "/c/" in k for k in there)
+    assert f"evaluation/{TAP}/metrics.json" in there and f"model/{TAP}/decoder.safetensors" in there
 
 
 def test_kills_in_extract_and_train_decoder_on_the_bucket_lose_nothing_and_no_partial_shard_shows(
