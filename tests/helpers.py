@@ -244,6 +244,17 @@ def run_tree_files(root) -> dict[str, bytes]:
     }
 
 
+def assert_same_run_bytes(here: dict[str, bytes], there: dict[str, bytes]) -> None:
+    """Two `run_tree_files` of the same run on two storages hold the same keys and bytes, except
+    what records a place or a time: artifact.json's table stamps (mtimes on a disk, ETags on a
+    store) and a checkpoint's state.json save time (compared without it)."""
+    assert sorted(there) == sorted(here)
+    differ = sorted(k for k in here if here[k] != there[k])
+    assert [k for k in differ if not k.endswith(("artifact.json", "state.json"))] == []
+    for key in (k for k in differ if k.endswith("state.json")):
+        assert {**json.loads(here[key]), "saved_at": 0} == {**json.loads(there[key]), "saved_at": 0}, key
+
+
 def last_run_record(artifact_root: Path) -> dict:
     records = sorted((Path(artifact_root) / "runs").glob("*.json"))
     assert records, f"no run record under {artifact_root}"

@@ -27,7 +27,14 @@ import cv2
 import numpy as np
 
 from vidihand.sources.base import Intrinsics, SourceError
-from vidihand.sources.video import FOLDER_SIDECAR, IMAGE_EXTENSIONS, VIDEO_EXTENSIONS, images_in, read_sidecar
+from vidihand.sources.video import (
+    FOLDER_SIDECAR,
+    IMAGE_EXTENSIONS,
+    VIDEO_EXTENSIONS,
+    images_in,
+    read_folder_image,
+    read_sidecar,
+)
 
 # A pinhole of 70 degrees horizontal field of view: between a phone's main camera in landscape
 # (about 65-70 degrees) and the undistorted head cameras of egocentric datasets (70-90 degrees).
@@ -275,15 +282,7 @@ def iter_input(path: Path, info: InputInfo, wanted=None, undistort=None):
             if wanted is not None and not wanted(i, i / info.fps):
                 yield i, None, i / info.fps
                 continue
-            frame = cv2.imread(str(image), cv2.IMREAD_COLOR)
-            if frame is None:
-                raise SourceError(f"{image}: unreadable image; replace or remove it")
-            if frame.shape[:2] != (info.height, info.width):
-                raise SourceError(
-                    f"{image}: is {frame.shape[1]}x{frame.shape[0]}, the folder's first frame is "
-                    f"{info.width}x{info.height}; all frames of a folder must share one size"
-                )
-            yield i, cv2.cvtColor(frame, cv2.COLOR_BGR2RGB), i / info.fps
+            yield i, read_folder_image(image, info.width, info.height), i / info.fps
         return
     from vidihand.sources.video import decode_frames
 

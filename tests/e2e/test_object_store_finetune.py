@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from helpers import REDUCED_DEMO, ok, run_cli, run_tree_files
+from helpers import REDUCED_DEMO, assert_same_run_bytes, ok, run_cli, run_tree_files
 
 from cache_schema import artifact as art
 from cache_schema.storage import location, storage_for
@@ -67,13 +67,7 @@ def test_the_demo_fine_tuned_on_a_bucket_killed_and_resumed_writes_the_bytes_of_
     assert "finetune: phase mesh (mesh overlays) 2 steps" in out
 
     here, there = run_tree_files(local), run_tree_files(remote)
-    assert sorted(there) == sorted(here)
-    differ = sorted(k for k in here if here[k] != there[k])
-    # artifact.json records merged-table stamps (mtimes on a disk, ETags on the store), a checkpoint's
-    # state.json the time it was saved: compared below without those
-    assert [k for k in differ if not k.endswith(("artifact.json", "state.json"))] == []
-    for key in (k for k in differ if k.endswith("state.json")):
-        assert {**json.loads(here[key]), "saved_at": 0} == {**json.loads(there[key]), "saved_at": 0}, key
+    assert_same_run_bytes(here, there)
     for name in ("latents", "features", *(f"finetune/{p}" for p in PHASES)):
         a, b = json.loads(here[f"{name}/artifact.json"]), json.loads(there[f"{name}/artifact.json"])
         assert a["provenance"] == b["provenance"], name  # provenance holds no location

@@ -1,10 +1,10 @@
 """The stages on an object-store root (moto's S3 server on 127.0.0.1, tests/s3server.py): the demo's
 `stage=all` (fine-tuning off, up to evaluate) with `paths.root=s3://…` writes, byte for byte, the
 segments, features, tables, decoder weights, predictions and metrics of the same run on a local
-folder (and on Azurite's az://); a worker killed in extract between a shard's upload and its record loses nothing and never
-shows a partial shard under its final key, and train_decoder killed after a checkpoint resumes from
-the bucket to the uninterrupted run's weights; status and validate on the store name a deleted shard
-object and a replaced one (same size, other bytes).
+folder (and so does `az://` on Azurite); a worker killed in extract between a shard's upload and its
+record loses nothing and never shows a partial shard under its final key, and train_decoder killed
+after a checkpoint resumes from the bucket to the uninterrupted run's weights; status and validate
+on the store name a deleted shard object and a replaced one (same size, other bytes).
 
 Each CLI run here starts a private Ray (`ray.address=null`): its workers inherit the driver's
 environment, the loopback endpoint and the test's dummy credentials included. The session's shared
@@ -23,7 +23,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from emulators import GCS_LACKS
-from helpers import REDUCED_DEMO, REPO, ok, run_cli
+from helpers import REDUCED_DEMO, REPO, assert_same_run_bytes, ok, run_cli
 from helpers import run_tree_files as files
 
 from cache_schema import features as feat
@@ -67,14 +67,7 @@ def test_the_demo_on_a_bucket_writes_the_bytes_of_a_local_run(s3_bucket, local, 
     ok(cli("run", "stage=render", *DEMO, f"paths.root={remote}", cwd=tmp_path))
 
     here, there = files(local), files(remote)
-    assert sorted(there) == sorted(here)
-    differ = sorted(k for k in here if here[k] != there[k])
-    # artifact.json records merged-table stamps (mtimes on a disk, ETags on the store), a checkpoint's
-    # state.json the time it was saved: compared below without those
-    assert [k for k in differ if not k.endswith(("artifact.json", "state.json"))] == []
-    for key in (k for k in differ if k.endswith("state.json")):
-        a, b = json.loads(here[key]), json.loads(there[key])
-        assert {**a, "saved_at": 0} == {**b, "saved_at": 0}, key
+    assert_same_run_bytes(here, there)
     for key in (
         f"features/{feat.INDEX}",
         f"features/{feat.PROMPT}",
@@ -191,12 +184,7 @@ def test_the_demo_on_the_other_stores_writes_the_bytes_of_a_local_run(scheme, lo
     assert "evaluate:" in out and "export: model bundle" in out
     ok(cli("run", "stage=render", *DEMO, f"paths.root={remote}", cwd=tmp_path))
     here, there = files(local), files(remote)
-    assert sorted(there) == sorted(here)
-    differ = sorted(k for k in here if here[k] != there[k])
-    # the stamps of tables (artifact.json) and a checkpoint's save time (state.json), as above
-    assert [k for k in differ if not k.endswith(("artifact.json", "state.json"))] == []
-    for key in (k for k in differ if k.endswith("state.json")):
-        assert {**json.loads(here[key]), "saved_at": 0} == {**json.loads(there[key]), "saved_at": 0}, key
+    assert_same_run_bytes(here, there)
     assert any(k.startswith("features/features.zarr/") and "/c/" in k for k in there)
     assert f"evaluation/{TAP}/metrics.json" in there and f"model/{TAP}/decoder.safetensors" in there
 

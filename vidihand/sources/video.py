@@ -33,6 +33,20 @@ def _natural_key(path: Path):
     return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", path.name)]
 
 
+def read_folder_image(image: Path, width: int, height: int) -> np.ndarray:
+    """One frame of a frame folder, [H, W, 3] RGB uint8; refused by name when it cannot be read or
+    is not the `width` x `height` of the folder's first frame."""
+    frame = cv2.imread(str(image), cv2.IMREAD_COLOR)
+    if frame is None:
+        raise SourceError(f"{image}: unreadable image; replace or remove it")
+    if frame.shape[:2] != (height, width):
+        raise SourceError(
+            f"{image}: is {frame.shape[1]}x{frame.shape[0]}, the folder's first frame is "
+            f"{width}x{height}; all frames of a folder must share one size"
+        )
+    return cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
+
+
 def images_in(folder: Path) -> list[Path]:
     """The image files of a frame folder, in natural order (`frame2` before `frame10`)."""
     return sorted(
@@ -172,17 +186,8 @@ class VideoSource(Source):
         yield from read_video_frames(path, info.width, info.height, start, stop, fix="re-encode it")
 
     def _read_image_folder(self, path: Path, info: SequenceInfo, start: int, stop: int | None) -> Iterator[np.ndarray]:
-        images = images_in(path)[start:stop]
-        for image_path in images:
-            frame = cv2.imread(str(image_path), cv2.IMREAD_COLOR)
-            if frame is None:
-                raise SourceError(f"{image_path}: unreadable image; replace or remove it")
-            if frame.shape[:2] != (info.height, info.width):
-                raise SourceError(
-                    f"{image_path}: is {frame.shape[1]}x{frame.shape[0]}, the folder's first frame is "
-                    f"{info.width}x{info.height}; all frames must share one size"
-                )
-            yield cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
+        for image_path in images_in(path)[start:stop]:
+            yield read_folder_image(image_path, info.width, info.height)
 
 
 @dataclass(frozen=True)
