@@ -14,7 +14,7 @@ import os
 from pathlib import Path
 
 from cache_schema import artifact as art
-from cache_schema.storage import location, object_sha256
+from cache_schema.storage import is_object_url, location, object_sha256
 from pipeline.stage import PipelineError
 from vidihand.conventions import MANO_FILE_NAMES
 
@@ -45,6 +45,18 @@ def cached_input_hash(loc) -> str:
         known[key] = object_sha256(loc)
         art.atomic_write_text(cache, json.dumps(known))
     return known[key]
+
+
+def with_recorded_weights(bb: dict, identity: dict) -> dict:
+    """`bb` as the workers get it: for a backbone folder on an object store, with the weight
+    files' SHA-256 the driver put in the run's identity (`weights_sha256`), so that each node's
+    staged copy is checked against them. The ETags decide what a node fetches again; this makes an
+    object replaced after the driver read it an error naming it, never a run under the old identity."""
+    if bb.get("source") != "folder" or not is_object_url(str(bb.get("path") or "")):
+        return bb
+    # backbone_identity names files "transformer/x.safetensors"; vae_identity names the VAE's by file
+    weights = identity.get("weights") or {f"vae/{k}": v for k, v in (identity.get("vae_weights") or {}).items()}
+    return {**bb, "weights_sha256": dict(weights)} if weights else bb
 
 
 def backbone_identity(bb: dict) -> dict:

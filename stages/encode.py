@@ -31,7 +31,7 @@ from cache_schema import segments as seg
 from cache_schema.targets import drawn_kinds
 from pipeline.actor_setup import actor_resources, configure_actor
 from pipeline.context import RunContext
-from pipeline.identity import hand_model_hash, vae_identity
+from pipeline.identity import hand_model_hash, vae_identity, with_recorded_weights
 from pipeline.stage import ItemizedStage, PipelineError, Plan, StageStatus, WorkItem, record_done, register
 from stages.common import (
     ensure_prompt_embedding,
@@ -248,6 +248,8 @@ class EncodeStage(ItemizedStage):
         s = EncodeSettings.from_config(ctx.cfg)
         bb = dict(ctx.cfg["backbone"])
         patch = (bb.get("transformer") or {}).get("patch_size") or list(PATCH_SIZE)
+        identity = ctx.once(("vae_identity", art.stable_hash(bb)), lambda: vae_identity(bb))
+        bb = with_recorded_weights(bb, identity)
         return {"backbone": bb, "patch_size": list(patch), **actor_resources(s.num_cpus, s.num_gpus)}
 
     def verify(self, plan: Plan, item: WorkItem, record: dict) -> bool:

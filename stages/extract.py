@@ -27,7 +27,7 @@ from cache_schema import segments as seg
 from cache_schema.storage import StorageError, location
 from pipeline.actor_setup import actor_resources, configure_actor
 from pipeline.context import RunContext
-from pipeline.identity import backbone_identity
+from pipeline.identity import backbone_identity, with_recorded_weights
 from pipeline.stage import ItemizedStage, PipelineError, Plan, WorkItem, record_done_many, register
 from stages.common import (
     ensure_prompt_embedding,
@@ -306,7 +306,7 @@ class ExtractStage(ItemizedStage):
     def actor_payload(self, ctx: RunContext, plan: Plan) -> dict:
         s = ExtractSettings.from_config(ctx.cfg)
         return {
-            "backbone": backbone_config(ctx.cfg),
+            "backbone": with_recorded_weights(backbone_config(ctx.cfg), self._identity(ctx)),
             "root": str(plan.root),
             "sampler": sampler_settings(ctx.cfg),
             "dtype": s.dtype,

@@ -24,7 +24,7 @@ from cache_schema.checkpoints import VACE_FILE
 from cache_schema.layout import FINETUNE, LOSS_LOG, RESULT_FILE, RunLayout
 from cache_schema.storage import Location, StorageError, location, on_object_store
 from pipeline.context import RunContext
-from pipeline.identity import backbone_identity
+from pipeline.identity import backbone_identity, with_recorded_weights
 from pipeline.resources import fit_workers, worker_range
 from pipeline.stage import PipelineError, StageStatus, register
 from pipeline.trained import JsonLinesLog, TrainedStage, TrainingJob, TrainWorker
@@ -259,7 +259,7 @@ class FinetuneStage(TrainedStage):
             provenance=provenance,
             loop_config={
                 "latents_root": str(RunLayout.of(cfg).latents.resolve()),
-                "backbone": _plain_backbone(cfg),
+                "backbone": with_recorded_weights(_plain_backbone(cfg), _base_identity(ctx)),
                 "settings": self.phase_settings(ctx, name).to_dict(),
                 "init": str(init.resolve()) if init is not None else None,
                 **rt,

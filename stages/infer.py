@@ -33,7 +33,7 @@ from cache_schema import layout, tables
 from cache_schema.storage import locate, location, on_object_store, stage_input, staged_output
 from pipeline.actor_setup import actor_resources, configure_actor
 from pipeline.context import RunContext
-from pipeline.identity import backbone_identity, hand_model_hash
+from pipeline.identity import backbone_identity, hand_model_hash, with_recorded_weights
 from pipeline.stage import ItemizedStage, PipelineError, Plan, WorkItem, record_done, register
 from stages.common import group_values, hand_model_folder, hand_model_source, looking_settings, viewer_problem
 
@@ -222,7 +222,8 @@ class InferStage(ItemizedStage):
         s = InferSettings.from_config(ctx.cfg)
         folder, bundle = plan.data["folder"], plan.data["bundle"]
         return {
-            "backbone": self._backbone_config(ctx, folder, bundle),
+            # the weights' hashes the bundle records (prepare checked them equal to this backbone's)
+            "backbone": with_recorded_weights(self._backbone_config(ctx, folder, bundle), bundle["backbone"]),
             "bundle": bundle,
             "bundle_folder": str(folder),
             "bundle_sha256": plan.provenance_inputs["bundle_sha256"],

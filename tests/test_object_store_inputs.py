@@ -235,12 +235,14 @@ def test_egodex_from_a_bucket(tmp_path, s3_bucket, faulty, scratch):
 def test_backbone_folder_from_a_bucket(tmp_path, s3_bucket, faulty, scratch):
     """The tiny diffusers folder `save_pretrained` writes: its identity computed from the objects
     (the driver keeps no copy), loaded through one staged copy per node, reused while the ETags
-    hold, and a replaced object fetched again, alone."""
+    hold, a replaced object fetched again, alone, and refused where a run recorded the old bytes."""
     from diffusers import WanVACEPipeline
     from safetensors.torch import save_file
 
-    from pipeline.identity import backbone_identity
+    from cache_schema.storage import StorageError
+    from pipeline.identity import backbone_identity, vae_identity, with_recorded_weights
     from vidihand.backbone import Backbone, build_backbone, check_local_folder
+    from vidihand.backbone.vae import load_vae
 
     folder = tmp_path / "wan_vace_tiny"
     tiny = Backbone.tiny(seed=0)
@@ -252,7 +254,8 @@ def test_backbone_folder_from_a_bucket(tmp_path, s3_bucket, faulty, scratch):
     local_cfg = {"source": "folder", "path": str(folder), "precision": "fp32", "vace_checkpoint": None}
     remote_cfg = dict(local_cfg, path=url)
 
-    assert backbone_identity(remote_cfg) == backbone_identity(local_cfg)
+    recorded = backbone_identity(remote_cfg)
+    assert recorded == backbone_identity(local_cfg)
     assert not (scratch / "trees").exists()  # the identity read the objects: no copy on the driver
 
     mark = len(faulty.log)
@@ -280,6 +283,19 @@ def test_backbone_folder_from_a_bucket(tmp_path, s3_bucket, faulty, scratch):
     assert (staged / vae_key).read_bytes() == other.read_bytes()
     assert (staged / "transformer").is_dir()
     assert backbone_identity(remote_cfg)["weights"][vae_key] != backbone_identity(local_cfg)["weights"][vae_key]
+
+    # a worker of a run whose driver recorded the old bytes: refused by name, not run under the old identity
+    workers_cfg = with_recorded_weights(remote_cfg, recorded)
+    assert workers_cfg["weights_sha256"] == recorded["weights"]
+    assert with_recorded_weights(local_cfg, recorded) == local_cfg  # a folder on a disk: nothing added
+    with pytest.raises(StorageError, match=f"{vae_key}: its bytes hash to .* the run recorded"):
+        build_backbone(workers_cfg)
+    with pytest.raises(StorageError, match=f"{vae_key}: its bytes hash to .* the run recorded"):
+        load_vae(workers_cfg)  # encode's VAE alone (vae_identity names the same file by its name)
+    assert with_recorded_weights(remote_cfg, vae_identity(remote_cfg))["weights_sha256"] == {
+        vae_key: backbone_identity(remote_cfg)["weights"][vae_key]
+    }
+    build_backbone(with_recorded_weights(remote_cfg, backbone_identity(remote_cfg)))  # a new run's identity: accepted
 
 
 def tiny_scheduler():

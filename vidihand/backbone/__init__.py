@@ -74,7 +74,9 @@ def build_backbone(config: Mapping, device: str = "cpu") -> Backbone:
     elif source == "folder":
         if not config.get("path"):
             raise ValueError("backbone source 'folder' needs `path`: a local diffusers-format Wan2.1-VACE folder")
-        backbone = Backbone.from_folder(config["path"], device=device, precision=precision)
+        backbone = Backbone.from_folder(
+            config["path"], device=device, precision=precision, weights_sha256=config.get("weights_sha256")
+        )
     else:
         raise ValueError(f"backbone source must be 'tiny' or 'folder', got {source!r}")
     if config.get("vace_checkpoint"):

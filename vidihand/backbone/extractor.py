@@ -98,11 +98,12 @@ class Backbone:
         return cls(transformer, vae, device=device, precision=precision, source={"source": "tiny", "seed": int(seed)})
 
     @classmethod
-    def from_folder(cls, folder: str | Path, *, device="cpu", precision="fp32") -> Backbone:
-        """A local diffusers-format Wan2.1-VACE folder (FileNotFoundError listing what is missing)."""
+    def from_folder(cls, folder: str | Path, *, device="cpu", precision="fp32", weights_sha256=None) -> Backbone:
+        """A diffusers-format Wan2.1-VACE folder (FileNotFoundError listing what is missing); on an
+        object store, this node's copy, checked against `weights_sha256` when given."""
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
-        transformer, vae = load_folder_models(folder, dtype=PRECISIONS[precision])
+        transformer, vae = load_folder_models(folder, dtype=PRECISIONS[precision], weights_sha256=weights_sha256)
         # The folder's location is not part of the identity (artifacts must survive being moved): the weights hash is.
         return cls(transformer, vae, device=device, precision=precision, source={"source": "folder"})
 

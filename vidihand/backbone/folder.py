@@ -89,9 +89,13 @@ def check_folder(folder: str | Path, components: tuple[str, ...] = ("transformer
     return folder
 
 
-def check_local_folder(folder: str | Path, components: tuple[str, ...] = ("transformer", "vae")) -> Path:
+def check_local_folder(
+    folder: str | Path, components: tuple[str, ...] = ("transformer", "vae"), weights_sha256: dict | None = None
+) -> Path:
     """The folder as a local path the loaders can open, once `check_folder` passes. On an object
     store: this node's copy (`storage.stage_tree`: staged once per node into scratch, reused while
-    the objects keep their ETags, an object replaced since fetched again)."""
+    the objects keep their ETags, an object replaced since fetched again). `weights_sha256`
+    ({"transformer/x.safetensors": hex}, what the driver recorded in the run's identity): the staged
+    copy must hash to it, so an object replaced after the driver read it is refused, by name."""
     found = check_folder(folder, components)
-    return stage_tree(found) if on_object_store(found) else found
+    return stage_tree(found, expected_sha256=weights_sha256) if on_object_store(found) else found

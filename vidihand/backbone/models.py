@@ -27,14 +27,14 @@ def build_tiny_models(transformer_config: Mapping, vae_config: Mapping, seed: in
     return transformer, vae
 
 
-def load_folder_models(folder: str | Path, dtype: torch.dtype = torch.float32):
+def load_folder_models(folder: str | Path, dtype: torch.dtype = torch.float32, weights_sha256: dict | None = None):
     """Transformer and VAE from a local diffusers folder (CPU, eval), never touching the network.
 
     The transformer is loaded straight into ``dtype`` (bfloat16 keeps ``_keep_in_fp32_modules`` in float32,
     as ``cast_transformer`` does), so a bfloat16 folder is never held in two precisions at once: at real
     size that would be 4.3 GB of bfloat16 plus 8.6 GB of float32. The VAE is always float32.
     """
-    folder = check_local_folder(folder, components=("transformer", "vae"))
+    folder = check_local_folder(folder, components=("transformer", "vae"), weights_sha256=weights_sha256)
     try:
         import accelerate  # noqa: F401  (diffusers 0.43 refuses to load this model class without it)
     except ImportError:

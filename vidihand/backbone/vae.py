@@ -28,7 +28,8 @@ def load_vae(backbone: Mapping, device: str | torch.device = "cpu"):
 
         from .folder import check_local_folder
 
-        folder = check_local_folder(backbone["path"], components=("vae",))
+        recorded = backbone.get("weights_sha256")  # the run's identity: a node's staged copy must match it
+        folder = check_local_folder(backbone["path"], components=("vae",), weights_sha256=recorded)
         vae = AutoencoderKLWan.from_pretrained(
             str(folder), subfolder="vae", local_files_only=True, use_safetensors=True
         )
