@@ -7,8 +7,8 @@ float summation order (as tests/test_global_batch.py compares).
 
 Then, on the same cluster, the elastic case (`train_decoder.num_workers=[1,2]`): the replacement is
 killed the same way and nothing comes back; the phase goes on on the head's one worker with the
-same global batch (accumulation and micro-batch recomputed) and still trains the uninterrupted
-two-worker run's weights."""
+same global batch (the accumulation recomputed from the fixed micro-batch) and still trains the
+uninterrupted two-worker run's weights."""
 
 from __future__ import annotations
 
@@ -35,6 +35,10 @@ SMALL = with_overrides(
     "decoder.tap=L15_s2",
     "decoder.train.steps=6",
     "decoder.train.checkpoint_every=2",
+    # the micro-batch fixed, the accumulation derived: a resize keeps every forward pass's segments
+    # (the loss is a masked mean per micro-batch, so a micro-batch of 2 where two of 1 were weighs the
+    # hands differently: 3.6e-4 off after the 4 steps, against the 5e-5 of summation order)
+    "decoder.train.micro_batch=1",
 )
 TRAIN = ["stage=train_decoder", "train_decoder.num_workers=2"]
 KILL_AFTER = 2  # the first checkpoint
@@ -129,8 +133,8 @@ def test_a_lost_node_mid_training_restarts_from_the_last_checkpoint_without_a_re
             KILL_AFTER, "shrink", 2, 1,
         )  # fmt: skip
         assert shrink["lost_nodes"] == [replacement.node_id] and shrink["nodes"] == [cluster.head_node.node_id]
-        # The same global batch of 2: one worker's micro-batch of 2 where each of two took 1.
-        assert (shrink["grad_accum"], shrink["micro_batch"]) == (1, 2)
+        # The same global batch of 2: one worker accumulates two micro-batches of 1 where each of two took one.
+        assert (shrink["grad_accum"], shrink["micro_batch"]) == (2, 1)
         assert json.loads((decoder(shrunk) / "result.json").read_text())["world_size"] == 1
         largest = largest_difference(straight, shrunk)
         print(
