@@ -8,7 +8,8 @@ float summation order (as tests/test_global_batch.py compares).
 Then, on the same cluster, the elastic case (`train_decoder.num_workers=[1,2]`): the replacement is
 killed the same way and nothing comes back; the phase goes on on the head's one worker with the
 same global batch (the accumulation recomputed from the fixed micro-batch) and still trains the
-uninterrupted two-worker run's weights."""
+uninterrupted two-worker run's weights. And a fine-tune phase (Stage 1a at tiny scale) losing a node the same
+way restarts from its own checkpoint to the uninterrupted run's VACE branch."""
 
 from __future__ import annotations
 
@@ -21,7 +22,7 @@ import time
 from pathlib import Path
 
 import pytest
-from helpers import REPO, SMALL_RUN, run_cli, with_overrides
+from helpers import REPO, SMALL_RUN, TINY_CLIPS, run_cli, with_overrides
 from ray.cluster_utils import Cluster
 from safetensors.torch import load_file
 
@@ -60,10 +61,12 @@ def add_node(cluster: Cluster, tries: int = 3):
                 raise
 
 
-def train_losing(cluster: Cluster, lost: Path, node, args: list[str], replace: bool) -> tuple[dict, float, object]:
+def train_losing(
+    cluster: Cluster, lost: Path, node, args: list[str], replace: bool, folder=decoder, steps: int = 6
+) -> tuple[dict, float, object]:
     """Train `lost` with `args`, stalled after the first checkpoint; then remove `node` (a
-    replacement joining first when `replace`); returns its run record's one restart, the seconds
-    from the kill to the end, and the replacement (None)."""
+    replacement joining first when `replace`); returns the one restart in the run record of the
+    phase's folder (`folder(root)`), the seconds from the kill to the end, and the replacement (None)."""
     marker = lost / "stalled"
     env = dict(os.environ, PYTHONPATH=str(REPO), RAY_DISABLE_DOCKER_CPU_WARNING="1")
     args = [*args, f"paths.root={lost}", f"+faults.stall_at_step={KILL_AFTER}", f"+faults.stall_marker={marker}"]
@@ -87,9 +90,9 @@ def train_losing(cluster: Cluster, lost: Path, node, args: list[str], replace: b
     out, err = proc.communicate(timeout=1800)
     recovered_s = time.time() - killed_at
     assert proc.returncode == 0, err.decode()[-4000:]
-    [record] = [json.loads(p.read_text()) for p in (decoder(lost) / "runs").glob("*.json")]
+    [record] = [json.loads(p.read_text()) for p in (folder(lost) / "runs").glob("*.json")]
     [restart] = record["restarts"]
-    assert json.loads((decoder(lost) / "result.json").read_text())["steps"] == 6
+    assert json.loads((folder(lost) / "result.json").read_text())["steps"] == steps
     return restart, recovered_s, replacement
 
 
@@ -140,6 +143,56 @@ def test_a_lost_node_mid_training_restarts_from_the_last_checkpoint_without_a_re
         print(
             f"elastic, node lost after step {KILL_AFTER} and not back: {shrink}, finished {recovered_s:.0f} s after "
             f"the kill, largest weight difference to the uninterrupted two-worker run {largest:.3e}"
+        )
+        assert largest < 5e-5, largest
+    finally:
+        cluster.shutdown()
+
+
+# Stage 1a alone at the fine-tune tests' size, 2 workers on a global batch of 2 (micro-batch 1).
+FINETUNE = with_overrides(
+    TINY_CLIPS,
+    "finetune.order=[joint]",
+    "finetune.phase_workers.joint=2",
+    "finetune.phases.joint.steps=4",
+    "finetune.phases.joint.batch_size=2",
+    "finetune.phases.joint.micro_batch=1",
+    f"finetune.phases.joint.checkpoint_every={KILL_AFTER}",
+)
+
+
+def joint(root: Path) -> Path:
+    return root / "finetune" / "joint"
+
+
+def test_a_lost_node_mid_finetune_restarts_the_phase_from_its_checkpoint_without_a_rerun(tmp_path):
+    """The same for a fine-tune phase (Stage 1a at tiny scale): the phase restarts from its last
+    checkpoint in the same driver and its VACE branch equals an uninterrupted run's."""
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
+    try:
+        second = add_node(cluster)
+        on = [f"ray.address={cluster.address}"]
+        base = tmp_path / "base"
+        built = run_cli("run", "stage=all", "stop_after=encode", f"paths.root={base}", *FINETUNE, *on, timeout=1800)
+        assert built.returncode == 0, built.stderr[-3000:]
+        straight, lost = tmp_path / "straight", tmp_path / "lost"
+        for copy in (straight, lost):
+            shutil.copytree(base, copy)
+        done = run_cli("run", "stage=finetune", f"paths.root={straight}", *FINETUNE, *on, timeout=1800)
+        assert done.returncode == 0, done.stderr[-3000:]
+        assert not (joint(straight) / "runs").exists()
+
+        args = ["stage=finetune", *FINETUNE, *on]
+        restart, recovered_s, replacement = train_losing(cluster, lost, second, args, True, folder=joint, steps=4)
+        assert restart["step"] == KILL_AFTER and restart["world_size"] == 2 and restart["change"] == "restart"
+        assert restart["lost_nodes"] == [second.node_id] and replacement.node_id in restart["nodes"]
+        a = load_file(str(joint(straight) / "vace.safetensors"))
+        b = load_file(str(joint(lost) / "vace.safetensors"))
+        assert a.keys() == b.keys() and a
+        largest = max(float((a[k] - b[k]).abs().max()) for k in a)
+        print(
+            f"finetune: lost node after step {KILL_AFTER}: restart {restart}, finished {recovered_s:.0f} s after "
+            f"the kill, largest VACE weight difference to the uninterrupted run {largest:.3e}"
         )
         assert largest < 5e-5, largest
     finally:
