@@ -490,6 +490,10 @@ def model_rate(bundle: dict, chosen) -> tuple[float, str]:
     return (float(chosen), "infer.fps") if chosen else bundle_fps(bundle)
 
 
+# The phases a chunk times (its record's `seconds`), summed per video into summary.json.
+CHUNK_PHASES = ("read", "preprocess", "vace_context", "sampling", "features_copy", "decoder")
+
+
 def infer_chunk(context: dict, payload: dict) -> dict:
     """One chunk of a video: stream its frames, run the model per window (a finished window's rows on
     disk are reused), and record the chunk (its windows, the source frames it owns and their times)."""
@@ -497,14 +501,19 @@ def infer_chunk(context: dict, payload: dict) -> dict:
 
     model, video, root = context["model"], payload["video"], location(payload["root"])
     path, _, info, k, _, undistort = _input_of(payload)
-    seconds = dict.fromkeys(("read", "preprocess", "vace_context", "sampling", "features_copy", "decoder"), 0.0)
+    seconds = dict.fromkeys(CHUNK_PHASES, 0.0)
     rate = model_rate(context["bundle"], payload["fps"])[0]
     seen = inf.ChunkFrames([], [], [])
+
+    reused = set()  # windows whose rows were on disk (resumed: finished before a kill)
 
     def stored(w):
         part = layout.infer_window(root, video, w.start)
         keep = layout.infer_window_features(root, video, w.start) if payload["keep_features"] else None
-        return (tables.read_parquet(part) if part.exists() else None), keep  # resumed: finished before a kill
+        if part.exists():
+            reused.add(w.start)
+            return tables.read_parquet(part), keep
+        return None, keep
 
     t0 = time.perf_counter()
     windows = []
@@ -512,9 +521,8 @@ def infer_chunk(context: dict, payload: dict) -> dict:
     for w, rows in model.chunk_rows(
         frames, info, k, video, payload["start"], payload["stop"], rate, seen, seconds, stored
     ):
-        part = layout.infer_window(root, video, w.start)
-        if not part.exists():
-            tables.write_table(rows, part)
+        if w.start not in reused:
+            tables.write_table(rows, layout.infer_window(root, video, w.start))
         windows.append([w.start, w.keep_from, w.keep_to])
     spent = sum(v for key, v in seconds.items() if key != "read")
     seconds["read"] = time.perf_counter() - t0 - spent  # decoding and waiting on the stream
@@ -565,7 +573,7 @@ def infer_item(context: dict, payload: dict) -> dict:
             inf.DEFAULT_HFOV_DEG,
         )
     chunks = chunk_records(root, video, payload["chunks"])
-    for key in ("read", "preprocess", "vace_context", "sampling", "features_copy", "decoder"):
+    for key in CHUNK_PHASES:
         seconds[key] = sum(c["seconds"].get(key, 0.0) for c in chunks)
     windows = [w for c in chunks for w in c["windows"]]
     source = np.asarray([f for c in chunks for f in c["source"]], np.int64)

@@ -236,11 +236,11 @@ def test_infer_finds_each_videos_trajectory_by_its_rule(tmp_path):
 
 
 def test_infers_world_frame_still_hand_moving_camera_and_a_gap_flagged(tmp_path):
-    """What infer does with a video's trajectory (`camera_poses.world_frame`): a camera circling a
+    """What infer does with a video's trajectory (`camera_poses.WorldFrame`): a camera circling a
     hand that is still in the world, its TUM file with a gap: the world joints are still (< 1 mm),
     the camera-frame ones move, the frames in the gap are flagged (null world columns, listed as
     frame ranges for summary.json), and the world-frame files are written beside the camera ones."""
-    from vidihand.motion.camera_poses import CameraPoses, world_frame
+    from vidihand.motion.camera_poses import CameraPoses, WorldFrame
 
     models = synthetic_models(tmp_path / "mano")
     frame_times = np.arange(45) / 30.0 + 0.004
@@ -248,7 +248,9 @@ def test_infers_world_frame_still_hand_moving_camera_and_a_gap_flagged(tmp_path)
     samples = np.arange(0, 91) / 60.0
     samples = samples[(samples < 0.5) | (samples > 0.9)]  # no pose between 0.5 and 0.9 s
     path = write_tum(tmp_path / "orbit.tum", samples, *orbit(samples))
-    world, motion, summary = world_frame(table, CameraPoses(str(path)).as_dict())
+    trajectory = WorldFrame(CameraPoses(str(path)).as_dict())  # as infer_item: read once, rows, files, summary
+    world, motion = trajectory.columns(table), trajectory.motion_files()
+    summary = trajectory.coverage(np.arange(len(frame_times)), frame_times)
     frame = np.asarray(table.column("frame"), dtype=np.int64)
     in_gap = (frame_times > samples[samples < 0.5].max()) & (frame_times < samples[samples > 0.9].min())
     assert in_gap.sum() >= 10 and frame_times[-1] < samples[-1]

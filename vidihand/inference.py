@@ -234,14 +234,6 @@ class InputInfo:
     count: int  # frames as the header says; the stream itself decides where the video ends
 
 
-def find_inputs(inputs: list[str]) -> list[Path]:
-    """Every video file and frame folder named by `inputs` (files, frame folders, folders of either);
-    what else those folders hold (thumbnails, proxies, notes) is left out: `vidihand.sources.listing`."""
-    from vidihand.sources.listing import list_inputs
-
-    return list_inputs(inputs)[0]
-
-
 def probe_input(path: Path, frames_fps: float = 30.0) -> InputInfo:
     """An input's kind, rate and upright size; every problem is a `SourceError` naming the file."""
     if not path.exists():

@@ -103,50 +103,61 @@ def largest_difference(straight: Path, lost: Path) -> float:
     return max(float((a[k] - b[k]).abs().max()) for k in a)
 
 
-def test_a_lost_node_mid_training_restarts_from_the_last_checkpoint_without_a_rerun(tmp_path):
-    # One worker's room per node; no dashboard (its fixed port may be taken by another Ray here).
+@pytest.fixture
+def two_nodes():
+    """(the cluster, its second node, the override joining it): a head and one more node, one
+    worker's room each; no dashboard (its fixed port may be taken by another Ray here)."""
     cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
     try:
-        second = add_node(cluster)
-        on = [f"ray.address={cluster.address}"]
-        base = tmp_path / "base"
-        built = run_cli("run", "stage=all", "stop_after=extract", f"paths.root={base}", *SMALL, *on, timeout=1800)
-        assert built.returncode == 0, built.stderr[-3000:]
-        straight, lost, shrunk = tmp_path / "straight", tmp_path / "lost", tmp_path / "shrunk"
-        for copy in (straight, lost, shrunk):
-            shutil.copytree(base, copy)
-        done = run_cli("run", *TRAIN, f"paths.root={straight}", *SMALL, *on, timeout=1800)
-        assert done.returncode == 0, done.stderr[-3000:]
-        assert not (decoder(straight) / "runs").exists()  # an uninterrupted fit writes no record
-
-        restart, recovered_s, replacement = train_losing(cluster, lost, second, [*TRAIN, *SMALL, *on], True)
-        assert restart["step"] == KILL_AFTER and restart["world_size"] == 2 and restart["change"] == "restart"
-        assert restart["lost_nodes"] == [second.node_id] and replacement.node_id in restart["nodes"]
-        largest = largest_difference(straight, lost)
-        print(
-            f"lost node after step {KILL_AFTER}: restart {restart}, finished {recovered_s:.0f} s after the kill, "
-            f"largest weight difference to the uninterrupted run {largest:.3e}"
-        )
-        assert largest < 5e-5, largest
-
-        # Elastic: the replacement is lost too and nothing comes back; one worker finishes the phase.
-        elastic = [*with_overrides(TRAIN, "train_decoder.num_workers=[1,2]"), *SMALL, *on]
-        shrink, recovered_s, _ = train_losing(cluster, shrunk, replacement, elastic, False)
-        assert (shrink["step"], shrink["change"], shrink["world_size_before"], shrink["world_size"]) == (
-            KILL_AFTER, "shrink", 2, 1,
-        )  # fmt: skip
-        assert shrink["lost_nodes"] == [replacement.node_id] and shrink["nodes"] == [cluster.head_node.node_id]
-        # The same global batch of 2: one worker accumulates two micro-batches of 1 where each of two took one.
-        assert (shrink["grad_accum"], shrink["micro_batch"]) == (2, 1)
-        assert json.loads((decoder(shrunk) / "result.json").read_text())["world_size"] == 1
-        largest = largest_difference(straight, shrunk)
-        print(
-            f"elastic, node lost after step {KILL_AFTER} and not back: {shrink}, finished {recovered_s:.0f} s after "
-            f"the kill, largest weight difference to the uninterrupted two-worker run {largest:.3e}"
-        )
-        assert largest < 5e-5, largest
+        yield cluster, add_node(cluster), [f"ray.address={cluster.address}"]
     finally:
         cluster.shutdown()
+
+
+def upstream_copies(tmp_path: Path, up_to: str, config: list[str], on: list[str], names) -> list[Path]:
+    """The run's upstream (`stage=all` up to stage `up_to`) built once on the cluster, one copy per name."""
+    base = tmp_path / "base"
+    built = run_cli("run", "stage=all", f"stop_after={up_to}", f"paths.root={base}", *config, *on, timeout=1800)
+    assert built.returncode == 0, built.stderr[-3000:]
+    copies = [tmp_path / name for name in names]
+    for copy in copies:
+        shutil.copytree(base, copy)
+    return copies
+
+
+def test_a_lost_node_mid_training_restarts_from_the_last_checkpoint_without_a_rerun(tmp_path, two_nodes):
+    cluster, second, on = two_nodes
+    straight, lost, shrunk = upstream_copies(tmp_path, "extract", SMALL, on, ("straight", "lost", "shrunk"))
+    done = run_cli("run", *TRAIN, f"paths.root={straight}", *SMALL, *on, timeout=1800)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert not (decoder(straight) / "runs").exists()  # an uninterrupted fit writes no record
+
+    restart, recovered_s, replacement = train_losing(cluster, lost, second, [*TRAIN, *SMALL, *on], True)
+    assert restart["step"] == KILL_AFTER and restart["world_size"] == 2 and restart["change"] == "restart"
+    assert restart["lost_nodes"] == [second.node_id] and replacement.node_id in restart["nodes"]
+    largest = largest_difference(straight, lost)
+    print(
+        f"lost node after step {KILL_AFTER}: restart {restart}, finished {recovered_s:.0f} s after the kill, "
+        f"largest weight difference to the uninterrupted run {largest:.3e}"
+    )
+    assert largest < 5e-5, largest
+
+    # Elastic: the replacement is lost too and nothing comes back; one worker finishes the phase.
+    elastic = [*with_overrides(TRAIN, "train_decoder.num_workers=[1,2]"), *SMALL, *on]
+    shrink, recovered_s, _ = train_losing(cluster, shrunk, replacement, elastic, False)
+    assert (shrink["step"], shrink["change"], shrink["world_size_before"], shrink["world_size"]) == (
+        KILL_AFTER, "shrink", 2, 1,
+    )  # fmt: skip
+    assert shrink["lost_nodes"] == [replacement.node_id] and shrink["nodes"] == [cluster.head_node.node_id]
+    # The same global batch of 2: one worker accumulates two micro-batches of 1 where each of two took one.
+    assert (shrink["grad_accum"], shrink["micro_batch"]) == (2, 1)
+    assert json.loads((decoder(shrunk) / "result.json").read_text())["world_size"] == 1
+    largest = largest_difference(straight, shrunk)
+    print(
+        f"elastic, node lost after step {KILL_AFTER} and not back: {shrink}, finished {recovered_s:.0f} s after "
+        f"the kill, largest weight difference to the uninterrupted two-worker run {largest:.3e}"
+    )
+    assert largest < 5e-5, largest
 
 
 # Stage 1a alone at the fine-tune tests' size, 2 workers on a global batch of 2 (micro-batch 1).
@@ -165,35 +176,25 @@ def joint(root: Path) -> Path:
     return root / "finetune" / "joint"
 
 
-def test_a_lost_node_mid_finetune_restarts_the_phase_from_its_checkpoint_without_a_rerun(tmp_path):
+def test_a_lost_node_mid_finetune_restarts_the_phase_from_its_checkpoint_without_a_rerun(tmp_path, two_nodes):
     """The same for a fine-tune phase (Stage 1a at tiny scale): the phase restarts from its last
     checkpoint in the same driver and its VACE branch equals an uninterrupted run's."""
-    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
-    try:
-        second = add_node(cluster)
-        on = [f"ray.address={cluster.address}"]
-        base = tmp_path / "base"
-        built = run_cli("run", "stage=all", "stop_after=encode", f"paths.root={base}", *FINETUNE, *on, timeout=1800)
-        assert built.returncode == 0, built.stderr[-3000:]
-        straight, lost = tmp_path / "straight", tmp_path / "lost"
-        for copy in (straight, lost):
-            shutil.copytree(base, copy)
-        done = run_cli("run", "stage=finetune", f"paths.root={straight}", *FINETUNE, *on, timeout=1800)
-        assert done.returncode == 0, done.stderr[-3000:]
-        assert not (joint(straight) / "runs").exists()
+    cluster, second, on = two_nodes
+    straight, lost = upstream_copies(tmp_path, "encode", FINETUNE, on, ("straight", "lost"))
+    done = run_cli("run", "stage=finetune", f"paths.root={straight}", *FINETUNE, *on, timeout=1800)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert not (joint(straight) / "runs").exists()
 
-        args = ["stage=finetune", *FINETUNE, *on]
-        restart, recovered_s, replacement = train_losing(cluster, lost, second, args, True, folder=joint, steps=4)
-        assert restart["step"] == KILL_AFTER and restart["world_size"] == 2 and restart["change"] == "restart"
-        assert restart["lost_nodes"] == [second.node_id] and replacement.node_id in restart["nodes"]
-        a = load_file(str(joint(straight) / "vace.safetensors"))
-        b = load_file(str(joint(lost) / "vace.safetensors"))
-        assert a.keys() == b.keys() and a
-        largest = max(float((a[k] - b[k]).abs().max()) for k in a)
-        print(
-            f"finetune: lost node after step {KILL_AFTER}: restart {restart}, finished {recovered_s:.0f} s after "
-            f"the kill, largest VACE weight difference to the uninterrupted run {largest:.3e}"
-        )
-        assert largest < 5e-5, largest
-    finally:
-        cluster.shutdown()
+    args = ["stage=finetune", *FINETUNE, *on]
+    restart, recovered_s, replacement = train_losing(cluster, lost, second, args, True, folder=joint, steps=4)
+    assert restart["step"] == KILL_AFTER and restart["world_size"] == 2 and restart["change"] == "restart"
+    assert restart["lost_nodes"] == [second.node_id] and replacement.node_id in restart["nodes"]
+    a = load_file(str(joint(straight) / "vace.safetensors"))
+    b = load_file(str(joint(lost) / "vace.safetensors"))
+    assert a.keys() == b.keys() and a
+    largest = max(float((a[k] - b[k]).abs().max()) for k in a)
+    print(
+        f"finetune: lost node after step {KILL_AFTER}: restart {restart}, finished {recovered_s:.0f} s after "
+        f"the kill, largest VACE weight difference to the uninterrupted run {largest:.3e}"
+    )
+    assert largest < 5e-5, largest

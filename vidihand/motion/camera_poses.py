@@ -157,17 +157,3 @@ class WorldFrame:
     def coverage(self, frames: np.ndarray, times: np.ndarray) -> dict:
         """Of the video's `frames` [F] at `times` [F] (seconds): see `coverage`."""
         return coverage(self.poses, self.trajectory, frames, times)
-
-
-def world_frame(hands, spec: dict):
-    """infer's table of one video in its trajectory's world as well: (the table with the world-frame
-    columns, the `write_motion_files` arguments of the world-frame files, what summary.json says).
-
-    Args:
-        hands: the video's hands table (camera frame, with `time_s`).
-        spec: `CameraPoses.as_dict()` of the video.
-    """
-    world = WorldFrame(spec)
-    frames, first = np.unique(np.asarray(hands.column("frame"), dtype=np.int64), return_index=True)
-    times = np.asarray(hands.column("time_s"), dtype=np.float64)[first]  # [F] one per frame (both sides share it)
-    return world.columns(hands), world.motion_files(), world.coverage(frames, times)
