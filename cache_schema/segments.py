@@ -7,9 +7,12 @@ segments/
   frames.zarr/{grid}      uint8 [N, T, H_pad, W_pad, 3]; chunk = one frame, shard = k segments
                           (`decode.shard_segments`); codec lossless (zstd) or one JPEG / JPEG XL
                           image per frame (codecs.py)
-  items/<item>/           per work item: cameras.parquet, hands.parquet, index.parquet
+  items/<item>/           per work item: cameras.parquet, hands.parquet, index.parquet,
+                          camera_poses.parquet (absent in stores decoded before it existed)
   cameras.parquet         merged over complete items (docs/architecture.md §2.3)
   hands.parquet           ground truth, merged (may be empty)
+  camera_poses.parquet    camera-to-world pose per segment frame, merged (no rows for a dataset
+                          without poses; absent in stores decoded before it existed)
   index.parquet           segment_id -> (grid, row)
   done/                   completion records and their index (records.py)
 ```
@@ -44,6 +47,7 @@ ITEMS_DIR = "items"
 CAMERAS = "cameras.parquet"
 HANDS = "hands.parquet"
 INDEX = "index.parquet"
+CAMERA_POSES = "camera_poses.parquet"
 
 HANDS_ROW_GROUP = 2048
 
@@ -181,19 +185,26 @@ class SegmentStore:
         files = sorted({integrity.shard_file(self.root / FRAMES / grid, array, row) for row in rows})
         if item_file_stem is not None:
             folder = self.item_dir(item_file_stem)
-            files += [folder / CAMERAS, folder / HANDS, folder / INDEX]
+            files += [folder / CAMERAS, folder / HANDS, folder / INDEX, folder / CAMERA_POSES]
         return [stamp(artifact_root or self.root, path) for path in files if path.exists()]
 
     def item_dir(self, item_file_stem: str) -> Path:
         return self.root / ITEMS_DIR / item_file_stem
 
-    def write_item_tables(self, item_file_stem: str, cameras: pa.Table, hands: pa.Table, index: pa.Table) -> str:
-        """Write an item's table rows; returns a checksum of their content."""
+    def write_item_tables(
+        self, item_file_stem: str, cameras: pa.Table, hands: pa.Table, index: pa.Table, poses: pa.Table | None = None
+    ) -> str:
+        """Write an item's table rows; returns a checksum of their content. `poses` (a `camera_poses`
+        table, empty for a dataset without poses) is written and checksummed when given; `decode`
+        always gives it, so only stores decoded before it existed lack the part."""
         folder = self.item_dir(item_file_stem)
         tables.write_table(cameras, folder / CAMERAS)
         tables.write_table(hands, folder / HANDS)
         tables.write_table(index, folder / INDEX)
-        return table_checksum(cameras, hands, index)
+        if poses is None:
+            return table_checksum(cameras, hands, index)
+        tables.write_table(poses, folder / CAMERA_POSES)
+        return table_checksum(cameras, hands, index, poses)
 
     # ----------------------------------------------------------------- reads
 
@@ -215,6 +226,16 @@ class SegmentStore:
             read_parquet(folder / INDEX).cast(INDEX_SCHEMA),
         )
 
+    def read_item_poses(self, item_file_stem: str) -> pa.Table | None:
+        """An item's `camera_poses` part, or None for an item decoded before the part existed."""
+        path = self.item_dir(item_file_stem) / CAMERA_POSES
+        return read_parquet(path).cast(tables.CAMERA_POSES_SCHEMA) if path.exists() else None
+
+    def item_checksum(self, item_file_stem: str) -> str:
+        """`write_item_tables`'s checksum recomputed from the item's parts on disk."""
+        poses = self.read_item_poses(item_file_stem)
+        return table_checksum(*self.read_item_tables(item_file_stem), *([] if poses is None else [poses]))
+
     def finalize(self, item_file_stems: list[str]) -> None:
         """Merge the per-item tables of the given (complete) items into the store's tables."""
         cams, hands, index = (
@@ -230,6 +251,12 @@ class SegmentStore:
         )
         tables.write_table(merged_hands, self.root / HANDS, row_group_size=HANDS_ROW_GROUP)
         tables.write_table(pa.concat_tables(index).sort_by("segment_id"), self.root / INDEX)
+        # Parts of items decoded before camera poses were kept are absent: their segments have no
+        # rows, and a store none of whose items has a part has no merged table (readers: None).
+        poses = self._read_optional_parts(item_file_stems, CAMERA_POSES, tables.CAMERA_POSES_SCHEMA)
+        if poses is not None:
+            merged = poses.sort_by([("segment_id", "ascending"), ("frame", "ascending")])
+            tables.write_table(merged, self.root / CAMERA_POSES, row_group_size=HANDS_ROW_GROUP)
 
     def _read_parts(self, stems: list[str], name: str, schema: pa.Schema) -> pa.Table:
         """One table over every item's part, read as one multi-threaded dataset scan: at 1 M
@@ -248,8 +275,30 @@ class SegmentStore:
         except (pa.ArrowInvalid, pa.ArrowTypeError, pa.ArrowNotImplementedError):
             return pa.concat_tables([read_parquet(f).cast(schema) for f in files])
 
+    def _read_optional_parts(self, stems: list[str], name: str, schema: pa.Schema) -> pa.Table | None:
+        """`_read_parts` of a part some items may lack (None when none has it): one scan when all
+        have it, the present ones otherwise (one `stat` each, only then)."""
+        if not stems:
+            return None
+        try:
+            return self._read_parts(stems, name, schema)
+        except (FileNotFoundError, OSError, pa.ArrowInvalid):
+            present = [stem for stem in stems if (self.item_dir(stem) / name).exists()]
+            return self._read_parts(present, name, schema) if present else None
+
     def cameras(self) -> pa.Table:
         return tables.read_cameras(self.root / CAMERAS)
+
+    def has_camera_poses(self) -> bool:
+        """Whether the store keeps camera poses (stores decoded before they existed do not)."""
+        return (self.root / CAMERA_POSES).exists()
+
+    def camera_poses(self, cameras: pa.Table | None = None) -> pa.Table | None:
+        """The merged `camera_poses` table, validated (against `cameras` when given), or None for a
+        store decoded before camera poses were kept (docs/architecture.md §2.3)."""
+        if not self.has_camera_poses():
+            return None
+        return tables.read_camera_poses(self.root / CAMERA_POSES, cameras=cameras)
 
     def camera(self, segment_id: str) -> dict:
         """One segment's `cameras` row, reading only the row groups that can hold it."""

@@ -64,6 +64,20 @@ HANDS_SCHEMA = pa.schema(
 )
 
 
+# One row per segment frame whose camera pose the dataset gives (HOT3D, ARCTIC, EgoDex, synthetic):
+# the camera-to-world rigid motion of the frame's (OpenCV, preprocessed) camera, X_world = R·X_cam + t.
+# float64: the datasets' own poses are float64, and a world origin metres away would cost float32
+# its micrometres; ~100 bytes a frame, a fifth of that frame's two hands in the `hands` table.
+CAMERA_POSES_SCHEMA = pa.schema(
+    [
+        pa.field("segment_id", pa.string(), nullable=False),
+        pa.field("frame", pa.int32(), nullable=False),
+        pa.field("rotation", pa.list_(pa.float64(), 9), nullable=False),  # row-major 3×3
+        pa.field("translation", pa.list_(pa.float64(), 3), nullable=False),  # metres
+    ]
+)
+ROTATION_TOLERANCE = 1e-4  # max |RᵀR − I| and |det R − 1| of a stored rotation (float32 sources: ~1e-7)
+
 VALIDATE_ROWS = 8192  # rows per block when scanning array columns for NaN/inf
 
 
@@ -127,6 +141,38 @@ def empty_hands_table() -> pa.Table:
 def cameras_table(rows: Iterable[dict]) -> pa.Table:
     rows = list(rows)
     return pa.Table.from_pylist(rows, schema=CAMERAS_SCHEMA)
+
+
+def camera_poses_table(segment_id: Sequence[str], frame: Sequence[int], camera_to_world: np.ndarray) -> pa.Table:
+    """A `camera_poses` table from per-row values.
+
+    Args:
+        segment_id: [N] segment of each row.
+        frame: [N] frame within the segment.
+        camera_to_world: [N, 4, 4] (or [N, 3, 4]) rigid motion X_world = R·X_cam + t.
+    """
+    pose = np.asarray(camera_to_world, dtype=np.float64).reshape(len(segment_id), -1, 4)
+    columns = {
+        "segment_id": pa.array(list(segment_id), pa.string()),
+        "frame": pa.array(np.asarray(frame, dtype=np.int32), pa.int32()),
+        "rotation": pa.FixedSizeListArray.from_arrays(pa.array(pose[:, :3, :3].reshape(-1), pa.float64()), 9),
+        "translation": pa.FixedSizeListArray.from_arrays(pa.array(pose[:, :3, 3].reshape(-1), pa.float64()), 3),
+    }
+    return pa.Table.from_pydict(columns, schema=CAMERA_POSES_SCHEMA)
+
+
+def empty_camera_poses_table() -> pa.Table:
+    return CAMERA_POSES_SCHEMA.empty_table()
+
+
+def camera_pose_arrays(table: pa.Table) -> tuple[np.ndarray, np.ndarray]:
+    """The rows of a `camera_poses` table as rotations [N, 3, 3] and translations [N, 3], float64."""
+    n = table.num_rows
+    if not n:
+        return np.zeros((0, 3, 3)), np.zeros((0, 3))
+    rotation = np.asarray(table.column("rotation").combine_chunks().flatten(), dtype=np.float64).reshape(n, 3, 3)
+    translation = np.asarray(table.column("translation").combine_chunks().flatten(), dtype=np.float64).reshape(n, 3)
+    return rotation, translation
 
 
 def hand_array(table: pa.Table, name: str) -> np.ndarray:
@@ -339,6 +385,27 @@ def read_cameras(path: str | os.PathLike) -> pa.Table:
     return table
 
 
+def read_camera_poses(path: str | os.PathLike, cameras: pa.Table | None = None) -> pa.Table:
+    """A `camera_poses` table, validated (`validate_camera_poses`); with `cameras`, only the rows of
+    the segments it lists (row groups that cannot hold them are skipped), checked against it."""
+    if cameras is None:
+        table = _read(path, CAMERA_POSES_SCHEMA, "camera_poses")
+    else:
+        path = location(path)
+        if not path.exists():
+            raise TableError(f"{path}: camera_poses table not found")
+        check_table(path)
+        ids = cameras.column("segment_id").to_pylist()
+        try:
+            table = read_parquet(path, filters=[("segment_id", "in", ids)]) if ids else None
+        except Exception as exc:  # pyarrow raises several types for a damaged file
+            raise TableError(f"{path}: not a readable Parquet file ({exc}); regenerate it") from exc
+        table = CAMERA_POSES_SCHEMA.empty_table() if table is None else table
+        table = conform(table, CAMERA_POSES_SCHEMA, str(path), "camera_poses")
+    validate_camera_poses(table, str(path), cameras=cameras)
+    return table
+
+
 # A method that predicts joints only may leave these out of its table (read as nulls, joints_only_ok).
 MANO_COLUMNS = tuple(name for name, (_, nullable) in HAND_ARRAY_COLUMNS.items() if nullable)
 
@@ -436,3 +503,46 @@ def validate_hands(
                 f"{where}: rows {rows.tolist()}{_row_label(table, int(rows[0]))}: duplicate ground-truth "
                 "rows for one (segment, frame, side); keep one"
             )
+
+
+def validate_camera_poses(table: pa.Table, where: str = "camera_poses", cameras: pa.Table | None = None) -> None:
+    """Raise `TableError` naming the first offending row: a non-finite value, a rotation that is not
+    one (|RᵀR − I| or |det R − 1| above ROTATION_TOLERANCE), two rows for one (segment, frame), and
+    with `cameras` a segment it does not list or a frame outside its segment."""
+    n = table.num_rows
+    if n == 0:
+        return
+    segments = np.asarray(table.column("segment_id").to_pylist(), dtype=object)
+    frames = np.asarray(table.column("frame").to_numpy(zero_copy_only=False), dtype=np.int64)
+
+    def label(i: int) -> str:
+        return f"{where}: row {i} (segment {segments[i]}, frame {frames[i]})"
+
+    rotation, translation = camera_pose_arrays(table)
+    finite = np.isfinite(rotation).all(axis=(1, 2)) & np.isfinite(translation).all(axis=1)
+    if not finite.all():
+        raise TableError(f"{label(int(np.flatnonzero(~finite)[0]))}: the pose holds NaN or inf")
+    gram = np.abs(np.einsum("nji,njk->nik", rotation, rotation) - np.eye(3)).max(axis=(1, 2))
+    det = np.abs(np.linalg.det(rotation) - 1.0)
+    bad = np.flatnonzero((gram > ROTATION_TOLERANCE) | (det > ROTATION_TOLERANCE))
+    if len(bad):
+        i = int(bad[0])
+        raise TableError(
+            f"{label(i)}: 'rotation' is not a rotation (|RᵀR − I| = {gram[i]:.2g}, |det R − 1| = {det[i]:.2g})"
+        )
+    if cameras is not None:
+        num_frames = dict(zip(cameras.column("segment_id").to_pylist(), cameras.column("num_frames").to_pylist()))
+        known = np.array([s in num_frames for s in segments])
+        if not known.all():
+            i = int(np.flatnonzero(~known)[0])
+            raise TableError(f"{label(i)}: segment {segments[i]!r} is not in the cameras table")
+        limit = np.array([num_frames[s] for s in segments])
+        bad = np.flatnonzero((frames < 0) | (frames >= limit))
+        if len(bad):
+            i = int(bad[0])
+            raise TableError(f"{label(i)}: frame {frames[i]} is outside 0…{limit[i] - 1} of its segment")
+    keys = np.array([f"{s}\x00{f}" for s, f in zip(segments, frames)], dtype=object)
+    uniq, counts = np.unique(keys, return_counts=True)
+    if (counts > 1).any():
+        rows = np.flatnonzero(keys == uniq[counts > 1][0])
+        raise TableError(f"{label(int(rows[0]))}: rows {rows.tolist()} give one (segment, frame) two poses; keep one")

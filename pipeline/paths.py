@@ -28,6 +28,7 @@ PATH_OPTIONS = (
     "evaluate.ground_truth",
     "evaluate.predictions",
     "evaluate.cameras",
+    "evaluate.camera_poses",
     "evaluate.output",
     "report.output",
     "storage.scratch_dir",

@@ -2,8 +2,8 @@
 
 One work item per sequence, or per range of `decode.max_segments_per_item` segments for long
 ones. A worker reads its frames from the source, resizes and pads them, writes each segment
-into its own shard, writes its rows of the `cameras`, `hands` and index tables, and writes its
-completion record last. Rows in the frame arrays are assigned here, at planning time.
+into its own shard, writes its rows of the `cameras`, `hands`, `camera_poses` and index tables, and
+writes its completion record last. Rows in the frame arrays are assigned here, at planning time.
 """
 
 from __future__ import annotations
@@ -323,7 +323,7 @@ def item_checksum(store: seg.SegmentStore, item_id: str, info: dict) -> str:
     """Recompute what an item's completion record promises, from what is on disk."""
     try:
         parts = [seg.frames_checksum(store.read_segment(info["grid"], row)) for row in info["rows"]]
-        parts.append(seg.table_checksum(*store.read_item_tables(_stem(item_id))))
+        parts.append(store.item_checksum(_stem(item_id)))
     except Exception:  # missing or damaged data: the record does not hold
         return ""
     return art.stable_hash(parts)
@@ -364,13 +364,13 @@ def decode_item(payload: dict) -> dict:
     # One OpenCV thread per Ray CPU: parallelism comes from running items side by side.
     cv2.setNumThreads(max(1, int(payload.get("num_cpus", 1))))
 
-    ids, rows, checksums, cameras, hands, warnings, failed = [], [], [], [], [], [], []
+    ids, rows, checksums, cameras, hands, poses, warnings, failed = [], [], [], [], [], [], [], []
     shard = {}  # row -> frames, written at the end in one write (batched items)
     for m in members:
         # A sequence of a grouped item that fails (corrupt file, bad labels) does not take the
         # others down: its rows stay empty, the others are written and recorded, and the record
         # names it, so the item is not fresh and a rerun redoes the shard whole (decode.fresh).
-        mark = [len(part) for part in (ids, rows, cameras, hands, warnings)]
+        mark = [len(part) for part in (ids, rows, cameras, hands, poses, warnings)]
         try:
             if m["info"]["problem"]:
                 raise SourceError(m["info"]["problem"])
@@ -427,6 +427,7 @@ def decode_item(payload: dict) -> dict:
                 for sid, start in zip(member_ids, starts)
             ]
             hands.append(_hands_rows(source.read_hands(info), member_ids, written, num_frames))
+            poses.append(_pose_rows(source.read_camera_poses(info), member_ids, written, num_frames))
             ids += member_ids
             rows += planned[: len(written)]
         except Exception as exc:  # noqa: BLE001 — one member's failure is reported, the others go on
@@ -434,7 +435,7 @@ def decode_item(payload: dict) -> dict:
                 raise
             for row in m["rows"]:
                 shard.pop(row, None)
-            for part, n in zip((ids, rows, cameras, hands, warnings), mark):
+            for part, n in zip((ids, rows, cameras, hands, poses, warnings), mark):
                 del part[n:]
             failed.append(f"{type(exc).__name__}: {exc}")
     if batched and len(failed) == len(members):
@@ -446,7 +447,10 @@ def decode_item(payload: dict) -> dict:
         {"segment_id": ids, "grid": [payload["grid"]] * len(ids), "row": rows}, schema=seg.INDEX_SCHEMA
     )
     hands_table = pa.concat_tables(hands) if len(hands) > 1 else hands[0]
-    table_sum = store.write_item_tables(_stem(payload["item_id"]), tables.cameras_table(cameras), hands_table, index)
+    poses_table = pa.concat_tables(poses) if len(poses) > 1 else poses[0]
+    table_sum = store.write_item_tables(
+        _stem(payload["item_id"]), tables.cameras_table(cameras), hands_table, index, poses_table
+    )
 
     # 3. The completion record, last. Its checksum covers exactly what `item_checksum`
     # recomputes from disk on resume.
@@ -482,6 +486,26 @@ def _hands_rows(annotations, ids: list[str], starts: list[int], num_frames: int)
     if not rows["segment_id"]:
         return tables.empty_hands_table()
     return tables.hands_table(**rows)
+
+
+def _pose_rows(camera_to_world: np.ndarray | None, ids: list[str], starts: list[int], num_frames: int) -> pa.Table:
+    """The source's camera poses (`Source.read_camera_poses`: [frames, 4, 4] camera-to-world, or None)
+    of the written segments as `camera_poses` rows (frame within the segment); frames whose pose is
+    not finite, or past the end of the source's array, have no row."""
+    if camera_to_world is None:
+        return tables.empty_camera_poses_table()
+    pose = np.asarray(camera_to_world, dtype=np.float64)
+    segment_ids, frames, chosen = [], [], []
+    for sid, start in zip(ids, starts):
+        local = np.arange(num_frames)
+        keep = local[start + local < len(pose)]
+        keep = keep[np.isfinite(pose[start + keep]).all(axis=(1, 2))]
+        segment_ids += [sid] * len(keep)
+        frames.append(keep)
+        chosen.append(pose[start + keep])
+    if not segment_ids:
+        return tables.empty_camera_poses_table()
+    return tables.camera_poses_table(segment_ids, np.concatenate(frames), np.concatenate(chosen))
 
 
 register(DecodeStage())

@@ -5,6 +5,9 @@ method's table against any ground truth — nothing else in the pipeline is need
 segment the cameras table lists, or on `evaluate.split` of them when that is set. Without them
 it scores the `predict` stage's output on `evaluate.split` (null: test) against the segment store.
 One computation, no Ray: scoring a full test split takes seconds (benchmarks/evaluate.py).
+Beside the camera-frame metrics it reports W-MPJPE and WA-MPJPE (vidihand/evaluation/world.py) on
+the segments whose frames have camera poses: the segment store's `camera_poses` table, or
+`evaluate.camera_poses` with explicit tables; where there are none the two are null and a line says why.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from cache_schema import layout, tables
 from cache_schema import predictions as preds
 from cache_schema import segments as seg
 from cache_schema.layout import COMPARISON_FILE, METRICS_FILE
-from cache_schema.segments import CAMERAS, HANDS
+from cache_schema.segments import CAMERA_POSES, CAMERAS, HANDS
 from cache_schema.storage import ObjectPath, location, staged_output
 from pipeline.context import RunContext
 from pipeline.identity import hand_model_hash
@@ -135,7 +138,7 @@ class EvaluateStage(Stage):
             raise PipelineError(
                 f"evaluate.predictions is set, so evaluate.{' and evaluate.'.join(missing)} must be too"
             )
-        return {
+        inputs = {
             "ground_truth": location(s["ground_truth"]),
             "predictions": location(s["predictions"]),
             "cameras": location(s["cameras"]),
@@ -143,6 +146,11 @@ class EvaluateStage(Stage):
             "compare": _compare_tables(s),
             "datasets": _datasets_setting(s),
         }
+        if s.get("camera_poses"):
+            inputs["camera_poses"] = location(s["camera_poses"])
+        elif inputs["ground_truth"].name == HANDS and (inputs["ground_truth"].parent / CAMERA_POSES).exists():
+            inputs["camera_poses"] = inputs["ground_truth"].parent / CAMERA_POSES  # a segment store's tables
+        return inputs
 
     def _inputs(self, ctx: RunContext) -> dict:
         """Paths of (ground truth, predictions, cameras), and the split to keep (None: all)."""
@@ -150,7 +158,7 @@ class EvaluateStage(Stage):
         if _explicit(s):
             return self._explicit_inputs(ctx)
         seg_root = ctx.layout.segments
-        return {
+        inputs = {
             "ground_truth": seg_root / HANDS,
             "cameras": seg_root / CAMERAS,
             "predictions": ctx.layout.predictions(ctx.cfg["decoder"]["tap"]) / preds.HANDS,
@@ -158,6 +166,9 @@ class EvaluateStage(Stage):
             "compare": _compare_tables(s),
             "datasets": _datasets_setting(s),
         }
+        if seg.SegmentStore(seg_root).has_camera_poses():  # absent: a store decoded before poses were kept
+            inputs["camera_poses"] = seg_root / CAMERA_POSES
+        return inputs
 
     def _provenance(self, inputs: dict) -> dict:
         def digest(path: Path) -> str | None:
@@ -219,6 +230,9 @@ class EvaluateStage(Stage):
         folder = hand_model_folder(ctx.cfg)
         models = load_hand_models(folder)
         metrics, details = evaluate_details(ground_truth, predictions, cameras, models)
+        # The camera poses' path is among `inputs` (so in the provenance) only where there are poses.
+        world = _camera_poses(inputs, cameras)
+        _add_world(metrics, details, ground_truth, predictions, cameras, *world)
         # The floor any method must clear: predicting nothing, so that every on-screen hand is a
         # miss charged the canonical placeholder (docs/evaluation.md §4).
         all_miss = evaluate_details(ground_truth, tables.empty_hands_table(), cameras, models)[0]
@@ -227,17 +241,29 @@ class EvaluateStage(Stage):
         # takes metrics.json for a finished evaluation. On a disk it is the output folder itself.
         with staged_output(self.output_dir(ctx), last=(METRICS_FILE,), replace=(layout.QUALITATIVE_DIR,)) as out:
             return self._write(
-                ctx, s, inputs, cameras, ground_truth, predictions, models, folder, metrics, details, all_miss, out
+                ctx,
+                s,
+                inputs,
+                cameras,
+                ground_truth,
+                predictions,
+                models,
+                folder,
+                metrics,
+                details,
+                all_miss,
+                out,
+                world,
             )
 
     def _write(
-        self, ctx, s, inputs, cameras, ground_truth, predictions, models, folder, metrics, details, all_miss, out
+        self, ctx, s, inputs, cameras, ground_truth, predictions, models, folder, metrics, details, all_miss, out, world
     ) -> int:
         from vidihand.evaluation.metrics import metrics_to_jsonable
         from vidihand.evaluation.report import write_report
 
         dataset_name = s.get("dataset_name") or ctx.cfg["dataset"].get("name", "")
-        per_dataset = _per_dataset(ground_truth, predictions, cameras, models)
+        per_dataset = _per_dataset(ground_truth, predictions, cameras, models, *world)
         ours = s.get("method_name", "ours")
         compared = self._compared_tables(inputs, cameras, ours)
         where = self.output_dir(ctx)  # `out` is node-local scratch when that is on an object store
@@ -263,6 +289,7 @@ class EvaluateStage(Stage):
         body["hand_model_sha256"] = hand_model_hash(folder)
         art.atomic_write_text(out / METRICS_FILE, json.dumps(body, indent=1))
         print(f"evaluate: {_summary(metrics)} (tp={metrics['tp']} fn={metrics['fn']} fp={metrics['fp']}) -> {where}")
+        print(f"evaluate: world frame: {_world_summary(metrics)}")
         print(f"evaluate: all-miss placeholder floor: {_summary(all_miss)}")
         for name, block in per_dataset.items():
             print(f"evaluate: {name}: {_summary(block['metrics'])} (all-miss floor f1={block['floor']['f1']:.4g})")
@@ -424,7 +451,48 @@ def _look(ctx, s, inputs, cameras, ground_truth, methods, details, models, out, 
     return looked
 
 
-def _per_dataset(ground_truth: pa.Table, predictions: pa.Table, cameras: pa.Table, models) -> dict:
+def _camera_poses(inputs: dict, cameras: pa.Table) -> tuple[pa.Table | None, str]:
+    """The `camera_poses` rows of the scored segments, or None and why there are none to read."""
+    path = inputs.get("camera_poses")
+    if path is None:
+        if isinstance(inputs["ground_truth"], (Path, ObjectPath)) and inputs["ground_truth"].name == HANDS:
+            return None, (
+                f"the segment store {inputs['ground_truth'].parent} keeps no camera poses: it was decoded before "
+                "they were stored (rebuild it with stage=decode force=true to score the world frame)"
+            )
+        return None, "no camera poses given (evaluate.camera_poses: a segment store's camera_poses.parquet)"
+    if not path.exists():
+        raise PipelineError(f"evaluate.camera_poses={path}: no such file")
+    try:
+        if path.name == CAMERA_POSES and (path.parent / HANDS).exists():
+            return seg.SegmentStore(path.parent).camera_poses(cameras), ""  # a segment store's, through its API
+        return tables.read_camera_poses(path, cameras=cameras), ""
+    except tables.TableError as exc:
+        raise PipelineError(str(exc)) from None
+
+
+def _add_world(metrics: dict, details, ground_truth, predictions, cameras, poses, missing: str) -> None:
+    """W-MPJPE and WA-MPJPE beside the camera-frame metrics: `w_mpjpe`, `wa_mpjpe` (mm, or None) and
+    the `world` block (per side, counts, why a number is absent: vidihand/evaluation/world.py)."""
+    from vidihand.evaluation.world import world_metrics
+
+    world = world_metrics(details.samples, ground_truth, predictions, cameras, poses, missing)
+    metrics["w_mpjpe"], metrics["wa_mpjpe"], metrics["world"] = world["w_mpjpe"], world["wa_mpjpe"], world
+
+
+def _world_summary(metrics: dict) -> str:
+    world = metrics.get("world") or {}
+    if world.get("unavailable"):
+        return f"w_mpjpe=n/a wa_mpjpe=n/a ({world['unavailable']})"
+    return (
+        f"w_mpjpe={world['w_mpjpe']:.4g} wa_mpjpe={world['wa_mpjpe']:.4g} mm over {world['hands']} hand(s) in "
+        f"{world['windows']} window(s) (segment and side)"
+    )
+
+
+def _per_dataset(
+    ground_truth: pa.Table, predictions: pa.Table, cameras: pa.Table, models, poses=None, missing: str = ""
+) -> dict:
     """{dataset: {metrics, details, floor}} when the scored segments come from several datasets
     (a `dataset=mix` run), else {}: the paper reports every benchmark on its own (tab:main-comparison)."""
     from vidihand.evaluation.metrics import evaluate_details
@@ -436,7 +504,9 @@ def _per_dataset(ground_truth: pa.Table, predictions: pa.Table, cameras: pa.Tabl
     for name in names:
         cams = cameras.filter(pc.equal(cameras.column("dataset"), name))
         gt = _segments_of(cams, ground_truth)
-        metrics, details = evaluate_details(gt, _segments_of(cams, predictions), cams, models)
+        pred = _segments_of(cams, predictions)
+        metrics, details = evaluate_details(gt, pred, cams, models)
+        _add_world(metrics, details, gt, pred, cams, None if poses is None else _segments_of(cams, poses), missing)
         floor = evaluate_details(gt, tables.empty_hands_table(), cams, models)[0]
         out[name] = {"metrics": metrics, "details": details, "floor": floor}
     return out

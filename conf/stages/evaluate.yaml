@@ -6,6 +6,9 @@
 ground_truth: null
 predictions: null
 cameras: null
+camera_poses: null    # with explicit tables: a camera_poses table (a segment store's camera_poses.parquet) for
+                      # W-MPJPE / WA-MPJPE; null: the one beside evaluate.ground_truth when that is a store's
+                      # hands.parquet, else none (the world-frame metrics are then null, and say why)
 output: null          # default: ${paths.root}/evaluation/${decoder.tap}
 split: null           # null: test for this run's predictions, every segment of evaluate.cameras for explicit
                       # tables; e.g. test: score only that split (the segment store's tables hold every split)

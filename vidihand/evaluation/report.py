@@ -126,6 +126,35 @@ def joints_only_note(metrics: Mapping, method_name: str) -> list[str]:
     return [" ".join(lines), ""] if lines else []
 
 
+def world_section(metrics: Mapping, method_name: str, heading: str = "##") -> list[str]:
+    """Markdown of the world-frame metrics (`metrics["world"]`, vidihand/evaluation/world.py): W-MPJPE
+    and WA-MPJPE pooled and per side, or the line saying why there are none; nothing when not computed."""
+    world = metrics.get("world")
+    if not world:
+        return []
+    lines = [f"{heading} World frame", ""]
+    if world.get("unavailable"):
+        return lines + [f"W-MPJPE and WA-MPJPE: not computed — {world['unavailable']}.", ""]
+    left = world["left_out"]
+    lines += [
+        "True positives moved into the world by their frame's camera pose; one similarity (rotation, translation, "
+        "scale) per window of one segment and one side, fitted on its first two matched frames (W-MPJPE) or on all "
+        f"of them (WA-MPJPE); mm over {world['hands']} matched hand(s) in {world['windows']} window(s) "
+        f"({left['no_pose']} TP(s) without a camera pose and {left['short_window']} in windows of fewer than two "
+        "matched frames left out). Not coverage-aware: misses are not charged, read them beside F1.",
+        "",
+        _row(["Method", "Side", "W-MPJPE", "WA-MPJPE", "Hands"]),
+        _row(["---"] * 5),
+        _row([f"**{method_name}**", "both", _fmt(world["w_mpjpe"]), _fmt(world["wa_mpjpe"]), str(world["hands"])]),
+    ]
+    for side in SIDES:
+        s = world["per_side"][side]
+        lines.append(_row([f"**{method_name}**", side, _fmt(s["w_mpjpe"]), _fmt(s["wa_mpjpe"]), str(s["hands"])]))
+    if world.get("datasets_without_poses"):
+        lines += ["", f"Without camera poses (not in these numbers): {', '.join(world['datasets_without_poses'])}."]
+    return lines + [""]
+
+
 def write_report(
     out_dir,
     metrics: Mapping,
@@ -176,6 +205,7 @@ def write_report(
         "",
         *per_side_table(metrics, method_name, dataset_name),
         "",
+        *world_section(metrics, method_name),
         "## Plots",
         "",
         f"![metrics{' against the published rows' if has_published else ''}]({PLOT_FILES['bars']})",
@@ -258,7 +288,8 @@ def dataset_section(out: Path, name: str, block: Mapping, method_name: str) -> l
     ]
     if published_rows(name):
         lines += [f"Rows marked *published (paper)* are the {SOURCE} figures for {name}, not this run's.", ""]
-    lines += [*per_side_table(m, method_name, name), "", f"![{name} metrics]({plot})", ""]
+    lines += [*per_side_table(m, method_name, name), "", *world_section(m, method_name, "###")]
+    lines += [f"![{name} metrics]({plot})", ""]
     return lines
 
 

@@ -14,7 +14,7 @@ import numpy as np
 
 from vidihand.hands.geometry import axis_angle_to_matrix
 
-__all__ = ["rest_wrist_basis", "rest_wrist", "pca_to_hand_pose", "world_to_camera"]
+__all__ = ["rest_wrist_basis", "rest_wrist", "pca_to_hand_pose", "world_to_camera", "camera_to_world"]
 
 
 def rest_wrist_basis(j_regressor: np.ndarray, v_template: np.ndarray, shapedirs: np.ndarray):
@@ -81,3 +81,20 @@ def world_to_camera(orient: np.ndarray, wrist: np.ndarray, R: np.ndarray, t: np.
         Orientation [N, 3, 3] and wrist [N, 3], camera frame.
     """
     return np.einsum("nij,njk->nik", R, orient), np.einsum("nij,nj->ni", R, wrist) + t
+
+
+def camera_to_world(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """The camera's pose in the world: the inverse of the world → camera motion X_cam = R·X_world + t.
+
+    Args:
+        R: [N, 3, 3] world → camera rotation, per frame.
+        t: [N, 3] world → camera translation, per frame.
+
+    Returns:
+        [N, 4, 4] camera → world, X_world = Rᵀ·X_cam − Rᵀ·t.
+    """
+    R, t = np.asarray(R, np.float64), np.asarray(t, np.float64)
+    out = np.tile(np.eye(4), (len(R), 1, 1))
+    out[:, :3, :3] = np.swapaxes(R, 1, 2)
+    out[:, :3, 3] = -np.einsum("nji,nj->ni", R, t)
+    return out

@@ -43,7 +43,7 @@ import numpy as np
 from cache_schema.storage import Location, fetched, location
 from vidihand.conventions import SIDES
 from vidihand.hands.geometry import axis_angle_to_matrix
-from vidihand.hands.posing import world_to_camera
+from vidihand.hands.posing import camera_to_world, world_to_camera
 from vidihand.sources.base import HandAnnotation, Intrinsics, SequenceInfo, Source, SourceError
 from vidihand.sources.files import load_npy
 from vidihand.sources.hand_models import DatasetHandModels
@@ -409,10 +409,8 @@ class ArcticSource(Source):
     def read_hands(self, info: SequenceInfo) -> list[HandAnnotation]:
         paths = self._paths(info.extra["sid"], info.extra["seq"])
         mano = read_mano_params(paths["mano"])
-        cam = self._camera(info)
         n = info.num_frames
-        vidx = info.frame_offset + np.arange(n)  # annotation row of our frame t (image first_image + t)
-        R, T = cam["R"][vidx], cam["T"][vidx]
+        vidx, R, T = self._world_to_camera(info)
         hands = self._hand_models()
         out: list[HandAnnotation] = []
         for side in SIDES:
@@ -435,6 +433,18 @@ class ArcticSource(Source):
                 )
         out.sort(key=lambda a: (a.frame, a.side))
         return out
+
+    def _world_to_camera(self, info: SequenceInfo) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Annotation rows [n] of our frames and their world → ego camera motion R [n, 3, 3], T [n, 3]."""
+        cam = self._camera(info)
+        vidx = info.frame_offset + np.arange(info.num_frames)  # annotation row of our frame t (image first_image + t)
+        return vidx, cam["R"][vidx], cam["T"][vidx]
+
+    def read_camera_poses(self, info: SequenceInfo) -> np.ndarray:
+        """The ego camera's pose in ARCTIC's world per frame: the inverse of the egocam file's world →
+        camera motion that `read_hands` carries the MANO fits with (undistortion keeps K and the axes)."""
+        _, R, T = self._world_to_camera(info)
+        return camera_to_world(R, T)
 
     def _hand_models(self) -> DatasetHandModels:
         if "models" not in self._cache:

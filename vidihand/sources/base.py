@@ -101,6 +101,13 @@ class Source(ABC):
         """Hand annotations of the sequence (empty for unlabelled video)."""
         return []
 
+    def read_camera_poses(self, info: SequenceInfo) -> np.ndarray | None:
+        """The camera-to-world pose of every frame `read_frames` yields, `[num_frames, 4, 4]` float64
+        (X_world = T · X_cam, X_cam in the OpenCV frame of the yielded frames, i.e. of the hand
+        annotations), NaN where a frame has none; None for a dataset without camera poses. The same
+        world-to-camera motion `read_hands` moves the dataset's world-frame labels with, inverted."""
+        return None
+
     @classmethod
     def layout_problems(cls, kwargs: dict) -> list[str]:
         """What is missing from the released layout the source would read with these constructor

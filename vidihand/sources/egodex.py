@@ -91,6 +91,22 @@ def world_to_camera(points: np.ndarray, camera_to_world: np.ndarray, axes: np.nd
     return np.einsum("tij,tkj->tki", R, points) + t[:, None]
 
 
+def camera_pose_in_opencv(camera_to_world: np.ndarray, axes: np.ndarray) -> np.ndarray:
+    """The per-frame camera pose with OpenCV camera axes: the pose `world_to_camera` inverts, with
+    the stored camera axes turned to OpenCV's (X_opencv = axes · X_stored).
+
+    Args:
+        camera_to_world: [T, 4, 4] per-frame camera pose (the file's transforms/camera).
+        axes: [3, 3] rotation from the pose's camera axes to OpenCV's.
+
+    Returns:
+        [T, 4, 4] camera (OpenCV axes) → world.
+    """
+    turn = np.eye(4)
+    turn[:3, :3] = axes.T  # X_stored = axesᵀ · X_opencv
+    return np.asarray(camera_to_world, dtype=np.float64) @ turn
+
+
 def confident_frames(confidence: np.ndarray, threshold: float, min_joints: int) -> np.ndarray:
     """Frames where the wrist and at least `min_joints` joints are tracked.
 
@@ -361,6 +377,23 @@ class EgoDexSource(Source):
                 )
             out += [HandAnnotation(frame=int(t), side=side, joints3d=joints[t]) for t in np.flatnonzero(keep)]
         return sorted(out, key=lambda a: (a.frame, a.side))
+
+    def read_camera_poses(self, info: SequenceInfo) -> np.ndarray:
+        """transforms/camera per frame, with OpenCV camera axes (`camera_pose_in_opencv`): the pose
+        whose inverse `read_hands` moves the ARKit joints into the camera frame with."""
+        labels = location(info.extra["labels"])
+        h5py = _h5py()
+        try:
+            with fetched(labels) as local, h5py.File(local, "r") as f:
+                camera_to_world = np.asarray(f[f"transforms/{CAMERA}"], dtype=np.float64)
+        except Exception as exc:
+            raise SourceError(
+                f"{labels}: cannot read transforms/camera ({type(exc).__name__}: {exc}); the file "
+                "is corrupt — re-download this episode"
+            ) from None
+        if not np.all(np.isfinite(camera_to_world)):
+            raise SourceError(f"{labels}: transforms/camera holds non-finite values")
+        return camera_pose_in_opencv(camera_to_world, CAMERA_AXES[self.camera_axes])
 
     def _confidence(self, f, names: list[str], num: int, labels: Path) -> np.ndarray:
         """[T, 21] confidences; all ones where the file has none (logged: nothing to filter on)."""

@@ -40,7 +40,7 @@ import numpy as np
 from cache_schema.storage import location, on_object_store, open_input
 from vidihand.conventions import SIDES
 from vidihand.hands.geometry import axis_angle_to_matrix
-from vidihand.hands.posing import pca_to_hand_pose, world_to_camera
+from vidihand.hands.posing import camera_to_world, pca_to_hand_pose, world_to_camera
 
 from .base import (
     HandAnnotation,
@@ -386,6 +386,15 @@ class Hot3dClipsSource(Source):
         except (KeyError, TypeError):
             raise SourceError(f"{where}: no T_world_from_camera for stream {self.stream!r}") from None
 
+    def _out_from_world(self, clip: ClipTar, t: int, rotation: np.ndarray) -> np.ndarray:
+        """[4, 4] world → the yielded frames' camera at frame t: the inverse of the stream's
+        `T_world_from_camera`, then the upright turn (`rotation`, identity when not upright)."""
+        where = f"{clip.path}:{t:06d}.cameras.json"
+        T = np.linalg.inv(self._camera_pose(clip.json(f"{t:06d}.cameras.json"), where))
+        out_from_world = np.eye(4)
+        out_from_world[:3] = rotation @ T[:3]  # the upright turn, if any, after world→camera
+        return out_from_world
+
     # ------------------------------------------------------------------ frames
 
     def _output(self, calib: dict, where: str) -> tuple[Fisheye624, OutputCamera]:
@@ -451,16 +460,13 @@ class Hot3dClipsSource(Source):
             found = {side: ([], [], [], []) for side in SIDES}  # frames, thetas, wrist_xform, out_from_world
             for t in range(info.num_frames):
                 hands = clip.json(f"{t:06d}.hands.json")
-                cam_where = f"{path}:{t:06d}.cameras.json"
                 out_from_world = None
                 for side in SIDES:
                     pose = _mano_pose(hands, side, f"{path}:{t:06d}.hands.json")
                     if pose is None:
                         continue  # hand not annotated in this frame (absent, null, or MANO fit failed)
                     if out_from_world is None:
-                        T = np.linalg.inv(self._camera_pose(clip.json(f"{t:06d}.cameras.json"), cam_where))
-                        out_from_world = np.eye(4)
-                        out_from_world[:3] = rotation @ T[:3]  # the upright turn, if any, after world→camera
+                        out_from_world = self._out_from_world(clip, t, rotation)
                     for bucket, value in zip(found[side], (t, *pose, out_from_world)):
                         bucket.append(value)
         annotations = []
@@ -471,6 +477,15 @@ class Hot3dClipsSource(Source):
                     side, frames, np.array(thetas), np.array(xforms), np.array(transforms), betas
                 )
         return sorted(annotations, key=lambda a: (a.frame, a.side))
+
+    def read_camera_poses(self, info: SequenceInfo) -> np.ndarray:
+        """Every frame's camera-to-world pose: the inverse of the world → camera motion `read_hands`
+        carries the MANO fits with (`_out_from_world`), for labelled and unlabelled clips alike."""
+        path = location(info.extra["path"])
+        rotation = self._output(info.extra["calibration"], str(path))[1].rotation
+        with ClipTar(path) as clip:
+            out_from_world = np.stack([self._out_from_world(clip, t, rotation) for t in range(info.num_frames)])
+        return camera_to_world(out_from_world[:, :3, :3], out_from_world[:, :3, 3])
 
     def _betas(self, clip: ClipTar) -> np.ndarray:
         shapes = clip.json(HAND_SHAPES)

@@ -5,7 +5,9 @@ or 2 hands of the MANO layer with smooth articulated motion at 0.3–0.8 m, some
 leaving the frame, boxes passing between the camera and the hands, and slowly changing light.
 Everything is rendered by `vidihand.hands.render.rasterize`, on the fly, so nothing is stored and the
 same seed gives the same bytes. Ground truth covers every hand in every frame, also when it is
-occluded or off screen.
+occluded or off screen. The camera moves through a world frame (`read_camera_poses`: a smooth head
+motion, drawn from its own seeded stream so that frames and hands do not depend on it); the hands
+are generated in the camera frame, so their world-frame joints are those poses applied to them.
 """
 
 from __future__ import annotations
@@ -188,6 +190,13 @@ class SyntheticSource(Source):
                 )
         return out
 
+    def read_camera_poses(self, info: SequenceInfo) -> np.ndarray:
+        """[T, 4, 4] camera-to-world: a head about 1.5 m above a world origin 0.4 m away, turning by
+        up to ±0.3 rad about each axis and moving by up to ±0.15 m, smoothly (0.1–0.8 Hz), as a pure
+        function of (seed, sequence index) on a stream of its own (`_camera_trajectory`)."""
+        rng = np.random.default_rng([self.seed, self._index(info), 0xCA])
+        return _camera_trajectory(rng, self.frames_per_sequence, self.fps)
+
     def render_frame(self, info: SequenceInfo, t: int):
         """(frame [H, W, 3] uint8, labels [H, W] uint8 LABEL_*, depth [H, W] float64) of frame t."""
         return self._render(self._plan(self._index(info)), t)
@@ -311,6 +320,15 @@ class SyntheticSource(Source):
             depth[raster.pixels] = raster.depth
         frame = np.clip(image * plan.gain[t] * 255.0 + 0.5, 0, 255).astype(np.uint8).reshape(H, W, 3)
         return frame, label_map.reshape(H, W), depth.reshape(H, W)
+
+
+def _camera_trajectory(rng, T: int, fps: float) -> np.ndarray:
+    """[T, 4, 4] smooth camera-to-world poses (see `SyntheticSource.read_camera_poses`)."""
+    turn = axis_angle_to_matrix(_smooth(rng, T, fps, -0.3, 0.3, (3,)))  # [T, 3, 3]
+    pose = np.tile(np.eye(4), (T, 1, 1))
+    pose[:, :3, :3] = turn
+    pose[:, :3, 3] = np.array([0.4, -1.5, 0.0]) + _smooth(rng, T, fps, -0.15, 0.15, (3,))
+    return pose
 
 
 def _cached_plan(source: SyntheticSource, index: int) -> _Plan:
