@@ -302,3 +302,80 @@ def test_a_joints_only_table_is_scored_on_the_metrics_its_joints_give(tmp_path, 
     report = (folder / "out" / "report.md").read_text()
     assert "not available for this method" in report and "matched by the box of its 21 projected joints" in report
     assert "go_p=not-available" in capsys.readouterr().out
+
+
+def _shift_left(table, first_frame: int, d: np.ndarray):
+    """`table` with the left hands of frames ≥ first_frame moved by d (joints and mesh, camera frame)."""
+    import pyarrow as pa
+
+    rows = table.to_pylist()
+    for r in rows:
+        if r["side"] == "left" and r["frame"] >= first_frame:
+            r["joints3d"] = (np.reshape(r["joints3d"], (-1, 3)) + d).reshape(-1).tolist()
+            r["vertices"] = (np.reshape(r["vertices"], (-1, 3)) + d).reshape(-1).tolist()
+    return pa.Table.from_pylist(rows, schema=tables.HANDS_SCHEMA)
+
+
+def _moving_camera(segment_ids, frames: int = 5):
+    """A camera_poses table: a camera turning and moving through the world, every frame of each segment."""
+    from vidihand.hands.geometry import axis_angle_to_matrix
+
+    ids, frame, poses = [], [], []
+    for k, sid in enumerate(segment_ids):
+        pose = np.tile(np.eye(4), (frames, 1, 1))
+        pose[:, :3, :3] = axis_angle_to_matrix(np.linspace(0.1, 0.6, frames)[:, None] * [0.3, 1.0, -0.2 * k])
+        pose[:, :3, 3] = np.array([1.0, -1.5, 0.2]) + 0.05 * np.arange(frames)[:, None]
+        ids += [sid] * frames
+        frame += list(range(frames))
+        poses.append(pose)
+    return tables.camera_poses_table(ids, frame, np.concatenate(poses))
+
+
+def test_world_frame_metrics_are_reported_beside_the_camera_frame_ones(tmp_path, capsys):
+    """In process: with a camera_poses table, metrics.json gains W-MPJPE and WA-MPJPE (pooled, per side)
+    and report.md a "World frame" section. The prediction's left hand is 1 cm off from frame 2 on: its
+    camera-frame MPJPE-p (root-relative) is 0, its W-MPJPE 1 cm on those 3 of 5 frames. Without poses
+    the two are null and metrics.json, report.md and the printed line say why; a segment store's own
+    camera_poses.parquet beside its hands.parquet is found without being named."""
+    import shutil
+
+    from pipeline.cli import run_job
+    from pipeline.config import load_config
+
+    sid = "synthetic/s/000000"
+    folder, mano = _write_case(tmp_path, write_synthetic_mano(tmp_path / "mano", seed=0), [("synthetic", sid)])
+    tables.write_table(
+        _shift_left(tables.read_hands(folder / "pred.parquet"), 2, [0.0, 0.01, 0.0]), folder / "w.parquet"
+    )
+    tables.write_table(_moving_camera([sid]), folder / "poses.parquet")
+
+    def score(gt="gt.parquet", *extra):
+        args = _args(folder, mano, "w.parquet", f"evaluate.ground_truth={folder / gt}", *extra)[1:]
+        assert run_job(load_config(args)) == 0, capsys.readouterr().err
+        return json.loads((folder / "out" / "metrics.json").read_text()), (folder / "out" / "report.md").read_text()
+
+    metrics, report = score("gt.parquet", f"evaluate.camera_poses={folder / 'poses.parquet'}")
+    assert (metrics["tp"], metrics["fn"]) == (9, 1) and metrics["mpjpe_p"] == pytest.approx(0.0, abs=1e-3)
+    world = metrics["world"]
+    assert metrics["w_mpjpe"] == world["w_mpjpe"] == pytest.approx(30.0 / 9, rel=1e-5)  # 3 frames x 10 mm of 9 TPs
+    assert world["per_side"]["left"]["w_mpjpe"] == pytest.approx(6.0, rel=1e-5)
+    assert world["per_side"]["right"]["w_mpjpe"] == pytest.approx(0.0, abs=1e-4)
+    assert 0 < metrics["wa_mpjpe"] < metrics["w_mpjpe"]
+    assert (world["hands"], world["windows"], world["window"], world["unavailable"]) == (9, 2, "segment", None)
+    assert "## World frame" in report and "| **ViDiHand (ours)** | left | 6.000 |" in report
+    assert "evaluate: world frame: w_mpjpe=3.333" in capsys.readouterr().out
+
+    metrics, report = score()  # explicit tables, no poses
+    assert metrics["w_mpjpe"] is None and metrics["wa_mpjpe"] is None
+    assert "no camera poses given (evaluate.camera_poses" in metrics["world"]["unavailable"]
+    assert "W-MPJPE and WA-MPJPE: not computed — no camera poses given" in report
+    assert "w_mpjpe=n/a wa_mpjpe=n/a (no camera poses given" in capsys.readouterr().out
+
+    store = folder / "segments"  # a segment store's tables: hands.parquet, cameras.parquet, camera_poses.parquet
+    store.mkdir()
+    shutil.copy(folder / "gt.parquet", store / "hands.parquet")
+    metrics, _ = score("segments/hands.parquet")
+    assert metrics["w_mpjpe"] is None and "decoded before they were stored" in metrics["world"]["unavailable"]
+    shutil.copy(folder / "poses.parquet", store / "camera_poses.parquet")
+    metrics, _ = score("segments/hands.parquet")
+    assert metrics["w_mpjpe"] == pytest.approx(30.0 / 9, rel=1e-5)

@@ -21,6 +21,7 @@ import pytest
 from helpers import run_cli
 
 from cache_schema import artifact as art
+from cache_schema import tables
 from cache_schema.segments import SegmentStore
 from vidihand.hands.geometry import axis_angle_to_matrix
 from vidihand.hands.mano import load_hand_models, load_mano_pickle
@@ -317,6 +318,39 @@ def test_world_to_camera_matches_an_independent_computation(decoded):
             np.testing.assert_allclose(table("betas", 10), betas, atol=1e-7)
             # The designed wrist track, exactly: the wrist-offset correction is right.
             np.testing.assert_allclose(table("joints3d", 21, 3)[:, 0], wrist_tracks(F)[side][vidx], atol=1e-5)
+
+
+def test_camera_poses_carry_the_labels_back_to_arctics_world(decoded):
+    """The segment store's camera pose of each segment frame is the inverse of the egocam file's
+    world → camera motion of that annotation row: applied to the camera-frame ground truth it gives
+    the hand posed in ARCTIC's world with the sequence's own MANO parameters (smplx semantics)."""
+    import torch
+
+    store, raw, models = decoded["store"], decoded["raw"], decoded["models"]
+    mano, ego = decoded["seqs"]["s05/box_use_01"]
+    cams = [c for c in store.cameras().to_pylist() if c["sequence"] == "s05/box_use_01"]
+    poses = store.camera_poses(store.cameras())
+    assert poses.num_rows == 4 * T  # every frame of every segment, both sequences
+    R_pose, t_pose = tables.camera_pose_arrays(poses)
+    pose_row = {k: i for i, k in enumerate(zip(*(poses.column(c).to_pylist() for c in ("segment_id", "frame"))))}
+    for c in cams:
+        rows = _rows(store, c["segment_id"])
+        for side in ("left", "right"):
+            got = [r for r in rows if r["side"] == side]
+            vidx = c["start_frame"] + np.array([r["frame"] for r in got])
+            p = {k: np.asarray(v, np.float64) for k, v in mano[side].items()}
+            betas = np.broadcast_to(p["shape"], (len(vidx), 10)).copy()
+            orient_w = axis_angle_to_matrix(p["rot"][vidx])
+            pose = axis_angle_to_matrix((p["pose"][vidx] + raw[side]["hands_mean"]).reshape(-1, 15, 3))
+            with torch.no_grad():
+                posed = models[side](torch.from_numpy(orient_w), torch.from_numpy(pose), torch.from_numpy(betas))
+            joints_w = posed.joints.numpy() + (j0_raw(raw[side], betas) + p["trans"][vidx])[:, None]
+            i = np.array([pose_row[(c["segment_id"], r["frame"])] for r in got])
+            R = ego["R_k_cam_np"][vidx].astype(np.float64)
+            np.testing.assert_allclose(R_pose[i], np.swapaxes(R, 1, 2), atol=1e-7)  # the egocam file's, inverted
+            joints_c = np.array([r["joints3d"] for r in got]).reshape(len(got), 21, 3)
+            world = np.einsum("nij,nkj->nki", R_pose[i], joints_c) + t_pose[i][:, None]
+            np.testing.assert_allclose(world, joints_w, atol=3e-6)
 
 
 def _annotation_rows(store, cams: list[dict], mano: dict, raw: dict, F: int) -> set[int]:

@@ -172,6 +172,12 @@ def test_decode_projects_joints_onto_the_markers(tmp_path):
 
     hands, index = store.hands(), store.index()
     assert hands.column("vertices").null_count == hands.num_rows  # joints only
+    # Camera poses: one per segment frame (also where a hand is dropped); applied to the camera-frame
+    # ground truth they give back the file's own world-frame joint positions.
+    poses = store.camera_poses(store.cameras())
+    assert poses.num_rows == 2 * 2 * T
+    pose_row = {k: i for i, k in enumerate(zip(*(poses.column(c).to_pylist() for c in ("segment_id", "frame"))))}
+    R_pose, t_pose = tables.camera_pose_arrays(poses)
     seen = set()
     for row in range(hands.num_rows):
         sid, f, side = (hands.column(k)[row].as_py() for k in ("segment_id", "frame", "side"))
@@ -181,6 +187,10 @@ def test_decode_projects_joints_onto_the_markers(tmp_path):
         joints = tables.hand_array(hands.slice(row, 1), "joints3d")[0]
         want = np.stack([truth[sequence][f"{side}{n}"][t] for n in OPENPOSE_JOINTS])
         assert np.allclose(joints, want, atol=1e-4), (sid, f, side)  # independent world→camera (float32 file)
+        with h5py.File(data / f"{sequence}.hdf5", "r") as h5:
+            world = np.stack([h5[f"transforms/{side}{n}"][t, :3, 3] for n in OPENPOSE_JOINTS])
+        i = pose_row[(sid, f)]
+        assert np.allclose(joints @ R_pose[i].T + t_pose[i], world, atol=1e-4), (sid, f, side)
         k = cams[sid]
         uv = np.array(
             [k["fx"] * joints[0, 0] / joints[0, 2] + k["cx"], k["fy"] * joints[0, 1] / joints[0, 2] + k["cy"]]

@@ -140,7 +140,8 @@ def mano_files(mano: Path):
 
 
 def expected_camera_hand(scene: dict, t: int, side: str, mano: Path):
-    """Independent world→camera: pose the hand in the world (smplx semantics), move it rigidly."""
+    """Independent world→camera: pose the hand in the world (smplx semantics), move it rigidly.
+    Returns the camera-frame joints, orientation and pose, and the world-frame joints."""
     model, data = mano_files(mano)[0][side], mano_files(mano)[1][side]
     frame, hand = scene["frames"][t], scene["frames"][t]["hands"][side]
     aa = hand["thetas"] @ data["hands_components"][:15] + data["hands_mean"]
@@ -155,7 +156,7 @@ def expected_camera_hand(scene: dict, t: int, side: str, mano: Path):
         np.block([[frame["R_wc"], frame["t_wc"][:, None]], [np.zeros((1, 3)), np.ones((1, 1))]])
     )
     joints_cam = joints_w @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
-    return joints_cam @ UPRIGHT.T, UPRIGHT @ cam_from_world[:3, :3] @ R_w, pose
+    return joints_cam @ UPRIGHT.T, UPRIGHT @ cam_from_world[:3, :3] @ R_w, pose, joints_w
 
 
 def blob_centroid(frame: np.ndarray, uv: np.ndarray, radius: int = 4) -> np.ndarray:
@@ -226,14 +227,22 @@ def test_decode_projects_ground_truth_onto_the_markers_and_splits(mano, tmp_path
     assert recorded == {n: ("test" if n in test else "train") for n in names}
 
     hands, index = store.hands(), store.index()
+    # Camera poses: one per segment frame, and applied to the camera-frame ground truth they give
+    # back the world-frame joints of the clip's own MANO fit (posed independently above).
+    poses = store.camera_poses(store.cameras())
+    assert poses.num_rows == 4 * 2 * T
+    pose_row = {k: i for i, k in enumerate(zip(*(poses.column(c).to_pylist() for c in ("segment_id", "frame"))))}
+    R_pose, t_pose = tables.camera_pose_arrays(poses)
     checked = 0
     for row in range(hands.num_rows):
         sid, f, side = (hands.column(k)[row].as_py() for k in ("segment_id", "frame", "side"))
         clip = int(sid.split("clip-")[1].split("/")[0])
         t = int(sid.rsplit("/", 1)[1]) + f  # frame alignment: segment start + frame within it
         joints = tables.hand_array(hands.slice(row, 1), "joints3d")[0]
-        want_joints, want_orient, want_pose = expected_camera_hand(scenes[clip], t, side, mano)
+        want_joints, want_orient, want_pose, want_world = expected_camera_hand(scenes[clip], t, side, mano)
         assert np.allclose(joints, want_joints, atol=1e-5)
+        i = pose_row[(sid, f)]
+        assert np.allclose(joints @ R_pose[i].T + t_pose[i], want_world, atol=1e-5)
         assert np.allclose(tables.hand_array(hands.slice(row, 1), "global_orient")[0], want_orient, atol=1e-5)
         assert np.allclose(tables.hand_array(hands.slice(row, 1), "hand_pose")[0], want_pose, atol=1e-5)
         assert np.allclose(tables.hand_array(hands.slice(row, 1), "betas")[0], scenes[clip]["betas"], atol=1e-6)

@@ -207,3 +207,89 @@ def test_mesh_overlay_of_the_ground_truth_covers_occluded_hands(source, rendered
             assert (np.ptp(ratio, axis=1) < 0.05).mean() > 0.95
             checked += 1
     assert checked > 3
+
+
+def test_decode_keeps_the_moving_camera_of_every_segment_frame(tmp_path):
+    """decode's own plan and work function (no CLI, no Ray) on a tiny synthetic dataset: each segment
+    frame's `camera_poses` row is the source's pose of that sequence frame (segment start + frame);
+    the poses are rigid, move, and are a pure function of the seed; the records vouch for them
+    (`verify`), the merge gathers them, and a store whose items predate them has none (None)."""
+    import stages  # noqa: F401 — registers the stages
+    from cache_schema import artifact as art
+    from cache_schema import tables
+    from cache_schema.segments import CAMERA_POSES, SegmentStore, table_checksum
+    from pipeline.config import load_config
+    from pipeline.context import RunContext
+    from pipeline.stage import REGISTRY
+    from stages.decode import _stem, decode_item
+
+    mano = write_synthetic_mano(tmp_path / "mano")
+    overrides = [
+        "dataset.kwargs.num_sequences=2",
+        "dataset.kwargs.frames_per_sequence=11",
+        "dataset.kwargs.width=48",
+        "dataset.kwargs.height=32",
+        "dataset.preprocess.height=32",
+        "dataset.segment.num_frames=5",
+        "hand_model=mano",
+        f"hand_model.path={mano}",
+        f"paths.root={tmp_path / 'run'}",
+    ]
+    ctx = RunContext(load_config(overrides))
+    stage = REGISTRY["decode"]
+    plan = stage.planned(ctx)
+    art.open_or_create(plan.root, plan.schema.name, plan.schema.version, plan.provenance_inputs, plan.meta)
+    stage.prepare(ctx, plan)
+    for payload in stage.payloads(ctx, plan, plan.items):
+        assert decode_item(payload)["segments"] == 2  # 11 frames: two segments of 5, the tail dropped
+    store = SegmentStore(plan.root)
+    for item in plan.items:
+        assert stage.verify(plan, item, art.read_done(plan.root, item.item_id))
+    stage.finalize(ctx, plan, plan.items)
+
+    source = SyntheticSource(hand_model_path=str(mano), num_sequences=2, frames_per_sequence=11, width=48, height=32)
+    cams = store.cameras()
+    poses = store.camera_poses(cams)
+    assert poses.num_rows == 4 * 5 and poses.schema == tables.CAMERA_POSES_SCHEMA
+    R, t = tables.camera_pose_arrays(poses)
+    for info in source.sequences():
+        want = source.read_camera_poses(info)
+        assert want.shape == (11, 4, 4)
+        np.testing.assert_allclose(
+            np.einsum("tji,tjk->tik", want[:, :3, :3], want[:, :3, :3]), np.tile(np.eye(3), (11, 1, 1)), atol=1e-12
+        )
+        assert np.ptp(want[:, :3, 3], axis=0).max() > 0.01  # the camera moves
+        np.testing.assert_array_equal(want, source.read_camera_poses(info))  # and always the same way
+        for start in (0, 5):
+            sid = f"synthetic/{info.sequence}/{start:06d}"
+            mine = np.flatnonzero(np.asarray(poses.column("segment_id").to_pylist()) == sid)
+            assert poses.column("frame").to_pylist()[mine[0] : mine[-1] + 1] == list(range(5))
+            np.testing.assert_array_equal(R[mine], want[start : start + 5, :3, :3])  # float64: exact
+            np.testing.assert_array_equal(t[mine], want[start : start + 5, :3, 3])
+    # The world-frame hand of the ground truth is that pose applied to the camera-frame one.
+    checked = 0
+    for info in source.sequences():
+        pose = source.read_camera_poses(info)
+        plan_hands = {h.side: h for h in source._plan(info.extra["index"]).hands}
+        for start in (0, 5):
+            hands = store.hands_for(f"synthetic/{info.sequence}/{start:06d}")
+            joints = tables.hand_array(hands, "joints3d")
+            for i, (frame, side) in enumerate(zip(hands.column("frame").to_pylist(), hands.column("side").to_pylist())):
+                R_f, t_f = pose[start + frame, :3, :3], pose[start + frame, :3, 3]
+                exact = plan_hands[side].joints[start + frame] @ R_f.T + t_f  # the generator's float64 hand
+                np.testing.assert_allclose(joints[i] @ R_f.T + t_f, exact, atol=1e-6)  # float32 camera joints
+                checked += 1
+    assert checked > 0
+
+    # A store whose items were decoded before camera poses were kept: an item without the part is
+    # checksummed over its three tables (what its record then holds), the merge writes no
+    # camera_poses table and readers get None. (Here the part is removed from a new item, whose
+    # record covers it: that item no longer verifies, and is redone.)
+    for item in plan.items:
+        stem = _stem(item.item_id)
+        (store.item_dir(stem) / CAMERA_POSES).unlink()
+        assert store.item_checksum(stem) == table_checksum(*store.read_item_tables(stem))
+        assert not stage.verify(plan, item, art.read_done(plan.root, item.item_id))
+    (plan.root / CAMERA_POSES).unlink()
+    stage.finalize(ctx, plan, plan.items)
+    assert not store.has_camera_poses() and store.camera_poses() is None
