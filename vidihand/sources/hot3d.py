@@ -480,11 +480,18 @@ class Hot3dClipsSource(Source):
 
     def read_camera_poses(self, info: SequenceInfo) -> np.ndarray:
         """Every frame's camera-to-world pose: the inverse of the world → camera motion `read_hands`
-        carries the MANO fits with (`_out_from_world`), for labelled and unlabelled clips alike."""
+        carries the MANO fits with (`_out_from_world`), for labelled and unlabelled clips alike. A
+        frame whose cameras.json gives no usable `T_world_from_camera` has none (NaN): a labelled
+        one fails in `read_hands` anyway, an unlabelled one decodes as it did before poses were kept."""
         path = location(info.extra["path"])
         rotation = self._output(info.extra["calibration"], str(path))[1].rotation
+        out_from_world = np.full((info.num_frames, 4, 4), np.nan)
         with ClipTar(path) as clip:
-            out_from_world = np.stack([self._out_from_world(clip, t, rotation) for t in range(info.num_frames)])
+            for t in range(info.num_frames):
+                try:
+                    out_from_world[t] = self._out_from_world(clip, t, rotation)
+                except SourceError:
+                    continue
         return camera_to_world(out_from_world[:, :3, :3], out_from_world[:, :3, 3])
 
     def _betas(self, clip: ClipTar) -> np.ndarray:
