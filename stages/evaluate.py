@@ -482,8 +482,8 @@ def _add_world(metrics: dict, details, ground_truth, predictions, cameras, poses
 
 def _world_summary(metrics: dict) -> str:
     world = metrics.get("world") or {}
-    if world.get("unavailable"):
-        return f"w_mpjpe=n/a wa_mpjpe=n/a ({world['unavailable']})"
+    if world.get("reason"):
+        return f"w_mpjpe=n/a wa_mpjpe=n/a ({world['reason']})"
     return (
         f"w_mpjpe={world['w_mpjpe']:.4g} wa_mpjpe={world['wa_mpjpe']:.4g} mm over {world['hands']} hand(s) in "
         f"{world['windows']} window(s) (segment and side)"

@@ -361,13 +361,16 @@ def test_world_frame_metrics_are_reported_beside_the_camera_frame_ones(tmp_path,
     assert world["per_side"]["left"]["w_mpjpe"] == pytest.approx(6.0, rel=1e-5)
     assert world["per_side"]["right"]["w_mpjpe"] == pytest.approx(0.0, abs=1e-4)
     assert 0 < metrics["wa_mpjpe"] < metrics["w_mpjpe"]
-    assert (world["hands"], world["windows"], world["window"], world["unavailable"]) == (9, 2, "segment", None)
+    assert (world["hands"], world["windows"], world["window"], world["reason"]) == (9, 2, "segment", None)
     assert "## World frame" in report and "| **ViDiHand (ours)** | left | 6.000 |" in report
     assert "evaluate: world frame: w_mpjpe=3.333" in capsys.readouterr().out
 
+    keys = {"w_mpjpe", "wa_mpjpe", "hands", "windows", "left_out", "per_side", "datasets_without_poses", "window"}
+    assert set(world) == keys | {"reason"}
+
     metrics, report = score()  # explicit tables, no poses
-    assert metrics["w_mpjpe"] is None and metrics["wa_mpjpe"] is None
-    assert "no camera poses given (evaluate.camera_poses" in metrics["world"]["unavailable"]
+    assert metrics["w_mpjpe"] is None and metrics["wa_mpjpe"] is None and set(metrics["world"]) == keys | {"reason"}
+    assert "no camera poses given (evaluate.camera_poses" in metrics["world"]["reason"]
     assert "W-MPJPE and WA-MPJPE: not computed — no camera poses given" in report
     assert "w_mpjpe=n/a wa_mpjpe=n/a (no camera poses given" in capsys.readouterr().out
 
@@ -375,7 +378,7 @@ def test_world_frame_metrics_are_reported_beside_the_camera_frame_ones(tmp_path,
     store.mkdir()
     shutil.copy(folder / "gt.parquet", store / "hands.parquet")
     metrics, _ = score("segments/hands.parquet")
-    assert metrics["w_mpjpe"] is None and "decoded before they were stored" in metrics["world"]["unavailable"]
+    assert metrics["w_mpjpe"] is None and "decoded before they were stored" in metrics["world"]["reason"]
     shutil.copy(folder / "poses.parquet", store / "camera_poses.parquet")
     metrics, _ = score("segments/hands.parquet")
     assert metrics["w_mpjpe"] == pytest.approx(30.0 / 9, rel=1e-5)

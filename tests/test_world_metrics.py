@@ -194,7 +194,7 @@ def test_world_metrics_score_the_true_positives_of_the_matching(models):
     # Camera frame, root-relative: a shifted hand is a perfect one (and the miss of a flat hand is too).
     assert (metrics["tp"], metrics["fn"]) == (28, 1) and metrics["mpjpe_p"] < 1e-3
     world = world_metrics(details.samples, gt, pred, cams, poses)
-    assert world["unavailable"] is None and world["window"] == "segment"
+    assert world["reason"] is None and world["window"] == "segment"
     assert world["left_out"] == {"no_pose": 8, "short_window": 0}  # segment c's 8 TPs
     assert (world["hands"], world["windows"]) == (20, 3)
     assert world["per_side"]["left"]["hands"] == 13 and world["per_side"]["right"]["hands"] == 7
@@ -206,7 +206,7 @@ def test_world_metrics_score_the_true_positives_of_the_matching(models):
 
     none = world_metrics(details.samples, gt, pred, cams, None, "the store keeps no camera poses")
     assert none["w_mpjpe"] is None and none["wa_mpjpe"] is None
-    assert none["unavailable"] == "the store keeps no camera poses" and none["left_out"]["no_pose"] == 28
+    assert none["reason"] == "the store keeps no camera poses" and none["left_out"]["no_pose"] == 28
     empty = world_metrics(details.samples, gt, pred, cams, tables.empty_camera_poses_table())
-    assert empty["w_mpjpe"] is None and "carry none" in empty["unavailable"]
+    assert empty["w_mpjpe"] is None and "carry none" in empty["reason"]
     assert empty["datasets_without_poses"] == ["synthetic"]

@@ -133,8 +133,8 @@ def world_section(metrics: Mapping, method_name: str, heading: str = "##") -> li
     if not world:
         return []
     lines = [f"{heading} World frame", ""]
-    if world.get("unavailable"):
-        return lines + [f"W-MPJPE and WA-MPJPE: not computed — {world['unavailable']}.", ""]
+    if world.get("reason"):
+        return lines + [f"W-MPJPE and WA-MPJPE: not computed — {world['reason']}.", ""]
     left = world["left_out"]
     lines += [
         "True positives moved into the world by their frame's camera pose; one similarity (rotation, translation, "

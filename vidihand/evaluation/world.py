@@ -142,13 +142,13 @@ def world_metrics(
         ground_truth, predictions: the `hands` tables those rows index.
         cameras: the scored `cameras` table (which dataset each segment belongs to).
         poses: `camera_poses` rows of the scored segments, or None when there are none to read.
-        missing: why `poses` is None (said in `unavailable`).
+        missing: why `poses` is None (said in `reason`).
 
     Returns:
         {"w_mpjpe", "wa_mpjpe" (mm or None), "hands" (samples scored), "windows", "left_out"
         ({"no_pose", "short_window"}: TPs not scored, and why), "per_side" {side: {"w_mpjpe",
         "wa_mpjpe", "hands"}}, "datasets_without_poses", "window": "segment",
-        "unavailable" (None, or why there is no number)}.
+        "reason" (None, or why there is no number)}.
     """
     tp = samples.filter(pc.equal(samples.column("status"), "tp"))
     n = tp.num_rows
@@ -166,10 +166,10 @@ def world_metrics(
         "per_side": {side: {"w_mpjpe": None, "wa_mpjpe": None, "hands": 0} for side in SIDES},
         "datasets_without_poses": [d for d in datasets if d not in with_poses],
         "window": "segment",
-        "unavailable": None,
+        "reason": None,
     }
     if poses is None or not poses.num_rows:
-        body["unavailable"] = missing or (
+        body["reason"] = missing or (
             f"no scored segment has camera poses (dataset(s) {', '.join(datasets)} carry none)"
         )
         body["left_out"]["no_pose"] = n
@@ -201,7 +201,7 @@ def world_metrics(
         mine = scored & (sides[keep] == code)
         body["per_side"][side] = {"w_mpjpe": _mm(w[mine]), "wa_mpjpe": _mm(wa[mine]), "hands": int(mine.sum())}
     if not body["hands"]:
-        body["unavailable"] = (
+        body["reason"] = (
             f"no window (segment and side) has {MIN_WINDOW_FRAMES} matched frames with a camera pose"
             if n
             else "no true positive to score"
