@@ -148,7 +148,7 @@ class EvaluateStage(Stage):
         }
         if s.get("camera_poses"):
             inputs["camera_poses"] = location(s["camera_poses"])
-        elif inputs["ground_truth"].name == HANDS and (inputs["ground_truth"].parent / CAMERA_POSES).exists():
+        elif _store_of(inputs["ground_truth"]) and (inputs["ground_truth"].parent / CAMERA_POSES).exists():
             inputs["camera_poses"] = inputs["ground_truth"].parent / CAMERA_POSES  # a segment store's tables
         return inputs
 
@@ -451,11 +451,16 @@ def _look(ctx, s, inputs, cameras, ground_truth, methods, details, models, out, 
     return looked
 
 
+def _store_of(ground_truth) -> bool:
+    """Whether a ground-truth table is a segment store's merged hands.parquet (its index beside it)."""
+    return ground_truth.name == HANDS and (ground_truth.parent / seg.INDEX).exists()
+
+
 def _camera_poses(inputs: dict, cameras: pa.Table) -> tuple[pa.Table | None, str]:
     """The `camera_poses` rows of the scored segments, or None and why there are none to read."""
     path = inputs.get("camera_poses")
     if path is None:
-        if isinstance(inputs["ground_truth"], (Path, ObjectPath)) and inputs["ground_truth"].name == HANDS:
+        if _store_of(inputs["ground_truth"]):
             return None, (
                 f"the segment store {inputs['ground_truth'].parent} keeps no camera poses: it was decoded before "
                 "they were stored (rebuild it with stage=decode force=true to score the world frame)"
@@ -464,7 +469,7 @@ def _camera_poses(inputs: dict, cameras: pa.Table) -> tuple[pa.Table | None, str
     if not path.exists():
         raise PipelineError(f"evaluate.camera_poses={path}: no such file")
     try:
-        if path.name == CAMERA_POSES and (path.parent / HANDS).exists():
+        if path.name == CAMERA_POSES and _store_of(path.parent / HANDS):
             return seg.SegmentStore(path.parent).camera_poses(cameras), ""  # a segment store's, through its API
         return tables.read_camera_poses(path, cameras=cameras), ""
     except tables.TableError as exc:

@@ -339,6 +339,7 @@ def test_world_frame_metrics_are_reported_beside_the_camera_frame_ones(tmp_path,
     camera_poses.parquet beside its hands.parquet is found without being named."""
     import shutil
 
+    from cache_schema.segments import INDEX_SCHEMA
     from pipeline.cli import run_job
     from pipeline.config import load_config
 
@@ -377,6 +378,7 @@ def test_world_frame_metrics_are_reported_beside_the_camera_frame_ones(tmp_path,
     store = folder / "segments"  # a segment store's tables: hands.parquet, cameras.parquet, camera_poses.parquet
     store.mkdir()
     shutil.copy(folder / "gt.parquet", store / "hands.parquet")
+    tables.write_table(INDEX_SCHEMA.empty_table(), store / "index.parquet")  # what makes the folder a store
     metrics, _ = score("segments/hands.parquet")
     assert metrics["w_mpjpe"] is None and "decoded before they were stored" in metrics["world"]["reason"]
     shutil.copy(folder / "poses.parquet", store / "camera_poses.parquet")
