@@ -258,3 +258,23 @@ def test_check_script_draws_the_skeletons(tmp_path, capsys):
     assert "test/stack/0: 4 frames 192x108" in printed and "pour" not in printed
     # Frame 2's left wrist: camera (-0.08, 0.0, 0.4) → pixel (90 − 150·0.2, 50).
     assert "frame 2 left  wrist camera [-0.08, 0.0, 0.4] m -> pixel (60.0, 50.0)" in printed
+
+
+def test_camera_poses_after_the_hands_reuse_the_episode_read_and_equal_a_fresh_read(tmp_path, monkeypatch):
+    """Decode reads an episode's hands, then its camera poses: the second call must not fetch the file
+    again (on an object store that is a second whole-episode download) and must give what a fresh read gives."""
+    import vidihand.sources.egodex as egodex
+
+    write_episode(tmp_path / "egodex" / "part1" / "stack_cups", 0, 2 * T + 1, 2, None)
+    write_episode(tmp_path / "egodex" / "part1" / "stack_cups", 1, 2 * T + 1, 3, None)
+    first, second = EgoDexSource(str(tmp_path / "egodex")).sequences()
+    fresh = EgoDexSource(str(tmp_path / "egodex")).read_camera_poses(first)
+    source = EgoDexSource(str(tmp_path / "egodex"))
+    source.read_hands(first)
+    opened = []
+    real = egodex.fetched
+    monkeypatch.setattr(egodex, "fetched", lambda where: opened.append(str(where)) or real(where))
+    assert np.array_equal(source.read_camera_poses(first), fresh) and opened == []
+    assert source.read_camera_poses(second).shape == (2 * T + 1, 4, 4) and len(opened) == 1  # another episode: read
+    with h5py.File(tmp_path / "egodex" / "part1" / "stack_cups" / "0.hdf5", "r") as f:
+        assert np.allclose(fresh[:, :3, 3], f["transforms/camera"][:, :3, 3])  # the camera's position is kept

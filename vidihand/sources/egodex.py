@@ -361,6 +361,9 @@ class EgoDexSource(Source):
             ) from None
         if not np.all(np.isfinite(camera_to_world)):
             raise SourceError(f"{labels}: transforms/camera holds non-finite values")
+        # Decode asks for this episode's camera poses right after its hands: kept so that an episode
+        # on an object store is fetched once, not twice (one episode only: no growth over a worker's life).
+        self._last_trajectory = (str(labels), camera_to_world)
         axes = CAMERA_AXES[self.camera_axes]
         out = []
         for side, (positions, confidence) in sides.items():
@@ -382,6 +385,9 @@ class EgoDexSource(Source):
         """transforms/camera per frame, with OpenCV camera axes (`camera_pose_in_opencv`): the pose
         whose inverse `read_hands` moves the ARKit joints into the camera frame with."""
         labels = location(info.extra["labels"])
+        kept = getattr(self, "_last_trajectory", None)
+        if kept is not None and kept[0] == str(labels):
+            return camera_pose_in_opencv(kept[1], CAMERA_AXES[self.camera_axes])
         h5py = _h5py()
         try:
             with fetched(labels) as local, h5py.File(local, "r") as f:
