@@ -180,7 +180,7 @@ class InferStage(ItemizedStage):
         }
         if s.camera_poses is not None:  # only when set: outputs made before the setting keep their provenance
             provenance["camera_poses"] = s.camera_poses
-        data = {"bundle": bundle, "folder": folder, "looking": _looking(self.settings(ctx))}
+        data = {"bundle": bundle, "folder": folder, "looking": _looking(self.settings(ctx)), "formats": s.formats}
         data["skipped"] = [{"path": _source_of(staged, e.path) or str(e.path), "reason": e.reason} for e in skipped]
         return Plan(output, layout.INFER, provenance, items, data=data)
 
@@ -195,9 +195,14 @@ class InferStage(ItemizedStage):
     def fresh(self, plan: Plan, item: WorkItem, record: dict) -> bool:
         """A finished video has the panels this run asks for, and its recording when one is asked for
         (else it is redone from its finished windows: only the outputs after the model are rewritten)."""
-        done, wanted = (record.get("info") or {}).get("looked") or {}, _looked(plan.data["looking"])
+        info = record.get("info") or {}
+        done, wanted = info.get("looked") or {}, _looked(plan.data["looking"])
         recorded = bool(done.get("recording")) or not wanted["recording"]
-        return done.get("qualitative") == wanted["qualitative"] and recorded
+        # The motion files this run asks for were written (a record from before formats were
+        # recorded wrote hands.parquet only): `infer.formats=[parquet,glb]` after a parquet-only
+        # run writes the glb from the finished windows instead of calling the video complete.
+        written = set(info.get("formats") or ["parquet"])
+        return done.get("qualitative") == wanted["qualitative"] and recorded and set(plan.data["formats"]) <= written
 
     def prepare(self, ctx: RunContext, plan: Plan) -> None:
         """Refuse a bundle made for another backbone or hand model, naming both."""
@@ -687,7 +692,7 @@ def infer_item(context: dict, payload: dict) -> dict:
         **looked,
     }
     art.atomic_write_text(out / layout.INFER_SUMMARY, json.dumps(summary, indent=1, sort_keys=True))
-    info_done = {"frames": n, "looked": _looked(payload["looking"])}
+    info_done = {"frames": n, "looked": _looked(payload["looking"]), "formats": sorted(payload["formats"])}
     record_done(payload, root, payload["item_id"], art.file_sha256(out / layout.INFER_HANDS), info_done)
     warnings = []
     if k_source == "default":

@@ -885,3 +885,10 @@ def test_infer_formats_write_motion_files_that_match_hands_parquet(trained, tmp_
         np.testing.assert_allclose(wrist, tables.hand_array(table, "joints3d")[list(rows.values()), 0], atol=1e-6)
         assert npz[f"{side}_present"].all()  # score_threshold=0: every predicted hand counts
     assert worst < 1e-4, f"glb vs hands.parquet: {worst * 1000:.4f} mm"
+
+    # Asking for a format after a run without it writes it (from the finished windows), the table unchanged
+    table_bytes = (plain / "walk" / "hands.parquet").read_bytes()
+    again = run_cli(*common, f"infer.output={plain}", "infer.formats=[parquet,npz]")
+    assert again.returncode == 0, again.stdout + again.stderr[-3000:]
+    assert (plain / "walk" / "hands.npz").is_file() and not (plain / "walk" / "hands.glb").exists()
+    assert (plain / "walk" / "hands.parquet").read_bytes() == table_bytes
