@@ -552,11 +552,13 @@ def test_infer_records_a_finished_video_in_3d(trained, inferred, tmp_path):
     )
     assert body["recording"]["file"] == "recording.rrd" and body["recording"]["frames"] == 40
     stage, without = InferStage(), dict(looking, recording=False)
-    wants = SimpleNamespace(data={"looking": looking})
+    wants = SimpleNamespace(data={"looking": looking, "formats": ["parquet"]})
     assert not stage.fresh(wants, None, {"info": {"looked": _looked(without)}})  # redone, to add it
     assert not stage.fresh(wants, None, {"info": {"frames": 40}})  # a record from before panels existed
     assert stage.fresh(wants, None, {"info": {"looked": _looked(looking)}})
-    assert stage.fresh(SimpleNamespace(data={"looking": without}), None, {"info": {"looked": _looked(looking)}})
+    assert stage.fresh(
+        SimpleNamespace(data={"looking": without, "formats": ["parquet"]}), None, {"info": {"looked": _looked(looking)}}
+    )
     batches: dict[str, list] = {}
     for chunk in RrdReader(tmp_path / "recording.rrd").stream().to_chunks():
         batches.setdefault(chunk.entity_path, []).append(chunk.to_record_batch())
