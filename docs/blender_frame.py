@@ -1,6 +1,7 @@
 """What Blender shows of `hands.glb`: one frame rendered through the glTF's own camera, beside our overlay.
 
     make demo
+    python -m vidihand.sources.clips demo_data/clips
     python -m pipeline run stage=infer infer.inputs=[demo_data/clips] \
         infer.model=runs/synthetic/model/L15_s7 infer.formats=[parquet,glb]
     python docs/blender_frame.py runs/synthetic/infer/clip_00 [--frame 8] [--out docs/blender_frame.png]

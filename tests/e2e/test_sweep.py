@@ -1,7 +1,12 @@
 """Sweeps through the CLI on the session's decode→extract tree (tests/trees.py). Concurrent sweeps
-(pipeline/sweep/) on a local Ray of 3 CPUs, 1 CPU per job: overlapping training, the same
-results as one job at a time, a failing job failing alone, and a kill -9 of the sweep's driver
-resumed job by job from the checkpoints; and Hydra's own `-m` sweep of a single stage."""
+(pipeline/sweep/) of two jobs on a local Ray of 2 CPUs, 1 CPU per job: overlapping training, the
+same results as one job at a time, a failing job failing alone, and a kill -9 of the sweep's
+driver resumed job by job from the checkpoints; and Hydra's own `-m` sweep of a single stage.
+
+Two jobs, not the tree's three taps: every property here is one between two jobs (two trainings
+overlap; the job after a failed one still runs; each job resumes from its own checkpoint), and
+each job is a whole stage=all run (a Ray Train fit, predict, evaluate: about 50 s on this 2-core
+machine), so a third job cost each sweep a third more for no case the second does not cover."""
 
 from __future__ import annotations
 
@@ -21,21 +26,21 @@ from vidihand.training.checkpoint import checkpoint_step, latest_checkpoint
 
 pytestmark = pytest.mark.e2e
 
-TAPS = TREE_TAPS
+TAPS = TREE_TAPS[:2]
 STEPS = 24
 SMALL = with_overrides(TREE, f"decoder.train.steps={STEPS}")
-# Each sweep starts its own local Ray of 3 CPUs; every job holds 1 (one Ray Train worker, one
-# predict actor), so all three fit at once.
+# Each sweep starts its own local Ray of 2 CPUs; every job holds 1 (one Ray Train worker, one
+# predict actor), so both fit at once.
 SWEEP = [
     "-m",
     "sweep.poll_s=0.5",
-    *with_overrides(SMALL, "ray.address=null", "ray.num_cpus=3", f"decoder.tap={','.join(TAPS)}"),
+    *with_overrides(SMALL, "ray.address=null", "ray.num_cpus=2", f"decoder.tap={','.join(TAPS)}"),
 ]
 
 
 @pytest.fixture(scope="module")
 def cache(extracted_tree):
-    """Segments and the three taps' features (tests/trees.py: the sweeps below find them complete)."""
+    """Segments and the tree's taps' features (tests/trees.py: the sweeps below find them complete)."""
     return extracted_tree
 
 
@@ -69,8 +74,8 @@ def same_results(a, b):
 
 def test_jobs_train_at_once_and_match_one_at_a_time(cache, concurrent, tmp_path):
     body = record(concurrent)
-    assert body["state"] == "finished" and body["cluster"]["cpus"] == 3
-    assert [j["state"] for j in body["jobs"]] == ["done"] * 3
+    assert body["state"] == "finished" and body["cluster"]["cpus"] == 2
+    assert [j["state"] for j in body["jobs"]] == ["done"] * len(TAPS)
     assert [j["tap"] for j in body["jobs"]] == list(TAPS)
     intervals = [(j["training"]["started"], j["training"]["ended"]) for j in body["jobs"]]
     # Every two training runs overlap: the latest start comes before the earliest end.
@@ -81,39 +86,40 @@ def test_jobs_train_at_once_and_match_one_at_a_time(cache, concurrent, tmp_path)
     summary = (concurrent / "decoders" / "summary.md").read_text()
     assert all(f"| {tap} | {STEPS} |" in summary for tap in TAPS)  # rewritten once all jobs ended
     status = run_cli("status", f"paths.root={concurrent}", f"decoder.tap={TAPS[0]}", *SMALL).stdout
-    assert "sweep (finished" in status and "3/3 done, 0 running, 0 queued, 0 failed" in status
+    assert "sweep (finished" in status and "2/2 done, 0 running, 0 queued, 0 failed" in status
 
     # One at a time, the same results: the failing-job test below runs its sweep with
-    # sweep.max_concurrent=1 and compares its decoders with these (one sweep of three jobs fewer).
+    # sweep.max_concurrent=1 and compares its decoders with these (one sweep of two jobs fewer).
 
     rerun = run_cli("run", *SWEEP, f"paths.root={concurrent}", timeout=1200)
     assert rerun.returncode == 0, rerun.stderr[-3000:]
-    assert "3 job(s) complete already, skipped" in rerun.stdout
-    assert [j["state"] for j in record(concurrent)["jobs"]] == ["skipped"] * 3
+    assert "2 job(s) complete already, skipped" in rerun.stdout
+    assert [j["state"] for j in record(concurrent)["jobs"]] == ["skipped"] * len(TAPS)
 
 
 def test_a_failing_job_fails_alone_one_at_a_time_and_a_rerun_runs_only_it(cache, concurrent, tmp_path):
     root = copy_tree(cache, tmp_path, "faulty")
-    # One job at a time; job #1's training process dies after its checkpoint of step 4, as a kill -9 would.
+    # One job at a time; job #0's training process dies after its checkpoint of step 4, as a kill -9
+    # would, and job #1 still runs after it.
     serial = [*SWEEP, "sweep.max_concurrent=1"]
     failed = run_cli(
-        "run", *serial, f"paths.root={root}", "+faults.crash_at_step=4", "+faults.sweep_jobs=[1]", timeout=1800
+        "run", *serial, f"paths.root={root}", "+faults.crash_at_step=4", "+faults.sweep_jobs=[0]", timeout=1800
     )
     assert failed.returncode == 1, failed.stdout[-2000:] + failed.stderr[-3000:]
-    assert f"job #1 (decoder.tap={TAPS[1]}) failed" in failed.stderr
+    assert f"job #0 (decoder.tap={TAPS[0]}) failed" in failed.stderr
     states = {j["tap"]: j["state"] for j in record(root)["jobs"]}
-    assert states == {TAPS[0]: "done", TAPS[1]: "failed", TAPS[2]: "done"}
-    assert checkpoint_step(root / "decoders" / TAPS[1]) == 4
-    assert not (root / "decoders" / TAPS[1] / "result.json").exists()
+    assert states == {TAPS[0]: "failed", TAPS[1]: "done"}
+    assert checkpoint_step(root / "decoders" / TAPS[0]) == 4
+    assert not (root / "decoders" / TAPS[0] / "result.json").exists()
     runs = sorted((j["started"], j["ended"]) for j in record(root)["jobs"])
     assert all(a[1] <= b[0] for a, b in zip(runs, runs[1:])), runs  # one at a time
 
     rerun = run_cli("run", *serial, f"paths.root={root}", timeout=1800)
     assert rerun.returncode == 0, rerun.stderr[-3000:]
     jobs = record(root)["jobs"]
-    assert [j["state"] for j in jobs] == ["skipped", "done", "skipped"]
-    assert jobs[1]["start_step"] == 4  # resumed from its own checkpoint
-    assert json.loads((root / "decoders" / TAPS[1] / "result.json").read_text())["steps"] == STEPS
+    assert [j["state"] for j in jobs] == ["done", "skipped"]
+    assert jobs[0]["start_step"] == 4  # resumed from its own checkpoint
+    assert json.loads((root / "decoders" / TAPS[0] / "result.json").read_text())["steps"] == STEPS
     # Trained one at a time (and one of them resumed), every decoder is the concurrent sweep's.
     same_results(concurrent, root)
 
