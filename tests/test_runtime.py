@@ -6,6 +6,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -92,24 +93,41 @@ def test_ctrl_c_while_ray_train_starts_interrupts_the_fit(tmp_path, delay_s):
     )
     assert proc.stdout.readline().strip() == "starting"
     time.sleep(delay_s)  # 0: inside fit()'s imports; 2 s: Ray Train is starting its worker group
-    # Ctrl-C, pressed again every 60 s as a user would while the process is still there. Once, on
-    # a loaded machine, the first SIGINT (sent at delay 0, during the imports) was lost: the fit
-    # went on polling with our flag unset and no signal pending. Its cause is not found (a C
-    # library's transient handler during import is the suspect; `fit` now also puts its handler back
-    # if anything replaced it). A user presses again; so does this test. What
-    # this test guards still fails it: Ray Train's own handler ignores every press while its workers
-    # start and exits 0 at the third, and the SIGABRT exits -6; only our deferral exits 130.
-    presses, out = 0, ""
-    for presses in range(1, 11):  # a hang guard: 10 presses, 10 minutes (exiting takes seconds)
+    # Ctrl-C, pressed again every 15 s as a user would while the process shows no sign of it. Once in
+    # a while, on a loaded machine, the first SIGINT (sent at delay 0, during the imports) is lost:
+    # the fit goes on polling with our flag unset and no signal pending. Its cause is not found (a C
+    # library's transient handler during import is the suspect; `fit` now also puts its handler
+    # back if anything replaced it). A user presses again; so does this test, but never once the
+    # process has said "interrupted" (a press while it exits would be a second Ctrl-C, not this
+    # one). What this test guards still fails it: Ray Train's own handler ignores every press
+    # while its workers start and exits 0 at the third, and the SIGABRT exits -6; only our
+    # deferral exits 130.
+    lines: list[str] = []
+    said = threading.Event()
+
+    def read() -> None:
+        for line in proc.stdout:
+            lines.append(line)
+            if line.strip() == "interrupted":
+                said.set()
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    presses = 0
+    for presses in range(1, 41):  # a hang guard: 40 presses, 10 minutes (exiting takes seconds)
         proc.send_signal(signal.SIGINT)
-        try:
-            out, _ = proc.communicate(timeout=60)
+        if said.wait(timeout=15) or proc.poll() is not None:
             break
-        except subprocess.TimeoutExpired:
-            continue
     else:
         proc.kill()
-        raise AssertionError("10 Ctrl-Cs in 10 minutes did not interrupt the fit")
+        raise AssertionError("40 Ctrl-Cs in 10 minutes did not interrupt the fit")
+    try:
+        proc.wait(timeout=600)  # a hang guard
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        raise AssertionError("the fit said it was interrupted and did not exit in 10 minutes") from None
+    reader.join(timeout=60)
+    out = "".join(lines)
     assert proc.returncode == 130 and "interrupted" in out, (proc.returncode, out, presses)
 
 
