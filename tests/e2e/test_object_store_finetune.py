@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from helpers import REDUCED_DEMO, assert_same_run_bytes, ok, run_cli, run_tree_files
+from helpers import TINY_CLIPS, assert_same_run_bytes, ok, run_cli, run_tree_files
 
 from cache_schema import artifact as art
 from cache_schema.storage import location, storage_for
@@ -24,7 +24,10 @@ PHASES = ("joint", "mesh")
 DEMO = [
     "experiment=demo",  # fine-tuning on: decode, encode, finetune (joint, then mesh), extract
     "ray.address=null",
-    *REDUCED_DEMO,
+    # TINY_CLIPS's three 5-frame sequences at 48x32: encode and fine-tune steps cost per pixel, and
+    # what is compared here (the bucket's bytes with a disk's, a kill resumed from the bucket's
+    # checkpoint) does not depend on the size (the demo's 17-frame 96x64 took twice as long)
+    *TINY_CLIPS,
     # a 3-step schedule for extract (the demo's has 10): fewer passes of the backbone, same code path
     "extract.sampler.num_steps=3",
     "extract.taps=[L15_s2]",
