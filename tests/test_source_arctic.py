@@ -65,6 +65,22 @@ def j0_raw(raw: dict, betas: np.ndarray) -> np.ndarray:
     return np.einsum("v,nvc->nc", raw["J_regressor"][0], v)
 
 
+def posed_in_world(params: dict, raw: dict, model, vidx: np.ndarray):
+    """One side of the fixture's MANO file at rows `vidx`, posed in ARCTIC's world with smplx
+    semantics: (orient [N,3,3], pose [N,15,3,3] with hands_mean added, betas [N,10],
+    joints [N,21,3], vertices [N,778,3])."""
+    import torch
+
+    p = {k: np.asarray(v, np.float64) for k, v in params.items()}
+    betas = np.broadcast_to(p["shape"], (len(vidx), 10)).copy()
+    orient = axis_angle_to_matrix(p["rot"][vidx])
+    pose = axis_angle_to_matrix((p["pose"][vidx] + raw["hands_mean"]).reshape(-1, 15, 3))
+    with torch.no_grad():
+        posed = model(torch.from_numpy(orient), torch.from_numpy(pose), torch.from_numpy(betas))
+    wrist = j0_raw(raw, betas) + p["trans"][vidx]
+    return orient, pose, betas, posed.joints.numpy() + wrist[:, None], posed.vertices.numpy() + wrist[:, None]
+
+
 def world_to_cam(F: int, phase: float):
     """A moving chest camera: R [F,3,3], T [F,3] (X_cam = R X_w + T)."""
     axis = np.array([0.3, 1.0, 0.2]) / np.linalg.norm([0.3, 1.0, 0.2])
@@ -288,22 +304,13 @@ def test_world_to_camera_matches_an_independent_computation(decoded):
     world with ARCTIC's parameters (smplx semantics, wrist at J0(β) + trans), then moved rigidly."""
     store, raw, models, F = decoded["store"], decoded["raw"], decoded["models"], decoded["F"]
     mano, ego = decoded["seqs"]["s05/box_use_01"]
-    import torch
 
     for start in (TRIM - IOI, TRIM - IOI + T):  # segment ids count annotation rows
         rows = _rows(store, f"arctic/s05/box_use_01/{start:06d}")
         for side in ("left", "right"):
             got = [r for r in rows if r["side"] == side]
             vidx = start + np.array([r["frame"] for r in got])
-            p = {k: np.asarray(v, np.float64) for k, v in mano[side].items()}
-            betas = np.broadcast_to(p["shape"], (len(vidx), 10)).copy()
-            orient_w = axis_angle_to_matrix(p["rot"][vidx])
-            pose = axis_angle_to_matrix((p["pose"][vidx] + raw[side]["hands_mean"]).reshape(-1, 15, 3))
-            with torch.no_grad():
-                posed = models[side](torch.from_numpy(orient_w), torch.from_numpy(pose), torch.from_numpy(betas))
-            wrist_w = j0_raw(raw[side], betas) + p["trans"][vidx]
-            joints_w = posed.joints.numpy() + wrist_w[:, None]
-            verts_w = posed.vertices.numpy() + wrist_w[:, None]
+            orient_w, pose, betas, joints_w, verts_w = posed_in_world(mano[side], raw[side], models[side], vidx)
             R, Tc = ego["R_k_cam_np"][vidx].astype(np.float64), ego["T_k_cam_np"][vidx, :, 0].astype(np.float64)
             joints_c = np.einsum("nij,nkj->nki", R, joints_w) + Tc[:, None]
             verts_c = np.einsum("nij,nkj->nki", R, verts_w) + Tc[:, None]
@@ -324,8 +331,6 @@ def test_camera_poses_carry_the_labels_back_to_arctics_world(decoded):
     """The segment store's camera pose of each segment frame is the inverse of the egocam file's
     world → camera motion of that annotation row: applied to the camera-frame ground truth it gives
     the hand posed in ARCTIC's world with the sequence's own MANO parameters (smplx semantics)."""
-    import torch
-
     store, raw, models = decoded["store"], decoded["raw"], decoded["models"]
     mano, ego = decoded["seqs"]["s05/box_use_01"]
     cams = [c for c in store.cameras().to_pylist() if c["sequence"] == "s05/box_use_01"]
@@ -338,13 +343,7 @@ def test_camera_poses_carry_the_labels_back_to_arctics_world(decoded):
         for side in ("left", "right"):
             got = [r for r in rows if r["side"] == side]
             vidx = c["start_frame"] + np.array([r["frame"] for r in got])
-            p = {k: np.asarray(v, np.float64) for k, v in mano[side].items()}
-            betas = np.broadcast_to(p["shape"], (len(vidx), 10)).copy()
-            orient_w = axis_angle_to_matrix(p["rot"][vidx])
-            pose = axis_angle_to_matrix((p["pose"][vidx] + raw[side]["hands_mean"]).reshape(-1, 15, 3))
-            with torch.no_grad():
-                posed = models[side](torch.from_numpy(orient_w), torch.from_numpy(pose), torch.from_numpy(betas))
-            joints_w = posed.joints.numpy() + (j0_raw(raw[side], betas) + p["trans"][vidx])[:, None]
+            joints_w = posed_in_world(mano[side], raw[side], models[side], vidx)[3]
             i = np.array([pose_row[(c["segment_id"], r["frame"])] for r in got])
             R = ego["R_k_cam_np"][vidx].astype(np.float64)
             np.testing.assert_allclose(R_pose[i], np.swapaxes(R, 1, 2), atol=1e-7)  # the egocam file's, inverted
