@@ -128,3 +128,21 @@ def test_a_job_driver_joins_the_jobs_cluster_and_its_workers_get_both_runtime_en
         }
     finally:
         rt.shutdown()
+
+
+def test_a_private_instance_prestarts_no_workers_and_a_joined_cluster_keeps_its_own_settings(monkeypatch):
+    """`ray=local` starts Ray with PRIVATE_RAY_SYSTEM_CONFIG; joining a cluster passes none (a
+    running cluster's system config is its operator's, and Ray refuses one from a joining driver)."""
+    import ray
+
+    from pipeline.runtime import PRIVATE_RAY_SYSTEM_CONFIG
+
+    calls = []
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(ray, "init", lambda **kwargs: calls.append(kwargs))
+    Runtime({"num_cpus": 2}).start()
+    Runtime({"address": "10.0.0.1:6379"}).start()
+    private, joined = calls
+    assert private["address"] == "local" and private["num_cpus"] == 2
+    assert private["_system_config"] == PRIVATE_RAY_SYSTEM_CONFIG == {"prestart_worker_first_driver": False}
+    assert joined["address"] == "10.0.0.1:6379" and "_system_config" not in joined

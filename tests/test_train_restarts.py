@@ -3,6 +3,8 @@ wall-clock checkpoint cadence (`checkpoint_every_s`, vidihand/training/schedule.
 
 from __future__ import annotations
 
+import os
+
 import pytest
 import torch
 from safetensors.torch import load_file
@@ -37,6 +39,33 @@ def test_fit_gives_ray_train_the_stages_max_failures(monkeypatch):
     assert rt.fit(lambda c: None, {}, 2, False, {"CPU": 1.0}, "/tmp/x", max_failures=3) == "result"
     assert seen["run_config"].failure_config.max_failures == 3
     assert seen["scaling_config"].num_workers == 2
+
+
+def test_fit_turns_ray_trains_preemption_watcher_off_unless_the_environment_sets_it(monkeypatch):
+    """Ray Train reads the switch from the driver's environment (and passes it to its controller)
+    when fit() runs: unset, fit sets it to 0; an operator's own value is kept."""
+    import ray.train.torch
+
+    from pipeline.runtime import PREEMPTION_WATCHER_ENV
+
+    seen = []
+
+    class Trainer:
+        def __init__(self, loop, **kwargs):
+            pass
+
+        def fit(self):
+            seen.append(os.environ.get(PREEMPTION_WATCHER_ENV))
+            return "result"
+
+    monkeypatch.setattr(ray.train.torch, "TorchTrainer", Trainer)
+    rt = Runtime({})
+    rt._started = True
+    monkeypatch.delenv(PREEMPTION_WATCHER_ENV, raising=False)
+    rt.fit(lambda c: None, {}, 1, False, {"CPU": 1.0}, "/tmp/x")
+    monkeypatch.setenv(PREEMPTION_WATCHER_ENV, "1")
+    rt.fit(lambda c: None, {}, 1, False, {"CPU": 1.0}, "/tmp/x")
+    assert seen == ["0", "1"]
 
 
 class _Stage(trained.TrainedStage):

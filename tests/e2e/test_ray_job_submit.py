@@ -1,5 +1,5 @@
-"""The reduced demo submitted as a Ray job (issue 34): `ray job submit --working-dir <a clean copy>`
-to a Ray head with its job server, started by the test on 127.0.0.1. The job has its own runtime
+"""The demo's stages at SMALL_RUN's size submitted as a Ray job (issue 34): `ray job submit
+--working-dir <a clean copy>` to a Ray head with its job server, started by the test on 127.0.0.1. The job has its own runtime
 env (`env_vars` and the `working_dir`), its driver joins the job's cluster (its items ran on that
 head, as its state API names it), the job succeeds, and a resubmission skips everything."""
 
@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 import pytest
-from helpers import REDUCED_DEMO, REPO, last_run_record
+from helpers import REPO, SMALL_RUN, last_run_record
 
 pytestmark = pytest.mark.e2e
 
@@ -94,7 +94,7 @@ def wait_for_job(client, job_id: str, limit_s: float = 2400) -> str:
     raise AssertionError(f"job {job_id} did not end in {limit_s} s")
 
 
-def test_the_reduced_demo_runs_as_a_ray_job_on_the_jobs_cluster(tmp_path):
+def test_the_small_run_runs_as_a_ray_job_on_the_jobs_cluster(tmp_path):
     from ray.job_submission import JobStatus
     from ray.util.state import list_nodes
 
@@ -119,7 +119,10 @@ def test_the_reduced_demo_runs_as_a_ray_job_on_the_jobs_cluster(tmp_path):
         work = clean_copy(tmp_path / "clone")
         root = tmp_path / "run"  # absolute: a relative one would be under Ray's unpacked copy
         runtime_env = {"env_vars": {"VIDIHAND_JOB_MARK": "set-by-the-job"}}
-        demo = [sys.executable, "-m", "pipeline", "run", *REDUCED_DEMO, f"paths.root={root}"]
+        # SMALL_RUN: the demo's stages at 9 frames without fine-tuning. What this test is about (the
+        # job's cluster, its runtime env, a resubmission) is the same for every stage, and
+        # train_decoder's Ray Train fit inside the job is still one of them.
+        demo = [sys.executable, "-m", "pipeline", "run", *SMALL_RUN, f"paths.root={root}"]
         outcomes = []
         for attempt in ("first", "again"):
             submit = [
