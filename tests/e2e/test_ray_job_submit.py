@@ -1,7 +1,8 @@
 """The demo's stages at SMALL_RUN's size submitted as a Ray job (issue 34): `ray job submit
---working-dir <a clean copy>` to a Ray head with its job server, started by the test on 127.0.0.1. The job has its own runtime
-env (`env_vars` and the `working_dir`), its driver joins the job's cluster (its items ran on that
-head, as its state API names it), the job succeeds, and a resubmission skips everything."""
+--working-dir <a clean copy>` to a Ray head with its job server, started by the test on
+127.0.0.1. The job has its own runtime env (`env_vars` and the `working_dir`), its driver joins
+the job's cluster (its items ran on that head, as its state API names it), the job succeeds, and
+a resubmission skips everything."""
 
 from __future__ import annotations
 
