@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 import pytest
-from helpers import REPO, SMALL_RUN, last_run_record
+from helpers import REPO, SMALL_RUN, last_run_record, with_overrides
 
 pytestmark = pytest.mark.e2e
 
@@ -123,7 +123,8 @@ def test_the_small_run_runs_as_a_ray_job_on_the_jobs_cluster(tmp_path):
         # SMALL_RUN: the demo's stages at 9 frames without fine-tuning. What this test is about (the
         # job's cluster, its runtime env, a resubmission) is the same for every stage, and
         # train_decoder's Ray Train fit inside the job is still one of them.
-        demo = [sys.executable, "-m", "pipeline", "run", *SMALL_RUN, f"paths.root={root}"]
+        size = with_overrides(SMALL_RUN, "extract.taps=[L15_s2]", "decoder.tap=L15_s2")  # the 3-step schedule's
+        demo = [sys.executable, "-m", "pipeline", "run", *size, f"paths.root={root}"]
         outcomes = []
         for attempt in ("first", "again"):
             submit = [
