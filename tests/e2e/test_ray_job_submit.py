@@ -123,7 +123,8 @@ def test_the_small_run_runs_as_a_ray_job_on_the_jobs_cluster(tmp_path):
         # SMALL_RUN: the demo's stages at 9 frames without fine-tuning. What this test is about (the
         # job's cluster, its runtime env, a resubmission) is the same for every stage, and
         # train_decoder's Ray Train fit inside the job is still one of them.
-        size = with_overrides(SMALL_RUN, "extract.taps=[L15_s2]", "decoder.tap=L15_s2")  # the 3-step schedule's
+        # L15_s2: block 15 at step 2 of SMALL_RUN's 3-step schedule (the demo's tap, L15_s7, lies past its last step).
+        size = with_overrides(SMALL_RUN, "extract.taps=[L15_s2]", "decoder.tap=L15_s2")
         demo = [sys.executable, "-m", "pipeline", "run", *size, f"paths.root={root}"]
         outcomes = []
         for attempt in ("first", "again"):
